@@ -1,0 +1,39 @@
+"""Build script: ament_python layout so that `ros2 run openpano_ros <exe>` works after colcon build."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'openpano_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/config', glob('config/*')),
+        (f'share/{PACKAGE}/calib', glob('calib/*')),
+    ],
+    package_data={PACKAGE: ['data/*']},
+    python_requires='>=3.10',
+    install_requires=['numpy>=1.24', 'opencv-python-headless>=4.8,<5', 'PyYAML>=6', 'pymavlink>=2.4', 'rosbags>=0.10'],
+    extras_require={
+        'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
+        'test': ['pytest>=7'],
+    },
+    zip_safe=True,
+    maintainer='openpano_ros developers',
+    maintainer_email='openpano@example.com',
+    description='Calibrated four-fisheye ERP panoramas, raw views and navigation association for ROS 2.',
+    license='MIT',
+    entry_points={
+        'console_scripts': [
+            'openpano = openpano_ros.cli:main',
+            'camera_group = openpano_ros.nodes.camera_group:main',
+            'stitcher = openpano_ros.nodes.stitcher:main',
+            'nav_bridge = openpano_ros.nodes.nav_bridge:main',
+            'replay = openpano_ros.cli:replay_main',
+        ],
+    },
+)
