@@ -56,9 +56,9 @@ class CameraModel(ABC):
             mx, my, valid = self._project_normalized(x, y, z, norm)
             valid &= norm > 0
             valid &= z >= self._cos_half_fov * norm
-        uv = np.stack([self.fu * mx + self.cu, self.fv * my + self.cv], axis=-1)
-        valid &= np.isfinite(uv).all(axis=-1)
-        return uv, valid
+        u, v = self.fu * mx + self.cu, self.fv * my + self.cv
+        valid &= np.isfinite(u) & np.isfinite(v)
+        return np.stack([u, v], axis=-1), valid
 
     def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lift pixels (..., 2) to unit rays (..., 3) and a validity mask (...)."""

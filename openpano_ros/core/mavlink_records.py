@@ -1,0 +1,448 @@
+"""Flight-controller and GNSS records from MAVLink links and logs, in ROS conventions (ROS-free).
+
+Sources
+    * live links through pymavlink: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT``,
+      ``tcpin:HOST:PORT`` or a serial device (``/dev/ttyACM0``) with a baud rate;
+    * telemetry logs ``.tlog``: every packet is preceded by the host's receive time as an 8-byte
+      big-endian count of microseconds since the UNIX epoch;
+    * ArduPilot DataFlash logs ``.bin`` through pymavlink's DFReader (ATT, XKQ/NKQ, XKF1/NKF1, POS,
+      GPS, IMU; best effort).
+
+Messages: ATTITUDE_QUATERNION (preferred over ATTITUDE), LOCAL_POSITION_NED (GLOBAL_POSITION_INT
+in a local tangent plane about its first sample when no local position exists), GPS_RAW_INT
+(fix type, satellites, accuracies), SCALED_IMU / RAW_IMU / HIGHRES_IMU gyroscope, SYSTEM_TIME and
+TIMESYNC.
+
+Time: a record's navigation stamp ``t`` (seconds) is the message's own flight-controller boot time
+(``time_boot_ms`` / ``time_usec``), because tlog host stamps carry transport jitter. A ``time_usec``
+that is a UNIX time (GPS_RAW_INT on some autopilots) is brought to boot time with the latest
+SYSTEM_TIME pair, and skipped while none has been seen. With ``time_source='host'`` every record
+uses the host stamp instead (tlog stamp, or the receive time of a live link); the host stamp is
+also the fallback for a message without a time field.
+
+Frames: MAVLink uses a local NED world frame and an FRD (forward-right-down) body frame; records
+are converted to ROS REP 103: positions ENU ``(x, y, z) = (east, north, up) = (y_ned, x_ned,
+-z_ned)``, attitude as the FLU (forward-left-up) body orientation in ENU,
+``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu``, quaternions ``(x, y, z, w)``; gyroscope rates
+in FLU ``(p, -q, -r)`` rad/s (RAW_IMU taken as mrad/s, the ArduPilot convention).
+
+Garbage bytes, truncated frames, CRC failures and unknown messages are skipped and counted in
+:class:`ReadStats`; they never raise.
+"""
+from __future__ import annotations
+
+import math
+import os
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+_MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
+_UNIX_USEC_MIN = 10**15  # time_usec above this (~31.7 years) is a UNIX time, not a boot time
+_HOST_JUMP_MAX_S = 86400.0  # a tlog stamp further than this from the last good one is not a stamp
+_LIVE_PREFIXES = ('udpin:', 'udpout:', 'udp:', 'tcp:', 'tcpin:')
+_EARTH_RADIUS_M = 6378137.0
+
+_Q_ENU_NED = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
+_Q_FRD_FLU = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Hamilton product of (x, y, z, w) quaternions, broadcasting over leading axes."""
+    x1, y1, z1, w1 = np.moveaxis(np.asarray(q1, float), -1, 0)
+    x2, y2, z2, w2 = np.moveaxis(np.asarray(q2, float), -1, 0)
+    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
+
+
+def ned_frd_to_enu_flu(q_ned_frd_xyzw: np.ndarray) -> np.ndarray:
+    """Attitude of the FRD body in NED -> attitude of the FLU body in ENU, (x, y, z, w), w >= 0."""
+    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_ned_frd_xyzw), _Q_FRD_FLU)
+    q = q * np.where(q[..., 3:] < 0, -1.0, 1.0)  # w >= 0
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Aeronautical Z-Y-X Euler angles (rad) -> (x, y, z, w) quaternion of the same frames."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
+
+
+def ned_to_enu(x_ned: float, y_ned: float, z_ned: float) -> tuple[float, float, float]:
+    """NED vector -> ENU vector."""
+    return y_ned, x_ned, -z_ned
+
+
+def frd_to_flu(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """FRD body vector -> FLU body vector."""
+    return x, -y, -z
+
+
+@dataclass
+class ReadStats:
+    """Counters of what a reader saw; nothing here is fatal."""
+
+    messages: int = 0
+    garbage_bytes: int = 0
+    crc_errors: int = 0
+    truncated: int = 0
+    unknown: int = 0
+    skipped: int = 0
+    by_type: Counter = field(default_factory=Counter)
+
+    def as_dict(self) -> dict[str, int]:
+        """Flat counters (per-type counts prefixed by ``msg_``)."""
+        out = {k: getattr(self, k) for k in ('messages', 'garbage_bytes', 'crc_errors',
+                                              'truncated', 'unknown', 'skipped')}
+        out.update({f'msg_{k}': v for k, v in sorted(self.by_type.items())})
+        return out
+
+
+@dataclass(frozen=True)
+class Series:
+    """Time-sorted samples: ``t`` (N,) navigation stamps in seconds, ``values`` (N, K)."""
+
+    t: np.ndarray
+    values: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+GNSS_COLUMNS = ('lat', 'lon', 'alt', 'fix_type', 'satellites', 'h_acc', 'v_acc')
+
+
+@dataclass(frozen=True)
+class NavRecords:
+    """Navigation streams in ROS conventions (see module docstring).
+
+    attitude (x, y, z, w) of FLU in ENU; position ENU metres; gnss columns :data:`GNSS_COLUMNS`
+    (degrees, metres above MSL, MAVLink GPS_FIX_TYPE, count, metres with NaN when unknown); gyro FLU
+    rad/s from ``gyro_source``; timesync (N, 2) pairs (requester ns, flight controller ns).
+    """
+
+    attitude: Series
+    position: Series
+    gnss: Series
+    gyro: Series
+    gyro_source: str
+    position_source: str
+    timesync: np.ndarray
+    stats: ReadStats
+
+
+def _series(rows: list[tuple[float, tuple[float, ...]]], width: int) -> Series:
+    if not rows:
+        return Series(np.zeros(0), np.zeros((0, width)))
+    t = np.array([r[0] for r in rows])
+    v = np.array([r[1] for r in rows], float).reshape(len(rows), width)
+    order = np.argsort(t, kind='stable')
+    t, v = t[order], v[order]
+    keep = np.append(np.diff(t) > 0, True)  # of equal stamps keep the last
+    return Series(t[keep], v[keep])
+
+
+class NavCollector:
+    """Turns MAVLink (or DataFlash) messages into navigation records; usable incrementally."""
+
+    def __init__(self, time_source: str = 'boot') -> None:
+        if time_source not in ('boot', 'host'):
+            raise ValueError(f"time_source must be 'boot' or 'host', got {time_source!r}")
+        self.time_source = time_source
+        self.stats = ReadStats()
+        self._rows: dict[str, list] = {k: [] for k in (
+            'att_q', 'att_euler', 'local', 'global', 'gnss', 'timesync')}
+        self._gyro: dict[str, list] = {}
+        self._unix_minus_boot_us: int | None = None
+
+    # ----------------------------------------------------------------- time fields
+    def _stamp(self, host_t: float, boot_s: float | None) -> float:
+        return host_t if self.time_source == 'host' or boot_s is None else boot_s
+
+    def _usec_to_boot(self, time_usec: int) -> float | None:
+        if time_usec < _UNIX_USEC_MIN:
+            return time_usec * 1e-6
+        if self._unix_minus_boot_us is None:
+            return None
+        return (time_usec - self._unix_minus_boot_us) * 1e-6
+
+    # ----------------------------------------------------------------- MAVLink
+    def add(self, msg: Any, host_t: float) -> None:
+        """Add one decoded pymavlink message received (or logged) at host time ``host_t`` (s)."""
+        kind = msg.get_type()
+        handler = self._HANDLERS.get(kind)
+        if handler is None:
+            return
+        self.stats.messages += 1
+        self.stats.by_type[kind] += 1
+        handler(self, msg, host_t)
+
+    def _att_q(self, m: Any, host_t: float) -> None:
+        q = np.array([m.q2, m.q3, m.q4, m.q1], float)
+        if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
+            self.stats.skipped += 1
+            return
+        self._rows['att_q'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
+                                    tuple(ned_frd_to_enu_flu(q))))
+
+    def _att_euler(self, m: Any, host_t: float) -> None:
+        q = ned_frd_to_enu_flu(euler_to_quat(m.roll, m.pitch, m.yaw))
+        self._rows['att_euler'].append((self._stamp(host_t, m.time_boot_ms * 1e-3), tuple(q)))
+
+    def _local(self, m: Any, host_t: float) -> None:
+        self._rows['local'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
+                                    ned_to_enu(m.x, m.y, m.z)))
+
+    def _global(self, m: Any, host_t: float) -> None:
+        self._rows['global'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
+                                     (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)))
+
+    def _gps(self, m: Any, host_t: float) -> None:
+        boot = self._usec_to_boot(m.time_usec)
+        if boot is None and self.time_source == 'boot':
+            self.stats.skipped += 1
+            return
+        h_acc = m.h_acc * 1e-3 if getattr(m, 'h_acc', 0) else math.nan
+        v_acc = m.v_acc * 1e-3 if getattr(m, 'v_acc', 0) else math.nan
+        self._rows['gnss'].append((self._stamp(host_t, boot), (
+            m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, m.fix_type, m.satellites_visible,
+            h_acc, v_acc)))
+
+    def _gyro_sample(self, source: str, t: float | None, host_t: float,
+                     xyz_frd: tuple[float, float, float]) -> None:
+        if t is None and self.time_source == 'boot':
+            self.stats.skipped += 1
+            return
+        self._gyro.setdefault(source, []).append((self._stamp(host_t, t), frd_to_flu(*xyz_frd)))
+
+    def _scaled_imu(self, m: Any, host_t: float) -> None:
+        self._gyro_sample(m.get_type(), m.time_boot_ms * 1e-3, host_t,
+                          (m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3))
+
+    def _raw_imu(self, m: Any, host_t: float) -> None:
+        self._gyro_sample('RAW_IMU', self._usec_to_boot(m.time_usec), host_t,
+                          (m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3))
+
+    def _highres_imu(self, m: Any, host_t: float) -> None:
+        self._gyro_sample('HIGHRES_IMU', self._usec_to_boot(m.time_usec), host_t,
+                          (m.xgyro, m.ygyro, m.zgyro))
+
+    def _system_time(self, m: Any, host_t: float) -> None:
+        if m.time_unix_usec > 0:
+            self._unix_minus_boot_us = m.time_unix_usec - m.time_boot_ms * 1000
+
+    def _timesync(self, m: Any, host_t: float) -> None:
+        if m.tc1 != 0:  # a reply: tc1 is the flight controller's time, ts1 the requester's
+            self._rows['timesync'].append((m.ts1 * 1e-9, (m.ts1, m.tc1)))
+
+    _HANDLERS: dict[str, Callable[['NavCollector', Any, float], None]] = {
+        'ATTITUDE_QUATERNION': _att_q, 'ATTITUDE': _att_euler, 'LOCAL_POSITION_NED': _local,
+        'GLOBAL_POSITION_INT': _global, 'GPS_RAW_INT': _gps, 'SCALED_IMU': _scaled_imu,
+        'SCALED_IMU2': _scaled_imu, 'SCALED_IMU3': _scaled_imu, 'RAW_IMU': _raw_imu,
+        'HIGHRES_IMU': _highres_imu, 'SYSTEM_TIME': _system_time, 'TIMESYNC': _timesync,
+    }
+
+    # ----------------------------------------------------------------- DataFlash
+    def add_dataflash(self, m: Any) -> None:
+        """Add one DFReader message (ArduPilot ``.bin``); stamps are its ``TimeUS`` boot time."""
+        kind = m.get_type()
+        if kind not in _DF_KINDS or getattr(m, 'TimeUS', None) is None:
+            return
+        self.stats.messages += 1
+        self.stats.by_type[kind] += 1
+        t = m.TimeUS * 1e-6
+        if kind == 'ATT':
+            q = euler_to_quat(*np.radians([m.Roll, m.Pitch, m.Yaw]))
+            self._rows['att_euler'].append((t, tuple(ned_frd_to_enu_flu(q))))
+        elif kind in ('XKQ', 'XKQ1', 'NKQ1', 'NKQ'):
+            q = np.array([m.Q2, m.Q3, m.Q4, m.Q1], float)
+            self._rows['att_q'].append((t, tuple(ned_frd_to_enu_flu(q))))
+        elif kind in ('XKF1', 'NKF1'):
+            self._rows['local'].append((t, ned_to_enu(m.PN, m.PE, m.PD)))
+        elif kind == 'POS':
+            self._rows['global'].append((t, (m.Lat, m.Lng, m.Alt)))
+        elif kind == 'GPS':
+            h_acc = getattr(m, 'HAcc', math.nan)
+            self._rows['gnss'].append((t, (m.Lat, m.Lng, m.Alt, m.Status, m.NSats, h_acc,
+                                           getattr(m, 'VAcc', math.nan))))
+        elif kind == 'IMU':
+            self._gyro_sample('IMU', t, t, (m.GyrX, m.GyrY, m.GyrZ))
+
+    # ----------------------------------------------------------------- output
+    def trim(self, t_min: float) -> None:
+        """Forget records stamped before ``t_min`` (bounded memory for live links)."""
+        for rows in [*self._rows.values(), *self._gyro.values()]:
+            rows[:] = [r for r in rows if r[0] >= t_min]
+
+    def records(self) -> NavRecords:
+        """Snapshot of everything collected, sorted by stamp."""
+        att_kind = 'att_q' if self._rows['att_q'] else 'att_euler'
+        if self._rows['local']:
+            position, position_source = _series(self._rows['local'], 3), 'LOCAL_POSITION_NED'
+        else:
+            position, position_source = _local_from_global(_series(self._rows['global'], 3)), \
+                'GLOBAL_POSITION_INT'
+        gyro_source = max(self._gyro, key=lambda k: len(self._gyro[k]), default='')
+        timesync = np.array([r[1] for r in self._rows['timesync']], dtype=np.int64).reshape(-1, 2)
+        return NavRecords(attitude=_series(self._rows[att_kind], 4), position=position,
+                          gnss=_series(self._rows['gnss'], len(GNSS_COLUMNS)),
+                          gyro=_series(self._gyro.get(gyro_source, []), 3),
+                          gyro_source=gyro_source, position_source=position_source,
+                          timesync=timesync, stats=self.stats)
+
+
+_DF_KINDS = {'ATT', 'XKQ', 'XKQ1', 'NKQ', 'NKQ1', 'XKF1', 'NKF1', 'POS', 'GPS', 'IMU'}
+
+
+def _local_from_global(glob: Series) -> Series:
+    """(lat, lon, alt) -> ENU metres in the tangent plane at the first sample (small areas)."""
+    if not len(glob):
+        return glob
+    lat0, lon0, alt0 = glob.values[0]
+    lat, lon, alt = glob.values.T
+    east = np.radians(lon - lon0) * _EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    north = np.radians(lat - lat0) * _EARTH_RADIUS_M
+    return Series(glob.t, np.stack([east, north, alt - alt0], axis=1))
+
+
+# --------------------------------------------------------------------- tlog framing
+def _frame_length(data: bytes, i: int) -> int:
+    """Length of the MAVLink frame starting with the magic byte at ``data[i]``."""
+    if data[i] == _MAGIC_V1:
+        return 8 + data[i + 1]
+    signed = i + 2 < len(data) and data[i + 2] & 0x01
+    return 12 + data[i + 1] + (13 if signed else 0)
+
+
+def _msg_id(data: bytes, i: int) -> int:
+    if data[i] == _MAGIC_V1:
+        return data[i + 5]
+    return data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+
+
+def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
+    """Yield ``(host_time_s, message)`` from tlog bytes, resynchronising over bad bytes.
+
+    A record is accepted where 8 bytes of a plausible host stamp are followed by a MAVLink magic
+    byte and a frame whose CRC checks; anything else advances one byte (counted as garbage or as a
+    CRC error), and a frame running past the end of the data counts as truncated.
+    """
+    parser = mavlink.MAVLink(None)
+    last_host: float | None = None
+    i, n = 0, len(data)
+    while i + 9 < n:
+        j = i + 8
+        host = struct.unpack_from('>Q', data, i)[0] * 1e-6
+        plausible = last_host is None or abs(host - last_host) <= _HOST_JUMP_MAX_S
+        if data[j] not in (_MAGIC_V1, _MAGIC_V2) or not plausible or j + 10 > n:
+            stats.garbage_bytes += 1
+            i += 1
+            continue
+        length = _frame_length(data, j)
+        if j + length > n:
+            stats.truncated += 1
+            stats.garbage_bytes += n - i
+            return
+        if _msg_id(data, j) not in mavlink.mavlink_map:
+            stats.unknown += 1
+            last_host, i = host, j + length
+            continue
+        try:
+            msg = parser.decode(bytearray(data[j:j + length]))
+        except (mavlink.MAVError, struct.error, ValueError):
+            stats.crc_errors += 1
+            i += 1
+            continue
+        last_host, i = host, j + length
+        yield host, msg
+    stats.garbage_bytes += max(0, n - i)
+
+
+def read_tlog(path: str, time_source: str = 'boot') -> NavRecords:
+    """Read a telemetry log; raises FileNotFoundError naming the file when it is missing."""
+    with open(path, 'rb') as f:
+        data = f.read()
+    collector = NavCollector(time_source)
+    for host, msg in iter_tlog(data, collector.stats):
+        collector.add(msg, host)
+    return collector.records()
+
+
+def read_dataflash(path: str) -> NavRecords:
+    """Read an ArduPilot DataFlash ``.bin`` log (stamps are TimeUS boot time)."""
+    from pymavlink import DFReader
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f'DataFlash log not found: {path}')
+    log = DFReader.DFReader_binary(path, zero_time_base=False)
+    collector = NavCollector('boot')
+    while (m := log.recv_msg()) is not None:
+        collector.add_dataflash(m)
+    return collector.records()
+
+
+def read_log(path: str, time_source: str = 'boot') -> NavRecords:
+    """Read a ``.bin`` DataFlash log or (any other name) a tlog."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f'MAVLink log not found: {path}')
+    if path.lower().endswith('.bin'):
+        return read_dataflash(path)
+    return read_tlog(path, time_source)
+
+
+def is_live_url(url: str) -> bool:
+    """True for a network link or a character device; False for a log file path."""
+    if url.startswith(_LIVE_PREFIXES):
+        return True
+    return os.path.exists(url) and not os.path.isfile(url)
+
+
+class LiveReader:
+    """Non-blocking reader of a live MAVLink link feeding a :class:`NavCollector`."""
+
+    def __init__(self, url: str, baud: int = 115200, time_source: str = 'boot',
+                 clock: Callable[[], float] | None = None) -> None:
+        from pymavlink import mavutil
+        import time
+
+        self.url = url
+        self.collector = NavCollector(time_source)
+        self._clock = clock or time.time
+        try:
+            self._link = mavutil.mavlink_connection(url, baud=baud, robust_parsing=True)
+        except Exception as exc:  # pymavlink raises bare OSError/SerialException/...
+            raise OSError(f'cannot open MAVLink link {url}: {exc}') from exc
+
+    def poll(self, max_messages: int = 2000) -> int:
+        """Read what is waiting (at most ``max_messages``); return how many messages were read."""
+        stats = self.collector.stats
+        count = 0
+        for count in range(1, max_messages + 1):
+            try:
+                msg = self._link.recv_match(blocking=False)
+            except Exception:  # a corrupt stream must not stop the reader
+                stats.garbage_bytes += 1
+                continue
+            if msg is None:
+                return count - 1
+            if msg.get_type() == 'BAD_DATA':
+                if 'crc' in str(getattr(msg, 'reason', '')).lower():
+                    stats.crc_errors += 1
+                else:
+                    stats.garbage_bytes += len(getattr(msg, 'data', b'')) or 1
+                continue
+            self.collector.add(msg, self._clock())
+        return count
+
+    def close(self) -> None:
+        """Close the link."""
+        self._link.close()

@@ -1,0 +1,97 @@
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.feather import FixedFeather, quantize_weights
+from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.rig import load_camchain
+
+CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
+
+
+@pytest.fixture(scope='module')
+def rig():
+    return load_camchain(CALIB).scaled(0.25)
+
+
+@pytest.fixture(scope='module')
+def bank(rig):
+    return ProjectionBank(rig, ErpGrid(320, 160))
+
+
+def float_maps(layer):
+    mapx, mapy = cv2.convertMaps(layer.map1, layer.map2, cv2.CV_32FC1)
+    return mapx, mapy
+
+
+def test_layers_project_the_radius_sphere(rig, bank):
+    grid = bank.grid
+    rays = grid.rays()
+    for radius in RADIUS_BANK_M:
+        for index, camera in enumerate(rig.cameras):
+            layer = bank.layer(index, radius)
+            mapx, mapy = float_maps(layer)
+            points = rays[layer.valid] * radius
+            cam_points = points @ camera.T_cam_body[:3, :3].T + camera.T_cam_body[:3, 3]
+            uv, ok = camera.model.project(cam_points)
+            assert ok.all()
+            # fixed-point maps carry 1/32 pixel
+            assert np.abs(uv[:, 0] - mapx[layer.valid]).max() < 1 / 32 + 1e-3
+            assert np.abs(uv[:, 1] - mapy[layer.valid]).max() < 1 / 32 + 1e-3
+            assert (layer.weight[~layer.valid] == 0).all() and (layer.weight[layer.valid] >= 0).all()
+
+
+def test_coverage_of_the_default_rig(bank):
+    coverage = bank.coverage()
+    shares = [(coverage == k).mean() for k in range(5)]
+    # four 200-degree fisheyes at 90-degree steps: every direction seen at least twice
+    assert shares[0] == 0 and shares[1] == 0
+    assert shares[2] + shares[3] + shares[4] == pytest.approx(1)
+    assert np.allclose([o.centre_column for o in bank.overlaps], [80, 160, 240, 0])
+    assert [(o.left, o.right) for o in bank.overlaps] == [(3, 0), (0, 1), (1, 2), (2, 3)]
+
+
+def test_upside_down_and_mask(rig):
+    from dataclasses import replace
+    flipped_cam = replace(rig.cameras[1], upside_down=True)
+    mask = np.ones((rig.cameras[2].height, rig.cameras[2].width), bool)
+    mask[: mask.shape[0] // 2] = False
+    masked_cam = replace(rig.cameras[2], mask=mask)
+    changed = replace(rig, cameras=(rig.cameras[0], flipped_cam, masked_cam, rig.cameras[3]),
+                      fingerprint=rig.fingerprint + 'x')
+    grid = ErpGrid(320, 160)
+    plain, other = ProjectionBank(rig, grid, radii=(30.0,)), ProjectionBank(changed, grid, radii=(30.0,))
+    px, py = float_maps(plain.base(1))
+    fx, fy = float_maps(other.base(1))
+    valid = plain.base(1).valid
+    assert np.allclose(fx[valid], rig.cameras[1].width - 1 - px[valid], atol=0.07)
+    assert np.allclose(fy[valid], rig.cameras[1].height - 1 - py[valid], atol=0.07)
+    _, my = float_maps(plain.base(2))
+    upper = plain.base(2).valid & (my < mask.shape[0] // 2 - 2)
+    assert upper.any() and not other.base(2).valid[upper].any()
+
+
+def test_disk_cache_round_trip(rig, tmp_path):
+    grid = ErpGrid(160, 80)
+    first = ProjectionBank(rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
+    files = sorted(tmp_path.glob('bank_*.npz'))
+    assert len(files) == 7  # cam0 sits at the origin: one table serves both radii
+    again = ProjectionBank(rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
+    for key, layer in first._layers.items():
+        assert np.array_equal(layer.map1, again._layers[key].map1)
+        assert np.array_equal(layer.weight, again._layers[key].weight)
+
+
+def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
+    feather = FixedFeather(bank)
+    covered = bank.coverage() > 0
+    assert np.allclose(np.sum(feather.weights, axis=0)[covered], 1, atol=1e-6)
+    assert (np.sum(quantize_weights(feather.weights), axis=0, dtype=np.int32)[covered] == 255).all()
+    images = [np.full((c.height, c.width, 3), (40, 120, 200), np.uint8) for c in bank.rig.cameras]
+    erp = feather.render(images)
+    assert np.abs(erp[covered].astype(int) - (40, 120, 200)).max() <= 1
+    with pytest.raises(ValueError, match='expected 4 images, got 3'):
+        feather.render(images[:3])
