@@ -17,7 +17,7 @@ setup(
     ],
     package_data={PACKAGE: ['data/*']},
     python_requires='>=3.10',
-    install_requires=['numpy>=1.24', 'opencv-python-headless>=4.8,<5', 'PyYAML>=6', 'pymavlink>=2.4', 'rosbags>=0.10'],
+    install_requires=['numpy>=1.24', 'opencv-python-headless>=4.8,<5', 'PyYAML>=6', 'pymavlink>=2.4', 'rosbags>=0.10', 'numba>=0.59'],
     extras_require={
         'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
         'test': ['pytest>=7'],

@@ -7,6 +7,7 @@ import sys
 
 SUBCOMMANDS = {
     # name: module providing register(subparsers) which sets `func` on its parser
+    'calib-check': 'openpano_ros.calib_check',
     'associate': 'openpano_ros.associate',
 }
 

@@ -96,6 +96,8 @@ class Rig:
     source: str = ''
     fingerprint: str = ''
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    # camera name -> (rotation deg, translation m) between T_cam_imu and the T_cn_cnm1 chain
+    imu_disagreement: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -242,6 +244,7 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
     models = [_read_model(cam) for cam in readers]
     t_imu = [cam.transform('T_cam_imu') for cam in readers]
     warnings: list[str] = []
+    disagreement: dict[str, tuple[float, float]] = {}
 
     t_ci_c0 = [np.eye(4)]
     for i, cam in enumerate(readers[1:], start=1):
@@ -256,6 +259,7 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
             from_imu = t_imu[i] @ _invert(t_imu[0])
             rot_err = rotation_angle_deg(from_imu[:3, :3].T @ t_ci_c0[i][:3, :3])
             trans_err = float(np.linalg.norm(from_imu[:3, 3] - t_ci_c0[i][:3, 3]))
+            disagreement[cam.name] = (rot_err, trans_err)
             if rot_err > MAX_ROTATION_DISAGREEMENT_DEG or trans_err > MAX_TRANSLATION_DISAGREEMENT_M:
                 warnings.append(f'{where}: {cam.name}: T_cam_imu and the T_cn_cnm1 chain disagree by '
                                 f'{rot_err:.2f} deg / {trans_err * 100:.1f} cm; using the chain')
@@ -284,7 +288,7 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
     if not fingerprint:
         fingerprint = hashlib.sha256(yaml.safe_dump(data, sort_keys=True).encode()).hexdigest()[:16]
     rpy = ','.join(f'{a:g}' for a in body_rpy_deg)
-    return Rig(tuple(cameras), resolved, where, f'{fingerprint}:{resolved}:{rpy}', tuple(warnings))
+    return Rig(tuple(cameras), resolved, where, f'{fingerprint}:{resolved}:{rpy}', tuple(warnings), disagreement)
 
 
 def load_camchain(path: str | Path, body_frame: str = 'auto',

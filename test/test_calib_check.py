@@ -1,0 +1,51 @@
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from openpano_ros.calib_check import coverage_shares
+from openpano_ros.cli import main
+from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.projection_bank import ProjectionBank
+from openpano_ros.core.rig import load_camchain
+
+CALIB = Path(__file__).resolve().parents[1] / 'calib' / 'openpano_rig.yaml'
+
+
+def expected_coverage(rig, grid: ErpGrid, radius: float = 30.0) -> np.ndarray:
+    """Cameras whose field of view contains the 30 m point of each ERP ray, from geometry alone."""
+    points = grid.rays() * radius
+    count = np.zeros(grid.shape, np.uint8)
+    for cam in rig.cameras:
+        v = points - cam.center_body
+        cos_angle = (v @ cam.axis_body) / np.linalg.norm(v, axis=-1)
+        count += cos_angle >= np.cos(np.radians(cam.model.fov_deg / 2))
+    return count
+
+
+def test_coverage_matches_geometry():
+    rig = load_camchain(CALIB)
+    grid = ErpGrid(640, 320)
+    coverage = ProjectionBank(rig, grid, radii=(30.0,)).coverage()
+    expected = expected_coverage(rig, grid)
+    assert (coverage != expected).mean() < 0.002  # pixels exactly on a field-of-view boundary
+    shares = coverage_shares(coverage)
+    assert shares[:2] == [0.0, 0.0]
+    assert abs(shares[3] - (expected >= 3).mean()) < 0.002
+
+
+def test_calib_check_command(tmp_path, capsys):
+    out = tmp_path / 'coverage.png'
+    assert main(['calib-check', str(CALIB), '--out', str(out), '--width', '320']) == 0
+    text = capsys.readouterr().out
+    assert 'cam0: pinhole/equidistant' in text and 'yaw  -45.00' in text and 'yaw +135.00' in text
+    assert '0.0 % / 0.0 %' in text
+    image = cv2.imread(str(out))
+    assert image.shape == (160, 320, 3)
+
+
+def test_calib_check_reports_bad_file(tmp_path, capsys):
+    bad = tmp_path / 'broken.yaml'
+    bad.write_text('cam0: {camera_model: pinhole}\n')
+    assert main(['calib-check', str(bad), '--out', str(tmp_path / 'x.png')]) == 2
+    assert 'broken.yaml: cam0.intrinsics: missing key' in capsys.readouterr().err
