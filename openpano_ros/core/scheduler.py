@@ -1,0 +1,200 @@
+"""Scheduled stitcher (paper Sec. IV-E): bounded input queue, per-group rendering, background state jobs.
+
+Events are separate: a group is taken from the queue and gets the next processed-group index;
+every `radius_every` groups a state job is submitted to the worker thread if none is running;
+every `exposure_every` groups an exposure job likewise; a finished job's candidates carry
+their source-group index and are offered to the formation on a later group (acceptance happens
+here, on the render side); then the group is rendered from its own images with the latest
+accepted state. The first group is initialized synchronously.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass
+class Group:
+    """One synchronized set of camera images with its source stamp."""
+
+    stamp_ns: int
+    images: Sequence[np.ndarray]
+    arrival: float = field(default_factory=time.monotonic)  # when all views were available
+    index: int = -1  # processed-group index, set when taken from the queue
+
+
+@dataclass
+class Output:
+    group: Group
+    erp: np.ndarray
+    completed: float  # time.monotonic() when the ERP was ready
+
+    @property
+    def latency_s(self) -> float:
+        return self.completed - self.group.arrival
+
+
+class Formation(Protocol):
+    """What the scheduler drives (see core.formation)."""
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray: ...
+
+    def radius_job(self, group: Group) -> Callable[[], Any] | None: ...
+
+    def exposure_job(self, group: Group) -> Callable[[], Any] | None: ...
+
+    def accept(self, result: Any, group_index: int) -> None:
+        """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
+
+
+@dataclass
+class Counters:
+    input: int = 0
+    processed: int = 0
+    published: int = 0
+    dropped: int = 0
+    late: int = 0
+    jobs_submitted: int = 0
+    jobs_accepted: int = 0
+    jobs_failed: int = 0
+
+    @property
+    def drop_rate(self) -> float:
+        """(N_input - N_published) / N_input, counting groups still queued as not published."""
+        return (self.input - self.published) / self.input if self.input else 0.0
+
+
+class GroupQueue:
+    """Bounded FIFO that drops the oldest group when full; thread-safe."""
+
+    def __init__(self, maxsize: int = 2) -> None:
+        if maxsize < 1:
+            raise ValueError(f'queue size must be >= 1, got {maxsize}')
+        self._items: deque[Group] = deque()
+        self._maxsize = maxsize
+        self._cond = threading.Condition()
+        self._closed = False
+
+    def put(self, group: Group) -> Group | None:
+        """Enqueue; returns the dropped oldest group, if any."""
+        with self._cond:
+            dropped = self._items.popleft() if len(self._items) >= self._maxsize else None
+            self._items.append(group)
+            self._cond.notify()
+            return dropped
+
+    def get(self, timeout: float | None = None) -> Group | None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items or self._closed, timeout):
+                return None
+            return self._items.popleft() if self._items else None
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class ScheduledStitcher:
+    """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
+
+    def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
+                 queue_size: int = 2, late_after_s: float = 0.1) -> None:
+        self.formation = formation
+        self.radius_every, self.exposure_every = radius_every, exposure_every
+        self.late_after_s = late_after_s
+        self.queue = GroupQueue(queue_size)
+        self.counters = Counters()
+        self._lock = threading.Lock()
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state')
+        self._pending: dict[str, Future] = {}
+        self.last_job_error = ''
+        self._next_index = 0
+
+    def submit(self, group: Group) -> None:
+        """Enqueue a group (the callback side: never blocks, drops the oldest when full)."""
+        with self._lock:
+            self.counters.input += 1
+        if self.queue.put(group) is not None:
+            with self._lock:
+                self.counters.dropped += 1
+
+    def process_next(self, timeout: float | None = None) -> Output | None:
+        group = self.queue.get(timeout)
+        if group is None:
+            return None
+        return self.process(group)
+
+    def process(self, group: Group) -> Output:
+        """Take one group through acceptance, job submission and rendering."""
+        group.index = self._next_index
+        self._next_index += 1
+        if group.index == 0:
+            self._initialize(group)
+        else:
+            self._collect_finished(group.index)
+            if group.index % self.radius_every == 0:
+                self._maybe_submit('radius', self.formation.radius_job, group)
+            if group.index % self.exposure_every == 0:
+                self._maybe_submit('exposure', self.formation.exposure_job, group)
+        erp = self.formation.render(group.images)
+        output = Output(group, erp, time.monotonic())
+        with self._lock:
+            self.counters.processed += 1
+            self.counters.published += 1
+            self.counters.late += output.latency_s > self.late_after_s
+        return output
+
+    def _initialize(self, group: Group) -> None:
+        """Run the first group's jobs inline and accept their results before rendering it."""
+        for kind, job in (('exposure', self.formation.exposure_job(group)), ('radius', self.formation.radius_job(group))):
+            if job is None:
+                continue
+            done: Future = Future()
+            try:
+                done.set_result(job())
+            except Exception as exc:
+                done.set_exception(exc)
+            self._pending[kind] = done
+        self._collect_finished(group.index)
+
+    def _maybe_submit(self, kind: str, make_job: Callable[[Group], Callable[[], Any] | None], group: Group) -> None:
+        """Submit a job of `kind` unless one is still running."""
+        if kind in self._pending:
+            return
+        job = make_job(group)
+        if job is None:
+            return
+        self._pending[kind] = self._worker.submit(job)
+        self.counters.jobs_submitted += 1
+
+    def _collect_finished(self, index: int) -> None:
+        """Offer finished jobs' candidates (tagged with their source group) to the formation."""
+        for kind, future in list(self._pending.items()):
+            if not future.done():
+                continue
+            del self._pending[kind]
+            try:
+                result = future.result()
+            except Exception as exc:  # a failed estimate keeps the cached state
+                self.counters.jobs_failed += 1
+                self.last_job_error = f'{kind} job: {type(exc).__name__}: {exc}'
+                continue
+            self.formation.accept(result, index)
+            self.counters.jobs_accepted += 1
+
+    def close(self) -> None:
+        """Stop accepting work and join the worker thread."""
+        self.queue.close()
+        self._worker.shutdown(wait=True, cancel_futures=True)

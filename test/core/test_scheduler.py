@@ -1,0 +1,123 @@
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from openpano_ros.core.scheduler import Group, GroupQueue, ScheduledStitcher
+
+
+class ScriptedFormation:
+    """Records every event; radius jobs block until released so completion order is controlled."""
+
+    def __init__(self):
+        self.events = []
+        self.release = threading.Event()
+        self.release.set()
+        self.state = 'initial'
+
+    def render(self, images):
+        self.events.append(('render', int(images[0][0, 0]), self.state))
+        return np.full((2, 4), int(images[0][0, 0]), np.uint8)
+
+    def radius_job(self, group):
+        source = group.index
+
+        def job():
+            self.release.wait(5)
+            if source == 10:
+                raise RuntimeError('features exploded')
+            return ('radius', source)
+        self.events.append(('submit radius', source))
+        return job
+
+    def exposure_job(self, group):
+        self.events.append(('submit exposure', group.index))
+        return lambda: ('exposure', group.index)
+
+    def accept(self, result, group_index):
+        self.events.append(('accept', result, group_index))
+        self.state = f'{result[0]}@{result[1]}'
+
+
+def group(value):
+    return Group(stamp_ns=value, images=[np.full((2, 2), value, np.uint8)])
+
+
+def test_queue_drops_oldest():
+    queue = GroupQueue(2)
+    assert queue.put(group(1)) is None and queue.put(group(2)) is None
+    assert queue.put(group(3)).stamp_ns == 1
+    assert [queue.get(0).stamp_ns, queue.get(0).stamp_ns] == [2, 3]
+    assert queue.get(0.01) is None
+    with pytest.raises(ValueError):
+        GroupQueue(0)
+
+
+def test_schedule_of_jobs_and_acceptance():
+    formation = ScriptedFormation()
+    stitcher = ScheduledStitcher(formation)
+    try:
+        first = stitcher.process(group(0))
+        # the first group is initialized synchronously: both jobs accepted before its render
+        assert formation.events == [('submit exposure', 0), ('submit radius', 0),
+                                    ('accept', ('exposure', 0), 0), ('accept', ('radius', 0), 0),
+                                    ('render', 0, 'radius@0')]
+        assert first.group.index == 0 and first.erp[0, 0] == 0
+        formation.events.clear()
+        formation.release.clear()  # the job of group 5 keeps running
+        for k in range(1, 11):
+            stitcher.process(group(k))
+        submits = [e for e in formation.events if e[0].startswith('submit')]
+        assert submits == [('submit radius', 5), ('submit exposure', 10)]  # group 10: radius job still running
+        formation.release.set()
+        time.sleep(0.2)
+        formation.events.clear()
+        out = stitcher.process(group(11))
+        # results of groups 5 and 10 accepted at group 11, tagged with their source index
+        assert ('accept', ('radius', 5), 11) in formation.events
+        assert ('accept', ('exposure', 10), 11) in formation.events
+        assert out.group.index == 11
+        for k in range(12, 16):
+            stitcher.process(group(k))
+        time.sleep(0.2)
+        stitcher.process(group(16))
+        assert stitcher.counters.jobs_failed == 0
+        assert stitcher.counters.published == stitcher.counters.processed == 17
+    finally:
+        stitcher.close()
+    assert not any(t.name.startswith('openpano-state') for t in threading.enumerate())
+
+
+def test_failed_job_keeps_state_and_is_counted():
+    formation = ScriptedFormation()
+    stitcher = ScheduledStitcher(formation, radius_every=10, exposure_every=1000)
+    try:
+        for k in range(11):
+            stitcher.process(group(k))
+        time.sleep(0.1)
+        stitcher.process(group(11))
+        assert stitcher.counters.jobs_failed == 1
+        assert 'features exploded' in stitcher.last_job_error
+        assert formation.state == 'radius@0'
+    finally:
+        stitcher.close()
+
+
+def test_drop_accounting_with_a_slow_consumer():
+    formation = ScriptedFormation()
+    stitcher = ScheduledStitcher(formation, queue_size=2)
+    try:
+        for k in range(10):
+            stitcher.submit(group(k))
+        outputs = []
+        while (out := stitcher.process_next(timeout=0.01)) is not None:
+            outputs.append(out)
+        # only the two newest groups survive; each output is rendered from its own images
+        assert [o.erp[0, 0] for o in outputs] == [8, 9]
+        assert [o.group.index for o in outputs] == [0, 1]
+        c = stitcher.counters
+        assert (c.input, c.dropped, c.published) == (10, 8, 2)
+        assert c.drop_rate == pytest.approx(0.8)
+    finally:
+        stitcher.close()
