@@ -73,5 +73,9 @@ class FixedFeather:
             layer.warp(image, dst=out)
         return buffers
 
+    def blend(self, layers: Sequence[np.ndarray]) -> np.ndarray:
+        """Weighted sum of warped layers."""
+        return self._sum(layers)
+
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        return self._sum(self.warp_all(images))
+        return self.blend(self.warp_all(images))
