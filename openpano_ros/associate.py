@@ -1,10 +1,11 @@
 """`openpano associate`: navigation state for every image group of a bag, written as CSV.
 
-One row per complete image group (see :mod:`openpano_ros.bag_io`), columns :data:`CSV_COLUMNS`:
-group stamp (image clock, ns); pose status and the FLU body pose in the local ENU frame (m and
-(x, y, z, w)); GNSS fix status, lat/lon (deg), alt (m MSL), fix type, satellites and accuracies
-(m); the bracketing original navigation stamps (navigation clock, ns) of the attitude, position
-and GNSS streams. Values that are not associated are left empty.
+One row per complete image group (images sharing one header stamp on every camera topic):
+group stamp (image clock, ns); pose status (ok, outside, gap, no_clock) and the FLU body pose in
+the local ENU frame (m, quaternion x y z w); GNSS fix status (ok, no_fix, outside, gap), lat/lon
+(deg), alt (m MSL), fix type, satellites, accuracies (m); the bracketing original navigation
+stamps (navigation clock, ns) of the attitude, position and GNSS streams. Values that are not
+associated are left empty.
 """
 from __future__ import annotations
 

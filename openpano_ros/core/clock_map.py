@@ -89,12 +89,13 @@ def _window_shift(d_nav: np.ndarray, win: np.ndarray, start: int, radius: int,
     return r + delta - radius
 
 
-def _robust_line(x: np.ndarray, y: np.ndarray, min_reject_s: float) -> tuple[float, float, np.ndarray]:
+def _robust_line(x: np.ndarray, y: np.ndarray,
+                 min_reject_s: float) -> tuple[float, float, np.ndarray]:
     """Least-squares ``y = a x + b`` with iterative outlier rejection; returns a, b, inlier mask."""
     keep = np.ones(len(x), bool)
     x0, y0 = x.mean(), y.mean()
     while True:
-        a, c = np.polyfit(x[keep] - x0, y[keep] - y0, 1) if keep.sum() >= 2 else (1.0, 0.0)
+        a, c = np.polyfit(x[keep] - x0, y[keep] - y0, 1)  # keep has >= 2 anchors
         r = (y - y0) - (a * (x - x0) + c)
         mad = np.median(np.abs(r[keep] - np.median(r[keep]))) * 1.4826
         new = np.abs(r) <= max(3 * mad, min_reject_s)

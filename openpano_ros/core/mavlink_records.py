@@ -175,6 +175,13 @@ class NavCollector:
             return None
         return (time_usec - self._unix_minus_boot_us) * 1e-6
 
+    def _put(self, rows: list, t: float, values: tuple[float, ...], checked: int = 99) -> None:
+        """Append ``(t, values)`` unless ``t`` or one of the first ``checked`` values is NaN/inf."""
+        if math.isfinite(t) and all(math.isfinite(v) for v in values[:checked]):
+            rows.append((t, tuple(float(v) for v in values)))
+        else:
+            self.stats.skipped += 1
+
     # ----------------------------------------------------------------- MAVLink
     def add(self, msg: Any, host_t: float) -> None:
         """Add one decoded pymavlink message received (or logged) at host time ``host_t`` (s)."""
@@ -191,20 +198,20 @@ class NavCollector:
         if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
             self.stats.skipped += 1
             return
-        self._rows['att_q'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
-                                    tuple(ned_frd_to_enu_flu(q))))
+        self._put(self._rows['att_q'], self._stamp(host_t, m.time_boot_ms * 1e-3),
+                  tuple(ned_frd_to_enu_flu(q)))
 
     def _att_euler(self, m: Any, host_t: float) -> None:
         q = ned_frd_to_enu_flu(euler_to_quat(m.roll, m.pitch, m.yaw))
-        self._rows['att_euler'].append((self._stamp(host_t, m.time_boot_ms * 1e-3), tuple(q)))
+        self._put(self._rows['att_euler'], self._stamp(host_t, m.time_boot_ms * 1e-3), tuple(q))
 
     def _local(self, m: Any, host_t: float) -> None:
-        self._rows['local'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
-                                    ned_to_enu(m.x, m.y, m.z)))
+        self._put(self._rows['local'], self._stamp(host_t, m.time_boot_ms * 1e-3),
+                  ned_to_enu(m.x, m.y, m.z))
 
     def _global(self, m: Any, host_t: float) -> None:
-        self._rows['global'].append((self._stamp(host_t, m.time_boot_ms * 1e-3),
-                                     (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)))
+        self._put(self._rows['global'], self._stamp(host_t, m.time_boot_ms * 1e-3),
+                  (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
 
     def _gps(self, m: Any, host_t: float) -> None:
         boot = self._usec_to_boot(m.time_usec)
@@ -213,16 +220,16 @@ class NavCollector:
             return
         h_acc = m.h_acc * 1e-3 if getattr(m, 'h_acc', 0) else math.nan
         v_acc = m.v_acc * 1e-3 if getattr(m, 'v_acc', 0) else math.nan
-        self._rows['gnss'].append((self._stamp(host_t, boot), (
+        self._put(self._rows['gnss'], self._stamp(host_t, boot), (
             m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, m.fix_type, m.satellites_visible,
-            h_acc, v_acc)))
+            h_acc, v_acc), checked=5)
 
     def _gyro_sample(self, source: str, t: float | None, host_t: float,
                      xyz_frd: tuple[float, float, float]) -> None:
         if t is None and self.time_source == 'boot':
             self.stats.skipped += 1
             return
-        self._gyro.setdefault(source, []).append((self._stamp(host_t, t), frd_to_flu(*xyz_frd)))
+        self._put(self._gyro.setdefault(source, []), self._stamp(host_t, t), frd_to_flu(*xyz_frd))
 
     def _scaled_imu(self, m: Any, host_t: float) -> None:
         self._gyro_sample(m.get_type(), m.time_boot_ms * 1e-3, host_t,
@@ -259,21 +266,21 @@ class NavCollector:
             return
         self.stats.messages += 1
         self.stats.by_type[kind] += 1
-        t = m.TimeUS * 1e-6
+        t, rows = m.TimeUS * 1e-6, self._rows
         if kind == 'ATT':
             q = euler_to_quat(*np.radians([m.Roll, m.Pitch, m.Yaw]))
-            self._rows['att_euler'].append((t, tuple(ned_frd_to_enu_flu(q))))
+            self._put(rows['att_euler'], t, tuple(ned_frd_to_enu_flu(q)))
         elif kind in ('XKQ', 'XKQ1', 'NKQ1', 'NKQ'):
             q = np.array([m.Q2, m.Q3, m.Q4, m.Q1], float)
-            self._rows['att_q'].append((t, tuple(ned_frd_to_enu_flu(q))))
+            self._put(rows['att_q'], t, tuple(ned_frd_to_enu_flu(q)))
         elif kind in ('XKF1', 'NKF1'):
-            self._rows['local'].append((t, ned_to_enu(m.PN, m.PE, m.PD)))
+            self._put(rows['local'], t, ned_to_enu(m.PN, m.PE, m.PD))
         elif kind == 'POS':
-            self._rows['global'].append((t, (m.Lat, m.Lng, m.Alt)))
+            self._put(rows['global'], t, (m.Lat, m.Lng, m.Alt))
         elif kind == 'GPS':
-            h_acc = getattr(m, 'HAcc', math.nan)
-            self._rows['gnss'].append((t, (m.Lat, m.Lng, m.Alt, m.Status, m.NSats, h_acc,
-                                           getattr(m, 'VAcc', math.nan))))
+            self._put(rows['gnss'], t, (m.Lat, m.Lng, m.Alt, m.Status, m.NSats,
+                                        getattr(m, 'HAcc', math.nan),
+                                        getattr(m, 'VAcc', math.nan)), checked=5)
         elif kind == 'IMU':
             self._gyro_sample('IMU', t, t, (m.GyrX, m.GyrY, m.GyrZ))
 
@@ -353,8 +360,8 @@ def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
             stats.garbage_bytes += n - i
             return
         if _msg_id(data, j) not in mavlink.mavlink_map:
-            stats.unknown += 1
-            last_host, i = host, j + length
+            stats.unknown += 1  # skipped whole; only a decoded frame vouches for its stamp
+            i = j + length
             continue
         try:
             msg = parser.decode(bytearray(data[j:j + length]))
@@ -383,10 +390,15 @@ def read_dataflash(path: str) -> NavRecords:
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f'DataFlash log not found: {path}')
-    log = DFReader.DFReader_binary(path, zero_time_base=False)
     collector = NavCollector('boot')
-    while (m := log.recv_msg()) is not None:
-        collector.add_dataflash(m)
+    try:
+        log = DFReader.DFReader_binary(path, zero_time_base=False)
+        while (m := log.recv_msg()) is not None:
+            collector.add_dataflash(m)
+    except Exception as exc:  # DFReader raises anything on a corrupt log; keep what was read
+        collector.stats.truncated += 1
+        if not collector.stats.messages:
+            raise ValueError(f'unreadable DataFlash log {path}: {exc}') from exc
     return collector.records()
 
 
@@ -401,7 +413,7 @@ def read_log(path: str, time_source: str = 'boot') -> NavRecords:
 
 def is_live_url(url: str) -> bool:
     """True for a network link or a character device; False for a log file path."""
-    if url.startswith(_LIVE_PREFIXES):
+    if url.startswith(_LIVE_PREFIXES) or url.startswith('/dev/'):
         return True
     return os.path.exists(url) and not os.path.isfile(url)
 

@@ -1,0 +1,186 @@
+"""nav_bridge node: one pose per group header with the group's stamp (log and live link)."""
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from pymavlink import mavutil
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
+from std_msgs.msg import Header
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import nav_synthetic as syn  # noqa: E402
+
+from openpano_ros.nodes.nav_bridge import PARAMETERS, NavBridge  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'nav_bridge.yaml'
+
+
+def test_config_file_matches_declared_parameters():
+    params = yaml.safe_load(CONFIG.read_text())['nav_bridge']['ros__parameters']
+    assert params == {name: default for name, (default, _) in PARAMETERS.items()}
+    assert params['max_gap_s'] == 0.2
+
+
+def _header(stamp_ns):
+    h = Header(frame_id='pano_body')
+    h.stamp.sec, h.stamp.nanosec = divmod(stamp_ns, 10**9)
+    return h
+
+
+def _stamp(msg):
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def _spin_for(executor, seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.01)
+
+
+def _run(overrides, stamps, done, deadline_s=10.0, prepare=None):
+    """Start the node, run prepare(probe, spin), publish one header per stamp, spin until
+    done(received) or for at most deadline_s."""
+    ctx = rclpy.Context()
+    ctx.init()
+    executor = SingleThreadedExecutor(context=ctx)
+    node = probe = None
+    got = {'pose': [], 'fix': [], 'status': [], 'diag': []}
+    try:
+        node = NavBridge(context=ctx, parameter_overrides=[Parameter(k, value=v)
+                                                           for k, v in overrides.items()])
+        probe = rclpy.create_node('nav_probe', context=ctx)
+        pub = probe.create_publisher(Header, '/pano/group', QoSProfile(depth=100))
+        for key, kind, topic in (('pose', PoseStamped, '/pano/nav/pose'),
+                                 ('fix', NavSatFix, '/pano/nav/fix'),
+                                 ('status', DiagnosticStatus, '/pano/nav/status'),
+                                 ('diag', DiagnosticArray, '/diagnostics')):
+            probe.create_subscription(kind, topic, got[key].append, QoSProfile(depth=100))
+        executor.add_node(node)
+        executor.add_node(probe)
+        end = time.monotonic() + deadline_s
+        while not pub.get_subscription_count() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        if prepare is not None:
+            prepare(probe, lambda seconds: _spin_for(executor, seconds))
+        for s in stamps:
+            pub.publish(_header(s))
+        while not done(got) and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        return got
+    finally:
+        for n in (node, probe):
+            if n is not None:
+                n.destroy_node()
+        executor.shutdown()
+        ctx.shutdown()
+
+
+def test_log_source_publishes_one_pose_per_group(tmp_path):
+    flight = syn.Flight(duration=10.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'))
+    inside = flight.group_stamps_ns()[::20]
+    outside = int(flight.image_time(flight.t0 - 1.0) * 1e9)
+    got = _run({'mavlink_url': str(tmp_path / 'f.tlog'), 'clock_mode': 'fixed',
+                'clock_a': flight.a, 'clock_b': flight.b, 'diagnostics_period_s': 0.1},
+               [*inside, outside],
+               lambda g: len(g['status']) == len(inside) + 1 and g['diag'])
+    assert [_stamp(p) for p in got['pose']] == inside
+    assert {p.header.frame_id for p in got['pose']} == {'map'}
+    t_nav = flight.nav_time(np.array(inside) * 1e-9)
+    pos = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                    for p in got['pose']])
+    assert np.abs(pos - syn.position_enu(t_nav)).max() < 0.01
+    status = [{kv.key: kv.value for kv in s.values} for s in got['status']]
+    assert [s['status'] for s in status] == ['ok'] * len(inside) + ['outside']
+    assert [int(s['group_stamp']) for s in status] == [*inside, outside]
+    assert int(status[0]['nav_stamp_prev']) <= t_nav[0] * 1e9 <= int(status[0]['nav_stamp_next'])
+    assert [_stamp(f) for f in got['fix']] == [*inside, outside]
+    assert got['fix'][0].status.status == NavSatStatus.STATUS_FIX
+    assert got['fix'][-1].status.status == NavSatStatus.STATUS_NO_FIX
+    assert got['fix'][0].position_covariance[0] == pytest.approx(0.64)
+    diag = {kv.key: kv.value for kv in got['diag'][-1].status[0].values}
+    assert int(diag['garbage_bytes']) == flight.written['garbage_bytes']
+    assert diag['clock_mode'] == 'fixed'
+
+
+
+def test_missing_log_is_reported_not_fatal(tmp_path):
+    missing = str(tmp_path / 'missing.tlog')
+    got = _run({'mavlink_url': missing, 'diagnostics_period_s': 0.1}, [10**18, 10**18 + 1],
+               lambda g: len(g['status']) == 2 and g['diag'])
+    assert got['pose'] == []
+    assert [s.message for s in got['status']] == ['outside', 'outside']
+    diag = got['diag'][-1].status[0]
+    assert diag.level == DiagnosticStatus.ERROR and missing in diag.message
+
+
+def test_live_udp_link(tmp_path):
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(('127.0.0.1', 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    sender = mavutil.mavlink_connection(f'udpout:127.0.0.1:{port}', source_system=1)
+    sent = []
+
+    def done(got):  # keep feeding the link while spinning (udpin binds when the node starts)
+        if len(sent) < 60:
+            ms = 1000 + 20 * len(sent)
+            sender.mav.attitude_quaternion_send(ms, 1, 0, 0, 0, 0, 0, 0)
+            sender.mav.local_position_ned_send(ms, ms * 1e-3, 0, 0, 0, 0, 0)
+            sender.mav.gps_raw_int_send(ms * 1000, 3, 473977000, 85456000, 500000, 0, 0, 0, 0, 9)
+            sent.append(ms)
+        return len(got['pose']) == 2
+
+    try:
+        stamps = [1_001_500_000_000, 1_001_610_000_000]
+        got = _run({'mavlink_url': f'udpin:127.0.0.1:{port}', 'clock_mode': 'fixed',
+                    'clock_b': 1000.0, 'wait_s': 30.0}, stamps, done)
+    finally:
+        sender.close()
+    assert [_stamp(p) for p in got['pose']] == stamps
+    # nose north in NED, x = north 1.5 m -> ENU y = 1.5, yaw +90 deg
+    assert got['pose'][0].pose.position.y == pytest.approx(1.5, abs=1e-6)
+    assert got['pose'][0].pose.orientation.z == pytest.approx(np.sqrt(0.5))
+
+
+def test_fit_clock_from_image_clock_imu(tmp_path):
+    flight = syn.Flight(duration=30.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'))
+    t_img, w_img = flight.image_gyro(rate=100.0)
+    stamps = flight.group_stamps_ns()[100:500:40]
+
+    def feed(probe, spin):
+        pub = probe.create_publisher(Imu, '/cam_imu', 1000)
+        for _ in range(100):
+            if pub.get_subscription_count():
+                break
+            spin(0.05)
+        for k, (t, w) in enumerate(zip(t_img, w_img)):
+            msg = Imu()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(round(t * 1e9)), 10**9)
+            msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = map(float, w)
+            pub.publish(msg)
+            if k % 250 == 249:  # the node keeps the last 1000 unread messages
+                spin(0.3)
+
+    got = _run({'mavlink_url': str(tmp_path / 'f.tlog'), 'clock_mode': 'fit',
+                'imu_topic': '/cam_imu', 'fit_interval_s': 0.2, 'wait_s': 60.0,
+                'diagnostics_period_s': 0.1},
+               stamps, lambda g: len(g['pose']) == len(stamps), prepare=feed)
+    assert [_stamp(p) for p in got['pose']] == stamps
+    t_nav = flight.nav_time(np.array(stamps) * 1e-9)
+    pos = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                    for p in got['pose']])
+    assert np.abs(pos - syn.position_enu(t_nav)).max() < 0.01
+    diag = {kv.key: kv.value for kv in got['diag'][-1].status[0].values}
+    assert diag['clock_mode'] == 'fit' and abs(float(diag['clock_b']) - flight.b) < 2e-3
