@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 SUBCOMMANDS = {
     # name: module providing register(subparsers) which sets `func` on its parser
     'calib-check': 'openpano_ros.calib_check',
     'associate': 'openpano_ros.associate',
+    'bench': 'openpano_ros.bench',
 }
 
 
@@ -24,8 +26,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f'openpano {args.command}: error: {exc}', file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f'openpano {args.command}: interrupted', file=sys.stderr)
+        return 130
+    except Exception as exc:  # user-facing: a message, no traceback (OPENPANO_DEBUG=1 shows it)
+        if os.environ.get('OPENPANO_DEBUG'):
+            raise
+        message = str(exc) if isinstance(exc, (ValueError, OSError, KeyError)) else f'{type(exc).__name__}: {exc}'
+        print(f'openpano {args.command}: error: {message}', file=sys.stderr)
         return 2
 
 
