@@ -7,6 +7,7 @@ formation accepts them on the render side.
 """
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -15,8 +16,14 @@ import numpy as np
 
 from openpano_ros.core.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.feather import FixedFeather
-from openpano_ros.core.projection_bank import ProjectionBank
+from openpano_ros.core.fusion import FusionParams, TwoBandFusion
+from openpano_ros.core.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
+from openpano_ros.core.overlap_bands import BandParams, band_columns, compose_layer, scaled_px
+from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
+from openpano_ros.core.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
 from openpano_ros.core.scheduler import Group
+from openpano_ros.core.seams import SeamParams, SeamTracker, seam_cost
+from openpano_ros.core.temporal_policy import AcceptEvent, RadiusStates
 
 GAIN_TOLERANCE = 0.005  # gains closer to 1 than this are not applied
 
@@ -26,7 +33,13 @@ class FormationParams:
     """Shared settings of every method (paper's frozen values as defaults)."""
 
     static_gains: tuple[tuple[float, float, float], ...] | None = None  # per-camera colour calibration
+    temporal_policy: str = 'ours'  # immediate | two_confirmation | ours
     exposure: ExposureParams = field(default_factory=ExposureParams)
+    bands: BandParams = field(default_factory=BandParams)
+    seams: SeamParams = field(default_factory=SeamParams)
+    fusion: FusionParams = field(default_factory=FusionParams)
+    radius: RadiusParams = field(default_factory=RadiusParams)
+    mesh: MeshParams = field(default_factory=MeshParams)
 
 
 @dataclass(frozen=True)
@@ -94,3 +107,163 @@ class FeatherFormation:
     def state(self) -> dict:
         """Accepted state for diagnostics: radius per overlap (m) and gains per camera."""
         return {'radii': {o.index: 30.0 for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """What distinguishes the seam-based presets."""
+
+    radius_mode: str  # 'fixed' (30 m) | 'global' (one radius) | 'per_overlap'
+    adaptive_seams: bool = False  # try B_s = 72 and 120
+    mesh: bool = False  # gated local mesh
+
+
+@dataclass(frozen=True)
+class RadiusResult:
+    """A radius job's output: candidates per overlap (and meshes at the proposed radii)."""
+
+    source_index: int
+    candidates: dict[int, RadiusCandidate]
+    meshes: dict[int, tuple[float, MeshResult]]
+
+
+class SeamFormation:
+    """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
+        self.n = len(bank.rig)
+        self.exposure = ExposureState(bank, params)
+        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion)
+        self.trackers = {o.index: SeamTracker.for_overlap(o, bank.grid.width, params.seams) for o in bank.overlaps}
+        keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
+        self.states = RadiusStates(params.temporal_policy, keys)
+        self.selector = None
+        if spec.radius_mode != 'fixed':
+            self.selector = RadiusSelector(bank.rig, bank, params.radius, cost_fn=self._photometric_cost)
+            self.selector.prepare()
+        self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
+        self._mesh_trials: dict[int, np.ndarray] = {}
+        self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
+        self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
+        self.last_seams: dict = {}
+
+    # -- state ------------------------------------------------------------------------------------
+    @property
+    def radii(self) -> dict[int, float]:
+        """Accepted radius per overlap."""
+        accepted = self.states.radii
+        if self.spec.radius_mode == 'global':
+            return {o.index: accepted[-1] for o in self.bank.overlaps}
+        return accepted
+
+    @property
+    def events(self) -> list[AcceptEvent]:
+        """Every accepted radius switch (for the temporal-policy ablation)."""
+        return self.states.events
+
+    def state(self) -> dict:
+        return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
+
+    def _photometric_cost(self, band_a: np.ndarray, band_b: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        return seam_cost(band_a, band_b, valid, self.params.seams)
+
+    def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
+        radii, flows = self.radii, self.flows if flows is None else flows
+        for camera in cameras:
+            self.layers[camera] = compose_layer(self.bank, camera, radii, flows, self.params.bands)
+
+    # -- jobs (worker thread) ---------------------------------------------------------------------
+    def radius_job(self, group: Group):
+        if self.selector is None:
+            return None
+        images, current, index = list(group.images), self.radii, group.index
+        selector, bank, spec, mesh_params = self.selector, self.bank, self.spec, self.params.mesh
+        half = scaled_px(self.params.bands.half_width_px, bank.grid.width)
+
+        def estimate() -> RadiusResult:
+            candidates = selector.estimate(images, current, source_group=index)
+            meshes = {}
+            if spec.mesh:
+                height, width = bank.grid.shape
+                for overlap in bank.overlaps:
+                    candidate = candidates[overlap.index]
+                    if candidate.source != 'features' or candidate.matches is None:
+                        continue
+                    band = band_columns(overlap.centre_column, half, width)
+                    meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
+                        candidate.matches, candidate.radius, band, height, width, mesh_params))
+            return RadiusResult(index, candidates, meshes)
+        return estimate
+
+    def exposure_job(self, group: Group):
+        return self.exposure.job(group)
+
+    # -- acceptance (render thread) ---------------------------------------------------------------
+    def accept(self, result, group_index: int) -> None:
+        if isinstance(result, ExposureResult):
+            self.exposure.accept(result)
+            return
+        before = self.radii
+        if self.spec.radius_mode == 'global':
+            candidate = pooled_candidate(result.candidates, before[0] if before else BASE_RADIUS_M,
+                                         self.params.radius, self.selector.px_scale)
+            self.states.observe({-1: candidate}, group_index, result.source_index)
+        else:
+            self.states.observe(result.candidates, group_index, result.source_index)
+        after = self.radii
+        changed = {p for p in after if after[p] != before[p]}
+        for p in changed:
+            self.flows.pop(p, None)
+        for p, (radius, mesh) in result.meshes.items():
+            if after[p] != radius:
+                continue
+            if mesh.accepted:
+                self._mesh_trials[p] = mesh.flow
+            elif p in self.flows:
+                self.flows.pop(p)
+                changed.add(p)
+        self._recompose({c for o in self.bank.overlaps if o.index in changed for c in (o.left, o.right)})
+
+    # -- rendering --------------------------------------------------------------------------------
+    def _warp(self, layers: Sequence[Layer], images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        shape = self.bank.grid.shape + images[0].shape[2:]
+        buffers = self._buffers.setdefault(shape, [np.empty(shape, np.uint8) for _ in range(self.n)])
+        for layer, image, out in zip(layers, images, buffers):
+            layer.warp(image, dst=out)
+        return buffers
+
+    def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
+        left, right = overlap.left, overlap.right
+        return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
+                              self.spec.adaptive_seams, gains[left], gains[right])
+
+    def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
+        """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005."""
+        for p, flow in list(self._mesh_trials.items()):
+            del self._mesh_trials[p]
+            overlap = self.bank.overlaps[p]
+            trial_layers = list(self.layers)
+            trial_layers[overlap.right] = compose_layer(self.bank, overlap.right, self.radii,
+                                                        {**self.flows, p: flow}, self.params.bands)
+            trial_warped = list(warped)
+            trial_warped[overlap.right] = trial_layers[overlap.right].warp(images[overlap.right])
+            without = self._seam(copy.deepcopy(self.trackers[p]), overlap, warped, self.layers, gains)
+            with_mesh = self._seam(copy.deepcopy(self.trackers[p]), overlap, trial_warped, trial_layers, gains)
+            if keep_mesh(with_mesh.cost, without.cost, self.params.mesh.keep_tolerance):
+                self.flows[p] = flow
+                self.layers[overlap.right] = trial_layers[overlap.right]
+                warped[overlap.right][:] = trial_warped[overlap.right]
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        if len(images) != self.n:
+            raise ValueError(f'expected {self.n} images, got {len(images)}')
+        warped = self._warp(self.layers, images)
+        gains = self.exposure.gains
+        if self._mesh_trials:
+            self._try_meshes(images, warped, gains)
+        seams = {o.index: self._seam(self.trackers[o.index], o, warped, self.layers, gains)
+                 for o in self.bank.overlaps}
+        self.last_seams = seams
+        return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
+                           [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

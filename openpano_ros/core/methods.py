@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from openpano_ros.core.formation import FeatherFormation, FormationParams
+from functools import partial
+
+from openpano_ros.core.formation import FeatherFormation, FormationParams, MethodSpec, SeamFormation
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.scheduler import Formation
 
@@ -19,6 +21,10 @@ MethodFactory = Callable[[ProjectionBank, FormationParams], Formation]
 
 METHODS: dict[str, MethodFactory] = {
     'fixed_feather': FeatherFormation,
+    'fixed_radius': partial(SeamFormation, spec=MethodSpec('fixed')),
+    'global_radius': partial(SeamFormation, spec=MethodSpec('global')),
+    'per_seam': partial(SeamFormation, spec=MethodSpec('per_overlap')),
+    'ours': partial(SeamFormation, spec=MethodSpec('per_overlap', adaptive_seams=True, mesh=True)),
 }
 
 

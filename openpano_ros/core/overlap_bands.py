@@ -30,10 +30,10 @@ def scaled_px(pixels: float, width: int) -> float:
 
 
 def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
-    """Integer ERP columns within `half_width` of the centre, in increasing longitude, wrapped."""
-    start = int(np.floor(centre_column - half_width))
-    stop = int(np.ceil(centre_column + half_width))
-    return np.arange(start, stop + 1) % width
+    """Columns round(c) - B .. round(c) + B (B = round(half_width)), increasing longitude, wrapped."""
+    half = int(round(half_width))
+    start = int(np.floor(centre_column + 0.5)) - half
+    return np.mod(np.arange(start, start + 2 * half + 1), width)
 
 
 def band_profile(columns: np.ndarray, centre_column: float, width: int, params: BandParams) -> np.ndarray:

@@ -43,6 +43,7 @@ import numpy as np
 from openpano_ros.core.erp import ErpGrid, wrapped_column_delta, wrapped_pixel_distance
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Overlap, ProjectionBank
 from openpano_ros.core.rig import Camera, Rig
+from openpano_ros.core.overlap_bands import band_columns
 
 Source = Literal['features', 'photometric', 'none']
 CostFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -195,13 +196,6 @@ def radius_scores(rays_left: np.ndarray, centre_left: np.ndarray, rays_right: np
     """
     disp, _, _ = displacement_table(rays_left, centre_left, rays_right, centre_right, grid, radii)
     return _scores_from_table(disp, _fits_some_layer(disp, outlier_px), radii, percentile)
-
-
-def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
-    """Integer ERP columns of a band of 2*half_width columns centred on `centre_column`, wrapped."""
-    half = int(round(half_width))
-    start = int(np.floor(centre_column)) - half
-    return np.mod(np.arange(start, start + 2 * half), width)
 
 
 def mean_abs_rgb_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray) -> np.ndarray:
@@ -457,3 +451,38 @@ class RadiusSelector:
             cost = np.asarray(self.cost_fn(band_l, band_r, valid))
             scores[radius] = float(np.median(cost[valid]))
         return scores
+
+
+def pooled_candidate(candidates: dict[int, RadiusCandidate], current: float, params: RadiusParams,
+                     px_scale: float) -> RadiusCandidate:
+    """One radius for the whole panorama (Global Radius): S(r) over the inliers of every overlap.
+
+    Needs `min_matches` pooled inliers; the fallback of an all-photometric set is the mean of the
+    overlaps' photometric scores. The candidate's overlap index is -1.
+    """
+    sets = [c.matches for c in candidates.values() if c.matches is not None and c.matches.n_inliers]
+    common = dict(overlap=-1, current=current, accelerate_px=params.accelerate_px * px_scale,
+                  source_group=next(iter(candidates.values())).source_group if candidates else None)
+    if sum(m.n_inliers for m in sets) >= params.min_matches:
+        radii = sets[0].radii
+        table = np.concatenate([m.displacement[m.inliers] for m in sets])
+        keep = np.ones(len(table), bool)
+        scores, counts = _scores_from_table(table, keep, radii, params.percentile)
+        usable = {r: scores[r] for r in radii if counts[r] >= params.min_matches}
+        if usable and current in scores and math.isfinite(scores[current]):
+            best = min(usable, key=usable.get)
+            improvement = scores[current] - usable[best]
+            radius = best if improvement >= params.min_improvement_px * px_scale else current
+            return RadiusCandidate(radius=radius, scores=scores, n_matches=len(table), source='features',
+                                   improvement=float(improvement), best=best, **common)
+    photometric = [c.scores for c in candidates.values() if c.source == 'photometric' and c.scores]
+    if photometric:
+        scores = {r: float(np.nanmean([s.get(r, math.nan) for s in photometric])) for r in photometric[0]}
+        finite = {r: s for r, s in scores.items() if math.isfinite(s)}
+        if finite:
+            best = min(finite, key=finite.get)
+            improvement = scores.get(current, math.inf) - finite[best]
+            radius = best if improvement >= params.min_photometric_improvement else current
+            return RadiusCandidate(radius=radius, scores=scores, n_matches=0, source='photometric',
+                                   improvement=float(improvement), best=best, **common)
+    return RadiusCandidate(radius=current, scores=None, n_matches=0, source='none', improvement=0.0, **common)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from openpano_ros.core.local_mesh import MeshParams, apply_flow, fit_local_mesh, keep_mesh
-from openpano_ros.core.radius_selection import band_columns
+from openpano_ros.core.overlap_bands import band_columns
 
 W, H = 1280, 640
 

@@ -1,0 +1,216 @@
+"""Seam search: DP constraints, known optima, avoidance of differences, adaptive width, wrap."""
+import numpy as np
+import pytest
+
+from openpano_ros.core.seams import (INVALID_COST, SeamParams, SeamTracker, band_columns, extract_band,
+                                     robust_path_cost, seam_cost, solve_seam)
+
+P = SeamParams()
+
+
+def reference_dp(cost, centre, half_width, params=P, prev=None):
+    """Pure-numpy row loop of the same objective (oracle for the numba kernel)."""
+    height, width = cost.shape
+    k = np.arange(width)
+    big = np.inf
+    acc = None
+    back = np.zeros((height, width), np.int64)
+    steps = [0] + [s for d in range(1, params.max_row_step + 1) for s in (-d, d)]
+    for y in range(height):
+        unary = cost[y].astype(np.float64) + params.lambda_c * ((k - centre) / half_width) ** 2
+        allowed = np.ones(width, bool)
+        if prev is not None:
+            unary += params.lambda_t * ((k - prev[y]) / (2 * half_width)) ** 2
+            allowed = np.abs(k - prev[y]) <= params.max_frame_step
+        if acc is None:
+            acc = np.where(allowed, unary, big)
+            continue
+        best = np.full(width, big)
+        arg = np.zeros(width, np.int64)
+        for d in steps:
+            shifted = np.full(width, big)
+            src = k + d
+            ok = (src >= 0) & (src < width)
+            shifted[ok] = acc[src[ok]]
+            better = shifted < best
+            best[better], arg[better] = shifted[better], d
+        acc = np.where(allowed, unary + best, big)
+        back[y] = arg
+    path = np.empty(height, np.int64)
+    path[-1] = int(np.argmin(acc))
+    for y in range(height - 1, 0, -1):
+        path[y - 1] = path[y] + back[y, path[y]]
+    return path, float(acc.min())
+
+
+def textured(height, width, seed, channels=3):
+    rng = np.random.default_rng(seed)
+    import cv2
+    noise = rng.integers(0, 256, (height, width, channels), dtype=np.uint8)
+    image = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    return cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX)
+
+
+def test_dp_matches_numpy_reference():
+    rng = np.random.default_rng(3)
+    cost = rng.random((120, 61)).astype(np.float32)
+    path, objective = solve_seam(cost, 30.4, 30)
+    ref_path, ref_objective = reference_dp(cost, 30.4, 30)
+    assert objective == pytest.approx(ref_objective, rel=1e-6)
+    assert np.array_equal(path, ref_path)
+    prev = np.clip(path + rng.integers(-3, 4, path.shape), 0, 60)
+    path_t, objective_t = solve_seam(cost, 30.4, 30, prev_offsets=prev)
+    assert objective_t == pytest.approx(reference_dp(cost, 30.4, 30, prev=prev)[1], rel=1e-6)
+    assert np.all(np.abs(path_t - prev) <= P.max_frame_step)
+
+
+def test_path_follows_cheap_valley():
+    height, half = 300, 72
+    y = np.arange(height)
+    valley = np.round(half + 30 * np.sin(y / 40.0)).astype(int)  # slope <= 0.75 px/row
+    cost = np.ones((height, 2 * half + 1), np.float32)
+    cost[y, valley] = 0.0
+    path, _ = solve_seam(cost, half, half)
+    assert np.array_equal(path, valley)
+
+
+def test_constraints_hold_when_optimum_jumps():
+    height, half = 200, 72
+    tracker = SeamTracker(centre_column=400.0, width=800)
+    previous = None
+    offsets = np.arange(2 * half + 1)
+    moved = []
+    for frame in range(8):
+        cheap = half + (60 if frame % 2 else -60)  # basin minimum jumps by 120 px between frames
+        cost = np.tile(np.minimum(1.0, np.abs(offsets - cheap) / 100.0).astype(np.float32), (height, 1))
+        path = tracker.update_from_cost(cost, adaptive=False)
+        columns = path.columns.astype(int)
+        assert np.all(np.abs(np.diff(columns)) <= P.max_row_step)
+        if previous is not None:
+            assert np.all(np.abs(columns - previous) <= P.max_frame_step)
+            moved.append(np.abs(columns - previous).max())
+        previous = columns
+    assert max(moved) == P.max_frame_step  # the constraint is active
+    # a static basin is reached after enough frames (16 px per frame) and then kept
+    cost = np.tile(np.minimum(1.0, np.abs(offsets - (half + 60)) / 100.0).astype(np.float32), (height, 1))
+    for _ in range(10):
+        path = tracker.update_from_cost(cost, adaptive=False)
+    assert np.all(np.abs(path.columns - (400 + 60)) <= 1)
+
+
+def test_image_seam_constraints_with_moving_stripe():
+    height, width, centre = 160, 640, 320.0
+    a = textured(height, width, 1)
+    valid = np.ones((height, width), bool)
+    tracker = SeamTracker(centre, width)
+    previous = None
+    for frame, stripe in enumerate((250, 310, 370, 310, 250)):
+        b = textured(height, width, 2 + frame)  # differs from a everywhere ...
+        b[:, stripe - 4:stripe + 5] = a[:, stripe - 4:stripe + 5]  # ... except a moving stripe
+        path = tracker.update(a, b, valid, valid, adaptive=True)
+        columns = path.columns.astype(int)
+        assert np.all(np.abs(np.diff(columns)) <= P.max_row_step)
+        if previous is not None:
+            assert np.all(np.abs(columns - previous) <= P.max_frame_step)
+        previous = columns
+
+
+def test_seam_avoids_object_and_stays_in_common_area():
+    height, width, centre = 200, 640, 320
+    a = textured(height, width, 5)
+    b = a.copy()
+    b[60:140, 280:360] = (255, 40, 40)  # object present only in layer b, across the centre
+    valid_a = np.zeros((height, width), bool)
+    valid_b = np.zeros((height, width), bool)
+    valid_a[:, :370] = True  # common area: columns 260..369
+    valid_b[:, 260:] = True
+    path = SeamTracker(centre, width).update(a, b, valid_a, valid_b, adaptive=True)
+    columns = path.columns.astype(int)
+    assert np.all((columns >= 260) & (columns < 370))
+    rows = slice(60, 140)
+    assert np.all((columns[rows] < 280) | (columns[rows] >= 360))
+
+
+def test_seam_cost_known_values():
+    height, width = 40, 61
+    a = np.full((height, width, 3), 100, np.uint8)
+    b = np.full((height, width, 3), 130, np.uint8)
+    valid = np.ones((height, width), bool)
+    valid[:, :5] = False
+    cost = seam_cost(a, b, valid)
+    # flat layers: D_c = D_s = D_f = 30/255, D_g = E = 0
+    assert cost[:, 5:] == pytest.approx((1 + 0.75 + 0.35) * 30 / 255, abs=1e-5)
+    assert np.all(cost[:, :5] == INVALID_COST)
+    same = seam_cost(a, a, np.ones((height, width), bool))
+    assert np.all(same == 0.0)
+    # a full-contrast vertical step in both layers: E = 1 on it, D_g = 0, D_c = 0
+    step = np.zeros((height, width, 3), np.uint8)
+    step[:, 30:] = 255
+    edge = seam_cost(step, step, np.ones((height, width), bool))
+    assert edge[:, 29:31] == pytest.approx(0.35, abs=1e-6)
+    assert edge[:, :28].max() == 0.0
+
+
+def adaptive_cost(height, gap):
+    """Cost on the 120 band: valley at offsets 66..74 everywhere; in 20% of the rows the narrow band
+    (|offset| <= 72) costs `gap` and offsets 73..90 are free."""
+    half = 120
+    cost = np.ones((height, 2 * half + 1), np.float32)
+    cost[:, half + 66:half + 75] = 0.0
+    rows = slice(height // 2, height // 2 + height // 5)
+    cost[rows, half - 72:half + 73] = gap
+    cost[rows, half + 73:half + 91] = 0.0
+    return cost
+
+
+@pytest.mark.parametrize('gap, expected', [(0.04, 72), (0.06, 120)])
+def test_adaptive_takes_wide_band_only_for_gain_of_001(gap, expected):
+    height = 200
+    cost = adaptive_cost(height, gap)
+    tracker = SeamTracker(400.0, 1000)
+    path = tracker.update_from_cost(cost, adaptive=True)
+    narrow, _ = solve_seam(cost[:, 48:193], 72, 72)
+    narrow_cost = robust_path_cost(cost[:, 48:193], narrow)
+    assert narrow_cost == pytest.approx(0.2 * gap, abs=1e-6)  # winsorized mean of the narrow path
+    assert path.half_width == expected
+    if expected == 120:
+        assert path.cost == pytest.approx(0.0, abs=1e-6)
+        assert np.any(np.mod(path.columns - 400 + 500, 1000) - 500 > 72)
+    else:
+        assert path.cost == pytest.approx(narrow_cost, abs=1e-6)
+    # per-seam mode never leaves the 72 band
+    per_seam = SeamTracker(400.0, 1000).update_from_cost(cost[:, 48:193], adaptive=False)
+    assert per_seam.half_width == 72
+
+
+def test_band_across_wrap():
+    height, width = 120, 640
+    a = textured(height, width, 7)
+    b = textured(height, width, 8)
+    stripe = width - 30  # cheap stripe left of column 0
+    b[:, stripe - 3:stripe + 4] = a[:, stripe - 3:stripe + 4]
+    valid = np.ones((height, width), bool)
+    band = extract_band(a, 0.0, 72)
+    assert np.array_equal(band, a[:, band_columns(0.0, 72, width)])
+    assert np.array_equal(band[:, :72], a[:, width - 72:]) and np.array_equal(band[:, 72:], a[:, :73])
+    path = SeamTracker(0.0, width).update(a, b, valid, valid, adaptive=False)
+    assert np.all((path.columns >= 0) & (path.columns < width))
+    assert np.all(np.abs(path.columns.astype(int) - stripe) <= 3)
+    # same scene rolled by half the width: same seam, shifted
+    shift = width // 2
+    rolled = SeamTracker(float(shift), width).update(np.roll(a, shift, 1), np.roll(b, shift, 1), valid, valid,
+                                                     adaptive=False)
+    assert np.array_equal(rolled.columns, np.mod(path.columns + shift, width))
+
+
+def test_reset_drops_temporal_constraint():
+    height, half = 100, 72
+    tracker = SeamTracker(300.0, 800)
+    cost = np.ones((height, 2 * half + 1), np.float32)
+    cost[:, half - 60] = 0.0
+    tracker.update_from_cost(cost, adaptive=False)
+    cost = np.ones((height, 2 * half + 1), np.float32)
+    cost[:, half + 60] = 0.0
+    assert np.all(np.abs(tracker.update_from_cost(cost, adaptive=False).columns - 240) <= 16)
+    tracker.reset()
+    assert np.all(tracker.update_from_cost(cost, adaptive=False).columns == 300 + 60)
