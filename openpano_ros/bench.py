@@ -1,0 +1,113 @@
+"""`openpano bench`: projection-bank build time, per-group latency of each method with the state
+worker running, and the scheduled pipeline fed at a fixed rate (output rate, drops, latency)."""
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.methods import METHODS, make_formation
+from openpano_ros.core.projection_bank import ProjectionBank
+from openpano_ros.core.rig import load_camchain
+from openpano_ros.core.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.paths import default_calib
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser('bench', help='time the bank, every method and the paced pipeline')
+    parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the installed rig)')
+    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
+    parser.add_argument('--scene', default='near', choices=['near', 'far'])
+    parser.add_argument('--groups', type=int, default=20, help='distinct synthetic groups (cycled)')
+    parser.add_argument('--renders', type=int, default=60, help='unpaced groups per method')
+    parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours'],
+                        help='methods for the paced run (none to skip)')
+    parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
+    parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
+    parser.set_defaults(func=run)
+
+
+def percentiles_ms(values: Sequence[float]) -> tuple[float, float]:
+    return float(np.median(values) * 1e3), float(np.percentile(values, 95) * 1e3)
+
+
+def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int) -> list[float]:
+    """Per-group time from hand-over to finished ERP, worker thread running."""
+    latencies = []
+    for k in range(count):
+        source = groups[k % len(groups)]
+        output = stitcher.process(Group(source.stamp_ns + k, source.images))
+        latencies.append(output.latency_s)
+    return latencies
+
+
+def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) -> dict:
+    """Feed groups at `rate` Hz from a thread; render on this one; measure what comes out."""
+    period, n_total = 1.0 / rate, int(round(seconds * rate))
+    latencies: list[float] = []
+    done = threading.Event()
+
+    def feed() -> None:
+        start = time.monotonic()
+        for k in range(n_total):
+            delay = start + k * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            source = groups[k % len(groups)]
+            stitcher.submit(Group(source.stamp_ns + k, source.images))
+        done.set()
+
+    feeder = threading.Thread(target=feed, name='openpano-bench-feed')
+    start = time.monotonic()
+    feeder.start()
+    first = last = None
+    while not (done.is_set() and len(stitcher.queue) == 0):
+        output = stitcher.process_next(timeout=0.05)
+        if output is None:
+            continue
+        first = first or output.completed
+        last = output.completed
+        latencies.append(output.latency_s)
+    feeder.join()
+    c = stitcher.counters
+    span = (last - first) if first and last and last > first else float('nan')
+    median, p95 = percentiles_ms(latencies)
+    return {'input_hz': c.input / (time.monotonic() - start), 'output_hz': (c.published - 1) / span,
+            'drop_percent': 100 * c.drop_rate, 'late': c.late, 'median_ms': median, 'p95_ms': p95}
+
+
+def run(args: argparse.Namespace) -> int:
+    rig = load_camchain(args.calib or default_calib())
+    grid = ErpGrid()
+    start = time.perf_counter()
+    bank = ProjectionBank(rig, grid)
+    print(f'projection bank: {len(rig)} cameras x {len(bank.radii)} radii at {grid.width}x{grid.height} '
+          f'built in {time.perf_counter() - start:.2f} s')
+    groups = load_or_render_sequence(rig, SceneConfig(kind=args.scene), args.groups)
+    size = groups[0].images[0].shape
+    print(f'input: {len(groups)} synthetic {args.scene}-field groups of {len(rig)} x {size[1]}x{size[0]} RGB')
+    print(f'\nper-group latency, unpaced, state worker running ({args.renders} groups):')
+    baseline = None
+    for name in args.methods:
+        stitcher = ScheduledStitcher(make_formation(name, bank))
+        try:
+            median, p95 = percentiles_ms(unpaced_latencies(stitcher, groups, args.renders))
+        finally:
+            stitcher.close()
+        baseline = baseline or median
+        print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
+    for name in args.paced or []:
+        stitcher = ScheduledStitcher(make_formation(name, bank))
+        try:
+            stats = paced_run(stitcher, groups, args.rate, args.seconds)
+        finally:
+            stitcher.close()
+        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s, {name}: input {stats["input_hz"]:.2f} Hz, '
+              f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
+              f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms')
+    return 0
