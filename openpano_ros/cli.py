@@ -11,6 +11,8 @@ SUBCOMMANDS = {
     'calib-check': 'openpano_ros.calib_check',
     'associate': 'openpano_ros.associate',
     'bench': 'openpano_ros.bench',
+    'evaluate': 'openpano_ros.evaluate',
+    'bench-nodes': 'openpano_ros.node_bench',
 }
 
 

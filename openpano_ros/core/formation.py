@@ -87,11 +87,15 @@ class FeatherFormation:
     def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
         self.bank = bank
         self.feather = FixedFeather(bank)
+        self.layers = self.feather.layers
         self.exposure = ExposureState(bank, params)
+        self.last_seams: dict = {}
+        self.last_warped: list[np.ndarray] = []
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         layers = self.feather.warp_all(images)
         apply_gains(layers, self.exposure.gains)
+        self.last_warped = layers
         return self.feather.blend(layers)
 
     def radius_job(self, group: Group):
@@ -146,7 +150,8 @@ class SeamFormation:
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
-        self.last_seams: dict = {}
+        self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
+        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers)
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -264,6 +269,6 @@ class SeamFormation:
             self._try_meshes(images, warped, gains)
         seams = {o.index: self._seam(self.trackers[o.index], o, warped, self.layers, gains)
                  for o in self.bank.overlaps}
-        self.last_seams = seams
+        self.last_seams, self.last_warped = seams, warped
         return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
                            [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

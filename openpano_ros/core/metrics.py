@@ -3,6 +3,12 @@
 - `true_overlap_misalignment`: on the synthetic rig, for ERP pixels of the overlap bands where
   both layers are valid, the ERP distance between the true scene points the two layers show
   (each layer pixel is traced through its camera into the scene). Zero for a perfect warp.
+  The bands are fixed: the overlap's 72-px half-band (at W = 1280) between elevations of
+  +-60 degrees, since towards the poles ERP columns shrink to nothing and pixel distances there
+  say little about visible misalignment.
+- `akaze_overlap_errors`: the paper's geometry metric, mutual AKAZE matches between the two
+  unblended layers inside the same fixed bands; the error is the match's ERP displacement
+  (matches displaced by more than `max_error_px`, 64 px at W = 1280, are mismatches and dropped).
 - `frame_summary` / `sequence_summary`: per-frame median and P90, summarized by their medians.
 - `seam_rgb_difference`: mean absolute RGB difference of the two layers along the seam paths.
 """
@@ -32,21 +38,30 @@ def _layer_scene_points(bank: ProjectionBank, camera: int, layer: Layer, rows: n
     dirs_world = rays_cam @ rotation @ pose.R_world_body.T
     origin_world = pose.R_world_body @ cam.center_body + pose.p_world_body
     _, depth = scene.trace(origin_world, dirs_world, pose)
-    hits = origin_world + dirs_world * depth[:, None].astype(np.float64)
+    depth = np.where(ok, depth, np.inf).astype(np.float64)
+    hits = origin_world + dirs_world * np.where(np.isfinite(depth), depth, 0.0)[:, None]
     body = (hits - pose.p_world_body) @ pose.R_world_body
-    positions = bank.grid.pixels(body / np.linalg.norm(body, axis=1, keepdims=True))
+    with np.errstate(invalid='ignore', divide='ignore'):
+        positions = bank.grid.pixels(body / np.linalg.norm(body, axis=1, keepdims=True))
     positions[~(ok & np.isfinite(depth))] = np.nan
     return positions
 
 
+def band_rows(grid, max_elevation_deg: float) -> np.ndarray:
+    """ERP rows whose elevation is within +-max_elevation_deg."""
+    _, phi = grid.angles(0, np.arange(grid.height))
+    return np.flatnonzero(np.abs(phi) <= np.radians(max_elevation_deg))
+
+
 def true_overlap_misalignment(bank: ProjectionBank, layers: Sequence[Layer], scene: SyntheticScene,
-                              pose: Pose, half_width_px: float = 72.0, step: int = 2) -> dict[int, np.ndarray]:
+                              pose: Pose, half_width_px: float = 72.0, max_elevation_deg: float = 60.0,
+                              step: int = 2) -> dict[int, np.ndarray]:
     """Per overlap, misalignment (ERP px) of every `step`-th band pixel both layers see."""
     width = bank.grid.width
     errors = {}
     for overlap in bank.overlaps:
         cols = band_columns(overlap.centre_column, scaled_px(half_width_px, width), width)[::step]
-        rows = np.arange(0, bank.grid.height, step)
+        rows = band_rows(bank.grid, max_elevation_deg)[::step]
         rr, cc = np.meshgrid(rows, cols, indexing='ij')
         both = layers[overlap.left].valid[rr, cc] & layers[overlap.right].valid[rr, cc]
         rr, cc = rr[both], cc[both]
@@ -54,6 +69,39 @@ def true_overlap_misalignment(bank: ProjectionBank, layers: Sequence[Layer], sce
         right = _layer_scene_points(bank, overlap.right, layers[overlap.right], rr, cc, scene, pose)
         error = wrapped_pixel_distance(left, right, width)
         errors[overlap.index] = error[np.isfinite(error)]
+    return errors
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+def akaze_overlap_errors(warped: Sequence[np.ndarray], layers: Sequence[Layer], bank: ProjectionBank,
+                         half_width_px: float = 72.0, max_elevation_deg: float = 60.0,
+                         max_error_px: float = 64.0) -> dict[int, np.ndarray]:
+    """Per overlap, ERP displacement (px) of mutual AKAZE matches between the two layers' bands."""
+    width = bank.grid.width
+    rows = band_rows(bank.grid, max_elevation_deg)
+    detector = cv2.AKAZE_create()
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+    errors = {}
+    for overlap in bank.overlaps:
+        cols = band_columns(overlap.centre_column, scaled_px(half_width_px, width), width)
+        both = (layers[overlap.left].valid & layers[overlap.right].valid)[np.ix_(rows, cols)]
+        mask = cv2.erode(both.astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
+        found = []
+        for camera in (overlap.left, overlap.right):
+            band = np.ascontiguousarray(_gray(warped[camera])[np.ix_(rows, cols)])
+            found.append(detector.detectAndCompute(band, mask))
+        (kp_a, des_a), (kp_b, des_b) = found
+        if des_a is None or des_b is None:
+            errors[overlap.index] = np.zeros(0)
+            continue
+        matches = matcher.match(des_a, des_b)
+        a = np.array([kp_a[m.queryIdx].pt for m in matches]).reshape(-1, 2)
+        b = np.array([kp_b[m.trainIdx].pt for m in matches]).reshape(-1, 2)
+        error = np.linalg.norm(a - b, axis=1)
+        errors[overlap.index] = error[error <= scaled_px(max_error_px, width)]
     return errors
 
 

@@ -194,6 +194,17 @@ class ScheduledStitcher:
             self.formation.accept(result, index)
             self.counters.jobs_accepted += 1
 
+    def wait_for_jobs(self, timeout: float | None = None) -> None:
+        """Block until running jobs finish (their results are accepted at the next group).
+
+        For offline evaluation, where the acceptance group must not depend on timing.
+        """
+        for future in list(self._pending.values()):
+            try:
+                future.result(timeout)
+            except Exception:  # collected and counted at the next group
+                pass
+
     def close(self) -> None:
         """Stop accepting work and join the worker thread."""
         self.queue.close()

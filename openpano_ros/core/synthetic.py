@@ -55,7 +55,7 @@ class SceneConfig:
     seed: int = 0
     obstacle_distances: tuple[float, float, float, float] | float = NEAR_DISTANCES
     sphere_radius: float = 4.0
-    ground_depth: float = 2.0
+    ground_depth: float = 4.0  # flight height above the ground plane (m)
     extent: float = 60.0  # length (m) of the flight corridor along +z that the scene covers
 
     def __post_init__(self) -> None:

@@ -95,3 +95,25 @@ def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
     assert np.abs(erp[covered].astype(int) - (40, 120, 200)).max() <= 1
     with pytest.raises(ValueError, match='expected 4 images, got 3'):
         feather.render(images[:3])
+
+
+@pytest.mark.parametrize('radius', [2.0, 12.0])
+def test_layer_of_the_sphere_radius_reproduces_the_true_erp(rig, radius):
+    from openpano_ros.core.synthetic import SceneConfig, SyntheticScene, render_true_erp, render_views
+    grid = ErpGrid(320, 160)
+    bank = ProjectionBank(rig, grid, radii=(radius, 30.0))
+    scene = SyntheticScene(SceneConfig(kind='sphere', sphere_radius=radius))
+    views = render_views(rig, scene)
+    truth, depth = render_true_erp(scene, None, grid)
+    assert np.allclose(depth, radius, rtol=1e-5)
+    for index, view in enumerate(views):
+        layer = bank.layer(index, radius)
+        warped = layer.warp(view).astype(np.float64)
+        mse = ((warped - truth)[layer.valid] ** 2).mean()
+        psnr = 10 * np.log10(255 ** 2 / mse)
+        assert psnr >= 35.0, (index, psnr)
+        # and the wrong radius does not (cameras off the body origin see parallax)
+        if index:
+            wrong = bank.layer(index, 30.0)
+            mse_wrong = ((wrong.warp(view).astype(np.float64) - truth)[wrong.valid] ** 2).mean()
+            assert mse_wrong > 2 * mse

@@ -1,0 +1,111 @@
+"""Formation presets on the synthetic rig, against its ground truth."""
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.formation import FormationParams
+from openpano_ros.core.methods import METHODS, make_formation
+from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.radius_selection import RadiusParams
+from openpano_ros.core.rig import load_camchain
+from openpano_ros.core.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
+                                         SyntheticScene, load_or_render_sequence)
+from openpano_ros.evaluate import evaluate_synthetic
+
+CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
+GRID = ErpGrid(640, 320)
+
+
+@pytest.fixture(scope='module')
+def rig():
+    return load_camchain(CALIB).scaled(0.5)
+
+
+@pytest.fixture(scope='module')
+def bank(rig):
+    return ProjectionBank(rig, GRID)
+
+
+def nearest_in_inverse_depth(distance: float) -> float:
+    return min(RADIUS_BANK_M, key=lambda r: abs(1 / r - 1 / distance))
+
+
+def overlap_distance(overlap, distances) -> float:
+    azimuth = np.degrees(GRID.angles(overlap.centre_column, 0)[0])
+    k = int(np.argmin([abs((azimuth - a + 180) % 360 - 180) for a in OVERLAP_AZIMUTHS_DEG]))
+    return distances[k]
+
+
+def test_near_obstacles_select_the_nearest_radius_in_inverse_depth(rig, bank):
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 1)
+    formation = make_formation('per_seam', bank)
+    result = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
+    for overlap in bank.overlaps:
+        candidate = result.candidates[overlap.index]
+        expected = nearest_in_inverse_depth(overlap_distance(overlap, NEAR_DISTANCES))
+        assert candidate.source == 'features' and candidate.n_matches >= 8
+        assert candidate.best == expected, (overlap, candidate.scores)
+
+
+def test_too_few_features_fall_back_to_photometric(rig, bank):
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 1)
+    params = FormationParams(radius=RadiusParams(max_features=3))
+    formation = make_formation('per_seam', bank, params)
+    result = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
+    assert {c.source for c in result.candidates.values()} == {'photometric'}
+    # the fallback needs two confirmations: nothing is accepted after one estimate
+    formation.accept(result, 1)
+    assert set(formation.radii.values()) == {30.0}
+    formation.accept(result, 2)
+    front = next(o for o in bank.overlaps if abs(o.centre_column - GRID.width / 2) < 1)
+    assert formation.radii[front.index] < 30.0  # the 1.5 m obstacle ahead pulls the radius in
+
+
+def test_known_exposure_gains_are_recovered(rig, bank):
+    true_gains = np.array([0.85, 1.15, 0.92, 1.1])
+    photometric = Photometric(gains=tuple(true_gains))
+    groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, photometric)
+    formation = make_formation('fixed_feather', bank)
+    result = formation.exposure_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
+    formation.accept(result, 0)
+    correction = formation.exposure.gains  # applied to camera i's layer
+    relative = true_gains / np.exp(np.log(true_gains).mean())
+    recovered = 1 / correction / np.exp(np.log(1 / correction).mean(axis=0))
+    assert np.abs(recovered / relative[:, None] - 1).max() < 0.02
+
+
+def test_ours_beats_fixed_radius_on_near_field_geometry(rig, bank):
+    config = SceneConfig(kind='near')
+    groups = load_or_render_sequence(rig, config, 5)
+    results = evaluate_synthetic(bank, SyntheticScene(config), groups, ['fixed_radius', 'ours'])
+    (fixed_med, fixed_p90), (ours_med, ours_p90) = results['fixed_radius'].summary, results['ours'].summary
+    assert ours_med <= 0.6 * fixed_med and ours_p90 <= 0.6 * fixed_p90
+    (fixed_med, fixed_p90), (ours_med, ours_p90) = results['fixed_radius'].akaze_summary, results['ours'].akaze_summary
+    assert ours_med <= 0.6 * fixed_med and ours_p90 <= 0.6 * fixed_p90
+
+
+@pytest.mark.parametrize('name', sorted(METHODS))
+def test_every_method_renders_a_covered_erp_close_to_the_truth(rig, bank, name):
+    groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 2, grid=GRID)
+    stitcher = ScheduledStitcher(make_formation(name, bank))
+    try:
+        outputs = [stitcher.process(Group(g.stamp_ns, g.images)) for g in groups]
+    finally:
+        stitcher.close()
+    erp, truth = outputs[-1].erp, groups[-1].erp
+    assert erp.shape == truth.shape and erp.dtype == np.uint8
+    # far field: the 30 m layers already fit; the fused ERP must be close to the true panorama
+    rows = slice(GRID.height // 6, GRID.height * 5 // 6)
+    error = np.abs(erp[rows].astype(float) - truth[rows]).mean()
+    assert error < 6.0, error
+
+
+def test_unknown_method_is_a_clear_error(bank):
+    with pytest.raises(ValueError, match="unknown method 'best' \\(known: fixed_feather, fixed_radius"):
+        make_formation('best', bank)
+    with pytest.raises(ValueError, match='unknown temporal policy'):
+        make_formation('ours', bank, replace(FormationParams(), temporal_policy='sometimes'))
