@@ -10,9 +10,11 @@ SUBCOMMANDS = {
     # name: module providing register(subparsers) which sets `func` on its parser
     'calib-check': 'openpano_ros.calib_check',
     'associate': 'openpano_ros.associate',
+    'replay': 'openpano_ros.replay',
     'bench': 'openpano_ros.bench',
     'evaluate': 'openpano_ros.evaluate',
     'bench-nodes': 'openpano_ros.node_bench',
+    'demo': 'openpano_ros.demo',
 }
 
 

@@ -1,0 +1,110 @@
+"""Helpers of the node tests: a scaled-down camchain and an in-process ROS graph."""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import yaml
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from openpano_ros.paths import default_calib
+
+SCALE = 0.25  # 1280x1088 -> 320x272
+
+
+def scaled_camchain(folder: Path, factor: float = SCALE) -> Path:
+    """The default camchain with every camera resampled by `factor` (Camera.scaled's formula)."""
+    data = yaml.safe_load(Path(default_calib()).read_text())
+    for key, cam in data.items():
+        fu, fv, cu, cv = cam['intrinsics'][-4:]
+        cam['intrinsics'] = cam['intrinsics'][:-4] + [fu * factor, fv * factor, (cu + 0.5) * factor - 0.5,
+                                                      (cv + 0.5) * factor - 0.5]
+        cam['resolution'] = [round(r * factor) for r in cam['resolution']]
+    path = folder / 'camchain_small.yaml'
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def overrides(values: dict) -> list[Parameter]:
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def stamp_of(msg) -> int:
+    h = getattr(msg, 'header', msg)
+    return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
+
+
+class Graph:
+    """One rclpy context, a single-threaded executor spun in a thread; nodes added by the test."""
+
+    def __init__(self) -> None:
+        self.ctx = rclpy.Context()
+        self.ctx.init()
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.nodes = []
+        self._thread = None
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self.ctx.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.02)
+            except Exception:  # context shut down while spinning
+                if not self.ctx.ok():
+                    return
+                raise
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            time.sleep(0.02)
+        return predicate()
+
+    def close(self) -> None:
+        for node in reversed(self.nodes):
+            self.executor.remove_node(node)
+            node.destroy_node()
+        self.ctx.try_shutdown()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self.executor.shutdown()
+
+
+def diag_values(msg) -> dict:
+    status = msg.status[0]
+    return {kv.key: kv.value for kv in status.values} | {'_level': int.from_bytes(status.level, 'little')
+                                                         if isinstance(status.level, bytes) else int(status.level),
+                                                         '_name': status.name, '_message': status.message}
+
+
+def black(image: np.ndarray) -> np.ndarray:
+    return image.max(axis=-1) == 0
+
+
+def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
+    """Scaled camchain and a synthetic cache shared by the node tests of one session."""
+    from openpano_ros.core import synthetic
+    from openpano_ros.core.rig import load_camchain
+    base = tmp_path_factory.getbasetemp() / 'openpano_small'
+    base.mkdir(exist_ok=True)
+    calib = scaled_camchain(base)
+    cache = base / 'synthetic'
+    rig = load_camchain(calib)
+    groups = synthetic.load_or_render_sequence(rig, synthetic.SceneConfig('near'), n_groups,
+                                               synthetic.FIELD_PHOTOMETRIC, None, cache)
+    return {'calib': str(calib), 'cache': str(cache), 'rig': rig, 'images': [g.images for g in groups],
+            'n_groups': n_groups}

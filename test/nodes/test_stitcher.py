@@ -1,0 +1,357 @@
+"""stitcher node over real rclpy/DDS: ERPs with the group stamps, 4-up and compressed inputs,
+a silenced camera (degraded output, diagnostics, recovery), bad input, runtime method change."""
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of  # noqa: E402
+
+from openpano_ros import conversions  # noqa: E402
+from openpano_ros.core.degraded import DegradedRenderer, RoutingFormation  # noqa: E402
+from openpano_ros.core.erp import ErpGrid  # noqa: E402
+from openpano_ros.core.methods import METHODS, make_formation  # noqa: E402
+from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
+from openpano_ros.core.scheduler import Group, ScheduledStitcher  # noqa: E402
+from openpano_ros.nodes.camera_group import CameraGroup, qos  # noqa: E402
+from openpano_ros.nodes.stitcher import DEFAULT_METHOD, PARAMETERS, Stitcher, split_fourup  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
+GRID = ErpGrid(320, 160)
+SMALL_ERP = dict(erp_width=GRID.width, erp_height=GRID.height)
+
+
+@pytest.fixture(scope='session')
+def small(tmp_path_factory):
+    return small_setup(tmp_path_factory)
+
+
+@pytest.fixture(scope='session')
+def bank(small):
+    return ProjectionBank(small['rig'], GRID, RADIUS_BANK_M)
+
+
+def test_config_file_matches_declared_parameters():
+    params = yaml.safe_load(CONFIG.read_text())['stitcher']['ros__parameters']
+    expected = {k: d for k, (d, _) in PARAMETERS.items() if not (isinstance(d, list) and not d)}
+    assert params.pop('method') == 'ours'  # the paper's method; the node default falls back while absent
+    expected.pop('method')
+    assert params == expected
+    assert (params['queue_size'], params['radius_every'], params['exposure_every']) == (2, 5, 10)
+    assert (params['erp_width'], params['erp_height']) == (1280, 640)
+
+
+def _probe(graph):
+    probe = graph.add(Node('probe', context=graph.ctx))
+    got = {'erp': [], 'group': [], 'diag': [], 'jpeg': [], 'coverage': []}
+    q = qos('reliable', 200)
+    probe.create_subscription(Image, '/pano/erp', got['erp'].append, q)
+    probe.create_subscription(Header, '/pano/group', got['group'].append, q)
+    probe.create_subscription(CompressedImage, '/pano/erp/compressed', got['jpeg'].append, q)
+    probe.create_subscription(DiagnosticArray, '/diagnostics',
+                              lambda m: got['diag'].append(m) if m.status[0].name.endswith('stitcher') else None, q)
+    return probe, got
+
+
+UNPACED = dict(queue_size=100, input_reliability='reliable', input_depth=100, sync_buffer=100, erp_depth=100)
+
+
+def _run_pipeline(small, camera_params, stitcher_params, n_groups=12):
+    graph = Graph()
+    try:
+        _, got = _probe(graph)
+        # camera_group first: it renders/loads before any thread of this test runs
+        camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
+            rate_hz=0.0, max_groups=n_groups, wait_for_subscribers=1, depth=100) | camera_params)))
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(
+            dict(calib=small['calib'], method=DEFAULT_METHOD) | SMALL_ERP | UNPACED | stitcher_params)))
+        graph.start()
+        graph.wait_for(lambda: len(got['erp']) >= n_groups and len(got['group']) >= n_groups, 25)
+        time.sleep(0.3)  # nothing more may arrive
+        return got, camera, stitcher
+    finally:
+        graph.close()
+
+
+def _offline_first_erp(small, bank, images):
+    """Group 0 through the core alone (its state jobs run inline, so this is deterministic)."""
+    scheduler = ScheduledStitcher(RoutingFormation(make_formation(DEFAULT_METHOD, bank), bank))
+    try:
+        return scheduler.process(Group(0, images)).erp
+    finally:
+        scheduler.close()
+
+
+def _check_one_erp_per_group(got, small, bank, n_groups=12):
+    group_stamps = [stamp_of(h) for h in got['group']]
+    erp_stamps = [stamp_of(m) for m in got['erp']]
+    assert len(group_stamps) == n_groups
+    assert erp_stamps == group_stamps  # one ERP per group, in order, with the group's stamp
+    first = got['erp'][0]
+    assert (first.width, first.height, first.encoding, first.header.frame_id) == (320, 160, 'rgb8', 'pano_body')
+    return conversions.msg_to_image(first)
+
+
+def test_erp_per_group_with_group_stamps(small, bank):
+    got, camera, stitcher = _run_pipeline(small, {}, {})
+    erp = _check_one_erp_per_group(got, small, bank)
+    np.testing.assert_array_equal(erp, _offline_first_erp(small, bank, small['images'][0]))
+    assert stitcher.scheduler.counters.dropped == 0 and stitcher.published == 12
+
+
+@pytest.mark.parametrize('layout', ['1x4', '2x2'])
+def test_fourup_input(small, bank, layout):
+    got, _, stitcher = _run_pipeline(small, dict(publish_separate=False, fourup_layout=layout),
+                                     dict(input_mode='fourup', fourup_layout=layout))
+    erp = _check_one_erp_per_group(got, small, bank)
+    np.testing.assert_array_equal(erp, _offline_first_erp(small, bank, small['images'][0]))
+
+
+def test_compressed_input(small, bank):
+    got, _, stitcher = _run_pipeline(small, dict(publish_compressed=True, jpeg_quality=95),
+                                     dict(compressed_input=True))
+    erp = _check_one_erp_per_group(got, small, bank)
+    truth = _offline_first_erp(small, bank, small['images'][0])
+    assert np.abs(erp.astype(int) - truth).mean() < 3  # JPEG round trip
+    assert stitcher.input_topics[0] == '/pano/cam0/image_raw/compressed'
+
+
+def test_split_fourup_views():
+    image = np.arange(4 * 6 * 3, dtype=np.uint8).reshape(4, 6, 3)
+    a = split_fourup(np.concatenate([image] * 4, axis=1), '1x4')
+    assert all(np.array_equal(v, image) for v in a)
+    with pytest.raises(ValueError):
+        split_fourup(np.zeros((4, 10, 3), np.uint8), '1x4')
+
+
+# ---------------------------------------------------------------- failures
+
+class FakeCameras:
+    """Publishes the cached groups at `rate_hz` on the four camera topics; `skip` / `bad` per camera."""
+
+    def __init__(self, graph, small, rate_hz=20.0):
+        self.node = graph.add(Node('fake_cameras', context=graph.ctx))
+        self.pubs = [self.node.create_publisher(Image, f'/pano/cam{i}/image_raw', qos('reliable', 5))
+                     for i in range(4)]
+        self.small, self.period = small, 1.0 / rate_hz
+        self.skip: set[int] = set()
+        self.bad: dict[int, str] = {}
+        self.stamps: list[tuple[int, frozenset]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self):
+        self._thread.start()
+
+    def _run(self):
+        k, next_t = 0, time.monotonic()
+        while not self._stop.is_set():
+            stamp = time.time_ns()
+            images = self.small['images'][k % self.small['n_groups']]
+            for i, pub in enumerate(self.pubs):
+                if i in self.skip:
+                    continue
+                image = images[i]
+                if self.bad.get(i) == 'size':
+                    image = image[:-8]
+                msg = conversions.image_to_msg(image, stamp, f'pano_cam{i}')
+                if self.bad.get(i) == 'encoding':
+                    msg.encoding = '16UC1'
+                pub.publish(msg)
+            self.stamps.append((stamp, frozenset(self.skip), k % self.small['n_groups']))
+            k += 1
+            next_t += self.period
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+def _wait_diag(graph, got, predicate, timeout):
+    return graph.wait_for(lambda: got['diag'] and predicate(diag_values(got['diag'][-1])), timeout)
+
+
+def test_silenced_camera_degrades_reports_and_recovers(small, bank):
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method=DEFAULT_METHOD, camera_timeout_s=0.4, diagnostics_period_s=0.25)
+            | SMALL_ERP)))
+        cams = FakeCameras(graph, small)
+        graph.start()
+        assert graph.wait_for(lambda: stitcher.erp_pub.get_subscription_count() and
+                              cams.pubs[3].get_subscription_count(), 5)
+        cams.start()
+        assert graph.wait_for(lambda: len(got['erp']) >= 10, 10)
+        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and d['_level'] == 0, 5)
+
+        cams.skip = {2}
+        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 5)
+        silenced = len(got['erp'])
+        assert graph.wait_for(lambda: len(got['erp']) >= silenced + 10, 5)  # output continues
+        assert _wait_diag(graph, got, lambda d: int(d['degraded_published']) >= 10, 2)
+        degraded_diag = diag_values(got['diag'][-1])
+        assert degraded_diag['_level'] == 1 and 'cameras 2 absent' in degraded_diag['_message']
+
+        cams.skip = set()
+        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and d['_level'] == 0, 5)
+        recovered = len(got['erp'])
+        assert graph.wait_for(lambda: len(got['erp']) >= recovered + 5, 5)
+        cams.stop()
+        time.sleep(0.2)
+        gains = stitcher.routing.gains()
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+
+    index = {stamp: k for stamp, _, k in cams.stamps}
+    skipped = {stamp for stamp, skip, _ in cams.stamps if 2 in skip}
+    degraded = [m for m in got['erp'] if stamp_of(m) in skipped]
+    normal = got['erp'][-5:]
+    assert len(degraded) >= 10 and all(stamp_of(m) not in skipped for m in normal)
+    renderer = DegradedRenderer(bank)
+    msg = degraded[-1]
+    images = list(small['images'][index[stamp_of(msg)]])
+    erp = conversions.msg_to_image(msg)
+    # the degraded ERP is the present cameras' renormalized feathering (with the node's gains) ...
+    truth = renderer.render(images[:2] + [None] + images[3:], gains)
+    assert np.abs(erp.astype(int) - truth).mean() < 1.5
+    # ... so where camera 2 dominated, it is as bright as the full ERP (black fed in would darken it)
+    full = renderer.render(images, gains)
+    dominant = renderer.weights((0, 1, 2, 3))[2] > 0.5
+    assert dominant.sum() > 1000
+    ratio = erp[dominant].astype(float).mean() / full[dominant].astype(float).mean()
+    assert 0.85 < ratio < 1.15
+    assert not black(erp)[bank.coverage() > 1].any()
+
+
+def test_degraded_renderer_renormalizes_over_present_cameras(small, bank):
+    renderer = DegradedRenderer(bank)
+    images = [np.full((272, 320, 3), 100 + 40 * i, np.uint8) for i in range(4)]
+    erp = renderer.render([images[0], None, images[2], images[3]])
+    valid = [bank.base(i).valid for i in range(4)]
+    only1 = valid[1] & ~(valid[0] | valid[2] | valid[3])
+    assert black(erp)[only1].all()
+    # where camera 0 alone has weight among the present ones, the ERP is camera 0's flat value
+    w = renderer.weights((0, 2, 3))
+    alone0 = w[0] > 0.999
+    assert alone0.sum() > 100 and np.abs(erp[alone0].astype(int) - 100).max() <= 1
+    # weights sum to one wherever a present camera sees: no darkening in the overlaps
+    covered = valid[0] | valid[2] | valid[3]
+    seen = np.sum(w, axis=0)
+    assert np.allclose(seen[covered & (seen > 0)], 1.0)
+    assert len(renderer._sums) == 1
+    renderer.render([images[0], None, images[2], images[3]])
+    assert len(renderer._sums) == 1  # cached per set of present cameras
+
+
+@pytest.mark.parametrize('fault', ['size', 'encoding'])
+def test_bad_input_logged_once_skipped_and_counted(small, fault):
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method=DEFAULT_METHOD, diagnostics_period_s=0.25) | SMALL_ERP)))
+        errors = []
+        logger = stitcher.get_logger()
+        original = logger.error
+        logger.error = lambda text, *a, **k: (errors.append(text), original(text, *a, **k))[1]
+        cams = FakeCameras(graph, small)
+        cams.bad = {1: fault}
+        graph.start()
+        assert graph.wait_for(lambda: cams.pubs[1].get_subscription_count(), 5)
+        cams.start()
+        assert _wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 8)
+        assert len(got['erp']) == 0  # every group had a bad image: skipped, nothing rendered
+        cams.bad = {}
+        assert graph.wait_for(lambda: len(got['erp']) >= 5, 5)  # and the node kept running
+        d = diag_values(got['diag'][-1])
+        assert int(d['skipped_groups']) >= 10 and d['_level'] == 1
+        cams.stop()
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+    assert len(errors) == 1 and '/pano/cam1/image_raw' in errors[0]
+    assert ('calibration resolution' in errors[0]) if fault == 'size' else ('16UC1' in errors[0])
+
+
+def test_runtime_method_change_is_validated(small):
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method='fixed_feather', diagnostics_period_s=0.25) | SMALL_ERP)))
+        cams = FakeCameras(graph, small)
+        graph.start()
+        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 5)
+        cams.start()
+        assert graph.wait_for(lambda: len(got['erp']) >= 3, 5)
+        result = stitcher.set_parameters([Parameter('method', value='no_such_method')])[0]
+        assert not result.successful and 'fixed_feather' in result.reason
+        assert stitcher.get_parameter('method').value == 'fixed_feather'
+        result = stitcher.set_parameters([Parameter('erp_width', value=64)])[0]
+        assert not result.successful and 'runtime' in result.reason
+        target = DEFAULT_METHOD if DEFAULT_METHOD != 'fixed_feather' else next(iter(METHODS))
+        assert stitcher.set_parameters([Parameter('method', value=target)])[0].successful
+        assert _wait_diag(graph, got, lambda d: d['method'] == target, 10)
+        count = len(got['erp'])
+        assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 5)  # renders on with the new method
+        cams.stop()
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+
+
+def test_sectors_compressed_output_and_latched_coverage(small, bank):
+    graph = Graph()
+    try:
+        _, got = _probe(graph)
+        sectors = {k: [] for k in range(4)}
+        infos = []
+        camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
+            rate_hz=20.0, max_groups=6, wait_for_subscribers=1))))
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method=DEFAULT_METHOD, sectors=4, sector_size=[64, 48], sector_fov_deg=100.0,
+            publish_compressed=True) | SMALL_ERP)))
+        probe = graph.nodes[0]
+        for k in range(4):
+            probe.create_subscription(Image, f'/pano/sector{k}/image_raw', sectors[k].append, qos('reliable', 50))
+        probe.create_subscription(CameraInfo, '/pano/sector1/camera_info', infos.append, qos('reliable', 50))
+        graph.start()
+        assert graph.wait_for(lambda: len(got['jpeg']) >= 6 and all(len(v) >= 6 for v in sectors.values()), 10)
+        # a late subscriber still gets the coverage mask (transient-local)
+        late = graph.add(Node('late', context=graph.ctx))
+        coverage = []
+        late.create_subscription(Image, '/pano/erp/coverage', coverage.append,
+                                 qos('reliable', 1, transient_local=True))
+        assert graph.wait_for(lambda: coverage, 5)
+    finally:
+        graph.close()
+    assert [stamp_of(m) for m in got['jpeg']] == [stamp_of(m) for m in got['erp']]
+    assert [stamp_of(m) for m in sectors[2]] == [stamp_of(m) for m in got['erp']]
+    view = conversions.msg_to_image(sectors[0][-1])
+    assert view.shape == (48, 64, 3) and sectors[3][0].header.frame_id == 'pano_sector3'
+    assert infos[0].k[0] == pytest.approx(32 / np.tan(np.radians(50)))
+    mask = conversions.msg_to_image(coverage[0])
+    np.testing.assert_array_equal(mask, bank.coverage())
+    assert mask.max() >= 2 and coverage[0].encoding == 'mono8'

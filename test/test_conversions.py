@@ -1,0 +1,120 @@
+"""numpy <-> message conversions: encodings, step padding, Bayer, JPEG/PNG, CameraInfo."""
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from openpano_ros import conversions as conv
+from openpano_ros.core.rig import load_camchain
+from openpano_ros.paths import default_calib
+
+
+def _rgb(h=6, w=8, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize('encoding', ['rgb8', 'bgr8', 'rgba8', 'bgra8'])
+def test_colour_encodings_round_trip_to_rgb(encoding):
+    rgb = _rgb()
+    pixels = {'rgb8': rgb, 'bgr8': rgb[..., ::-1],
+              'rgba8': np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]),
+              'bgra8': np.dstack([rgb[..., ::-1], np.full(rgb.shape[:2], 7, np.uint8)])}[encoding]
+    pixels = np.ascontiguousarray(pixels)
+    out = conv.image_from_fields(encoding, 6, 8, pixels.strides[0], pixels.tobytes())
+    np.testing.assert_array_equal(out, rgb)
+
+
+def test_step_padding_is_removed():
+    rgb = _rgb(5, 7)
+    padded = np.zeros((5, 7 * 3 + 11), np.uint8)
+    padded[:, :21] = rgb.reshape(5, 21)
+    out = conv.image_from_fields('rgb8', 5, 7, 32, padded.tobytes())
+    np.testing.assert_array_equal(out, rgb)
+    mono = np.arange(5 * 7, dtype=np.uint8).reshape(5, 7)
+    buf = np.zeros((5, 9), np.uint8)
+    buf[:, :7] = mono
+    np.testing.assert_array_equal(conv.image_from_fields('mono8', 5, 7, 9, buf.tobytes()), mono)
+
+
+def test_short_data_and_unknown_encoding_raise():
+    with pytest.raises(ValueError, match='16UC1'):
+        conv.image_from_fields('16UC1', 2, 2, 4, bytes(8))
+    with pytest.raises(ValueError, match='bytes'):
+        conv.image_from_fields('rgb8', 4, 4, 12, bytes(10))
+
+
+@pytest.mark.parametrize('encoding', sorted(conv.BAYER_TO_RGB))
+def test_bayer_patterns_give_the_true_colour(encoding):
+    colour = np.array([200, 120, 40], np.uint8)
+    rgb = np.broadcast_to(colour, (16, 16, 3)).copy()
+    raw = conv.mosaic(rgb, encoding)
+    out = conv.image_from_fields(encoding, 16, 16, 16, raw.tobytes())
+    # interior pixels of a flat image demosaic exactly
+    np.testing.assert_allclose(out[4:-4, 4:-4].reshape(-1, 3).mean(axis=0), colour, atol=1.0)
+    assert np.abs(out[4:-4, 4:-4].astype(int) - colour).max() <= 2
+
+
+def test_compressed_png_is_lossless_and_jpeg_close():
+    rgb = cv2.GaussianBlur(_rgb(32, 48), (7, 7), 2)
+    ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.testing.assert_array_equal(conv.decode_compressed('png', png.tobytes()), rgb)
+    out = conv.decode_compressed('rgb8; jpeg compressed bgr8', conv.encode_jpeg(rgb, 95))
+    assert out.shape == rgb.shape and np.abs(out.astype(int) - rgb).mean() < 4
+    with pytest.raises(ValueError, match='cannot decode'):
+        conv.decode_compressed('jpeg', b'not an image')
+
+
+def test_field_functions_work_without_ros():
+    code = ('import sys; sys.modules["rclpy"] = None; sys.modules["sensor_msgs"] = None\n'
+            'import numpy as np\n'
+            'from openpano_ros.conversions import image_from_fields, decode_compressed, encode_jpeg\n'
+            'im = image_from_fields("bgr8", 2, 2, 6, bytes(range(12)))\n'
+            'assert im[0, 0].tolist() == [2, 1, 0]\n'
+            'assert decode_compressed("jpeg", encode_jpeg(np.zeros((8, 8, 3), np.uint8))).shape == (8, 8, 3)\n')
+    subprocess.run([sys.executable, '-c', code], check=True)
+
+
+def test_image_msg_round_trip():
+    rgb = _rgb(10, 12)
+    msg = conv.image_to_msg(rgb, 1_700_000_000_123_456_789, 'pano_cam0')
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
+    assert msg.header.frame_id == 'pano_cam0' and msg.step == 36 and msg.encoding == 'rgb8'
+    assert conv.stamp_ns(msg) == 1_700_000_000_123_456_789
+    np.testing.assert_array_equal(conv.msg_to_image(msg), rgb)
+    bgr = conv.image_to_msg(rgb, 5, 'f', 'bgr8')
+    assert bytes(bgr.data[:3]) == bytes(rgb[0, 0, ::-1])
+    np.testing.assert_array_equal(conv.msg_to_image(bgr), rgb)
+    mono = conv.image_to_msg(rgb, 5, 'f', 'mono8')
+    np.testing.assert_array_equal(conv.msg_to_image(mono), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    comp = conv.compressed_to_msg(rgb, 7, 'f', 95)
+    assert comp.format.startswith('rgb8; jpeg') and conv.compressed_msg_to_image(comp).shape == rgb.shape
+
+
+def test_camera_info_equidistant():
+    rig = load_camchain(default_calib())
+    msg = conv.camera_info_from_camera(rig.cameras[0], 42, 'pano_cam0')
+    assert msg.distortion_model == 'equidistant'
+    np.testing.assert_allclose(msg.d, [-0.012, 0.003, -0.0005, 0.00002])
+    np.testing.assert_allclose(msg.k, [300, 0, 639.5, 0, 300, 543.5, 0, 0, 1])
+    assert (msg.width, msg.height) == (1280, 1088) and msg.header.frame_id == 'pano_cam0'
+    assert msg.p[0] == 300 and msg.p[10] == 1
+
+
+def test_camera_info_other_kalibr_models():
+    from openpano_ros.core.camera_models import make_camera_model
+
+    class Cam:
+        pass
+    cam = Cam()
+    cam.model = make_camera_model('ds', [0.1, 0.6, 300, 300, 640, 544], 'none', [], [1280, 1088])
+    fields = conv.camera_info_fields(cam)
+    assert fields['distortion_model'] == 'ds' and fields['d'] == [0.1, 0.6]
+    cam.model = make_camera_model('omni', [1.2, 300, 300, 640, 544], 'radtan', [0.1, 0.01, 0.001, 0.002],
+                                  [1280, 1088])
+    fields = conv.camera_info_fields(cam)
+    assert fields['distortion_model'] == 'omni-radtan' and fields['d'] == [1.2, 0.1, 0.01, 0.001, 0.002]
+    cam.model = make_camera_model('pinhole', [300, 300, 640, 544], 'radtan', [0.1, 0.01, 0.001, 0.002],
+                                  [1280, 1088])
+    assert conv.camera_info_fields(cam)['distortion_model'] == 'plumb_bob'
