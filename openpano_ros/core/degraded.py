@@ -9,13 +9,10 @@ are black.
 `RoutingFormation` is what the scheduler drives: complete groups go to the method's formation,
 groups with a None image to the degraded renderer (no state jobs are made from them). It also
 swaps the method's formation between groups (`swap`), discarding results of jobs of the previous
-formation, and runs the state jobs at a lower CPU priority (`job_nice`, Linux per-thread nice) so
-that they take idle time from per-group rendering rather than stalling it.
+formation.
 """
 from __future__ import annotations
 
-import os
-import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -55,21 +52,6 @@ class DegradedRenderer:
         return weighted(layers)
 
 
-_NICED: set[int] = set()
-
-
-def _lower_thread_priority(nice: int) -> None:
-    """Background state jobs yield the CPU to per-group rendering (Linux: per-thread nice value)."""
-    tid = threading.get_native_id()
-    if nice <= 0 or tid in _NICED or not hasattr(os, 'setpriority'):
-        return
-    _NICED.add(tid)
-    try:
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except OSError:
-        pass
-
-
 def _complete(images: Sequence[Any]) -> bool:
     return all(image is not None for image in images)
 
@@ -84,9 +66,8 @@ class _Tagged:
 class RoutingFormation:
     """Formation protocol (core.scheduler.Formation) over a swappable method formation."""
 
-    def __init__(self, formation: Any, bank: ProjectionBank, job_nice: int = 10) -> None:
+    def __init__(self, formation: Any, bank: ProjectionBank) -> None:
         self.formation = formation
-        self.job_nice = job_nice
         self.degraded = DegradedRenderer(bank)
         self.generation = 0
         self.degraded_renders = 0
@@ -114,10 +95,9 @@ class RoutingFormation:
         job = make(group)
         if job is None:
             return None
-        generation, nice = self.generation, self.job_nice
+        generation = self.generation
 
         def run() -> _Tagged:
-            _lower_thread_priority(nice)
             return _Tagged(generation, job())
         return run
 

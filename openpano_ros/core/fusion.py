@@ -168,7 +168,7 @@ def _confidence_owner(valid_masks, fallback_weights) -> np.ndarray:
 # per-pixel weights (one rule for the weight maps and the fusion kernel)
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _span_weight(t, length, width, feather):
     """Box-feathered indicator of a circular span [0, length) at offset t in [0, width)."""
     if length >= width:
@@ -180,13 +180,13 @@ def _span_weight(t, length, width, feather):
     return max((0.5 * feather - d) / feather, 0.0)
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _ramp(m, feather):
     """Feather weight of the camera right of a seam at signed offset m from the seam column."""
     return min(max((m + 0.5 + 0.5 * feather) / feather, 0.0), 1.0)
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _fallback(y, x, valids, fallbacks, has_fallback, out):
     n = out.shape[0]
     total = 0.0
@@ -204,7 +204,7 @@ def _fallback(y, x, valids, fallbacks, has_fallback, out):
             out[i] /= total
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _normalise_pair(y, x, valids, fallbacks, has_fallback, raw_narrow, raw_wide, w_narrow, w_wide):
     """Wide: raw * valid renormalised, else the fallback.  Narrow: the same with its own raw
     weights, else the wide weights (a valid camera with only wide support takes both bands),
@@ -246,7 +246,7 @@ def _low_sigma(sigma: float, scale: int) -> float:
     return float(np.sqrt(max(sigma ** 2 - (scale ** 2 - 1) / 4.0, (sigma / 2) ** 2))) / scale
 
 
-@njit(cache=True, error_model='numpy', fastmath=True)
+@njit(cache=True, error_model='numpy', fastmath=True, nogil=True)
 def _block_average(image, valid, scale, pad, columns, out):
     """Padded column q of out (h, w + 2 pad, C + 1) = s x s block mean of (valid * image, valid) at
     low-resolution column (q - pad) mod w, for the columns q flagged in `columns`."""
@@ -303,14 +303,14 @@ def _sampling_tables(size_full: int, size_low: int, scale: int, wrap: bool, pad:
     return i0.astype(np.int32), i1.astype(np.int32), frac
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _sample_low(low, r0, r1, fy, c0, c1, fx, c):
     top = low[r0, c0, c] * (1.0 - fx) + low[r0, c1, c] * fx
     bottom = low[r1, c0, c] * (1.0 - fx) + low[r1, c1, c] * fx
     return top * (1.0 - fy) + bottom * fy
 
 
-@njit(cache=True, error_model='numpy')
+@njit(cache=True, error_model='numpy', nogil=True)
 def _upsample_low(low, rows0, rows1, fy, cols0, cols1, fx, image, out):
     """Full-resolution L = num / den (num, den bilinear); the image itself where den == 0."""
     height, width, channels = out.shape
@@ -372,7 +372,7 @@ def low_band(image: np.ndarray, valid: np.ndarray, params: FusionParams = Fusion
 # fusion kernel
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _store(value):
     v = value + 0.5
     if v < 0.0:
@@ -382,7 +382,7 @@ def _store(value):
     return np.uint8(v)
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _scaled_copy(image, y, gain, out, start, stop):
     """out[y, start:stop] = clip(round(gain * image[y, start:stop])) for (H, W, C) uint8 images."""
     channels = image.shape[2]
@@ -403,14 +403,14 @@ def _scaled_copy(image, y, gain, out, start, stop):
                                                      + half, top))
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _low_value(low, r0, r1, wy, c0, c1, wx, c, den, fallback):
     if den > 1e-9:
         return _sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
     return fallback
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b, dw_a, dw_b, r0, r1, wy,
                 c0, c1, wx, out):
     """Two-camera seam pixel: sum over a, b of g (wn I + dw L)."""
@@ -425,7 +425,7 @@ def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b
         out[y, x, c] = _store(value)
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _add_camera(y, x, i, wn, dw, layers, lows, gains, r0, r1, wy, c0, c1, wx, acc):
     """acc += g_i (wn I_i + dw L_i) at (y, x)."""
     channels = acc.shape[0]
@@ -445,7 +445,7 @@ def _add_camera(y, x, i, wn, dw, layers, lows, gains, r0, r1, wy, c0, c1, wx, ac
             acc[c] += gains[i, c] * wn * layer[y, x, c]
 
 
-@njit(cache=True, inline='always')
+@njit(cache=True, inline='always', nogil=True)
 def _emit(y, x, w_narrow, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx, acc, out,
           write_weights, weights_out):
     n = w_narrow.shape[0]
@@ -463,7 +463,7 @@ def _emit(y, x, w_narrow, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, 
             weights_out[1, i, y, x] = w_narrow[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _structured_rows(starts, lengths, prev_of, radius, width, out):
     """Rows whose spans chain around the ring, sum to W and each hold two full feather zones."""
     n, height = starts.shape
@@ -478,7 +478,7 @@ def _structured_rows(starts, lengths, prev_of, radius, width, out):
         out[y] = ok and total == width
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, out):
     """Span interiors of structured rows: out = g_b I_b (validity is fixed up by _fuse_kernel)."""
     n, height = starts.shape
@@ -496,7 +496,7 @@ def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, ou
                 _scaled_copy(layers[b], y, gains[b], out, 0, stop - width)
 
 
-@njit(cache=True, error_model='numpy')
+@njit(cache=True, error_model='numpy', nogil=True)
 def _fuse_kernel(layers, valids, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
                  raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, lows,
                  rows0, rows1, fy, cols0, cols1, fx, structured_rows, out, write_weights, weights_out):

@@ -66,7 +66,7 @@ class RadiusParams:
     min_photometric_improvement: float = 0.001  # in cost units (mean abs RGB diff / 255)
     min_photometric_pixels: int = 200  # valid pixels of both layers needed to score a radius
     mask_step: int = 4  # image subsampling when building the overlap masks
-    detect_scale: float = 1.0  # SIFT on the region resampled by this factor (0.5: ~4x faster)
+    detect_scale: float = 0.5  # SIFT on the overlap region resampled by this factor (1.0: ~4x the CPU)
     workers: int = 1  # threads for per-region SIFT (OpenCV already parallelizes SIFT internally)
     reference_width: int = REFERENCE_WIDTH
 

@@ -9,6 +9,7 @@ accepted state. The first group is initialized synchronously.
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import deque
@@ -71,6 +72,17 @@ class Counters:
         return (self.input - self.published) / self.input if self.input else 0.0
 
 
+def lower_thread_priority(nice: int) -> None:
+    """Make the calling thread yield the CPU to rendering (Linux per-thread nice; no-op elsewhere)."""
+    if nice <= 0 or not hasattr(os, 'setpriority'):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:
+        pass
+
+
 class GroupQueue:
     """Bounded FIFO that drops the oldest group when full; thread-safe."""
 
@@ -110,14 +122,16 @@ class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
-                 queue_size: int = 2, late_after_s: float = 0.1) -> None:
+                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 10) -> None:
         self.formation = formation
         self.radius_every, self.exposure_every = radius_every, exposure_every
         self.late_after_s = late_after_s
         self.queue = GroupQueue(queue_size)
         self.counters = Counters()
         self._lock = threading.Lock()
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state')
+        # state jobs take idle CPU time from rendering instead of stalling it
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
+                                          initializer=lower_thread_priority, initargs=(job_nice,))
         self._pending: dict[str, Future] = {}
         self.last_job_error = ''
         self._next_index = 0

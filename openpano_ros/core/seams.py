@@ -116,7 +116,7 @@ def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np
 # image cost
 
 
-@njit(cache=True, fastmath=True, error_model='numpy')
+@njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
 def _channel_mean(diff, channels, out):
     """D_c from the absolute difference (H, Wb, C) uint8: channel mean / 255 into out (H, Wb)."""
     flat = diff.ravel()
@@ -129,7 +129,7 @@ def _channel_mean(diff, channels, out):
         dst[i] = np.float32(total) * scale
 
 
-@njit(cache=True, fastmath=True, error_model='numpy')
+@njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
 def _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, valid, w_s, w_f, w_g, w_e, invalid_cost, out):
     height, width = dc.shape
     inv_edge = np.float32(1.0 / EDGE_NORM)
@@ -185,7 +185,7 @@ def seam_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray,
 
 
 
-@njit(cache=True, error_model='numpy')
+@njit(cache=True, error_model='numpy', nogil=True)
 def _seam_dp(cost, centre, half_width, lambda_c, lambda_t, max_step, prev, has_prev,
              max_frame_step, path):
     """Minimise the seam objective over band offsets 0..Wb-1; returns (feasible, objective).
