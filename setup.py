@@ -20,7 +20,8 @@ setup(
     install_requires=['numpy>=1.24', 'opencv-python-headless>=4.8,<5', 'PyYAML>=6', 'pymavlink>=2.4', 'rosbags>=0.10', 'numba>=0.59'],
     extras_require={
         'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
-        'test': ['pytest>=7'],
+        'test': ['pytest>=7', 'colcon-core', 'colcon-ros', 'colcon-python-setup-py', 'colcon-recursive-crawl',
+                 'catkin_pkg', 'scikit-image'],
     },
     zip_safe=True,
     maintainer='openpano_ros developers',
