@@ -1,5 +1,8 @@
 """`openpano bench`: projection-bank build time, per-group latency of each method with the state
-worker running, and the scheduled pipeline fed at a fixed rate (output rate, drops, latency)."""
+worker running, the Fixed Feather standalone render, the external baselines (`core.baselines`)
+composing the same 30 m layers in the same run with their latency ratio to `ours`, how latency
+grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed rate (output rate,
+drops, latency)."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +12,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from openpano_ros.core.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.feather import FixedFeather
 from openpano_ros.core.methods import METHODS, make_formation
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.rig import load_camchain
@@ -29,6 +34,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help='methods for the paced run (none to skip)')
     parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
     parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
+    parser.add_argument('--feather-renders', type=int, default=50, help='Fixed Feather standalone renders')
+    parser.add_argument('--baselines', nargs='*', default=list(BASELINES), choices=list(BASELINES),
+                        help='external baselines timed in the same run (none to skip)')
+    parser.add_argument('--baseline-renders', type=int, default=5, help='renders per external baseline')
+    parser.add_argument('--sizes', nargs='*', default=['640x320', '1280x640', '2560x1280'],
+                        help='ERP sizes WxH for the scaling table (none to skip)')
+    parser.add_argument('--size-renders', type=int, default=10,
+                        help='unpaced groups per method and size (halved above 1280x640)')
     parser.set_defaults(func=run)
 
 
@@ -81,6 +94,72 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) 
             'drop_percent': 100 * c.drop_rate, 'late': c.late, 'median_ms': median, 'p95_ms': p95}
 
 
+def parse_size(text: str) -> ErpGrid:
+    try:
+        width, height = (int(v) for v in text.lower().split('x'))
+    except ValueError:
+        raise ValueError(f'ERP size must be WxH (e.g. 1280x640), got {text!r}') from None
+    return ErpGrid(width, height)
+
+
+def method_latency(bank: ProjectionBank, name: str, groups, count: int) -> tuple[float, float]:
+    stitcher = ScheduledStitcher(make_formation(name, bank))
+    try:
+        return percentiles_ms(unpaced_latencies(stitcher, groups, count))
+    finally:
+        stitcher.close()
+
+
+def feather_render_ms(bank: ProjectionBank, groups, count: int) -> tuple[float, float]:
+    """Fixed Feather's standalone render (four remaps + fixed-point weighted sum), no scheduler."""
+    feather = FixedFeather(bank)
+    feather.render(groups[0].images)  # buffers
+    times = []
+    for k in range(count):
+        start = time.perf_counter()
+        feather.render(groups[k % len(groups)].images)
+        times.append(time.perf_counter() - start)
+    return percentiles_ms(times)
+
+
+def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tuple[float, float] | str:
+    """Median / P95 ms of one external baseline composing the 30 m layers, or why it was skipped."""
+    try:
+        composer = make_baseline(name, bank)
+    except BaselineUnavailable as exc:
+        return f'skipped: {exc}'
+    try:
+        times = []
+        for k in range(count):
+            start = time.perf_counter()
+            composer.render(groups[k % len(groups)].images)
+            times.append(time.perf_counter() - start)
+        return percentiles_ms(times)
+    except Exception as exc:  # noqa: BLE001 (reported, the bench goes on)
+        return f'failed: {type(exc).__name__}: {exc}'
+    finally:
+        getattr(composer, 'close', lambda: None)()
+
+
+def size_scaling(rig, groups, methods, sizes, renders: int, reference: ProjectionBank | None = None) -> list[str]:
+    """Per ERP size: bank build time and each method's median latency, relative to the smallest size."""
+    lines, first = [], {}
+    for text in sizes:
+        grid = parse_size(text)
+        start = time.perf_counter()
+        bank = reference if reference is not None and reference.grid == grid else ProjectionBank(rig, grid)
+        built = time.perf_counter() - start
+        count = renders if grid.width * grid.height <= 1280 * 640 else max(3, renders // 2)
+        cells = []
+        for name in methods:
+            median, _ = method_latency(bank, name, groups, count)
+            first.setdefault(name, median)
+            cells.append(f'{name} {median:7.1f} ms (x{median / first[name]:.2f})')
+        lines.append(f'  {grid.width:5d}x{grid.height:<5d} bank {built:5.1f} s  ' + '  '.join(cells))
+        del bank
+    return lines
+
+
 def run(args: argparse.Namespace) -> int:
     rig = load_camchain(args.calib or default_calib())
     grid = ErpGrid()
@@ -93,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
     print(f'input: {len(groups)} synthetic {args.scene}-field groups of {len(rig)} x {size[1]}x{size[0]} RGB')
     print(f'\nper-group latency, unpaced, state worker running ({args.renders} groups):')
     baseline = None
+    medians: dict[str, float] = {}
     for name in args.methods:
         stitcher = ScheduledStitcher(make_formation(name, bank))
         try:
@@ -100,7 +180,26 @@ def run(args: argparse.Namespace) -> int:
         finally:
             stitcher.close()
         baseline = baseline or median
+        medians[name] = median
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
+    if args.feather_renders:
+        median, p95 = feather_render_ms(bank, groups, args.feather_renders)
+        print(f'\nFixed Feather standalone render ({args.feather_renders} renders, {grid.width}x{grid.height} from '
+              f'{len(rig)} x {size[1]}x{size[0]} RGB): median {median:.1f} ms  p95 {p95:.1f} ms (target < 12 ms)')
+    if args.baselines:
+        ours = medians.get('ours')
+        print(f'\nexternal baselines on the same 30 m layers, same run ({args.baseline_renders} renders each):')
+        for name in args.baselines:
+            stats = baseline_latency(bank, name, groups, args.baseline_renders)
+            if isinstance(stats, str):
+                print(f'  {name:22s} {stats}')
+                continue
+            ratio = f'x{stats[0] / ours:.1f} vs ours' if ours else '(ours not run)'
+            print(f'  {name:22s} median {stats[0]:8.1f} ms  p95 {stats[1]:8.1f} ms  {ratio}')
+    if args.sizes:
+        print(f'\nlatency vs ERP size (unpaced median, {args.size_renders} groups, halved above 1280x640):')
+        for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank):
+            print(line)
     for name in args.paced or []:
         stitcher = ScheduledStitcher(make_formation(name, bank))
         try:

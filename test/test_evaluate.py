@@ -1,0 +1,86 @@
+"""`openpano evaluate` end to end on a short synthetic near-field sequence: tables, figures,
+Ours best or tied on geometry with its gain over Fixed Radius, external baselines side by side."""
+import re
+import shutil
+
+import cv2
+import pytest
+
+from openpano_ros.cli import main
+
+
+def rows(table: str) -> dict[str, list[str]]:
+    out = {}
+    for line in table.splitlines():
+        if line.startswith('| ') and not line.startswith('| Method') and not line.startswith('| Condition'):
+            cells = [c.strip().strip('*') for c in line.strip('|').split('|')]
+            out[cells[0]] = cells[1:]
+    return out
+
+
+@pytest.fixture(scope='module')
+def evaluated(tmp_path_factory):
+    out = tmp_path_factory.mktemp('eval')
+    code = main(['evaluate', '--synthetic', 'near', '--groups', '4', '--out', str(out),
+                 '--methods', 'fixed_feather', 'fixed_radius', 'ours',
+                 '--baselines', 'cv_feather', 'cv_dp_multiband', 'enblend'])
+    assert code == 0
+    return out
+
+
+def test_quality_table_shows_ours_best_and_its_gain_over_fixed_radius(evaluated):
+    table = (evaluated / 'quality_near.md').read_text()
+    r = rows(table)
+    assert set(r) == {'Fixed Feather', 'Fixed Radius', 'Ours'}
+    akaze_med, akaze_p90, true_med, true_p90 = 0, 1, 4, 5
+    for col in (akaze_med, akaze_p90, true_med, true_p90):
+        values = {name: float(cells[col]) for name, cells in r.items()}
+        assert values['Ours'] <= min(values.values()) + 1e-9, (col, values)
+    # the 30 m layers are the same for Fixed Feather and Fixed Radius: identical geometry
+    assert r['Fixed Feather'][:2] == r['Fixed Radius'][:2]
+    gain = r['Ours'][-1]  # true geometry vs fixed_radius, e.g. "-52.1 % / -59.3 %"
+    med, p90 = (float(x) for x in re.findall(r'([+-]\d+\.\d) %', gain))
+    assert med < -30 and p90 < -30
+    assert float(r['Ours'][7]) < float(r['Fixed Radius'][7])  # radius closer to the true depth
+
+
+def test_style_and_temporal_tables(evaluated):
+    style = rows((evaluated / 'style_near.md').read_text())
+    for name, cells in style.items():
+        med, p90, worst, rgb, ciede = (float(c) for c in cells)
+        assert med <= p90 <= worst and ciede > 0
+    assert float(style['Fixed Radius'][4]) < float(style['Fixed Feather'][4])  # seams cut the colour step
+    temporal = (evaluated / 'temporal_near.md').read_text()
+    (cells,) = rows(temporal).values()
+    two, imm, ours = (int(c) for c in cells[:3])
+    assert two <= imm and ours <= imm
+    accelerated, confirmed = (int(c) for c in cells[4].split('/'))
+    assert accelerated + confirmed <= ours
+
+
+def test_baseline_table_reports_latency_ratios_measured_side_by_side(evaluated):
+    text = (evaluated / 'baselines_near.md').read_text()
+    r = rows(text)
+    assert r['Ours (this pipeline)'][-1] == 'x1.00'
+    for label in ('Feather only (OpenCV)', 'DP seam + multi-band (OpenCV)'):
+        assert r[label][0] == '0' and re.fullmatch(r'x\d+\.\d\d', r[label][-1]), r[label]
+        assert float(r[label][4]) > 0
+    enblend = r['enblend seam + multi-resolution blend']
+    if shutil.which('enblend'):
+        assert enblend[0] == '0' and enblend[-1].startswith('x')
+    else:
+        assert enblend[0] == '--' and 'skipped: enblend is not installed' in text
+
+
+def test_figures_are_written(evaluated):
+    names = {p.name for p in evaluated.glob('*.png')}
+    assert 'fig_bars_near.png' in names
+    assert any(n.startswith('fig_overlap_near_f') for n in names)
+    assert 'fig_seams_near_ours_f3.png' in names and 'erp_near_ours.png' in names
+    overlay = cv2.imread(str(next(evaluated.glob('fig_overlap_near_f*.png'))))
+    assert overlay is not None and overlay.shape[0] > 300  # one row per method
+
+
+def test_bag_input_needs_a_camchain(capsys):
+    assert main(['evaluate', '--bag', '/nonexistent']) == 2
+    assert '--calib' in capsys.readouterr().err
