@@ -56,8 +56,24 @@ LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'glob
 OVERLAY_HALF_PX = 72.0  # overlay band half-width at W = 1280 (the geometry band)
 
 
+class _ContinuityAndLatency:
+    """Summaries shared by method and baseline results (fields `lines`, `latencies`)."""
+
+    lines: list
+    latencies: list
+
+    @property
+    def continuity(self) -> float:
+        """Pooled line continuity (fraction) over every scored frame and band."""
+        return pooled_continuity(u for frame in self.lines for u in frame)
+
+    @property
+    def latency_ms(self) -> float:
+        return nan_median(self.latencies) * 1e3
+
+
 @dataclass
-class MethodResult:
+class MethodResult(_ContinuityAndLatency):
     name: str
     frames: list[tuple[float, float]] = field(default_factory=list)  # true geometry (median, P90)
     akaze: list[tuple[float, float]] = field(default_factory=list)  # mutual AKAZE (median, P90)
@@ -81,15 +97,6 @@ class MethodResult:
     @property
     def akaze_summary(self) -> tuple[float, float]:
         return sequence_summary(self.akaze)
-
-    @property
-    def continuity(self) -> float:
-        """Pooled line continuity (fraction) over every scored frame and band."""
-        return pooled_continuity(u for frame in self.lines for u in frame)
-
-    @property
-    def latency_ms(self) -> float:
-        return nan_median(self.latencies) * 1e3
 
 
 def straight_seams(bank: ProjectionBank) -> dict[int, SeamPath]:
@@ -215,7 +222,7 @@ def temporal_ablation(bank: ProjectionBank, groups, warmup: int = 1, closed_loop
 
 # ---------------------------------------------------------------------------- external baselines
 @dataclass
-class BaselineResult:
+class BaselineResult(_ContinuityAndLatency):
     name: str
     label: str
     note: str = ''
@@ -225,14 +232,6 @@ class BaselineResult:
     ciede: list[float] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
     last_erp: np.ndarray | None = None
-
-    @property
-    def continuity(self) -> float:
-        return pooled_continuity(u for frame in self.lines for u in frame)
-
-    @property
-    def latency_ms(self) -> float:
-        return nan_median(self.latencies) * 1e3
 
 
 def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, ours: str = 'ours',
