@@ -12,10 +12,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from openpano_ros.core.overlap_bands import band_columns, scaled_px
-from openpano_ros.core.projection_bank import Overlap
+from openpano_ros.core.projection_bank import Layer, Overlap, ProjectionBank
 
 
 @dataclass(frozen=True)
@@ -28,25 +29,32 @@ class ExposureParams:
     max_log_gain: float = float(np.log(2.0))  # estimates are clipped to gains within x/÷ 2
 
 
-def overlap_log_ratios(layers: Sequence[np.ndarray], valid: Sequence[np.ndarray], overlaps: Sequence[Overlap],
-                       static_gains: np.ndarray, params: ExposureParams) -> list[np.ndarray | None]:
-    """Per overlap, median log(I_left) - log(I_right) per channel (None with too few pixels)."""
-    width = layers[0].shape[1]
-    ratios: list[np.ndarray | None] = []
-    for overlap in overlaps:
-        columns = band_columns(overlap.centre_column, scaled_px(params.band_half_width_px, width), width)
-        a = layers[overlap.left][:, columns].reshape(-1, static_gains.shape[1]).astype(np.float32)
-        b = layers[overlap.right][:, columns].reshape(-1, static_gains.shape[1]).astype(np.float32)
-        both = (valid[overlap.left][:, columns] & valid[overlap.right][:, columns]).reshape(-1)
-        usable = both & (a.min(1) > params.dark) & (b.min(1) > params.dark) & \
-            (a.max(1) < params.saturated) & (b.max(1) < params.saturated)
-        if usable.sum() < params.min_pixels:
-            ratios.append(None)
-            continue
-        log_a = np.log(a[usable] * static_gains[overlap.left])
-        log_b = np.log(b[usable] * static_gains[overlap.right])
-        ratios.append(np.median(log_a - log_b, axis=0))
-    return ratios
+LOG_LUT = np.log(np.maximum(np.arange(256), 1)).astype(np.float32)
+
+
+def band_layers(bank: ProjectionBank, params: ExposureParams) -> list[tuple[Overlap, Layer, Layer]]:
+    """Per overlap, the two cameras' 30 m layers cut to the overlap band (contiguous tables)."""
+    width = bank.grid.width
+    bands = []
+    for overlap in bank.overlaps:
+        cols = band_columns(overlap.centre_column, scaled_px(params.band_half_width_px, width), width)
+        cut = [Layer(*(np.ascontiguousarray(a[:, cols]) for a in (b.map1, b.map2, b.valid, b.weight)))
+               for b in (bank.base(overlap.left), bank.base(overlap.right))]
+        bands.append((overlap, cut[0], cut[1]))
+    return bands
+
+
+def overlap_log_ratio(band_a: np.ndarray, band_b: np.ndarray, valid: np.ndarray, static_a: np.ndarray,
+                      static_b: np.ndarray, params: ExposureParams) -> np.ndarray | None:
+    """Median log(s_a I_a) - log(s_b I_b) per channel over usable band pixels (None if too few)."""
+    low, high = (params.dark + 1,) * 3, (params.saturated - 1,) * 3
+    usable = valid & (cv2.inRange(band_a, low, high) > 0) & (cv2.inRange(band_b, low, high) > 0)
+    usable[1::2] = False  # every other row and column is plenty for a median
+    usable[:, 1::2] = False
+    if usable.sum() < params.min_pixels:
+        return None
+    diff = LOG_LUT[band_a[usable]] - LOG_LUT[band_b[usable]]
+    return np.median(np.ascontiguousarray(diff.T), axis=1) + np.log(static_a) - np.log(static_b)
 
 
 def solve_log_gains(ratios: Sequence[np.ndarray | None], overlaps: Sequence[Overlap], n_cameras: int,
@@ -71,28 +79,33 @@ def solve_log_gains(ratios: Sequence[np.ndarray | None], overlaps: Sequence[Over
 
 
 class ExposureCompensator:
-    """Holds the smoothed gains; `update` feeds one estimate, `gains` is the correction to apply."""
+    """Holds the smoothed gains; `estimate` measures a group, `update` feeds it, `gains` is the correction."""
 
-    def __init__(self, n_cameras: int, channels: int = 3, static_gains: np.ndarray | None = None,
+    def __init__(self, bank: ProjectionBank, static_gains: np.ndarray | None = None,
                  params: ExposureParams = ExposureParams()) -> None:
+        n_cameras = len(bank.rig)
         self.params = params
-        self.static = np.ones((n_cameras, channels)) if static_gains is None else \
-            np.broadcast_to(np.asarray(static_gains, dtype=np.float64), (n_cameras, channels)).copy()
-        self.log_gains = np.zeros((n_cameras, channels))
+        self.static = np.ones((n_cameras, 3)) if static_gains is None else \
+            np.broadcast_to(np.asarray(static_gains, dtype=np.float64), (n_cameras, 3)).copy()
+        self.bands = band_layers(bank, params)
+        self.log_gains = np.zeros((n_cameras, 3))
         self.updates = 0
 
     @property
     def gains(self) -> np.ndarray:
-        """Multipliers (n_cameras, channels) for the raw layers."""
+        """Multipliers (n_cameras, 3) for the raw layers."""
         return self.static * np.exp(-self.log_gains)
 
-    def estimate(self, layers: Sequence[np.ndarray], valid: Sequence[np.ndarray],
-                 overlaps: Sequence[Overlap]) -> np.ndarray | None:
-        """Log gains measured on one group's base layers (None when not measurable)."""
-        if layers[0].ndim == 2:
-            layers = [layer[..., None] for layer in layers]
-        ratios = overlap_log_ratios(layers, valid, overlaps, self.static, self.params)
-        solution = solve_log_gains(ratios, overlaps, len(self.static), self.static.shape[1])
+    def estimate(self, images: Sequence[np.ndarray]) -> np.ndarray | None:
+        """Log gains measured on one group's overlap bands (None when not measurable)."""
+        ratios = []
+        for overlap, left, right in self.bands:
+            a, b = left.warp(images[overlap.left]), right.warp(images[overlap.right])
+            if a.ndim == 2:
+                a, b = cv2.cvtColor(a, cv2.COLOR_GRAY2RGB), cv2.cvtColor(b, cv2.COLOR_GRAY2RGB)
+            ratios.append(overlap_log_ratio(a, b, left.valid & right.valid, self.static[overlap.left],
+                                            self.static[overlap.right], self.params))
+        solution = solve_log_gains(ratios, [o for o, _, _ in self.bands], len(self.static), 3)
         return None if solution is None else np.clip(solution, -self.params.max_log_gain, self.params.max_log_gain)
 
     def update(self, log_gains: np.ndarray | None) -> None:

@@ -61,17 +61,11 @@ class ExposureState:
     """Exposure compensation shared by all methods: estimation job and accepted gains."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams) -> None:
-        self.bank = bank
-        self.compensator = ExposureCompensator(len(bank.rig), 3, params.static_gains, params.exposure)
+        self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
 
     def job(self, group: Group):
-        bank, compensator, index, images = self.bank, self.compensator, group.index, list(group.images)
-
-        def estimate() -> ExposureResult:
-            layers = [bank.base(i).warp(image) for i, image in enumerate(images)]
-            valid = [bank.base(i).valid for i in range(len(images))]
-            return ExposureResult(index, compensator.estimate(layers, valid, bank.overlaps))
-        return estimate
+        compensator, index, images = self.compensator, group.index, list(group.images)
+        return lambda: ExposureResult(index, compensator.estimate(images))
 
     def accept(self, result: ExposureResult) -> None:
         self.compensator.update(result.log_gains)
