@@ -33,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours'],
                         help='methods for the paced run (none to skip)')
     parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
+    parser.add_argument('--radius-every', type=int, default=5, help='paced run: radius job every N groups (paper: 5)')
     parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
     parser.add_argument('--feather-renders', type=int, default=50, help='Fixed Feather standalone renders')
     parser.add_argument('--baselines', nargs='*', default=list(BASELINES), choices=list(BASELINES),
@@ -63,6 +64,7 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) 
     """Feed groups at `rate` Hz from a thread; render on this one; measure what comes out."""
     period, n_total = 1.0 / rate, int(round(seconds * rate))
     latencies: list[float] = []
+    processing: list[float] = []
     done = threading.Event()
 
     def feed() -> None:
@@ -86,12 +88,15 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) 
         first = first or output.completed
         last = output.completed
         latencies.append(output.latency_s)
+        processing.append(output.processing_s)
     feeder.join()
     c = stitcher.counters
     span = (last - first) if first and last and last > first else float('nan')
     median, p95 = percentiles_ms(latencies)
+    render_median, render_p95 = percentiles_ms(processing)
     return {'input_hz': c.input / (time.monotonic() - start), 'output_hz': (c.published - 1) / span,
-            'drop_percent': 100 * c.drop_rate, 'late': c.late, 'median_ms': median, 'p95_ms': p95}
+            'drop_percent': 100 * c.drop_rate, 'late': c.late, 'median_ms': median, 'p95_ms': p95,
+            'render_median_ms': render_median, 'render_p95_ms': render_p95}
 
 
 def parse_size(text: str) -> ErpGrid:
@@ -201,12 +206,13 @@ def run(args: argparse.Namespace) -> int:
         for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank):
             print(line)
     for name in args.paced or []:
-        stitcher = ScheduledStitcher(make_formation(name, bank))
+        stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every)
         try:
             stats = paced_run(stitcher, groups, args.rate, args.seconds)
         finally:
             stitcher.close()
         print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s, {name}: input {stats["input_hz"]:.2f} Hz, '
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
-              f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms')
+              f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
+              f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')
     return 0

@@ -36,10 +36,17 @@ class Output:
     group: Group
     erp: np.ndarray
     completed: float  # time.monotonic() when the ERP was ready
+    started: float = float('nan')  # when the group was taken from the queue
 
     @property
     def latency_s(self) -> float:
+        """Group available -> ERP complete (queue wait included)."""
         return self.completed - self.group.arrival
+
+    @property
+    def processing_s(self) -> float:
+        """Taken from the queue -> ERP complete (acceptance and rendering)."""
+        return self.completed - self.started
 
 
 class Formation(Protocol):
@@ -152,6 +159,7 @@ class ScheduledStitcher:
 
     def process(self, group: Group) -> Output:
         """Take one group through acceptance, job submission and rendering."""
+        started = time.monotonic()
         group.index = self._next_index
         self._next_index += 1
         if group.index == 0:
@@ -163,7 +171,7 @@ class ScheduledStitcher:
             if group.index % self.exposure_every == 0:
                 self._maybe_submit('exposure', self.formation.exposure_job, group)
         erp = self.formation.render(group.images)
-        output = Output(group, erp, time.monotonic())
+        output = Output(group, erp, time.monotonic(), started)
         with self._lock:
             self.counters.processed += 1
             self.counters.published += 1
