@@ -518,42 +518,15 @@ def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, star
 
     topics = bag_io.camchain_topics(calib)
     groups = []
-    if hasattr(bag_io, 'iter_image_groups') and hasattr(bag_io, 'resolve_camera_connections'):
-        with bag_io.open_bag(bag) as reader:
-            connections = bag_io.resolve_camera_connections(reader, topics, bag)
-            for k, g in enumerate(bag_io.iter_image_groups(reader, topics, connections)):
-                if k < start or (k - start) % stride:
-                    continue
-                groups.append(SimpleNamespace(stamp_ns=g.stamp_ns, images=list(g.images)))
-                if len(groups) >= max_groups:
-                    break
-        return groups
-    # minimal reader: groups of identical header stamps
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-
-    wanted = bag_io.read_group_stamps(bag, topics).stamps_ns[start::stride][:max_groups]
-    keep = set(wanted)
-    found: dict[int, dict[int, np.ndarray]] = {}
-    with AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        conns = [c for c in reader.connections if c.topic in topics]
-        for conn, _, raw in reader.messages(conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-            if stamp in keep:
-                found.setdefault(stamp, {})[topics.index(conn.topic)] = bag_io.decode_image_msg(msg, conn.msgtype) \
-                    if hasattr(bag_io, 'decode_image_msg') else _decode(msg, conn.msgtype)
-    return [SimpleNamespace(stamp_ns=s, images=[found[s][i] for i in range(len(topics))]) for s in wanted
-            if len(found.get(s, {})) == len(topics)]
-
-
-def _decode(msg, msgtype: str) -> np.ndarray:
-    from openpano_ros.conversions import decode_compressed, image_from_fields
-    if msgtype.endswith('CompressedImage'):
-        image = decode_compressed(msg.format, msg.data)
-    else:
-        image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
-    return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
+    with bag_io.open_bag(bag) as reader:
+        connections = bag_io.resolve_camera_connections(reader, topics, bag)
+        for k, g in enumerate(bag_io.iter_image_groups(reader, topics, connections)):
+            if k < start or (k - start) % stride:
+                continue
+            groups.append(SimpleNamespace(stamp_ns=g.stamp_ns, images=list(g.images)))
+            if len(groups) >= max_groups:
+                break
+    return groups
 
 
 # ---------------------------------------------------------------------------- command

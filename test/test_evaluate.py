@@ -84,3 +84,20 @@ def test_figures_are_written(evaluated):
 def test_bag_input_needs_a_camchain(capsys):
     assert main(['evaluate', '--bag', '/nonexistent']) == 2
     assert '--calib' in capsys.readouterr().err
+
+
+def test_bag_input_scores_every_method(tmp_path):
+    from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records
+
+    topics = [f'/rig/cam{i}/image_raw' for i in range(4)]
+    calib = scaled_camchain(tmp_path / 'rig.yaml', topics)
+    bag = write_records(tmp_path / 'flight', camera_records(topics, stamps(4), synthetic_images(3)))
+    out = tmp_path / 'eval'
+    assert main(['evaluate', '--bag', str(bag), '--calib', str(calib), '--groups', '4', '--out', str(out),
+                 '--methods', 'fixed_radius', 'ours', '--no-ablation']) == 0
+    tables = list(out.glob('quality_*.md'))
+    assert len(tables) == 1
+    table = rows(tables[0].read_text())
+    assert set(table) == {'Fixed Radius', 'Ours'}
+    # geometry (AKAZE median, P90) is measured from the bag's own images: Ours is no worse
+    assert float(table['Ours'][0]) <= float(table['Fixed Radius'][0]) + 1e-6
