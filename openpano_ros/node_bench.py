@@ -47,6 +47,8 @@ def register(subparsers) -> None:
 def _ros_args(params: dict) -> list[str]:
     args = ['--ros-args', '--log-level', 'warn']
     for key, value in params.items():
+        if value == '':
+            continue  # rcl cannot parse an empty override; '' is every string parameter's default
         if isinstance(value, bool):
             value = 'true' if value else 'false'
         args += ['-p', f'{key}:={value}']
