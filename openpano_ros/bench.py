@@ -115,16 +115,21 @@ def method_latency(bank: ProjectionBank, name: str, groups, count: int) -> tuple
         stitcher.close()
 
 
+def render_ms(render, groups, count: int) -> tuple[float, float]:
+    """Median / P95 ms of `render(images)` over `count` groups (cycled)."""
+    times = []
+    for k in range(count):
+        start = time.perf_counter()
+        render(groups[k % len(groups)].images)
+        times.append(time.perf_counter() - start)
+    return percentiles_ms(times)
+
+
 def feather_render_ms(bank: ProjectionBank, groups, count: int) -> tuple[float, float]:
     """Fixed Feather's standalone render (four remaps + fixed-point weighted sum), no scheduler."""
     feather = FixedFeather(bank)
     feather.render(groups[0].images)  # buffers
-    times = []
-    for k in range(count):
-        start = time.perf_counter()
-        feather.render(groups[k % len(groups)].images)
-        times.append(time.perf_counter() - start)
-    return percentiles_ms(times)
+    return render_ms(feather.render, groups, count)
 
 
 def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tuple[float, float] | str:
@@ -134,12 +139,7 @@ def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tup
     except BaselineUnavailable as exc:
         return f'skipped: {exc}'
     try:
-        times = []
-        for k in range(count):
-            start = time.perf_counter()
-            composer.render(groups[k % len(groups)].images)
-            times.append(time.perf_counter() - start)
-        return percentiles_ms(times)
+        return render_ms(composer.render, groups, count)
     except Exception as exc:  # noqa: BLE001 (reported, the bench goes on)
         return f'failed: {type(exc).__name__}: {exc}'
     finally:

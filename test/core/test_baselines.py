@@ -1,7 +1,6 @@
 """External baselines at the composition interface: OpenCV cv2.detail compositions and enblend
 on the synthetic rig's calibrated 30 m layers, and the seam / wrap helpers on known inputs."""
 import shutil
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -11,22 +10,10 @@ from openpano_ros.core import baselines
 from openpano_ros.core.baselines import (BASELINES, BaselineUnavailable, make_baseline, masks_to_seams,
                                          seam_from_output, wrap_shift)
 from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.projection_bank import Overlap, ProjectionBank
-from openpano_ros.core.rig import load_camchain
+from openpano_ros.core.projection_bank import Overlap
 from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
 
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(640, 320)
-
-
-@pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.5)
-
-
-@pytest.fixture(scope='module')
-def bank(rig):
-    return ProjectionBank(rig, GRID)
 
 
 @pytest.fixture(scope='module')

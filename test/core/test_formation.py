@@ -1,6 +1,5 @@
 """Formation presets on the synthetic rig, against its ground truth."""
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,26 +7,14 @@ import pytest
 from openpano_ros.core.erp import ErpGrid
 from openpano_ros.core.formation import FormationParams
 from openpano_ros.core.methods import METHODS, make_formation
-from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.projection_bank import RADIUS_BANK_M
 from openpano_ros.core.radius_selection import RadiusParams
-from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher
 from openpano_ros.core.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
                                          SyntheticScene, load_or_render_sequence)
 from openpano_ros.evaluate import evaluate_synthetic
 
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(640, 320)
-
-
-@pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.5)
-
-
-@pytest.fixture(scope='module')
-def bank(rig):
-    return ProjectionBank(rig, GRID)
 
 
 def nearest_in_inverse_depth(distance: float) -> float:
