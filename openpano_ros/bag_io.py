@@ -16,6 +16,8 @@ import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from openpano_ros.conversions import stamp_ns
+
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 
@@ -47,10 +49,6 @@ def _open(bag: str | Path) -> AnyReader:
     return AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
 
 
-def _stamp_ns(msg) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
 def read_group_stamps(bag: str | Path, topics: list[str] | None = None) -> GroupStamps:
     """Group stamps of ``topics`` (default: every Image / CompressedImage topic)."""
     with _open(bag) as reader:
@@ -63,7 +61,7 @@ def read_group_stamps(bag: str | Path, topics: list[str] | None = None) -> Group
             raise ValueError(f'bag {bag} lacks the camera image topics {missing}')
         seen: dict[int, set[str]] = defaultdict(set)
         for conn, _, raw in reader.messages([c for c in images if c.topic in wanted]):
-            seen[_stamp_ns(reader.deserialize(raw, conn.msgtype))].add(conn.topic)
+            seen[stamp_ns(reader.deserialize(raw, conn.msgtype))].add(conn.topic)
     complete = sorted(s for s, got in seen.items() if len(got) == len(wanted))
     return GroupStamps(complete, wanted, len(seen) - len(complete))
 
@@ -77,7 +75,7 @@ def read_imu(bag: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
         t, w = [], []
         for conn, _, raw in reader.messages(conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            t.append(_stamp_ns(msg) * 1e-9)
+            t.append(stamp_ns(msg) * 1e-9)
             w.append((msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z))
     order = np.argsort(t, kind='stable')
     return np.array(t)[order], np.array(w, float).reshape(-1, 3)[order]
@@ -235,7 +233,7 @@ def iter_image_groups(reader: AnyReader, topics: list[str], connections: list[li
             cam = camera_of[conn.id]
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
-                stamp = _stamp_ns(msg)
+                stamp = stamp_ns(msg)
             except Exception as exc:  # corrupt or truncated serialization
                 peek = _peek_stamp(raw, reader.is2)
                 fail(BagMessageError(conn.topic, peek if peek is not None else log_ns,
