@@ -34,6 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help='methods for the paced run (none to skip)')
     parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
     parser.add_argument('--radius-every', type=int, default=5, help='paced run: radius job every N groups (paper: 5)')
+    parser.add_argument('--warmup', type=float, default=10.0, help='paced run: first seconds not scored (paper: 10)')
     parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
     parser.add_argument('--feather-renders', type=int, default=50, help='Fixed Feather standalone renders')
     parser.add_argument('--baselines', nargs='*', default=list(BASELINES), choices=list(BASELINES),
@@ -60,11 +61,12 @@ def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int) -> list[f
     return latencies
 
 
-def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) -> dict:
-    """Feed groups at `rate` Hz from a thread; render on this one; measure what comes out."""
-    period, n_total = 1.0 / rate, int(round(seconds * rate))
-    latencies: list[float] = []
-    processing: list[float] = []
+def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, warmup: float = 10.0) -> dict:
+    """Feed groups at `rate` Hz from a thread, render on this one, and measure the groups that
+    arrive after the first `warmup` seconds (excluded as in the paper's replay protocol)."""
+    period = 1.0 / rate
+    n_warm, n_total = int(round(warmup * rate)), int(round((warmup + seconds) * rate))
+    window: dict[str, float] = {}
     done = threading.Event()
 
     def feed() -> None:
@@ -73,29 +75,30 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float) 
             delay = start + k * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            if k == n_warm:
+                window['start'] = time.monotonic()
             source = groups[k % len(groups)]
             stitcher.submit(Group(source.stamp_ns + k, source.images))
+        window['end'] = time.monotonic()
         done.set()
 
     feeder = threading.Thread(target=feed, name='openpano-bench-feed')
-    start = time.monotonic()
     feeder.start()
-    first = last = None
+    outputs = []
     while not (done.is_set() and len(stitcher.queue) == 0):
         output = stitcher.process_next(timeout=0.05)
-        if output is None:
-            continue
-        first = first or output.completed
-        last = output.completed
-        latencies.append(output.latency_s)
-        processing.append(output.processing_s)
+        if output is not None:
+            outputs.append(output)
     feeder.join()
-    c = stitcher.counters
-    span = (last - first) if first and last and last > first else float('nan')
-    median, p95 = percentiles_ms(latencies)
-    render_median, render_p95 = percentiles_ms(processing)
-    return {'input_hz': c.input / (time.monotonic() - start), 'output_hz': (c.published - 1) / span,
-            'drop_percent': 100 * c.drop_rate, 'late': c.late, 'median_ms': median, 'p95_ms': p95,
+    scored = [o for o in outputs if o.group.arrival >= window['start']]
+    n_input = n_total - n_warm
+    completed = [o.completed for o in scored]
+    span = completed[-1] - completed[0] if len(completed) > 1 else float('nan')
+    median, p95 = percentiles_ms([o.latency_s for o in scored])
+    render_median, render_p95 = percentiles_ms([o.processing_s for o in scored])
+    return {'input_hz': n_input / (window['end'] - window['start']), 'output_hz': (len(scored) - 1) / span,
+            'drop_percent': 100 * (n_input - len(scored)) / n_input,
+            'late': sum(o.latency_s > stitcher.late_after_s for o in scored), 'median_ms': median, 'p95_ms': p95,
             'render_median_ms': render_median, 'render_p95_ms': render_p95}
 
 
@@ -208,10 +211,11 @@ def run(args: argparse.Namespace) -> int:
     for name in args.paced or []:
         stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every)
         try:
-            stats = paced_run(stitcher, groups, args.rate, args.seconds)
+            stats = paced_run(stitcher, groups, args.rate, args.seconds, args.warmup)
         finally:
             stitcher.close()
-        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s, {name}: input {stats["input_hz"]:.2f} Hz, '
+        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}: '
+              f'input {stats["input_hz"]:.2f} Hz, '
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
               f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
               f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')

@@ -48,10 +48,15 @@ class ExposureResult:
     log_gains: np.ndarray | None
 
 
+def unit_gain(gain: np.ndarray) -> bool:
+    """A gain this close to 1 is not worth a pass over the pixels."""
+    return bool(np.all(np.abs(np.asarray(gain) - 1.0) < GAIN_TOLERANCE))
+
+
 def apply_gains(layers: Sequence[np.ndarray], gains: np.ndarray) -> None:
     """Multiply each uint8 layer in place by its per-channel gain (saturating)."""
     for layer, gain in zip(layers, gains):
-        if np.all(np.abs(gain - 1.0) < GAIN_TOLERANCE):
+        if unit_gain(gain):
             continue
         scale = float(gain.mean()) if layer.ndim == 2 else tuple(float(g) for g in gain) + (0.0,) * (4 - len(gain))
         cv2.multiply(layer, scale, dst=layer)
@@ -234,8 +239,9 @@ class SeamFormation:
 
     def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
         left, right = overlap.left, overlap.right
+        gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
         return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                              self.spec.adaptive_seams, gains[left], gains[right])
+                              self.spec.adaptive_seams, gain_left, gain_right)
 
     def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
         """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005."""

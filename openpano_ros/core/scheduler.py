@@ -129,7 +129,7 @@ class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
-                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 10) -> None:
+                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19) -> None:
         self.formation = formation
         self.radius_every, self.exposure_every = radius_every, exposure_every
         self.late_after_s = late_after_s
