@@ -2,7 +2,7 @@
 
 A formation expects every camera's image; feeding black for an absent camera would average black
 into the overlaps. `DegradedRenderer` instead feathers the present cameras' 30 m layers with the
-confidence weights renormalized over the present cameras only (one cached `WeightedSum` per set of
+confidence weights renormalized over the present cameras only (one cached `FixedFeather` per set of
 present cameras), with the formation's current exposure gains. Pixels seen only by absent cameras
 are black.
 
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.feather import WeightedSum, normalized_weights
+from openpano_ros.core.feather import FixedFeather
 from openpano_ros.core.formation import apply_gains
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, ProjectionBank
 
@@ -26,30 +26,26 @@ from openpano_ros.core.projection_bank import BASE_RADIUS_M, ProjectionBank
 class DegradedRenderer:
     def __init__(self, bank: ProjectionBank, radius: float = BASE_RADIUS_M) -> None:
         self.bank, self.radius = bank, radius
-        self._sums: dict[tuple[int, ...], WeightedSum] = {}  # at most 2^N - 1 entries
-        self._buffers: dict[tuple, np.ndarray] = {}
+        self._feathers: dict[tuple[int, ...], FixedFeather] = {}  # at most 2^N - 1 entries
+
+    def _feather(self, present: tuple[int, ...]) -> FixedFeather:
+        if present not in self._feathers:
+            self._feathers[present] = FixedFeather(self.bank, self.radius, present)
+        return self._feathers[present]
 
     def weights(self, present: Sequence[int]) -> list[np.ndarray]:
         """Float weights of the present cameras, summing to 1 wherever any of them sees."""
-        return normalized_weights([self.bank.layer(i, self.radius).weight for i in present])
+        return self._feather(tuple(present)).weights
 
     def render(self, images: Sequence[np.ndarray | None], gains: np.ndarray | None = None) -> np.ndarray:
         present = tuple(i for i, image in enumerate(images) if image is not None)
         if not present:
             raise ValueError('no camera image to render')
-        weighted = self._sums.get(present)
-        if weighted is None:
-            weighted = self._sums[present] = WeightedSum(self.weights(present))
-        first = images[present[0]]
-        shape = self.bank.grid.shape + first.shape[2:]
-        layers = []
-        for i in present:
-            out = self._buffers.setdefault((i, shape), np.empty(shape, np.uint8))
-            self.bank.layer(i, self.radius).warp(images[i], dst=out)
-            layers.append(out)
+        feather = self._feather(present)
+        layers = feather.warp_all([images[i] for i in present])
         if gains is not None:
             apply_gains(layers, np.asarray(gains, np.float64)[list(present)])
-        return weighted(layers)
+        return feather.blend(layers)
 
 
 def _complete(images: Sequence[Any]) -> bool:

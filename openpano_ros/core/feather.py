@@ -55,10 +55,13 @@ class WeightedSum:
 
 
 class FixedFeather:
-    """Renders one group onto the ERP from the base (30 m) layers."""
+    """Renders one group onto the ERP from the base (30 m) layers of `cameras` (default: all),
+    the confidence weights normalized over those cameras; images are given for them only."""
 
-    def __init__(self, bank: ProjectionBank, radius: float = BASE_RADIUS_M) -> None:
-        self.layers = [bank.layer(i, radius) for i in range(len(bank.rig))]
+    def __init__(self, bank: ProjectionBank, radius: float = BASE_RADIUS_M,
+                 cameras: Sequence[int] | None = None) -> None:
+        cameras = range(len(bank.rig)) if cameras is None else cameras
+        self.layers = [bank.layer(i, radius) for i in cameras]
         self.weights = normalized_weights([layer.weight for layer in self.layers])
         self._sum = WeightedSum(self.weights)
         self._warped: dict[tuple[int, ...], list[np.ndarray]] = {}

@@ -109,7 +109,7 @@ class FeatherFormation:
 
     def state(self) -> dict:
         """Accepted state for diagnostics: radius per overlap (m) and gains per camera."""
-        return {'radii': {o.index: 30.0 for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
+        return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
 
 
 @dataclass(frozen=True)

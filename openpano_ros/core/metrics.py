@@ -32,6 +32,7 @@ import numpy as np
 from openpano_ros.core.erp import wrapped_pixel_distance
 from openpano_ros.core.overlap_bands import band_columns, scaled_px
 from openpano_ros.core.projection_bank import Layer, ProjectionBank
+from openpano_ros.core.radius_selection import gray
 from openpano_ros.core.synthetic import Pose, SyntheticScene
 
 
@@ -82,10 +83,6 @@ def true_overlap_misalignment(bank: ProjectionBank, layers: Sequence[Layer], sce
     return errors
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-
-
 def akaze_overlap_errors(warped: Sequence[np.ndarray], layers: Sequence[Layer], bank: ProjectionBank,
                          half_width_px: float = 72.0, max_elevation_deg: float = 60.0,
                          max_error_px: float = 64.0) -> dict[int, np.ndarray]:
@@ -101,7 +98,7 @@ def akaze_overlap_errors(warped: Sequence[np.ndarray], layers: Sequence[Layer], 
         mask = cv2.erode(both.astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
         found = []
         for camera in (overlap.left, overlap.right):
-            band = np.ascontiguousarray(_gray(warped[camera])[np.ix_(rows, cols)])
+            band = np.ascontiguousarray(gray(warped[camera])[np.ix_(rows, cols)])
             found.append(detector.detectAndCompute(band, mask))
         (kp_a, des_a), (kp_b, des_b) = found
         if des_a is None or des_b is None:
@@ -325,7 +322,7 @@ class LineContinuity:
         centre = int(np.floor(self.centres[overlap] + 0.5))
         start = centre - self.half - self.margin
         cols = np.mod(np.arange(start, centre + self.half + self.margin + 1), self.width)
-        grey = _gray(erp)[self.rows[0]:self.rows[-1] + 1][:, cols]
+        grey = gray(erp)[self.rows[0]:self.rows[-1] + 1][:, cols]
         return np.ascontiguousarray(grey), self.margin, self.margin + 2 * self.half
 
     def segments(self, grey: np.ndarray) -> np.ndarray:

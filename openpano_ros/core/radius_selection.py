@@ -256,14 +256,9 @@ def overlap_image_masks(rig: Rig, bank: ProjectionBank, overlap: Overlap, band_p
     return masks[0], masks[1]
 
 
-def _gray(image: np.ndarray) -> np.ndarray:
-    if image.ndim == 3 and image.shape[2] == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    elif image.ndim == 3:
-        image = image[..., 0]
-    if image.dtype != np.uint8:
-        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    return image
+def gray(image: np.ndarray) -> np.ndarray:
+    """uint8 grey of a core image (RGB or already mono)."""
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
 def detect_region(image: np.ndarray, mask: np.ndarray, max_features: int, scale: float = 1.0):
@@ -277,7 +272,7 @@ def detect_region(image: np.ndarray, mask: np.ndarray, max_features: int, scale:
     if rows.size == 0:
         return np.zeros((0, 2)), None
     r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    crop = np.ascontiguousarray(_gray(image)[r0:r1, c0:c1])
+    crop = np.ascontiguousarray(gray(image)[r0:r1, c0:c1])
     crop_mask = mask[r0:r1, c0:c1].astype(np.uint8) * 255
     if scale != 1.0:
         size = (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale)))

@@ -255,9 +255,9 @@ def test_degraded_renderer_renormalizes_over_present_cameras(small, bank):
     covered = valid[0] | valid[2] | valid[3]
     seen = np.sum(w, axis=0)
     assert np.allclose(seen[covered & (seen > 0)], 1.0)
-    assert len(renderer._sums) == 1
+    assert len(renderer._feathers) == 1
     renderer.render([images[0], None, images[2], images[3]])
-    assert len(renderer._sums) == 1  # cached per set of present cameras
+    assert len(renderer._feathers) == 1  # cached per set of present cameras
 
 
 @pytest.mark.parametrize('fault', ['size', 'encoding'])
