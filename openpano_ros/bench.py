@@ -182,11 +182,7 @@ def run(args: argparse.Namespace) -> int:
     baseline = None
     medians: dict[str, float] = {}
     for name in args.methods:
-        stitcher = ScheduledStitcher(make_formation(name, bank))
-        try:
-            median, p95 = percentiles_ms(unpaced_latencies(stitcher, groups, args.renders))
-        finally:
-            stitcher.close()
+        median, p95 = method_latency(bank, name, groups, args.renders)
         baseline = baseline or median
         medians[name] = median
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
