@@ -33,6 +33,7 @@ stitcher:
     queue_size: 2                             # input queue of groups (drop-oldest)
     radius_every: 5                           # radius/seam state job every N processed groups
     exposure_every: 10                        # exposure job every N processed groups
+    job_runner: process                       # state jobs in a SCHED_IDLE helper process ('thread': in the worker thread)
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only
     diagnostics_period_s: 1.0                 # period of /diagnostics (s)

@@ -13,13 +13,15 @@ formation.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from openpano_ros.core.feather import FixedFeather
 from openpano_ros.core.formation import apply_gains
+from openpano_ros.core.job_process import PortableJob
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, ProjectionBank
 
 
@@ -59,6 +61,21 @@ class _Tagged:
         self.generation, self.result = generation, result
 
 
+@dataclass(frozen=True)
+class _TaggedJob(PortableJob):
+    """A formation's job whose result carries that formation's generation (portable if `job` is)."""
+
+    generation: int
+    job: Callable[[], Any]
+
+    def __call__(self) -> _Tagged:
+        return _Tagged(self.generation, self.job())
+
+    @property
+    def portable(self) -> bool:
+        return bool(getattr(self.job, 'portable', False))
+
+
 class RoutingFormation:
     """Formation protocol (core.scheduler.Formation) over a swappable method formation."""
 
@@ -89,13 +106,7 @@ class RoutingFormation:
         if not _complete(group.images):
             return None
         job = make(group)
-        if job is None:
-            return None
-        generation = self.generation
-
-        def run() -> _Tagged:
-            return _Tagged(generation, job())
-        return run
+        return None if job is None else _TaggedJob(self.generation, job)
 
     def radius_job(self, group):
         return self._job(self.formation.radius_job, group)

@@ -8,19 +8,25 @@ formation accepts them on the render side.
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 
 import cv2
 import numpy as np
 
 from openpano_ros.core.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.feather import FixedFeather
+from openpano_ros.core.erp import ErpGrid
 from openpano_ros.core.fusion import FusionParams, TwoBandFusion
+from openpano_ros.core.job_process import PortableJob
 from openpano_ros.core.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
 from openpano_ros.core.overlap_bands import BandParams, band_columns, compose_layer, scaled_px
+from openpano_ros.core.partial_warp import PartialWarp, needed_masks
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 from openpano_ros.core.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
+from openpano_ros.core.rig import Rig
 from openpano_ros.core.scheduler import Group
 from openpano_ros.core.seams import SeamParams, SeamTracker, seam_cost
 from openpano_ros.core.temporal_policy import AcceptEvent, RadiusStates
@@ -62,15 +68,104 @@ def apply_gains(layers: Sequence[np.ndarray], gains: np.ndarray) -> None:
         cv2.multiply(layer, scale, dst=layer)
 
 
-class ExposureState:
-    """Exposure compensation shared by all methods: estimation job and accepted gains."""
+@dataclass(frozen=True)
+class MethodSpec:
+    """What distinguishes the seam-based presets."""
 
-    def __init__(self, bank: ProjectionBank, params: FormationParams) -> None:
+    radius_mode: str  # 'fixed' (30 m) | 'global' (one radius) | 'per_overlap'
+    adaptive_seams: bool = False  # try B_s = 72 and 120
+    mesh: bool = False  # gated local mesh
+
+
+@dataclass(frozen=True)
+class RadiusResult:
+    """A radius job's output: candidates per overlap (and meshes at the proposed radii)."""
+
+    source_index: int
+    candidates: dict[int, RadiusCandidate]
+    meshes: dict[int, tuple[float, MeshResult]]
+
+
+class StateEstimator:
+    """A formation's background estimations from one group's images and the read-only bank:
+    radius candidates (with meshes) and exposure log gains. It pickles as its recipe (rig, grid,
+    radii, parameters), so a job process rebuilds (and keeps) an equal one."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec | None = None) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
         self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
+        self.selector = None
+        if spec is not None and spec.radius_mode != 'fixed':
+            self.selector = RadiusSelector(bank.rig, bank, params.radius,
+                                           cost_fn=partial(seam_cost, params=params.seams))
+            self.selector.prepare()
 
-    def job(self, group: Group):
-        compensator, index, images = self.compensator, group.index, list(group.images)
-        return lambda: ExposureResult(index, compensator.estimate(images))
+    def __reduce__(self):
+        bank = self.bank
+        return rebuilt_estimator, (bank.rig, bank.grid, tuple(bank.radii), bank.cache_dir, self.params, self.spec)
+
+    def radius(self, images: Sequence[np.ndarray], current: dict[int, float], index: int) -> RadiusResult:
+        candidates = self.selector.estimate(list(images), current, source_group=index)
+        meshes = {}
+        if self.spec.mesh:
+            height, width = self.bank.grid.shape
+            half = scaled_px(self.params.bands.half_width_px, width)
+            for overlap in self.bank.overlaps:
+                candidate = candidates[overlap.index]
+                if candidate.source != 'features' or candidate.matches is None:
+                    continue
+                band = band_columns(overlap.centre_column, half, width)
+                meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
+                    candidate.matches, candidate.radius, band, height, width, self.params.mesh))
+        return RadiusResult(index, candidates, meshes)
+
+    def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
+        return ExposureResult(index, self.compensator.estimate(list(images)))
+
+
+_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
+_KEPT_ESTIMATORS = 2
+
+
+def rebuilt_estimator(rig: Rig, grid: ErpGrid, radii: tuple[float, ...], cache_dir, params: FormationParams,
+                      spec: MethodSpec | None) -> StateEstimator:
+    """The estimator of this recipe, built once per process (methods on one bank share it)."""
+    key = (rig.fingerprint, grid, radii, params, spec)
+    if key not in _ESTIMATORS:
+        bank = next((e.bank for e in _ESTIMATORS.values()
+                     if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == key[:3]), None)
+        _ESTIMATORS[key] = StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
+        while len(_ESTIMATORS) > _KEPT_ESTIMATORS:
+            _ESTIMATORS.popitem(last=False)
+    _ESTIMATORS.move_to_end(key)
+    return _ESTIMATORS[key]
+
+
+@dataclass(frozen=True)
+class StateJob(PortableJob):
+    """One background estimation from one group, runnable in a job process."""
+
+    estimator: StateEstimator
+    kind: str  # 'radius' | 'exposure'
+    source_index: int
+    images: tuple[np.ndarray, ...]
+    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (radius jobs)
+
+    def __call__(self) -> RadiusResult | ExposureResult:
+        if self.kind == 'radius':
+            return self.estimator.radius(self.images, self.current, self.source_index)
+        return self.estimator.exposure(self.images, self.source_index)
+
+
+class ExposureState:
+    """Accepted exposure gains shared by all methods (measured by the formation's StateEstimator)."""
+
+    def __init__(self, estimator: StateEstimator) -> None:
+        self.estimator = estimator
+        self.compensator = estimator.compensator
+
+    def job(self, group: Group) -> StateJob:
+        return StateJob(self.estimator, 'exposure', group.index, tuple(group.images))
 
     def accept(self, result: ExposureResult) -> None:
         self.compensator.update(result.log_gains)
@@ -87,7 +182,7 @@ class FeatherFormation:
         self.bank = bank
         self.feather = FixedFeather(bank)
         self.layers = self.feather.layers
-        self.exposure = ExposureState(bank, params)
+        self.exposure = ExposureState(StateEstimator(bank, params))
         self.last_seams: dict = {}
         self.last_warped: list[np.ndarray] = []
 
@@ -112,45 +207,28 @@ class FeatherFormation:
         return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
 
 
-@dataclass(frozen=True)
-class MethodSpec:
-    """What distinguishes the seam-based presets."""
-
-    radius_mode: str  # 'fixed' (30 m) | 'global' (one radius) | 'per_overlap'
-    adaptive_seams: bool = False  # try B_s = 72 and 120
-    mesh: bool = False  # gated local mesh
-
-
-@dataclass(frozen=True)
-class RadiusResult:
-    """A radius job's output: candidates per overlap (and meshes at the proposed radii)."""
-
-    source_index: int
-    candidates: dict[int, RadiusCandidate]
-    meshes: dict[int, tuple[float, MeshResult]]
-
-
 class SeamFormation:
     """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec) -> None:
         self.bank, self.params, self.spec = bank, params, spec
         self.n = len(bank.rig)
-        self.exposure = ExposureState(bank, params)
+        self.estimator = StateEstimator(bank, params, spec)
+        self.exposure = ExposureState(self.estimator)
         self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion)
         self.trackers = {o.index: SeamTracker.for_overlap(o, bank.grid.width, params.seams) for o in bank.overlaps}
         keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
         self.states = RadiusStates(params.temporal_policy, keys)
-        self.selector = None
-        if spec.radius_mode != 'fixed':
-            self.selector = RadiusSelector(bank.rig, bank, params.radius, cost_fn=self._photometric_cost)
-            self.selector.prepare()
+        self.selector = self.estimator.selector
         self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
+        self._reach = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values()) \
+            + self.fusion.read_margin
+        self._plan_warps()
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
-        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers)
+        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -169,36 +247,23 @@ class SeamFormation:
     def state(self) -> dict:
         return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
 
-    def _photometric_cost(self, band_a: np.ndarray, band_b: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        return seam_cost(band_a, band_b, valid, self.params.seams)
-
     def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
         radii, flows = self.radii, self.flows if flows is None else flows
         for camera in cameras:
             self.layers[camera] = compose_layer(self.bank, camera, radii, flows, self.params.bands)
+        if cameras:
+            self._plan_warps()
+
+    def _plan_warps(self) -> None:
+        """Partial warps of the current layers (core.partial_warp)."""
+        needed = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._reach)
+        self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, needed)]
 
     # -- jobs (worker thread) ---------------------------------------------------------------------
-    def radius_job(self, group: Group):
+    def radius_job(self, group: Group) -> StateJob | None:
         if self.selector is None:
             return None
-        images, current, index = list(group.images), self.radii, group.index
-        selector, bank, spec, mesh_params = self.selector, self.bank, self.spec, self.params.mesh
-        half = scaled_px(self.params.bands.half_width_px, bank.grid.width)
-
-        def estimate() -> RadiusResult:
-            candidates = selector.estimate(images, current, source_group=index)
-            meshes = {}
-            if spec.mesh:
-                height, width = bank.grid.shape
-                for overlap in bank.overlaps:
-                    candidate = candidates[overlap.index]
-                    if candidate.source != 'features' or candidate.matches is None:
-                        continue
-                    band = band_columns(overlap.centre_column, half, width)
-                    meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
-                        candidate.matches, candidate.radius, band, height, width, mesh_params))
-            return RadiusResult(index, candidates, meshes)
-        return estimate
+        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
 
     def exposure_job(self, group: Group):
         return self.exposure.job(group)
@@ -230,11 +295,11 @@ class SeamFormation:
         self._recompose({c for o in self.bank.overlaps if o.index in changed for c in (o.left, o.right)})
 
     # -- rendering --------------------------------------------------------------------------------
-    def _warp(self, layers: Sequence[Layer], images: Sequence[np.ndarray]) -> list[np.ndarray]:
+    def _warp(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
         shape = self.bank.grid.shape + images[0].shape[2:]
-        buffers = self._buffers.setdefault(shape, [np.empty(shape, np.uint8) for _ in range(self.n)])
-        for layer, image, out in zip(layers, images, buffers):
-            layer.warp(image, dst=out)
+        buffers = self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])
+        for warp, image, out in zip(self._warps, images, buffers):
+            warp.warp(image, out)
         return buffers
 
     def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
@@ -259,11 +324,12 @@ class SeamFormation:
                 self.flows[p] = flow
                 self.layers[overlap.right] = trial_layers[overlap.right]
                 warped[overlap.right][:] = trial_warped[overlap.right]
+                self._plan_warps()
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         if len(images) != self.n:
             raise ValueError(f'expected {self.n} images, got {len(images)}')
-        warped = self._warp(self.layers, images)
+        warped = self._warp(images)
         gains = self.exposure.gains
         if self._mesh_trials:
             self._try_meshes(images, warped, gains)

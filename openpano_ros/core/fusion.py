@@ -655,6 +655,13 @@ class TwoBandFusion:
         self._out = np.empty((height, width, channels), np.uint8)
         self._radius = _zone_radius(params)
 
+    @property
+    def read_margin(self) -> int:
+        """Columns beyond a seam's extreme positions within which the fusion reads a camera's layer
+        (feather zone, then the low band's blocks, blur support and bilinear taps)."""
+        low = self._low[0]
+        return self._radius + 1 + (low.pad + 4) * low.scale
+
     def __call__(self, layers: Sequence[np.ndarray], valid_masks: Sequence[np.ndarray], seams=None,
                  overlaps: Sequence | None = None, fallback_weights: Sequence[np.ndarray] | None = None,
                  gains=None, out: np.ndarray | None = None) -> np.ndarray:

@@ -6,6 +6,10 @@ every `exposure_every` groups an exposure job likewise; a finished job's candida
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
 accepted state. The first group is initialized synchronously.
+
+With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
+(core.job_process) and waits for their results, so estimation cannot slow rendering down through
+the GIL or shared thread pools; the schedule and the acceptance are the same.
 """
 from __future__ import annotations
 
@@ -19,6 +23,10 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+
+from openpano_ros.core.job_process import JobProcess
+
+JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
 
 
 @dataclass
@@ -129,7 +137,10 @@ class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
-                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19) -> None:
+                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19,
+                 job_runner: str = 'thread') -> None:
+        if job_runner not in JOB_RUNNERS:
+            raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
         self.formation = formation
         self.radius_every, self.exposure_every = radius_every, exposure_every
         self.late_after_s = late_after_s
@@ -139,6 +150,7 @@ class ScheduledStitcher:
         # state jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
                                           initializer=lower_thread_priority, initargs=(job_nice,))
+        self._process = JobProcess(job_nice) if job_runner == 'process' else None
         self._pending: dict[str, Future] = {}
         self.last_job_error = ''
         self._next_index = 0
@@ -198,8 +210,14 @@ class ScheduledStitcher:
         job = make_job(group)
         if job is None:
             return
-        self._pending[kind] = self._worker.submit(job)
+        self._pending[kind] = self._worker.submit(self._run_job, job)
         self.counters.jobs_submitted += 1
+
+    def _run_job(self, job: Callable[[], Any]) -> Any:
+        """Worker thread: run the job here, or in the job process when it is portable."""
+        if self._process is not None and getattr(job, 'portable', False):
+            return self._process.run(job)
+        return job()
 
     def _collect_finished(self, index: int) -> None:
         """Offer finished jobs' candidates (tagged with their source group) to the formation."""
@@ -228,6 +246,8 @@ class ScheduledStitcher:
                 pass
 
     def close(self) -> None:
-        """Stop accepting work and join the worker thread."""
+        """Stop accepting work, stop the job process and join the worker thread."""
         self.queue.close()
+        if self._process is not None:
+            self._process.close()
         self._worker.shutdown(wait=True, cancel_futures=True)

@@ -90,6 +90,8 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'queue_size': (2, 'input queue of groups (drop-oldest)'),
     'radius_every': (5, 'radius/seam state job every N processed groups'),
     'exposure_every': (10, 'exposure job every N processed groups'),
+    'job_runner': ('process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread "
+                   "waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)"),
     'late_after_s': (0.1, 'an output later than this after its group was complete counts as late (s)'),
     'bank_cache_dir': ('', 'on-disk cache of the projection bank; empty = memory only'),
     'diagnostics_period_s': (1.0, 'period of /diagnostics (s)'),
@@ -136,7 +138,8 @@ class Stitcher(Node):
         self.method = p['method']
         self.routing = RoutingFormation(make_formation(self.method, self.bank), self.bank)
         self.scheduler = ScheduledStitcher(self.routing, int(p['radius_every']), int(p['exposure_every']),
-                                           int(p['queue_size']), float(p['late_after_s']))
+                                           int(p['queue_size']), float(p['late_after_s']),
+                                           job_runner=p['job_runner'])
         self.sync = GroupSynchronizer(self.n, int(p['sync_buffer']), round(float(p['sync_tolerance_s']) * 1e9),
                                       float(p['camera_timeout_s']))
         self.sectors = None

@@ -121,3 +121,30 @@ def test_drop_accounting_with_a_slow_consumer():
         assert c.drop_rate == pytest.approx(0.8)
     finally:
         stitcher.close()
+
+
+def test_process_runner_accepts_the_same_state_as_the_thread(rig, bank):
+    from openpano_ros.core.methods import make_formation
+    from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
+    radii, erps = {}, {}
+    for runner in ('thread', 'process'):
+        formation = make_formation('ours', bank)
+        stitcher = ScheduledStitcher(formation, radius_every=2, exposure_every=2, job_runner=runner)
+        try:
+            for k in range(7):
+                g = groups[k % len(groups)]
+                out = stitcher.process(Group(g.stamp_ns + k, g.images))
+                stitcher.wait_for_jobs()
+            # initial pair, then jobs of groups 2, 4, 6 (those of 6 would be accepted at group 7)
+            assert stitcher.counters.jobs_failed == 0 and stitcher.counters.jobs_accepted == 2 + 2 + 2
+            radii[runner], erps[runner] = formation.radii, out.erp
+        finally:
+            stitcher.close()
+    assert radii['process'] == radii['thread'] and set(radii['thread'].values()) != {30.0}
+    assert np.array_equal(erps['process'], erps['thread'])
+
+
+def test_unknown_job_runner_is_a_clear_error():
+    with pytest.raises(ValueError, match="job_runner must be one of \\('thread', 'process'\\)"):
+        ScheduledStitcher(ScriptedFormation(), job_runner='gpu')

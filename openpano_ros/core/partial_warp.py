@@ -1,0 +1,101 @@
+"""Partial warps: remap each camera only where seam search and two-band fusion read its layer.
+
+With the overlaps forming a ring, camera j (right camera of overlap p, left camera of overlap q)
+is read in the columns from round(c_p) - B - m to round(c_q) + B + m, B the widest seam half-band
+and m how far beyond a seam the fusion reads (feathers and low band), and wherever a camera that
+may own the pixel is invalid (the fusion's confidence fallback reads every valid camera there).
+That is about half the ERP per camera. Outside, a layer buffer keeps stale values. Without a
+ring every pixel is warped.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.projection_bank import Layer, Overlap
+
+STRIP_ROWS = 32  # row strips for the pixels outside the full-height columns
+MERGE_GAP = 16  # runs of needed columns closer than this are warped as one
+
+
+@dataclass(frozen=True, eq=False)
+class _Rect:
+    rows: slice
+    cols: slice
+    map1: np.ndarray
+    map2: np.ndarray
+
+
+def column_span(start: int, stop: int, width: int) -> np.ndarray:
+    """Flags (W,) of the circular columns start .. stop (inclusive, increasing longitude)."""
+    flags = np.zeros(width, np.bool_)
+    if stop - start + 1 >= width:
+        flags[:] = True
+    else:
+        flags[np.mod(np.arange(start, stop + 1), width)] = True
+    return flags
+
+
+def needed_masks(overlaps: Sequence[Overlap], valid_masks: Sequence[np.ndarray], reach: int) -> list[np.ndarray]:
+    """Per camera, the pixels (H, W) bool the seams and the fusion may read (all without a ring).
+
+    `reach`: columns beyond an overlap centre that are read (seam half-band + fusion margin).
+    """
+    n = len(valid_masks)
+    height, width = valid_masks[0].shape
+    as_right = {o.right: o for o in overlaps}
+    as_left = {o.left: o for o in overlaps}
+    if len(overlaps) != n or set(as_right) != set(range(n)) or set(as_left) != set(range(n)):
+        return [np.ones((height, width), np.bool_) for _ in range(n)]
+    columns = []
+    for camera in range(n):
+        first = int(np.floor(as_right[camera].centre_column + 0.5))
+        last = int(np.floor(as_left[camera].centre_column + 0.5))
+        last += width if last < first else 0
+        columns.append(column_span(first - reach, last + reach, width))
+    owner_invalid = np.zeros((height, width), np.bool_)
+    for camera in range(n):
+        owner_invalid |= columns[camera][None, :] & ~valid_masks[camera]
+    return [columns[c][None, :] | (owner_invalid & valid_masks[c]) for c in range(n)]
+
+
+def _runs(flags: np.ndarray, merge_gap: int) -> list[tuple[int, int]]:
+    """[start, stop) runs of True in a 1-D array, gaps shorter than `merge_gap` bridged."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
+    runs: list[tuple[int, int]] = []
+    for start, stop in zip(edges[::2], edges[1::2]):
+        if runs and start - runs[-1][1] < merge_gap:
+            runs[-1] = (runs[-1][0], int(stop))
+        else:
+            runs.append((int(start), int(stop)))
+    return runs
+
+
+class PartialWarp:
+    """One camera's layer, remapped over the rectangles covering its needed pixels."""
+
+    def __init__(self, layer: Layer, needed: np.ndarray) -> None:
+        if needed.shape != layer.valid.shape:
+            raise ValueError(f'needed mask {needed.shape} does not match the layer {layer.valid.shape}')
+        self.layer = layer
+        height = needed.shape[0]
+        full = needed.all(axis=0)
+        rects = [(slice(0, height), slice(a, b)) for a, b in _runs(full, MERGE_GAP)]
+        rest = needed & ~full[None, :]
+        for top in range(0, height, STRIP_ROWS):
+            rows = slice(top, min(top + STRIP_ROWS, height))
+            rects += [(rows, slice(a, b)) for a, b in _runs(rest[rows].any(axis=0), MERGE_GAP)]
+        self.rects = [_Rect(r, c, np.ascontiguousarray(layer.map1[r, c]), np.ascontiguousarray(layer.map2[r, c]))
+                      for r, c in rects]
+        self.fraction = sum((r.rows.stop - r.rows.start) * (r.cols.stop - r.cols.start) for r in self.rects) \
+            / needed.size
+
+    def warp(self, image: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """Write the layer's warp of `image` into `dst` (H, W[, C]) over the needed rectangles."""
+        for rect in self.rects:
+            cv2.remap(image, rect.map1, rect.map2, cv2.INTER_LINEAR, dst=dst[rect.rows, rect.cols],
+                      borderMode=cv2.BORDER_CONSTANT)
+        return dst

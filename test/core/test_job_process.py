@@ -1,0 +1,80 @@
+"""The job process: results and errors come back, its priority and thread limits, crash recovery."""
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from openpano_ros.core.job_process import JobProcess, PortableJob
+
+
+@dataclass(frozen=True)
+class ChannelSums(PortableJob):
+    images: tuple
+
+    def __call__(self):
+        return [image.reshape(-1, image.shape[-1]).sum(axis=0) for image in self.images]
+
+
+@dataclass(frozen=True)
+class Environment(PortableJob):
+    def __call__(self):
+        import cv2
+        return os.getpid(), os.nice(0), os.sched_getscheduler(0), cv2.getNumThreads(), os.environ['OPENBLAS_NUM_THREADS']
+
+
+@dataclass(frozen=True)
+class Fails(PortableJob):
+    def __call__(self):
+        raise ValueError('no features in overlap 2')
+
+
+@dataclass(frozen=True)
+class Exits(PortableJob):
+    def __call__(self):
+        os._exit(3)
+
+
+@pytest.fixture()
+def process():
+    runner = JobProcess()
+    yield runner
+    runner.close()
+
+
+def test_large_images_go_and_results_come_back(process):
+    rng = np.random.default_rng(1)
+    images = tuple(rng.integers(0, 256, (1088, 1280, 3), dtype=np.uint8) for _ in range(4))
+    sums = process.run(ChannelSums(images))
+    assert [s.tolist() for s in sums] == [i.reshape(-1, 3).sum(axis=0).tolist() for i in images]
+
+
+def test_child_runs_idle_with_one_thread(process):
+    pid, nice, policy, cv_threads, blas = process.run(Environment())
+    assert pid != os.getpid() and pid == process.pid
+    assert nice == 19 and policy == os.SCHED_IDLE
+    assert cv_threads == 1 and blas == '1'
+
+
+def test_job_errors_are_reported_and_the_child_lives_on(process):
+    with pytest.raises(RuntimeError, match='ValueError: no features in overlap 2'):
+        process.run(Fails())
+    pid = process.pid
+    assert process.run(Environment())[0] == pid
+
+
+def test_a_crashed_child_fails_its_job_and_is_restarted(process):
+    first = process.run(Environment())[0]
+    with pytest.raises(RuntimeError, match='exit code 3'):
+        process.run(Exits())
+    assert process.run(Environment())[0] != first
+
+
+def test_closed_process_refuses_jobs():
+    runner = JobProcess()
+    runner.run(Environment())
+    child = runner._child
+    runner.close()
+    assert child.poll() is not None
+    with pytest.raises(RuntimeError, match='closed'):
+        runner.run(Environment())
