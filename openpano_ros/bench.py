@@ -18,7 +18,7 @@ from openpano_ros.core.feather import FixedFeather
 from openpano_ros.core.methods import METHODS, make_formation
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.rig import load_camchain
-from openpano_ros.core.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.scheduler import JOB_RUNNERS, Group, ScheduledStitcher
 from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
 from openpano_ros.paths import default_calib
 
@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help='methods for the paced run (none to skip)')
     parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
     parser.add_argument('--radius-every', type=int, default=5, help='paced run: radius job every N groups (paper: 5)')
+    parser.add_argument('--job-runners', nargs='+', default=['process', 'thread'], choices=list(JOB_RUNNERS),
+                        help='where state jobs compute in the paced runs (each is run; the first also for '
+                             'the unpaced latencies)')
     parser.add_argument('--warmup', type=float, default=10.0, help='paced run: first seconds not scored (paper: 10)')
     parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
     parser.add_argument('--feather-renders', type=int, default=50, help='Fixed Feather standalone renders')
@@ -110,8 +113,8 @@ def parse_size(text: str) -> ErpGrid:
     return ErpGrid(width, height)
 
 
-def method_latency(bank: ProjectionBank, name: str, groups, count: int) -> tuple[float, float]:
-    stitcher = ScheduledStitcher(make_formation(name, bank))
+def method_latency(bank: ProjectionBank, name: str, groups, count: int, job_runner: str = 'thread') -> tuple[float, float]:
+    stitcher = ScheduledStitcher(make_formation(name, bank), job_runner=job_runner)
     try:
         return percentiles_ms(unpaced_latencies(stitcher, groups, count))
     finally:
@@ -178,11 +181,11 @@ def run(args: argparse.Namespace) -> int:
     groups = load_or_render_sequence(rig, SceneConfig(kind=args.scene), args.groups)
     size = groups[0].images[0].shape
     print(f'input: {len(groups)} synthetic {args.scene}-field groups of {len(rig)} x {size[1]}x{size[0]} RGB')
-    print(f'\nper-group latency, unpaced, state worker running ({args.renders} groups):')
+    print(f'\nper-group latency, unpaced, state jobs running ({args.job_runners[0]}, {args.renders} groups):')
     baseline = None
     medians: dict[str, float] = {}
     for name in args.methods:
-        median, p95 = method_latency(bank, name, groups, args.renders)
+        median, p95 = method_latency(bank, name, groups, args.renders, args.job_runners[0])
         baseline = baseline or median
         medians[name] = median
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
@@ -204,14 +207,14 @@ def run(args: argparse.Namespace) -> int:
         print(f'\nlatency vs ERP size (unpaced median, {args.size_renders} groups, halved above 1280x640):')
         for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank):
             print(line)
-    for name in args.paced or []:
-        stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every)
+    for name, runner in ((n, r) for n in args.paced or [] for r in args.job_runners):
+        stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every, job_runner=runner)
         try:
             stats = paced_run(stitcher, groups, args.rate, args.seconds, args.warmup)
         finally:
             stitcher.close()
-        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}: '
-              f'input {stats["input_hz"]:.2f} Hz, '
+        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}, '
+              f'jobs in a {runner}: input {stats["input_hz"]:.2f} Hz, '
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
               f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
               f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')

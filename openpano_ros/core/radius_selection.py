@@ -60,7 +60,7 @@ class RadiusParams:
     accelerate_px: float = 0.5  # carried to candidates for the 'ours' temporal policy
     max_features: int = 1500  # per camera and overlap region
     outlier_px: float = 12.0  # a match whose best layer displacement exceeds this fits no layer
-    band_px: float = 120.0  # feature-mask half-width around the overlap centre column
+    band_px: float = 72.0  # feature-mask half-width around the overlap centre: where the radius is applied
     lowe_ratio: float | None = 0.9  # forward-direction ratio test on top of the cross-check
     photometric_band_px: float = 72.0  # half-width of the photometric scoring band
     min_photometric_improvement: float = 0.001  # in cost units (mean abs RGB diff / 255)
