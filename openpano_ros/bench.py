@@ -113,7 +113,8 @@ def parse_size(text: str) -> ErpGrid:
     return ErpGrid(width, height)
 
 
-def method_latency(bank: ProjectionBank, name: str, groups, count: int, job_runner: str = 'thread') -> tuple[float, float]:
+def method_latency(bank: ProjectionBank, name: str, groups, count: int,
+                   job_runner: str = 'thread') -> tuple[float, float]:
     stitcher = ScheduledStitcher(make_formation(name, bank), job_runner=job_runner)
     try:
         return percentiles_ms(unpaced_latencies(stitcher, groups, count))
@@ -152,7 +153,8 @@ def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tup
         getattr(composer, 'close', lambda: None)()
 
 
-def size_scaling(rig, groups, methods, sizes, renders: int, reference: ProjectionBank | None = None) -> list[str]:
+def size_scaling(rig, groups, methods, sizes, renders: int, reference: ProjectionBank | None = None,
+                 job_runner: str = 'thread') -> list[str]:
     """Per ERP size: bank build time and each method's median latency, relative to the smallest size."""
     lines, first = [], {}
     for text in sizes:
@@ -163,7 +165,7 @@ def size_scaling(rig, groups, methods, sizes, renders: int, reference: Projectio
         count = renders if grid.width * grid.height <= 1280 * 640 else max(3, renders // 2)
         cells = []
         for name in methods:
-            median, _ = method_latency(bank, name, groups, count)
+            median, _ = method_latency(bank, name, groups, count, job_runner)
             first.setdefault(name, median)
             cells.append(f'{name} {median:7.1f} ms (x{median / first[name]:.2f})')
         lines.append(f'  {grid.width:5d}x{grid.height:<5d} bank {built:5.1f} s  ' + '  '.join(cells))
@@ -205,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
             print(f'  {name:22s} median {stats[0]:8.1f} ms  p95 {stats[1]:8.1f} ms  {ratio}')
     if args.sizes:
         print(f'\nlatency vs ERP size (unpaced median, {args.size_renders} groups, halved above 1280x640):')
-        for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank):
+        for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank, args.job_runners[0]):
             print(line)
     for name, runner in ((n, r) for n in args.paced or [] for r in args.job_runners):
         stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every, job_runner=runner)
