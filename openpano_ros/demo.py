@@ -23,7 +23,8 @@ from openpano_ros.paths import default_calib, use_large_shm_profile
 def register(subparsers) -> None:
     p = subparsers.add_parser('demo', help='synthetic rig -> camera_group -> stitcher -> ERP PNGs, over ROS 2',
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--seconds', type=float, default=10.0, help='how long to run after the first ERP (s)')
+    p.add_argument('--seconds', type=float, default=10.0, help='how long to measure after the warm-up (s)')
+    p.add_argument('--warmup', type=float, default=3.0, help='seconds after the first ERP before measuring')
     p.add_argument('--out', default='openpano_demo', help='output folder for the PNGs')
     p.add_argument('--every', type=int, default=10, help='write every k-th ERP')
     p.add_argument('--calib', default='', help='Kalibr camchain (default: the installed rig)')
@@ -74,7 +75,7 @@ def run(args) -> int:
         camera = _spawn('openpano_ros.nodes.camera_group', {
             'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
             'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
-        result = measure(probe, args.seconds, 1.0, alive=lambda: stitcher.poll() is None and camera.poll() is None)
+        result = measure(probe, args.seconds, args.warmup, alive=lambda: stitcher.poll() is None and camera.poll() is None)
     finally:
         for proc in (camera, stitcher):
             if proc is not None:

@@ -114,6 +114,9 @@ class RoutingFormation:
     def exposure_job(self, group):
         return self._job(self.formation.exposure_job, group)
 
+    def warm_up_job(self):
+        return getattr(self.formation, 'warm_up_job', lambda: None)()
+
     def accept(self, result: Any, group_index: int) -> None:
         if isinstance(result, _Tagged):
             if result.generation != self.generation:

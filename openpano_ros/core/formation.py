@@ -157,6 +157,16 @@ class StateJob(PortableJob):
         return self.estimator.exposure(self.images, self.source_index)
 
 
+@dataclass(frozen=True)
+class EstimatorWarmUp(PortableJob):
+    """Makes a job process rebuild an estimator (its bank) before the first real job needs it."""
+
+    estimator: StateEstimator
+
+    def __call__(self) -> None:
+        return None
+
+
 class ExposureState:
     """Accepted exposure gains shared by all methods (measured by the formation's StateEstimator)."""
 
@@ -197,6 +207,9 @@ class FeatherFormation:
 
     def exposure_job(self, group: Group):
         return self.exposure.job(group)
+
+    def warm_up_job(self) -> EstimatorWarmUp:
+        return EstimatorWarmUp(self.exposure.estimator)
 
     def accept(self, result, group_index: int) -> None:
         if isinstance(result, ExposureResult):
@@ -267,6 +280,9 @@ class SeamFormation:
 
     def exposure_job(self, group: Group):
         return self.exposure.job(group)
+
+    def warm_up_job(self) -> EstimatorWarmUp:
+        return EstimatorWarmUp(self.estimator)
 
     # -- acceptance (render thread) ---------------------------------------------------------------
     def accept(self, result, group_index: int) -> None:

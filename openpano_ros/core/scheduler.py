@@ -151,6 +151,9 @@ class ScheduledStitcher:
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
                                           initializer=lower_thread_priority, initargs=(job_nice,))
         self._process = JobProcess(job_nice) if job_runner == 'process' else None
+        warm_up = getattr(formation, 'warm_up_job', lambda: None)() if self._process is not None else None
+        if warm_up is not None:  # start the job process now, not when the first job waits for it
+            self._worker.submit(self._run_job, warm_up)  # a failure here recurs, counted, in the first job
         self._pending: dict[str, Future] = {}
         self.last_job_error = ''
         self._next_index = 0

@@ -148,3 +148,15 @@ def test_process_runner_accepts_the_same_state_as_the_thread(rig, bank):
 def test_unknown_job_runner_is_a_clear_error():
     with pytest.raises(ValueError, match="job_runner must be one of \\('thread', 'process'\\)"):
         ScheduledStitcher(ScriptedFormation(), job_runner='gpu')
+
+
+def test_process_runner_starts_its_job_process_before_the_first_group(bank):
+    from openpano_ros.core.methods import make_formation
+    stitcher = ScheduledStitcher(make_formation('ours', bank), job_runner='process')
+    try:
+        deadline = time.monotonic() + 10
+        while stitcher._process.pid is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert stitcher._process.pid is not None and stitcher.counters.processed == 0
+    finally:
+        stitcher.close()
