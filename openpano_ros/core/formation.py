@@ -16,9 +16,9 @@ from functools import partial
 import cv2
 import numpy as np
 
+from openpano_ros.core.erp import ErpGrid
 from openpano_ros.core.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.feather import FixedFeather
-from openpano_ros.core.erp import ErpGrid
 from openpano_ros.core.fusion import FusionParams, TwoBandFusion
 from openpano_ros.core.job_process import PortableJob
 from openpano_ros.core.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
