@@ -81,6 +81,17 @@ def _seam_columns(seams, overlap) -> np.ndarray | None:
     return np.asarray(getattr(path, 'columns', path))
 
 
+def ring_neighbours(overlaps: Sequence, n_cameras: int) -> tuple[dict, dict] | None:
+    """Per camera its overlap as `right` (where its span starts) and as `left` (where it ends), or
+    None when the overlaps do not form a ring over all cameras (each camera once on each side)."""
+    as_right = {o.right: o for o in overlaps}
+    as_left = {o.left: o for o in overlaps}
+    cameras = set(range(n_cameras))
+    if len(overlaps) != n_cameras or set(as_left) != cameras or set(as_right) != cameras:
+        return None
+    return as_right, as_left
+
+
 def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
                     width: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Per camera and row the owned span (start (N, H) int32, length (N, H) int32), or None.
@@ -88,13 +99,10 @@ def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
     None when no overlap has a seam or the overlaps do not form a ring over all cameras.
     `seams`: dict overlap index -> SeamPath (or (H,) columns), or a list indexed by overlap index.
     """
-    if not overlaps or seams is None:
+    ring = ring_neighbours(overlaps, n_cameras) if overlaps and seams is not None else None
+    if ring is None:
         return None
-    as_left = {o.left: o for o in overlaps}
-    as_right = {o.right: o for o in overlaps}
-    if len(overlaps) != n_cameras or set(as_left) != set(range(n_cameras)) \
-            or set(as_right) != set(range(n_cameras)):
-        return None
+    as_right, as_left = ring
     seam_of: dict[int, np.ndarray] = {}
     rounded: dict[int, int] = {}
     any_seam = False

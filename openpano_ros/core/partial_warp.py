@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from openpano_ros.core.fusion import ring_neighbours
 from openpano_ros.core.projection_bank import Layer, Overlap
 
 STRIP_ROWS = 32  # row strips for the pixels outside the full-height columns
@@ -46,10 +47,10 @@ def needed_masks(overlaps: Sequence[Overlap], valid_masks: Sequence[np.ndarray],
     """
     n = len(valid_masks)
     height, width = valid_masks[0].shape
-    as_right = {o.right: o for o in overlaps}
-    as_left = {o.left: o for o in overlaps}
-    if len(overlaps) != n or set(as_right) != set(range(n)) or set(as_left) != set(range(n)):
+    ring = ring_neighbours(overlaps, n)
+    if ring is None:
         return [np.ones((height, width), np.bool_) for _ in range(n)]
+    as_right, as_left = ring
     columns = []
     for camera in range(n):
         first = int(np.floor(as_right[camera].centre_column + 0.5))
