@@ -75,7 +75,8 @@ def run(args) -> int:
         camera = _spawn('openpano_ros.nodes.camera_group', {
             'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
             'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
-        result = measure(probe, args.seconds, args.warmup, alive=lambda: stitcher.poll() is None and camera.poll() is None)
+        result = measure(probe, args.seconds, args.warmup,
+                         alive=lambda: stitcher.poll() is None and camera.poll() is None)
     finally:
         for proc in (camera, stitcher):
             if proc is not None:

@@ -79,6 +79,17 @@ def prepare_synthetic(calib: str, groups: int, cache_dir: str, log=print) -> Non
     SyntheticSource(load_camchain(calib), 'near', groups, cache_dir=cache_dir or None, progress=log)
 
 
+def spin_until_shutdown(executor, context, timeout_sec: float = 0.05) -> None:
+    """Spin `executor` until `context` is shut down (an error raised by that shutdown ends it)."""
+    while context.ok():
+        try:
+            executor.spin_once(timeout_sec=timeout_sec)
+        except Exception:
+            if not context.ok():
+                return
+            raise
+
+
 class Probe:
     """Subscriber of /pano/group and /pano/erp in its own context and executor thread."""
 
@@ -106,17 +117,8 @@ class Probe:
                                           qos('reliable', 1, transient_local=True))
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx), daemon=True)
         self._thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception:
-                if not self.ctx.ok():
-                    return
-                raise
 
     @staticmethod
     def _ns(header) -> int:

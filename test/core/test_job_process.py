@@ -20,7 +20,8 @@ class ChannelSums(PortableJob):
 class Environment(PortableJob):
     def __call__(self):
         import cv2
-        return os.getpid(), os.nice(0), os.sched_getscheduler(0), cv2.getNumThreads(), os.environ['OPENBLAS_NUM_THREADS']
+        return (os.getpid(), os.nice(0), os.sched_getscheduler(0), cv2.getNumThreads(),
+                os.environ['OPENBLAS_NUM_THREADS'])
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import yaml
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
+from openpano_ros.node_bench import spin_until_shutdown
 from openpano_ros.paths import default_calib
 
 SCALE = 0.25  # 1280x1088 -> 320x272
@@ -54,17 +55,9 @@ class Graph:
         return node
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx, 0.02),
+                                        daemon=True)
         self._thread.start()
-
-    def _spin(self) -> None:
-        while self.ctx.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.02)
-            except Exception:  # context shut down while spinning
-                if not self.ctx.ok():
-                    return
-                raise
 
     def wait_for(self, predicate, timeout: float) -> bool:
         end = time.monotonic() + timeout
