@@ -5,12 +5,18 @@ The field-level functions (`image_from_fields`, `decode_compressed`, `image_to_f
 objects carry the same field names) and ROS-free tests use them too; the `*_msg` functions import
 the sensor_msgs classes when called.
 
+`serialize_image` / `parse_image` (and the CompressedImage pair) read and write the CDR bytes of
+sensor_msgs/Image directly, for rclpy's raw publish and raw subscriptions: the pixels are copied
+once into the serialized message and parsed back as a view, where message classes copy them into
+and out of Python objects.
+
 Images in the core are uint8 RGB (H, W, 3) or mono (H, W).
 """
 from __future__ import annotations
 
 import array
-from typing import Any
+import struct
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -179,13 +185,17 @@ def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
     return buffer.tobytes()
 
 
+def _jpeg_format(image: np.ndarray) -> str:
+    return 'mono8; jpeg compressed mono8' if image.ndim == 2 else 'rgb8; jpeg compressed bgr8'
+
+
 def compressed_to_msg(image: np.ndarray, stamp: Any, frame_id: str, quality: int = 90):
     """Core image -> sensor_msgs/CompressedImage (JPEG; image_transport's format string)."""
     from sensor_msgs.msg import CompressedImage
     msg = CompressedImage()
     _set_stamp(msg.header, stamp)
     msg.header.frame_id = frame_id
-    msg.format = 'mono8; jpeg compressed mono8' if image.ndim == 2 else 'rgb8; jpeg compressed bgr8'
+    msg.format = _jpeg_format(image)
     msg.data = _byte_array(np.frombuffer(encode_jpeg(image, quality), np.uint8))
     return msg
 
@@ -247,3 +257,114 @@ def pinhole_info_msg(width: int, height: int, k: np.ndarray, stamp: Any, frame_i
     msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     msg.p = [kk[0], 0.0, kk[2], 0.0, 0.0, kk[4], kk[5], 0.0, 0.0, 0.0, 1.0, 0.0]
     return msg
+
+
+# ---------------------------------------------------------------- serialized (CDR) messages
+
+_CDR_LE = b'\x00\x01\x00\x00'  # encapsulation: plain CDR, little endian
+_CDR_BE = b'\x00\x00\x00\x00'
+
+
+class ImageFields(NamedTuple):
+    """sensor_msgs/Image parsed from CDR; `stamp` in ns, `data` a view of the serialized bytes."""
+    stamp: int
+    frame_id: str
+    height: int
+    width: int
+    encoding: str
+    step: int
+    data: memoryview
+
+
+class CompressedFields(NamedTuple):
+    """sensor_msgs/CompressedImage parsed from CDR; `stamp` in ns, `data` a view."""
+    stamp: int
+    frame_id: str
+    format: str
+    data: memoryview
+
+
+def _pad(body: bytearray, align: int) -> bytearray:
+    body += b'\0' * (-len(body) % align)
+    return body
+
+
+def _put_string(body: bytearray, text: str) -> None:
+    raw = text.encode() + b'\0'
+    _pad(body, 4).extend(struct.pack('<I', len(raw)) + raw)
+
+
+def _cdr_header(stamp: Any, frame_id: str) -> bytearray:
+    body = bytearray(struct.pack('<iI', *divmod(_stamp_ns(stamp), 1_000_000_000)))
+    _put_string(body, frame_id)
+    return body
+
+
+def serialize_image(image: np.ndarray, stamp: Any, frame_id: str, encoding: str = 'rgb8') -> bytes:
+    """Core image -> CDR bytes of sensor_msgs/Image of `encoding` (for `Publisher.publish(bytes)`)."""
+    pixels = encode_pixels(image, encoding)
+    body = _pad(_cdr_header(stamp, frame_id), 4)
+    body += struct.pack('<II', pixels.shape[0], pixels.shape[1])
+    _put_string(body, encoding)
+    body.append(0)  # is_bigendian
+    _pad(body, 4).extend(struct.pack('<II', pixels.strides[0], pixels.nbytes))
+    return b''.join((_CDR_LE, body, pixels.data))
+
+
+def serialize_compressed(image: np.ndarray, stamp: Any, frame_id: str, quality: int = 90) -> bytes:
+    """Core image -> CDR bytes of a JPEG sensor_msgs/CompressedImage (see `compressed_to_msg`)."""
+    body = _cdr_header(stamp, frame_id)
+    _put_string(body, _jpeg_format(image))
+    jpeg = encode_jpeg(image, quality)
+    _pad(body, 4).extend(struct.pack('<I', len(jpeg)))
+    return b''.join((_CDR_LE, body, jpeg))
+
+
+class _CdrReader:
+    """Sequential reader of a CDR message body with bounds checks."""
+
+    def __init__(self, raw: Any, what: str) -> None:
+        self.view = memoryview(raw).cast('B')
+        self.what = what
+        if len(self.view) < 4 or bytes(self.view[:4]) not in (_CDR_LE, _CDR_BE):
+            raise ValueError(f'{what}: not a plain-CDR serialized message ({len(self.view)} bytes)')
+        self.order = '<' if self.view[1] else '>'
+        self.pos = 0  # in the body, after the 4-byte encapsulation
+
+    def take(self, size: int, align: int = 1) -> memoryview:
+        self.pos += -self.pos % align
+        start = 4 + self.pos
+        if size < 0 or start + size > len(self.view):
+            raise ValueError(f'{self.what}: serialized message truncated ({len(self.view)} bytes)')
+        self.pos += size
+        return self.view[start:start + size]
+
+    def uint32(self) -> int:
+        return struct.unpack(self.order + 'I', self.take(4, 4))[0]
+
+    def string(self) -> str:
+        return bytes(self.take(self.uint32())).rstrip(b'\0').decode(errors='replace')
+
+    def stamp(self) -> int:
+        sec, nanosec = struct.unpack(self.order + 'iI', self.take(8, 4))
+        return sec * 1_000_000_000 + nanosec
+
+
+def parse_image(raw: Any) -> ImageFields:
+    """CDR bytes of sensor_msgs/Image -> `ImageFields` (no pixel copy); ValueError if malformed."""
+    r = _CdrReader(raw, 'sensor_msgs/Image')
+    stamp, frame_id = r.stamp(), r.string()
+    height, width = r.uint32(), r.uint32()
+    encoding = r.string()
+    r.take(1)  # is_bigendian: irrelevant for 8-bit encodings
+    step = r.uint32()
+    data = r.take(r.uint32())
+    return ImageFields(stamp, frame_id, height, width, encoding, step, data)
+
+
+def parse_compressed(raw: Any) -> CompressedFields:
+    """CDR bytes of sensor_msgs/CompressedImage -> `CompressedFields`; ValueError if malformed."""
+    r = _CdrReader(raw, 'sensor_msgs/CompressedImage')
+    stamp, frame_id = r.stamp(), r.string()
+    fmt = r.string()
+    return CompressedFields(stamp, frame_id, fmt, r.take(r.uint32()))

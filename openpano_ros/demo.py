@@ -54,10 +54,10 @@ def run(args) -> int:
     prepare_synthetic(calib, args.groups, args.cache_dir, log=lambda text: print(f'  {text}', flush=True))
     written: list[Path] = []
 
-    def on_erp(msg, k: int) -> None:
+    def on_erp(erp, k: int) -> None:
         if k % every == 0:
             path = out / f'erp_{k:05d}.png'
-            cv2.imwrite(str(path), cv2.cvtColor(msg_to_image(msg), cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(path), cv2.cvtColor(msg_to_image(erp), cv2.COLOR_RGB2BGR))
             written.append(path)
 
     def on_coverage(msg) -> None:

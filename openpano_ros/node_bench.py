@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from openpano_ros.conversions import parse_image
 from openpano_ros.paths import default_calib, use_large_shm_profile
 
 
@@ -109,7 +110,7 @@ class Probe:
         self.erps: list[tuple[float, int, int]] = []  # (receive monotonic, stamp, receive wall ns)
         self.diagnostics: dict = {}
         self.node.create_subscription(Header, '/pano/group', self._on_group, qos('reliable', 50))
-        self.node.create_subscription(Image, '/pano/erp', self._on_erp, qos('reliable', 5))
+        self.node.create_subscription(Image, '/pano/erp', self._on_erp, qos('reliable', 5), raw=True)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos('reliable', 10))
         self.on_erp = on_erp
         if on_coverage is not None:
@@ -127,10 +128,11 @@ class Probe:
     def _on_group(self, msg) -> None:
         self.groups.append((time.monotonic(), self._ns(msg)))
 
-    def _on_erp(self, msg) -> None:
-        self.erps.append((time.monotonic(), self._ns(msg.header), time.time_ns()))
+    def _on_erp(self, raw: bytes) -> None:
+        fields = parse_image(raw)
+        self.erps.append((time.monotonic(), fields.stamp, time.time_ns()))
         if self.on_erp is not None:
-            self.on_erp(msg, len(self.erps) - 1)
+            self.on_erp(fields, len(self.erps) - 1)
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:

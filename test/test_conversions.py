@@ -1,4 +1,4 @@
-"""numpy <-> message conversions: encodings, step padding, Bayer, JPEG/PNG, CameraInfo."""
+"""numpy <-> message conversions: encodings, step padding, Bayer, JPEG/PNG, CameraInfo, CDR bytes."""
 import subprocess
 import sys
 
@@ -90,6 +90,48 @@ def test_image_msg_round_trip():
     np.testing.assert_array_equal(conv.msg_to_image(mono), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     comp = conv.compressed_to_msg(rgb, 7, 'f', 95)
     assert comp.format.startswith('rgb8; jpeg') and conv.compressed_msg_to_image(comp).shape == rgb.shape
+
+
+@pytest.mark.parametrize('encoding', ['rgb8', 'bgr8', 'mono8', 'bayer_grbg8'])
+@pytest.mark.parametrize('frame_id', ['', 'c', 'cam', 'pano_cam0'])  # every string padding
+def test_serialized_image_matches_rclpy_both_ways(encoding, frame_id):
+    serialization = pytest.importorskip('rclpy.serialization')
+    from sensor_msgs.msg import Image
+    rgb, stamp = _rgb(5, 7), 1_700_000_000_123_456_789
+    ours = conv.serialize_image(rgb, stamp, frame_id, encoding)
+    theirs = serialization.serialize_message(conv.image_to_msg(rgb, stamp, frame_id, encoding))
+    assert len(ours) == len(theirs)
+    msg = serialization.deserialize_message(ours, Image)
+    assert (conv.stamp_ns(msg), msg.header.frame_id, msg.encoding) == (stamp, frame_id, encoding)
+    fields = conv.parse_image(theirs)
+    assert (conv.stamp_ns(fields), fields.frame_id, fields.encoding, fields.height, fields.width) == \
+        (stamp, frame_id, encoding, 5, 7)
+    np.testing.assert_array_equal(conv.msg_to_image(fields), conv.msg_to_image(msg))
+
+
+def test_serialized_compressed_matches_rclpy_both_ways():
+    serialization = pytest.importorskip('rclpy.serialization')
+    from sensor_msgs.msg import CompressedImage
+    rgb = cv2.GaussianBlur(_rgb(16, 24), (5, 5), 2)
+    msg = serialization.deserialize_message(conv.serialize_compressed(rgb, 42, 'cam', 95), CompressedImage)
+    assert (conv.stamp_ns(msg), msg.header.frame_id, msg.format) == (42, 'cam', 'rgb8; jpeg compressed bgr8')
+    fields = conv.parse_compressed(serialization.serialize_message(msg))
+    assert (fields.stamp, fields.format) == (42, msg.format)
+    assert np.abs(conv.decode_compressed(fields.format, fields.data).astype(int) - rgb).mean() < 4
+
+
+def test_malformed_serialized_messages_raise():
+    good = conv.serialize_image(_rgb(4, 4), 1, 'cam0')
+    with pytest.raises(ValueError, match='truncated'):
+        conv.parse_image(good[:-5])
+    with pytest.raises(ValueError, match='not a plain-CDR'):
+        conv.parse_image(b'\x01\x02' + good[2:])
+    with pytest.raises(ValueError, match='sensor_msgs/CompressedImage'):
+        conv.parse_compressed(b'\x00\x01\x00\x00\x01')
+    with pytest.raises(ValueError, match='need at least'):  # fields parse, data too short for the size
+        bad = bytearray(good)
+        bad[bad.find(b'rgb8') - 8:bad.find(b'rgb8') - 4] = (9).to_bytes(4, 'little')  # height 4 -> 9
+        conv.msg_to_image(conv.parse_image(bytes(bad)))
 
 
 def test_camera_info_equidistant():

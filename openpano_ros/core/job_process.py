@@ -6,11 +6,14 @@ OpenCV's thread pool and OpenBLAS's spinning threads run its parallel parts at n
 `JobProcess` runs jobs in a child process at nice +19 (Linux: SCHED_IDLE, which measured 30 vs
 38 ms median render while it ran) with one OpenCV, BLAS and numba thread; the
 scheduler's worker thread hands a job over and waits for its result, so the scheduling (Sec. IV-E)
-is unchanged. Jobs travel pickled (protocol 5; image buffers are written to the pipe without a
-copy); only portable jobs (`PortableJob.portable`) go, any other runs in the worker thread itself.
+is unchanged. Jobs travel pickled (protocol 5); their large buffers (the group's images) are
+copied once into a shared-memory arena the child maps (Linux memfd) instead of through the pipe,
+which measured 23 + 26 ms of CPU per 16 MB group (pipe writes, reads and fresh pages) against
+~3 ms. Only portable jobs (`PortableJob.portable`) go, any other runs in the worker thread itself.
 """
 from __future__ import annotations
 
+import mmap
 import os
 import pickle
 import subprocess
@@ -36,19 +39,66 @@ class PortableJob:
         return True
 
 
-def send(connection: Connection, value: Any) -> None:
-    """Pickle `value` and write it with its out-of-band buffers (numpy arrays are not copied)."""
+SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
+_ALIGN = 64
+
+
+class Arena:
+    """Growable shared memory on a file descriptor (memfd): the parent writes, the child maps."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self._map: mmap.mmap | None = None
+
+    @classmethod
+    def create(cls) -> Arena | None:
+        return cls(os.memfd_create('openpano-jobs')) if hasattr(os, 'memfd_create') else None
+
+    def view(self, size: int) -> memoryview:
+        """The first `size` bytes (mapped again after the file grew: earlier views stay valid)."""
+        if self._map is None or len(self._map) < size:
+            length = os.fstat(self.fd).st_size
+            if length < size:  # parent side: grow with headroom
+                length = size + size // 2
+                os.ftruncate(self.fd, length)
+            self._map = mmap.mmap(self.fd, length)
+        return memoryview(self._map)[:size]
+
+    def close(self) -> None:
+        self._map = None
+        os.close(self.fd)
+
+
+def send(connection: Connection, value: Any, arena: Arena | None = None) -> None:
+    """Pickle `value` (protocol 5) and send it; its out-of-band buffers (numpy arrays) go into
+    `arena` when they are large and there is one, else after it on the pipe."""
     buffers: list[pickle.PickleBuffer] = []
     payload = pickle.dumps(value, protocol=5, buffer_callback=buffers.append)
-    connection.send((len(buffers), payload))
-    for buffer in buffers:
-        connection.send_bytes(buffer.raw())
+    raws = [buffer.raw() for buffer in buffers]
+    if arena is None or sum(raw.nbytes for raw in raws) < SHARED_MIN_BYTES:
+        connection.send((payload, len(raws), None))
+        for raw in raws:
+            connection.send_bytes(raw)
+        return
+    spans, end = [], 0
+    for raw in raws:
+        spans.append((end, raw.nbytes))
+        end += raw.nbytes + (-raw.nbytes % _ALIGN)
+    shared = arena.view(end)
+    for (offset, size), raw in zip(spans, raws):
+        shared[offset:offset + size] = raw
+    connection.send((payload, len(raws), spans))
 
 
-def receive(connection: Connection) -> Any:
-    """Inverse of `send`."""
-    count, payload = connection.recv()
-    return pickle.loads(payload, buffers=[connection.recv_bytes() for _ in range(count)])
+def receive(connection: Connection, arena: Arena | None = None) -> Any:
+    """Inverse of `send` (buffers from the arena are views of it, valid until the next value)."""
+    payload, count, spans = connection.recv()
+    if spans is None:
+        return pickle.loads(payload, buffers=[connection.recv_bytes() for _ in range(count)])
+    if arena is None:
+        raise RuntimeError('received shared buffers without an arena')
+    shared = arena.view(max(offset + size for offset, size in spans))
+    return pickle.loads(payload, buffers=[shared[offset:offset + size] for offset, size in spans])
 
 
 class JobProcess:
@@ -60,6 +110,7 @@ class JobProcess:
         self._child: subprocess.Popen | None = None
         self._to_child: Connection | None = None
         self._from_child: Connection | None = None
+        self._arena: Arena | None = None
         self._closed = False
 
     def _start(self) -> None:
@@ -68,9 +119,13 @@ class JobProcess:
         # the child imports what this process can: jobs may come from any module on its path
         path = [str(Path(__file__).resolve().parents[2]), *(p for p in sys.path if p)]
         env = {**os.environ, **THREAD_LIMITS, 'PYTHONPATH': os.pathsep.join(path)}
+        self._arena = Arena.create()
+        arena_fd = self._arena.fd if self._arena is not None else -1
         self._child = subprocess.Popen(
-            [sys.executable, '-m', 'openpano_ros.core.job_process', str(job_read), str(result_write), str(self.nice)],
-            pass_fds=(job_read, result_write), env=env, stdin=subprocess.DEVNULL)
+            [sys.executable, '-m', 'openpano_ros.core.job_process', str(job_read), str(result_write), str(arena_fd),
+             str(self.nice)],
+            pass_fds=(job_read, result_write) + ((arena_fd,) if arena_fd >= 0 else ()), env=env,
+            stdin=subprocess.DEVNULL)
         os.close(job_read)
         os.close(result_write)
         self._to_child = Connection(job_write, readable=False)
@@ -85,7 +140,7 @@ class JobProcess:
                 self._discard()
                 self._start()
             try:
-                send(self._to_child, job)
+                send(self._to_child, job, self._arena)
                 status, value = receive(self._from_child)
             except (EOFError, OSError) as exc:
                 code = self._child.wait()
@@ -99,7 +154,9 @@ class JobProcess:
         for connection in (self._to_child, self._from_child):
             if connection is not None:
                 connection.close()
-        self._to_child = self._from_child = None
+        if self._arena is not None:
+            self._arena.close()
+        self._to_child = self._from_child = self._arena = None
         self._child = None
 
     @property
@@ -117,7 +174,7 @@ class JobProcess:
             self._discard()
 
 
-def serve(job_fd: int, result_fd: int, nice: int) -> None:
+def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
     """Child side: run jobs until the parent closes the pipe."""
     if nice > 0:
         os.nice(nice)
@@ -126,16 +183,16 @@ def serve(job_fd: int, result_fd: int, nice: int) -> None:
     import cv2
     cv2.setNumThreads(1)
     jobs, results = Connection(job_fd, writable=False), Connection(result_fd, readable=False)
+    arena = Arena(arena_fd) if arena_fd >= 0 else None
     while True:
         try:
-            count, payload = jobs.recv()
-            buffers = [jobs.recv_bytes() for _ in range(count)]
-        except EOFError:
+            reply = ('ok', receive(jobs, arena)())
+        except EOFError:  # the parent closed the pipe
             return
-        try:
-            send(results, ('ok', pickle.loads(payload, buffers=buffers)()))
         except Exception as exc:  # reported to the parent, which counts the failed job
-            send(results, ('error', f'{type(exc).__name__}: {exc}'))
+            reply = ('error', f'{type(exc).__name__}: {exc}')
+        send(results, reply)
+
 
 if __name__ == '__main__':
-    serve(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))
+    serve(*(int(arg) for arg in sys.argv[1:5]))

@@ -279,17 +279,17 @@ class CameraGroup(Node):
         for i, image in enumerate(group.images):
             if not self.image_pubs:
                 break
-            self.image_pubs[i].publish(conversions.image_to_msg(image, stamp, self.frame_ids[i], p['encoding']))
+            self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
             info = CameraInfo(**{k: v for k, v in self.infos[i].items()})
             info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             info.header.frame_id = self.frame_ids[i]
             self.info_pubs[i].publish(info)
             if self.jpeg_pubs:
-                self.jpeg_pubs[i].publish(conversions.compressed_to_msg(image, stamp, self.frame_ids[i],
-                                                                        int(p['jpeg_quality'])))
+                self.jpeg_pubs[i].publish(conversions.serialize_compressed(image, stamp, self.frame_ids[i],
+                                                                           int(p['jpeg_quality'])))
         if self.fourup_pub is not None:
-            self.fourup_pub.publish(conversions.image_to_msg(fourup(list(group.images), p['fourup_layout']),
-                                                             stamp, p['group_frame_id'], p['encoding']))
+            self.fourup_pub.publish(conversions.serialize_image(fourup(list(group.images), p['fourup_layout']),
+                                                                stamp, p['group_frame_id'], p['encoding']))
         if self.group_pub is not None:
             header = Header(frame_id=p['group_frame_id'])
             header.stamp.sec, header.stamp.nanosec = divmod(stamp, 1_000_000_000)

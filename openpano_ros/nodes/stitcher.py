@@ -7,17 +7,19 @@ exact header stamp (core.group_sync; ``sync_tolerance_s`` > 0 for approximate ma
 ``compressed_input`` subscribes ``<topic>/compressed`` (sensor_msgs/CompressedImage, JPEG/PNG)
 instead. Encodings rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8.
 
-The subscription callbacks only convert and enqueue: synchronized groups go into the core's
-bounded drop-oldest queue (core.scheduler); one render thread takes groups, renders them with the
-method's formation and publishes:
+The subscription callbacks only convert and enqueue. They take the serialized messages (rclpy raw
+subscriptions; the pixels are parsed in place by conversions.parse_image, no message objects) and
+put synchronized groups into the core's bounded drop-oldest queue (core.scheduler); one render
+thread takes groups, renders them with the method's formation and publishes (serialized, one copy
+of the pixels):
   * ``/pano/erp`` sensor_msgs/Image rgb8, stamp = the group's source stamp, frame_id ``erp_frame_id``
   * ``/pano/erp/compressed`` JPEG (``publish_compressed``)
   * ``/pano/sector{k}/image_raw`` + ``camera_info``: ``sectors`` perspective views at 360/K degree yaw
     steps (``sector_fov_deg``, ``sector_size``)
   * ``/pano/erp/coverage`` mono8, once, transient-local: number of cameras seeing each ERP pixel
   * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
-    to publish (median, P95), accepted radius per overlap, exposure gains, input stamp and arrival
-    spread, absent cameras, rejected images.
+    to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
+    gains, input stamp and arrival spread, absent cameras, rejected images.
 A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
 cameras present (renormalized feathering, core.degraded) until it returns. An image of the wrong
 size or encoding is logged once per camera, its group skipped and counted.
@@ -154,6 +156,7 @@ class Stitcher(Node):
         self.publish_times: deque[float] = deque(maxlen=WINDOW)
         self.latencies_s: deque[float] = deque(maxlen=WINDOW)  # group stamp -> ERP publish
         self.processing_s: deque[float] = deque(maxlen=WINDOW)  # group complete -> ERP ready
+        self.render_s: deque[float] = deque(maxlen=WINDOW)  # taken from the queue -> ERP ready
         self.stamp_spreads_ns: deque[int] = deque(maxlen=WINDOW)
         self.arrival_spreads_s: deque[float] = deque(maxlen=WINDOW)
         self.bad_input = [0] * self.n
@@ -175,8 +178,8 @@ class Stitcher(Node):
                                          self.create_publisher(CameraInfo, f'/pano/sector{k}/camera_info',
                                                                qos('reliable', 2))))
         self.coverage_pub = self.create_publisher(Image, p['coverage_topic'], qos('reliable', 1, transient_local=True))
-        self.coverage_pub.publish(conversions.image_to_msg(self.bank.coverage(), now_ns(self),
-                                                           p['erp_frame_id'], 'mono8'))
+        self.coverage_pub.publish(conversions.serialize_image(self.bank.coverage(), now_ns(self),
+                                                              p['erp_frame_id'], 'mono8'))
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
 
         # subscriptions
@@ -190,11 +193,12 @@ class Stitcher(Node):
                 raise ValueError(f'{len(topics)} image_topics for a rig of {self.n} cameras')
             self.input_topics = [t + suffix for t in topics]
             for i, topic in enumerate(self.input_topics):
-                self.create_subscription(msg_type, topic, lambda msg, i=i: self._on_image(i, msg), in_qos)
+                self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
+                                         raw=True)
             self.create_timer(0.02, self._poll_sync)
         else:
             self.input_topics = [p['fourup_topic'] + suffix]
-            self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos)
+            self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
         self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
 
         self._pending_formation: tuple[str, object] | None = None
@@ -205,11 +209,15 @@ class Stitcher(Node):
         self._thread.start()
 
     # ------------------------------------------------------------ input (executor thread)
-    def _decode(self, msg) -> np.ndarray:
-        if isinstance(msg, CompressedImage):
-            image = conversions.compressed_msg_to_image(msg)
+    def _parse(self, raw: bytes):
+        """Serialized message -> ImageFields / CompressedFields (no pixel copy)."""
+        return (conversions.parse_compressed if self.p['compressed_input'] else conversions.parse_image)(raw)
+
+    def _image(self, fields) -> np.ndarray:
+        if isinstance(fields, conversions.CompressedFields):
+            image = conversions.decode_compressed(fields.format, fields.data)
         else:
-            image = conversions.msg_to_image(msg)
+            image = conversions.msg_to_image(fields)
         return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
 
     def _reject(self, cam: int, topic: str, exc: Exception) -> None:
@@ -218,28 +226,33 @@ class Stitcher(Node):
             self._reported[cam] = True
             self.get_logger().error(f'{topic}: {exc}; skipping its groups (logged once for this camera)')
 
-    def _on_image(self, cam: int, msg) -> None:
-        stamp = conversions.stamp_ns(msg)
+    def _on_image(self, cam: int, raw: bytes) -> None:
+        topic = self.input_topics[cam]
         try:
-            image = self._decode(msg)
-            self.rig.cameras[cam].check_image_shape(image.shape, self.input_topics[cam])
+            fields = self._parse(raw)
         except ValueError as exc:
-            self._reject(cam, self.input_topics[cam], exc)
-            self.sync.reject(cam, stamp)
+            self._reject(cam, topic, exc)
             return
-        for group in self.sync.add(cam, stamp, image):
+        try:
+            image = self._image(fields)
+            self.rig.cameras[cam].check_image_shape(image.shape, topic)
+        except ValueError as exc:
+            self._reject(cam, topic, exc)
+            self.sync.reject(cam, fields.stamp)
+            return
+        for group in self.sync.add(cam, fields.stamp, image):
             self._submit(group)
 
-    def _on_fourup(self, msg) -> None:
-        stamp = conversions.stamp_ns(msg)
+    def _on_fourup(self, raw: bytes) -> None:
         try:
-            images = split_fourup(self._decode(msg), self.p['fourup_layout'], self.n)
+            fields = self._parse(raw)
+            images = split_fourup(self._image(fields), self.p['fourup_layout'], self.n)
             for cam, image in zip(self.rig.cameras, images):
                 cam.check_image_shape(image.shape, self.input_topics[0])
         except ValueError as exc:
             self._reject(0, self.input_topics[0], exc)
             return
-        self.scheduler.submit(Group(stamp, images))
+        self.scheduler.submit(Group(fields.stamp, images))
 
     def _poll_sync(self) -> None:
         for group in self.sync.poll():
@@ -284,16 +297,16 @@ class Stitcher(Node):
 
     def _publish(self, out) -> None:
         p, stamp = self.p, out.group.stamp_ns
-        self.erp_pub.publish(conversions.image_to_msg(out.erp, stamp, p['erp_frame_id']))
+        self.erp_pub.publish(conversions.serialize_image(out.erp, stamp, p['erp_frame_id']))
         published_ns = now_ns(self)
         if p['publish_compressed']:
-            self.erp_jpeg_pub.publish(conversions.compressed_to_msg(out.erp, stamp, p['erp_frame_id'],
-                                                                    int(p['jpeg_quality'])))
+            self.erp_jpeg_pub.publish(conversions.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
+                                                                       int(p['jpeg_quality'])))
         if self.sectors is not None:
             for k, (image_pub, info_pub) in enumerate(self.sector_pubs):
                 frame = f"{p['sector_frame_prefix']}{k}"
                 view = self.sectors.render_one(out.erp, k)
-                image_pub.publish(conversions.image_to_msg(view, stamp, frame))
+                image_pub.publish(conversions.serialize_image(view, stamp, frame))
                 info_pub.publish(conversions.pinhole_info_msg(view.shape[1], view.shape[0], self.sectors.K,
                                                               stamp, frame))
         with self._lock:
@@ -302,6 +315,7 @@ class Stitcher(Node):
             self.publish_times.append(time.monotonic())
             self.latencies_s.append((published_ns - stamp) * 1e-9)
             self.processing_s.append(out.latency_s)
+            self.render_s.append(out.processing_s)
 
     # ------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -339,6 +353,7 @@ class Stitcher(Node):
             times = list(self.publish_times)
             latencies = list(self.latencies_s)
             processing = list(self.processing_s)
+            render = list(self.render_s)
             spreads = list(self.stamp_spreads_ns)
             arrivals = list(self.arrival_spreads_s)
         now = time.monotonic()
@@ -356,6 +371,8 @@ class Stitcher(Node):
             'latency_median_ms': round(1e3 * _percentile(latencies, 50), 2),
             'latency_p95_ms': round(1e3 * _percentile(latencies, 95), 2),
             'processing_median_ms': round(1e3 * _percentile(processing, 50), 2),
+            'render_median_ms': round(1e3 * _percentile(render, 50), 2),
+            'render_p95_ms': round(1e3 * _percentile(render, 95), 2),
             'stamp_spread_max_ms': round(1e-6 * max(spreads, default=0), 3),
             'arrival_spread_median_ms': round(1e3 * _percentile(arrivals, 50), 2) if arrivals else 0.0,
             'absent_cameras': ','.join(str(i) for i in self.sync.absent()),

@@ -1,4 +1,4 @@
-"""The job process: results and errors come back, its priority and thread limits, crash recovery."""
+"""The job process: results and errors come back (pipe and shared arena), priority, thread limits, crashes."""
 import os
 from dataclasses import dataclass
 
@@ -48,6 +48,15 @@ def test_large_images_go_and_results_come_back(process):
     images = tuple(rng.integers(0, 256, (1088, 1280, 3), dtype=np.uint8) for _ in range(4))
     sums = process.run(ChannelSums(images))
     assert [s.tolist() for s in sums] == [i.reshape(-1, 3).sum(axis=0).tolist() for i in images]
+
+
+def test_growing_jobs_reuse_the_shared_arena_and_small_ones_take_the_pipe(process):
+    rng = np.random.default_rng(2)
+    for shape in [(8, 8, 3), (480, 640, 3), (1088, 1280, 3), (240, 320, 3), (2176, 1280, 3)]:
+        images = tuple(rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(3))
+        sums = process.run(ChannelSums(images))
+        assert [s.tolist() for s in sums] == [i.reshape(-1, 3).sum(axis=0).tolist() for i in images]
+    assert os.fstat(process._arena.fd).st_size >= 3 * 2176 * 1280 * 3
 
 
 def test_child_runs_idle_with_one_thread(process):
