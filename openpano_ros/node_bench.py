@@ -24,6 +24,7 @@ import numpy as np
 
 from openpano_ros.conversions import parse_image
 from openpano_ros.paths import default_calib, use_large_shm_profile
+from openpano_ros.runtime import tune_for_large_frames
 
 
 def register(subparsers) -> None:
@@ -192,6 +193,7 @@ def run(args) -> int:
     if not methods:
         raise ValueError(f'no known method in {args.methods}')
     use_large_shm_profile()
+    tune_for_large_frames()
     calib = args.calib or default_calib()
     prepare_synthetic(calib, args.groups, args.cache_dir)
     import rclpy  # noqa: F401  (after the profile variable is set)

@@ -181,7 +181,10 @@ def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
         if hasattr(os, 'SCHED_IDLE'):  # Linux: run only when a CPU would otherwise idle
             os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     import cv2
+
+    from openpano_ros.runtime import reuse_freed_frames
     cv2.setNumThreads(1)
+    reuse_freed_frames()
     jobs, results = Connection(job_fd, writable=False), Connection(result_fd, readable=False)
     arena = Arena(arena_fd) if arena_fd >= 0 else None
     while True:

@@ -272,7 +272,7 @@ def detect_region(image: np.ndarray, mask: np.ndarray, max_features: int, scale:
     if rows.size == 0:
         return np.zeros((0, 2)), None
     r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    crop = np.ascontiguousarray(gray(image)[r0:r1, c0:c1])
+    crop = np.ascontiguousarray(gray(image[r0:r1, c0:c1]))
     crop_mask = mask[r0:r1, c0:c1].astype(np.uint8) * 255
     if scale != 1.0:
         size = (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale)))

@@ -37,6 +37,7 @@ from openpano_ros import conversions
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.nodes import camera_sources
 from openpano_ros.paths import default_calib, use_large_shm_profile
+from openpano_ros.runtime import tune_for_large_frames
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
 FOURUP_LAYOUTS = ('1x4', '2x2')
@@ -122,8 +123,10 @@ def key_values(values: dict) -> list[KeyValue]:
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
-    """main(): large-SHM Fast DDS profile, init, spin until Ctrl-C, clean shutdown."""
+    """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, spin until Ctrl-C,
+    clean shutdown."""
     use_large_shm_profile()
+    tune_for_large_frames()
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     executor = SingleThreadedExecutor()

@@ -1,0 +1,38 @@
+"""Process settings for moving large frames through Python (the nodes and the job process).
+
+Measured in `openpano bench-nodes` (ours, 4 x 4 MB images per group at 20 Hz on 2 cores): the
+stitcher's median render time fell from 46-47 to 34-40 ms with the allocator setting and from
+50-57 to 43-51 ms with the shorter GIL switch interval.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+
+M_TRIM_THRESHOLD = -1  # glibc mallopt parameters
+M_MMAP_THRESHOLD = -3
+HEAP_ALLOCATION_LIMIT = 64 << 20  # bytes served from the heap (reused) instead of fresh mappings
+HEAP_TRIM_THRESHOLD = 512 << 20  # free memory kept by the heap before it is returned to the system
+GIL_SWITCH_INTERVAL_S = 0.0005  # Python's default is 0.005
+
+
+def reuse_freed_frames() -> bool:
+    """glibc: serve allocations up to 64 MiB from the heap and keep freed memory there, so every
+    new frame buffer reuses mapped pages instead of page-faulting fresh ones (the default maps
+    each large buffer anew). False where the C library is not glibc."""
+    name = ctypes.util.find_library('c')
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, HEAP_ALLOCATION_LIMIT)) and bool(mallopt(M_TRIM_THRESHOLD,
+                                                                                    HEAP_TRIM_THRESHOLD))
+
+
+def tune_for_large_frames() -> None:
+    """Allocator reuse (above) and a short GIL switch interval: a thread returning from OpenCV or
+    numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread (the executor) to hand over."""
+    reuse_freed_frames()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
