@@ -10,12 +10,17 @@ is unchanged. Jobs travel pickled (protocol 5); their large buffers (the group's
 copied once into a shared-memory arena the child maps (Linux memfd) instead of through the pipe,
 which measured 23 + 26 ms of CPU per 16 MB group (pipe writes, reads and fresh pages) against
 ~3 ms. Only portable jobs (`PortableJob.portable`) go, any other runs in the worker thread itself.
+The scheduler pauses the child while it renders (`pause` / `resume`): SCHED_IDLE alone does not
+keep a running job from slowing OpenCV's parallel loops on the other core (measured in
+`openpano bench-nodes`, ours: render median 44 ms -> 31 ms in alternating windows of one run).
 """
 from __future__ import annotations
 
+import ctypes
 import mmap
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import threading
@@ -39,6 +44,7 @@ class PortableJob:
         return True
 
 
+PR_SET_PDEATHSIG = 1
 SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
 _ALIGN = 64
 
@@ -163,6 +169,21 @@ class JobProcess:
     def pid(self) -> int | None:
         return self._child.pid if self._child is not None else None
 
+    def _signal(self, signum: int) -> None:
+        child = self._child
+        if child is not None and child.poll() is None:
+            try:
+                os.kill(child.pid, signum)
+            except ProcessLookupError:
+                pass
+
+    def pause(self) -> None:
+        """Stop the child (SIGSTOP) where it is; a job in progress continues after `resume`."""
+        self._signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        self._signal(signal.SIGCONT)
+
     def close(self) -> None:
         """Stop the child (a running job ends with RuntimeError) and release the pipes."""
         self._closed = True
@@ -174,8 +195,17 @@ class JobProcess:
             self._discard()
 
 
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when its parent ends (also while it is paused)."""
+    try:
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+
+
 def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
     """Child side: run jobs until the parent closes the pipe."""
+    _die_with_parent()
     if nice > 0:
         os.nice(nice)
         if hasattr(os, 'SCHED_IDLE'):  # Linux: run only when a CPU would otherwise idle

@@ -9,7 +9,9 @@ accepted state. The first group is initialized synchronously.
 
 With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
 (core.job_process) and waits for their results, so estimation cannot slow rendering down through
-the GIL or shared thread pools; the schedule and the acceptance are the same.
+the GIL or shared thread pools; the process is paused while a group renders, so jobs take the
+time between renders. The schedule and the acceptance are the same (a job still running at its
+next turn is not resubmitted).
 """
 from __future__ import annotations
 
@@ -185,7 +187,13 @@ class ScheduledStitcher:
                 self._maybe_submit('radius', self.formation.radius_job, group)
             if group.index % self.exposure_every == 0:
                 self._maybe_submit('exposure', self.formation.exposure_job, group)
-        erp = self.formation.render(group.images)
+        if self._process is not None:
+            self._process.pause()  # the job continues between renders
+        try:
+            erp = self.formation.render(group.images)
+        finally:
+            if self._process is not None:
+                self._process.resume()
         output = Output(group, erp, time.monotonic(), started)
         with self._lock:
             self.counters.processed += 1

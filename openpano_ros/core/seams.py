@@ -281,7 +281,11 @@ def solve_seam(cost: np.ndarray, centre_offset: float, half_width: int, params: 
 def robust_path_cost(cost: np.ndarray, offsets: np.ndarray, percentile: float = ROBUST_PERCENTILE) -> float:
     """Mean image cost along a path after winsorizing the per-row values at `percentile`."""
     values = cost[np.arange(cost.shape[0]), offsets]
-    cap = np.percentile(values, percentile)
+    position = percentile / 100.0 * (values.size - 1)  # numpy's default (linear) percentile
+    low = int(np.floor(position))
+    high = min(low + 1, values.size - 1)
+    ordered = np.partition(values, (low, high))
+    cap = ordered[low] + (ordered[high] - ordered[low]) * (position - low)
     return float(np.minimum(values, cap).mean())
 
 

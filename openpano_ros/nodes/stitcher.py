@@ -195,7 +195,7 @@ class Stitcher(Node):
             for i, topic in enumerate(self.input_topics):
                 self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
                                          raw=True)
-            self.create_timer(0.02, self._poll_sync)
+            self.create_timer(0.1, self._poll_sync)  # camera timeouts (camera_timeout_s, default 0.5 s)
         else:
             self.input_topics = [p['fourup_topic'] + suffix]
             self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)

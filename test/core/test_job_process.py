@@ -1,5 +1,9 @@
 """The job process: results and errors come back (pipe and shared arena), priority, thread limits, crashes."""
 import os
+import subprocess
+import sys
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +38,21 @@ class Fails(PortableJob):
 class Exits(PortableJob):
     def __call__(self):
         os._exit(3)
+
+
+@dataclass(frozen=True)
+class Sleeps(PortableJob):
+    seconds: float
+
+    def __call__(self):
+        start = time.monotonic()
+        time.sleep(self.seconds)
+        return time.monotonic() - start
+
+
+def _state(pid: int) -> str:
+    with open(f'/proc/{pid}/stat') as f:
+        return f.read().rsplit(')', 1)[1].split()[0]
 
 
 @pytest.fixture()
@@ -88,3 +107,41 @@ def test_closed_process_refuses_jobs():
     assert child.poll() is not None
     with pytest.raises(RuntimeError, match='closed'):
         runner.run(Environment())
+
+
+@pytest.mark.skipif(not os.path.exists('/proc/self/stat'), reason='needs /proc')
+def test_paused_child_stops_and_its_job_resumes(process):
+    process.run(Environment())  # started
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault('slept', process.run(Sleeps(0.2))))
+    worker.start()
+    time.sleep(0.05)
+    process.pause()
+    time.sleep(0.1)
+    assert _state(process.pid) == 'T'
+    time.sleep(0.4)  # the job cannot finish while stopped
+    assert worker.is_alive()
+    process.resume()
+    worker.join(timeout=5)
+    assert _state(process.pid) != 'T'
+    assert result['slept'] >= 0.5  # its clock ran on while it was stopped
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='Linux parent-death signal')
+def test_a_paused_child_dies_with_its_parent():
+    code = ('import os\n'
+            'from openpano_ros.core.job_process import JobProcess\n'
+            'from test_job_process import Environment\n'
+            'runner = JobProcess()\n'
+            'runner.run(Environment())\n'
+            'runner.pause()\n'
+            'print(runner.pid, flush=True)\n'
+            'os._exit(0)\n')
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), *sys.path]))
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, env=env, check=True,
+                         timeout=30)  # a surviving child keeps the output pipe open
+    pid = int(out.stdout.split()[-1])
+    deadline = time.monotonic() + 5
+    while os.path.exists(f'/proc/{pid}') and _state(pid) != 'Z' and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not os.path.exists(f'/proc/{pid}') or _state(pid) == 'Z'

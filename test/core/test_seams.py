@@ -214,3 +214,14 @@ def test_reset_drops_temporal_constraint():
     assert np.all(np.abs(tracker.update_from_cost(cost, adaptive=False).columns - 240) <= 16)
     tracker.reset()
     assert np.all(tracker.update_from_cost(cost, adaptive=False).columns == 300 + 60)
+
+
+@pytest.mark.parametrize('rows', [1, 2, 7, 640])
+def test_robust_path_cost_is_the_mean_winsorized_at_the_90th_percentile(rows):
+    rng = np.random.default_rng(rows)
+    cost = rng.random((rows, 30)).astype(np.float32)
+    offsets = rng.integers(0, 30, rows)
+    values = cost[np.arange(rows), offsets]
+    expected = np.minimum(values, np.percentile(values, 90)).mean()
+    assert robust_path_cost(cost, offsets) == pytest.approx(float(expected), abs=1e-7)
+    assert robust_path_cost(cost, offsets) <= values.mean() + 1e-7
