@@ -279,10 +279,9 @@ class CameraGroup(Node):
         stamp = group.stamp_ns if group.stamp_ns is not None else now_ns(self)
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
         self.last_stamp_ns = stamp
-        for i, image in enumerate(group.images):
-            if not self.image_pubs:
-                break
+        for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
             self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
+        for i, image in enumerate(group.images[:len(self.image_pubs)]):
             info = CameraInfo(**{k: v for k, v in self.infos[i].items()})
             info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             info.header.frame_id = self.frame_ids[i]
