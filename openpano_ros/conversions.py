@@ -1,6 +1,6 @@
 """numpy <-> ROS message conversions, in one place.
 
-The field-level functions (`image_from_fields`, `decode_compressed`, `image_to_fields`,
+The field-level functions (`image_from_fields`, `decode_compressed`, `encode_pixels`,
 `encode_jpeg`, `camera_info_fields`) need no ROS installation, so bag replay (rosbags message
 objects carry the same field names) and ROS-free tests use them too; the `*_msg` functions import
 the sensor_msgs classes when called.
@@ -231,8 +231,12 @@ def camera_info_fields(camera: Any) -> dict:
 
 def camera_info_from_camera(camera: Any, stamp: Any, frame_id: str):
     """sensor_msgs/CameraInfo of a rig camera (see `camera_info_fields`)."""
+    return camera_info_msg(camera_info_fields(camera), stamp, frame_id)
+
+
+def camera_info_msg(fields: dict, stamp: Any, frame_id: str):
+    """sensor_msgs/CameraInfo from `camera_info_fields` (computed once per camera by publishers)."""
     from sensor_msgs.msg import CameraInfo
-    fields = camera_info_fields(camera)
     msg = CameraInfo()
     _set_stamp(msg.header, stamp)
     msg.header.frame_id = frame_id

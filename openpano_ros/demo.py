@@ -17,7 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from openpano_ros.paths import default_calib, use_large_shm_profile
+from openpano_ros.paths import default_calib
+from openpano_ros.runtime import tune_for_large_frames
 
 
 def register(subparsers) -> None:
@@ -39,7 +40,7 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from openpano_ros.core.methods import METHODS
-    from openpano_ros.node_bench import Probe, _spawn, _stop, measure, prepare_synthetic
+    from openpano_ros.node_bench import Probe, prepare_synthetic, run_graph
     from openpano_ros.conversions import msg_to_image
     start = time.monotonic()
     method = args.method or ('ours' if 'ours' in METHODS else 'fixed_feather')
@@ -49,7 +50,7 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     every = max(1, args.every)
-    use_large_shm_profile()
+    tune_for_large_frames()
     print(f'openpano demo: synthetic rig of {calib}', flush=True)
     prepare_synthetic(calib, args.groups, args.cache_dir, log=lambda text: print(f'  {text}', flush=True))
     written: list[Path] = []
@@ -68,19 +69,9 @@ def run(args) -> int:
 
     print(f'  starting camera_group (synthetic, {args.rate:g} Hz) -> stitcher ({method}) -> PNG writer', flush=True)
     probe = Probe(on_erp=on_erp, on_coverage=on_coverage)
-    camera = stitcher = None
     try:
-        stitcher = _spawn('openpano_ros.nodes.stitcher', {
-            'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height})
-        camera = _spawn('openpano_ros.nodes.camera_group', {
-            'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
-            'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
-        result = measure(probe, args.seconds, args.warmup,
-                         alive=lambda: stitcher.poll() is None and camera.poll() is None)
+        result = run_graph(probe, args, calib, method)
     finally:
-        for proc in (camera, stitcher):
-            if proc is not None:
-                _stop(proc)
         probe.close()
     erps = sorted(p for p in set(written) if p.name.startswith('erp_'))
     print(f'  output rate {result["output_rate_hz"]:.2f} Hz (input {result["input_rate_hz"]:.2f} Hz), '

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from openpano_ros.conversions import parse_image
-from openpano_ros.paths import default_calib, use_large_shm_profile
+from openpano_ros.conversions import parse_image, stamp_ns
+from openpano_ros.paths import default_calib
 from openpano_ros.runtime import tune_for_large_frames
 
 
@@ -122,12 +122,8 @@ class Probe:
         self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx), daemon=True)
         self._thread.start()
 
-    @staticmethod
-    def _ns(header) -> int:
-        return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-
     def _on_group(self, msg) -> None:
-        self.groups.append((time.monotonic(), self._ns(msg)))
+        self.groups.append((time.monotonic(), stamp_ns(msg)))
 
     def _on_erp(self, raw: bytes) -> None:
         fields = parse_image(raw)
@@ -151,6 +147,26 @@ class Probe:
         self.ctx.try_shutdown()
         self._thread.join(timeout=5)
         self.executor.shutdown()
+
+
+def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list[str] = ()) -> dict:
+    """Start the stitcher and camera_group (synthetic) processes, `measure` at `probe`, stop them.
+
+    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds and warmup (the CLI's)."""
+    camera = stitcher = None
+    try:
+        stitcher = _spawn('openpano_ros.nodes.stitcher', {
+            'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
+            stitcher_params)
+        camera = _spawn('openpano_ros.nodes.camera_group', {
+            'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
+            'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
+        return measure(probe, args.seconds, args.warmup,
+                       alive=lambda: stitcher.poll() is None and camera.poll() is None)
+    finally:
+        for proc in (camera, stitcher):
+            if proc is not None:
+                _stop(proc)
 
 
 def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
@@ -192,7 +208,6 @@ def run(args) -> int:
     methods = [m for m in args.methods if m in METHODS]
     if not methods:
         raise ValueError(f'no known method in {args.methods}')
-    use_large_shm_profile()
     tune_for_large_frames()
     calib = args.calib or default_calib()
     prepare_synthetic(calib, args.groups, args.cache_dir)
@@ -202,20 +217,9 @@ def run(args) -> int:
         print(f'== {method}: camera_group (synthetic, {args.rate:g} Hz) -> stitcher -> subscriber, '
               f'{args.seconds:g} s', flush=True)
         probe = Probe()
-        camera = stitcher = None
         try:
-            stitcher = _spawn('openpano_ros.nodes.stitcher', {
-                'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
-                args.stitcher_param)
-            camera = _spawn('openpano_ros.nodes.camera_group', {
-                'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
-                'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
-            results[method] = measure(probe, args.seconds, args.warmup,
-                                      alive=lambda: stitcher.poll() is None and camera.poll() is None)
+            results[method] = run_graph(probe, args, calib, method, args.stitcher_param)
         finally:
-            for proc in (camera, stitcher):
-                if proc is not None:
-                    _stop(proc)
             probe.close()
         r = results[method]
         print(f'   output {r["output_rate_hz"]:.2f} Hz (input {r["input_rate_hz"]:.2f} Hz), '

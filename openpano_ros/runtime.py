@@ -7,8 +7,9 @@ stitcher's median render time fell from 46-47 to 34-40 ms with the allocator set
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
+
+from openpano_ros.paths import use_large_shm_profile
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameters
 M_MMAP_THRESHOLD = -3
@@ -21,18 +22,19 @@ def reuse_freed_frames() -> bool:
     """glibc: serve allocations up to 64 MiB from the heap and keep freed memory there, so every
     new frame buffer reuses mapped pages instead of page-faulting fresh ones (the default maps
     each large buffer anew). False where the C library is not glibc."""
-    name = ctypes.util.find_library('c')
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
+        mallopt = ctypes.CDLL(None).mallopt  # the C library the interpreter runs on
+    except (OSError, AttributeError):
         return False
     return bool(mallopt(M_MMAP_THRESHOLD, HEAP_ALLOCATION_LIMIT)) and bool(mallopt(M_TRIM_THRESHOLD,
                                                                                     HEAP_TRIM_THRESHOLD))
 
 
 def tune_for_large_frames() -> None:
-    """Allocator reuse (above) and a short GIL switch interval: a thread returning from OpenCV or
-    numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread (the executor) to hand over."""
+    """Before ``rclpy.init``: the shipped large-SHM Fast DDS profile unless the user set one
+    (`paths.use_large_shm_profile`), allocator reuse (above) and a short GIL switch interval: a
+    thread returning from OpenCV or numba waits at most 0.5 ms, not 5 ms, for a Python-busy
+    thread (the executor) to hand over."""
+    use_large_shm_profile()
     reuse_freed_frames()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)

@@ -36,7 +36,7 @@ from std_msgs.msg import Header
 from openpano_ros import conversions
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.nodes import camera_sources
-from openpano_ros.paths import default_calib, use_large_shm_profile
+from openpano_ros.paths import default_calib
 from openpano_ros.runtime import tune_for_large_frames
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
@@ -119,13 +119,18 @@ def now_ns(node: Node) -> int:
 
 
 def key_values(values: dict) -> list[KeyValue]:
-    return [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+    """Diagnostic key/value pairs (None -> '')."""
+    return [KeyValue(key=str(k), value='' if v is None else str(v)) for k, v in values.items()]
+
+
+def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray:
+    """A /diagnostics message of `statuses`, stamped now."""
+    return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()), status=list(statuses))
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, spin until Ctrl-C,
     clean shutdown."""
-    use_large_shm_profile()
     tune_for_large_frames()
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
@@ -282,10 +287,7 @@ class CameraGroup(Node):
         for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
             self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):
-            info = CameraInfo(**{k: v for k, v in self.infos[i].items()})
-            info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            info.header.frame_id = self.frame_ids[i]
-            self.info_pubs[i].publish(info)
+            self.info_pubs[i].publish(conversions.camera_info_msg(self.infos[i], stamp, self.frame_ids[i]))
             if self.jpeg_pubs:
                 self.jpeg_pubs[i].publish(conversions.serialize_compressed(image, stamp, self.frame_ids[i],
                                                                            int(p['jpeg_quality'])))
@@ -311,8 +313,7 @@ class CameraGroup(Node):
         status = DiagnosticStatus(name='openpano_ros: camera_group', hardware_id='openpano_ros',
                                   level=DiagnosticStatus.ERROR if self.error else DiagnosticStatus.OK,
                                   message=self.error or f'{self.published} groups', values=key_values(values))
-        self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
-                                              status=[status]))
+        self.diag_pub.publish(diagnostic_array(self, status))
 
     def destroy_node(self) -> None:
         self._stop.set()

@@ -29,19 +29,18 @@ import time
 from collections import Counter, deque
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
+from ..conversions import stamp_ns
 from ..core.clock_map import ClockMap, fit_gyro_clock, make_clock_map
 from ..core.mavlink_records import LiveReader, NavCollector, NavRecords, is_live_url, read_log
 from ..core.pose_association import OK, GroupNav, associate_groups
+from .camera_group import declare_parameters, diagnostic_array, key_values, run_node
 
 PARAMETERS = {  # name: (default, description)
     'mavlink_url': ('udpin:0.0.0.0:14550', 'MAVLink source: udpin:/udpout:/tcp: URL, serial '
@@ -66,22 +65,12 @@ PARAMETERS = {  # name: (default, description)
 }
 
 
-def _ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def _kv(values: dict[str, object]) -> list[KeyValue]:
-    return [KeyValue(key=k, value='' if v is None else str(v)) for k, v in values.items()]
-
-
 class NavBridge(Node):
     """Associates MAVLink navigation records with per-group headers."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__('nav_bridge', **kwargs)
-        for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=text))
-        self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.p = declare_parameters(self, PARAMETERS)
         self.counts: Counter = Counter()
         self._logged: set[str] = set()
         self._pending: deque[tuple[Header, float]] = deque()
@@ -136,7 +125,7 @@ class NavBridge(Node):
 
     def _on_imu(self, msg: Imu) -> None:
         w = msg.angular_velocity
-        self._imu.append((_ns(msg.header.stamp) * 1e-9, w.x, w.y, w.z))
+        self._imu.append((stamp_ns(msg) * 1e-9, w.x, w.y, w.z))
         while self._imu[-1][0] - self._imu[0][0] > self.p['fit_window_s']:
             self._imu.popleft()
 
@@ -190,13 +179,13 @@ class NavBridge(Node):
         ready: list[Header] = []
         while self._pending:
             header, received = self._pending[0]
-            if not (self._covered(_ns(header.stamp) * 1e-9) or now - received >= self.p['wait_s']):
+            if not (self._covered(stamp_ns(header) * 1e-9) or now - received >= self.p['wait_s']):
                 break
             ready.append(header)
             self._pending.popleft()
         if not ready:
             return
-        nav = associate_groups([_ns(h.stamp) for h in ready], self.records, self.clock,
+        nav = associate_groups([stamp_ns(h) for h in ready], self.records, self.clock,
                                self.p['max_gap_s'], self.p['gnss_max_gap_s'])
         for header, g in zip(ready, nav):
             self._publish(header, g)
@@ -217,7 +206,7 @@ class NavBridge(Node):
             else DiagnosticStatus.WARN
         self.status_pub.publish(DiagnosticStatus(
             level=level, name='nav_bridge: group', message=g.status,
-            hardware_id=self.p['mavlink_url'], values=_kv({
+            hardware_id=self.p['mavlink_url'], values=key_values({
                 'status': g.status, 'fix_status': g.fix_status, 'group_stamp': g.stamp_ns,
                 'nav_stamp_prev': g.nav_stamp_prev_ns, 'nav_stamp_next': g.nav_stamp_next_ns,
                 'pos_stamp_prev': g.pos_stamp_prev_ns, 'pos_stamp_next': g.pos_stamp_next_ns,
@@ -261,9 +250,8 @@ class NavBridge(Node):
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         status = DiagnosticStatus(level=level, name='nav_bridge', message=message,
-                                  hardware_id=self.p['mavlink_url'], values=_kv(values))
-        self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
-                                              status=[status]))
+                                  hardware_id=self.p['mavlink_url'], values=key_values(values))
+        self.diag_pub.publish(diagnostic_array(self, status))
 
     def destroy_node(self) -> None:
         if self._live is not None:
@@ -272,13 +260,5 @@ class NavBridge(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run the node until Ctrl-C."""
-    rclpy.init(args=args)
-    node = NavBridge()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    """`ros2 run openpano_ros nav_bridge [--ros-args ...]`."""
+    run_node(NavBridge, args)

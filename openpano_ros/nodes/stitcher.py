@@ -39,7 +39,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header
 
 from openpano_ros import conversions
 from openpano_ros.core.degraded import RoutingFormation
@@ -50,7 +49,8 @@ from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher
 from openpano_ros.core.sectors import SectorSampler
-from openpano_ros.nodes.camera_group import declare_parameters, key_values, now_ns, qos, run_node
+from openpano_ros.nodes.camera_group import (declare_parameters, diagnostic_array, key_values, now_ns, qos,
+                                             run_node)
 from openpano_ros.paths import default_calib
 
 DEFAULT_METHOD = 'ours' if 'ours' in METHODS else 'fixed_feather'
@@ -410,8 +410,7 @@ class Stitcher(Node):
         message = '; '.join(problems) or f"{values['output_rate_hz']:.2f} Hz, method {self.method}"
         status = DiagnosticStatus(name='openpano_ros: stitcher', hardware_id='openpano_ros', level=level,
                                   message=message, values=key_values(values))
-        self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
-                                              status=[status]))
+        self.diag_pub.publish(diagnostic_array(self, status))
 
     def destroy_node(self) -> None:
         self._stop.set()
