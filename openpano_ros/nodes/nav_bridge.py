@@ -262,3 +262,7 @@ class NavBridge(Node):
 def main(args: list[str] | None = None) -> None:
     """`ros2 run openpano_ros nav_bridge [--ros-args ...]`."""
     run_node(NavBridge, args)
+
+
+if __name__ == '__main__':
+    main()
