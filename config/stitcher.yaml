@@ -34,6 +34,7 @@ stitcher:
     radius_every: 5                           # radius/seam state job every N processed groups
     exposure_every: 10                        # exposure job every N processed groups
     job_runner: process                       # state jobs in a SCHED_IDLE helper process ('thread': in the worker thread)
+    render_threads: 2                         # threads one render may use (same output for any value)
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only
     diagnostics_period_s: 1.0                 # period of /diagnostics (s)

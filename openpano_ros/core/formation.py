@@ -26,6 +26,7 @@ from openpano_ros.core.overlap_bands import BandParams, band_columns, compose_la
 from openpano_ros.core.partial_warp import PartialWarp, needed_masks
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 from openpano_ros.core.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
+from openpano_ros.core.render_threads import parallel_map
 from openpano_ros.core.rig import Rig
 from openpano_ros.core.scheduler import Group
 from openpano_ros.core.seams import SeamParams, SeamTracker, seam_cost
@@ -46,6 +47,7 @@ class FormationParams:
     fusion: FusionParams = field(default_factory=FusionParams)
     radius: RadiusParams = field(default_factory=RadiusParams)
     mesh: MeshParams = field(default_factory=MeshParams)
+    render_threads: int = 2  # threads one render may use (core.render_threads; same output)
 
 
 @dataclass(frozen=True)
@@ -228,7 +230,7 @@ class SeamFormation:
         self.n = len(bank.rig)
         self.estimator = StateEstimator(bank, params, spec)
         self.exposure = ExposureState(self.estimator)
-        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion)
+        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion, threads=params.render_threads)
         self.trackers = {o.index: SeamTracker.for_overlap(o, bank.grid.width, params.seams) for o in bank.overlaps}
         keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
         self.states = RadiusStates(params.temporal_policy, keys)
@@ -349,8 +351,9 @@ class SeamFormation:
         gains = self.exposure.gains
         if self._mesh_trials:
             self._try_meshes(images, warped, gains)
-        seams = {o.index: self._seam(self.trackers[o.index], o, warped, self.layers, gains)
-                 for o in self.bank.overlaps}
+        paths = parallel_map(lambda o: self._seam(self.trackers[o.index], o, warped, self.layers, gains),
+                             self.bank.overlaps, self.params.render_threads)
+        seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
         self.last_seams, self.last_warped = seams, warped
         return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
                            [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

@@ -33,8 +33,9 @@ sum_i w_i^narrow I_i + sum_i (w_i^wide - w_i^narrow) L_i, reading L_i only where
 Exposure gains g_i (scalar or RGB) multiply each layer before fusion: P(g I) = sum w^n g I +
 sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass).
 
-The per-group path is one numba kernel over the ERP plus small per-camera low-band images; one
-instance keeps its buffers, so it serves one thread at a time.
+The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
+`threads` > 1 the low bands and row chunks of the kernel run in parallel (core.render_threads,
+same result). One instance keeps its buffers, so it serves one caller at a time.
 """
 from __future__ import annotations
 
@@ -46,6 +47,9 @@ import numpy as np
 from numba import njit
 
 from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.render_threads import parallel_map, row_chunks
+
+ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in cost)
 
 
 @dataclass(frozen=True)
@@ -487,11 +491,12 @@ def _structured_rows(starts, lengths, prev_of, radius, width, out):
 
 
 @njit(cache=True, fastmath=True, nogil=True)
-def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, out):
-    """Span interiors of structured rows: out = g_b I_b (validity is fixed up by _fuse_kernel)."""
-    n, height = starts.shape
+def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, y0, y1, out):
+    """Span interiors of structured rows y0 .. y1 - 1: out = g_b I_b (validity is fixed up by
+    _fuse_kernel)."""
+    n = starts.shape[0]
     width = out.shape[1]
-    for y in range(height):
+    for y in range(y0, y1):
         if not structured_rows[y]:
             continue
         for b in range(n):
@@ -507,15 +512,16 @@ def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, ou
 @njit(cache=True, error_model='numpy', nogil=True)
 def _fuse_kernel(layers, valids, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
                  raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, lows,
-                 rows0, rows1, fy, cols0, cols1, fx, structured_rows, out, write_weights, weights_out):
-    height, width, channels = out.shape
+                 rows0, rows1, fy, cols0, cols1, fx, structured_rows, y0, y1, out, write_weights, weights_out):
+    """Every pixel of rows y0 .. y1 - 1 outside the span interiors _interior_kernel wrote."""
+    width, channels = out.shape[1], out.shape[2]
     n = gains.shape[0]
     raw_n = np.zeros(n)
     raw_w = np.zeros(n)
     w_narrow = np.zeros(n)
     w_wide = np.zeros(n)
     acc = np.zeros(channels)
-    for y in range(height):
+    for y in range(y0, y1):
         structured = use_spans and structured_rows[y]
         if structured:
             for b in range(n):
@@ -654,10 +660,12 @@ class TwoBandFusion:
     """Per-group two-band fusion of N ERP layers of one grid (buffers kept; one thread at a time)."""
 
     def __init__(self, grid: ErpGrid, n_cameras: int, params: FusionParams = FusionParams(),
-                 channels: int = 3) -> None:
+                 channels: int = 3, threads: int = 1) -> None:
         if n_cameras < 1:
             raise ValueError('need at least one camera')
         self.grid, self.n, self.params, self.channels = grid, int(n_cameras), params, int(channels)
+        self.threads = int(threads)  # core.render_threads; the result does not depend on it
+        self._row_chunks = row_chunks(grid.height, ROW_CHUNKS_PER_THREAD * self.threads)
         height, width = grid.shape
         self._low = [_LowBand(height, width, channels, params) for _ in range(n_cameras)]
         self._out = np.empty((height, width, channels), np.uint8)
@@ -725,19 +733,25 @@ class TwoBandFusion:
         sampler = self._low[0]
         needed = _needed_low_columns(spans, n, width, sampler.scale, sampler.w, self._radius + 1,
                                      sampler.pad)
-        lows = tuple(low.compute(layer, valid, columns)
-                     for low, layer, valid, columns in zip(self._low, layers_t, valids, needed))
+        lows = tuple(parallel_map(lambda i: self._low[i].compute(layers_t[i], valids[i], needed[i]),
+                                  range(n), self.threads))
         target = self._out if out is None else out
         write = weights_out is not None
+        weights_out = weights_out if write else np.zeros((2, n, 1, 1), np.float32)
         prev_of = _previous_cameras(overlaps, n)
         structured = np.zeros(height, np.bool_)
         if spans is not None:
             _structured_rows(starts, lengths, prev_of, self._radius, width, structured)
-            _interior_kernel(layers_t, gain_array, starts, lengths, self._radius, structured, target)
-        _fuse_kernel(layers_t, valids, fallbacks, has_fallback, spans is not None, starts, lengths,
-                     prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
-                     float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables, structured,
-                     target, write, weights_out if write else np.zeros((2, n, 1, 1), np.float32))
+
+        def fuse_rows(rows: tuple[int, int]) -> None:
+            if spans is not None:
+                _interior_kernel(layers_t, gain_array, starts, lengths, self._radius, structured, *rows, target)
+            _fuse_kernel(layers_t, valids, fallbacks, has_fallback, spans is not None, starts, lengths,
+                         prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
+                         float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables,
+                         structured, *rows, target, write, weights_out)
+
+        parallel_map(fuse_rows, self._row_chunks, self.threads)
         return target
 
 

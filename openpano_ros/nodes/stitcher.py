@@ -43,6 +43,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from openpano_ros import conversions
 from openpano_ros.core.degraded import RoutingFormation
 from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.formation import FormationParams
 from openpano_ros.core.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.methods import METHODS, make_formation
 from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
@@ -94,6 +95,8 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'exposure_every': (10, 'exposure job every N processed groups'),
     'job_runner': ('process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread "
                    "waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)"),
+    'render_threads': (2, 'threads one render may use (seams, low bands and fusion rows in parallel; the output '
+                       'does not depend on it)'),
     'late_after_s': (0.1, 'an output later than this after its group was complete counts as late (s)'),
     'bank_cache_dir': ('', 'on-disk cache of the projection bank; empty = memory only'),
     'diagnostics_period_s': (1.0, 'period of /diagnostics (s)'),
@@ -138,7 +141,10 @@ class Stitcher(Node):
         start = time.monotonic()
         self.bank = ProjectionBank(self.rig, self.grid, RADIUS_BANK_M, p['bank_cache_dir'] or None)
         self.method = p['method']
-        self.routing = RoutingFormation(make_formation(self.method, self.bank), self.bank)
+        if int(p['render_threads']) < 1:
+            raise ValueError(f"render_threads must be >= 1, got {p['render_threads']}")
+        self.formation_params = FormationParams(render_threads=int(p['render_threads']))
+        self.routing = RoutingFormation(make_formation(self.method, self.bank, self.formation_params), self.bank)
         self.scheduler = ScheduledStitcher(self.routing, int(p['radius_every']), int(p['exposure_every']),
                                            int(p['queue_size']), float(p['late_after_s']),
                                            job_runner=p['job_runner'])
@@ -339,7 +345,7 @@ class Stitcher(Node):
 
     def _build_formation(self, name: str, request: int) -> None:
         try:
-            formation = make_formation(name, self.bank)
+            formation = make_formation(name, self.bank, self.formation_params)
         except Exception as exc:
             self.last_error = f'building method {name}: {type(exc).__name__}: {exc}'
             self.get_logger().error(self.last_error)

@@ -96,3 +96,16 @@ def test_unknown_method_is_a_clear_error(bank):
         make_formation('best', bank)
     with pytest.raises(ValueError, match='unknown temporal policy'):
         make_formation('ours', bank, replace(FormationParams(), temporal_policy='sometimes'))
+
+
+def test_render_threads_do_not_change_the_erp(rig, bank):
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
+    erps = {}
+    for threads in (1, 2):
+        formation = make_formation('ours', bank, FormationParams(render_threads=threads))
+        job = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))
+        formation.accept(job(), 0)
+        formation.accept(job(), 1)
+        erps[threads] = [formation.render(g.images).copy() for g in groups]
+    assert any(r != 30.0 for r in formation.radii.values())  # layers other than the base ones
+    assert all(np.array_equal(a, b) for a, b in zip(erps[1], erps[2]))

@@ -199,3 +199,17 @@ def test_gains_scale_the_output():
     fusion = TwoBandFusion(ErpGrid(W, H), N)
     out = fusion([image] * N, masks, wavy_seams(overlaps), overlaps, gains=[(0.5, 0.5, 0.5)] * N).astype(int)
     assert np.abs(out - np.floor(image * 0.5 + 0.5)).max() <= 1
+
+
+@pytest.mark.parametrize('with_seams', [True, False])
+def test_threads_do_not_change_the_result(with_seams):
+    overlaps = ring()
+    masks = ring_masks()
+    layers = [textured(H, W, 10 + i) for i in range(N)]
+    seams = wavy_seams(overlaps) if with_seams else None
+    gains = [(1.1, 0.9, 1.0), (0.8, 1.0, 1.2), (1.0, 1.0, 1.0), (1.3, 1.1, 0.7)]
+    single, threaded = (TwoBandFusion(ErpGrid(W, H), N, threads=t) for t in (1, 3))
+    expected = single(layers, masks, seams, overlaps, ring_confidence(masks), gains)
+    assert np.array_equal(threaded(layers, masks, seams, overlaps, ring_confidence(masks), gains), expected)
+    for a, b in zip(single.weights(masks, seams, overlaps), threaded.weights(masks, seams, overlaps)):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))

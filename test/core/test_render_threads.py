@@ -1,0 +1,43 @@
+"""parallel_map: order, threads used, errors, no thread left behind; row_chunks coverage."""
+import threading
+import time
+
+import pytest
+
+from openpano_ros.core.render_threads import parallel_map, row_chunks
+
+
+def test_results_keep_item_order_and_use_the_threads():
+    names = set()
+
+    def work(k):
+        names.add(threading.get_ident())
+        time.sleep(0.01 * (k % 3))
+        return k * k
+
+    before = threading.active_count()
+    assert parallel_map(work, list(range(9)), 3) == [k * k for k in range(9)]
+    assert len(names) == 3 and threading.active_count() == before
+    names.clear()
+    assert parallel_map(work, [1, 2], 1) == [1, 4] and names == {threading.get_ident()}
+
+
+def test_first_error_is_raised_after_all_threads_stopped():
+    def work(k):
+        if k == 2:
+            raise KeyError('camera 2')
+        return k
+
+    before = threading.active_count()
+    with pytest.raises(KeyError, match='camera 2'):
+        parallel_map(work, list(range(6)), 2)
+    assert threading.active_count() == before
+    with pytest.raises(ValueError, match='threads must be >= 1'):
+        parallel_map(work, [0], 0)
+
+
+@pytest.mark.parametrize('height, pieces', [(640, 8), (7, 3), (5, 9), (1, 1)])
+def test_row_chunks_cover_every_row_once(height, pieces):
+    chunks = row_chunks(height, pieces)
+    assert chunks[0][0] == 0 and chunks[-1][1] == height
+    assert all(a < b for a, b in chunks) and all(b == c for (_, b), (c, _) in zip(chunks, chunks[1:]))
