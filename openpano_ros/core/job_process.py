@@ -28,6 +28,8 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 THREAD_LIMITS = {name: '1' for name in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS',
                                          'NUMBA_NUM_THREADS', 'OPENCV_FOR_THREADS_NUM')}
 
@@ -91,8 +93,8 @@ def send(connection: Connection, value: Any, arena: Arena | None = None) -> None
         spans.append((end, raw.nbytes))
         end += raw.nbytes + (-raw.nbytes % _ALIGN)
     shared = arena.view(end)
-    for (offset, size), raw in zip(spans, raws):
-        shared[offset:offset + size] = raw
+    for (offset, size), raw in zip(spans, raws):  # numpy copies without holding the GIL
+        np.copyto(np.frombuffer(shared, np.uint8, size, offset), np.frombuffer(raw, np.uint8))
     connection.send((payload, len(raws), spans))
 
 
