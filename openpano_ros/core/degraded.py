@@ -102,12 +102,6 @@ class RoutingFormation:
         self.degraded_renders += 1
         return self.degraded.render(images, self.gains())
 
-    def prepare(self, camera: int, image: np.ndarray) -> None:
-        """Forward an early view to the current formation when it can warp ahead."""
-        prepare = getattr(self.formation, 'prepare', None)
-        if prepare is not None:
-            prepare(camera, image)
-
     def _job(self, make, group):
         if not _complete(group.images):
             return None

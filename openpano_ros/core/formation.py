@@ -242,10 +242,8 @@ class SeamFormation:
             + self.fusion.read_margin
         self._plan_warps()
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
-        self._ahead: list[tuple[np.ndarray, PartialWarp] | None] = [None] * self.n  # prepare()d views
         self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
-        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, valid until the next
-        # prepare or render, written where read)
+        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -315,26 +313,11 @@ class SeamFormation:
         self._recompose({c for o in self.bank.overlaps if o.index in changed for c in (o.left, o.right)})
 
     # -- rendering --------------------------------------------------------------------------------
-    def _buffer(self, camera: int, image: np.ndarray) -> np.ndarray:
-        shape = self.bank.grid.shape + image.shape[2:]
-        return self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])[camera]
-
-    def prepare(self, camera: int, image: np.ndarray) -> None:
-        """Warp one view of the coming group ahead of its render (core.scheduler); the render
-        reuses it when the group brings this same array and the warps were not replanned."""
-        if not 0 <= camera < self.n:
-            raise ValueError(f'camera {camera} is not in this {self.n}-camera rig')
-        self._warps[camera].warp(image, self._buffer(camera, image))
-        self._ahead[camera] = (image, self._warps[camera])
-
     def _warp(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
-        buffers = []
-        for camera, (warp, image) in enumerate(zip(self._warps, images)):
-            out = self._buffer(camera, image)
-            ahead, self._ahead[camera] = self._ahead[camera], None
-            if ahead is None or ahead[0] is not image or ahead[1] is not warp:
-                warp.warp(image, out)
-            buffers.append(out)
+        shape = self.bank.grid.shape + images[0].shape[2:]
+        buffers = self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])
+        for warp, image, out in zip(self._warps, images, buffers):
+            warp.warp(image, out)
         return buffers
 
     def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):

@@ -12,10 +12,6 @@ With `job_runner='process'` the worker thread hands portable jobs to a nice'd jo
 the GIL or shared thread pools; the process is paused while a group renders, so jobs take the
 time between renders. The schedule and the acceptance are the same (a job still running at its
 next turn is not resubmitted).
-
-Views of a group whose other views are still arriving may be offered early (`offer_view`): while
-no complete group waits, the render thread has the formation warp them ahead (`prepare`), and
-the group's render reuses those warps, so part of the rendering overlaps the transport.
 """
 from __future__ import annotations
 
@@ -105,60 +101,29 @@ def lower_thread_priority(nice: int) -> None:
 
 
 class GroupQueue:
-    """Bounded FIFO that drops the oldest group when full; thread-safe.
-
-    It also holds the newest early view per camera (`put_view`: a view of a group whose other
-    views are still arriving), which the consumer may handle while it waits for a group.
-    """
+    """Bounded FIFO that drops the oldest group when full; thread-safe."""
 
     def __init__(self, maxsize: int = 2) -> None:
         if maxsize < 1:
             raise ValueError(f'queue size must be >= 1, got {maxsize}')
         self._items: deque[Group] = deque()
-        self._views: dict[int, np.ndarray] = {}  # camera -> newest early view
         self._maxsize = maxsize
         self._cond = threading.Condition()
         self._closed = False
 
     def put(self, group: Group) -> Group | None:
-        """Enqueue (early views are then moot); returns the dropped oldest group, if any."""
+        """Enqueue; returns the dropped oldest group, if any."""
         with self._cond:
             dropped = self._items.popleft() if len(self._items) >= self._maxsize else None
             self._items.append(group)
-            self._views.clear()
             self._cond.notify()
             return dropped
 
-    def put_view(self, camera: int, image: np.ndarray) -> None:
+    def get(self, timeout: float | None = None) -> Group | None:
         with self._cond:
-            self._views.pop(camera, None)
-            self._views[camera] = image
-            self._cond.notify()
-
-    def get(self, timeout: float | None = None,
-            on_view: Callable[[int, np.ndarray], None] | None = None) -> Group | None:
-        """The oldest group, or None after `timeout`; while none is queued, early views are handed
-        to `on_view(camera, image)` (oldest first, outside the lock)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while True:
-                if self._items:
-                    return self._items.popleft()
-                if self._closed:
-                    return None
-                if on_view is not None and self._views:
-                    camera = next(iter(self._views))
-                    image = self._views.pop(camera)
-                    self._cond.release()
-                    try:
-                        on_view(camera, image)
-                    finally:
-                        self._cond.acquire()
-                    continue
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return None
-                self._cond.wait(remaining)
+            if not self._cond.wait_for(lambda: self._items or self._closed, timeout):
+                return None
+            return self._items.popleft() if self._items else None
 
     def close(self) -> None:
         with self._cond:
@@ -203,13 +168,8 @@ class ScheduledStitcher:
             with self._lock:
                 self.counters.dropped += 1
 
-    def offer_view(self, camera: int, image: np.ndarray) -> None:
-        """Callback side, never blocks: one view of a group whose other views are still arriving.
-        A formation with `prepare(camera, image)` warps it ahead while the render thread waits."""
-        self.queue.put_view(camera, image)
-
     def process_next(self, timeout: float | None = None) -> Output | None:
-        group = self.queue.get(timeout, self._prepare if hasattr(self.formation, 'prepare') else None)
+        group = self.queue.get(timeout)
         if group is None:
             return None
         return self.process(group)
@@ -240,17 +200,6 @@ class ScheduledStitcher:
             self.counters.published += 1
             self.counters.late += output.latency_s > self.late_after_s
         return output
-
-    def _prepare(self, camera: int, image: np.ndarray) -> None:
-        if self._process is not None:
-            self._process.pause()
-        try:
-            self.formation.prepare(camera, image)
-        except Exception:  # the render of its group warps the view again and reports the error
-            pass
-        finally:
-            if self._process is not None:
-                self._process.resume()
 
     def _initialize(self, group: Group) -> None:
         """Run the first group's jobs inline and accept their results before rendering it."""

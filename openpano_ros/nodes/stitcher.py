@@ -246,11 +246,8 @@ class Stitcher(Node):
             self._reject(cam, topic, exc)
             self.sync.reject(cam, fields.stamp)
             return
-        completed = self.sync.add(cam, fields.stamp, image)
-        for group in completed:
+        for group in self.sync.add(cam, fields.stamp, image):
             self._submit(group)
-        if not completed:  # its group is still arriving: the render thread may warp it ahead
-            self.scheduler.offer_view(cam, image)
 
     def _on_fourup(self, raw: bytes) -> None:
         try:

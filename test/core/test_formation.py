@@ -109,19 +109,3 @@ def test_render_threads_do_not_change_the_erp(rig, bank):
         erps[threads] = [formation.render(g.images).copy() for g in groups]
     assert any(r != 30.0 for r in formation.radii.values())  # layers other than the base ones
     assert all(np.array_equal(a, b) for a, b in zip(erps[1], erps[2]))
-
-
-def test_prepared_views_are_reused_only_for_the_same_image_and_plan(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 2)
-    reference = make_formation('ours', bank)
-    expected = [reference.render(g.images).copy() for g in groups]
-    formation = make_formation('ours', bank)
-    formation.prepare(0, groups[0].images[0])
-    formation.prepare(1, groups[1].images[1])  # a view of another group: warped again at render
-    assert np.array_equal(formation.render(groups[0].images), expected[0])
-    formation.prepare(2, groups[1].images[2])
-    formation._plan_warps()  # state accepted after the prepare: the warp is stale
-    formation._warps[2].warp(groups[0].images[2], formation._buffer(2, groups[0].images[2]))  # spoil it
-    assert np.array_equal(formation.render(groups[1].images), expected[1])
-    with pytest.raises(ValueError, match='camera 7 is not in this 4-camera rig'):
-        formation.prepare(7, groups[0].images[0])

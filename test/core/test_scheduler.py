@@ -160,26 +160,3 @@ def test_process_runner_starts_its_job_process_before_the_first_group(bank):
         assert stitcher._process.pid is not None and stitcher.counters.processed == 0
     finally:
         stitcher.close()
-
-
-def test_early_views_are_prepared_while_waiting_and_dropped_once_the_group_is_queued():
-    class Preparing(ScriptedFormation):
-        def prepare(self, camera, image):
-            self.events.append(('prepare', camera, int(image[0, 0])))
-
-    formation = Preparing()
-    stitcher = ScheduledStitcher(formation, radius_every=10 ** 6, exposure_every=10 ** 6)
-    try:
-        view = lambda v: np.full((2, 2), v, np.uint8)  # noqa: E731
-        stitcher.offer_view(1, view(5))
-        stitcher.offer_view(0, view(6))
-        stitcher.offer_view(1, view(7))  # replaces camera 1's older view, queued after camera 0
-        assert stitcher.process_next(timeout=0.05) is None  # nothing complete: views prepared
-        assert formation.events == [('prepare', 0, 6), ('prepare', 1, 7)]
-        stitcher.offer_view(2, view(8))
-        stitcher.submit(Group(1, [view(9)] * 3))  # the complete group makes the early view moot
-        assert stitcher.process_next(timeout=0.05).erp[0, 0] == 9
-        later = formation.events[2:]
-        assert not [e for e in later if e[0] == 'prepare'] and [e[:2] for e in later if e[0] == 'render'] == [('render', 9)]
-    finally:
-        stitcher.close()
