@@ -657,7 +657,7 @@ def _needed_low_columns(spans, n: int, width: int, scale: int, low_width: int, r
 
 
 class TwoBandFusion:
-    """Per-group two-band fusion of N ERP layers of one grid (buffers kept; one thread at a time)."""
+    """Per-group two-band fusion of N ERP layers of one grid (buffers kept; one caller at a time)."""
 
     def __init__(self, grid: ErpGrid, n_cameras: int, params: FusionParams = FusionParams(),
                  channels: int = 3, threads: int = 1) -> None:
