@@ -49,6 +49,10 @@ class FormationParams:
     mesh: MeshParams = field(default_factory=MeshParams)
     render_threads: int = 2  # threads one render may use (core.render_threads; same output)
 
+    def __post_init__(self) -> None:
+        if self.render_threads < 1:
+            raise ValueError(f'render_threads must be >= 1, got {self.render_threads}')
+
 
 @dataclass(frozen=True)
 class ExposureResult:

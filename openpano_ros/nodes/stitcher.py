@@ -141,8 +141,6 @@ class Stitcher(Node):
         start = time.monotonic()
         self.bank = ProjectionBank(self.rig, self.grid, RADIUS_BANK_M, p['bank_cache_dir'] or None)
         self.method = p['method']
-        if int(p['render_threads']) < 1:
-            raise ValueError(f"render_threads must be >= 1, got {p['render_threads']}")
         self.formation_params = FormationParams(render_threads=int(p['render_threads']))
         self.routing = RoutingFormation(make_formation(self.method, self.bank, self.formation_params), self.bank)
         self.scheduler = ScheduledStitcher(self.routing, int(p['radius_every']), int(p['exposure_every']),

@@ -94,6 +94,8 @@ def test_every_method_renders_a_covered_erp_close_to_the_truth(rig, bank, name):
 def test_unknown_method_is_a_clear_error(bank):
     with pytest.raises(ValueError, match="unknown method 'best' \\(known: fixed_feather, fixed_radius"):
         make_formation('best', bank)
+    with pytest.raises(ValueError, match='render_threads must be >= 1, got 0'):
+        FormationParams(render_threads=0)
     with pytest.raises(ValueError, match='unknown temporal policy'):
         make_formation('ours', bank, replace(FormationParams(), temporal_policy='sometimes'))
 
