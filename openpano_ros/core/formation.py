@@ -23,7 +23,7 @@ from openpano_ros.core.fusion import FusionParams, TwoBandFusion
 from openpano_ros.core.job_process import PortableJob
 from openpano_ros.core.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
 from openpano_ros.core.overlap_bands import BandParams, band_columns, compose_layer, scaled_px
-from openpano_ros.core.partial_warp import PartialWarp, needed_masks
+from openpano_ros.core.partial_warp import PartialWarp, margin_needed, needed_masks
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 from openpano_ros.core.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
 from openpano_ros.core.render_threads import parallel_map
@@ -242,8 +242,7 @@ class SeamFormation:
         self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
-        self._reach = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values()) \
-            + self.fusion.read_margin
+        self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
         self._plan_warps()
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
@@ -274,9 +273,11 @@ class SeamFormation:
             self._plan_warps()
 
     def _plan_warps(self) -> None:
-        """Partial warps of the current layers (core.partial_warp)."""
-        needed = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._reach)
-        self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, needed)]
+        """Partial warps of the current layers: cores and margin strips (core.partial_warp)."""
+        cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._band,
+                                     self.fusion.read_margin)
+        self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, cores)]
+        self._margin_warps = {key: PartialWarp(self.layers[key[1]], mask) for key, mask in strips.items()}
 
     # -- jobs (worker thread) ---------------------------------------------------------------------
     def radius_job(self, group: Group) -> StateJob | None:
@@ -324,6 +325,13 @@ class SeamFormation:
             warp.warp(image, out)
         return buffers
 
+    def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict) -> None:
+        """The margin strips the fusion reads because a seam came near its band edge."""
+        width, margin = self.bank.grid.width, self.fusion.read_margin
+        for (p, camera), warp in self._margin_warps.items():
+            if margin_needed(self.bank.overlaps[p], camera, seams[p].columns, width, self._band, margin):
+                warp.warp(images[camera], warped[camera])
+
     def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
         left, right = overlap.left, overlap.right
         gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
@@ -358,6 +366,7 @@ class SeamFormation:
         paths = parallel_map(lambda o: self._seam(self.trackers[o.index], o, warped, self.layers, gains),
                              self.bank.overlaps, self.params.render_threads)
         seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
+        self._warp_margins(images, warped, seams)
         self.last_seams, self.last_warped = seams, warped
         return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
                            [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

@@ -4,8 +4,11 @@ With the overlaps forming a ring, camera j (right camera of overlap p, left came
 is read in the columns from round(c_p) - B - m to round(c_q) + B + m, B the widest seam half-band
 and m how far beyond a seam the fusion reads (feathers and low band), and wherever a camera that
 may own the pixel is invalid (the fusion's confidence fallback reads every valid camera there).
-That is about half the ERP per camera. Outside, a layer buffer keeps stale values. Without a
-ring every pixel is warped.
+The core, warped before the seam search, is all of that except the m margin columns beyond each
+seam band; a margin strip is warped after the search only when the seam comes within m of that
+band edge (`margin_needed`), which a seam held near its overlap centre rarely does. That is about
+45 % of the ERP per camera. Outside, a layer buffer keeps stale values. Without a ring every
+pixel is warped.
 """
 from __future__ import annotations
 
@@ -40,27 +43,46 @@ def column_span(start: int, stop: int, width: int) -> np.ndarray:
     return flags
 
 
-def needed_masks(overlaps: Sequence[Overlap], valid_masks: Sequence[np.ndarray], reach: int) -> list[np.ndarray]:
-    """Per camera, the pixels (H, W) bool the seams and the fusion may read (all without a ring).
-
-    `reach`: columns beyond an overlap centre that are read (seam half-band + fusion margin).
+def needed_masks(overlaps: Sequence[Overlap], valid_masks: Sequence[np.ndarray], band: int,
+                 margin: int) -> tuple[list[np.ndarray], dict[tuple[int, int], np.ndarray]]:
+    """Per camera, the core pixels (H, W) bool the seams and the fusion may read (all without a
+    ring), and per (overlap index, camera) the pixels of its margin strip: the `margin` columns
+    beyond the half-band `band` on that camera's side of the overlap centre (none without a ring).
     """
     n = len(valid_masks)
     height, width = valid_masks[0].shape
     ring = ring_neighbours(overlaps, n)
     if ring is None:
-        return [np.ones((height, width), np.bool_) for _ in range(n)]
+        return [np.ones((height, width), np.bool_) for _ in range(n)], {}
     as_right, as_left = ring
-    columns = []
+    reach, columns, cores, strips = band + margin, [], [], {}
     for camera in range(n):
         first = int(np.floor(as_right[camera].centre_column + 0.5))
         last = int(np.floor(as_left[camera].centre_column + 0.5))
         last += width if last < first else 0
         columns.append(column_span(first - reach, last + reach, width))
+        core = column_span(first - band, last + band, width)
+        cores.append(core)
+        for overlap, start in ((as_right[camera], first - reach), (as_left[camera], last + band + 1)):
+            strips[overlap.index, camera] = column_span(start, start + margin - 1, width) & ~core
     owner_invalid = np.zeros((height, width), np.bool_)
     for camera in range(n):
         owner_invalid |= columns[camera][None, :] & ~valid_masks[camera]
-    return [columns[c][None, :] | (owner_invalid & valid_masks[c]) for c in range(n)]
+    fallback = [owner_invalid & valid_masks[c] for c in range(n)]
+    core_masks = [cores[c][None, :] | fallback[c] for c in range(n)]
+    strip_masks = {(p, c): strip[None, :] & ~fallback[c] for (p, c), strip in strips.items()}
+    return core_masks, {key: mask for key, mask in strip_masks.items() if mask.any()}
+
+
+def margin_needed(overlap: Overlap, camera: int, seam_columns: np.ndarray, width: int, band: int,
+                  margin: int) -> bool:
+    """Whether the fusion reads `camera` beyond the seam band of `overlap`: the seam comes within
+    `margin` columns of the band edge on that camera's side."""
+    centre = int(np.floor(overlap.centre_column + 0.5))
+    offsets = np.mod(np.asarray(seam_columns) - centre + width // 2, width) - width // 2
+    if camera == overlap.right:
+        return int(offsets.min()) - margin < -band
+    return int(offsets.max()) + margin > band
 
 
 def _runs(flags: np.ndarray, merge_gap: int) -> list[tuple[int, int]]:

@@ -2,7 +2,7 @@
 import numpy as np
 
 from openpano_ros.core.methods import make_formation
-from openpano_ros.core.partial_warp import PartialWarp, column_span, needed_masks
+from openpano_ros.core.partial_warp import PartialWarp, column_span, margin_needed, needed_masks
 from openpano_ros.core.projection_bank import Overlap
 from openpano_ros.core.scheduler import Group
 from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
@@ -17,12 +17,24 @@ def test_needed_pixels_follow_the_ring_and_the_fallback():
     overlaps = [Overlap(0, 0, 1, 25.0), Overlap(1, 1, 0, 75.0)]  # two cameras, seams near 25 and 75
     valid = [np.ones((4, 100), bool), np.ones((4, 100), bool)]
     valid[1][2, 40] = False  # camera 1 may own column 40 (its span 25..75) but is blind there
-    needed = needed_masks(overlaps, valid, reach=5)
-    assert np.flatnonzero(needed[1][0]).tolist() == list(range(20, 81))  # right of overlap 0 .. left of 1
-    assert np.flatnonzero(needed[0][0]).tolist() == list(range(0, 31)) + list(range(70, 100))
-    assert needed[0][2, 40] and not needed[0][1, 40]  # the fallback reads camera 0 there
-    no_ring = needed_masks(overlaps[:1], valid, reach=5)
-    assert all(mask.all() for mask in no_ring)
+    cores, strips = needed_masks(overlaps, valid, band=3, margin=2)
+    assert np.flatnonzero(cores[1][0]).tolist() == list(range(22, 79))  # right of overlap 0 .. left of 1
+    assert np.flatnonzero(cores[0][0]).tolist() == list(range(0, 29)) + list(range(72, 100))
+    assert cores[0][2, 40] and not cores[0][1, 40]  # the fallback reads camera 0 there
+    columns = {key: np.flatnonzero(mask[0]).tolist() for key, mask in strips.items()}
+    assert columns == {(0, 1): [20, 21], (1, 1): [79, 80], (1, 0): [70, 71], (0, 0): [29, 30]}
+    no_ring, no_strips = needed_masks(overlaps[:1], valid, band=3, margin=2)
+    assert all(mask.all() for mask in no_ring) and not no_strips
+
+
+def test_margin_is_needed_only_when_the_seam_nears_the_band_edge():
+    overlap = Overlap(0, 0, 1, 1279.6)  # centre rounds to column 0: offsets wrap
+    seam = np.array([1270, 1275, 5, 10])  # offsets -10 .. +10
+    assert not margin_needed(overlap, 1, seam, 1280, band=20, margin=10)  # -10 - 10 = -20: inside
+    assert not margin_needed(overlap, 0, seam, 1280, band=20, margin=10)
+    assert margin_needed(overlap, 1, seam - 1, 1280, band=20, margin=10)  # -11 - 10 < -20
+    assert margin_needed(overlap, 0, seam + 1, 1280, band=20, margin=10)
+    assert not margin_needed(overlap, 1, seam + 1, 1280, band=20, margin=10)
 
 
 def test_partial_warps_render_the_full_warp_result(rig, bank):
@@ -33,7 +45,18 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
             formation.accept(formation.radius_job(Group(g.stamp_ns, g.images, index=k))(), k)
     full._warps = [PartialWarp(layer, np.ones(layer.valid.shape, bool)) for layer in full.layers]
     assert partial.radii == full.radii and set(partial.radii.values()) != {30.0}
-    # a quarter of the columns plus two seam bands and the fusion margin (unscaled: 78 % at 640 px)
-    assert all(0.7 < warp.fraction < 0.85 for warp in partial._warps)
+    # a quarter of the columns plus two seam bands (the fusion margins are strips)
+    assert all(0.6 < warp.fraction < 0.8 for warp in partial._warps)
     for g in groups:
         assert np.array_equal(partial.render(g.images), full.render(g.images))
+    # seams held near the band edges (the temporal constraint keeps them within 16 px of the
+    # previous path) make the fusion read the margin strips
+    width = bank.grid.width
+    for formation in (partial, full):
+        for p, tracker in formation.trackers.items():
+            edge = 110 if p % 2 else -110
+            tracker._previous = np.full(bank.grid.height, round(tracker.centre_column) + edge) % width
+    assert np.array_equal(partial.render(groups[0].images), full.render(groups[0].images))
+    assert all(margin_needed(bank.overlaps[p], bank.overlaps[p].left if p % 2 else bank.overlaps[p].right,
+                             path.columns, width, partial._band, partial.fusion.read_margin)
+               for p, path in partial.last_seams.items())
