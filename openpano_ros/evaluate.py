@@ -107,14 +107,16 @@ def straight_seams(bank: ProjectionBank) -> dict[int, SeamPath]:
 
 
 def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.ndarray, str]]:
-    """Per overlap: 50/50 overlay of the two (gain-corrected) layers in the band, label."""
+    """Per overlap: 50/50 overlay of the two layers in the band (times `gains`, None: already
+    corrected), label."""
     width = bank.grid.width
     rows = band_rows(bank.grid, 60.0)
     out = []
     for o in bank.overlaps:
         cols = band_columns(o.centre_column, scaled_px(OVERLAY_HALF_PX, width), width)
-        left = warped[o.left][np.ix_(rows, cols)].astype(np.float32) * np.asarray(gains[o.left], np.float32)
-        right = warped[o.right][np.ix_(rows, cols)].astype(np.float32) * np.asarray(gains[o.right], np.float32)
+        gain_left, gain_right = (1.0, 1.0) if gains is None else (gains[o.left], gains[o.right])
+        left = warped[o.left][np.ix_(rows, cols)].astype(np.float32) * np.asarray(gain_left, np.float32)
+        right = warped[o.right][np.ix_(rows, cols)].astype(np.float32) * np.asarray(gain_right, np.float32)
         mix = cv2.addWeighted(np.clip(left, 0, 255).astype(np.uint8), 0.5,
                               np.clip(right, 0, 255).astype(np.uint8), 0.5, 0)
         e = errors.get(o.index, np.zeros(0))
@@ -154,7 +156,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.last_erp = output.erp
                 if lines_only:
                     continue
-                gains = formation.exposure.gains
+                gains = formation.last_gains  # None where the warped layers carry them
                 pose = getattr(group, 'pose', None)
                 if scene is not None and pose is not None:
                     errors = true_overlap_misalignment(bank, formation.layers, scene, pose, step=step)
@@ -259,7 +261,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
             rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps,
-                                              formation.last_seams or straight_seams(bank), gains)
+                                              formation.last_seams or straight_seams(bank), formation.last_gains)
             mine.seam_rgb.append(rgb)
             mine.ciede.append(de)
             mine.last_erp = output.erp

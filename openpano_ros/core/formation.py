@@ -200,7 +200,8 @@ class FeatherFormation:
         self.layers = self.feather.layers
         self.exposure = ExposureState(StateEstimator(bank, params))
         self.last_seams: dict = {}
-        self.last_warped: list[np.ndarray] = []
+        self.last_warped: list[np.ndarray] = []  # the last render's warped layers, gains applied
+        self.last_gains: np.ndarray | None = None  # gains still to apply to them: none
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         layers = self.feather.warp_all(images)
@@ -247,6 +248,7 @@ class SeamFormation:
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
         self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
+        self.last_gains: np.ndarray | None = None  # the exposure gains its fusion applied to them
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -367,6 +369,6 @@ class SeamFormation:
                              self.bank.overlaps, self.params.render_threads)
         seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
         self._warp_margins(images, warped, seams)
-        self.last_seams, self.last_warped = seams, warped
+        self.last_seams, self.last_warped, self.last_gains = seams, warped, gains
         return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
                            [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
