@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.baselines import BASELINES, LABELS, BaselineUnavailable, make_baseline
-from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.erp import ErpGrid, rounded_column
 from openpano_ros.core.formation import FormationParams
 from openpano_ros.core.methods import METHODS, make_formation
 from openpano_ros.core.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, band_rows, frame_summary,
@@ -47,7 +47,7 @@ from openpano_ros.core.overlap_bands import band_columns, scaled_px
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher
-from openpano_ros.core.seams import SeamPath
+from openpano_ros.core.seams import straight_seams
 from openpano_ros.core.synthetic import SceneConfig, SyntheticScene, load_or_render_sequence
 from openpano_ros.paths import default_calib
 
@@ -99,11 +99,6 @@ class MethodResult(_ContinuityAndLatency):
         return sequence_summary(self.akaze)
 
 
-def straight_seams(bank: ProjectionBank) -> dict[int, SeamPath]:
-    """Seams at the overlap centres, for methods without seam search."""
-    height, width = bank.grid.shape
-    return {o.index: SeamPath(np.full(height, int(np.floor(o.centre_column + 0.5)) % width, np.int32), 0, 0.0)
-            for o in bank.overlaps}
 
 
 def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.ndarray, str]]:
@@ -164,7 +159,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 akaze = akaze_overlap_errors(formation.last_warped, formation.layers, bank)
                 result.akaze.append(frame_summary(akaze))
                 result.worst_p90.append(worst_overlap_p90(akaze))
-                seams = formation.last_seams or straight_seams(bank)
+                seams = formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape)
                 rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps, seams, gains)
                 result.seam_rgb.append(rgb)
                 result.ciede.append(de)
@@ -261,7 +256,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
             rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps,
-                                              formation.last_seams or straight_seams(bank), formation.last_gains)
+                                              formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape), formation.last_gains)
             mine.seam_rgb.append(rgb)
             mine.ciede.append(de)
             mine.last_erp = output.erp
@@ -470,7 +465,7 @@ def seams_figure(erp: np.ndarray, seams: dict[int, np.ndarray], bank: Projection
     colours = [(0, 0, 255), (0, 200, 0), (255, 0, 0), (0, 200, 255)]
     half = int(round(scaled_px(OVERLAY_HALF_PX, width)))
     for k, overlap in enumerate(bank.overlaps):
-        c = int(np.floor(overlap.centre_column + 0.5))
+        c = rounded_column(overlap.centre_column)
         for x in ((c - half) % width, (c + half) % width):
             cv2.line(image, (x, 0), (x, image.shape[0] - 1), (200, 200, 200), 1)
         cols = seams.get(overlap.index)

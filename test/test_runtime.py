@@ -5,8 +5,6 @@ import sys
 
 import pytest
 
-from openpano_ros import runtime
-
 
 def test_tuning_shortens_the_gil_switch_interval():
     code = ('import sys\n'

@@ -41,7 +41,7 @@ import numpy as np
 from openpano_ros.core.formation import apply_gains
 from openpano_ros.core.overlap_bands import band_columns, scaled_px
 from openpano_ros.core.projection_bank import ProjectionBank
-from openpano_ros.core.seams import SeamPath
+from openpano_ros.core.seams import SeamPath, straight_seams
 
 SEAM_BAND_PX = 150.0  # half-window (at W = 1280) searched for the seam of a composite: the whole overlap
 ENBLEND_TIMEOUT_S = 120.0
@@ -194,16 +194,12 @@ class OpenCvBaseline(Baseline):
         erp = self.input.unroll(np.clip(result, 0, 255).astype(np.uint8))
         self.last_masks = [self.input.unroll(m) for m in seam_masks]
         if self.seam is None:
-            self.last_seams = _centre_seams(self.bank)
+            self.last_seams = straight_seams(self.bank.overlaps, *self.bank.grid.shape)
         else:
             self.last_seams = masks_to_seams(self.last_masks, self.bank)
         return erp
 
 
-def _centre_seams(bank: ProjectionBank) -> dict[int, SeamPath]:
-    height, width = bank.grid.shape
-    return {o.index: SeamPath(np.full(height, int(np.floor(o.centre_column + 0.5)) % width, np.int32), 0, 0.0)
-            for o in bank.overlaps}
 
 
 class EnblendBaseline(Baseline):

@@ -67,6 +67,11 @@ def rays_to_angles(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arctan2(x, z), np.arctan2(y, np.hypot(x, z))
 
 
+def rounded_column(column: float) -> int:
+    """The ERP column an overlap centre (or any fractional column) rounds to, halves up."""
+    return int(np.floor(column + 0.5))
+
+
 def wrapped_column_delta(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
     """Signed circular column displacement a - b on an ERP of `width` columns, in [-W/2, W/2)."""
     return np.mod(np.asarray(a, dtype=np.float64) - b + width / 2, width) - width / 2

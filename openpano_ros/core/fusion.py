@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from openpano_ros.core.erp import ErpGrid
+from openpano_ros.core.erp import ErpGrid, rounded_column
 from openpano_ros.core.render_threads import parallel_map, row_chunks
 
 ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in cost)
@@ -111,7 +111,7 @@ def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
     rounded: dict[int, int] = {}
     any_seam = False
     for overlap in overlaps:
-        centre = int(np.floor(overlap.centre_column + 0.5)) % width
+        centre = rounded_column(overlap.centre_column) % width
         rounded[overlap.index] = centre
         columns = _seam_columns(seams, overlap)
         if columns is None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import wrapped_pixel_distance
+from openpano_ros.core.erp import rounded_column, wrapped_pixel_distance
 from openpano_ros.core.overlap_bands import band_columns, scaled_px
 from openpano_ros.core.projection_bank import Layer, ProjectionBank
 from openpano_ros.core.radius_selection import gray
@@ -319,7 +319,7 @@ class LineContinuity:
 
     def window(self, erp: np.ndarray, overlap: int) -> tuple[np.ndarray, int, int]:
         """Grey window of band plus side zones; band start and end columns in the window."""
-        centre = int(np.floor(self.centres[overlap] + 0.5))
+        centre = rounded_column(self.centres[overlap])
         start = centre - self.half - self.margin
         cols = np.mod(np.arange(start, centre + self.half + self.margin + 1), self.width)
         grey = gray(erp)[self.rows[0]:self.rows[-1] + 1][:, cols]

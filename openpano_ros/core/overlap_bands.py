@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import wrapped_column_delta
+from openpano_ros.core.erp import rounded_column, wrapped_column_delta
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 
 REFERENCE_WIDTH = 1280
@@ -32,7 +32,7 @@ def scaled_px(pixels: float, width: int) -> float:
 def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
     """Columns round(c) - B .. round(c) + B (B = round(half_width)), increasing longitude, wrapped."""
     half = int(round(half_width))
-    start = int(np.floor(centre_column + 0.5)) - half
+    start = rounded_column(centre_column) - half
     return np.mod(np.arange(start, start + 2 * half + 1), width)
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from openpano_ros.core.erp import rounded_column
 from openpano_ros.core.fusion import ring_neighbours
 from openpano_ros.core.projection_bank import Layer, Overlap
 
@@ -57,8 +58,8 @@ def needed_masks(overlaps: Sequence[Overlap], valid_masks: Sequence[np.ndarray],
     as_right, as_left = ring
     reach, columns, cores, strips = band + margin, [], [], {}
     for camera in range(n):
-        first = int(np.floor(as_right[camera].centre_column + 0.5))
-        last = int(np.floor(as_left[camera].centre_column + 0.5))
+        first = rounded_column(as_right[camera].centre_column)
+        last = rounded_column(as_left[camera].centre_column)
         last += width if last < first else 0
         columns.append(column_span(first - reach, last + reach, width))
         core = column_span(first - band, last + band, width)
@@ -78,7 +79,7 @@ def margin_needed(overlap: Overlap, camera: int, seam_columns: np.ndarray, width
                   margin: int) -> bool:
     """Whether the fusion reads `camera` beyond the seam band of `overlap`: the seam comes within
     `margin` columns of the band edge on that camera's side."""
-    centre = int(np.floor(overlap.centre_column + 0.5))
+    centre = rounded_column(overlap.centre_column)
     offsets = np.mod(np.asarray(seam_columns) - centre + width // 2, width) - width // 2
     if camera == overlap.right:
         return int(offsets.min()) - margin < -band

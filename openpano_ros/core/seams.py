@@ -45,6 +45,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from openpano_ros.core.erp import rounded_column
+
 EDGE_NORM = 4.0 * 255.0
 GRADIENT_EPS = 32.0
 INVALID_COST = 8.0
@@ -90,13 +92,19 @@ class SeamPath:
     objective: float = float('nan')
 
 
+def straight_seams(overlaps, height: int, width: int) -> dict[int, SeamPath]:
+    """Seams at the rounded overlap centres, for methods without seam search."""
+    return {o.index: SeamPath(np.full(height, rounded_column(o.centre_column) % width, np.int32), 0, 0.0)
+            for o in overlaps}
+
+
 # ---------------------------------------------------------------------------------------------
 # bands
 
 
 def band_columns(centre_column: float, half_width: int, width: int) -> np.ndarray:
     """Absolute columns round(c) - B .. round(c) + B (wrapped), (2B+1,) int64."""
-    start = int(np.floor(centre_column + 0.5)) - half_width
+    start = rounded_column(centre_column) - half_width
     return np.mod(np.arange(start, start + 2 * half_width + 1), width)
 
 
@@ -105,7 +113,7 @@ def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np
     width = image.shape[1]
     if 2 * half_width + 1 > width:
         raise ValueError(f'band of half-width {half_width} does not fit an image {width} wide')
-    start = (int(np.floor(centre_column + 0.5)) - half_width) % width
+    start = (rounded_column(centre_column) - half_width) % width
     stop = start + 2 * half_width + 1
     if stop <= width:
         return np.ascontiguousarray(image[:, start:stop])
@@ -359,7 +367,7 @@ class SeamTracker:
         return best
 
     def _solve(self, cost: np.ndarray, half: int, adaptive: bool) -> SeamPath | None:
-        rounded = int(np.floor(self.centre_column + 0.5))
+        rounded = rounded_column(self.centre_column)
         fraction = self.centre_column - rounded
         chosen: SeamPath | None = None
         for b in self._half_widths(adaptive):  # increasing half-width

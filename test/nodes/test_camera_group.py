@@ -1,6 +1,5 @@
 """camera_group node: one stamp per group on every camera topic, CameraInfo, encodings, sources."""
 import sys
-import time
 from pathlib import Path
 
 import cv2

@@ -327,10 +327,10 @@ def test_sectors_compressed_output_and_latched_coverage(small, bank):
         _, got = _probe(graph)
         sectors = {k: [] for k in range(4)}
         infos = []
-        camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+        graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
             rate_hz=20.0, max_groups=6, wait_for_subscribers=1))))
-        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+        graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], method=DEFAULT_METHOD, sectors=4, sector_size=[64, 48], sector_fov_deg=100.0,
             publish_compressed=True) | SMALL_ERP)))
         probe = graph.nodes[0]
