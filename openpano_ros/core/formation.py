@@ -201,7 +201,7 @@ class FeatherFormation:
         self.exposure = ExposureState(StateEstimator(bank, params))
         self.last_seams: dict = {}
         self.last_warped: list[np.ndarray] = []  # the last render's warped layers, gains applied
-        self.last_gains: np.ndarray | None = None  # gains still to apply to them: none
+        self.last_gains: np.ndarray | None = None  # gains still to apply to them: none, they carry them
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         layers = self.feather.warp_all(images)
@@ -248,7 +248,7 @@ class SeamFormation:
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
         self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
-        self.last_gains: np.ndarray | None = None  # the exposure gains its fusion applied to them
+        self.last_gains: np.ndarray | None = None  # gains still to apply to them (its fusion does)
 
     # -- state ------------------------------------------------------------------------------------
     @property

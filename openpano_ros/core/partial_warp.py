@@ -6,9 +6,9 @@ and m how far beyond a seam the fusion reads (feathers and low band), and wherev
 may own the pixel is invalid (the fusion's confidence fallback reads every valid camera there).
 The core, warped before the seam search, is all of that except the m margin columns beyond each
 seam band; a margin strip is warped after the search only when the seam comes within m of that
-band edge (`margin_needed`), which a seam held near its overlap centre rarely does. That is about
-45 % of the ERP per camera. Outside, a layer buffer keeps stale values. Without a ring every
-pixel is warped.
+band edge (`margin_needed`), which a seam held near its overlap centre rarely does. The core is
+about 44 % of the ERP per camera at 1280x640. Outside, a layer buffer keeps stale values. Without
+a ring every pixel is warped.
 """
 from __future__ import annotations
 
