@@ -5,7 +5,8 @@ default) at 20 Hz, a stitcher process renders /pano/erp, and this process subscr
 and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * output rate: ERPs received per second;
   * drop %: groups published in the window without an ERP (with their stamp) at the subscriber;
-  * latency: ERP receive time minus the group stamp (capture clock), median and P95.
+  * latency: ERP receive time minus the group stamp (capture clock), median and P95;
+  * the stitcher's own render median (its last /diagnostics: the last 200 outputs).
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 """
 from __future__ import annotations
@@ -226,11 +227,12 @@ def run(args) -> int:
               f'drop {r["drop_percent"]:.2f} % ({r["groups"] - r["erps"]}/{r["groups"]}), latency median '
               f'{r["latency_median_ms"]:.1f} ms, P95 {r["latency_p95_ms"]:.1f} ms', flush=True)
     print()
-    print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms |')
-    print('|---|---|---|---|---|---|')
+    print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms |')
+    print('|---|---|---|---|---|---|---|')
     for method, r in results.items():
+        render = r['stitcher_diagnostics'].get('render_median_ms', 'n/a')
         print(f'| {method} | {r["input_rate_hz"]:.2f} | {r["output_rate_hz"]:.2f} | {r["drop_percent"]:.2f} | '
-              f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} |')
+              f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {render} |')
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
