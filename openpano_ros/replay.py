@@ -520,15 +520,177 @@ def _switch_stats(formation, state: dict) -> dict:
             'by_kind': {str(k): int(v) for k, v in Counter(str(e.kind) for e in events).items()}}
 
 
+def _power_channel(args: argparse.Namespace):
+    """The INA3221 channel to sample: --power-sysfs (must exist), else the Jetson's if present."""
+    from .power import DEFAULT_SYSFS, find_channel
+    if args.power_sysfs:
+        channel = find_channel(args.power_sysfs, args.power_label)
+        if channel is None:
+            raise ValueError(f'--power-sysfs {args.power_sysfs}: no INA3221 channel labelled '
+                             f'{args.power_label!r} (in*_label with in*_input and curr*_input)')
+        return channel
+    return find_channel(DEFAULT_SYSFS, args.power_label) if Path(DEFAULT_SYSFS).is_dir() else None
+
+
+def _check_outputs(args: argparse.Namespace, bag: Path, out: Path) -> None:
+    if out.exists():
+        raise ValueError(f'output {out} exists already (rosbag2 writers do not overwrite)')
+    if args.export:
+        seq_dir = Path(args.export) / (bag.stem if bag.is_file() else bag.name)
+        if (seq_dir / 'manifest.json').exists():
+            raise ValueError(f'{seq_dir} holds an export already (manifest.json); remove it first')
+    if args.rate is not None and not args.rate > 0:
+        raise ValueError(f'--rate must be > 0, got {args.rate}')
+
+
+def _open_reader(bag: Path):
+    reader = bag_io.open_bag(bag)
+    try:
+        reader.open()
+    except Exception as exc:
+        raise ValueError(f'cannot read bag {bag}: {exc}') from None
+    return reader
+
+
+class _GroupFeed:
+    """The bag's synchronized groups, read ahead by a thread into a small queue. The thread opens
+    the bag itself (sqlite3 objects are bound to their thread); a read failure ends the feed and
+    is kept in `fatal`, with everything before it delivered."""
+
+    def __init__(self, bag: Path, topics: list[str], settings: dict, check, errors, counters: ReadCounters,
+                 stop: threading.Event, max_groups: int) -> None:
+        self.bag, self.topics, self.settings, self.check, self.errors = bag, topics, settings, check, errors
+        self.counters, self.stop, self.max_groups = counters, stop, max_groups
+        self.fatal: list[str] = []
+        self._queue: queue.Queue = queue.Queue(maxsize=4)
+        self.thread = threading.Thread(target=self._read, name='openpano-replay-read', daemon=True)
+
+    def _put(self, item) -> bool:
+        while not self.stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _read(self) -> None:
+        try:
+            reader = _open_reader(self.bag)
+            try:
+                connections = bag_io.resolve_camera_connections(reader, self.topics, self.bag)
+                groups = bag_io.iter_image_groups(
+                    reader, self.topics, connections,
+                    tolerance_ns=round(float(self.settings['sync_tolerance_s']) * 1e9),
+                    max_pending=int(self.settings['sync_buffer']), on_error=self.errors, check=self.check,
+                    counters=self.counters, stop=self.stop.is_set)
+                for n, group in enumerate(groups, 1):
+                    self._put(group)
+                    if self.stop.is_set() or (self.max_groups and n >= self.max_groups):
+                        break
+            finally:
+                reader.close()
+        except Exception as exc:  # a broken bag: stop here, keep what was written
+            self.fatal.append(f'bag {self.bag}: reading stopped after {self.counters.groups} groups: '
+                              f'{type(exc).__name__}: {exc}')
+        finally:
+            self._put(_END)
+
+    def take(self):
+        """Next group (None at the end or on stop)."""
+        while not self.stop.is_set():
+            try:
+                item = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            return None if item is _END else item
+        return None
+
+
+class _ReplayRun:
+    """One bag through the scheduled stitcher into the sink, `--fast` or paced at `--rate`."""
+
+    def __init__(self, stitcher, sink, feed: _GroupFeed, stop: threading.Event, progress: Progress,
+                 errors: ErrorReport, export_images: bool) -> None:
+        self.stitcher, self.sink, self.feed, self.stop = stitcher, sink, feed, stop
+        self.progress, self.errors, self.export_images = progress, errors, export_images
+        self.latencies: list[float] = []
+        self.arrivals: list[float] = []
+        self.completions: list[float] = []
+        self.render_errors = 0
+        self.threads: list[threading.Thread] = [feed.thread]
+
+    def _render(self, group) -> None:
+        try:
+            output = self.stitcher.process(group)
+        except Exception as exc:
+            self.render_errors += 1
+            self.errors(BagMessageError('render', group.stamp_ns, f'rendering failed: {type(exc).__name__}: {exc}'))
+            return
+        self.latencies.append(output.latency_s)
+        self.completions.append(output.completed)
+        self.sink.put(output.group.stamp_ns, output.erp, output.group.images if self.export_images else None)
+
+    def fast(self, sync_jobs: bool) -> None:
+        """Every group in turn, as fast as possible."""
+        from .core.scheduler import Group
+        while not self.stop.is_set():
+            item = self.feed.take()
+            if item is None:
+                break
+            group = Group(item.stamp_ns, item.images)
+            self.arrivals.append(group.arrival)
+            self._render(group)
+            if sync_jobs:
+                self.stitcher.wait_for_jobs()
+            self.progress.update(len(self.arrivals))
+
+    def paced(self, rate: float) -> None:
+        """Groups arrive at `rate` into the stitcher's drop-oldest queue (a feeder thread); this
+        thread renders what it takes from the queue, as the node's render thread does."""
+        from .core.scheduler import Group
+        feeding_done = threading.Event()
+
+        def feed() -> None:
+            try:
+                due = time.monotonic()
+                while not self.stop.is_set():
+                    item = self.feed.take()
+                    if item is None:
+                        break
+                    delay = due - time.monotonic()
+                    if delay > 0 and self.stop.wait(delay):
+                        break
+                    group = Group(item.stamp_ns, item.images)
+                    self.arrivals.append(group.arrival)
+                    self.stitcher.submit(group)
+                    due = max(due + 1.0 / rate, time.monotonic())  # after a stall: on time again, no burst
+            finally:
+                feeding_done.set()
+
+        feeder = threading.Thread(target=feed, name='openpano-replay-feed', daemon=True)
+        feeder.start()
+        self.threads.append(feeder)
+        while not self.stop.is_set():
+            group = self.stitcher.queue.get(timeout=0.05)
+            if group is None:
+                if feeding_done.is_set() and len(self.stitcher.queue) == 0:
+                    break
+                continue
+            self._render(group)
+            c = self.stitcher.counters
+            self.progress.update(c.input, f'  drop {100 * c.dropped / max(c.input, 1):.1f} %')
+
+
 def replay_bag(args: argparse.Namespace) -> int:
     """Replay one bag; returns the exit code (130 when interrupted)."""
     from .core.erp import ErpGrid
     from .core.methods import make_formation
     from .core.projection_bank import RADIUS_BANK_M, ProjectionBank
     from .core.rig import load_camchain
-    from .core.scheduler import Group, ScheduledStitcher
+    from .core.scheduler import ScheduledStitcher
     from .export import DatasetExporter, _dump_json
-    from .power import DEFAULT_SYSFS, PowerSampler, find_channel
+    from .power import PowerSampler
 
     bag, out = Path(args.input), Path(args.out)
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
@@ -538,55 +700,24 @@ def replay_bag(args: argparse.Namespace) -> int:
                                                 for i, cam in enumerate(rig.cameras)]
     if len(topics) != len(rig):
         raise ValueError(f'{len(topics)} camera topics for a rig of {len(rig)} cameras ({settings["calib"]})')
-    if out.exists():
-        raise ValueError(f'output {out} exists already (rosbag2 writers do not overwrite)')
-    if args.export:
-        seq_dir = Path(args.export) / (bag.stem if bag.is_file() else bag.name)
-        if (seq_dir / 'manifest.json').exists():
-            raise ValueError(f'{seq_dir} holds an export already (manifest.json); remove it first')
-    if args.rate is not None and not args.rate > 0:
-        raise ValueError(f'--rate must be > 0, got {args.rate}')
-    channel = None
-    if args.power_sysfs:
-        channel = find_channel(args.power_sysfs, args.power_label)
-        if channel is None:
-            raise ValueError(f'--power-sysfs {args.power_sysfs}: no INA3221 channel labelled '
-                             f'{args.power_label!r} (in*_label with in*_input and curr*_input)')
-    elif Path(DEFAULT_SYSFS).is_dir():
-        channel = find_channel(DEFAULT_SYSFS, args.power_label)
+    _check_outputs(args, bag, out)
+    channel = _power_channel(args)
     navigation = _navigation(args, settings)
-
-    def open_reader():
-        reader = bag_io.open_bag(bag)
-        try:
-            reader.open()
-        except Exception as exc:
-            raise ValueError(f'cannot read bag {bag}: {exc}') from None
-        return reader
-
-    # the reader thread opens the bag again: sqlite3 objects are bound to their thread
-    reader = open_reader()
+    reader = _open_reader(bag)
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
         total = bag_io.estimate_groups(reader, connections)
     finally:
         reader.close()
-    sink = exporter = stitcher = sampler = None
+    if args.max_groups:
+        total = min(total, args.max_groups)
+    sink = exporter = stitcher = sampler = run = nav = None
     stop = _Stop()
     counters = ReadCounters()
     progress = Progress(name, 0, False)
     errors = ErrorReport(progress, name)
-    fatal: list[str] = []
-    latencies: list[float] = []
-    arrivals: list[float] = []
-    completions: list[float] = []
-    render_errors = 0
-    feeding_done = threading.Event()
     start = time.monotonic()
-    threads: list[threading.Thread] = []
     try:
-        if args.max_groups:
-            total = min(total, args.max_groups)
         grid = ErpGrid(int(settings['erp_width']), int(settings['erp_height']),
                        np.radians(float(settings['vertical_span_deg'])))
         bank = ProjectionBank(rig, grid, RADIUS_BANK_M, settings['bank_cache_dir'] or None)
@@ -598,140 +729,32 @@ def replay_bag(args: argparse.Namespace) -> int:
                                        raw=args.export_raw, fmt=args.image_format, quality=args.image_quality)
         sink = OutputSink(out, args.storage, settings, grid, png_dir=Path(args.png_dir) if args.png_dir else None,
                           image_format=args.image_format, image_quality=args.image_quality, exporter=exporter)
-        show = not args.no_progress and (args.progress or sys.stderr.isatty()) and not args.quiet
-        progress.total, progress.enabled = total, show
+        progress.total = total
+        progress.enabled = not args.no_progress and (args.progress or sys.stderr.isatty()) and not args.quiet
         stop.install()
         if channel is not None:
             sampler = PowerSampler(channel).start()
-        start = time.monotonic()
-        progress.start = start
+        start = progress.start = time.monotonic()
 
         def check(camera: int, image: np.ndarray, topic: str) -> None:
             rig.cameras[camera].check_image_shape(image.shape, topic)
 
-        prefetch: queue.Queue = queue.Queue(maxsize=4)
-
-        def read_groups(reader, conns) -> None:
-            n = 0
-            for group in bag_io.iter_image_groups(
-                    reader, topics, conns, tolerance_ns=round(float(settings['sync_tolerance_s']) * 1e9),
-                    max_pending=int(settings['sync_buffer']), on_error=errors, check=check,
-                    counters=counters, stop=stop.event.is_set):
-                while not stop.event.is_set():
-                    try:
-                        prefetch.put(group, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                n += 1
-                if stop.event.is_set() or (args.max_groups and n >= args.max_groups):
-                    break
-
-        def read() -> None:
-            try:
-                reader = open_reader()
-                try:
-                    read_groups(reader, bag_io.resolve_camera_connections(reader, topics, bag))
-                finally:
-                    reader.close()
-            except Exception as exc:  # a broken bag: stop here, keep what was written
-                fatal.append(f'bag {bag}: reading stopped after {counters.groups} groups: {type(exc).__name__}: {exc}')
-            finally:
-                while True:
-                    try:
-                        prefetch.put(_END, timeout=0.1)
-                        break
-                    except queue.Full:
-                        if stop.event.is_set():
-                            break
-
-        def take():
-            """Next group from the reader (None at the end or on stop)."""
-            while not stop.event.is_set():
-                try:
-                    item = prefetch.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                return None if item is _END else item
-            return None
-
-        reader_thread = threading.Thread(target=read, name='openpano-replay-read', daemon=True)
-        reader_thread.start()
-        threads.append(reader_thread)
-
-        def emit(output) -> None:
-            latencies.append(output.latency_s)
-            completions.append(output.completed)
-            sink.put(output.group.stamp_ns, output.erp, output.group.images if exporter is not None else None)
-
-        def render_failed(stamp: int, exc: Exception) -> None:
-            nonlocal render_errors
-            render_errors += 1
-            errors(BagMessageError('render', stamp, f'rendering failed: {type(exc).__name__}: {exc}'))
-
+        feed = _GroupFeed(bag, topics, settings, check, errors, counters, stop.event, args.max_groups)
+        run = _ReplayRun(stitcher, sink, feed, stop.event, progress, errors, exporter is not None)
+        feed.thread.start()
         if args.rate is None:  # --fast
-            while not stop.event.is_set():
-                item = take()
-                if item is None:
-                    break
-                group = Group(item.stamp_ns, item.images)
-                arrivals.append(group.arrival)
-                try:
-                    output = stitcher.process(group)
-                except Exception as exc:
-                    render_failed(item.stamp_ns, exc)
-                    continue
-                if args.sync_jobs:
-                    stitcher.wait_for_jobs()
-                emit(output)
-                progress.update(len(arrivals))
+            run.fast(args.sync_jobs)
         else:
-            period = 1.0 / args.rate
-
-            def feed() -> None:
-                try:
-                    due = time.monotonic()
-                    while not stop.event.is_set():
-                        item = take()
-                        if item is None:
-                            break
-                        delay = due - time.monotonic()
-                        if delay > 0 and stop.event.wait(delay):
-                            break
-                        group = Group(item.stamp_ns, item.images)
-                        arrivals.append(group.arrival)
-                        stitcher.submit(group)
-                        due = max(due + period, time.monotonic())  # after a stall: on time again, no burst
-                finally:
-                    feeding_done.set()
-
-            feeder = threading.Thread(target=feed, name='openpano-replay-feed', daemon=True)
-            feeder.start()
-            threads.append(feeder)
-            while not stop.event.is_set():
-                group = stitcher.queue.get(timeout=0.05)
-                if group is None:
-                    if feeding_done.is_set() and len(stitcher.queue) == 0:
-                        break
-                    continue
-                try:
-                    output = stitcher.process(group)
-                except Exception as exc:
-                    render_failed(group.stamp_ns, exc)
-                    continue
-                emit(output)
-                c = stitcher.counters
-                progress.update(c.input, f'  drop {100 * c.dropped / max(c.input, 1):.1f} %')
+            run.paced(args.rate)
     except KeyboardInterrupt:  # a second Ctrl-C, or one before the handler was installed
         stop.event.set()
         stop.signal = stop.signal or signal.SIGINT
     finally:
         stop.event.set()
-        for thread in threads:
-            thread.join(timeout=10)
-        interrupted = stop.signal is not None
-        progress.finish(len(arrivals))
-        nav = None
+        for thread in run.threads if run is not None else ():
+            if thread.is_alive():
+                thread.join(timeout=10)
+        progress.finish(len(run.arrivals) if run is not None else 0)
         try:
             if sink is not None:
                 sink.flush()
@@ -749,29 +772,52 @@ def replay_bag(args: argparse.Namespace) -> int:
                 sampler.stop()
             stop.restore()
     elapsed = time.monotonic() - start
-    if sink is None:  # interrupted before the output was opened
+    if run is None:  # interrupted before the output was opened
         print(f'{name}: interrupted before the first group', file=sys.stderr)
         return 130
-
-    c = stitcher.counters
-    fast = args.rate is None
-    n_input = len(arrivals)
+    interrupted = stop.signal is not None
+    stats = _replay_stats(args, settings, bag, out, run, formation, connections, grid, counters, errors,
+                          sampler, nav, elapsed, interrupted)
+    if args.stats:
+        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+        _dump_json(Path(args.stats), stats)
+    if exporter is not None:
+        _finish_export(exporter, args, settings, bag, counters, stats, nav, interrupted)
     written = sink.written
+    if not args.quiet:
+        _print_summary(bag, out, stats, counters)
+    args._stats = stats
+    if interrupted:
+        print(f'{name}: interrupted: {written} ERPs written, {out} closed', file=sys.stderr)
+        return 130
+    if run.feed.fatal:
+        raise ValueError(f'{run.feed.fatal[0]} ({written} ERPs written to {out})')
+    return 0
+
+
+def _replay_stats(args, settings: dict, bag: Path, out: Path, run: _ReplayRun, formation, connections, grid,
+                  counters: ReadCounters, errors: ErrorReport, sampler, nav, elapsed: float,
+                  interrupted: bool) -> dict:
+    """The statistics JSON of one replay."""
+    c = run.stitcher.counters
+    fast = args.rate is None
+    n_input = len(run.arrivals)
     dropped = 0 if fast else c.dropped
     state = formation.state()
-    stats = {
+    written = run.sink.written
+    return {
         'input_bag': str(bag), 'output_bag': str(out), 'storage': args.storage,
         'method': settings['method'], 'mode': 'fast' if fast else 'rate', 'rate_hz': args.rate,
         'camera_topics': [c_.topic for conns in connections for c_ in conns[:1]],
         'erp_size': [grid.width, grid.height],
         'groups': {**counters.as_dict(), 'input': n_input, 'processed': c.processed,
-                   'written': written, 'render_errors': render_errors},
-        'input_rate_hz': _rate(arrivals),
-        'output_rate_hz': _rate(completions),
+                   'written': written, 'render_errors': run.render_errors},
+        'input_rate_hz': _rate(run.arrivals),
+        'output_rate_hz': _rate(run.completions),
         'drop_percent': 100.0 * dropped / n_input if n_input else 0.0,
         'dropped': dropped,
         'late': int(c.late), 'late_after_s': float(settings['late_after_s']),
-        'latency_ms': _percentiles_ms(latencies),
+        'latency_ms': _percentiles_ms(run.latencies),
         'radius_switches': _switch_stats(formation, state),
         'radii': {str(k): float(v) for k, v in state.get('radii', {}).items()},
         'jobs': {'submitted': c.jobs_submitted, 'accepted': c.jobs_accepted, 'failed': c.jobs_failed},
@@ -782,41 +828,35 @@ def replay_bag(args: argparse.Namespace) -> int:
         'errors': {'count': sum(errors.by_topic.values()), 'by_topic': dict(errors.by_topic),
                    'first': errors.first},
         'interrupted': interrupted,
-        'fatal': fatal[0] if fatal else None,
+        'fatal': run.feed.fatal[0] if run.feed.fatal else None,
     }
-    if args.stats:
-        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
-        _dump_json(Path(args.stats), stats)
-    if exporter is not None:
-        nav_rows = None
-        if nav is not None:
-            from .associate import write_nav_csv
-            write_nav_csv(str(exporter.nav_path), nav)
-            nav_rows = len(nav)
-        counts = {'groups': counters.groups, 'incomplete': counters.incomplete, 'skipped': counters.skipped,
-                  'errors': counters.errors, 'dropped': dropped, 'erp': written}
-        params = {**settings, 'mode': stats['mode'], 'rate_hz': args.rate, 'sync_jobs': args.sync_jobs,
-                  'storage': args.storage}
-        exporter.finish(bag=bag, method=settings['method'], parameters=params, counts=counts, stats=stats,
-                        nav_rows=nav_rows, interrupted=interrupted)
+
+
+def _finish_export(exporter, args, settings: dict, bag: Path, counters: ReadCounters, stats: dict, nav,
+                   interrupted: bool) -> None:
+    nav_rows = None
+    if nav is not None:
+        from .associate import write_nav_csv
+        write_nav_csv(str(exporter.nav_path), nav)
+        nav_rows = len(nav)
+    counts = {'groups': counters.groups, 'incomplete': counters.incomplete, 'skipped': counters.skipped,
+              'errors': counters.errors, 'dropped': stats['dropped'], 'erp': stats['groups']['written']}
+    params = {**settings, 'mode': stats['mode'], 'rate_hz': args.rate, 'sync_jobs': args.sync_jobs,
+              'storage': args.storage}
+    exporter.finish(bag=bag, method=settings['method'], parameters=params, counts=counts, stats=stats,
+                    nav_rows=nav_rows, interrupted=interrupted)
+
+
+def _print_summary(bag: Path, out: Path, stats: dict, counters: ReadCounters) -> None:
     lat = stats['latency_ms']
-    summary = (f'{written} ERPs from {counters.groups} groups ({counters.incomplete} incomplete, '
-               f'{counters.skipped} skipped, {stats["errors"]["count"]} errors) -> {out}')
-    if not args.quiet:
-        print(f'replay {bag}: {summary}')
-        if lat['median'] is not None:
-            rates = ', '.join(f'{k} {v:.2f} Hz' for k, v in (('input', stats['input_rate_hz']),
-                                                              ('output', stats['output_rate_hz'])) if v)
-            print(f'  {rates}; drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, latency median '
-                  f'{lat["median"]:.1f} ms p95 {lat["p95"]:.1f} ms; peak RSS {stats["peak_rss_mb"]:.0f} MB'
-                  + (f'; {stats["power"]["mean_w"]:.2f} W' if stats['power'] and stats['power']['mean_w'] else ''))
-    args._stats = stats
-    if interrupted:
-        print(f'{name}: interrupted: {written} ERPs written, {out} closed', file=sys.stderr)
-        return 130
-    if fatal:
-        raise ValueError(f'{fatal[0]} ({written} ERPs written to {out})')
-    return 0
+    print(f'replay {bag}: {stats["groups"]["written"]} ERPs from {counters.groups} groups ({counters.incomplete} '
+          f'incomplete, {counters.skipped} skipped, {stats["errors"]["count"]} errors) -> {out}')
+    if lat['median'] is not None:
+        rates = ', '.join(f'{k} {v:.2f} Hz' for k, v in (('input', stats['input_rate_hz']),
+                                                          ('output', stats['output_rate_hz'])) if v)
+        print(f'  {rates}; drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, latency median '
+              f'{lat["median"]:.1f} ms p95 {lat["p95"]:.1f} ms; peak RSS {stats["peak_rss_mb"]:.0f} MB'
+              + (f'; {stats["power"]["mean_w"]:.2f} W' if stats['power'] and stats['power']['mean_w'] else ''))
 
 
 # ---------------------------------------------------------------- many bags
