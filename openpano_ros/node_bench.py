@@ -104,7 +104,7 @@ class Probe:
         from sensor_msgs.msg import Image
         from std_msgs.msg import Header
 
-        from openpano_ros.nodes.camera_group import qos
+        from openpano_ros.nodes.common import qos
         self.ctx = rclpy.Context()
         self.ctx.init()
         self.node = Node('openpano_bench_probe', context=self.ctx)

@@ -17,27 +17,21 @@ Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible)
 from __future__ import annotations
 
 import os
-import sys
 import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
-from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from openpano_ros import conversions
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.nodes import camera_sources
+from openpano_ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.paths import default_calib
-from openpano_ros.runtime import tune_for_large_frames
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
 FOURUP_LAYOUTS = ('1x4', '2x2')
@@ -79,75 +73,6 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
 
 
 # ---------------------------------------------------------------- shared node helpers
-
-def declare_parameters(node: Node, table: dict) -> dict:
-    """Declare every parameter with its description; returns name -> value ([] for unset lists)."""
-    values = {}
-    for name, (default, description) in table.items():
-        descriptor = ParameterDescriptor(description=description)
-        if isinstance(default, list) and not default:
-            node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor)
-        else:
-            node.declare_parameter(name, default, descriptor)
-        values[name] = get_parameter(node, name)
-    return values
-
-
-def get_parameter(node: Node, name: str):
-    try:
-        value = node.get_parameter(name).value
-    except rclpy.exceptions.ParameterUninitializedException:
-        return []
-    return list(value) if isinstance(value, (list, tuple)) or type(value).__name__ == 'array' else value
-
-
-def reliability_policy(name: str) -> ReliabilityPolicy:
-    try:
-        return {'reliable': ReliabilityPolicy.RELIABLE, 'best_effort': ReliabilityPolicy.BEST_EFFORT}[name]
-    except KeyError:
-        raise ValueError(f"reliability must be 'reliable' or 'best_effort', got {name!r}") from None
-
-
-def qos(reliability: str = 'reliable', depth: int = 2, transient_local: bool = False) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, int(depth)),
-                      reliability=reliability_policy(reliability),
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local else DurabilityPolicy.VOLATILE)
-
-
-def now_ns(node: Node) -> int:
-    return node.get_clock().now().nanoseconds
-
-
-def key_values(values: dict) -> list[KeyValue]:
-    """Diagnostic key/value pairs (None -> '')."""
-    return [KeyValue(key=str(k), value='' if v is None else str(v)) for k, v in values.items()]
-
-
-def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray:
-    """A /diagnostics message of `statuses`, stamped now."""
-    return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()), status=list(statuses))
-
-
-def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
-    """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, spin until Ctrl-C,
-    clean shutdown."""
-    tune_for_large_frames()
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    executor = SingleThreadedExecutor()
-    try:
-        node = factory()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        rclpy.try_shutdown()
-
 
 # ---------------------------------------------------------------- node
 

@@ -40,7 +40,7 @@ from ..conversions import stamp_ns
 from ..core.clock_map import ClockMap, fit_gyro_clock, make_clock_map
 from ..core.mavlink_records import LiveReader, NavCollector, NavRecords, is_live_url, read_log
 from ..core.pose_association import OK, GroupNav, associate_groups
-from .camera_group import declare_parameters, diagnostic_array, key_values, run_node
+from .common import declare_parameters, diagnostic_array, key_values, run_node
 
 PARAMETERS = {  # name: (default, description)
     'mavlink_url': ('udpin:0.0.0.0:14550', 'MAVLink source: udpin:/udpout:/tcp: URL, serial '

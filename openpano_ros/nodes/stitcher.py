@@ -50,8 +50,7 @@ from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher
 from openpano_ros.core.sectors import SectorSampler
-from openpano_ros.nodes.camera_group import (declare_parameters, diagnostic_array, key_values, now_ns, qos,
-                                             run_node)
+from openpano_ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.paths import default_calib
 
 DEFAULT_METHOD = 'ours' if 'ours' in METHODS else 'fixed_feather'

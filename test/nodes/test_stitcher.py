@@ -23,7 +23,8 @@ from openpano_ros.core.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.methods import METHODS, make_formation  # noqa: E402
 from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
 from openpano_ros.core.scheduler import Group, ScheduledStitcher  # noqa: E402
-from openpano_ros.nodes.camera_group import CameraGroup, qos  # noqa: E402
+from openpano_ros.nodes.camera_group import CameraGroup  # noqa: E402
+from openpano_ros.nodes.common import qos  # noqa: E402
 from openpano_ros.nodes.stitcher import DEFAULT_METHOD, PARAMETERS, Stitcher, split_fourup  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
