@@ -67,6 +67,14 @@ def rays_to_angles(rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arctan2(x, z), np.arctan2(y, np.hypot(x, z))
 
 
+REFERENCE_WIDTH = 1280  # the paper's ERP width: pixel parameters are given at this width
+
+
+def scaled_px(pixels: float, width: int) -> float:
+    """A length given in pixels of a 1280-wide ERP, on an ERP `width` columns wide."""
+    return pixels * width / REFERENCE_WIDTH
+
+
 def rounded_column(column: float) -> int:
     """The ERP column an overlap centre (or any fractional column) rounds to, halves up."""
     return int(np.floor(column + 0.5))

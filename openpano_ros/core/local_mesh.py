@@ -33,9 +33,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import wrapped_column_delta
-
-REFERENCE_WIDTH = 1280
+from openpano_ros.core.erp import REFERENCE_WIDTH, wrapped_column_delta
 
 
 @dataclass(frozen=True)

@@ -12,21 +12,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import rounded_column, wrapped_column_delta
+from openpano_ros.core.erp import rounded_column, scaled_px, wrapped_column_delta
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
-
-REFERENCE_WIDTH = 1280
 
 
 @dataclass(frozen=True)
 class BandParams:
     half_width_px: float = 72.0
     transition_px: float = 12.0
-
-
-def scaled_px(pixels: float, width: int) -> float:
-    """A length given in pixels of a 1280-wide ERP, on an ERP `width` columns wide."""
-    return pixels * width / REFERENCE_WIDTH
 
 
 def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
