@@ -37,7 +37,8 @@ GAIN_TOLERANCE = 0.005  # gains closer to 1 than this are not applied
 
 @dataclass(frozen=True)
 class FormationParams:
-    """Shared settings of every method (paper's frozen values as defaults)."""
+    """Shared settings of every method (paper's frozen values as defaults; pixel lengths are given
+    at 1280 ERP columns and scaled to the bank's ERP width by the formations)."""
 
     static_gains: tuple[tuple[float, float, float], ...] | None = None  # per-camera colour calibration
     temporal_policy: str = 'ours'  # immediate | two_confirmation | ours
@@ -103,7 +104,7 @@ class StateEstimator:
         self.selector = None
         if spec is not None and spec.radius_mode != 'fixed':
             self.selector = RadiusSelector(bank.rig, bank, params.radius,
-                                           cost_fn=partial(seam_cost, params=params.seams))
+                                           cost_fn=partial(seam_cost, params=params.seams.scaled_to(bank.grid.width)))
             self.selector.prepare()
 
     def __reduce__(self):
@@ -235,8 +236,10 @@ class SeamFormation:
         self.n = len(bank.rig)
         self.estimator = StateEstimator(bank, params, spec)
         self.exposure = ExposureState(self.estimator)
-        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion, threads=params.render_threads)
-        self.trackers = {o.index: SeamTracker.for_overlap(o, bank.grid.width, params.seams) for o in bank.overlaps}
+        width = bank.grid.width
+        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion.scaled_to(width), threads=params.render_threads)
+        seams = params.seams.scaled_to(width)
+        self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams) for o in bank.overlaps}
         keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
         self.states = RadiusStates(params.temporal_policy, keys)
         self.selector = self.estimator.selector

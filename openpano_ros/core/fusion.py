@@ -40,13 +40,13 @@ same result). One instance keeps its buffers, so it serves one caller at a time.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from numba import njit
 
-from openpano_ros.core.erp import ErpGrid, rounded_column
+from openpano_ros.core.erp import ErpGrid, rounded_column, scaled_px
 from openpano_ros.core.render_threads import parallel_map, row_chunks
 
 ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in cost)
@@ -54,7 +54,8 @@ ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in
 
 @dataclass(frozen=True)
 class FusionParams:
-    """Frozen two-band settings of the paper (Sec. IV-B)."""
+    """Frozen two-band settings of the paper (Sec. IV-B); lengths in pixels of a 1280-wide ERP (see
+    `scaled_to`)."""
 
     sigma: float = 8.0  # low-pass G_sigma (px)
     wide_feather: float = 16.0  # low-band feather width (px)
@@ -67,6 +68,13 @@ class FusionParams:
             raise ValueError('sigma and feather widths must be positive')
         if self.low_band_scale < 1:
             raise ValueError('low_band_scale must be >= 1')
+
+    def scaled_to(self, width: int) -> 'FusionParams':
+        """The same angular settings on an ERP `width` columns wide: sigma, both feathers and the
+        low-band reduction scale with the width."""
+        return replace(self, sigma=scaled_px(self.sigma, width), wide_feather=scaled_px(self.wide_feather, width),
+                       narrow_feather=scaled_px(self.narrow_feather, width),
+                       low_band_scale=max(1, round(scaled_px(self.low_band_scale, width))))
 
 
 # ---------------------------------------------------------------------------------------------

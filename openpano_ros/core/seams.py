@@ -39,13 +39,13 @@ temporal term.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from numba import njit
 
-from openpano_ros.core.erp import rounded_column
+from openpano_ros.core.erp import rounded_column, scaled_px
 
 EDGE_NORM = 4.0 * 255.0
 GRADIENT_EPS = 32.0
@@ -55,7 +55,8 @@ ROBUST_PERCENTILE = 90.0
 
 @dataclass(frozen=True)
 class SeamParams:
-    """Frozen seam settings of the paper (Sec. IV-B)."""
+    """Frozen seam settings of the paper (Sec. IV-B); lengths in pixels of a 1280-wide ERP (see
+    `scaled_to`)."""
 
     half_width: int = 72  # B_s of per-seam search
     adaptive_half_widths: tuple[int, ...] = (72, 120)  # B_s candidates of the adaptive search
@@ -79,6 +80,17 @@ class SeamParams:
             raise ValueError('seam half-widths must be positive')
         if self.max_row_step < 0 or self.max_frame_step < 0:
             raise ValueError('seam step limits must be non-negative')
+
+    def scaled_to(self, width: int) -> 'SeamParams':
+        """The same angular settings on an ERP `width` columns wide: band half-widths, the
+        frame-to-frame step, the smoothing sigma and the max-filter radii scale with the width
+        (the row step |s_y - s_{y-1}| is a slope and stays)."""
+        def px(value: float, least: int = 1) -> int:
+            return max(least, round(scaled_px(value, width)))
+        return replace(self, half_width=px(self.half_width),
+                       adaptive_half_widths=tuple(px(b) for b in self.adaptive_half_widths),
+                       max_frame_step=px(self.max_frame_step, 0), smooth_sigma=scaled_px(self.smooth_sigma, width),
+                       max_radius_x=px(self.max_radius_x, 0), max_radius_y=px(self.max_radius_y, 0))
 
 
 @dataclass(frozen=True)

@@ -130,3 +130,10 @@ def test_render_threads_do_not_change_the_erp(rig, bank):
         erps[threads] = [formation.render(g.images).copy() for g in groups]
     assert any(r != 30.0 for r in formation.radii.values())  # layers other than the base ones
     assert all(np.array_equal(a, b) for a, b in zip(erps[1], erps[2]))
+
+
+def test_formations_scale_seam_and_fusion_lengths_to_their_erp(bank):
+    formation = make_formation('ours', bank)  # a 640-wide bank: half the paper's pixel lengths
+    assert bank.grid.width == 640
+    assert {t.band_half_width(True) for t in formation.trackers.values()} == {60}
+    assert formation.fusion.params.sigma == 4.0 and formation.params.fusion.sigma == 8.0

@@ -213,3 +213,10 @@ def test_threads_do_not_change_the_result(with_seams):
     assert np.array_equal(threaded(layers, masks, seams, overlaps, ring_confidence(masks), gains), expected)
     for a, b in zip(single.weights(masks, seams, overlaps), threaded.weights(masks, seams, overlaps)):
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_params_scale_with_the_erp_width():
+    params = FusionParams()
+    assert params.scaled_to(1280) == params
+    half = params.scaled_to(640)
+    assert (half.sigma, half.wide_feather, half.narrow_feather, half.low_band_scale) == (4.0, 8.0, 1.5, 2)

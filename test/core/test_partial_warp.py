@@ -45,8 +45,8 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
             formation.accept(formation.radius_job(Group(g.stamp_ns, g.images, index=k))(), k)
     full._warps = [PartialWarp(layer, np.ones(layer.valid.shape, bool)) for layer in full.layers]
     assert partial.radii == full.radii and set(partial.radii.values()) != {30.0}
-    # a quarter of the columns plus two seam bands (the fusion margins are strips)
-    assert all(0.6 < warp.fraction < 0.8 for warp in partial._warps)
+    # a quarter of the columns plus two seam bands (the fusion margins are strips), at any ERP width
+    assert all(0.38 < warp.fraction < 0.5 for warp in partial._warps)
     for g in groups:
         assert np.array_equal(partial.render(g.images), full.render(g.images))
     # seams held near the band edges (the temporal constraint keeps them within 16 px of the
@@ -54,7 +54,7 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
     width = bank.grid.width
     for formation in (partial, full):
         for p, tracker in formation.trackers.items():
-            edge = 110 if p % 2 else -110
+            edge = partial._band - 10 if p % 2 else 10 - partial._band
             tracker._previous = np.full(bank.grid.height, round(tracker.centre_column) + edge) % width
     assert np.array_equal(partial.render(groups[0].images), full.render(groups[0].images))
     assert all(margin_needed(bank.overlaps[p], bank.overlaps[p].left if p % 2 else bank.overlaps[p].right,

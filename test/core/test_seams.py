@@ -225,3 +225,13 @@ def test_robust_path_cost_is_the_mean_winsorized_at_the_90th_percentile(rows):
     expected = np.minimum(values, np.percentile(values, 90)).mean()
     assert robust_path_cost(cost, offsets) == pytest.approx(float(expected), abs=1e-7)
     assert robust_path_cost(cost, offsets) <= values.mean() + 1e-7
+
+
+def test_params_scale_with_the_erp_width():
+    params = SeamParams()
+    assert params.scaled_to(1280) == params
+    double = params.scaled_to(2560)
+    assert (double.half_width, double.adaptive_half_widths, double.max_frame_step) == (144, (144, 240), 32)
+    assert (double.smooth_sigma, double.max_radius_x, double.max_radius_y) == (8.0, 36, 12)
+    assert (double.max_row_step, double.lambda_c, double.w_max) == (2, 0.10, 0.35)  # a slope and weights
+    assert params.scaled_to(100).half_width == 6 and params.scaled_to(10).half_width == 1
