@@ -6,7 +6,9 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * output rate: ERPs received per second;
   * drop %: groups published in the window without an ERP (with their stamp) at the subscriber;
   * latency: ERP receive time minus the group stamp (capture clock), median and P95;
-  * the stitcher's own render median (its last /diagnostics: the last 200 outputs).
+  * the stitcher's own render median (its last /diagnostics: the last 200 outputs) and its counts
+    over the window (input, published, dropped, late, incomplete, skipped), which tell a drop in
+    the stitcher's queue from an image or ERP lost on the way.
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 """
 from __future__ import annotations
@@ -26,6 +28,8 @@ import numpy as np
 from openpano_ros.conversions import parse_image, stamp_ns
 from openpano_ros.paths import default_calib
 from openpano_ros.runtime import tune_for_large_frames
+
+WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups')
 
 
 def register(subparsers) -> None:
@@ -180,9 +184,11 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         time.sleep(0.1)
     time.sleep(warmup)
     t0 = time.monotonic()
+    before = dict(probe.diagnostics)
     time.sleep(seconds)
     t1 = time.monotonic()
     time.sleep(1.0)  # ERPs of the window's last groups still in flight
+    after = dict(probe.diagnostics)
     groups = [s for t, s in list(probe.groups) if t0 <= t < t1]
     wanted = set(groups)
     erps = list(probe.erps)
@@ -197,7 +203,10 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         'drop_percent': 100.0 * (1 - len(matched) / len(groups)) if groups else float('nan'),
         'latency_median_ms': float(np.median(latency_ms)) if latency_ms.size else float('nan'),
         'latency_p95_ms': float(np.percentile(latency_ms, 95)) if latency_ms.size else float('nan'),
-        'stitcher_diagnostics': dict(probe.diagnostics),
+        'stitcher_diagnostics': after,
+        # the stitcher's own counts over the window (its diagnostics come once a second)
+        'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
+                            if key in after and key in before},
     }
 
 
@@ -226,6 +235,9 @@ def run(args) -> int:
         print(f'   output {r["output_rate_hz"]:.2f} Hz (input {r["input_rate_hz"]:.2f} Hz), '
               f'drop {r["drop_percent"]:.2f} % ({r["groups"] - r["erps"]}/{r["groups"]}), latency median '
               f'{r["latency_median_ms"]:.1f} ms, P95 {r["latency_p95_ms"]:.1f} ms', flush=True)
+        if r['stitcher_window']:
+            print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
+                  flush=True)
     print()
     print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms |')
     print('|---|---|---|---|---|---|---|')
