@@ -1,6 +1,7 @@
 """What the three nodes share: parameter tables, QoS profiles, diagnostics and main()."""
 from __future__ import annotations
 
+import gc
 import sys
 from collections.abc import Callable
 
@@ -64,15 +65,27 @@ def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray
     return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()), status=list(statuses))
 
 
+def freeze_startup_objects() -> None:
+    """Move everything alive now (modules, JIT code, the node's tables) out of the cyclic garbage
+    collector's view, so a full collection scans only what came later. Measured in the stitcher
+    under `bench-nodes`: full collections of 19-55 ms while rendering (they hold the GIL: the
+    render thread and the callbacks stop), 0.3 ms after freezing. Frozen objects are never
+    collected, so what is replaced later (a formation after a method change) is freed only by
+    reference counting."""
+    gc.collect()
+    gc.freeze()
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
-    """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, spin until Ctrl-C,
-    clean shutdown."""
+    """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, the node, its
+    start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown."""
     tune_for_large_frames()
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     executor = SingleThreadedExecutor()
     try:
         node = factory()
+        freeze_startup_objects()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

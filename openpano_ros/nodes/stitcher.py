@@ -50,7 +50,8 @@ from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher
 from openpano_ros.core.sectors import SectorSampler
-from openpano_ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
+from openpano_ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,
+                                      now_ns, qos, run_node)
 from openpano_ros.paths import default_calib
 
 DEFAULT_METHOD = 'ours' if 'ours' in METHODS else 'fixed_feather'
@@ -58,6 +59,7 @@ INPUT_MODES = ('separate', 'fourup')
 FOURUP_LAYOUTS = ('1x4', '2x2')
 RUNTIME_PARAMETERS = ('method', 'publish_compressed', 'jpeg_quality')
 WINDOW = 200  # outputs kept for rate / latency statistics
+FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
 
 PARAMETERS = {  # name: (default, description); [] = string list, unset by default
     'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
@@ -289,6 +291,8 @@ class Stitcher(Node):
                 out = self.scheduler.process_next(timeout=0.1)
                 if out is not None:
                     self._publish(out)
+                    if self.published == FREEZE_AFTER:  # warm: the JIT code and first jobs exist now
+                        freeze_startup_objects()
             except Exception as exc:  # keep rendering later groups
                 if self._stop.is_set() or not self.context.ok():
                     return  # shutting down (Ctrl-C): publishing into a closed context

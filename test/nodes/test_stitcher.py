@@ -25,6 +25,7 @@ from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank  # n
 from openpano_ros.core.scheduler import Group, ScheduledStitcher  # noqa: E402
 from openpano_ros.nodes.camera_group import CameraGroup  # noqa: E402
 from openpano_ros.nodes.common import qos  # noqa: E402
+from openpano_ros.nodes import stitcher as stitcher_module  # noqa: E402
 from openpano_ros.nodes.stitcher import DEFAULT_METHOD, PARAMETERS, Stitcher, split_fourup  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
@@ -356,3 +357,11 @@ def test_sectors_compressed_output_and_latched_coverage(small, bank):
     mask = conversions.msg_to_image(coverage[0])
     np.testing.assert_array_equal(mask, bank.coverage())
     assert mask.max() >= 2 and coverage[0].encoding == 'mono8'
+
+
+def test_startup_objects_are_frozen_once_when_warm(small, monkeypatch):
+    calls = []
+    monkeypatch.setattr(stitcher_module, 'FREEZE_AFTER', 3)
+    monkeypatch.setattr(stitcher_module, 'freeze_startup_objects', lambda: calls.append(len(calls)))
+    _, _, stitcher = _run_pipeline(small, {}, {})
+    assert stitcher.published == 12 and calls == [0]
