@@ -69,13 +69,10 @@ def _spawn(module: str, params: dict, extra: list[str] = ()) -> subprocess.Popen
     return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
 
 
-def _stop(procs: list[subprocess.Popen]) -> None:
-    """Ctrl-C to every process at once (the stitcher does not outlive its cameras and warn), then
-    wait; a process that does not exit within 10 s is killed."""
-    running = [proc for proc in procs if proc.poll() is None]
-    for proc in running:
+def _stop(proc: subprocess.Popen) -> None:
+    """Ctrl-C, then wait; a process that does not exit within 10 s is killed."""
+    if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
-    for proc in running:
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
@@ -173,7 +170,9 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
         return measure(probe, args.seconds, args.warmup,
                        alive=lambda: stitcher.poll() is None and camera.poll() is None)
     finally:
-        _stop([proc for proc in (camera, stitcher) if proc is not None])
+        for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
+            if proc is not None:
+                _stop(proc)
 
 
 def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
