@@ -99,8 +99,6 @@ class MethodResult(_ContinuityAndLatency):
         return sequence_summary(self.akaze)
 
 
-
-
 def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.ndarray, str]]:
     """Per overlap: 50/50 overlay of the two layers in the band (times `gains`, None: already
     corrected), label."""
@@ -255,8 +253,9 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             gains = formation.exposure.gains.copy()
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
-            rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps,
-                                              formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape), formation.last_gains)
+            seams = formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape)
+            rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps, seams,
+                                              formation.last_gains)
             mine.seam_rgb.append(rgb)
             mine.ciede.append(de)
             mine.last_erp = output.erp
