@@ -36,14 +36,13 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.baselines import BASELINES, LABELS, BaselineUnavailable, make_baseline
-from openpano_ros.core.erp import ErpGrid, rounded_column, scaled_px
+from openpano_ros.core.erp import ErpGrid, band_columns, rounded_column, scaled_px
 from openpano_ros.core.formation import FormationParams
 from openpano_ros.core.methods import METHODS, make_formation
 from openpano_ros.core.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, band_rows, frame_summary,
                                       nan_median, policy_ablation, pooled_continuity,
                                       radius_depth_error, replay_policies, seam_colour_differences,
                                       sequence_summary, true_overlap_misalignment, worst_overlap_p90)
-from openpano_ros.core.overlap_bands import band_columns
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.rig import load_camchain
 from openpano_ros.core.scheduler import Group, ScheduledStitcher

@@ -38,9 +38,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import scaled_px
+from openpano_ros.core.erp import band_columns, scaled_px
 from openpano_ros.core.formation import apply_gains
-from openpano_ros.core.overlap_bands import band_columns
 from openpano_ros.core.projection_bank import ProjectionBank
 from openpano_ros.core.seams import SeamPath, straight_seams
 

@@ -80,6 +80,14 @@ def rounded_column(column: float) -> int:
     return int(np.floor(column + 0.5))
 
 
+def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
+    """Columns round(c) - B .. round(c) + B (B = round(half_width)), increasing longitude, wrapped;
+    (2B+1,) int64."""
+    half = int(round(half_width))
+    start = rounded_column(centre_column) - half
+    return np.mod(np.arange(start, start + 2 * half + 1), width)
+
+
 def wrapped_column_delta(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
     """Signed circular column displacement a - b on an ERP of `width` columns, in [-W/2, W/2)."""
     return np.mod(np.asarray(a, dtype=np.float64) - b + width / 2, width) - width / 2

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import scaled_px
-from openpano_ros.core.overlap_bands import band_columns
+from openpano_ros.core.erp import band_columns, scaled_px
 from openpano_ros.core.projection_bank import Layer, Overlap, ProjectionBank
 
 

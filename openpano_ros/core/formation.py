@@ -16,13 +16,13 @@ from functools import partial
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import ErpGrid, scaled_px
+from openpano_ros.core.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.feather import FixedFeather
 from openpano_ros.core.fusion import FusionParams, TwoBandFusion
 from openpano_ros.core.job_process import PortableJob
 from openpano_ros.core.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
-from openpano_ros.core.overlap_bands import BandParams, band_columns, compose_layer
+from openpano_ros.core.overlap_bands import BandParams, compose_layer
 from openpano_ros.core.partial_warp import PartialWarp, margin_needed, needed_masks
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 from openpano_ros.core.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate

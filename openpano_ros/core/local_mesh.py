@@ -103,7 +103,7 @@ def fit_local_mesh(pos_left: np.ndarray, pos_right: np.ndarray, band: np.ndarray
     """Gate, fit and validate the mesh of one overlap from control ERP positions (K, 2) each.
 
     `band` are the overlap band's ERP columns (contiguous modulo `width`, e.g.
-    `radius_selection.band_columns`); `height`, `width` the ERP size.
+    `erp.band_columns`); `height`, `width` the ERP size.
     """
     band = np.asarray(band, dtype=int)
     scale = width / params.reference_width

@@ -29,8 +29,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import rounded_column, scaled_px, wrapped_pixel_distance
-from openpano_ros.core.overlap_bands import band_columns
+from openpano_ros.core.erp import band_columns, rounded_column, scaled_px, wrapped_pixel_distance
 from openpano_ros.core.projection_bank import Layer, ProjectionBank
 from openpano_ros.core.radius_selection import gray
 from openpano_ros.core.synthetic import Pose, SyntheticScene

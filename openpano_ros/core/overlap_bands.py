@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import rounded_column, scaled_px, wrapped_column_delta
+from openpano_ros.core.erp import band_columns, scaled_px, wrapped_column_delta
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 
 
@@ -20,13 +20,6 @@ from openpano_ros.core.projection_bank import BASE_RADIUS_M, Layer, ProjectionBa
 class BandParams:
     half_width_px: float = 72.0
     transition_px: float = 12.0
-
-
-def band_columns(centre_column: float, half_width: float, width: int) -> np.ndarray:
-    """Columns round(c) - B .. round(c) + B (B = round(half_width)), increasing longitude, wrapped."""
-    half = int(round(half_width))
-    start = rounded_column(centre_column) - half
-    return np.mod(np.arange(start, start + 2 * half + 1), width)
 
 
 def band_profile(columns: np.ndarray, centre_column: float, width: int, params: BandParams) -> np.ndarray:

@@ -40,10 +40,10 @@ from typing import Callable, Literal
 import cv2
 import numpy as np
 
-from openpano_ros.core.erp import REFERENCE_WIDTH, ErpGrid, wrapped_column_delta, wrapped_pixel_distance
+from openpano_ros.core.erp import (REFERENCE_WIDTH, ErpGrid, band_columns, wrapped_column_delta,
+                                   wrapped_pixel_distance)
 from openpano_ros.core.projection_bank import BASE_RADIUS_M, Overlap, ProjectionBank
 from openpano_ros.core.rig import Camera, Rig
-from openpano_ros.core.overlap_bands import band_columns
 
 Source = Literal['features', 'photometric', 'none']
 CostFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]

@@ -114,12 +114,6 @@ def straight_seams(overlaps, height: int, width: int) -> dict[int, SeamPath]:
 # bands
 
 
-def band_columns(centre_column: float, half_width: int, width: int) -> np.ndarray:
-    """Absolute columns round(c) - B .. round(c) + B (wrapped), (2B+1,) int64."""
-    start = rounded_column(centre_column) - half_width
-    return np.mod(np.arange(start, start + 2 * half_width + 1), width)
-
-
 def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np.ndarray:
     """Columns round(c) - B .. round(c) + B of `image` (..., W[, C]) with wrap, as a contiguous copy."""
     width = image.shape[1]

@@ -5,9 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid, angles_to_rays, wrapped_column_delta
+from openpano_ros.core.erp import ErpGrid, angles_to_rays, band_columns, wrapped_column_delta
 from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
-from openpano_ros.core.overlap_bands import band_columns
 from openpano_ros.core.radius_selection import (RadiusParams, RadiusSelector,
                                                 mutual_matches, overlap_image_masks, radius_scores)
 from openpano_ros.core.rig import load_camchain

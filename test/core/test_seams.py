@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from openpano_ros.core.seams import (INVALID_COST, SeamParams, SeamTracker, band_columns, extract_band,
-                                     robust_path_cost, seam_cost, solve_seam)
+from openpano_ros.core.erp import band_columns
+from openpano_ros.core.seams import (INVALID_COST, SeamParams, SeamTracker, extract_band, robust_path_cost, seam_cost,
+                                     solve_seam)
 
 P = SeamParams()
 
