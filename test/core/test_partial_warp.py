@@ -49,7 +49,7 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
     assert all(0.38 < warp.fraction < 0.5 for warp in partial._warps)
     for g in groups:
         assert np.array_equal(partial.render(g.images), full.render(g.images))
-    # seams held near the band edges (the temporal constraint keeps them within 16 px of the
+    # seams held near the band edges (the temporal constraint keeps them within the frame step of the
     # previous path) make the fusion read the margin strips
     width = bank.grid.width
     for formation in (partial, full):
