@@ -30,11 +30,11 @@ setup(
     license='MIT',
     entry_points={
         'console_scripts': [
-            'openpano = openpano_ros.cli:main',
-            'camera_group = openpano_ros.nodes.camera_group:main',
-            'stitcher = openpano_ros.nodes.stitcher:main',
-            'nav_bridge = openpano_ros.nodes.nav_bridge:main',
-            'replay = openpano_ros.cli:replay_main',
+            'openpano = openpano_ros.cli.main:main',
+            'camera_group = openpano_ros.ros.nodes.camera_group:main',
+            'stitcher = openpano_ros.ros.nodes.stitcher:main',
+            'nav_bridge = openpano_ros.ros.nodes.nav_bridge:main',
+            'replay = openpano_ros.cli.main:replay_main',
         ],
     },
 )

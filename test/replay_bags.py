@@ -9,9 +9,9 @@ import yaml
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from openpano_ros import conversions
-from openpano_ros.core.rig import load_camchain
-from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.ros import conversions
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
 from openpano_ros.paths import default_calib
 
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -10,8 +10,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import replay_bags as rb  # noqa: E402
 
-from openpano_ros import bag_io  # noqa: E402
-from openpano_ros.bag_io import ReadCounters, format_stamp  # noqa: E402
+from openpano_ros.ros import bag_io  # noqa: E402
+from openpano_ros.ros.bag_io import ReadCounters, format_stamp  # noqa: E402
 
 TOPICS = [f'/c{i}/image_raw' for i in range(4)]
 

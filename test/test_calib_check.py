@@ -3,11 +3,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from openpano_ros.calib_check import coverage_shares
-from openpano_ros.cli import main
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.projection_bank import ProjectionBank
-from openpano_ros.core.rig import load_camchain
+from openpano_ros.cli.calib_check import coverage_shares
+from openpano_ros.cli.main import main
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
 
 CALIB = Path(__file__).resolve().parents[1] / 'calib' / 'openpano_rig.yaml'
 

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros import conversions as conv
-from openpano_ros.core.rig import load_camchain
+from openpano_ros.ros import conversions as conv
+from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
 
 
@@ -69,7 +69,7 @@ def test_compressed_png_is_lossless_and_jpeg_close():
 def test_field_functions_work_without_ros():
     code = ('import sys; sys.modules["rclpy"] = None; sys.modules["sensor_msgs"] = None\n'
             'import numpy as np\n'
-            'from openpano_ros.conversions import image_from_fields, decode_compressed, encode_jpeg\n'
+            'from openpano_ros.ros.conversions import image_from_fields, decode_compressed, encode_jpeg\n'
             'im = image_from_fields("bgr8", 2, 2, 6, bytes(range(12)))\n'
             'assert im[0, 0].tolist() == [2, 1, 0]\n'
             'assert decode_compressed("jpeg", encode_jpeg(np.zeros((8, 8, 3), np.uint8))).shape == (8, 8, 3)\n')
@@ -145,7 +145,7 @@ def test_camera_info_equidistant():
 
 
 def test_camera_info_other_kalibr_models():
-    from openpano_ros.core.camera_models import make_camera_model
+    from openpano_ros.core.geometry.camera_models import make_camera_model
 
     class Cam:
         pass

@@ -18,7 +18,7 @@ def small(tmp_path_factory):
 
 def test_demo_writes_erps_and_reports(small, tmp_path):
     out = tmp_path / 'demo'
-    cmd = [sys.executable, '-m', 'openpano_ros.cli', 'demo', '--seconds', '3', '--every', '5', '--out', str(out),
+    cmd = [sys.executable, '-m', 'openpano_ros.cli.main', 'demo', '--seconds', '3', '--every', '5', '--out', str(out),
            '--calib', small['calib'], '--cache-dir', small['cache'], '--groups', str(small['n_groups']),
            '--erp-width', '320', '--erp-height', '160']
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=dict(os.environ))

@@ -6,7 +6,7 @@ import shutil
 import cv2
 import pytest
 
-from openpano_ros.cli import main
+from openpano_ros.cli.main import main
 
 
 def rows(table: str) -> dict[str, list[str]]:

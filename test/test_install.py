@@ -45,7 +45,7 @@ def test_colcon_install_layout(tmp_path):
         assert (share / path).is_file(), path
     # the installed package finds its data through the ament index
     site = next(prefix.glob('lib/python3*/site-packages'))
-    code = ('import openpano_ros, openpano_ros.paths as p, openpano_ros.nodes.stitcher as s; '
+    code = ('import openpano_ros, openpano_ros.paths as p, openpano_ros.ros.nodes.stitcher as s; '
             'print(openpano_ros.__file__); print(p.default_calib()); print(p.fastdds_profile())')
     env = dict(env, AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=str(site), PYTHONNOUSERSITE='1')
     out = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path, capture_output=True, text=True,

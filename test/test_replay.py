@@ -20,10 +20,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import nav_synthetic as syn  # noqa: E402
 import replay_bags as rb  # noqa: E402
 
-from openpano_ros.bag_io import format_stamp  # noqa: E402
-from openpano_ros.cli import main  # noqa: E402
-from openpano_ros.power import PowerSampler, find_channel  # noqa: E402
-from openpano_ros.replay import Progress  # noqa: E402
+from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
+from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.cli.power import PowerSampler, find_channel  # noqa: E402
+from openpano_ros.cli.replay import Progress  # noqa: E402
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 CUSTOM = ['/rig/front_left/image', '/rig/front_right/image', '/rig/rear_right/image', '/rig/rear_left/image']
@@ -132,7 +132,7 @@ def test_sigint_leaves_a_readable_partial_bag(rig, tmp_path):
     bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
     out, png = tmp_path / 'out', tmp_path / 'png'
     env = {**os.environ, 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
-    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli', 'replay', str(bag), '--calib', str(rig['chain']),
+    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib', str(rig['chain']),
                              '--out', str(out), '--rate', '5', '--method', 'fixed_feather', '--png-dir', str(png),
                              '--stats', str(tmp_path / 'stats.json'), *SMALL],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
@@ -184,7 +184,7 @@ def test_corrupt_message_and_bad_jpeg_are_named_and_skipped(rig, tmp_path, capsy
 def test_missing_camera_topic_is_a_named_error(rig, tmp_path):
     stamps = rb.stamps(2)
     bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS[:3] + ['/wrong'], stamps, rig['images']))
-    result = subprocess.run([sys.executable, '-m', 'openpano_ros.cli', 'replay', str(bag), '--calib',
+    result = subprocess.run([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib',
                              str(rig['chain']), '--out', str(tmp_path / 'out'), *SMALL],
                             capture_output=True, text=True, cwd=REPO, timeout=120)
     assert result.returncode == 2

@@ -8,7 +8,7 @@ import pytest
 
 def test_tuning_shortens_the_gil_switch_interval():
     code = ('import sys\n'
-            'from openpano_ros.runtime import GIL_SWITCH_INTERVAL_S, tune_for_large_frames\n'
+            'from openpano_ros.core.pipeline.process_tuning import GIL_SWITCH_INTERVAL_S, tune_for_large_frames\n'
             'assert sys.getswitchinterval() == 0.005\n'
             'tune_for_large_frames()\n'
             'assert sys.getswitchinterval() == GIL_SWITCH_INTERVAL_S == 0.0005\n')
@@ -20,7 +20,7 @@ def test_large_buffers_reuse_heap_pages_after_tuning():
     """A freed 4 MB buffer comes back without fresh page faults once the allocator is tuned."""
     code = ('import resource, sys\n'
             'import numpy as np\n'
-            'from openpano_ros.runtime import reuse_freed_frames\n'
+            'from openpano_ros.core.pipeline.process_tuning import reuse_freed_frames\n'
             'if sys.argv[1] == "tuned":\n'
             '    assert reuse_freed_frames()\n'
             'def faults():\n'

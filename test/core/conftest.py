@@ -3,9 +3,9 @@ from pathlib import Path
 
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.projection_bank import ProjectionBank
-from openpano_ros.core.rig import load_camchain
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 HALF_GRID = ErpGrid(640, 320)

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.camera_models import make_camera_model
+from openpano_ros.core.geometry.camera_models import make_camera_model
 
 RES = (1280, 1088)
 EQUI = dict(camera_model='pinhole', intrinsics=[300.0, 301.0, 639.5, 543.5], distortion_model='equidistant',

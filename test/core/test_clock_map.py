@@ -8,8 +8,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.core.clock_map import ClockMap, fit_gyro_clock, make_clock_map  # noqa: E402
-from openpano_ros.core.mavlink_records import read_tlog  # noqa: E402
+from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock, make_clock_map  # noqa: E402
+from openpano_ros.core.navigation.mavlink_records import read_tlog  # noqa: E402
 
 
 @pytest.fixture(scope='module')

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid, angles_to_rays, wrapped_column_delta, wrapped_pixel_distance
+from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays, wrapped_column_delta, wrapped_pixel_distance
 
 
 def test_known_directions_land_on_their_pixels():

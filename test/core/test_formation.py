@@ -4,15 +4,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.formation import FormationParams
-from openpano_ros.core.methods import METHODS, make_formation
-from openpano_ros.core.projection_bank import RADIUS_BANK_M
-from openpano_ros.core.radius_selection import RadiusParams
-from openpano_ros.core.scheduler import Group, ScheduledStitcher
-from openpano_ros.core.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
+from openpano_ros.core.formation.radius_selection import RadiusParams
+from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
+from openpano_ros.evaluation.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
                                          SyntheticScene, load_or_render_sequence)
-from openpano_ros.evaluate import evaluate_synthetic
+from openpano_ros.evaluation.evaluate import evaluate_synthetic
 
 GRID = ErpGrid(640, 320)
 

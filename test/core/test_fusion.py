@@ -4,11 +4,11 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.fusion import (FusionParams, TwoBandFusion, fusion_weights, low_band, ownership_masks,
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.formation.fusion import (FusionParams, TwoBandFusion, fusion_weights, low_band, ownership_masks,
                                       wrapped_feather)
-from openpano_ros.core.projection_bank import Overlap
-from openpano_ros.core.seams import SeamPath
+from openpano_ros.core.geometry.projection_bank import Overlap
+from openpano_ros.core.formation.seams import SeamPath
 
 H, W, N = 160, 640, 4
 

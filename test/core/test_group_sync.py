@@ -1,7 +1,7 @@
 """Exact-stamp synchronizer: completion, ordering, bounds, tolerance, timeouts, rejection."""
 import pytest
 
-from openpano_ros.core.group_sync import GroupSynchronizer
+from openpano_ros.core.pipeline.group_sync import GroupSynchronizer
 
 MS = 1_000_000
 

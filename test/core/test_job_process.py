@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from openpano_ros.core.job_process import JobProcess, PortableJob
+from openpano_ros.core.pipeline.job_process import JobProcess, PortableJob
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ def test_paused_child_stops_and_its_job_resumes(process):
 @pytest.mark.skipif(not sys.platform.startswith('linux'), reason='Linux parent-death signal')
 def test_a_paused_child_dies_with_its_parent():
     code = ('import os\n'
-            'from openpano_ros.core.job_process import JobProcess\n'
+            'from openpano_ros.core.pipeline.job_process import JobProcess\n'
             'from test_job_process import Environment\n'
             'runner = JobProcess()\n'
             'runner.run(Environment())\n'

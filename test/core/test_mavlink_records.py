@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.core.mavlink_records import (  # noqa: E402
+from openpano_ros.core.navigation.mavlink_records import (  # noqa: E402
     LiveReader, NavCollector, euler_to_quat, frd_to_flu, iter_tlog, ned_frd_to_enu_flu,
     ned_to_enu, read_dataflash, read_log, read_tlog, ReadStats)
 

@@ -6,13 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, ciede2000, frame_summary,
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, ciede2000, frame_summary,
                                       per_output_continuity, policy_ablation, pooled_continuity, replay_policies,
                                       rgb_to_lab, seam_colour_differences, worst_overlap_p90)
-from openpano_ros.core.projection_bank import Overlap
-from openpano_ros.core.radius_selection import RadiusCandidate
-from openpano_ros.core.seams import SeamPath
+from openpano_ros.core.geometry.projection_bank import Overlap
+from openpano_ros.core.formation.radius_selection import RadiusCandidate
+from openpano_ros.core.formation.seams import SeamPath
 
 GRID = ErpGrid(640, 320)
 CENTRES = [0.0, 160.0, 320.0, 480.0]

@@ -1,11 +1,11 @@
 """Partial warps: the seam formation renders the same ERP as with full warps, from fewer pixels."""
 import numpy as np
 
-from openpano_ros.core.methods import make_formation
-from openpano_ros.core.partial_warp import PartialWarp, column_span, margin_needed, needed_masks
-from openpano_ros.core.projection_bank import Overlap
-from openpano_ros.core.scheduler import Group
-from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.core.formation.methods import make_formation
+from openpano_ros.core.formation.partial_warp import PartialWarp, column_span, margin_needed, needed_masks
+from openpano_ros.core.geometry.projection_bank import Overlap
+from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
 
 
 def test_column_span_wraps():

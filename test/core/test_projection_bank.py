@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.feather import FixedFeather, quantize_weights
-from openpano_ros.core.projection_bank import RADIUS_BANK_M, ProjectionBank
-from openpano_ros.core.rig import load_camchain
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.formation.feather import FixedFeather, quantize_weights
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 
@@ -99,7 +99,7 @@ def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
 
 @pytest.mark.parametrize('radius', [2.0, 12.0])
 def test_layer_of_the_sphere_radius_reproduces_the_true_erp(rig, radius):
-    from openpano_ros.core.synthetic import SceneConfig, SyntheticScene, render_true_erp, render_views
+    from openpano_ros.evaluation.synthetic import SceneConfig, SyntheticScene, render_true_erp, render_views
     grid = ErpGrid(320, 160)
     bank = ProjectionBank(rig, grid, radii=(radius, 30.0))
     scene = SyntheticScene(SceneConfig(kind='sphere', sphere_radius=radius))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import yaml
 
-from openpano_ros.core.rig import CalibrationError, load_camchain, rig_from_dict
+from openpano_ros.core.geometry.rig import CalibrationError, load_camchain, rig_from_dict
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 

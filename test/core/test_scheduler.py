@@ -4,7 +4,7 @@ import time
 import numpy as np
 import pytest
 
-from openpano_ros.core.scheduler import Group, GroupQueue, ScheduledStitcher
+from openpano_ros.core.pipeline.scheduler import Group, GroupQueue, ScheduledStitcher
 
 
 class ScriptedFormation:
@@ -124,8 +124,8 @@ def test_drop_accounting_with_a_slow_consumer():
 
 
 def test_process_runner_accepts_the_same_state_as_the_thread(rig, bank):
-    from openpano_ros.core.methods import make_formation
-    from openpano_ros.core.synthetic import SceneConfig, load_or_render_sequence
+    from openpano_ros.core.formation.methods import make_formation
+    from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
     groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
     radii, erps = {}, {}
     for runner in ('thread', 'process'):
@@ -151,7 +151,7 @@ def test_unknown_job_runner_is_a_clear_error():
 
 
 def test_process_runner_starts_its_job_process_before_the_first_group(bank):
-    from openpano_ros.core.methods import make_formation
+    from openpano_ros.core.formation.methods import make_formation
     stitcher = ScheduledStitcher(make_formation('ours', bank), job_runner='process')
     try:
         deadline = time.monotonic() + 10

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from openpano_ros.core.erp import ErpGrid
-from openpano_ros.core.sectors import SectorSampler
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.sectors import SectorSampler
 
 
 def _longitude_erp(grid):

@@ -1,8 +1,8 @@
 """Scripted candidate sequences against each temporal acceptance rule."""
 import pytest
 
-from openpano_ros.core.radius_selection import RadiusCandidate
-from openpano_ros.core.temporal_policy import (POLICIES, RadiusHysteresis, RadiusStates, TemporalPolicy,
+from openpano_ros.core.formation.radius_selection import RadiusCandidate
+from openpano_ros.core.formation.temporal_policy import (POLICIES, RadiusHysteresis, RadiusStates, TemporalPolicy,
                                                classify_transitions, count_switches, immediate_policy,
                                                make_policy, replay, state_switches, suppression)
 

@@ -11,7 +11,7 @@ import yaml
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
-from openpano_ros.node_bench import spin_until_shutdown
+from openpano_ros.evaluation.node_bench import spin_until_shutdown
 from openpano_ros.paths import default_calib
 
 SCALE = 0.25  # 1280x1088 -> 320x272
@@ -90,8 +90,8 @@ def black(image: np.ndarray) -> np.ndarray:
 
 def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
     """Scaled camchain and a synthetic cache shared by the node tests of one session."""
-    from openpano_ros.core import synthetic
-    from openpano_ros.core.rig import load_camchain
+    from openpano_ros.evaluation import synthetic
+    from openpano_ros.core.geometry.rig import load_camchain
     base = tmp_path_factory.getbasetemp() / 'openpano_small'
     base.mkdir(exist_ok=True)
     calib = scaled_camchain(base)

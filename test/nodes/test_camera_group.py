@@ -13,10 +13,10 @@ from std_msgs.msg import Header
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
 
-from openpano_ros import conversions  # noqa: E402
-from openpano_ros.nodes import camera_sources  # noqa: E402
-from openpano_ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
-from openpano_ros.nodes.common import qos  # noqa: E402
+from openpano_ros.ros import conversions  # noqa: E402
+from openpano_ros.ros.nodes import camera_sources  # noqa: E402
+from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
+from openpano_ros.ros.nodes.common import qos  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
 N_GROUPS = 6

@@ -20,7 +20,7 @@ from std_msgs.msg import Header
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.nodes.nav_bridge import PARAMETERS, NavBridge  # noqa: E402
+from openpano_ros.ros.nodes.nav_bridge import PARAMETERS, NavBridge  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'nav_bridge.yaml'
 

@@ -1,0 +1,71 @@
+"""`openpano calib-check CAMCHAIN`: what the stitcher will make of a calibration."""
+from __future__ import annotations
+
+import argparse
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import Rig, load_camchain
+
+# BGR colours for 0, 1, 2, 3 and 4+ cameras
+COVERAGE_COLOURS = np.array([[0, 0, 0], [40, 40, 220], [40, 200, 230], [60, 190, 60], [200, 120, 40]], np.uint8)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser('calib-check', help='check a Kalibr camchain and write an ERP coverage map')
+    parser.add_argument('camchain', help='Kalibr camchain YAML')
+    parser.add_argument('--out', default='coverage.png', help='coverage PNG to write (default: %(default)s)')
+    parser.add_argument('--width', type=int, default=1280, help='ERP width (height is width/2)')
+    parser.add_argument('--body-frame', default='auto', choices=['auto', 'imu', 'cam0'])
+    parser.set_defaults(func=run)
+
+
+def describe(rig: Rig) -> list[str]:
+    """One line per camera: model, optical axis yaw/pitch in B, centre, IMU-vs-chain disagreement."""
+    lines = [f'{rig.source}: {len(rig)} cameras, body frame from {rig.body_frame} '
+             '(B: x right, y down, z forward; yaw > 0 to the right, pitch > 0 up)']
+    for cam in rig.cameras:
+        axis = cam.axis_body
+        yaw = np.degrees(np.arctan2(axis[0], axis[2])) + 0.0
+        pitch = np.degrees(np.arcsin(np.clip(-axis[1], -1, 1))) + 0.0
+        centre = ', '.join(f'{c + 0.0:+.3f}' for c in np.round(cam.center_body, 3))
+        model = f'{cam.model.kalibr_model}/{cam.model.kalibr_distortion}'
+        line = (f'  {cam.name}: {model:18s} {cam.width}x{cam.height} fov {cam.model.fov_deg:.0f} deg  '
+                f'axis yaw {yaw:+7.2f} pitch {pitch:+6.2f} deg  centre [{centre}] m')
+        if cam.name in rig.imu_disagreement:
+            rot, trans = rig.imu_disagreement[cam.name]
+            line += f'  T_cam_imu vs chain {rot:.3f} deg / {trans * 100:.2f} cm'
+        lines.append(line + (f'  topic {cam.rostopic}' if cam.rostopic else ''))
+    return lines + [f'  warning: {w}' for w in rig.warnings]
+
+
+def coverage_shares(coverage: np.ndarray) -> list[float]:
+    """Share of ERP pixels seen by 0, 1, 2 and 3+ cameras."""
+    return [float((coverage == k).mean()) for k in range(3)] + [float((coverage >= 3).mean())]
+
+
+def coverage_image(bank: ProjectionBank) -> np.ndarray:
+    image = COVERAGE_COLOURS[np.minimum(bank.coverage(), 4)].copy()
+    for overlap in bank.overlaps:
+        column = int(round(overlap.centre_column)) % bank.grid.width
+        image[:, column] = 255
+    return image
+
+
+def run(args: argparse.Namespace) -> int:
+    rig = load_camchain(args.camchain, body_frame=args.body_frame)
+    print('\n'.join(describe(rig)))
+    bank = ProjectionBank(rig, ErpGrid(args.width, args.width // 2), radii=(30.0,))
+    shares = coverage_shares(bank.coverage())
+    print('ERP pixels seen by 0 / 1 / 2 / 3+ cameras (30 m layer): '
+          + ' / '.join(f'{100 * s:.1f} %' for s in shares))
+    for overlap in bank.overlaps:
+        print(f'  overlap {overlap.index}: cam{overlap.left} | cam{overlap.right} '
+              f'at column {overlap.centre_column:.1f}')
+    if not cv2.imwrite(args.out, coverage_image(bank)):
+        raise ValueError(f'cannot write {args.out}')
+    print(f'coverage map written to {args.out} (black 0, red 1, yellow 2, green 3, blue 4+ cameras)')
+    return 0

@@ -1,0 +1,128 @@
+"""Rendering groups with absent cameras, and a formation wrapper that routes them (ROS-free).
+
+A formation expects every camera's image; feeding black for an absent camera would average black
+into the overlaps. `DegradedRenderer` instead feathers the present cameras' 30 m layers with the
+confidence weights renormalized over the present cameras only (one cached `FixedFeather` per set of
+present cameras), with the formation's current exposure gains. Pixels seen only by absent cameras
+are black.
+
+`RoutingFormation` is what the scheduler drives: complete groups go to the method's formation,
+groups with a None image to the degraded renderer (no state jobs are made from them). It also
+swaps the method's formation between groups (`swap`), discarding results of jobs of the previous
+formation.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from openpano_ros.core.formation.feather import FixedFeather
+from openpano_ros.core.formation.formations import apply_gains
+from openpano_ros.core.pipeline.job_process import PortableJob
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, ProjectionBank
+
+
+class DegradedRenderer:
+    def __init__(self, bank: ProjectionBank, radius: float = BASE_RADIUS_M) -> None:
+        self.bank, self.radius = bank, radius
+        self._feathers: dict[tuple[int, ...], FixedFeather] = {}  # at most 2^N - 1 entries
+
+    def _feather(self, present: tuple[int, ...]) -> FixedFeather:
+        if present not in self._feathers:
+            self._feathers[present] = FixedFeather(self.bank, self.radius, present)
+        return self._feathers[present]
+
+    def weights(self, present: Sequence[int]) -> list[np.ndarray]:
+        """Float weights of the present cameras, summing to 1 wherever any of them sees."""
+        return self._feather(tuple(present)).weights
+
+    def render(self, images: Sequence[np.ndarray | None], gains: np.ndarray | None = None) -> np.ndarray:
+        present = tuple(i for i, image in enumerate(images) if image is not None)
+        if not present:
+            raise ValueError('no camera image to render')
+        feather = self._feather(present)
+        layers = feather.warp_all([images[i] for i in present])
+        if gains is not None:
+            apply_gains(layers, np.asarray(gains, np.float64)[list(present)])
+        return feather.blend(layers)
+
+
+def _complete(images: Sequence[Any]) -> bool:
+    return all(image is not None for image in images)
+
+
+class _Tagged:
+    """A job result with the generation of the formation that made the job."""
+
+    def __init__(self, generation: int, result: Any) -> None:
+        self.generation, self.result = generation, result
+
+
+@dataclass(frozen=True)
+class _TaggedJob(PortableJob):
+    """A formation's job whose result carries that formation's generation (portable if `job` is)."""
+
+    generation: int
+    job: Callable[[], Any]
+
+    def __call__(self) -> _Tagged:
+        return _Tagged(self.generation, self.job())
+
+    @property
+    def portable(self) -> bool:
+        return bool(getattr(self.job, 'portable', False))
+
+
+class RoutingFormation:
+    """Formation protocol (core.scheduler.Formation) over a swappable method formation."""
+
+    def __init__(self, formation: Any, bank: ProjectionBank) -> None:
+        self.formation = formation
+        self.degraded = DegradedRenderer(bank)
+        self.generation = 0
+        self.degraded_renders = 0
+
+    def swap(self, formation: Any) -> None:
+        """Use another formation from the next group on (call between groups, on the render thread)."""
+        self.formation = formation
+        self.generation += 1
+
+    def gains(self) -> np.ndarray | None:
+        try:
+            return np.asarray(self.formation.state()['gains'], np.float64)
+        except (AttributeError, KeyError, TypeError, ValueError):
+            return None
+
+    def render(self, images: Sequence[np.ndarray | None]) -> np.ndarray:
+        if _complete(images):
+            return self.formation.render(images)
+        self.degraded_renders += 1
+        return self.degraded.render(images, self.gains())
+
+    def _job(self, make, group):
+        if not _complete(group.images):
+            return None
+        job = make(group)
+        return None if job is None else _TaggedJob(self.generation, job)
+
+    def radius_job(self, group):
+        return self._job(self.formation.radius_job, group)
+
+    def exposure_job(self, group):
+        return self._job(self.formation.exposure_job, group)
+
+    def warm_up_job(self):
+        return getattr(self.formation, 'warm_up_job', lambda: None)()
+
+    def accept(self, result: Any, group_index: int) -> None:
+        if isinstance(result, _Tagged):
+            if result.generation != self.generation:
+                return
+            result = result.result
+        self.formation.accept(result, group_index)
+
+    def state(self) -> dict:
+        return self.formation.state()

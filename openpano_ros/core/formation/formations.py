@@ -1,0 +1,377 @@
+"""ERP formation state and per-group rendering for the method presets (see core.methods).
+
+A formation renders every group from its own images with the latest accepted state and
+creates the background jobs the scheduler runs: jobs read only their group's images and the
+read-only projection bank, and return results tagged with their source-group index; the
+formation accepts them on the render side.
+"""
+from __future__ import annotations
+
+import copy
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import partial
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.formation.exposure import ExposureCompensator, ExposureParams
+from openpano_ros.core.formation.feather import FixedFeather
+from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion
+from openpano_ros.core.pipeline.job_process import PortableJob
+from openpano_ros.core.formation.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
+from openpano_ros.core.formation.overlap_bands import BandParams, compose_layer
+from openpano_ros.core.formation.partial_warp import PartialWarp, margin_needed, needed_masks
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
+from openpano_ros.core.formation.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
+from openpano_ros.core.formation.render_threads import parallel_map
+from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.formation.seams import SeamParams, SeamTracker, seam_cost
+from openpano_ros.core.formation.temporal_policy import AcceptEvent, RadiusStates
+
+GAIN_TOLERANCE = 0.005  # gains closer to 1 than this are not applied
+
+
+@dataclass(frozen=True)
+class FormationParams:
+    """Shared settings of every method (paper's frozen values as defaults; pixel lengths are given
+    at 1280 ERP columns and scaled to the bank's ERP width by the formations)."""
+
+    static_gains: tuple[tuple[float, float, float], ...] | None = None  # per-camera colour calibration
+    temporal_policy: str = 'ours'  # immediate | two_confirmation | ours
+    exposure: ExposureParams = field(default_factory=ExposureParams)
+    bands: BandParams = field(default_factory=BandParams)
+    seams: SeamParams = field(default_factory=SeamParams)
+    fusion: FusionParams = field(default_factory=FusionParams)
+    radius: RadiusParams = field(default_factory=RadiusParams)
+    mesh: MeshParams = field(default_factory=MeshParams)
+    render_threads: int = 2  # threads one render may use (core.render_threads; same output)
+
+    def __post_init__(self) -> None:
+        if self.render_threads < 1:
+            raise ValueError(f'render_threads must be >= 1, got {self.render_threads}')
+
+
+@dataclass(frozen=True)
+class ExposureResult:
+    source_index: int
+    log_gains: np.ndarray | None
+
+
+def unit_gain(gain: np.ndarray) -> bool:
+    """A gain this close to 1 is not worth a pass over the pixels."""
+    return bool(np.all(np.abs(np.asarray(gain) - 1.0) < GAIN_TOLERANCE))
+
+
+def apply_gains(layers: Sequence[np.ndarray], gains: np.ndarray) -> None:
+    """Multiply each uint8 layer in place by its per-channel gain (saturating)."""
+    for layer, gain in zip(layers, gains):
+        if unit_gain(gain):
+            continue
+        scale = float(gain.mean()) if layer.ndim == 2 else tuple(float(g) for g in gain) + (0.0,) * (4 - len(gain))
+        cv2.multiply(layer, scale, dst=layer)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """What distinguishes the seam-based presets."""
+
+    radius_mode: str  # 'fixed' (30 m) | 'global' (one radius) | 'per_overlap'
+    adaptive_seams: bool = False  # try B_s = 72 and 120
+    mesh: bool = False  # gated local mesh
+
+
+@dataclass(frozen=True)
+class RadiusResult:
+    """A radius job's output: candidates per overlap (and meshes at the proposed radii)."""
+
+    source_index: int
+    candidates: dict[int, RadiusCandidate]
+    meshes: dict[int, tuple[float, MeshResult]]
+
+
+class StateEstimator:
+    """A formation's background estimations from one group's images and the read-only bank:
+    radius candidates (with meshes) and exposure log gains. It pickles as its recipe (rig, grid,
+    radii, parameters), so a job process rebuilds (and keeps) an equal one."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec | None = None) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
+        self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
+        self.selector = None
+        if spec is not None and spec.radius_mode != 'fixed':
+            self.selector = RadiusSelector(bank.rig, bank, params.radius,
+                                           cost_fn=partial(seam_cost, params=params.seams.scaled_to(bank.grid.width)))
+            self.selector.prepare()
+
+    def __reduce__(self):
+        bank = self.bank
+        return rebuilt_estimator, (bank.rig, bank.grid, tuple(bank.radii), bank.cache_dir, self.params, self.spec)
+
+    def radius(self, images: Sequence[np.ndarray], current: dict[int, float], index: int) -> RadiusResult:
+        candidates = self.selector.estimate(list(images), current, source_group=index)
+        meshes = {}
+        if self.spec.mesh:
+            height, width = self.bank.grid.shape
+            half = scaled_px(self.params.bands.half_width_px, width)
+            for overlap in self.bank.overlaps:
+                candidate = candidates[overlap.index]
+                if candidate.source != 'features' or candidate.matches is None:
+                    continue
+                band = band_columns(overlap.centre_column, half, width)
+                meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
+                    candidate.matches, candidate.radius, band, height, width, self.params.mesh))
+        return RadiusResult(index, candidates, meshes)
+
+    def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
+        return ExposureResult(index, self.compensator.estimate(list(images)))
+
+
+_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
+_KEPT_ESTIMATORS = 2
+
+
+def rebuilt_estimator(rig: Rig, grid: ErpGrid, radii: tuple[float, ...], cache_dir, params: FormationParams,
+                      spec: MethodSpec | None) -> StateEstimator:
+    """The estimator of this recipe, built once per process (methods on one bank share it)."""
+    key = (rig.fingerprint, grid, radii, params, spec)
+    if key not in _ESTIMATORS:
+        bank = next((e.bank for e in _ESTIMATORS.values()
+                     if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == key[:3]), None)
+        _ESTIMATORS[key] = StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
+        while len(_ESTIMATORS) > _KEPT_ESTIMATORS:
+            _ESTIMATORS.popitem(last=False)
+    _ESTIMATORS.move_to_end(key)
+    return _ESTIMATORS[key]
+
+
+@dataclass(frozen=True)
+class StateJob(PortableJob):
+    """One background estimation from one group, runnable in a job process."""
+
+    estimator: StateEstimator
+    kind: str  # 'radius' | 'exposure'
+    source_index: int
+    images: tuple[np.ndarray, ...]
+    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (radius jobs)
+
+    def __call__(self) -> RadiusResult | ExposureResult:
+        if self.kind == 'radius':
+            return self.estimator.radius(self.images, self.current, self.source_index)
+        return self.estimator.exposure(self.images, self.source_index)
+
+
+@dataclass(frozen=True)
+class EstimatorWarmUp(PortableJob):
+    """Makes a job process rebuild an estimator (its bank) before the first real job needs it."""
+
+    estimator: StateEstimator
+
+    def __call__(self) -> None:
+        return None
+
+
+class ExposureState:
+    """Accepted exposure gains shared by all methods (measured by the formation's StateEstimator)."""
+
+    def __init__(self, estimator: StateEstimator) -> None:
+        self.estimator = estimator
+        self.compensator = estimator.compensator
+
+    def job(self, group: Group) -> StateJob:
+        return StateJob(self.estimator, 'exposure', group.index, tuple(group.images))
+
+    def accept(self, result: ExposureResult) -> None:
+        self.compensator.update(result.log_gains)
+
+    @property
+    def gains(self) -> np.ndarray:
+        return self.compensator.gains
+
+
+class FeatherFormation:
+    """fixed_feather: 30 m layers, confidence feathering, shared exposure compensation."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
+        self.bank = bank
+        self.feather = FixedFeather(bank)
+        self.layers = self.feather.layers
+        self.exposure = ExposureState(StateEstimator(bank, params))
+        self.last_seams: dict = {}
+        self.last_warped: list[np.ndarray] = []  # the last render's warped layers, gains applied
+        self.last_gains: np.ndarray | None = None  # gains still to apply to them: none, they carry them
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        layers = self.feather.warp_all(images)
+        apply_gains(layers, self.exposure.gains)
+        self.last_warped = layers
+        return self.feather.blend(layers)
+
+    def radius_job(self, group: Group):
+        return None
+
+    def exposure_job(self, group: Group):
+        return self.exposure.job(group)
+
+    def warm_up_job(self) -> EstimatorWarmUp:
+        return EstimatorWarmUp(self.exposure.estimator)
+
+    def accept(self, result, group_index: int) -> None:
+        if isinstance(result, ExposureResult):
+            self.exposure.accept(result)
+
+    def state(self) -> dict:
+        """Accepted state for diagnostics: radius per overlap (m) and gains per camera."""
+        return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
+
+
+class SeamFormation:
+    """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
+        self.n = len(bank.rig)
+        self.estimator = StateEstimator(bank, params, spec)
+        self.exposure = ExposureState(self.estimator)
+        width = bank.grid.width
+        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion.scaled_to(width), threads=params.render_threads)
+        seams = params.seams.scaled_to(width)
+        self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams) for o in bank.overlaps}
+        keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
+        self.states = RadiusStates(params.temporal_policy, keys)
+        self.selector = self.estimator.selector
+        self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
+        self._mesh_trials: dict[int, np.ndarray] = {}
+        self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
+        self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
+        self._plan_warps()
+        self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
+        self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
+        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
+        self.last_gains: np.ndarray | None = None  # gains still to apply to them (its fusion does)
+
+    # -- state ------------------------------------------------------------------------------------
+    @property
+    def radii(self) -> dict[int, float]:
+        """Accepted radius per overlap."""
+        accepted = self.states.radii
+        if self.spec.radius_mode == 'global':
+            return {o.index: accepted[-1] for o in self.bank.overlaps}
+        return accepted
+
+    @property
+    def events(self) -> list[AcceptEvent]:
+        """Every accepted radius switch (for the temporal-policy ablation)."""
+        return self.states.events
+
+    def state(self) -> dict:
+        return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
+
+    def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
+        radii, flows = self.radii, self.flows if flows is None else flows
+        for camera in cameras:
+            self.layers[camera] = compose_layer(self.bank, camera, radii, flows, self.params.bands)
+        if cameras:
+            self._plan_warps()
+
+    def _plan_warps(self) -> None:
+        """Partial warps of the current layers: cores and margin strips (core.partial_warp)."""
+        cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._band,
+                                     self.fusion.read_margin)
+        self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, cores)]
+        self._margin_warps = {key: PartialWarp(self.layers[key[1]], mask) for key, mask in strips.items()}
+
+    # -- jobs (worker thread) ---------------------------------------------------------------------
+    def radius_job(self, group: Group) -> StateJob | None:
+        if self.selector is None:
+            return None
+        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
+
+    def exposure_job(self, group: Group):
+        return self.exposure.job(group)
+
+    def warm_up_job(self) -> EstimatorWarmUp:
+        return EstimatorWarmUp(self.estimator)
+
+    # -- acceptance (render thread) ---------------------------------------------------------------
+    def accept(self, result, group_index: int) -> None:
+        if isinstance(result, ExposureResult):
+            self.exposure.accept(result)
+            return
+        before = self.radii
+        if self.spec.radius_mode == 'global':
+            candidate = pooled_candidate(result.candidates, before[0] if before else BASE_RADIUS_M,
+                                         self.params.radius, self.selector.px_scale)
+            self.states.observe({-1: candidate}, group_index, result.source_index)
+        else:
+            self.states.observe(result.candidates, group_index, result.source_index)
+        after = self.radii
+        changed = {p for p in after if after[p] != before[p]}
+        for p in changed:
+            self.flows.pop(p, None)
+        for p, (radius, mesh) in result.meshes.items():
+            if after[p] != radius:
+                continue
+            if mesh.accepted:
+                self._mesh_trials[p] = mesh.flow
+            elif p in self.flows:
+                self.flows.pop(p)
+                changed.add(p)
+        self._recompose({c for o in self.bank.overlaps if o.index in changed for c in (o.left, o.right)})
+
+    # -- rendering --------------------------------------------------------------------------------
+    def _warp(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        shape = self.bank.grid.shape + images[0].shape[2:]
+        buffers = self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])
+        for warp, image, out in zip(self._warps, images, buffers):
+            warp.warp(image, out)
+        return buffers
+
+    def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict) -> None:
+        """The margin strips the fusion reads because a seam came near its band edge."""
+        width, margin = self.bank.grid.width, self.fusion.read_margin
+        for (p, camera), warp in self._margin_warps.items():
+            if margin_needed(self.bank.overlaps[p], camera, seams[p].columns, width, self._band, margin):
+                warp.warp(images[camera], warped[camera])
+
+    def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
+        left, right = overlap.left, overlap.right
+        gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
+        return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
+                              self.spec.adaptive_seams, gain_left, gain_right)
+
+    def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
+        """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005."""
+        for p, flow in list(self._mesh_trials.items()):
+            del self._mesh_trials[p]
+            overlap = self.bank.overlaps[p]
+            trial_layers = list(self.layers)
+            trial_layers[overlap.right] = compose_layer(self.bank, overlap.right, self.radii,
+                                                        {**self.flows, p: flow}, self.params.bands)
+            trial_warped = list(warped)
+            trial_warped[overlap.right] = trial_layers[overlap.right].warp(images[overlap.right])
+            without = self._seam(copy.deepcopy(self.trackers[p]), overlap, warped, self.layers, gains)
+            with_mesh = self._seam(copy.deepcopy(self.trackers[p]), overlap, trial_warped, trial_layers, gains)
+            if keep_mesh(with_mesh.cost, without.cost, self.params.mesh.keep_tolerance):
+                self.flows[p] = flow
+                self.layers[overlap.right] = trial_layers[overlap.right]
+                warped[overlap.right][:] = trial_warped[overlap.right]
+                self._plan_warps()
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        if len(images) != self.n:
+            raise ValueError(f'expected {self.n} images, got {len(images)}')
+        warped = self._warp(images)
+        gains = self.exposure.gains
+        if self._mesh_trials:
+            self._try_meshes(images, warped, gains)
+        paths = parallel_map(lambda o: self._seam(self.trackers[o.index], o, warped, self.layers, gains),
+                             self.bank.overlaps, self.params.render_threads)
+        seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
+        self._warp_margins(images, warped, seams)
+        self.last_seams, self.last_warped, self.last_gains = seams, warped, gains
+        return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
+                           [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

@@ -1,0 +1,37 @@
+"""Method presets of paper Sec. V-A, selectable by name through one name -> factory table.
+
+All presets share calibration, exposure compensation and ERP sampling:
+- fixed_feather: 30 m projection, confidence feathering, no seam search
+- fixed_radius:  30 m projection, dynamic seams (72 px), two-band fusion
+- global_radius: one radius for the whole panorama, seams (72 px), two-band fusion
+- per_seam:      one radius per overlap, seams (72 px), two-band fusion
+- ours:          per-overlap radius, adaptive seams (72/120 px), gated local mesh, two-band fusion
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from functools import partial
+
+from openpano_ros.core.formation.formations import FeatherFormation, FormationParams, MethodSpec, SeamFormation
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.pipeline.scheduler import Formation
+
+MethodFactory = Callable[[ProjectionBank, FormationParams], Formation]
+
+METHODS: dict[str, MethodFactory] = {
+    'fixed_feather': FeatherFormation,
+    'fixed_radius': partial(SeamFormation, spec=MethodSpec('fixed')),
+    'global_radius': partial(SeamFormation, spec=MethodSpec('global')),
+    'per_seam': partial(SeamFormation, spec=MethodSpec('per_overlap')),
+    'ours': partial(SeamFormation, spec=MethodSpec('per_overlap', adaptive_seams=True, mesh=True)),
+}
+
+
+def make_formation(name: str, bank: ProjectionBank, params: FormationParams | None = None) -> Formation:
+    """Build the formation of a named method; ValueError lists the known names."""
+    try:
+        factory = METHODS[name]
+    except KeyError:
+        raise ValueError(f'unknown method {name!r} (known: {", ".join(METHODS)})') from None
+    return factory(bank, params or FormationParams())

@@ -1,0 +1,397 @@
+"""Seam search in the overlap bands of adjacent cameras (paper Sec. IV-B, eqs. seam-objective and
+seam-image-cost).
+
+Overlap p of cameras `left` (smaller longitude) and `right` has its seam at one ERP column s_y per
+row inside the band [c_p - B_s, c_p + B_s] (columns wrap).  Pixels left of the seam (smaller
+longitude) belong to `left`, the seam column and pixels right of it to `right`.
+
+Image cost on the two exposure-corrected layers cut to the band (all terms dimensionless):
+
+    C = D_c + 0.75 D_s + 0.35 D_f + 0.30 D_g + 0.35 E
+
+* D_c = mean absolute RGB difference / 255;
+* D_s = G_4 * D_c, Gaussian sigma 4 px (kernel truncated at 3 sigma, border reflect);
+* D_f = max filter of D_c, horizontal/vertical radii 18/6 px (a 37 x 13 rectangular dilation);
+* D_g = |g_a - g_b| / (g_a + g_b + GRADIENT_EPS), g = 3x3 Sobel magnitude of the grey image;
+  GRADIENT_EPS = 32 (the Sobel response of an 8-grey-level step) keeps sensor noise in flat areas
+  from reading as a full gradient mismatch; D_g is in [0, 1);
+* E = min(1, max(g_a, g_b) / EDGE_NORM), EDGE_NORM = 4 * 255 = 1020, the 3x3 Sobel magnitude of a
+  full-contrast (0 -> 255) step edge.  A fixed normalisation (no per-frame percentile) keeps the
+  cost of a static scene constant over time.
+* Pixels where not both layers are valid cost INVALID_COST = 8 (more than any valid pixel can cost,
+  2.75), so the path stays in the common area whenever one exists.
+
+Dynamic programme (numba kernel, backtracking included) over rows y:
+
+    min sum_y C(y, s_y) + lambda_c d_c^2 + lambda_t d_t^2,
+    d_c = delta_W(s_y, c_p) / B_s,   d_t = delta_W(s_y, s_y^{t-1}) / (2 B_s),
+    |s_y - s_{y-1}| <= 2,  |s_y - s_y^{t-1}| <= 16 (hard: the states of row y are restricted to
+    the previous path +- 16; without a previous path neither term nor constraint applies).
+
+Adaptive search ("ours") solves B_s = 72 and 120 on the same cost image (computed once on the
+120 band; the 72 band is its centre crop, so the image cost of a pixel does not depend on B_s) and
+keeps the wide path only if its mean robust cost is at least 0.01 lower.  Mean robust cost: the
+image cost C along the path, one value per row, winsorized at its 90th percentile (values above
+the percentile are replaced by it), then averaged.  A candidate that cannot meet the temporal
+constraint (e.g. the previous path lies outside the narrow band) is infeasible and not chosen; if
+no candidate is feasible (only after a change of band geometry) the tracker restarts without the
+temporal term.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from numba import njit
+
+from openpano_ros.core.geometry.erp import rounded_column, scaled_px
+
+EDGE_NORM = 4.0 * 255.0
+GRADIENT_EPS = 32.0
+INVALID_COST = 8.0
+ROBUST_PERCENTILE = 90.0
+
+
+@dataclass(frozen=True)
+class SeamParams:
+    """Frozen seam settings of the paper (Sec. IV-B); lengths in pixels of a 1280-wide ERP (see
+    `scaled_to`)."""
+
+    half_width: int = 72  # B_s of per-seam search
+    adaptive_half_widths: tuple[int, ...] = (72, 120)  # B_s candidates of the adaptive search
+    adaptive_min_gain: float = 0.01  # wider path needs this much lower mean robust cost
+    lambda_c: float = 0.10
+    lambda_t: float = 0.20
+    max_row_step: int = 2  # |s_y - s_{y-1}|
+    max_frame_step: int = 16  # |s_y - s_y^{t-1}|
+    w_smooth: float = 0.75
+    w_max: float = 0.35
+    w_gradient: float = 0.30
+    w_edge: float = 0.35
+    smooth_sigma: float = 4.0
+    max_radius_x: int = 18
+    max_radius_y: int = 6
+    invalid_cost: float = INVALID_COST
+    robust_percentile: float = ROBUST_PERCENTILE
+
+    def __post_init__(self) -> None:
+        if self.half_width < 1 or any(b < 1 for b in self.adaptive_half_widths):
+            raise ValueError('seam half-widths must be positive')
+        if self.max_row_step < 0 or self.max_frame_step < 0:
+            raise ValueError('seam step limits must be non-negative')
+
+    def scaled_to(self, width: int) -> 'SeamParams':
+        """The same angular settings on an ERP `width` columns wide: band half-widths, the
+        frame-to-frame step, the smoothing sigma and the max-filter radii scale with the width
+        (the row step |s_y - s_{y-1}| is a slope and stays)."""
+        def px(value: float, least: int = 1) -> int:
+            return max(least, round(scaled_px(value, width)))
+        return replace(self, half_width=px(self.half_width),
+                       adaptive_half_widths=tuple(px(b) for b in self.adaptive_half_widths),
+                       max_frame_step=px(self.max_frame_step, 0), smooth_sigma=scaled_px(self.smooth_sigma, width),
+                       max_radius_x=px(self.max_radius_x, 0), max_radius_y=px(self.max_radius_y, 0))
+
+
+@dataclass(frozen=True)
+class SeamPath:
+    """One seam: absolute ERP column per row, the half-width B_s it was found with, its mean robust
+    image cost, and the total DP objective."""
+
+    columns: np.ndarray  # (H,) int32 in [0, W)
+    half_width: int
+    cost: float
+    objective: float = float('nan')
+
+
+def straight_seams(overlaps, height: int, width: int) -> dict[int, SeamPath]:
+    """Seams at the rounded overlap centres, for methods without seam search."""
+    return {o.index: SeamPath(np.full(height, rounded_column(o.centre_column) % width, np.int32), 0, 0.0)
+            for o in overlaps}
+
+
+# ---------------------------------------------------------------------------------------------
+# bands
+
+
+def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np.ndarray:
+    """Columns round(c) - B .. round(c) + B of `image` (..., W[, C]) with wrap, as a contiguous copy."""
+    width = image.shape[1]
+    if 2 * half_width + 1 > width:
+        raise ValueError(f'band of half-width {half_width} does not fit an image {width} wide')
+    start = (rounded_column(centre_column) - half_width) % width
+    stop = start + 2 * half_width + 1
+    if stop <= width:
+        return np.ascontiguousarray(image[:, start:stop])
+    return np.concatenate((image[:, start:], image[:, :stop - width]), axis=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# image cost
+
+
+@njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
+def _channel_mean(diff, channels, out):
+    """D_c from the absolute difference (H, Wb, C) uint8: channel mean / 255 into out (H, Wb)."""
+    flat = diff.ravel()
+    dst = out.ravel()
+    scale = np.float32(1.0 / (255.0 * channels))
+    for i in range(dst.size):
+        total = np.uint16(0)
+        for c in range(channels):
+            total += np.uint16(flat[channels * i + c])
+        dst[i] = np.float32(total) * scale
+
+
+@njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
+def _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, valid, w_s, w_f, w_g, w_e, invalid_cost, out):
+    height, width = dc.shape
+    inv_edge = np.float32(1.0 / EDGE_NORM)
+    eps = np.float32(GRADIENT_EPS)
+    one = np.float32(1.0)
+    for y in range(height):
+        for x in range(width):
+            ax = np.float32(gxa[y, x])
+            ay = np.float32(gya[y, x])
+            bx = np.float32(gxb[y, x])
+            by = np.float32(gyb[y, x])
+            ga = np.sqrt(ax * ax + ay * ay)
+            gb = np.sqrt(bx * bx + by * by)
+            dg = abs(ga - gb) / (ga + gb + eps)
+            edge = min(max(ga, gb) * inv_edge, one)
+            value = dc[y, x] + w_s * ds[y, x] + w_f * df[y, x] + w_g * dg + w_e * edge
+            out[y, x] = value if valid[y, x] else invalid_cost
+
+
+def _gaussian_ksize(sigma: float) -> int:
+    return 2 * int(np.ceil(3.0 * sigma)) + 1
+
+
+def seam_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray,
+              params: SeamParams = SeamParams()) -> np.ndarray:
+    """Image cost C (H, Wb) float32 of two uint8 RGB bands (H, Wb, 3); `valid_both` (H, Wb) bool."""
+    if band_a.shape != band_b.shape or band_a.shape[:2] != valid_both.shape:
+        raise ValueError(f'band shapes differ: {band_a.shape}, {band_b.shape}, {valid_both.shape}')
+    height, width = valid_both.shape
+    dc = np.empty((height, width), np.float32)
+    diff = cv2.absdiff(band_a, band_b)
+    _channel_mean(diff, diff.shape[2] if diff.ndim == 3 else 1, dc)
+    k = _gaussian_ksize(params.smooth_sigma)
+    ds = cv2.GaussianBlur(dc, (k, k), params.smooth_sigma, borderType=cv2.BORDER_REFLECT_101)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT,
+                                       (2 * params.max_radius_x + 1, 2 * params.max_radius_y + 1))
+    df = cv2.dilate(dc, kernel, borderType=cv2.BORDER_REPLICATE)
+    grey_a = cv2.cvtColor(band_a, cv2.COLOR_RGB2GRAY)
+    grey_b = cv2.cvtColor(band_b, cv2.COLOR_RGB2GRAY)
+    gxa = cv2.Sobel(grey_a, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    gya = cv2.Sobel(grey_a, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    gxb = cv2.Sobel(grey_b, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    gyb = cv2.Sobel(grey_b, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
+    out = np.empty((height, width), np.float32)
+    _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, np.ascontiguousarray(valid_both, dtype=np.bool_),
+                  np.float32(params.w_smooth), np.float32(params.w_max), np.float32(params.w_gradient),
+                  np.float32(params.w_edge), np.float32(params.invalid_cost), out)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# dynamic programme
+
+
+
+@njit(cache=True, error_model='numpy', nogil=True)
+def _seam_dp(cost, centre, half_width, lambda_c, lambda_t, max_step, prev, has_prev,
+             max_frame_step, path):
+    """Minimise the seam objective over band offsets 0..Wb-1; returns (feasible, objective).
+
+    `centre`: c_p as a (fractional) band offset; `prev`: previous path as band offsets (may lie
+    outside the band); `path` (H,) int32 receives the optimal offsets.  Accumulators are padded
+    by `max_step` infinite states on both sides, and states outside the row's temporal window
+    stay infinite, so the transition minimum needs no bounds tests.
+    """
+    height, width = cost.shape
+    inf = np.inf
+    pad = max_step
+    acc_prev = np.full(width + 2 * pad, inf)
+    acc_cur = np.full(width + 2 * pad, inf)
+    back = np.empty((height, width), np.int8)
+    inv_c = 1.0 / half_width
+    inv_t = 1.0 / (2.0 * half_width)
+    prev_lo, prev_hi = 0, -1
+    for y in range(height):
+        lo, hi = 0, width - 1
+        if has_prev:
+            lo = max(lo, prev[y] - max_frame_step)
+            hi = min(hi, prev[y] + max_frame_step)
+            if lo > hi:
+                return False, inf
+        feasible = False
+        for k in range(lo, hi + 1):
+            dcn = (k - centre) * inv_c
+            unary = cost[y, k] + lambda_c * dcn * dcn
+            if has_prev:
+                dtn = (k - prev[y]) * inv_t
+                unary += lambda_t * dtn * dtn
+            if y == 0:
+                acc_cur[k + pad] = unary
+                feasible = True
+                continue
+            # order 0, -1, +1, -2, +2, ...: ties keep the path straight
+            best = acc_prev[k + pad]
+            arg = 0
+            for d in range(1, max_step + 1):
+                v = acc_prev[k + pad - d]
+                if v < best:
+                    best = v
+                    arg = -d
+                v = acc_prev[k + pad + d]
+                if v < best:
+                    best = v
+                    arg = d
+            acc_cur[k + pad] = unary + best
+            back[y, k] = arg
+            if best < inf:
+                feasible = True
+        if not feasible:
+            return False, inf
+        for k in range(prev_lo, prev_hi + 1):  # clear the old row where it was written
+            acc_prev[k + pad] = inf
+        acc_prev, acc_cur = acc_cur, acc_prev
+        prev_lo, prev_hi = lo, hi
+    best = inf
+    arg = prev_lo
+    for k in range(prev_lo, prev_hi + 1):
+        if acc_prev[k + pad] < best:
+            best = acc_prev[k + pad]
+            arg = k
+    path[height - 1] = arg
+    for y in range(height - 1, 0, -1):
+        arg = arg + back[y, arg]
+        path[y - 1] = arg
+    return True, best
+
+
+def solve_seam(cost: np.ndarray, centre_offset: float, half_width: int, params: SeamParams = SeamParams(),
+               prev_offsets: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
+    """DP on a band cost (H, Wb): optimal path as band offsets (H,) int32 and its objective.
+
+    `centre_offset` is c_p in band coordinates, `prev_offsets` the previous path in band coordinates
+    (any integers, also outside the band).  Returns (None, inf) when the temporal constraint
+    cannot be met.
+    """
+    cost = np.asarray(cost, dtype=np.float32)
+    height = cost.shape[0]
+    path = np.empty(height, np.int32)
+    has_prev = prev_offsets is not None
+    prev = (np.ascontiguousarray(prev_offsets, dtype=np.int32) if has_prev else np.zeros(height, np.int32))
+    if prev.shape != (height,):
+        raise ValueError(f'previous path must have {height} rows, got {prev.shape}')
+    feasible, objective = _seam_dp(cost, float(centre_offset), float(half_width), float(params.lambda_c),
+                                   float(params.lambda_t), int(params.max_row_step), prev, has_prev,
+                                   int(params.max_frame_step), path)
+    return (path, float(objective)) if feasible else (None, float('inf'))
+
+
+def robust_path_cost(cost: np.ndarray, offsets: np.ndarray, percentile: float = ROBUST_PERCENTILE) -> float:
+    """Mean image cost along a path after winsorizing the per-row values at `percentile`."""
+    values = cost[np.arange(cost.shape[0]), offsets]
+    position = percentile / 100.0 * (values.size - 1)  # numpy's default (linear) percentile
+    low = int(np.floor(position))
+    high = min(low + 1, values.size - 1)
+    ordered = np.partition(values, (low, high))
+    cap = ordered[low] + (ordered[high] - ordered[low]) * (position - low)
+    return float(np.minimum(values, cap).mean())
+
+
+# ---------------------------------------------------------------------------------------------
+# tracker
+
+
+class SeamTracker:
+    """Temporal seam of one overlap (cameras `left`, `right`, bisector column `centre_column`).
+
+    Holds the previous path; `update` finds the next one under the frame-to-frame constraint.
+    Band half-widths larger than (W - 1) / 2 are clipped to fit the ERP.
+    """
+
+    def __init__(self, centre_column: float, width: int, params: SeamParams = SeamParams()) -> None:
+        self.centre_column = float(np.mod(centre_column, width))
+        self.width = int(width)
+        self.params = params
+        limit = (self.width - 1) // 2
+        self._narrow = min(params.half_width, limit)
+        self._candidates = tuple(sorted({min(b, limit) for b in params.adaptive_half_widths}))
+        self._previous: np.ndarray | None = None  # absolute columns (H,)
+
+    @classmethod
+    def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> 'SeamTracker':
+        return cls(overlap.centre_column, width, params)
+
+    @property
+    def previous(self) -> np.ndarray | None:
+        return self._previous
+
+    def reset(self) -> None:
+        self._previous = None
+
+    def _half_widths(self, adaptive: bool) -> tuple[int, ...]:
+        return self._candidates if adaptive else (self._narrow,)
+
+    def band_half_width(self, adaptive: bool) -> int:
+        """Half-width of the band `update_from_cost` expects."""
+        return max(self._half_widths(adaptive))
+
+    def update(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
+               valid_right: np.ndarray, adaptive: bool = True, gain_left=None, gain_right=None) -> SeamPath:
+        """Next seam from full ERP layers (H, W, 3) uint8 and validity masks (H, W) bool.
+
+        Optional exposure gains (scalar or RGB) are applied to the band copies before the cost.
+        """
+        half = self.band_half_width(adaptive)
+        c = self.centre_column
+        band_a = extract_band(layer_left, c, half)
+        band_b = extract_band(layer_right, c, half)
+        if gain_left is not None:
+            band_a = _apply_gain(band_a, gain_left)
+        if gain_right is not None:
+            band_b = _apply_gain(band_b, gain_right)
+        both = extract_band(valid_left, c, half) & extract_band(valid_right, c, half)
+        return self.update_from_cost(seam_cost(band_a, band_b, both, self.params), adaptive)
+
+    def update_from_cost(self, cost: np.ndarray, adaptive: bool = True) -> SeamPath:
+        """Next seam from the image cost of the band of half-width `band_half_width(adaptive)`."""
+        half = self.band_half_width(adaptive)
+        if cost.shape[1] != 2 * half + 1:
+            raise ValueError(f'cost band must be {2 * half + 1} columns wide, got {cost.shape[1]}')
+        if self._previous is not None and self._previous.shape[0] != cost.shape[0]:
+            self._previous = None
+        best = self._solve(cost, half, adaptive)
+        if best is None:  # previous path unreachable: restart without the temporal term
+            self._previous = None
+            best = self._solve(cost, half, adaptive)
+        self._previous = best.columns
+        return best
+
+    def _solve(self, cost: np.ndarray, half: int, adaptive: bool) -> SeamPath | None:
+        rounded = rounded_column(self.centre_column)
+        fraction = self.centre_column - rounded
+        chosen: SeamPath | None = None
+        for b in self._half_widths(adaptive):  # increasing half-width
+            sub = cost[:, half - b:half + b + 1]
+            start = rounded - b
+            prev = None
+            if self._previous is not None:
+                prev = np.mod(self._previous - start + self.width // 2, self.width) - self.width // 2
+            offsets, objective = solve_seam(sub, b + fraction, b, self.params, prev)
+            if offsets is None:
+                continue
+            path = SeamPath(np.mod(offsets + start, self.width).astype(np.int32), b,
+                            robust_path_cost(sub, offsets, self.params.robust_percentile), objective)
+            if chosen is None or path.cost <= chosen.cost - self.params.adaptive_min_gain:
+                chosen = path
+        return chosen
+
+
+def _apply_gain(band: np.ndarray, gain) -> np.ndarray:
+    gain = np.broadcast_to(np.asarray(gain, dtype=np.float64).reshape(-1), (band.shape[2],))
+    return cv2.multiply(band, tuple(float(g) for g in gain) + (0.0,) * (4 - band.shape[2]))

@@ -1,0 +1,264 @@
+"""Scheduled stitcher (paper Sec. IV-E): bounded input queue, per-group rendering, background state jobs.
+
+Events are separate: a group is taken from the queue and gets the next processed-group index;
+every `radius_every` groups a state job is submitted to the worker thread if none is running;
+every `exposure_every` groups an exposure job likewise; a finished job's candidates carry
+their source-group index and are offered to the formation on a later group (acceptance happens
+here, on the render side); then the group is rendered from its own images with the latest
+accepted state. The first group is initialized synchronously.
+
+With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
+(core.job_process) and waits for their results, so estimation cannot slow rendering down through
+the GIL or shared thread pools; the process is paused while a group renders, so jobs take the
+time between renders. The schedule and the acceptance are the same (a job still running at its
+next turn is not resubmitted).
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from openpano_ros.core.pipeline.job_process import JobProcess
+
+JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
+
+
+@dataclass
+class Group:
+    """One synchronized set of camera images with its source stamp."""
+
+    stamp_ns: int
+    images: Sequence[np.ndarray]
+    arrival: float = field(default_factory=time.monotonic)  # when all views were available
+    index: int = -1  # processed-group index, set when taken from the queue
+
+
+@dataclass
+class Output:
+    group: Group
+    erp: np.ndarray
+    completed: float  # time.monotonic() when the ERP was ready
+    started: float = float('nan')  # when the group was taken from the queue
+
+    @property
+    def latency_s(self) -> float:
+        """Group available -> ERP complete (queue wait included)."""
+        return self.completed - self.group.arrival
+
+    @property
+    def processing_s(self) -> float:
+        """Taken from the queue -> ERP complete (acceptance and rendering)."""
+        return self.completed - self.started
+
+
+class Formation(Protocol):
+    """What the scheduler drives (see core.formation)."""
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray: ...
+
+    def radius_job(self, group: Group) -> Callable[[], Any] | None: ...
+
+    def exposure_job(self, group: Group) -> Callable[[], Any] | None: ...
+
+    def accept(self, result: Any, group_index: int) -> None:
+        """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
+
+
+@dataclass
+class Counters:
+    input: int = 0
+    processed: int = 0
+    published: int = 0
+    dropped: int = 0
+    late: int = 0
+    jobs_submitted: int = 0
+    jobs_accepted: int = 0
+    jobs_failed: int = 0
+
+    @property
+    def drop_rate(self) -> float:
+        """(N_input - N_published) / N_input, counting groups still queued as not published."""
+        return (self.input - self.published) / self.input if self.input else 0.0
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Make the calling thread yield the CPU to rendering (Linux per-thread nice; no-op elsewhere)."""
+    if nice <= 0 or not hasattr(os, 'setpriority'):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:
+        pass
+
+
+class GroupQueue:
+    """Bounded FIFO that drops the oldest group when full; thread-safe."""
+
+    def __init__(self, maxsize: int = 2) -> None:
+        if maxsize < 1:
+            raise ValueError(f'queue size must be >= 1, got {maxsize}')
+        self._items: deque[Group] = deque()
+        self._maxsize = maxsize
+        self._cond = threading.Condition()
+        self._closed = False
+
+    def put(self, group: Group) -> Group | None:
+        """Enqueue; returns the dropped oldest group, if any."""
+        with self._cond:
+            dropped = self._items.popleft() if len(self._items) >= self._maxsize else None
+            self._items.append(group)
+            self._cond.notify()
+            return dropped
+
+    def get(self, timeout: float | None = None) -> Group | None:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items or self._closed, timeout):
+                return None
+            return self._items.popleft() if self._items else None
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class ScheduledStitcher:
+    """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
+
+    def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
+                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19,
+                 job_runner: str = 'thread') -> None:
+        if job_runner not in JOB_RUNNERS:
+            raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
+        self.formation = formation
+        self.radius_every, self.exposure_every = radius_every, exposure_every
+        self.late_after_s = late_after_s
+        self.queue = GroupQueue(queue_size)
+        self.counters = Counters()
+        self._lock = threading.Lock()
+        # state jobs take idle CPU time from rendering instead of stalling it
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
+                                          initializer=lower_thread_priority, initargs=(job_nice,))
+        self._process = JobProcess(job_nice) if job_runner == 'process' else None
+        warm_up = getattr(formation, 'warm_up_job', lambda: None)() if self._process is not None else None
+        if warm_up is not None:  # start the job process now, not when the first job waits for it
+            self._worker.submit(self._run_job, warm_up)  # a failure here recurs, counted, in the first job
+        self._pending: dict[str, Future] = {}
+        self.last_job_error = ''
+        self._next_index = 0
+
+    def submit(self, group: Group) -> None:
+        """Enqueue a group (the callback side: never blocks, drops the oldest when full)."""
+        with self._lock:
+            self.counters.input += 1
+        if self.queue.put(group) is not None:
+            with self._lock:
+                self.counters.dropped += 1
+
+    def process_next(self, timeout: float | None = None) -> Output | None:
+        group = self.queue.get(timeout)
+        if group is None:
+            return None
+        return self.process(group)
+
+    def process(self, group: Group) -> Output:
+        """Take one group through acceptance, job submission and rendering."""
+        started = time.monotonic()
+        group.index = self._next_index
+        self._next_index += 1
+        if group.index == 0:
+            self._initialize(group)
+        else:
+            self._collect_finished(group.index)
+            if group.index % self.radius_every == 0:
+                self._maybe_submit('radius', self.formation.radius_job, group)
+            if group.index % self.exposure_every == 0:
+                self._maybe_submit('exposure', self.formation.exposure_job, group)
+        if self._process is not None:
+            self._process.pause()  # the job continues between renders
+        try:
+            erp = self.formation.render(group.images)
+        finally:
+            if self._process is not None:
+                self._process.resume()
+        output = Output(group, erp, time.monotonic(), started)
+        with self._lock:
+            self.counters.processed += 1
+            self.counters.published += 1
+            self.counters.late += output.latency_s > self.late_after_s
+        return output
+
+    def _initialize(self, group: Group) -> None:
+        """Run the first group's jobs inline and accept their results before rendering it."""
+        for kind, job in (('exposure', self.formation.exposure_job(group)), ('radius', self.formation.radius_job(group))):
+            if job is None:
+                continue
+            done: Future = Future()
+            try:
+                done.set_result(job())
+            except Exception as exc:
+                done.set_exception(exc)
+            self._pending[kind] = done
+        self._collect_finished(group.index)
+
+    def _maybe_submit(self, kind: str, make_job: Callable[[Group], Callable[[], Any] | None], group: Group) -> None:
+        """Submit a job of `kind` unless one is still running."""
+        if kind in self._pending:
+            return
+        job = make_job(group)
+        if job is None:
+            return
+        self._pending[kind] = self._worker.submit(self._run_job, job)
+        self.counters.jobs_submitted += 1
+
+    def _run_job(self, job: Callable[[], Any]) -> Any:
+        """Worker thread: run the job here, or in the job process when it is portable."""
+        if self._process is not None and getattr(job, 'portable', False):
+            return self._process.run(job)
+        return job()
+
+    def _collect_finished(self, index: int) -> None:
+        """Offer finished jobs' candidates (tagged with their source group) to the formation."""
+        for kind, future in list(self._pending.items()):
+            if not future.done():
+                continue
+            del self._pending[kind]
+            try:
+                result = future.result()
+            except Exception as exc:  # a failed estimate keeps the cached state
+                self.counters.jobs_failed += 1
+                self.last_job_error = f'{kind} job: {type(exc).__name__}: {exc}'
+                continue
+            self.formation.accept(result, index)
+            self.counters.jobs_accepted += 1
+
+    def wait_for_jobs(self, timeout: float | None = None) -> None:
+        """Block until running jobs finish (their results are accepted at the next group).
+
+        For offline evaluation, where the acceptance group must not depend on timing.
+        """
+        for future in list(self._pending.values()):
+            try:
+                future.result(timeout)
+            except Exception:  # collected and counted at the next group
+                pass
+
+    def close(self) -> None:
+        """Stop accepting work, stop the job process and join the worker thread."""
+        self.queue.close()
+        if self._process is not None:
+            self._process.close()
+        self._worker.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,256 @@
+"""`openpano bench-nodes`: node-level benchmark over real DDS between processes.
+
+For each method: a camera_group process publishes the synthetic rig (4 x 1088x1280 rgb8 by
+default) at 20 Hz, a stitcher process renders /pano/erp, and this process subscribes /pano/group
+and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
+  * output rate: ERPs received per second;
+  * drop %: groups published in the window without an ERP (with their stamp) at the subscriber;
+  * latency: ERP receive time minus the group stamp (capture clock), median and P95;
+  * the stitcher's own render median (its last /diagnostics: the last 200 outputs) and its counts
+    over the window (input, published, dropped, late, incomplete, skipped), which tell a drop in
+    the stitcher's queue from an image or ERP lost on the way.
+Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from openpano_ros.ros.conversions import parse_image, stamp_ns
+from openpano_ros.paths import default_calib
+from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+
+WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups')
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser('bench-nodes', help='node-level benchmark: camera_group -> stitcher -> subscriber '
+                                                  'over DDS, per method',
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--methods', nargs='+', default=['fixed_feather', 'ours'], help='methods to run')
+    p.add_argument('--seconds', type=float, default=30.0, help='measured seconds per method')
+    p.add_argument('--warmup', type=float, default=3.0, help='seconds after the first ERP before measuring')
+    p.add_argument('--rate', type=float, default=20.0, help='camera group rate (Hz)')
+    p.add_argument('--calib', default='', help='Kalibr camchain (default: the installed rig)')
+    p.add_argument('--groups', type=int, default=8, help='synthetic sequence length (looped)')
+    p.add_argument('--cache-dir', default='', help='synthetic cache (default: $OPENPANO_CACHE or ~/.cache)')
+    p.add_argument('--erp-width', type=int, default=1280)
+    p.add_argument('--erp-height', type=int, default=640)
+    p.add_argument('--stitcher-param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='extra stitcher parameter (repeatable)')
+    p.add_argument('--json', default='', help='write the results as JSON to this file')
+    p.set_defaults(func=run)
+
+
+def _ros_args(params: dict) -> list[str]:
+    args = ['--ros-args', '--log-level', 'warn']
+    for key, value in params.items():
+        if value == '':
+            continue  # rcl cannot parse an empty override; '' is every string parameter's default
+        if isinstance(value, bool):
+            value = 'true' if value else 'false'
+        args += ['-p', f'{key}:={value}']
+    return args
+
+
+def _spawn(module: str, params: dict, extra: list[str] = ()) -> subprocess.Popen:
+    cmd = [sys.executable, '-m', module, *_ros_args(params)]
+    for item in extra:
+        cmd += ['-p', item]
+    return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Ctrl-C, then wait; a process that does not exit within 10 s is killed."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def prepare_synthetic(calib: str, groups: int, cache_dir: str, log=print) -> None:
+    """Render (first run) or check the cached synthetic sequence, in this process, before any node runs."""
+    from openpano_ros.core.geometry.rig import load_camchain
+    from openpano_ros.ros.nodes.camera_sources import SyntheticSource
+    SyntheticSource(load_camchain(calib), 'near', groups, cache_dir=cache_dir or None, progress=log)
+
+
+def spin_until_shutdown(executor, context, timeout_sec: float = 0.05) -> None:
+    """Spin `executor` until `context` is shut down (an error raised by that shutdown ends it)."""
+    while context.ok():
+        try:
+            executor.spin_once(timeout_sec=timeout_sec)
+        except Exception:
+            if not context.ok():
+                return
+            raise
+
+
+class Probe:
+    """Subscriber of /pano/group and /pano/erp in its own context and executor thread."""
+
+    def __init__(self, on_erp=None, on_coverage=None) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from sensor_msgs.msg import Image
+        from std_msgs.msg import Header
+
+        from openpano_ros.ros.nodes.common import qos
+        self.ctx = rclpy.Context()
+        self.ctx.init()
+        self.node = Node('openpano_bench_probe', context=self.ctx)
+        self.groups: list[tuple[float, int]] = []  # (receive monotonic, stamp)
+        self.erps: list[tuple[float, int, int]] = []  # (receive monotonic, stamp, receive wall ns)
+        self.diagnostics: dict = {}
+        self.node.create_subscription(Header, '/pano/group', self._on_group, qos('reliable', 50))
+        self.node.create_subscription(Image, '/pano/erp', self._on_erp, qos('reliable', 5), raw=True)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos('reliable', 10))
+        self.on_erp = on_erp
+        if on_coverage is not None:
+            self.node.create_subscription(Image, '/pano/erp/coverage', on_coverage,
+                                          qos('reliable', 1, transient_local=True))
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx), daemon=True)
+        self._thread.start()
+
+    def _on_group(self, msg) -> None:
+        self.groups.append((time.monotonic(), stamp_ns(msg)))
+
+    def _on_erp(self, raw: bytes) -> None:
+        fields = parse_image(raw)
+        self.erps.append((time.monotonic(), fields.stamp, time.time_ns()))
+        if self.on_erp is not None:
+            self.on_erp(fields, len(self.erps) - 1)
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if status.name.endswith('stitcher'):
+                self.diagnostics = {kv.key: kv.value for kv in status.values}
+
+    def reset(self) -> None:
+        self.groups.clear()
+        self.erps.clear()
+        self.diagnostics = {}
+
+    def close(self) -> None:
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+        self._thread.join(timeout=5)
+        self.executor.shutdown()
+
+
+def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list[str] = ()) -> dict:
+    """Start the stitcher and camera_group (synthetic) processes, `measure` at `probe`, stop them.
+
+    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds and warmup (the CLI's)."""
+    camera = stitcher = None
+    try:
+        stitcher = _spawn('openpano_ros.ros.nodes.stitcher', {
+            'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
+            stitcher_params)
+        camera = _spawn('openpano_ros.ros.nodes.camera_group', {
+            'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
+            'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
+        return measure(probe, args.seconds, args.warmup,
+                       alive=lambda: stitcher.poll() is None and camera.poll() is None)
+    finally:
+        for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
+            if proc is not None:
+                _stop(proc)
+
+
+def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
+            alive=lambda: True) -> dict:
+    """Wait for the first ERP, warm up, measure a window of `seconds`."""
+    deadline = time.monotonic() + timeout
+    while not probe.erps:
+        if time.monotonic() > deadline or not alive():
+            raise RuntimeError('no ERP arrived (stitcher or camera_group failed to start?)')
+        time.sleep(0.1)
+    time.sleep(warmup)
+    t0 = time.monotonic()
+    before = dict(probe.diagnostics)
+    time.sleep(seconds)
+    t1 = time.monotonic()
+    time.sleep(1.0)  # ERPs of the window's last groups still in flight
+    after = dict(probe.diagnostics)
+    groups = [s for t, s in list(probe.groups) if t0 <= t < t1]
+    wanted = set(groups)
+    erps = list(probe.erps)
+    matched = [(t, s, wall) for t, s, wall in erps if s in wanted]
+    in_window = [t for t, _, _ in erps if t0 <= t < t1]
+    latency_ms = np.array([(wall - s) * 1e-6 for _, s, wall in matched])
+    return {
+        'groups': len(groups),
+        'erps': len(matched),
+        'input_rate_hz': len(groups) / (t1 - t0),
+        'output_rate_hz': len(in_window) / (t1 - t0),
+        'drop_percent': 100.0 * (1 - len(matched) / len(groups)) if groups else float('nan'),
+        'latency_median_ms': float(np.median(latency_ms)) if latency_ms.size else float('nan'),
+        'latency_p95_ms': float(np.percentile(latency_ms, 95)) if latency_ms.size else float('nan'),
+        'stitcher_diagnostics': after,
+        # the stitcher's own counts over the window (its diagnostics come once a second)
+        'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
+                            if key in after and key in before},
+    }
+
+
+def run(args) -> int:
+    from openpano_ros.core.formation.methods import METHODS
+    missing = [m for m in args.methods if m not in METHODS]
+    if missing:
+        print(f'bench-nodes: skipping unknown methods {missing} (known: {", ".join(METHODS)})', file=sys.stderr)
+    methods = [m for m in args.methods if m in METHODS]
+    if not methods:
+        raise ValueError(f'no known method in {args.methods}')
+    tune_for_large_frames()
+    calib = args.calib or default_calib()
+    prepare_synthetic(calib, args.groups, args.cache_dir)
+    import rclpy  # noqa: F401  (after the profile variable is set)
+    results = {}
+    for method in methods:
+        print(f'== {method}: camera_group (synthetic, {args.rate:g} Hz) -> stitcher -> subscriber, '
+              f'{args.seconds:g} s', flush=True)
+        probe = Probe()
+        try:
+            results[method] = run_graph(probe, args, calib, method, args.stitcher_param)
+        finally:
+            probe.close()
+        r = results[method]
+        print(f'   output {r["output_rate_hz"]:.2f} Hz (input {r["input_rate_hz"]:.2f} Hz), '
+              f'drop {r["drop_percent"]:.2f} % ({r["groups"] - r["erps"]}/{r["groups"]}), latency median '
+              f'{r["latency_median_ms"]:.1f} ms, P95 {r["latency_p95_ms"]:.1f} ms', flush=True)
+        if r['stitcher_window']:
+            print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
+                  flush=True)
+    print()
+    print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms |')
+    print('|---|---|---|---|---|---|---|')
+    for method, r in results.items():
+        render = r['stitcher_diagnostics'].get('render_median_ms', 'n/a')
+        print(f'| {method} | {r["input_rate_hz"]:.2f} | {r["output_rate_hz"]:.2f} | {r["drop_percent"]:.2f} | '
+              f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {render} |')
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == '__main__':
+    from openpano_ros.cli.main import main
+    sys.exit(main(['bench-nodes', *sys.argv[1:]]))

@@ -1,1 +1,0 @@
-"""Thin ROS 2 nodes translating messages and parameters to the core."""

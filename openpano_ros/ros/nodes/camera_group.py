@@ -1,0 +1,258 @@
+"""camera_group: synchronized four-camera groups onto the ROS graph.
+
+Sources (parameter ``source``): ``synthetic`` (default; the built-in synthetic rig, a cached
+pre-rendered sequence played in a loop, rendered on first use), ``folder`` (one group per file
+set), ``v4l2`` (hardware-triggered V4L2/UVC devices; frames grouped by capture time, groups whose
+frames are more than ``max_group_spread_s`` apart are dropped and counted) and ``bag``.
+
+Per group, with one identical header stamp (the capture time; synthetic and folder groups are
+stamped when published):
+  * ``<topic_prefix>/cam{i}/image_raw`` sensor_msgs/Image (``encoding``), frame_id ``<frame_id_prefix>{i}``
+  * ``<topic_prefix>/cam{i}/camera_info`` sensor_msgs/CameraInfo from the camchain
+  * ``<topic_prefix>/cam{i}/image_raw/compressed`` JPEG (``publish_compressed``)
+  * ``fourup_topic``: the four images side by side (``fourup_layout`` 1x4) or 2x2, when set
+  * ``group_topic`` std_msgs/Header (stamp = group stamp, frame_id ``group_frame_id``)
+Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible).
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header
+
+from openpano_ros.ros import conversions
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.ros.nodes import camera_sources
+from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
+from openpano_ros.paths import default_calib
+
+SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
+FOURUP_LAYOUTS = ('1x4', '2x2')
+
+PARAMETERS = {  # name: (default, description); [] = string list, unset by default
+    'source': ('synthetic', "image source: 'synthetic' (built-in synthetic rig), 'folder', 'v4l2' or 'bag'"),
+    'rate_hz': (20.0, 'group rate (Hz); 0 publishes as fast as possible (unpaced)'),
+    'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
+    'folder': ('', "image folder ('folder' source): cam0..cam3 subfolders or <key>_cam<i>.png files"),
+    'devices': (['/dev/video0', '/dev/video1', '/dev/video2', '/dev/video3'],
+                "V4L2 devices in camera order ('v4l2' source)"),
+    'v4l2_fourcc': ('', "V4L2 pixel format to request, e.g. 'MJPG'; empty = driver default"),
+    'max_group_spread_s': (0.005, "'v4l2': longest capture-time spread of one trigger's frames (s)"),
+    'bag': ('', "bag path ('bag' source)"),
+    'bag_topics': ([], "image topics in the bag in camera order; unset = the camchain's rostopic entries"),
+    'encoding': ('rgb8', 'published encoding: rgb8, bgr8, mono8 or bayer_rggb8/bggr8/gbrg8/grbg8'),
+    'publish_separate': (True, 'publish the per-camera image_raw and camera_info topics'),
+    'publish_compressed': (False, 'also publish JPEG <image topic>/compressed per camera'),
+    'jpeg_quality': (90, 'JPEG quality of the compressed topics (1-100)'),
+    'fourup_layout': ('', "also publish the four images as one: '' (off), '1x4' (side by side) or '2x2'"),
+    'fourup_topic': ('/pano/fourup/image_raw', 'topic of the 4-up image'),
+    'synthetic_scene': ('near', "synthetic scene: 'near' (obstacles in the overlaps) or 'far'"),
+    'synthetic_groups': (8, 'length of the cached synthetic sequence (groups, played in a loop)'),
+    'synthetic_photometric': ('field', "synthetic camera gains/vignetting/noise: 'field' or 'none'"),
+    'synthetic_cache_dir': ('', 'cache of rendered synthetic sequences; empty = $OPENPANO_CACHE/synthetic '
+                            'or ~/.cache/openpano_ros/synthetic'),
+    'loop': (True, 'replay folder/bag/synthetic sequences in a loop'),
+    'max_groups': (0, 'stop publishing after this many groups (0 = unlimited)'),
+    'wait_for_subscribers': (0, 'before the first group, wait up to 10 s for this many subscribers '
+                             'on the first image topic'),
+    'topic_prefix': ('/pano', 'camera topics are <topic_prefix>/cam{i}/image_raw and .../camera_info'),
+    'frame_id_prefix': ('pano_cam', 'camera frame ids are <frame_id_prefix>{i}'),
+    'group_topic': ('/pano/group', 'per-group std_msgs/Header topic (empty = off)'),
+    'group_frame_id': ('pano_body', 'frame_id of the per-group header'),
+    'reliability': ('reliable', "publisher reliability: 'reliable' (serves reliable and best-effort "
+                    "subscribers) or 'best_effort'"),
+    'depth': (2, 'publisher history depth'),
+}
+
+
+# ---------------------------------------------------------------- shared node helpers
+
+# ---------------------------------------------------------------- node
+
+def fourup(images: list[np.ndarray], layout: str) -> np.ndarray:
+    """Concatenate camera images: '1x4' = [cam0 | cam1 | cam2 | cam3], '2x2' = [[cam0, cam1], [cam2, cam3]]."""
+    if layout == '1x4':
+        return np.ascontiguousarray(np.concatenate(images, axis=1))
+    if layout == '2x2':
+        if len(images) != 4:
+            raise ValueError(f"'2x2' needs 4 images, got {len(images)}")
+        return np.ascontiguousarray(np.concatenate([np.concatenate(images[:2], axis=1),
+                                                    np.concatenate(images[2:], axis=1)], axis=0))
+    raise ValueError(f"fourup_layout must be one of {FOURUP_LAYOUTS}, got {layout!r}")
+
+
+class CameraGroup(Node):
+    """Publishes image groups of the selected source (see module docstring)."""
+
+    def __init__(self, progress: Callable[[str], None] | None = None, **kwargs) -> None:
+        super().__init__('camera_group', **kwargs)
+        p = self.p = declare_parameters(self, PARAMETERS)
+        if p['source'] not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {p['source']!r}")
+        if p['encoding'] not in conversions.OUTPUT_ENCODINGS:
+            raise ValueError(f"encoding must be one of {conversions.OUTPUT_ENCODINGS}, got {p['encoding']!r}")
+        if p['fourup_layout'] and p['fourup_layout'] not in FOURUP_LAYOUTS:
+            raise ValueError(f"fourup_layout must be '', '1x4' or '2x2', got {p['fourup_layout']!r}")
+        self.calib = p['calib'] or default_calib()
+        self.rig = load_camchain(self.calib)
+        n = len(self.rig)
+        self.frame_ids = [f"{p['frame_id_prefix']}{i}" for i in range(n)]
+        self.image_topics = [f"{p['topic_prefix']}/cam{i}/image_raw" for i in range(n)]
+        self.infos = [conversions.camera_info_fields(cam) for cam in self.rig.cameras]
+        self.source = self._make_source(progress or (lambda text: self.get_logger().info(text)))
+        self.get_logger().info(f'{self.source.description}; {n} cameras from {self.calib}')
+
+        out_qos = qos(p['reliability'], p['depth'])
+        self.image_pubs, self.info_pubs, self.jpeg_pubs = [], [], []
+        if p['publish_separate']:
+            for i, topic in enumerate(self.image_topics):
+                self.image_pubs.append(self.create_publisher(Image, topic, out_qos))
+                self.info_pubs.append(self.create_publisher(CameraInfo, f"{p['topic_prefix']}/cam{i}/camera_info",
+                                                            out_qos))
+                if p['publish_compressed']:
+                    self.jpeg_pubs.append(self.create_publisher(CompressedImage, f'{topic}/compressed', out_qos))
+        self.fourup_pub = (self.create_publisher(Image, p['fourup_topic'], out_qos)
+                           if p['fourup_layout'] else None)
+        self.group_pub = self.create_publisher(Header, p['group_topic'], qos('reliable', 10)) \
+            if p['group_topic'] else None
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
+
+        self.published = 0
+        self.last_stamp_ns = 0
+        self.late_ticks = 0
+        self.error = ''
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._publish_loop, name='camera_group', daemon=True)
+        self._thread.start()
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    def _make_source(self, progress) -> camera_sources.Source:
+        p = self.p
+        if p['source'] == 'synthetic':
+            return camera_sources.SyntheticSource(self.rig, p['synthetic_scene'], int(p['synthetic_groups']),
+                                                  bool(p['loop']), p['synthetic_cache_dir'] or None,
+                                                  p['synthetic_photometric'], progress=progress)
+        if p['source'] == 'folder':
+            if not p['folder']:
+                raise ValueError("source 'folder' needs the parameter 'folder'")
+            return camera_sources.FolderSource(p['folder'], len(self.rig), bool(p['loop']))
+        if p['source'] == 'v4l2':
+            return camera_sources.V4L2Source(list(p['devices']), self.rig, float(p['max_group_spread_s']),
+                                             p['v4l2_fourcc'])
+        if not p['bag']:
+            raise ValueError("source 'bag' needs the parameter 'bag'")
+        topics = list(p['bag_topics']) or [cam.rostopic for cam in self.rig.cameras]
+        if not all(topics):
+            raise ValueError('bag_topics unset and the camchain has no rostopic for every camera')
+        return camera_sources.BagSource(p['bag'], topics, bool(p['loop']))
+
+    # ------------------------------------------------------------ publishing
+    def _wait_for_subscribers(self) -> None:
+        wanted = int(self.p['wait_for_subscribers'])
+        if wanted <= 0:
+            return
+
+        def subscribers() -> int:
+            per_camera = [pub.get_subscription_count() + (self.jpeg_pubs[i].get_subscription_count()
+                                                          if self.jpeg_pubs else 0)
+                          for i, pub in enumerate(self.image_pubs)]
+            fourup = self.fourup_pub.get_subscription_count() if self.fourup_pub is not None else 0
+            return max(min(per_camera, default=0), fourup)
+        deadline = time.monotonic() + 10.0
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            if subscribers() >= wanted:
+                time.sleep(0.2)  # let discovery of the remaining endpoints settle
+                return
+            time.sleep(0.02)
+        self.get_logger().warning(f'fewer than {wanted} subscribers after 10 s; publishing anyway')
+
+    def _publish_loop(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            rate = float(self.p['rate_hz'])
+            period = 1.0 / rate if rate > 0 else 0.0
+            limit = int(self.p['max_groups'])
+            next_tick = time.monotonic()
+            for group in self.source:
+                if self._stop.is_set():
+                    break
+                if period:
+                    delay = next_tick - time.monotonic()
+                    if delay > 0:
+                        if self._stop.wait(delay):
+                            break
+                    elif delay < -period:  # fell behind by more than one period: restart the schedule
+                        self.late_ticks += 1
+                        next_tick = time.monotonic()
+                    next_tick += period
+                self.publish_group(group)
+                if limit and self.published >= limit:
+                    break
+        except Exception as exc:  # a source failure must not kill the process silently
+            if self._stop.is_set() or not self.context.ok():
+                return  # shutting down (Ctrl-C): publishing into a closed context
+            self.error = f'{type(exc).__name__}: {exc}'
+            self.get_logger().error(f'camera_group source stopped: {self.error}')
+        finally:
+            self.done.set()
+
+    def publish_group(self, group: camera_sources.SourceGroup) -> int:
+        p = self.p
+        stamp = group.stamp_ns if group.stamp_ns is not None else now_ns(self)
+        stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
+        self.last_stamp_ns = stamp
+        for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
+            self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
+        for i, image in enumerate(group.images[:len(self.image_pubs)]):
+            self.info_pubs[i].publish(conversions.camera_info_msg(self.infos[i], stamp, self.frame_ids[i]))
+            if self.jpeg_pubs:
+                self.jpeg_pubs[i].publish(conversions.serialize_compressed(image, stamp, self.frame_ids[i],
+                                                                           int(p['jpeg_quality'])))
+        if self.fourup_pub is not None:
+            self.fourup_pub.publish(conversions.serialize_image(fourup(list(group.images), p['fourup_layout']),
+                                                                stamp, p['group_frame_id'], p['encoding']))
+        if self.group_pub is not None:
+            header = Header(frame_id=p['group_frame_id'])
+            header.stamp.sec, header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            self.group_pub.publish(header)
+        self.published += 1
+        return stamp
+
+    def _publish_diagnostics(self) -> None:
+        values = {'source': self.p['source'], 'groups_published': self.published,
+                  'late_ticks': self.late_ticks, 'error': self.error}
+        grouper = getattr(self.source, 'grouper', None)
+        if grouper is not None:
+            values.update(dropped_groups=grouper.dropped_groups, dropped_frames=grouper.dropped_frames)
+        for key in ('incomplete', 'bad'):
+            if hasattr(self.source, key):
+                values[f'bag_{key}'] = getattr(self.source, key)
+        status = DiagnosticStatus(name='openpano_ros: camera_group', hardware_id='openpano_ros',
+                                  level=DiagnosticStatus.ERROR if self.error else DiagnosticStatus.OK,
+                                  message=self.error or f'{self.published} groups', values=key_values(values))
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self.source.close()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """`ros2 run openpano_ros camera_group [--ros-args ...]`."""
+    run_node(CameraGroup, args)
+
+
+if __name__ == '__main__':
+    os.environ.setdefault('PYTHONUNBUFFERED', '1')
+    main()

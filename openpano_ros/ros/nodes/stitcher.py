@@ -1,0 +1,437 @@
+"""stitcher: four synchronized fisheye streams in, the ERP panorama out.
+
+Inputs (``input_mode``): ``separate`` subscribes ``image_topics`` (default: the camchain's
+``rostopic`` entries, else the camera_group names ``/pano/cam{i}/image_raw``) and matches them by
+exact header stamp (core.group_sync; ``sync_tolerance_s`` > 0 for approximate matching);
+``fourup`` subscribes one image with the four views side by side (``fourup_layout`` 1x4) or 2x2.
+``compressed_input`` subscribes ``<topic>/compressed`` (sensor_msgs/CompressedImage, JPEG/PNG)
+instead. Encodings rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8.
+
+The subscription callbacks only convert and enqueue. They take the serialized messages (rclpy raw
+subscriptions; the pixels are parsed in place by conversions.parse_image, no message objects) and
+put synchronized groups into the core's bounded drop-oldest queue (core.scheduler); one render
+thread takes groups, renders them with the method's formation and publishes (serialized, one copy
+of the pixels):
+  * ``/pano/erp`` sensor_msgs/Image rgb8, stamp = the group's source stamp, frame_id ``erp_frame_id``
+  * ``/pano/erp/compressed`` JPEG (``publish_compressed``)
+  * ``/pano/sector{k}/image_raw`` + ``camera_info``: ``sectors`` perspective views at 360/K degree yaw
+    steps (``sector_fov_deg``, ``sector_size``)
+  * ``/pano/erp/coverage`` mono8, once, transient-local: number of cameras seeing each ERP pixel
+  * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
+    to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
+    gains, input stamp and arrival spread, absent cameras, rejected images.
+A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
+cameras present (renormalized feathering, core.degraded) until it returns. An image of the wrong
+size or encoding is logged once per camera, its group skipped and counted.
+``method`` can be changed at runtime (validated against core.methods.METHODS); the new formation
+is built in the background and swapped in between groups.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+
+import cv2
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+from openpano_ros.ros import conversions
+from openpano_ros.core.formation.degraded import RoutingFormation
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
+from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.geometry.sectors import SectorSampler
+from openpano_ros.ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,
+                                      now_ns, qos, run_node)
+from openpano_ros.paths import default_calib
+
+DEFAULT_METHOD = 'ours' if 'ours' in METHODS else 'fixed_feather'
+INPUT_MODES = ('separate', 'fourup')
+FOURUP_LAYOUTS = ('1x4', '2x2')
+RUNTIME_PARAMETERS = ('method', 'publish_compressed', 'jpeg_quality')
+WINDOW = 200  # outputs kept for rate / latency statistics
+FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
+
+PARAMETERS = {  # name: (default, description); [] = string list, unset by default
+    'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
+    'method': (DEFAULT_METHOD, 'formation method: fixed_feather, fixed_radius, global_radius, per_seam or ours '
+               '(changeable at runtime)'),
+    'erp_width': (1280, 'ERP width (px)'),
+    'erp_height': (640, 'ERP height (px)'),
+    'vertical_span_deg': (180.0, 'vertical field of view of the ERP (deg)'),
+    'body_frame': ('auto', "ERP body frame: 'auto', 'imu' or 'cam0' (see core.rig)"),
+    'body_rpy_deg': ([0.0, 0.0, 0.0], 'roll, pitch, yaw (deg) applied to the ERP body frame'),
+    'input_mode': ('separate', "'separate' (one topic per camera) or 'fourup' (one concatenated image)"),
+    'image_topics': ([], 'camera image topics in camera order; unset = the camchain rostopic entries '
+                     '(else /pano/cam{i}/image_raw)'),
+    'fourup_topic': ('/pano/fourup/image_raw', "the 4-up image topic ('fourup' input)"),
+    'fourup_layout': ('1x4', "'1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])"),
+    'compressed_input': (False, 'subscribe sensor_msgs/CompressedImage on <topic>/compressed'),
+    'input_reliability': ('best_effort', "image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'"),
+    'input_depth': (5, 'image subscription history depth'),
+    'sync_tolerance_s': (0.0, 'stamp tolerance of the synchronizer (s); 0 = exact stamps'),
+    'sync_buffer': (10, 'pending stamps kept by the synchronizer'),
+    'camera_timeout_s': (0.5, 'a camera silent this long is absent: render from the others (0 = wait forever)'),
+    'erp_topic': ('/pano/erp', 'ERP output topic'),
+    'erp_frame_id': ('pano_body', 'frame_id of the ERP (the body frame B)'),
+    'erp_depth': (2, 'ERP publisher history depth (reliable)'),
+    'publish_compressed': (False, 'also publish JPEG <erp_topic>/compressed'),
+    'jpeg_quality': (80, 'JPEG quality of <erp_topic>/compressed'),
+    'sectors': (0, 'number of perspective sectors /pano/sector{k}/image_raw (0 = off)'),
+    'sector_fov_deg': (90.0, 'horizontal field of view of a sector (deg)'),
+    'sector_size': ([640, 480], 'sector width, height (px)'),
+    'sector_frame_prefix': ('pano_sector', 'sector frame ids are <prefix>{k}'),
+    'coverage_topic': ('/pano/erp/coverage', 'coverage mask topic (published once, transient-local)'),
+    'queue_size': (2, 'input queue of groups (drop-oldest)'),
+    'radius_every': (5, 'radius/seam state job every N processed groups'),
+    'exposure_every': (10, 'exposure job every N processed groups'),
+    'job_runner': ('process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread "
+                   "waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)"),
+    'render_threads': (2, 'threads one render may use (seams, low bands and fusion rows in parallel; the output '
+                       'does not depend on it)'),
+    'late_after_s': (0.1, 'an output later than this after its group was complete counts as late (s)'),
+    'bank_cache_dir': ('', 'on-disk cache of the projection bank; empty = memory only'),
+    'diagnostics_period_s': (1.0, 'period of /diagnostics (s)'),
+}
+
+
+def _percentile(values, q: float) -> float:
+    return float(np.percentile(np.asarray(values, float), q)) if len(values) else float('nan')
+
+
+def split_fourup(image: np.ndarray, layout: str, n: int = 4) -> list[np.ndarray]:
+    """Inverse of camera_group.fourup: views (no copies) of the n camera images."""
+    h, w = image.shape[:2]
+    if layout == '1x4':
+        if w % n:
+            raise ValueError(f'4-up image width {w} is not a multiple of {n}')
+        cw = w // n
+        return [image[:, k * cw:(k + 1) * cw] for k in range(n)]
+    if layout == '2x2':
+        if n != 4 or h % 2 or w % 2:
+            raise ValueError(f"'2x2' 4-up image {w}x{h} cannot be split into 4 views")
+        return [image[r * h // 2:(r + 1) * h // 2, c * w // 2:(c + 1) * w // 2] for r in (0, 1) for c in (0, 1)]
+    raise ValueError(f'fourup_layout must be one of {FOURUP_LAYOUTS}, got {layout!r}')
+
+
+class Stitcher(Node):
+    """ERP formation node (see module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('stitcher', **kwargs)
+        p = self.p = declare_parameters(self, PARAMETERS)
+        if p['method'] not in METHODS:
+            raise ValueError(f"unknown method {p['method']!r} (known: {', '.join(METHODS)})")
+        if p['input_mode'] not in INPUT_MODES:
+            raise ValueError(f"input_mode must be one of {INPUT_MODES}, got {p['input_mode']!r}")
+        if p['fourup_layout'] not in FOURUP_LAYOUTS:
+            raise ValueError(f"fourup_layout must be one of {FOURUP_LAYOUTS}, got {p['fourup_layout']!r}")
+        self.calib = p['calib'] or default_calib()
+        self.rig = load_camchain(self.calib, p['body_frame'], tuple(float(v) for v in p['body_rpy_deg']))
+        self.n = len(self.rig)
+        self.grid = ErpGrid(int(p['erp_width']), int(p['erp_height']), np.radians(float(p['vertical_span_deg'])))
+        start = time.monotonic()
+        self.bank = ProjectionBank(self.rig, self.grid, RADIUS_BANK_M, p['bank_cache_dir'] or None)
+        self.method = p['method']
+        self.formation_params = FormationParams(render_threads=int(p['render_threads']))
+        self.routing = RoutingFormation(make_formation(self.method, self.bank, self.formation_params), self.bank)
+        self.scheduler = ScheduledStitcher(self.routing, int(p['radius_every']), int(p['exposure_every']),
+                                           int(p['queue_size']), float(p['late_after_s']),
+                                           job_runner=p['job_runner'])
+        self.sync = GroupSynchronizer(self.n, int(p['sync_buffer']), round(float(p['sync_tolerance_s']) * 1e9),
+                                      float(p['camera_timeout_s']))
+        self.sectors = None
+        if int(p['sectors']) > 0:
+            size = [int(v) for v in p['sector_size']]
+            self.sectors = SectorSampler(self.grid, int(p['sectors']), float(p['sector_fov_deg']), (size[0], size[1]))
+        self.get_logger().info(f'{self.n} cameras from {self.calib}, ERP {self.grid.width}x{self.grid.height}, '
+                               f'method {self.method}; bank and formation ready in {time.monotonic() - start:.1f} s')
+
+        # statistics (bounded)
+        self._lock = threading.Lock()
+        self.publish_times: deque[float] = deque(maxlen=WINDOW)
+        self.latencies_s: deque[float] = deque(maxlen=WINDOW)  # group stamp -> ERP publish
+        self.processing_s: deque[float] = deque(maxlen=WINDOW)  # group complete -> ERP ready
+        self.render_s: deque[float] = deque(maxlen=WINDOW)  # taken from the queue -> ERP ready
+        self.stamp_spreads_ns: deque[int] = deque(maxlen=WINDOW)
+        self.arrival_spreads_s: deque[float] = deque(maxlen=WINDOW)
+        self.bad_input = [0] * self.n
+        self._reported = [False] * self.n
+        self.render_errors = 0
+        self.last_error = ''
+        self.published = 0
+        self.degraded_published = 0
+        self.last_absent: list[int] = []
+
+        # publishers
+        self.erp_pub = self.create_publisher(Image, p['erp_topic'], qos('reliable', p['erp_depth']))
+        self.erp_jpeg_pub = self.create_publisher(CompressedImage, f"{p['erp_topic']}/compressed",
+                                                  qos('reliable', p['erp_depth']))
+        self.sector_pubs = []
+        if self.sectors is not None:
+            for k in range(len(self.sectors)):
+                self.sector_pubs.append((self.create_publisher(Image, f'/pano/sector{k}/image_raw', qos('reliable', 2)),
+                                         self.create_publisher(CameraInfo, f'/pano/sector{k}/camera_info',
+                                                               qos('reliable', 2))))
+        self.coverage_pub = self.create_publisher(Image, p['coverage_topic'], qos('reliable', 1, transient_local=True))
+        self.coverage_pub.publish(conversions.serialize_image(self.bank.coverage(), now_ns(self),
+                                                              p['erp_frame_id'], 'mono8'))
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
+
+        # subscriptions
+        # best_effort + keep-last 5 + volatile = rclpy's qos_profile_sensor_data
+        in_qos = qos(p['input_reliability'], p['input_depth'])
+        msg_type, suffix = (CompressedImage, '/compressed') if p['compressed_input'] else (Image, '')
+        if p['input_mode'] == 'separate':
+            topics = list(p['image_topics']) or [cam.rostopic or f'/pano/cam{i}/image_raw'
+                                                 for i, cam in enumerate(self.rig.cameras)]
+            if len(topics) != self.n:
+                raise ValueError(f'{len(topics)} image_topics for a rig of {self.n} cameras')
+            self.input_topics = [t + suffix for t in topics]
+            for i, topic in enumerate(self.input_topics):
+                self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
+                                         raw=True)
+            self.create_timer(0.1, self._poll_sync)  # camera timeouts (camera_timeout_s, default 0.5 s)
+        else:
+            self.input_topics = [p['fourup_topic'] + suffix]
+            self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
+        self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
+
+        self._pending_formation: tuple[str, object] | None = None
+        self._requested = 0
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._render_loop, name='stitcher-render', daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ input (executor thread)
+    def _parse(self, raw: bytes):
+        """Serialized message -> ImageFields / CompressedFields (no pixel copy)."""
+        return (conversions.parse_compressed if self.p['compressed_input'] else conversions.parse_image)(raw)
+
+    def _image(self, fields) -> np.ndarray:
+        if isinstance(fields, conversions.CompressedFields):
+            image = conversions.decode_compressed(fields.format, fields.data)
+        else:
+            image = conversions.msg_to_image(fields)
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
+
+    def _reject(self, cam: int, topic: str, exc: Exception) -> None:
+        self.bad_input[cam] += 1
+        if not self._reported[cam]:
+            self._reported[cam] = True
+            self.get_logger().error(f'{topic}: {exc}; skipping its groups (logged once for this camera)')
+
+    def _on_image(self, cam: int, raw: bytes) -> None:
+        topic = self.input_topics[cam]
+        try:
+            fields = self._parse(raw)
+        except ValueError as exc:
+            self._reject(cam, topic, exc)
+            return
+        try:
+            image = self._image(fields)
+            self.rig.cameras[cam].check_image_shape(image.shape, topic)
+        except ValueError as exc:
+            self._reject(cam, topic, exc)
+            self.sync.reject(cam, fields.stamp)
+            return
+        for group in self.sync.add(cam, fields.stamp, image):
+            self._submit(group)
+
+    def _on_fourup(self, raw: bytes) -> None:
+        try:
+            fields = self._parse(raw)
+            images = split_fourup(self._image(fields), self.p['fourup_layout'], self.n)
+            for cam, image in zip(self.rig.cameras, images):
+                cam.check_image_shape(image.shape, self.input_topics[0])
+        except ValueError as exc:
+            self._reject(0, self.input_topics[0], exc)
+            return
+        self.scheduler.submit(Group(fields.stamp, images))
+
+    def _poll_sync(self) -> None:
+        for group in self.sync.poll():
+            self._submit(group)
+        absent = self.sync.absent()
+        if absent != self.last_absent:
+            if len(absent) == self.n:
+                self.get_logger().warning(f'no images from any camera for {self.sync.camera_timeout_s} s')
+            elif absent:
+                self.get_logger().warning(f'no images from cameras {absent} for {self.sync.camera_timeout_s} s: '
+                                          f'rendering from the cameras present')
+            else:
+                self.get_logger().info('all cameras present again')
+            self.last_absent = absent
+
+    def _submit(self, group: SyncedGroup) -> None:
+        with self._lock:
+            self.stamp_spreads_ns.append(group.stamp_spread_ns)
+            self.arrival_spreads_s.append(group.arrival_spread_s)
+        self.scheduler.submit(Group(group.stamp_ns, group.items, arrival=group.completed))
+
+    # ------------------------------------------------------------ render thread
+    def _render_loop(self) -> None:
+        while not self._stop.is_set():
+            pending, self._pending_formation = self._pending_formation, None
+            if pending is not None:
+                self.method = pending[0]
+                self.routing.swap(pending[1])
+                self.get_logger().info(f'method is now {self.method}')
+            try:
+                out = self.scheduler.process_next(timeout=0.1)
+                if out is not None:
+                    self._publish(out)
+                    if self.published == FREEZE_AFTER:  # warm: the JIT code and first jobs exist now
+                        freeze_startup_objects()
+            except Exception as exc:  # keep rendering later groups
+                if self._stop.is_set() or not self.context.ok():
+                    return  # shutting down (Ctrl-C): publishing into a closed context
+                self.render_errors += 1
+                text = f'{type(exc).__name__}: {exc}'
+                if text != self.last_error:
+                    self.get_logger().error(f'rendering failed: {text}')
+                self.last_error = text
+
+    def _publish(self, out) -> None:
+        p, stamp = self.p, out.group.stamp_ns
+        self.erp_pub.publish(conversions.serialize_image(out.erp, stamp, p['erp_frame_id']))
+        published_ns = now_ns(self)
+        if p['publish_compressed']:
+            self.erp_jpeg_pub.publish(conversions.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
+                                                                       int(p['jpeg_quality'])))
+        if self.sectors is not None:
+            for k, (image_pub, info_pub) in enumerate(self.sector_pubs):
+                frame = f"{p['sector_frame_prefix']}{k}"
+                view = self.sectors.render_one(out.erp, k)
+                image_pub.publish(conversions.serialize_image(view, stamp, frame))
+                info_pub.publish(conversions.pinhole_info_msg(view.shape[1], view.shape[0], self.sectors.K,
+                                                              stamp, frame))
+        with self._lock:
+            self.published += 1
+            self.degraded_published += any(im is None for im in out.group.images)
+            self.publish_times.append(time.monotonic())
+            self.latencies_s.append((published_ns - stamp) * 1e-9)
+            self.processing_s.append(out.latency_s)
+            self.render_s.append(out.processing_s)
+
+    # ------------------------------------------------------------ parameters
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for param in params:
+            if param.name not in RUNTIME_PARAMETERS:
+                return SetParametersResult(successful=False,
+                                           reason=f'{param.name} cannot change at runtime (restart the node); '
+                                                  f'runtime parameters: {", ".join(RUNTIME_PARAMETERS)}')
+            if param.name == 'method' and param.value not in METHODS:
+                return SetParametersResult(successful=False,
+                                           reason=f'unknown method {param.value!r} (known: {", ".join(METHODS)})')
+            if param.name == 'jpeg_quality' and not 1 <= int(param.value) <= 100:
+                return SetParametersResult(successful=False, reason='jpeg_quality must be in 1..100')
+        for param in params:
+            self.p[param.name] = param.value
+            if param.name == 'method':
+                self._requested += 1
+                threading.Thread(target=self._build_formation, args=(param.value, self._requested),
+                                 name='stitcher-method', daemon=True).start()
+        return SetParametersResult(successful=True)
+
+    def _build_formation(self, name: str, request: int) -> None:
+        try:
+            formation = make_formation(name, self.bank, self.formation_params)
+        except Exception as exc:
+            self.last_error = f'building method {name}: {type(exc).__name__}: {exc}'
+            self.get_logger().error(self.last_error)
+            return
+        if request == self._requested:  # a later request supersedes this one
+            self._pending_formation = (name, formation)
+
+    # ------------------------------------------------------------ diagnostics
+    def statistics(self) -> dict:
+        with self._lock:
+            times = list(self.publish_times)
+            latencies = list(self.latencies_s)
+            processing = list(self.processing_s)
+            render = list(self.render_s)
+            spreads = list(self.stamp_spreads_ns)
+            arrivals = list(self.arrival_spreads_s)
+        now = time.monotonic()
+        recent = [t for t in times if now - t <= 5.0]
+        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 2 and recent[-1] > recent[0] else 0.0
+        c, s = self.scheduler.counters, self.sync.counters
+        return {
+            'method': self.method,
+            'output_rate_hz': round(rate, 3),
+            'input_groups': c.input,
+            'published': self.published,
+            'dropped': c.dropped,
+            'drop_percent': round(100.0 * c.drop_rate, 3),
+            'late': c.late,
+            'latency_median_ms': round(1e3 * _percentile(latencies, 50), 2),
+            'latency_p95_ms': round(1e3 * _percentile(latencies, 95), 2),
+            'processing_median_ms': round(1e3 * _percentile(processing, 50), 2),
+            'render_median_ms': round(1e3 * _percentile(render, 50), 2),
+            'render_p95_ms': round(1e3 * _percentile(render, 95), 2),
+            'stamp_spread_max_ms': round(1e-6 * max(spreads, default=0), 3),
+            'arrival_spread_median_ms': round(1e3 * _percentile(arrivals, 50), 2) if arrivals else 0.0,
+            'absent_cameras': ','.join(str(i) for i in self.sync.absent()),
+            'degraded_published': self.degraded_published,
+            'incomplete_groups': s.incomplete,
+            'late_images': s.late,
+            'skipped_groups': s.skipped,
+            'rejected_images': ','.join(str(b) for b in self.bad_input),
+            'render_errors': self.render_errors,
+            'jobs_failed': c.jobs_failed,
+        }
+
+    def _publish_diagnostics(self) -> None:
+        values = self.statistics()
+        try:
+            state = self.routing.state()
+            for k, radius in sorted(state.get('radii', {}).items()):
+                values[f'radius_overlap{k}_m'] = round(float(radius), 3)
+            for i, gain in enumerate(state.get('gains', [])):
+                values[f'gain_cam{i}'] = ','.join(f'{float(g):.3f}' for g in np.atleast_1d(gain))
+        except Exception as exc:  # diagnostics must not fail on a formation's state
+            values['state_error'] = f'{type(exc).__name__}: {exc}'
+        if self.last_error:
+            values['last_error'] = self.last_error
+        problems = []
+        if len(self.sync.absent()) == self.n:
+            problems.append('no input images')
+        elif values['absent_cameras']:
+            problems.append(f"cameras {values['absent_cameras']} absent (degraded ERP)")
+        if any(self.bad_input):
+            problems.append(f"rejected images per camera {values['rejected_images']}")
+        if self.render_errors:
+            problems.append(f'{self.render_errors} render errors')
+        level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        message = '; '.join(problems) or f"{values['output_rate_hz']:.2f} Hz, method {self.method}"
+        status = DiagnosticStatus(name='openpano_ros: stitcher', hardware_id='openpano_ros', level=level,
+                                  message=message, values=key_values(values))
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self.scheduler.close()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """`ros2 run openpano_ros stitcher [--ros-args ...]`."""
+    run_node(Stitcher, args)
+
+
+if __name__ == '__main__':
+    os.environ.setdefault('PYTHONUNBUFFERED', '1')
+    main()
