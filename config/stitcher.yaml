@@ -1,17 +1,19 @@
-# stitcher: four fisheye streams -> /pano/erp (paper Sec. IV-E: queue of 2 groups, radius job every
-# 5 groups, exposure every 10, 1280x640 ERP). Unset lists are commented out.
+# stitcher: fisheye streams -> /pano/erp (paper Sec. IV-E: queue of 2 groups, radius job every 5 groups,
+# exposure every 10, 1280x640 ERP). Every parameter of the settings table (core/pipeline/settings.py)
+# at its default (an empty list cannot be written in a params file: commented out); a key not in that
+# table is refused.
 # ros2 run openpano_ros stitcher --ros-args --params-file config/stitcher.yaml
 stitcher:
   ros__parameters:
     calib: ""                                 # Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)
-    method: "ours"                            # formation method: fixed_feather, fixed_radius, global_radius, per_seam or ours (changeable at runtime)
+    method: "ours"                            # formation method (the name -> factory table core.formation.methods) (runtime)
     erp_width: 1280                           # ERP width (px)
     erp_height: 640                           # ERP height (px)
     vertical_span_deg: 180.0                  # vertical field of view of the ERP (deg)
-    body_frame: "auto"                        # ERP body frame: 'auto', 'imu' or 'cam0' (see core.rig)
+    body_frame: "auto"                        # ERP body frame: 'auto', 'imu' or 'cam0' (see core.geometry.rig)
     body_rpy_deg: [0.0, 0.0, 0.0]             # roll, pitch, yaw (deg) applied to the ERP body frame
     input_mode: "separate"                    # 'separate' (one topic per camera) or 'fourup' (one concatenated image)
-    # image_topics: []                        # camera image topics in camera order; unset = the camchain rostopic entries (else /pano/cam{i}/image_raw)
+    # image_topics: []                        # camera image topics in camera order; empty = the camchain rostopic entries (else /pano/cam{i}/image_raw)
     fourup_topic: "/pano/fourup/image_raw"    # the 4-up image topic ('fourup' input)
     fourup_layout: "1x4"                      # '1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])
     compressed_input: false                   # subscribe sensor_msgs/CompressedImage on <topic>/compressed
@@ -19,12 +21,13 @@ stitcher:
     input_depth: 5                            # image subscription history depth
     sync_tolerance_s: 0.0                     # stamp tolerance of the synchronizer (s); 0 = exact stamps
     sync_buffer: 10                           # pending stamps kept by the synchronizer
+    max_future_s: 1.0                         # stamps further ahead of the newest complete group are rejected (s)
     camera_timeout_s: 0.5                     # a camera silent this long is absent: render from the others (0 = wait forever)
     erp_topic: "/pano/erp"                    # ERP output topic
     erp_frame_id: "pano_body"                 # frame_id of the ERP (the body frame B)
     erp_depth: 2                              # ERP publisher history depth (reliable)
-    publish_compressed: false                 # also publish JPEG <erp_topic>/compressed
-    jpeg_quality: 80                          # JPEG quality of <erp_topic>/compressed
+    publish_compressed: false                 # also publish JPEG <erp_topic>/compressed (runtime)
+    jpeg_quality: 80                          # JPEG quality of <erp_topic>/compressed (runtime)
     sectors: 0                                # number of perspective sectors /pano/sector{k}/image_raw (0 = off)
     sector_fov_deg: 90.0                      # horizontal field of view of a sector (deg)
     sector_size: [640, 480]                   # sector width, height (px)
@@ -33,8 +36,8 @@ stitcher:
     queue_size: 2                             # input queue of groups (drop-oldest)
     radius_every: 5                           # radius/seam state job every N processed groups
     exposure_every: 10                        # exposure job every N processed groups
-    job_runner: process                       # state jobs in a SCHED_IDLE helper process ('thread': in the worker thread)
-    render_threads: 2                         # threads one render may use (same output for any value)
+    job_runner: "process"                     # where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)
+    render_threads: 2                         # threads one render may use (seams, low bands and fusion rows in parallel; the output does not depend on it)
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only
     diagnostics_period_s: 1.0                 # period of /diagnostics (s)

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -26,7 +25,8 @@ from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher  # noq
 from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
 from openpano_ros.ros.nodes.common import qos  # noqa: E402
 from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import DEFAULT_METHOD, PARAMETERS, Stitcher, split_fourup  # noqa: E402
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file  # noqa: E402
+from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
 GRID = ErpGrid(320, 160)
@@ -44,11 +44,10 @@ def bank(small):
 
 
 def test_config_file_matches_declared_parameters():
-    params = yaml.safe_load(CONFIG.read_text())['stitcher']['ros__parameters']
-    expected = {k: d for k, (d, _) in PARAMETERS.items() if not (isinstance(d, list) and not d)}
-    assert params.pop('method') == 'ours'  # the paper's method; the node default falls back while absent
-    expected.pop('method')
-    assert params == expected
+    params = read_params_file(CONFIG)
+    # every setting at the table's default; rcl cannot read an empty list, so those are comments
+    assert params == {k: v for k, v in defaults().items() if v != []}
+    assert '# image_topics: []' in CONFIG.read_text()
     assert (params['queue_size'], params['radius_every'], params['exposure_every']) == (2, 5, 10)
     assert (params['erp_width'], params['erp_height']) == (1280, 640)
 
@@ -87,8 +86,10 @@ def _run_pipeline(small, camera_params, stitcher_params, n_groups=12):
 
 
 def _offline_first_erp(small, bank, images):
-    """Group 0 through the core alone (its state jobs run inline, so this is deterministic)."""
-    scheduler = ScheduledStitcher(RoutingFormation(make_formation(DEFAULT_METHOD, bank), bank))
+    """Group 0 through the core alone, rendered like the node's first group: with the default
+    state while its estimate runs in the background (deterministic)."""
+    scheduler = ScheduledStitcher(RoutingFormation(make_formation(DEFAULT_METHOD, bank), bank),
+                                  inline_first_estimate=False)
     try:
         return scheduler.process(Group(0, images)).erp
     finally:
@@ -310,7 +311,7 @@ def test_runtime_method_change_is_validated(small):
         assert not result.successful and 'fixed_feather' in result.reason
         assert stitcher.get_parameter('method').value == 'fixed_feather'
         result = stitcher.set_parameters([Parameter('erp_width', value=64)])[0]
-        assert not result.successful and 'runtime' in result.reason
+        assert not result.successful and 'read-only' in result.reason  # restart-only: read_only descriptor
         target = DEFAULT_METHOD if DEFAULT_METHOD != 'fixed_feather' else next(iter(METHODS))
         assert stitcher.set_parameters([Parameter('method', value=target)])[0].successful
         assert _wait_diag(graph, got, lambda d: d['method'] == target, 10)

@@ -5,7 +5,10 @@ every `radius_every` groups a state job is submitted to the worker thread if non
 every `exposure_every` groups an exposure job likewise; a finished job's candidates carry
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
-accepted state. The first group is initialized synchronously.
+accepted state. The first group is initialized synchronously (`inline_first_estimate`, the
+paper's order, for replay and evaluation, which call `warm_up` before their clock starts), or, in
+a live node, its jobs go to the worker and it renders with the default state, so the groups that
+arrive during the first estimate are rendered, not dropped.
 
 With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
 (core.job_process) and waits for their results, so estimation cannot slow rendering down through
@@ -140,12 +143,13 @@ class ScheduledStitcher:
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
                  queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19,
-                 job_runner: str = 'thread') -> None:
+                 job_runner: str = 'thread', inline_first_estimate: bool = True) -> None:
         if job_runner not in JOB_RUNNERS:
             raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
         self.formation = formation
         self.radius_every, self.exposure_every = radius_every, exposure_every
         self.late_after_s = late_after_s
+        self.inline_first_estimate = inline_first_estimate
         self.queue = GroupQueue(queue_size)
         self.counters = Counters()
         self._lock = threading.Lock()
@@ -179,7 +183,7 @@ class ScheduledStitcher:
         started = time.monotonic()
         group.index = self._next_index
         self._next_index += 1
-        if group.index == 0:
+        if group.index == 0 and self.inline_first_estimate:
             self._initialize(group)
         else:
             self._collect_finished(group.index)
@@ -244,6 +248,15 @@ class ScheduledStitcher:
                 continue
             self.formation.accept(result, index)
             self.counters.jobs_accepted += 1
+
+    def warm_up(self, group: Group) -> None:
+        """Take `group` as the first group before any clock starts (compiled kernels, the job
+        process, the first estimate accepted), then zero the counters: the next group is the
+        second of the schedule and nothing of the warm-up shows in the statistics."""
+        self.process(Group(group.stamp_ns, group.images))
+        self.wait_for_jobs()
+        with self._lock:
+            self.counters = Counters()
 
     def wait_for_jobs(self, timeout: float | None = None) -> None:
         """Block until running jobs finish (their results are accepted at the next group).

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import gc
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -15,26 +15,67 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Header
 
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.core.pipeline.settings import Setting
 
 
-def declare_parameters(node: Node, table: dict) -> dict:
-    """Declare every parameter with its description; returns name -> value ([] for unset lists)."""
-    values = {}
-    for name, (default, description) in table.items():
-        descriptor = ParameterDescriptor(description=description)
-        if isinstance(default, list) and not default:
-            node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor)
+ARRAY_TYPES = {str: Parameter.Type.STRING_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+               float: Parameter.Type.DOUBLE_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
+
+
+def as_settings(table: dict | Iterable[Setting]) -> list[Setting]:
+    """A node's parameter table as Settings: a `{name: (default, description)}` dict (every entry
+    restart-only; an empty-list default is a string list) or Settings already."""
+    if isinstance(table, dict):
+        return [Setting(name, default, description, element=str if default == [] else None)
+                for name, (default, description) in table.items()]
+    return list(table)
+
+
+def descriptor(setting: Setting) -> ParameterDescriptor:
+    """Description, read-only unless runtime-changeable, the allowed strings and a number range."""
+    notes = []
+    allowed = setting.allowed()
+    if allowed:
+        notes.append(f"one of: {', '.join(allowed)}")
+    if setting.length is not None:
+        notes.append(f'{setting.length} values')
+    d = ParameterDescriptor(description=setting.description, read_only=not setting.runtime,
+                            additional_constraints='; '.join(notes))
+    kind = setting.element if setting.kind is list else setting.kind
+    if setting.low is not None and setting.high is not None and kind in (int, float):
+        if kind is int:
+            d.integer_range = [IntegerRange(from_value=int(setting.low), to_value=int(setting.high), step=0)]
         else:
-            node.declare_parameter(name, default, descriptor)
-        values[name] = get_parameter(node, name)
+            d.floating_point_range = [FloatingPointRange(from_value=float(setting.low),
+                                                         to_value=float(setting.high), step=0.0)]
+    return d
+
+
+def declare_parameters(node: Node, table: dict | Iterable[Setting]) -> dict:
+    """Declare every parameter with a value, a type and its descriptor; returns name -> value,
+    each checked against its setting (a bad value raises ValueError naming the parameter).
+
+    An empty list cannot carry its element type in rclpy (it would be a byte array), so such a
+    parameter is declared typed and, when no override gave it a value, set to a typed empty
+    list through rclpy's declaration path (`_set_parameters_atomically_common` with the
+    descriptor, as `declare_parameter` itself does); `ros2 param dump/get` then work for it."""
+    values = {}
+    for setting in as_settings(table):
+        d = descriptor(setting)
+        if setting.default == []:
+            array = ARRAY_TYPES[setting.element or str]
+            node.declare_parameter(setting.name, array, d)
+            if node.get_parameter_or(setting.name).type_ == Parameter.Type.NOT_SET:
+                node._set_parameters_atomically_common([Parameter(setting.name, array, [])], {setting.name: d},
+                                                      allow_not_set_type=True)
+        else:
+            node.declare_parameter(setting.name, setting.default, d)
+        values[setting.name] = setting.check(get_parameter(node, setting.name), f'parameter {node.get_name()}')
     return values
 
 
 def get_parameter(node: Node, name: str):
-    try:
-        value = node.get_parameter(name).value
-    except rclpy.exceptions.ParameterUninitializedException:
-        return []
+    value = node.get_parameter(name).value
     return list(value) if isinstance(value, (list, tuple)) or type(value).__name__ == 'array' else value
 
 

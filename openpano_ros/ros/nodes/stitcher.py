@@ -40,68 +40,16 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from openpano_ros.ros import conversions
-from openpano_ros.core.formation.degraded import RoutingFormation
-from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
-from openpano_ros.core.formation.methods import METHODS, make_formation
-from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
-from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
-from openpano_ros.core.geometry.sectors import SectorSampler
+from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
+from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,
-                                      now_ns, qos, run_node)
-from openpano_ros.paths import default_calib
+                                           now_ns, qos, run_node)
 
-DEFAULT_METHOD = 'ours' if 'ours' in METHODS else 'fixed_feather'
-INPUT_MODES = ('separate', 'fourup')
-FOURUP_LAYOUTS = ('1x4', '2x2')
-RUNTIME_PARAMETERS = ('method', 'publish_compressed', 'jpeg_quality')
 WINDOW = 200  # outputs kept for rate / latency statistics
 FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
-
-PARAMETERS = {  # name: (default, description); [] = string list, unset by default
-    'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
-    'method': (DEFAULT_METHOD, 'formation method: fixed_feather, fixed_radius, global_radius, per_seam or ours '
-               '(changeable at runtime)'),
-    'erp_width': (1280, 'ERP width (px)'),
-    'erp_height': (640, 'ERP height (px)'),
-    'vertical_span_deg': (180.0, 'vertical field of view of the ERP (deg)'),
-    'body_frame': ('auto', "ERP body frame: 'auto', 'imu' or 'cam0' (see core.rig)"),
-    'body_rpy_deg': ([0.0, 0.0, 0.0], 'roll, pitch, yaw (deg) applied to the ERP body frame'),
-    'input_mode': ('separate', "'separate' (one topic per camera) or 'fourup' (one concatenated image)"),
-    'image_topics': ([], 'camera image topics in camera order; unset = the camchain rostopic entries '
-                     '(else /pano/cam{i}/image_raw)'),
-    'fourup_topic': ('/pano/fourup/image_raw', "the 4-up image topic ('fourup' input)"),
-    'fourup_layout': ('1x4', "'1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])"),
-    'compressed_input': (False, 'subscribe sensor_msgs/CompressedImage on <topic>/compressed'),
-    'input_reliability': ('best_effort', "image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'"),
-    'input_depth': (5, 'image subscription history depth'),
-    'sync_tolerance_s': (0.0, 'stamp tolerance of the synchronizer (s); 0 = exact stamps'),
-    'sync_buffer': (10, 'pending stamps kept by the synchronizer'),
-    'camera_timeout_s': (0.5, 'a camera silent this long is absent: render from the others (0 = wait forever)'),
-    'erp_topic': ('/pano/erp', 'ERP output topic'),
-    'erp_frame_id': ('pano_body', 'frame_id of the ERP (the body frame B)'),
-    'erp_depth': (2, 'ERP publisher history depth (reliable)'),
-    'publish_compressed': (False, 'also publish JPEG <erp_topic>/compressed'),
-    'jpeg_quality': (80, 'JPEG quality of <erp_topic>/compressed'),
-    'sectors': (0, 'number of perspective sectors /pano/sector{k}/image_raw (0 = off)'),
-    'sector_fov_deg': (90.0, 'horizontal field of view of a sector (deg)'),
-    'sector_size': ([640, 480], 'sector width, height (px)'),
-    'sector_frame_prefix': ('pano_sector', 'sector frame ids are <prefix>{k}'),
-    'coverage_topic': ('/pano/erp/coverage', 'coverage mask topic (published once, transient-local)'),
-    'queue_size': (2, 'input queue of groups (drop-oldest)'),
-    'radius_every': (5, 'radius/seam state job every N processed groups'),
-    'exposure_every': (10, 'exposure job every N processed groups'),
-    'job_runner': ('process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread "
-                   "waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)"),
-    'render_threads': (2, 'threads one render may use (seams, low bands and fusion rows in parallel; the output '
-                       'does not depend on it)'),
-    'late_after_s': (0.1, 'an output later than this after its group was complete counts as late (s)'),
-    'bank_cache_dir': ('', 'on-disk cache of the projection bank; empty = memory only'),
-    'diagnostics_period_s': (1.0, 'period of /diagnostics (s)'),
-}
 
 
 def _percentile(values, q: float) -> float:
@@ -128,31 +76,17 @@ class Stitcher(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__('stitcher', **kwargs)
-        p = self.p = declare_parameters(self, PARAMETERS)
-        if p['method'] not in METHODS:
-            raise ValueError(f"unknown method {p['method']!r} (known: {', '.join(METHODS)})")
-        if p['input_mode'] not in INPUT_MODES:
-            raise ValueError(f"input_mode must be one of {INPUT_MODES}, got {p['input_mode']!r}")
-        if p['fourup_layout'] not in FOURUP_LAYOUTS:
-            raise ValueError(f"fourup_layout must be one of {FOURUP_LAYOUTS}, got {p['fourup_layout']!r}")
-        self.calib = p['calib'] or default_calib()
-        self.rig = load_camchain(self.calib, p['body_frame'], tuple(float(v) for v in p['body_rpy_deg']))
-        self.n = len(self.rig)
-        self.grid = ErpGrid(int(p['erp_width']), int(p['erp_height']), np.radians(float(p['vertical_span_deg'])))
+        p = self.p = declare_parameters(self, STITCHER_SETTINGS)
         start = time.monotonic()
-        self.bank = ProjectionBank(self.rig, self.grid, RADIUS_BANK_M, p['bank_cache_dir'] or None)
+        # a live node renders the groups that arrive during the first estimate (default state)
+        self.pipeline = assemble(p, inline_first_estimate=False)
+        self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
+        self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
+        self.sectors = self.pipeline.sectors
+        self.n = len(self.rig)
         self.method = p['method']
-        self.formation_params = FormationParams(render_threads=int(p['render_threads']))
-        self.routing = RoutingFormation(make_formation(self.method, self.bank, self.formation_params), self.bank)
-        self.scheduler = ScheduledStitcher(self.routing, int(p['radius_every']), int(p['exposure_every']),
-                                           int(p['queue_size']), float(p['late_after_s']),
-                                           job_runner=p['job_runner'])
         self.sync = GroupSynchronizer(self.n, int(p['sync_buffer']), round(float(p['sync_tolerance_s']) * 1e9),
                                       float(p['camera_timeout_s']))
-        self.sectors = None
-        if int(p['sectors']) > 0:
-            size = [int(v) for v in p['sector_size']]
-            self.sectors = SectorSampler(self.grid, int(p['sectors']), float(p['sector_fov_deg']), (size[0], size[1]))
         self.get_logger().info(f'{self.n} cameras from {self.calib}, ERP {self.grid.width}x{self.grid.height}, '
                                f'method {self.method}; bank and formation ready in {time.monotonic() - start:.1f} s')
 
@@ -327,15 +261,14 @@ class Stitcher(Node):
     # ------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
         for param in params:
-            if param.name not in RUNTIME_PARAMETERS:
+            if param.name not in RUNTIME_SETTINGS:
                 return SetParametersResult(successful=False,
                                            reason=f'{param.name} cannot change at runtime (restart the node); '
-                                                  f'runtime parameters: {", ".join(RUNTIME_PARAMETERS)}')
-            if param.name == 'method' and param.value not in METHODS:
-                return SetParametersResult(successful=False,
-                                           reason=f'unknown method {param.value!r} (known: {", ".join(METHODS)})')
-            if param.name == 'jpeg_quality' and not 1 <= int(param.value) <= 100:
-                return SetParametersResult(successful=False, reason='jpeg_quality must be in 1..100')
+                                                  f'runtime parameters: {", ".join(RUNTIME_SETTINGS)}')
+            try:
+                SETTINGS[param.name].check(param.value, 'parameter')
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
         for param in params:
             self.p[param.name] = param.value
             if param.name == 'method':
@@ -346,7 +279,7 @@ class Stitcher(Node):
 
     def _build_formation(self, name: str, request: int) -> None:
         try:
-            formation = make_formation(name, self.bank, self.formation_params)
+            formation = self.pipeline.make_formation(name)
         except Exception as exc:
             self.last_error = f'building method {name}: {type(exc).__name__}: {exc}'
             self.get_logger().error(self.last_error)
@@ -421,7 +354,7 @@ class Stitcher(Node):
 
     def destroy_node(self) -> None:
         self._stop.set()
-        self.scheduler.close()
+        self.pipeline.close()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
         super().destroy_node()

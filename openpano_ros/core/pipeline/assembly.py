@@ -1,0 +1,72 @@
+"""One assembly of the stitcher from its settings (core.pipeline.settings): rig -> ERP grid ->
+projection bank -> formation (routed, so groups with an absent camera still render) -> scheduler,
+plus the sector sampler. The node, replay, bench and evaluate all build their stitcher here.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from openpano_ros.core.formation.degraded import RoutingFormation
+from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.methods import make_formation
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.geometry.rig import Rig, load_camchain
+from openpano_ros.core.geometry.sectors import SectorSampler
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
+from openpano_ros.core.pipeline.settings import resolve
+from openpano_ros.paths import default_calib
+
+
+@dataclass
+class Pipeline:
+    """Everything one stitcher runs on; `close()` stops its worker and job process."""
+
+    settings: dict
+    calib: str
+    rig: Rig
+    grid: ErpGrid
+    bank: ProjectionBank
+    formation_params: FormationParams
+    routing: RoutingFormation
+    scheduler: ScheduledStitcher
+    sectors: SectorSampler | None
+
+    def make_formation(self, method: str) -> Any:
+        """A fresh formation of `method` on this pipeline's bank (for a runtime method change)."""
+        return make_formation(method, self.bank, self.formation_params)
+
+    def close(self) -> None:
+        self.scheduler.close()
+
+
+def load_rig(settings: Mapping[str, Any]) -> tuple[str, Rig]:
+    calib = settings['calib'] or default_calib()
+    return calib, load_camchain(calib, settings['body_frame'], tuple(float(v) for v in settings['body_rpy_deg']))
+
+
+def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: ProjectionBank | None = None,
+             formation_params: FormationParams | None = None, inline_first_estimate: bool = True) -> Pipeline:
+    """The stitcher of `settings` (checked by settings.resolve). `rig`/`bank` reuse ones already
+    built for the same settings; `formation_params` overrides the frozen formation parameters
+    (evaluation's ablations); its render_threads is the settings' value. A live node passes
+    `inline_first_estimate=False` (see ScheduledStitcher)."""
+    settings = resolve(settings)
+    calib, loaded = (settings['calib'] or default_calib(), rig) if rig is not None else load_rig(settings)
+    grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
+    if bank is None or bank.grid != grid:
+        bank = ProjectionBank(loaded, grid, RADIUS_BANK_M, settings['bank_cache_dir'] or None)
+    params = replace(formation_params or FormationParams(), render_threads=settings['render_threads'])
+    routing = RoutingFormation(make_formation(settings['method'], bank, params), bank)
+    scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
+                                  settings['queue_size'], settings['late_after_s'], job_runner=settings['job_runner'],
+                                  inline_first_estimate=inline_first_estimate)
+    sectors = None
+    if settings['sectors'] > 0:
+        width, height = settings['sector_size']
+        sectors = SectorSampler(grid, settings['sectors'], settings['sector_fov_deg'], (width, height))
+    return Pipeline(settings, calib, loaded, grid, bank, params, routing, scheduler, sectors)

@@ -1,0 +1,169 @@
+"""The stitcher's settings: one table of name, default (the paper's value), description, whether it
+may change at runtime, and constraints. The node declares its parameters from it,
+`config/stitcher.yaml` is checked against it (test), and replay, bench and evaluate resolve their
+settings through `resolve` / `load_params_file`, so every entry point runs the same stitcher.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from openpano_ros.core.formation.methods import METHODS
+from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
+
+DEFAULT_METHOD = 'ours'
+INPUT_MODES = ('separate', 'fourup')
+FOURUP_LAYOUTS = ('1x4', '2x2')
+RELIABILITIES = ('best_effort', 'reliable')
+BODY_FRAMES = ('auto', 'imu', 'cam0')
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One stitcher setting. `choices` names the allowed strings (a callable for a table that
+    grows, like the methods); `low`/`high` bound numbers (and list elements); `length` fixes a
+    list's length."""
+
+    name: str
+    default: Any
+    description: str
+    runtime: bool = False
+    choices: tuple[str, ...] | None = None
+    low: float | None = None
+    high: float | None = None
+    length: int | None = None
+    element: type | None = None  # list element type
+
+    @property
+    def kind(self) -> type:
+        return type(self.default)
+
+    def allowed(self) -> tuple[str, ...] | None:
+        return tuple(METHODS) if self.name == 'method' else self.choices
+
+    def check(self, value: Any, source: str) -> Any:
+        """`value` converted to this setting's type; ValueError naming `source` and the key."""
+        where = f'{source}: {self.name}'
+        if self.kind is list:
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f'{where}: expected a list, got {value!r}')
+            if self.length is not None and len(value) != self.length:
+                raise ValueError(f'{where}: expected {self.length} values, got {len(value)}')
+            element = self.element or (type(self.default[0]) if self.default else str)
+            return [self._scalar(v, element, where) for v in value]
+        return self._scalar(value, self.kind, where)
+
+    def _scalar(self, value: Any, kind: type, where: str) -> Any:
+        if kind is bool:
+            if not isinstance(value, bool):
+                raise ValueError(f'{where}: expected true or false, got {value!r}')
+            return value
+        if kind in (int, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                    kind is int and isinstance(value, float) and not value.is_integer()):
+                raise ValueError(f'{where}: expected {"an integer" if kind is int else "a number"}, got {value!r}')
+            value = kind(value)
+            if value != value or value in (float('inf'), float('-inf')):
+                raise ValueError(f'{where}: must be finite, got {value!r}')
+            if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
+                raise ValueError(f'{where}: must be within [{self.low}, {self.high}], got {value!r}')
+            return value
+        if not isinstance(value, str):
+            raise ValueError(f'{where}: expected a string, got {value!r}')
+        allowed = self.allowed()
+        if allowed is not None and value not in allowed:
+            raise ValueError(f'{where}: must be one of {", ".join(allowed)}, got {value!r}')
+        return value
+
+
+S = Setting
+STITCHER_SETTINGS: tuple[Setting, ...] = (
+    S('calib', '', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
+    S('method', DEFAULT_METHOD, 'formation method (the name -> factory table core.formation.methods)', runtime=True),
+    S('erp_width', 1280, 'ERP width (px)', low=16, high=16384),
+    S('erp_height', 640, 'ERP height (px)', low=8, high=8192),
+    S('vertical_span_deg', 180.0, 'vertical field of view of the ERP (deg)', low=10.0, high=180.0),
+    S('body_frame', 'auto', "ERP body frame: 'auto', 'imu' or 'cam0' (see core.geometry.rig)", choices=BODY_FRAMES),
+    S('body_rpy_deg', [0.0, 0.0, 0.0], 'roll, pitch, yaw (deg) applied to the ERP body frame', length=3,
+      element=float, low=-360.0, high=360.0),
+    S('input_mode', 'separate', "'separate' (one topic per camera) or 'fourup' (one concatenated image)",
+      choices=INPUT_MODES),
+    S('image_topics', [], 'camera image topics in camera order; empty = the camchain rostopic entries '
+      '(else /pano/cam{i}/image_raw)', element=str),
+    S('fourup_topic', '/pano/fourup/image_raw', "the 4-up image topic ('fourup' input)"),
+    S('fourup_layout', '1x4', "'1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])",
+      choices=FOURUP_LAYOUTS),
+    S('compressed_input', False, 'subscribe sensor_msgs/CompressedImage on <topic>/compressed'),
+    S('input_reliability', 'best_effort', "image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'",
+      choices=RELIABILITIES),
+    S('input_depth', 5, 'image subscription history depth', low=1, high=1000),
+    S('sync_tolerance_s', 0.0, 'stamp tolerance of the synchronizer (s); 0 = exact stamps', low=0.0, high=1.0),
+    S('sync_buffer', 10, 'pending stamps kept by the synchronizer', low=1, high=1000),
+    S('max_future_s', 1.0, 'stamps further ahead of the newest complete group are rejected (s)', low=0.0,
+      high=1e6),
+    S('camera_timeout_s', 0.5, 'a camera silent this long is absent: render from the others (0 = wait forever)',
+      low=0.0, high=3600.0),
+    S('erp_topic', '/pano/erp', 'ERP output topic'),
+    S('erp_frame_id', 'pano_body', 'frame_id of the ERP (the body frame B)'),
+    S('erp_depth', 2, 'ERP publisher history depth (reliable)', low=1, high=1000),
+    S('publish_compressed', False, 'also publish JPEG <erp_topic>/compressed', runtime=True),
+    S('jpeg_quality', 80, 'JPEG quality of <erp_topic>/compressed', runtime=True, low=1, high=100),
+    S('sectors', 0, 'number of perspective sectors /pano/sector{k}/image_raw (0 = off)', low=0, high=64),
+    S('sector_fov_deg', 90.0, 'horizontal field of view of a sector (deg)', low=1.0, high=179.0),
+    S('sector_size', [640, 480], 'sector width, height (px)', length=2, element=int, low=16, high=16384),
+    S('sector_frame_prefix', 'pano_sector', 'sector frame ids are <prefix>{k}'),
+    S('coverage_topic', '/pano/erp/coverage', 'coverage mask topic (published once, transient-local)'),
+    S('queue_size', 2, 'input queue of groups (drop-oldest)', low=1, high=100),
+    S('radius_every', 5, 'radius/seam state job every N processed groups', low=1, high=100000),
+    S('exposure_every', 10, 'exposure job every N processed groups', low=1, high=100000),
+    S('job_runner', 'process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker "
+      "thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)",
+      choices=JOB_RUNNERS),
+    S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
+      'output does not depend on it)', low=1, high=64),
+    S('late_after_s', 0.1, 'an output later than this after its group was complete counts as late (s)',
+      low=0.0, high=3600.0),
+    S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),
+    S('diagnostics_period_s', 1.0, 'period of /diagnostics (s)', low=0.01, high=3600.0),
+)
+del S
+SETTINGS: dict[str, Setting] = {s.name: s for s in STITCHER_SETTINGS}
+RUNTIME_SETTINGS = tuple(s.name for s in STITCHER_SETTINGS if s.runtime)
+NODE_KEYS = ('stitcher', '/stitcher', '/**')  # params-file keys that hold the stitcher's parameters
+
+
+def defaults() -> dict:
+    return {s.name: (list(s.default) if isinstance(s.default, list) else s.default) for s in STITCHER_SETTINGS}
+
+
+def resolve(overrides: Mapping[str, Any] = (), source: str = 'settings') -> dict:
+    """Defaults updated by `overrides`, every value checked; an unknown key is an error naming it."""
+    settings = defaults()
+    for key, value in dict(overrides).items():
+        if key not in SETTINGS:
+            raise ValueError(f'{source}: unknown stitcher parameter {key!r}')
+        settings[key] = SETTINGS[key].check(value, source)
+    return settings
+
+
+def read_params_file(path: str | Path) -> dict:
+    """The stitcher's parameters in a ROS 2 params file (``stitcher:``, ``/stitcher:`` or ``/**:``
+    node key, then ``ros__parameters``), checked; an unknown key names the key and the file."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f'{path}: cannot read ({exc.strerror})') from None
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise ValueError(f'{path}: not valid YAML ({str(exc).splitlines()[0]})') from None
+    if not isinstance(data, dict):
+        raise ValueError(f'{path}: expected a mapping of node names')
+    node = next((data[k] for k in NODE_KEYS if isinstance(data.get(k), dict)), data)
+    params = node.get('ros__parameters', node)
+    if not isinstance(params, dict):
+        raise ValueError(f'{path}: ros__parameters must be a mapping')
+    resolve(params, str(path))
+    return dict(params)

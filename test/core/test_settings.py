@@ -1,0 +1,53 @@
+"""The stitcher settings table: checking, params files, and one assembly for every entry point."""
+from pathlib import Path
+
+import pytest
+
+from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.pipeline.settings import SETTINGS, defaults, read_params_file, resolve
+
+CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
+
+
+def test_unknown_key_in_params_file_names_key_and_file(tmp_path):
+    path = tmp_path / 'p.yaml'
+    path.write_text('stitcher:\n  ros__parameters:\n    method: ours\n    render_thread: 3\n')
+    with pytest.raises(ValueError, match=r"p\.yaml: unknown stitcher parameter 'render_thread'"):
+        read_params_file(path)
+
+
+@pytest.mark.parametrize('key, value, message', [
+    ('queue_size', 0, r'queue_size: must be within \[1, 100\]'),
+    ('method', 'nope', 'method: must be one of fixed_feather'),
+    ('job_runner', 'gpu', 'job_runner: must be one of thread, process'),
+    ('render_threads', True, 'render_threads: expected an integer'),
+    ('late_after_s', float('nan'), 'late_after_s: must be finite'),
+    ('sector_size', [640], 'sector_size: expected 2 values'),
+    ('erp_width', 12.5, 'erp_width: expected an integer'),
+])
+def test_bad_values_are_refused_with_the_key(key, value, message):
+    with pytest.raises(ValueError, match=message):
+        resolve({key: value}, 'test')
+
+
+def test_integers_are_accepted_for_floats_and_every_default_passes_its_own_check():
+    assert resolve({'late_after_s': 1})['late_after_s'] == 1.0
+    for name, value in defaults().items():
+        assert SETTINGS[name].check(value, 'defaults') == value
+
+
+def test_params_file_and_assembly_give_the_node_settings(tmp_path):
+    """What replay / bench / evaluate build from config/stitcher.yaml is what the node builds."""
+    path = tmp_path / 'p.yaml'
+    path.write_text(CONFIG.read_text().replace('job_runner: "process"', 'job_runner: "thread"')
+                    .replace('render_threads: 2', 'render_threads: 3').replace('erp_width: 1280', 'erp_width: 320')
+                    .replace('erp_height: 640', 'erp_height: 160').replace('radius_every: 5', 'radius_every: 7'))
+    pipeline = assemble(read_params_file(path))
+    try:
+        scheduler = pipeline.scheduler
+        assert scheduler._process is None  # job_runner thread
+        assert pipeline.formation_params.render_threads == 3
+        assert (scheduler.radius_every, scheduler.exposure_every, scheduler.late_after_s) == (7, 10, 0.1)
+        assert (pipeline.grid.width, pipeline.grid.height) == (320, 160)
+    finally:
+        pipeline.close()
