@@ -1,10 +1,12 @@
-"""The job process: results and errors come back (pipe and shared arena), priority, thread limits, crashes."""
+"""The job process: results and errors come back (pipe and shared arena), priority, thread limits, crashes,
+restarts reported, isolation from the caller's working directory."""
 import os
 import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +28,13 @@ class Environment(PortableJob):
         import cv2
         return (os.getpid(), os.nice(0), os.sched_getscheduler(0), cv2.getNumThreads(),
                 os.environ['OPENBLAS_NUM_THREADS'])
+
+
+@dataclass(frozen=True)
+class ModuleOrigin(PortableJob):
+    def __call__(self):
+        import cv2
+        return cv2.__file__, os.getcwd()
 
 
 @dataclass(frozen=True)
@@ -97,6 +106,44 @@ def test_a_crashed_child_fails_its_job_and_is_restarted(process):
     with pytest.raises(RuntimeError, match='exit code 3'):
         process.run(Exits())
     assert process.run(Environment())[0] != first
+
+
+def test_every_restart_is_reported_and_counted():
+    messages = []
+    runner = JobProcess(on_restart=messages.append)
+    try:
+        first = runner.run(Environment())[0]
+        assert runner.restarts == 0 and messages == []  # the first start is no restart
+        with pytest.raises(RuntimeError, match='exit code 3'):
+            runner.run(Exits())
+        second = runner.run(Environment())[0]
+        os.kill(second, 9)  # killed while idle (e.g. by the OOM killer)
+        runner._child.wait()
+        third = runner.run(Environment())[0]
+    finally:
+        runner.close()
+    assert len({first, second, third}) == 3 and runner.restarts == 2
+    assert messages == [f'state job process restarted (restart 1; the previous pid {first} ended during a job '
+                        f'(exit code 3)), now pid {second}',
+                        f'state job process restarted (restart 2; the previous pid {second} ended while idle '
+                        f'(exit code -9)), now pid {third}']
+
+
+def test_child_does_not_import_from_the_callers_working_directory(tmp_path, monkeypatch):
+    (tmp_path / 'cv2.py').write_text('raise SystemExit("poisoned cv2 imported from the working directory")\n')
+    monkeypatch.chdir(tmp_path)
+    runner = JobProcess()
+    try:
+        origin, cwd = runner.run(ModuleOrigin())
+    finally:
+        runner.close()
+    assert cwd == str(tmp_path)  # relative paths in jobs still mean the caller's directory
+    assert Path(origin).parent != tmp_path and Path(origin).resolve() == Path(cv2_file()).resolve()
+
+
+def cv2_file() -> str:
+    import cv2
+    return cv2.__file__
 
 
 def test_closed_process_refuses_jobs():

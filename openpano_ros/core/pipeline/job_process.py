@@ -13,6 +13,9 @@ which measured 23 + 26 ms of CPU per 16 MB group (pipe writes, reads and fresh p
 The scheduler pauses the child while it renders (`pause` / `resume`): SCHED_IDLE alone does not
 keep a running job from slowing OpenCV's parallel loops on the other core (measured in
 `openpano bench-nodes`, ours: render median 44 ms -> 31 ms in alternating windows of one run).
+The child does not import from the caller's working directory (a stray `cv2.py` there): its path is
+the package's and the parent's absolute `sys.path`. Every restart after a crash is counted
+(`restarts`) and reported to `on_restart`.
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -48,6 +52,9 @@ class PortableJob:
 
 PR_SET_PDEATHSIG = 1
 SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
+# `python -c` puts '' (the working directory) first on sys.path: the child takes it off before any import
+CHILD_MAIN = ("import sys; sys.path[:] = [p for p in sys.path if p]; "
+              "from openpano_ros.core.pipeline.job_process import serve; serve(*map(int, sys.argv[1:5]))")
 _ALIGN = 64
 
 
@@ -110,10 +117,17 @@ def receive(connection: Connection, arena: Arena | None = None) -> Any:
 
 
 class JobProcess:
-    """Runs `PortableJob`s in one child process (started on first use, restarted after a crash)."""
+    """Runs `PortableJob`s in one child process (started on first use, restarted after a crash).
 
-    def __init__(self, nice: int = 19) -> None:
+    `on_restart(message)` is called (from the thread that runs the next job) each time a child that
+    ended is replaced; `restarts` counts them.
+    """
+
+    def __init__(self, nice: int = 19, on_restart: Callable[[str], None] | None = None) -> None:
         self.nice = nice
+        self.on_restart = on_restart
+        self.restarts = 0
+        self._ended: str | None = None  # how the last child ended, until it is replaced
         self._lock = threading.Lock()  # one job at a time
         self._child: subprocess.Popen | None = None
         self._to_child: Connection | None = None
@@ -124,14 +138,14 @@ class JobProcess:
     def _start(self) -> None:
         job_read, job_write = os.pipe()
         result_read, result_write = os.pipe()
-        # the child imports what this process can: jobs may come from any module on its path
-        path = [str(Path(__file__).resolve().parents[3]), *(p for p in sys.path if p)]
+        # the child imports what this process can: jobs may come from any module on its path ('' is
+        # the working directory, which stays out)
+        path = [str(Path(__file__).resolve().parents[3]), *(os.path.abspath(p) for p in sys.path if p)]
         env = {**os.environ, **THREAD_LIMITS, 'PYTHONPATH': os.pathsep.join(path)}
         self._arena = Arena.create()
         arena_fd = self._arena.fd if self._arena is not None else -1
         self._child = subprocess.Popen(
-            [sys.executable, '-m', 'openpano_ros.core.pipeline.job_process', str(job_read), str(result_write), str(arena_fd),
-             str(self.nice)],
+            [sys.executable, '-c', CHILD_MAIN, str(job_read), str(result_write), str(arena_fd), str(self.nice)],
             pass_fds=(job_read, result_write) + ((arena_fd,) if arena_fd >= 0 else ()), env=env,
             stdin=subprocess.DEVNULL)
         os.close(job_read)
@@ -144,14 +158,23 @@ class JobProcess:
         with self._lock:
             if self._closed:
                 raise RuntimeError('job process is closed')
-            if self._child is None or self._child.poll() is not None:
+            if self._child is not None and self._child.poll() is not None:  # ended while idle
+                self._ended = f'pid {self._child.pid} ended while idle (exit code {self._child.returncode})'
                 self._discard()
+            if self._child is None:
                 self._start()
+                if self._ended is not None:
+                    self.restarts += 1
+                    if self.on_restart is not None:
+                        self.on_restart(f'state job process restarted (restart {self.restarts}; the previous '
+                                        f'{self._ended}), now pid {self._child.pid}')
+                    self._ended = None
             try:
                 send(self._to_child, job, self._arena)
                 status, value = receive(self._from_child)
             except (EOFError, OSError) as exc:
-                code = self._child.wait()
+                pid, code = self._child.pid, self._child.wait()
+                self._ended = f'pid {pid} ended during a job (exit code {code})'
                 self._discard()
                 raise RuntimeError(f'state job process ended (exit code {code})') from exc
         if status == 'error':
@@ -227,7 +250,3 @@ def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
         except Exception as exc:  # reported to the parent, which counts the failed job
             reply = ('error', f'{type(exc).__name__}: {exc}')
         send(results, reply)
-
-
-if __name__ == '__main__':
-    serve(*(int(arg) for arg in sys.argv[1:5]))
