@@ -23,7 +23,7 @@ import replay_bags as rb  # noqa: E402
 from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
 from openpano_ros.cli.main import main  # noqa: E402
 from openpano_ros.cli.power import PowerSampler, find_channel  # noqa: E402
-from openpano_ros.cli.replay import Progress  # noqa: E402
+from openpano_ros.cli.replay.report import Progress  # noqa: E402
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 CUSTOM = ['/rig/front_left/image', '/rig/front_right/image', '/rig/rear_right/image', '/rig/rear_left/image']
@@ -288,3 +288,64 @@ def test_progress_line_shows_count_rate_and_eta():
     off = io.StringIO()
     Progress('replay', 10, False, off).update(4, force=True)
     assert off.getvalue() == ''
+
+
+def _replay_args(argv):
+    from openpano_ros.cli.main import build_parser
+    return build_parser().parse_args(['replay', *argv])
+
+
+def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(rig, tmp_path, capsys):
+    """replay --config F resolves exactly the settings the node declares from F, and assembles the
+    same scheduler and formation settings."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from openpano_ros.cli.replay.options import resolve_settings
+    from openpano_ros.core.pipeline.assembly import assemble
+    from openpano_ros.core.pipeline.settings import read_params_file
+    from openpano_ros.ros.nodes.stitcher import Stitcher
+
+    text = (REPO / 'config' / 'stitcher.yaml').read_text()
+    config = tmp_path / 'stitcher.yaml'
+    config.write_text(text.replace('job_runner: "process"', 'job_runner: "thread"')
+                      .replace('render_threads: 2', 'render_threads: 3').replace('radius_every: 5', 'radius_every: 4')
+                      .replace('erp_width: 1280', 'erp_width: 320').replace('erp_height: 640', 'erp_height: 160')
+                      .replace('calib: ""', f'calib: "{rig["chain"]}"'))
+    settings = resolve_settings(_replay_args(['bag', '--out', 'o', '--config', str(config)]))
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = Stitcher(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in read_params_file(config).items()])
+        try:
+            assert node.p == settings
+            replayed = assemble(settings)
+            try:
+                for a, b in ((node.scheduler, replayed.scheduler),):
+                    assert (a.radius_every, a.exposure_every, a.late_after_s, a._process is None) == \
+                        (b.radius_every, b.exposure_every, b.late_after_s, b._process is None) == (4, 10, 0.1, True)
+                assert node.pipeline.formation_params == replayed.formation_params
+                assert replayed.formation_params.render_threads == 3
+                assert type(node.routing.formation) is type(replayed.routing.formation)
+            finally:
+                replayed.close()
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+    config.write_text(text.replace('queue_size: 2', 'queue_sise: 2'))
+    rc = main(['replay', 'missing_bag_is_not_reached', '--out', str(tmp_path / 'o'), '--config', str(config)])
+    assert rc == 2
+    assert f"{config}: unknown stitcher parameter 'queue_sise'" in capsys.readouterr().err
+
+
+def test_paced_replay_warms_up_and_loses_no_group_at_start(rig, tmp_path):
+    stamps = rb.stamps(30)
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
+    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '10',
+               '--stats', str(tmp_path / 'stats.json'), *SMALL])
+    assert rc == 0
+    stats = json.loads((tmp_path / 'stats.json').read_text())
+    assert stats['lost_at_startup'] == 0 and stats['groups']['input'] == 30
+    assert stats['groups']['written'] + stats['dropped'] == 30

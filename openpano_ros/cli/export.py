@@ -113,7 +113,7 @@ class DatasetExporter:
     def finish(self, *, bag: Path, method: str, parameters: dict, counts: dict, stats: dict,
                nav_rows: int | None, interrupted: bool) -> Path:
         """Write stats.json and manifest.json; returns the manifest path."""
-        _dump_json(self.dir / 'stats.json', stats)
+        dump_json(self.dir / 'stats.json', stats)
         files = {'erp': f'erp/{{stamp_ns}}.{self.fmt}', 'calibration': str(self.calib_copy.relative_to(self.dir)),
                  'stats': 'stats.json'}
         if self.raw:
@@ -136,11 +136,11 @@ class DatasetExporter:
             'interrupted': interrupted,
         }
         path = self.dir / 'manifest.json'
-        _dump_json(path, manifest)
+        dump_json(path, manifest)
         return path
 
 
-def _dump_json(path: Path, data: dict) -> None:
+def dump_json(path: Path, data: dict) -> None:
     tmp = path.with_name(f'.{path.name}.tmp')
     tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=_json_default) + '\n')
     os.replace(tmp, path)

@@ -1,0 +1,202 @@
+"""One bag through the stitcher of the settings (core.pipeline.assembly), with clean stops on signals."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from openpano_ros.cli.associate import _clock, write_nav_csv
+from openpano_ros.cli.export import DatasetExporter, dump_json
+from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
+from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun, open_reader
+from openpano_ros.cli.replay.options import resolve_settings
+from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary, replay_stats
+from openpano_ros.cli.replay.sink import OutputSink
+from openpano_ros.core.navigation.mavlink_records import read_log
+from openpano_ros.core.navigation.pose_association import associate_groups
+from openpano_ros.core.pipeline.assembly import assemble, load_rig
+from openpano_ros.ros import bag_io
+from openpano_ros.ros.bag_io import ReadCounters
+
+
+class StopSignals:
+    """Stop request from SIGINT / SIGTERM (the first one; a second aborts)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.event.is_set():  # second signal: give up on a clean stop
+            signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
+            raise KeyboardInterrupt
+        self.signal = signum
+        self.event.set()
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread
+                pass
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
+def navigation(args: argparse.Namespace):
+    """(records, clock) of --mavlink, or None."""
+    if not args.mavlink:
+        return None
+    records = read_log(args.mavlink, args.time_source)
+    nav_args = argparse.Namespace(**vars(args))
+    nav_args.bag = args.input
+    return records, _clock(nav_args, records)
+
+
+def power_channel(args: argparse.Namespace):
+    """The INA3221 channel to sample: --power-sysfs (must exist), else the Jetson's if present."""
+    if args.power_sysfs:
+        channel = find_channel(args.power_sysfs, args.power_label)
+        if channel is None:
+            raise ValueError(f'--power-sysfs {args.power_sysfs}: no INA3221 channel labelled '
+                             f'{args.power_label!r} (in*_label with in*_input and curr*_input)')
+        return channel
+    return find_channel(DEFAULT_SYSFS, args.power_label) if Path(DEFAULT_SYSFS).is_dir() else None
+
+
+def check_outputs(args: argparse.Namespace, bag: Path, out: Path) -> None:
+    if out.exists():
+        raise ValueError(f'output {out} exists already (rosbag2 writers do not overwrite)')
+    if args.export:
+        seq_dir = Path(args.export) / (bag.stem if bag.is_file() else bag.name)
+        if (seq_dir / 'manifest.json').exists():
+            raise ValueError(f'{seq_dir} holds an export already (manifest.json); remove it first')
+    if args.rate is not None and not args.rate > 0:
+        raise ValueError(f'--rate must be > 0, got {args.rate}')
+
+
+def replay_bag(args: argparse.Namespace) -> int:
+    """Replay one bag; returns the exit code (130 when interrupted)."""
+    bag, out = Path(args.input), Path(args.out)
+    name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
+    settings = resolve_settings(args)
+    _, rig = load_rig(settings)
+    topics = list(settings['image_topics']) or [cam.rostopic or f'/pano/cam{i}/image_raw'
+                                                for i, cam in enumerate(rig.cameras)]
+    if len(topics) != len(rig):
+        raise ValueError(f'{len(topics)} camera topics for a rig of {len(rig)} cameras ({settings["calib"]})')
+    check_outputs(args, bag, out)
+    channel = power_channel(args)
+    nav_source = navigation(args)
+    reader = open_reader(bag)
+    try:
+        connections = bag_io.resolve_camera_connections(reader, topics, bag)
+        total = bag_io.estimate_groups(reader, connections)
+    finally:
+        reader.close()
+    if args.max_groups:
+        total = min(total, args.max_groups)
+    sink = exporter = pipeline = sampler = run = nav = None
+    stop = StopSignals()
+    counters = ReadCounters()
+    progress = Progress(name, 0, False)
+    errors = ErrorReport(progress, name)
+    start = time.monotonic()
+    try:
+        pipeline = assemble(settings, rig=rig)  # the node's stitcher, from the same settings
+        grid = pipeline.grid
+        if args.export:
+            exporter = DatasetExporter(args.export, bag.stem if bag.is_file() else bag.name, settings['calib'],
+                                       raw=args.export_raw, fmt=args.image_format, quality=args.image_quality)
+        sink = OutputSink(out, args.storage, settings, grid, png_dir=Path(args.png_dir) if args.png_dir else None,
+                          image_format=args.image_format, image_quality=args.image_quality, exporter=exporter)
+        progress.total = total
+        progress.enabled = not args.no_progress and (args.progress or sys.stderr.isatty()) and not args.quiet
+        stop.install()
+        if channel is not None:
+            sampler = PowerSampler(channel).start()
+        start = progress.start = time.monotonic()
+
+        def check(camera: int, image: np.ndarray, topic: str) -> None:
+            rig.cameras[camera].check_image_shape(image.shape, topic)
+
+        feed = GroupFeed(bag, topics, settings, check, errors, counters, stop.event, args.max_groups)
+        run = ReplayRun(pipeline.scheduler, sink, feed, stop.event, progress, errors, exporter is not None)
+        feed.thread.start()
+        if args.rate is None:  # --fast
+            run.fast(args.sync_jobs)
+        else:
+            run.paced(args.rate)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the handler was installed
+        stop.event.set()
+        stop.signal = stop.signal or signal.SIGINT
+    finally:
+        stop.event.set()
+        for thread in run.threads if run is not None else ():
+            if thread.is_alive():
+                thread.join(timeout=10)
+        progress.finish(len(run.arrivals) if run is not None else 0)
+        try:
+            if sink is not None:
+                sink.flush()
+                if nav_source is not None and sink.stamps:
+                    records, clock = nav_source
+                    nav = associate_groups(sorted(sink.stamps), records, clock, args.max_gap, args.gnss_max_gap)
+                    sink.write_nav(nav)
+        finally:
+            if sink is not None:
+                sink.close()
+            if pipeline is not None:
+                pipeline.close()
+            if sampler is not None:
+                sampler.stop()
+            stop.restore()
+    elapsed = time.monotonic() - start
+    if run is None:  # interrupted before the output was opened
+        print(f'{name}: interrupted before the first group', file=sys.stderr)
+        return 130
+    interrupted = stop.signal is not None
+    stats = replay_stats(args, settings, bag, out, run, pipeline.routing.formation, connections, grid, counters, errors,
+                          sampler, nav, elapsed, interrupted)
+    if args.stats:
+        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+        dump_json(Path(args.stats), stats)
+    if exporter is not None:
+        finish_export(exporter, args, settings, bag, counters, stats, nav, interrupted)
+    written = sink.written
+    if not args.quiet:
+        print_summary(bag, out, stats, counters)
+    args._stats = stats
+    if interrupted:
+        print(f'{name}: interrupted: {written} ERPs written, {out} closed', file=sys.stderr)
+        return 130
+    if run.feed.fatal:
+        raise ValueError(f'{run.feed.fatal[0]} ({written} ERPs written to {out})')
+    if not written:
+        raise ValueError(f'{bag}: no ERP written: {counters.groups} groups ({counters.incomplete} incomplete, '
+                         f'{counters.skipped} skipped, {sum(errors.by_topic.values())} errors); '
+                         f'topics {", ".join(topics)}')
+    return 0
+
+
+def finish_export(exporter, args, settings: dict, bag: Path, counters: ReadCounters, stats: dict, nav,
+                   interrupted: bool) -> None:
+    nav_rows = None
+    if nav is not None:
+        write_nav_csv(str(exporter.nav_path), nav)
+        nav_rows = len(nav)
+    counts = {'groups': counters.groups, 'incomplete': counters.incomplete, 'skipped': counters.skipped,
+              'errors': counters.errors, 'dropped': stats['dropped'], 'erp': stats['groups']['written']}
+    params = {**settings, 'mode': stats['mode'], 'rate_hz': args.rate, 'sync_jobs': args.sync_jobs,
+              'storage': args.storage}
+    exporter.finish(bag=bag, method=settings['method'], parameters=params, counts=counts, stats=stats,
+                    nav_rows=nav_rows, interrupted=interrupted)
