@@ -10,6 +10,8 @@ z forward). The ground is the plane y = +ground_depth. Scene kinds:
   fixed in B), so their distance holds over a whole sequence; poles are 3-15 m from the corridor.
 - `sphere`: all geometry on a sphere of radius `sphere_radius` about the world origin, with a
   smooth texture of direction (sequences of this kind only rotate, so depth stays r).
+- `indoor`, `low_flight`, `poles`, `moving`: scenes with close geometry across whole overlap
+  bands, built in `evaluation.scenes` from the primitives here (with their own motions).
 
 Textures are band-limited: each ray carries its angular sample spacing ("footprint") and the
 procedural texture is prefiltered with a Gaussian of the footprint's size at the hit.
@@ -34,7 +36,8 @@ from openpano_ros.core.geometry.camera_models import CameraModel
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays
 from openpano_ros.core.geometry.rig import Rig
 
-SCENE_KINDS = ('far', 'near', 'sphere')
+CLOSE_SCENE_KINDS = ('indoor', 'low_flight', 'poles', 'moving')  # built by evaluation.scenes
+SCENE_KINDS = ('far', 'near', 'sphere') + CLOSE_SCENE_KINDS
 OVERLAP_AZIMUTHS_DEG = (0.0, 90.0, 180.0, -90.0)  # overlaps cam0-1, cam1-2, cam2-3, cam3-0
 NEAR_DISTANCES = (1.5, 3.0, 8.0, 25.0)
 SUPERSAMPLE = 2
@@ -451,6 +454,9 @@ def _build(cfg: SceneConfig) -> list[_Primitive]:
     rng = np.random.default_rng([cfg.seed, 20240])
     if cfg.kind == 'sphere':
         return [_Dome(rng, cfg.sphere_radius)]
+    if cfg.kind in CLOSE_SCENE_KINDS:
+        from openpano_ros.evaluation import scenes  # builds on this module's primitives
+        return scenes.build(cfg, rng)
     h = cfg.ground_depth
     obstacles: list[_Primitive] = []
     if cfg.kind == 'near':
@@ -462,7 +468,16 @@ def _build(cfg: SceneConfig) -> list[_Primitive]:
             lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
             lo[1], hi[1] = -dist * np.tan(np.radians(15.0)), h
             obstacles.append(_Box(np.round(lo, 9), np.round(hi, 9), _Patches(rng, 2 * half_w), attached=True))
+    far = far_background(rng, cfg, pole_lateral=3.0 if cfg.kind == 'near' else 12.0)
+    if obstacles:
+        far = [p for p in far if not _occludes(p, obstacles)]
+    return [_Ground(rng, h)] + far + obstacles
 
+
+def far_background(rng: np.random.Generator, cfg: SceneConfig, pole_lateral: float) -> list[_Primitive]:
+    """Facades 20-60 m from the flight corridor, buildings beyond its ends, and poles
+    `pole_lateral` to `pole_lateral` + 8 m from it."""
+    h = cfg.ground_depth
     far: list[_Primitive] = []
     for side in (-1, 1):  # facades along the corridor, 20-60 m from it
         z = -60.0
@@ -474,13 +489,10 @@ def _build(cfg: SceneConfig) -> list[_Primitive]:
         for x in rng.uniform(-30, 30, 3):
             hx, hz = rng.uniform(4, 10), rng.uniform(4, 8)
             far.append(_building(rng, x, z_edge + sign * (20 + hz + rng.uniform(0, 30)), hx, hz, h))
-    lateral = 3.0 if cfg.kind == 'near' else 12.0
     for _ in range(int(cfg.extent / 4) + 6):
-        x = rng.choice([-1, 1]) * rng.uniform(lateral, lateral + 8)
+        x = rng.choice([-1, 1]) * rng.uniform(pole_lateral, pole_lateral + 8)
         far.append(_Pole(rng, x, rng.uniform(-15, cfg.extent + 15), rng.uniform(0.08, 0.25), -rng.uniform(2, 8), h))
-    if obstacles:
-        far = [p for p in far if not _occludes(p, obstacles)]
-    return [_Ground(rng, h)] + far + obstacles
+    return far
 
 
 def obstacle_depth(distance: float) -> float:
@@ -505,15 +517,19 @@ def _occludes(prim: _Primitive, obstacles: list[_Primitive]) -> bool:
 
 # ---------------------------------------------------------------- trajectory
 
-def trajectory(n_groups: int, rate_hz: float = 20.0, seed: int = 0, speed: float | None = None) -> list[Pose]:
-    """Smooth forward flight along +z with gentle sinusoidal yaw; speed 2-4 m/s from the seed.
+def trajectory(n_groups: int, rate_hz: float = 20.0, seed: int = 0, speed: float | None = None,
+               yaw_amp_deg: float | None = None, yaw_period_s: float | None = None) -> list[Pose]:
+    """Smooth forward flight along +z with sinusoidal yaw; from the seed unless given: speed
+    2-4 m/s, yaw amplitude 4-10 degrees (its sign is always drawn), period 6-12 s.
 
     The yaw oscillates about zero so the path stays within ~1.5 m of the z axis.
     """
     rng = np.random.default_rng([seed, 7])
     speed = rng.uniform(2.0, 4.0) if speed is None else speed
-    amp = np.radians(rng.uniform(4.0, 10.0)) * rng.choice([-1, 1])
-    omega = 2 * np.pi / rng.uniform(6.0, 12.0)
+    drawn_amp_deg = rng.uniform(4.0, 10.0)  # drawn in any case: the draws after it stay the same
+    amp = np.radians(drawn_amp_deg if yaw_amp_deg is None else yaw_amp_deg) * rng.choice([-1, 1])
+    drawn_period_s = rng.uniform(6.0, 12.0)
+    omega = 2 * np.pi / (drawn_period_s if yaw_period_s is None else yaw_period_s)
     sub = 20
     t = np.arange(max(n_groups - 1, 0) * sub + 1) / (rate_hz * sub)
     yaw = amp * np.sin(omega * t)
@@ -524,6 +540,17 @@ def trajectory(n_groups: int, rate_hz: float = 20.0, seed: int = 0, speed: float
         c, s = np.cos(yaw[k * sub]), np.sin(yaw[k * sub])
         poses.append(Pose(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), pos[k * sub].copy()))
     return poses
+
+
+def scene_motion(kind: str) -> dict[str, float]:
+    """`trajectory` keywords of a scene kind: the sphere only turns; the close scenes move as
+    `evaluation.scenes.MOTIONS` says; the field scenes fly as the seed draws."""
+    if kind == 'sphere':
+        return {'speed': 0.0}
+    if kind in CLOSE_SCENE_KINDS:
+        from openpano_ros.evaluation import scenes
+        return dict(scenes.MOTIONS[kind])
+    return {}
 
 
 # ---------------------------------------------------------------- rendering
@@ -686,6 +713,9 @@ def sequence_key(rig: Rig, config: SceneConfig, photometric: Photometric, grid: 
     data = dict(version=CACHE_VERSION, rig=rig.fingerprint, cameras=cameras, config=asdict(config),
                 photometric=asdict(photometric), rate_hz=rate_hz,
                 grid=None if grid is None else [grid.width, grid.height, grid.vertical_span])
+    if config.kind in CLOSE_SCENE_KINDS:
+        from openpano_ros.evaluation import scenes
+        data['scenes_version'] = scenes.VERSION
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -728,9 +758,8 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
     folder = root / sequence_key(rig, config, photometric, grid, rate_hz)
     folder.mkdir(parents=True, exist_ok=True)
     scene = None
-    speed = 0.0 if config.kind == 'sphere' else None
     groups = []
-    for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, speed)):
+    for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, **scene_motion(config.kind))):
         cams = [folder / f'{k:05d}_cam{i}.png' for i in range(len(rig.cameras))]
         erp_path, depth_path = folder / f'{k:05d}_erp.png', folder / f'{k:05d}_depth.npy'
         images = [_read_png(p) for p in cams]
