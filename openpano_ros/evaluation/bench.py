@@ -12,20 +12,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
-from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.formation.feather import FixedFeather
-from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.formation.methods import METHODS
+from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
-from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, Group, ScheduledStitcher
+from openpano_ros.core.pipeline.settings import read_params_file, resolve
+from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
-from openpano_ros.paths import default_calib
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser('bench', help='time the bank, every method and the paced pipeline')
-    parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the installed rig)')
+    parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the config\'s, else the installed rig)')
+    parser.add_argument('--config', help='stitcher params file (every stitcher parameter; default: the table)')
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
     parser.add_argument('--scene', default='near', choices=['near', 'far'])
     parser.add_argument('--groups', type=int, default=20, help='distinct synthetic groups (cycled)')
@@ -113,13 +114,13 @@ def parse_size(text: str) -> ErpGrid:
     return ErpGrid(width, height)
 
 
-def method_latency(bank: ProjectionBank, name: str, groups, count: int,
+def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
                    job_runner: str = 'thread') -> tuple[float, float]:
-    stitcher = ScheduledStitcher(make_formation(name, bank), job_runner=job_runner)
+    pipeline = assemble({**settings, 'method': name, 'job_runner': job_runner}, rig=bank.rig, bank=bank)
     try:
-        return percentiles_ms(unpaced_latencies(stitcher, groups, count))
+        return percentiles_ms(unpaced_latencies(pipeline.scheduler, groups, count))
     finally:
-        stitcher.close()
+        pipeline.close()
 
 
 def render_ms(render, groups, count: int) -> tuple[float, float]:
@@ -153,8 +154,8 @@ def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tup
         getattr(composer, 'close', lambda: None)()
 
 
-def size_scaling(rig, groups, methods, sizes, renders: int, reference: ProjectionBank | None = None,
-                 job_runner: str = 'thread') -> list[str]:
+def size_scaling(settings: dict, rig, groups, methods, sizes, renders: int,
+                 reference: ProjectionBank | None = None, job_runner: str = 'thread') -> list[str]:
     """Per ERP size: bank build time and each method's median latency, relative to the smallest size."""
     lines, first = [], {}
     for text in sizes:
@@ -165,7 +166,8 @@ def size_scaling(rig, groups, methods, sizes, renders: int, reference: Projectio
         count = renders if grid.width * grid.height <= 1280 * 640 else max(3, renders // 2)
         cells = []
         for name in methods:
-            median, _ = method_latency(bank, name, groups, count, job_runner)
+            sized = {**settings, 'erp_width': grid.width, 'erp_height': grid.height}
+            median, _ = method_latency(sized, bank, name, groups, count, job_runner)
             first.setdefault(name, median)
             cells.append(f'{name} {median:7.1f} ms (x{median / first[name]:.2f})')
         lines.append(f'  {grid.width:5d}x{grid.height:<5d} bank {built:5.1f} s  ' + '  '.join(cells))
@@ -174,8 +176,10 @@ def size_scaling(rig, groups, methods, sizes, renders: int, reference: Projectio
 
 
 def run(args: argparse.Namespace) -> int:
-    rig = load_camchain(args.calib or default_calib())
-    grid = ErpGrid()
+    settings = resolve({**(read_params_file(args.config) if args.config else {}),
+                        **({'calib': args.calib} if args.calib else {}), 'radius_every': args.radius_every}, 'bench')
+    _, rig = load_rig(settings)
+    grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
     start = time.perf_counter()
     bank = ProjectionBank(rig, grid)
     print(f'projection bank: {len(rig)} cameras x {len(bank.radii)} radii at {grid.width}x{grid.height} '
@@ -187,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     baseline = None
     medians: dict[str, float] = {}
     for name in args.methods:
-        median, p95 = method_latency(bank, name, groups, args.renders, args.job_runners[0])
+        median, p95 = method_latency(settings, bank, name, groups, args.renders, args.job_runners[0])
         baseline = baseline or median
         medians[name] = median
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
@@ -207,14 +211,15 @@ def run(args: argparse.Namespace) -> int:
             print(f'  {name:22s} median {stats[0]:8.1f} ms  p95 {stats[1]:8.1f} ms  {ratio}')
     if args.sizes:
         print(f'\nlatency vs ERP size (unpaced median, {args.size_renders} groups, halved above 1280x640):')
-        for line in size_scaling(rig, groups, args.methods, args.sizes, args.size_renders, bank, args.job_runners[0]):
+        for line in size_scaling(settings, rig, groups, args.methods, args.sizes, args.size_renders, bank,
+                                 args.job_runners[0]):
             print(line)
     for name, runner in ((n, r) for n in args.paced or [] for r in args.job_runners):
-        stitcher = ScheduledStitcher(make_formation(name, bank), radius_every=args.radius_every, job_runner=runner)
+        pipeline = assemble({**settings, 'method': name, 'job_runner': runner}, rig=rig, bank=bank)
         try:
-            stats = paced_run(stitcher, groups, args.rate, args.seconds, args.warmup)
+            stats = paced_run(pipeline.scheduler, groups, args.rate, args.seconds, args.warmup)
         finally:
-            stitcher.close()
+            pipeline.close()
         print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}, '
               f'jobs in a {runner}: input {stats["input_hz"]:.2f} Hz, '
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '

@@ -45,7 +45,8 @@ from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_ov
                                       sequence_summary, true_overlap_misalignment, worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.pipeline.scheduler import Group
 from openpano_ros.core.formation.seams import straight_seams
 from openpano_ros.evaluation.synthetic import SceneConfig, SyntheticScene, load_or_render_sequence
 from openpano_ros.paths import default_calib
@@ -121,6 +122,14 @@ def true_erp_error(erp: np.ndarray, truth: np.ndarray, grid: ErpGrid) -> float:
     return float(np.abs(erp[rows].astype(np.float32) - truth[rows].astype(np.float32)).mean())
 
 
+def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: FormationParams | None = None):
+    """The stitcher assembly every entry point uses, for `method` on `bank`; state jobs in the
+    worker thread (the evaluation waits for each one, so the results do not depend on timing)."""
+    settings = {'method': method, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
+                'vertical_span_deg': float(np.degrees(bank.grid.vertical_span)), 'job_runner': 'thread'}
+    return assemble(settings, rig=bank.rig, bank=bank, formation_params=formation_params)
+
+
 def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScene | None = None,
                      warmup: int = 1, step: int = 2, figure_frames=(), params: dict | None = None,
                      line: LineContinuity | None = None, lines_only: bool = False) -> dict[str, MethodResult]:
@@ -134,13 +143,14 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
     runs.update(params or {})
     results = {}
     for result_name, (method, formation_params) in runs.items():
-        stitcher = ScheduledStitcher(make_formation(method, bank, formation_params))
+        pipeline = evaluation_pipeline(bank, method, formation_params)
+        stitcher = pipeline.scheduler
         result = MethodResult(result_name)
         try:
             for k, group in enumerate(groups):
                 output = stitcher.process(Group(group.stamp_ns, group.images))
                 stitcher.wait_for_jobs()
-                formation = stitcher.formation
+                formation = pipeline.routing.formation
                 if output.group.index < warmup:
                     continue
                 result.latencies.append(output.latency_s)
@@ -169,10 +179,10 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.overlays[k] = overlay_bands(bank, formation.last_warped, gains, akaze)
                 if k in figure_frames:
                     result.seam_views[k] = (output.erp.copy(), {p: np.array(s.columns) for p, s in seams.items()})
-            result.events = list(getattr(stitcher.formation, 'events', []))
+            result.events = list(getattr(pipeline.routing.formation, 'events', []))
             result.switches = len(result.events)
         finally:
-            stitcher.close()
+            pipeline.close()
         results[result_name] = result
     return results
 
@@ -241,14 +251,15 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             composers[name] = make_baseline(name, bank)
         except BaselineUnavailable as exc:
             results[name].note = f'skipped: {exc}'
-    stitcher = ScheduledStitcher(make_formation(ours, bank))
+    pipeline = evaluation_pipeline(bank, ours)
+    stitcher = pipeline.scheduler
     try:
         for k, group in enumerate(groups):
             output = stitcher.process(Group(group.stamp_ns, group.images))
             stitcher.wait_for_jobs()
             if output.group.index < warmup:
                 continue
-            formation, mine = stitcher.formation, results[ours]
+            formation, mine = pipeline.routing.formation, results[ours]
             gains = formation.exposure.gains.copy()
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
@@ -276,7 +287,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
                 r.ciede.append(de)
                 r.last_erp = erp
     finally:
-        stitcher.close()
+        pipeline.close()
         for composer in composers.values():
             getattr(composer, 'close', lambda: None)()
     return results
