@@ -132,7 +132,8 @@ def test_sigint_leaves_a_readable_partial_bag(rig, tmp_path):
     bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
     out, png = tmp_path / 'out', tmp_path / 'png'
     env = {**os.environ, 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
-    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib', str(rig['chain']),
+    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag),
+                             '--calib', str(rig['chain']),
                              '--out', str(out), '--rate', '5', '--method', 'fixed_feather', '--png-dir', str(png),
                              '--stats', str(tmp_path / 'stats.json'), *SMALL],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)

@@ -25,7 +25,8 @@ from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequen
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser('bench', help='time the bank, every method and the paced pipeline')
-    parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the config\'s, else the installed rig)')
+    parser.add_argument('--calib', default=None,
+                        help='Kalibr camchain (default: the config\'s, else the installed rig)')
     parser.add_argument('--config', help='stitcher params file (every stitcher parameter; default: the table)')
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
     parser.add_argument('--scene', default='near', choices=['near', 'far'])

@@ -364,7 +364,8 @@ class LineContinuity:
             return np.abs(dx[k] * (py - y1[k]) - dy[k] * (px - x1[k])) / length[k]
         a_idx, b_idx = np.arange(n)[:, None], np.arange(n)[None, :]
         offset = np.maximum(distance(x1[None, :], y1[None, :], a_idx), distance(x2[:, None], y2[:, None], b_idx))
-        linked = ((x1[None, :] >= x1[:, None]) & (polarity[None, :] == polarity[:, None]) & (gap <= self._scaled(p.max_gap_px)) & (gap >= -overlap_allowed)
+        linked = ((x1[None, :] >= x1[:, None]) & (polarity[None, :] == polarity[:, None])
+                  & (gap <= self._scaled(p.max_gap_px)) & (gap >= -overlap_allowed)
                   & (dtheta <= p.angle_tol_deg) & (offset <= self._scaled(p.offset_tol_px)))
         np.fill_diagonal(linked, False)
         labels = np.arange(n)

@@ -207,7 +207,8 @@ class ScheduledStitcher:
 
     def _initialize(self, group: Group) -> None:
         """Run the first group's jobs inline and accept their results before rendering it."""
-        for kind, job in (('exposure', self.formation.exposure_job(group)), ('radius', self.formation.radius_job(group))):
+        jobs = (('exposure', self.formation.exposure_job(group)), ('radius', self.formation.radius_job(group)))
+        for kind, job in jobs:
             if job is None:
                 continue
             done: Future = Future()
