@@ -45,3 +45,9 @@ def write_bag(path: str, messages: list[tuple[str, str, object]]) -> None:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, msgtype, typestore=TS)
             writer.write(conns[topic], stamp(msg), TS.serialize_cdr(msg, msgtype))
+
+
+def write_group_bag(path: str, stamps_ns: list[int], topics: list[str]) -> None:
+    """One mono8 1x1 image per topic and stamp: complete groups at ``stamps_ns``."""
+    write_bag(path, [(topic, 'sensor_msgs/msg/Image', image(s, topic))
+                     for s in stamps_ns for topic in topics])

@@ -1,8 +1,11 @@
 """Synthetic flight for the nav_bridge tests: a known trajectory written as a tlog with pymavlink.
 
 Navigation clock: flight-controller boot seconds ``t``; image clock ``a t + b``. The tlog host
-stamps are the image clock plus up to 30 ms of jitter, and random garbage bytes sit between some
-records. Import with ``sys.path`` pointing at this folder.
+stamps are the image clock plus a link latency drawn from ``latency`` (default 0-30 ms), and random
+garbage bytes sit between some records. ``outages`` are navigation-time spans without any message,
+``truncate`` cuts bytes off the last record, ``system_time`` chooses the SYSTEM_TIME messages:
+``unrelated`` (UNIX 1.7e9 s + boot time, not the image clock), ``image`` (the image clock) or
+``none``. Import with ``sys.path`` pointing at this folder.
 """
 from __future__ import annotations
 
@@ -59,6 +62,10 @@ class Flight:
     duration: float = 40.0
     gaps: list[tuple[float, float]] = field(default_factory=list)  # nav-time holes in att/pos
     no_fix: list[tuple[float, float]] = field(default_factory=list)  # nav-time fix_type 0
+    outages: list[tuple[float, float]] = field(default_factory=list)  # nav-time: no message
+    latency: tuple[float, float] = (0.0, 0.03)
+    system_time: str = 'unrelated'
+    truncate: int = 0
     garbage: bool = True
     seed: int = 7
     gyro: Gyro = field(default_factory=Gyro)
@@ -95,6 +102,8 @@ class Flight:
         gyro = self.gyro(ms * 1e-3)
         for i, m in enumerate(ms):
             t = m * 1e-3
+            if self._in(t, self.outages):
+                continue
             if m % 5 == 0:
                 g = np.clip(np.round(gyro[i] * 1000), -32767, 32767).astype(int)
                 out.append((t, mav.scaled_imu_encode(int(m), 0, 0, 1000, *map(int, g), 0, 0, 0)))
@@ -113,22 +122,30 @@ class Flight:
                 out.append((t, mav.gps_raw_int_encode(
                     int(m) * 1000, fix, int(round(lat * 1e7)), int(round(lon * 1e7)),
                     int(round((ALT0 + u) * 1000)), 90, 120, 0, 0, 12, 0, 800, 1200)))
-            if m % 1000 == 0:
-                out.append((t, mav.system_time_encode(int(1.7e15) + int(m) * 1000, int(m))))
+            if m % 1000 == 0 and self.system_time != 'none':
+                unix_us = (int(1.7e15) + int(m) * 1000 if self.system_time == 'unrelated'
+                           else int(round(self.image_time(t) * 1e6)))
+                out.append((t, mav.system_time_encode(unix_us, int(m))))
         return out
 
-    def write_tlog(self, path: str) -> None:
-        """Write the flight as a tlog with jittered host stamps and injected garbage bytes."""
+    def tlog_bytes(self, messages: list[tuple[float, object]] | None = None) -> bytes:
+        """The flight (or ``messages``) as tlog bytes: latency-delayed host stamps, garbage."""
         rng = np.random.default_rng(self.seed)
         mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        garbage = 0
-        with open(path, 'wb') as f:
-            for t, msg in self.messages():
-                host = self.image_time(t) + rng.uniform(0, 0.03)
-                f.write(struct.pack('>Q', int(host * 1e6)) + msg.pack(mav))
-                mav.seq = (mav.seq + 1) % 256
-                if self.garbage and rng.random() < 0.05:
-                    junk = rng.integers(0, 256, int(rng.integers(1, 24)), dtype=np.uint8)
-                    f.write(junk.tobytes())
-                    garbage += len(junk)
+        garbage, out = 0, []
+        for t, msg in self.messages() if messages is None else messages:
+            host = self.image_time(t) + rng.uniform(*self.latency)
+            out.append(struct.pack('>Q', int(host * 1e6)) + msg.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            if self.garbage and rng.random() < 0.05:
+                junk = rng.integers(0, 256, int(rng.integers(1, 24)), dtype=np.uint8)
+                out.append(junk.tobytes())
+                garbage += len(junk)
         self.written['garbage_bytes'] = garbage
+        data = b''.join(out)
+        return data[:len(data) - self.truncate]
+
+    def write_tlog(self, path: str, messages: list[tuple[float, object]] | None = None) -> None:
+        """Write :meth:`tlog_bytes` to ``path``."""
+        with open(path, 'wb') as f:
+            f.write(self.tlog_bytes(messages))

@@ -81,14 +81,30 @@ def test_associate_fit_writes_one_row_per_group(dataset, capsys):
     assert int(rows[ok[0]]['fix_type']) == 3 and float(rows[ok[0]]['h_acc']) == 0.8
 
 
-def test_associate_direct_boot_clock_is_all_outside(dataset):
+def test_associate_direct_boot_clock_is_all_outside_and_fails(dataset, capsys):
     _, root, stamps = dataset
     out = root / 'direct.csv'
-    assert main(['associate', '--bag', str(root / 'bag'), '--mavlink',
-                 str(root / 'flight.tlog'), '--out', str(out)]) == 0
+    assert main(['associate', '--bag', str(root / 'bag'), '--mavlink', str(root / 'flight.tlog'),
+                 '--out', str(out), '--time-source', 'boot']) == 1
+    assert f'no group associated: all {len(stamps) // 2} groups' in capsys.readouterr().err
     rows = _rows(out)
     assert len(rows) == len(stamps) // 2  # every image topic: only the shared stamps
     assert {r['status'] for r in rows} == {'outside'}
+
+
+def test_associate_defaults_fit_the_host_stamps(dataset, capsys):
+    flight, root, stamps = dataset
+    out = root / 'auto.csv'
+    assert main(['associate', '--bag', str(root / 'bag'), '--mavlink', str(root / 'flight.tlog'),
+                 '--out', str(out), '--calib', str(root / 'camchain.yaml')]) == 0
+    printed = capsys.readouterr().out
+    assert 'clock host_envelope' in printed and 'SYSTEM_TIME not used' in printed  # 123 s off
+    rows = _rows(out)
+    t_nav = flight.nav_time(np.array(stamps) * 1e-9)
+    ok = [i for i, r in enumerate(rows) if r['status'] == 'ok']
+    assert len(ok) == len(stamps) - 1 - 3  # the group before the flight, three in the gap
+    pos = np.array([[float(rows[i][k]) for k in ('px', 'py', 'pz')] for i in ok])
+    assert np.abs(pos - syn.position_enu(t_nav[ok])).max() < 0.01
 
 
 def test_associate_fit_without_imu_topic_is_an_error(dataset, capsys):

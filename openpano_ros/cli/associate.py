@@ -6,18 +6,26 @@ the local ENU frame (m, quaternion x y z w); GNSS fix status (ok, no_fix, outsid
 (deg), alt (m MSL), fix type, satellites, accuracies (m); the bracketing original navigation
 stamps (navigation clock, ns) of the attitude, position and GNSS streams. Values that are not
 associated are left empty.
+
+Time (default --time-source auto): boot stamps mapped to the image clock by SYSTEM_TIME when it is
+present and agrees with the tlog host stamps, else by a robust affine fit through the lower
+envelope of the host-minus-boot differences (drift, offset, residual and record count printed).
+--clock fit (gyro, with --imu-topic) or --clock fixed override it. Every reader counter is
+printed; the exit status is 1 (with the reason) when no group could be associated.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import math
+import sys
 from collections import Counter
 
+from openpano_ros.core.navigation.clock_map import CLOCK_MODES, SessionClocks
+from openpano_ros.core.navigation.mavlink_records import TIME_SOURCES, NavRecords, read_log
+from openpano_ros.core.navigation.pose_association import OK, GroupNav, associate_groups
+from openpano_ros.core.navigation.time_source import all_outside_message, clock_from_options
 from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps, read_imu
-from openpano_ros.core.navigation.clock_map import CLOCK_MODES, ClockMap, fit_gyro_clock, make_clock_map
-from openpano_ros.core.navigation.mavlink_records import NavRecords, read_log
-from openpano_ros.core.navigation.pose_association import GroupNav, associate_groups
 
 CSV_COLUMNS = ('group_stamp_ns', 'status', 'px', 'py', 'pz', 'qx', 'qy', 'qz', 'qw',
                'fix_status', 'lat', 'lon', 'alt', 'fix_type', 'satellites', 'h_acc', 'v_acc',
@@ -36,26 +44,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument('--out', required=True, help='output CSV path')
     p.add_argument('--calib', help='Kalibr camchain YAML: camera topics (default: all images)')
     p.add_argument('--clock', choices=CLOCK_MODES, default='direct',
-                   help='navigation -> image clock: direct, fit (gyro, needs --imu-topic), fixed')
+                   help='navigation -> image clock: direct (with --time-source auto: from the log), '
+                        'fit (gyro, needs --imu-topic), fixed')
     p.add_argument('--clock-a', type=float, default=1.0, help='drift a for --clock fixed')
     p.add_argument('--clock-b', type=float, default=0.0, help='offset b (s) for --clock fixed')
     p.add_argument('--imu-topic', help='sensor_msgs/Imu topic on the image clock (--clock fit)')
-    p.add_argument('--time-source', choices=('boot', 'host'), default='boot',
-                   help='navigation stamps: message boot time (default) or tlog host stamps')
+    p.add_argument('--time-source', choices=TIME_SOURCES, default='auto',
+                   help='navigation stamps: auto (boot time mapped by SYSTEM_TIME or the tlog host '
+                        'stamps, default), boot (message boot time) or host (tlog host stamps)')
     p.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
     p.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
     p.set_defaults(func=run)
 
 
-def _clock(args: argparse.Namespace, records: NavRecords) -> ClockMap:
-    if args.clock != 'fit':
-        return make_clock_map(args.clock, args.clock_a, args.clock_b)
-    if not args.imu_topic:
+def _image_imu(bag: str, clock: str, imu_topic: str | None):
+    """The image-clock gyro of ``clock='fit'`` (None otherwise)."""
+    if clock != 'fit':
+        return None
+    if not imu_topic:
         raise ValueError('--clock fit needs --imu-topic (a gyro on the image clock)')
-    if not len(records.gyro):
-        raise ValueError(f'--clock fit: {args.mavlink} has no gyroscope messages')
-    t_img, w_img = read_imu(args.bag, args.imu_topic)
-    return fit_gyro_clock(records.gyro.t, records.gyro.values, t_img, w_img)
+    return read_imu(bag, imu_topic)
+
+
+def load_navigation(log: str, bag: str, *, time_source: str = 'auto', clock: str = 'direct',
+                    clock_a: float = 1.0, clock_b: float = 0.0,
+                    imu_topic: str | None = None) -> tuple[NavRecords, SessionClocks]:
+    """Read ``log`` and choose its clock maps; ``bag`` holds the ``imu_topic`` of ``clock='fit'``."""
+    imu = _image_imu(bag, clock, imu_topic)
+    records = read_log(log, time_source)
+    return records, clock_from_options(records, time_source=time_source, clock=clock,
+                                       clock_a=clock_a, clock_b=clock_b, imu=imu, log=log)
+
+
+def _clock(args: argparse.Namespace, records: NavRecords) -> SessionClocks:
+    """Clock maps from parsed options (replay's current call; load_navigation replaces it)."""
+    return clock_from_options(records, time_source=args.time_source, clock=args.clock,
+                              clock_a=args.clock_a, clock_b=args.clock_b,
+                              imu=_image_imu(args.bag, args.clock, args.imu_topic), log=args.mavlink)
 
 
 def _cell(value: object, integer: bool = False) -> str:
@@ -80,20 +105,33 @@ def write_nav_csv(path: str, groups: list[GroupNav]) -> None:
                                        g.gnss_stamp_prev_ns, g.gnss_stamp_next_ns))])
 
 
+def unassociated_reason(nav: list[GroupNav], records: NavRecords, clocks: SessionClocks) -> str | None:
+    """Why no group got a pose or a fix (None when one did)."""
+    if any(g.status == OK or g.fix_status == OK for g in nav):
+        return None
+    if not nav:
+        return 'the bag has no complete image group'
+    outside = all_outside_message(nav, records, clocks)
+    return outside or f'statuses {dict(Counter(g.status for g in nav))}'
+
+
 def run(args: argparse.Namespace) -> int:
-    """Read bag and log, associate, write the CSV, print a summary."""
-    records = read_log(args.mavlink, args.time_source)
+    """Read bag and log, associate, write the CSV, print a summary; 1 when nothing associated."""
     topics = camchain_topics(args.calib) if args.calib else None
     groups = read_group_stamps(args.bag, topics)
-    clock = _clock(args, records)
-    nav = associate_groups(groups.stamps_ns, records, clock, args.max_gap, args.gnss_max_gap)
+    records, clocks = load_navigation(args.mavlink, args.bag, time_source=args.time_source,
+                                      clock=args.clock, clock_a=args.clock_a, clock_b=args.clock_b,
+                                      imu_topic=args.imu_topic)
+    nav = associate_groups(groups.stamps_ns, records, clocks, args.max_gap, args.gnss_max_gap)
     write_nav_csv(args.out, nav)
-    stats = records.stats
     print(f'{len(nav)} groups from {len(groups.topics)} camera topics '
           f'({groups.incomplete} incomplete skipped) -> {args.out}')
-    print(clock.describe())
+    print(clocks.describe())
     print('pose:', dict(Counter(g.status for g in nav)),
           'fix:', dict(Counter(g.fix_status for g in nav)))
-    print(f'{args.mavlink}: {stats.messages} messages, {stats.garbage_bytes} garbage bytes, '
-          f'{stats.crc_errors} CRC errors, {stats.truncated} truncated')
+    print(f'{args.mavlink}: {records.stats.summary()} (sessions {records.sessions})')
+    reason = unassociated_reason(nav, records, clocks)
+    if reason is not None:
+        print(f'openpano associate: no group associated: {reason}', file=sys.stderr)
+        return 1
     return 0

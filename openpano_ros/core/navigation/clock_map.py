@@ -17,6 +17,14 @@ Fit method (:func:`fit_gyro_clock`):
      refitting until none is dropped.
 The fit is refused (ValueError) with fewer than ``min_anchors`` anchors or |a - 1| above
 ``max_drift_ppm``. The result reports a, b, the RMS anchor residual and the anchor count.
+
+Two fits map a log's boot stamps to the host clock (mode ``auto``, see ``time_source``):
+  * :func:`fit_host_clock` (``host_envelope``) fits ``t_host = a t_boot + b`` through the lower
+    envelope of the host-minus-boot differences: per window of boot time the record that arrived
+    with the least latency is one anchor, so the link latency drops out but for its minimum; the
+    same robust line gives a and b;
+  * :func:`fit_system_time` (``system_time``) fits ``t_unix = a t_boot + b`` through the
+    SYSTEM_TIME pairs of the flight controller.
 """
 from __future__ import annotations
 
@@ -36,6 +44,7 @@ class ClockMap:
     mode: str = 'direct'
     residual_s: float = 0.0
     anchors: int = 0
+    records: int = 0  # records behind the anchors (host-envelope fit)
 
     def apply(self, t_nav: np.ndarray | float) -> np.ndarray | float:
         """Navigation stamps (s) -> image-clock stamps (s)."""
@@ -43,9 +52,36 @@ class ClockMap:
 
     def describe(self) -> str:
         """One line for logs and CLI output."""
-        return (f'clock {self.mode}: a={self.a:.9f} ({(self.a - 1) * 1e6:+.1f} ppm) '
+        text = (f'clock {self.mode}: a={self.a:.9f} ({(self.a - 1) * 1e6:+.1f} ppm) '
                 f'b={self.b:.6f} s residual={self.residual_s * 1e3:.3f} ms '
                 f'anchors={self.anchors}')
+        return text + (f' records={self.records}' if self.records else '')
+
+    @property
+    def drift_ppm(self) -> float:
+        """(a - 1) in parts per million."""
+        return (self.a - 1.0) * 1e6
+
+
+@dataclass(frozen=True)
+class SessionClocks:
+    """Clock maps per boot session (``None`` where none could be made); one map serves all."""
+
+    maps: tuple[ClockMap | None, ...]
+    notes: tuple[str, ...] = ()
+
+    def map_for(self, session: int) -> ClockMap | None:
+        """The map of boot session ``session``."""
+        if len(self.maps) == 1:
+            return self.maps[0]
+        return self.maps[session] if session < len(self.maps) else None
+
+    def describe(self) -> str:
+        """One line per map (prefixed by its session when there are several), then the notes."""
+        lines = [m.describe() if m is not None else 'no clock map' for m in self.maps]
+        if len(lines) > 1:
+            lines = [f'session {k}: {line}' for k, line in enumerate(lines)]
+        return '\n'.join([*lines, *self.notes])
 
 
 def _magnitude(w: np.ndarray) -> np.ndarray:
@@ -144,6 +180,58 @@ def fit_gyro_clock(t_nav: np.ndarray, gyro_nav: np.ndarray, t_img: np.ndarray,
                          f'limit {max_drift_ppm:g} ppm)')
     residual = float(np.sqrt(np.mean((y[keep] - (a * x[keep] + b)) ** 2)))
     return ClockMap(a=a, b=b, mode='fit', residual_s=residual, anchors=int(keep.sum()))
+
+
+def _checked_line(x: np.ndarray, y: np.ndarray, what: str, min_anchors: int,
+                  max_drift_ppm: float, min_reject_s: float) -> tuple[float, float, np.ndarray]:
+    """Robust line through anchors with the same refusals as the gyro fit."""
+    if len(x) < max(min_anchors, 2):
+        raise ValueError(f'clock fit: only {len(x)} {what} anchors (need {min_anchors})')
+    a, b, keep = _robust_line(x, y, min_reject_s)
+    if keep.sum() < min_anchors:
+        raise ValueError(f'clock fit: only {int(keep.sum())} consistent {what} anchors '
+                         f'(need {min_anchors})')
+    if abs(a - 1.0) * 1e6 > max_drift_ppm:
+        raise ValueError(f'clock fit: implausible {what} drift a={a:.9f} '
+                         f'({(a - 1) * 1e6:+.0f} ppm, limit {max_drift_ppm:g} ppm)')
+    return a, b, keep
+
+
+def fit_host_clock(t_boot: np.ndarray, t_host: np.ndarray, counts: np.ndarray | None = None, *,
+                   window_s: float = 1.0, min_anchors: int = 3, max_drift_ppm: float = 1000.0,
+                   min_reject_s: float = 0.001) -> ClockMap:
+    """Fit ``t_host = a t_boot + b`` through the lower envelope of ``t_host - t_boot``.
+
+    ``t_boot``/``t_host`` are record stamps (s), or already one envelope point per window with
+    ``counts`` the records each stands for. Raises ValueError with the reason.
+    """
+    t_boot, t_host = np.asarray(t_boot, float), np.asarray(t_host, float)
+    counts = np.ones(len(t_boot), np.int64) if counts is None else np.asarray(counts, np.int64)
+    good = np.isfinite(t_boot) & np.isfinite(t_host)
+    t_boot, diff, counts = t_boot[good], (t_host - t_boot)[good], counts[good]
+    window = np.floor(t_boot / window_s).astype(np.int64)
+    order = np.lexsort((diff, window))  # per window the least difference first
+    first = order[np.append(True, np.diff(window[order]) != 0)]
+    x, y = t_boot[first], t_boot[first] + diff[first]
+    a, b, keep = _checked_line(x, y, 'host-stamp', min_anchors, max_drift_ppm, min_reject_s)
+    residual = float(np.sqrt(np.mean((y[keep] - (a * x[keep] + b)) ** 2)))
+    return ClockMap(a=a, b=b, mode='host_envelope', residual_s=residual,
+                    anchors=int(keep.sum()), records=int(counts.sum()))
+
+
+def fit_system_time(t_boot: np.ndarray, t_unix: np.ndarray, *, min_anchors: int = 3,
+                    max_drift_ppm: float = 1000.0, max_residual_s: float = 0.01,
+                    min_reject_s: float = 0.001) -> ClockMap:
+    """Fit ``t_unix = a t_boot + b`` from SYSTEM_TIME pairs; refused (ValueError) when fewer than
+    ``min_anchors`` pairs agree or their RMS residual exceeds ``max_residual_s``."""
+    x, y = np.asarray(t_boot, float), np.asarray(t_unix, float)
+    a, b, keep = _checked_line(x, y, 'SYSTEM_TIME', min_anchors, max_drift_ppm, min_reject_s)
+    residual = float(np.sqrt(np.mean((y[keep] - (a * x[keep] + b)) ** 2)))
+    if residual > max_residual_s or keep.sum() < 0.8 * len(x):
+        raise ValueError(f'clock fit: inconsistent SYSTEM_TIME ({int(keep.sum())} of {len(x)} '
+                         f'pairs on one line, residual {residual * 1e3:.1f} ms)')
+    return ClockMap(a=a, b=b, mode='system_time', residual_s=residual, anchors=int(keep.sum()),
+                    records=len(x))
 
 
 def make_clock_map(mode: str, a: float = 1.0, b: float = 0.0) -> ClockMap:

@@ -18,7 +18,19 @@ Time: a record's navigation stamp ``t`` (seconds) is the message's own flight-co
 that is a UNIX time (GPS_RAW_INT on some autopilots) is brought to boot time with the latest
 SYSTEM_TIME pair, and skipped while none has been seen. With ``time_source='host'`` every record
 uses the host stamp instead (tlog stamp, or the receive time of a live link); the host stamp is
-also the fallback for a message without a time field.
+also the fallback for a message without a time field. ``'auto'`` stamps like ``'boot'``; for every
+time source the collector keeps what maps boot time to the host clock: per boot session and
+second of boot time the record with the smallest host-minus-boot difference (the lower envelope,
+where the link latency is least) and the SYSTEM_TIME pairs (boot, UNIX).
+
+Boot sessions: a boot stamp more than 1 s behind the latest one of the same sender (system,
+component) is a flight-controller reboot; it starts a new session. Every sample carries its
+session, and nothing is interpolated across sessions.
+
+Plausibility: records with a non-finite value, a position beyond 1e5 m, a quaternion whose norm
+is off by more than 1 %, a latitude/longitude out of range, or a position (local, global, GNSS
+with a fix) implying more than 150 m/s from the previous record of its stream are rejected and
+counted by reason (a jump is accepted as the new track after 3 mutually consistent records).
 
 Frames: MAVLink uses a local NED world frame and an FRD (forward-right-down) body frame; records
 are converted to ROS REP 103: positions ENU ``(x, y, z) = (east, north, up) = (y_ned, x_ned,
@@ -46,6 +58,14 @@ _UNIX_USEC_MIN = 10**15  # time_usec above this (~31.7 years) is a UNIX time, no
 _HOST_JUMP_MAX_S = 86400.0  # a tlog stamp further than this from the last good one is not a stamp
 _LIVE_PREFIXES = ('udpin:', 'udpout:', 'udp:', 'tcp:', 'tcpin:')
 _EARTH_RADIUS_M = 6378137.0
+TIME_SOURCES = ('auto', 'boot', 'host')
+ENVELOPE_WINDOW_S = 1.0  # boot-time window of one lower-envelope point
+REBOOT_BACKSTEP_S = 1.0  # a boot stamp this far behind the sender's latest one is a reboot
+MAX_POSITION_M = 1e5
+MAX_QUAT_NORM_ERROR = 0.01
+MAX_SPEED_M_S = 150.0
+_JUMP_CONFIRM = 3  # consistent records after a jump that make it the new track
+REJECT_REASONS = ('nonfinite', 'position', 'quaternion', 'latlon', 'speed')
 
 _Q_ENU_NED = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
 _Q_FRD_FLU = np.array([1.0, 0.0, 0.0, 0.0])
@@ -97,25 +117,42 @@ class ReadStats:
     truncated: int = 0
     unknown: int = 0
     skipped: int = 0
+    reboots: int = 0
+    rejected: Counter = field(default_factory=Counter)  # implausible records by reason
     by_type: Counter = field(default_factory=Counter)
 
     def as_dict(self) -> dict[str, int]:
-        """Flat counters (per-type counts prefixed by ``msg_``)."""
+        """Flat counters: ``rejected_<reason>`` for every reason, per-type counts as ``msg_<type>``."""
         out = {k: getattr(self, k) for k in ('messages', 'garbage_bytes', 'crc_errors',
-                                              'truncated', 'unknown', 'skipped')}
+                                              'truncated', 'unknown', 'skipped', 'reboots')}
+        out.update({f'rejected_{k}': self.rejected[k] for k in REJECT_REASONS})
         out.update({f'msg_{k}': v for k, v in sorted(self.by_type.items())})
         return out
+
+    def summary(self) -> str:
+        """Every counter but the per-type ones, ``name value`` comma-separated."""
+        return ', '.join(f'{k} {v}' for k, v in self.as_dict().items() if not k.startswith('msg_'))
 
 
 @dataclass(frozen=True)
 class Series:
-    """Time-sorted samples: ``t`` (N,) navigation stamps in seconds, ``values`` (N, K)."""
+    """Samples sorted by (session, t): ``t`` (N,) navigation stamps in seconds, ``values`` (N, K),
+    ``session`` (N,) boot session of each sample (default: all 0)."""
 
     t: np.ndarray
     values: np.ndarray
+    session: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.session is None:
+            object.__setattr__(self, 'session', np.zeros(len(self.t), np.int64))
 
     def __len__(self) -> int:
         return len(self.t)
+
+    def select(self, keep: np.ndarray) -> 'Series':
+        """The samples where ``keep`` is true."""
+        return Series(self.t[keep], self.values[keep], self.session[keep])
 
 
 GNSS_COLUMNS = ('lat', 'lon', 'alt', 'fix_type', 'satellites', 'h_acc', 'v_acc')
@@ -127,7 +164,10 @@ class NavRecords:
 
     attitude (x, y, z, w) of FLU in ENU; position ENU metres; gnss columns :data:`GNSS_COLUMNS`
     (degrees, metres above MSL, MAVLink GPS_FIX_TYPE, count, metres with NaN when unknown); gyro FLU
-    rad/s from ``gyro_source``; timesync (N, 2) pairs (requester ns, flight controller ns).
+    rad/s from ``gyro_source``; timesync (N, 2) pairs (requester ns, flight controller ns);
+    host_envelope (M, 4) rows (session, boot s, host s, records in the window): per boot second
+    the record with the least host-minus-boot difference; system_time (L, 3) rows (session,
+    boot s, UNIX s); sessions: number of boot sessions (reboots + 1).
     """
 
     attitude: Series
@@ -138,35 +178,97 @@ class NavRecords:
     position_source: str
     timesync: np.ndarray
     stats: ReadStats
+    host_envelope: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    system_time: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sessions: int = 1
+
+    def session(self, k: int, t_min: float = -math.inf) -> 'NavRecords':
+        """The records of boot session ``k`` (stamped at or after ``t_min``) as a one-session log."""
+        def part(s: Series) -> Series:
+            return s.select((s.session == k) & (s.t >= t_min))
+
+        env, sys_time = self.host_envelope, self.system_time
+        return NavRecords(part(self.attitude), part(self.position), part(self.gnss),
+                          part(self.gyro), self.gyro_source, self.position_source, self.timesync,
+                          self.stats, env[(env[:, 0] == k) & (env[:, 1] >= t_min)],
+                          sys_time[(sys_time[:, 0] == k) & (sys_time[:, 1] >= t_min)], 1)
 
 
-def _series(rows: list[tuple[float, tuple[float, ...]]], width: int) -> Series:
+def _series(rows: list[tuple[int, float, tuple[float, ...]]], width: int) -> Series:
+    """Rows (session, t, values) -> a Series sorted by (session, t)."""
     if not rows:
-        return Series(np.zeros(0), np.zeros((0, width)))
-    t = np.array([r[0] for r in rows])
-    v = np.array([r[1] for r in rows], float).reshape(len(rows), width)
-    order = np.argsort(t, kind='stable')
-    t, v = t[order], v[order]
-    keep = np.append(np.diff(t) > 0, True)  # of equal stamps keep the last
-    return Series(t[keep], v[keep])
+        return Series(np.zeros(0), np.zeros((0, width)), np.zeros(0, np.int64))
+    session = np.array([r[0] for r in rows], np.int64)
+    t = np.array([r[1] for r in rows])
+    v = np.array([r[2] for r in rows], float).reshape(len(rows), width)
+    order = np.lexsort((t, session))
+    session, t, v = session[order], t[order], v[order]
+    keep = np.append((np.diff(t) > 0) | (np.diff(session) != 0), True)  # equal stamps: the last
+    return Series(t[keep], v[keep], session[keep])
+
+
+def _lla_metres(lat: float, lon: float, alt: float) -> np.ndarray:
+    """Latitude/longitude (deg) and altitude (m) as locally Euclidean metres (for speeds)."""
+    north = math.radians(lat) * _EARTH_RADIUS_M
+    east = math.radians(lon) * _EARTH_RADIUS_M * math.cos(math.radians(lat))
+    return np.array([east, north, alt])
+
+
+@dataclass
+class _Track:
+    """Last accepted sample of one position stream and the records held back after a jump."""
+
+    session: int
+    t: float
+    xyz: np.ndarray
+    held: list = field(default_factory=list)  # (t, xyz, row) after a jump
 
 
 class NavCollector:
     """Turns MAVLink (or DataFlash) messages into navigation records; usable incrementally."""
 
-    def __init__(self, time_source: str = 'boot') -> None:
-        if time_source not in ('boot', 'host'):
-            raise ValueError(f"time_source must be 'boot' or 'host', got {time_source!r}")
+    def __init__(self, time_source: str = 'auto') -> None:
+        if time_source not in TIME_SOURCES:
+            raise ValueError(f'time_source must be one of {TIME_SOURCES}, got {time_source!r}')
         self.time_source = time_source
         self.stats = ReadStats()
+        self.session = 0
         self._rows: dict[str, list] = {k: [] for k in (
             'att_q', 'att_euler', 'local', 'global', 'gnss', 'timesync')}
         self._gyro: dict[str, list] = {}
         self._unix_minus_boot_us: int | None = None
+        self._boot_latest: dict[Any, float] = {}
+        self._envelope: dict[tuple[int, int], list] = {}  # (session, window) -> [diff, boot, n]
+        self._system_time: list[tuple[int, float, float]] = []
+        self._tracks: dict[str, _Track] = {}
 
     # ----------------------------------------------------------------- time fields
-    def _stamp(self, host_t: float, boot_s: float | None) -> float:
+    def _stamp(self, m: Any, host_t: float | None, boot_s: float | None) -> float:
+        """The record's stamp; tracks reboots and the host clock envelope on the way."""
+        if boot_s is not None and math.isfinite(boot_s):
+            self._track_boot(_sender(m), boot_s, host_t)
         return host_t if self.time_source == 'host' or boot_s is None else boot_s
+
+    def _track_boot(self, sender: Any, boot_s: float, host_t: float | None) -> None:
+        latest = self._boot_latest.get(sender)
+        if latest is not None and boot_s < latest - REBOOT_BACKSTEP_S:
+            self.session += 1
+            self.stats.reboots += 1
+            self._boot_latest.clear()
+            self._unix_minus_boot_us = None
+            latest = None
+        self._boot_latest[sender] = boot_s if latest is None else max(latest, boot_s)
+        if host_t is None or not math.isfinite(host_t):
+            return
+        key = (self.session, int(math.floor(boot_s / ENVELOPE_WINDOW_S)))
+        diff = host_t - boot_s
+        point = self._envelope.get(key)
+        if point is None:
+            self._envelope[key] = [diff, boot_s, 1]
+        else:
+            if diff < point[0]:
+                point[0], point[1] = diff, boot_s
+            point[2] += 1
 
     def _usec_to_boot(self, time_usec: int) -> float | None:
         if time_usec < _UNIX_USEC_MIN:
@@ -175,12 +277,47 @@ class NavCollector:
             return None
         return (time_usec - self._unix_minus_boot_us) * 1e-6
 
-    def _put(self, rows: list, t: float, values: tuple[float, ...], checked: int = 99) -> None:
-        """Append ``(t, values)`` unless ``t`` or one of the first ``checked`` values is NaN/inf."""
-        if math.isfinite(t) and all(math.isfinite(v) for v in values[:checked]):
-            rows.append((t, tuple(float(v) for v in values)))
+    def _reject(self, reason: str) -> None:
+        self.stats.rejected[reason] += 1
+
+    def _put(self, rows: list, t: float, values: tuple[float, ...], checked: int = 99,
+             track: str = '', xyz: np.ndarray | None = None) -> None:
+        """Append ``(session, t, values)`` unless ``t`` or one of the first ``checked`` values is
+        NaN/inf; a ``track`` name speed-checks ``xyz`` (metres) against that stream's last record."""
+        if not (math.isfinite(t) and all(math.isfinite(v) for v in values[:checked])):
+            self._reject('nonfinite')
+            return
+        row = (self.session, t, tuple(float(v) for v in values))
+        if track:
+            self._speed_checked(rows, track, row, xyz)
         else:
-            self.stats.skipped += 1
+            rows.append(row)
+
+    def _speed_checked(self, rows: list, name: str, row: tuple, xyz: np.ndarray) -> None:
+        """Append ``row`` unless it implies more than MAX_SPEED_M_S from the stream's last one."""
+        track, t = self._tracks.get(name), row[1]
+        if track is None or track.session != self.session:
+            self._tracks[name] = _Track(self.session, t, xyz)
+            rows.append(row)
+            return
+        if t <= track.t:  # out of order: no speed to check against
+            rows.append(row)
+            return
+        if np.linalg.norm(xyz - track.xyz) <= MAX_SPEED_M_S * (t - track.t):
+            track.held.clear()  # a spike: the held records stay rejected
+            track.t, track.xyz = t, xyz
+            rows.append(row)
+            return
+        self._reject('speed')
+        held = track.held
+        if held and (t <= held[-1][0]
+                     or np.linalg.norm(xyz - held[-1][1]) > MAX_SPEED_M_S * (t - held[-1][0])):
+            held.clear()
+        held.append((t, xyz, row))
+        if len(held) >= _JUMP_CONFIRM:  # the jump holds: the new track
+            self.stats.rejected['speed'] -= len(held)
+            rows.extend(r for _, _, r in held)
+            track.t, track.xyz, track.held = t, xyz, []
 
     # ----------------------------------------------------------------- MAVLink
     def add(self, msg: Any, host_t: float) -> None:
@@ -193,63 +330,98 @@ class NavCollector:
         self.stats.by_type[kind] += 1
         handler(self, msg, host_t)
 
+    def _quaternion(self, rows: list, t: float, q_ned_frd: np.ndarray) -> None:
+        """Reject a non-unit quaternion (norm off by more than 1 %) instead of renormalising it."""
+        if not np.isfinite(q_ned_frd).all():
+            self._reject('nonfinite')
+        elif abs(np.linalg.norm(q_ned_frd) - 1.0) > MAX_QUAT_NORM_ERROR:
+            self._reject('quaternion')
+        else:
+            self._put(rows, t, tuple(ned_frd_to_enu_flu(q_ned_frd)))
+
+    def _local_position(self, t: float, enu: tuple[float, float, float]) -> None:
+        if any(math.isfinite(v) and abs(v) > MAX_POSITION_M for v in enu):
+            self._reject('position')
+        else:
+            self._put(self._rows['local'], t, enu, track='local', xyz=np.array(enu, float))
+
+    def _global_position(self, rows: list, name: str, t: float, values: tuple[float, ...],
+                         fixed: bool = True) -> None:
+        """(lat, lon, alt, ...) rows; speed-checked while ``fixed``."""
+        lat, lon, alt = values[:3]
+        if not all(math.isfinite(v) for v in (lat, lon, alt)):
+            self._reject('nonfinite')
+        elif abs(lat) > 90.0 or abs(lon) > 180.0:
+            self._reject('latlon')
+        elif abs(alt) > MAX_POSITION_M:
+            self._reject('position')
+        elif fixed:
+            self._put(rows, t, values, checked=5, track=name, xyz=_lla_metres(lat, lon, alt))
+        else:
+            self._put(rows, t, values, checked=5)
+
     def _att_q(self, m: Any, host_t: float) -> None:
-        q = np.array([m.q2, m.q3, m.q4, m.q1], float)
-        if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
-            self.stats.skipped += 1
-            return
-        self._put(self._rows['att_q'], self._stamp(host_t, m.time_boot_ms * 1e-3),
-                  tuple(ned_frd_to_enu_flu(q)))
+        t = self._stamp(m, host_t, m.time_boot_ms * 1e-3)
+        self._quaternion(self._rows['att_q'], t, np.array([m.q2, m.q3, m.q4, m.q1], float))
 
     def _att_euler(self, m: Any, host_t: float) -> None:
+        t = self._stamp(m, host_t, m.time_boot_ms * 1e-3)
+        if not all(math.isfinite(v) for v in (m.roll, m.pitch, m.yaw)):
+            self._reject('nonfinite')
+            return
         q = ned_frd_to_enu_flu(euler_to_quat(m.roll, m.pitch, m.yaw))
-        self._put(self._rows['att_euler'], self._stamp(host_t, m.time_boot_ms * 1e-3), tuple(q))
+        self._put(self._rows['att_euler'], t, tuple(q))
 
     def _local(self, m: Any, host_t: float) -> None:
-        self._put(self._rows['local'], self._stamp(host_t, m.time_boot_ms * 1e-3),
-                  ned_to_enu(m.x, m.y, m.z))
+        self._local_position(self._stamp(m, host_t, m.time_boot_ms * 1e-3),
+                             ned_to_enu(m.x, m.y, m.z))
 
     def _global(self, m: Any, host_t: float) -> None:
-        self._put(self._rows['global'], self._stamp(host_t, m.time_boot_ms * 1e-3),
-                  (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
+        self._global_position(self._rows['global'], 'global',
+                              self._stamp(m, host_t, m.time_boot_ms * 1e-3),
+                              (m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
 
     def _gps(self, m: Any, host_t: float) -> None:
         boot = self._usec_to_boot(m.time_usec)
-        if boot is None and self.time_source == 'boot':
+        if boot is None and self.time_source != 'host':
             self.stats.skipped += 1
             return
         h_acc = m.h_acc * 1e-3 if getattr(m, 'h_acc', 0) else math.nan
         v_acc = m.v_acc * 1e-3 if getattr(m, 'v_acc', 0) else math.nan
-        self._put(self._rows['gnss'], self._stamp(host_t, boot), (
+        self._global_position(self._rows['gnss'], 'gnss', self._stamp(m, host_t, boot), (
             m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3, m.fix_type, m.satellites_visible,
-            h_acc, v_acc), checked=5)
+            h_acc, v_acc), fixed=m.fix_type >= 2)
 
-    def _gyro_sample(self, source: str, t: float | None, host_t: float,
+    def _gyro_sample(self, m: Any, source: str, t: float | None, host_t: float | None,
                      xyz_frd: tuple[float, float, float]) -> None:
-        if t is None and self.time_source == 'boot':
+        if t is None and self.time_source != 'host':
             self.stats.skipped += 1
             return
-        self._put(self._gyro.setdefault(source, []), self._stamp(host_t, t), frd_to_flu(*xyz_frd))
+        self._put(self._gyro.setdefault(source, []), self._stamp(m, host_t, t),
+                  frd_to_flu(*xyz_frd))
 
     def _scaled_imu(self, m: Any, host_t: float) -> None:
-        self._gyro_sample(m.get_type(), m.time_boot_ms * 1e-3, host_t,
+        self._gyro_sample(m, m.get_type(), m.time_boot_ms * 1e-3, host_t,
                           (m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3))
 
     def _raw_imu(self, m: Any, host_t: float) -> None:
-        self._gyro_sample('RAW_IMU', self._usec_to_boot(m.time_usec), host_t,
+        self._gyro_sample(m, 'RAW_IMU', self._usec_to_boot(m.time_usec), host_t,
                           (m.xgyro * 1e-3, m.ygyro * 1e-3, m.zgyro * 1e-3))
 
     def _highres_imu(self, m: Any, host_t: float) -> None:
-        self._gyro_sample('HIGHRES_IMU', self._usec_to_boot(m.time_usec), host_t,
+        self._gyro_sample(m, 'HIGHRES_IMU', self._usec_to_boot(m.time_usec), host_t,
                           (m.xgyro, m.ygyro, m.zgyro))
 
     def _system_time(self, m: Any, host_t: float) -> None:
+        boot_s = m.time_boot_ms * 1e-3
+        self._stamp(m, host_t, boot_s)
         if m.time_unix_usec > 0:
             self._unix_minus_boot_us = m.time_unix_usec - m.time_boot_ms * 1000
+            self._system_time.append((self.session, boot_s, m.time_unix_usec * 1e-6))
 
     def _timesync(self, m: Any, host_t: float) -> None:
         if m.tc1 != 0:  # a reply: tc1 is the flight controller's time, ts1 the requester's
-            self._rows['timesync'].append((m.ts1 * 1e-9, (m.ts1, m.tc1)))
+            self._rows['timesync'].append((self.session, m.ts1 * 1e-9, (m.ts1, m.tc1)))
 
     _HANDLERS: dict[str, Callable[['NavCollector', Any, float], None]] = {
         'ATTITUDE_QUATERNION': _att_q, 'ATTITUDE': _att_euler, 'LOCAL_POSITION_NED': _local,
@@ -266,29 +438,32 @@ class NavCollector:
             return
         self.stats.messages += 1
         self.stats.by_type[kind] += 1
-        t, rows = m.TimeUS * 1e-6, self._rows
+        t, rows = self._stamp(m, None, m.TimeUS * 1e-6), self._rows
         if kind == 'ATT':
             q = euler_to_quat(*np.radians([m.Roll, m.Pitch, m.Yaw]))
-            self._put(rows['att_euler'], t, tuple(ned_frd_to_enu_flu(q)))
+            self._quaternion(rows['att_euler'], t, q)
         elif kind in ('XKQ', 'XKQ1', 'NKQ1', 'NKQ'):
-            q = np.array([m.Q2, m.Q3, m.Q4, m.Q1], float)
-            self._put(rows['att_q'], t, tuple(ned_frd_to_enu_flu(q)))
+            self._quaternion(rows['att_q'], t, np.array([m.Q2, m.Q3, m.Q4, m.Q1], float))
         elif kind in ('XKF1', 'NKF1'):
-            self._put(rows['local'], t, ned_to_enu(m.PN, m.PE, m.PD))
+            self._local_position(t, ned_to_enu(m.PN, m.PE, m.PD))
         elif kind == 'POS':
-            self._put(rows['global'], t, (m.Lat, m.Lng, m.Alt))
+            self._global_position(rows['global'], 'global', t, (m.Lat, m.Lng, m.Alt))
         elif kind == 'GPS':
-            self._put(rows['gnss'], t, (m.Lat, m.Lng, m.Alt, m.Status, m.NSats,
-                                        getattr(m, 'HAcc', math.nan),
-                                        getattr(m, 'VAcc', math.nan)), checked=5)
+            self._global_position(rows['gnss'], 'gnss', t, (
+                m.Lat, m.Lng, m.Alt, m.Status, m.NSats, getattr(m, 'HAcc', math.nan),
+                getattr(m, 'VAcc', math.nan)), fixed=m.Status >= 2)
         elif kind == 'IMU':
-            self._gyro_sample('IMU', t, t, (m.GyrX, m.GyrY, m.GyrZ))
+            self._gyro_sample(m, 'IMU', t, None, (m.GyrX, m.GyrY, m.GyrZ))
 
     # ----------------------------------------------------------------- output
     def trim(self, t_min: float) -> None:
-        """Forget records stamped before ``t_min`` (bounded memory for live links)."""
-        for rows in [*self._rows.values(), *self._gyro.values()]:
-            rows[:] = [r for r in rows if r[0] >= t_min]
+        """Keep the current boot session's records stamped at or after ``t_min`` (live links)."""
+        def keep(session: int, t: float) -> bool:
+            return session == self.session and t >= t_min
+
+        for rows in [*self._rows.values(), *self._gyro.values(), self._system_time]:
+            rows[:] = [r for r in rows if keep(r[0], r[1])]
+        self._envelope = {k: v for k, v in self._envelope.items() if keep(k[0], v[1])}
 
     def records(self) -> NavRecords:
         """Snapshot of everything collected, sorted by stamp."""
@@ -299,12 +474,16 @@ class NavCollector:
             position, position_source = _local_from_global(_series(self._rows['global'], 3)), \
                 'GLOBAL_POSITION_INT'
         gyro_source = max(self._gyro, key=lambda k: len(self._gyro[k]), default='')
-        timesync = np.array([r[1] for r in self._rows['timesync']], dtype=np.int64).reshape(-1, 2)
+        timesync = np.array([r[2] for r in self._rows['timesync']], dtype=np.int64).reshape(-1, 2)
+        envelope = np.array([(session, boot, boot + diff, n) for (session, _), (diff, boot, n)
+                             in sorted(self._envelope.items())], float).reshape(-1, 4)
         return NavRecords(attitude=_series(self._rows[att_kind], 4), position=position,
                           gnss=_series(self._rows['gnss'], len(GNSS_COLUMNS)),
                           gyro=_series(self._gyro.get(gyro_source, []), 3),
                           gyro_source=gyro_source, position_source=position_source,
-                          timesync=timesync, stats=self.stats)
+                          timesync=timesync, stats=self.stats, host_envelope=envelope,
+                          system_time=np.array(self._system_time, float).reshape(-1, 3),
+                          sessions=self.session + 1)
 
 
 _DF_KINDS = {'ATT', 'XKQ', 'XKQ1', 'NKQ', 'NKQ1', 'XKF1', 'NKF1', 'POS', 'GPS', 'IMU'}
@@ -318,7 +497,15 @@ def _local_from_global(glob: Series) -> Series:
     lat, lon, alt = glob.values.T
     east = np.radians(lon - lon0) * _EARTH_RADIUS_M * math.cos(math.radians(lat0))
     north = np.radians(lat - lat0) * _EARTH_RADIUS_M
-    return Series(glob.t, np.stack([east, north, alt - alt0], axis=1))
+    return Series(glob.t, np.stack([east, north, alt - alt0], axis=1), glob.session)
+
+
+def _sender(m: Any) -> Any:
+    """(system, component) of a MAVLink message; DataFlash messages share one sender."""
+    try:
+        return m.get_srcSystem(), m.get_srcComponent()
+    except AttributeError:
+        return 'dataflash'
 
 
 # --------------------------------------------------------------------- tlog framing
@@ -374,7 +561,7 @@ def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
     stats.garbage_bytes += max(0, n - i)
 
 
-def read_tlog(path: str, time_source: str = 'boot') -> NavRecords:
+def read_tlog(path: str, time_source: str = 'auto') -> NavRecords:
     """Read a telemetry log; raises FileNotFoundError naming the file when it is missing."""
     with open(path, 'rb') as f:
         data = f.read()
@@ -402,7 +589,7 @@ def read_dataflash(path: str) -> NavRecords:
     return collector.records()
 
 
-def read_log(path: str, time_source: str = 'boot') -> NavRecords:
+def read_log(path: str, time_source: str = 'auto') -> NavRecords:
     """Read a ``.bin`` DataFlash log or (any other name) a tlog."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f'MAVLink log not found: {path}')
@@ -421,7 +608,7 @@ def is_live_url(url: str) -> bool:
 class LiveReader:
     """Non-blocking reader of a live MAVLink link feeding a :class:`NavCollector`."""
 
-    def __init__(self, url: str, baud: int = 115200, time_source: str = 'boot',
+    def __init__(self, url: str, baud: int = 115200, time_source: str = 'auto',
                  clock: Callable[[], float] | None = None) -> None:
         from pymavlink import mavutil
         import time

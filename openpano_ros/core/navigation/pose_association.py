@@ -17,6 +17,11 @@ Status per stream: ``ok``; ``outside`` (before the first or after the last recor
 yet). The pose status is the worse of the attitude and position statuses. The original
 navigation stamps (navigation clock, ns) of the bracketing records are kept; outside the
 recorded interval only the nearer end is given.
+
+Boot sessions (flight-controller reboots) are associated one by one, each with its clock map, and
+never bracket across each other: a group inside exactly one session's interval takes that
+session's result; a group between two sessions, or inside several (a clock map that does not
+separate them), is ``reboot``; a group before or after all of them is ``outside`` of the nearest.
 """
 from __future__ import annotations
 
@@ -24,12 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from openpano_ros.core.navigation.clock_map import ClockMap
+from openpano_ros.core.navigation.clock_map import ClockMap, SessionClocks
 from openpano_ros.core.navigation.mavlink_records import GNSS_COLUMNS, NavRecords, Series
 
-OK, OUTSIDE, GAP, NO_FIX, NO_CLOCK = 'ok', 'outside', 'gap', 'no_fix', 'no_clock'
-STATUSES = (OK, OUTSIDE, GAP, NO_FIX, NO_CLOCK)
-_RANK = {OK: 0, GAP: 1, OUTSIDE: 2, NO_CLOCK: 3}
+OK, OUTSIDE, GAP, NO_FIX, NO_CLOCK, REBOOT = 'ok', 'outside', 'gap', 'no_fix', 'no_clock', 'reboot'
+STATUSES = (OK, OUTSIDE, GAP, NO_FIX, NO_CLOCK, REBOOT)
+_RANK = {OK: 0, GAP: 1, OUTSIDE: 2, REBOOT: 3, NO_CLOCK: 4}
 _FIX_2D = 2
 
 
@@ -104,14 +109,62 @@ def _worse(a: str, b: str) -> str:
     return a if _RANK[a] >= _RANK[b] else b
 
 
+def session_interval(records: NavRecords, clock: ClockMap) -> tuple[float, float] | None:
+    """Image-clock interval (s) covered by both the attitude and the position records."""
+    if not (len(records.attitude) and len(records.position)):
+        return None
+    lo = max(clock.apply(records.attitude.t[0]), clock.apply(records.position.t[0]))
+    hi = min(clock.apply(records.attitude.t[-1]), clock.apply(records.position.t[-1]))
+    return float(lo), float(hi)
+
+
 def associate_groups(stamps_ns: list[int] | np.ndarray, records: NavRecords,
-                     clock: ClockMap | None, max_gap_s: float = 0.2,
+                     clock: ClockMap | SessionClocks | None, max_gap_s: float = 0.2,
                      gnss_max_gap_s: float = 1.0) -> list[GroupNav]:
-    """Associate attitude, position and GNSS with every group stamp (image clock, ns)."""
+    """Associate attitude, position and GNSS with every group stamp (image clock, ns).
+
+    ``clock``: one map for every boot session, or a :class:`SessionClocks`.
+    """
     stamps = [int(s) for s in stamps_ns]
-    t_g = np.array(stamps, dtype=np.int64) * 1e-9
+    clocks = clock if isinstance(clock, SessionClocks) or clock is None else SessionClocks((clock,))
+    if clocks is None:
+        return [_unassociated(s, NO_CLOCK) for s in stamps]
+    if records.sessions <= 1:
+        return _associate_session(stamps, records, clocks.map_for(0), max_gap_s, gnss_max_gap_s)
+    parts, intervals = [], []
+    for k in range(records.sessions):
+        session, cmap = records.session(k), clocks.map_for(k)
+        if cmap is None:
+            continue
+        interval = session_interval(session, cmap)
+        if interval is not None:
+            parts.append(_associate_session(stamps, session, cmap, max_gap_s, gnss_max_gap_s))
+            intervals.append(interval)
+    if not parts:
+        return _associate_session(stamps, records.session(0), clocks.map_for(0), max_gap_s,
+                                  gnss_max_gap_s)
+    out = []
+    for i, stamp in enumerate(stamps):
+        t = stamp * 1e-9
+        inside = [k for k, (lo, hi) in enumerate(intervals) if lo <= t <= hi]
+        before = any(hi < t for _, hi in intervals)
+        after = any(lo > t for lo, _ in intervals)
+        if len(inside) == 1:
+            out.append(parts[inside[0]][i])
+        elif inside or (before and after):
+            out.append(_unassociated(stamp, REBOOT))
+        else:  # before or after every session: outside of the nearest one
+            k = (min if after else max)(range(len(intervals)), key=lambda j: intervals[j][0])
+            out.append(parts[k][i])
+    return out
+
+
+def _associate_session(stamps: list[int], records: NavRecords, clock: ClockMap | None,
+                       max_gap_s: float, gnss_max_gap_s: float) -> list[GroupNav]:
+    """One boot session: every group stamp against its streams."""
     if clock is None:
         return [_unassociated(s, NO_CLOCK) for s in stamps]
+    t_g = np.array(stamps, dtype=np.int64) * 1e-9
     att = bracket(clock.apply(records.attitude.t), t_g, max_gap_s)
     pos = bracket(clock.apply(records.position.t), t_g, max_gap_s)
     gps = bracket(clock.apply(records.gnss.t), t_g, gnss_max_gap_s)
