@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from openpano_ros.core.geometry.rig import camchain_rostopics
 from openpano_ros.ros.conversions import stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
@@ -32,15 +32,8 @@ class GroupStamps:
 
 
 def camchain_topics(path: str | Path) -> list[str]:
-    """``rostopic`` of cam0, cam1, ... in a Kalibr camchain YAML."""
-    with open(path, encoding='utf-8') as f:
-        chain = yaml.safe_load(f) or {}
-    cams = sorted((k for k in chain if k.startswith('cam') and k[3:].isdigit()),
-                  key=lambda k: int(k[3:]))
-    topics = [chain[k].get('rostopic') for k in cams]
-    if not topics or not all(topics):
-        raise ValueError(f'camchain {path}: every camN needs a rostopic')
-    return topics
+    """``rostopic`` of cam0, cam1, ... in a Kalibr camchain YAML (bounded YAML; errors name file, camera, key)."""
+    return camchain_rostopics(path)
 
 
 def _open(bag: str | Path) -> AnyReader:

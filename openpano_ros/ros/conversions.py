@@ -21,6 +21,8 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
+from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
+
 # ROS Bayer names give the 2x2 pattern from the top-left pixel; OpenCV's codes name the pattern of
 # the second row's second and third pixels, hence the shift (as in cv_bridge).
 BAYER_TO_RGB = {
@@ -205,24 +207,23 @@ def compressed_msg_to_image(msg: Any) -> np.ndarray:
 
 
 def camera_info_fields(camera: Any) -> dict:
-    """CameraInfo fields of a rig camera.
+    """CameraInfo fields of a rig camera, in models image_geometry supports.
 
     pinhole-equidistant -> 'equidistant', D = k1..k4; pinhole-radtan / pinhole-none -> 'plumb_bob',
-    D = k1, k2, p1, p2, 0; other Kalibr models -> the Kalibr model name ('omni-radtan', 'ds', 'eucm'),
-    D = the extra intrinsics (xi; xi, alpha; alpha, beta) followed by the distortion coefficients.
-    K holds fu, fv, cu, cv; R is identity; P = [K | 0].
+    D = k1, k2, p1, p2, 0; omni, ds and eucm -> 'equidistant' fitted over the camera's field of view
+    (`equidistant_fit`: fx, fy, cx, cy and D = k1..k4 refitted; the exact model is in the camchain).
+    K holds fx, fy, cx, cy; R is identity; P = [K | 0].
     """
     model = camera.model
     fu, fv, cu, cv = (float(v) for v in model.intrinsics[-4:])
-    kind, dist = model.kalibr_model, model.kalibr_distortion
     coeffs = [float(v) for v in model.distortion]
-    if kind == 'pinhole' and dist == 'equidistant':
+    if model.kalibr_model != 'pinhole':
+        fit = fit_equidistant(model)
+        name, d, (fu, fv, cu, cv) = 'equidistant', list(fit.k), (fit.fx, fit.fy, fit.cx, fit.cy)
+    elif model.kalibr_distortion == 'equidistant':
         name, d = 'equidistant', coeffs[:4]
-    elif kind == 'pinhole':
-        name, d = 'plumb_bob', (coeffs + [0.0] * 4)[:4] + [0.0]
     else:
-        name = kind if dist in ('', 'none') or not any(coeffs) else f'{kind}-{dist}'
-        d = [float(v) for v in model.intrinsics[:-4]] + (coeffs if any(coeffs) else [])
+        name, d = 'plumb_bob', (coeffs + [0.0] * 4)[:4] + [0.0]
     return dict(width=int(model.width), height=int(model.height), distortion_model=name, d=d,
                 k=[fu, 0.0, cu, 0.0, fv, cv, 0.0, 0.0, 1.0],
                 r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],

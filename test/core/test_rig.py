@@ -65,13 +65,14 @@ def test_missing_chain_is_derived_from_imu(camchain):
     ('cam3', 'distortion_coeffs', [0.1, 0.2], 'cam3.distortion_coeffs: equidistant needs 4 values'),
     ('cam0', 'camera_model', 'kb4', 'cam0.camera_model: kb4 with distortion_model equidistant is not supported'),
     ('cam1', 'resolution', [1280], 'cam1.resolution: expected 2 values, got 1'),
-    ('cam2', 'resolution', [1280.5, 1088], 'cam2.resolution: must be two positive integers'),
+    ('cam2', 'resolution', [1280.5, 1088], 'cam2.resolution[0]: must be an integer within 16..16384, got 1280.5'),
     ('cam2', 'T_cn_cnm1', [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]], 'cam2.T_cn_cnm1: must be a 4x4 matrix'),
     ('cam3', 'T_cn_cnm1', [[1, 0.3, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
      'cam3.T_cn_cnm1: not a rigid transform'),
     ('cam1', 'T_cam_imu', [[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
      'cam1.T_cam_imu: not a rigid transform'),
-    ('cam0', 'intrinsics', ['a', 1, 2, 3], 'cam0.intrinsics: must be a list of numbers'),
+    ('cam0', 'intrinsics', ['a', 1, 2, 3], "cam0.intrinsics[0]: must be a number, got 'a'"),
+    ('cam0', 'intrinsics', 300.0, 'cam0.intrinsics: must be a list of numbers, got 300.0'),
     ('cam1', 'upside_down', 'yes', 'cam1.upside_down: must be true or false'),
 ])
 def test_malformed_camchain_names_camera_and_key(tmp_path, camchain, camera, key, value, message):

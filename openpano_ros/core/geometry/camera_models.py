@@ -10,16 +10,48 @@ Supported Kalibr models (camera_model / distortion_model):
 - omni / radtan or none: Mei unified model, intrinsics [xi, fu, fv, cu, cv]
 - ds / none: double sphere, intrinsics [xi, alpha, fu, fv, cu, cv]
 - eucm / none: extended unified, intrinsics [alpha, beta, fu, fv, cu, cv]
+
+`make_camera_model` checks every value: finite; resolution integers within 16..16384; focal
+lengths > 0; the principal point within one image size around the image; the extra intrinsics
+and the distortion coefficients within the bounds of their model (`Limit`).
 """
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 DEFAULT_FOV_DEG = 200.0
+RESOLUTION_RANGE = (16, 16384)
 _NEWTON_STEPS = 20
+
+
+@dataclass(frozen=True)
+class Limit:
+    """Sane range of one model parameter: low <= value <= high (low < value when `low_open`)."""
+
+    name: str
+    low: float
+    high: float = math.inf
+    low_open: bool = False
+
+    def violation(self, value: float) -> str | None:
+        """None when `value` is within range, else what is wrong with it."""
+        if (value > self.low if self.low_open else value >= self.low) and value <= self.high:
+            return None
+        low = f'> {self.low:g}' if self.low_open else f'>= {self.low:g}'
+        high = f' and <= {self.high:g}' if self.high < math.inf else ''
+        return f'{self.name} must be {low}{high}, got {value:g}'
+
+
+DISTORTION_LIMITS: dict[str, tuple[Limit, ...]] = {
+    'equidistant': tuple(Limit(f'k{i}', -10.0, 10.0) for i in range(1, 5)),
+    'radtan': (Limit('k1', -100.0, 100.0), Limit('k2', -100.0, 100.0), Limit('p1', -1.0, 1.0),
+               Limit('p2', -1.0, 1.0)),
+}
 
 
 def _check_last_dim(array: np.ndarray, size: int, name: str) -> np.ndarray:
@@ -34,6 +66,7 @@ class CameraModel(ABC):
 
     kalibr_model: str = ''
     kalibr_distortion: str = 'none'
+    extra_limits: tuple[Limit, ...] = ()  # the intrinsics before fu, fv, cu, cv
 
     def __init__(self, intrinsics: Sequence[float], distortion: Sequence[float],
                  resolution: Sequence[int], fov_deg: float = DEFAULT_FOV_DEG) -> None:
@@ -201,6 +234,7 @@ class Omni(CameraModel):
     """
 
     kalibr_model, kalibr_distortion = 'omni', 'radtan'
+    extra_limits = (Limit('xi', 0.0, 5.0),)
 
     def __init__(self, intrinsics, distortion, resolution, fov_deg=DEFAULT_FOV_DEG) -> None:
         super().__init__(intrinsics, distortion, resolution, fov_deg)
@@ -227,6 +261,7 @@ class DoubleSphere(CameraModel):
     """Double sphere model (Usenko et al. 2018)."""
 
     kalibr_model = 'ds'
+    extra_limits = (Limit('xi', -1.0, 1.0), Limit('alpha', 0.0, 1.0))
 
     def __init__(self, intrinsics, distortion, resolution, fov_deg=DEFAULT_FOV_DEG) -> None:
         super().__init__(intrinsics, distortion, resolution, fov_deg)
@@ -256,6 +291,7 @@ class ExtendedUnified(CameraModel):
     """Extended unified camera model (Khomutenko et al. 2016)."""
 
     kalibr_model = 'eucm'
+    extra_limits = (Limit('alpha', 0.0, 1.0), Limit('beta', 0.0, 10.0, low_open=True))
 
     def __init__(self, intrinsics, distortion, resolution, fov_deg=DEFAULT_FOV_DEG) -> None:
         super().__init__(intrinsics, distortion, resolution, fov_deg)
@@ -290,10 +326,36 @@ MODELS: dict[tuple[str, str], tuple[type[CameraModel], int, int]] = {
 }
 
 
+def _check_values(cls: type[CameraModel], distortion_model: str, intrinsics: Sequence[float],
+                  coeffs: Sequence[float], resolution: Sequence[float], fov_deg: float) -> None:
+    """ValueError 'key[i]: what is wrong' for the first value out of its model's range."""
+    for key, values in (('intrinsics', intrinsics), ('distortion_coeffs', coeffs), ('resolution', resolution)):
+        for i, value in enumerate(values):
+            if not math.isfinite(value):
+                raise ValueError(f'{key}[{i}]: must be a finite number, got {value}')
+    low, high = RESOLUTION_RANGE
+    for i, value in enumerate(resolution):
+        if value != int(value) or not low <= value <= high:
+            raise ValueError(f'resolution[{i}]: must be an integer within {low}..{high}, got {value:g}')
+    if not (math.isfinite(fov_deg) and 0.0 < fov_deg <= 360.0):
+        raise ValueError(f'fov_deg: must be in (0, 360], got {fov_deg:g}')
+    width, height = resolution
+    limits = (*cls.extra_limits, Limit('focal length fu', 0.0, low_open=True),
+              Limit('focal length fv', 0.0, low_open=True),
+              Limit('principal point cu (within one image width around the image)', -width, 2 * width),
+              Limit('principal point cv (within one image height around the image)', -height, 2 * height))
+    for i, (limit, value) in enumerate(zip(limits, intrinsics)):
+        if (problem := limit.violation(value)) is not None:
+            raise ValueError(f'intrinsics[{i}]: {problem}')
+    for i, (limit, value) in enumerate(zip(DISTORTION_LIMITS.get(distortion_model, ()), coeffs)):
+        if (problem := limit.violation(value)) is not None:
+            raise ValueError(f'distortion_coeffs[{i}]: {problem}')
+
+
 def make_camera_model(camera_model: str, intrinsics: Sequence[float], distortion_model: str,
-                      distortion_coeffs: Sequence[float], resolution: Sequence[int],
+                      distortion_coeffs: Sequence[float], resolution: Sequence[float],
                       fov_deg: float = DEFAULT_FOV_DEG) -> CameraModel:
-    """Build a model from Kalibr camchain fields; raises ValueError naming the bad field."""
+    """Build a model from Kalibr camchain fields; raises ValueError 'key: problem' naming the bad field."""
     key = (str(camera_model), str(distortion_model or 'none'))
     if key not in MODELS:
         known = ', '.join(f'{m}/{d}' for m, d in MODELS)
@@ -301,13 +363,15 @@ def make_camera_model(camera_model: str, intrinsics: Sequence[float], distortion
     cls, n_intr, n_dist = MODELS[key]
     if len(intrinsics) != n_intr:
         raise ValueError(f'intrinsics: {key[0]} needs {n_intr} values, got {len(intrinsics)}')
-    coeffs = list(distortion_coeffs or [])
+    coeffs = [float(c) for c in distortion_coeffs or []]
     if n_dist == 0 and any(coeffs):
         raise ValueError(f'distortion_coeffs: {key[1]} takes no coefficients, got {len(coeffs)}')
     if n_dist and len(coeffs) != n_dist:
         raise ValueError(f'distortion_coeffs: {key[1]} needs {n_dist} values, got {len(coeffs)}')
-    if len(resolution) != 2 or min(resolution) <= 0:
-        raise ValueError(f'resolution: must be [width, height] > 0, got {list(resolution)}')
+    if len(resolution) != 2:
+        raise ValueError(f'resolution: must be [width, height], got {list(resolution)}')
+    intrinsics = [float(v) for v in intrinsics]
+    _check_values(cls, key[1], intrinsics, coeffs, [float(r) for r in resolution], float(fov_deg))
     if n_dist == 0:
         coeffs = [0.0, 0.0, 0.0, 0.0] if cls in (PinholeRadtan, Omni) else []
-    return cls(intrinsics, coeffs, resolution, fov_deg)
+    return cls(intrinsics, coeffs, [int(r) for r in resolution], fov_deg)

@@ -16,11 +16,19 @@ Frames
 Optional per-camera keys beyond Kalibr's: `mask` (image path, relative to the camchain file;
 non-zero = valid), `upside_down` (the driver delivers the image rotated by 180 degrees with
 respect to the calibration), `fov_deg` (field-of-view limit, default 200).
+
+Validation: the file is read with the bounded YAML of `camchain_yaml`; every number must be a
+finite number (booleans are not) within its model's range (`camera_models.make_camera_model`);
+transforms must be rigid (|R^T R - I| <= 1e-6, det R > 0, last row 0 0 0 1) with translations
+within 1 km. Every error is one line 'file: camN.key[i]: problem'. Coverage and overlap problems
+are warnings (`coverage.check_coverage`), in `Rig.warnings` and logged.
 """
 from __future__ import annotations
 
 import hashlib
 import logging
+import math
+import numbers
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,17 +37,18 @@ import cv2
 import numpy as np
 import yaml
 
+from openpano_ros.core.geometry.camchain_yaml import CalibrationError, load_yaml_file, show
 from openpano_ros.core.geometry.camera_models import DEFAULT_FOV_DEG, CameraModel, make_camera_model
+from openpano_ros.core.geometry.coverage import CoverageCheck, check_coverage
 
 LOG = logging.getLogger(__name__)
 MAX_ROTATION_DISAGREEMENT_DEG = 0.5
 MAX_TRANSLATION_DISAGREEMENT_M = 0.01
+MAX_ORTHONORMALITY_ERROR = 1e-6
+MAX_TRANSLATION_M = 1000.0
+MAX_CAMERAS = 64
 # B axes (right, down, forward) expressed in the IMU frame (forward, left, up)
 R_BODY_FROM_IMU = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-
-
-class CalibrationError(ValueError):
-    """A camchain that cannot be used; the message names the file, camera and key."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +107,7 @@ class Rig:
     warnings: tuple[str, ...] = field(default_factory=tuple)
     # camera name -> (rotation deg, translation m) between T_cam_imu and the T_cn_cnm1 chain
     imu_disagreement: dict[str, tuple[float, float]] = field(default_factory=dict)
+    coverage: CoverageCheck | None = None
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -138,6 +148,8 @@ def _camera_names(data: dict, where: str) -> list[str]:
     names = sorted((k for k in data if re.fullmatch(r'cam\d+', str(k))), key=lambda k: int(k[3:]))
     if not names:
         raise CalibrationError(f'{where}: no camera entries (expected keys cam0, cam1, ...)')
+    if len(names) > MAX_CAMERAS:
+        raise CalibrationError(f'{where}: {len(names)} cameras, at most {MAX_CAMERAS} are supported')
     expected = [f'cam{i}' for i in range(len(names))]
     if names != expected:
         missing = sorted(set(expected) - set(names), key=lambda k: int(k[3:]))
@@ -159,42 +171,60 @@ class _CamReader:
     def has(self, key: str) -> bool:
         return self.entry.get(key) is not None
 
+    def number(self, key: str, value: object) -> float:
+        """`value` as a finite float; booleans, strings and lists are refused."""
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise self.error(key, f'must be a number, got {show(value)}')
+        try:
+            number = float(value)
+        except OverflowError:
+            number = math.inf
+        if not math.isfinite(number):
+            raise self.error(key, f'must be a finite number, got {show(value)}')
+        return number
+
     def vector(self, key: str, length: int | None = None, required: bool = True) -> list[float] | None:
         if not self.has(key):
             if required:
                 raise self.error(key, 'missing key')
             return None
         value = self.entry[key]
-        try:
-            values = [float(v) for v in value]
-        except (TypeError, ValueError):
-            raise self.error(key, f'must be a list of numbers, got {value!r}') from None
-        if length is not None and len(values) != length:
-            raise self.error(key, f'expected {length} values, got {len(values)}')
-        return values
+        if not isinstance(value, list):
+            raise self.error(key, f'must be a list of numbers, got {show(value)}')
+        if length is not None and len(value) != length:
+            raise self.error(key, f'expected {length} values, got {len(value)}')
+        return [self.number(f'{key}[{i}]', v) for i, v in enumerate(value)]
+
+    def scalar(self, key: str, default: float) -> float:
+        return self.number(key, self.entry[key]) if self.has(key) else default
 
     def text(self, key: str, required: bool = True, default: str = '') -> str:
         if not self.has(key):
             if required:
                 raise self.error(key, 'missing key')
             return default
-        return str(self.entry[key])
+        value = self.entry[key]
+        if not isinstance(value, str):
+            raise self.error(key, f'must be a string, got {show(value)}')
+        return value
 
     def transform(self, key: str) -> np.ndarray | None:
         if not self.has(key):
             return None
         rows = self.entry[key]
-        try:
-            t = np.array(rows, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise self.error(key, 'must be a 4x4 matrix of numbers') from None
-        if t.shape != (4, 4):
-            raise self.error(key, f'must be a 4x4 matrix, got shape {t.shape}')
+        if not (isinstance(rows, list) and len(rows) == 4 and all(isinstance(r, list) and len(r) == 4 for r in rows)):
+            raise self.error(key, f'must be a 4x4 matrix (4 rows of 4 numbers), got {show(rows)}')
+        t = np.array([[self.number(f'{key}[{i}][{j}]', v) for j, v in enumerate(row)] for i, row in enumerate(rows)])
+        for i in range(3):
+            if abs(t[i, 3]) > MAX_TRANSLATION_M:
+                raise self.error(f'{key}[{i}][3]', f'translation must be within +-{MAX_TRANSLATION_M:g} m, '
+                                                   f'got {t[i, 3]:g}')
         rot = t[:3, :3]
         deviation = float(np.abs(rot.T @ rot - np.eye(3)).max())
-        if deviation > 1e-4 or np.linalg.det(rot) < 0 or not np.allclose(t[3], [0, 0, 0, 1]):
-            raise self.error(key, f'not a rigid transform (|R^T R - I| = {deviation:.2g}, '
-                                  f'det R = {np.linalg.det(rot):.3f}, last row {t[3].tolist()})')
+        det = float(np.linalg.det(rot))
+        if deviation > MAX_ORTHONORMALITY_ERROR or det < 0 or not np.allclose(t[3], [0, 0, 0, 1], rtol=0, atol=1e-9):
+            raise self.error(key, f'not a rigid transform (|R^T R - I| = {deviation:.2g}, at most '
+                                  f'{MAX_ORTHONORMALITY_ERROR:g}; det R = {det:.3f}; last row {t[3].tolist()})')
         # re-orthonormalize the printed rotation
         u, _, vt = np.linalg.svd(rot)
         t[:3, :3] = u @ vt
@@ -207,12 +237,9 @@ def _read_model(cam: _CamReader) -> CameraModel:
     intrinsics = cam.vector('intrinsics')
     distortion = cam.vector('distortion_coeffs', required=False) or []
     resolution = cam.vector('resolution', length=2)
-    if any(r <= 0 or r != int(r) for r in resolution):
-        raise cam.error('resolution', f'must be two positive integers, got {resolution}')
-    fov = float(cam.entry.get('fov_deg', DEFAULT_FOV_DEG))
+    fov = cam.scalar('fov_deg', DEFAULT_FOV_DEG)
     try:
-        return make_camera_model(camera_model, intrinsics, distortion_model, distortion,
-                                 [int(r) for r in resolution], fov)
+        return make_camera_model(camera_model, intrinsics, distortion_model, distortion, resolution, fov)
     except ValueError as exc:
         key, _, message = str(exc).partition(': ')
         raise cam.error(key, message) from None
@@ -279,29 +306,41 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
     for cam, model, t_c in zip(readers, models, t_ci_c0):
         upside_down = cam.entry.get('upside_down', False)
         if not isinstance(upside_down, bool):
-            raise cam.error('upside_down', f'must be true or false, got {upside_down!r}')
+            raise cam.error('upside_down', f'must be true or false, got {show(upside_down)}')
         cameras.append(Camera(name=cam.name, model=model, T_cam_body=t_c @ t_c0_body,
                               rostopic=cam.text('rostopic', required=False),
                               mask=_read_mask(cam, Path(base_dir), model), upside_down=upside_down))
+    coverage = check_coverage(cameras, where)
+    warnings.extend(coverage.warnings)
     for message in warnings:
         LOG.warning(message)
     if not fingerprint:
         fingerprint = hashlib.sha256(yaml.safe_dump(data, sort_keys=True).encode()).hexdigest()[:16]
     rpy = ','.join(f'{a:g}' for a in body_rpy_deg)
-    return Rig(tuple(cameras), resolved, where, f'{fingerprint}:{resolved}:{rpy}', tuple(warnings), disagreement)
+    return Rig(tuple(cameras), resolved, where, f'{fingerprint}:{resolved}:{rpy}', tuple(warnings), disagreement,
+               coverage)
 
 
 def load_camchain(path: str | Path, body_frame: str = 'auto',
                   body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Rig:
-    """Load a Kalibr camchain file; errors name the file, camera and key."""
+    """Load a Kalibr camchain file; every error is one line naming the file, camera and key."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CalibrationError(f'{path}: cannot read calibration ({exc.strerror})') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CalibrationError(f'{path}: not valid YAML ({exc})') from None
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    data, raw = load_yaml_file(path)
+    digest = hashlib.sha256(raw).hexdigest()[:16]
     return rig_from_dict(data, str(path), path.parent, body_frame, body_rpy_deg, digest)
+
+
+def camchain_rostopics(path: str | Path) -> list[str]:
+    """`rostopic` of cam0, cam1, ... of a Kalibr camchain file (its other keys are not read)."""
+    data, _ = load_yaml_file(path)
+    where = str(path)
+    if not isinstance(data, dict):
+        raise CalibrationError(f'{where}: top level must be a mapping of cam0, cam1, ...')
+    topics = []
+    for name in _camera_names(data, where):
+        cam = _CamReader(where, name, data[name])
+        topic = cam.text('rostopic')
+        if not topic.strip():
+            raise cam.error('rostopic', 'empty topic name')
+        topics.append(topic)
+    return topics
