@@ -3,8 +3,8 @@ nav_bridge:
   ros__parameters:
     mavlink_url: "udpin:0.0.0.0:14550"   # udpin:/udpout:/tcp: URL, serial device, or .tlog/.bin log
     baud: 115200                         # serial baud rate
-    time_source: "boot"                  # boot: message time fields; host: tlog stamp / receive time
-    clock_mode: "direct"                 # direct | fit (gyro-magnitude anchors) | fixed (clock_a, clock_b)
+    time_source: "auto"                  # auto: boot time mapped by SYSTEM_TIME or the host stamps; boot; host
+    clock_mode: "direct"                 # direct (auto: from the log) | fit (gyro anchors) | fixed (clock_a, clock_b)
     clock_a: 1.0                         # t_img = clock_a * t_nav + clock_b (fixed mode)
     clock_b: 0.0                         # seconds
     imu_topic: "/imu/data"               # sensor_msgs/Imu on the image clock (fit mode)

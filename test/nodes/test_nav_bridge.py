@@ -113,13 +113,48 @@ def test_log_source_publishes_one_pose_per_group(tmp_path):
     assert diag['clock_mode'] == 'fixed'
 
 
+def test_log_with_the_defaults_fits_the_host_stamps(tmp_path):
+    """Issue 17's tlog (35 ppm, 1-6 ms latency, no SYSTEM_TIME, truncated) and no clock parameter."""
+    flight = syn.Flight(a=1 + 35e-6, latency=(0.001, 0.006), system_time='none', truncate=7,
+                        garbage=False, duration=10.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'))
+    inside = flight.group_stamps_ns()[::20]
+    got = _run({'mavlink_url': str(tmp_path / 'f.tlog'), 'diagnostics_period_s': 0.1}, inside,
+               lambda g: len(g['pose']) == len(inside) and g['diag'])
+    assert [_stamp(p) for p in got['pose']] == inside
+    pos = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z]
+                    for p in got['pose']])
+    assert np.abs(pos - syn.position_enu(flight.nav_time(np.array(inside) * 1e-9))).max() < 0.01
+    diag = got['diag'][-1].status[0]
+    values = {kv.key: kv.value for kv in diag.values}
+    assert diag.level == DiagnosticStatus.OK and values['clock_mode'] == 'host_envelope'
+    assert abs(float(values['clock_drift_ppm']) - 35.0) < 5.0
+    assert values['truncated'] == '1' and values['sessions'] == '1'
+    for key in ('unknown', 'skipped', 'reboots', 'rejected_position', 'rejected_quaternion',
+                'rejected_latlon', 'rejected_speed', 'rejected_nonfinite'):
+        assert values[key] == '0'
+
+
+def test_all_groups_outside_is_a_warning_naming_the_parameters(tmp_path):
+    flight = syn.Flight(duration=5.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'))
+    stamps = flight.group_stamps_ns()[:12]
+    got = _run({'mavlink_url': str(tmp_path / 'f.tlog'), 'time_source': 'boot',
+                'diagnostics_period_s': 0.1}, stamps,
+               lambda g: len(g['status']) == len(stamps) and g['diag'] and 'none associated'
+               in g['diag'][-1].status[0].message)
+    assert {s.message for s in got['status']} == {'outside'}
+    diag = got['diag'][-1].status[0]
+    assert diag.level == DiagnosticStatus.WARN and '12 groups, none associated' in diag.message
+    assert 'time_source' in diag.message and 'clock_mode' in diag.message
+
 
 def test_missing_log_is_reported_not_fatal(tmp_path):
     missing = str(tmp_path / 'missing.tlog')
     got = _run({'mavlink_url': missing, 'diagnostics_period_s': 0.1}, [10**18, 10**18 + 1],
                lambda g: len(g['status']) == 2 and g['diag'])
     assert got['pose'] == []
-    assert [s.message for s in got['status']] == ['outside', 'outside']
+    assert [s.message for s in got['status']] == ['no_clock', 'no_clock']
     diag = got['diag'][-1].status[0]
     assert diag.level == DiagnosticStatus.ERROR and missing in diag.message
 
@@ -151,6 +186,37 @@ def test_live_udp_link(tmp_path):
     # nose north in NED, x = north 1.5 m -> ENU y = 1.5, yaw +90 deg
     assert got['pose'][0].pose.position.y == pytest.approx(1.5, abs=1e-6)
     assert got['pose'][0].pose.orientation.z == pytest.approx(np.sqrt(0.5))
+
+
+def test_live_udp_link_with_the_defaults_fits_the_receive_stamps():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(('127.0.0.1', 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    sender = mavutil.mavlink_connection(f'udpout:127.0.0.1:{port}', source_system=1)
+    boot_origin = time.time() - 100.0  # the flight controller booted 100 s ago
+    last = [0.0]
+
+    def done(got):  # 50 Hz in real time; position north = boot seconds
+        now = time.time()
+        if now - last[0] >= 0.02:
+            last[0] = now
+            ms = int((now - boot_origin) * 1000)
+            sender.mav.attitude_quaternion_send(ms, 1, 0, 0, 0, 0, 0, 0)
+            sender.mav.local_position_ned_send(ms, ms * 1e-3, 0, 0, 0, 0, 0)
+            sender.mav.gps_raw_int_send(ms * 1000, 3, 473977000, 85456000, 500000, 0, 0, 0, 0, 9)
+        return len(got['pose']) == 2
+
+    start = time.time()
+    stamps = [int((start + dt) * 1e9) for dt in (4.0, 4.5)]  # on the node's (system) clock
+    try:
+        got = _run({'mavlink_url': f'udpin:127.0.0.1:{port}', 'fit_interval_s': 0.5,
+                    'wait_s': 30.0}, stamps, done, deadline_s=30.0)
+    finally:
+        sender.close()
+    assert [_stamp(p) for p in got['pose']] == stamps
+    north = np.array([p.pose.position.y for p in got['pose']])
+    assert np.abs(north - (np.array(stamps) * 1e-9 - boot_origin)).max() < 0.03  # poll latency
 
 
 def test_fit_clock_from_image_clock_imu(tmp_path):

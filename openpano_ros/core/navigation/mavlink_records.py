@@ -150,10 +150,6 @@ class Series:
     def __len__(self) -> int:
         return len(self.t)
 
-    def select(self, keep: np.ndarray) -> 'Series':
-        """The samples where ``keep`` is true."""
-        return Series(self.t[keep], self.values[keep], self.session[keep])
-
 
 GNSS_COLUMNS = ('lat', 'lon', 'alt', 'fix_type', 'satellites', 'h_acc', 'v_acc')
 
@@ -183,15 +179,20 @@ class NavRecords:
     sessions: int = 1
 
     def session(self, k: int, t_min: float = -math.inf) -> 'NavRecords':
-        """The records of boot session ``k`` (stamped at or after ``t_min``) as a one-session log."""
+        """The records of boot session ``k`` (stamped at or after ``t_min``) as a one-session log
+        (session 0)."""
         def part(s: Series) -> Series:
-            return s.select((s.session == k) & (s.t >= t_min))
+            keep = (s.session == k) & (s.t >= t_min)
+            return Series(s.t[keep], s.values[keep], np.zeros(int(keep.sum()), np.int64))
 
-        env, sys_time = self.host_envelope, self.system_time
+        def rows(table: np.ndarray) -> np.ndarray:
+            out = table[(table[:, 0] == k) & (table[:, 1] >= t_min)].copy()
+            out[:, 0] = 0
+            return out
+
         return NavRecords(part(self.attitude), part(self.position), part(self.gnss),
                           part(self.gyro), self.gyro_source, self.position_source, self.timesync,
-                          self.stats, env[(env[:, 0] == k) & (env[:, 1] >= t_min)],
-                          sys_time[(sys_time[:, 0] == k) & (sys_time[:, 1] >= t_min)], 1)
+                          self.stats, rows(self.host_envelope), rows(self.system_time), 1)
 
 
 def _series(rows: list[tuple[int, float, tuple[float, ...]]], width: int) -> Series:

@@ -15,12 +15,18 @@ Publishes, stamped with the group stamp:
     ``pos_stamp_prev``, ``pos_stamp_next``, ``gnss_stamp_prev``, ``gnss_stamp_next``
     (original navigation-clock stamps, ns; empty when none);
   * ``/diagnostics`` diagnostic_msgs/DiagnosticArray once per ``diagnostics_period_s`` with the
-    status counts, reader counters and the clock map.
+    status counts, every reader counter (garbage, CRC, truncated, unknown, skipped, reboots,
+    rejected implausible records by reason), the boot sessions and the clock map.
 A group waits until every navigation stream covers its stamp, or at most ``wait_s``; a live link
-keeps the last ``buffer_s`` of records. In fit mode the clock map is refitted every
-``fit_interval_s`` from the last ``fit_window_s`` of both gyros; groups before the first
-successful fit get ``no_clock``. Bad input (missing log, unopenable link, corrupt stream, failed
-fit) is logged once, counted and reported on /diagnostics; the node keeps running.
+keeps the last ``buffer_s`` of records of the current boot session. The clock map follows
+:mod:`openpano_ros.core.navigation.time_source`: with ``time_source: auto`` and ``clock_mode:
+direct`` (the defaults) it comes from the log (SYSTEM_TIME, else the lower envelope of the host
+stamps), computed once for a log file and every ``fit_interval_s`` over the last
+``fit_window_s`` for a live link; in ``fit`` mode it is refitted every ``fit_interval_s`` from the
+last ``fit_window_s`` of both gyros. Groups before the first map get ``no_clock``. When the first
+10 groups or more all fall outside the navigation interval, one warning says so and names the
+parameters. Bad input (missing log, unopenable link, corrupt stream, failed fit) is logged once,
+counted and reported on /diagnostics; the node keeps running.
 """
 from __future__ import annotations
 
@@ -36,23 +42,26 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
-from openpano_ros.ros.conversions import stamp_ns
-from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock, make_clock_map
+from openpano_ros.core.navigation.clock_map import SessionClocks
 from openpano_ros.core.navigation.mavlink_records import LiveReader, NavCollector, NavRecords, is_live_url, read_log
-from openpano_ros.core.navigation.pose_association import OK, GroupNav, associate_groups
+from openpano_ros.core.navigation.pose_association import OK, OUTSIDE, GroupNav, associate_groups
+from openpano_ros.core.navigation.time_source import NODE_OPTIONS, all_outside_message, clock_from_options
+from openpano_ros.ros.conversions import stamp_ns
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, run_node
 
 PARAMETERS = {  # name: (default, description)
     'mavlink_url': ('udpin:0.0.0.0:14550', 'MAVLink source: udpin:/udpout:/tcp: URL, serial '
                     'device, or a .tlog/.bin log file'),
     'baud': (115200, 'serial baud rate'),
-    'time_source': ('boot', "navigation stamps: 'boot' (message time fields) or 'host' "
-                    '(tlog stamp / receive time)'),
-    'clock_mode': ('direct', "navigation -> image clock: 'direct', 'fit' (gyro) or 'fixed'"),
+    'time_source': ('auto', "navigation stamps: 'auto' (boot time fields mapped by SYSTEM_TIME or "
+                    "the host stamps), 'boot' (message time fields) or 'host' (tlog stamp / "
+                    'receive time)'),
+    'clock_mode': ('direct', "navigation -> image clock: 'direct' (with time_source auto: from the "
+                   "log), 'fit' (gyro) or 'fixed'"),
     'clock_a': (1.0, "drift a of t_img = a t_nav + b ('fixed' mode)"),
     'clock_b': (0.0, "offset b (s) of t_img = a t_nav + b ('fixed' mode)"),
     'imu_topic': ('/imu/data', "sensor_msgs/Imu on the image clock for 'fit' mode"),
-    'fit_window_s': (60.0, 'gyro history used by the clock fit (s)'),
+    'fit_window_s': (60.0, 'history used by the clock fit of a live link or the gyro fit (s)'),
     'fit_interval_s': (10.0, 'seconds between clock refits'),
     'max_gap_s': (0.2, 'longest accepted gap between bracketing navigation records (s)'),
     'gnss_max_gap_s': (1.0, 'longest accepted gap between bracketing GNSS records (s)'),
@@ -77,18 +86,22 @@ class NavBridge(Node):
         self._imu: deque[tuple[float, float, float, float]] = deque()
         self._last_fit = -math.inf
         self._fit_error = ''
+        self._outside_warning = ''
         self._dirty = False
         self._live: LiveReader | None = None
         self.records: NavRecords = NavCollector().records()
-        self.clock: ClockMap | None = None
-        self._open_source()
-        if self.p['clock_mode'] != 'fit':
+        self.clock: SessionClocks | None = None
+        opened = self._open_source()
+        mode = self.p['clock_mode']
+        self._refit = mode == 'fit' or (self._live is not None and self.p['time_source'] == 'auto'
+                                        and mode == 'direct')
+        if not self._refit and opened:
             try:
-                self.clock = make_clock_map(self.p['clock_mode'], self.p['clock_a'],
-                                            self.p['clock_b'])
+                self.clock = self._clock_map(self.records)
+                self.get_logger().info(self.clock.describe())
             except ValueError as exc:
-                self._error(f'clock_mode: {exc}')
-        else:
+                self._error(f'clock: {exc}')
+        if mode == 'fit':
             self.create_subscription(  # best effort matches either publisher kind
                 Imu, self.p['imu_topic'], self._on_imu,
                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
@@ -108,7 +121,7 @@ class NavBridge(Node):
             self._logged.add(text)
             self.get_logger().error(text)
 
-    def _open_source(self) -> None:
+    def _open_source(self) -> bool:
         url = self.p['mavlink_url']
         try:
             if is_live_url(url):
@@ -116,9 +129,18 @@ class NavBridge(Node):
                 self._live = LiveReader(url, self.p['baud'], self.p['time_source'], clock)
             else:
                 self.records = read_log(url, self.p['time_source'])
-                self.get_logger().info(f'{url}: {self.records.stats.messages} MAVLink messages')
+                self.get_logger().info(f'{url}: {self.records.stats.summary()} '
+                                       f'(sessions {self.records.sessions})')
+            return True
         except (OSError, ValueError) as exc:
             self._error(f'MAVLink source {url!r}: {exc}')
+            return False
+
+    def _clock_map(self, records: NavRecords, imu: tuple | None = None) -> SessionClocks:
+        return clock_from_options(records, time_source=self.p['time_source'],
+                                  clock=self.p['clock_mode'], clock_a=self.p['clock_a'],
+                                  clock_b=self.p['clock_b'], imu=imu,
+                                  log=self.p['mavlink_url'], options=NODE_OPTIONS)
 
     def _on_group(self, msg: Header) -> None:
         self._pending.append((msg, time.monotonic()))
@@ -135,30 +157,35 @@ class NavBridge(Node):
             self._dirty |= self._live.poll() > 0
             if self._dirty and self._pending:
                 self._refresh_live()
-        if self.p['clock_mode'] == 'fit' and time.monotonic() - self._last_fit \
-                >= self.p['fit_interval_s']:
+        if self._refit and time.monotonic() - self._last_fit >= self.p['fit_interval_s']:
             self._fit()
         self._associate_ready()
 
     def _refresh_live(self) -> None:
+        """Snapshot of the live records: the current boot session only."""
         collector = self._live.collector
-        self.records, self._dirty = collector.records(), False
+        records, self._dirty = collector.records(), False
+        self.records = records.session(records.sessions - 1) if records.sessions > 1 else records
         if len(self.records.attitude):
             collector.trim(self.records.attitude.t[-1] - self.p['buffer_s'])
 
     def _fit(self) -> None:
         self._last_fit = time.monotonic()
-        if self._live is not None:
-            self._refresh_live()
-        t, w = self.records.gyro.t, self.records.gyro.values
-        if len(self._imu) < 2 or len(t) < 2:
-            return
+        records, imu = self.records, None
         if self._live is not None:  # a log is searched whole, a live link over the fit window
-            keep = t >= t[-1] - self.p['fit_window_s']
-            t, w = t[keep], w[keep]
-        imu = np.array(self._imu)
+            self._refresh_live()
+            records = self.records
+            latest = records.gyro.t if self.p['clock_mode'] == 'fit' else records.host_envelope[:, 1]
+            if not len(latest):
+                return
+            records = records.session(0, latest[-1] - self.p['fit_window_s'])
+        if self.p['clock_mode'] == 'fit':
+            if len(self._imu) < 2 or len(records.gyro) < 2:
+                return
+            arr = np.array(self._imu)
+            imu = (arr[:, 0], arr[:, 1:])
         try:
-            self.clock = fit_gyro_clock(t, w, imu[:, 0], imu[:, 1:])
+            self.clock = self._clock_map(records, imu)
             self._fit_error = ''
             self.get_logger().info(self.clock.describe())
         except ValueError as exc:
@@ -171,8 +198,9 @@ class NavBridge(Node):
             return False
         if self._live is None:
             return True
+        cmap = self.clock.map_for(self.records.sessions - 1)
         streams = (self.records.attitude, self.records.position, self.records.gnss)
-        return all(len(s) and self.clock.apply(s.t[-1]) >= stamp_s for s in streams)
+        return cmap is not None and all(len(s) and cmap.apply(s.t[-1]) >= stamp_s for s in streams)
 
     def _associate_ready(self) -> None:
         now = time.monotonic()
@@ -189,6 +217,17 @@ class NavBridge(Node):
                                self.p['max_gap_s'], self.p['gnss_max_gap_s'])
         for header, g in zip(ready, nav):
             self._publish(header, g)
+        self._warn_if_all_outside(nav)
+
+    def _warn_if_all_outside(self, nav: list[GroupNav]) -> None:
+        """Once: the first 10 or more groups all outside the navigation interval."""
+        total = sum(v for k, v in self.counts.items() if k.startswith('pose_'))
+        if self._outside_warning or total < 10 or self.counts[f'pose_{OUTSIDE}'] != total:
+            return
+        message = all_outside_message(nav, self.records, self.clock, NODE_OPTIONS)
+        if message:
+            self._outside_warning = f'{total} groups, none associated: {message}'
+            self.get_logger().warning(self._outside_warning)
 
     # ------------------------------------------------------------------ outputs
     def _publish(self, header: Header, g: GroupNav) -> None:
@@ -236,17 +275,24 @@ class NavBridge(Node):
     def _publish_diagnostics(self) -> None:
         stats = (self._live.collector.stats if self._live is not None
                  else self.records.stats).as_dict()
-        values = {**dict(sorted(self.counts.items())), **stats, 'pending': len(self._pending)}
+        values = {**dict(sorted(self.counts.items())), **stats, 'sessions': self.records.sessions,
+                  'pending': len(self._pending)}
         if self.p['clock_mode'] == 'fit':
             values['imu_samples'] = len(self._imu)
-        if self.clock is not None:
-            values.update(clock_mode=self.clock.mode, clock_a=repr(self.clock.a),
-                          clock_b=repr(self.clock.b), clock_residual_s=self.clock.residual_s,
-                          clock_anchors=self.clock.anchors)
+        cmap = self.clock.map_for(self.records.sessions - 1) if self.clock is not None else None
+        if cmap is not None:
+            values.update(clock_mode=cmap.mode, clock_a=repr(cmap.a), clock_b=repr(cmap.b),
+                          clock_drift_ppm=round(cmap.drift_ppm, 3),
+                          clock_residual_s=cmap.residual_s, clock_anchors=cmap.anchors,
+                          clock_records=cmap.records)
+        if self.clock is not None and self.clock.notes:
+            values['clock_notes'] = ' | '.join(self.clock.notes)
         if self._logged:
             level, message = DiagnosticStatus.ERROR, sorted(self._logged)[-1]
         elif self.clock is None:
             level, message = DiagnosticStatus.WARN, self._fit_error or 'no clock map yet'
+        elif self._outside_warning:
+            level, message = DiagnosticStatus.WARN, self._outside_warning
         else:
             level, message = DiagnosticStatus.OK, 'ok'
         status = DiagnosticStatus(level=level, name='nav_bridge', message=message,
