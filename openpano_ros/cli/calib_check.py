@@ -1,4 +1,9 @@
-"""`openpano calib-check CAMCHAIN`: what the stitcher will make of a calibration."""
+"""`openpano calib-check CAMCHAIN`: what the stitcher will make of a calibration.
+
+Errors (a file that cannot be used) exit 2 with one line naming the file, camera and key;
+warnings (unseen ERP share, missing or narrow overlaps, T_cam_imu vs chain) are printed and
+exit 1 with `--strict`.
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +11,7 @@ import argparse
 import cv2
 import numpy as np
 
+from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import Rig, load_camchain
@@ -20,6 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--out', default='coverage.png', help='coverage PNG to write (default: %(default)s)')
     parser.add_argument('--width', type=int, default=1280, help='ERP width (height is width/2)')
     parser.add_argument('--body-frame', default='auto', choices=['auto', 'imu', 'cam0'])
+    parser.add_argument('--strict', action='store_true', help='exit 1 when the calibration has warnings')
     parser.set_defaults(func=run)
 
 
@@ -39,7 +46,12 @@ def describe(rig: Rig) -> list[str]:
             rot, trans = rig.imu_disagreement[cam.name]
             line += f'  T_cam_imu vs chain {rot:.3f} deg / {trans * 100:.2f} cm'
         lines.append(line + (f'  topic {cam.rostopic}' if cam.rostopic else ''))
-    return lines + [f'  warning: {w}' for w in rig.warnings]
+        if cam.model.kalibr_model != 'pinhole':
+            fit = fit_equidistant(cam.model)
+            lines.append(f'    CameraInfo: equidistant fit fx {fit.fx:.2f} fy {fit.fy:.2f} cx {fit.cx:.2f} '
+                         f'cy {fit.cy:.2f} k {", ".join(f"{k:.6g}" for k in fit.k)}; reprojection error over '
+                         f'0..{fit.max_angle_deg:.1f} deg: max {fit.max_px:.3f} px, RMS {fit.rms_px:.3f} px')
+    return lines
 
 
 def coverage_shares(coverage: np.ndarray) -> list[float]:
@@ -47,25 +59,29 @@ def coverage_shares(coverage: np.ndarray) -> list[float]:
     return [float((coverage == k).mean()) for k in range(3)] + [float((coverage >= 3).mean())]
 
 
-def coverage_image(bank: ProjectionBank) -> np.ndarray:
+def coverage_image(bank: ProjectionBank, rig: Rig) -> np.ndarray:
+    """Camera count colours with the ring overlaps' centre columns in white."""
     image = COVERAGE_COLOURS[np.minimum(bank.coverage(), 4)].copy()
-    for overlap in bank.overlaps:
-        column = int(round(overlap.centre_column)) % bank.grid.width
+    for overlap in rig.coverage.overlaps:
+        column = int(round(overlap.centre_column * bank.grid.width / rig.coverage.width)) % bank.grid.width
         image[:, column] = 255
     return image
 
 
 def run(args: argparse.Namespace) -> int:
-    rig = load_camchain(args.camchain, body_frame=args.body_frame)
+    rig = load_camchain(args.camchain, body_frame=args.body_frame, log_warnings=False)  # printed below
     print('\n'.join(describe(rig)))
     bank = ProjectionBank(rig, ErpGrid(args.width, args.width // 2), radii=(30.0,))
     shares = coverage_shares(bank.coverage())
     print('ERP pixels seen by 0 / 1 / 2 / 3+ cameras (30 m layer): '
           + ' / '.join(f'{100 * s:.1f} %' for s in shares))
-    for overlap in bank.overlaps:
-        print(f'  overlap {overlap.index}: cam{overlap.left} | cam{overlap.right} '
-              f'at column {overlap.centre_column:.1f}')
-    if not cv2.imwrite(args.out, coverage_image(bank)):
+    scale = args.width / rig.coverage.width
+    for index, overlap in enumerate(rig.coverage.overlaps):
+        print(f'  overlap {index}: {rig.cameras[overlap.left].name} | {rig.cameras[overlap.right].name} '
+              f'at column {overlap.centre_column * scale:.1f}, {overlap.width_px * scale:.0f} px wide on the horizon')
+    if not cv2.imwrite(args.out, coverage_image(bank, rig)):
         raise ValueError(f'cannot write {args.out}')
     print(f'coverage map written to {args.out} (black 0, red 1, yellow 2, green 3, blue 4+ cameras)')
-    return 0
+    for warning in rig.warnings:
+        print(f'warning: {warning}')
+    return 1 if args.strict and rig.warnings else 0

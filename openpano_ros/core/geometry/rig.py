@@ -260,7 +260,7 @@ def _read_mask(cam: _CamReader, base_dir: Path, model: CameraModel) -> np.ndarra
 
 def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = '.',
                   body_frame: str = 'auto', body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                  fingerprint: str = '') -> Rig:
+                  fingerprint: str = '', log_warnings: bool = True) -> Rig:
     """Build a rig from a parsed camchain (see module docstring for frames and keys)."""
     if not isinstance(data, dict):
         raise CalibrationError(f'{where}: top level must be a mapping of cam0, cam1, ...')
@@ -312,7 +312,7 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
                               mask=_read_mask(cam, Path(base_dir), model), upside_down=upside_down))
     coverage = check_coverage(cameras, where)
     warnings.extend(coverage.warnings)
-    for message in warnings:
+    for message in warnings if log_warnings else ():
         LOG.warning(message)
     if not fingerprint:
         fingerprint = hashlib.sha256(yaml.safe_dump(data, sort_keys=True).encode()).hexdigest()[:16]
@@ -322,12 +322,12 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
 
 
 def load_camchain(path: str | Path, body_frame: str = 'auto',
-                  body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Rig:
+                  body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0), log_warnings: bool = True) -> Rig:
     """Load a Kalibr camchain file; every error is one line naming the file, camera and key."""
     path = Path(path)
     data, raw = load_yaml_file(path)
     digest = hashlib.sha256(raw).hexdigest()[:16]
-    return rig_from_dict(data, str(path), path.parent, body_frame, body_rpy_deg, digest)
+    return rig_from_dict(data, str(path), path.parent, body_frame, body_rpy_deg, digest, log_warnings)
 
 
 def camchain_rostopics(path: str | Path) -> list[str]:
