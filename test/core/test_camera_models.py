@@ -3,6 +3,8 @@ import numpy as np
 import pytest
 
 from openpano_ros.core.geometry.camera_models import make_camera_model
+from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
+from openpano_ros.ros.conversions import camera_info_fields
 
 RES = (1280, 1088)
 EQUI = dict(camera_model='pinhole', intrinsics=[300.0, 301.0, 639.5, 543.5], distortion_model='equidistant',
@@ -116,3 +118,64 @@ def test_scaled_camera_keeps_geometry():
     half_uv, _ = half.project(rays)
     assert (half.width, half.height) == (640, 544)
     assert np.abs((full_uv + 0.5) * 0.5 - 0.5 - half_uv).max() < 1e-9
+
+
+# an omni-radtan rig as Kalibr calibrates a 1280x720 fisheye (xi and focal lengths of that order, small tangential)
+OMNI_1280X720 = dict(camera_model='omni', intrinsics=[1.8, 1100.0, 1103.0, 641.2, 358.7], distortion_model='radtan',
+                     distortion_coeffs=[-0.06, 0.09, 3e-4, -2e-4], resolution=(1280, 720))
+
+
+def rays_in_image(cam, n: int = 40000, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Random directions in the field of view that the true model projects into the image, and their pixels."""
+    rays = sphere_directions(cam.fov_deg / 2, n=n, seed=seed)
+    uv, valid = cam.project(rays)
+    keep = valid & cam.in_image(uv)
+    return rays[keep], uv[keep]
+
+
+@pytest.mark.parametrize('spec', [OMNI_1280X720, MODELS['omni_small_xi'], MODELS['ds'], MODELS['eucm']],
+                         ids=['omni-radtan', 'omni-none', 'ds', 'eucm'])
+def test_fitted_equidistant_reprojects_the_true_model_within_half_a_pixel(spec):
+    cam = make_camera_model(**spec)
+    fit = fit_equidistant(cam)
+    rays, uv = rays_in_image(cam)
+    error = np.linalg.norm(fit.project(rays) - uv, axis=-1)
+    assert error.max() < 0.5
+    # the reported error is the error over the field: independent samples agree with it
+    assert abs(error.max() - fit.max_px) < 0.05 and abs(np.sqrt(np.mean(error ** 2)) - fit.rms_px) < 0.02
+    assert fit.max_angle_deg == pytest.approx(min(cam.fov_deg / 2, np.degrees(np.arccos(rays[:, 2])).max()), abs=0.5)
+
+
+def test_camera_info_of_an_omni_camera_works_with_opencv_fisheye():
+    """What image_geometry does with an `equidistant` CameraInfo: cv2.fisheye with K and D."""
+    cam = make_camera_model(**OMNI_1280X720)
+    info = camera_info_fields(type('Camera', (), {'model': cam})())
+    assert info['distortion_model'] == 'equidistant' and len(info['d']) == 4
+    assert (info['width'], info['height']) == (1280, 720)
+    k = np.array(info['k']).reshape(3, 3)
+    # Mei's small-angle focal length is fu / (1 + xi)
+    assert k[0, 0] == pytest.approx(1100.0 / 2.8, rel=0.01) and k[1, 1] == pytest.approx(1103.0 / 2.8, rel=0.01)
+    rays, uv = rays_in_image(cam)
+    front = rays[:, 2] > np.cos(np.radians(89.0))  # OpenCV's fisheye projects through x/z
+    theirs, _ = cv2.fisheye.projectPoints(rays[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k,
+                                          np.array(info['d']))
+    assert np.linalg.norm(theirs.reshape(-1, 2) - uv[front], axis=-1).max() < 0.5
+    undistorted = cv2.fisheye.undistortPoints(uv[front].reshape(-1, 1, 2), k, np.array(info['d']))
+    lifted = np.concatenate([undistorted.reshape(-1, 2), np.ones((front.sum(), 1))], axis=1)
+    lifted /= np.linalg.norm(lifted, axis=1, keepdims=True)
+    angle = np.degrees(np.arccos(np.clip(np.sum(lifted * rays[front], axis=1), -1, 1)))
+    assert angle.max() < np.degrees(0.5 / k[0, 0])  # back to the ray within half a pixel's angle (theta_d ~ theta)
+
+
+@pytest.mark.parametrize('kwargs, message', [
+    (dict(EQUI, intrinsics=[300.0, float('nan'), 639.5, 543.5]), r'intrinsics\[1\]: must be a finite number, got nan'),
+    (dict(EQUI, intrinsics=[-3.0, 300.0, 639.5, 543.5]), r'intrinsics\[0\]: focal length fu must be > 0, got -3'),
+    (dict(EQUI, distortion_coeffs=[0.0, 0.0, 11.0, 0.0]), r'distortion_coeffs\[2\]: k3 must be >= -10 and <= 10'),
+    (dict(EQUI, resolution=(8, 1088)), r'resolution\[0\]: must be an integer within 16..16384, got 8'),
+    (dict(EQUI, fov_deg=float('inf')), r'fov_deg: must be in \(0, 360\], got inf'),
+    (dict(MODELS['ds'], intrinsics=[-1.5, 0.58, 340.0, 340.0, 640.0, 544.0]), r'intrinsics\[0\]: xi must be >= -1'),
+    (dict(MODELS['pinhole'], distortion_coeffs=[150.0, 0, 0, 0]), r'distortion_coeffs\[0\]: k1 must be >= -100'),
+])
+def test_out_of_range_parameters_are_refused_with_their_index(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        make_camera_model(**kwargs)
