@@ -48,11 +48,14 @@ from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group
 from openpano_ros.core.formation.seams import straight_seams
-from openpano_ros.evaluation.synthetic import SceneConfig, SyntheticScene, load_or_render_sequence
+from openpano_ros.core.formation.depth_alignment import TrueDepthFormation
+from openpano_ros.evaluation.scenes import scene_config
+from openpano_ros.evaluation.synthetic import CLOSE_SCENE_KINDS, SyntheticScene, load_or_render_sequence
 from openpano_ros.paths import default_calib
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',
-         'per_seam': 'Per-seam', 'ours': 'Ours'}
+         'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)'}
+TRUE_DEPTH = 'true_depth'  # reference row on synthetic scenes: each layer's bands at the scene's true depth
 OVERLAY_HALF_PX = 72.0  # overlay band half-width at W = 1280 (the geometry band)
 
 
@@ -143,11 +146,15 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
     runs.update(params or {})
     results = {}
     for result_name, (method, formation_params) in runs.items():
-        pipeline = evaluation_pipeline(bank, method, formation_params)
+        pipeline = evaluation_pipeline(bank, 'depth' if method == TRUE_DEPTH else method, formation_params)
+        if method == TRUE_DEPTH:
+            pipeline.routing.swap(TrueDepthFormation(bank, pipeline.params))
         stitcher = pipeline.scheduler
         result = MethodResult(result_name)
         try:
             for k, group in enumerate(groups):
+                if method == TRUE_DEPTH:
+                    pipeline.routing.formation.set_true_depth(group.depth)
                 output = stitcher.process(Group(group.stamp_ns, group.images))
                 stitcher.wait_for_jobs()
                 formation = pipeline.routing.formation
@@ -158,16 +165,17 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.last_erp = output.erp
                 if lines_only:
                     continue
-                gains = formation.last_gains  # None where the warped layers carry them
+                record = formation.last_render
+                gains = record.gains  # None where the warped layers carry them
                 pose = getattr(group, 'pose', None)
                 if scene is not None and pose is not None:
-                    errors = true_overlap_misalignment(bank, formation.layers, scene, pose, step=step)
+                    errors = true_overlap_misalignment(bank, record.layers, scene, pose, step=step)
                     result.frames.append(frame_summary(errors))
-                akaze = akaze_overlap_errors(formation.last_warped, formation.layers, bank)
+                akaze = akaze_overlap_errors(record.warped, record.layers, bank)
                 result.akaze.append(frame_summary(akaze))
                 result.worst_p90.append(worst_overlap_p90(akaze))
-                seams = formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape)
-                rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps, seams, gains)
+                seams = record.seams or straight_seams(bank.overlaps, *bank.grid.shape)
+                rgb, de = seam_colour_differences(record.warped, record.layers, bank.overlaps, seams, gains)
                 result.seam_rgb.append(rgb)
                 result.ciede.append(de)
                 if getattr(group, 'erp', None) is not None:
@@ -176,10 +184,10 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                     radii = formation.state()['radii']
                     depth = radius_depth_error(radii, bank, group.depth)
                     result.depth_error.append(float(np.mean(list(depth.values()))) if depth else math.nan)
-                result.overlays[k] = overlay_bands(bank, formation.last_warped, gains, akaze)
+                result.overlays[k] = overlay_bands(bank, record.warped, gains, akaze)
                 if k in figure_frames:
                     result.seam_views[k] = (output.erp.copy(), {p: np.array(s.columns) for p, s in seams.items()})
-            result.events = list(getattr(pipeline.routing.formation, 'events', []))
+            result.events = list(pipeline.routing.formation.events)
             result.switches = len(result.events)
         finally:
             pipeline.close()
@@ -260,12 +268,12 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             if output.group.index < warmup:
                 continue
             formation, mine = pipeline.routing.formation, results[ours]
-            gains = formation.exposure.gains.copy()
+            gains = np.array(formation.state()['gains'], np.float64)
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
-            seams = formation.last_seams or straight_seams(bank.overlaps, *bank.grid.shape)
-            rgb, de = seam_colour_differences(formation.last_warped, formation.layers, bank.overlaps, seams,
-                                              formation.last_gains)
+            record = formation.last_render
+            seams = record.seams or straight_seams(bank.overlaps, *bank.grid.shape)
+            rgb, de = seam_colour_differences(record.warped, record.layers, bank.overlaps, seams, record.gains)
             mine.seam_rgb.append(rgb)
             mine.ciede.append(de)
             mine.last_erp = output.erp
@@ -336,8 +344,9 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
     if synthetic:
         header += ['True Med.', 'True P90', 'ERP err.', 'Depth err. (1/m)']
     header += ['Switches', 'Latency (ms)', f'AKAZE vs {reference}']
+    truth = results.get(TRUE_DEPTH)
     if synthetic:
-        header += [f'True vs {reference}']
+        header += [f'True vs {reference}'] + (['True P90 / true depth'] if truth else [])
     base = results.get(reference)
     rows = []
     for name, r in results.items():
@@ -348,6 +357,8 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
         row += [str(r.switches), _fmt(r.latency_ms, 1), _change(r.akaze_summary, base and base.akaze_summary)]
         if synthetic:
             row += [_change(r.summary, base and base.summary)]
+            if truth:
+                row += [_fmt(tp / truth.summary[1]) if truth.summary[1] > 0 else '--']
         rows.append(row)
     cols, lower = [1, 2, 3, 4], [True, True, True, False]
     if synthetic:
@@ -538,7 +549,8 @@ def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, star
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser('evaluate', help='compare the methods (and external baselines) on identical inputs')
     source = parser.add_mutually_exclusive_group()
-    source.add_argument('--synthetic', choices=['near', 'far'], default=None, help='synthetic scene (default near)')
+    source.add_argument('--synthetic', choices=['near', 'far', *CLOSE_SCENE_KINDS], default=None,
+                        help='synthetic scene (default near)')
     source.add_argument('--bag', default=None, help='recorded rosbag2 folder / ROS 1 bag (needs --calib)')
     parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the installed rig)')
     parser.add_argument('--out', default='openpano_eval', help='output folder for tables, figures and ERPs')
@@ -582,7 +594,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         kind = args.synthetic or 'near'
         name, condition = kind, f'{kind.capitalize()}-field (synthetic)'
-        config = SceneConfig(kind=kind)
+        config = scene_config(kind)
         print(f'rendering / loading {args.groups} synthetic {kind}-field groups ...', flush=True)
         groups = load_or_render_sequence(rig, config, args.groups, grid=grid)
         scene = SyntheticScene(config)
@@ -594,7 +606,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scored = len(groups) - args.warmup
     print(f'{len(args.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
-    results = evaluate_methods(bank, groups, args.methods, scene, args.warmup, figure_frames=figure_frames, line=line)
+    methods = list(args.methods)
+    if scene is not None and all(getattr(g, 'depth', None) is not None for g in groups):
+        methods.append(TRUE_DEPTH)
+    results = evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames, line=line)
     truth = None
     if scene is not None and all(getattr(g, 'erp', None) is not None for g in groups):
         truth = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))

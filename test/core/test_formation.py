@@ -66,21 +66,22 @@ def test_known_exposure_gains_are_recovered(rig, bank):
 
 
 @pytest.mark.parametrize('method', ['fixed_feather', 'ours'])
-def test_last_warped_times_last_gains_are_the_corrected_layers(rig, bank, method):
-    """What the metrics read: the last render's warped layers, corrected with `last_gains`."""
+def test_last_render_warped_times_gains_are_the_corrected_layers(rig, bank, method):
+    """What the metrics read: the last render's warped layers, corrected with its record's gains."""
     groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, Photometric(gains=(0.85, 1.15, 0.92, 1.1)))
     formation = make_formation(method, bank)
     formation.accept(formation.exposure_job(Group(groups[0].stamp_ns, groups[0].images, index=0))(), 0)
     gains = formation.exposure.gains
     assert np.abs(gains - 1).max() > 0.05
     formation.render(groups[0].images)
-    applied = np.ones_like(gains) if formation.last_gains is None else formation.last_gains
+    record = formation.last_render
+    applied = np.ones_like(gains) if record.gains is None else record.gains
     overlap = bank.overlaps[0]
     column = int(round(overlap.centre_column))
     for camera in (overlap.left, overlap.right):
-        valid = formation.layers[camera].valid[:, column]
-        raw = formation.layers[camera].warp(groups[0].images[camera])[valid, column].astype(float)
-        corrected = np.minimum(formation.last_warped[camera][valid, column] * applied[camera], 255)
+        valid = record.layers[camera].valid[:, column]
+        raw = record.layers[camera].warp(groups[0].images[camera])[valid, column].astype(float)
+        corrected = np.minimum(record.warped[camera][valid, column] * applied[camera], 255)
         assert np.abs(corrected - np.minimum(raw * gains[camera], 255)).max() <= 1.0
 
 

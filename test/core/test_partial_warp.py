@@ -59,4 +59,4 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
     assert np.array_equal(partial.render(groups[0].images), full.render(groups[0].images))
     assert all(margin_needed(bank.overlaps[p], bank.overlaps[p].left if p % 2 else bank.overlaps[p].right,
                              path.columns, width, partial._band, partial.fusion.read_margin)
-               for p, path in partial.last_seams.items())
+               for p, path in partial.last_render.seams.items())

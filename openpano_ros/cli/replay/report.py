@@ -127,7 +127,7 @@ def peak_rss_mb() -> float:
 
 def switch_stats(formation, state: dict) -> dict:
     overlaps = sorted(state.get('radii', {}))
-    events = list(getattr(formation, 'events', []) or [])
+    events = list(formation.events)
     per = Counter(e.overlap for e in events)
     keys = overlaps if not any(e.overlap == -1 for e in events) else [-1]
     return {'per_overlap': {str(o): int(per.get(o, 0)) for o in sorted({*keys, *per})},

@@ -90,11 +90,8 @@ class RoutingFormation:
         self.formation = formation
         self.generation += 1
 
-    def gains(self) -> np.ndarray | None:
-        try:
-            return np.asarray(self.formation.state()['gains'], np.float64)
-        except (AttributeError, KeyError, TypeError, ValueError):
-            return None
+    def gains(self) -> np.ndarray:
+        return np.asarray(self.formation.state()['gains'], np.float64)
 
     def render(self, images: Sequence[np.ndarray | None]) -> np.ndarray:
         if _complete(images):
@@ -115,7 +112,7 @@ class RoutingFormation:
         return self._job(self.formation.exposure_job, group)
 
     def warm_up_job(self):
-        return getattr(self.formation, 'warm_up_job', lambda: None)()
+        return self.formation.warm_up_job()
 
     def accept(self, result: Any, group_index: int) -> None:
         if isinstance(result, _Tagged):

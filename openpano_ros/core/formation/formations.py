@@ -192,6 +192,18 @@ class ExposureState:
         return self.compensator.gains
 
 
+@dataclass(frozen=True)
+class RenderRecord:
+    """What the last render used, for evaluation (references, no copies): each camera's warped
+    layer, the layers (remaps and masks), the seam path per overlap (empty without seams) and the
+    gains still to apply to the warped layers (None where they carry them already)."""
+
+    warped: Sequence[np.ndarray]
+    layers: Sequence[Layer]
+    seams: dict
+    gains: np.ndarray | None
+
+
 class FeatherFormation:
     """fixed_feather: 30 m layers, confidence feathering, shared exposure compensation."""
 
@@ -200,14 +212,13 @@ class FeatherFormation:
         self.feather = FixedFeather(bank)
         self.layers = self.feather.layers
         self.exposure = ExposureState(StateEstimator(bank, params))
-        self.last_seams: dict = {}
-        self.last_warped: list[np.ndarray] = []  # the last render's warped layers, gains applied
-        self.last_gains: np.ndarray | None = None  # gains still to apply to them: none, they carry them
+        self.last_render: RenderRecord | None = None
+        self.events: list[AcceptEvent] = []  # a fixed radius never switches
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         layers = self.feather.warp_all(images)
         apply_gains(layers, self.exposure.gains)
-        self.last_warped = layers
+        self.last_render = RenderRecord(layers, self.layers, {}, None)
         return self.feather.blend(layers)
 
     def radius_job(self, group: Group):
@@ -249,9 +260,7 @@ class SeamFormation:
         self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
         self._plan_warps()
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
-        self.last_seams: dict = {}  # seam paths of the last render (for metrics and diagnostics)
-        self.last_warped: list[np.ndarray] = []  # its warped layers (reused buffers, written where read)
-        self.last_gains: np.ndarray | None = None  # gains still to apply to them (its fusion does)
+        self.last_render: RenderRecord | None = None  # warped buffers are reused, written where read
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -372,6 +381,6 @@ class SeamFormation:
                              self.bank.overlaps, self.params.render_threads)
         seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
         self._warp_margins(images, warped, seams)
-        self.last_seams, self.last_warped, self.last_gains = seams, warped, gains
+        self.last_render = RenderRecord(warped, tuple(self.layers), seams, gains)
         return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
                            [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))

@@ -63,16 +63,24 @@ class Output:
 
 
 class Formation(Protocol):
-    """What the scheduler drives (see core.formation)."""
+    """What the scheduler drives and what its callers read (core.formation.formations)."""
 
-    def render(self, images: Sequence[np.ndarray]) -> np.ndarray: ...
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """The ERP of one group with the accepted state."""
 
-    def radius_job(self, group: Group) -> Callable[[], Any] | None: ...
+    def radius_job(self, group: Group) -> Callable[[], Any] | None:
+        """A state job reading `group` (its result is tagged with the group's index), or None."""
 
     def exposure_job(self, group: Group) -> Callable[[], Any] | None: ...
 
+    def warm_up_job(self) -> Callable[[], Any] | None:
+        """A job that readies the job process (estimator built, kernels compiled), or None."""
+
     def accept(self, result: Any, group_index: int) -> None:
         """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
+
+    def state(self) -> dict:
+        """The accepted state for diagnostics: 'radii' per overlap (m), 'gains' per camera."""
 
 
 @dataclass
@@ -157,7 +165,7 @@ class ScheduledStitcher:
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
                                           initializer=lower_thread_priority, initargs=(job_nice,))
         self._process = JobProcess(job_nice) if job_runner == 'process' else None
-        warm_up = getattr(formation, 'warm_up_job', lambda: None)() if self._process is not None else None
+        warm_up = formation.warm_up_job() if self._process is not None else None
         if warm_up is not None:  # start the job process now, not when the first job waits for it
             self._worker.submit(self._run_job, warm_up)  # a failure here recurs, counted, in the first job
         self._pending: dict[str, Future] = {}
