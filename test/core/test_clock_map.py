@@ -8,7 +8,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock, make_clock_map  # noqa: E402
+from openpano_ros.core.navigation.clock_map import (  # noqa: E402
+    ClockMap, fit_gyro_clock, fit_host_clock, fit_system_time, make_clock_map)
 from openpano_ros.core.navigation.mavlink_records import read_tlog  # noqa: E402
 
 
@@ -78,3 +79,30 @@ def test_direct_and_fixed_maps():
         make_clock_map('fixed', 0.0, 1.0)
     with pytest.raises(ValueError, match='clock mode'):
         make_clock_map('fit')
+
+
+def test_host_envelope_fit_drops_the_link_latency():
+    rng = np.random.default_rng(5)
+    a, b = 1 + 35e-6, 1_700_000_000.25
+    boot = np.sort(rng.uniform(10.0, 70.0, 12000))
+    latency = 0.001 + rng.exponential(0.004, len(boot))
+    latency[rng.random(len(boot)) < 0.02] += 0.5  # link stalls
+    latency[(boot > 40) & (boot < 43)] += 0.2  # a buffered stretch: three windows late
+    cm = fit_host_clock(boot, a * boot + b + latency)
+    assert cm.mode == 'host_envelope' and abs(cm.drift_ppm - 35.0) < 1.0
+    assert 0.9e-3 < cm.apply(40.0) - (a * 40.0 + b) < 1.3e-3  # the least latency (1 ms) stays
+    assert cm.anchors == 57 and cm.records == len(boot) and cm.residual_s < 0.3e-3
+    assert 'records=12000' in cm.describe()
+    with pytest.raises(ValueError, match='only 2 host-stamp anchors'):
+        fit_host_clock(boot[boot < 12.0], boot[boot < 12.0] + b)
+    with pytest.raises(ValueError, match='implausible host-stamp drift'):
+        fit_host_clock(boot, 1.002 * boot + b)
+
+
+def test_system_time_fit_and_refusal():
+    boot = np.arange(10.0, 50.0, 1.0)
+    cm = fit_system_time(boot, 1_700_000_000.0 + boot * (1 - 20e-6))
+    assert cm.mode == 'system_time' and abs(cm.drift_ppm + 20.0) < 1e-3
+    jumpy = 1_700_000_000.0 + boot + np.where(boot > 40, 2.0, 0.0)  # the UNIX clock set again
+    with pytest.raises(ValueError, match='inconsistent SYSTEM_TIME'):
+        fit_system_time(boot, jumpy)

@@ -127,14 +127,22 @@ def _window_shift(d_nav: np.ndarray, win: np.ndarray, start: int, radius: int,
 
 def _robust_line(x: np.ndarray, y: np.ndarray,
                  min_reject_s: float) -> tuple[float, float, np.ndarray]:
-    """Least-squares ``y = a x + b`` with iterative outlier rejection; returns a, b, inlier mask."""
-    keep = np.ones(len(x), bool)
+    """Least-squares ``y = a x + b`` with iterative outlier rejection; returns a, b, inlier mask.
+
+    Clocks tick alike (a = 1 within 1000 ppm), so the first inliers are the anchors whose offset
+    ``y - x`` lies within 3 robust sigma of the median offset."""
+    offset = y - x
+    spread = np.median(np.abs(offset - np.median(offset))) * 1.4826
+    keep = np.abs(offset - np.median(offset)) <= max(3 * spread, min_reject_s)
+    if keep.sum() < 2:
+        keep = np.ones(len(x), bool)
     x0, y0 = x.mean(), y.mean()
     while True:
         a, c = np.polyfit(x[keep] - x0, y[keep] - y0, 1)  # keep has >= 2 anchors
         r = (y - y0) - (a * (x - x0) + c)
-        mad = np.median(np.abs(r[keep] - np.median(r[keep]))) * 1.4826
-        new = np.abs(r) <= max(3 * mad, min_reject_s)
+        centre = np.median(r[keep])  # outliers bias the least-squares intercept, not the median
+        mad = np.median(np.abs(r[keep] - centre)) * 1.4826
+        new = np.abs(r - centre) <= max(3 * mad, min_reject_s)
         if (new == keep).all() or new.sum() < 2:
             return float(a), float(y0 + c - a * x0), keep
         keep = new
