@@ -2,6 +2,7 @@
 fast and small; coverage problems as warnings, pairs that do not overlap not listed as overlaps."""
 import copy
 import math
+import re
 import time
 import tracemalloc
 from pathlib import Path
@@ -284,3 +285,49 @@ def test_built_in_rig_has_four_wide_overlaps_and_no_warning():
     assert [(o.left, o.right) for o in rig.coverage.overlaps] == [(3, 0), (0, 1), (1, 2), (2, 3)]
     # 200 degree fields 90 degrees apart: 110 degrees = 391 columns, a little less for the 0.2 m baseline at 30 m
     assert all(385 <= o.width_px <= 391 for o in rig.coverage.overlaps)
+
+
+HOSTILE_VALUES = ['.nan', '.inf', '-.inf', 'true', 'null', '1e309', '-0.0', "'x'", '[]', '{}', '9' * 400, '&a 1', '*a',
+                  '0', '-1', '99999999', '[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]]']
+
+
+def mutated_camchains(count: int, seed: int = 0):
+    """The built-in camchain with a number replaced by a hostile value, a line dropped or repeated, or bytes flipped."""
+    rng = np.random.default_rng(seed)
+    text = CALIB.read_text()
+    numbers = [m.span() for m in re.finditer(r'-?\d+\.?\d*(e-?\d+)?', text)]
+    lines = text.splitlines(keepends=True)
+    for _ in range(count):
+        kind = rng.integers(4)
+        if kind == 0:
+            start, end = numbers[rng.integers(len(numbers))]
+            yield (text[:start] + HOSTILE_VALUES[rng.integers(len(HOSTILE_VALUES))] + text[end:]).encode()
+        elif kind == 1:
+            yield ''.join(lines[:(i := rng.integers(len(lines)))] + lines[i + 1:]).encode()
+        elif kind == 2:
+            i, j = rng.integers(len(lines), size=2)
+            yield ''.join(lines[:j] + [lines[i]] + lines[j:]).encode()
+        else:
+            raw = np.frombuffer(text.encode(), np.uint8).copy()
+            raw[rng.integers(raw.size, size=rng.integers(1, 9))] = rng.integers(256, size=1)
+            yield raw.tobytes()
+
+
+def test_fuzzed_camchains_load_or_fail_with_one_line(tmp_path):
+    """1000 mutated camchains through the real loader: a rig or one CalibrationError line, nothing else."""
+    path = tmp_path / 'fuzz.yaml'
+    loaded, refused = 0, 0
+    start = time.perf_counter()
+    for raw in mutated_camchains(1000):
+        path.write_bytes(raw)
+        try:
+            rig = load_camchain(path, log_warnings=False)
+        except CalibrationError as exc:
+            message = str(exc)
+            assert message.startswith(f'{path}: ') and '\n' not in message and len(message) < 400, message
+            refused += 1
+            continue
+        assert all(np.isfinite(c.T_cam_body).all() and np.isfinite(c.model.intrinsics).all() for c in rig.cameras)
+        loaded += 1
+    assert loaded + refused == 1000 and loaded > 50 and refused > 500
+    assert time.perf_counter() - start < 60
