@@ -14,6 +14,7 @@ setup(
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', glob('config/*')),
         (f'share/{PACKAGE}/calib', glob('calib/*')),
+        (f'share/{PACKAGE}/launch', glob('launch/*.launch.py')),
     ],
     package_data={PACKAGE: ['data/*']},
     python_requires='>=3.10',

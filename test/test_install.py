@@ -7,6 +7,9 @@ from pathlib import Path
 
 import pytest
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_launch import launch_names  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('camera_group', 'stitcher', 'nav_bridge')
 
@@ -43,6 +46,12 @@ def test_colcon_install_layout(tmp_path):
     for path in ('package.xml', 'config/fastdds_large_shm.xml', 'config/stitcher.yaml',
                  'config/camera_group.yaml', 'calib/openpano_rig.yaml'):
         assert (share / path).is_file(), path
+    # the launch file and everything it names
+    names = launch_names(share / 'launch' / 'openpano.launch.py')
+    for executable, params_file in names['PARAMS_FILES'].items():
+        assert os.access(prefix / 'lib' / names['PACKAGE'] / executable, os.X_OK), executable
+        assert (share / 'config' / params_file).is_file(), params_file
+    assert (share / 'config' / names['FASTDDS_PROFILE']).is_file()
     # the installed package finds its data through the ament index
     site = next(prefix.glob('lib/python3*/site-packages'))
     code = ('import openpano_ros, openpano_ros.paths as p, openpano_ros.ros.nodes.stitcher as s; '

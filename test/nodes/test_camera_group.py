@@ -1,4 +1,7 @@
-"""camera_group node: one stamp per group on every camera topic, CameraInfo, encodings, sources."""
+"""camera_group node: one stamp per group on every camera topic, CameraInfo, encodings, sources; the
+topic rule it shares with the stitcher (camchain rostopic entries), the stitcher's report of missing
+input and its /tf_static."""
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -17,6 +20,11 @@ from openpano_ros.ros import conversions  # noqa: E402
 from openpano_ros.ros.nodes import camera_sources  # noqa: E402
 from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
 from openpano_ros.ros.nodes.common import qos  # noqa: E402
+from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
+from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E402
+from openpano_ros.ros.topics import camera_info_topic, camera_topics, waiting_for_images  # noqa: E402
+from openpano_ros.core.geometry.frames import rig_frames  # noqa: E402
+from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
 N_GROUPS = 6
@@ -175,3 +183,152 @@ def test_bag_source_groups_by_stamp(tmp_path):
     assert [g.stamp_ns for g in groups] == [10, 30]
     assert [g.images[1][0, 0].tolist() for g in groups] == [[1, 1, 1], [21, 21, 21]]
     assert source.incomplete == 1
+
+
+# ---------------------------------------------------------------- one topic rule, camera_group -> stitcher
+
+RIG_TOPICS = ['/rig/front_left/image', '/rig/front_right/image', 'rear_right/image', '/rig/rear_left/image']
+SMALL_ERP = dict(erp_width=320, erp_height=160)
+
+
+def _camchain_with_topics(small, folder: Path, topics) -> Path:
+    data = yaml.safe_load(Path(small['calib']).read_text())
+    for i, topic in enumerate(topics):
+        data[f'cam{i}']['rostopic'] = topic
+    path = folder / 'camchain_topics.yaml'
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def test_camera_topics_rule(small, tmp_path):
+    rig = load_camchain(_camchain_with_topics(small, tmp_path, RIG_TOPICS))
+    assert camera_topics(rig) == RIG_TOPICS
+    assert camera_topics(rig, ['/a', '/b', '/c', '/d']) == ['/a', '/b', '/c', '/d']
+    plain = load_camchain(_camchain_with_topics(small, tmp_path, ['', '/x/image', '', '']))
+    assert camera_topics(plain, prefix='/drone/') == ['/drone/cam0/image_raw', '/x/image', '/drone/cam2/image_raw',
+                                                      '/drone/cam3/image_raw']
+    with pytest.raises(ValueError, match='3 image topics'):
+        camera_topics(rig, ['/a', '/b', '/c'])
+    with pytest.raises(ValueError, match=r"several cameras on the image topic\(s\) \['/a'\]"):
+        camera_topics(rig, ['/a', '/b', '/a', '/d'])
+    assert [camera_info_topic(t) for t in ['/rig/front_left/image', 'rear/image_raw', '/image', 'image']] == \
+        ['/rig/front_left/camera_info', 'rear/camera_info', '/camera_info', 'camera_info']
+
+
+def test_waiting_for_images_names_wanted_and_published_topics():
+    text = waiting_for_images(['/rig/cam0/image'], [('/pano/cam0/image_raw', 'sensor_msgs/msg/Image', 1),
+                                                     ('/rig/cam0/image', 'sensor_msgs/msg/Image', 0),
+                                                     ('/pano/c/compressed', 'sensor_msgs/msg/CompressedImage', 2),
+                                                     ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 3)], 5)
+    assert text.startswith('no image for 5 s on any of /rig/cam0/image; image topics with publishers: ')
+    assert '/pano/c/compressed (CompressedImage, 2 publishers), /pano/cam0/image_raw (Image, 1 publisher)' in text
+    assert '/diagnostics' not in text and text.count('/rig/cam0/image') == 1
+    assert 'publishers: none' in waiting_for_images(['/a'], [], 5)
+
+
+def _folder_source(small, folder: Path) -> Path:
+    folder.mkdir()
+    for k, images in enumerate(small['images'][:3]):
+        for i, image in enumerate(images):
+            cv2.imwrite(str(folder / f'{k:04d}_cam{i}.png'), image[..., ::-1])
+    return folder
+
+
+def test_camera_group_and_stitcher_connect_through_camchain_rostopics(small, tmp_path):
+    calib = str(_camchain_with_topics(small, tmp_path, RIG_TOPICS))
+    folder = _folder_source(small, tmp_path / 'images')
+    graph = Graph()
+    try:
+        probe = graph.add(Node('probe', context=graph.ctx))
+        got = {'erp': [], 'info': [], 'image': []}
+        q = qos('reliable', 50)
+        probe.create_subscription(Image, '/pano/erp', got['erp'].append, q)
+        probe.create_subscription(CameraInfo, '/rig/front_left/camera_info', got['info'].append, q)
+        for topic in RIG_TOPICS:  # camera_group waits for the stitcher and the probe on every camera topic
+            probe.create_subscription(Image, topic, got['image'].append if topic == 'rear_right/image' else id, q)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=calib, method='fixed_feather', input_reliability='reliable', input_depth=20, queue_size=20)
+            | SMALL_ERP)))
+        camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=calib, source='folder', folder=str(folder), rate_hz=10.0, max_groups=6, wait_for_subscribers=2,
+            depth=20))))
+        assert camera.image_topics == RIG_TOPICS
+        assert stitcher.input_topics == RIG_TOPICS
+        graph.start()
+        assert graph.wait_for(lambda: len(got['erp']) >= 6 and len(got['info']) >= 6, 30)
+        assert probe.count_publishers('/pano/cam0/image_raw') == 0
+        group_stamps = [stamp_of(m) for m in got['image']]
+        assert [stamp_of(m) for m in got['erp']] == group_stamps == [stamp_of(m) for m in got['info']]
+        erp = conversions.msg_to_image(got['erp'][0])
+        assert erp.shape == (160, 320, 3) and np.mean(erp.max(axis=-1) > 0) > 0.95  # rendered from all four
+        assert got['info'][0].header.frame_id == 'pano_cam0' and got['info'][0].width == 320
+        assert stitcher._report_missing_input() is None  # images arrived: nothing to report
+    finally:
+        graph.close()
+
+
+def test_stitcher_reports_once_what_it_waits_for(small, tmp_path, monkeypatch):
+    monkeypatch.setattr(stitcher_module, 'INPUT_WAIT_S', 0.5)
+    calib = str(_camchain_with_topics(small, tmp_path, RIG_TOPICS))
+    graph = Graph()
+    try:
+        other = graph.add(Node('other_camera', context=graph.ctx))
+        other.create_publisher(Image, '/pano/cam0/image_raw', qos('reliable', 1))
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=calib, method='fixed_feather') | SMALL_ERP)))
+        warnings = []
+        logger = stitcher.get_logger()
+        original = logger.warning
+        logger.warning = lambda text, *a, **k: (warnings.append(text), original(text, *a, **k))[1]
+        graph.start()
+        reports = lambda: [w for w in warnings if w.startswith('no image for')]  # noqa: E731
+        assert graph.wait_for(lambda: reports(), 30)
+        assert not graph.wait_for(lambda: len(reports()) > 1, 1.5)  # once, not every poll
+        text = reports()[0]
+        assert 'on any of /rig/front_left/image, /rig/front_right/image, /rear_right/image, /rig/rear_left/image;' \
+            in text
+        assert '/pano/cam0/image_raw (Image, 1 publisher)' in text
+    finally:
+        graph.close()
+
+
+# ---------------------------------------------------------------- TF
+
+def test_transform_msgs_carry_the_rig_frames(small):
+    rig = small['rig']
+    frames = rig_frames(rig)
+    msgs = transform_msgs(frames, stamp=stitcher_module.TransformStamped().header.stamp)
+    assert [(m.header.frame_id, m.child_frame_id) for m in msgs] == [('pano_body', f'pano_cam{i}') for i in range(4)]
+    for msg, cam in zip(msgs, rig.cameras):
+        t, q = msg.transform.translation, msg.transform.rotation
+        np.testing.assert_allclose([t.x, t.y, t.z], cam.center_body, atol=1e-12)
+        x, y, z, w = q.x, q.y, q.z, q.w
+        # the optical axis (camera z) rotated by the quaternion is the camera's axis in the body frame
+        axis = [2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)]
+        np.testing.assert_allclose(axis, cam.axis_body, atol=1e-12)
+
+
+@pytest.mark.skipif(importlib.util.find_spec('tf2_msgs') is None,
+                    reason='tf2_msgs is not installed (it comes with ROS 2, not with the PyPI wheels): TF is off')
+def test_stitcher_publishes_tf_static(small):
+    from tf2_msgs.msg import TFMessage
+    graph = Graph()
+    try:
+        probe = graph.add(Node('probe', context=graph.ctx))
+        got = []
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method='fixed_feather', sectors=3, sector_size=[64, 48]) | SMALL_ERP)))
+        graph.start()
+        # a late subscriber still gets the static frames (transient-local)
+        probe.create_subscription(TFMessage, '/tf_static', got.append, qos('reliable', 1, transient_local=True))
+        assert graph.wait_for(lambda: got, 30)
+        transforms = got[0].transforms
+        assert [m.child_frame_id for m in transforms] == [f'pano_cam{i}' for i in range(4)] + \
+            [f'pano_sector{k}' for k in range(3)]
+        expected = rig_frames(stitcher.rig, sector_views=stitcher.sectors.views)
+        for msg, frame in zip(transforms, expected):
+            t, q = msg.transform.translation, msg.transform.rotation
+            np.testing.assert_allclose([t.x, t.y, t.z], frame.translation, atol=1e-12)
+            np.testing.assert_allclose([q.x, q.y, q.z, q.w], frame.quaternion_xyzw, atol=1e-12)
+    finally:
+        graph.close()

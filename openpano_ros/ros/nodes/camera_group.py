@@ -5,11 +5,13 @@ pre-rendered sequence played in a loop, rendered on first use), ``folder`` (one 
 set), ``v4l2`` (hardware-triggered V4L2/UVC devices; frames grouped by capture time, groups whose
 frames are more than ``max_group_spread_s`` apart are dropped and counted) and ``bag``.
 
+Camera i's image topic follows the one rule of ros.topics, shared with the stitcher: ``image_topics``
+when set, else the camchain's ``rostopic`` of camera i, else ``<topic_prefix>/cam{i}/image_raw``.
 Per group, with one identical header stamp (the capture time; synthetic and folder groups are
 stamped when published):
-  * ``<topic_prefix>/cam{i}/image_raw`` sensor_msgs/Image (``encoding``), frame_id ``<frame_id_prefix>{i}``
-  * ``<topic_prefix>/cam{i}/camera_info`` sensor_msgs/CameraInfo from the camchain
-  * ``<topic_prefix>/cam{i}/image_raw/compressed`` JPEG (``publish_compressed``)
+  * ``<image topic>`` sensor_msgs/Image (``encoding``), frame_id ``<frame_id_prefix>{i}``
+  * ``camera_info`` beside it (``/ns/cam0/image_raw`` -> ``/ns/cam0/camera_info``) from the camchain
+  * ``<image topic>/compressed`` JPEG (``publish_compressed``)
   * ``fourup_topic``: the four images side by side (``fourup_layout`` 1x4) or 2x2, when set
   * ``group_topic`` std_msgs/Header (stamp = group stamp, frame_id ``group_frame_id``)
 Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible).
@@ -31,6 +33,7 @@ from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
+from openpano_ros.ros.topics import camera_info_topic, camera_topics
 from openpano_ros.paths import default_calib
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
@@ -62,7 +65,10 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'max_groups': (0, 'stop publishing after this many groups (0 = unlimited)'),
     'wait_for_subscribers': (0, 'before the first group, wait up to 10 s for this many subscribers '
                              'on the first image topic'),
-    'topic_prefix': ('/pano', 'camera topics are <topic_prefix>/cam{i}/image_raw and .../camera_info'),
+    'image_topics': ([], 'image topics to publish in camera order; unset = the camchain rostopic entries '
+                     '(else <topic_prefix>/cam{i}/image_raw); camera_info beside each'),
+    'topic_prefix': ('/pano', "image topics are <topic_prefix>/cam{i}/image_raw for cameras without image_topics "
+                     "or a camchain rostopic"),
     'frame_id_prefix': ('pano_cam', 'camera frame ids are <frame_id_prefix>{i}'),
     'group_topic': ('/pano/group', 'per-group std_msgs/Header topic (empty = off)'),
     'group_frame_id': ('pano_body', 'frame_id of the per-group header'),
@@ -104,18 +110,18 @@ class CameraGroup(Node):
         self.rig = load_camchain(self.calib)
         n = len(self.rig)
         self.frame_ids = [f"{p['frame_id_prefix']}{i}" for i in range(n)]
-        self.image_topics = [f"{p['topic_prefix']}/cam{i}/image_raw" for i in range(n)]
+        self.image_topics = camera_topics(self.rig, p['image_topics'], p['topic_prefix'])
         self.infos = [conversions.camera_info_fields(cam) for cam in self.rig.cameras]
         self.source = self._make_source(progress or (lambda text: self.get_logger().info(text)))
-        self.get_logger().info(f'{self.source.description}; {n} cameras from {self.calib}')
+        self.get_logger().info(f'{self.source.description}; {n} cameras from {self.calib} on '
+                               f'{", ".join(self.image_topics)}')
 
         out_qos = qos(p['reliability'], p['depth'])
         self.image_pubs, self.info_pubs, self.jpeg_pubs = [], [], []
         if p['publish_separate']:
-            for i, topic in enumerate(self.image_topics):
+            for topic in self.image_topics:
                 self.image_pubs.append(self.create_publisher(Image, topic, out_qos))
-                self.info_pubs.append(self.create_publisher(CameraInfo, f"{p['topic_prefix']}/cam{i}/camera_info",
-                                                            out_qos))
+                self.info_pubs.append(self.create_publisher(CameraInfo, camera_info_topic(topic), out_qos))
                 if p['publish_compressed']:
                     self.jpeg_pubs.append(self.create_publisher(CompressedImage, f'{topic}/compressed', out_qos))
         self.fourup_pub = (self.create_publisher(Image, p['fourup_topic'], out_qos)

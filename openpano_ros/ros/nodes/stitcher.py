@@ -1,7 +1,8 @@
 """stitcher: four synchronized fisheye streams in, the ERP panorama out.
 
-Inputs (``input_mode``): ``separate`` subscribes ``image_topics`` (default: the camchain's
-``rostopic`` entries, else the camera_group names ``/pano/cam{i}/image_raw``) and matches them by
+Inputs (``input_mode``): ``separate`` subscribes the camera topics of ros.topics.camera_topics, the
+rule camera_group publishes by (``image_topics``, else the camchain's ``rostopic`` entries, else
+``/pano/cam{i}/image_raw``) and matches them by
 exact header stamp (core.group_sync; ``sync_tolerance_s`` > 0 for approximate matching);
 ``fourup`` subscribes one image with the four views side by side (``fourup_layout`` 1x4) or 2x2.
 ``compressed_input`` subscribes ``<topic>/compressed`` (sensor_msgs/CompressedImage, JPEG/PNG)
@@ -17,9 +18,14 @@ of the pixels):
   * ``/pano/sector{k}/image_raw`` + ``camera_info``: ``sectors`` perspective views at 360/K degree yaw
     steps (``sector_fov_deg``, ``sector_size``)
   * ``/pano/erp/coverage`` mono8, once, transient-local: number of cameras seeing each ERP pixel
+  * ``/tf_static`` once (transient-local, reliable, like tf2_ros' static broadcaster): ``erp_frame_id`` ->
+    ``pano_cam{i}`` and ``-> <sector_frame_prefix>{k}`` (core.geometry.frames) whenever tf2_msgs imports
+    (it ships with every ROS 2 install, not with the PyPI wheels; otherwise TF is off and logged once)
   * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
     to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
     gains, input stamp and arrival spread, absent cameras, rejected images.
+With no image on any input topic for INPUT_WAIT_S after start, the topics waited on and the image
+topics that have publishers are logged once.
 A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
 cameras present (renormalized feathering, core.degraded) until it returns. An image of the wrong
 size or encoding is logged once per camera, its group skipped and counted.
@@ -37,9 +43,11 @@ import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
+from geometry_msgs.msg import TransformStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
+from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.scheduler import Group
@@ -47,9 +55,11 @@ from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,
                                            now_ns, qos, run_node)
+from openpano_ros.ros.topics import camera_topics, waiting_for_images
 
 WINDOW = 200  # outputs kept for rate / latency statistics
 FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
+INPUT_WAIT_S = 5.0  # no image on any input topic this long after start: log what is waited on, once
 
 
 def _percentile(values, q: float) -> float:
@@ -69,6 +79,19 @@ def split_fourup(image: np.ndarray, layout: str, n: int = 4) -> list[np.ndarray]
             raise ValueError(f"'2x2' 4-up image {w}x{h} cannot be split into 4 views")
         return [image[r * h // 2:(r + 1) * h // 2, c * w // 2:(c + 1) * w // 2] for r in (0, 1) for c in (0, 1)]
     raise ValueError(f'fourup_layout must be one of {FOURUP_LAYOUTS}, got {layout!r}')
+
+
+def transform_msgs(frames: list[StaticFrame], stamp) -> list[TransformStamped]:
+    """geometry_msgs/TransformStamped of static frames (parent = header.frame_id, child = child_frame_id)."""
+    msgs = []
+    for frame in frames:
+        msg = TransformStamped(child_frame_id=frame.child)
+        msg.header.stamp, msg.header.frame_id = stamp, frame.parent
+        t, q = msg.transform.translation, msg.transform.rotation
+        t.x, t.y, t.z = (float(v) for v in frame.translation)
+        q.x, q.y, q.z, q.w = (float(v) for v in frame.quaternion_xyzw)
+        msgs.append(msg)
+    return msgs
 
 
 class Stitcher(Node):
@@ -126,11 +149,7 @@ class Stitcher(Node):
         in_qos = qos(p['input_reliability'], p['input_depth'])
         msg_type, suffix = (CompressedImage, '/compressed') if p['compressed_input'] else (Image, '')
         if p['input_mode'] == 'separate':
-            topics = list(p['image_topics']) or [cam.rostopic or f'/pano/cam{i}/image_raw'
-                                                 for i, cam in enumerate(self.rig.cameras)]
-            if len(topics) != self.n:
-                raise ValueError(f'{len(topics)} image_topics for a rig of {self.n} cameras')
-            self.input_topics = [t + suffix for t in topics]
+            self.input_topics = [t + suffix for t in camera_topics(self.rig, p['image_topics'])]
             for i, topic in enumerate(self.input_topics):
                 self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
                                          raw=True)
@@ -139,6 +158,8 @@ class Stitcher(Node):
             self.input_topics = [p['fourup_topic'] + suffix]
             self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
         self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
+        self._publish_static_tf()
+        self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
 
         self._pending_formation: tuple[str, object] | None = None
         self._requested = 0
@@ -286,6 +307,33 @@ class Stitcher(Node):
             return
         if request == self._requested:  # a later request supersedes this one
             self._pending_formation = (name, formation)
+
+    # ------------------------------------------------------------ TF and graph
+    def _publish_static_tf(self) -> None:
+        """The rig's static frames once on /tf_static; without tf2_msgs, say once that TF is off."""
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError as exc:
+            self.tf_static_pub = None
+            self.get_logger().info(f'TF off: no /tf_static ({exc}; tf2_msgs comes with every ROS 2 install, '
+                                   f'not with the PyPI wheels)')
+            return
+        views = self.sectors.views if self.sectors is not None else ()
+        frames = rig_frames(self.rig, self.p['erp_frame_id'], CAMERA_FRAME_PREFIX, views, self.p['sector_frame_prefix'])
+        self.tf_static_pub = self.create_publisher(TFMessage, '/tf_static', qos('reliable', 1, transient_local=True))
+        self.tf_static_pub.publish(TFMessage(transforms=transform_msgs(frames, self.get_clock().now().to_msg())))
+
+    def _report_missing_input(self) -> str | None:
+        """Once, INPUT_WAIT_S after start: with no image yet on any input topic, log (and return) the
+        topics waited on and the image topics that have publishers on the graph."""
+        self._input_wait_timer.cancel()
+        if sum(self.sync.counters.received) + self.scheduler.counters.input + sum(self.bad_input):
+            return None
+        graph = [(topic, msg_type, self.count_publishers(topic))
+                 for topic, types in self.get_topic_names_and_types() for msg_type in types]
+        text = waiting_for_images([self.resolve_topic_name(t) for t in self.input_topics], graph, INPUT_WAIT_S)
+        self.get_logger().warning(text)
+        return text
 
     # ------------------------------------------------------------ diagnostics
     def statistics(self) -> dict:

@@ -1,0 +1,83 @@
+"""launch/openpano.launch.py without the `launch` package (not on PyPI): it parses, and every executable,
+params file, parameter and profile it names exists; with launch_ros installed, it also builds."""
+import ast
+import importlib.util
+from pathlib import Path
+
+import pytest
+import yaml
+
+from openpano_ros.core.pipeline.settings import SETTINGS
+from openpano_ros.ros.nodes import camera_group, nav_bridge
+
+REPO = Path(__file__).resolve().parents[1]
+LAUNCH_FILE = REPO / 'launch' / 'openpano.launch.py'
+NODE_PARAMETERS = {'camera_group': set(camera_group.PARAMETERS), 'stitcher': set(SETTINGS),
+                   'nav_bridge': set(nav_bridge.PARAMETERS)}
+
+
+def launch_names(path: Path = LAUNCH_FILE) -> dict:
+    """The launch file's module constants (PACKAGE, PARAMS_FILES, FASTDDS_PROFILE, ARGUMENTS, ...) and its
+    `_node(executable, {parameter: argument})` calls, read from its syntax tree."""
+    tree = ast.parse(path.read_text(), str(path))
+    names = {target.id: ast.literal_eval(node.value) for node in tree.body if isinstance(node, ast.Assign)
+             for target in node.targets if isinstance(target, ast.Name)}
+    names['nodes'] = {call.args[0].value: ast.literal_eval(call.args[1]) for call in ast.walk(tree)
+                      if isinstance(call, ast.Call) and getattr(call.func, 'id', '') == '_node'}
+    names['docstring'] = ast.get_docstring(tree)
+    return names
+
+
+def console_scripts() -> set[str]:
+    tree = ast.parse((REPO / 'setup.py').read_text())
+    entries = next(ast.literal_eval(kw.value) for node in ast.walk(tree) if isinstance(node, ast.Call)
+                   for kw in node.keywords if kw.arg == 'entry_points')
+    return {line.split('=')[0].strip() for line in entries['console_scripts']}
+
+
+def test_launch_file_names_what_exists():
+    names = launch_names()
+    assert names['PACKAGE'] == 'openpano_ros'
+    assert set(names['nodes']) == {'camera_group', 'stitcher', 'nav_bridge'} == set(names['PARAMS_FILES'])
+    assert set(names['nodes']) <= console_scripts()
+    for executable, params_file in names['PARAMS_FILES'].items():
+        params = yaml.safe_load((REPO / 'config' / params_file).read_text())
+        assert list(params) == [executable] and 'ros__parameters' in params[executable]  # keyed by the node name
+    assert (REPO / 'config' / names['FASTDDS_PROFILE']).is_file()
+    for executable, overrides in names['nodes'].items():
+        assert set(overrides) <= NODE_PARAMETERS[executable], executable
+        assert set(overrides.values()) <= set(names['ARGUMENTS']), executable
+
+
+def test_launch_arguments_are_few_and_documented():
+    names = launch_names()
+    arguments = names['ARGUMENTS']
+    assert len(arguments) <= 6
+    used = {argument for overrides in names['nodes'].values() for argument in overrides.values()}
+    assert used | {'config_dir'} == set(arguments)
+    for name, (default, description) in arguments.items():
+        assert len(description) > 20 and f'{name}:=' in names['docstring'], name
+    # the defaults are the nodes' own (the launch changes nothing by itself)
+    assert arguments['method'][0] == SETTINGS['method'].default
+    assert arguments['source'][0] == camera_group.PARAMETERS['source'][0]
+    assert arguments['calib'][0] == camera_group.PARAMETERS['calib'][0] == SETTINGS['calib'].default == ''
+
+
+@pytest.mark.skipif(importlib.util.find_spec('launch_ros') is None,
+                    reason='launch / launch_ros are not installed (they come with ROS 2, not with the PyPI wheels)')
+def test_launch_description_builds(monkeypatch, tmp_path):
+    from launch import LaunchDescription
+    from launch.actions import DeclareLaunchArgument
+    from launch_ros.actions import Node
+    index = tmp_path / 'share' / 'ament_index' / 'resource_index' / 'packages'
+    index.mkdir(parents=True)
+    (index / 'openpano_ros').touch()  # a prefix that has the package: only its share path is formed
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
+    spec = importlib.util.spec_from_file_location('openpano_launch', LAUNCH_FILE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    description = module.generate_launch_description()
+    assert isinstance(description, LaunchDescription)
+    entities = description.entities
+    assert [e.name for e in entities if isinstance(e, DeclareLaunchArgument)] == list(module.ARGUMENTS)
+    assert len([e for e in entities if isinstance(e, Node)]) == 3
