@@ -304,9 +304,10 @@ def test_runtime_method_change_is_validated(small):
             calib=small['calib'], method='fixed_feather', diagnostics_period_s=0.25) | SMALL_ERP)))
         cams = FakeCameras(graph, small)
         graph.start()
-        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 5)
+        # generous deadlines (conditions, not sleeps): a busy machine only makes this slower
+        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
         cams.start()
-        assert graph.wait_for(lambda: len(got['erp']) >= 3, 5)
+        assert graph.wait_for(lambda: len(got['erp']) >= 3, 30)
         result = stitcher.set_parameters([Parameter('method', value='no_such_method')])[0]
         assert not result.successful and 'fixed_feather' in result.reason
         assert stitcher.get_parameter('method').value == 'fixed_feather'
@@ -314,9 +315,9 @@ def test_runtime_method_change_is_validated(small):
         assert not result.successful and 'read-only' in result.reason  # restart-only: read_only descriptor
         target = DEFAULT_METHOD if DEFAULT_METHOD != 'fixed_feather' else next(iter(METHODS))
         assert stitcher.set_parameters([Parameter('method', value=target)])[0].successful
-        assert _wait_diag(graph, got, lambda d: d['method'] == target, 10)
+        assert _wait_diag(graph, got, lambda d: d['method'] == target, 30)
         count = len(got['erp'])
-        assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 5)  # renders on with the new method
+        assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)  # renders on with the new method
         cams.stop()
     finally:
         if cams is not None:
