@@ -99,13 +99,61 @@ def image_from_fields(encoding: str, height: int, width: int, step: int, data: A
     return cv2.cvtColor(np.ascontiguousarray(pixels), BAYER_TO_RGB[encoding])
 
 
-def decode_compressed(format: str, data: Any) -> np.ndarray:  # noqa: A002 (message field name)
-    """CompressedImage fields (JPEG / PNG) -> uint8 RGB (H, W, 3) or mono (H, W); ValueError if undecodable."""
+MAX_DECODE_SIDE = 16384  # larger sides are refused before decoding when no expected size is given
+_PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def compressed_size(data: Any) -> tuple[int, int]:
+    """(width, height) declared by a PNG (IHDR) or JPEG (SOF) header; ValueError for other or broken data."""
+    head = memoryview(data).cast('B')
+    if bytes(head[:8]) == _PNG_MAGIC:
+        if len(head) < 24 or bytes(head[12:16]) != b'IHDR':
+            raise ValueError(f'PNG without an IHDR header ({len(head)} bytes)')
+        width, height = struct.unpack('>II', head[16:24])
+        return int(width), int(height)
+    if bytes(head[:2]) != b'\xff\xd8':
+        raise ValueError(f'compressed image is neither PNG nor JPEG (starts {bytes(head[:4]).hex(" ") or "empty"})')
+    pos = 2
+    while pos + 4 <= len(head):
+        if head[pos] != 0xFF:
+            raise ValueError(f'JPEG marker expected at byte {pos}')
+        marker = head[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):
+            break  # end of image / start of scan before a frame header
+        length = struct.unpack('>H', head[pos + 2:pos + 4])[0]
+        if marker in _JPEG_SOF:
+            if length < 7 or pos + 9 > len(head):
+                break
+            height, width = struct.unpack('>HH', head[pos + 5:pos + 9])
+            return int(width), int(height)
+        pos += 2 + length
+    raise ValueError(f'JPEG without a frame header ({len(head)} bytes)')
+
+
+def decode_compressed(format: str, data: Any,  # noqa: A002 (message field name)
+                      max_size: tuple[int, int] | None = None) -> np.ndarray:
+    """CompressedImage fields (JPEG / PNG) -> uint8 RGB (H, W, 3) or mono (H, W); ValueError if undecodable.
+
+    The size in the PNG/JPEG header is checked before anything is decoded: an image wider or taller
+    than ``max_size`` (width, height; default `MAX_DECODE_SIDE` on each side) is refused.
+    """
     fmt = str(format or '').lower()
     if 'compresseddepth' in fmt:
         raise ValueError(f'compressed depth images are not supported (format {format!r})')
     buffer = np.frombuffer(data, np.uint8)
-    image = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED) if buffer.size else None
+    width, height = compressed_size(buffer)
+    limit_w, limit_h = max_size or (MAX_DECODE_SIDE, MAX_DECODE_SIDE)
+    if not (0 < width <= limit_w and 0 < height <= limit_h):
+        raise ValueError(f'compressed image declares {width}x{height}, expected at most {limit_w}x{limit_h} '
+                         f'(format {format!r}, {buffer.size} bytes); not decoded')
+    image = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ValueError(f'cannot decode compressed image (format {format!r}, {buffer.size} bytes)')
     if image.dtype != np.uint8:
@@ -248,20 +296,17 @@ def camera_info_msg(fields: dict, stamp: Any, frame_id: str):
     return msg
 
 
+def pinhole_info_fields(width: int, height: int, k: np.ndarray) -> dict:
+    """CameraInfo fields of an undistorted pinhole view (perspective sectors): plumb_bob, D = 0, P = [K | 0]."""
+    kk = [float(v) for v in np.asarray(k, float).ravel()]
+    return dict(width=int(width), height=int(height), distortion_model='plumb_bob', d=[0.0] * 5, k=kk,
+                r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p=[kk[0], 0.0, kk[2], 0.0, 0.0, kk[4], kk[5], 0.0, 0.0, 0.0, 1.0, 0.0])
+
+
 def pinhole_info_msg(width: int, height: int, k: np.ndarray, stamp: Any, frame_id: str):
     """CameraInfo of an undistorted pinhole view (perspective sectors)."""
-    from sensor_msgs.msg import CameraInfo
-    msg = CameraInfo()
-    _set_stamp(msg.header, stamp)
-    msg.header.frame_id = frame_id
-    msg.width, msg.height = int(width), int(height)
-    msg.distortion_model = 'plumb_bob'
-    msg.d = [0.0] * 5
-    kk = [float(v) for v in np.asarray(k, float).ravel()]
-    msg.k = kk
-    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-    msg.p = [kk[0], 0.0, kk[2], 0.0, 0.0, kk[4], kk[5], 0.0, 0.0, 0.0, 1.0, 0.0]
-    return msg
+    return camera_info_msg(pinhole_info_fields(width, height, k), stamp, frame_id)
 
 
 # ---------------------------------------------------------------- serialized (CDR) messages
@@ -325,14 +370,56 @@ def serialize_compressed(image: np.ndarray, stamp: Any, frame_id: str, quality: 
     return b''.join((_CDR_LE, body, jpeg))
 
 
+def _put_float64s(body: bytearray, values: Any) -> None:
+    values = [float(v) for v in values]
+    _pad(body, 8).extend(struct.pack(f'<{len(values)}d', *values))
+
+
+def serialize_camera_info(fields: dict, stamp: Any, frame_id: str) -> bytes:
+    """CDR bytes of sensor_msgs/CameraInfo from `camera_info_fields` / `pinhole_info_fields` (no binning, no ROI)."""
+    body = _pad(_cdr_header(stamp, frame_id), 4)
+    body += struct.pack('<II', int(fields['height']), int(fields['width']))
+    _put_string(body, fields['distortion_model'])
+    _pad(body, 4).extend(struct.pack('<I', len(fields['d'])))
+    for name in ('d', 'k', 'r', 'p'):
+        _put_float64s(body, fields[name])
+    _pad(body, 4).extend(struct.pack('<6I', 0, 0, 0, 0, 0, 0))  # binning_x, binning_y, roi offsets and size
+    body.append(0)  # roi.do_rectify
+    return _CDR_LE + bytes(body)
+
+
+def serialize_pose_stamped(stamp: Any, frame_id: str, position: Any, orientation_xyzw: Any) -> bytes:
+    """CDR bytes of geometry_msgs/PoseStamped (position in m, quaternion x, y, z, w)."""
+    body = _cdr_header(stamp, frame_id)
+    _put_float64s(body, [*position, *orientation_xyzw])
+    return _CDR_LE + bytes(body)
+
+
+def serialize_nav_sat_fix(stamp: Any, frame_id: str, status: int, service: int, lat_lon_alt: Any,
+                          covariance: Any = (0.0,) * 9, covariance_type: int = 0) -> bytes:
+    """CDR bytes of sensor_msgs/NavSatFix (deg, deg, m; covariance in m^2, row-major ENU)."""
+    body = _cdr_header(stamp, frame_id)
+    body.extend(struct.pack('<b', int(status)))
+    _pad(body, 2).extend(struct.pack('<H', int(service)))
+    _put_float64s(body, [*lat_lon_alt, *covariance])
+    body.append(int(covariance_type))
+    return _CDR_LE + bytes(body)
+
+
 class _CdrReader:
-    """Sequential reader of a CDR message body with bounds checks."""
+    """Sequential reader of a CDR message body with bounds checks.
+
+    The encapsulation header is a 2-byte representation (plain CDR, big or little endian) and 2
+    option bytes, which are ignored (XTypes keeps the end padding there, e.g. ``00 01 00 03``).
+    """
 
     def __init__(self, raw: Any, what: str) -> None:
         self.view = memoryview(raw).cast('B')
         self.what = what
-        if len(self.view) < 4 or bytes(self.view[:4]) not in (_CDR_LE, _CDR_BE):
-            raise ValueError(f'{what}: not a plain-CDR serialized message ({len(self.view)} bytes)')
+        if len(self.view) < 4 or bytes(self.view[:2]) not in (_CDR_LE[:2], _CDR_BE[:2]):
+            kind = bytes(self.view[:2]).hex(' ') if len(self.view) >= 2 else 'none'
+            raise ValueError(f'{what}: not a plain-CDR serialized message (representation {kind}, '
+                             f'{len(self.view)} bytes)')
         self.order = '<' if self.view[1] else '>'
         self.pos = 0  # in the body, after the 4-byte encapsulation
 
