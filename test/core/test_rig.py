@@ -116,5 +116,22 @@ def test_mask_and_image_shape_checks(tmp_path, camchain):
     camchain['cam1']['mask'] = 'missing.png'
     with pytest.raises(CalibrationError, match='cam1.mask: cannot read mask image'):
         load_camchain(write(tmp_path, camchain))
-    with pytest.raises(ValueError, match=r'cam0 \(/pano/cam0/image_raw\): image is 640x480, calibration resolution is 1280x1088'):
+    shape_error = r'cam0 \(/pano/cam0/image_raw\): image is 640x480, calibration resolution is 1280x1088'
+    with pytest.raises(ValueError, match=shape_error):
         rig.cameras[0].check_image_shape((480, 640, 3), '/pano/cam0/image_raw')
+
+
+def test_coverage_warnings_are_logged(caplog, camchain):
+    for i in range(4):
+        camchain[f'cam{i}']['fov_deg'] = 60.0
+    with caplog.at_level('WARNING', logger='openpano_ros.core.geometry.rig'):
+        rig = rig_from_dict(camchain, where='x.yaml')
+    assert [r.getMessage() for r in caplog.records] == list(rig.warnings) and len(rig.warnings) == 5
+    caplog.clear()
+    rig_from_dict(camchain, where='x.yaml', log_warnings=False)
+    assert not caplog.records
+
+
+def test_rostopics_of_the_built_in_rig():
+    from openpano_ros.core.geometry.rig import camchain_rostopics
+    assert camchain_rostopics(CALIB) == [f'/pano/cam{i}/image_raw' for i in range(4)]

@@ -257,7 +257,8 @@ def test_cameras_facing_one_way_are_no_overlaps(tmp_path):
     path = write(tmp_path, data)
     rig = load_camchain(path)
     assert rig.coverage.overlaps == ()
-    same_way = [w for w in rig.warnings if 'optical axes face the same way (0.00 deg apart in azimuth)' in w]
+    same_way = [w for w in rig.warnings
+                if 'optical axes face the same way around the ring (0.00 deg apart in azimuth): no seam' in w]
     assert [w.split(': ')[1] for w in same_way] == ['cam0 | cam1', 'cam1 | cam2', 'cam2 | cam3', 'cam3 | cam0']
     # four 200 degree cameras looking forward leave the rear 160 degrees unseen
     expected = erp_share_unseen_by_cones(rig, ErpGrid(320, 160))

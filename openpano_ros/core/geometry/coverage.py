@@ -89,9 +89,10 @@ def check_coverage(cameras: Sequence[Camera], where: str = '', width: int = 1280
         left, right = int(order[k]), int(order[(k + 1) % len(order)])
         pair = f'{cameras[left].name} | {cameras[right].name}'
         span = float(np.mod(azimuth[right] - azimuth[left], 2 * np.pi))
-        if np.degrees(min(span, 2 * np.pi - span)) < MIN_AXIS_SEPARATION_DEG:
-            warnings.append(f'{prefix}{pair}: optical axes face the same way ({np.degrees(span):.2f} deg apart '
-                            'in azimuth); not an overlap')
+        separation = float(np.degrees(min(span, 2 * np.pi - span)))
+        if separation < MIN_AXIS_SEPARATION_DEG:
+            warnings.append(f'{prefix}{pair}: optical axes face the same way around the ring ({separation:.2f} deg '
+                            'apart in azimuth): no seam between them; not an overlap')
             continue
         centre_column = horizon_grid.column_of(azimuth[left] + span / 2)
         run = _run_around(on_horizon[left] & on_horizon[right], rounded_column(centre_column) % width)
