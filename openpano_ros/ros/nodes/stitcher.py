@@ -27,8 +27,9 @@ of the pixels):
 With no image on any input topic for INPUT_WAIT_S after start, the topics waited on and the image
 topics that have publishers are logged once.
 A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
-cameras present (renormalized feathering, core.degraded) until it returns. An image of the wrong
-size or encoding is logged once per camera, its group skipped and counted.
+cameras present (renormalized feathering, core.degraded) until it returns. A rejected image (unparseable
+message, undecodable pixels, wrong size, implausible stamp: core.group_sync ``max_future_s``) is counted
+per camera and kind and the first of each kind on each camera is logged; a bad image's group is skipped.
 ``method`` can be changed at runtime (validated against core.methods.METHODS); the new formation
 is built in the background and swapped in between groups.
 """
@@ -109,7 +110,7 @@ class Stitcher(Node):
         self.n = len(self.rig)
         self.method = p['method']
         self.sync = GroupSynchronizer(self.n, int(p['sync_buffer']), round(float(p['sync_tolerance_s']) * 1e9),
-                                      float(p['camera_timeout_s']))
+                                      float(p['camera_timeout_s']), max_future_s=float(p.get('max_future_s', 1.0)))
         self.get_logger().info(f'{self.n} cameras from {self.calib}, ERP {self.grid.width}x{self.grid.height}, '
                                f'method {self.method}; bank and formation ready in {time.monotonic() - start:.1f} s')
 
@@ -122,7 +123,7 @@ class Stitcher(Node):
         self.stamp_spreads_ns: deque[int] = deque(maxlen=WINDOW)
         self.arrival_spreads_s: deque[float] = deque(maxlen=WINDOW)
         self.bad_input = [0] * self.n
-        self._reported = [False] * self.n
+        self.failures: list[dict[str, int]] = [{} for _ in range(self.n)]  # per camera: failure kind -> count
         self.render_errors = 0
         self.last_error = ''
         self.published = 0
@@ -180,27 +181,40 @@ class Stitcher(Node):
             image = conversions.msg_to_image(fields)
         return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
 
-    def _reject(self, cam: int, topic: str, exc: Exception) -> None:
-        self.bad_input[cam] += 1
-        if not self._reported[cam]:
-            self._reported[cam] = True
-            self.get_logger().error(f'{topic}: {exc}; skipping its groups (logged once for this camera)')
+    def _reject(self, cam: int, topic: str, problem: object, kind: str = 'image') -> None:
+        """Count a rejected image of camera `cam` by failure kind ('message', 'image', 'size', 'stamp');
+        log the first of each kind on each camera."""
+        with self._lock:
+            self.bad_input[cam] += 1
+            counts = self.failures[cam]
+            first = kind not in counts
+            counts[kind] = counts.get(kind, 0) + 1
+        if first:
+            effect = 'image ignored' if kind == 'stamp' else 'skipping its groups'
+            self.get_logger().error(f'{topic}: {problem}; {effect} (first {kind} failure of camera {cam}: logged '
+                                    f'once per camera and kind, counted in /diagnostics rejections)')
 
     def _on_image(self, cam: int, raw: bytes) -> None:
         topic = self.input_topics[cam]
         try:
             fields = self._parse(raw)
         except ValueError as exc:
-            self._reject(cam, topic, exc)
+            self._reject(cam, topic, exc, 'message')
             return
+        kind = 'image'
         try:
             image = self._image(fields)
+            kind = 'size'
             self.rig.cameras[cam].check_image_shape(image.shape, topic)
         except ValueError as exc:
-            self._reject(cam, topic, exc)
+            self._reject(cam, topic, exc, kind)
             self.sync.reject(cam, fields.stamp)
             return
-        for group in self.sync.add(cam, fields.stamp, image):
+        implausible = self.sync.counters.implausible[cam]
+        groups = self.sync.add(cam, fields.stamp, image)
+        if self.sync.counters.implausible[cam] != implausible:
+            self._reject(cam, topic, self.sync.last_implausible[cam], 'stamp')
+        for group in groups:
             self._submit(group)
 
     def _on_fourup(self, raw: bytes) -> None:
@@ -369,9 +383,20 @@ class Stitcher(Node):
             'late_images': s.late,
             'skipped_groups': s.skipped,
             'rejected_images': ','.join(str(b) for b in self.bad_input),
+            'rejections': self._rejections(),
+            'implausible_stamps': ','.join(str(k) for k in s.implausible),
+            'out_of_order_stamps': ','.join(str(k) for k in s.out_of_order),
+            'late_groups': s.late_groups,
+            'stamp_jumps_followed': s.reanchored,
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
         }
+
+    def _rejections(self) -> str:
+        """Rejected images per camera and failure kind, e.g. 'cam1 size 12, stamp 3'."""
+        with self._lock:
+            return '; '.join(f'cam{cam} ' + ', '.join(f'{kind} {n}' for kind, n in sorted(counts.items()))
+                             for cam, counts in enumerate(self.failures) if counts)
 
     def _publish_diagnostics(self) -> None:
         values = self.statistics()
