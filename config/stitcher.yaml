@@ -41,3 +41,7 @@ stitcher:
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only
     diagnostics_period_s: 1.0                 # period of /diagnostics (s)
+    hardware_id: ""                           # hardware_id of the diagnostics; empty = the camchain file name
+    warn_rate_fraction: 0.95                  # diagnostics WARN when the output rate falls below this fraction of the input
+    warn_drop_percent: 1.0                    # diagnostics WARN above this share of dropped groups (%, last 5 s)
+    error_no_output_s: 1.0                    # diagnostics ERROR when input arrives but nothing was output for this long (s)

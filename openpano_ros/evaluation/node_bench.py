@@ -139,7 +139,7 @@ class Probe:
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
-            if status.name.endswith('stitcher'):
+            if status.name.startswith('/stitcher:'):
                 self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def reset(self) -> None:

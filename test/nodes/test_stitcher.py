@@ -60,7 +60,7 @@ def _probe(graph):
     probe.create_subscription(Header, '/pano/group', got['group'].append, q)
     probe.create_subscription(CompressedImage, '/pano/erp/compressed', got['jpeg'].append, q)
     probe.create_subscription(DiagnosticArray, '/diagnostics',
-                              lambda m: got['diag'].append(m) if m.status[0].name.endswith('stitcher') else None, q)
+                              lambda m: got['diag'].append(m) if m.status[0].name.startswith('/stitcher:') else None, q)
     return probe, got
 
 

@@ -89,7 +89,7 @@ def test_each_failure_kind_logged_once_and_output_back_within_1s_after_future_st
         probe.create_subscription(Image, '/pano/erp', lambda m: erps.append((stamp_of(m), time.monotonic())),
                                   qos('reliable', 100))
         probe.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.append(diag_values(m))
-                                  if m.status[0].name.endswith('stitcher') else None, qos('reliable', 100))
+                                  if m.status[0].name.startswith('/stitcher:') else None, qos('reliable', 100))
         # camera 1 never times out here: without the plausibility window the output would stop for good
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], method='fixed_feather', erp_width=320, erp_height=160, camera_timeout_s=30.0,

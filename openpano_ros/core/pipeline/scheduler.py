@@ -160,6 +160,7 @@ class ScheduledStitcher:
         self.inline_first_estimate = inline_first_estimate
         self.queue = GroupQueue(queue_size)
         self.counters = Counters()
+        self.last_submit = -float('inf')  # time.monotonic() of the last submitted group
         self._lock = threading.Lock()
         # state jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
@@ -176,6 +177,7 @@ class ScheduledStitcher:
         """Enqueue a group (the callback side: never blocks, drops the oldest when full)."""
         with self._lock:
             self.counters.input += 1
+            self.last_submit = time.monotonic()
         if self.queue.put(group) is not None:
             with self._lock:
                 self.counters.dropped += 1

@@ -129,6 +129,13 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       low=0.0, high=3600.0),
     S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),
     S('diagnostics_period_s', 1.0, 'period of /diagnostics (s)', low=0.01, high=3600.0),
+    S('hardware_id', '', 'hardware_id of the diagnostics; empty = the camchain file name'),
+    S('warn_rate_fraction', 0.95, 'diagnostics WARN when the output rate falls below this fraction of the input',
+      low=0.0, high=1.0),
+    S('warn_drop_percent', 1.0, 'diagnostics WARN above this share of dropped groups (%, last 5 s)', low=0.0,
+      high=100.0),
+    S('error_no_output_s', 1.0, 'diagnostics ERROR when input arrives but nothing was output for this long (s)',
+      low=0.01, high=3600.0),
 )
 del S
 SETTINGS: dict[str, Setting] = {s.name: s for s in STITCHER_SETTINGS}

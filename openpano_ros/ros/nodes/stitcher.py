@@ -50,6 +50,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.scheduler import Group
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
@@ -158,6 +159,8 @@ class Stitcher(Node):
         else:
             self.input_topics = [p['fourup_topic'] + suffix]
             self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
+        self.hardware_id = p['hardware_id'] or os.path.basename(self.calib)
+        self.health = HealthWindow()
         self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
         self._publish_static_tf()
         self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
@@ -410,20 +413,30 @@ class Stitcher(Node):
             values['state_error'] = f'{type(exc).__name__}: {exc}'
         if self.last_error:
             values['last_error'] = self.last_error
-        problems = []
-        if len(self.sync.absent()) == self.n:
-            problems.append('no input images')
-        elif values['absent_cameras']:
-            problems.append(f"cameras {values['absent_cameras']} absent (degraded ERP)")
-        if any(self.bad_input):
-            problems.append(f"rejected images per camera {values['rejected_images']}")
+        level, message = self._health(values)
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: ERP output', hardware_id=self.hardware_id,
+                                  level=bytes([level]), message=message, values=key_values(values))
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+    def _health(self, values: dict) -> tuple[int, str]:
+        """Level and message by core.pipeline.health over the last few seconds; rejected images and
+        render errors are reported in the message (their counts are in the values)."""
+        p, now, c = self.p, time.monotonic(), self.scheduler.counters
+        self.health.add(now, c.input, c.dropped, self.published, sum(self.bad_input))
+        input_hz, output_hz, drop_percent, rejected = self.health.rates()
+        with self._lock:
+            latencies = list(self.latencies_s)[-max(1, round(5 * input_hz)):]
+            last_output = self.publish_times[-1] if self.publish_times else -float('inf')
+        thresholds = HealthThresholds(p['warn_rate_fraction'], p['warn_drop_percent'], p['late_after_s'],
+                                      p['error_no_output_s'])
+        absent = self.sync.absent() if p['input_mode'] == 'separate' else []
+        level, problems = judge(input_hz, output_hz, drop_percent, _percentile(latencies, 50), absent, rejected,
+                                now - last_output, now - self.scheduler.last_submit, thresholds)
+        if len(absent) == self.n:
+            problems = ['no input images']
         if self.render_errors:
             problems.append(f'{self.render_errors} render errors')
-        level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
-        message = '; '.join(problems) or f"{values['output_rate_hz']:.2f} Hz, method {self.method}"
-        status = DiagnosticStatus(name='openpano_ros: stitcher', hardware_id='openpano_ros', level=level,
-                                  message=message, values=key_values(values))
-        self.diag_pub.publish(diagnostic_array(self, status))
+        return level, '; '.join(problems) or f'{output_hz:.2f} Hz, method {self.method}'
 
     def destroy_node(self) -> None:
         self._stop.set()
