@@ -76,13 +76,6 @@ def load_navigation(log: str, bag: str, *, time_source: str = 'auto', clock: str
                                        clock_a=clock_a, clock_b=clock_b, imu=imu, log=log)
 
 
-def _clock(args: argparse.Namespace, records: NavRecords) -> SessionClocks:
-    """Clock maps from parsed options (replay's current call; load_navigation replaces it)."""
-    return clock_from_options(records, time_source=args.time_source, clock=args.clock,
-                              clock_a=args.clock_a, clock_b=args.clock_b,
-                              imu=_image_imu(args.bag, args.clock, args.imu_topic), log=args.mavlink)
-
-
 def _cell(value: object, integer: bool = False) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ''

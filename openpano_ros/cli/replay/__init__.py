@@ -45,6 +45,7 @@ from openpano_ros.ros import bag_io
 def register(subparsers: argparse._SubParsersAction) -> None:
     from openpano_ros.cli.export import IMAGE_FORMATS
     from openpano_ros.core.navigation.clock_map import CLOCK_MODES
+    from openpano_ros.core.navigation.mavlink_records import TIME_SOURCES
     p = subparsers.add_parser('replay', help='replay a bag of camera groups into panoramas (bag, PNGs, dataset)',
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('input', metavar='INPUT_BAG', help='rosbag2 folder, ROS 1 .bag, or a folder of bags')
@@ -87,7 +88,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     nav.add_argument('--clock-a', type=float, default=1.0, help='drift a for --clock fixed')
     nav.add_argument('--clock-b', type=float, default=0.0, help='offset b (s) for --clock fixed')
     nav.add_argument('--imu-topic', help='sensor_msgs/Imu topic on the image clock (--clock fit)')
-    nav.add_argument('--time-source', choices=('boot', 'host'), default='boot', help='navigation stamps')
+    nav.add_argument('--time-source', choices=TIME_SOURCES, default='auto',
+                     help='navigation stamps (auto: boot time mapped by SYSTEM_TIME or the log\'s host stamps)')
     nav.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
     nav.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
     p.set_defaults(func=run, quiet=False)

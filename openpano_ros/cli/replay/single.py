@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -10,37 +11,45 @@ from pathlib import Path
 
 import numpy as np
 
-from openpano_ros.cli.associate import _clock, write_nav_csv
+from openpano_ros.cli.associate import load_navigation, write_nav_csv
 from openpano_ros.cli.export import DatasetExporter, dump_json
 from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
 from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun, open_reader
 from openpano_ros.cli.replay.options import resolve_settings
 from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary, replay_stats
 from openpano_ros.cli.replay.sink import OutputSink
-from openpano_ros.core.navigation.mavlink_records import read_log
 from openpano_ros.core.navigation.pose_association import associate_groups
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.ros import bag_io
 from openpano_ros.ros.bag_io import ReadCounters
+from openpano_ros.ros.topics import camera_topics
 
 
 class StopSignals:
-    """Stop request from SIGINT / SIGTERM (the first one; a second aborts)."""
+    """Stop request from SIGINT / SIGTERM / SIGHUP. The first one sets `event`; later ones are
+    counted and answered with one line, never raised, so nothing interrupts the closing of the outputs."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signal: int | None = None
+        self.repeated = 0
         self._previous: dict[int, object] = {}
 
     def _handler(self, signum, frame) -> None:
-        if self.event.is_set():  # second signal: give up on a clean stop
-            signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
-            raise KeyboardInterrupt
+        if self.event.is_set():
+            self.repeated += 1
+            try:  # os.write: no re-entry into a print the main thread was in the middle of
+                os.write(sys.stderr.fileno(), b'openpano: stopping: closing the outputs first (SIGKILL aborts)\n')
+            except (OSError, ValueError):
+                pass
+            return
         self.signal = signum
         self.event.set()
 
     def install(self) -> None:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in self.SIGNALS:
             try:
                 self._previous[sig] = signal.signal(sig, self._handler)
             except ValueError:  # not the main thread
@@ -56,10 +65,8 @@ def navigation(args: argparse.Namespace):
     """(records, clock) of --mavlink, or None."""
     if not args.mavlink:
         return None
-    records = read_log(args.mavlink, args.time_source)
-    nav_args = argparse.Namespace(**vars(args))
-    nav_args.bag = args.input
-    return records, _clock(nav_args, records)
+    return load_navigation(args.mavlink, args.input, time_source=args.time_source, clock=args.clock,
+                           clock_a=args.clock_a, clock_b=args.clock_b, imu_topic=args.imu_topic)
 
 
 def power_channel(args: argparse.Namespace):
@@ -85,15 +92,22 @@ def check_outputs(args: argparse.Namespace, bag: Path, out: Path) -> None:
 
 
 def replay_bag(args: argparse.Namespace) -> int:
-    """Replay one bag; returns the exit code (130 when interrupted)."""
+    """Replay one bag; returns the exit code (130 when interrupted). The signal handlers stay
+    installed until the bag, the exports and the stats file are written."""
+    stop = StopSignals()
+    stop.install()
+    try:
+        return _replay_bag(args, stop)
+    finally:
+        stop.restore()
+
+
+def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     bag, out = Path(args.input), Path(args.out)
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
     _, rig = load_rig(settings)
-    topics = list(settings['image_topics']) or [cam.rostopic or f'/pano/cam{i}/image_raw'
-                                                for i, cam in enumerate(rig.cameras)]
-    if len(topics) != len(rig):
-        raise ValueError(f'{len(topics)} camera topics for a rig of {len(rig)} cameras ({settings["calib"]})')
+    topics = camera_topics(rig, settings['image_topics'])  # the rule of the nodes
     check_outputs(args, bag, out)
     channel = power_channel(args)
     nav_source = navigation(args)
@@ -106,7 +120,6 @@ def replay_bag(args: argparse.Namespace) -> int:
     if args.max_groups:
         total = min(total, args.max_groups)
     sink = exporter = pipeline = sampler = run = nav = None
-    stop = StopSignals()
     counters = ReadCounters()
     progress = Progress(name, 0, False)
     errors = ErrorReport(progress, name)
@@ -121,7 +134,6 @@ def replay_bag(args: argparse.Namespace) -> int:
                           image_format=args.image_format, image_quality=args.image_quality, exporter=exporter)
         progress.total = total
         progress.enabled = not args.no_progress and (args.progress or sys.stderr.isatty()) and not args.quiet
-        stop.install()
         if channel is not None:
             sampler = PowerSampler(channel).start()
         start = progress.start = time.monotonic()
@@ -159,7 +171,6 @@ def replay_bag(args: argparse.Namespace) -> int:
                 pipeline.close()
             if sampler is not None:
                 sampler.stop()
-            stop.restore()
     elapsed = time.monotonic() - start
     if run is None:  # interrupted before the output was opened
         print(f'{name}: interrupted before the first group', file=sys.stderr)

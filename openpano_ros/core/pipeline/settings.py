@@ -10,9 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from openpano_ros.core.formation.methods import METHODS
+from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
 
 DEFAULT_METHOD = 'ours'
@@ -160,12 +159,7 @@ def resolve(overrides: Mapping[str, Any] = (), source: str = 'settings') -> dict
 def read_params_file(path: str | Path) -> dict:
     """The stitcher's parameters in a ROS 2 params file (``stitcher:``, ``/stitcher:`` or ``/**:``
     node key, then ``ros__parameters``), checked; an unknown key names the key and the file."""
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except OSError as exc:
-        raise ValueError(f'{path}: cannot read ({exc.strerror})') from None
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ValueError(f'{path}: not valid YAML ({str(exc).splitlines()[0]})') from None
+    data, _ = load_yaml_file(path, what='parameters')  # bounded: aliases, nesting, size, duplicate keys
     if not isinstance(data, dict):
         raise ValueError(f'{path}: expected a mapping of node names')
     node = next((data[k] for k in NODE_KEYS if isinstance(data.get(k), dict)), data)
