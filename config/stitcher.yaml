@@ -21,7 +21,7 @@ stitcher:
     input_depth: 5                            # image subscription history depth
     sync_tolerance_s: 0.0                     # stamp tolerance of the synchronizer (s); 0 = exact stamps
     sync_buffer: 10                           # pending stamps kept by the synchronizer
-    max_future_s: 1.0                         # stamps further ahead of the newest complete group are rejected (s)
+    max_future_s: 1.0                         # stamps further than this from the newest complete group (ahead or behind) are rejected unless most cameras agree on the jump (s); 0 = off; more than sync_tolerance_s
     camera_timeout_s: 0.5                     # a camera silent this long is absent: render from the others (0 = wait forever)
     erp_topic: "/pano/erp"                    # ERP output topic
     erp_frame_id: "pano_body"                 # frame_id of the ERP (the body frame B)

@@ -1,4 +1,5 @@
-"""Process settings for large frames: the GIL switch interval and glibc's allocator thresholds."""
+"""Process settings for large frames (GIL switch interval, allocator) and how a node fails to start."""
+import os
 import platform
 import subprocess
 import sys
@@ -34,3 +35,14 @@ def test_large_buffers_reuse_heap_pages_after_tuning():
         out = subprocess.run([sys.executable, '-c', code, mode], check=True, capture_output=True, text=True)
         return int(out.stdout.strip())
     assert run('tuned') < 100 < run('default')  # 20 x 1024 pages would fault without reuse
+
+
+def test_a_node_with_a_bad_calibration_prints_one_line_and_exits_2(tmp_path):
+    calib = tmp_path / 'bad.yaml'
+    calib.write_text('cam0:\n  camera_model: pinhole\n  intrinsics: [-3, 400, 320, 240]\n')
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(1 + (os.getpid() + 7) % 100)}
+    proc = subprocess.run([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args', '-p',
+                           f'calib:={calib}'], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith('Stitcher: error: ') and 'bad.yaml' in lines[0], proc.stderr

@@ -51,3 +51,9 @@ def test_params_file_and_assembly_give_the_node_settings(tmp_path):
         assert (pipeline.grid.width, pipeline.grid.height) == (320, 160)
     finally:
         pipeline.close()
+
+
+def test_future_window_must_exceed_the_sync_tolerance():
+    with pytest.raises(ValueError, match='max_future_s .* must exceed sync_tolerance_s'):
+        resolve({'max_future_s': 0.004, 'sync_tolerance_s': 0.005}, 'test')
+    assert resolve({'max_future_s': 0.0, 'sync_tolerance_s': 0.005})['max_future_s'] == 0.0

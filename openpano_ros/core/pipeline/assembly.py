@@ -4,7 +4,7 @@ plus the sector sampler. The node, replay, bench and evaluate all build their st
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -50,11 +50,12 @@ def load_rig(settings: Mapping[str, Any]) -> tuple[str, Rig]:
 
 
 def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: ProjectionBank | None = None,
-             formation_params: FormationParams | None = None, inline_first_estimate: bool = True) -> Pipeline:
+             formation_params: FormationParams | None = None, inline_first_estimate: bool = True,
+             on_job_restart: Callable[[str], None] | None = None) -> Pipeline:
     """The stitcher of `settings` (checked by settings.resolve). `rig`/`bank` reuse ones already
     built for the same settings; `formation_params` overrides the frozen formation parameters
     (evaluation's ablations); its render_threads is the settings' value. A live node passes
-    `inline_first_estimate=False` (see ScheduledStitcher)."""
+    `inline_first_estimate=False` (see ScheduledStitcher) and its logger as `on_job_restart`."""
     settings = resolve(settings)
     calib, loaded = (settings['calib'] or default_calib(), rig) if rig is not None else load_rig(settings)
     grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
@@ -64,7 +65,7 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
     routing = RoutingFormation(make_formation(settings['method'], bank, params), bank)
     scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
                                   settings['queue_size'], settings['late_after_s'], job_runner=settings['job_runner'],
-                                  inline_first_estimate=inline_first_estimate)
+                                  inline_first_estimate=inline_first_estimate, on_job_restart=on_job_restart)
     sectors = None
     if settings['sectors'] > 0:
         width, height = settings['sector_size']

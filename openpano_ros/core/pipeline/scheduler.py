@@ -151,7 +151,8 @@ class ScheduledStitcher:
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
                  queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19,
-                 job_runner: str = 'thread', inline_first_estimate: bool = True) -> None:
+                 job_runner: str = 'thread', inline_first_estimate: bool = True,
+                 on_job_restart: Callable[[str], None] | None = None) -> None:
         if job_runner not in JOB_RUNNERS:
             raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
         self.formation = formation
@@ -165,7 +166,7 @@ class ScheduledStitcher:
         # state jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
                                           initializer=lower_thread_priority, initargs=(job_nice,))
-        self._process = JobProcess(job_nice) if job_runner == 'process' else None
+        self._process = JobProcess(job_nice, on_job_restart) if job_runner == 'process' else None
         warm_up = formation.warm_up_job() if self._process is not None else None
         if warm_up is not None:  # start the job process now, not when the first job waits for it
             self._worker.submit(self._run_job, warm_up)  # a failure here recurs, counted, in the first job
@@ -259,6 +260,11 @@ class ScheduledStitcher:
                 continue
             self.formation.accept(result, index)
             self.counters.jobs_accepted += 1
+
+    @property
+    def job_restarts(self) -> int:
+        """How often the job process was restarted after it died."""
+        return self._process.restarts if self._process is not None else 0
 
     def warm_up(self, group: Group) -> None:
         """Take `group` as the first group before any clock starts (compiled kernels, the job

@@ -102,8 +102,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('input_depth', 5, 'image subscription history depth', low=1, high=1000),
     S('sync_tolerance_s', 0.0, 'stamp tolerance of the synchronizer (s); 0 = exact stamps', low=0.0, high=1.0),
     S('sync_buffer', 10, 'pending stamps kept by the synchronizer', low=1, high=1000),
-    S('max_future_s', 1.0, 'stamps further ahead of the newest complete group are rejected (s)', low=0.0,
-      high=1e6),
+    S('max_future_s', 1.0, 'stamps further than this from the newest complete group (ahead or behind) are '
+      'rejected unless most cameras agree on the jump (s); 0 = off; more than sync_tolerance_s', low=0.0, high=1e6),
     S('camera_timeout_s', 0.5, 'a camera silent this long is absent: render from the others (0 = wait forever)',
       low=0.0, high=3600.0),
     S('erp_topic', '/pano/erp', 'ERP output topic'),
@@ -153,6 +153,9 @@ def resolve(overrides: Mapping[str, Any] = (), source: str = 'settings') -> dict
         if key not in SETTINGS:
             raise ValueError(f'{source}: unknown stitcher parameter {key!r}')
         settings[key] = SETTINGS[key].check(value, source)
+    if 0 < settings['max_future_s'] <= settings['sync_tolerance_s']:
+        raise ValueError(f"{source}: max_future_s ({settings['max_future_s']}) must exceed sync_tolerance_s "
+                         f"({settings['sync_tolerance_s']}) or be 0")
     return settings
 
 

@@ -119,11 +119,13 @@ def freeze_startup_objects() -> None:
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, the node, its
-    start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown."""
+    start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown. A node
+    that cannot start (bad parameter or calibration) prints one line and exits with status 2."""
     tune_for_large_frames()
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     executor = SingleThreadedExecutor()
+    failed = False
     try:
         node = factory()
         freeze_startup_objects()
@@ -131,9 +133,16 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except (ValueError, OSError) as exc:  # a bad parameter or calibration: one line, no traceback
+        if node is not None:
+            raise
+        print(f'{getattr(factory, "__name__", "node")}: error: {exc}', file=sys.stderr, flush=True)
+        failed = True
     finally:
         if node is not None:
             executor.remove_node(node)
             node.destroy_node()
         executor.shutdown()
         rclpy.try_shutdown()
+    if failed:
+        sys.exit(2)

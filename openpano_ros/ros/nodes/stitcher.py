@@ -104,7 +104,7 @@ class Stitcher(Node):
         p = self.p = declare_parameters(self, STITCHER_SETTINGS)
         start = time.monotonic()
         # a live node renders the groups that arrive during the first estimate (default state)
-        self.pipeline = assemble(p, inline_first_estimate=False)
+        self.pipeline = assemble(p, inline_first_estimate=False, on_job_restart=self.get_logger().warning)
         self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
         self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
         self.sectors = self.pipeline.sectors
@@ -393,6 +393,7 @@ class Stitcher(Node):
             'stamp_jumps_followed': s.reanchored,
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
+            'job_restarts': self.scheduler.job_restarts,
         }
 
     def _rejections(self) -> str:
