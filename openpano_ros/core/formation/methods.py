@@ -6,6 +6,7 @@ All presets share calibration, exposure compensation and ERP sampling:
 - global_radius: one radius for the whole panorama, seams (72 px), two-band fusion
 - per_seam:      one radius per overlap, seams (72 px), two-band fusion
 - ours:          per-overlap radius, adaptive seams (72/120 px), gated local mesh, two-band fusion
+- depth:         ours with per-pixel depth in every overlap band instead of the mesh (core.depth_alignment)
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from collections.abc import Callable
 
 from functools import partial
 
+from openpano_ros.core.formation.depth_alignment import DepthFormation
 from openpano_ros.core.formation.formations import FeatherFormation, FormationParams, MethodSpec, SeamFormation
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.scheduler import Formation
@@ -25,6 +27,7 @@ METHODS: dict[str, MethodFactory] = {
     'global_radius': partial(SeamFormation, spec=MethodSpec('global')),
     'per_seam': partial(SeamFormation, spec=MethodSpec('per_overlap')),
     'ours': partial(SeamFormation, spec=MethodSpec('per_overlap', adaptive_seams=True, mesh=True)),
+    'depth': DepthFormation,
 }
 
 

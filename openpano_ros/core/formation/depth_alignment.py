@@ -1,0 +1,511 @@
+"""Depth-aligned overlap bands: per-pixel depth inside every overlap band (method `depth`).
+
+For every overlap p (cameras `left`, `right`) a state job, off the render path:
+1. samples both cameras' 30 m projections over the band plus a search margin on a flow grid
+   (`flow_width` ERP columns, independent of the output ERP: reduced against full-resolution
+   cameras), grey, locally contrast-normalized so camera gains and vignetting do not matter;
+2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow) and a
+   confidence per left pixel: forward-backward consistency times horizontal texture (the
+   baseline between neighbouring cameras runs along the rows);
+3. triangulates every correspondence with the rig geometry: the left ray from the left optical
+   centre towards its 30 m point, the right ray from the right centre towards the flowed 30 m
+   point, the midpoint of their closest approach; inverse depth 1/|P| from the body origin,
+   clamped to the bank's range (rays that diverge: the far end);
+4. filters the inverse depth edge-aware (a confidence-weighted guided filter with the grey band
+   as guide) and fills weak texture from row profiles (confidence-weighted median of each row,
+   smoothed over neighbouring rows: floors, ceilings and sky follow their confident rows), and
+   where no row near has support falls back to the overlap's accepted radius;
+5. resamples that field, defined over the left camera's 30 m layer, onto the body-frame ray of
+   every ERP pixel of the output band (fixed point: the point at the current estimate is
+   looked up where the left camera sees it, `resample_iterations` times);
+6. smooths it over time in inverse depth against the accepted map (a blend; a scene change,
+   many confident pixels moving by more than `scene_change`, is taken at once) and composes each
+   camera's band remap from it: the band warp samples camera i at the ERP ray times the depth,
+   joined to the 30 m base by the band's raised-cosine transition (as `overlap_bands`), so a
+   group still costs one remap per camera.
+
+The render side accepts the result tagged with its source group (`DepthFormation.accept`) and
+pastes the composed band tables into the layers; seams and two-band fusion then run on them.
+Depth runs inside the radius job (radius candidates stay the fallback and the mesh is off),
+on the first radius turn at least `depth_every` groups after the last estimate.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
+                                                    StateEstimator, StateJob)
+from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
+from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, Overlap, ProjectionBank
+from openpano_ros.core.geometry.rig import Camera, Rig
+from openpano_ros.core.pipeline.job_process import PortableJob
+from openpano_ros.core.pipeline.scheduler import Group
+
+SOURCES = ('measured', 'row', 'fallback')  # where a band pixel's depth came from
+FLOW_PRESETS = {'ultrafast': cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, 'fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                'medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """Settings of the depth-aligned bands; pixel lengths at 1280 ERP columns (scaled to the flow grid)."""
+
+    depth_every: int = 5  # groups between estimates (at least; they ride on the radius job)
+    half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
+    transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
+    flow_width: int = 1280  # ERP width of the grid the correspondence is computed on
+    flow_preset: str = 'medium'  # DIS optical flow preset: ultrafast | fast | medium
+    search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
+    fb_tolerance_px: float = 0.5  # forward-backward disagreement of full confidence loss
+    texture_min: float = 0.8  # RMS horizontal grey gradient (levels / px) below which a pixel has no texture
+    texture_full: float = 3.0  # ... and above which its texture is fully trusted
+    min_confidence: float = 0.3  # a measured pixel below this does not count as confident
+    filter_radius_px: float = 3.0  # guided filter window radius
+    filter_eps: float = 0.02  # guided filter regularization (normalized grey units squared)
+    row_sigma_px: float = 6.0  # vertical smoothing of the row profiles
+    row_support: float = 0.5  # summed confidence a smoothed row profile needs
+    prior_weight: float = 0.15  # weight of the row profile / fallback against a filtered measurement
+    resample_iterations: int = 3
+    smoothing: float = 0.5  # weight of a new estimate in the temporal blend
+    scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
+    scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
+
+    def __post_init__(self) -> None:
+        if self.depth_every < 1:
+            raise ValueError(f'depth_every must be >= 1, got {self.depth_every}')
+        if not 0.0 < self.smoothing <= 1.0:
+            raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
+        if self.flow_width < 64:
+            raise ValueError(f'flow_width must be >= 64, got {self.flow_width}')
+        if self.flow_preset not in FLOW_PRESETS:
+            raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
+
+
+# ------------------------------------------------------------------------------ geometry helpers
+def project_body_points(camera: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Delivered-image maps (x, y float32) and validity of body-frame points (..., 3) in a camera
+    (field of view, image bounds, mask; an upside-down camera's pixels are turned)."""
+    shape = points.shape[:-1]
+    flat = points.reshape(-1, 3)
+    uv, valid = camera.model.project(flat @ camera.T_cam_body[:3, :3].T + camera.T_cam_body[:3, 3])
+    valid &= camera.model.in_image(uv)
+    if camera.mask is not None:
+        iu = np.clip(np.rint(uv[:, 0]).astype(int), 0, camera.width - 1)
+        iv = np.clip(np.rint(uv[:, 1]).astype(int), 0, camera.height - 1)
+        valid &= camera.mask[iv, iu]
+    if camera.upside_down:
+        uv = np.array([camera.width - 1, camera.height - 1]) - uv
+    mapx = np.where(valid, uv[:, 0], -10.0).astype(np.float32).reshape(shape)
+    mapy = np.where(valid, uv[:, 1], -10.0).astype(np.float32).reshape(shape)
+    return mapx, mapy, valid.reshape(shape)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def triangulate(centre_a: np.ndarray, rays_a: np.ndarray, centre_b: np.ndarray,
+                rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoints (..., 3) of the closest approach of unit rays from two centres, and whether the
+    rays converge in front of both centres (elsewhere the midpoint is NaN)."""
+    w0 = centre_a - centre_b
+    c = np.sum(rays_a * rays_b, axis=-1)
+    d, e = rays_a @ w0, rays_b @ w0
+    denom = 1.0 - c * c
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_a = (c * e - d) / denom
+        t_b = (e - c * d) / denom
+    ok = (denom > 1e-12) & (t_a > 0) & (t_b > 0)
+    mid = 0.5 * (centre_a + t_a[..., None] * rays_a + centre_b + t_b[..., None] * rays_b)
+    mid[~ok] = np.nan
+    return mid, ok
+
+
+def normalized_grey(image: np.ndarray, sigma: float) -> np.ndarray:
+    """uint8 local-contrast normalization of a grey band (gains and vignetting removed)."""
+    g = image.astype(np.float32)
+    mean = cv2.GaussianBlur(g, (0, 0), sigma)
+    dev = g - mean
+    spread = np.sqrt(cv2.GaussianBlur(dev * dev, (0, 0), sigma))
+    return np.clip(128.0 + 48.0 * dev / (spread + 2.0), 0, 255).astype(np.uint8)
+
+
+def weighted_guided_filter(guide: np.ndarray, values: np.ndarray, weights: np.ndarray, radius: int,
+                           eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Edge-aware smoothing of `values` with confidence `weights`: in every window the weighted
+    least-squares line values ~ a * guide + b, averaged over the windows covering a pixel
+    (He et al.'s guided filter with weights). Returns the filtered values and the mean weight."""
+    size = (2 * radius + 1, 2 * radius + 1)
+
+    def box(x):
+        return cv2.boxFilter(x, cv2.CV_32F, size, borderType=cv2.BORDER_REFLECT)
+
+    w = weights.astype(np.float32)
+    sum_w = box(w) + 1e-6
+    mean_i = box(w * guide) / sum_w
+    mean_v = box(w * values) / sum_w
+    var_i = box(w * guide * guide) / sum_w - mean_i * mean_i
+    cov = box(w * guide * values) / sum_w - mean_i * mean_v
+    a = cov / (np.maximum(var_i, 0) + eps)
+    b = mean_v - a * mean_i
+    support = box(sum_w)  # windows with more confidence count more
+    out = (box(a * sum_w) * guide + box(b * sum_w)) / support
+    return out, sum_w
+
+
+def row_profile(values: np.ndarray, weights: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: confidence-weighted median of `values`, then smoothed over rows (Gaussian `sigma`)
+    with the rows' summed weights; returns the profile (H,) and its smoothed support (H,)."""
+    order = np.argsort(values, axis=1)
+    v = np.take_along_axis(values, order, axis=1)
+    w = np.take_along_axis(weights, order, axis=1)
+    cum = np.cumsum(w, axis=1)
+    total = cum[:, -1]
+    median_index = np.argmax(cum >= 0.5 * total[:, None], axis=1)
+    median = v[np.arange(len(v)), median_index]
+    median[total <= 0] = 0.0
+    kernel = cv2.getGaussianKernel(int(6 * sigma) | 1, sigma).ravel()
+    support = np.convolve(total, kernel, mode='same')
+    profile = np.convolve(total * median, kernel, mode='same') / np.maximum(support, 1e-9)
+    return profile.astype(np.float32), support
+
+
+# ------------------------------------------------------------------------------ per overlap geometry
+@dataclass(frozen=True, eq=False)
+class _FlowBand:
+    """The flow-grid region of one overlap: the left and right 30 m maps and the left rays."""
+
+    start: int  # first flow-grid column (wrapped)
+    maps: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]  # left, right (x, y)
+    valid: np.ndarray  # (Hf, Wb) both cameras see it
+    rays_left: np.ndarray  # (Hf, Wb, 3) left camera rays (body frame, from its centre)
+
+
+@dataclass(frozen=True, eq=False)
+class _OutputBand:
+    """The output-grid band of one overlap: columns, transition weights, ERP rays, base maps."""
+
+    columns: np.ndarray  # (Wb,) output ERP columns
+    beta: np.ndarray  # (1, Wb) weight of the depth warp (1 inside, raised cosine to 0)
+    rays: np.ndarray  # (H, Wb, 3) body rays
+    base: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # camera -> 30 m (x, y, valid)
+
+
+@dataclass(frozen=True, eq=False)
+class BandPatch:
+    """A camera's composed band: fixed-point remap tables and validity over `columns`."""
+
+    columns: np.ndarray
+    map1: np.ndarray
+    map2: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class OverlapDepth:
+    """One overlap's estimate on the output band: inverse depth (1/m), confidence, source, counts."""
+
+    inverse_depth: np.ndarray  # (H, Wb) float32
+    confidence: np.ndarray  # (H, Wb) float32 in [0, 1]
+    source: np.ndarray  # (H, Wb) uint8 index into SOURCES
+    fast: bool = False  # the temporal blend took it at once (scene change)
+
+
+@dataclass(frozen=True, eq=False)
+class DepthResult:
+    """A depth job's output: the radius candidates, the smoothed maps and the composed bands."""
+
+    source_index: int
+    radius: RadiusResult
+    depths: dict[int, OverlapDepth]
+    patches: dict[tuple[int, int], BandPatch]  # (overlap, camera) -> composed band
+    seconds: float = 0.0  # estimation time (depth part, in the job)
+
+
+class DepthEstimator:
+    """Per-pixel band depth of a rig on an ERP grid; pickles as its recipe (rebuilt once per process)."""
+
+    def __init__(self, rig: Rig, grid: ErpGrid, overlaps: Sequence[Overlap], depth_range: tuple[float, float],
+                 params: DepthParams = DepthParams()) -> None:
+        self.rig, self.grid, self.overlaps = rig, grid, tuple(overlaps)
+        self.depth_range, self.params = (float(depth_range[0]), float(depth_range[1])), params
+        self.bands = BandParams(params.half_width_px, params.transition_px)
+        self.s_min, self.s_max = 1.0 / self.depth_range[1], 1.0 / self.depth_range[0]
+        height = max(2, round(params.flow_width * grid.height / grid.width))
+        self.flow_grid = ErpGrid(params.flow_width, height, grid.vertical_span)
+        self.flow_scale = params.flow_width / grid.width
+        self._flow_bands: dict[int, _FlowBand] = {}
+        self._output_bands: dict[int, _OutputBand] = {}
+
+    def __reduce__(self):
+        return rebuilt_depth_estimator, (self.rig, self.grid, self.overlaps, self.depth_range, self.params)
+
+    # -- cached geometry --------------------------------------------------------------------------
+    def _flow_px(self, pixels: float) -> float:
+        return scaled_px(pixels, self.flow_grid.width)
+
+    def flow_band(self, overlap: Overlap) -> _FlowBand:
+        if overlap.index not in self._flow_bands:
+            fg = self.flow_grid
+            half = self._flow_px(self.bands.half_width_px + self.params.search_margin_px)
+            columns = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
+            u, v = np.meshgrid(columns, np.arange(fg.height))
+            rays = fg.rays()[v, u]
+            maps, valid, rays_left = [], np.ones(u.shape, bool), None
+            for camera_index in (overlap.left, overlap.right):
+                camera = self.rig.cameras[camera_index]
+                points, _ = sphere_intersection(np.zeros(3), rays.reshape(-1, 3), BASE_RADIUS_M)
+                mapx, mapy, ok = project_body_points(camera, points.reshape(rays.shape))
+                maps.append((mapx, mapy))
+                valid &= ok
+                if rays_left is None:
+                    rays_left = _unit(points.reshape(rays.shape) - camera.center_body)
+            self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, rays_left)
+        return self._flow_bands[overlap.index]
+
+    def output_band(self, overlap: Overlap) -> _OutputBand:
+        if overlap.index not in self._output_bands:
+            width = self.grid.width
+            columns = band_columns(overlap.centre_column, scaled_px(self.bands.half_width_px, width), width)
+            beta = band_profile(columns, overlap.centre_column, width, self.bands).astype(np.float32)[None, :]
+            rays = self.grid.rays()[:, columns]
+            base = {c: project_body_points(self.rig.cameras[c], rays * BASE_RADIUS_M)
+                    for c in (overlap.left, overlap.right)}
+            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base)
+        return self._output_bands[overlap.index]
+
+    # -- estimation -------------------------------------------------------------------------------
+    def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float) -> OverlapDepth:
+        """This group's inverse depth on the output band of one overlap (no temporal smoothing)."""
+        p = self.params
+        fb = self.flow_band(overlap)
+        left, right = overlap.left, overlap.right
+        greys = [cv2.remap(gray(images[c]), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                 for k, c in enumerate((left, right))]
+        s_field, weight = self._left_field(greys, fb, overlap)
+        guide = greys[0].astype(np.float32) / 255.0
+        radius = max(1, round(self._flow_px(p.filter_radius_px)))
+        filtered, support = weighted_guided_filter(guide, s_field, weight, radius, p.filter_eps)
+        profile, row_support = row_profile(s_field, weight, self._flow_px(p.row_sigma_px))
+        has_row = row_support >= p.row_support
+        s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
+        prior = np.where(has_row, profile, s_fallback)[:, None]
+        trust = np.clip(support / p.min_confidence, 0, 1)
+        blended = (trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight)
+        blended = np.clip(blended, self.s_min, self.s_max).astype(np.float32)
+        source = np.where(trust >= 0.5, 0, np.where(has_row[:, None], 1, 2)).astype(np.float32)
+        return self._resample(overlap, fb, blended, trust.astype(np.float32), source, s_fallback)
+
+    def _left_field(self, greys: list[np.ndarray], fb: _FlowBand, overlap: Overlap) -> tuple[np.ndarray, np.ndarray]:
+        """Triangulated inverse depth over the left camera's flow band and its confidence."""
+        p = self.params
+        sigma = self._flow_px(8.0)
+        normed = [normalized_grey(g, sigma) for g in greys]
+        dis = cv2.DISOpticalFlow_create(FLOW_PRESETS[p.flow_preset])
+        forward = dis.calc(normed[0], normed[1], None)
+        backward = dis.calc(normed[1], normed[0], None)
+        rows, cols = np.indices(forward.shape[:2], dtype=np.float32)
+        tx, ty = cols + forward[..., 0], rows + forward[..., 1]
+        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        fb_error = np.hypot(forward[..., 0] + back[..., 0], forward[..., 1] + back[..., 1])
+        fb_conf = np.clip(1.0 - fb_error / self._flow_px(p.fb_tolerance_px), 0, 1)
+        gx = cv2.Sobel(greys[0].astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        window = (2 * max(1, round(self._flow_px(3.0))) + 1,) * 2
+        texture = np.sqrt(cv2.boxFilter(gx * gx, cv2.CV_32F, window))
+        tex_conf = np.clip((texture - p.texture_min) / (p.texture_full - p.texture_min), 0, 1)
+        inside = (tx >= 0) & (tx <= forward.shape[1] - 1) & (ty >= 0) & (ty <= forward.shape[0] - 1)
+        seen_right = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
+        fg = self.flow_grid
+        theta, phi = fg.angles(fb.start + tx.astype(np.float64), ty.astype(np.float64))
+        targets = np.stack([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)], -1)
+        c_left = self.rig.cameras[overlap.left].center_body
+        c_right = self.rig.cameras[overlap.right].center_body
+        rays_right = _unit(targets * BASE_RADIUS_M - c_right)
+        points, converge = triangulate(c_left, fb.rays_left, c_right, rays_right)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            s = 1.0 / np.linalg.norm(points, axis=-1)
+        s = np.where(converge, np.clip(s, self.s_min, self.s_max), self.s_min).astype(np.float32)
+        weight = (fb_conf * tex_conf * (fb.valid & inside & seen_right)).astype(np.float32)
+        return s, weight
+
+    def _resample(self, overlap: Overlap, fb: _FlowBand, s_left: np.ndarray, trust: np.ndarray,
+                  source: np.ndarray, s_start: float) -> OverlapDepth:
+        """The left-band field at the body ray of every output band pixel (fixed point)."""
+        ob = self.output_band(overlap)
+        c_left = self.rig.cameras[overlap.left].center_body
+        fg = self.flow_grid
+        s = np.full(ob.rays.shape[:2], s_start, np.float32)
+        for _ in range(self.params.resample_iterations):
+            seen = _unit(ob.rays / s[..., None] - c_left)
+            at_30, _ = sphere_intersection(c_left, seen.reshape(-1, 3), BASE_RADIUS_M)
+            pix = fg.pixels(at_30).reshape(s.shape + (2,))
+            mapx = np.mod(pix[..., 0] - fb.start, fg.width).astype(np.float32)
+            mapy = pix[..., 1].astype(np.float32)
+            s = cv2.remap(s_left, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        confidence = cv2.remap(trust, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=2)
+        return OverlapDepth(np.clip(s, self.s_min, self.s_max), confidence, where.astype(np.uint8))
+
+    def smoothed(self, new: OverlapDepth, accepted: np.ndarray | None) -> OverlapDepth:
+        """Temporal blend in inverse depth against the accepted map; a scene change is taken at once."""
+        if accepted is None:
+            return OverlapDepth(new.inverse_depth, new.confidence, new.source, fast=True)
+        p = self.params
+        confident = new.confidence >= p.min_confidence
+        moved = np.abs(new.inverse_depth - accepted) > p.scene_change * accepted
+        fast = bool(confident.any() and moved[confident].mean() > p.scene_change_fraction)
+        alpha = 1.0 if fast else p.smoothing
+        blended = (accepted + alpha * (new.inverse_depth - accepted)).astype(np.float32)
+        return OverlapDepth(blended, new.confidence, new.source, fast)
+
+    # -- composition ------------------------------------------------------------------------------
+    def patch(self, overlap: Overlap, camera_index: int, inverse_depth: np.ndarray) -> BandPatch:
+        """Camera `camera_index`'s band remap at the per-pixel depth, joined to its 30 m base."""
+        ob = self.output_band(overlap)
+        camera = self.rig.cameras[camera_index]
+        tx, ty, target_valid = project_body_points(camera, ob.rays / inverse_depth[..., None])
+        bx, by, base_valid = ob.base[camera_index]
+        beta = ob.beta
+        mx, my = beta * tx + (1 - beta) * bx, beta * ty + (1 - beta) * by
+        valid = np.where(beta >= 1, target_valid, target_valid & base_valid) | ((beta <= 0) & base_valid)
+        mx[~valid] = -10.0
+        my[~valid] = -10.0
+        map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        return BandPatch(ob.columns, map1, map2, valid)
+
+    def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float],
+                 accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Smoothed depth of every overlap and the composed band of both its cameras."""
+        depths, patches = {}, {}
+        for overlap in self.overlaps:
+            if images[overlap.left] is None or images[overlap.right] is None:
+                continue
+            measured = self.measure(images, overlap, radii.get(overlap.index, BASE_RADIUS_M))
+            depth = self.smoothed(measured, accepted.get(overlap.index))
+            depths[overlap.index] = depth
+            for camera in (overlap.left, overlap.right):
+                patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)
+        return depths, patches
+
+
+_DEPTH_ESTIMATORS: OrderedDict = OrderedDict()
+_KEPT = 2
+
+
+def rebuilt_depth_estimator(rig: Rig, grid: ErpGrid, overlaps, depth_range, params: DepthParams) -> DepthEstimator:
+    """The depth estimator of this recipe, built once per process (its geometry is cached in it)."""
+    key = (rig.fingerprint, grid, tuple(overlaps), depth_range, params)
+    if key not in _DEPTH_ESTIMATORS:
+        _DEPTH_ESTIMATORS[key] = DepthEstimator(rig, grid, overlaps, depth_range, params)
+        while len(_DEPTH_ESTIMATORS) > _KEPT:
+            _DEPTH_ESTIMATORS.popitem(last=False)
+    _DEPTH_ESTIMATORS.move_to_end(key)
+    return _DEPTH_ESTIMATORS[key]
+
+
+@dataclass(frozen=True)
+class DepthJob(PortableJob):
+    """Radius candidates and band depth from one group, runnable in a job process."""
+
+    estimator: StateEstimator
+    depth: DepthEstimator
+    source_index: int
+    images: tuple[np.ndarray, ...]
+    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap
+    accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
+
+    def __call__(self) -> DepthResult:
+        radius = self.estimator.radius(self.images, self.current, self.source_index)
+        start = time.perf_counter()
+        depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
+        return DepthResult(self.source_index, radius, depths, patches, time.perf_counter() - start)
+
+
+# ------------------------------------------------------------------------------ formation
+def depth_range(bank: ProjectionBank) -> tuple[float, float]:
+    return min(bank.radii), max(bank.radii)
+
+
+class DepthFormation(SeamFormation):
+    """`ours` with per-pixel depth in every overlap band (the gated mesh is replaced by it)."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams(),
+                 depth_params: DepthParams = DepthParams()) -> None:
+        super().__init__(bank, params, MethodSpec('per_overlap', adaptive_seams=True))
+        self.depth_params = depth_params
+        self.depth = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), depth_params)
+        self.depths: dict[int, OverlapDepth] = {}  # accepted per overlap
+        self._patches: dict[tuple[int, int], BandPatch] = {}
+        self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
+        self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
+        self.estimate_seconds: list[float] = []
+        self._last_depth_group: int | None = None
+
+    def state(self) -> dict:
+        return {**super().state(), 'depth_updates': dict(self.depth_updates)}
+
+    def radius_job(self, group: Group):
+        due = self._last_depth_group is None or group.index - self._last_depth_group >= self.depth_params.depth_every
+        if not due:
+            return super().radius_job(group)
+        self._last_depth_group = group.index
+        return DepthJob(self.estimator, self.depth, group.index, tuple(group.images), self.radii,
+                        {p: d.inverse_depth for p, d in self.depths.items()})
+
+    def accept(self, result, group_index: int) -> None:
+        if not isinstance(result, DepthResult):
+            super().accept(result, group_index)
+            return
+        for p, depth in result.depths.items():
+            self.depths[p] = depth
+            self.depth_updates[p] += 1
+            self.fast_updates[p] += depth.fast
+        self._patches.update(result.patches)
+        self.estimate_seconds.append(result.seconds)
+        super().accept(result.radius, group_index)  # recomposes the cameras whose radius changed
+        self._recompose({camera for _, camera in result.patches})
+
+    def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
+        """Radius bands where no depth was accepted yet, the depth bands elsewhere."""
+        radii = self.radii
+        for camera in cameras:
+            layer = compose_layer(self.bank, camera, radii, {}, self.params.bands)
+            patches = [patch for (_, c), patch in self._patches.items() if c == camera]
+            self.layers[camera] = paste_patches(layer, patches) if patches else layer
+        if cameras:
+            self._plan_warps()
+
+
+def paste_patches(layer: Layer, patches: Sequence[BandPatch]) -> Layer:
+    """A layer with composed bands written over its columns (weights kept, floored where valid)."""
+    map1, map2, valid, weight = layer.map1.copy(), layer.map2.copy(), layer.valid.copy(), layer.weight.copy()
+    for patch in patches:
+        cols = patch.columns
+        map1[:, cols], map2[:, cols], valid[:, cols] = patch.map1, patch.map2, patch.valid
+        weight[:, cols] = np.where(patch.valid, np.maximum(weight[:, cols], 1e-3), 0.0)
+    return Layer(map1, map2, valid, weight)
+
+
+class TrueDepthFormation(DepthFormation):
+    """Reference: every layer's bands projected at the scene's true depth (`set_true_depth` per group)."""
+
+    def set_true_depth(self, depth: np.ndarray) -> None:
+        """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""
+        low, high = self.depth.depth_range
+        inverse = 1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)
+        for overlap in self.bank.overlaps:
+            band = inverse[:, self.depth.output_band(overlap).columns].astype(np.float32)
+            for camera in (overlap.left, overlap.right):
+                self._patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, band)
+        self._recompose(set(range(self.n)))
+
+    def radius_job(self, group: Group):
+        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)

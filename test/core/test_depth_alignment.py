@@ -1,0 +1,133 @@
+"""Depth-aligned overlap bands (core.formation.depth_alignment) against the synthetic scenes' true depth."""
+import pickle
+
+import numpy as np
+import pytest
+
+from openpano_ros.core.formation.depth_alignment import (SOURCES, DepthEstimator, DepthFormation, DepthJob,
+                                                         DepthParams, DepthResult, depth_range)
+from openpano_ros.core.formation.methods import make_formation
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
+from openpano_ros.evaluation import scenes
+from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.evaluation.metrics import band_rows
+
+GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
+MEASURED, FALLBACK = SOURCES.index('measured'), SOURCES.index('fallback')
+NEAR_M = 12.0  # true depths up to the bank's 12 m layer are scored relative to their inverse depth
+FAR_ERROR = 0.03  # 1/m beyond: ~0.6 px of ERP misalignment at 640 columns for a 0.2 m baseline
+
+
+def first_group(rig, kind, photometric=syn.FIELD_PHOTOMETRIC):
+    return syn.load_or_render_sequence(rig, scenes.scene_config(kind), 1, photometric, grid=GRID)[0]
+
+
+@pytest.fixture(scope='module')
+def estimator(bank):
+    return DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+
+
+def seen_by_both(scene, pose, rig, overlap, rays, depth):
+    """Band pixels whose true scene point both cameras of the overlap see (not occluded for either)."""
+    points = rays * np.where(np.isfinite(depth), depth, 1e3)[..., None]
+    seen = np.ones(depth.shape, bool)
+    for camera in (rig.cameras[overlap.left], rig.cameras[overlap.right]):
+        towards = points - camera.center_body
+        distance = np.linalg.norm(towards, axis=-1)
+        directions = (towards / distance[..., None]).reshape(-1, 3) @ pose.R_world_body.T
+        _, hit = scene.trace(pose.R_world_body @ camera.center_body + pose.p_world_body, directions, pose)
+        seen &= hit.reshape(depth.shape) >= np.minimum(distance, 500.0) * 0.99
+    return seen
+
+
+@pytest.mark.parametrize('kind', ['near', 'indoor', 'low_flight'])
+def test_band_depth_matches_the_true_depth_on_textured_pixels(rig, bank, estimator, kind):
+    group = first_group(rig, kind)
+    scene = syn.SyntheticScene(scenes.scene_config(kind))
+    rows = band_rows(bank.grid, 60.0)
+    for overlap in bank.overlaps:
+        depth = estimator.measure(group.images, overlap, 4.0)
+        band = estimator.output_band(overlap)
+        true_depth = group.depth[:, band.columns]
+        truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
+        both = seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth)
+        textured = ((depth.confidence >= 0.5) & both)[rows]
+        near = (true_depth <= NEAR_M)[rows]
+        error = np.abs(depth.inverse_depth - truth)[rows]
+        relative = error[textured & near] / truth[rows][textured & near]
+        assert textured.mean() > 0.05 and relative.size > 300, (kind, overlap.index)
+        assert np.median(relative) <= 0.05, (kind, overlap.index, np.median(relative))
+        assert np.mean(relative < 0.10) > 0.6, (kind, overlap.index)  # outlines survive the filtering
+        far = error[textured & ~near]
+        if far.size > 500:  # beyond 12 m 5 % of the inverse depth is << 0.1 px of parallax: absolute there
+            assert np.median(far) <= FAR_ERROR, (kind, overlap.index, np.median(far))
+
+
+def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):
+    group = first_group(rig, 'indoor')
+    blank = [np.full_like(image, 120) for image in group.images]
+    for overlap in bank.overlaps:
+        depth = estimator.measure(blank, overlap, 4.0)
+        assert np.all(depth.source == FALLBACK), overlap.index
+        np.testing.assert_allclose(depth.inverse_depth, 0.25, rtol=1e-4)
+        source = estimator.measure(group.images, overlap, 4.0).source[band_rows(bank.grid, 60.0)]
+        assert np.mean(source == FALLBACK) < 0.05 and np.mean(source == MEASURED) > 0.5, overlap.index
+
+
+def band_change(a, b, bank):
+    """Mean |a - b| (grey levels) over the overlap bands (72 px half-band, +-60 degrees)."""
+    rows = band_rows(bank.grid, 60.0)
+    half = scaled_px(72.0, bank.grid.width)
+    cols = np.concatenate([band_columns(o.centre_column, half, bank.grid.width) for o in bank.overlaps])
+    return float(np.abs(a[np.ix_(rows, cols)].astype(np.float32) - b[np.ix_(rows, cols)]).mean())
+
+
+def still_run(formation, images, frames=8):
+    """ERPs of a still rig: the same views with fresh sensor noise every group, jobs every group."""
+    stitcher = ScheduledStitcher(formation, radius_every=1)
+    rng = np.random.default_rng(5)
+    erps = []
+    try:
+        for k in range(frames):
+            noisy = [np.clip(im + rng.normal(0, 2.0, im.shape), 0, 255).astype(np.uint8) for im in images]
+            erps.append(stitcher.process(Group(k, noisy)).erp)
+            stitcher.wait_for_jobs()
+    finally:
+        stitcher.close()
+    return formation, erps
+
+
+def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, bank):
+    images = first_group(rig, 'indoor', syn.Photometric()).images
+    depth, depth_erps = still_run(DepthFormation(bank, depth_params=DepthParams(depth_every=1)), images)
+    _, ours_erps = still_run(make_formation('ours', bank), images)
+    flicker = [band_change(a, b, bank) for a, b in zip(depth_erps[2:], depth_erps[3:])]
+    noise = [band_change(a, b, bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]
+    # the depth maps add at most 15 % to the frame-to-frame change that the sensor noise alone makes
+    assert np.mean(flicker) <= 1.15 * np.mean(noise), (flicker, noise)
+    # every overlap: the first group's (taken at once) and one per later group but the last (its job
+    # is accepted at the next group)
+    assert depth.depth_updates == {o.index: 7 for o in bank.overlaps}
+    assert depth.fast_updates == {o.index: 1 for o in bank.overlaps}
+    assert depth.state()['depth_updates'] == depth.depth_updates
+
+
+def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates(rig, bank):
+    group = first_group(rig, 'indoor')
+    formation = DepthFormation(bank)
+    job = formation.radius_job(Group(0, group.images, index=0))
+    assert isinstance(job, DepthJob) and job.portable
+    result = pickle.loads(pickle.dumps(job))()  # what a job process runs
+    assert isinstance(result, DepthResult) and result.source_index == 0
+    assert set(result.depths) == {o.index for o in bank.overlaps}
+    assert set(result.patches) == {(o.index, c) for o in bank.overlaps for c in (o.left, o.right)}
+    before = [layer.map1.copy() for layer in formation.layers]
+    formation.accept(result, 1)
+    # a camera at the body origin sees each ERP ray the same way at any depth: only the others change
+    moved = [np.linalg.norm(c.center_body) > 1e-9 for c in rig.cameras]
+    assert [not np.array_equal(b, layer.map1) for b, layer in zip(before, formation.layers)] == moved
+    # the next turns within depth_every groups are radius-only jobs
+    assert not isinstance(formation.radius_job(Group(0, group.images, index=2)), DepthJob)
+    assert isinstance(formation.radius_job(Group(0, group.images, index=5)), DepthJob)
+    assert formation.render(group.images).shape == (*bank.grid.shape, 3)
