@@ -3,10 +3,15 @@
 A group is the set of camera images sharing one identical header stamp; a stamp missing on some
 camera topic is an incomplete group, counted and left out. Camera topics come from a Kalibr
 camchain (``camN.rostopic``) or default to every image topic in the bag.
+
+A recording that was cut off (torn MCAP, truncated sqlite3, no ``metadata.yaml``) is read up to
+its last complete message (``ros.bag_recovery``), with one warning saying how much was recovered;
+a message that does not deserialize is skipped with one line naming its topic and stamp, and counted.
 """
 from __future__ import annotations
 
 import struct
+import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +21,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.core.geometry.rig import camchain_rostopics
-from openpano_ros.ros.conversions import stamp_ns
+from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
+from openpano_ros.ros.conversions import compressed_size, stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 IMU_TYPE = 'sensor_msgs/msg/Imu'
@@ -29,6 +35,7 @@ class GroupStamps:
     stamps_ns: list[int]
     topics: list[str]
     incomplete: int
+    corrupt: int = 0  # messages that did not deserialize (skipped, each reported)
 
 
 def camchain_topics(path: str | Path) -> list[str]:
@@ -36,14 +43,115 @@ def camchain_topics(path: str | Path) -> list[str]:
     return camchain_rostopics(path)
 
 
-def _open(bag: str | Path) -> AnyReader:
-    if not Path(bag).exists():
-        raise FileNotFoundError(f'bag not found: {bag}')
-    return AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+_warned: set[tuple[str, str]] = set()
 
 
-def read_group_stamps(bag: str | Path, topics: list[str] | None = None) -> GroupStamps:
-    """Group stamps of ``topics`` (default: every Image / CompressedImage topic)."""
+def warn_once(bag: str | Path, text: str) -> None:
+    """One ``warning:`` line on stderr per bag and text in this process (a bag is opened more than once)."""
+    key = (str(Path(bag).resolve()), text)
+    if key not in _warned:
+        _warned.add(key)
+        print(f'warning: {text}', file=sys.stderr, flush=True)
+
+
+class BagReader:
+    """rosbags ``AnyReader`` of a bag (its ``connections``, ``messages``, ``deserialize``, ``is2``), which
+    reads a torn or unclosed rosbag2 recording (and bare ``.mcap`` / ``.db3`` files) from its storage
+    files up to the last complete message, and ends the messages at a storage error, warning once."""
+
+    def __init__(self, bag: str | Path, warn=None) -> None:
+        self.bag = Path(bag)
+        self.warn = warn or (lambda text: warn_once(self.bag, text))
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._reader: AnyReader | RecoveredReader | None = None
+
+    def open(self) -> None:
+        if not self.bag.exists():
+            raise FileNotFoundError(f'bag not found: {self.bag}')
+        failure = 'no metadata.yaml (the recording was not closed)'
+        if self.bag.suffix == '.bag' or (self.bag / 'metadata.yaml').is_file():
+            reader = AnyReader([self.bag], default_typestore=self.typestore)
+            try:
+                reader.open()
+                self._reader = reader
+                return
+            except Exception as exc:  # rosbags' reader and storage errors, sqlite3's
+                if self.bag.suffix == '.bag' or not storage_files(self.bag):
+                    raise ValueError(f'cannot read bag {self.bag}: {exc}') from None
+                failure = f'{type(exc).__name__}: {str(exc).rstrip(".")}'
+        elif self.bag.is_file():
+            failure = None  # a bare .mcap / .db3: read front to back, warn only if torn
+        recovered = RecoveredReader(self.bag, self.typestore)
+        try:
+            recovered.open()
+        except Exception as exc:
+            recovered.close()
+            raise ValueError(f'cannot read bag {self.bag}: {failure or exc}') from None
+        got = recovered.recovery
+        if got.torn is not None or failure is not None:
+            last = format_stamp(got.last_ns) if got.last_ns is not None else 'none'
+            why = '; '.join(w for w in (failure, got.torn and f'torn: {got.torn}') if w)
+            self.warn(f'bag {self.bag}: {why}; recovered {got.messages} complete messages, '
+                      f'the last logged at {last}')
+        self._reader = recovered
+
+    @property
+    def connections(self) -> list:
+        return self._reader.connections
+
+    @property
+    def is2(self) -> bool:
+        return self._reader.is2
+
+    def messages(self, connections=None):
+        """(connection, log time ns, serialized bytes); a storage error ends them with one warning."""
+        n, last = 0, None
+        try:
+            for item in self._reader.messages(connections) if connections is not None else self._reader.messages():
+                n, last = n + 1, item[1]
+                yield item
+        except Exception as exc:  # a damaged storage file: keep what came before
+            at = format_stamp(last) if last is not None else 'none'
+            self.warn(f'bag {self.bag}: reading stopped after {n} messages (the last logged at {at}): '
+                      f'{type(exc).__name__}: {exc}')
+
+    def deserialize(self, raw, msgtype: str):
+        return self._reader.deserialize(raw, msgtype)
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+    def __enter__(self) -> BagReader:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _open(bag: str | Path) -> BagReader:
+    return BagReader(bag)
+
+
+def _corrupt(reader: BagReader, conn, log_ns: int, raw, exc: Exception) -> BagMessageError:
+    peek = _peek_stamp(raw, reader.is2)
+    return BagMessageError(conn.topic, peek if peek is not None else log_ns,
+                           f'corrupt {conn.msgtype} message ({len(raw)} bytes): {type(exc).__name__}: {exc}',
+                           recorded=peek is None)
+
+
+def _report(bag: str | Path, err: BagMessageError) -> None:
+    print(f'bag {bag}: {err} (skipped)', file=sys.stderr, flush=True)
+
+
+def read_group_stamps(bag: str | Path, topics: list[str] | None = None, on_error=None) -> GroupStamps:
+    """Group stamps of ``topics`` (default: every Image / CompressedImage topic). A message that does
+    not deserialize is counted in ``corrupt`` and passed to ``on_error(BagMessageError)`` (default: one
+    line on stderr)."""
+    on_error = on_error or (lambda err: _report(bag, err))
+    corrupt = 0
     with _open(bag) as reader:
         images = [c for c in reader.connections if c.msgtype in IMAGE_TYPES]
         wanted = sorted({c.topic for c in images}) if topics is None else list(topics)
@@ -53,10 +161,14 @@ def read_group_stamps(bag: str | Path, topics: list[str] | None = None) -> Group
         if missing:
             raise ValueError(f'bag {bag} lacks the camera image topics {missing}')
         seen: dict[int, set[str]] = defaultdict(set)
-        for conn, _, raw in reader.messages([c for c in images if c.topic in wanted]):
-            seen[stamp_ns(reader.deserialize(raw, conn.msgtype))].add(conn.topic)
+        for conn, log_ns, raw in reader.messages([c for c in images if c.topic in wanted]):
+            try:
+                seen[stamp_ns(reader.deserialize(raw, conn.msgtype))].add(conn.topic)
+            except Exception as exc:  # corrupt serialization
+                corrupt += 1
+                on_error(_corrupt(reader, conn, log_ns, raw, exc))
     complete = sorted(s for s, got in seen.items() if len(got) == len(wanted))
-    return GroupStamps(complete, wanted, len(seen) - len(complete))
+    return GroupStamps(complete, wanted, len(seen) - len(complete), corrupt)
 
 
 def read_imu(bag: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
@@ -66,8 +178,12 @@ def read_imu(bag: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
         if not conns:
             raise ValueError(f'bag {bag}: no sensor_msgs/msg/Imu topic {topic}')
         t, w = [], []
-        for conn, _, raw in reader.messages(conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for conn, log_ns, raw in reader.messages(conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # corrupt serialization
+                _report(bag, _corrupt(reader, conn, log_ns, raw, exc))
+                continue
             t.append(stamp_ns(msg) * 1e-9)
             w.append((msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z))
     order = np.argsort(t, kind='stable')
@@ -120,17 +236,22 @@ class ReadCounters:
                 'errors_by_topic': dict(self.errors_by_topic or {})}
 
 
-def open_bag(bag: str | Path) -> AnyReader:
-    """An (unopened) AnyReader of a rosbag2 folder (sqlite3 / MCAP), an ``.mcap`` or a ROS 1 ``.bag`` file."""
+def open_bag(bag: str | Path) -> BagReader:
+    """An (unopened) :class:`BagReader` of a rosbag2 folder (sqlite3 / MCAP), an ``.mcap`` / ``.db3`` or a
+    ROS 1 ``.bag`` file."""
     return _open(bag)
 
 
 def is_bag(path: str | Path) -> bool:
-    """A rosbag2 folder (metadata.yaml), a ROS 1 ``.bag`` or a bare ``.mcap`` file."""
+    """A rosbag2 folder (metadata.yaml, or none but storage files named after the folder as rosbag2
+    names them: an unclosed recording), a ROS 1 ``.bag`` or a bare ``.mcap`` / ``.db3`` file."""
     path = Path(path)
     if path.is_file():
-        return path.suffix in ('.bag', '.mcap')
-    return path.is_dir() and (path / 'metadata.yaml').is_file()
+        return path.suffix in ('.bag', '.mcap', '.db3')
+    if not path.is_dir():
+        return False
+    return (path / 'metadata.yaml').is_file() or any(
+        f.stem == path.name or f.stem.startswith(f'{path.name}_') for f in storage_files(path))
 
 
 def find_bags(folder: str | Path) -> list[Path]:
@@ -138,7 +259,7 @@ def find_bags(folder: str | Path) -> list[Path]:
     return sorted(p for p in Path(folder).iterdir() if is_bag(p))
 
 
-def resolve_camera_connections(reader: AnyReader, topics: list[str], bag: str | Path = '') -> list[list]:
+def resolve_camera_connections(reader: BagReader, topics: list[str], bag: str | Path = '') -> list[list]:
     """Connections of each camera topic (opened reader). ``<topic>/compressed`` is used when the
     bag lacks ``<topic>`` itself; a missing topic is a ValueError naming it and the bag's image topics."""
     images = [c for c in reader.connections if c.msgtype in IMAGE_TYPES]
@@ -186,20 +307,22 @@ def decode_image_msg(msg, msgtype: str) -> np.ndarray:
     return image
 
 
-def estimate_groups(reader: AnyReader, connections: list[list]) -> int:
+def estimate_groups(reader: BagReader, connections: list[list]) -> int:
     """Upper bound on the number of groups: the fewest messages of one camera topic."""
     return min(sum(c.msgcount for c in conns) for conns in connections) if connections else 0
 
 
-def iter_image_groups(reader: AnyReader, topics: list[str], connections: list[list], *,
+def iter_image_groups(reader: BagReader, topics: list[str], connections: list[list], *,
                       tolerance_ns: int = 0, max_pending: int = 10, on_error=None,
                       check=None, counters: ReadCounters | None = None, stop=None):
     """Yield :class:`BagGroup` in bag order from an opened reader, memory bounded by ``max_pending``.
 
     Messages are kept serialized-and-parsed (not decoded) until their group is complete; older
     incomplete slots are evicted (counted). ``on_error(BagMessageError)`` is called for a message
-    that does not deserialize or decode (its group is skipped); ``check(camera, image, topic)`` may
-    raise ValueError for images that do not fit the rig. ``stop()`` -> True ends the reading early.
+    that does not deserialize or decode (its group is skipped); ``check(camera, shape, topic)`` may
+    raise ValueError for images that do not fit the rig: it sees the (height, width) an Image or the
+    PNG/JPEG header declares before anything is decoded, then the decoded shape. ``stop()`` -> True
+    ends the reading early.
     """
     from openpano_ros.core.pipeline.group_sync import GroupSynchronizer
 
@@ -228,18 +351,19 @@ def iter_image_groups(reader: AnyReader, topics: list[str], connections: list[li
                 msg = reader.deserialize(raw, conn.msgtype)
                 stamp = stamp_ns(msg)
             except Exception as exc:  # corrupt or truncated serialization
-                peek = _peek_stamp(raw, reader.is2)
-                fail(BagMessageError(conn.topic, peek if peek is not None else log_ns,
-                                     f'corrupt {conn.msgtype} message ({len(raw)} bytes): '
-                                     f'{type(exc).__name__}: {exc}', recorded=peek is None), cam)
+                fail(_corrupt(reader, conn, log_ns, raw, exc), cam)
                 continue
             for synced in sync.add(cam, stamp, (conn.topic, conn.msgtype, msg)):
                 images, bad = [], False
                 for k, (topic, msgtype, item) in enumerate(synced.items):
                     try:
+                        if check is not None:  # the declared size, before decoding allocates it
+                            compressed = msgtype.endswith('CompressedImage')
+                            width, height = compressed_size(item.data) if compressed else (item.width, item.height)
+                            check(k, (int(height), int(width)), topic)
                         image = decode_image_msg(item, msgtype)
                         if check is not None:
-                            check(k, image, topic)
+                            check(k, image.shape, topic)
                     except ValueError as exc:
                         fail(BagMessageError(topic, synced.stamps_ns[k], str(exc)))
                         bad = True

@@ -109,15 +109,16 @@ def compressed_size(data: Any) -> tuple[int, int]:
     head = memoryview(data).cast('B')
     if bytes(head[:8]) == _PNG_MAGIC:
         if len(head) < 24 or bytes(head[12:16]) != b'IHDR':
-            raise ValueError(f'PNG without an IHDR header ({len(head)} bytes)')
+            raise ValueError(f'cannot decode compressed image: PNG without an IHDR header ({len(head)} bytes)')
         width, height = struct.unpack('>II', head[16:24])
         return int(width), int(height)
     if bytes(head[:2]) != b'\xff\xd8':
-        raise ValueError(f'compressed image is neither PNG nor JPEG (starts {bytes(head[:4]).hex(" ") or "empty"})')
+        start = bytes(head[:4]).hex(' ') or 'empty'
+        raise ValueError(f'cannot decode compressed image: neither PNG nor JPEG (starts {start})')
     pos = 2
     while pos + 4 <= len(head):
         if head[pos] != 0xFF:
-            raise ValueError(f'JPEG marker expected at byte {pos}')
+            raise ValueError(f'cannot decode compressed image: JPEG marker expected at byte {pos}')
         marker = head[pos + 1]
         if marker == 0xFF:  # fill byte
             pos += 1
@@ -134,7 +135,7 @@ def compressed_size(data: Any) -> tuple[int, int]:
             height, width = struct.unpack('>HH', head[pos + 5:pos + 9])
             return int(width), int(height)
         pos += 2 + length
-    raise ValueError(f'JPEG without a frame header ({len(head)} bytes)')
+    raise ValueError(f'cannot decode compressed image: JPEG without a frame header ({len(head)} bytes)')
 
 
 def decode_compressed(format: str, data: Any,  # noqa: A002 (message field name)

@@ -9,8 +9,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from openpano_ros.cli.associate import load_navigation, write_nav_csv
 from openpano_ros.cli.export import DatasetExporter, dump_json
 from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
@@ -138,8 +136,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
             sampler = PowerSampler(channel).start()
         start = progress.start = time.monotonic()
 
-        def check(camera: int, image: np.ndarray, topic: str) -> None:
-            rig.cameras[camera].check_image_shape(image.shape, topic)
+        def check(camera: int, shape: tuple[int, ...], topic: str) -> None:  # declared, then decoded
+            rig.cameras[camera].check_image_shape(shape, topic)
 
         feed = GroupFeed(bag, topics, settings, check, errors, counters, stop.event, args.max_groups)
         run = ReplayRun(pipeline.scheduler, sink, feed, stop.event, progress, errors, exporter is not None)
