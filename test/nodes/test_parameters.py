@@ -1,0 +1,79 @@
+"""`ros2 param list / get / describe` through the parameter services, for every node: every
+parameter has a value and a type, restart-only ones are read_only, numeric ranges are declared."""
+import sys
+from pathlib import Path
+
+import pytest
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
+from rclpy.node import Node
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from graph_helpers import Graph, overrides, small_setup  # noqa: E402
+
+from openpano_ros.core.pipeline.settings import SETTINGS  # noqa: E402
+from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
+from openpano_ros.ros.nodes.nav_bridge import NavBridge  # noqa: E402
+from openpano_ros.ros.nodes.stitcher import Stitcher  # noqa: E402
+
+
+@pytest.fixture(scope='module')
+def small(tmp_path_factory):
+    return small_setup(tmp_path_factory, 2)
+
+
+def _call(graph, client, request):
+    assert client.wait_for_service(timeout_sec=30)
+    future = client.call_async(request)
+    assert graph.wait_for(future.done, 30)
+    return future.result()
+
+
+def _dump(graph, probe, name):
+    """What `ros2 param dump` reads: list, then get and describe every name."""
+    names = _call(graph, probe.create_client(ListParameters, f'/{name}/list_parameters'),
+                  ListParameters.Request()).result.names
+    values = _call(graph, probe.create_client(GetParameters, f'/{name}/get_parameters'),
+                   GetParameters.Request(names=names)).values
+    descriptors = _call(graph, probe.create_client(DescribeParameters, f'/{name}/describe_parameters'),
+                        DescribeParameters.Request(names=names)).descriptors
+    return list(names), values, descriptors
+
+
+@pytest.mark.parametrize('kind', ['stitcher', 'camera_group', 'nav_bridge'])
+def test_list_get_and_describe_cover_every_parameter(small, kind, tmp_path):
+    graph = Graph()
+    try:
+        if kind == 'stitcher':
+            node = Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+                calib=small['calib'], method='fixed_feather', erp_width=160, erp_height=80, job_runner='thread')))
+        elif kind == 'camera_group':
+            node = CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+                calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=2, rate_hz=0.0,
+                max_groups=1)))
+        else:
+            node = NavBridge(context=graph.ctx, parameter_overrides=overrides(dict(
+                mavlink_url=str(tmp_path / 'none.tlog'))))
+        graph.add(node)
+        probe = graph.add(Node('param_probe', context=graph.ctx))
+        graph.start()
+        names, values, descriptors = _dump(graph, probe, kind)
+        declared = set(node.p)
+        assert declared <= set(names) and len(declared) > 10
+        by_name = dict(zip(names, zip(values, descriptors)))
+        for name in declared:
+            value, descriptor = by_name[name]
+            assert value.type != ParameterType.PARAMETER_NOT_SET, name
+            assert descriptor.description, name
+        if kind == 'stitcher':
+            for name, setting in SETTINGS.items():
+                value, descriptor = by_name[name]
+                assert descriptor.read_only == (not setting.runtime), name
+                if setting.low is not None and setting.kind is int:
+                    assert descriptor.integer_range[0].from_value == setting.low, name
+                if setting.low is not None and setting.kind is float:
+                    assert descriptor.floating_point_range[0].to_value == setting.high, name
+            value, _ = by_name['image_topics']
+            assert value.type == ParameterType.PARAMETER_STRING_ARRAY and list(value.string_array_value) == []
+    finally:
+        graph.close()
