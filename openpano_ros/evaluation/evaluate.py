@@ -148,7 +148,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
     for result_name, (method, formation_params) in runs.items():
         pipeline = evaluation_pipeline(bank, 'depth' if method == TRUE_DEPTH else method, formation_params)
         if method == TRUE_DEPTH:
-            pipeline.routing.swap(TrueDepthFormation(bank, pipeline.params))
+            pipeline.routing.swap(TrueDepthFormation(bank, pipeline.formation_params))
         stitcher = pipeline.scheduler
         result = MethodResult(result_name)
         try:
