@@ -62,8 +62,37 @@ def test_compressed_png_is_lossless_and_jpeg_close():
     np.testing.assert_array_equal(conv.decode_compressed('png', png.tobytes()), rgb)
     out = conv.decode_compressed('rgb8; jpeg compressed bgr8', conv.encode_jpeg(rgb, 95))
     assert out.shape == rgb.shape and np.abs(out.astype(int) - rgb).mean() < 4
-    with pytest.raises(ValueError, match='cannot decode'):
+    with pytest.raises(ValueError, match='cannot decode compressed image: neither PNG nor JPEG'):
         conv.decode_compressed('jpeg', b'not an image')
+    with pytest.raises(ValueError, match='cannot decode compressed image'):  # a valid header, no scan data
+        jpeg = conv.encode_jpeg(rgb, 95)
+        conv.decode_compressed('jpeg', jpeg[:jpeg.find(b'\xff\xda')])
+
+
+def _declare(encoded: bytes, width: int, height: int) -> bytes:
+    """The PNG (IHDR) or JPEG (SOF0) bytes with the header's size replaced."""
+    data = bytearray(encoded)
+    if data.startswith(b'\x89PNG'):
+        data[16:24] = width.to_bytes(4, 'big') + height.to_bytes(4, 'big')
+    else:
+        sof = data.find(b'\xff\xc0')
+        data[sof + 5:sof + 9] = height.to_bytes(2, 'big') + width.to_bytes(2, 'big')
+    return bytes(data)
+
+
+def test_header_sizes_are_read_and_checked_before_decoding():
+    rgb = _rgb(24, 40)
+    png = cv2.imencode('.png', rgb)[1].tobytes()
+    jpeg = conv.encode_jpeg(rgb)
+    assert conv.compressed_size(png) == (40, 24) and conv.compressed_size(jpeg) == (40, 24)
+    for data in (png, jpeg):
+        assert conv.decode_compressed('x', data, max_size=(40, 24)).shape == (24, 40, 3)
+        with pytest.raises(ValueError, match='declares 40x24, expected at most 39x24'):
+            conv.decode_compressed('x', data, max_size=(39, 24))
+        with pytest.raises(ValueError, match=f'declares 20000x20000, expected at most {conv.MAX_DECODE_SIDE}x'):
+            conv.decode_compressed('x', _declare(data, 20000, 20000))
+        with pytest.raises(ValueError, match='declares 0x24'):
+            conv.decode_compressed('x', _declare(data, 0, 24))
 
 
 def test_field_functions_work_without_ros():
@@ -118,6 +147,50 @@ def test_serialized_compressed_matches_rclpy_both_ways():
     fields = conv.parse_compressed(serialization.serialize_message(msg))
     assert (fields.stamp, fields.format) == (42, msg.format)
     assert np.abs(conv.decode_compressed(fields.format, fields.data).astype(int) - rgb).mean() < 4
+
+
+@pytest.mark.parametrize('options', [b'\x00\x00', b'\x00\x03', b'\x01\x02'])
+def test_any_cdr_options_bytes_parse(options):
+    """XTypes keeps the end padding in the options bytes: ``00 01 00 03`` is plain little-endian CDR."""
+    rgb = _rgb(3, 5)
+    image = conv.serialize_image(rgb, 1_700_000_000_123_456_789, 'cam0')
+    fields = conv.parse_image(image[:2] + options + image[4:] + b'\0' * options[1])
+    assert (fields.stamp, fields.frame_id, fields.height, fields.width) == (1_700_000_000_123_456_789, 'cam0', 3, 5)
+    np.testing.assert_array_equal(conv.msg_to_image(fields), rgb)
+    jpeg = conv.serialize_compressed(rgb, 7, 'cam1')
+    assert conv.parse_compressed(jpeg[:2] + options + jpeg[4:]).stamp == 7
+
+
+def test_big_endian_cdr_parses():
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    msg = ts.deserialize_cdr(conv.serialize_image(_rgb(2, 3), 5_000_000_001, 'c'), 'sensor_msgs/msg/Image')
+    fields = conv.parse_image(bytes(ts.serialize_cdr(msg, 'sensor_msgs/msg/Image', little_endian=False)))
+    assert (fields.stamp, fields.height, fields.width, fields.step) == (5_000_000_001, 2, 3, 9)
+
+
+def test_serializers_match_rosbags_byte_for_byte():
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    k = np.array([[500.0, 0, 320], [0, 501.0, 240], [0, 0, 1]])
+    cases = {
+        'sensor_msgs/msg/CameraInfo': conv.serialize_camera_info(conv.pinhole_info_fields(640, 480, k), 12, 's0'),
+        'geometry_msgs/msg/PoseStamped': conv.serialize_pose_stamped(13, 'map', (1.5, -2, 3), (0, 0, 0.6, 0.8)),
+        'sensor_msgs/msg/NavSatFix': conv.serialize_nav_sat_fix(14, 'body', 2, 1, (47.5, 8.25, 401.0),
+                                                                [4.0, 0, 0, 0, 4.0, 0, 0, 0, 9.0], 2),
+    }
+    for msgtype, raw in cases.items():
+        msg = ts.deserialize_cdr(raw, msgtype)
+        assert bytes(ts.serialize_cdr(msg, msgtype)) == raw, msgtype
+    info = ts.deserialize_cdr(cases['sensor_msgs/msg/CameraInfo'], 'sensor_msgs/msg/CameraInfo')
+    assert (info.width, info.height, info.distortion_model, info.header.frame_id) == (640, 480, 'plumb_bob', 's0')
+    np.testing.assert_array_equal(info.k, k.ravel())
+    assert list(info.p) == [500, 0, 320, 0, 0, 501, 240, 0, 0, 0, 1, 0] and list(info.d) == [0] * 5
+    pose = ts.deserialize_cdr(cases['geometry_msgs/msg/PoseStamped'], 'geometry_msgs/msg/PoseStamped')
+    assert (pose.pose.position.y, pose.pose.orientation.w, pose.header.stamp.nanosec) == (-2, 0.8, 13)
+    fix = ts.deserialize_cdr(cases['sensor_msgs/msg/NavSatFix'], 'sensor_msgs/msg/NavSatFix')
+    assert (fix.status.status, fix.status.service, fix.latitude, fix.altitude) == (2, 1, 47.5, 401.0)
+    assert fix.position_covariance[8] == 9.0 and fix.position_covariance_type == 2
 
 
 def test_malformed_serialized_messages_raise():
