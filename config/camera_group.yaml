@@ -6,6 +6,7 @@ camera_group:
     source: "synthetic"                       # image source: 'synthetic' (built-in synthetic rig), 'folder', 'v4l2' or 'bag'
     rate_hz: 20.0                             # group rate (Hz); 0 publishes as fast as possible (unpaced)
     calib: ""                                 # Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)
+    hardware_id: ""                           # hardware_id of the diagnostics; empty = the camchain file name
     folder: ""                                # image folder ('folder' source): cam0..cam3 subfolders or <key>_cam<i>.png files
     devices: ["/dev/video0", "/dev/video1", "/dev/video2", "/dev/video3"]  # V4L2 devices in camera order ('v4l2' source)
     v4l2_fourcc: ""                           # V4L2 pixel format to request, e.g. 'MJPG'; empty = driver default

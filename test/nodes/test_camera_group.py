@@ -332,3 +332,32 @@ def test_stitcher_publishes_tf_static(small):
             np.testing.assert_allclose([q.x, q.y, q.z, q.w], frame.quaternion_xyzw, atol=1e-12)
     finally:
         graph.close()
+
+
+def test_diagnostics_name_the_node_and_warn_on_late_ticks(small):
+    """diagnostic_updater conventions: '<node>: <task>', hardware_id from the camchain, WARN while
+    the source cannot keep the rate (late ticks), OK while it can."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    def run(rate_hz):
+        graph = Graph()
+        statuses = []
+        try:
+            probe = graph.add(Node('diag_probe', context=graph.ctx))
+            probe.create_subscription(DiagnosticArray, '/diagnostics', lambda m: statuses.extend(m.status),
+                                      qos('reliable', 100))
+            graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+                calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=N_GROUPS,
+                rate_hz=rate_hz, loop=True))))
+            graph.start()
+            assert graph.wait_for(lambda: len(statuses) >= 3, 30)
+            return statuses
+        finally:
+            graph.close()
+
+    fast = run(2000.0)  # a tick every 0.5 ms: the source is late all the time
+    assert all(s.name == '/camera_group: camera groups' for s in fast)
+    assert fast[-1].hardware_id == Path(small['calib']).name
+    assert fast[-1].level == b'\x01' and 'late ticks' in fast[-1].message
+    slow = run(5.0)
+    assert slow[-1].level == b'\x00'

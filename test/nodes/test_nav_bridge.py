@@ -250,3 +250,30 @@ def test_fit_clock_from_image_clock_imu(tmp_path):
     assert np.abs(pos - syn.position_enu(t_nav)).max() < 0.01
     diag = {kv.key: kv.value for kv in got['diag'][-1].status[0].values}
     assert diag['clock_mode'] == 'fit' and abs(float(diag['clock_b']) - flight.b) < 2e-3
+
+
+def test_diagnostics_are_named_after_the_node(tmp_path):
+    ctx = rclpy.Context()
+    ctx.init()
+    executor = SingleThreadedExecutor(context=ctx)
+    node = probe = None
+    names = []
+    try:
+        node = NavBridge(context=ctx, parameter_overrides=[Parameter('mavlink_url', value=str(tmp_path / 'x.tlog')),
+                                                           Parameter('diagnostics_period_s', value=0.1)])
+        probe = rclpy.create_node('diag_probe', context=ctx)
+        probe.create_subscription(DiagnosticArray, '/diagnostics', lambda m: names.extend(s.name for s in m.status),
+                                  QoSProfile(depth=100))
+        executor.add_node(node)
+        executor.add_node(probe)
+        end = time.monotonic() + 30
+        while not names and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        assert names and names[0] == '/nav_bridge: navigation'
+    finally:
+        for n in (probe, node):
+            if n is not None:
+                executor.remove_node(n)
+                n.destroy_node()
+        executor.shutdown()
+        ctx.try_shutdown()

@@ -43,6 +43,7 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'source': ('synthetic', "image source: 'synthetic' (built-in synthetic rig), 'folder', 'v4l2' or 'bag'"),
     'rate_hz': (20.0, 'group rate (Hz); 0 publishes as fast as possible (unpaced)'),
     'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
+    'hardware_id': ('', 'hardware_id of the diagnostics; empty = the camchain file name'),
     'folder': ('', "image folder ('folder' source): cam0..cam3 subfolders or <key>_cam<i>.png files"),
     'devices': (['/dev/video0', '/dev/video1', '/dev/video2', '/dev/video3'],
                 "V4L2 devices in camera order ('v4l2' source)"),
@@ -138,6 +139,7 @@ class CameraGroup(Node):
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._publish_loop, name='camera_group', daemon=True)
         self._thread.start()
+        self._losses_reported = 0
         self.create_timer(1.0, self._publish_diagnostics)
 
     def _make_source(self, progress) -> camera_sources.Source:
@@ -241,9 +243,18 @@ class CameraGroup(Node):
         for key in ('incomplete', 'bad'):
             if hasattr(self.source, key):
                 values[f'bag_{key}'] = getattr(self.source, key)
-        status = DiagnosticStatus(name='openpano_ros: camera_group', hardware_id='openpano_ros',
-                                  level=DiagnosticStatus.ERROR if self.error else DiagnosticStatus.OK,
-                                  message=self.error or f'{self.published} groups', values=key_values(values))
+        lost = values['late_ticks'] + values.get('dropped_groups', 0) + values.get('bag_incomplete', 0) + \
+            values.get('bag_bad', 0)
+        new_losses, self._losses_reported = lost - self._losses_reported, lost
+        if self.error:
+            level, message = DiagnosticStatus.ERROR, self.error
+        elif new_losses:
+            level, message = DiagnosticStatus.WARN, f'{new_losses} late ticks or lost groups in the last period'
+        else:
+            level, message = DiagnosticStatus.OK, f'{self.published} groups'
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: camera groups',
+                                  hardware_id=self.p['hardware_id'] or os.path.basename(self.calib),
+                                  level=level, message=message, values=key_values(values))
         self.diag_pub.publish(diagnostic_array(self, status))
 
     def destroy_node(self) -> None:

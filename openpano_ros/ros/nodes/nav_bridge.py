@@ -244,7 +244,7 @@ class NavBridge(Node):
         level = DiagnosticStatus.OK if g.status == OK and g.fix_status == OK \
             else DiagnosticStatus.WARN
         self.status_pub.publish(DiagnosticStatus(
-            level=level, name='nav_bridge: group', message=g.status,
+            level=level, name=f'{self.get_fully_qualified_name()}: group', message=g.status,
             hardware_id=self.p['mavlink_url'], values=key_values({
                 'status': g.status, 'fix_status': g.fix_status, 'group_stamp': g.stamp_ns,
                 'nav_stamp_prev': g.nav_stamp_prev_ns, 'nav_stamp_next': g.nav_stamp_next_ns,
@@ -295,7 +295,7 @@ class NavBridge(Node):
             level, message = DiagnosticStatus.WARN, self._outside_warning
         else:
             level, message = DiagnosticStatus.OK, 'ok'
-        status = DiagnosticStatus(level=level, name='nav_bridge', message=message,
+        status = DiagnosticStatus(level=level, name=f'{self.get_fully_qualified_name()}: navigation', message=message,
                                   hardware_id=self.p['mavlink_url'], values=key_values(values))
         self.diag_pub.publish(diagnostic_array(self, status))
 
