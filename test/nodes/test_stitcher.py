@@ -367,3 +367,35 @@ def test_startup_objects_are_frozen_once_when_warm(small, monkeypatch):
     monkeypatch.setattr(stitcher_module, 'freeze_startup_objects', lambda: calls.append(len(calls)))
     _, _, stitcher = _run_pipeline(small, {}, {})
     assert stitcher.published == 12 and calls == [0]
+
+
+def test_diagnostics_levels_follow_the_output(small):
+    """OK while rendering keeps up; ERROR once input arrives but nothing is output for
+    error_no_output_s (a render that hangs); WARN for the slow outputs after it; the status is
+    named after the node and carries the camchain as hardware_id."""
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
+            job_runner='thread') | SMALL_ERP)))
+        cams = FakeCameras(graph, small, rate_hz=10.0)
+        graph.start()
+        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
+        cams.start()
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 30)
+        d = diag_values(got['diag'][-1])
+        assert d['_name'] == '/stitcher: ERP output' and got['diag'][-1].status[0].hardware_id == 'camchain_small.yaml'
+        formation = stitcher.routing.formation
+        release = threading.Event()
+        render = formation.render
+        formation.render = lambda images: (release.wait(30), render(images))[1]
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and 'no output' in d['_message'], 30)
+        release.set()
+        formation.render = render
+        assert _wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 0, 30)
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
