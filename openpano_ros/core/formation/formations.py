@@ -8,9 +8,10 @@ formation accepts them on the render side.
 from __future__ import annotations
 
 import copy
+import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import cv2
@@ -26,7 +27,10 @@ from openpano_ros.core.formation.overlap_bands import BandParams, compose_layer
 from openpano_ros.core.formation.partial_warp import PartialWarp, margin_needed, needed_masks
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 from openpano_ros.core.formation.radius_selection import RadiusCandidate, RadiusParams, RadiusSelector, pooled_candidate
+from openpano_ros.core.formation.render_budget import (REUSE_SEAMS, SKIP_MARGIN_STRIPS, SKIP_WIDE_SEAM, BudgetParams,
+                                                        RenderBudget)
 from openpano_ros.core.formation.render_threads import parallel_map
+from openpano_ros.core.formation.stage_times import StageTimes
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.scheduler import Group
 from openpano_ros.core.formation.seams import SeamParams, SeamTracker, seam_cost
@@ -49,6 +53,7 @@ class FormationParams:
     radius: RadiusParams = field(default_factory=RadiusParams)
     mesh: MeshParams = field(default_factory=MeshParams)
     render_threads: int = 2  # threads one render may use (core.render_threads; same output)
+    budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over deadline (core.render_budget)
 
     def __post_init__(self) -> None:
         if self.render_threads < 1:
@@ -59,6 +64,7 @@ class FormationParams:
 class ExposureResult:
     source_index: int
     log_gains: np.ndarray | None
+    cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
 
 
 def unit_gain(gain: np.ndarray) -> bool:
@@ -91,6 +97,7 @@ class RadiusResult:
     source_index: int
     candidates: dict[int, RadiusCandidate]
     meshes: dict[int, tuple[float, MeshResult]]
+    cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
 
 
 class StateEstimator:
@@ -159,9 +166,17 @@ class StateJob(PortableJob):
     current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (radius jobs)
 
     def __call__(self) -> RadiusResult | ExposureResult:
+        start = time.thread_time()
         if self.kind == 'radius':
-            return self.estimator.radius(self.images, self.current, self.source_index)
-        return self.estimator.exposure(self.images, self.source_index)
+            result = self.estimator.radius(self.images, self.current, self.source_index)
+        else:
+            result = self.estimator.exposure(self.images, self.source_index)
+        return replace(result, cpu_s=time.thread_time() - start)
+
+
+def record_job(times: StageTimes, result) -> None:
+    """The CPU time of an accepted estimation update, by kind."""
+    times.job('radius' if isinstance(result, RadiusResult) else 'exposure', result.cpu_s)
 
 
 @dataclass(frozen=True)
@@ -214,12 +229,20 @@ class FeatherFormation:
         self.exposure = ExposureState(StateEstimator(bank, params))
         self.last_render: RenderRecord | None = None
         self.events: list[AcceptEvent] = []  # a fixed radius never switches
+        self.stage_times = StageTimes()
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        layers = self.feather.warp_all(images)
-        apply_gains(layers, self.exposure.gains)
+        times = self.stage_times
+        times.begin()
+        with times.stage('warp'):
+            layers = self.feather.warp_all(images)
+        with times.stage('gains'):
+            apply_gains(layers, self.exposure.gains)
         self.last_render = RenderRecord(layers, self.layers, {}, None)
-        return self.feather.blend(layers)
+        with times.stage('blend'):
+            erp = self.feather.blend(layers)
+        times.end()
+        return erp
 
     def radius_job(self, group: Group):
         return None
@@ -232,7 +255,9 @@ class FeatherFormation:
 
     def accept(self, result, group_index: int) -> None:
         if isinstance(result, ExposureResult):
-            self.exposure.accept(result)
+            with self.stage_times.stage('accept'):
+                self.exposure.accept(result)
+            record_job(self.stage_times, result)
 
     def state(self) -> dict:
         """Accepted state for diagnostics: radius per overlap (m) and gains per camera."""
@@ -261,6 +286,10 @@ class SeamFormation:
         self._plan_warps()
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_render: RenderRecord | None = None  # warped buffers are reused, written where read
+        self.stage_times = StageTimes()
+        self.budget = RenderBudget(params.budget)
+        self._renders = 0
+        self._strip_warped: dict[tuple[int, int], int] = {}  # margin strip -> render that last warped it
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -292,6 +321,7 @@ class SeamFormation:
                                      self.fusion.read_margin)
         self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, cores)]
         self._margin_warps = {key: PartialWarp(self.layers[key[1]], mask) for key, mask in strips.items()}
+        self._strip_warped = {}
 
     # -- jobs (worker thread) ---------------------------------------------------------------------
     def radius_job(self, group: Group) -> StateJob | None:
@@ -307,6 +337,11 @@ class SeamFormation:
 
     # -- acceptance (render thread) ---------------------------------------------------------------
     def accept(self, result, group_index: int) -> None:
+        with self.stage_times.stage('accept'):
+            self._accept(result, group_index)
+        record_job(self.stage_times, result)
+
+    def _accept(self, result, group_index: int) -> None:
         if isinstance(result, ExposureResult):
             self.exposure.accept(result)
             return
@@ -339,18 +374,42 @@ class SeamFormation:
             warp.warp(image, out)
         return buffers
 
-    def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict) -> None:
-        """The margin strips the fusion reads because a seam came near its band edge."""
+    def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict,
+                      skip_recent: bool = False) -> None:
+        """The margin strips the fusion reads because a seam came near its band edge; with
+        `skip_recent` (degraded) not those warped within the last stale_strip_renders renders."""
         width, margin = self.bank.grid.width, self.fusion.read_margin
-        for (p, camera), warp in self._margin_warps.items():
+        stale = self.params.budget.stale_strip_renders
+        for key, warp in self._margin_warps.items():
+            p, camera = key
             if margin_needed(self.bank.overlaps[p], camera, seams[p].columns, width, self._band, margin):
+                if skip_recent and self._renders - self._strip_warped.get(key, -stale - 1) <= stale:
+                    self.budget.strips_skipped += 1
+                    continue
                 warp.warp(images[camera], warped[camera])
+                self._strip_warped[key] = self._renders
 
-    def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains):
+    def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains, adaptive: bool | None = None,
+              reuse: bool = False):
+        """The overlap's next seam path (`reuse`: its last path when still within the cost bound)."""
         left, right = overlap.left, overlap.right
         gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
+        if reuse:
+            path = tracker.reuse(warped[left], warped[right], layers[left].valid, layers[right].valid,
+                                 self.params.budget.seam_reuse_cost, gain_left, gain_right)
+            if path is not None:
+                return path
         return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                              self.spec.adaptive_seams, gain_left, gain_right)
+                              self.spec.adaptive_seams if adaptive is None else adaptive, gain_left, gain_right)
+
+    def _timed_seam(self, overlap, warped, gains, adaptive: bool, reuse: bool):
+        """_seam on a render thread, its pieces added to the render's stage details."""
+        tracker = self.trackers[overlap.index]
+        tracker.timings = {}
+        path = self._seam(tracker, overlap, warped, self.layers, gains, adaptive, reuse)
+        for name, seconds in tracker.timings.items():
+            self.stage_times.add(f'seams.{name}', seconds)
+        return path
 
     def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
         """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005."""
@@ -371,16 +430,36 @@ class SeamFormation:
                 self._plan_warps()
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """The group's ERP; the stages are timed (stage_times) and, over the budget's deadline, the
+        optional work is dropped in the order of core.formation.render_budget."""
         if len(images) != self.n:
             raise ValueError(f'expected {self.n} images, got {len(images)}')
-        warped = self._warp(images)
+        times, steps = self.stage_times, self.budget.steps()
+        times.begin()
+        with times.stage('warp'):
+            warped = self._warp(images)
         gains = self.exposure.gains
         if self._mesh_trials:
-            self._try_meshes(images, warped, gains)
-        paths = parallel_map(lambda o: self._seam(self.trackers[o.index], o, warped, self.layers, gains),
-                             self.bank.overlaps, self.params.render_threads)
+            with times.stage('mesh'):
+                self._try_meshes(images, warped, gains)
+        adaptive = self.spec.adaptive_seams and SKIP_WIDE_SEAM not in steps
+        if self.spec.adaptive_seams and not adaptive:
+            self.budget.wide_tries_skipped += len(self.bank.overlaps)
+        reuse = REUSE_SEAMS in steps
+        with times.stage('seams'):
+            paths = parallel_map(lambda o: self._timed_seam(o, warped, gains, adaptive, reuse), self.bank.overlaps,
+                                 self.params.render_threads)
+        if reuse:
+            self.budget.seams_reused += sum(np.isnan(path.objective) for path in paths)
         seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
-        self._warp_margins(images, warped, seams)
+        with times.stage('margin_strips'):
+            self._warp_margins(images, warped, seams, SKIP_MARGIN_STRIPS in steps)
         self.last_render = RenderRecord(warped, tuple(self.layers), seams, gains)
-        return self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
-                           [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
+        start = time.perf_counter()
+        erp = self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
+                          [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
+        times.add('low_band', self.fusion.low_band_s)
+        times.add('fusion', time.perf_counter() - start - self.fusion.low_band_s)
+        self._renders += 1
+        self.budget.observe(times.end(), steps)
+        return erp

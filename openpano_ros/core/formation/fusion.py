@@ -39,6 +39,7 @@ same result). One instance keeps its buffers, so it serves one caller at a time.
 """
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
@@ -678,6 +679,7 @@ class TwoBandFusion:
         self._low = [_LowBand(height, width, channels, params) for _ in range(n_cameras)]
         self._out = np.empty((height, width, channels), np.uint8)
         self._radius = _zone_radius(params)
+        self.low_band_s = 0.0
 
     @property
     def read_margin(self) -> int:
@@ -741,8 +743,10 @@ class TwoBandFusion:
         sampler = self._low[0]
         needed = _needed_low_columns(spans, n, width, sampler.scale, sampler.w, self._radius + 1,
                                      sampler.pad)
+        started = time.perf_counter()
         lows = tuple(parallel_map(lambda i: self._low[i].compute(layers_t[i], valids[i], needed[i]),
                                   range(n), self.threads))
+        self.low_band_s = time.perf_counter() - started  # the last call's low bands (core.formation.stage_times)
         target = self._out if out is None else out
         write = weights_out is not None
         weights_out = weights_out if write else np.zeros((2, n, 1, 1), np.float32)

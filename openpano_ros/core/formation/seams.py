@@ -39,6 +39,7 @@ temporal term.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 
 import cv2
@@ -322,6 +323,8 @@ class SeamTracker:
         self._narrow = min(params.half_width, limit)
         self._candidates = tuple(sorted({min(b, limit) for b in params.adaptive_half_widths}))
         self._previous: np.ndarray | None = None  # absolute columns (H,)
+        self._found: SeamPath | None = None  # the last path a search found (reuse compares with its cost)
+        self.timings: dict[str, float] = {}  # seconds of the last update: extract, gains, cost, narrow/wide_try
 
     @classmethod
     def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> 'SeamTracker':
@@ -348,15 +351,52 @@ class SeamTracker:
         Optional exposure gains (scalar or RGB) are applied to the band copies before the cost.
         """
         half = self.band_half_width(adaptive)
-        c = self.centre_column
+        start = time.perf_counter()
+        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, 0, half, gain_left, gain_right)
+        self.timings['cost'] = time.perf_counter() - start - self.timings['extract'] - self.timings['gains']
+        return self.update_from_cost(cost, adaptive)
+
+    def _band_cost(self, layer_left, layer_right, valid_left, valid_right, shift: int, half: int, gain_left,
+                   gain_right) -> np.ndarray:
+        """Image cost of the band of half-width `half` centred `shift` columns right of the overlap centre."""
+        start = time.perf_counter()
+        c = self.centre_column + shift
         band_a = extract_band(layer_left, c, half)
         band_b = extract_band(layer_right, c, half)
+        extracted = time.perf_counter()
         if gain_left is not None:
             band_a = _apply_gain(band_a, gain_left)
         if gain_right is not None:
             band_b = _apply_gain(band_b, gain_right)
+        gained = time.perf_counter()
         both = extract_band(valid_left, c, half) & extract_band(valid_right, c, half)
-        return self.update_from_cost(seam_cost(band_a, band_b, both, self.params), adaptive)
+        self.timings = {'extract': extracted - start + time.perf_counter() - gained, 'gains': gained - extracted}
+        return seam_cost(band_a, band_b, both, self.params)
+
+    def reuse(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
+              valid_right: np.ndarray, bound: float, gain_left=None, gain_right=None) -> SeamPath | None:
+        """The previous path again, without a search, if its mean robust image cost on these layers is
+        at most `bound` above the cost it was found with; else None. The cost is computed on the
+        columns the path spans plus the reach of the cost filters (the same values as on the full
+        band), so the check costs a fraction of a search."""
+        found, previous = self._found, self._previous
+        if found is None or previous is None or previous.shape[0] != layer_left.shape[0]:
+            return None
+        start = time.perf_counter()
+        rounded = rounded_column(self.centre_column)
+        offsets = np.mod(previous - rounded + self.width // 2, self.width) - self.width // 2
+        p = self.params
+        reach = max(p.max_radius_x, _gaussian_ksize(p.smooth_sigma) // 2) + 2
+        lo, hi = int(offsets.min()) - reach, int(offsets.max()) + reach
+        half = min((hi - lo + 1) // 2, (self.width - 1) // 2)
+        shift = (lo + hi) // 2
+        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, shift, half, gain_left, gain_right)
+        columns = np.clip(offsets - (shift - half), 0, cost.shape[1] - 1)
+        value = robust_path_cost(cost, columns, p.robust_percentile)
+        self.timings['reuse_check'] = time.perf_counter() - start
+        if value > found.cost + bound:
+            return None
+        return SeamPath(previous, found.half_width, value)
 
     def update_from_cost(self, cost: np.ndarray, adaptive: bool = True) -> SeamPath:
         """Next seam from the image cost of the band of half-width `band_half_width(adaptive)`."""
@@ -370,24 +410,28 @@ class SeamTracker:
             self._previous = None
             best = self._solve(cost, half, adaptive)
         self._previous = best.columns
+        self._found = best
         return best
 
     def _solve(self, cost: np.ndarray, half: int, adaptive: bool) -> SeamPath | None:
         rounded = rounded_column(self.centre_column)
         fraction = self.centre_column - rounded
         chosen: SeamPath | None = None
-        for b in self._half_widths(adaptive):  # increasing half-width
+        widths = self._half_widths(adaptive)
+        for b in widths:  # increasing half-width
+            start_try = time.perf_counter()
             sub = cost[:, half - b:half + b + 1]
             start = rounded - b
             prev = None
             if self._previous is not None:
                 prev = np.mod(self._previous - start + self.width // 2, self.width) - self.width // 2
             offsets, objective = solve_seam(sub, b + fraction, b, self.params, prev)
-            if offsets is None:
-                continue
-            path = SeamPath(np.mod(offsets + start, self.width).astype(np.int32), b,
-                            robust_path_cost(sub, offsets, self.params.robust_percentile), objective)
-            if chosen is None or path.cost <= chosen.cost - self.params.adaptive_min_gain:
+            path = None if offsets is None else SeamPath(
+                np.mod(offsets + start, self.width).astype(np.int32), b,
+                robust_path_cost(sub, offsets, self.params.robust_percentile), objective)
+            name = 'wide_try' if len(widths) > 1 and b == widths[-1] else 'narrow_try'
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - start_try
+            if path is not None and (chosen is None or path.cost <= chosen.cost - self.params.adaptive_min_gain):
                 chosen = path
         return chosen
 

@@ -124,6 +124,11 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       choices=JOB_RUNNERS),
     S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
       'output does not depend on it)', low=1, high=64),
+    S('deadline_ms', 45.0, 'render budget (ms): after a render over it the next renders drop optional work in '
+      'order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; '
+      'core.formation.render_budget); 0 = never degrade', low=0.0, high=10000.0),
+    S('seam_reuse_cost', 0.02, 'degraded renders keep a seam path while its mean robust cost is at most this much '
+      'above the cost it was found with', low=0.0, high=10.0),
     S('late_after_s', 0.1, 'an output later than this after its group was complete counts as late (s)',
       low=0.0, high=3600.0),
     S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),
