@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from openpano_ros.core.navigation.mavlink_records import euler_to_quat, ned_frd_to_enu_flu
+from openpano_ros.core.navigation.enu_frames import euler_to_quat, ned_frd_to_enu_flu
 
 LAT0, LON0, ALT0 = 47.3977, 8.5456, 488.0
 EARTH_R = 6378137.0

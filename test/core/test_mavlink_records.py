@@ -13,9 +13,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.core.navigation.mavlink_records import (  # noqa: E402
-    LiveReader, NavCollector, euler_to_quat, frd_to_flu, iter_tlog, ned_frd_to_enu_flu,
-    ned_to_enu, read_dataflash, read_log, read_tlog, ReadStats)
+from openpano_ros.core.navigation.enu_frames import (  # noqa: E402
+    euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu)
+from openpano_ros.core.navigation.mavlink_logs import (  # noqa: E402
+    LiveReader, iter_tlog, read_dataflash, read_log, read_tlog)
+from openpano_ros.core.navigation.mavlink_records import NavCollector, ReadStats  # noqa: E402
 
 
 def _yaw(q):

@@ -1,12 +1,9 @@
 """Flight-controller and GNSS records from MAVLink links and logs, in ROS conventions (ROS-free).
 
-Sources
-    * live links through pymavlink: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT``,
-      ``tcpin:HOST:PORT`` or a serial device (``/dev/ttyACM0``) with a baud rate;
-    * telemetry logs ``.tlog``: every packet is preceded by the host's receive time as an 8-byte
-      big-endian count of microseconds since the UNIX epoch;
-    * ArduPilot DataFlash logs ``.bin`` through pymavlink's DFReader (ATT, XKQ/NKQ, XKF1/NKF1, POS,
-      GPS, IMU; best effort).
+Sources (core.navigation.mavlink_logs): live links, ``.tlog`` telemetry logs and ArduPilot
+DataFlash ``.bin`` logs, each feeding a :class:`NavCollector`. This module is longer than most
+(~470 lines) because the collector's one handler per message kind and the plausibility checks
+belong with the records they fill.
 
 Messages: ATTITUDE_QUATERNION (preferred over ATTITUDE), LOCAL_POSITION_NED (GLOBAL_POSITION_INT
 in a local tangent plane about its first sample when no local position exists), GPS_RAW_INT
@@ -32,7 +29,7 @@ is off by more than 1 %, a latitude/longitude out of range, or a position (local
 with a fix) implying more than 150 m/s from the previous record of its stream are rejected and
 counted by reason (a jump is accepted as the new track after 3 mutually consistent records).
 
-Frames: MAVLink uses a local NED world frame and an FRD (forward-right-down) body frame; records
+Frames (core.navigation.enu_frames): MAVLink uses a local NED world frame and an FRD (forward-right-down) body frame; records
 are converted to ROS REP 103: positions ENU ``(x, y, z) = (east, north, up) = (y_ned, x_ned,
 -z_ned)``, attitude as the FLU (forward-left-up) body orientation in ENU,
 ``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu``, quaternions ``(x, y, z, w)``; gyroscope rates
@@ -44,19 +41,15 @@ Garbage bytes, truncated frames, CRC failures and unknown messages are skipped a
 from __future__ import annotations
 
 import math
-import os
-import struct
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-_MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
+from openpano_ros.core.navigation.enu_frames import euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu
+
 _UNIX_USEC_MIN = 10**15  # time_usec above this (~31.7 years) is a UNIX time, not a boot time
-_HOST_JUMP_MAX_S = 86400.0  # a tlog stamp further than this from the last good one is not a stamp
-_LIVE_PREFIXES = ('udpin:', 'udpout:', 'udp:', 'tcp:', 'tcpin:')
 _EARTH_RADIUS_M = 6378137.0
 TIME_SOURCES = ('auto', 'boot', 'host')
 ENVELOPE_WINDOW_S = 1.0  # boot-time window of one lower-envelope point
@@ -66,45 +59,6 @@ MAX_QUAT_NORM_ERROR = 0.01
 MAX_SPEED_M_S = 150.0
 _JUMP_CONFIRM = 3  # consistent records after a jump that make it the new track
 REJECT_REASONS = ('nonfinite', 'position', 'quaternion', 'latlon', 'speed')
-
-_Q_ENU_NED = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
-_Q_FRD_FLU = np.array([1.0, 0.0, 0.0, 0.0])
-
-
-def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Hamilton product of (x, y, z, w) quaternions, broadcasting over leading axes."""
-    x1, y1, z1, w1 = np.moveaxis(np.asarray(q1, float), -1, 0)
-    x2, y2, z2, w2 = np.moveaxis(np.asarray(q2, float), -1, 0)
-    return np.stack([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                     w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], axis=-1)
-
-
-def ned_frd_to_enu_flu(q_ned_frd_xyzw: np.ndarray) -> np.ndarray:
-    """Attitude of the FRD body in NED -> attitude of the FLU body in ENU, (x, y, z, w), w >= 0."""
-    q = quat_multiply(quat_multiply(_Q_ENU_NED, q_ned_frd_xyzw), _Q_FRD_FLU)
-    q = q * np.where(q[..., 3:] < 0, -1.0, 1.0)  # w >= 0
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Aeronautical Z-Y-X Euler angles (rad) -> (x, y, z, w) quaternion of the same frames."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
-
-
-def ned_to_enu(x_ned: float, y_ned: float, z_ned: float) -> tuple[float, float, float]:
-    """NED vector -> ENU vector."""
-    return y_ned, x_ned, -z_ned
-
-
-def frd_to_flu(x: float, y: float, z: float) -> tuple[float, float, float]:
-    """FRD body vector -> FLU body vector."""
-    return x, -y, -z
 
 
 @dataclass
@@ -510,139 +464,5 @@ def _sender(m: Any) -> Any:
 
 
 # --------------------------------------------------------------------- tlog framing
-def _frame_length(data: bytes, i: int) -> int:
-    """Length of the MAVLink frame starting with the magic byte at ``data[i]``."""
-    if data[i] == _MAGIC_V1:
-        return 8 + data[i + 1]
-    signed = i + 2 < len(data) and data[i + 2] & 0x01
-    return 12 + data[i + 1] + (13 if signed else 0)
 
 
-def _msg_id(data: bytes, i: int) -> int:
-    if data[i] == _MAGIC_V1:
-        return data[i + 5]
-    return data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-
-
-def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
-    """Yield ``(host_time_s, message)`` from tlog bytes, resynchronising over bad bytes.
-
-    A record is accepted where 8 bytes of a plausible host stamp are followed by a MAVLink magic
-    byte and a frame whose CRC checks; anything else advances one byte (counted as garbage or as a
-    CRC error), and a frame running past the end of the data counts as truncated.
-    """
-    parser = mavlink.MAVLink(None)
-    last_host: float | None = None
-    i, n = 0, len(data)
-    while i + 9 < n:
-        j = i + 8
-        host = struct.unpack_from('>Q', data, i)[0] * 1e-6
-        plausible = last_host is None or abs(host - last_host) <= _HOST_JUMP_MAX_S
-        if data[j] not in (_MAGIC_V1, _MAGIC_V2) or not plausible or j + 10 > n:
-            stats.garbage_bytes += 1
-            i += 1
-            continue
-        length = _frame_length(data, j)
-        if j + length > n:
-            stats.truncated += 1
-            stats.garbage_bytes += n - i
-            return
-        if _msg_id(data, j) not in mavlink.mavlink_map:
-            stats.unknown += 1  # skipped whole; only a decoded frame vouches for its stamp
-            i = j + length
-            continue
-        try:
-            msg = parser.decode(bytearray(data[j:j + length]))
-        except (mavlink.MAVError, struct.error, ValueError):
-            stats.crc_errors += 1
-            i += 1
-            continue
-        last_host, i = host, j + length
-        yield host, msg
-    stats.garbage_bytes += max(0, n - i)
-
-
-def read_tlog(path: str, time_source: str = 'auto') -> NavRecords:
-    """Read a telemetry log; raises FileNotFoundError naming the file when it is missing."""
-    with open(path, 'rb') as f:
-        data = f.read()
-    collector = NavCollector(time_source)
-    for host, msg in iter_tlog(data, collector.stats):
-        collector.add(msg, host)
-    return collector.records()
-
-
-def read_dataflash(path: str) -> NavRecords:
-    """Read an ArduPilot DataFlash ``.bin`` log (stamps are TimeUS boot time)."""
-    from pymavlink import DFReader
-
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f'DataFlash log not found: {path}')
-    collector = NavCollector('boot')
-    try:
-        log = DFReader.DFReader_binary(path, zero_time_base=False)
-        while (m := log.recv_msg()) is not None:
-            collector.add_dataflash(m)
-    except Exception as exc:  # DFReader raises anything on a corrupt log; keep what was read
-        collector.stats.truncated += 1
-        if not collector.stats.messages:
-            raise ValueError(f'unreadable DataFlash log {path}: {exc}') from exc
-    return collector.records()
-
-
-def read_log(path: str, time_source: str = 'auto') -> NavRecords:
-    """Read a ``.bin`` DataFlash log or (any other name) a tlog."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f'MAVLink log not found: {path}')
-    if path.lower().endswith('.bin'):
-        return read_dataflash(path)
-    return read_tlog(path, time_source)
-
-
-def is_live_url(url: str) -> bool:
-    """True for a network link or a character device; False for a log file path."""
-    if url.startswith(_LIVE_PREFIXES) or url.startswith('/dev/'):
-        return True
-    return os.path.exists(url) and not os.path.isfile(url)
-
-
-class LiveReader:
-    """Non-blocking reader of a live MAVLink link feeding a :class:`NavCollector`."""
-
-    def __init__(self, url: str, baud: int = 115200, time_source: str = 'auto',
-                 clock: Callable[[], float] | None = None) -> None:
-        from pymavlink import mavutil
-        import time
-
-        self.url = url
-        self.collector = NavCollector(time_source)
-        self._clock = clock or time.time
-        try:
-            self._link = mavutil.mavlink_connection(url, baud=baud, robust_parsing=True)
-        except Exception as exc:  # pymavlink raises bare OSError/SerialException/...
-            raise OSError(f'cannot open MAVLink link {url}: {exc}') from exc
-
-    def poll(self, max_messages: int = 2000) -> int:
-        """Read what is waiting (at most ``max_messages``); return how many messages were read."""
-        stats = self.collector.stats
-        count = 0
-        for count in range(1, max_messages + 1):
-            try:
-                msg = self._link.recv_match(blocking=False)
-            except Exception:  # a corrupt stream must not stop the reader
-                stats.garbage_bytes += 1
-                continue
-            if msg is None:
-                return count - 1
-            if msg.get_type() == 'BAD_DATA':
-                if 'crc' in str(getattr(msg, 'reason', '')).lower():
-                    stats.crc_errors += 1
-                else:
-                    stats.garbage_bytes += len(getattr(msg, 'data', b'')) or 1
-                continue
-            self.collector.add(msg, self._clock())
-        return count
-
-    def close(self) -> None:
-        """Close the link."""
-        self._link.close()

@@ -43,7 +43,8 @@ from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
 from openpano_ros.core.navigation.clock_map import SessionClocks
-from openpano_ros.core.navigation.mavlink_records import LiveReader, NavCollector, NavRecords, is_live_url, read_log
+from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords
+from openpano_ros.core.navigation.mavlink_logs import LiveReader, is_live_url, read_log
 from openpano_ros.core.navigation.pose_association import OK, OUTSIDE, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import NODE_OPTIONS, all_outside_message, clock_from_options
 from openpano_ros.ros.conversions import stamp_ns
