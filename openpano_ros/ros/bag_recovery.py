@@ -9,11 +9,11 @@ import shutil
 import sqlite3
 import struct
 import tempfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 from rosbags.interfaces import Connection, ConnectionExtRosbag2, MessageDefinition, MessageDefinitionFormat
+from rosbags.rosbag2.storage_mcap import decompress
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 MAX_CHUNK_BYTES = 1 << 31  # a larger declared chunk is taken for a corrupt length
@@ -28,21 +28,11 @@ class Recovery:
     torn: str | None = None
 
 
-def _decompress(data: bytes, compression: str, size: int) -> bytes:
-    if compression == '':
-        return data
+def _chunk_records(data: bytes, compression: str, size: int, crc: int) -> bytes:
+    """A chunk's records, decompressed (rosbags' codecs) and checked against size and CRC."""
     if size > MAX_CHUNK_BYTES:
         raise ValueError(f'chunk declares {size} uncompressed bytes')
-    if compression == 'zstd':
-        try:
-            from compression import zstd  # Python >= 3.14
-        except ImportError:
-            from backports import zstd  # a rosbags dependency before 3.14
-        return zstd.decompress(data)
-    if compression == 'lz4':
-        import lz4.frame  # a rosbags dependency
-        return lz4.frame.decompress(data)
-    raise ValueError(f'unknown chunk compression {compression!r}')
+    return decompress(data, compression, size, crc)
 
 
 class _Fields:
@@ -124,9 +114,7 @@ class McapScan:
                     try:
                         compression = fields.string()
                         packed = fields.take(fields.unpack('Q')[0])
-                        records = _decompress(bytes(packed), compression, usize)
-                        if crc and zlib.crc32(records) != crc:
-                            raise ValueError('CRC mismatch')
+                        records = _chunk_records(bytes(packed), compression, usize, crc)
                         inner = list(_records(memoryview(records)))
                     except Exception as exc:  # a damaged chunk: the file is unusable from here
                         recovery.torn = f'chunk at byte {pos} is damaged ({exc})'

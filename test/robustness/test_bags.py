@@ -27,8 +27,8 @@ from openpano_ros.cli.main import main  # noqa: E402
 from openpano_ros.ros import bag_io  # noqa: E402
 from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
 
-mcap_reader = pytest.importorskip('mcap.reader')
-from mcap.stream_reader import StreamReader  # noqa: E402
+mcap_reader = pytest.importorskip('mcap.reader')  # the mcap package: the second reader of every MCAP here
+StreamReader = pytest.importorskip('mcap.stream_reader').StreamReader
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
