@@ -9,6 +9,12 @@ import pytest
 from openpano_ros.cli.main import main
 
 
+def header(table: str) -> list[str]:
+    """Column names after the first (the method)."""
+    line = next(line for line in table.splitlines() if line.startswith('| Method'))
+    return [c.strip() for c in line.strip('|').split('|')][1:]
+
+
 def rows(table: str) -> dict[str, list[str]]:
     out = {}
     for line in table.splitlines():
@@ -31,17 +37,21 @@ def evaluated(tmp_path_factory):
 def test_quality_table_shows_ours_best_and_its_gain_over_fixed_radius(evaluated):
     table = (evaluated / 'quality_near.md').read_text()
     r = rows(table)
+    reference = r.pop('True depth (reference)')  # each layer projected at the scene's true depth
     assert set(r) == {'Fixed Feather', 'Fixed Radius', 'Ours'}
-    akaze_med, akaze_p90, true_med, true_p90 = 0, 1, 4, 5
+    index = header(table).index
+    akaze_med, akaze_p90, true_med, true_p90 = index('AKAZE Med.'), index('AKAZE P90'), index('True Med.'), index('True P90')
     for col in (akaze_med, akaze_p90, true_med, true_p90):
         values = {name: float(cells[col]) for name, cells in r.items()}
         assert values['Ours'] <= min(values.values()) + 1e-9, (col, values)
+    assert float(reference[true_p90]) < float(r['Ours'][true_p90]) / 5  # what the true geometry reaches
     # the 30 m layers are the same for Fixed Feather and Fixed Radius: identical geometry
     assert r['Fixed Feather'][:2] == r['Fixed Radius'][:2]
-    gain = r['Ours'][-1]  # true geometry vs fixed_radius, e.g. "-52.1 % / -59.3 %"
+    gain = r['Ours'][index('True vs fixed_radius')]  # e.g. "-52.1 % / -59.3 %"
     med, p90 = (float(x) for x in re.findall(r'([+-]\d+\.\d) %', gain))
     assert med < -30 and p90 < -30
-    assert float(r['Ours'][7]) < float(r['Fixed Radius'][7])  # radius closer to the true depth
+    depth = index('Depth err. (1/m)')
+    assert float(r['Ours'][depth]) < float(r['Fixed Radius'][depth])  # radius closer to the true depth
 
 
 def test_style_and_temporal_tables(evaluated):

@@ -12,7 +12,7 @@ from openpano_ros.core.formation.radius_selection import RadiusParams
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
                                          SyntheticScene, load_or_render_sequence)
-from openpano_ros.evaluation.evaluate import evaluate_synthetic
+from openpano_ros.evaluation.experiments import evaluate_synthetic
 
 GRID = ErpGrid(640, 320)
 
