@@ -40,8 +40,8 @@ def test_quality_table_shows_ours_best_and_its_gain_over_fixed_radius(evaluated)
     reference = r.pop('True depth (reference)')  # each layer projected at the scene's true depth
     assert set(r) == {'Fixed Feather', 'Fixed Radius', 'Ours'}
     index = header(table).index
-    akaze_med, akaze_p90, true_med, true_p90 = index('AKAZE Med.'), index('AKAZE P90'), index('True Med.'), index('True P90')
-    for col in (akaze_med, akaze_p90, true_med, true_p90):
+    true_p90 = index('True P90')
+    for col in (index('AKAZE Med.'), index('AKAZE P90'), index('True Med.'), true_p90):
         values = {name: float(cells[col]) for name, cells in r.items()}
         assert values['Ours'] <= min(values.values()) + 1e-9, (col, values)
     assert float(reference[true_p90]) < float(r['Ours'][true_p90]) / 5  # what the true geometry reaches
