@@ -31,7 +31,8 @@ counted by reason (a jump is accepted as the new track after 3 mutually consiste
 
 Frames (core.navigation.enu_frames): MAVLink uses a local NED world frame and an FRD
 (forward-right-down) body frame; records are converted to ROS REP 103: positions ENU
-``(x, y, z) = (east, north, up) = (y_ned, x_ned, -z_ned)``, attitude as the FLU (forward-left-up) body orientation in ENU,
+``(x, y, z) = (east, north, up) = (y_ned, x_ned, -z_ned)``, attitude as the FLU (forward-left-up)
+body orientation in ENU,
 ``q_enu_flu = q_enu_ned * q_ned_frd * q_frd_flu``, quaternions ``(x, y, z, w)``; gyroscope rates
 in FLU ``(p, -q, -r)`` rad/s (RAW_IMU taken as mrad/s, the ArduPilot convention).
 
