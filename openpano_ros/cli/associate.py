@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     nav = associate_groups(groups.stamps_ns, records, clocks, args.max_gap, args.gnss_max_gap)
     write_nav_csv(args.out, nav)
     print(f'{len(nav)} groups from {len(groups.topics)} camera topics '
-          f'({groups.incomplete} incomplete skipped) -> {args.out}')
+          f'({groups.incomplete} incomplete, {groups.corrupt} corrupt messages skipped) -> {args.out}')
     print(clocks.describe())
     print('pose:', dict(Counter(g.status for g in nav)),
           'fix:', dict(Counter(g.fix_status for g in nav)))

@@ -293,6 +293,7 @@ def test_associate_skips_a_corrupt_message_with_its_topic_and_stamp(tmp_path, ca
                  '--out', str(tmp_path / 'nav.csv')]) == 0
     out, err = capsys.readouterr()
     assert err.count(f'{TOPICS[1]} at stamp {format_stamp(stamps[4])}') == 1 and 'Traceback' not in err
+    assert '11 groups from 4 camera topics (1 incomplete, 1 corrupt messages skipped)' in out
     assert len((tmp_path / 'nav.csv').read_text().splitlines()) == 1 + 11
 
 
