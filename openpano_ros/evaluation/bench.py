@@ -1,26 +1,41 @@
 """`openpano bench`: projection-bank build time, per-group latency of each method with the state
-worker running, the Fixed Feather standalone render, the external baselines (`core.baselines`)
-composing the same 30 m layers in the same run with their latency ratio to `ours`, how latency
-grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed rate (output rate,
-drops, latency)."""
+worker running and its per-stage breakdown (core.formation.stage_times, with the node's input
+conversion and ERP serialization), the Fixed Feather standalone render, the external baselines
+(`core.baselines`) composing the same 30 m layers in the same run with their latency ratio to
+`ours`, how latency grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed
+rate (output rate, drops, latency, breakdown and the render budget's degradation counters).
+
+Input: the synthetic scene rendered through the rig of `--calib` (default), or the first
+`--groups` complete groups of a recorded bag (`--bag`, camera topics from the camchain), looped
+and restamped to the wall clock."""
 from __future__ import annotations
 
 import argparse
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from openpano_ros.core.formation.feather import FixedFeather
+from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import METHODS
+from openpano_ros.core.formation.render_budget import budget_params
+from openpano_ros.core.formation.stage_times import format_breakdown
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, Group, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
+from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
-from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, Photometric, SceneConfig, load_or_render_sequence
+from openpano_ros.ros import conversions
+from openpano_ros.ros.topics import camera_topics
+
+PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'none': Photometric()}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,8 +44,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help='Kalibr camchain (default: the config\'s, else the installed rig)')
     parser.add_argument('--config', help='stitcher params file (every stitcher parameter; default: the table)')
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
+    parser.add_argument('--bag', default=None, help='recorded bag as the camera input (camera topics from the '
+                                                    'camchain; else the synthetic scene through the rig)')
     parser.add_argument('--scene', default='near', choices=['near', 'far'])
-    parser.add_argument('--groups', type=int, default=20, help='distinct synthetic groups (cycled)')
+    parser.add_argument('--photometric', default='field', choices=list(PHOTOMETRY),
+                        help='synthetic camera gains, vignetting and noise (as camera_group publishes them)')
+    parser.add_argument('--groups', type=int, default=20, help='distinct input groups (cycled)')
     parser.add_argument('--renders', type=int, default=60, help='unpaced groups per method')
     parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours'],
                         help='methods for the paced run (none to skip)')
@@ -52,18 +71,119 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+@dataclass
+class BenchInput:
+    """Camera groups (uint8 RGB, cycled) and each image serialized as the stitcher receives it."""
+
+    description: str
+    groups: list  # objects with .stamp_ns and .images
+    raw: list[list[bytes]]
+    compressed: bool
+
+
+def serialized(groups, encoding: str, compressed: bool) -> list[list[bytes]]:
+    """Each group's images as sensor_msgs Image of `encoding` (or JPEG CompressedImage) CDR bytes."""
+    if compressed:
+        return [[conversions.serialize_compressed(im, 0, f'cam{i}') for i, im in enumerate(g.images)] for g in groups]
+    return [[conversions.serialize_image(im, 0, f'cam{i}', encoding) for i, im in enumerate(g.images)]
+            for g in groups]
+
+
+def convert(raw: Sequence[bytes], compressed: bool) -> list[np.ndarray]:
+    """The stitcher's input conversion of one group's serialized images (ros.nodes.stitcher._image)."""
+    images = []
+    for data in raw:
+        if compressed:
+            fields = conversions.parse_compressed(data)
+            image = conversions.decode_compressed(fields.format, fields.data)
+        else:
+            image = conversions.msg_to_image(conversions.parse_image(data))
+        images.append(np.ascontiguousarray(np.repeat(image[:, :, None], 3, axis=2)) if image.ndim == 2 else image)
+    return images
+
+
+def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()) -> tuple[list, str, bool]:
+    """The first `count` complete groups of a bag on the rig's camera topics (ros.topics: the
+    camchain's rostopic entries unless `topics`), with camera 0's encoding and whether it is compressed."""
+    from openpano_ros.ros import bag_io
+    topics = camera_topics(rig, topics)
+    reader = bag_io.open_bag(bag)
+    try:
+        reader.open()
+    except Exception as exc:
+        raise ValueError(f'cannot read bag {bag}: {exc}') from None
+    errors: list[str] = []
+    try:
+        connections = bag_io.resolve_camera_connections(reader, topics, bag)
+        _, _, first = next(reader.messages(connections[0]))
+        msg = reader.deserialize(first, connections[0][0].msgtype)
+        compressed = connections[0][0].msgtype.endswith('CompressedImage')
+        encoding = 'rgb8' if compressed else msg.encoding
+        groups = []
+        for group in bag_io.iter_image_groups(reader, topics, connections, on_error=lambda e: errors.append(str(e)),
+                                              check=lambda k, image, topic: rig.cameras[k].check_image_shape(
+                                                  image.shape, topic)):
+            groups.append(group)
+            if len(groups) >= count:
+                break
+    finally:
+        reader.close()
+    if not groups:
+        raise ValueError(f'bag {bag}: no complete image group on {", ".join(topics)}'
+                         + (f' ({len(errors)} unusable messages, first: {errors[0]})' if errors else ''))
+    if encoding not in conversions.OUTPUT_ENCODINGS:
+        encoding = 'rgb8'  # decoded by the reader; sent as rgb8
+    return groups, encoding, compressed
+
+
+def load_input(args: argparse.Namespace, rig: Rig) -> BenchInput:
+    if args.bag:
+        groups, encoding, compressed = bag_groups(args.bag, rig, args.groups)
+        what = f'{len(groups)} groups of bag {args.bag} ({"JPEG" if compressed else encoding})'
+    else:
+        groups = load_or_render_sequence(rig, SceneConfig(kind=args.scene), args.groups, PHOTOMETRY[args.photometric])
+        encoding, compressed = 'rgb8', False
+        what = f'{len(groups)} synthetic {args.scene}-field groups (photometric {args.photometric})'
+    size = groups[0].images[0].shape
+    return BenchInput(f'{what} of {len(rig)} x {size[1]}x{size[0]} RGB, cycled', groups,
+                      serialized(groups, encoding, compressed), compressed)
+
+
 def percentiles_ms(values: Sequence[float]) -> tuple[float, float]:
     return float(np.median(values) * 1e3), float(np.percentile(values, 95) * 1e3)
 
 
-def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int) -> list[float]:
-    """Per-group time from hand-over to finished ERP, worker thread running."""
+def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int, node: NodeStages | None = None) -> list[float]:
+    """Per-group time from hand-over to finished ERP, worker thread running; with `node`, each
+    group's images come from its serialized messages and the node's stages are timed."""
     latencies = []
     for k in range(count):
-        source = groups[k % len(groups)]
-        output = stitcher.process(Group(source.stamp_ns + k, source.images))
+        images = groups[k % len(groups)].images if node is None else node.images(k)
+        output = stitcher.process(Group(time.time_ns(), images))
         latencies.append(output.latency_s)
+        if node is not None:
+            node.published(output)
     return latencies
+
+
+class NodeStages:
+    """The node's work around a render, timed into the formation's stage records: the input
+    conversion of the group's serialized images and the serialization of the ERP for publishing."""
+
+    def __init__(self, bench_input: BenchInput, stage_times) -> None:
+        self.input, self.times, self._conversion = bench_input, stage_times, 0.0
+
+    def images(self, k: int) -> list[np.ndarray]:
+        start = time.perf_counter()
+        images = convert(self.input.raw[k % len(self.input.raw)], self.input.compressed)
+        self._conversion = time.perf_counter() - start
+        return images
+
+    def published(self, output) -> None:
+        start = time.perf_counter()
+        conversions.serialize_image(output.erp, output.group.stamp_ns, 'pano_body')
+        self.times.add_to_last('publish', time.perf_counter() - start)
+        self.times.add_to_last('input', self._conversion)
 
 
 def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, warmup: float = 10.0) -> dict:
@@ -82,8 +202,7 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, 
                 time.sleep(delay)
             if k == n_warm:
                 window['start'] = time.monotonic()
-            source = groups[k % len(groups)]
-            stitcher.submit(Group(source.stamp_ns + k, source.images))
+            stitcher.submit(Group(time.time_ns(), groups[k % len(groups)].images))  # restamped to the wall clock
         window['end'] = time.monotonic()
         done.set()
 
@@ -115,13 +234,40 @@ def parse_size(text: str) -> ErpGrid:
     return ErpGrid(width, height)
 
 
+def bench_pipeline(settings: dict, bank: ProjectionBank, name: str, job_runner: str):
+    """The stitcher of `settings` with `name` and `job_runner`, its render budget from the settings."""
+    return assemble({**settings, 'method': name, 'job_runner': job_runner}, rig=bank.rig, bank=bank,
+                    formation_params=FormationParams(budget=budget_params(settings)))
+
+
+def formation_report(pipeline) -> tuple[dict, dict]:
+    """The stage breakdown (median, P95 ms) and the render budget's counters of a pipeline's formation."""
+    formation = pipeline.routing.formation
+    budget = getattr(formation, 'budget', None)  # seam formations degrade; fixed_feather has nothing to drop
+    return formation.stage_times.summary(), budget.counters() if budget is not None else {}
+
+
 def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
-                   job_runner: str = 'thread') -> tuple[float, float]:
-    pipeline = assemble({**settings, 'method': name, 'job_runner': job_runner}, rig=bank.rig, bank=bank)
+                   job_runner: str = 'thread', bench_input: BenchInput | None = None):
+    """Median / P95 latency ms, and with `bench_input` (the node's conversion and serialization
+    timed around each render) also the breakdown and budget counters."""
+    pipeline = bench_pipeline(settings, bank, name, job_runner)
     try:
-        return percentiles_ms(unpaced_latencies(pipeline.scheduler, groups, count))
+        stages = None if bench_input is None else NodeStages(bench_input, pipeline.routing.formation.stage_times)
+        latency = percentiles_ms(unpaced_latencies(pipeline.scheduler, groups, count, stages))
+        return latency if bench_input is None else (latency, *formation_report(pipeline))
     finally:
         pipeline.close()
+
+
+def print_breakdown(summary: dict, counters: dict, indent: str = '    ') -> None:
+    print(f'{indent}stages (median / P95 over the renders; `seams.*` are thread times inside `seams`, narrow/wide_try '
+          f'the 72 / 120 px tries at W = 1280; input and publish are the node\'s conversion and ERP serialization, '
+          f'outside the render total; job.* CPU per estimation update):')
+    for line in format_breakdown(summary, indent):
+        print(line)
+    if counters:
+        print(f'{indent}render budget: ' + ', '.join(f'{k} {v}' for k, v in counters.items()))
 
 
 def render_ms(render, groups, count: int) -> tuple[float, float]:
@@ -179,23 +325,31 @@ def size_scaling(settings: dict, rig, groups, methods, sizes, renders: int,
 def run(args: argparse.Namespace) -> int:
     settings = resolve({**(read_params_file(args.config) if args.config else {}),
                         **({'calib': args.calib} if args.calib else {}), 'radius_every': args.radius_every}, 'bench')
-    _, rig = load_rig(settings)
+    calib, rig = load_rig(settings)
     grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
     start = time.perf_counter()
     bank = ProjectionBank(rig, grid)
-    print(f'projection bank: {len(rig)} cameras x {len(bank.radii)} radii at {grid.width}x{grid.height} '
+    print(f'rig {calib}; projection bank: {len(rig)} cameras x {len(bank.radii)} radii at {grid.width}x{grid.height} '
           f'built in {time.perf_counter() - start:.2f} s')
-    groups = load_or_render_sequence(rig, SceneConfig(kind=args.scene), args.groups)
+    bench_input = load_input(args, rig)
+    groups = bench_input.groups
     size = groups[0].images[0].shape
-    print(f'input: {len(groups)} synthetic {args.scene}-field groups of {len(rig)} x {size[1]}x{size[0]} RGB')
-    print(f'\nper-group latency, unpaced, state jobs running ({args.job_runners[0]}, {args.renders} groups):')
+    print(f'input: {bench_input.description}; deadline_ms {settings["deadline_ms"]:g}')
+    print(f'\nper-group latency, unpaced, state jobs running ({args.job_runners[0]}, {args.renders} groups, the '
+          f'node\'s input conversion and ERP serialization timed around each):')
     baseline = None
     medians: dict[str, float] = {}
+    breakdowns = {}
     for name in args.methods:
-        median, p95 = method_latency(settings, bank, name, groups, args.renders, args.job_runners[0])
+        (median, p95), summary, counters = method_latency(settings, bank, name, groups, args.renders,
+                                                          args.job_runners[0], bench_input)
         baseline = baseline or median
         medians[name] = median
+        breakdowns[name] = summary, counters
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
+    for name, (summary, counters) in breakdowns.items():
+        print(f'\n  {name} breakdown, unpaced:')
+        print_breakdown(summary, counters)
     if args.feather_renders:
         median, p95 = feather_render_ms(bank, groups, args.feather_renders)
         print(f'\nFixed Feather standalone render ({args.feather_renders} renders, {grid.width}x{grid.height} from '
@@ -216,9 +370,10 @@ def run(args: argparse.Namespace) -> int:
                                  args.job_runners[0]):
             print(line)
     for name, runner in ((n, r) for n in args.paced or [] for r in args.job_runners):
-        pipeline = assemble({**settings, 'method': name, 'job_runner': runner}, rig=rig, bank=bank)
+        pipeline = bench_pipeline(settings, bank, name, runner)
         try:
             stats = paced_run(pipeline.scheduler, groups, args.rate, args.seconds, args.warmup)
+            summary, counters = formation_report(pipeline)
         finally:
             pipeline.close()
         print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}, '
@@ -226,4 +381,5 @@ def run(args: argparse.Namespace) -> int:
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
               f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
               f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')
+        print_breakdown(summary, counters)
     return 0

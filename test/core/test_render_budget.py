@@ -5,7 +5,6 @@ import pytest
 
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
-from openpano_ros.core.formation.seams import SeamPath
 from openpano_ros.core.formation.render_budget import (REUSE_SEAMS, SKIP_MARGIN_STRIPS, SKIP_WIDE_SEAM, STEPS,
                                                         BudgetParams, RenderBudget, budget_params)
 from openpano_ros.core.pipeline.scheduler import Group
@@ -37,7 +36,7 @@ def test_levels_rise_per_render_over_the_deadline_and_fall_after_calm_renders():
 
 def test_settings_give_the_budget():
     params = budget_params(resolve({'deadline_ms': 30.0}))
-    assert params == BudgetParams(deadline_ms=30.0, seam_reuse_cost=0.02)
+    assert params == BudgetParams(deadline_ms=30.0, seam_reuse_difference=0.02)
     assert budget_params(resolve()).deadline_ms == 45.0
     with pytest.raises(ValueError, match='deadline_ms'):
         resolve({'deadline_ms': -1.0})
@@ -104,9 +103,7 @@ def test_skipped_margin_strips_read_their_last_warp(rig, bank):
         _held_near_band_edges(f, bank)
         f.render(groups[0].images)  # the seams stay near the band edges: margin strips warped
     assert formation._strip_warped and formation.budget.strips_skipped == 0
-    formation.budget.level = len(STEPS)
-    for tracker in formation.trackers.values():  # the edge paths still fit: reused, strips needed again
-        tracker._found = SeamPath(tracker.previous, tracker._found.half_width, np.inf)
+    formation.budget.level = len(STEPS)  # the edge paths still fit group 1: reused, their strips needed again
     erp, full = formation.render(groups[1].images), reference.render(groups[1].images)
     assert formation.budget.seams_reused == len(bank.overlaps)
     assert formation.budget.strips_skipped == len(formation._strip_warped)
@@ -125,3 +122,16 @@ def test_strips_never_warped_are_warped_even_at_the_cheapest_level(rig, bank):
     reference = make_formation('per_seam', bank)
     _held_near_band_edges(reference, bank)
     assert not (_dark(erp) & ~_dark(reference.render(groups[0].images))).any()
+
+
+def test_gain_table_equals_the_multiply_bit_for_bit():
+    import cv2
+
+    from openpano_ros.core.formation.seams import apply_gain
+    image = np.random.default_rng(3).integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    for gain in ((0.84, 1.0, 1.18), 1.2, (0.5, 2.0, 0.999)):
+        scale = tuple(np.broadcast_to(np.asarray(gain, float), (3,))) + (0.0,)
+        assert np.array_equal(apply_gain(image, gain), cv2.multiply(image, scale))
+    inplace = image.copy()
+    apply_gain(inplace, (0.9, 1.1, 1.0), dst=inplace)
+    assert np.array_equal(inplace, cv2.multiply(image, (0.9, 1.1, 1.0, 0.0)))

@@ -14,7 +14,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 
-import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -33,7 +32,7 @@ from openpano_ros.core.formation.render_threads import parallel_map
 from openpano_ros.core.formation.stage_times import StageTimes
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.scheduler import Group
-from openpano_ros.core.formation.seams import SeamParams, SeamTracker, seam_cost
+from openpano_ros.core.formation.seams import SeamParams, SeamTracker, apply_gain, seam_cost
 from openpano_ros.core.formation.temporal_policy import AcceptEvent, RadiusStates
 
 GAIN_TOLERANCE = 0.005  # gains closer to 1 than this are not applied
@@ -73,12 +72,11 @@ def unit_gain(gain: np.ndarray) -> bool:
 
 
 def apply_gains(layers: Sequence[np.ndarray], gains: np.ndarray) -> None:
-    """Multiply each uint8 layer in place by its per-channel gain (saturating)."""
+    """Multiply each uint8 layer in place by its per-channel gain (saturating; a table lookup)."""
     for layer, gain in zip(layers, gains):
         if unit_gain(gain):
             continue
-        scale = float(gain.mean()) if layer.ndim == 2 else tuple(float(g) for g in gain) + (0.0,) * (4 - len(gain))
-        cv2.multiply(layer, scale, dst=layer)
+        apply_gain(layer, float(np.mean(gain)) if layer.ndim == 2 else gain, dst=layer)
 
 
 @dataclass(frozen=True)
@@ -396,7 +394,7 @@ class SeamFormation:
         gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
         if reuse:
             path = tracker.reuse(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                                 self.params.budget.seam_reuse_cost, gain_left, gain_right)
+                                 self.params.budget.seam_reuse_difference, gain_left, gain_right)
             if path is not None:
                 return path
         return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,

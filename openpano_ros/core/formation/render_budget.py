@@ -4,9 +4,11 @@ After a render (its job acceptance included) takes longer than `deadline_ms`, th
 drop optional work, one more step per render over the deadline, in this order:
 
 1. `skip_wide_seam`: the adaptive seam search tries only the 72 px band, not the 120 px one;
-2. `reuse_seams`: an overlap keeps its last seam path without a search while that path's mean
-   robust cost on the new images is at most `seam_reuse_cost` above the cost it was found with
-   (checked on the path's own columns; otherwise the overlap is searched as usual);
+2. `reuse_seams`: an overlap keeps its last seam path without a search (no cost image, no DP)
+   while the colour difference along the path on the new images (core.seams
+   SeamTracker.path_difference: mean |RGB difference| / 255 at the path's pixels, winsorized) is at
+   most `seam_reuse_difference` above its value when the path was found; otherwise the overlap is
+   searched as usual;
 3. `skip_margin_strips`: the fusion-margin strips a seam near its band edge needs are not warped
    again when they were warped within the last `stale_strip_renders` renders (the fusion reads
    that earlier warp of the same camera; a strip never warped, or older, is still warped, so no
@@ -32,21 +34,21 @@ class BudgetParams:
     stitcher's settings turn it on (`deadline_ms` 45 in core.pipeline.settings, see budget_params)."""
 
     deadline_ms: float = 0.0
-    seam_reuse_cost: float = 0.02  # allowed rise of a kept path's mean robust cost (cost units, see core.seams)
+    seam_reuse_difference: float = 0.02  # allowed rise of a kept path's colour difference (/255)
     recover_fraction: float = 0.7
     recover_renders: int = 20
     stale_strip_renders: int = 10
 
     def __post_init__(self) -> None:
-        if self.deadline_ms < 0 or self.seam_reuse_cost < 0:
-            raise ValueError('deadline_ms and seam_reuse_cost must be >= 0')
+        if self.deadline_ms < 0 or self.seam_reuse_difference < 0:
+            raise ValueError('deadline_ms and seam_reuse_difference must be >= 0')
         if not 0 < self.recover_fraction <= 1 or self.recover_renders < 1 or self.stale_strip_renders < 1:
             raise ValueError('recover_fraction must be in (0, 1], recover_renders and stale_strip_renders >= 1')
 
 
 def budget_params(settings: Mapping[str, Any]) -> BudgetParams:
-    """The budget of the stitcher settings (core.pipeline.settings: deadline_ms, seam_reuse_cost)."""
-    return BudgetParams(float(settings['deadline_ms']), float(settings['seam_reuse_cost']))
+    """The budget of the stitcher settings (core.pipeline.settings: deadline_ms, seam_reuse_difference)."""
+    return BudgetParams(float(settings['deadline_ms']), float(settings['seam_reuse_difference']))
 
 
 class RenderBudget:

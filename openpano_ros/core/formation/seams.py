@@ -323,8 +323,10 @@ class SeamTracker:
         self._narrow = min(params.half_width, limit)
         self._candidates = tuple(sorted({min(b, limit) for b in params.adaptive_half_widths}))
         self._previous: np.ndarray | None = None  # absolute columns (H,)
-        self._found: SeamPath | None = None  # the last path a search found (reuse compares with its cost)
-        self.timings: dict[str, float] = {}  # seconds of the last update: extract, gains, cost, narrow/wide_try
+        self._found: SeamPath | None = None  # the last path a search found from layers (update)
+        self._found_difference = float('inf')  # its path_difference then (reuse compares with it)
+        # seconds by piece (extract, gains, cost, narrow/wide_try, reuse_check), summed until the caller clears it
+        self.timings: dict[str, float] = {}
 
     @classmethod
     def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> 'SeamTracker':
@@ -352,51 +354,60 @@ class SeamTracker:
         """
         half = self.band_half_width(adaptive)
         start = time.perf_counter()
-        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, 0, half, gain_left, gain_right)
+        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, half, gain_left, gain_right)
         self.timings['cost'] = time.perf_counter() - start - self.timings['extract'] - self.timings['gains']
-        return self.update_from_cost(cost, adaptive)
+        path = self.update_from_cost(cost, adaptive)
+        self._found_difference = self.path_difference(layer_left, layer_right, valid_left, valid_right, path.columns,
+                                                      gain_left, gain_right)
+        return path
 
-    def _band_cost(self, layer_left, layer_right, valid_left, valid_right, shift: int, half: int, gain_left,
+    def _band_cost(self, layer_left, layer_right, valid_left, valid_right, half: int, gain_left,
                    gain_right) -> np.ndarray:
-        """Image cost of the band of half-width `half` centred `shift` columns right of the overlap centre."""
+        """Image cost of the band of half-width `half` (timings: extract, gains)."""
         start = time.perf_counter()
-        c = self.centre_column + shift
+        c = self.centre_column
         band_a = extract_band(layer_left, c, half)
         band_b = extract_band(layer_right, c, half)
         extracted = time.perf_counter()
         if gain_left is not None:
-            band_a = _apply_gain(band_a, gain_left)
+            band_a = apply_gain(band_a, gain_left)
         if gain_right is not None:
-            band_b = _apply_gain(band_b, gain_right)
+            band_b = apply_gain(band_b, gain_right)
         gained = time.perf_counter()
         both = extract_band(valid_left, c, half) & extract_band(valid_right, c, half)
-        self.timings = {'extract': extracted - start + time.perf_counter() - gained, 'gains': gained - extracted}
+        self.timings.update(extract=extracted - start + time.perf_counter() - gained, gains=gained - extracted)
         return seam_cost(band_a, band_b, both, self.params)
+
+    def path_difference(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
+                        valid_right: np.ndarray, columns: np.ndarray, gain_left=None, gain_right=None) -> float:
+        """Mean colour difference D_c of the two layers at a path's pixels (one per row, gains applied,
+        rows not valid in both at INVALID_COST), winsorized like the path cost: what `reuse` compares."""
+        rows = np.arange(columns.shape[0])
+        a = layer_left[rows, columns].astype(np.float32).reshape(rows.size, -1)
+        b = layer_right[rows, columns].astype(np.float32).reshape(rows.size, -1)
+        if gain_left is not None:
+            a *= np.asarray(gain_left, np.float32).reshape(1, -1)
+        if gain_right is not None:
+            b *= np.asarray(gain_right, np.float32).reshape(1, -1)
+        values = np.abs(np.minimum(a, 255) - np.minimum(b, 255)).mean(axis=1) / 255.0
+        values[~(valid_left[rows, columns] & valid_right[rows, columns])] = self.params.invalid_cost
+        return robust_path_cost(values[:, None], np.zeros(rows.size, np.int64), self.params.robust_percentile)
 
     def reuse(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
               valid_right: np.ndarray, bound: float, gain_left=None, gain_right=None) -> SeamPath | None:
-        """The previous path again, without a search, if its mean robust image cost on these layers is
-        at most `bound` above the cost it was found with; else None. The cost is computed on the
-        columns the path spans plus the reach of the cost filters (the same values as on the full
-        band), so the check costs a fraction of a search."""
+        """The previous path again, without a search, if the colour difference along it on these
+        layers (`path_difference`) is at most `bound` above its value when the path was found; else
+        None. The check reads one pixel per row of each layer."""
         found, previous = self._found, self._previous
         if found is None or previous is None or previous.shape[0] != layer_left.shape[0]:
             return None
         start = time.perf_counter()
-        rounded = rounded_column(self.centre_column)
-        offsets = np.mod(previous - rounded + self.width // 2, self.width) - self.width // 2
-        p = self.params
-        reach = max(p.max_radius_x, _gaussian_ksize(p.smooth_sigma) // 2) + 2
-        lo, hi = int(offsets.min()) - reach, int(offsets.max()) + reach
-        half = min((hi - lo + 1) // 2, (self.width - 1) // 2)
-        shift = (lo + hi) // 2
-        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, shift, half, gain_left, gain_right)
-        columns = np.clip(offsets - (shift - half), 0, cost.shape[1] - 1)
-        value = robust_path_cost(cost, columns, p.robust_percentile)
+        value = self.path_difference(layer_left, layer_right, valid_left, valid_right, previous, gain_left,
+                                     gain_right)
         self.timings['reuse_check'] = time.perf_counter() - start
-        if value > found.cost + bound:
+        if value > self._found_difference + bound:
             return None
-        return SeamPath(previous, found.half_width, value)
+        return SeamPath(previous, found.half_width, found.cost)
 
     def update_from_cost(self, cost: np.ndarray, adaptive: bool = True) -> SeamPath:
         """Next seam from the image cost of the band of half-width `band_half_width(adaptive)`."""
@@ -411,6 +422,7 @@ class SeamTracker:
             best = self._solve(cost, half, adaptive)
         self._previous = best.columns
         self._found = best
+        self._found_difference = float('inf')  # set by update, which has the layers
         return best
 
     def _solve(self, cost: np.ndarray, half: int, adaptive: bool) -> SeamPath | None:
@@ -436,6 +448,15 @@ class SeamTracker:
         return chosen
 
 
-def _apply_gain(band: np.ndarray, gain) -> np.ndarray:
-    gain = np.broadcast_to(np.asarray(gain, dtype=np.float64).reshape(-1), (band.shape[2],))
-    return cv2.multiply(band, tuple(float(g) for g in gain) + (0.0,) * (4 - band.shape[2]))
+def gain_table(gain, channels: int) -> np.ndarray:
+    """cv2.LUT table (1, 256, C) uint8 of a scalar or per-channel gain: each entry is cv2.multiply's
+    saturated, rounded product, so a LUT pass equals the multiply bit for bit (in half its time)."""
+    gain = np.broadcast_to(np.asarray(gain, dtype=np.float64).reshape(-1), (channels,))
+    ramp = np.repeat(np.arange(256, dtype=np.uint8).reshape(1, 256, 1), channels, axis=2)
+    return cv2.multiply(ramp, tuple(float(g) for g in gain) + (0.0,) * (4 - channels)).reshape(1, 256, channels)
+
+
+def apply_gain(image: np.ndarray, gain, dst: np.ndarray | None = None) -> np.ndarray:
+    """uint8 (H, W, C) image times a scalar or per-channel gain, saturated (into `dst`, may be `image`)."""
+    channels = image.shape[2] if image.ndim == 3 else 1
+    return cv2.LUT(image, gain_table(gain, channels), dst=dst)

@@ -127,8 +127,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('deadline_ms', 45.0, 'render budget (ms): after a render over it the next renders drop optional work in '
       'order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; '
       'core.formation.render_budget); 0 = never degrade', low=0.0, high=10000.0),
-    S('seam_reuse_cost', 0.02, 'degraded renders keep a seam path while its mean robust cost is at most this much '
-      'above the cost it was found with', low=0.0, high=10.0),
+    S('seam_reuse_difference', 0.02, 'degraded renders keep a seam path while the colour difference along it '
+      '(mean |RGB difference| / 255) is at most this much above its value when the path was found', low=0.0,
+      high=1.0),
     S('late_after_s', 0.1, 'an output later than this after its group was complete counts as late (s)',
       low=0.0, high=3600.0),
     S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),
