@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     'evaluate': 'openpano_ros.evaluation.evaluate',
     'bench-nodes': 'openpano_ros.evaluation.node_bench',
     'demo': 'openpano_ros.cli.demo',
+    'synthetic-bag': 'openpano_ros.evaluation.synthetic_bag',
 }
 
 

@@ -1,0 +1,39 @@
+"""`openpano synthetic-bag`: the synthetic scene through a camchain into a raw bag that replay reads."""
+import sys
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import replay_bags as rb  # noqa: E402
+
+from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
+from openpano_ros.evaluation.synthetic import Photometric, SceneConfig, load_or_render_sequence  # noqa: E402
+
+TOPICS = ['/rig/a/image', '/rig/b/image', '/rig/c/image', '/rig/d/image']
+
+
+def test_bag_holds_the_rendered_groups_cycled_on_the_camchain_topics(tmp_path):
+    calib = rb.scaled_camchain(tmp_path / 'rig.yaml', TOPICS, factor=0.125)
+    out = tmp_path / 'bag'
+    assert main(['synthetic-bag', str(out), '--calib', str(calib), '--groups', '5', '--distinct', '2',
+                 '--rate', '10', '--gains', '0.8', '1.2', '--noise', '0']) == 0
+    rig = load_camchain(calib)
+    truth = load_or_render_sequence(rig, SceneConfig(kind='far'), 2, Photometric(gains=(0.8, 1.2, 0.8, 1.2)),
+                                    rate_hz=10.0)
+    seen = {}
+    with AnyReader([out], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, t, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+            assert stamp == t and msg.encoding == 'bgr8'
+            seen.setdefault(conn.topic, []).append((stamp, msg.data.reshape(msg.height, msg.width, 3)[..., ::-1]))
+    assert sorted(seen) == sorted(TOPICS)
+    for i, topic in enumerate(TOPICS):
+        stamps = [s for s, _ in seen[topic]]
+        assert np.diff(stamps).tolist() == [100_000_000] * 4
+        for k, (_, image) in enumerate(seen[topic]):
+            assert np.array_equal(image, truth[k % 2].images[i])
