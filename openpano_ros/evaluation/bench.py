@@ -121,8 +121,8 @@ def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()
         encoding = 'rgb8' if compressed else msg.encoding
         groups = []
         for group in bag_io.iter_image_groups(reader, topics, connections, on_error=lambda e: errors.append(str(e)),
-                                              check=lambda k, image, topic: rig.cameras[k].check_image_shape(
-                                                  image.shape, topic)):
+                                              check=lambda k, shape, topic: rig.cameras[k].check_image_shape(
+                                                  shape, topic)):
             groups.append(group)
             if len(groups) >= count:
                 break

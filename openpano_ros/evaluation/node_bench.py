@@ -9,6 +9,11 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * the stitcher's own render median (its last /diagnostics: the last 200 outputs) and its counts
     over the window (input, published, dropped, late, incomplete, skipped), which tell a drop in
     the stitcher's queue from an image or ERP lost on the way.
+With `--bag`, a publisher process (`python -m openpano_ros.evaluation.node_bench publish-bag`)
+replaces camera_group: it reads the bag's first `--groups` complete groups on the camchain's
+topics, serializes them once (ros.conversions, the bag's encoding) and publishes them looped at
+`--rate`, restamped to the wall clock (only the stamp bytes change), with /pano/group, costing
+little CPU like a C++ driver.
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 """
 from __future__ import annotations
@@ -17,6 +22,7 @@ import argparse
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -41,7 +47,9 @@ def register(subparsers) -> None:
     p.add_argument('--warmup', type=float, default=3.0, help='seconds after the first ERP before measuring')
     p.add_argument('--rate', type=float, default=20.0, help='camera group rate (Hz)')
     p.add_argument('--calib', default='', help='Kalibr camchain (default: the installed rig)')
-    p.add_argument('--groups', type=int, default=8, help='synthetic sequence length (looped)')
+    p.add_argument('--bag', default='', help='recorded bag published as the camera input (camera topics from the '
+                                             'camchain) instead of the synthetic scene')
+    p.add_argument('--groups', type=int, default=8, help='synthetic sequence length, or bag groups (looped)')
     p.add_argument('--cache-dir', default='', help='synthetic cache (default: $OPENPANO_CACHE or ~/.cache)')
     p.add_argument('--erp-width', type=int, default=1280)
     p.add_argument('--erp-height', type=int, default=640)
@@ -155,18 +163,88 @@ class Probe:
         self.executor.shutdown()
 
 
-def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list[str] = ()) -> dict:
-    """Start the stitcher and camera_group (synthetic) processes, `measure` at `probe`, stop them.
+def _spawn_bag_publisher(bag: str, calib: str, rate: float, groups: int) -> subprocess.Popen:
+    cmd = [sys.executable, '-m', 'openpano_ros.evaluation.node_bench', 'publish-bag', bag, '--calib', calib,
+           '--rate', str(rate), '--groups', str(groups)]
+    return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
 
-    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds and warmup (the CLI's)."""
+
+def restamped(raw: bytes, stamp: int) -> bytes:
+    """Serialized Image/CompressedImage with another header stamp (bytes 4..12 after the CDR header)."""
+    return b''.join((raw[:4], struct.pack('<iI', *divmod(stamp, 1_000_000_000)), memoryview(raw)[12:]))
+
+
+def publish_bag(argv: list[str]) -> int:
+    """The `publish-bag` process: the bag's groups pre-serialized, published looped at --rate."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import CompressedImage, Image
+    from std_msgs.msg import Header
+
+    from openpano_ros.core.geometry.rig import load_camchain
+    from openpano_ros.evaluation.bench import bag_groups, serialized
+    from openpano_ros.ros.nodes.common import qos
+    from openpano_ros.ros.topics import camera_topics
+    parser = argparse.ArgumentParser(prog='node_bench publish-bag')
+    parser.add_argument('bag')
+    parser.add_argument('--calib', required=True)
+    parser.add_argument('--rate', type=float, default=20.0)
+    parser.add_argument('--groups', type=int, default=8)
+    args = parser.parse_args(argv)
+    tune_for_large_frames()
+    rig = load_camchain(args.calib)
+    groups, encoding, compressed = bag_groups(args.bag, rig, args.groups)
+    messages = serialized(groups, encoding, compressed)
+    topics = [t + ('/compressed' if compressed else '') for t in camera_topics(rig)]
+    rclpy.init()
+    node = Node('openpano_bench_bag_publisher')
+    try:
+        pubs = [node.create_publisher(CompressedImage if compressed else Image, t, qos('reliable', 2)) for t in topics]
+        group_pub = node.create_publisher(Header, '/pano/group', qos('reliable', 10))
+        deadline = time.monotonic() + 10.0
+        while rclpy.ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.2)  # the remaining endpoints' discovery
+        print(f'publish-bag: {len(groups)} groups of {args.bag} ({"JPEG" if compressed else encoding}) on '
+              f'{", ".join(topics)} at {args.rate:g} Hz', flush=True)
+        period, due, k = 1.0 / args.rate, time.monotonic(), 0
+        while rclpy.ok():
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            stamp = time.time_ns()
+            for pub, raw in zip(pubs, messages[k % len(messages)]):
+                pub.publish(restamped(raw, stamp))
+            header = Header(frame_id='pano_body')
+            header.stamp.sec, header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            group_pub.publish(header)
+            k += 1
+            due = max(due + period, time.monotonic() - period)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list[str] = ()) -> dict:
+    """Start the stitcher and camera_group (synthetic) or bag publisher (`args.bag`) processes,
+    `measure` at `probe`, stop them.
+
+    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds, warmup and bag (the CLI's)."""
     camera = stitcher = None
+    bag = getattr(args, 'bag', '')
     try:
         stitcher = _spawn('openpano_ros.ros.nodes.stitcher', {
             'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
             stitcher_params)
-        camera = _spawn('openpano_ros.ros.nodes.camera_group', {
-            'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
-            'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
+        if bag:
+            camera = _spawn_bag_publisher(bag, calib, float(args.rate), args.groups)
+        else:
+            camera = _spawn('openpano_ros.ros.nodes.camera_group', {
+                'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
+                'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
         return measure(probe, args.seconds, args.warmup,
                        alive=lambda: stitcher.poll() is None and camera.poll() is None)
     finally:
@@ -221,12 +299,22 @@ def run(args) -> int:
         raise ValueError(f'no known method in {args.methods}')
     tune_for_large_frames()
     calib = args.calib or default_calib()
-    prepare_synthetic(calib, args.groups, args.cache_dir)
+    if args.bag:
+        from openpano_ros.core.geometry.rig import load_camchain
+        from openpano_ros.evaluation.bench import bag_groups
+        groups, encoding, compressed = bag_groups(args.bag, load_camchain(calib), args.groups)  # fails here, early
+        if compressed:
+            args.stitcher_param = [*args.stitcher_param, 'compressed_input:=true']
+        source = f'bag {args.bag}, {len(groups)} groups {"JPEG" if compressed else encoding}'
+        del groups
+    else:
+        prepare_synthetic(calib, args.groups, args.cache_dir)
+        source = 'synthetic'
     import rclpy  # noqa: F401  (after the profile variable is set)
     results = {}
     for method in methods:
-        print(f'== {method}: camera_group (synthetic, {args.rate:g} Hz) -> stitcher -> subscriber, '
-              f'{args.seconds:g} s', flush=True)
+        print(f'== {method}: {"bag publisher" if args.bag else "camera_group"} ({source}, {args.rate:g} Hz) -> '
+              f'stitcher -> subscriber, {args.seconds:g} s', flush=True)
         probe = Probe()
         try:
             results[method] = run_graph(probe, args, calib, method, args.stitcher_param)
@@ -240,17 +328,26 @@ def run(args) -> int:
             print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
                   flush=True)
     print()
-    print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms |')
-    print('|---|---|---|---|---|---|---|')
+    print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms | '
+          'render P95 ms | over deadline |')
+    print('|---|---|---|---|---|---|---|---|---|')
     for method, r in results.items():
-        render = r['stitcher_diagnostics'].get('render_median_ms', 'n/a')
+        diag = r['stitcher_diagnostics']
         print(f'| {method} | {r["input_rate_hz"]:.2f} | {r["output_rate_hz"]:.2f} | {r["drop_percent"]:.2f} | '
-              f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {render} |')
+              f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {diag.get("render_median_ms", "n/a")} | '
+              f'{diag.get("render_p95_ms", "n/a")} | {diag.get("over_deadline", "n/a")} |')
+    for method, r in results.items():  # the stitcher's breakdown (core.formation.stage_times) from its diagnostics
+        stages = {k[len('stage_'):]: v for k, v in r['stitcher_diagnostics'].items() if k.startswith('stage_')}
+        if stages:
+            print(f'\n{method} stages in the stitcher (median / P95 ms): '
+                  + ', '.join(f'{k} {v}' for k, v in stages.items()))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
 
 
 if __name__ == '__main__':
+    if sys.argv[1:2] == ['publish-bag']:
+        sys.exit(publish_bag(sys.argv[2:]))
     from openpano_ros.cli.main import main
     sys.exit(main(['bench-nodes', *sys.argv[1:]]))

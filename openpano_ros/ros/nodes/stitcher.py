@@ -394,6 +394,10 @@ class Stitcher(Node):
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
             'job_restarts': self.scheduler.job_restarts,
+            # per render stage (core.formation.stage_times) 'median/p95' ms, and the render budget's counters
+            **{f'stage_{name}': f'{median:.2f}/{p95:.2f}'
+               for name, (median, p95) in self.routing.formation.stage_times.summary().items()},
+            **(budget.counters() if (budget := getattr(self.routing.formation, 'budget', None)) is not None else {}),
         }
 
     def _rejections(self) -> str:

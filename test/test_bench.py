@@ -1,0 +1,64 @@
+"""`openpano bench --bag` and the bench-nodes bag publisher's message handling, on a small bag of
+the scaled synthetic rig with its own topics (bgr8, as drivers publish)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import replay_bags as rb  # noqa: E402
+
+from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
+from openpano_ros.evaluation.bench import bag_groups, convert, serialized  # noqa: E402
+from openpano_ros.evaluation.node_bench import restamped  # noqa: E402
+from openpano_ros.ros import conversions  # noqa: E402
+
+TOPICS = [f'/rig/cam{i}/image' for i in range(4)]
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp('bench')
+    chain = rb.scaled_camchain(root / 'chain.yaml', TOPICS)
+    images = rb.synthetic_images(2)
+    bag = rb.write_records(root / 'bag', rb.camera_records(TOPICS, rb.stamps(3), images, encodings=['bgr8'] * 4))
+    params = root / 'params.yaml'
+    params.write_text('stitcher:\n  ros__parameters:\n    erp_width: 320\n    erp_height: 160\n')
+    return {'chain': chain, 'bag': bag, 'images': images, 'params': params}
+
+
+def test_bag_groups_come_from_the_camchain_topics_with_the_bag_encoding(recorded):
+    rig = load_camchain(recorded['chain'])
+    groups, encoding, compressed = bag_groups(recorded['bag'], rig, 2)
+    assert (encoding, compressed, len(groups)) == ('bgr8', False, 2)
+    assert all(np.array_equal(a, b) for g, want in zip(groups, recorded['images']) for a, b in zip(g.images, want))
+    raw = serialized(groups, encoding, compressed)
+    assert all(np.array_equal(a, b) for a, b in zip(convert(raw[1], False), recorded['images'][1]))
+    with pytest.raises(ValueError, match='/other/cam0'):
+        bag_groups(recorded['bag'], rig, 2, ['/other/cam0', *TOPICS[1:]])
+
+
+def test_restamping_changes_only_the_stamp():
+    image = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    raw = conversions.serialize_image(image, 5, 'cam0', 'bgr8')
+    fields = conversions.parse_image(restamped(raw, 1_700_000_000_123_456_789))
+    assert fields.stamp == 1_700_000_000_123_456_789 and fields.frame_id == 'cam0' and fields.encoding == 'bgr8'
+    assert np.array_equal(conversions.msg_to_image(fields), image)
+
+
+def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
+    code = main(['bench', '--bag', str(recorded['bag']), '--calib', str(recorded['chain']), '--config',
+                 str(recorded['params']), '--methods', 'fixed_feather', 'ours', '--groups', '2', '--renders', '6',
+                 '--feather-renders', '0', '--baselines', '--sizes', '--paced', '--job-runners', 'thread'])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f'2 groups of bag {recorded["bag"]} (bgr8) of 4 x 320x272 RGB' in out
+    assert str(recorded['chain']) in out and '320x160' in out
+    lines = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.startswith('    ')}
+    for stage in ('input', 'warp', 'seams', 'seams.wide_try', 'seams.narrow_try', 'margin_strips', 'low_band',
+                  'fusion', 'total', 'publish', 'job.exposure', 'gains', 'blend'):
+        assert stage in lines, stage
+    assert float(lines['input'][0]) > 0  # bgr8 -> RGB on every group
+    assert 'render budget: degrade_level' in out
