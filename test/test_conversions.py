@@ -225,11 +225,11 @@ def test_camera_info_other_kalibr_models():
     cam = Cam()
     cam.model = make_camera_model('ds', [0.1, 0.6, 300, 300, 640, 544], 'none', [], [1280, 1088])
     fields = conv.camera_info_fields(cam)
-    assert fields['distortion_model'] == 'ds' and fields['d'] == [0.1, 0.6]
+    assert fields['distortion_model'] == 'equidistant' and len(fields['d']) == 4  # fitted: image_geometry reads it
     cam.model = make_camera_model('omni', [1.2, 300, 300, 640, 544], 'radtan', [0.1, 0.01, 0.001, 0.002],
                                   [1280, 1088])
     fields = conv.camera_info_fields(cam)
-    assert fields['distortion_model'] == 'omni-radtan' and fields['d'] == [1.2, 0.1, 0.01, 0.001, 0.002]
+    assert fields['distortion_model'] == 'equidistant' and len(fields['d']) == 4
     cam.model = make_camera_model('pinhole', [300, 300, 640, 544], 'radtan', [0.1, 0.01, 0.001, 0.002],
                                   [1280, 1088])
     assert conv.camera_info_fields(cam)['distortion_model'] == 'plumb_bob'

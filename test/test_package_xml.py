@@ -23,6 +23,7 @@ NOT_DEPENDENCIES = {
     'openpano_ros': 'this package',
     'colcon_core': 'colcon, the build tool that test_install drives (skipped without it)',
     'colcon_ros': 'colcon, the build tool that test_install drives (skipped without it)',
+    'mcap': 'pip test extra only: the second MCAP reader in test/robustness/test_bags.py (skipped without it)',
 }
 # declared, but never imported
 DECLARED_WITHOUT_IMPORT = {'ros2launch': 'the `ros2 launch` command that runs launch/openpano.launch.py'}

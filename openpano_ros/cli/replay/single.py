@@ -104,6 +104,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     bag, out = Path(args.input), Path(args.out)
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
+    if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
+        settings['deadline_ms'] = 0.0
     _, rig = load_rig(settings)
     topics = camera_topics(rig, settings['image_topics'])  # the rule of the nodes
     check_outputs(args, bag, out)

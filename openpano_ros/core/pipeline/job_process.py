@@ -229,7 +229,9 @@ def _die_with_parent() -> None:
 
 
 def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
-    """Child side: run jobs until the parent closes the pipe."""
+    """Child side: run jobs until the parent closes the pipe (a terminal's Ctrl-C reaches the whole
+    process group: the parent handles it and closes the pipe)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
     if nice > 0:
         os.nice(nice)

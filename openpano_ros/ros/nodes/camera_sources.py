@@ -280,11 +280,9 @@ class BagSource(Source):
         self.description = f'bag {bag}: topics {", ".join(topics)}'
 
     def _one_pass(self) -> Iterator[SourceGroup]:
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
+        from openpano_ros.ros.bag_io import open_bag
         from openpano_ros.ros.conversions import decode_compressed, image_from_fields, stamp_ns
-        with AnyReader([self.bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        with open_bag(self.bag) as reader:  # a torn recording is read up to its last complete message
             conns = [c for c in reader.connections if c.topic in self.topics]
             missing = sorted(set(self.topics) - {c.topic for c in conns})
             if missing:

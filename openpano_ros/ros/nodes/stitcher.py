@@ -177,9 +177,10 @@ class Stitcher(Node):
         """Serialized message -> ImageFields / CompressedFields (no pixel copy)."""
         return (conversions.parse_compressed if self.p['compressed_input'] else conversions.parse_image)(raw)
 
-    def _image(self, fields) -> np.ndarray:
+    def _image(self, fields, max_size: tuple[int, int] | None) -> np.ndarray:
+        """Decoded RGB image; a JPEG/PNG larger than `max_size` (width, height) is refused before decoding."""
         if isinstance(fields, conversions.CompressedFields):
-            image = conversions.decode_compressed(fields.format, fields.data)
+            image = conversions.decode_compressed(fields.format, fields.data, max_size)
         else:
             image = conversions.msg_to_image(fields)
         return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image
@@ -199,6 +200,7 @@ class Stitcher(Node):
 
     def _on_image(self, cam: int, raw: bytes) -> None:
         topic = self.input_topics[cam]
+        started = time.perf_counter()
         try:
             fields = self._parse(raw)
         except ValueError as exc:
@@ -206,13 +208,15 @@ class Stitcher(Node):
             return
         kind = 'image'
         try:
-            image = self._image(fields)
+            camera = self.rig.cameras[cam]
+            image = self._image(fields, (camera.width, camera.height))
             kind = 'size'
             self.rig.cameras[cam].check_image_shape(image.shape, topic)
         except ValueError as exc:
             self._reject(cam, topic, exc, kind)
             self.sync.reject(cam, fields.stamp)
             return
+        self.routing.formation.stage_times.add('input', time.perf_counter() - started)
         implausible = self.sync.counters.implausible[cam]
         groups = self.sync.add(cam, fields.stamp, image)
         if self.sync.counters.implausible[cam] != implausible:
@@ -223,7 +227,7 @@ class Stitcher(Node):
     def _on_fourup(self, raw: bytes) -> None:
         try:
             fields = self._parse(raw)
-            images = split_fourup(self._image(fields), self.p['fourup_layout'], self.n)
+            images = split_fourup(self._image(fields, None), self.p['fourup_layout'], self.n)
             for cam, image in zip(self.rig.cameras, images):
                 cam.check_image_shape(image.shape, self.input_topics[0])
         except ValueError as exc:
@@ -276,7 +280,9 @@ class Stitcher(Node):
 
     def _publish(self, out) -> None:
         p, stamp = self.p, out.group.stamp_ns
+        started = time.perf_counter()
         self.erp_pub.publish(conversions.serialize_image(out.erp, stamp, p['erp_frame_id']))
+        self.routing.formation.stage_times.add_to_last('publish', time.perf_counter() - started)
         published_ns = now_ns(self)
         if p['publish_compressed']:
             self.erp_jpeg_pub.publish(conversions.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
