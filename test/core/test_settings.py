@@ -57,3 +57,14 @@ def test_future_window_must_exceed_the_sync_tolerance():
     with pytest.raises(ValueError, match='max_future_s .* must exceed sync_tolerance_s'):
         resolve({'max_future_s': 0.004, 'sync_tolerance_s': 0.005}, 'test')
     assert resolve({'max_future_s': 0.0, 'sync_tolerance_s': 0.005})['max_future_s'] == 0.0
+
+
+def test_readme_lists_every_stitcher_setting_with_its_default():
+    readme = (Path(__file__).resolve().parents[2] / 'README.md').read_text()
+    for name, setting in SETTINGS.items():
+        row = next((line for line in readme.splitlines() if line.startswith(f'| `{name}` |')), None)
+        assert row is not None, f'README parameters table lacks {name}'
+        default = row.split('|')[2].strip()
+        assert default == ('""' if setting.default == '' else '[]' if setting.default == []
+                           else str(setting.default).lower() if isinstance(setting.default, bool)
+                           else str(setting.default)), (name, default)
