@@ -27,7 +27,8 @@ from openpano_ros.core.formation.stage_times import format_breakdown
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
-from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, Group, ScheduledStitcher
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline

@@ -27,18 +27,18 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 
 from openpano_ros.evaluation.baselines import BASELINES
 from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.evaluation.metrics import (LineContinuity, pooled_continuity)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.scenes import scene_config
-from openpano_ros.evaluation.synthetic import CLOSE_SCENE_KINDS, SyntheticScene, load_or_render_sequence
+from openpano_ros.evaluation.synthetic import CLOSE_SCENE_KINDS, SyntheticGroup, SyntheticScene, load_or_render_sequence
 from openpano_ros.paths import default_calib
 from openpano_ros.evaluation.experiments import (TRUE_DEPTH, evaluate_baselines, evaluate_methods, read_bag_groups,
                                                 temporal_ablation)
@@ -84,10 +84,8 @@ def run(args: argparse.Namespace) -> int:
         print(f'reading up to {args.groups} groups from {args.bag} ...', flush=True)
         groups = read_bag_groups(args.bag, calib, args.groups, args.stride, args.start)
         if scale != 1:
-            groups = [SimpleNamespace(stamp_ns=g.stamp_ns, images=[cv2.resize(im, (c.width, c.height),
-                                                                               interpolation=cv2.INTER_AREA)
-                                                                    for im, c in zip(g.images, rig.cameras)])
-                      for g in groups]
+            groups = [Group(g.stamp_ns, [cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
+                                         for im, c in zip(g.images, rig.cameras)]) for g in groups]
         if len(groups) <= args.warmup:
             raise ValueError(f'bag {args.bag}: only {len(groups)} complete groups (need more than --warmup)')
         condition = 'Recorded'
@@ -107,11 +105,11 @@ def run(args: argparse.Namespace) -> int:
     scored = len(groups) - args.warmup
     print(f'{len(args.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
     methods = list(args.methods)
-    if scene is not None and all(getattr(g, 'depth', None) is not None for g in groups):
+    if scene is not None and all(isinstance(g, SyntheticGroup) and g.depth is not None for g in groups):
         methods.append(TRUE_DEPTH)
     results = evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames, line=line)
     truth = None
-    if scene is not None and all(getattr(g, 'erp', None) is not None for g in groups):
+    if scene is not None and all(isinstance(g, SyntheticGroup) and g.erp is not None for g in groups):
         truth = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))
     geometry = 'true scene and mutual AKAZE' if scene is not None else 'mutual AKAZE'
     sections = []

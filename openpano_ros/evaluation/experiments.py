@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -21,10 +20,10 @@ from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_ov
                                       sequence_summary, true_overlap_misalignment, worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.seams import straight_seams
 from openpano_ros.core.formation.depth_alignment import TrueDepthFormation
-from openpano_ros.evaluation.synthetic import SyntheticScene
+from openpano_ros.evaluation.synthetic import SyntheticGroup, SyntheticScene
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',
          'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)'}
@@ -137,9 +136,9 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                     continue
                 record = formation.last_render
                 gains = record.gains  # None where the warped layers carry them
-                pose = getattr(group, 'pose', None)
-                if scene is not None and pose is not None:
-                    errors = true_overlap_misalignment(bank, record.layers, scene, pose, step=step)
+                truth = group if isinstance(group, SyntheticGroup) else None
+                if scene is not None and truth is not None:
+                    errors = true_overlap_misalignment(bank, record.layers, scene, truth.pose, step=step)
                     result.frames.append(frame_summary(errors))
                 akaze = akaze_overlap_errors(record.warped, record.layers, bank)
                 result.akaze.append(frame_summary(akaze))
@@ -148,11 +147,11 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 rgb, de = seam_colour_differences(record.warped, record.layers, bank.overlaps, seams, gains)
                 result.seam_rgb.append(rgb)
                 result.ciede.append(de)
-                if getattr(group, 'erp', None) is not None:
-                    result.erp_error.append(true_erp_error(output.erp, group.erp, bank.grid))
-                if getattr(group, 'depth', None) is not None:
+                if truth is not None and truth.erp is not None:
+                    result.erp_error.append(true_erp_error(output.erp, truth.erp, bank.grid))
+                if truth is not None and truth.depth is not None:
                     radii = formation.state()['radii']
-                    depth = radius_depth_error(radii, bank, group.depth)
+                    depth = radius_depth_error(radii, bank, truth.depth)
                     result.depth_error.append(float(np.mean(list(depth.values()))) if depth else math.nan)
                 result.overlays[k] = overlay_bands(bank, record.warped, gains, akaze)
                 if k in figure_frames:
@@ -263,7 +262,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             getattr(composer, 'close', lambda: None)()
     return results
 
-def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, start: int = 0) -> list:
+def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, start: int = 0) -> list[Group]:
     """Complete image groups of the camchain's topics from a bag (every `stride`-th, at most `max_groups`)."""
     from openpano_ros.ros import bag_io
     topics = bag_io.camchain_topics(calib)
@@ -273,7 +272,7 @@ def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, star
         for k, g in enumerate(bag_io.iter_image_groups(reader, topics, connections)):
             if k < start or (k - start) % stride:
                 continue
-            groups.append(SimpleNamespace(stamp_ns=g.stamp_ns, images=list(g.images)))
+            groups.append(g)
             if len(groups) >= max_groups:
                 break
     return groups

@@ -35,6 +35,7 @@ import numpy as np
 from openpano_ros.core.geometry.camera_models import CameraModel
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays
 from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.pipeline.group import Group
 
 CLOSE_SCENE_KINDS = ('indoor', 'low_flight', 'poles', 'moving')  # built by evaluation.scenes
 SCENE_KINDS = ('far', 'near', 'sphere') + CLOSE_SCENE_KINDS
@@ -101,14 +102,12 @@ class Pose:
     p_world_body: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
-@dataclass(frozen=True, eq=False)
-class Group:
-    """One synchronized four-camera group of a sequence (images uint8 RGB, true ERP optional)."""
+@dataclass(eq=False)
+class SyntheticGroup(Group):
+    """A group of a synthetic sequence (`index` its place in it) with its ground truth: the rig's
+    pose, and with a grid the true ERP and true depth along each ERP ray."""
 
-    index: int
-    stamp_ns: int
-    images: list[np.ndarray]
-    pose: Pose
+    pose: Pose | None = None
     erp: np.ndarray | None = None
     depth: np.ndarray | None = None
 
@@ -749,7 +748,7 @@ def _read_npy(path: Path) -> np.ndarray | None:
 
 def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
                             photometric: Photometric = Photometric(), grid: ErpGrid | None = None,
-                            cache_dir: str | Path | None = None, rate_hz: float = 20.0) -> list[Group]:
+                            cache_dir: str | Path | None = None, rate_hz: float = 20.0) -> list[SyntheticGroup]:
     """Groups 0..n-1 of the config's trajectory (with true ERP and depth if `grid`), cached on disk.
 
     Each group is stored as PNG files (and a .npy depth); missing or unreadable groups are rendered.
@@ -775,5 +774,6 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
             erp, depth = render_true_erp(scene, pose, grid)
             _write_png(erp_path, erp)
             _atomic(depth_path, lambda tmp: np.save(tmp, depth))
-        groups.append(Group(k, STAMP0_NS + round(k * 1e9 / rate_hz), images, pose, erp, depth))
+        groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / rate_hz), images, index=k, pose=pose, erp=erp,
+                                     depth=depth))
     return groups

@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.core.geometry.rig import camchain_rostopics
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
 from openpano_ros.ros.conversions import compressed_size, stamp_ns
 
@@ -211,15 +212,6 @@ class BagMessageError(ValueError):
 
 
 @dataclass
-class BagGroup:
-    """One complete image group read from a bag: header stamp of camera 0 and RGB images."""
-
-    stamp_ns: int
-    images: list[np.ndarray]
-    stamps_ns: list[int]
-
-
-@dataclass
 class ReadCounters:
     """What the group reader saw; `incomplete` includes the slots pending at the end of the bag."""
 
@@ -315,7 +307,8 @@ def estimate_groups(reader: BagReader, connections: list[list]) -> int:
 def iter_image_groups(reader: BagReader, topics: list[str], connections: list[list], *,
                       tolerance_ns: int = 0, max_pending: int = 10, on_error=None,
                       check=None, counters: ReadCounters | None = None, stop=None):
-    """Yield :class:`BagGroup` in bag order from an opened reader, memory bounded by ``max_pending``.
+    """Yield complete :class:`Group` s (header stamp of camera 0, RGB images) in bag order from an
+    opened reader, memory bounded by ``max_pending``.
 
     Messages are kept serialized-and-parsed (not decoded) until their group is complete; older
     incomplete slots are evicted (counted). ``on_error(BagMessageError)`` is called for a message
@@ -373,7 +366,7 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
                     counters.skipped += 1
                     continue
                 counters.groups += 1
-                yield BagGroup(synced.stamp_ns, images, [int(s) for s in synced.stamps_ns])
+                yield Group(synced.stamp_ns, images, stamps_ns=[int(s) for s in synced.stamps_ns])
         else:
             finished = True
     finally:  # also when the caller stops early (slots still pending then are not counted)

@@ -9,7 +9,8 @@ from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import METHODS, make_formation
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
 from openpano_ros.core.formation.radius_selection import RadiusParams
-from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.evaluation.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
                                          SyntheticScene, load_or_render_sequence)
 from openpano_ros.evaluation.experiments import evaluate_synthetic

@@ -7,7 +7,7 @@ from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.formation.render_budget import (REUSE_SEAMS, SKIP_MARGIN_STRIPS, SKIP_WIDE_SEAM, STEPS,
                                                         BudgetParams, RenderBudget, budget_params)
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.settings import resolve
 from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
 

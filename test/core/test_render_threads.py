@@ -1,10 +1,10 @@
-"""parallel_map: order, threads used, errors, no thread left behind; row_chunks coverage."""
+"""parallel_map: order, threads used, errors, helper threads reused (none started per call); row_chunks coverage."""
 import threading
 import time
 
 import pytest
 
-from openpano_ros.core.formation.render_threads import parallel_map, row_chunks
+from openpano_ros.core.formation.render_threads import helper_threads_started, parallel_map, row_chunks
 
 
 def test_results_keep_item_order_and_use_the_threads():
@@ -15,9 +15,12 @@ def test_results_keep_item_order_and_use_the_threads():
         time.sleep(0.01 * (k % 3))
         return k * k
 
-    before = threading.active_count()
     assert parallel_map(work, list(range(9)), 3) == [k * k for k in range(9)]
-    assert len(names) == 3 and threading.active_count() == before
+    assert len(names) == 3
+    before = threading.active_count(), helper_threads_started()
+    for _ in range(20):  # the same helpers again: no thread per call
+        assert parallel_map(work, list(range(4)), 3) == [0, 1, 4, 9]
+    assert (threading.active_count(), helper_threads_started()) == before
     names.clear()
     assert parallel_map(work, [1, 2], 1) == [1, 4] and names == {threading.get_ident()}
 
@@ -28,10 +31,12 @@ def test_first_error_is_raised_after_all_threads_stopped():
             raise KeyError('camera 2')
         return k
 
+    parallel_map(work, [0, 1], 2)
     before = threading.active_count()
     with pytest.raises(KeyError, match='camera 2'):
         parallel_map(work, list(range(6)), 2)
     assert threading.active_count() == before
+    assert parallel_map(work, [0, 1, 3], 2) == [0, 1, 3]  # the helpers survive an error
     with pytest.raises(ValueError, match='threads must be >= 1'):
         parallel_map(work, [0], 0)
 

@@ -4,7 +4,8 @@ import time
 import numpy as np
 import pytest
 
-from openpano_ros.core.pipeline.scheduler import Group, GroupQueue, ScheduledStitcher
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.scheduler import GroupQueue, ScheduledStitcher
 
 
 class ScriptedFormation:

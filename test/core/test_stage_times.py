@@ -6,7 +6,7 @@ import pytest
 
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.formation.stage_times import StageTimes, format_breakdown, is_detail, stage_sum
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
 
 

@@ -21,7 +21,8 @@ from openpano_ros.core.formation.degraded import DegradedRenderer, RoutingFormat
 from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.formation.methods import METHODS, make_formation  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
-from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher  # noqa: E402
+from openpano_ros.core.pipeline.group import Group  # noqa: E402
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher  # noqa: E402
 from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
 from openpano_ros.ros.nodes.common import qos  # noqa: E402
 from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from openpano_ros.cli.replay.report import ErrorReport, Progress
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros import bag_io
 from openpano_ros.ros.bag_io import BagMessageError, ReadCounters
 

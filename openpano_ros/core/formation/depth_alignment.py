@@ -64,16 +64,21 @@ class DepthParams:
     flow_width: int = 1280  # ERP width of the grid the correspondence is computed on
     flow_preset: str = 'medium'  # DIS optical flow preset: ultrafast | fast | medium
     search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
+    border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
+    # near points' flow points to: search_margin_px)
     fb_tolerance_px: float = 0.5  # forward-backward disagreement of full confidence loss
-    texture_min: float = 0.8  # RMS horizontal grey gradient (levels / px) below which a pixel has no texture
-    texture_full: float = 3.0  # ... and above which its texture is fully trusted
+    photo_tolerance: float = 24.0  # mean |normalized grey difference| after the flow of full confidence loss
+    texture_min: float = 0.4  # RMS grey gradient (levels / px) along the weaker direction below which a pixel has no texture
+    texture_full: float = 1.5  # ... and above which its texture is fully trusted
     min_confidence: float = 0.3  # a measured pixel below this does not count as confident
     filter_radius_px: float = 3.0  # guided filter window radius
     filter_eps: float = 0.02  # guided filter regularization (normalized grey units squared)
     row_sigma_px: float = 6.0  # vertical smoothing of the row profiles
+    scan_reach_px: float = 48.0  # an unconfident pixel takes the farther of the nearest confident ones this near in its row
     row_support: float = 0.5  # summed confidence a smoothed row profile needs
     prior_weight: float = 0.15  # weight of the row profile / fallback against a filtered measurement
     resample_iterations: int = 3
+    side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
     scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
@@ -138,6 +143,54 @@ def normalized_grey(image: np.ndarray, sigma: float) -> np.ndarray:
     return np.clip(128.0 + 48.0 * dev / (spread + 2.0), 0, 255).astype(np.uint8)
 
 
+def corner_texture(grey: np.ndarray, window: tuple[int, int]) -> np.ndarray:
+    """RMS grey gradient (levels / px) along the weaker direction of the local structure tensor:
+    low on uniform areas and along straight edges (where a match slides along the edge)."""
+    gx = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    xx = cv2.boxFilter(gx * gx, cv2.CV_32F, window)
+    yy = cv2.boxFilter(gy * gy, cv2.CV_32F, window)
+    xy = cv2.boxFilter(gx * gy, cv2.CV_32F, window)
+    weaker = 0.5 * (xx + yy) - np.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
+    return np.sqrt(np.maximum(weaker, 0))
+
+
+def combine_sides(a: OverlapDepth, b: OverlapDepth, tolerance: float, min_confidence: float) -> OverlapDepth:
+    """The two cameras' estimates of one band: where they agree (relative inverse-depth difference
+    within `tolerance`) their confidence-weighted mean; where they disagree the farther one when it
+    is confident (next to an occluder the camera that cannot see the background reports the
+    occluder: the other camera's farther surface is what the body ray sees), else the weighted mean."""
+    s_a, s_b, w_a, w_b = a.inverse_depth, b.inverse_depth, a.confidence, b.confidence
+    total = w_a + w_b
+    mean = np.where(total > 1e-6, (w_a * s_a + w_b * s_b) / np.maximum(total, 1e-6), 0.5 * (s_a + s_b))
+    a_farther = s_a <= s_b
+    far, far_conf = np.where(a_farther, s_a, s_b), np.where(a_farther, w_a, w_b)
+    agree = np.abs(s_a - s_b) <= tolerance * np.maximum(s_a, s_b)
+    take_far = ~agree & (far_conf >= min_confidence)
+    inverse = np.where(take_far, far, mean).astype(np.float32)
+    confidence = np.where(take_far, far_conf, np.maximum(w_a, w_b)).astype(np.float32)
+    return OverlapDepth(inverse, confidence, np.minimum(a.source, b.source))
+
+
+def occlusion_fill(values: np.ndarray, reach: int) -> np.ndarray:
+    """Per row, each NaN pixel takes the farther (smaller inverse depth) of the nearest values to
+    its left and right within `reach` columns (one of them where only one is that near; NaN where
+    none is): the pixels a camera sees beside an occluder but its partner cannot belong to the
+    background behind it, not to the occluder."""
+    height, width = values.shape
+    known = ~np.isnan(values)
+    columns = np.broadcast_to(np.arange(width), values.shape)
+    left = np.maximum.accumulate(np.where(known, columns, -1), axis=1)
+    right = np.minimum.accumulate(np.where(known, columns, width)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(height)[:, None]
+    near_left = (left >= 0) & (columns - left <= reach)
+    near_right = (right < width) & (right - columns <= reach)
+    from_left = np.where(near_left, values[rows, np.clip(left, 0, width - 1)], np.inf)
+    from_right = np.where(near_right, values[rows, np.clip(right, 0, width - 1)], np.inf)
+    fill = np.minimum(from_left, from_right)
+    return np.where(known, values, np.where(np.isinf(fill), np.nan, fill)).astype(np.float32)
+
+
 def weighted_guided_filter(guide: np.ndarray, values: np.ndarray, weights: np.ndarray, radius: int,
                            eps: float) -> tuple[np.ndarray, np.ndarray]:
     """Edge-aware smoothing of `values` with confidence `weights`: in every window the weighted
@@ -161,21 +214,31 @@ def weighted_guided_filter(guide: np.ndarray, values: np.ndarray, weights: np.nd
     return out, sum_w
 
 
-def row_profile(values: np.ndarray, weights: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per row: confidence-weighted median of `values`, then smoothed over rows (Gaussian `sigma`)
-    with the rows' summed weights; returns the profile (H,) and its smoothed support (H,)."""
-    order = np.argsort(values, axis=1)
-    v = np.take_along_axis(values, order, axis=1)
-    w = np.take_along_axis(weights, order, axis=1)
-    cum = np.cumsum(w, axis=1)
-    total = cum[:, -1]
-    median_index = np.argmax(cum >= 0.5 * total[:, None], axis=1)
-    median = v[np.arange(len(v)), median_index]
-    median[total <= 0] = 0.0
-    kernel = cv2.getGaussianKernel(int(6 * sigma) | 1, sigma).ravel()
-    support = np.convolve(total, kernel, mode='same')
-    profile = np.convolve(total * median, kernel, mode='same') / np.maximum(support, 1e-9)
-    return profile.astype(np.float32), support
+def row_profile(values: np.ndarray, weights: np.ndarray, low: float, high: float, sigma: float,
+                min_support: float, bins: int = 128) -> tuple[np.ndarray, bool]:
+    """Per row: the confidence-weighted median of `values` (within [low, high]) over a Gaussian
+    window of rows (`sigma`), from per-row weighted histograms smoothed over rows, so a few
+    wrong rows do not move it. Rows whose smoothed support stays below `min_support` are
+    interpolated linearly between the nearest supported rows above and below (beyond the last
+    one: its value), so an untextured stretch of wall, floor or sky follows its textured
+    neighbours. Returns the profile (H,) and whether any row had support."""
+    height = len(values)
+    index = np.clip(((values - low) / (high - low) * bins).astype(np.int64), 0, bins - 1)
+    flat = (np.arange(height)[:, None] * bins + index).ravel()
+    histograms = np.bincount(flat, weights.ravel(), height * bins).reshape(height, bins).astype(np.float32)
+    kernel = cv2.getGaussianKernel(int(6 * sigma) | 1, sigma)
+    histograms = np.maximum(cv2.filter2D(histograms, -1, kernel, borderType=cv2.BORDER_CONSTANT), 0)
+    cum = np.cumsum(histograms, axis=1)
+    support = cum[:, -1]
+    rows = np.flatnonzero(support >= min_support)
+    if not rows.size:
+        return np.zeros(height, np.float32), False
+    cum, half = cum[rows], 0.5 * support[rows, None]
+    k = np.argmax(cum >= half, axis=1)
+    below = np.where(k > 0, cum[np.arange(len(rows)), k - 1], 0.0)
+    inside = (half[:, 0] - below) / np.maximum(histograms[rows, k], 1e-9)  # within the median's bin
+    median = low + (k + inside) * (high - low) / bins
+    return np.interp(np.arange(height), rows, median).astype(np.float32), True
 
 
 # ------------------------------------------------------------------------------ per overlap geometry
@@ -186,7 +249,8 @@ class _FlowBand:
     start: int  # first flow-grid column (wrapped)
     maps: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]  # left, right (x, y)
     valid: np.ndarray  # (Hf, Wb) both cameras see it
-    rays_left: np.ndarray  # (Hf, Wb, 3) left camera rays (body frame, from its centre)
+    rays: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 3) left, right camera rays (body frame, from their centres)
+    near_shift: float  # the column shift (sign) of near points from the left to the right layer
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,6 +261,8 @@ class _OutputBand:
     beta: np.ndarray  # (1, Wb) weight of the depth warp (1 inside, raised cosine to 0)
     rays: np.ndarray  # (H, Wb, 3) body rays
     base: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # camera -> 30 m (x, y, valid)
+    coarse_rays: np.ndarray  # (Hf, Wf, 3) body rays of the band on the flow grid (where depth is resampled)
+    upsample: tuple[np.ndarray, np.ndarray]  # (H, Wb) flow-grid band coordinates of the output band pixels
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,17 +325,26 @@ class DepthEstimator:
             columns = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
             u, v = np.meshgrid(columns, np.arange(fg.height))
             rays = fg.rays()[v, u]
-            maps, valid, rays_left = [], np.ones(u.shape, bool), None
+            maps, valid, own_rays = [], np.ones(u.shape, bool), []
+            points = rays * BASE_RADIUS_M
             for camera_index in (overlap.left, overlap.right):
                 camera = self.rig.cameras[camera_index]
-                points, _ = sphere_intersection(np.zeros(3), rays.reshape(-1, 3), BASE_RADIUS_M)
-                mapx, mapy, ok = project_body_points(camera, points.reshape(rays.shape))
+                mapx, mapy, ok = project_body_points(camera, points)
                 maps.append((mapx, mapy))
                 valid &= ok
-                if rays_left is None:
-                    rays_left = _unit(points.reshape(rays.shape) - camera.center_body)
-            self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, rays_left)
+                own_rays.append(_unit(points - camera.center_body))
+            self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
+                                                        self._near_shift(overlap))
         return self._flow_bands[overlap.index]
+
+    def _near_shift(self, overlap: Overlap) -> float:
+        """Sign of the flow of a point at the bank's nearest radius on the overlap's centre ray."""
+        theta, _ = self.flow_grid.angles(overlap.centre_column * self.flow_scale, (self.flow_grid.height - 1) / 2)
+        point = self.depth_range[0] * np.array([np.sin(theta), 0.0, np.cos(theta)])
+        u_left, u_right = (self.flow_grid.pixels(point - self.rig.cameras[c].center_body)[0]
+                           for c in (overlap.left, overlap.right))
+        return float(np.sign((u_right - u_left + self.flow_grid.width / 2) % self.flow_grid.width
+                             - self.flow_grid.width / 2))
 
     def output_band(self, overlap: Overlap) -> _OutputBand:
         if overlap.index not in self._output_bands:
@@ -279,77 +354,115 @@ class DepthEstimator:
             rays = self.grid.rays()[:, columns]
             base = {c: project_body_points(self.rig.cameras[c], rays * BASE_RADIUS_M)
                     for c in (overlap.left, overlap.right)}
-            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base)
+            fg = self.flow_grid
+            half = self._flow_px(self.bands.half_width_px) + 1
+            coarse = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
+            up_x = np.mod(columns * self.flow_scale - coarse[0], fg.width).astype(np.float32)
+            up_y = np.arange(self.grid.height, dtype=np.float32) * (fg.height - 1) / (self.grid.height - 1)
+            upsample = (np.broadcast_to(up_x, rays.shape[:2]).copy(), np.broadcast_to(up_y[:, None], rays.shape[:2]).copy())
+            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, fg.rays()[:, coarse], upsample)
         return self._output_bands[overlap.index]
 
     # -- estimation -------------------------------------------------------------------------------
     def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float) -> OverlapDepth:
-        """This group's inverse depth on the output band of one overlap (no temporal smoothing)."""
-        p = self.params
+        """This group's inverse depth on the output band of one overlap (no temporal smoothing): a
+        field per camera of the pair, each resampled through its own camera centre, then combined."""
         fb = self.flow_band(overlap)
-        left, right = overlap.left, overlap.right
         greys = [cv2.remap(gray(images[c]), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-                 for k, c in enumerate((left, right))]
-        s_field, weight = self._left_field(greys, fb, overlap)
-        guide = greys[0].astype(np.float32) / 255.0
-        radius = max(1, round(self._flow_px(p.filter_radius_px)))
-        filtered, support = weighted_guided_filter(guide, s_field, weight, radius, p.filter_eps)
-        profile, row_support = row_profile(s_field, weight, self._flow_px(p.row_sigma_px))
-        has_row = row_support >= p.row_support
+                 for k, c in enumerate((overlap.left, overlap.right))]
         s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
-        prior = np.where(has_row, profile, s_fallback)[:, None]
-        trust = np.clip(support / p.min_confidence, 0, 1)
-        blended = (trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight)
-        blended = np.clip(blended, self.s_min, self.s_max).astype(np.float32)
-        source = np.where(trust >= 0.5, 0, np.where(has_row[:, None], 1, 2)).astype(np.float32)
-        return self._resample(overlap, fb, blended, trust.astype(np.float32), source, s_fallback)
-
-    def _left_field(self, greys: list[np.ndarray], fb: _FlowBand, overlap: Overlap) -> tuple[np.ndarray, np.ndarray]:
-        """Triangulated inverse depth over the left camera's flow band and its confidence."""
+        fields = self._fields(greys, fb, overlap)
         p = self.params
-        sigma = self._flow_px(8.0)
-        normed = [normalized_grey(g, sigma) for g in greys]
-        dis = cv2.DISOpticalFlow_create(FLOW_PRESETS[p.flow_preset])
-        forward = dis.calc(normed[0], normed[1], None)
-        backward = dis.calc(normed[1], normed[0], None)
-        rows, cols = np.indices(forward.shape[:2], dtype=np.float32)
-        tx, ty = cols + forward[..., 0], rows + forward[..., 1]
-        back = cv2.remap(backward, tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        fb_error = np.hypot(forward[..., 0] + back[..., 0], forward[..., 1] + back[..., 1])
-        fb_conf = np.clip(1.0 - fb_error / self._flow_px(p.fb_tolerance_px), 0, 1)
-        gx = cv2.Sobel(greys[0].astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        window = (2 * max(1, round(self._flow_px(3.0))) + 1,) * 2
-        texture = np.sqrt(cv2.boxFilter(gx * gx, cv2.CV_32F, window))
-        tex_conf = np.clip((texture - p.texture_min) / (p.texture_full - p.texture_min), 0, 1)
-        inside = (tx >= 0) & (tx <= forward.shape[1] - 1) & (ty >= 0) & (ty <= forward.shape[0] - 1)
-        seen_right = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
-        fg = self.flow_grid
-        theta, phi = fg.angles(fb.start + tx.astype(np.float64), ty.astype(np.float64))
-        targets = np.stack([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)], -1)
-        c_left = self.rig.cameras[overlap.left].center_body
-        c_right = self.rig.cameras[overlap.right].center_body
-        rays_right = _unit(targets * BASE_RADIUS_M - c_right)
-        points, converge = triangulate(c_left, fb.rays_left, c_right, rays_right)
-        with np.errstate(invalid='ignore', divide='ignore'):
-            s = 1.0 / np.linalg.norm(points, axis=-1)
-        s = np.where(converge, np.clip(s, self.s_min, self.s_max), self.s_min).astype(np.float32)
-        weight = (fb_conf * tex_conf * (fb.valid & inside & seen_right)).astype(np.float32)
-        return s, weight
+        # one row profile of both cameras' fields (their rows nearly coincide: the baseline runs along them)
+        profile, has_row = row_profile(np.hstack([f[0] for f in fields]), np.hstack([f[1] for f in fields]),
+                                       self.s_min, self.s_max, self._flow_px(p.row_sigma_px), p.row_support)
+        prior = profile if has_row else np.full(len(profile), s_fallback, np.float32)
+        sides = []
+        for side, (s_field, weight) in enumerate(fields):
+            filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
+            sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
+        coarse = combine_sides(*sides, p.side_tolerance, p.min_confidence)
+        up = self.output_band(overlap).upsample
+        inverse, confidence = (cv2.remap(a, *up, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                               for a in (coarse.inverse_depth, coarse.confidence))
+        source = cv2.remap(coarse.source, *up, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        return OverlapDepth(inverse, confidence, source)
 
-    def _resample(self, overlap: Overlap, fb: _FlowBand, s_left: np.ndarray, trust: np.ndarray,
+    def _filled(self, grey: np.ndarray, s_field: np.ndarray, weight: np.ndarray, row_prior: np.ndarray,
+                has_row: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A camera's field filtered edge-aware; where its confidence is low, the farther of the
+        nearest confident pixels in the row, else the row profile `row_prior` (the fallback where
+        no row has support, `has_row` False); the trust in the measurement and the source."""
+        p = self.params
+        radius = max(1, round(self._flow_px(p.filter_radius_px)))
+        filtered, _ = weighted_guided_filter(grey.astype(np.float32) / 255.0, s_field, weight, radius, p.filter_eps)
+        prior = np.broadcast_to(row_prior[:, None], s_field.shape)
+        confident = weight >= p.min_confidence
+        scan = occlusion_fill(np.where(confident, filtered, np.nan), round(self._flow_px(p.scan_reach_px)))
+        prior = np.where(np.isnan(scan), prior, scan)
+        trust = np.clip(cv2.blur(weight, (3, 3)) / p.min_confidence, 0, 1)
+        filled = np.clip((trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight), self.s_min, self.s_max)
+        source = np.where(trust >= 0.5, 0, 1 if has_row else 2)
+        return filled.astype(np.float32), trust.astype(np.float32), source.astype(np.float32)
+
+    def _fields(self, greys: list[np.ndarray], fb: _FlowBand, overlap: Overlap) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per camera of the pair (left, right): triangulated inverse depth over its flow band
+        layer and its confidence, from the flow towards the other camera."""
+        p = self.params
+        normed = [normalized_grey(g, self._flow_px(8.0)) for g in greys]
+        dis = cv2.DISOpticalFlow_create(FLOW_PRESETS[p.flow_preset])
+        flows = (dis.calc(normed[0], normed[1], None), dis.calc(normed[1], normed[0], None))
+        centres = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
+        rows, cols = np.indices(flows[0].shape[:2], dtype=np.float32)
+        last_col, last_row = flows[0].shape[1] - 1, flows[0].shape[0] - 1
+        window = (2 * max(1, round(self._flow_px(3.0))) + 1,) * 2
+        patch, reach = self._flow_px(p.border_px), self._flow_px(p.search_margin_px)
+        fields = []
+        for own, other in ((0, 1), (1, 0)):
+            flow = flows[own]
+            tx, ty = cols + flow[..., 0], rows + flow[..., 1]
+            back = cv2.remap(flows[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            fb_error = np.hypot(flow[..., 0] + back[..., 0], flow[..., 1] + back[..., 1])
+            fb_conf = np.clip(1.0 - fb_error / self._flow_px(p.fb_tolerance_px), 0, 1)
+            warped = cv2.remap(normed[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            residual = cv2.boxFilter(cv2.absdiff(warped, normed[own]).astype(np.float32), cv2.CV_32F, window)
+            photo_conf = np.clip(1.0 - residual / p.photo_tolerance, 0, 1)
+            texture = corner_texture(greys[own], window)
+            tex_conf = np.clip((texture - p.texture_min) / (p.texture_full - p.texture_min), 0, 1)
+            # DIS is unreliable where its patch or the true match leaves the band: near points'
+            # matches leave it on the side their flow points to
+            outgoing_left = fb.near_shift * (1 if own == 0 else -1) < 0
+            low, high = (reach, patch) if outgoing_left else (patch, reach)
+            inside = ((tx >= patch) & (tx <= last_col - patch) & (cols >= low) & (cols <= last_col - high)
+                      & (ty >= 0) & (ty <= last_row))
+            seen_other = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
+            theta, phi = self.flow_grid.angles(fb.start + tx.astype(np.float64), ty.astype(np.float64))
+            targets = np.stack([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)], -1)
+            rays_other = _unit(targets * BASE_RADIUS_M - centres[other])
+            points, converge = triangulate(centres[own], fb.rays[own], centres[other], rays_other)
+            with np.errstate(invalid='ignore', divide='ignore'):
+                s = 1.0 / np.linalg.norm(points, axis=-1)
+            s = np.where(converge, np.clip(s, self.s_min, self.s_max), self.s_min).astype(np.float32)
+            weight = fb_conf * tex_conf * photo_conf * (fb.valid & inside & seen_other)
+            fields.append((s, weight.astype(np.float32)))
+        return fields
+
+    def _resample(self, overlap: Overlap, fb: _FlowBand, side: int, s_field: np.ndarray, trust: np.ndarray,
                   source: np.ndarray, s_start: float) -> OverlapDepth:
-        """The left-band field at the body ray of every output band pixel (fixed point)."""
+        """A camera's field at the body ray of every output band pixel (fixed point: the point at
+        the current estimate is looked up where that camera sees it)."""
         ob = self.output_band(overlap)
-        c_left = self.rig.cameras[overlap.left].center_body
+        centre = self.rig.cameras[(overlap.left, overlap.right)[side]].center_body
         fg = self.flow_grid
-        s = np.full(ob.rays.shape[:2], s_start, np.float32)
+        rays = ob.coarse_rays
+        s = np.full(rays.shape[:2], s_start, np.float32)
         for _ in range(self.params.resample_iterations):
-            seen = _unit(ob.rays / s[..., None] - c_left)
-            at_30, _ = sphere_intersection(c_left, seen.reshape(-1, 3), BASE_RADIUS_M)
+            seen = _unit(rays / s[..., None] - centre)
+            at_30, _ = sphere_intersection(centre, seen.reshape(-1, 3), BASE_RADIUS_M)
             pix = fg.pixels(at_30).reshape(s.shape + (2,))
             mapx = np.mod(pix[..., 0] - fb.start, fg.width).astype(np.float32)
             mapy = pix[..., 1].astype(np.float32)
-            s = cv2.remap(s_left, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            s = cv2.remap(s_field, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         confidence = cv2.remap(trust, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=2)
         return OverlapDepth(np.clip(s, self.s_min, self.s_max), confidence, where.astype(np.uint8))

@@ -31,7 +31,7 @@ from openpano_ros.core.formation.render_budget import (REUSE_SEAMS, SKIP_MARGIN_
 from openpano_ros.core.formation.render_threads import parallel_map
 from openpano_ros.core.formation.stage_times import StageTimes
 from openpano_ros.core.geometry.rig import Rig
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.seams import SeamParams, SeamTracker, apply_gain, seam_cost
 from openpano_ros.core.formation.temporal_policy import AcceptEvent, RadiusStates
 

@@ -24,24 +24,15 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
-
-
-@dataclass
-class Group:
-    """One synchronized set of camera images with its source stamp."""
-
-    stamp_ns: int
-    images: Sequence[np.ndarray]
-    arrival: float = field(default_factory=time.monotonic)  # when all views were available
-    index: int = -1  # processed-group index, set when taken from the queue
 
 
 @dataclass

@@ -31,6 +31,7 @@ from std_msgs.msg import Header
 
 from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.topics import camera_info_topic, camera_topics
@@ -212,7 +213,7 @@ class CameraGroup(Node):
         finally:
             self.done.set()
 
-    def publish_group(self, group: camera_sources.SourceGroup) -> int:
+    def publish_group(self, group: Group) -> int:
         p = self.p
         stamp = group.stamp_ns if group.stamp_ns is not None else now_ns(self)
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps

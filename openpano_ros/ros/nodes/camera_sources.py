@@ -1,8 +1,8 @@
 """Image-group sources of the camera_group node (ROS-free): synthetic rig, folder, V4L2 devices, bag.
 
-A source yields `SourceGroup`s: one uint8 RGB (or mono) image per camera and a stamp. `stamp_ns`
-None means "stamp at publish time" (the node uses its clock); sources with a capture time (V4L2,
-bag, folders with ns file names) set it.
+A source yields `core.pipeline.group.Group`s: one uint8 RGB (or mono) image per camera and a
+stamp. `stamp_ns` None means "stamp at publish time" (the node uses its clock); sources with a
+capture time (V4L2, bag, folders with ns file names) set it; `index` is the source's running index.
 """
 from __future__ import annotations
 
@@ -12,24 +12,17 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.pipeline.group import Group
 
 LOG = logging.getLogger(__name__)
 IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.ppm', '.pgm')
 _CAM_FILE = re.compile(r'^(?P<key>.*?)[_\-.]?cam(?P<cam>\d+)$', re.IGNORECASE)
-
-
-@dataclass
-class SourceGroup:
-    images: list[np.ndarray]
-    stamp_ns: int | None = None
-    index: int = 0
 
 
 class Source:
@@ -37,7 +30,7 @@ class Source:
 
     description = ''
 
-    def __iter__(self) -> Iterator[SourceGroup]:
+    def __iter__(self) -> Iterator[Group]:
         raise NotImplementedError
 
     def close(self) -> None:
@@ -74,11 +67,11 @@ class SyntheticSource(Source):
         self.loop = loop
         self.description = f'synthetic {scene} scene, {n_groups} cached groups{" looped" if loop else ""}'
 
-    def __iter__(self) -> Iterator[SourceGroup]:
+    def __iter__(self) -> Iterator[Group]:
         index = 0
         while True:
             for images in self.images:
-                yield SourceGroup(images, None, index)
+                yield Group(None, images, index=index)
                 index += 1
             if not self.loop:
                 return
@@ -141,14 +134,14 @@ class FolderSource(Source):
             self._cache = [[read_image(p) for p in files] for _, files in self.sets]
         self.description = f'folder {folder}: {len(self.sets)} groups'
 
-    def __iter__(self) -> Iterator[SourceGroup]:
+    def __iter__(self) -> Iterator[Group]:
         index, lap = 0, 0
         while True:
             for k, (key, files) in enumerate(self.sets):
                 images = self._cache[k] if self._cache is not None else [read_image(p) for p in files]
                 # file stamps only on the first lap (later laps would repeat them)
                 stamp = int(key) if key.isdigit() and int(key) >= 10**15 and lap == 0 else None
-                yield SourceGroup(images, stamp, index)
+                yield Group(stamp, images, index=index)
                 index += 1
             lap += 1
             if not self.loop:
@@ -174,7 +167,7 @@ class TriggerGrouper:
         self.groups = 0
         self.lock = threading.Lock()
 
-    def add(self, device: int, capture_ns: int, image: np.ndarray) -> list[SourceGroup]:
+    def add(self, device: int, capture_ns: int, image: np.ndarray) -> list[Group]:
         out = []
         with self.lock:
             queue = self.queues[device]
@@ -185,7 +178,7 @@ class TriggerGrouper:
                 times = [q[0][0] for q in self.queues]
                 if max(times) - min(times) <= self.max_spread_ns:
                     images = [q.popleft()[1] for q in self.queues]
-                    out.append(SourceGroup(images, min(times), self.groups))
+                    out.append(Group(min(times), images, index=self.groups))
                     self.groups += 1
                 else:
                     oldest = int(np.argmin(times))
@@ -217,7 +210,7 @@ class V4L2Source(Source):
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cam.height)
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 2)
             self.captures.append(cap)
-        self._groups: deque[SourceGroup] = deque(maxlen=4)
+        self._groups: deque[Group] = deque(maxlen=4)
         self._ready = threading.Condition()
         self._stop = threading.Event()
         self.errors: list[str] = []
@@ -244,7 +237,7 @@ class V4L2Source(Source):
                     self._groups.append(group)
                     self._ready.notify()
 
-    def __iter__(self) -> Iterator[SourceGroup]:
+    def __iter__(self) -> Iterator[Group]:
         while not self._stop.is_set():
             with self._ready:
                 if not self._ready.wait_for(lambda: self._groups or self._stop.is_set(), 0.5):
@@ -279,7 +272,7 @@ class BagSource(Source):
         self.bad = 0
         self.description = f'bag {bag}: topics {", ".join(topics)}'
 
-    def _one_pass(self) -> Iterator[SourceGroup]:
+    def _one_pass(self) -> Iterator[Group]:
         from openpano_ros.ros.bag_io import open_bag
         from openpano_ros.ros.conversions import decode_compressed, image_from_fields, stamp_ns
         with open_bag(self.bag) as reader:  # a torn recording is read up to its last complete message
@@ -308,14 +301,14 @@ class BagSource(Source):
                         del pending[old]
                         self.incomplete += 1
                     images = pending.pop(stamp)
-                    yield SourceGroup([images[i] for i in range(len(self.topics))], stamp, index)
+                    yield Group(stamp, [images[i] for i in range(len(self.topics))], index=index)
                     index += 1
                 while len(pending) > self.max_pending:
                     del pending[min(pending)]
                     self.incomplete += 1
             self.incomplete += len(pending)
 
-    def __iter__(self) -> Iterator[SourceGroup]:
+    def __iter__(self) -> Iterator[Group]:
         lap = 0
         while True:
             for group in self._one_pass():

@@ -52,7 +52,7 @@ from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, 
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
-from openpano_ros.core.pipeline.scheduler import Group
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,

@@ -1,0 +1,24 @@
+"""The one record of a synchronized camera group, from every source (cameras, bags, the
+synchronizer's output, synthetic scenes) to the scheduler."""
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Group:
+    """One image per camera (None = the camera is absent) and the group's source stamp.
+
+    `stamp_ns` is None only for a live source that stamps when it publishes; `stamps_ns` holds the
+    cameras' own stamps where they differ (approximate synchronization); `index` is the
+    processed-group index the scheduler sets (or a source's running index before that)."""
+
+    stamp_ns: int | None
+    images: Sequence[np.ndarray | None]
+    arrival: float = field(default_factory=time.monotonic)  # when all views were available
+    index: int = -1
+    stamps_ns: Sequence[int] = ()
