@@ -19,6 +19,9 @@
 - `replay_policies` / `policy_ablation`: the same radius scores through the three temporal
   policies (Table adaptive-state): switches, accelerated / confirmed, suppression.
 - `radius_depth_error`: on the synthetic rig, accepted radius against the true band depth.
+
+Longer than most modules (~530 lines): every metric of the paper's evaluation tables, each
+small, kept in one place so that the tables read from one module.
 """
 from __future__ import annotations
 

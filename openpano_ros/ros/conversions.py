@@ -11,6 +11,9 @@ once into the serialized message and parsed back as a view, where message classe
 and out of Python objects.
 
 Images in the core are uint8 RGB (H, W, 3) or mono (H, W).
+
+Longer than most modules (~460 lines): the CDR parsers and serializers of the message types the
+nodes and bags use belong together (one wire format, one set of byte-level tests).
 """
 from __future__ import annotations
 

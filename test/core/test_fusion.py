@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.formation.fusion import (FusionParams, TwoBandFusion, fusion_weights, low_band, ownership_masks,
-                                      wrapped_feather)
+from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion, fusion_weights
+from openpano_ros.core.formation.low_band import low_band
+from openpano_ros.core.formation.ownership import ownership_masks, wrapped_feather
 from openpano_ros.core.geometry.projection_bank import Overlap
 from openpano_ros.core.formation.seams import SeamPath
 

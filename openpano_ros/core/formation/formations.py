@@ -4,6 +4,9 @@ A formation renders every group from its own images with the latest accepted sta
 creates the background jobs the scheduler runs: jobs read only their group's images and the
 read-only projection bank, and return results tagged with their source-group index; the
 formation accepts them on the render side.
+
+Longer than most modules (~460 lines): the two formation families share the state handling
+(jobs, acceptance, exposure) that is written once here.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ from functools import partial
 import numpy as np
 
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.formation.depth_field import DepthParams
 from openpano_ros.core.formation.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.formation.feather import FixedFeather
 from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion
@@ -53,6 +57,7 @@ class FormationParams:
     mesh: MeshParams = field(default_factory=MeshParams)
     render_threads: int = 2  # threads one render may use (core.render_threads; same output)
     budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over deadline (core.render_budget)
+    depth: DepthParams = field(default_factory=DepthParams)  # method `depth` (core.formation.depth_field)
 
     def __post_init__(self) -> None:
         if self.render_threads < 1:

@@ -3,32 +3,15 @@
     P = sum_i w_i^wide L_i + sum_i w_i^narrow H_i,
     L_i = G_sigma * (M_i I_i) / (G_sigma * M_i),  H_i = I_i - L_i,  sigma = 8 px, horizontal wrap.
 
-Ownership.  Camera i owns, per row, the columns from the seam of the overlap where it is `right`
-(inclusive) to the seam of the overlap where it is `left` (exclusive), circularly: a span
-(start_i(y), length_i(y)).  An overlap without a path gets a straight seam at round(c_p).  When no
-overlap has a path, or the overlaps do not form a ring (each camera once `left` and once `right`),
-ownership falls back to the maximal confidence weight per pixel.
-
-Feathers.  The raw weight of a camera is its ownership indicator convolved horizontally (with wrap)
-by a continuous box of width F (16 px wide band, 3 px narrow band) sampled at pixel centres: a
-linear ramp of width F centred on the pixel boundary in front of the seam column; the ramps of the
-two cameras at a seam sum to one.  For seam spans this is evaluated analytically per pixel (exact
-for spans longer than F); the confidence fallback filters the indicator maps with the sampled box.
+Ownership and feathers: core.formation.ownership (camera i owns, per row, the columns between
+its two seams; feathers are ramps of width F centred in front of the seam column).
 
 Validity.  Raw weights are multiplied by the validity masks and renormalised per pixel.  Where no
 camera with a positive raw weight is valid, the confidence weights (`Layer.weight`) times validity
 take over, and where those are all zero, equal weights for the valid cameras.  So weights are zero
 outside each camera's valid mask and sum to 1 wherever any camera is valid (0 where none is).
 
-Low band.  L_i is computed at 1/s resolution (`low_band_scale` s, default 4, reduced to the largest
-divisor of H and W not above it): the validity-masked layer and the mask are block-averaged (s x s),
-blurred with sigma' = sqrt(sigma^2 - (s^2 - 1) / 4) / s (the s x s box and the bilinear upsampling
-add (s^2 - 1)/12 and (s^2 - 1)/6 px^2 of variance), truncated at 3 sigma', on a copy padded
-circularly by the kernel radius (vertical border reflect), and the numerator and denominator are
-sampled bilinearly (horizontal wrap) at full resolution and divided where the denominator is
-positive.  s = 1 is the direct full-resolution evaluation.  Since the weights only differ between
-bands within F_wide / 2 of a seam (or where the fallback applies), P is computed as
-sum_i w_i^narrow I_i + sum_i (w_i^wide - w_i^narrow) L_i, reading L_i only where the two differ.
+Low band: core.formation.low_band (computed at 1/s resolution and sampled bilinearly).
 
 Exposure gains g_i (scalar or RGB) multiply each layer before fusion: P(g I) = sum w^n g I +
 sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass).
@@ -36,18 +19,22 @@ sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no e
 The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
 `threads` > 1 the low bands and row chunks of the kernel run in parallel (core.render_threads,
 same result). One instance keeps its buffers, so it serves one caller at a time.
+
+Longer than most modules (~520 lines) because the fused numba kernels and the small inlined
+helpers they share (`_pair_pixel`, `_emit`, `_normalise_pair`) must be read together.
 """
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 from numba import njit
 
-from openpano_ros.core.geometry.erp import ErpGrid, rounded_column, scaled_px
+from openpano_ros.core.geometry.erp import ErpGrid, scaled_px
+from openpano_ros.core.formation.low_band import LowBand, sample_low
+from openpano_ros.core.formation.ownership import confidence_owner, ownership_spans, wrapped_feather
 from openpano_ros.core.formation.render_threads import parallel_map, row_chunks
 
 ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in cost)
@@ -76,113 +63,6 @@ class FusionParams:
         return replace(self, sigma=scaled_px(self.sigma, width), wide_feather=scaled_px(self.wide_feather, width),
                        narrow_feather=scaled_px(self.narrow_feather, width),
                        low_band_scale=max(1, round(scaled_px(self.low_band_scale, width))))
-
-
-# ---------------------------------------------------------------------------------------------
-# ownership
-
-
-def _seam_columns(seams, overlap) -> np.ndarray | None:
-    if seams is None:
-        return None
-    if isinstance(seams, Mapping):
-        path = seams.get(overlap.index)
-    else:
-        path = seams[overlap.index] if overlap.index < len(seams) else None
-    if path is None:
-        return None
-    return np.asarray(getattr(path, 'columns', path))
-
-
-def ring_neighbours(overlaps: Sequence, n_cameras: int) -> tuple[dict, dict] | None:
-    """Per camera its overlap as `right` (where its span starts) and as `left` (where it ends), or
-    None when the overlaps do not form a ring over all cameras (each camera once on each side)."""
-    as_right = {o.right: o for o in overlaps}
-    as_left = {o.left: o for o in overlaps}
-    cameras = set(range(n_cameras))
-    if len(overlaps) != n_cameras or set(as_left) != cameras or set(as_right) != cameras:
-        return None
-    return as_right, as_left
-
-
-def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
-                    width: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """Per camera and row the owned span (start (N, H) int32, length (N, H) int32), or None.
-
-    None when no overlap has a seam or the overlaps do not form a ring over all cameras.
-    `seams`: dict overlap index -> SeamPath (or (H,) columns), or a list indexed by overlap index.
-    """
-    ring = ring_neighbours(overlaps, n_cameras) if overlaps and seams is not None else None
-    if ring is None:
-        return None
-    as_right, as_left = ring
-    seam_of: dict[int, np.ndarray] = {}
-    rounded: dict[int, int] = {}
-    any_seam = False
-    for overlap in overlaps:
-        centre = rounded_column(overlap.centre_column) % width
-        rounded[overlap.index] = centre
-        columns = _seam_columns(seams, overlap)
-        if columns is None:
-            columns = np.full(height, centre, np.int64)
-        else:
-            any_seam = True
-            if columns.shape != (height,):
-                raise ValueError(f'seam of overlap {overlap.index} has shape {columns.shape}, '
-                                 f'expected ({height},)')
-        seam_of[overlap.index] = np.mod(columns.astype(np.int64), width)
-    if not any_seam:
-        return None
-    starts = np.empty((n_cameras, height), np.int32)
-    lengths = np.empty((n_cameras, height), np.int32)
-    half = width // 2
-    for camera in range(n_cameras):
-        first, last = as_right[camera], as_left[camera]
-        s_a, s_b = seam_of[first.index], seam_of[last.index]
-        c_a, c_b = rounded[first.index], rounded[last.index]
-        nominal = (c_b - c_a) % width or width
-        shift_a = np.mod(s_a - c_a + half, width) - half
-        shift_b = np.mod(s_b - c_b + half, width) - half
-        starts[camera] = s_a
-        lengths[camera] = np.clip(nominal + shift_b - shift_a, 0, width)
-    return starts, lengths
-
-
-def ownership_masks(overlaps: Sequence, seams, n_cameras: int, height: int, width: int) -> list[np.ndarray] | None:
-    """Boolean ownership (H, W) per camera from the seams (vectorized), or None (see ownership_spans)."""
-    spans = ownership_spans(overlaps, seams, n_cameras, height, width)
-    if spans is None:
-        return None
-    starts, lengths = spans
-    x = np.arange(width)
-    return [np.mod(x[None, :] - starts[i][:, None], width) < lengths[i][:, None] for i in range(n_cameras)]
-
-
-def _box_taps(feather: float) -> np.ndarray:
-    """Continuous box of width F sampled at pixel centres: tap j = |[j-1/2, j+1/2] & [-F/2, F/2]| / F."""
-    radius = int(np.ceil(feather / 2 - 0.5))
-    j = np.arange(-radius, radius + 1)
-    overlap = np.clip(np.minimum(j + 0.5, feather / 2) - np.maximum(j - 0.5, -feather / 2), 0, None)
-    return (overlap / feather).astype(np.float32)
-
-
-def wrapped_feather(mask: np.ndarray, feather: float) -> np.ndarray:
-    """Horizontal box feather (width F, wrapped) of a (H, W) mask, float32."""
-    taps = _box_taps(feather)
-    radius = len(taps) // 2
-    source = mask.astype(np.float32)
-    width = source.shape[1]
-    padded = source[:, np.mod(np.arange(-radius, width + radius), width)]
-    out = cv2.filter2D(padded, cv2.CV_32F, taps[None, :], borderType=cv2.BORDER_REFLECT_101)
-    return np.ascontiguousarray(out[:, radius:radius + width])
-
-
-def _confidence_owner(valid_masks, fallback_weights) -> np.ndarray:
-    scores = np.stack([np.where(v, w if w is not None else 1.0, -1.0).astype(np.float32)
-                       for v, w in zip(valid_masks, fallback_weights)])
-    owner = np.argmax(scores, axis=0)
-    owner[scores.max(axis=0) < 0] = -1
-    return owner
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,139 +136,6 @@ def _normalise_pair(y, x, valids, fallbacks, has_fallback, raw_narrow, raw_wide,
 # low band
 
 
-def _effective_scale(requested: int, height: int, width: int) -> int:
-    for scale in range(min(requested, height, width), 0, -1):
-        if height % scale == 0 and width % scale == 0:
-            return scale
-    return 1
-
-
-def _low_sigma(sigma: float, scale: int) -> float:
-    return float(np.sqrt(max(sigma ** 2 - (scale ** 2 - 1) / 4.0, (sigma / 2) ** 2))) / scale
-
-
-@njit(cache=True, error_model='numpy', fastmath=True, nogil=True)
-def _block_average(image, valid, scale, pad, columns, out):
-    """Padded column q of out (h, w + 2 pad, C + 1) = s x s block mean of (valid * image, valid) at
-    low-resolution column (q - pad) mod w, for the columns q flagged in `columns`."""
-    h = out.shape[0]
-    w = out.shape[1] - 2 * pad
-    channels = image.shape[2]
-    inv = np.float32(1.0 / (scale * scale))
-    acc = np.zeros(channels + 1, np.float32)
-    for j in range(h):
-        for q in range(out.shape[1]):
-            if not columns[q]:
-                continue
-            k = (q - pad) % w
-            if channels == 3:
-                a0 = np.float32(0.0)
-                a1 = np.float32(0.0)
-                a2 = np.float32(0.0)
-                a3 = np.float32(0.0)
-                for y in range(j * scale, j * scale + scale):
-                    for x in range(k * scale, k * scale + scale):
-                        m = np.float32(valid[y, x])
-                        a0 += m * np.float32(image[y, x, 0])
-                        a1 += m * np.float32(image[y, x, 1])
-                        a2 += m * np.float32(image[y, x, 2])
-                        a3 += m
-                out[j, q, 0] = a0 * inv
-                out[j, q, 1] = a1 * inv
-                out[j, q, 2] = a2 * inv
-                out[j, q, 3] = a3 * inv
-                continue
-            for c in range(channels + 1):
-                acc[c] = 0.0
-            for y in range(j * scale, j * scale + scale):
-                for x in range(k * scale, k * scale + scale):
-                    m = np.float32(valid[y, x])
-                    for c in range(channels):
-                        acc[c] += m * image[y, x, c]
-                    acc[channels] += m
-            for c in range(channels + 1):
-                out[j, q, c] = acc[c] * inv
-
-
-def _sampling_tables(size_full: int, size_low: int, scale: int, wrap: bool, pad: int = 0):
-    """Bilinear indices i0, i1 (into the padded low image) and fraction for every full-res index."""
-    pos = (np.arange(size_full) + 0.5) / scale - 0.5
-    i0 = np.floor(pos).astype(np.int64)
-    frac = (pos - i0).astype(np.float64)
-    i1 = i0 + 1
-    if wrap:
-        i0, i1 = np.mod(i0, size_low) + pad, np.mod(i1, size_low) + pad
-    else:
-        frac = np.where(i0 < 0, 0.0, np.where(i1 > size_low - 1, 1.0, frac))
-        i0, i1 = np.clip(i0, 0, size_low - 1), np.clip(i1, 0, size_low - 1)
-    return i0.astype(np.int32), i1.astype(np.int32), frac
-
-
-@njit(cache=True, inline='always', nogil=True)
-def _sample_low(low, r0, r1, fy, c0, c1, fx, c):
-    top = low[r0, c0, c] * (1.0 - fx) + low[r0, c1, c] * fx
-    bottom = low[r1, c0, c] * (1.0 - fx) + low[r1, c1, c] * fx
-    return top * (1.0 - fy) + bottom * fy
-
-
-@njit(cache=True, error_model='numpy', nogil=True)
-def _upsample_low(low, rows0, rows1, fy, cols0, cols1, fx, image, out):
-    """Full-resolution L = num / den (num, den bilinear); the image itself where den == 0."""
-    height, width, channels = out.shape
-    for y in range(height):
-        for x in range(width):
-            den = _sample_low(low, rows0[y], rows1[y], fy[y], cols0[x], cols1[x], fx[x], channels)
-            for c in range(channels):
-                if den > 1e-9:
-                    out[y, x, c] = _sample_low(low, rows0[y], rows1[y], fy[y], cols0[x], cols1[x],
-                                               fx[x], c) / den
-                else:
-                    out[y, x, c] = image[y, x, c]
-
-
-class _LowBand:
-    """Reduced-resolution numerator/denominator images with their buffers and sampling tables."""
-
-    def __init__(self, height: int, width: int, channels: int, params: FusionParams) -> None:
-        self.scale = _effective_scale(params.low_band_scale, height, width)
-        self.h, self.w = height // self.scale, width // self.scale
-        self.sigma = _low_sigma(params.sigma, self.scale)
-        self.radius = max(1, int(np.ceil(params.truncate * self.sigma)))
-        self.ksize = 2 * self.radius + 1
-        self.pad = self.radius
-        self.buffer = np.zeros((self.h, self.w + 2 * self.pad, channels + 1), np.float32)
-        rows = _sampling_tables(height, self.h, self.scale, wrap=False)
-        cols = _sampling_tables(width, self.w, self.scale, wrap=True, pad=self.pad)
-        self.tables = (*rows, *cols)
-
-    def compute(self, image: np.ndarray, valid: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
-        """Blurred (num, den) image (h, w + 2 pad, C + 1); only `columns` (padded) are refreshed."""
-        if columns is None:
-            columns = np.ones(self.buffer.shape[1], np.bool_)
-        _block_average(image, valid, self.scale, self.pad, columns, self.buffer)
-        channels = self.buffer.shape[2]
-        if channels <= 4:
-            return cv2.GaussianBlur(self.buffer, (self.ksize, self.ksize), self.sigma,
-                                    borderType=cv2.BORDER_REFLECT_101)
-        planes = [cv2.GaussianBlur(np.ascontiguousarray(self.buffer[:, :, c]), (self.ksize, self.ksize),
-                                   self.sigma, borderType=cv2.BORDER_REFLECT_101) for c in range(channels)]
-        return np.stack(planes, axis=2)
-
-
-def low_band(image: np.ndarray, valid: np.ndarray, params: FusionParams = FusionParams()) -> np.ndarray:
-    """Full-resolution low band L = G_sigma * (M I) / (G_sigma * M), float32 (H, W, C), evaluated
-    the way the fusion does (at 1/low_band_scale resolution; scale 1 is the direct evaluation)."""
-    image = np.ascontiguousarray(image)
-    if image.ndim == 2:
-        image = image[:, :, None]
-    height, width = valid.shape
-    sampler = _LowBand(height, width, image.shape[2], params)
-    low = sampler.compute(image, np.ascontiguousarray(valid, dtype=np.bool_))
-    out = np.empty(image.shape, np.float32)
-    _upsample_low(low, *sampler.tables, image, out)
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # fusion kernel
 
@@ -427,7 +174,7 @@ def _scaled_copy(image, y, gain, out, start, stop):
 @njit(cache=True, inline='always', nogil=True)
 def _low_value(low, r0, r1, wy, c0, c1, wx, c, den, fallback):
     if den > 1e-9:
-        return _sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
+        return sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
     return fallback
 
 
@@ -436,8 +183,8 @@ def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b
                 c0, c1, wx, out):
     """Two-camera seam pixel: sum over a, b of g (wn I + dw L)."""
     channels = out.shape[2]
-    den_a = _sample_low(low_a, r0, r1, wy, c0, c1, wx, channels)
-    den_b = _sample_low(low_b, r0, r1, wy, c0, c1, wx, channels)
+    den_a = sample_low(low_a, r0, r1, wy, c0, c1, wx, channels)
+    den_b = sample_low(low_b, r0, r1, wy, c0, c1, wx, channels)
     for c in range(channels):
         ia = np.float64(layer_a[y, x, c])
         ib = np.float64(layer_b[y, x, c])
@@ -453,12 +200,12 @@ def _add_camera(y, x, i, wn, dw, layers, lows, gains, r0, r1, wy, c0, c1, wx, ac
     if dw != 0.0:
         layer = layers[i]
         low = lows[i]
-        den = _sample_low(low, r0, r1, wy, c0, c1, wx, channels)
+        den = sample_low(low, r0, r1, wy, c0, c1, wx, channels)
         for c in range(channels):
             value = np.float64(layer[y, x, c])
             band = value
             if den > 1e-9:
-                band = _sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
+                band = sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
             acc[c] += gains[i, c] * (wn * value + dw * band)
     elif wn != 0.0:
         layer = layers[i]
@@ -676,7 +423,7 @@ class TwoBandFusion:
         self.threads = int(threads)  # core.render_threads; the result does not depend on it
         self._row_chunks = row_chunks(grid.height, ROW_CHUNKS_PER_THREAD * self.threads)
         height, width = grid.shape
-        self._low = [_LowBand(height, width, channels, params) for _ in range(n_cameras)]
+        self._low = [LowBand(height, width, channels, params) for _ in range(n_cameras)]
         self._out = np.empty((height, width, channels), np.uint8)
         self._radius = _zone_radius(params)
         self.low_band_s = 0.0
@@ -737,7 +484,7 @@ class TwoBandFusion:
         else:
             starts = lengths = np.zeros((n, 1), np.int32)
             scores = [w if w is not None else None for w in (fallback_weights or [None] * n)]
-            owner = _confidence_owner(valids, scores).astype(np.int8)
+            owner = confidence_owner(valids, scores).astype(np.int8)
             raw_wide = np.stack([wrapped_feather(owner == i, params.wide_feather) for i in range(n)])
             raw_narrow = np.stack([wrapped_feather(owner == i, params.narrow_feather) for i in range(n)])
         sampler = self._low[0]

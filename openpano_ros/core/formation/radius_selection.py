@@ -29,6 +29,9 @@ Paper Sec. IV-A (eqs. erp-ray, ray-sphere, radius-score). For every adjacent-cam
 Units: every pixel threshold in `RadiusParams` is given in pixels of the paper's 1280-wide ERP
 (`reference_width`) and scaled by grid.width / reference_width. Scores and improvements in a
 `RadiusCandidate` are in pixels of the selector's ERP grid (photometric: cost units).
+
+Longer than most modules (~480 lines): feature regions, matching, ray-sphere scoring and the
+photometric fallback form one estimator of the paper.
 """
 from __future__ import annotations
 

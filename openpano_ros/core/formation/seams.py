@@ -36,6 +36,9 @@ the percentile are replaced by it), then averaged.  A candidate that cannot meet
 constraint (e.g. the previous path lies outside the narrow band) is infeasible and not chosen; if
 no candidate is feasible (only after a change of band geometry) the tracker restarts without the
 temporal term.
+
+Longer than most modules (~460 lines): the cost terms, the numba DP and the tracker that carries
+a path from frame to frame are one algorithm of the paper and are tested as one.
 """
 from __future__ import annotations
 

@@ -32,6 +32,9 @@ message, undecodable pixels, wrong size, implausible stamp: core.group_sync ``ma
 per camera and kind and the first of each kind on each camera is logged; a bad image's group is skipped.
 ``method`` can be changed at runtime (validated against core.methods.METHODS); the new formation
 is built in the background and swapped in between groups.
+
+Longer than most modules (~470 lines): the node's input checks, diagnostics and parameter
+handling; everything it renders with is assembled by core.pipeline.assembly.
 """
 from __future__ import annotations
 
