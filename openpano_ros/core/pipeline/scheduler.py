@@ -11,7 +11,7 @@ a live node, its jobs go to the worker and it renders with the default state, so
 arrive during the first estimate are rendered, not dropped.
 
 With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
-(core.job_process) and waits for their results, so estimation cannot slow rendering down through
+(core.pipeline.job_process) and waits for their results, so estimation cannot slow rendering down through
 the GIL or shared thread pools; the process is paused while a group renders, so jobs take the
 time between renders. The schedule and the acceptance are the same (a job still running at its
 next turn is not resubmitted).
@@ -54,7 +54,10 @@ class Output:
 
 
 class Formation(Protocol):
-    """What the scheduler drives and what its callers read (core.formation.formations)."""
+    """What the scheduler drives and what its callers read (core.formation.formations); `events`
+    lists the accepted radius switches (temporal_policy.AcceptEvent)."""
+
+    events: Sequence[Any]
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """The ERP of one group with the accepted state."""

@@ -1,7 +1,7 @@
 """The stitcher's settings: one table of name, default (the paper's value), description, whether it
 may change at runtime, and constraints. The node declares its parameters from it,
 `config/stitcher.yaml` is checked against it (test), and replay, bench and evaluate resolve their
-settings through `resolve` / `load_params_file`, so every entry point runs the same stitcher.
+settings through `resolve` / `read_params_file`, so every entry point runs the same stitcher.
 """
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from openpano_ros.core.formation.depth_field import FLOW_PRESETS
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
@@ -23,9 +24,9 @@ BODY_FRAMES = ('auto', 'imu', 'cam0')
 
 @dataclass(frozen=True)
 class Setting:
-    """One stitcher setting. `choices` names the allowed strings (a callable for a table that
-    grows, like the methods); `low`/`high` bound numbers (and list elements); `length` fixes a
-    list's length."""
+    """One stitcher setting. `choices` names the allowed strings (`method` takes the names of the
+    methods table, which grows); `low`/`high` bound numbers (and list elements); `length` fixes a
+    list's length; `element` is the type of a list's elements."""
 
     name: str
     default: Any
@@ -35,7 +36,7 @@ class Setting:
     low: float | None = None
     high: float | None = None
     length: int | None = None
-    element: type | None = None  # list element type
+    element: type | None = None
 
     @property
     def kind(self) -> type:
@@ -119,6 +120,13 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('queue_size', 2, 'input queue of groups (drop-oldest)', low=1, high=100),
     S('radius_every', 5, 'radius/seam state job every N processed groups', low=1, high=100000),
     S('exposure_every', 10, 'exposure job every N processed groups', low=1, high=100000),
+    S('depth_every', 5, "method 'depth': band depth estimated at least N groups apart, on the radius job turns "
+      '(so at most as often as radius_every)', low=1, high=100000),
+    S('depth_flow_width', 640, "method 'depth': ERP width of the grid the band correspondence and depth maps are "
+      'computed on (cost grows with its square)', low=64, high=16384),
+    S('depth_flow_preset', 'medium', "method 'depth': OpenCV DIS optical flow preset", choices=tuple(FLOW_PRESETS)),
+    S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "
+      'smoothing; a scene change is taken at once)', low=0.01, high=1.0),
     S('job_runner', 'process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker "
       "thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)",
       choices=JOB_RUNNERS),
