@@ -4,8 +4,10 @@ import pickle
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation.depth_alignment import (SOURCES, DepthEstimator, DepthFormation, DepthJob,
-                                                         DepthParams, DepthResult, depth_range)
+from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
+                                                         depth_range)
+from openpano_ros.core.formation.depth_field import SOURCES, DepthParams
+from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
@@ -47,7 +49,7 @@ def test_band_depth_matches_the_true_depth_on_textured_pixels(rig, bank, estimat
     scene = syn.SyntheticScene(scenes.scene_config(kind))
     rows = band_rows(bank.grid, 60.0)
     for overlap in bank.overlaps:
-        depth = estimator.measure(group.images, overlap, 4.0)
+        depth = estimator.upsampled(overlap, estimator.measure(group.images, overlap, 4.0))
         band = estimator.output_band(overlap)
         true_depth = group.depth[:, band.columns]
         truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
@@ -68,7 +70,7 @@ def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator)
     group = first_group(rig, 'indoor')
     blank = [np.full_like(image, 120) for image in group.images]
     for overlap in bank.overlaps:
-        depth = estimator.measure(blank, overlap, 4.0)
+        depth = estimator.upsampled(overlap, estimator.measure(blank, overlap, 4.0))
         assert np.all(depth.source == FALLBACK), overlap.index
         np.testing.assert_allclose(depth.inverse_depth, 0.25, rtol=1e-4)
         source = estimator.measure(group.images, overlap, 4.0).source[band_rows(bank.grid, 60.0)]
@@ -100,7 +102,7 @@ def still_run(formation, images, frames=8):
 
 def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, bank):
     images = first_group(rig, 'indoor', syn.Photometric()).images
-    depth, depth_erps = still_run(DepthFormation(bank, depth_params=DepthParams(depth_every=1)), images)
+    depth, depth_erps = still_run(DepthFormation(bank, FormationParams(depth=DepthParams(depth_every=1))), images)
     _, ours_erps = still_run(make_formation('ours', bank), images)
     flicker = [band_change(a, b, bank) for a, b in zip(depth_erps[2:], depth_erps[3:])]
     noise = [band_change(a, b, bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]

@@ -1,0 +1,223 @@
+"""Numerics of the depth-aligned bands (core.formation.depth_alignment): settings, ray
+triangulation, texture and photometric confidence, edge-aware filtering, occlusion-aware scanline
+fill, row profiles, and the combination of the two cameras' estimates of one band."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.geometry.rig import Camera
+
+SOURCES = ('measured', 'row', 'fallback')  # where a band pixel's depth came from
+FLOW_PRESETS = {'ultrafast': cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, 'fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                'medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """Settings of the depth-aligned bands; pixel lengths at 1280 ERP columns (scaled to the flow grid)."""
+
+    depth_every: int = 5  # groups between estimates (at least; they ride on the radius job)
+    half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
+    transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
+    flow_width: int = 640  # ERP width of the grid the correspondence (and the depth map) is computed on
+    flow_preset: str = 'medium'  # DIS optical flow preset: ultrafast | fast | medium
+    search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
+    border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
+    # near points' flow points to: search_margin_px)
+    fb_tolerance_px: float = 0.5  # forward-backward disagreement of full confidence loss
+    photo_tolerance: float = 24.0  # mean |normalized grey difference| after the flow of full confidence loss
+    texture_min: float = 0.4  # RMS grey gradient (levels / px) across the weaker direction: below, no texture
+    texture_full: float = 1.5  # ... and above which its texture is fully trusted
+    min_confidence: float = 0.3  # a measured pixel below this does not count as confident
+    filter_radius_px: float = 3.0  # guided filter window radius
+    filter_eps: float = 0.02  # guided filter regularization (normalized grey units squared)
+    row_sigma_px: float = 6.0  # vertical smoothing of the row profiles
+    scan_reach_px: float = 48.0  # an unconfident pixel takes the farther of the nearest confident ones in its row
+    # within this many columns
+    row_support: float = 0.5  # summed confidence a smoothed row profile needs
+    prior_weight: float = 0.15  # weight of the row profile / fallback against a filtered measurement
+    resample_iterations: int = 3
+    side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
+    smoothing: float = 0.5  # weight of a new estimate in the temporal blend
+    scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
+    scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
+
+    def __post_init__(self) -> None:
+        if self.depth_every < 1:
+            raise ValueError(f'depth_every must be >= 1, got {self.depth_every}')
+        if not 0.0 < self.smoothing <= 1.0:
+            raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
+        if self.flow_width < 64:
+            raise ValueError(f'flow_width must be >= 64, got {self.flow_width}')
+        if self.flow_preset not in FLOW_PRESETS:
+            raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
+
+
+def depth_params(settings: Mapping[str, Any], base: DepthParams = DepthParams()) -> DepthParams:
+    """`base` with the stitcher settings' depth entries (core.pipeline.settings: depth_every,
+    depth_flow_width, depth_flow_preset, depth_smoothing)."""
+    return replace(base, depth_every=int(settings['depth_every']), flow_width=int(settings['depth_flow_width']),
+                   flow_preset=str(settings['depth_flow_preset']), smoothing=float(settings['depth_smoothing']))
+
+
+# ------------------------------------------------------------------------------ geometry helpers
+def project_body_points(camera: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Delivered-image maps (x, y float32) and validity of body-frame points (..., 3) in a camera
+    (field of view, image bounds, mask; an upside-down camera's pixels are turned)."""
+    shape = points.shape[:-1]
+    flat = points.reshape(-1, 3)
+    uv, valid = camera.model.project(cv2.transform(flat[:, None, :], camera.T_cam_body[:3]).reshape(-1, 3))
+    valid &= camera.model.in_image(uv)
+    if camera.mask is not None:
+        iu = np.clip(np.rint(uv[:, 0]).astype(int), 0, camera.width - 1)
+        iv = np.clip(np.rint(uv[:, 1]).astype(int), 0, camera.height - 1)
+        valid &= camera.mask[iv, iu]
+    if camera.upside_down:
+        uv = np.array([camera.width - 1, camera.height - 1]) - uv
+    mapx = np.where(valid, uv[:, 0], -10.0).astype(np.float32).reshape(shape)
+    mapy = np.where(valid, uv[:, 1], -10.0).astype(np.float32).reshape(shape)
+    return mapx, mapy, valid.reshape(shape)
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def triangulate(centre_a: np.ndarray, rays_a: np.ndarray, centre_b: np.ndarray,
+                rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoints (..., 3) of the closest approach of unit rays from two centres, and whether the
+    rays converge in front of both centres (elsewhere the midpoint is NaN)."""
+    w0 = centre_a - centre_b
+    c = np.sum(rays_a * rays_b, axis=-1)
+    d, e = rays_a @ w0, rays_b @ w0
+    denom = 1.0 - c * c
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_a = (c * e - d) / denom
+        t_b = (e - c * d) / denom
+    ok = (denom > 1e-12) & (t_a > 0) & (t_b > 0)
+    mid = 0.5 * (centre_a + t_a[..., None] * rays_a + centre_b + t_b[..., None] * rays_b)
+    mid[~ok] = np.nan
+    return mid, ok
+
+
+def normalized_grey(image: np.ndarray, sigma: float) -> np.ndarray:
+    """uint8 local-contrast normalization of a grey band (gains and vignetting removed)."""
+    g = image.astype(np.float32)
+    mean = cv2.GaussianBlur(g, (0, 0), sigma)
+    dev = g - mean
+    spread = np.sqrt(cv2.GaussianBlur(dev * dev, (0, 0), sigma))
+    return np.clip(128.0 + 48.0 * dev / (spread + 2.0), 0, 255).astype(np.uint8)
+
+
+def corner_texture(grey: np.ndarray, window: tuple[int, int]) -> np.ndarray:
+    """RMS grey gradient (levels / px) along the weaker direction of the local structure tensor:
+    low on uniform areas and along straight edges (where a match slides along the edge)."""
+    gx = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    xx = cv2.boxFilter(gx * gx, cv2.CV_32F, window)
+    yy = cv2.boxFilter(gy * gy, cv2.CV_32F, window)
+    xy = cv2.boxFilter(gx * gy, cv2.CV_32F, window)
+    weaker = 0.5 * (xx + yy) - np.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
+    return np.sqrt(np.maximum(weaker, 0))
+
+
+def combine_sides(a: OverlapDepth, b: OverlapDepth, tolerance: float, min_confidence: float) -> OverlapDepth:
+    """The two cameras' estimates of one band: where they agree (relative inverse-depth difference
+    within `tolerance`) their confidence-weighted mean; where they disagree the farther one when it
+    is confident (next to an occluder the camera that cannot see the background reports the
+    occluder: the other camera's farther surface is what the body ray sees), else the weighted mean."""
+    s_a, s_b, w_a, w_b = a.inverse_depth, b.inverse_depth, a.confidence, b.confidence
+    total = w_a + w_b
+    mean = np.where(total > 1e-6, (w_a * s_a + w_b * s_b) / np.maximum(total, 1e-6), 0.5 * (s_a + s_b))
+    a_farther = s_a <= s_b
+    far, far_conf = np.where(a_farther, s_a, s_b), np.where(a_farther, w_a, w_b)
+    agree = np.abs(s_a - s_b) <= tolerance * np.maximum(s_a, s_b)
+    take_far = ~agree & (far_conf >= min_confidence)
+    inverse = np.where(take_far, far, mean).astype(np.float32)
+    confidence = np.where(take_far, far_conf, np.maximum(w_a, w_b)).astype(np.float32)
+    return OverlapDepth(inverse, confidence, np.minimum(a.source, b.source))
+
+
+def occlusion_fill(values: np.ndarray, reach: int) -> np.ndarray:
+    """Per row, each NaN pixel takes the farther (smaller inverse depth) of the nearest values to
+    its left and right within `reach` columns (one of them where only one is that near; NaN where
+    none is): the pixels a camera sees beside an occluder but its partner cannot belong to the
+    background behind it, not to the occluder."""
+    height, width = values.shape
+    known = ~np.isnan(values)
+    columns = np.broadcast_to(np.arange(width), values.shape)
+    left = np.maximum.accumulate(np.where(known, columns, -1), axis=1)
+    right = np.minimum.accumulate(np.where(known, columns, width)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(height)[:, None]
+    near_left = (left >= 0) & (columns - left <= reach)
+    near_right = (right < width) & (right - columns <= reach)
+    from_left = np.where(near_left, values[rows, np.clip(left, 0, width - 1)], np.inf)
+    from_right = np.where(near_right, values[rows, np.clip(right, 0, width - 1)], np.inf)
+    fill = np.minimum(from_left, from_right)
+    return np.where(known, values, np.where(np.isinf(fill), np.nan, fill)).astype(np.float32)
+
+
+def weighted_guided_filter(guide: np.ndarray, values: np.ndarray, weights: np.ndarray, radius: int,
+                           eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Edge-aware smoothing of `values` with confidence `weights`: in every window the weighted
+    least-squares line values ~ a * guide + b, averaged over the windows covering a pixel
+    (He et al.'s guided filter with weights). Returns the filtered values and the mean weight."""
+    size = (2 * radius + 1, 2 * radius + 1)
+
+    def box(x):
+        return cv2.boxFilter(x, cv2.CV_32F, size, borderType=cv2.BORDER_REFLECT)
+
+    w = weights.astype(np.float32)
+    sum_w = box(w) + 1e-6
+    mean_i = box(w * guide) / sum_w
+    mean_v = box(w * values) / sum_w
+    var_i = box(w * guide * guide) / sum_w - mean_i * mean_i
+    cov = box(w * guide * values) / sum_w - mean_i * mean_v
+    a = cov / (np.maximum(var_i, 0) + eps)
+    b = mean_v - a * mean_i
+    support = box(sum_w)  # windows with more confidence count more
+    out = (box(a * sum_w) * guide + box(b * sum_w)) / support
+    return out, sum_w
+
+
+def row_profile(values: np.ndarray, weights: np.ndarray, low: float, high: float, sigma: float,
+                min_support: float, bins: int = 128) -> tuple[np.ndarray, bool]:
+    """Per row: the confidence-weighted median of `values` (within [low, high]) over a Gaussian
+    window of rows (`sigma`), from per-row weighted histograms smoothed over rows, so a few
+    wrong rows do not move it. Rows whose smoothed support stays below `min_support` are
+    interpolated linearly between the nearest supported rows above and below (beyond the last
+    one: its value), so an untextured stretch of wall, floor or sky follows its textured
+    neighbours. Returns the profile (H,) and whether any row had support."""
+    height = len(values)
+    index = np.clip(((values - low) / (high - low) * bins).astype(np.int64), 0, bins - 1)
+    flat = (np.arange(height)[:, None] * bins + index).ravel()
+    histograms = np.bincount(flat, weights.ravel(), height * bins).reshape(height, bins).astype(np.float32)
+    kernel = cv2.getGaussianKernel(int(6 * sigma) | 1, sigma)
+    histograms = np.maximum(cv2.filter2D(histograms, -1, kernel, borderType=cv2.BORDER_CONSTANT), 0)
+    cum = np.cumsum(histograms, axis=1)
+    support = cum[:, -1]
+    rows = np.flatnonzero(support >= min_support)
+    if not rows.size:
+        return np.zeros(height, np.float32), False
+    cum, half = cum[rows], 0.5 * support[rows, None]
+    k = np.argmax(cum >= half, axis=1)
+    below = np.where(k > 0, cum[np.arange(len(rows)), k - 1], 0.0)
+    inside = (half[:, 0] - below) / np.maximum(histograms[rows, k], 1e-9)  # within the median's bin
+    median = low + (k + inside) * (high - low) / bins
+    return np.interp(np.arange(height), rows, median).astype(np.float32), True
+
+
+
+@dataclass(frozen=True, eq=False)
+class OverlapDepth:
+    """One overlap's estimate on the output band: inverse depth (1/m), confidence, source, counts."""
+
+    inverse_depth: np.ndarray  # (H, Wb) float32
+    confidence: np.ndarray  # (H, Wb) float32 in [0, 1]
+    source: np.ndarray  # (H, Wb) uint8 index into SOURCES
+    fast: bool = False  # the temporal blend took it at once (scene change)
