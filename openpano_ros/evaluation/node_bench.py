@@ -8,7 +8,11 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * latency: ERP receive time minus the group stamp (capture clock), median and P95;
   * the stitcher's own render median (its last /diagnostics: the last 200 outputs) and its counts
     over the window (input, published, dropped, late, incomplete, skipped), which tell a drop in
-    the stitcher's queue from an image or ERP lost on the way.
+    the stitcher's queue from an image or ERP lost on the way;
+  * drift (evaluation.soak): RSS of camera_group, stitcher, its job process and this probe at the
+    start and end of the window and its growth per minute, drops and latency per `--slice-s`
+    slice, and the 30-minute soak's thresholds checked (RSS growth <= 5 %, slices <= 0.1 % drop and
+    <= 50 ms median latency).
 With `--bag`, a publisher process (`python -m openpano_ros.evaluation.node_bench publish-bag`)
 replaces camera_group: it reads the bag's first `--groups` complete groups on the camchain's
 topics, serializes them once (ros.conversions, the bag's encoding) and publishes them looped at
@@ -34,6 +38,7 @@ import numpy as np
 from openpano_ros.ros.conversions import parse_image, stamp_ns
 from openpano_ros.paths import default_calib
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
 
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups')
 
@@ -55,6 +60,8 @@ def register(subparsers) -> None:
     p.add_argument('--erp-height', type=int, default=640)
     p.add_argument('--stitcher-param', action='append', default=[], metavar='NAME:=VALUE',
                    help='extra stitcher parameter (repeatable)')
+    p.add_argument('--slice-s', type=float, default=300.0,
+                   help='drops and median latency also per slice of this many seconds of the window (drift)')
     p.add_argument('--json', default='', help='write the results as JSON to this file')
     p.set_defaults(func=run)
 
@@ -246,7 +253,9 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
                 'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
                 'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
         return measure(probe, args.seconds, args.warmup,
-                       alive=lambda: stitcher.poll() is None and camera.poll() is None)
+                       alive=lambda: stitcher.poll() is None and camera.poll() is None,
+                       processes=graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group'),
+                       slice_s=getattr(args, 'slice_s', 300.0))
     finally:
         for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
             if proc is not None:
@@ -254,8 +263,9 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
 
 
 def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
-            alive=lambda: True) -> dict:
-    """Wait for the first ERP, warm up, measure a window of `seconds`."""
+            alive=lambda: True, processes=None, slice_s: float = 300.0) -> dict:
+    """Wait for the first ERP, warm up, measure a window of `seconds`; with `processes` (name -> pid
+    callable, soak.graph_processes) their RSS over the window too, and drops and latency per `slice_s`."""
     deadline = time.monotonic() + timeout
     while not probe.erps:
         if time.monotonic() > deadline or not alive():
@@ -263,9 +273,12 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         time.sleep(0.1)
     time.sleep(warmup)
     t0 = time.monotonic()
+    sampler = RssSampler(processes or {}, sampling_period_s(seconds))
+    sampler.start()
     before = dict(probe.diagnostics)
     time.sleep(seconds)
     t1 = time.monotonic()
+    sampler.stop()
     time.sleep(1.0)  # ERPs of the window's last groups still in flight
     after = dict(probe.diagnostics)
     groups = [s for t, s in list(probe.groups) if t0 <= t < t1]
@@ -286,6 +299,7 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         # the stitcher's own counts over the window (its diagnostics come once a second)
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
                             if key in after and key in before},
+        'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s),
     }
 
 
@@ -327,6 +341,8 @@ def run(args) -> int:
         if r['stitcher_window']:
             print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
                   flush=True)
+        for line in drift_lines(r['drift']):
+            print(f'   {line}', flush=True)
     print()
     print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms | '
           'render P95 ms | over deadline |')

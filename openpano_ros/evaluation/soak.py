@@ -1,0 +1,224 @@
+"""Long-run drift of a node graph (issue 18, soak): resident memory of processes, sampled by pid from
+/proc (Linux), and drops and latency per time slice of a measured window (`openpano bench-nodes`).
+
+A drift shows as RSS that keeps growing after the warm-up (a leak, not the allocator's retention:
+process_tuning keeps up to 512 MB of freed heap mapped, which levels off) or as slices whose drop
+rate or median latency rise over the run.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+PROC = Path('/proc')
+# the issue's done-when for a 30-minute soak
+MAX_RSS_GROWTH_PERCENT = 5.0
+MAX_SLICE_DROP_PERCENT = 0.1
+MAX_SLICE_MEDIAN_LATENCY_MS = 50.0
+JOB_PROCESS_MARKER = 'openpano_ros.core.pipeline.job_process'  # in the stitcher's job process command line
+
+
+def rss_mb(pid: int, proc: Path = PROC) -> float | None:
+    """Resident set size of process `pid` in MiB (VmRSS of /proc/<pid>/status); None when it is gone,
+    unreadable or a kernel thread (no VmRSS)."""
+    try:
+        text = (proc / str(pid) / 'status').read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024.0  # kB
+    return None
+
+
+def parent_pid(stat_line: str) -> int:
+    """The ppid field of a /proc/<pid>/stat line (after the command name, which may hold spaces and ')')."""
+    return int(stat_line[stat_line.rindex(')') + 2:].split()[1])
+
+
+def child_pid(parent: int, marker: str, proc: Path = PROC) -> int | None:
+    """A child of `parent` whose command line contains `marker`, or None."""
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if parent_pid((entry / 'stat').read_text()) != parent:
+                continue
+            if marker in (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace'):
+                return int(entry.name)
+        except (OSError, ValueError):  # ended meanwhile
+            continue
+    return None
+
+
+class RssSampler:
+    """RSS of named processes every `period_s` on a daemon thread, from `start` to `stop` (both take a
+    sample). `processes` maps a name to a callable giving its pid now (None: not running), so a
+    restarted job process is followed; `samples[name]` is [(clock s, MiB)]."""
+
+    def __init__(self, processes: Mapping[str, Callable[[], int | None]], period_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if period_s <= 0:
+            raise ValueError(f'RSS sampling period must be > 0 s, got {period_s}')
+        self.processes = dict(processes)
+        self.period_s = period_s
+        self.clock = clock
+        self.samples: dict[str, list[tuple[float, float]]] = {name: [] for name in self.processes}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def sample(self) -> None:
+        for name, pid_of in self.processes.items():
+            pid = pid_of()
+            value = rss_mb(pid) if pid is not None else None
+            if value is not None:
+                self.samples[name].append((self.clock(), value))
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.sample()
+
+    def start(self) -> None:
+        self.sample()
+        self._thread = threading.Thread(target=self._loop, name='openpano-rss', daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.sample()
+
+
+def graph_processes(stitcher: int, camera: int,
+                    camera_name: str = 'camera_group') -> dict[str, Callable[[], int | None]]:
+    """What bench-nodes samples: the camera input and stitcher processes, the stitcher's job process
+    (found anew at each sample: it is restarted after a crash) and this process (the probe)."""
+    return {camera_name: lambda: camera, 'stitcher': lambda: stitcher,
+            'job process': lambda: child_pid(stitcher, JOB_PROCESS_MARKER), 'probe': os.getpid}
+
+
+def sampling_period_s(seconds: float) -> float:
+    """RSS sampling period for a window of `seconds`: 5 s, or shorter for at least 20 samples."""
+    return min(5.0, max(0.1, seconds / 20.0))
+
+
+@dataclass(frozen=True)
+class RssTrend:
+    """RSS over a window: first and last sample, their difference in percent of the first, and the
+    least-squares growth per minute over all samples."""
+
+    start_mb: float
+    end_mb: float
+    growth_percent: float
+    growth_mb_per_min: float
+    samples: int
+    span_s: float
+
+
+def rss_trend(samples: Sequence[tuple[float, float]]) -> RssTrend | None:
+    """The trend of [(time s, MiB)] samples (in time order); None with fewer than two."""
+    if len(samples) < 2:
+        return None
+    t, mb = np.array(samples, float).T
+    span = float(t[-1] - t[0])
+    slope = float(np.polyfit(t - t[0], mb, 1)[0]) if span > 0 else 0.0
+    percent = 100.0 * (mb[-1] - mb[0]) / mb[0] if mb[0] > 0 else float('nan')
+    return RssTrend(float(mb[0]), float(mb[-1]), float(percent), 60.0 * slope, len(samples), span)
+
+
+@dataclass(frozen=True)
+class SliceSummary:
+    """Groups received in [start_s, end_s) of the window (seconds from its start) and their ERPs."""
+
+    start_s: float
+    end_s: float
+    groups: int
+    dropped: int  # of those groups, without an ERP
+    drop_percent: float
+    latency_median_ms: float
+    latency_p95_ms: float
+
+
+def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[float, int, int]],
+                    t0: float, t1: float, slice_s: float) -> list[SliceSummary]:
+    """Per slice of `slice_s` seconds of the window [t0, t1) (the last one may be shorter): the groups
+    received then (`groups`: (receive clock s, stamp ns)), how many of them got an ERP (`erps`:
+    (receive clock s, stamp ns, receive wall ns), received at any time) and the latency of those,
+    ERP receive wall time minus group stamp, as bench-nodes measures the whole window."""
+    if slice_s <= 0:
+        raise ValueError(f'slice length must be > 0 s, got {slice_s}')
+    received: dict[int, int] = {}
+    for _, stamp, wall in erps:
+        received.setdefault(stamp, wall)
+    edges = list(np.arange(t0, t1, slice_s)) + [t1]
+    slices = []
+    for start, end in zip(edges[:-1], edges[1:]):
+        stamps = [s for t, s in groups if start <= t < end]
+        latency = np.array([(received[s] - s) * 1e-6 for s in stamps if s in received])
+        dropped = len(stamps) - int(latency.size)
+        slices.append(SliceSummary(float(start - t0), float(end - t0), len(stamps), dropped,
+                                   100.0 * dropped / len(stamps) if stamps else float('nan'),
+                                   float(np.median(latency)) if latency.size else float('nan'),
+                                   float(np.percentile(latency, 95)) if latency.size else float('nan')))
+    return slices
+
+
+def soak_problems(trends: Mapping[str, RssTrend | None], slices: Sequence[SliceSummary],
+                  max_growth_percent: float = MAX_RSS_GROWTH_PERCENT,
+                  max_drop_percent: float = MAX_SLICE_DROP_PERCENT,
+                  max_median_ms: float = MAX_SLICE_MEDIAN_LATENCY_MS) -> list[str]:
+    """What breaks the soak's done-when: a process whose RSS grew more than `max_growth_percent`
+    over the window, a slice above `max_drop_percent` drops or `max_median_ms` median latency."""
+    problems = [f'{name} RSS +{trend.growth_percent:.1f} % (> {max_growth_percent:g} %)'
+                for name, trend in trends.items() if trend is not None and trend.growth_percent > max_growth_percent]
+    for s in slices:
+        where = f'slice {s.start_s:.0f}-{s.end_s:.0f} s'
+        if s.groups and s.drop_percent > max_drop_percent:
+            problems.append(f'{where}: drop {s.drop_percent:.2f} % (> {max_drop_percent:g} %)')
+        if s.latency_median_ms > max_median_ms:
+            problems.append(f'{where}: median latency {s.latency_median_ms:.1f} ms (> {max_median_ms:g} ms)')
+    return problems
+
+
+def format_rss(trends: Mapping[str, RssTrend | None]) -> str:
+    """One line: each process's RSS at the start and end of the window and its growth."""
+    parts = [f'{name} n/a' if trend is None else
+             f'{name} {trend.start_mb:.1f} -> {trend.end_mb:.1f} ({trend.growth_mb_per_min:+.2f} MB/min, '
+             f'{trend.growth_percent:+.1f} %)' for name, trend in trends.items()]
+    return 'RSS MiB over the window: ' + '; '.join(parts)
+
+
+def format_slice(s: SliceSummary) -> str:
+    return (f'slice {s.start_s:5.0f}-{s.end_s:5.0f} s: drop {s.drop_percent:.2f} % ({s.dropped}/{s.groups}), '
+            f'latency median {s.latency_median_ms:.1f} ms, P95 {s.latency_p95_ms:.1f} ms')
+
+
+def window_drift(rss_samples: Mapping[str, Sequence[tuple[float, float]]], groups: Sequence[tuple[float, int]],
+                 erps: Sequence[tuple[float, int, int]], t0: float, t1: float, slice_s: float) -> dict:
+    """The drift of one measured window as JSON-ready dicts: 'rss' per process (RssTrend fields, None
+    without two samples) and 'slices' (SliceSummary fields)."""
+    trends = {name: rss_trend(samples) for name, samples in rss_samples.items()}
+    return {'rss': {name: asdict(trend) if trend is not None else None for name, trend in trends.items()},
+            'slices': [asdict(s) for s in slice_summaries(groups, erps, t0, t1, slice_s)]}
+
+
+def drift_lines(drift: Mapping) -> list[str]:
+    """What bench-nodes prints for a window's drift (`window_drift`): the RSS line, one line per slice
+    when there are several, and the soak check against the done-when thresholds."""
+    trends = {name: RssTrend(**d) if d is not None else None for name, d in drift['rss'].items()}
+    slices = [SliceSummary(**d) for d in drift['slices']]
+    lines = [format_rss(trends)] if trends else []
+    if len(slices) > 1:
+        lines += [format_slice(s) for s in slices]
+    problems = soak_problems(trends, slices)
+    lines.append(f'soak check (RSS growth <= {MAX_RSS_GROWTH_PERCENT:g} % per process, per slice drop <= '
+                 f'{MAX_SLICE_DROP_PERCENT:g} % and median latency <= {MAX_SLICE_MEDIAN_LATENCY_MS:g} ms): '
+                 + ('; '.join(problems) if problems else 'OK'))
+    return lines
