@@ -10,6 +10,7 @@ from openpano_ros.core.formation.depth_field import SOURCES, DepthParams
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation import scenes
 from openpano_ros.evaluation import synthetic as syn
@@ -133,3 +134,19 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert not isinstance(formation.radius_job(Group(0, group.images, index=2)), DepthJob)
     assert isinstance(formation.radius_job(Group(0, group.images, index=5)), DepthJob)
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
+
+
+def test_assembled_depth_method_takes_its_cadence_and_flow_grid_from_the_settings(bank):
+    settings = {'method': 'depth', 'depth_every': 3, 'radius_every': 1, 'depth_flow_width': 320,
+                'erp_width': bank.grid.width, 'erp_height': bank.grid.height, 'job_runner': 'thread'}
+    pipeline = assemble(settings, rig=bank.rig, bank=bank)
+    try:
+        formation = pipeline.routing.formation
+        assert isinstance(formation, DepthFormation)
+        assert formation.depth.params.depth_every == 3 and formation.depth.flow_grid.width == 320
+        images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
+        depth_turns = [k for k in range(10) if isinstance(formation.radius_job(Group(0, images, index=k)), DepthJob)]
+        assert depth_turns == [0, 3, 6, 9]
+        assert pipeline.make_formation('depth').depth_params == formation.depth_params  # runtime method change
+    finally:
+        pipeline.close()

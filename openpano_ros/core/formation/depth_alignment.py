@@ -2,27 +2,28 @@
 
 For every overlap p (cameras `left`, `right`) a state job, off the render path:
 1. samples both cameras' 30 m projections over the band plus a search margin on a flow grid
-   (`flow_width` ERP columns, independent of the output ERP: reduced against full-resolution
-   cameras), grey, locally contrast-normalized so camera gains and vignetting do not matter;
-2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow) and a
-   confidence per left pixel: forward-backward consistency times horizontal texture (the
-   baseline between neighbouring cameras runs along the rows);
-3. triangulates every correspondence with the rig geometry: the left ray from the left optical
-   centre towards its 30 m point, the right ray from the right centre towards the flowed 30 m
-   point, the midpoint of their closest approach; inverse depth 1/|P| from the body origin,
-   clamped to the bank's range (rays that diverge: the far end);
-4. filters the inverse depth edge-aware (a confidence-weighted guided filter with the grey band
-   as guide) and fills weak texture from row profiles (confidence-weighted median of each row,
-   smoothed over neighbouring rows: floors, ceilings and sky follow their confident rows), and
-   where no row near has support falls back to the overlap's accepted radius;
-5. resamples that field, defined over the left camera's 30 m layer, onto the body-frame ray of
-   every ERP pixel of the output band (fixed point: the point at the current estimate is
-   looked up where the left camera sees it, `resample_iterations` times);
-6. smooths it over time in inverse depth against the accepted map (a blend; a scene change,
+   (`flow_width` ERP columns, default 640, independent of the output ERP), grey, locally
+   contrast-normalized so camera gains and vignetting do not matter;
+2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow); each
+   camera's pixels get a confidence: forward-backward consistency, photometric residual after the
+   flow, texture along the weaker structure-tensor direction (no trust along straight edges), and
+   none where the patch or the true match of a near point leaves the flow band;
+3. triangulates every correspondence of each camera with the rig geometry (the two camera rays
+   from their own optical centres, midpoint of closest approach): inverse depth 1/|P| from the
+   body origin, clamped to the bank's range, one field per camera over its 30 m layer;
+4. filters each field edge-aware (confidence-weighted guided filter); an unconfident pixel takes
+   the farther of the nearest confident pixels in its row (beside an occluder a camera sees the
+   background its partner cannot), else the row profile: the weighted median over neighbouring
+   rows of both fields, interpolated across untextured rows; the overlap's radius where no row has
+   support;
+5. resamples each field onto the body ray of every band pixel through its own camera centre
+   (fixed point, `resample_iterations`), and combines the two: their mean where they agree, the
+   farther where they disagree and it is confident (per-camera visibility at occlusions);
+6. smooths the map over time in inverse depth against the accepted map (a blend; a scene change,
    many confident pixels moving by more than `scene_change`, is taken at once) and composes each
-   camera's band remap from it: the band warp samples camera i at the ERP ray times the depth,
-   joined to the 30 m base by the band's raised-cosine transition (as `overlap_bands`), so a
-   group still costs one remap per camera.
+   camera's band remap from it on the flow grid, interpolated to the output band and joined to the
+   30 m base by the band's raised-cosine transition (as `overlap_bands`), so a group still costs
+   one remap per camera.
 
 The render side accepts the result tagged with its source group (`DepthFormation.accept`) and
 pastes the composed band tables into the layers; seams and two-band fusion then run on them.
