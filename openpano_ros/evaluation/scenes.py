@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from openpano_ros.evaluation import scene_primitives as prim
 from openpano_ros.evaluation import synthetic as syn
 
 VERSION = 1  # part of the sequence cache key of these kinds: raise it when a scene changes
@@ -39,23 +40,23 @@ class _Surface:
     def __init__(self, rng: np.random.Generator, colour, contrast: float, wavelengths: tuple[float, float],
                  grid: float = 0.0, blobs: float = 0.0, blob_colour=(0.15, 0.2, 0.35)) -> None:
         self.colour, self.contrast, self.grid = np.asarray(colour, _F32), contrast, grid
-        self.waves = syn._Waves(rng, 2, np.geomspace(*wavelengths, 12))
-        self.blobs = syn._Waves(rng, 2, np.geomspace(0.3, 1.2, 5)) if blobs else None
+        self.waves = prim.Waves(rng, 2, np.geomspace(*wavelengths, 12))
+        self.blobs = prim.Waves(rng, 2, np.geomspace(0.3, 1.2, 5)) if blobs else None
         self.blob_strength, self.blob_colour = blobs, blob_colour
 
     def __call__(self, uv: np.ndarray, s: np.ndarray) -> np.ndarray:
-        rgb = syn._col(self.colour) * (1 + self.contrast * self.waves(uv, s))
+        rgb = prim.colour(self.colour) * (1 + self.contrast * self.waves(uv, s))
         if self.grid:
             local = (uv / self.grid) % 1.0 * self.grid - self.grid / 2
-            seams = np.maximum(syn._coverage(np.abs(local[0]) - self.grid / 2, 0.012, s, 0.003),
-                               syn._coverage(np.abs(local[1]) - self.grid / 2, 0.012, s, 0.003))
-            rgb = syn._mix(rgb, self.colour * 0.55, seams)
+            seams = np.maximum(prim.coverage(np.abs(local[0]) - self.grid / 2, 0.012, s, 0.003),
+                               prim.coverage(np.abs(local[1]) - self.grid / 2, 0.012, s, 0.003))
+            rgb = prim.mix(rgb, self.colour * 0.55, seams)
         if self.blobs is not None:
-            rgb = syn._mix(rgb, self.blob_colour, self.blob_strength * self.blobs.mask(uv, s, 0.01))
+            rgb = prim.mix(rgb, self.blob_colour, self.blob_strength * self.blobs.mask(uv, s, 0.01))
         return rgb
 
 
-class _Room(syn._Primitive):
+class _Room(prim.Primitive):
     """An axis-aligned room seen from inside: rays hit the face where they leave the box."""
 
     def __init__(self, rng: np.random.Generator, lo, hi) -> None:
@@ -83,17 +84,17 @@ class _Room(syn._Primitive):
         normal = np.zeros_like(p)
         normal[axis, cols] = -side  # facing into the room
         uv = np.stack([np.where(axis == 0, p[2], p[0]), np.where(axis == 1, p[2], p[1])]).astype(_F32)
-        s = syn._spread(footprint, t, (normal * d).sum(axis=0))
+        s = prim.spread(footprint, t, (normal * d).sum(axis=0))
         rgb = np.empty((3, p.shape[1]), _F32)
         for (a, sign), skin in self.skins.items():
             sel = np.flatnonzero((axis == a) & (side == sign))
             if sel.size:
                 rgb[:, sel] = skin(uv[:, sel], s[sel])
-        return rgb * syn._lambert(normal)
+        return rgb * prim.lambert(normal)
 
 
 def _furniture(rng: np.random.Generator, azimuth_deg: float, distance: float, width: float, top: float,
-               bottom: float, depth: float, attached: bool = False) -> syn._Box:
+               bottom: float, depth: float, attached: bool = False) -> prim.Box:
     """A box whose front face is `distance` from the origin towards `azimuth_deg`, `width` across,
     from height y = top down to y = bottom (body y is down), `depth` thick."""
     az = np.radians(azimuth_deg)
@@ -101,10 +102,10 @@ def _furniture(rng: np.random.Generator, azimuth_deg: float, distance: float, wi
     corners = [axis * a + lateral * b for a in (distance, distance + depth) for b in (-width / 2, width / 2)]
     lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
     lo[1], hi[1] = top, bottom
-    return syn._Box(np.round(lo, 9), np.round(hi, 9), syn._Patches(rng, max(width, bottom - top)), attached)
+    return prim.Box(np.round(lo, 9), np.round(hi, 9), prim.Patches(rng, max(width, bottom - top)), attached)
 
 
-def _indoor(rng: np.random.Generator) -> list[syn._Primitive]:
+def _indoor(rng: np.random.Generator) -> list[prim.Primitive]:
     floor = ROOM_HI[1]
     room = _Room(rng, ROOM_LO, ROOM_HI)
     return [room,
@@ -114,37 +115,37 @@ def _indoor(rng: np.random.Generator) -> list[syn._Primitive]:
             _furniture(rng, -95.0, 1.6, 0.7, floor - 2.2, floor, 0.3)]  # shelf in the left overlap
 
 
-def _low_flight(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[syn._Primitive]:
+def _low_flight(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Primitive]:
     h = cfg.ground_depth
-    near = [syn._Box([3.5, h - 4.0, -15.0], [4.1, h, 25.0], syn._Windows(rng)),  # long wall to the right
+    near = [prim.Box([3.5, h - 4.0, -15.0], [4.1, h, 25.0], prim.Windows(rng)),  # long wall to the right
             _furniture(rng, 5.0, 6.0, 3.0, h - 2.6, h, 2.5),  # shed ahead
             _furniture(rng, 178.0, 4.5, 2.5, h - 2.2, h, 2.0),  # shed behind
             _furniture(rng, -88.0, 5.0, 4.5, h - 1.9, h, 1.8)]  # van to the left
     for x, z in ((-3.0, 9.0), (2.5, -6.5), (-2.6, -4.0)):
-        near.append(syn._Pole(rng, x, z, rng.uniform(0.08, 0.15), h - rng.uniform(4, 6), h))
+        near.append(prim.Pole(rng, x, z, rng.uniform(0.08, 0.15), h - rng.uniform(4, 6), h))
     far = syn.far_background(rng, cfg, pole_lateral=12.0)
-    return [syn._Ground(rng, h)] + far + near
+    return [prim.Ground(rng, h)] + far + near
 
 
-def _poles(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[syn._Primitive]:
+def _poles(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Primitive]:
     h = cfg.ground_depth
-    boxes: list[syn._Primitive] = []  # one per overlap, in the order of OVERLAP_AZIMUTHS_DEG
-    poles: list[syn._Primitive] = []
+    boxes: list[prim.Primitive] = []  # one per overlap, in the order of OVERLAP_AZIMUTHS_DEG
+    poles: list[prim.Primitive] = []
     for k, az in enumerate(syn.OVERLAP_AZIMUTHS_DEG):
         box_distance = (1.2, 2.0, 3.0, 1.6)[k]
         offset = (-9.0, 8.0, -7.0, 9.0)[k]
         boxes.append(_furniture(rng, az + offset, box_distance, 0.45 * box_distance, -0.6, h, 0.3, attached=True))
         for delta, distance in ((-4.0, 1.8), (3.0, 2.7), (8.0, 5.0)):
             a = np.radians(az + delta + (k - 1.5))
-            pole = syn._Pole(rng, distance * np.sin(a), distance * np.cos(a), rng.uniform(0.04, 0.08),
+            pole = prim.Pole(rng, distance * np.sin(a), distance * np.cos(a), rng.uniform(0.04, 0.08),
                              -rng.uniform(3, 6), h)
             pole.attached = True
             poles.append(pole)
-    far = [p for p in syn.far_background(rng, cfg, pole_lateral=12.0) if not syn._occludes(p, boxes)]
-    return [syn._Ground(rng, h)] + far + boxes + poles
+    far = [p for p in syn.far_background(rng, cfg, pole_lateral=12.0) if not syn.occludes(p, boxes)]
+    return [prim.Ground(rng, h)] + far + boxes + poles
 
 
-def build(cfg: syn.SceneConfig, rng: np.random.Generator) -> list[syn._Primitive]:
+def build(cfg: syn.SceneConfig, rng: np.random.Generator) -> list[prim.Primitive]:
     """Primitives of a close scene kind (`synthetic.CLOSE_SCENE_KINDS`)."""
     if cfg.kind in ('indoor', 'moving'):
         return _indoor(rng)

@@ -36,19 +36,18 @@ from openpano_ros.core.geometry.camera_models import CameraModel
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.group import Group
+from openpano_ros.evaluation import scene_primitives as prim
 
 CLOSE_SCENE_KINDS = ('indoor', 'low_flight', 'poles', 'moving')  # built by evaluation.scenes
 SCENE_KINDS = ('far', 'near', 'sphere') + CLOSE_SCENE_KINDS
 OVERLAP_AZIMUTHS_DEG = (0.0, 90.0, 180.0, -90.0)  # overlaps cam0-1, cam1-2, cam2-3, cam3-0
 NEAR_DISTANCES = (1.5, 3.0, 8.0, 25.0)
 SUPERSAMPLE = 2
-DOME_MIN_WAVELENGTH_DEG = 5.0  # finest texture of the sphere scene (resolved by a 320-wide ERP)
 STAMP0_NS = 1_700_000_000_000_000_000
 CACHE_VERSION = 1
 _BAND_RAYS = 1 << 18  # sub-sample rays per worker job
 _AZ_BINS = 720
 _F32 = np.float32
-_SUN = np.array([0.45, -0.75, -0.48]) / np.linalg.norm([0.45, -0.75, -0.48])  # towards the sun
 
 
 @dataclass(frozen=True)
@@ -112,213 +111,8 @@ class SyntheticGroup(Group):
     depth: np.ndarray | None = None
 
 
-# ---------------------------------------------------------------- textures
-# Internally rays, points and colours are stored as columns: (3, n) arrays.
-
-class _Waves:
-    """Sum of random sinusoids of a D-dim coordinate, prefiltered by a Gaussian of width `spread`."""
-
-    def __init__(self, rng: np.random.Generator, dim: int, wavelengths: np.ndarray, slope: float = 0.5) -> None:
-        dirs = rng.normal(size=(len(wavelengths), dim))
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        knorm = 2 * np.pi / wavelengths
-        self.k = (dirs * knorm[:, None]).astype(_F32)
-        self.knorm = knorm.astype(_F32)[:, None]
-        amp = wavelengths ** slope
-        amp /= np.sqrt(0.5 * np.sum(amp ** 2))  # unit RMS
-        self.amp = amp.astype(_F32)
-        self.phase = rng.uniform(0, 2 * np.pi, (len(wavelengths), 1)).astype(_F32)
-        self.grad = float(np.sqrt(0.5 * np.sum((amp * knorm) ** 2)))  # RMS |gradient|
-
-    def __call__(self, x: np.ndarray, spread: np.ndarray) -> np.ndarray:
-        arg = self.k @ x
-        arg += self.phase
-        np.sin(arg, out=arg)
-        blurred = self.knorm[:, 0] * spread.max(initial=0) > 0.02  # skip prefilter factors ~1
-        if blurred.any():
-            arg[blurred] *= np.exp(-0.5 * (self.knorm[blurred] * spread) ** 2)
-        return self.amp @ arg
-
-    def mask(self, x: np.ndarray, spread: np.ndarray, edge: float) -> np.ndarray:
-        """Antialiased 0/1 blobs where the waves are positive; edges at least `edge` wide."""
-        return np.clip(self(x, spread) / (self.grad * np.maximum(spread, edge)) + 0.5, 0, 1)
-
-
-def _coverage(distance: np.ndarray, half_width: float, spread: np.ndarray, edge: float) -> np.ndarray:
-    """Antialiased coverage of a band |distance| < half_width."""
-    return np.clip((half_width - np.abs(distance)) / np.maximum(spread, edge) + 0.5, 0, 1)
-
-
-def _col(colour) -> np.ndarray:
-    colour = np.asarray(colour, _F32)
-    return colour[:, None] if colour.ndim == 1 else colour
-
-
-def _mix(a, b, weight: np.ndarray) -> np.ndarray:
-    a = _col(a)
-    return a + (_col(b) - a) * weight
-
-
-def _lambert(normal: np.ndarray) -> np.ndarray:
-    return (0.62 + 0.38 * np.clip(_SUN @ normal, 0, 1)).astype(_F32)
-
-
-def _spread(footprint: np.ndarray, t: np.ndarray, cos_incidence: np.ndarray | float) -> np.ndarray:
-    """Texture prefilter width at the hit: half the sample spacing, stretched by the incidence."""
-    return (0.5 * footprint * t / np.maximum(np.abs(cos_incidence), 0.05)).astype(_F32)
-
-
-# ---------------------------------------------------------------- primitives
 # hit(o, d): o (3,) or (3, n), d (3, n) -> ray length (n,), inf on a miss
 # shade(p, d, t, footprint): hit points (3, n) -> colour (3, n) float32
-
-class _Primitive:
-    attached = False  # True: fixed in the body frame
-    bound: tuple[np.ndarray, float] | None = None  # bounding sphere (centre, radius); None = everywhere
-
-
-class _Ground(_Primitive):
-    def __init__(self, rng: np.random.Generator, height: float) -> None:
-        self.height = height
-        self.waves = _Waves(rng, 2, np.geomspace(0.12, 9.0, 20))
-        self.tint = _Waves(rng, 2, np.geomspace(1.5, 14.0, 5))
-        self.blobs = _Waves(rng, 2, np.geomspace(0.8, 4.0, 5))
-        angles = rng.uniform(0, np.pi, 4)
-        lines = [(np.cos(a), np.sin(a), rng.uniform(-15, 15)) for a in angles]
-        lines += [(1.0, 0.0, -4.0), (1.0, 0.0, 4.0)]  # the edges of a track along the corridor
-        self.lines = np.array(lines, _F32)
-
-    def hit(self, o, d):
-        with np.errstate(divide='ignore', invalid='ignore'):
-            t = (self.height - o[1]) / d[1]
-        return np.where((d[1] > 1e-12) & (t > 0), t, np.inf)
-
-    def shade(self, p, d, t, footprint):
-        xz = p[[0, 2]].astype(_F32)
-        s = _spread(footprint, t, d[1])
-        rgb = _mix((0.30, 0.36, 0.18), (0.46, 0.40, 0.24), np.clip(0.5 + 0.35 * self.tint(xz, s), 0, 1))
-        rgb *= 1 + 0.28 * self.waves(xz, s)
-        rgb = _mix(rgb, (0.56, 0.47, 0.34), 0.8 * self.blobs.mask(xz, s, 0.02))
-        lines = _coverage(self.lines[:, :2] @ xz - self.lines[:, 2:], 0.12, s, 0.01).max(axis=0)
-        return _mix(rgb, (0.74, 0.72, 0.66), lines)
-
-
-class _Box(_Primitive):
-    """Axis-aligned box; `skin(face_uv (2, n), spread) -> colour (3, n)` paints its faces."""
-
-    def __init__(self, lo, hi, skin, attached: bool = False) -> None:
-        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
-        self.skin, self.attached = skin, attached
-        self.bound = ((self.lo + self.hi) / 2, float(np.linalg.norm(self.hi - self.lo) / 2))
-
-    def hit(self, o, d):
-        near, far = np.full(d.shape[1], -np.inf), np.full(d.shape[1], np.inf)
-        for a in range(3):
-            inv = 1.0 / np.where(np.abs(d[a]) > 1e-12, d[a], 1e-12)
-            t1, t2 = (self.lo[a] - o[a]) * inv, (self.hi[a] - o[a]) * inv
-            np.maximum(near, np.minimum(t1, t2), out=near)
-            np.minimum(far, np.maximum(t1, t2), out=far)
-        return np.where((near <= far) & (near > 1e-9), near, np.inf)
-
-    def shade(self, p, d, t, footprint):
-        q = (p - ((self.lo + self.hi) / 2)[:, None]) / ((self.hi - self.lo) / 2)[:, None]
-        axis = np.abs(q).argmax(axis=0)
-        cols = np.arange(p.shape[1])
-        normal = np.zeros_like(p)
-        normal[axis, cols] = np.sign(q[axis, cols])
-        # face coordinates: (z, y) on x faces, (x, z) on y faces, (x, y) on z faces
-        uv = np.stack([np.where(axis == 0, p[2], p[0]), np.where(axis == 1, p[2], p[1])]).astype(_F32)
-        s = _spread(footprint, t, (normal * d).sum(axis=0))
-        return self.skin(uv, s) * _lambert(normal)
-
-
-class _Windows:
-    """Facade: wall with a grid of dark windows (long straight edges)."""
-
-    def __init__(self, rng: np.random.Generator) -> None:
-        self.wall = rng.uniform(0.45, 0.72) * np.array([1.0, rng.uniform(0.9, 1.0), rng.uniform(0.78, 0.95)])
-        self.period = np.array([[rng.uniform(2.6, 3.6)], [rng.uniform(3.0, 3.6)]], _F32)
-        self.window = self.period[:, 0] * np.array([rng.uniform(0.4, 0.6), 0.5], _F32)
-        self.offset = rng.uniform(0, 1, (2, 1)).astype(_F32)
-        self.noise = _Waves(rng, 2, np.geomspace(1.0, 12.0, 5))
-
-    def __call__(self, uv, s):
-        local = ((uv / self.period + self.offset) % 1.0 - 0.5) * self.period
-        cover = _coverage(local[0], self.window[0] / 2, s, 0.01) * _coverage(local[1], self.window[1] / 2, s, 0.01)
-        wall = _mix(self.wall * 0.9, self.wall * 1.1, np.clip(0.5 + 0.4 * self.noise(uv, s), 0, 1))
-        return _mix(wall, (0.10, 0.13, 0.18), cover)
-
-
-class _Patches:
-    """High-contrast blobs over smooth waves, scaled to the obstacle's size."""
-
-    def __init__(self, rng: np.random.Generator, size: float) -> None:
-        self.colours = rng.uniform(0.08, 0.8, (2, 3))
-        self.colours[1] = 0.85 - 0.8 * self.colours[0]
-        self.blobs = _Waves(rng, 2, size * np.geomspace(0.08, 0.3, 5))
-        self.waves = _Waves(rng, 2, size * np.geomspace(0.03, 0.5, 8))
-        self.size = size
-
-    def __call__(self, uv, s):
-        rgb = _mix(self.colours[0], self.colours[1], self.blobs.mask(uv, s, 0.004 * self.size))
-        return rgb * (1 + 0.2 * self.waves(uv, s))
-
-
-class _Pole(_Primitive):
-    """Vertical banded cylinder from y_top (above the rig) down to the ground."""
-
-    def __init__(self, rng: np.random.Generator, x: float, z: float, radius: float, y_top: float,
-                 ground: float) -> None:
-        self.x, self.z, self.radius, self.y_top, self.y_bottom = x, z, radius, y_top, ground
-        self.colour = rng.uniform(0.45, 0.7) * np.ones(3)
-        self.band = (rng.uniform(1.0, 2.0), rng.uniform(0.15, 0.35))
-        half_h = (ground - y_top) / 2
-        self.bound = (np.array([x, y_top + half_h, z]), float(np.hypot(radius, half_h)))
-
-    def hit(self, o, d):
-        wx, wz = o[0] - self.x, o[2] - self.z
-        a = d[0] * d[0] + d[2] * d[2]
-        b = wx * d[0] + wz * d[2]
-        disc = b * b - a * (wx * wx + wz * wz - self.radius ** 2)
-        with np.errstate(divide='ignore', invalid='ignore'):
-            t = (-b - np.sqrt(disc)) / a
-        y = o[1] + t * d[1]
-        ok = (disc >= 0) & (a > 1e-18) & (t > 1e-9) & (y >= self.y_top) & (y <= self.y_bottom)
-        return np.where(ok, t, np.inf)
-
-    def shade(self, p, d, t, footprint):
-        normal = np.stack([(p[0] - self.x) / self.radius, np.zeros_like(p[0]), (p[2] - self.z) / self.radius])
-        s = _spread(footprint, t, (normal * d).sum(axis=0))
-        period, width = self.band
-        dark = _coverage((p[1].astype(_F32) / period) % 1.0 * period - period / 2, width / 2, s, 0.01)
-        return _mix(self.colour, self.colour * 0.25, dark) * _lambert(normal)
-
-
-class _Dome(_Primitive):
-    """The sphere scene: radius r about the world origin, seen from inside; texture of direction."""
-
-    def __init__(self, rng: np.random.Generator, radius: float) -> None:
-        self.radius = radius
-        self.channels = [_Waves(rng, 3, np.radians(np.geomspace(15.0, 70.0, 4)), 0.8) for _ in range(3)]
-        self.detail = _Waves(rng, 3, np.radians(np.geomspace(DOME_MIN_WAVELENGTH_DEG, 20.0, 32)), 0.3)
-        self.blobs = _Waves(rng, 3, np.radians(np.geomspace(10.0, 40.0, 12)))
-
-    def hit(self, o, d):
-        b = (o[0] * d[0] + o[1] * d[1]) + o[2] * d[2]
-        c = (o[0] * o[0] + o[1] * o[1]) + o[2] * o[2] - self.radius ** 2
-        t = -b + np.sqrt(np.maximum(b * b - c, 0))
-        return np.where(c < 0, t, np.inf)
-
-    def shade(self, p, d, t, footprint):
-        u = (p / self.radius).astype(_F32)
-        s = _spread(footprint, t / self.radius, 1.0)
-        rgb = np.stack([0.42 + 0.1 * w(u, s) for w in self.channels]) * (1 + 0.18 * self.detail(u, s))
-        rgb = _mix(rgb * 0.7, rgb * 1.25, self.blobs.mask(u, s, np.radians(1.5)))
-        return 0.9 * np.tanh(rgb / 0.9)  # soft limit: no saturation, even with gains up to ~1.1
-
-
-def _sky(d: np.ndarray) -> np.ndarray:
-    return _mix((0.74, 0.78, 0.84), (0.40, 0.55, 0.80), np.sqrt(np.clip(-d[1], 0, 1)).astype(_F32))
 
 
 # ---------------------------------------------------------------- scene
@@ -378,7 +172,7 @@ class SyntheticScene:
     """The scene of a config; `trace` casts world rays (near obstacles follow the body `pose`)."""
 
     config: SceneConfig
-    primitives: tuple[_Primitive, ...] = field(init=False, repr=False)
+    primitives: tuple[prim.Primitive, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'primitives', tuple(_build(self.config)))
@@ -415,17 +209,17 @@ class SyntheticScene:
 
         best = np.full(n, np.inf)
         which = np.full(n, -1, np.int16)
-        for k, prim in enumerate(self.primitives):
-            po, pd = frames[prim.attached]
-            if prim.bound is not None and prim.attached:
-                idx = _cull(po, pd, prim.bound, slack)
-                t = prim.hit(_take(po, idx), pd[:, idx])
+        for k, primitive in enumerate(self.primitives):
+            po, pd = frames[primitive.attached]
+            if primitive.bound is not None and primitive.attached:
+                idx = _cull(po, pd, primitive.bound, slack)
+                t = primitive.hit(_take(po, idx), pd[:, idx])
                 keep = t < best[idx]
                 best[idx[keep]] = t[keep]
                 which[idx[keep]] = k
                 continue
-            for a, b in sectors.runs(prim.bound) if prim.bound is not None else [(0, n)]:
-                t = prim.hit(po[:, a:b] if po.ndim == 2 else po, pd[:, a:b])
+            for a, b in sectors.runs(primitive.bound) if primitive.bound is not None else [(0, n)]:
+                t = primitive.hit(po[:, a:b] if po.ndim == 2 else po, pd[:, a:b])
                 closer = t < best[a:b]
                 best[a:b][closer] = t[closer]
                 which[a:b][closer] = k
@@ -434,13 +228,13 @@ class SyntheticScene:
         order = np.argsort(which, kind='stable')
         edges = np.searchsorted(which[order], np.arange(-1, len(self.primitives) + 1))
         sky = order[:edges[1]]
-        rgb[:, sky] = _sky(d[:, sky])
-        for k, prim in enumerate(self.primitives):
+        rgb[:, sky] = prim.sky(d[:, sky])
+        for k, primitive in enumerate(self.primitives):
             sel = order[edges[k + 1]:edges[k + 2]]
             if sel.size:
-                po, pd = frames[prim.attached]
+                po, pd = frames[primitive.attached]
                 ds, ts = pd[:, sel], best[sel]
-                rgb[:, sel] = prim.shade(_take(po, sel) + ts * ds, ds, ts, fp[sel])
+                rgb[:, sel] = primitive.shade(_take(po, sel) + ts * ds, ds, ts, fp[sel])
         np.clip(rgb, 0, 1, out=rgb)
         if sectors is None:
             return rgb, best.astype(_F32)
@@ -449,15 +243,15 @@ class SyntheticScene:
         return out_rgb, out_t
 
 
-def _build(cfg: SceneConfig) -> list[_Primitive]:
+def _build(cfg: SceneConfig) -> list[prim.Primitive]:
     rng = np.random.default_rng([cfg.seed, 20240])
     if cfg.kind == 'sphere':
-        return [_Dome(rng, cfg.sphere_radius)]
+        return [prim.Dome(rng, cfg.sphere_radius)]
     if cfg.kind in CLOSE_SCENE_KINDS:
         from openpano_ros.evaluation import scenes  # builds on this module's primitives
         return scenes.build(cfg, rng)
     h = cfg.ground_depth
-    obstacles: list[_Primitive] = []
+    obstacles: list[prim.Primitive] = []
     if cfg.kind == 'near':
         for k, az in enumerate(np.radians(OVERLAP_AZIMUTHS_DEG)):
             dist = cfg.obstacle_distances[k]
@@ -466,18 +260,18 @@ def _build(cfg: SceneConfig) -> list[_Primitive]:
             corners = [axis * a + lateral * b for a in (dist, dist + depth) for b in (-half_w, half_w)]
             lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
             lo[1], hi[1] = -dist * np.tan(np.radians(15.0)), h
-            obstacles.append(_Box(np.round(lo, 9), np.round(hi, 9), _Patches(rng, 2 * half_w), attached=True))
+            obstacles.append(prim.Box(np.round(lo, 9), np.round(hi, 9), prim.Patches(rng, 2 * half_w), attached=True))
     far = far_background(rng, cfg, pole_lateral=3.0 if cfg.kind == 'near' else 12.0)
     if obstacles:
-        far = [p for p in far if not _occludes(p, obstacles)]
-    return [_Ground(rng, h)] + far + obstacles
+        far = [p for p in far if not occludes(p, obstacles)]
+    return [prim.Ground(rng, h)] + far + obstacles
 
 
-def far_background(rng: np.random.Generator, cfg: SceneConfig, pole_lateral: float) -> list[_Primitive]:
+def far_background(rng: np.random.Generator, cfg: SceneConfig, pole_lateral: float) -> list[prim.Primitive]:
     """Facades 20-60 m from the flight corridor, buildings beyond its ends, and poles
     `pole_lateral` to `pole_lateral` + 8 m from it."""
     h = cfg.ground_depth
-    far: list[_Primitive] = []
+    far: list[prim.Primitive] = []
     for side in (-1, 1):  # facades along the corridor, 20-60 m from it
         z = -60.0
         while z < cfg.extent + 60.0:
@@ -490,7 +284,7 @@ def far_background(rng: np.random.Generator, cfg: SceneConfig, pole_lateral: flo
             far.append(_building(rng, x, z_edge + sign * (20 + hz + rng.uniform(0, 30)), hx, hz, h))
     for _ in range(int(cfg.extent / 4) + 6):
         x = rng.choice([-1, 1]) * rng.uniform(pole_lateral, pole_lateral + 8)
-        far.append(_Pole(rng, x, rng.uniform(-15, cfg.extent + 15), rng.uniform(0.08, 0.25), -rng.uniform(2, 8), h))
+        far.append(prim.Pole(rng, x, rng.uniform(-15, cfg.extent + 15), rng.uniform(0.08, 0.25), -rng.uniform(2, 8), h))
     return far
 
 
@@ -499,17 +293,17 @@ def obstacle_depth(distance: float) -> float:
     return max(0.3, 0.3 * distance)
 
 
-def _building(rng, x, z, hx, hz, ground) -> _Box:
-    return _Box([x - hx, ground - rng.uniform(6, 25), z - hz], [x + hx, ground, z + hz], _Windows(rng))
+def _building(rng, x, z, hx, hz, ground) -> prim.Box:
+    return prim.Box([x - hx, ground - rng.uniform(6, 25), z - hz], [x + hx, ground, z + hz], prim.Windows(rng))
 
 
-def _occludes(prim: _Primitive, obstacles: list[_Primitive]) -> bool:
-    """True if prim hides part of a near obstacle seen from the start pose."""
+def occludes(primitive: prim.Primitive, obstacles: list[prim.Primitive]) -> bool:
+    """True if `primitive` hides part of a near obstacle seen from the start pose."""
     for k, az in enumerate(OVERLAP_AZIMUTHS_DEG):
         th, ph = np.meshgrid(np.radians(az + np.arange(-16, 17, 2.0)), np.radians(np.arange(-14, 15, 2.0)))
         d = angles_to_rays(th.ravel(), ph.ravel()).T
         reach = obstacles[k].hit(np.zeros(3), d)
-        if np.any(prim.hit(np.zeros(3), d) < np.where(np.isfinite(reach), reach + 1.0, 0.0)):
+        if np.any(primitive.hit(np.zeros(3), d) < np.where(np.isfinite(reach), reach + 1.0, 0.0)):
             return True
     return False
 
