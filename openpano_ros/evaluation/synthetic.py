@@ -17,6 +17,10 @@ Textures are band-limited: each ray carries its angular sample spacing ("footpri
 procedural texture is prefiltered with a Gaussian of the footprint's size at the hit.
 Rendering supersamples SUPERSAMPLE x SUPERSAMPLE rays per pixel with a box filter.
 Rendered sequences are cached on disk, one file per image, written atomically.
+
+Longer than most modules (~570 lines): the scene, its ray casting, the parallel rendering into
+any rig and the sequence cache share the footprint bookkeeping; the building blocks are in
+evaluation.scene_primitives, the close scenes in evaluation.scenes.
 """
 from __future__ import annotations
 

@@ -29,6 +29,9 @@ The render side accepts the result tagged with its source group (`DepthFormation
 pastes the composed band tables into the layers; seams and two-band fusion then run on them.
 Depth runs inside the radius job (radius candidates stay the fallback and the mesh is off),
 on the first radius turn at least `depth_every` groups after the last estimate.
+
+Longer than most modules (~440 lines): the estimate (steps 1-5), its state job and the formation
+that accepts it are one method; the numeric helpers are in core.formation.depth_field.
 """
 from __future__ import annotations
 
