@@ -57,6 +57,8 @@ def test_slices_count_drops_and_latency_per_slice():
     # a window that starts later: slices are seconds from its start, groups before it left out
     later = slice_summaries(groups, erps, 100.0, 400.0, 300.0)
     assert [(s.start_s, s.end_s, s.groups) for s in later] == [(0.0, 300.0, 6000)]
+    jitter = slice_summaries(groups, erps, 0.0, 600.0004, 300.0)  # no sliver slice of 0.4 ms
+    assert [(s.start_s, s.groups) for s in jitter] == [(0.0, 6000), (300.0, 6001)]  # the group at 600 s joins
     with pytest.raises(ValueError, match='slice length'):
         slice_summaries(groups, erps, 0.0, 10.0, 0.0)
 
@@ -66,7 +68,7 @@ def test_soak_check_names_the_process_and_slice_that_drift():
     rss = {'stitcher': [(0.0, 811.0), (600.0, 848.0)], 'camera_group': [(0.0, 300.0), (600.0, 301.0)],
            'job process': [(0.0, 400.0)]}
     drift = window_drift(rss, groups, erps, 0.0, 600.0, 300.0)
-    assert drift['rss']['job process'] is None
+    assert drift['rss']['job process'] is None and drift['rss_samples']['job process'] == [(0.0, 400.0)]
     assert drift['rss']['stitcher']['growth_mb_per_min'] == pytest.approx(3.7)
     lines = drift_lines(drift)
     assert lines[0] == ('RSS MiB over the window: stitcher 811.0 -> 848.0 (+3.70 MB/min, +4.6 %); '

@@ -148,7 +148,8 @@ class SliceSummary:
 
 def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[float, int, int]],
                     t0: float, t1: float, slice_s: float) -> list[SliceSummary]:
-    """Per slice of `slice_s` seconds of the window [t0, t1) (the last one may be shorter): the groups
+    """Per slice of `slice_s` seconds of the window [t0, t1) (the last one may be shorter, or up to 1 %
+    longer, so that the clock's jitter on the window length adds no sliver of a slice): the groups
     received then (`groups`: (receive clock s, stamp ns)), how many of them got an ERP (`erps`:
     (receive clock s, stamp ns, receive wall ns), received at any time) and the latency of those,
     ERP receive wall time minus group stamp, as bench-nodes measures the whole window."""
@@ -157,7 +158,8 @@ def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[fl
     received: dict[int, int] = {}
     for _, stamp, wall in erps:
         received.setdefault(stamp, wall)
-    edges = list(np.arange(t0, t1, slice_s)) + [t1]
+    count = max(1, int(np.ceil((t1 - t0) / slice_s - 0.01)))  # a remainder under 1 % of a slice joins the last
+    edges = [t0 + k * slice_s for k in range(count)] + [t1]
     slices = []
     for start, end in zip(edges[:-1], edges[1:]):
         stamps = [s for t, s in groups if start <= t < end]
@@ -203,10 +205,13 @@ def format_slice(s: SliceSummary) -> str:
 def window_drift(rss_samples: Mapping[str, Sequence[tuple[float, float]]], groups: Sequence[tuple[float, int]],
                  erps: Sequence[tuple[float, int, int]], t0: float, t1: float, slice_s: float) -> dict:
     """The drift of one measured window as JSON-ready dicts: 'rss' per process (RssTrend fields, None
-    without two samples) and 'slices' (SliceSummary fields)."""
+    without two samples), 'slices' (SliceSummary fields) and 'rss_samples' per process ([seconds from
+    the window's start, MiB])."""
     trends = {name: rss_trend(samples) for name, samples in rss_samples.items()}
     return {'rss': {name: asdict(trend) if trend is not None else None for name, trend in trends.items()},
-            'slices': [asdict(s) for s in slice_summaries(groups, erps, t0, t1, slice_s)]}
+            'slices': [asdict(s) for s in slice_summaries(groups, erps, t0, t1, slice_s)],
+            'rss_samples': {name: [(round(t - t0, 3), round(mb, 2)) for t, mb in samples]
+                            for name, samples in rss_samples.items()}}
 
 
 def drift_lines(drift: Mapping) -> list[str]:
