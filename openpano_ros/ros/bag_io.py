@@ -219,12 +219,14 @@ class ReadCounters:
     groups: int = 0  # complete, decoded groups yielded
     incomplete: int = 0
     skipped: int = 0  # groups left out because one of their messages was unusable
+    late: int = 0  # stamps that came only after later groups had gone (out of order): not grouped
+    implausible: int = 0  # stamps outside the synchronizer's plausibility window (max_future_s)
     errors: int = 0
     errors_by_topic: dict[str, int] | None = None
 
     def as_dict(self) -> dict:
         return {'messages': self.messages, 'groups': self.groups, 'incomplete': self.incomplete,
-                'skipped': self.skipped, 'errors': self.errors,
+                'skipped': self.skipped, 'late': self.late, 'implausible': self.implausible, 'errors': self.errors,
                 'errors_by_topic': dict(self.errors_by_topic or {})}
 
 
@@ -372,3 +374,5 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
     finally:  # also when the caller stops early (slots still pending then are not counted)
         counters.incomplete = sync.counters.incomplete + (sync.pending() if finished else 0)
         counters.skipped += sync.counters.skipped
+        counters.late = sync.counters.late_groups
+        counters.implausible = sum(sync.counters.implausible)

@@ -177,7 +177,8 @@ def replay_stats(args, settings: dict, bag: Path, out: Path, run: ReplayRun, for
 def print_summary(bag: Path, out: Path, stats: dict, counters: ReadCounters) -> None:
     lat = stats['latency_ms']
     print(f'replay {bag}: {stats["groups"]["written"]} ERPs from {counters.groups} groups ({counters.incomplete} '
-          f'incomplete, {counters.skipped} skipped, {stats["errors"]["count"]} errors) -> {out}')
+          f'incomplete, {counters.skipped} skipped, {counters.late} late, {counters.implausible} implausible '
+          f'stamps, {stats["errors"]["count"]} errors) -> {out}')
     if lat['median'] is not None:
         rates = ', '.join(f'{k} {v:.2f} Hz' for k, v in (('input', stats['input_rate_hz']),
                                                           ('output', stats['output_rate_hz'])) if v)

@@ -194,8 +194,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
         raise ValueError(f'{run.feed.fatal[0]} ({written} ERPs written to {out})')
     if not written:
         raise ValueError(f'{bag}: no ERP written: {counters.groups} groups ({counters.incomplete} incomplete, '
-                         f'{counters.skipped} skipped, {sum(errors.by_topic.values())} errors); '
-                         f'topics {", ".join(topics)}')
+                         f'{counters.skipped} skipped, {counters.late} late, {counters.implausible} implausible '
+                         f'stamps, {sum(errors.by_topic.values())} errors); topics {", ".join(topics)}')
     return 0
 
 
