@@ -379,8 +379,8 @@ def test_startup_objects_are_frozen_once_when_warm(small, monkeypatch):
 
 def test_diagnostics_levels_follow_the_output(small):
     """OK while rendering keeps up; ERROR once input arrives but nothing is output for
-    error_no_output_s (a render that hangs); WARN for the slow outputs after it; the status is
-    named after the node and carries the camchain as hardware_id."""
+    error_no_output_s (a render that hangs); WARN while a slow render makes the queue drop groups;
+    the status is named after the node and carries the camchain as hardware_id."""
     graph = Graph()
     cams = None
     try:
@@ -401,8 +401,10 @@ def test_diagnostics_levels_follow_the_output(small):
         formation.render = lambda images: (release.wait(30), render(images))[1]
         assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and 'no output' in d['_message'], 30)
         release.set()
+        formation.render = lambda images: (time.sleep(0.25), render(images))[1]  # 4 Hz against 10 Hz in
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)
         formation.render = render
-        assert _wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 0, 30)
+        assert _wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 5, 30)
     finally:
         if cams is not None:
             cams.stop()
