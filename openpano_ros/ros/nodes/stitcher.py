@@ -114,7 +114,7 @@ class Stitcher(Node):
         self.n = len(self.rig)
         self.method = p['method']
         self.sync = GroupSynchronizer(self.n, int(p['sync_buffer']), round(float(p['sync_tolerance_s']) * 1e9),
-                                      float(p['camera_timeout_s']), max_future_s=float(p.get('max_future_s', 1.0)))
+                                      p['camera_timeout_s'], max_future_s=p['max_future_s'])
         self.get_logger().info(f'{self.n} cameras from {self.calib}, ERP {self.grid.width}x{self.grid.height}, '
                                f'method {self.method}; bank and formation ready in {time.monotonic() - start:.1f} s')
 
