@@ -78,6 +78,7 @@ def test_soak_check_names_the_process_and_slice_that_drift():
                               'slice 300-600 s: median latency 55.0 ms (> 50 ms)')
     grown = {'stitcher': rss_trend([(0.0, 800.0), (60.0, 841.0)])}
     assert soak_problems(grown, []) == ['stitcher RSS +5.1 % (> 5 %)']
+    assert soak_problems({'probe': grown['stitcher']}, []) == []  # the measuring process is not judged
     steady = window_drift({'stitcher': [(0.0, 800.0), (60.0, 801.0)]}, *_fabricated_window(60), 0.0, 60.0, 300.0)
     assert drift_lines(steady)[-1].endswith(': OK') and len(drift_lines(steady)) == 2  # one slice: not listed
 

@@ -22,6 +22,7 @@ MAX_RSS_GROWTH_PERCENT = 5.0
 MAX_SLICE_DROP_PERCENT = 0.1
 MAX_SLICE_MEDIAN_LATENCY_MS = 50.0
 JOB_PROCESS_MARKER = 'openpano_ros.core.pipeline.job_process'  # in the stitcher's job process command line
+PROBE = 'probe'  # bench-nodes' own process: reported, not judged (it keeps every stamp it receives)
 
 
 def rss_mb(pid: int, proc: Path = PROC) -> float | None:
@@ -101,7 +102,7 @@ def graph_processes(stitcher: int, camera: int,
     """What bench-nodes samples: the camera input and stitcher processes, the stitcher's job process
     (found anew at each sample: it is restarted after a crash) and this process (the probe)."""
     return {camera_name: lambda: camera, 'stitcher': lambda: stitcher,
-            'job process': lambda: child_pid(stitcher, JOB_PROCESS_MARKER), 'probe': os.getpid}
+            'job process': lambda: child_pid(stitcher, JOB_PROCESS_MARKER), PROBE: os.getpid}
 
 
 def sampling_period_s(seconds: float) -> float:
@@ -176,10 +177,12 @@ def soak_problems(trends: Mapping[str, RssTrend | None], slices: Sequence[SliceS
                   max_growth_percent: float = MAX_RSS_GROWTH_PERCENT,
                   max_drop_percent: float = MAX_SLICE_DROP_PERCENT,
                   max_median_ms: float = MAX_SLICE_MEDIAN_LATENCY_MS) -> list[str]:
-    """What breaks the soak's done-when: a process whose RSS grew more than `max_growth_percent`
-    over the window, a slice above `max_drop_percent` drops or `max_median_ms` median latency."""
+    """What breaks the soak's done-when: a process (the probe aside) whose RSS grew more than
+    `max_growth_percent` over the window, a slice above `max_drop_percent` drops or `max_median_ms`
+    median latency."""
     problems = [f'{name} RSS +{trend.growth_percent:.1f} % (> {max_growth_percent:g} %)'
-                for name, trend in trends.items() if trend is not None and trend.growth_percent > max_growth_percent]
+                for name, trend in trends.items()
+                if name != PROBE and trend is not None and trend.growth_percent > max_growth_percent]
     for s in slices:
         where = f'slice {s.start_s:.0f}-{s.end_s:.0f} s'
         if s.groups and s.drop_percent > max_drop_percent:
@@ -223,7 +226,7 @@ def drift_lines(drift: Mapping) -> list[str]:
     if len(slices) > 1:
         lines += [format_slice(s) for s in slices]
     problems = soak_problems(trends, slices)
-    lines.append(f'soak check (RSS growth <= {MAX_RSS_GROWTH_PERCENT:g} % per process, per slice drop <= '
+    lines.append(f'soak check (RSS growth <= {MAX_RSS_GROWTH_PERCENT:g} % per node process, per slice drop <= '
                  f'{MAX_SLICE_DROP_PERCENT:g} % and median latency <= {MAX_SLICE_MEDIAN_LATENCY_MS:g} ms): '
                  + ('; '.join(problems) if problems else 'OK'))
     return lines
