@@ -229,6 +229,9 @@ def publish_bag(argv: list[str]) -> int:
             due = max(due + period, time.monotonic() - period)
     except KeyboardInterrupt:
         pass
+    except RuntimeError:  # rclpy's RCLError when Ctrl-C shut the context down mid-publish
+        if rclpy.ok():
+            raise
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

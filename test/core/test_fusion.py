@@ -123,6 +123,21 @@ def test_identical_layers_are_reproduced():
         assert np.abs(out.astype(int) - image).max() <= 1
 
 
+def test_pixels_no_camera_sees_are_black_and_the_rest_is_reproduced():
+    """An ERP that the rig covers only partly (a narrow vertical field of view): the rows no camera
+    sees are black, wherever the seams run; every seen pixel is the common image."""
+    overlaps = ring()
+    masks = ring_masks()
+    for m in masks:
+        m[:30], m[-25:] = False, False
+    image = textured(H, W, 5)
+    fusion = TwoBandFusion(ErpGrid(W, H), N)
+    for seams in (wavy_seams(overlaps), None):
+        out = fusion([image] * N, masks, seams, overlaps, ring_confidence(masks))
+        assert not out[:30].any() and not out[-25:].any()
+        assert np.abs(out[30:-25].astype(int) - image[30:-25]).max() <= 1
+
+
 def test_colour_step_gets_a_16_px_transition():
     height = 64
     overlaps = ring()  # seam of overlap 0 (cameras 0 | 1) at column 160

@@ -1,7 +1,7 @@
 """Node helpers: the garbage-collector freeze of start-up objects."""
 import gc
 
-from openpano_ros.ros.nodes.common import freeze_startup_objects
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
 
 
 def test_freeze_moves_live_objects_out_of_the_collector():

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from openpano_ros.cli.replay.report import ErrorReport, Progress
 from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
 from openpano_ros.ros import bag_io
 from openpano_ros.ros.bag_io import BagMessageError, ReadCounters
 
@@ -127,6 +128,7 @@ class ReplayRun:
         if first is None:
             return
         self.stitcher.warm_up(Group(first.stamp_ns, first.images))
+        freeze_startup_objects()  # as the node does once warm
 
         def feed() -> None:
             try:

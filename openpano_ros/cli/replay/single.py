@@ -18,6 +18,7 @@ from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary,
 from openpano_ros.cli.replay.sink import OutputSink
 from openpano_ros.core.navigation.pose_association import associate_groups
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
+from openpano_ros.core.pipeline.process_tuning import tune_process
 from openpano_ros.ros import bag_io
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.topics import camera_topics
@@ -106,6 +107,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
         settings['deadline_ms'] = 0.0
+    else:
+        tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)
     topics = camera_topics(rig, settings['image_topics'])  # the rule of the nodes
     check_outputs(args, bag, out)

@@ -266,10 +266,11 @@ def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, y0
 
 
 @njit(cache=True, error_model='numpy', nogil=True)
-def _fuse_kernel(layers, valids, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
+def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
                  raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, lows,
                  rows0, rows1, fy, cols0, cols1, fx, structured_rows, y0, y1, out, write_weights, weights_out):
-    """Every pixel of rows y0 .. y1 - 1 outside the span interiors _interior_kernel wrote."""
+    """Every pixel of rows y0 .. y1 - 1 outside the span interiors _interior_kernel wrote; a pixel no
+    camera sees (`seen` False) is black at once (the fallback over all cameras would find no one)."""
     width, channels = out.shape[1], out.shape[2]
     n = gains.shape[0]
     raw_n = np.zeros(n)
@@ -319,7 +320,7 @@ def _fuse_kernel(layers, valids, fallbacks, has_fallback, use_spans, starts, len
                         w_wide[a] = 1.0
                     elif vb:
                         w_wide[b] = 1.0
-                    else:
+                    elif seen[y, x]:
                         _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
                     _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx,
                           acc, out, write_weights, weights_out)
@@ -331,7 +332,14 @@ def _fuse_kernel(layers, valids, fallbacks, has_fallback, use_spans, starts, len
                 runs = ((first, min(first + count, width)), (0, max(first + count - width, 0)))
                 for run in runs:  # the valid pixels were written by _interior_kernel
                     for x in range(run[0], run[1]):
-                        if not valid_b[y, x]:
+                        if not seen[y, x]:
+                            for c in range(channels):
+                                out[y, x, c] = 0
+                            if write_weights:
+                                for i in range(n):
+                                    weights_out[0, i, y, x] = 0.0
+                                    weights_out[1, i, y, x] = 0.0
+                        elif not valid_b[y, x]:
                             _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
                             _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1,
                                   fx, acc, out, write_weights, weights_out)
@@ -469,6 +477,7 @@ class TwoBandFusion:
                 raise ValueError(f'layers must be uint8 {(height, width, self.channels)}, got '
                                  f'{layer.dtype} {layer.shape}')
         valids = _as_tuple(valid_masks, np.bool_)
+        seen = np.logical_or.reduce(valids)  # ~0.3 ms; the kernel skips the pixels no camera sees
         has_fallback = fallback_weights is not None
         fallbacks = _as_tuple(fallback_weights, np.float32) if has_fallback \
             else tuple(np.zeros((1, 1), np.float32) for _ in range(n))
@@ -505,7 +514,7 @@ class TwoBandFusion:
         def fuse_rows(rows: tuple[int, int]) -> None:
             if spans is not None:
                 _interior_kernel(layers_t, gain_array, starts, lengths, self._radius, structured, *rows, target)
-            _fuse_kernel(layers_t, valids, fallbacks, has_fallback, spans is not None, starts, lengths,
+            _fuse_kernel(layers_t, valids, seen, fallbacks, has_fallback, spans is not None, starts, lengths,
                          prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
                          float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables,
                          structured, *rows, target, write, weights_out)

@@ -1,4 +1,5 @@
-"""Process settings for moving large frames through Python (the nodes and the job process).
+"""Process settings for moving large frames through Python (the nodes, the paced replay and the job
+process).
 
 Measured in `openpano bench-nodes` (ours, 4 x 4 MB images per group at 20 Hz on 2 cores): the
 stitcher's median render time fell from 46-47 to 34-40 ms with the allocator setting and from
@@ -7,6 +8,7 @@ stitcher's median render time fell from 46-47 to 34-40 ms with the allocator set
 from __future__ import annotations
 
 import ctypes
+import gc
 import sys
 
 from openpano_ros.paths import use_large_shm_profile
@@ -30,11 +32,27 @@ def reuse_freed_frames() -> bool:
                                                                                     HEAP_TRIM_THRESHOLD))
 
 
-def tune_for_large_frames() -> None:
-    """Before ``rclpy.init``: the shipped large-SHM Fast DDS profile unless the user set one
-    (`paths.use_large_shm_profile`), allocator reuse (above) and a short GIL switch interval: a
-    thread returning from OpenCV or numba waits at most 0.5 ms, not 5 ms, for a Python-busy
-    thread (the executor) to hand over."""
-    use_large_shm_profile()
+def tune_process() -> None:
+    """Allocator reuse (above) and a short GIL switch interval: a thread returning from OpenCV or
+    numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread (an executor, a reader) to
+    hand over."""
     reuse_freed_frames()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+
+
+def tune_for_large_frames() -> None:
+    """Before ``rclpy.init``: the shipped large-SHM Fast DDS profile unless the user set one
+    (`paths.use_large_shm_profile`) and `tune_process`."""
+    use_large_shm_profile()
+    tune_process()
+
+
+def freeze_startup_objects() -> None:
+    """Move everything alive now (modules, JIT code, tables) out of the cyclic garbage collector's
+    view, so a full collection scans only what came later. Measured in the stitcher under
+    `bench-nodes`: full collections of 19-55 ms while rendering (they hold the GIL: the render
+    thread and the callbacks stop), 0.3 ms after freezing. Frozen objects are never collected, so
+    what is replaced later (a formation after a method change) is freed only by reference
+    counting."""
+    gc.collect()
+    gc.freeze()

@@ -1,7 +1,6 @@
 """What the three nodes share: parameter tables, QoS profiles, diagnostics and main()."""
 from __future__ import annotations
 
-import gc
 import sys
 from collections.abc import Callable, Iterable
 
@@ -14,7 +13,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
-from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, tune_for_large_frames
 from openpano_ros.core.pipeline.settings import Setting
 
 
@@ -106,17 +105,6 @@ def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray
     return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()), status=list(statuses))
 
 
-def freeze_startup_objects() -> None:
-    """Move everything alive now (modules, JIT code, the node's tables) out of the cyclic garbage
-    collector's view, so a full collection scans only what came later. Measured in the stitcher
-    under `bench-nodes`: full collections of 19-55 ms while rendering (they hold the GIL: the
-    render thread and the callbacks stop), 0.3 ms after freezing. Frozen objects are never
-    collected, so what is replaced later (a formation after a method change) is freed only by
-    reference counting."""
-    gc.collect()
-    gc.freeze()
-
-
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, the node, its
     start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown. A node
@@ -133,6 +121,9 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:  # rclpy's RCLError when Ctrl-C shut the context down between two spins
+        if node is None or rclpy.ok():
+            raise
     except (ValueError, OSError) as exc:  # a bad parameter or calibration: one line, no traceback
         if node is not None:
             raise

@@ -56,10 +56,10 @@ from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.ros import conversions
-from openpano_ros.ros.nodes.common import (declare_parameters, diagnostic_array, freeze_startup_objects, key_values,
-                                           now_ns, qos, run_node)
+from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.topics import camera_topics, waiting_for_images
 
 WINDOW = 200  # outputs kept for rate / latency statistics
