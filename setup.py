@@ -23,7 +23,7 @@ setup(
     extras_require={
         'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
         'test': ['pytest>=7', 'colcon-core', 'colcon-ros', 'colcon-python-setup-py', 'colcon-recursive-crawl',
-                 'catkin_pkg', 'scikit-image', 'mcap', 'ruff'],
+                 'catkin_pkg', 'scikit-image', 'mcap', 'ruff==0.17.7'],
     },
     zip_safe=True,
     maintainer='openpano_ros developers',

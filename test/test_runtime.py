@@ -31,6 +31,7 @@ def test_large_buffers_reuse_heap_pages_after_tuning():
             'for _ in range(20):\n'
             '    np.ones(4 << 20, np.uint8)\n'
             'print(faults() - before)\n')
+
     def run(mode):
         out = subprocess.run([sys.executable, '-c', code, mode], check=True, capture_output=True, text=True)
         return int(out.stdout.strip())

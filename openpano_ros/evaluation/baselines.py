@@ -200,8 +200,6 @@ class OpenCvBaseline(Baseline):
         return erp
 
 
-
-
 class EnblendBaseline(Baseline):
     """enblend (seam + multi-resolution blend) as a subprocess on TIFF layers with alpha."""
 

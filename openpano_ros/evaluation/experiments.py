@@ -31,6 +31,7 @@ TRUE_DEPTH = 'true_depth'  # reference row on synthetic scenes: each layer's ban
 
 OVERLAY_HALF_PX = 72.0  # overlay band half-width at W = 1280 (the geometry band)
 
+
 class _ContinuityAndLatency:
     """Summaries shared by method and baseline results (fields `lines`, `latencies`)."""
 
@@ -45,6 +46,7 @@ class _ContinuityAndLatency:
     @property
     def latency_ms(self) -> float:
         return nan_median(self.latencies) * 1e3
+
 
 @dataclass
 class MethodResult(_ContinuityAndLatency):
@@ -72,6 +74,7 @@ class MethodResult(_ContinuityAndLatency):
     def akaze_summary(self) -> tuple[float, float]:
         return sequence_summary(self.akaze)
 
+
 def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.ndarray, str]]:
     """Per overlap: 50/50 overlay of the two layers in the band (times `gains`, None: already
     corrected), label."""
@@ -89,9 +92,11 @@ def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.
         out.append((mix, f'{np.median(e):.1f}px n={e.size}' if e.size else 'n=0'))
     return out
 
+
 def true_erp_error(erp: np.ndarray, truth: np.ndarray, grid: ErpGrid) -> float:
     rows = band_rows(grid, 60.0)
     return float(np.abs(erp[rows].astype(np.float32) - truth[rows].astype(np.float32)).mean())
+
 
 def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: FormationParams | None = None):
     """The stitcher assembly every entry point uses, for `method` on `bank`; state jobs in the
@@ -101,6 +106,7 @@ def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: For
                 'vertical_span_deg': float(np.degrees(bank.grid.vertical_span)), 'job_runner': 'thread',
                 'deadline_ms': 0.0}
     return assemble(settings, rig=bank.rig, bank=bank, formation_params=formation_params)
+
 
 def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScene | None = None,
                      warmup: int = 1, step: int = 2, figure_frames=(), params: dict | None = None,
@@ -163,15 +169,18 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
         results[result_name] = result
     return results
 
+
 def evaluate_synthetic(bank: ProjectionBank, scene: SyntheticScene, groups, methods, warmup: int = 1,
                        step: int = 2, **kwargs) -> dict[str, MethodResult]:
     """`evaluate_methods` with the synthetic scene's true geometry."""
     return evaluate_methods(bank, groups, methods, scene, warmup, step, **kwargs)
 
+
 @dataclass
 class TemporalResult:
     ablation: object  # core.metrics.PolicyAblation
     continuity: dict[str, float]  # closed-loop Ours with each policy: pooled line continuity
+
 
 def temporal_ablation(bank: ProjectionBank, groups, warmup: int = 1, closed_loop: bool = True,
                       line: LineContinuity | None = None) -> TemporalResult:
@@ -196,6 +205,7 @@ def temporal_ablation(bank: ProjectionBank, groups, warmup: int = 1, closed_loop
         continuity = {name[5:-1]: r.continuity for name, r in runs.items()}
     return TemporalResult(policy_ablation(replayed), continuity)
 
+
 @dataclass
 class BaselineResult(_ContinuityAndLatency):
     name: str
@@ -207,6 +217,7 @@ class BaselineResult(_ContinuityAndLatency):
     ciede: list[float] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
     last_erp: np.ndarray | None = None
+
 
 def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, ours: str = 'ours',
                        line: LineContinuity | None = None) -> dict[str, BaselineResult]:
@@ -261,6 +272,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
         for composer in composers.values():
             getattr(composer, 'close', lambda: None)()
     return results
+
 
 def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, start: int = 0) -> list[Group]:
     """Complete image groups of the camchain's topics from a bag (every `stride`-th, at most `max_groups`)."""

@@ -12,8 +12,10 @@ from openpano_ros.evaluation.metrics import (nan_median)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.evaluation.experiments import LABEL, OVERLAY_HALF_PX, MethodResult
 
+
 def _text(image, text, org, scale=0.45, colour=(20, 20, 20), thickness=1):
     cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness, cv2.LINE_AA)
+
 
 def bar_panel(title: str, values: dict[str, float], size=(360, 260), fmt='{:.2f}') -> np.ndarray:
     """One bar chart (BGR uint8): a bar per method, value above, name below."""
@@ -39,6 +41,7 @@ def bar_panel(title: str, values: dict[str, float], size=(360, 260), fmt='{:.2f}
     cv2.line(panel, (8, base_y), (w - 8, base_y), (0, 0, 0), 1)
     return panel
 
+
 def bars_figure(results: dict[str, MethodResult]) -> np.ndarray:
     panels = [bar_panel('AKAZE median (px)', {n: r.akaze_summary[0] for n, r in results.items()}),
               bar_panel('AKAZE P90 (px)', {n: r.akaze_summary[1] for n, r in results.items()}),
@@ -47,6 +50,7 @@ def bars_figure(results: dict[str, MethodResult]) -> np.ndarray:
     if any(r.frames for r in results.values()):
         panels.append(bar_panel('True misalignment median (px)', {n: r.summary[0] for n, r in results.items()}))
     return np.hstack(panels)
+
 
 def overlap_figure(results: dict[str, MethodResult], frame: int, zoom: int = 2) -> np.ndarray | None:
     """Rows: methods; columns: overlaps; each cell the 50/50 overlay of the band before blending."""
@@ -67,6 +71,7 @@ def overlap_figure(results: dict[str, MethodResult], frame: int, zoom: int = 2) 
         _text(head, LABEL.get(name, name), (4, strip.shape[0] // 2), 0.45)
         rows.append(np.hstack([head, strip]))
     return np.vstack(rows) if rows else None
+
 
 def seams_figure(erp: np.ndarray, seams: dict[int, np.ndarray], bank: ProjectionBank, title: str) -> np.ndarray:
     """The ERP (BGR) with each seam path as a polyline (split at the wrap) and the fixed bands."""
@@ -89,6 +94,7 @@ def seams_figure(erp: np.ndarray, seams: dict[int, np.ndarray], bank: Projection
     cv2.rectangle(image, (0, 0), (min(image.shape[1], 9 * len(title) + 10), 20), (255, 255, 255), -1)
     _text(image, title, (4, 15), 0.45)
     return image
+
 
 def write_figures(out: Path, scene: str, results: dict[str, MethodResult], bank: ProjectionBank,
                   figure_frames) -> list[Path]:

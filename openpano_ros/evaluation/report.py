@@ -12,6 +12,7 @@ from openpano_ros.evaluation.experiments import LABEL, TRUE_DEPTH, BaselineResul
 def _fmt(value: float, digits: int = 2, scale: float = 1.0) -> str:
     return '--' if value is None or not math.isfinite(value) else f'{value * scale:.{digits}f}'
 
+
 def _mark_best(rows: list[list[str]], columns: list[int], lower: list[bool]) -> None:
     """Bold the best value of each listed column (ties share)."""
     for col, low in zip(columns, lower):
@@ -29,15 +30,18 @@ def _mark_best(rows: list[list[str]], columns: list[int], lower: list[bool]) -> 
             if math.isfinite(v) and abs(v - best) < 1e-9:
                 row[col] = f'**{row[col]}**'
 
+
 def _table(header: list[str], rows: list[list[str]]) -> str:
     lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
     lines += ['| ' + ' | '.join(r) + ' |' for r in rows]
     return '\n'.join(lines)
 
+
 def _change(value: tuple[float, float], base: tuple[float, float] | None) -> str:
     if base is None or not all(math.isfinite(x) and x > 0 for x in base) or not all(map(math.isfinite, value)):
         return ''
     return f'{100 * (value[0] / base[0] - 1):+.1f} % / {100 * (value[1] / base[1] - 1):+.1f} %'
+
 
 def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_radius',
                    truth_continuity: float | None = None) -> str:
@@ -72,6 +76,7 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
         text += f'\n\nLine continuity of the true ERP (ceiling of this scene): {_fmt(truth_continuity, 1, 100)} %'
     return text
 
+
 def style_table(results: dict[str, MethodResult]) -> str:
     """Table-4-style rows: Med., P90, worst-overlap P90, seam RGB, CIEDE2000 (medians over frames)."""
     rows = []
@@ -81,6 +86,7 @@ def style_table(results: dict[str, MethodResult]) -> str:
                      _fmt(nan_median(r.seam_rgb)), _fmt(nan_median(r.ciede), 3)])
     _mark_best(rows, [1, 2, 3, 4, 5], [True] * 5)
     return _table(['Method', 'Med.', 'P90', 'Worst P90', 'S. RGB med.', 'CIEDE2000'], rows)
+
 
 def temporal_table(condition: str, t: TemporalResult) -> str:
     """Table-5-style row: switches per policy, suppression, accelerated / confirmed, line deltas."""
@@ -94,6 +100,7 @@ def temporal_table(condition: str, t: TemporalResult) -> str:
            _fmt(a.accelerated_fraction, 1, 100), delta, str(a.opportunities)]
     return _table(['Condition', 'Two sw.', 'Imm. sw.', 'Ours sw.', 'Supp. (%)', 'Acc./Conf.', 'Acc. (%)',
                    'ΔLine I/T (pp)', 'Opportunities'], [row])
+
 
 def baseline_table(results: dict[str, BaselineResult], ours: str = 'ours') -> str:
     """Table-7-style rows: frames missed, line continuity, seam RGB / CIEDE2000, latency and ratio to Ours."""

@@ -11,6 +11,7 @@ _F32 = np.float32
 
 SUN = np.array([0.45, -0.75, -0.48]) / np.linalg.norm([0.45, -0.75, -0.48])  # towards the sun
 
+
 class Waves:
     """Sum of random sinusoids of a D-dim coordinate, prefiltered by a Gaussian of width `spread`."""
 
@@ -39,28 +40,35 @@ class Waves:
         """Antialiased 0/1 blobs where the waves are positive; edges at least `edge` wide."""
         return np.clip(self(x, spread) / (self.grad * np.maximum(spread, edge)) + 0.5, 0, 1)
 
+
 def coverage(distance: np.ndarray, half_width: float, spread: np.ndarray, edge: float) -> np.ndarray:
     """Antialiased coverage of a band |distance| < half_width."""
     return np.clip((half_width - np.abs(distance)) / np.maximum(spread, edge) + 0.5, 0, 1)
+
 
 def colour(colour) -> np.ndarray:
     colour = np.asarray(colour, _F32)
     return colour[:, None] if colour.ndim == 1 else colour
 
+
 def mix(a, b, weight: np.ndarray) -> np.ndarray:
     a = colour(a)
     return a + (colour(b) - a) * weight
 
+
 def lambert(normal: np.ndarray) -> np.ndarray:
     return (0.62 + 0.38 * np.clip(SUN @ normal, 0, 1)).astype(_F32)
+
 
 def spread(footprint: np.ndarray, t: np.ndarray, cos_incidence: np.ndarray | float) -> np.ndarray:
     """Texture prefilter width at the hit: half the sample spacing, stretched by the incidence."""
     return (0.5 * footprint * t / np.maximum(np.abs(cos_incidence), 0.05)).astype(_F32)
 
+
 class Primitive:
     attached = False  # True: fixed in the body frame
     bound: tuple[np.ndarray, float] | None = None  # bounding sphere (centre, radius); None = everywhere
+
 
 class Ground(Primitive):
     def __init__(self, rng: np.random.Generator, height: float) -> None:
@@ -86,6 +94,7 @@ class Ground(Primitive):
         rgb = mix(rgb, (0.56, 0.47, 0.34), 0.8 * self.blobs.mask(xz, s, 0.02))
         lines = coverage(self.lines[:, :2] @ xz - self.lines[:, 2:], 0.12, s, 0.01).max(axis=0)
         return mix(rgb, (0.74, 0.72, 0.66), lines)
+
 
 class Box(Primitive):
     """Axis-aligned box; `skin(face_uv (2, n), spread) -> colour (3, n)` paints its faces."""
@@ -115,6 +124,7 @@ class Box(Primitive):
         s = spread(footprint, t, (normal * d).sum(axis=0))
         return self.skin(uv, s) * lambert(normal)
 
+
 class Windows:
     """Facade: wall with a grid of dark windows (long straight edges)."""
 
@@ -131,6 +141,7 @@ class Windows:
         wall = mix(self.wall * 0.9, self.wall * 1.1, np.clip(0.5 + 0.4 * self.noise(uv, s), 0, 1))
         return mix(wall, (0.10, 0.13, 0.18), cover)
 
+
 class Patches:
     """High-contrast blobs over smooth waves, scaled to the obstacle's size."""
 
@@ -144,6 +155,7 @@ class Patches:
     def __call__(self, uv, s):
         rgb = mix(self.colours[0], self.colours[1], self.blobs.mask(uv, s, 0.004 * self.size))
         return rgb * (1 + 0.2 * self.waves(uv, s))
+
 
 class Pole(Primitive):
     """Vertical banded cylinder from y_top (above the rig) down to the ground."""
@@ -174,6 +186,7 @@ class Pole(Primitive):
         dark = coverage((p[1].astype(_F32) / period) % 1.0 * period - period / 2, width / 2, s, 0.01)
         return mix(self.colour, self.colour * 0.25, dark) * lambert(normal)
 
+
 class Dome(Primitive):
     """The sphere scene: radius r about the world origin, seen from inside; texture of direction."""
 
@@ -195,6 +208,7 @@ class Dome(Primitive):
         rgb = np.stack([0.42 + 0.1 * w(u, s) for w in self.channels]) * (1 + 0.18 * self.detail(u, s))
         rgb = mix(rgb * 0.7, rgb * 1.25, self.blobs.mask(u, s, np.radians(1.5)))
         return 0.9 * np.tanh(rgb / 0.9)  # soft limit: no saturation, even with gains up to ~1.1
+
 
 def sky(d: np.ndarray) -> np.ndarray:
     return mix((0.74, 0.78, 0.84), (0.40, 0.55, 0.80), np.sqrt(np.clip(-d[1], 0, 1)).astype(_F32))

@@ -57,6 +57,7 @@ from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.pipeline.scheduler import Group
 
+
 # ------------------------------------------------------------------------------ per overlap geometry
 @dataclass(frozen=True, eq=False)
 class _FlowBand:

@@ -212,7 +212,6 @@ def row_profile(values: np.ndarray, weights: np.ndarray, low: float, high: float
     return np.interp(np.arange(height), rows, median).astype(np.float32), True
 
 
-
 @dataclass(frozen=True, eq=False)
 class OverlapDepth:
     """One overlap's estimate on the output band: inverse depth (1/m), confidence, source, counts."""

@@ -21,14 +21,17 @@ from numba import njit
 if TYPE_CHECKING:
     from openpano_ros.core.formation.fusion import FusionParams  # sigma, low_band_scale, truncate
 
+
 def _effective_scale(requested: int, height: int, width: int) -> int:
     for scale in range(min(requested, height, width), 0, -1):
         if height % scale == 0 and width % scale == 0:
             return scale
     return 1
 
+
 def _low_sigma(sigma: float, scale: int) -> float:
     return float(np.sqrt(max(sigma ** 2 - (scale ** 2 - 1) / 4.0, (sigma / 2) ** 2))) / scale
+
 
 @njit(cache=True, error_model='numpy', fastmath=True, nogil=True)
 def _block_average(image, valid, scale, pad, columns, out):
@@ -72,6 +75,7 @@ def _block_average(image, valid, scale, pad, columns, out):
             for c in range(channels + 1):
                 out[j, q, c] = acc[c] * inv
 
+
 def _sampling_tables(size_full: int, size_low: int, scale: int, wrap: bool, pad: int = 0):
     """Bilinear indices i0, i1 (into the padded low image) and fraction for every full-res index."""
     pos = (np.arange(size_full) + 0.5) / scale - 0.5
@@ -85,11 +89,13 @@ def _sampling_tables(size_full: int, size_low: int, scale: int, wrap: bool, pad:
         i0, i1 = np.clip(i0, 0, size_low - 1), np.clip(i1, 0, size_low - 1)
     return i0.astype(np.int32), i1.astype(np.int32), frac
 
+
 @njit(cache=True, inline='always', nogil=True)
 def sample_low(low, r0, r1, fy, c0, c1, fx, c):
     top = low[r0, c0, c] * (1.0 - fx) + low[r0, c1, c] * fx
     bottom = low[r1, c0, c] * (1.0 - fx) + low[r1, c1, c] * fx
     return top * (1.0 - fy) + bottom * fy
+
 
 @njit(cache=True, error_model='numpy', nogil=True)
 def _upsample_low(low, rows0, rows1, fy, cols0, cols1, fx, image, out):
@@ -104,6 +110,7 @@ def _upsample_low(low, rows0, rows1, fy, cols0, cols1, fx, image, out):
                                                fx[x], c) / den
                 else:
                     out[y, x, c] = image[y, x, c]
+
 
 class LowBand:
     """Reduced-resolution numerator/denominator images with their buffers and sampling tables."""
@@ -132,6 +139,7 @@ class LowBand:
         planes = [cv2.GaussianBlur(np.ascontiguousarray(self.buffer[:, :, c]), (self.ksize, self.ksize),
                                    self.sigma, borderType=cv2.BORDER_REFLECT_101) for c in range(channels)]
         return np.stack(planes, axis=2)
+
 
 def low_band(image: np.ndarray, valid: np.ndarray, params: FusionParams) -> np.ndarray:
     """Full-resolution low band L = G_sigma * (M I) / (G_sigma * M), float32 (H, W, C), evaluated

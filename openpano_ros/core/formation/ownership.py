@@ -21,6 +21,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.erp import rounded_column
 
+
 def _seam_columns(seams, overlap) -> np.ndarray | None:
     if seams is None:
         return None
@@ -32,6 +33,7 @@ def _seam_columns(seams, overlap) -> np.ndarray | None:
         return None
     return np.asarray(getattr(path, 'columns', path))
 
+
 def ring_neighbours(overlaps: Sequence, n_cameras: int) -> tuple[dict, dict] | None:
     """Per camera its overlap as `right` (where its span starts) and as `left` (where it ends), or
     None when the overlaps do not form a ring over all cameras (each camera once on each side)."""
@@ -41,6 +43,7 @@ def ring_neighbours(overlaps: Sequence, n_cameras: int) -> tuple[dict, dict] | N
     if len(overlaps) != n_cameras or set(as_left) != cameras or set(as_right) != cameras:
         return None
     return as_right, as_left
+
 
 def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
                     width: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -84,6 +87,7 @@ def ownership_spans(overlaps: Sequence, seams, n_cameras: int, height: int,
         lengths[camera] = np.clip(nominal + shift_b - shift_a, 0, width)
     return starts, lengths
 
+
 def ownership_masks(overlaps: Sequence, seams, n_cameras: int, height: int, width: int) -> list[np.ndarray] | None:
     """Boolean ownership (H, W) per camera from the seams (vectorized), or None (see ownership_spans)."""
     spans = ownership_spans(overlaps, seams, n_cameras, height, width)
@@ -93,12 +97,14 @@ def ownership_masks(overlaps: Sequence, seams, n_cameras: int, height: int, widt
     x = np.arange(width)
     return [np.mod(x[None, :] - starts[i][:, None], width) < lengths[i][:, None] for i in range(n_cameras)]
 
+
 def _box_taps(feather: float) -> np.ndarray:
     """Continuous box of width F sampled at pixel centres: tap j = |[j-1/2, j+1/2] & [-F/2, F/2]| / F."""
     radius = int(np.ceil(feather / 2 - 0.5))
     j = np.arange(-radius, radius + 1)
     overlap = np.clip(np.minimum(j + 0.5, feather / 2) - np.maximum(j - 0.5, -feather / 2), 0, None)
     return (overlap / feather).astype(np.float32)
+
 
 def wrapped_feather(mask: np.ndarray, feather: float) -> np.ndarray:
     """Horizontal box feather (width F, wrapped) of a (H, W) mask, float32."""
@@ -109,6 +115,7 @@ def wrapped_feather(mask: np.ndarray, feather: float) -> np.ndarray:
     padded = source[:, np.mod(np.arange(-radius, width + radius), width)]
     out = cv2.filter2D(padded, cv2.CV_32F, taps[None, :], borderType=cv2.BORDER_REFLECT_101)
     return np.ascontiguousarray(out[:, radius:radius + width])
+
 
 def confidence_owner(valid_masks, fallback_weights) -> np.ndarray:
     scores = np.stack([np.where(v, w if w is not None else 1.0, -1.0).astype(np.float32)

@@ -202,7 +202,6 @@ def seam_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray,
 # dynamic programme
 
 
-
 @njit(cache=True, error_model='numpy', nogil=True)
 def _seam_dp(cost, centre, half_width, lambda_c, lambda_t, max_step, prev, has_prev,
              max_frame_step, path):

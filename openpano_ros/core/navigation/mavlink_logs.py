@@ -18,6 +18,7 @@ _HOST_JUMP_MAX_S = 86400.0  # a tlog stamp further than this from the last good 
 
 _LIVE_PREFIXES = ('udpin:', 'udpout:', 'udp:', 'tcp:', 'tcpin:')
 
+
 def _frame_length(data: bytes, i: int) -> int:
     """Length of the MAVLink frame starting with the magic byte at ``data[i]``."""
     if data[i] == _MAGIC_V1:
@@ -25,10 +26,12 @@ def _frame_length(data: bytes, i: int) -> int:
     signed = i + 2 < len(data) and data[i + 2] & 0x01
     return 12 + data[i + 1] + (13 if signed else 0)
 
+
 def _msg_id(data: bytes, i: int) -> int:
     if data[i] == _MAGIC_V1:
         return data[i + 5]
     return data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+
 
 def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
     """Yield ``(host_time_s, message)`` from tlog bytes, resynchronising over bad bytes.
@@ -67,6 +70,7 @@ def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
         yield host, msg
     stats.garbage_bytes += max(0, n - i)
 
+
 def read_tlog(path: str, time_source: str = 'auto') -> NavRecords:
     """Read a telemetry log; raises FileNotFoundError naming the file when it is missing."""
     with open(path, 'rb') as f:
@@ -75,6 +79,7 @@ def read_tlog(path: str, time_source: str = 'auto') -> NavRecords:
     for host, msg in iter_tlog(data, collector.stats):
         collector.add(msg, host)
     return collector.records()
+
 
 def read_dataflash(path: str) -> NavRecords:
     """Read an ArduPilot DataFlash ``.bin`` log (stamps are TimeUS boot time)."""
@@ -93,6 +98,7 @@ def read_dataflash(path: str) -> NavRecords:
             raise ValueError(f'unreadable DataFlash log {path}: {exc}') from exc
     return collector.records()
 
+
 def read_log(path: str, time_source: str = 'auto') -> NavRecords:
     """Read a ``.bin`` DataFlash log or (any other name) a tlog."""
     if not os.path.isfile(path):
@@ -101,11 +107,13 @@ def read_log(path: str, time_source: str = 'auto') -> NavRecords:
         return read_dataflash(path)
     return read_tlog(path, time_source)
 
+
 def is_live_url(url: str) -> bool:
     """True for a network link or a character device; False for a log file path."""
     if url.startswith(_LIVE_PREFIXES) or url.startswith('/dev/'):
         return True
     return os.path.exists(url) and not os.path.isfile(url)
+
 
 class LiveReader:
     """Non-blocking reader of a live MAVLink link feeding a :class:`NavCollector`."""
