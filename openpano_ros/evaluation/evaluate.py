@@ -26,6 +26,7 @@ ERPs of the last scored group.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -38,9 +39,11 @@ from openpano_ros.evaluation.metrics import (LineContinuity, pooled_continuity)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.scenes import scene_config
-from openpano_ros.evaluation.synthetic import CLOSE_SCENE_KINDS, SyntheticGroup, SyntheticScene, load_or_render_sequence
+from openpano_ros.evaluation.synthetic import (CLOSE_SCENE_KINDS, SyntheticGroup, SyntheticScene,
+                                              load_or_render_sequence)
 from openpano_ros.paths import default_calib
-from openpano_ros.evaluation.experiments import (TRUE_DEPTH, evaluate_baselines, evaluate_methods, read_bag_groups,
+from openpano_ros.evaluation.experiments import (TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult,
+                                                evaluate_baselines, evaluate_methods, read_bag_groups,
                                                 temporal_ablation)
 from openpano_ros.evaluation.figures import write_figures
 from openpano_ros.evaluation.report import baseline_table, markdown_table, style_table, temporal_table
@@ -69,84 +72,109 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.bag and not args.calib:
-        raise ValueError('--bag needs --calib CAMCHAIN (the camchain names the camera topics)')
-    scale = args.scale if args.scale is not None else (1.0 if args.bag else 0.5)
-    calib = args.calib or default_calib()
-    rig = load_camchain(calib)
-    if scale != 1:
-        rig = rig.scaled(scale)
-    grid = ErpGrid(int(round(1280 * scale)), int(round(640 * scale)))
-    scene = None
+@dataclass
+class Evaluation:
+    """What `openpano evaluate` measured, as result objects (the tables and figures are drawn from it)."""
+
+    name: str  # scene kind or bag name, in the file names
+    condition: str
+    bank: ProjectionBank
+    scored: int
+    results: dict[str, MethodResult]
+    figure_frames: list[int]
+    truth_continuity: float | None = None  # line continuity of the true ERP (synthetic)
+    temporal: TemporalResult | None = None
+    baselines: dict[str, BaselineResult] | None = None
+
+
+def load_groups(args: argparse.Namespace, rig, grid: ErpGrid) -> tuple[str, str, list, SyntheticScene | None]:
+    """(name, condition, groups, scene) of a bag (needs --calib) or a synthetic scene."""
     if args.bag:
         name = Path(args.bag).name.replace('.', '_') or 'bag'
         print(f'reading up to {args.groups} groups from {args.bag} ...', flush=True)
-        groups = read_bag_groups(args.bag, calib, args.groups, args.stride, args.start)
-        if scale != 1:
-            groups = [Group(g.stamp_ns, [cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
-                                         for im, c in zip(g.images, rig.cameras)]) for g in groups]
+        groups = read_bag_groups(args.bag, args.calib, args.groups, args.stride, args.start)
+        groups = [Group(g.stamp_ns, [im if im.shape[:2] == (c.height, c.width) else  # the rig at --scale
+                                     cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
+                                     for im, c in zip(g.images, rig.cameras)]) for g in groups]
         if len(groups) <= args.warmup:
             raise ValueError(f'bag {args.bag}: only {len(groups)} complete groups (need more than --warmup)')
-        condition = 'Recorded'
-    else:
-        kind = args.synthetic or 'near'
-        name, condition = kind, f'{kind.capitalize()}-field (synthetic)'
-        config = scene_config(kind)
-        print(f'rendering / loading {args.groups} synthetic {kind}-field groups ...', flush=True)
-        groups = load_or_render_sequence(rig, config, args.groups, grid=grid)
-        scene = SyntheticScene(config)
+        return name, 'Recorded', groups, None
+    kind = args.synthetic or 'near'
+    config = scene_config(kind)
+    print(f'rendering / loading {args.groups} synthetic {kind}-field groups ...', flush=True)
+    groups = load_or_render_sequence(rig, config, args.groups, grid=grid)
+    return kind, f'{kind.capitalize()}-field (synthetic)', groups, SyntheticScene(config)
+
+
+def evaluate(args: argparse.Namespace) -> Evaluation:
+    """Every method (and the asked-for ablation and baselines) on the same groups."""
+    if args.bag and not args.calib:
+        raise ValueError('--bag needs --calib CAMCHAIN (the camchain names the camera topics)')
+    scale = args.scale if args.scale is not None else (1.0 if args.bag else 0.5)
+    rig = load_camchain(args.calib or default_calib())
+    if scale != 1:
+        rig = rig.scaled(scale)
+    grid = ErpGrid(int(round(1280 * scale)), int(round(640 * scale)))
+    name, condition, groups, scene = load_groups(args, rig, grid)
     bank = ProjectionBank(rig, grid)
     line = LineContinuity.for_bank(bank)
-    last = len(groups) - 1
-    figure_frames = args.figure_frames if args.figure_frames is not None else [last]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    figure_frames = args.figure_frames if args.figure_frames is not None else [len(groups) - 1]
     scored = len(groups) - args.warmup
     print(f'{len(args.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
-    methods = list(args.methods)
-    if scene is not None and all(isinstance(g, SyntheticGroup) and g.depth is not None for g in groups):
-        methods.append(TRUE_DEPTH)
-    results = evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames, line=line)
-    truth = None
-    if scene is not None and all(isinstance(g, SyntheticGroup) and g.erp is not None for g in groups):
-        truth = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))
-    geometry = 'true scene and mutual AKAZE' if scene is not None else 'mutual AKAZE'
-    sections = []
-    title = (f'{condition} quality, {grid.width}x{grid.height} ERP, {scored} scored groups '
-             f'(geometry: {geometry}; medians over frames)')
-    table = markdown_table(results, truth_continuity=truth)
-    (out / f'quality_{name}.md').write_text(f'{title}\n\n{table}\n')
-    sections.append(f'{title}\n\n{table}')
-    style_title = f'{condition} quality, Table-4 style ({grid.width}x{grid.height}; medians of frame-level metrics)'
-    style = style_table(results)
-    (out / f'style_{name}.md').write_text(f'{style_title}\n\n{style}\n')
-    sections.append(f'{style_title}\n\n{style}')
+    synthetic = scene is not None and all(isinstance(g, SyntheticGroup) for g in groups)
+    methods = list(args.methods) + ([TRUE_DEPTH] if synthetic and all(g.depth is not None for g in groups) else [])
+    evaluation = Evaluation(name, condition, bank, scored,
+                            evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames,
+                                             line=line), figure_frames)
+    if synthetic and all(g.erp is not None for g in groups):
+        evaluation.truth_continuity = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))
     if not args.no_ablation:
         print('temporal ablation ...', flush=True)
-        t = temporal_ablation(bank, groups, args.warmup, closed_loop='ours' in METHODS, line=line)
-        t_title = (f'Temporal-policy ablation, {grid.width}x{grid.height}: the same radius scores of every '
-                   f'retained frame through each policy; ΔLine from Ours run closed-loop with each policy')
-        t_table = temporal_table(condition, t)
-        (out / f'temporal_{name}.md').write_text(f'{t_title}\n\n{t_table}\n')
-        sections.append(f'{t_title}\n\n{t_table}')
+        evaluation.temporal = temporal_ablation(bank, groups, args.warmup, closed_loop='ours' in METHODS, line=line)
     if args.baselines is not None:
         names = args.baselines or list(BASELINES)
         print(f'external baselines {", ".join(names)} side by side with ours ...', flush=True)
-        b = evaluate_baselines(bank, groups, names, args.warmup, line=line)
-        b_title = (f'External baselines on the same calibrated 30 m layers ({condition}, {grid.width}x{grid.height}, '
-                   f'{scored} scored groups); latency per output measured in the same run, Ours first each group')
-        b_table = baseline_table(b)
-        (out / f'baselines_{name}.md').write_text(f'{b_title}\n\n{b_table}\n')
-        sections.append(f'{b_title}\n\n{b_table}')
-        for bname, r in b.items():
-            if r.last_erp is not None and bname in BASELINES:
-                cv2.imwrite(str(out / f'erp_{name}_{bname}.png'), cv2.cvtColor(r.last_erp, cv2.COLOR_RGB2BGR))
-    figures = write_figures(out, name, results, bank, figure_frames)
-    for mname, r in results.items():
-        if r.last_erp is not None:
-            cv2.imwrite(str(out / f'erp_{name}_{mname}.png'), cv2.cvtColor(r.last_erp, cv2.COLOR_RGB2BGR))
+        evaluation.baselines = evaluate_baselines(bank, groups, names, args.warmup, line=line)
+    return evaluation
+
+
+def write_report(evaluation: Evaluation, out: Path) -> list[str]:
+    """The tables (markdown), figures and ERPs of an evaluation in `out`; returns the sections."""
+    e, grid = evaluation, evaluation.bank.grid
+    out.mkdir(parents=True, exist_ok=True)
+    size = f'{grid.width}x{grid.height}'
+    geometry = 'true scene and mutual AKAZE' if any(r.frames for r in e.results.values()) else 'mutual AKAZE'
+    tables = [('quality', f'{e.condition} quality, {size} ERP, {e.scored} scored groups (geometry: {geometry}; '
+                          f'medians over frames)', markdown_table(e.results, truth_continuity=e.truth_continuity)),
+              ('style', f'{e.condition} quality, Table-4 style ({size}; medians of frame-level metrics)',
+               style_table(e.results))]
+    if e.temporal is not None:
+        tables.append(('temporal', f'Temporal-policy ablation, {size}: the same radius scores of every retained '
+                                   f'frame through each policy; ΔLine from Ours run closed-loop with each policy',
+                       temporal_table(e.condition, e.temporal)))
+    if e.baselines is not None:
+        tables.append(('baselines', f'External baselines on the same calibrated 30 m layers ({e.condition}, {size}, '
+                                    f'{e.scored} scored groups); latency per output measured in the same run, '
+                                    f'Ours first each group', baseline_table(e.baselines)))
+    sections = []
+    for kind, title, table in tables:
+        (out / f'{kind}_{e.name}.md').write_text(f'{title}\n\n{table}\n')
+        sections.append(f'{title}\n\n{table}')
+    erps = {**{k: r.last_erp for k, r in (e.baselines or {}).items() if k in BASELINES},
+            **{k: r.last_erp for k, r in e.results.items()}}
+    for method, erp in erps.items():
+        if erp is not None:
+            cv2.imwrite(str(out / f'erp_{e.name}_{method}.png'), cv2.cvtColor(erp, cv2.COLOR_RGB2BGR))
+    write_figures(out, e.name, e.results, e.bank, e.figure_frames)
+    return sections
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    evaluation = evaluate(args)
+    sections = write_report(evaluation, out)
     print('\n\n'.join(sections))
-    print(f'\nwritten to {out}/: {len(figures)} figures, tables ' +
-          ', '.join(p.name for p in sorted(out.glob(f'*_{name}.md'))))
+    figures = len(list(out.glob(f'fig_*_{evaluation.name}*.png')))
+    print(f'\nwritten to {out}/: {figures} figures, tables ' +
+          ', '.join(p.name for p in sorted(out.glob(f'*_{evaluation.name}.md'))))
     return 0
