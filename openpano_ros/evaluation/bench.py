@@ -1,7 +1,7 @@
 """`openpano bench`: projection-bank build time, per-group latency of each method with the state
 worker running and its per-stage breakdown (core.formation.stage_times, with the node's input
 conversion and ERP serialization), the Fixed Feather standalone render, the external baselines
-(`core.baselines`) composing the same 30 m layers in the same run with their latency ratio to
+(`evaluation.baselines`) composing the same 30 m layers in the same run with their latency ratio to
 `ours`, how latency grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed
 rate (output rate, drops, latency, breakdown and the render budget's degradation counters).
 

@@ -10,7 +10,7 @@ machine's speed (deterministic). Groups after `warmup` are scored:
   also the true-scene misalignment, the error against the true ERP and the accepted radius
   against the true depth;
 - seam colour: mean RGB difference and CIEDE2000 of the two layers along the seam paths;
-- line continuity of the final ERP over four fixed seam bands (`core.metrics.LineContinuity`);
+- line continuity of the final ERP over four fixed seam bands (`evaluation.metrics.LineContinuity`);
 - temporal ablation (Table adaptive-state): the same per-frame radius scores through the three
   temporal policies, plus Ours run closed-loop with each policy for the line-continuity deltas;
 - external baselines (`--baselines`, Table 7) on the same calibrated 30 m layers with Ours'

@@ -178,7 +178,7 @@ def evaluate_synthetic(bank: ProjectionBank, scene: SyntheticScene, groups, meth
 
 @dataclass
 class TemporalResult:
-    ablation: object  # core.metrics.PolicyAblation
+    ablation: object  # evaluation.metrics.PolicyAblation
     continuity: dict[str, float]  # closed-loop Ours with each policy: pooled line continuity
 
 

@@ -77,7 +77,7 @@ class _TaggedJob(PortableJob):
 
 
 class RoutingFormation:
-    """Formation protocol (core.scheduler.Formation) over a swappable method formation."""
+    """Formation protocol (core.pipeline.scheduler.Formation) over a swappable method formation."""
 
     def __init__(self, formation: Any, bank: ProjectionBank) -> None:
         self.formation = formation

@@ -1,4 +1,4 @@
-"""ERP formation state and per-group rendering for the method presets (see core.methods).
+"""ERP formation state and per-group rendering for the method presets (see core.formation.methods).
 
 A formation renders every group from its own images with the latest accepted state and
 creates the background jobs the scheduler runs: jobs read only their group's images and the
@@ -55,8 +55,8 @@ class FormationParams:
     fusion: FusionParams = field(default_factory=FusionParams)
     radius: RadiusParams = field(default_factory=RadiusParams)
     mesh: MeshParams = field(default_factory=MeshParams)
-    render_threads: int = 2  # threads one render may use (core.render_threads; same output)
-    budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over deadline (core.render_budget)
+    render_threads: int = 2  # threads one render may use (core.formation.render_threads; same output)
+    budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over the deadline (render_budget)
     depth: DepthParams = field(default_factory=DepthParams)  # method `depth` (core.formation.depth_field)
 
     def __post_init__(self) -> None:
@@ -319,7 +319,7 @@ class SeamFormation:
             self._plan_warps()
 
     def _plan_warps(self) -> None:
-        """Partial warps of the current layers: cores and margin strips (core.partial_warp)."""
+        """Partial warps of the current layers: cores and margin strips (core.formation.partial_warp)."""
         cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._band,
                                      self.fusion.read_margin)
         self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, cores)]

@@ -17,7 +17,7 @@ Exposure gains g_i (scalar or RGB) multiply each layer before fusion: P(g I) = s
 sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass).
 
 The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
-`threads` > 1 the low bands and row chunks of the kernel run in parallel (core.render_threads,
+`threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.render_threads,
 same result). One instance keeps its buffers, so it serves one caller at a time.
 
 Longer than most modules (~520 lines) because the fused numba kernels and the small inlined
@@ -428,7 +428,7 @@ class TwoBandFusion:
         if n_cameras < 1:
             raise ValueError('need at least one camera')
         self.grid, self.n, self.params, self.channels = grid, int(n_cameras), params, int(channels)
-        self.threads = int(threads)  # core.render_threads; the result does not depend on it
+        self.threads = int(threads)  # core.formation.render_threads; the result does not depend on it
         self._row_chunks = row_chunks(grid.height, ROW_CHUNKS_PER_THREAD * self.threads)
         height, width = grid.shape
         self._low = [LowBand(height, width, channels, params) for _ in range(n_cameras)]

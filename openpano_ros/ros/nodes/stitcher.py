@@ -3,14 +3,14 @@
 Inputs (``input_mode``): ``separate`` subscribes the camera topics of ros.topics.camera_topics, the
 rule camera_group publishes by (``image_topics``, else the camchain's ``rostopic`` entries, else
 ``/pano/cam{i}/image_raw``) and matches them by
-exact header stamp (core.group_sync; ``sync_tolerance_s`` > 0 for approximate matching);
+exact header stamp (core.pipeline.group_sync; ``sync_tolerance_s`` > 0 for approximate matching);
 ``fourup`` subscribes one image with the four views side by side (``fourup_layout`` 1x4) or 2x2.
 ``compressed_input`` subscribes ``<topic>/compressed`` (sensor_msgs/CompressedImage, JPEG/PNG)
 instead. Encodings rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8.
 
 The subscription callbacks only convert and enqueue. They take the serialized messages (rclpy raw
 subscriptions; the pixels are parsed in place by conversions.parse_image, no message objects) and
-put synchronized groups into the core's bounded drop-oldest queue (core.scheduler); one render
+put synchronized groups into the core's bounded drop-oldest queue (core.pipeline.scheduler); one render
 thread takes groups, renders them with the method's formation and publishes (serialized, one copy
 of the pixels):
   * ``/pano/erp`` sensor_msgs/Image rgb8, stamp = the group's source stamp, frame_id ``erp_frame_id``
@@ -27,10 +27,10 @@ of the pixels):
 With no image on any input topic for INPUT_WAIT_S after start, the topics waited on and the image
 topics that have publishers are logged once.
 A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
-cameras present (renormalized feathering, core.degraded) until it returns. A rejected image (unparseable
-message, undecodable pixels, wrong size, implausible stamp: core.group_sync ``max_future_s``) is counted
+cameras present (renormalized feathering, core.formation.degraded) until it returns. A rejected image (unparseable
+message, undecodable pixels, wrong size, implausible stamp: core.pipeline.group_sync ``max_future_s``) is counted
 per camera and kind and the first of each kind on each camera is logged; a bad image's group is skipped.
-``method`` can be changed at runtime (validated against core.methods.METHODS); the new formation
+``method`` can be changed at runtime (validated against core.formation.methods.METHODS); the new formation
 is built in the background and swapped in between groups.
 
 Longer than most modules (~470 lines): the node's input checks, diagnostics and parameter
