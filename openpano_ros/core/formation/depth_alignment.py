@@ -48,7 +48,7 @@ from openpano_ros.core.formation.depth_field import (FLOW_PRESETS, DepthParams, 
                                                     project_body_points, row_profile, triangulate, unit,
                                                     weighted_guided_filter)
 from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
-                                                    StateEstimator, StateJob)
+                                                    StateEstimator, StateJob, kept)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -329,19 +329,13 @@ class DepthEstimator:
         return depths, patches
 
 
-_DEPTH_ESTIMATORS: OrderedDict = OrderedDict()
-_KEPT = 2
+_DEPTH_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
 
 
 def rebuilt_depth_estimator(rig: Rig, grid: ErpGrid, overlaps, depth_range, params: DepthParams) -> DepthEstimator:
     """The depth estimator of this recipe, built once per process (its geometry is cached in it)."""
-    key = (rig.fingerprint, grid, tuple(overlaps), depth_range, params)
-    if key not in _DEPTH_ESTIMATORS:
-        _DEPTH_ESTIMATORS[key] = DepthEstimator(rig, grid, overlaps, depth_range, params)
-        while len(_DEPTH_ESTIMATORS) > _KEPT:
-            _DEPTH_ESTIMATORS.popitem(last=False)
-    _DEPTH_ESTIMATORS.move_to_end(key)
-    return _DEPTH_ESTIMATORS[key]
+    return kept(_DEPTH_ESTIMATORS, (rig.fingerprint, grid, tuple(overlaps), depth_range, params),
+                lambda: DepthEstimator(rig, grid, overlaps, depth_range, params))
 
 
 @dataclass(frozen=True)

@@ -141,21 +141,28 @@ class StateEstimator:
 
 
 _ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
-_KEPT_ESTIMATORS = 2
+KEPT_ESTIMATORS = 2  # per cache: a method change keeps the previous method's estimator too
+
+
+def kept(cache: OrderedDict, key, make):
+    """`cache[key]`, made by `make()` when missing; the cache keeps the KEPT_ESTIMATORS most recent."""
+    if key not in cache:
+        cache[key] = make()
+        while len(cache) > KEPT_ESTIMATORS:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return cache[key]
 
 
 def rebuilt_estimator(rig: Rig, grid: ErpGrid, radii: tuple[float, ...], cache_dir, params: FormationParams,
                       spec: MethodSpec | None) -> StateEstimator:
     """The estimator of this recipe, built once per process (methods on one bank share it)."""
-    key = (rig.fingerprint, grid, radii, params, spec)
-    if key not in _ESTIMATORS:
+    def make() -> StateEstimator:
         bank = next((e.bank for e in _ESTIMATORS.values()
-                     if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == key[:3]), None)
-        _ESTIMATORS[key] = StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
-        while len(_ESTIMATORS) > _KEPT_ESTIMATORS:
-            _ESTIMATORS.popitem(last=False)
-    _ESTIMATORS.move_to_end(key)
-    return _ESTIMATORS[key]
+                     if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == (rig.fingerprint, grid, radii)),
+                    None)
+        return StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
+    return kept(_ESTIMATORS, (rig.fingerprint, grid, radii, params, spec), make)
 
 
 @dataclass(frozen=True)
