@@ -18,7 +18,7 @@ stitcher:
     fourup_layout: "1x4"                      # '1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])
     compressed_input: false                   # subscribe sensor_msgs/CompressedImage on <topic>/compressed
     input_reliability: "best_effort"          # image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'
-    input_depth: 5                            # image subscription history depth
+    input_depth: 2                            # image subscription history depth per camera
     sync_tolerance_s: 0.0                     # stamp tolerance of the synchronizer (s); 0 = exact stamps
     sync_buffer: 10                           # pending stamps kept by the synchronizer
     max_future_s: 1.0                         # stamps further than this from the newest complete group (ahead or behind) are rejected unless most cameras agree on the jump (s); 0 = off; more than sync_tolerance_s

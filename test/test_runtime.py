@@ -38,6 +38,28 @@ def test_large_buffers_reuse_heap_pages_after_tuning():
     assert run('tuned') < 100 < run('default')  # 20 x 1024 pages would fault without reuse
 
 
+@pytest.mark.skipif(platform.system() != 'Linux' or platform.libc_ver()[0] != 'glibc', reason='glibc only')
+def test_freed_frames_kept_by_the_tuned_heap_are_released_after_a_backlog():
+    """A backlog's frames, freed below later small allocations, stay in the tuned heap until
+    release_freed_memory hands them back."""
+    code = ('import numpy as np\n'
+            'from openpano_ros.core.pipeline.process_tuning import release_freed_memory, reuse_freed_frames\n'
+            'def rss_mb():\n'
+            '    return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) >> 10\n'
+            'assert reuse_freed_frames()\n'
+            'base = rss_mb()\n'
+            'frames = [np.ones(4 << 20, np.uint8) for _ in range(40)]\n'
+            'small = [np.ones(1000, np.uint8) for _ in range(2000)]\n'
+            'del frames\n'
+            'kept = rss_mb()\n'
+            'assert release_freed_memory()\n'
+            'print(base, kept, rss_mb())\n')
+    out = subprocess.run([sys.executable, '-c', code], check=True, capture_output=True, text=True)
+    base, kept, released = map(int, out.stdout.split())
+    assert kept - base > 120  # 160 MB of frames kept after free
+    assert released - base < 40
+
+
 def test_a_node_with_a_bad_calibration_prints_one_line_and_exits_2(tmp_path):
     calib = tmp_path / 'bad.yaml'
     calib.write_text('cam0:\n  camera_model: pinhole\n  intrinsics: [-3, 400, 320, 240]\n')

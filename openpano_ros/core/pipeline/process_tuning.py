@@ -32,6 +32,18 @@ def reuse_freed_frames() -> bool:
                                                                                     HEAP_TRIM_THRESHOLD))
 
 
+def release_freed_memory() -> bool:
+    """glibc: return the freed pages the heap kept (see `reuse_freed_frames`) to the system
+    (malloc_trim). After a backlog (a stall, then a burst of queued and dropped frames) the heap
+    keeps its high-water mark; measured in `bench-nodes` with the stitcher stopped for 0.2-1.5 s:
+    heap +111 MB that never came back. A trim costs about 8 ms per 150 MB freed, about 0.03 ms
+    when nothing is to be freed. False where the C library is not glibc."""
+    try:
+        return bool(ctypes.CDLL(None).malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
 def tune_process() -> None:
     """Allocator reuse (above) and a short GIL switch interval: a thread returning from OpenCV or
     numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread (an executor, a reader) to

@@ -100,7 +100,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('compressed_input', False, 'subscribe sensor_msgs/CompressedImage on <topic>/compressed'),
     S('input_reliability', 'best_effort', "image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'",
       choices=RELIABILITIES),
-    S('input_depth', 5, 'image subscription history depth', low=1, high=1000),
+    S('input_depth', 2, 'image subscription history depth per camera (deeper than queue_size only adds stale '
+      'frames to the burst after a stall)', low=1, high=1000),
     S('sync_tolerance_s', 0.0, 'stamp tolerance of the synchronizer (s); 0 = exact stamps', low=0.0, high=1.0),
     S('sync_buffer', 10, 'pending stamps kept by the synchronizer', low=1, high=1000),
     S('max_future_s', 1.0, 'stamps further than this from the newest complete group (ahead or behind) are '

@@ -56,7 +56,7 @@ from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
@@ -133,6 +133,8 @@ class Stitcher(Node):
         self.published = 0
         self.degraded_published = 0
         self.last_absent: list[int] = []
+        self._dropped_at_release = 0
+        self.memory_releases = 0  # heap trims after a backlog
 
         # publishers
         self.erp_pub = self.create_publisher(Image, p['erp_topic'], qos('reliable', p['erp_depth']))
@@ -272,6 +274,7 @@ class Stitcher(Node):
                     self._publish(out)
                     if self.published == FREEZE_AFTER:  # warm: the JIT code and first jobs exist now
                         freeze_startup_objects()
+                    self._release_after_backlog()
             except Exception as exc:  # keep rendering later groups
                 if self._stop.is_set() or not self.context.ok():
                     return  # shutting down (Ctrl-C): publishing into a closed context
@@ -280,6 +283,15 @@ class Stitcher(Node):
                 if text != self.last_error:
                     self.get_logger().error(f'rendering failed: {text}')
                 self.last_error = text
+
+    def _release_after_backlog(self) -> None:
+        """Once a backlog has cleared (groups were dropped, the queue is empty again), hand the
+        heap's freed frame memory back (process_tuning.release_freed_memory), so the stitcher's
+        RSS does not keep each stall's high-water mark."""
+        dropped = self.scheduler.counters.dropped
+        if dropped != self._dropped_at_release and len(self.scheduler.queue) == 0:
+            self._dropped_at_release = dropped
+            self.memory_releases += release_freed_memory()
 
     def _publish(self, out) -> None:
         p, stamp = self.p, out.group.stamp_ns
@@ -403,6 +415,7 @@ class Stitcher(Node):
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
             'job_restarts': self.scheduler.job_restarts,
+            'memory_releases': self.memory_releases,
             # per render stage (core.formation.stage_times) 'median/p95' ms, and the render budget's counters
             **{f'stage_{name}': f'{median:.2f}/{p95:.2f}'
                for name, (median, p95) in self.routing.formation.stage_times.summary().items()},
