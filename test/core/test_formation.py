@@ -1,10 +1,12 @@
 """Formation presets on the synthetic rig, against its ground truth."""
+import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.formation.depth_field import DepthParams
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import METHODS, make_formation
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
@@ -139,3 +141,37 @@ def test_formations_scale_seam_and_fusion_lengths_to_their_erp(bank):
     assert bank.grid.width == 640
     assert {t.band_half_width(True) for t in formation.trackers.values()} == {60}
     assert formation.fusion.params.sigma == 4.0 and formation.params.fusion.sigma == 8.0
+
+
+def wait_until(condition, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, 'condition not met in time'
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize('method', ['ours', 'depth'])
+def test_background_builds_install_the_inline_layers_at_a_later_render(rig, bank, method):
+    """Off the render thread the accepted layers and warp plans are the same; the render that starts
+    after the build has finished installs them, and their CPU time is kept as job.build."""
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 2)
+    inline = make_formation(method, bank, FormationParams(depth=DepthParams(depth_every=1)))
+    background = make_formation(method, bank, FormationParams(depth=DepthParams(depth_every=1),
+                                                              background_builds=True))
+    result = inline.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
+    base = list(background.layers)
+    for formation in (inline, background):
+        formation.accept(result, 1)
+        formation.accept(result, 2)  # a second confirmation while the first build may still run
+    assert any(r != 30.0 for r in inline.radii.values()) and background.radii == inline.radii
+    assert background.layers == base and background.builds.busy  # accepted; not yet installed
+    wait_until(lambda: background.builds.ready)
+    background.render(groups[1].images)
+    wait_until(lambda: background.builds.ready or not background.builds.busy)
+    background.render(groups[1].images)  # anything accepted meanwhile is installed now
+    assert not background.builds.busy
+    for built, composed in zip(background.layers, inline.layers):
+        assert all(np.array_equal(getattr(built, k), getattr(composed, k)) for k in ('map1', 'map2', 'valid', 'weight'))
+    assert [len(w.rects) for w in background._warps] == [len(w.rects) for w in inline._warps]
+    assert background._margin_warps.keys() == inline._margin_warps.keys()
+    assert 'job.build' in background.stage_times.summary()

@@ -38,7 +38,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -399,15 +399,14 @@ class DepthFormation(SeamFormation):
         super().accept(result.radius, group_index)  # recomposes the cameras whose radius changed
         self._recompose({camera for _, camera in result.patches})
 
-    def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
+    def _snapshot(self) -> dict:
+        return {**super()._snapshot(), 'patches': dict(self._patches)}
+
+    def _compose(self, camera: int, state: dict) -> Layer:
         """Radius bands where no depth was accepted yet, the depth bands elsewhere."""
-        radii = self.radii
-        for camera in cameras:
-            layer = compose_layer(self.bank, camera, radii, {}, self.params.bands)
-            patches = [patch for (_, c), patch in self._patches.items() if c == camera]
-            self.layers[camera] = paste_patches(layer, patches) if patches else layer
-        if cameras:
-            self._plan_warps()
+        layer = compose_layer(self.bank, camera, state['radii'], {}, self.params.bands)
+        patches = [patch for (_, c), patch in state['patches'].items() if c == camera]
+        return paste_patches(layer, patches) if patches else layer
 
 
 def paste_patches(layer: Layer, patches: Sequence[BandPatch]) -> Layer:
@@ -422,6 +421,9 @@ def paste_patches(layer: Layer, patches: Sequence[BandPatch]) -> Layer:
 
 class TrueDepthFormation(DepthFormation):
     """Reference: every layer's bands projected at the scene's true depth (`set_true_depth` per group)."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
+        super().__init__(bank, replace(params, background_builds=False))  # each group's own true depth
 
     def set_true_depth(self, depth: np.ndarray) -> None:
         """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""

@@ -24,6 +24,7 @@ from openpano_ros.core.formation.depth_field import DepthParams
 from openpano_ros.core.formation.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.formation.feather import FixedFeather
 from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion
+from openpano_ros.core.formation.layer_builds import LayerBuilds
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.formation.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
 from openpano_ros.core.formation.overlap_bands import BandParams, compose_layer
@@ -58,6 +59,7 @@ class FormationParams:
     render_threads: int = 2  # threads one render may use (core.formation.render_threads; same output)
     budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over the deadline (render_budget)
     depth: DepthParams = field(default_factory=DepthParams)  # method `depth` (core.formation.depth_field)
+    background_builds: bool = False  # accepted layers built off the render thread (core.formation.layer_builds)
 
     def __post_init__(self) -> None:
         if self.render_threads < 1:
@@ -274,6 +276,15 @@ class FeatherFormation:
         return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
 
 
+@dataclass(frozen=True)
+class LayerSet:
+    """Layers of one accepted state and their partial warps (cores; margin strips by (overlap, camera))."""
+
+    layers: list[Layer]
+    warps: list[PartialWarp]
+    margin_warps: dict[tuple[int, int], PartialWarp]
+
+
 class SeamFormation:
     """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
 
@@ -293,7 +304,9 @@ class SeamFormation:
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
         self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
-        self._plan_warps()
+        self._dirty: set[int] = set()  # cameras whose accepted state changed since their layer was built
+        self.builds: LayerBuilds[LayerSet] | None = LayerBuilds() if params.background_builds else None
+        self._install(self._build(set(), {}, self.layers))
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_render: RenderRecord | None = None  # warped buffers are reused, written where read
         self.stage_times = StageTimes()
@@ -318,20 +331,47 @@ class SeamFormation:
     def state(self) -> dict:
         return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
 
-    def _recompose(self, cameras: set[int], flows: dict[int, np.ndarray] | None = None) -> None:
-        radii, flows = self.radii, self.flows if flows is None else flows
-        for camera in cameras:
-            self.layers[camera] = compose_layer(self.bank, camera, radii, flows, self.params.bands)
-        if cameras:
-            self._plan_warps()
+    # -- layers of the accepted state (inline, or off the render thread: core.formation.layer_builds)
+    def _snapshot(self) -> dict:
+        """What the layers are composed from, copied on the render thread: radii and kept meshes."""
+        return {'radii': dict(self.radii), 'flows': dict(self.flows)}
 
-    def _plan_warps(self) -> None:
-        """Partial warps of the current layers: cores and margin strips (core.formation.partial_warp)."""
-        cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in self.layers], self._band,
+    def _compose(self, camera: int, state: dict) -> Layer:
+        return compose_layer(self.bank, camera, state['radii'], state['flows'], self.params.bands)
+
+    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer]) -> LayerSet:
+        """`base` with the layers of `cameras` composed from `state`, and the partial warps of them all:
+        cores and margin strips (core.formation.partial_warp)."""
+        layers = [self._compose(c, state) if c in cameras else layer for c, layer in enumerate(base)]
+        cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in layers], self._band,
                                      self.fusion.read_margin)
-        self._warps = [PartialWarp(layer, mask) for layer, mask in zip(self.layers, cores)]
-        self._margin_warps = {key: PartialWarp(self.layers[key[1]], mask) for key, mask in strips.items()}
+        return LayerSet(layers, [PartialWarp(layer, mask) for layer, mask in zip(layers, cores)],
+                        {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()})
+
+    def _install(self, built: LayerSet) -> None:
+        self.layers, self._warps, self._margin_warps = built.layers, built.warps, built.margin_warps
         self._strip_warped = {}
+
+    def _recompose(self, cameras: set[int]) -> None:
+        """Rebuild the layers of `cameras` from the accepted state: at once, or on the build thread
+        (installed by a later render's `_install_finished_build`)."""
+        self._dirty |= cameras
+        if not self._dirty:
+            return
+        if self.builds is None:
+            cameras, self._dirty = self._dirty, set()
+            self._install(self._build(cameras, self._snapshot(), self.layers))
+        elif not self.builds.busy:
+            cameras, self._dirty = self._dirty, set()
+            self.builds.start(partial(self._build, cameras, self._snapshot(), tuple(self.layers)))
+
+    def _install_finished_build(self) -> None:
+        """Render start: install a finished background build, then build what was accepted meanwhile."""
+        built = self.builds.take() if self.builds is not None else None
+        if built is not None:
+            self._install(built)
+            self.stage_times.job('build', self.builds.last_cpu_s)
+            self._recompose(set())
 
     # -- jobs (worker thread) ---------------------------------------------------------------------
     def radius_job(self, group: Group) -> StateJob | None:
@@ -422,7 +462,10 @@ class SeamFormation:
         return path
 
     def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
-        """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005."""
+        """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005 (tried
+        on the render thread, once no layer build is pending)."""
+        if self._dirty or (self.builds is not None and self.builds.busy):
+            return
         for p, flow in list(self._mesh_trials.items()):
             del self._mesh_trials[p]
             overlap = self.bank.overlaps[p]
@@ -435,9 +478,8 @@ class SeamFormation:
             with_mesh = self._seam(copy.deepcopy(self.trackers[p]), overlap, trial_warped, trial_layers, gains)
             if keep_mesh(with_mesh.cost, without.cost, self.params.mesh.keep_tolerance):
                 self.flows[p] = flow
-                self.layers[overlap.right] = trial_layers[overlap.right]
                 warped[overlap.right][:] = trial_warped[overlap.right]
-                self._plan_warps()
+                self._install(self._build(set(), {}, trial_layers))
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """The group's ERP; the stages are timed (stage_times) and, over the budget's deadline, the
@@ -446,6 +488,7 @@ class SeamFormation:
             raise ValueError(f'expected {self.n} images, got {len(images)}')
         times, steps = self.stage_times, self.budget.steps()
         times.begin()
+        self._install_finished_build()
         with times.stage('warp'):
             warped = self._warp(images)
         gains = self.exposure.gains

@@ -11,6 +11,7 @@ about 1 MB per minute at 20 Hz.
 """
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from collections.abc import Callable, Sequence
@@ -118,3 +119,14 @@ def row_chunks(height: int, pieces: int) -> list[tuple[int, int]]:
     pieces = max(1, min(pieces, height))
     bounds = [round(k * height / pieces) for k in range(pieces + 1)]
     return [(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Make the calling thread yield the CPU to rendering (Linux per-thread nice; no-op elsewhere)."""
+    if nice <= 0 or not hasattr(os, 'setpriority'):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:
+        pass

@@ -56,9 +56,9 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
              on_job_restart: Callable[[str], None] | None = None) -> Pipeline:
     """The stitcher of `settings` (checked by settings.resolve). `rig`/`bank` reuse ones already
     built for the same settings; `formation_params` overrides the frozen formation parameters
-    (evaluation's ablations); its render_threads, render budget and depth entries are the settings'
-    values. A live node passes `inline_first_estimate=False` (see ScheduledStitcher) and its logger
-    as `on_job_restart`."""
+    (evaluation's ablations); its render_threads, render budget, depth entries and where layers are
+    built (layer_builds) are the settings' values. A live node passes `inline_first_estimate=False`
+    (see ScheduledStitcher) and its logger as `on_job_restart`."""
     settings = resolve(settings)
     calib, loaded = (settings['calib'] or default_calib(), rig) if rig is not None else load_rig(settings)
     grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
@@ -66,7 +66,8 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
         bank = ProjectionBank(loaded, grid, RADIUS_BANK_M, settings['bank_cache_dir'] or None)
     params = formation_params or FormationParams()
     params = replace(params, render_threads=settings['render_threads'], budget=budget_params(settings),
-                     depth=depth_params(settings, params.depth))
+                     depth=depth_params(settings, params.depth),
+                     background_builds=settings['layer_builds'] == 'background')
     routing = RoutingFormation(make_formation(settings['method'], bank, params), bank)
     scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
                                   settings['queue_size'], settings['late_after_s'], job_runner=settings['job_runner'],

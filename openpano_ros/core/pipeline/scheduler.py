@@ -18,7 +18,6 @@ next turn is not resubmitted).
 """
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections import deque
@@ -29,6 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from openpano_ros.core.formation.render_threads import lower_thread_priority
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
 
@@ -92,17 +92,6 @@ class Counters:
     def drop_rate(self) -> float:
         """(N_input - N_published) / N_input, counting groups still queued as not published."""
         return (self.input - self.published) / self.input if self.input else 0.0
-
-
-def lower_thread_priority(nice: int) -> None:
-    """Make the calling thread yield the CPU to rendering (Linux per-thread nice; no-op elsewhere)."""
-    if nice <= 0 or not hasattr(os, 'setpriority'):
-        return
-    tid = threading.get_native_id()
-    try:
-        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-    except OSError:
-        pass
 
 
 class GroupQueue:

@@ -20,6 +20,7 @@ INPUT_MODES = ('separate', 'fourup')
 FOURUP_LAYOUTS = ('1x4', '2x2')
 RELIABILITIES = ('best_effort', 'reliable')
 BODY_FRAMES = ('auto', 'imu', 'cam0')
+LAYER_BUILDS = ('background', 'render')
 
 
 @dataclass(frozen=True)
@@ -133,6 +134,10 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       choices=JOB_RUNNERS),
     S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
       'output does not depend on it)', low=1, high=64),
+    S('layer_builds', 'background', "where an accepted state change's layers and warp plans are built: "
+      "'background' (a nice'd thread; installed at a later render, so the render keeps its time) or 'render' "
+      "(on the render thread before the accepting group's render: the paper's order, used by evaluate)",
+      choices=LAYER_BUILDS),
     S('deadline_ms', 45.0, 'render budget (ms): after a render over it the next renders drop optional work in '
       'order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; '
       'core.formation.render_budget); 0 = never degrade', low=0.0, high=10000.0),
