@@ -100,7 +100,7 @@ class DepthResult:
     radius: RadiusResult
     depths: dict[int, OverlapDepth]
     patches: dict[tuple[int, int], BandPatch]  # (overlap, camera) -> composed band
-    seconds: float = 0.0  # estimation time (depth part, in the job)
+    cpu_s: float = float('nan')  # CPU seconds of the depth part of the job
 
 
 class DepthEstimator:
@@ -351,9 +351,9 @@ class DepthJob(PortableJob):
 
     def __call__(self) -> DepthResult:
         radius = self.estimator.radius(self.images, self.current, self.source_index)
-        start = time.perf_counter()
+        start = time.thread_time()
         depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
-        return DepthResult(self.source_index, radius, depths, patches, time.perf_counter() - start)
+        return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
 
 
 # ------------------------------------------------------------------------------ formation
@@ -372,7 +372,6 @@ class DepthFormation(SeamFormation):
         self._patches: dict[tuple[int, int], BandPatch] = {}
         self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
         self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
-        self.estimate_seconds: list[float] = []
         self._last_depth_group: int | None = None
 
     def state(self) -> dict:
@@ -387,17 +386,22 @@ class DepthFormation(SeamFormation):
                         {p: d.inverse_depth for p, d in self.depths.items()})
 
     def accept(self, result, group_index: int) -> None:
+        super().accept(result, group_index)
+        if isinstance(result, DepthResult):
+            self.stage_times.job('radius', result.radius.cpu_s)
+            self.stage_times.job('depth', result.cpu_s)
+
+    def _accept(self, result, group_index: int) -> None:
         if not isinstance(result, DepthResult):
-            super().accept(result, group_index)
+            super()._accept(result, group_index)
             return
         for p, depth in result.depths.items():
             self.depths[p] = depth
             self.depth_updates[p] += 1
             self.fast_updates[p] += depth.fast
         self._patches.update(result.patches)
-        self.estimate_seconds.append(result.seconds)
-        super().accept(result.radius, group_index)  # recomposes the cameras whose radius changed
-        self._recompose({camera for _, camera in result.patches})
+        self._dirty |= {camera for _, camera in result.patches}
+        super()._accept(result.radius, group_index)  # builds these layers and those whose radius changed
 
     def _snapshot(self) -> dict:
         return {**super()._snapshot(), 'patches': dict(self._patches)}

@@ -187,8 +187,9 @@ class StateJob(PortableJob):
 
 
 def record_job(times: StageTimes, result) -> None:
-    """The CPU time of an accepted estimation update, by kind."""
-    times.job('radius' if isinstance(result, RadiusResult) else 'exposure', result.cpu_s)
+    """The CPU time of an accepted radius or exposure update."""
+    if isinstance(result, (RadiusResult, ExposureResult)):
+        times.job('radius' if isinstance(result, RadiusResult) else 'exposure', result.cpu_s)
 
 
 @dataclass(frozen=True)
