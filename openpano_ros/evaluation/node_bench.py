@@ -6,7 +6,7 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * output rate: ERPs received per second;
   * drop %: groups published in the window without an ERP (with their stamp) at the subscriber;
   * latency: ERP receive time minus the group stamp (capture clock), median and P95;
-  * the stitcher's own render median (its last /diagnostics: the last 200 outputs) and its counts
+  * the stitcher's own render median (its last /diagnostics: the last 600 outputs, 30 s) and its counts
     over the window (input, published, dropped, late, incomplete, skipped), which tell a drop in
     the stitcher's queue from an image or ERP lost on the way;
   * drift (evaluation.soak): RSS of camera_group, stitcher, its job process and this probe at the

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-WINDOW = 200  # renders (and job updates per kind) kept
+WINDOW = 600  # renders (and job updates per kind) kept: 30 s at 20 Hz
 
 
 OUTSIDE_RENDER = ('input', 'publish')  # stages timed by the caller around the render (add_to_last)

@@ -62,7 +62,7 @@ from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.topics import camera_topics, waiting_for_images
 
-WINDOW = 200  # outputs kept for rate / latency statistics
+WINDOW = 600  # outputs kept for the rate, latency and render statistics (30 s at 20 Hz)
 FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
 INPUT_WAIT_S = 5.0  # no image on any input topic this long after start: log what is waited on, once
 
