@@ -43,10 +43,9 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.formation.depth_field import (FLOW_PRESETS, DepthParams, OverlapDepth,
-                                                    combine_sides, corner_texture, normalized_grey, occlusion_fill,
-                                                    project_body_points, row_profile, triangulate, unit,
-                                                    weighted_guided_filter)
+from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, combine_sides, corner_texture,
+                                                    dis_flow, normalized_grey, occlusion_fill, project_body_points,
+                                                    row_profile, triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
                                                     StateEstimator, StateJob, kept)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
@@ -221,7 +220,7 @@ class DepthEstimator:
         layer and its confidence, from the flow towards the other camera."""
         p = self.params
         normed = [normalized_grey(g, self._flow_px(8.0)) for g in greys]
-        dis = cv2.DISOpticalFlow_create(FLOW_PRESETS[p.flow_preset])
+        dis = dis_flow(p.flow_preset)
         flows = (dis.calc(normed[0], normed[1], None), dis.calc(normed[1], normed[0], None))
         centres = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
         rows, cols = np.indices(flows[0].shape[:2], dtype=np.float32)

@@ -13,8 +13,23 @@ import numpy as np
 from openpano_ros.core.geometry.rig import Camera
 
 SOURCES = ('measured', 'row', 'fallback')  # where a band pixel's depth came from
-FLOW_PRESETS = {'ultrafast': cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, 'fast': cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                'medium': cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+# DIS optical flow presets: OpenCV's, and 'fine' (medium refined down to full resolution, finest
+# scale 0; OpenCV's stop at half). Measured with `openpano evaluate`-style runs at 640x320:
+# true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor), 1.55 -> 1.07 (low_flight),
+# for 10-60 % more CPU per estimate.
+FLOW_PRESETS = {'ultrafast': (cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, None),
+                'fast': (cv2.DISOPTICAL_FLOW_PRESET_FAST, None),
+                'medium': (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, None),
+                'fine': (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, 0)}
+
+
+def dis_flow(preset: str) -> cv2.DISOpticalFlow:
+    """An OpenCV DIS optical flow of one of FLOW_PRESETS."""
+    base, finest_scale = FLOW_PRESETS[preset]
+    flow = cv2.DISOpticalFlow_create(base)
+    if finest_scale is not None:
+        flow.setFinestScale(finest_scale)
+    return flow
 
 
 @dataclass(frozen=True)
@@ -25,7 +40,7 @@ class DepthParams:
     half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
     transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
     flow_width: int = 640  # ERP width of the grid the correspondence (and the depth map) is computed on
-    flow_preset: str = 'medium'  # DIS optical flow preset: ultrafast | fast | medium
+    flow_preset: str = 'fine'  # DIS optical flow preset: ultrafast | fast | medium | fine (FLOW_PRESETS)
     search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
     border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
     # near points' flow points to: search_margin_px)

@@ -126,7 +126,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       '(so at most as often as radius_every)', low=1, high=100000),
     S('depth_flow_width', 640, "method 'depth': ERP width of the grid the band correspondence and depth maps are "
       'computed on (cost grows with its square)', low=64, high=16384),
-    S('depth_flow_preset', 'medium', "method 'depth': OpenCV DIS optical flow preset", choices=tuple(FLOW_PRESETS)),
+    S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined "
+      'to full resolution)', choices=tuple(FLOW_PRESETS)),
     S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "
       'smoothing; a scene change is taken at once)', low=0.01, high=1.0),
     S('job_runner', 'process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker "
