@@ -349,10 +349,12 @@ class DepthJob(PortableJob):
     accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
 
     def __call__(self) -> DepthResult:
-        radius = self.estimator.radius(self.images, self.current, self.source_index)
         start = time.thread_time()
+        radius = self.estimator.radius(self.images, self.current, self.source_index)
+        radius_done = time.thread_time()
         depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
-        return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
+        return DepthResult(self.source_index, replace(radius, cpu_s=radius_done - start), depths, patches,
+                           time.thread_time() - radius_done)
 
 
 # ------------------------------------------------------------------------------ formation
