@@ -247,6 +247,9 @@ def test_dataset_export_with_navigation_and_power(rig, tmp_path):
     assert manifest['method'] == 'fixed_feather' and manifest['software']['version']
     assert manifest['counts']['erp'] == 6 and manifest['counts']['nav_rows'] == 6
     assert manifest['stamps_ns'] == {'first': stamps[0], 'last': stamps[-1]}
+    # --fast (the default): full quality, accepted layers at the accepting group
+    assert manifest['parameters']['mode'] == 'fast' and manifest['parameters']['deadline_ms'] == 0.0
+    assert manifest['parameters']['layer_builds'] == 'render'
     stats = json.loads((seq / 'stats.json').read_text())
     assert stats['power']['mean_w'] == pytest.approx(5.0)
     assert stats['power']['j_per_output'] == pytest.approx(stats['power']['energy_j'] / 6)

@@ -106,7 +106,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
-        settings['deadline_ms'] = 0.0
+        settings.update(deadline_ms=0.0, layer_builds='render')  # accepted layers show at the accepting group
     else:
         tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)
