@@ -47,7 +47,7 @@ from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, 
                                                     dis_flow, normalized_grey, occlusion_fill, project_body_points,
                                                     row_profile, triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
-                                                    StateEstimator, StateJob, kept)
+                                                    StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -349,12 +349,10 @@ class DepthJob(PortableJob):
     accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
 
     def __call__(self) -> DepthResult:
+        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
         start = time.thread_time()
-        radius = self.estimator.radius(self.images, self.current, self.source_index)
-        radius_done = time.thread_time()
         depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
-        return DepthResult(self.source_index, replace(radius, cpu_s=radius_done - start), depths, patches,
-                           time.thread_time() - radius_done)
+        return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
 
 
 # ------------------------------------------------------------------------------ formation
@@ -389,7 +387,7 @@ class DepthFormation(SeamFormation):
     def accept(self, result, group_index: int) -> None:
         super().accept(result, group_index)
         if isinstance(result, DepthResult):
-            self.stage_times.job('radius', result.radius.cpu_s)
+            record_job(self.stage_times, result.radius)
             self.stage_times.job('depth', result.cpu_s)
 
     def _accept(self, result, group_index: int) -> None:

@@ -48,7 +48,6 @@ class LayerBuilds(Generic[Built]):
 
     def __init__(self) -> None:
         self._running: Future | None = None
-        self.started = 0
         self.last_cpu_s = float('nan')  # CPU seconds of the last build taken
 
     @property
@@ -65,7 +64,6 @@ class LayerBuilds(Generic[Built]):
         if self._running is not None:
             raise RuntimeError('a layer build is still in flight')
         self._running = _build_thread().submit(_timed, build)
-        self.started += 1
 
     def take(self) -> Built | None:
         """The finished build's result (once; its error re-raised), or None while it runs or when
