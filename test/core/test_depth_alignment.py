@@ -10,11 +10,14 @@ from openpano_ros.core.formation.depth_field import SOURCES, DepthParams
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation import scenes
 from openpano_ros.evaluation import synthetic as syn
 from openpano_ros.evaluation.metrics import band_rows
+from openpano_ros.paths import SOURCE_ROOT
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
 MEASURED, FALLBACK = SOURCES.index('measured'), SOURCES.index('fallback')
@@ -150,3 +153,25 @@ def test_assembled_depth_method_takes_its_cadence_and_flow_grid_from_the_setting
         assert pipeline.make_formation('depth').depth_params == formation.depth_params  # runtime method change
     finally:
         pipeline.close()
+
+
+@pytest.mark.parametrize('calib', [None, 'docs/rigs/ds_960x960.yaml'])
+def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundredth_of_a_pixel(bank, calib):
+    rig = bank.rig if calib is None else load_camchain(str(SOURCE_ROOT / calib)).scaled(0.5)
+    rig_bank = bank if calib is None else ProjectionBank(rig, GRID)
+    estimator = DepthEstimator(rig, GRID, rig_bank.overlaps, depth_range(rig_bank))
+    rng = np.random.default_rng(3)
+    for overlap in estimator.overlaps:
+        band, fb = estimator.output_band(overlap), estimator.flow_band(overlap)
+        s = rng.uniform(estimator.s_min, estimator.s_max, band.coarse_rays.shape[:2]).astype(np.float32)
+        for side, camera in enumerate((overlap.left, overlap.right)):
+            centre = rig.cameras[camera].center_body
+            direction = band.coarse_rays / s[..., None].astype(np.float64) - centre
+            direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+            b = direction @ centre  # the point's direction from the camera centre, met on the 30 m sphere
+            exact = estimator.flow_grid.pixels(centre + (-b + np.sqrt(b * b + 900.0 - centre @ centre))[..., None]
+                                               * direction)
+            middle = fb.valid.shape[1] / 2
+            exact_x = np.mod(exact[..., 0] - fb.start - middle + GRID.width / 2, GRID.width) - GRID.width / 2 + middle
+            x, y = band.seen_at[side].at(s)
+            assert np.abs(x - exact_x).max() < 0.011 and np.abs(y - exact[..., 1]).max() < 0.011

@@ -56,6 +56,8 @@ from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.pipeline.scheduler import Group
 
+RESAMPLE_DEPTHS = 33  # inverse depths of the resampling table (linear between them: < 0.01 px off)
+
 
 # ------------------------------------------------------------------------------ per overlap geometry
 @dataclass(frozen=True, eq=False)
@@ -69,6 +71,47 @@ class _FlowBand:
     near_shift: float  # the column shift (sign) of near points from the left to the right layer
 
 
+class SeenTable:
+    """Where (flow-band column, row) one camera sees the point at inverse depth s on each of the
+    band's body rays: tabled at `RESAMPLE_DEPTHS` values of s over the range and interpolated
+    linearly, exactly (on the 30 m sphere) for the rays where the table is off by more than
+    0.01 px between its depths (near the poles, where longitude changes fast). Columns are unwrapped
+    to within half a turn of the band's middle."""
+
+    def __init__(self, centre: np.ndarray, start: int, middle: float, grid: ErpGrid, s_range: tuple[float, float],
+                 rays: np.ndarray) -> None:
+        self.centre, self.start, self.middle, self.grid = centre, start, middle, grid
+        self.s_min, self.s_max = s_range
+        flat = rays.reshape(-1, 3)
+        depths = np.linspace(self.s_min, self.s_max, RESAMPLE_DEPTHS)
+        self.table = np.stack([self.exact(flat, np.full(len(flat), d)) for d in depths]).astype(np.float32)
+        midpoints = np.stack([self.exact(flat, np.full(len(flat), d)) for d in (depths[:-1] + depths[1:]) / 2])
+        off = np.abs(midpoints - 0.5 * (self.table[:-1] + self.table[1:])).max(axis=(0, 2))
+        self.exact_index = np.flatnonzero(off > 0.01)
+        self.exact_rays = flat[self.exact_index]
+        self.shape = rays.shape[:2]
+
+    def exact(self, rays: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(N, 2) coordinates for rays (N, 3) at inverse depths s (N,)."""
+        at_30, _ = sphere_intersection(self.centre, unit(rays / s[:, None] - self.centre), BASE_RADIUS_M)
+        pix = self.grid.pixels(at_30)
+        width = self.grid.width
+        pix[:, 0] = np.mod(pix[:, 0] - self.start - self.middle + width / 2, width) - width / 2 + self.middle
+        return pix
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Remap maps (x, y float32, the band's shape) at inverse depths s (the band's shape)."""
+        s = np.clip(s, self.s_min, self.s_max).reshape(-1)
+        position = (s - self.s_min) * ((len(self.table) - 1) / (self.s_max - self.s_min))
+        below = np.minimum(position.astype(np.intp), len(self.table) - 2)
+        frac = (position - below)[:, None]
+        index = np.arange(len(s))
+        pix = (1 - frac) * self.table[below, index] + frac * self.table[below + 1, index]
+        pix[self.exact_index] = self.exact(self.exact_rays, s[self.exact_index])
+        return (np.ascontiguousarray(pix[:, 0].reshape(self.shape), np.float32),
+                np.ascontiguousarray(pix[:, 1].reshape(self.shape), np.float32))
+
+
 @dataclass(frozen=True, eq=False)
 class _OutputBand:
     """The output-grid band of one overlap: columns, transition weights, ERP rays, base maps."""
@@ -79,6 +122,7 @@ class _OutputBand:
     base: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # camera -> 30 m (x, y, valid)
     coarse_rays: np.ndarray  # (Hf, Wf, 3) body rays of the band on the flow grid (where depth is resampled)
     upsample: tuple[np.ndarray, np.ndarray]  # (H, Wb) flow-grid band coordinates of the output band pixels
+    seen_at: tuple[SeenTable, SeenTable]  # left, right: where that camera sees the point of each coarse ray
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,7 +182,7 @@ class DepthEstimator:
                 mapx, mapy, ok = project_body_points(camera, points)
                 maps.append((mapx, mapy))
                 valid &= ok
-                own_rays.append(unit(points - camera.center_body))
+                own_rays.append(unit(points - camera.center_body).astype(np.float32))
             self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
                                                         self._near_shift(overlap))
         return self._flow_bands[overlap.index]
@@ -167,8 +211,16 @@ class DepthEstimator:
             up_y = np.arange(self.grid.height, dtype=np.float32) * (fg.height - 1) / (self.grid.height - 1)
             shape = rays.shape[:2]
             upsample = (np.broadcast_to(up_x, shape).copy(), np.broadcast_to(up_y[:, None], shape).copy())
-            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, fg.rays()[:, coarse], upsample)
+            coarse_rays = fg.rays()[:, coarse]
+            seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in (overlap.left, overlap.right))
+            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse_rays, upsample, seen_at)
         return self._output_bands[overlap.index]
+
+    def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
+        """Where a camera sees the point at inverse depth s on each ray, tabled over s."""
+        fb = self.flow_band(overlap)
+        return SeenTable(self.rig.cameras[camera_index].center_body, fb.start, fb.valid.shape[1] / 2,
+                         self.flow_grid, (self.s_min, self.s_max), rays)
 
     # -- estimation -------------------------------------------------------------------------------
     def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float) -> OverlapDepth:
@@ -246,9 +298,7 @@ class DepthEstimator:
             inside = ((tx >= patch) & (tx <= last_col - patch) & (cols >= low) & (cols <= last_col - high)
                       & (ty >= 0) & (ty <= last_row))
             seen_other = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
-            theta, phi = self.flow_grid.angles(fb.start + tx.astype(np.float64), ty.astype(np.float64))
-            targets = np.stack([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)], -1)
-            rays_other = unit(targets * BASE_RADIUS_M - centres[other])
+            rays_other = unit(cv2.remap(fb.rays[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
             points, converge = triangulate(centres[own], fb.rays[own], centres[other], rays_other)
             with np.errstate(invalid='ignore', divide='ignore'):
                 s = 1.0 / np.linalg.norm(points, axis=-1)
@@ -261,17 +311,10 @@ class DepthEstimator:
                   source: np.ndarray, s_start: float) -> OverlapDepth:
         """A camera's field at the body ray of every output band pixel (fixed point: the point at
         the current estimate is looked up where that camera sees it)."""
-        ob = self.output_band(overlap)
-        centre = self.rig.cameras[(overlap.left, overlap.right)[side]].center_body
-        fg = self.flow_grid
-        rays = ob.coarse_rays
-        s = np.full(rays.shape[:2], s_start, np.float32)
+        table = self.output_band(overlap).seen_at[side]
+        s = np.full(table.shape, s_start, np.float32)
         for _ in range(self.params.resample_iterations):
-            seen = unit(rays / s[..., None] - centre)
-            at_30, _ = sphere_intersection(centre, seen.reshape(-1, 3), BASE_RADIUS_M)
-            pix = fg.pixels(at_30).reshape(s.shape + (2,))
-            mapx = np.mod(pix[..., 0] - fb.start, fg.width).astype(np.float32)
-            mapy = pix[..., 1].astype(np.float32)
+            mapx, mapy = table.at(s)
             s = cv2.remap(s_field, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         confidence = cv2.remap(trust, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=2)

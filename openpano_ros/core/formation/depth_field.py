@@ -106,7 +106,8 @@ def unit(v: np.ndarray) -> np.ndarray:
 def triangulate(centre_a: np.ndarray, rays_a: np.ndarray, centre_b: np.ndarray,
                 rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Midpoints (..., 3) of the closest approach of unit rays from two centres, and whether the
-    rays converge in front of both centres (elsewhere the midpoint is NaN)."""
+    rays converge in front of both centres (elsewhere the midpoint is NaN). Computed in float64."""
+    rays_a, rays_b = np.asarray(rays_a, np.float64), np.asarray(rays_b, np.float64)
     w0 = centre_a - centre_b
     c = np.sum(rays_a * rays_b, axis=-1)
     d, e = rays_a @ w0, rays_b @ w0
