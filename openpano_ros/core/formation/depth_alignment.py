@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -449,20 +449,25 @@ class DepthFormation(SeamFormation):
         return {**super()._snapshot(), 'patches': dict(self._patches)}
 
     def _compose(self, camera: int, state: dict) -> Layer:
-        """Radius bands where no depth was accepted yet, the depth bands elsewhere."""
-        layer = compose_layer(self.bank, camera, state['radii'], {}, self.params.bands)
-        patches = [patch for (_, c), patch in state['patches'].items() if c == camera]
-        return paste_patches(layer, patches) if patches else layer
+        """Radius bands where no depth was accepted yet, the depth bands elsewhere (a radius band a
+        depth band covers is not composed)."""
+        patches = {p: patch for (p, c), patch in state['patches'].items() if c == camera}
+        covered = patches if self.depth_params.half_width_px >= self.params.bands.half_width_px else {}
+        radii = {p: radius for p, radius in state['radii'].items() if p not in covered}
+        layer = compose_layer(self.bank, camera, radii, {}, self.params.bands)
+        return paste_patches(layer, patches.values())
 
 
-def paste_patches(layer: Layer, patches: Sequence[BandPatch]) -> Layer:
-    """A layer with composed bands written over its columns (weights kept, floored where valid)."""
-    map1, map2, valid, weight = layer.map1.copy(), layer.map2.copy(), layer.valid.copy(), layer.weight.copy()
+def paste_patches(layer: Layer, patches: Iterable[BandPatch]) -> Layer:
+    """`layer` with composed bands written over its columns, in place (its arrays must be the
+    caller's own); weights kept, floored where valid."""
     for patch in patches:
         cols = patch.columns
-        map1[:, cols], map2[:, cols], valid[:, cols] = patch.map1, patch.map2, patch.valid
-        weight[:, cols] = np.where(patch.valid, np.maximum(weight[:, cols], 1e-3), 0.0)
-    return Layer(map1, map2, valid, weight)
+        if cols[-1] - cols[0] == len(cols) - 1:  # not wrapped: a slice writes faster
+            cols = slice(int(cols[0]), int(cols[-1]) + 1)
+        layer.map1[:, cols], layer.map2[:, cols], layer.valid[:, cols] = patch.map1, patch.map2, patch.valid
+        layer.weight[:, cols] = np.where(patch.valid, np.maximum(layer.weight[:, cols], 1e-3), 0.0)
+    return layer
 
 
 class TrueDepthFormation(DepthFormation):
