@@ -1,12 +1,13 @@
 """Depth-aligned overlap bands (core.formation.depth_alignment) against the synthetic scenes' true depth."""
 import pickle
 
+import cv2
 import numpy as np
 import pytest
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
-from openpano_ros.core.formation.depth_field import SOURCES, DepthParams
+from openpano_ros.core.formation.depth_field import SOURCES, DepthParams, sweep_refine
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -68,6 +69,57 @@ def test_band_depth_matches_the_true_depth_on_textured_pixels(rig, bank, estimat
         far = error[textured & ~near]
         if far.size > 500:  # beyond 12 m 5 % of the inverse depth is << 0.1 px of parallax: absolute there
             assert np.median(far) <= FAR_ERROR, (kind, overlap.index, np.median(far))
+
+
+def textured_relative_errors(rig, bank, estimator, group, scene):
+    """Relative inverse-depth errors of `measure` on band pixels both cameras see, confident, near."""
+    rows, pooled = band_rows(bank.grid, 60.0), []
+    for overlap in bank.overlaps:
+        depth = estimator.upsampled(overlap, estimator.measure(group.images, overlap, 4.0))
+        band = estimator.output_band(overlap)
+        true_depth = group.depth[:, band.columns]
+        truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
+        kept = ((depth.confidence >= 0.5) & (true_depth <= NEAR_M)
+                & seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth))[rows]
+        pooled.append((np.abs(depth.inverse_depth - truth) / truth)[rows][kept])
+    return np.concatenate(pooled)
+
+
+@pytest.mark.parametrize('kind', ['indoor', 'low_flight'])
+def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(rig, bank, estimator, kind):
+    group = first_group(rig, kind)  # field photometry: gains, vignetting and noise differ between cameras
+    scene = syn.SyntheticScene(scenes.scene_config(kind))
+    unrefined = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(refine_steps=0))
+    before = textured_relative_errors(rig, bank, unrefined, group, scene)
+    after = textured_relative_errors(rig, bank, estimator, group, scene)
+    assert np.percentile(after, 90) <= 0.85 * np.percentile(before, 90)
+    assert np.median(after) <= np.median(before)
+
+
+def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels():
+    rng = np.random.default_rng(5)
+    texture = cv2.GaussianBlur(rng.uniform(20, 200, (80, 400)).astype(np.float32), (0, 0), 1.5)
+    texture[:, 220:] = 90.0  # no texture (band columns 200 on): no minimum to find
+    rows, cols = np.indices((80, 260), dtype=np.float32)
+    cols += 20.0
+    true_rel, px_per_rel = 0.037, 60.0  # the second camera's view moves 60 px per unit of rel
+
+    def sample_pair(rel):
+        first = cv2.remap(texture, cols, rows, cv2.INTER_LINEAR)
+        second = cv2.remap(texture * 1.4 + 5.0, cols + (rel - true_rel) * px_per_rel, rows, cv2.INTER_LINEAR)
+        return first, second
+
+    s0 = np.full((80, 260), 0.5, np.float32)
+    valid = np.ones_like(s0, bool)
+    refined, moved = sweep_refine(sample_pair, s0, valid, steps=8, span=0.1, window=2.0, highpass=3.0,
+                                   min_contrast=1e-3)
+    textured = np.zeros_like(valid)
+    textured[10:70, 10:180] = True
+    assert np.median(np.abs(refined[textured] / 0.5 - 1 - true_rel)) < 0.002  # a fifth of a 1.25 % step
+    assert moved[textured].mean() > 0.95
+    flat = np.zeros_like(valid)
+    flat[:, 220:] = True  # windows wholly on the flat part whatever the shift
+    assert not moved[flat].any() and np.all(refined[flat] == 0.5)
 
 
 def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):

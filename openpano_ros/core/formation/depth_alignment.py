@@ -45,7 +45,8 @@ import numpy as np
 
 from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, combine_sides, corner_texture,
                                                     dis_flow, normalized_grey, occlusion_fill, project_body_points,
-                                                    row_profile, triangulate, unit, weighted_guided_filter)
+                                                    row_profile, sweep_refine, triangulate, unit,
+                                                    weighted_guided_filter)
 from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
                                                     StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
@@ -57,6 +58,8 @@ from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.pipeline.scheduler import Group
 
 RESAMPLE_DEPTHS = 33  # inverse depths of the resampling table (linear between them: < 0.01 px off)
+REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
+REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 
 
 # ------------------------------------------------------------------------------ per overlap geometry
@@ -69,6 +72,13 @@ class _FlowBand:
     valid: np.ndarray  # (Hf, Wb) both cameras see it
     rays: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 3) left, right camera rays (body frame, from their centres)
     near_shift: float  # the column shift (sign) of near points from the left to the right layer
+    magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
+
+
+def _magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> float:
+    """Median length (source pixels) of one grid step along the band's rows over valid pixels."""
+    step = np.hypot(np.diff(mapx, axis=1), np.diff(mapy, axis=1))[valid[:, 1:] & valid[:, :-1]]
+    return float(np.median(step)) if step.size else 1.0
 
 
 class SeenTable:
@@ -183,8 +193,9 @@ class DepthEstimator:
                 maps.append((mapx, mapy))
                 valid &= ok
                 own_rays.append(unit(points - camera.center_body).astype(np.float32))
+            magnification = tuple(_magnification(mapx, mapy, valid) for mapx, mapy in maps)
             self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
-                                                        self._near_shift(overlap))
+                                                        self._near_shift(overlap), magnification)
         return self._flow_bands[overlap.index]
 
     def _near_shift(self, overlap: Overlap) -> float:
@@ -225,7 +236,8 @@ class DepthEstimator:
     # -- estimation -------------------------------------------------------------------------------
     def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float) -> OverlapDepth:
         """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
-        field per camera of the pair, each resampled through its own camera centre, then combined."""
+        field per camera of the pair, each resampled through its own camera centre, then combined and
+        refined photometrically."""
         fb = self.flow_band(overlap)
         greys = [cv2.remap(gray(images[c]), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                  for k, c in enumerate((overlap.left, overlap.right))]
@@ -240,7 +252,34 @@ class DepthEstimator:
         for side, (s_field, weight) in enumerate(fields):
             filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
             sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
-        return combine_sides(*sides, p.side_tolerance, p.min_confidence)
+        combined = combine_sides(*sides, p.side_tolerance, p.min_confidence)
+        return self._refined(images, overlap, combined) if p.refine_steps else combined
+
+    def _refined(self, images: Sequence[np.ndarray], overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
+        """The combined estimate refined photometrically along each body ray (`sweep_refine`): both
+        cameras' source images sampled at the points s0 * (1 + rel), the maps linear in rel, each image
+        blurred to the flow grid's sampling first (no aliasing between the two views; measured at
+        640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
+        p, fb = self.params, self.flow_band(overlap)
+        rays, s0 = self.output_band(overlap).coarse_rays, depth.inverse_depth
+        valid, samplers = np.ones(s0.shape, bool), []
+        for side, camera_index in enumerate((overlap.left, overlap.right)):
+            camera = self.rig.cameras[camera_index]
+            x0, y0, ok0 = project_body_points(camera, rays / s0[..., None])
+            x1, y1, ok1 = project_body_points(camera, rays / (s0 * (1 + REFINE_DELTA))[..., None])
+            valid &= ok0 & ok1
+            grey = cv2.GaussianBlur(gray(images[camera_index]).astype(np.float32), (0, 0),
+                                    REFINE_BLUR * max(fb.magnification[side], 1.0))
+            samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
+
+        def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
+            return tuple(cv2.remap(grey, x0 + rel * dx, y0 + rel * dy, cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE) for grey, x0, y0, dx, dy in samplers)
+
+        refined, _ = sweep_refine(sample_pair, s0, valid, p.refine_steps, p.refine_span,
+                                  self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
+                                  p.refine_min_contrast)
+        return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
 
     def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """A flow-grid band estimate on the output band (linear; the source nearest)."""

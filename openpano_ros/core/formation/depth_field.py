@@ -3,7 +3,7 @@ triangulation, texture and photometric confidence, edge-aware filtering, occlusi
 fill, row profiles, and the combination of the two cameras' estimates of one band."""
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -57,6 +57,11 @@ class DepthParams:
     row_support: float = 0.5  # summed confidence a smoothed row profile needs
     prior_weight: float = 0.15  # weight of the row profile / fallback against a filtered measurement
     resample_iterations: int = 3
+    refine_steps: int = 8  # photometric refinement: hypotheses on each side of the estimate (0: none)...
+    refine_span: float = 0.1  # ... spread over this relative inverse-depth change
+    refine_window_px: float = 4.0  # Gaussian sigma of the cost window
+    refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
+    refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
     side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
@@ -69,6 +74,9 @@ class DepthParams:
             raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
         if self.flow_width < 64:
             raise ValueError(f'flow_width must be >= 64, got {self.flow_width}')
+        if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0:
+            raise ValueError(f'refine_steps must be >= 0 and refine_span in (0, 1), got {self.refine_steps}, '
+                             f'{self.refine_span}')
         if self.flow_preset not in FLOW_PRESETS:
             raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
 
@@ -140,6 +148,42 @@ def corner_texture(grey: np.ndarray, window: tuple[int, int]) -> np.ndarray:
     xy = cv2.boxFilter(gx * gy, cv2.CV_32F, window)
     weaker = 0.5 * (xx + yy) - np.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
     return np.sqrt(np.maximum(weaker, 0))
+
+
+def log_highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """log(1 + grey) less its Gaussian local mean: camera gains and smooth vignetting drop out."""
+    log = np.log1p(grey.astype(np.float32))
+    return log - cv2.GaussianBlur(log, (0, 0), sigma)
+
+
+def sweep_refine(sample_pair: Callable[[float], tuple[np.ndarray, np.ndarray]], s0: np.ndarray, valid: np.ndarray,
+                 steps: int, span: float, window: float, highpass: float,
+                 min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's inverse depth s0 moved to the minimum of the photometric cost along its ray.
+
+    `sample_pair(rel)` gives the two cameras' grey samples of the points at s0 * (1 + rel). For
+    2 * steps + 1 values of rel over [-span, span] the cost is the windowed (Gaussian `window`)
+    squared difference of their log-intensity high-passes (`highpass`), computed on the band so
+    both cameras are compared at the same sampling; the minimum is located to a fraction of a step
+    by a parabola. Pixels whose minimum is at either end of the sweep, whose cost rises by less than
+    `min_contrast` over it (no texture along the ray's path), or invalid, keep s0.
+    Returns the refined inverse depth and where it moved."""
+    rels = np.linspace(-span, span, 2 * steps + 1)
+    weight = valid.astype(np.float32)
+    costs = []
+    for rel in rels:
+        a, b = sample_pair(float(rel))
+        costs.append(cv2.GaussianBlur(weight * (log_highpass(a, highpass) - log_highpass(b, highpass)) ** 2,
+                                      (0, 0), window))
+    costs = np.stack(costs)
+    best = np.argmin(costs, axis=0)
+    inner = np.clip(best, 1, len(rels) - 2)
+    before, at, after = (np.take_along_axis(costs, (inner + d)[None], 0)[0] for d in (-1, 0, 1))
+    curvature = before + after - 2 * at
+    offset = np.where(curvature > 0, 0.5 * (before - after) / np.where(curvature > 0, curvature, 1.0), 0.0)
+    moved = valid & (best == inner) & (curvature > 0) & (costs.max(axis=0) - at > min_contrast)
+    rel = rels[inner] + np.clip(offset, -1, 1) * (rels[1] - rels[0])
+    return np.where(moved, s0 * (1 + rel), s0).astype(np.float32), moved
 
 
 def combine_sides(a: OverlapDepth, b: OverlapDepth, tolerance: float, min_confidence: float) -> OverlapDepth:
