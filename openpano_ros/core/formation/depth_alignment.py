@@ -75,6 +75,24 @@ class _FlowBand:
     magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
 
 
+def blurred_crop(image: np.ndarray, xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], valid: np.ndarray,
+                 sigma: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """The float32 Gaussian-blurred part of `image` that the valid coordinates `xs`, `ys` reach
+    (with the blur's reach around it), and its top-left corner (the whole image when none is valid)."""
+    height, width = image.shape[:2]
+    left, top, right, bottom = 0, 0, width, height
+    if valid.any():
+        reach = int(np.ceil(3 * sigma)) + 2
+        x = np.concatenate([a[valid] for a in xs])
+        y = np.concatenate([a[valid] for a in ys])
+        left, right = max(int(x.min()) - reach, 0), min(int(np.ceil(x.max())) + reach + 1, width)
+        top, bottom = max(int(y.min()) - reach, 0), min(int(np.ceil(y.max())) + reach + 1, height)
+        if left >= right or top >= bottom:
+            left, top, right, bottom = 0, 0, width, height
+    crop = np.ascontiguousarray(image[top:bottom, left:right], np.float32)
+    return cv2.GaussianBlur(crop, (0, 0), sigma), (left, top)
+
+
 def _magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> float:
     """Median length (source pixels) of one grid step along the band's rows over valid pixels."""
     step = np.hypot(np.diff(mapx, axis=1), np.diff(mapy, axis=1))[valid[:, 1:] & valid[:, :-1]]
@@ -268,9 +286,12 @@ class DepthEstimator:
             x0, y0, ok0 = project_body_points(camera, rays / s0[..., None])
             x1, y1, ok1 = project_body_points(camera, rays / (s0 * (1 + REFINE_DELTA))[..., None])
             valid &= ok0 & ok1
-            grey = cv2.GaussianBlur(gray(images[camera_index]).astype(np.float32), (0, 0),
-                                    REFINE_BLUR * max(fb.magnification[side], 1.0))
-            samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
+            dx, dy = (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA
+            sigma = REFINE_BLUR * max(fb.magnification[side], 1.0)
+            grey, (left, top) = blurred_crop(gray(images[camera_index]), [x0 - p.refine_span * np.abs(dx),
+                                             x0 + p.refine_span * np.abs(dx)], [y0 - p.refine_span * np.abs(dy),
+                                             y0 + p.refine_span * np.abs(dy)], ok0 & ok1, sigma)
+            samplers.append((grey, x0 - left, y0 - top, dx, dy))
 
         def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
             return tuple(cv2.remap(grey, x0 + rel * dx, y0 + rel * dy, cv2.INTER_LINEAR,

@@ -57,7 +57,7 @@ class DepthParams:
     row_support: float = 0.5  # summed confidence a smoothed row profile needs
     prior_weight: float = 0.15  # weight of the row profile / fallback against a filtered measurement
     resample_iterations: int = 3
-    refine_steps: int = 8  # photometric refinement: hypotheses on each side of the estimate (0: none)...
+    refine_steps: int = 4  # photometric refinement: hypotheses on each side of the estimate (0: none)...
     refine_span: float = 0.1  # ... spread over this relative inverse-depth change
     refine_window_px: float = 4.0  # Gaussian sigma of the cost window
     refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
