@@ -191,14 +191,15 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
 
 
-def test_assembled_depth_method_takes_its_cadence_and_flow_grid_from_the_settings(bank):
+def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_the_settings(bank):
     settings = {'method': 'depth', 'depth_every': 3, 'radius_every': 1, 'depth_flow_width': 320,
-                'erp_width': bank.grid.width, 'erp_height': bank.grid.height, 'job_runner': 'thread'}
+                'depth_refine_steps': 0, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height, 'job_runner': 'thread'}
     pipeline = assemble(settings, rig=bank.rig, bank=bank)
     try:
         formation = pipeline.routing.formation
         assert isinstance(formation, DepthFormation)
         assert formation.depth.params.depth_every == 3 and formation.depth.flow_grid.width == 320
+        assert formation.depth.params.refine_steps == 0
         images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
         depth_turns = [k for k in range(10) if isinstance(formation.radius_job(Group(0, images, index=k)), DepthJob)]
         assert depth_turns == [0, 3, 6, 9]

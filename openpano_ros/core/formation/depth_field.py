@@ -83,9 +83,10 @@ class DepthParams:
 
 def depth_params(settings: Mapping[str, Any], base: DepthParams = DepthParams()) -> DepthParams:
     """`base` with the stitcher settings' depth entries (core.pipeline.settings: depth_every,
-    depth_flow_width, depth_flow_preset, depth_smoothing)."""
+    depth_flow_width, depth_flow_preset, depth_refine_steps, depth_smoothing)."""
     return replace(base, depth_every=int(settings['depth_every']), flow_width=int(settings['depth_flow_width']),
-                   flow_preset=str(settings['depth_flow_preset']), smoothing=float(settings['depth_smoothing']))
+                   flow_preset=str(settings['depth_flow_preset']), refine_steps=int(settings['depth_refine_steps']),
+                   smoothing=float(settings['depth_smoothing']))
 
 
 # ------------------------------------------------------------------------------ geometry helpers

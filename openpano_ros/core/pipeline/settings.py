@@ -128,6 +128,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       'computed on (cost grows with its square)', low=64, high=16384),
     S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined "
       'to full resolution)', choices=tuple(FLOW_PRESETS)),
+    S('depth_refine_steps', 4, "method 'depth': photometric refinement of each estimate, hypotheses on each side "
+      'within +-10 % inverse depth (0 = none)', low=0, high=64),
     S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "
       'smoothing; a scene change is taken at once)', low=0.01, high=1.0),
     S('job_runner', 'process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker "
