@@ -193,7 +193,8 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
 
 def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_the_settings(bank):
     settings = {'method': 'depth', 'depth_every': 3, 'radius_every': 1, 'depth_flow_width': 320,
-                'depth_refine_steps': 0, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height, 'job_runner': 'thread'}
+                'depth_refine_steps': 0, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
+                'job_runner': 'thread'}
     pipeline = assemble(settings, rig=bank.rig, bank=bank)
     try:
         formation = pipeline.routing.formation
