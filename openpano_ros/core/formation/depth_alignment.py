@@ -45,8 +45,8 @@ import numpy as np
 
 from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, combine_sides, corner_texture,
                                                     dis_flow, normalized_grey, occlusion_fill, project_body_points,
-                                                    row_profile, sweep_refine, triangulate, unit,
-                                                    weighted_guided_filter)
+                                                    photometric_cost, depth_search, row_profile, sweep_refine,
+                                                    triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
                                                     StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
@@ -75,22 +75,8 @@ class _FlowBand:
     magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
 
 
-def blurred_crop(image: np.ndarray, xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], valid: np.ndarray,
-                 sigma: float) -> tuple[np.ndarray, tuple[int, int]]:
-    """The float32 Gaussian-blurred part of `image` that the valid coordinates `xs`, `ys` reach
-    (with the blur's reach around it), and its top-left corner (the whole image when none is valid)."""
-    height, width = image.shape[:2]
-    left, top, right, bottom = 0, 0, width, height
-    if valid.any():
-        reach = int(np.ceil(3 * sigma)) + 2
-        x = np.concatenate([a[valid] for a in xs])
-        y = np.concatenate([a[valid] for a in ys])
-        left, right = max(int(x.min()) - reach, 0), min(int(np.ceil(x.max())) + reach + 1, width)
-        top, bottom = max(int(y.min()) - reach, 0), min(int(np.ceil(y.max())) + reach + 1, height)
-        if left >= right or top >= bottom:
-            left, top, right, bottom = 0, 0, width, height
-    crop = np.ascontiguousarray(image[top:bottom, left:right], np.float32)
-    return cv2.GaussianBlur(crop, (0, 0), sigma), (left, top)
+def _sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
+    return cv2.remap(grey, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> float:
@@ -151,6 +137,8 @@ class _OutputBand:
     coarse_rays: np.ndarray  # (Hf, Wf, 3) body rays of the band on the flow grid (where depth is resampled)
     upsample: tuple[np.ndarray, np.ndarray]  # (H, Wb) flow-grid band coordinates of the output band pixels
     seen_at: tuple[SeenTable, SeenTable]  # left, right: where that camera sees the point of each coarse ray
+    search_depths: np.ndarray  # (K,) the inverse depths of the photometric search
+    search_maps: tuple[list, list]  # left, right: per search depth the camera's (x, y, valid) of the coarse rays
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,8 +229,12 @@ class DepthEstimator:
             shape = rays.shape[:2]
             upsample = (np.broadcast_to(up_x, shape).copy(), np.broadcast_to(up_y[:, None], shape).copy())
             coarse_rays = fg.rays()[:, coarse]
-            seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in (overlap.left, overlap.right))
-            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse_rays, upsample, seen_at)
+            pair = (overlap.left, overlap.right)
+            seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in pair)
+            depths = np.linspace(self.s_min, self.s_max, self.params.search_depths).astype(np.float32)
+            search = tuple([project_body_points(self.rig.cameras[c], coarse_rays / d) for d in depths] for c in pair)
+            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse_rays, upsample, seen_at,
+                                                            depths, search)
         return self._output_bands[overlap.index]
 
     def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
@@ -252,10 +244,11 @@ class DepthEstimator:
                          self.flow_grid, (self.s_min, self.s_max), rays)
 
     # -- estimation -------------------------------------------------------------------------------
-    def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float) -> OverlapDepth:
+    def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float,
+                blurred: dict | None = None) -> OverlapDepth:
         """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
         field per camera of the pair, each resampled through its own camera centre, then combined and
-        refined photometrically."""
+        refined photometrically (`blurred`: the refinement's blurred images, shared across overlaps)."""
         fb = self.flow_band(overlap)
         greys = [cv2.remap(gray(images[c]), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                  for k, c in enumerate((overlap.left, overlap.right))]
@@ -271,36 +264,60 @@ class DepthEstimator:
             filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
             sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
         combined = combine_sides(*sides, p.side_tolerance, p.min_confidence)
-        return self._refined(images, overlap, combined) if p.refine_steps else combined
+        return self._refined(images, overlap, combined, blurred) if p.refine_steps else combined
 
-    def _refined(self, images: Sequence[np.ndarray], overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
-        """The combined estimate refined photometrically along each body ray (`sweep_refine`): both
-        cameras' source images sampled at the points s0 * (1 + rel), the maps linear in rel, each image
-        blurred to the flow grid's sampling first (no aliasing between the two views; measured at
-        640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
-        p, fb = self.params, self.flow_band(overlap)
-        rays, s0 = self.output_band(overlap).coarse_rays, depth.inverse_depth
+    def _refined(self, images: Sequence[np.ndarray], overlap: Overlap, depth: OverlapDepth,
+                 blurred: dict | None = None) -> OverlapDepth:
+        """The combined estimate refined photometrically along each body ray: where one of the
+        `search_depths` inverse depths over the bank's range fits both cameras clearly better
+        (`depth_search`) it is taken as the start, then `sweep_refine` moves it to its cost minimum
+        within +-`refine_span` (both cameras' source images sampled at the points s0 * (1 + rel), the
+        maps linear in rel). The images are blurred to the flow grid's sampling first (no aliasing
+        between the two views; measured at 640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step:
+        indoor P90 0.40 / 0.29 / 0.26 / 0.29 px); `blurred` caches them across overlaps."""
+        p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
+        cameras = (overlap.left, overlap.right)
+        greys = [self._blurred(images, c, fb.magnification[side], {} if blurred is None else blurred)
+                 for side, c in enumerate(cameras)]
+        window, highpass = self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px)
+        s0 = depth.inverse_depth
+        start = s0
+        if p.search_depths:
+            maps = [project_body_points(self.rig.cameras[c], ob.coarse_rays / s0[..., None]) for c in cameras]
+            weight = (maps[0][2] & maps[1][2]).astype(np.float32)
+            cost0 = photometric_cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight, window, highpass)
+            costs = np.stack([self._search_cost(greys, ob, k, window, highpass) for k in range(p.search_depths)])
+            start, _ = depth_search(costs, ob.search_depths, s0, cost0, p.search_gain, p.search_distinct)
         valid, samplers = np.ones(s0.shape, bool), []
-        for side, camera_index in enumerate((overlap.left, overlap.right)):
-            camera = self.rig.cameras[camera_index]
-            x0, y0, ok0 = project_body_points(camera, rays / s0[..., None])
-            x1, y1, ok1 = project_body_points(camera, rays / (s0 * (1 + REFINE_DELTA))[..., None])
+        for grey, c in zip(greys, cameras):
+            x0, y0, ok0 = project_body_points(self.rig.cameras[c], ob.coarse_rays / start[..., None])
+            further = ob.coarse_rays / (start * (1 + REFINE_DELTA))[..., None]
+            x1, y1, ok1 = project_body_points(self.rig.cameras[c], further)
             valid &= ok0 & ok1
-            dx, dy = (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA
-            sigma = REFINE_BLUR * max(fb.magnification[side], 1.0)
-            grey, (left, top) = blurred_crop(gray(images[camera_index]), [x0 - p.refine_span * np.abs(dx),
-                                             x0 + p.refine_span * np.abs(dx)], [y0 - p.refine_span * np.abs(dy),
-                                             y0 + p.refine_span * np.abs(dy)], ok0 & ok1, sigma)
-            samplers.append((grey, x0 - left, y0 - top, dx, dy))
+            samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
 
         def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
-            return tuple(cv2.remap(grey, x0 + rel * dx, y0 + rel * dy, cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_REPLICATE) for grey, x0, y0, dx, dy in samplers)
+            return tuple(_sampled(grey, x0 + rel * dx, y0 + rel * dy) for grey, x0, y0, dx, dy in samplers)
 
-        refined, _ = sweep_refine(sample_pair, s0, valid, p.refine_steps, p.refine_span,
-                                  self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
+        refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, window, highpass,
                                   p.refine_min_contrast)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
+
+    def _blurred(self, images: Sequence[np.ndarray], camera: int, magnification: float, cache: dict) -> np.ndarray:
+        sigma = REFINE_BLUR * max(magnification, 1.0)
+        key = (camera, round(sigma, 2))
+        if key not in cache:
+            cache[key] = cv2.GaussianBlur(gray(images[camera]).astype(np.float32), (0, 0), sigma)
+        return cache[key]
+
+    def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, window: float,
+                     highpass: float) -> np.ndarray:
+        """The photometric cost of every band pixel at the k-th search depth (inf where unseen)."""
+        (xa, ya, va), (xb, yb, vb) = ob.search_maps[0][k], ob.search_maps[1][k]
+        seen = va & vb
+        cost = photometric_cost(_sampled(greys[0], xa, ya), _sampled(greys[1], xb, yb), seen.astype(np.float32),
+                                window, highpass)
+        return np.where(seen, cost, np.inf)
 
     def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """A flow-grid band estimate on the output band (linear; the source nearest)."""
@@ -419,11 +436,11 @@ class DepthEstimator:
     def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float],
                  accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Smoothed depth of every overlap and the composed band of both its cameras."""
-        depths, patches = {}, {}
+        depths, patches, blurred = {}, {}, {}
         for overlap in self.overlaps:
             if images[overlap.left] is None or images[overlap.right] is None:
                 continue
-            measured = self.measure(images, overlap, radii.get(overlap.index, BASE_RADIUS_M))
+            measured = self.measure(images, overlap, radii.get(overlap.index, BASE_RADIUS_M), blurred)
             depth = self.smoothed(measured, accepted.get(overlap.index))
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):

@@ -62,6 +62,9 @@ class DepthParams:
     refine_window_px: float = 4.0  # Gaussian sigma of the cost window
     refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
     refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
+    search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
+    search_gain: float = 0.3  # ... whose least cost replaces the estimate where below this fraction of its cost
+    search_distinct: float = 0.5  # ... and below this fraction of the median cost over the search
     side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
@@ -157,6 +160,23 @@ def log_highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
     return log - cv2.GaussianBlur(log, (0, 0), sigma)
 
 
+def photometric_cost(a: np.ndarray, b: np.ndarray, weight: np.ndarray, window: float, highpass: float) -> np.ndarray:
+    """Windowed (Gaussian `window`) squared difference of two band samples' log-intensity high-passes."""
+    return cv2.GaussianBlur(weight * (log_highpass(a, highpass) - log_highpass(b, highpass)) ** 2, (0, 0), window)
+
+
+def depth_search(costs: np.ndarray, depths: np.ndarray, s0: np.ndarray, cost0: np.ndarray, gain: float,
+                 distinct: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the inverse depth of `depths` (K,) whose cost (`costs` (K, H, W), inf where a
+    camera does not see the point) is least, where that minimum is well below the cost `cost0` of
+    s0 (< gain x) and stands out of the sweep (< distinct x its median), else s0; and where it was taken."""
+    best = np.argmin(costs, axis=0)
+    least = np.take_along_axis(costs, best[None], 0)[0]
+    median = np.partition(costs, len(costs) // 2, axis=0)[len(costs) // 2]  # the upper median: cheaper
+    taken = np.isfinite(least) & (least < gain * cost0) & (least < distinct * median)
+    return np.where(taken, depths[best], s0).astype(np.float32), taken
+
+
 def sweep_refine(sample_pair: Callable[[float], tuple[np.ndarray, np.ndarray]], s0: np.ndarray, valid: np.ndarray,
                  steps: int, span: float, window: float, highpass: float,
                  min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
@@ -171,12 +191,7 @@ def sweep_refine(sample_pair: Callable[[float], tuple[np.ndarray, np.ndarray]], 
     Returns the refined inverse depth and where it moved."""
     rels = np.linspace(-span, span, 2 * steps + 1)
     weight = valid.astype(np.float32)
-    costs = []
-    for rel in rels:
-        a, b = sample_pair(float(rel))
-        costs.append(cv2.GaussianBlur(weight * (log_highpass(a, highpass) - log_highpass(b, highpass)) ** 2,
-                                      (0, 0), window))
-    costs = np.stack(costs)
+    costs = np.stack([photometric_cost(*sample_pair(float(rel)), weight, window, highpass) for rel in rels])
     best = np.argmin(costs, axis=0)
     inner = np.clip(best, 1, len(rels) - 2)
     before, at, after = (np.take_along_axis(costs, (inner + d)[None], 0)[0] for d in (-1, 0, 1))
