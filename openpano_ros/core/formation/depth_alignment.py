@@ -85,6 +85,29 @@ def _magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> flo
     return float(np.median(step)) if step.size else 1.0
 
 
+class GreyViews:
+    """One group's images as the depth estimate reads them: per camera its grey and blurred copies
+    of it, each computed once (a camera serves two overlaps)."""
+
+    def __init__(self, images: Sequence[np.ndarray]) -> None:
+        self.images = images
+        self._greys: dict[int, np.ndarray] = {}
+        self._blurred: dict[tuple[int, float], np.ndarray] = {}
+
+    def grey(self, camera: int) -> np.ndarray:
+        """uint8 grey of a camera's image."""
+        if camera not in self._greys:
+            self._greys[camera] = gray(self.images[camera])
+        return self._greys[camera]
+
+    def blurred(self, camera: int, sigma: float) -> np.ndarray:
+        """float32 grey blurred by a Gaussian of `sigma` pixels."""
+        key = (camera, round(sigma, 2))
+        if key not in self._blurred:
+            self._blurred[key] = cv2.GaussianBlur(self.grey(camera).astype(np.float32), (0, 0), sigma)
+        return self._blurred[key]
+
+
 class SeenTable:
     """Where (flow-band column, row) one camera sees the point at inverse depth s on each of the
     band's body rays: tabled at `RESAMPLE_DEPTHS` values of s over the range and interpolated
@@ -244,13 +267,14 @@ class DepthEstimator:
                          self.flow_grid, (self.s_min, self.s_max), rays)
 
     # -- estimation -------------------------------------------------------------------------------
-    def measure(self, images: Sequence[np.ndarray], overlap: Overlap, fallback_radius: float,
-                blurred: dict | None = None) -> OverlapDepth:
+    def measure(self, images: Sequence[np.ndarray] | GreyViews, overlap: Overlap,
+                fallback_radius: float) -> OverlapDepth:
         """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
         field per camera of the pair, each resampled through its own camera centre, then combined and
-        refined photometrically (`blurred`: the refinement's blurred images, shared across overlaps)."""
+        refined photometrically. `images` are the group's images or its `GreyViews`."""
+        views = images if isinstance(images, GreyViews) else GreyViews(images)
         fb = self.flow_band(overlap)
-        greys = [cv2.remap(gray(images[c]), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        greys = [cv2.remap(views.grey(c), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                  for k, c in enumerate((overlap.left, overlap.right))]
         s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
         fields = self._fields(greys, fb, overlap)
@@ -264,21 +288,19 @@ class DepthEstimator:
             filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
             sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
         combined = combine_sides(*sides, p.side_tolerance, p.min_confidence)
-        return self._refined(images, overlap, combined, blurred) if p.refine_steps else combined
+        return self._refined(views, overlap, combined) if p.refine_steps else combined
 
-    def _refined(self, images: Sequence[np.ndarray], overlap: Overlap, depth: OverlapDepth,
-                 blurred: dict | None = None) -> OverlapDepth:
+    def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """The combined estimate refined photometrically along each body ray: where one of the
         `search_depths` inverse depths over the bank's range fits both cameras clearly better
         (`depth_search`) it is taken as the start, then `sweep_refine` moves it to its cost minimum
         within +-`refine_span` (both cameras' source images sampled at the points s0 * (1 + rel), the
         maps linear in rel). The images are blurred to the flow grid's sampling first (no aliasing
         between the two views; measured at 640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step:
-        indoor P90 0.40 / 0.29 / 0.26 / 0.29 px); `blurred` caches them across overlaps."""
+        indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
         p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
         cameras = (overlap.left, overlap.right)
-        greys = [self._blurred(images, c, fb.magnification[side], {} if blurred is None else blurred)
-                 for side, c in enumerate(cameras)]
+        greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
         window, highpass = self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px)
         s0 = depth.inverse_depth
         start = s0
@@ -302,13 +324,6 @@ class DepthEstimator:
         refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, window, highpass,
                                   p.refine_min_contrast)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
-
-    def _blurred(self, images: Sequence[np.ndarray], camera: int, magnification: float, cache: dict) -> np.ndarray:
-        sigma = REFINE_BLUR * max(magnification, 1.0)
-        key = (camera, round(sigma, 2))
-        if key not in cache:
-            cache[key] = cv2.GaussianBlur(gray(images[camera]).astype(np.float32), (0, 0), sigma)
-        return cache[key]
 
     def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, window: float,
                      highpass: float) -> np.ndarray:
@@ -436,11 +451,11 @@ class DepthEstimator:
     def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float],
                  accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Smoothed depth of every overlap and the composed band of both its cameras."""
-        depths, patches, blurred = {}, {}, {}
+        depths, patches, views = {}, {}, GreyViews(images)
         for overlap in self.overlaps:
             if images[overlap.left] is None or images[overlap.right] is None:
                 continue
-            measured = self.measure(images, overlap, radii.get(overlap.index, BASE_RADIUS_M), blurred)
+            measured = self.measure(views, overlap, radii.get(overlap.index, BASE_RADIUS_M))
             depth = self.smoothed(measured, accepted.get(overlap.index))
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):
