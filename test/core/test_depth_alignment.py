@@ -7,7 +7,7 @@ import pytest
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
-from openpano_ros.core.formation.depth_field import SOURCES, DepthParams, sweep_refine
+from openpano_ros.core.formation.depth_field import SOURCES, DepthParams, depth_search, sweep_refine
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -71,17 +71,19 @@ def test_band_depth_matches_the_true_depth_on_textured_pixels(rig, bank, estimat
             assert np.median(far) <= FAR_ERROR, (kind, overlap.index, np.median(far))
 
 
-def textured_relative_errors(rig, bank, estimator, group, scene):
-    """Relative inverse-depth errors of `measure` on band pixels both cameras see, confident, near."""
+def relative_errors(rig, bank, estimator, group, scene, confident_only=True):
+    """Relative inverse-depth errors of `measure` on the near band pixels both cameras see (and,
+    with `confident_only`, that it is confident on)."""
     rows, pooled = band_rows(bank.grid, 60.0), []
     for overlap in bank.overlaps:
         depth = estimator.upsampled(overlap, estimator.measure(group.images, overlap, 4.0))
         band = estimator.output_band(overlap)
         true_depth = group.depth[:, band.columns]
         truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
-        kept = ((depth.confidence >= 0.5) & (true_depth <= NEAR_M)
-                & seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth))[rows]
-        pooled.append((np.abs(depth.inverse_depth - truth) / truth)[rows][kept])
+        kept = (true_depth <= NEAR_M) & seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth)
+        if confident_only:
+            kept &= depth.confidence >= 0.5
+        pooled.append((np.abs(depth.inverse_depth - truth) / truth)[rows][kept[rows]])
     return np.concatenate(pooled)
 
 
@@ -90,8 +92,8 @@ def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(rig, b
     group = first_group(rig, kind)  # field photometry: gains, vignetting and noise differ between cameras
     scene = syn.SyntheticScene(scenes.scene_config(kind))
     unrefined = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(refine_steps=0))
-    before = textured_relative_errors(rig, bank, unrefined, group, scene)
-    after = textured_relative_errors(rig, bank, estimator, group, scene)
+    before = relative_errors(rig, bank, unrefined, group, scene)
+    after = relative_errors(rig, bank, estimator, group, scene)
     assert np.percentile(after, 90) <= 0.85 * np.percentile(before, 90)
     assert np.median(after) <= np.median(before)
 
@@ -120,6 +122,29 @@ def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels(
     flat = np.zeros_like(valid)
     flat[:, 220:] = True  # windows wholly on the flat part whatever the shift
     assert not moved[flat].any() and np.all(refined[flat] == 0.5)
+
+
+def test_depth_search_finds_the_ground_the_flow_got_wrong(rig, bank, estimator):
+    group = first_group(rig, 'low_flight', syn.Photometric())
+    scene = syn.SyntheticScene(scenes.scene_config('low_flight'))
+    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(search_depths=0))
+    share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
+                 for est in (without, estimator)]
+    assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 14 % -> 7 %
+
+
+def test_depth_search_takes_a_clear_better_minimum_only():
+    depths = np.array([0.1, 0.2, 0.3, 0.4, 0.5], np.float32)
+    costs = np.full((5, 1, 4), 1.0)
+    costs[:, 0, 0] = [1.0, 1.0, 0.1, 1.0, 1.0]  # a clear minimum at 0.3, well below the estimate's cost
+    costs[:, 0, 1] = [1.0, 1.0, 0.5, 1.0, 1.0]  # clear, but not much better than the estimate
+    costs[:, 0, 2] = [0.11, 0.1, 0.1, 0.12, 0.1]  # better than the estimate, but no minimum stands out
+    costs[:, 0, 3] = np.inf  # a camera does not see the point at any depth
+    s0 = np.full((1, 4), 0.25, np.float32)
+    cost0 = np.array([[1.0, 0.8, 1.0, 1.0]])
+    start, taken = depth_search(costs, depths, s0, cost0, gain=0.3, distinct=0.5)
+    assert taken.tolist() == [[True, False, False, False]]
+    assert start.tolist() == [[pytest.approx(0.3), 0.25, 0.25, 0.25]]
 
 
 def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):

@@ -17,8 +17,12 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    rows of both fields, interpolated across untextured rows; the overlap's radius where no row has
    support;
 5. resamples each field onto the body ray of every band pixel through its own camera centre
-   (fixed point, `resample_iterations`), and combines the two: their mean where they agree, the
-   farther where they disagree and it is confident (per-camera visibility at occlusions);
+   (fixed point, `resample_iterations`, through a table of where each camera sees a ray's point
+   at a range of inverse depths), and combines the two: their mean where they agree, the farther
+   where they disagree and it is confident (per-camera visibility at occlusions); then refines the
+   result photometrically on both cameras' source images: a search over the bank's range replaces
+   it where another depth fits clearly better, and a +-10 % sweep along each ray finds the cost
+   minimum to a fraction of a step (core.formation.depth_field.depth_search, sweep_refine);
 6. smooths the map over time in inverse depth against the accepted map (a blend; a scene change,
    many confident pixels moving by more than `scene_change`, is taken at once) and composes each
    camera's band remap from it on the flow grid, interpolated to the output band and joined to the
@@ -30,7 +34,7 @@ pastes the composed band tables into the layers; seams and two-band fusion then 
 Depth runs inside the radius job (radius candidates stay the fallback and the mesh is off),
 on the first radius turn at least `depth_every` groups after the last estimate.
 
-Longer than most modules (~440 lines): the estimate (steps 1-5), its state job and the formation
+Longer than most modules (~560 lines): the estimate (steps 1-5), its state job and the formation
 that accepts it are one method; the numeric helpers are in core.formation.depth_field.
 """
 from __future__ import annotations
