@@ -34,7 +34,7 @@ pastes the composed band tables into the layers; seams and two-band fusion then 
 Depth runs inside the radius job (radius candidates stay the fallback and the mesh is off),
 on the first radius turn at least `depth_every` groups after the last estimate.
 
-Longer than most modules (~560 lines): the estimate (steps 1-5), its state job and the formation
+Longer than most modules (~590 lines): the estimate (steps 1-5), its state job and the formation
 that accepts it are one method; the numeric helpers are in core.formation.depth_field.
 """
 from __future__ import annotations
