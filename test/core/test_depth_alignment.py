@@ -216,6 +216,18 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
 
 
+def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(bank):
+    params = DepthParams(depth_every=7)  # a recipe of its own: nothing cached yet
+    formation = DepthFormation(bank, FormationParams(depth=params))
+    warm_up = pickle.loads(pickle.dumps(formation.warm_up_job()))  # as a job process receives it
+    rebuilt = warm_up.depth
+    assert rebuilt is not formation.depth and not rebuilt._output_bands
+    warm_up()
+    assert set(rebuilt._output_bands) == {o.index for o in bank.overlaps}
+    job = formation.radius_job(Group(0, [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]))
+    assert pickle.loads(pickle.dumps(job)).depth is rebuilt  # the first estimate finds the tables built
+
+
 def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_the_settings(bank):
     settings = {'method': 'depth', 'depth_every': 3, 'radius_every': 1, 'depth_flow_width': 320,
                 'depth_refine_steps': 0, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,

@@ -51,8 +51,8 @@ from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, 
                                                     dis_flow, normalized_grey, occlusion_fill, project_body_points,
                                                     photometric_cost, depth_search, row_profile, sweep_refine,
                                                     triangulate, unit, weighted_guided_filter)
-from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, RadiusResult, SeamFormation,
-                                                    StateEstimator, StateJob, kept, record_job)
+from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
+                                                    SeamFormation, StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -269,6 +269,11 @@ class DepthEstimator:
         fb = self.flow_band(overlap)
         return SeenTable(self.rig.cameras[camera_index].center_body, fb.start, fb.valid.shape[1] / 2,
                          self.flow_grid, (self.s_min, self.s_max), rays)
+
+    def prepare(self) -> None:
+        """Build the cached geometry of every overlap (the tables take ~2 s at 1280x640, once)."""
+        for overlap in self.overlaps:
+            self.output_band(overlap)
 
     # -- estimation -------------------------------------------------------------------------------
     def measure(self, images: Sequence[np.ndarray] | GreyViews, overlap: Overlap,
@@ -494,6 +499,16 @@ class DepthJob(PortableJob):
         return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
 
 
+@dataclass(frozen=True)
+class DepthWarmUp(EstimatorWarmUp):
+    """Also builds the depth estimator's geometry in the job process before its first estimate."""
+
+    depth: DepthEstimator
+
+    def __call__(self) -> None:
+        self.depth.prepare()
+
+
 # ------------------------------------------------------------------------------ formation
 def depth_range(bank: ProjectionBank) -> tuple[float, float]:
     return min(bank.radii), max(bank.radii)
@@ -514,6 +529,9 @@ class DepthFormation(SeamFormation):
 
     def state(self) -> dict:
         return {**super().state(), 'depth_updates': dict(self.depth_updates)}
+
+    def warm_up_job(self) -> DepthWarmUp:
+        return DepthWarmUp(self.estimator, self.depth)
 
     def radius_job(self, group: Group):
         due = self._last_depth_group is None or group.index - self._last_depth_group >= self.depth_params.depth_every
