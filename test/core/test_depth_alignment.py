@@ -266,3 +266,12 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
             exact_x = np.mod(exact[..., 0] - fb.start - middle + GRID.width / 2, GRID.width) - GRID.width / 2 + middle
             x, y = band.seen_at[side].at(s)
             assert np.abs(x - exact_x).max() < 0.011 and np.abs(y - exact[..., 1]).max() < 0.011
+
+
+@pytest.mark.parametrize('settings, named', [({'depth_every': 0}, 'depth_every'),
+                                             ({'flow_preset': 'slow'}, 'flow_preset'),
+                                             ({'refine_span': 1.5}, 'refine_span'),
+                                             ({'search_depths': 1}, 'search_depths')])
+def test_depth_params_refuse_nonsense_naming_the_setting(settings, named):
+    with pytest.raises(ValueError, match=named):
+        DepthParams(**settings)

@@ -77,6 +77,9 @@ class DepthParams:
             raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
         if self.flow_width < 64:
             raise ValueError(f'flow_width must be >= 64, got {self.flow_width}')
+        if self.search_depths < 0 or self.search_depths == 1 or self.search_gain <= 0 or self.search_distinct <= 0:
+            raise ValueError(f'search_depths must be 0 or >= 2 and search_gain, search_distinct > 0, got '
+                             f'{self.search_depths}, {self.search_gain}, {self.search_distinct}')
         if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0:
             raise ValueError(f'refine_steps must be >= 0 and refine_span in (0, 1), got {self.refine_steps}, '
                              f'{self.refine_span}')
