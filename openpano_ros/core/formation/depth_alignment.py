@@ -57,7 +57,7 @@ from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, 
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, Overlap, ProjectionBank
-from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.geometry.rig import Camera, Rig
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.pipeline.scheduler import Group
 
@@ -81,6 +81,14 @@ class _FlowBand:
 
 def _sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
     return cv2.remap(grey, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _reprojected(camera: Camera, maps: tuple[np.ndarray, np.ndarray, np.ndarray], where: np.ndarray,
+                 points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`project_body_points` maps (x, y, valid) with the pixels `where` projected anew from `points` (N, 3)."""
+    x, y, valid = (a.copy() for a in maps)
+    x[where], y[where], valid[where] = project_body_points(camera, points)
+    return x, y, valid
 
 
 def _magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> float:
@@ -258,7 +266,8 @@ class DepthEstimator:
             coarse_rays = fg.rays()[:, coarse]
             pair = (overlap.left, overlap.right)
             seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in pair)
-            depths = np.linspace(self.s_min, self.s_max, self.params.search_depths).astype(np.float32)
+            searched = self.params.search_depths if self.params.refine_steps else 0  # the search is the refinement's
+            depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
             search = tuple([project_body_points(self.rig.cameras[c], coarse_rays / d) for d in depths] for c in pair)
             self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse_rays, upsample, seen_at,
                                                             depths, search)
@@ -313,15 +322,17 @@ class DepthEstimator:
         window, highpass = self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px)
         s0 = depth.inverse_depth
         start = s0
+        maps = [project_body_points(self.rig.cameras[c], ob.coarse_rays / s0[..., None]) for c in cameras]
         if p.search_depths:
-            maps = [project_body_points(self.rig.cameras[c], ob.coarse_rays / s0[..., None]) for c in cameras]
             weight = (maps[0][2] & maps[1][2]).astype(np.float32)
             cost0 = photometric_cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight, window, highpass)
             costs = np.stack([self._search_cost(greys, ob, k, window, highpass) for k in range(p.search_depths)])
-            start, _ = depth_search(costs, ob.search_depths, s0, cost0, p.search_gain, p.search_distinct)
+            start, taken = depth_search(costs, ob.search_depths, s0, cost0, p.search_gain, p.search_distinct)
+            if taken.any():  # only the pixels the search moved are projected again
+                moved_points = ob.coarse_rays[taken] / start[taken][:, None]
+                maps = [_reprojected(self.rig.cameras[c], m, taken, moved_points) for c, m in zip(cameras, maps)]
         valid, samplers = np.ones(s0.shape, bool), []
-        for grey, c in zip(greys, cameras):
-            x0, y0, ok0 = project_body_points(self.rig.cameras[c], ob.coarse_rays / start[..., None])
+        for grey, c, (x0, y0, ok0) in zip(greys, cameras, maps):
             further = ob.coarse_rays / (start * (1 + REFINE_DELTA))[..., None]
             x1, y1, ok1 = project_body_points(self.rig.cameras[c], further)
             valid &= ok0 & ok1
