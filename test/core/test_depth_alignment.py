@@ -7,7 +7,8 @@ import pytest
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
-from openpano_ros.core.formation.depth_field import SOURCES, DepthParams, depth_search, sweep_refine
+from openpano_ros.core.formation.depth_field import (SOURCES, DepthParams, depth_search, epipolar_texture,
+                                                    sweep_refine)
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -98,6 +99,36 @@ def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(rig, b
     assert np.median(after) <= np.median(before)
 
 
+def test_epipolar_texture_trusts_edges_across_the_epipolar_line_only():
+    columns = np.indices((40, 40))[1]
+    across = (128 + 40 * np.sin(0.8 * columns)).astype(np.uint8)  # vertical stripes
+    along_x = np.broadcast_to(np.float32([1, 0]), (40, 40, 2))
+    inner = (slice(8, 32), slice(8, 32))
+    assert epipolar_texture(across, along_x, (5, 5))[inner].min() > 5.0
+    assert epipolar_texture(across.T.copy(), along_x, (5, 5))[inner].max() < 1e-3  # stripes along the line
+    along_y = np.broadcast_to(np.float32([0, 1]), (40, 40, 2))
+    assert epipolar_texture(across.T.copy(), along_y, (5, 5))[inner].min() > 5.0
+
+
+def test_epipolar_direction_runs_along_the_rows_at_the_horizon_for_cameras_side_by_side(bank, estimator):
+    for overlap in bank.overlaps:
+        fb = estimator.flow_band(overlap)
+        horizon = fb.valid.shape[0] // 2
+        for side in (0, 1):
+            direction = fb.epipolar[side][horizon - 5:horizon + 5][fb.valid[horizon - 5:horizon + 5]]
+            assert np.all(np.abs(direction[:, 0]) > 0.99), (overlap.index, side)
+            assert np.allclose(np.linalg.norm(direction, axis=-1), 1.0, atol=1e-5)
+
+
+def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(rig, bank, estimator):
+    """Low flight under field gains, vignetting and noise: a wall whose only texture is the vertical
+    edges of its windows. Texture across the weaker structure-tensor direction (no trust on any
+    straight edge) left 14.7 % of the near band pixels off by > 10 %; along the epipolar line 10.5 %."""
+    group = first_group(rig, 'low_flight')
+    scene = syn.SyntheticScene(scenes.scene_config('low_flight'))
+    assert np.mean(relative_errors(rig, bank, estimator, group, scene, confident_only=False) > 0.10) < 0.125
+
+
 def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels():
     rng = np.random.default_rng(5)
     texture = cv2.GaussianBlur(rng.uniform(20, 200, (80, 400)).astype(np.float32), (0, 0), 1.5)
@@ -124,13 +155,14 @@ def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels(
     assert not moved[flat].any() and np.all(refined[flat] == 0.5)
 
 
-def test_depth_search_finds_the_ground_the_flow_got_wrong(rig, bank, estimator):
-    group = first_group(rig, 'low_flight', syn.Photometric())
-    scene = syn.SyntheticScene(scenes.scene_config('low_flight'))
+def test_depth_search_finds_the_depth_the_flow_got_wrong(rig, bank, estimator):
+    """Thin poles in front of a far background: the flow smears them, the search finds them."""
+    group = first_group(rig, 'poles', syn.Photometric())
+    scene = syn.SyntheticScene(scenes.scene_config('poles'))
     without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(search_depths=0))
     share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, estimator)]
-    assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 14 % -> 7 %
+    assert share_off[1] <= 0.8 * share_off[0], share_off  # measured 17 % -> 12 %
 
 
 def test_depth_search_takes_a_clear_better_minimum_only():

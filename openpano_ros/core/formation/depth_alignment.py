@@ -6,8 +6,8 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    contrast-normalized so camera gains and vignetting do not matter;
 2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow); each
    camera's pixels get a confidence: forward-backward consistency, photometric residual after the
-   flow, texture along the weaker structure-tensor direction (no trust along straight edges), and
-   none where the patch or the true match of a near point leaves the flow band;
+   flow, texture along the epipolar line (an edge across it fixes the depth, one along it does
+   not), and none where the patch or the true match of a near point leaves the flow band;
 3. triangulates every correspondence of each camera with the rig geometry (the two camera rays
    from their own optical centres, midpoint of closest approach): inverse depth 1/|P| from the
    body origin, clamped to the bank's range, one field per camera over its 30 m layer;
@@ -47,10 +47,10 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.formation.depth_field import (DepthParams, OverlapDepth, combine_sides, corner_texture,
-                                                    dis_flow, normalized_grey, occlusion_fill, project_body_points,
-                                                    photometric_cost, depth_search, row_profile, sweep_refine,
-                                                    triangulate, unit, weighted_guided_filter)
+from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, DepthParams, OverlapDepth, combine_sides,
+                                                    depth_search, dis_flow, epipolar_texture, normalized_grey,
+                                                    occlusion_fill, photometric_cost, project_body_points, row_profile,
+                                                    sweep_refine, triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
                                                     SeamFormation, StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
@@ -77,6 +77,7 @@ class _FlowBand:
     rays: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 3) left, right camera rays (body frame, from their centres)
     near_shift: float  # the column shift (sign) of near points from the left to the right layer
     magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
+    epipolar: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 2) left, right: unit direction a match slides along with depth
 
 
 def _sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
@@ -235,9 +236,22 @@ class DepthEstimator:
                 valid &= ok
                 own_rays.append(unit(points - camera.center_body).astype(np.float32))
             magnification = tuple(_magnification(mapx, mapy, valid) for mapx, mapy in maps)
+            pair = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
+            epipolar = tuple(self._epipolar(pair[own], own_rays[own], pair[1 - own]) for own in (0, 1))
             self._flow_bands[overlap.index] = _FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
-                                                        self._near_shift(overlap), magnification)
+                                                        self._near_shift(overlap), magnification, epipolar)
         return self._flow_bands[overlap.index]
+
+    def _epipolar(self, centre: np.ndarray, rays: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """Unit flow-grid direction (x, y) along which the other camera's 30 m layer shows the
+        points of these rays as their distance goes from the bank's farthest to its nearest (0, 0
+        where it cannot)."""
+        seen = (sphere_intersection(other, unit(centre + d * rays - other), BASE_RADIUS_M)[0] for d in self.depth_range)
+        near, far = (self.flow_grid.pixels(points) for points in seen)
+        shift, width = near - far, self.flow_grid.width
+        shift[..., 0] = np.mod(shift[..., 0] + width / 2, width) - width / 2
+        with np.errstate(invalid='ignore'):
+            return np.nan_to_num(unit(shift)).astype(np.float32)  # none where the rays miss the sphere
 
     def _near_shift(self, overlap: Overlap) -> float:
         """Sign of the flow of a point at the bank's nearest radius on the overlap's centre ray."""
@@ -376,7 +390,7 @@ class DepthEstimator:
         prior = np.where(np.isnan(scan), prior, scan)
         trust = np.clip(cv2.blur(weight, (3, 3)) / p.min_confidence, 0, 1)
         filled = np.clip((trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight), self.s_min, self.s_max)
-        source = np.where(trust >= 0.5, 0, 1 if has_row else 2)
+        source = np.where(trust >= 0.5, MEASURED, ROW if has_row else FALLBACK)
         return filled.astype(np.float32), trust.astype(np.float32), source.astype(np.float32)
 
     def _fields(self, greys: list[np.ndarray], fb: _FlowBand, overlap: Overlap) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -401,7 +415,7 @@ class DepthEstimator:
             warped = cv2.remap(normed[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             residual = cv2.boxFilter(cv2.absdiff(warped, normed[own]).astype(np.float32), cv2.CV_32F, window)
             photo_conf = np.clip(1.0 - residual / p.photo_tolerance, 0, 1)
-            texture = corner_texture(greys[own], window)
+            texture = epipolar_texture(greys[own], fb.epipolar[own], window)
             tex_conf = np.clip((texture - p.texture_min) / (p.texture_full - p.texture_min), 0, 1)
             # DIS is unreliable where its patch or the true match leaves the band: near points'
             # matches leave it on the side their flow points to
@@ -429,7 +443,8 @@ class DepthEstimator:
             mapx, mapy = table.at(s)
             s = cv2.remap(s_field, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         confidence = cv2.remap(trust, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=2)
+        where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=FALLBACK)
         return OverlapDepth(np.clip(s, self.s_min, self.s_max), confidence, where.astype(np.uint8))
 
     def smoothed(self, new: OverlapDepth, accepted: np.ndarray | None) -> OverlapDepth:

@@ -1,6 +1,6 @@
 """Numerics of the depth-aligned bands (core.formation.depth_alignment): settings, ray
-triangulation, texture and photometric confidence, edge-aware filtering, occlusion-aware scanline
-fill, row profiles, and the combination of the two cameras' estimates of one band."""
+triangulation, epipolar texture and photometric confidence, edge-aware filtering, occlusion-aware
+scanline fill, row profiles, and the combination of the two cameras' estimates of one band."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -13,6 +13,7 @@ import numpy as np
 from openpano_ros.core.geometry.rig import Camera
 
 SOURCES = ('measured', 'row', 'fallback')  # where a band pixel's depth came from
+MEASURED, ROW, FALLBACK = range(len(SOURCES))
 # DIS optical flow presets: OpenCV's, and 'fine' (medium refined down to full resolution, finest
 # scale 0; OpenCV's stop at half). Measured with `openpano evaluate`-style runs at 640x320:
 # true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor), 1.55 -> 1.07 (low_flight),
@@ -46,7 +47,7 @@ class DepthParams:
     # near points' flow points to: search_margin_px)
     fb_tolerance_px: float = 0.5  # forward-backward disagreement of full confidence loss
     photo_tolerance: float = 24.0  # mean |normalized grey difference| after the flow of full confidence loss
-    texture_min: float = 0.4  # RMS grey gradient (levels / px) across the weaker direction: below, no texture
+    texture_min: float = 0.4  # RMS grey gradient (levels / px) along the epipolar line: below, no texture
     texture_full: float = 1.5  # ... and above which its texture is fully trusted
     min_confidence: float = 0.3  # a measured pixel below this does not count as confident
     filter_radius_px: float = 3.0  # guided filter window radius
@@ -145,16 +146,14 @@ def normalized_grey(image: np.ndarray, sigma: float) -> np.ndarray:
     return np.clip(128.0 + 48.0 * dev / (spread + 2.0), 0, 255).astype(np.uint8)
 
 
-def corner_texture(grey: np.ndarray, window: tuple[int, int]) -> np.ndarray:
-    """RMS grey gradient (levels / px) along the weaker direction of the local structure tensor:
-    low on uniform areas and along straight edges (where a match slides along the edge)."""
+def epipolar_texture(grey: np.ndarray, direction: np.ndarray, window: tuple[int, int]) -> np.ndarray:
+    """RMS grey gradient (levels / px) along the epipolar `direction` (..., 2 unit (x, y)): what
+    fixes a match's position along the line it slides on with depth. An edge across that line
+    (vertical, for cameras side by side) fixes it; one along it, or a uniform area, does not."""
     gx = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    xx = cv2.boxFilter(gx * gx, cv2.CV_32F, window)
-    yy = cv2.boxFilter(gy * gy, cv2.CV_32F, window)
-    xy = cv2.boxFilter(gx * gy, cv2.CV_32F, window)
-    weaker = 0.5 * (xx + yy) - np.sqrt(0.25 * (xx - yy) ** 2 + xy * xy)
-    return np.sqrt(np.maximum(weaker, 0))
+    along = gx * direction[..., 0] + gy * direction[..., 1]
+    return np.sqrt(np.maximum(cv2.boxFilter(along * along, cv2.CV_32F, window), 0))
 
 
 def log_highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
