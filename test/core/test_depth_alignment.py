@@ -7,8 +7,8 @@ import pytest
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
-from openpano_ros.core.formation.depth_field import (SOURCES, DepthParams, depth_search, epipolar_texture,
-                                                    sweep_refine)
+from openpano_ros.core.formation.depth_field import (SOURCES, DepthParams, PhotometricCost, depth_search,
+                                                    epipolar_texture, sweep_refine)
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -110,6 +110,18 @@ def test_epipolar_texture_trusts_edges_across_the_epipolar_line_only():
     assert epipolar_texture(across.T.copy(), along_y, (5, 5))[inner].min() > 5.0
 
 
+def test_shiftable_cost_windows_keep_a_match_beside_an_occluding_edge():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(40, 220, (40, 80)).astype(np.float32)
+    b = a.copy()
+    b[:, 40:] = rng.uniform(40, 220, (40, 40))  # right of column 40 the views disagree (an occluder)
+    weight = np.ones_like(a)
+    fixed, shiftable = PhotometricCost(2.0, 3.0)(a, b, weight), PhotometricCost(2.0, 3.0, shift=4)(a, b, weight)
+    beside = fixed[10:30, 36:40]  # matching pixels whose centred window reaches over the edge
+    assert np.all(shiftable[10:30, 36:40] < 0.1 * beside)
+    assert np.all(shiftable[10:30, 50:70] > 0.5 * fixed[10:30, 50:70].mean())  # no match stays no match
+
+
 def test_epipolar_direction_runs_along_the_rows_at_the_horizon_for_cameras_side_by_side(bank, estimator):
     for overlap in bank.overlaps:
         fb = estimator.flow_band(overlap)
@@ -144,7 +156,7 @@ def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels(
 
     s0 = np.full((80, 260), 0.5, np.float32)
     valid = np.ones_like(s0, bool)
-    refined, moved = sweep_refine(sample_pair, s0, valid, steps=8, span=0.1, window=2.0, highpass=3.0,
+    refined, moved = sweep_refine(sample_pair, s0, valid, steps=8, span=0.1, cost=PhotometricCost(2.0, 3.0),
                                    min_contrast=1e-3)
     textured = np.zeros_like(valid)
     textured[10:70, 10:180] = True

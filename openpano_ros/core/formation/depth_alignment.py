@@ -49,7 +49,7 @@ import numpy as np
 
 from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, DepthParams, OverlapDepth, combine_sides,
                                                     depth_search, dis_flow, epipolar_texture, normalized_grey,
-                                                    occlusion_fill, photometric_cost, project_body_points, row_profile,
+                                                    occlusion_fill, PhotometricCost, project_body_points, row_profile,
                                                     sweep_refine, triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
                                                     SeamFormation, StateEstimator, StateJob, kept, record_job)
@@ -333,14 +333,15 @@ class DepthEstimator:
         p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
         cameras = (overlap.left, overlap.right)
         greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
-        window, highpass = self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px)
+        cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
+                               round(self._flow_px(p.refine_shift_px)))
         s0 = depth.inverse_depth
         start = s0
         maps = [project_body_points(self.rig.cameras[c], ob.coarse_rays / s0[..., None]) for c in cameras]
         if p.search_depths:
             weight = (maps[0][2] & maps[1][2]).astype(np.float32)
-            cost0 = photometric_cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight, window, highpass)
-            costs = np.stack([self._search_cost(greys, ob, k, window, highpass) for k in range(p.search_depths)])
+            cost0 = cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
+            costs = np.stack([self._search_cost(greys, ob, k, cost) for k in range(p.search_depths)])
             start, taken = depth_search(costs, ob.search_depths, s0, cost0, p.search_gain, p.search_distinct)
             if taken.any():  # only the pixels the search moved are projected again
                 moved_points = ob.coarse_rays[taken] / start[taken][:, None]
@@ -355,18 +356,15 @@ class DepthEstimator:
         def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
             return tuple(_sampled(grey, x0 + rel * dx, y0 + rel * dy) for grey, x0, y0, dx, dy in samplers)
 
-        refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, window, highpass,
-                                  p.refine_min_contrast)
+        refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
 
-    def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, window: float,
-                     highpass: float) -> np.ndarray:
+    def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, cost: PhotometricCost) -> np.ndarray:
         """The photometric cost of every band pixel at the k-th search depth (inf where unseen)."""
         (xa, ya, va), (xb, yb, vb) = ob.search_maps[0][k], ob.search_maps[1][k]
         seen = va & vb
-        cost = photometric_cost(_sampled(greys[0], xa, ya), _sampled(greys[1], xb, yb), seen.astype(np.float32),
-                                window, highpass)
-        return np.where(seen, cost, np.inf)
+        return np.where(seen, cost(_sampled(greys[0], xa, ya), _sampled(greys[1], xb, yb), seen.astype(np.float32)),
+                        np.inf)
 
     def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """A flow-grid band estimate on the output band (linear; the source nearest)."""

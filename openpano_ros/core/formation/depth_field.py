@@ -60,7 +60,8 @@ class DepthParams:
     resample_iterations: int = 3
     refine_steps: int = 4  # photometric refinement: hypotheses on each side of the estimate (0: none)...
     refine_span: float = 0.1  # ... spread over this relative inverse-depth change
-    refine_window_px: float = 4.0  # Gaussian sigma of the cost window
+    refine_window_px: float = 4.0  # Gaussian sigma of the cost window...
+    refine_shift_px: float = 4.0  # ... also centred this far left, right, above and below (shiftable windows; 0: not)
     refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
     refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
     search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
@@ -162,9 +163,26 @@ def log_highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
     return log - cv2.GaussianBlur(log, (0, 0), sigma)
 
 
-def photometric_cost(a: np.ndarray, b: np.ndarray, weight: np.ndarray, window: float, highpass: float) -> np.ndarray:
-    """Windowed (Gaussian `window`) squared difference of two band samples' log-intensity high-passes."""
-    return cv2.GaussianBlur(weight * (log_highpass(a, highpass) - log_highpass(b, highpass)) ** 2, (0, 0), window)
+@dataclass(frozen=True)
+class PhotometricCost:
+    """Windowed squared difference of two band samples' log-intensity high-passes (flow-grid px)."""
+
+    window: float  # Gaussian sigma of the cost window
+    highpass: float  # Gaussian sigma of the log-intensity high-pass
+    shift: int = 0  # also the windows centred this far left, right, above and below: the least wins
+
+    def __call__(self, a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """The cost of every pixel (`weight`: 1 where both samples are valid). With a shift the
+        windows are shiftable: one that leaves an occluding edge wins, so an occluder's depth does
+        not spread over the background beside it."""
+        difference = log_highpass(a, self.highpass) - log_highpass(b, self.highpass)
+        cost = cv2.GaussianBlur(weight * difference * difference, (0, 0), self.window)
+        if not self.shift:
+            return cost
+        k = self.shift
+        cross = np.zeros((2 * k + 1, 2 * k + 1), np.uint8)
+        cross[k, ::k] = cross[::k, k] = 1  # the centre and the four shifted window centres
+        return cv2.erode(cost, cross, borderType=cv2.BORDER_REPLICATE)
 
 
 def depth_search(costs: np.ndarray, depths: np.ndarray, s0: np.ndarray, cost0: np.ndarray, gain: float,
@@ -180,20 +198,18 @@ def depth_search(costs: np.ndarray, depths: np.ndarray, s0: np.ndarray, cost0: n
 
 
 def sweep_refine(sample_pair: Callable[[float], tuple[np.ndarray, np.ndarray]], s0: np.ndarray, valid: np.ndarray,
-                 steps: int, span: float, window: float, highpass: float,
-                 min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
+                 steps: int, span: float, cost: PhotometricCost, min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
     """Each pixel's inverse depth s0 moved to the minimum of the photometric cost along its ray.
 
     `sample_pair(rel)` gives the two cameras' grey samples of the points at s0 * (1 + rel). For
-    2 * steps + 1 values of rel over [-span, span] the cost is the windowed (Gaussian `window`)
-    squared difference of their log-intensity high-passes (`highpass`), computed on the band so
+    2 * steps + 1 values of rel over [-span, span] `cost` compares them, computed on the band so
     both cameras are compared at the same sampling; the minimum is located to a fraction of a step
     by a parabola. Pixels whose minimum is at either end of the sweep, whose cost rises by less than
     `min_contrast` over it (no texture along the ray's path), or invalid, keep s0.
     Returns the refined inverse depth and where it moved."""
     rels = np.linspace(-span, span, 2 * steps + 1)
     weight = valid.astype(np.float32)
-    costs = np.stack([photometric_cost(*sample_pair(float(rel)), weight, window, highpass) for rel in rels])
+    costs = np.stack([cost(*sample_pair(float(rel)), weight) for rel in rels])
     best = np.argmin(costs, axis=0)
     inner = np.clip(best, 1, len(rels) - 2)
     before, at, after = (np.take_along_axis(costs, (inner + d)[None], 0)[0] for d in (-1, 0, 1))
