@@ -141,6 +141,16 @@ def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(rig, bank, estima
     assert np.mean(relative_errors(rig, bank, estimator, group, scene, confident_only=False) > 0.10) < 0.125
 
 
+@pytest.mark.parametrize('kind', ['poles', 'indoor'])
+def test_median_of_the_refined_map_removes_lone_outliers(rig, bank, estimator, kind):
+    group = first_group(rig, kind)
+    scene = syn.SyntheticScene(scenes.scene_config(kind))
+    unfiltered = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(refine_median=0))
+    before, after = (np.percentile(relative_errors(rig, bank, est, group, scene, confident_only=False), 90)
+                     for est in (unfiltered, estimator))
+    assert after <= 0.95 * before, (before, after)  # measured 12.2 -> 10.8 % (poles), 1.95 -> 1.79 % (indoor)
+
+
 def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels():
     rng = np.random.default_rng(5)
     texture = cv2.GaussianBlur(rng.uniform(20, 200, (80, 400)).astype(np.float32), (0, 0), 1.5)
@@ -315,6 +325,7 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
 @pytest.mark.parametrize('settings, named', [({'depth_every': 0}, 'depth_every'),
                                              ({'flow_preset': 'slow'}, 'flow_preset'),
                                              ({'refine_span': 1.5}, 'refine_span'),
+                                             ({'refine_median': 7}, 'refine_median'),
                                              ({'search_depths': 1}, 'search_depths')])
 def test_depth_params_refuse_nonsense_naming_the_setting(settings, named):
     with pytest.raises(ValueError, match=named):

@@ -22,7 +22,9 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    where they disagree and it is confident (per-camera visibility at occlusions); then refines the
    result photometrically on both cameras' source images: a search over the bank's range replaces
    it where another depth fits clearly better, and a +-10 % sweep along each ray finds the cost
-   minimum to a fraction of a step (core.formation.depth_field.depth_search, sweep_refine);
+   minimum to a fraction of a step (core.formation.depth_field.depth_search, sweep_refine; the
+   cost windows are shiftable, so an occluder's depth does not spread beside it), and a 5x5 median
+   removes the lone outliers left;
 6. smooths the map over time in inverse depth against the accepted map (a blend; a scene change,
    many confident pixels moving by more than `scene_change`, is taken at once) and composes each
    camera's band remap from it on the flow grid, interpolated to the output band and joined to the
@@ -327,9 +329,10 @@ class DepthEstimator:
         `search_depths` inverse depths over the bank's range fits both cameras clearly better
         (`depth_search`) it is taken as the start, then `sweep_refine` moves it to its cost minimum
         within +-`refine_span` (both cameras' source images sampled at the points s0 * (1 + rel), the
-        maps linear in rel). The images are blurred to the flow grid's sampling first (no aliasing
-        between the two views; measured at 640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step:
-        indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
+        maps linear in rel), and a median filter removes the lone outliers left. The images are
+        blurred to the flow grid's sampling first (no aliasing between the two views; measured at
+        640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 /
+        0.29 px)."""
         p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
         cameras = (overlap.left, overlap.right)
         greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
@@ -357,6 +360,8 @@ class DepthEstimator:
             return tuple(_sampled(grey, x0 + rel * dx, y0 + rel * dy) for grey, x0, y0, dx, dy in samplers)
 
         refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
+        if p.refine_median:
+            refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
 
     def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, cost: PhotometricCost) -> np.ndarray:

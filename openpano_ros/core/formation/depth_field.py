@@ -64,6 +64,7 @@ class DepthParams:
     refine_shift_px: float = 4.0  # ... also centred this far left, right, above and below (shiftable windows; 0: not)
     refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
     refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
+    refine_median: int = 5  # the refined map's median filter on the flow grid (3 or 5; 0: none): lone outliers go
     search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
     search_gain: float = 0.3  # ... whose least cost replaces the estimate where below this fraction of its cost
     search_distinct: float = 0.5  # ... and below this fraction of the median cost over the search
@@ -82,9 +83,9 @@ class DepthParams:
         if self.search_depths < 0 or self.search_depths == 1 or self.search_gain <= 0 or self.search_distinct <= 0:
             raise ValueError(f'search_depths must be 0 or >= 2 and search_gain, search_distinct > 0, got '
                              f'{self.search_depths}, {self.search_gain}, {self.search_distinct}')
-        if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0:
-            raise ValueError(f'refine_steps must be >= 0 and refine_span in (0, 1), got {self.refine_steps}, '
-                             f'{self.refine_span}')
+        if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0 or self.refine_median not in (0, 3, 5):
+            raise ValueError(f'refine_steps must be >= 0, refine_span in (0, 1) and refine_median 0, 3 or 5, got '
+                             f'{self.refine_steps}, {self.refine_span}, {self.refine_median}')
         if self.flow_preset not in FLOW_PRESETS:
             raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
 
