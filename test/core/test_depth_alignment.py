@@ -184,7 +184,7 @@ def test_depth_search_finds_the_depth_the_flow_got_wrong(rig, bank, estimator):
     without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(search_depths=0))
     share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, estimator)]
-    assert share_off[1] <= 0.8 * share_off[0], share_off  # measured 17 % -> 12 %
+    assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 16 % -> 8 %
 
 
 def test_depth_search_takes_a_clear_better_minimum_only():
