@@ -32,6 +32,16 @@ def evaluated(tmp_path_factory):
     return evaluation, out
 
 
+def test_field_photometry_renders_unequal_cameras_and_depth_still_aligns_the_bands():
+    """Low flight with per-camera gains, vignetting and noise (`--photometric field`): the
+    per-pixel depth keeps its gain over one radius per overlap (measured P90 0.60 against 7.3 px)."""
+    evaluation = evaluate(_args('--synthetic', 'low_flight', '--groups', '3', '--methods', 'ours', 'depth',
+                                '--photometric', 'field', '--no-ablation'))
+    assert 'field photometry' in evaluation.condition
+    results = evaluation.results
+    assert results['depth'].summary[1] < 0.2 * results['ours'].summary[1], {k: r.summary for k, r in results.items()}
+
+
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
     results = evaluated[0].results
     assert set(results) == {'fixed_feather', 'fixed_radius', 'ours', TRUE_DEPTH}

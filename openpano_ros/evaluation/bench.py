@@ -32,11 +32,10 @@ from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
-from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, Photometric, SceneConfig, load_or_render_sequence
+from openpano_ros.evaluation.synthetic import PHOTOMETRY, SceneConfig, load_or_render_sequence
 from openpano_ros.ros import conversions
 from openpano_ros.ros.topics import camera_topics
 
-PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'none': Photometric()}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -39,7 +39,7 @@ from openpano_ros.evaluation.metrics import (LineContinuity, pooled_continuity)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.scenes import scene_config
-from openpano_ros.evaluation.synthetic import (CLOSE_SCENE_KINDS, SyntheticGroup, SyntheticScene,
+from openpano_ros.evaluation.synthetic import (CLOSE_SCENE_KINDS, PHOTOMETRY, SyntheticGroup, SyntheticScene,
                                               load_or_render_sequence)
 from openpano_ros.paths import default_calib
 from openpano_ros.evaluation.experiments import (TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult,
@@ -66,6 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--scale', type=float, default=None,
                         help='image and ERP scale (default 0.5 synthetic, 1 bag; ERP 1280x640 at 1)')
     parser.add_argument('--warmup', type=int, default=1, help='unscored groups at the start')
+    parser.add_argument('--photometric', default='none', choices=list(PHOTOMETRY),
+                        help="synthetic: 'field' renders per-camera gains, vignetting and noise (default none)")
     parser.add_argument('--figure-frames', type=int, nargs='*', default=None,
                         help='group indices for overlay / seam figures (default: the last)')
     parser.add_argument('--no-ablation', action='store_true', help='skip the temporal-policy ablation')
@@ -101,9 +103,11 @@ def load_groups(args: argparse.Namespace, rig, grid: ErpGrid) -> tuple[str, str,
         return name, 'Recorded', groups, None
     kind = args.synthetic or 'near'
     config = scene_config(kind)
-    print(f'rendering / loading {args.groups} synthetic {kind}-field groups ...', flush=True)
-    groups = load_or_render_sequence(rig, config, args.groups, grid=grid)
-    return kind, f'{kind.capitalize()}-field (synthetic)', groups, SyntheticScene(config)
+    print(f'rendering / loading {args.groups} synthetic {kind}-field groups (photometric {args.photometric}) ...',
+          flush=True)
+    groups = load_or_render_sequence(rig, config, args.groups, PHOTOMETRY[args.photometric], grid=grid)
+    field = ', field photometry' if args.photometric == 'field' else ''
+    return kind, f'{kind.capitalize()}-field (synthetic{field})', groups, SyntheticScene(config)
 
 
 def evaluate(args: argparse.Namespace) -> Evaluation:

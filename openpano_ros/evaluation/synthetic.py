@@ -95,6 +95,7 @@ class Photometric:
 # field-like photometry: unequal colour gains, fisheye vignetting and sensor noise
 FIELD_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.85, 0.9, 0.95), (1.1, 1.06, 1.0),
                                        (0.92, 0.97, 0.88)), vignetting=0.35, noise_sigma=1.5)
+PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'none': Photometric()}  # by name (CLI and node parameters)
 
 
 @dataclass(frozen=True, eq=False)

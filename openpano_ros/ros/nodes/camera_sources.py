@@ -48,7 +48,7 @@ class SyntheticSource(Source):
         from openpano_ros.evaluation import synthetic
         if n_groups < 1:
             raise ValueError(f'synthetic_groups must be >= 1, got {n_groups}')
-        photo = {'field': synthetic.FIELD_PHOTOMETRIC, 'none': synthetic.Photometric()}.get(photometric)
+        photo = synthetic.PHOTOMETRY.get(photometric)
         if photo is None:
             raise ValueError(f"synthetic_photometric must be 'field' or 'none', got {photometric!r}")
         config = synthetic.SceneConfig(kind=scene, seed=seed)
