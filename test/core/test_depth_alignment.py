@@ -7,7 +7,7 @@ import pytest
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
-from openpano_ros.core.formation.depth_field import (SOURCES, DepthParams, PhotometricCost, depth_search,
+from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, DepthParams, PhotometricCost, depth_search,
                                                     epipolar_texture, sweep_refine)
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
@@ -22,7 +22,6 @@ from openpano_ros.evaluation.metrics import band_rows
 from openpano_ros.paths import SOURCE_ROOT
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
-MEASURED, FALLBACK = SOURCES.index('measured'), SOURCES.index('fallback')
 NEAR_M = 12.0  # true depths up to the bank's 12 m layer are scored relative to their inverse depth
 FAR_ERROR = 0.03  # 1/m beyond: ~0.6 px of ERP misalignment at 640 columns for a 0.2 m baseline
 

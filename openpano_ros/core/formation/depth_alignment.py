@@ -49,10 +49,11 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, DepthParams, OverlapDepth, combine_sides,
-                                                    depth_search, dis_flow, epipolar_texture, normalized_grey,
-                                                    occlusion_fill, PhotometricCost, project_body_points, row_profile,
-                                                    sweep_refine, triangulate, unit, weighted_guided_filter)
+from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, DepthParams, OverlapDepth,
+                                                    PhotometricCost, combine_sides, depth_search, dis_flow,
+                                                    epipolar_texture, normalized_grey, occlusion_fill,
+                                                    project_body_points, row_profile, sweep_refine, triangulate, unit,
+                                                    weighted_guided_filter)
 from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
                                                     SeamFormation, StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
