@@ -4,7 +4,6 @@ import time
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation.layer_builds import MAX_STEP_WAIT_S, between_steps, rendering
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import GroupQueue, ScheduledStitcher
 
@@ -162,35 +161,3 @@ def test_process_runner_starts_its_job_process_before_the_first_group(bank):
         assert stitcher._process.pid is not None and stitcher.counters.processed == 0
     finally:
         stitcher.close()
-
-
-def test_background_build_steps_wait_while_a_group_renders():
-    """The scheduler holds `rendering` around each render; a build's step waits until it ends."""
-    passed, seen_open = threading.Event(), []
-
-    class GatedFormation(ScriptedFormation):
-        def render(self, images):
-            worker = threading.Thread(target=lambda: (between_steps(), passed.set()))
-            worker.start()
-            seen_open.append(passed.wait(0.1))  # the step is held while this group renders
-            self.worker = worker
-            return super().render(images)
-
-    formation = GatedFormation()
-    stitcher = ScheduledStitcher(formation, radius_every=1000, exposure_every=1000)
-    stitcher.process(group(1))
-    assert seen_open == [False]
-    assert passed.wait(5.0)  # and goes on once the render is over
-    formation.worker.join()
-    stitcher.close()
-
-
-def test_a_build_step_waits_for_a_render_no_longer_than_its_bound():
-    done = threading.Event()
-    with rendering():
-        worker = threading.Thread(target=lambda: (between_steps(), done.set()))
-        start = time.monotonic()
-        worker.start()
-        assert done.wait(5.0)  # the render outlasts the bound: the step goes on anyway
-        assert time.monotonic() - start >= 0.9 * MAX_STEP_WAIT_S
-    worker.join()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import copy
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 
@@ -24,7 +24,7 @@ from openpano_ros.core.formation.depth_field import DepthParams
 from openpano_ros.core.formation.exposure import ExposureCompensator, ExposureParams
 from openpano_ros.core.formation.feather import FixedFeather
 from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion
-from openpano_ros.core.formation.layer_builds import LayerBuilds, between_steps
+from openpano_ros.core.formation.layer_builds import LayerBuilds
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.formation.local_mesh import MeshParams, MeshResult, fit_overlap_mesh, keep_mesh
 from openpano_ros.core.formation.overlap_bands import BandParams, compose_layer
@@ -340,20 +340,14 @@ class SeamFormation:
     def _compose(self, camera: int, state: dict) -> Layer:
         return compose_layer(self.bank, camera, state['radii'], state['flows'], self.params.bands)
 
-    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer],
-               pause: Callable[[], None] = lambda: None) -> LayerSet:
+    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer]) -> LayerSet:
         """`base` with the layers of `cameras` composed from `state`, and the partial warps of them all:
-        cores and margin strips (core.formation.partial_warp); `pause` is called before each step."""
-
-        def step(make, *args):
-            pause()
-            return make(*args)
-
-        layers = [step(self._compose, c, state) if c in cameras else layer for c, layer in enumerate(base)]
+        cores and margin strips (core.formation.partial_warp)."""
+        layers = [self._compose(c, state) if c in cameras else layer for c, layer in enumerate(base)]
         cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in layers], self._band,
                                      self.fusion.read_margin)
-        return LayerSet(layers, [step(PartialWarp, layer, mask) for layer, mask in zip(layers, cores)],
-                        {key: step(PartialWarp, layers[key[1]], mask) for key, mask in strips.items()})
+        return LayerSet(layers, [PartialWarp(layer, mask) for layer, mask in zip(layers, cores)],
+                        {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()})
 
     def _install(self, built: LayerSet) -> None:
         self.layers, self._warps, self._margin_warps = built.layers, built.warps, built.margin_warps
@@ -370,7 +364,7 @@ class SeamFormation:
             self._install(self._build(cameras, self._snapshot(), self.layers))
         elif not self.builds.busy:
             cameras, self._dirty = self._dirty, set()
-            self.builds.start(partial(self._build, cameras, self._snapshot(), tuple(self.layers), between_steps))
+            self.builds.start(partial(self._build, cameras, self._snapshot(), tuple(self.layers)))
 
     def _install_finished_build(self) -> None:
         """Render start: install a finished background build, then build what was accepted meanwhile."""

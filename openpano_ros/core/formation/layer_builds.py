@@ -10,17 +10,13 @@ or more groups after the group that accepted it (offline evaluation builds inlin
 paper's order, the accepting group rendered with the new state).
 
 One thread serves every formation of the process, kept for its life (OpenCV keeps per-thread data
-of every thread that ever called it; see core.formation.render_threads). A build waits between its
-steps (a camera's layer, a partial warp) while a group renders (`rendering`, entered by the
-scheduler as it pauses the job process): nice +19 does not keep a thread that holds the GIL, or
-the memory bandwidth, from slowing the render down.
+of every thread that ever called it; see core.formation.render_threads).
 """
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Generic, TypeVar
 
@@ -28,34 +24,9 @@ from openpano_ros.core.formation.render_threads import lower_thread_priority
 
 Built = TypeVar('Built')
 BUILD_NICE = 19
-MAX_STEP_WAIT_S = 0.25  # a build step starts at the latest this long after it began waiting for a render
 
 _lock = threading.Lock()
 _worker: ThreadPoolExecutor | None = None
-_renders = 0  # groups rendering now (in this process)
-_no_render = threading.Event()
-_no_render.set()
-
-
-@contextmanager
-def rendering() -> Iterator[None]:
-    """While a group renders: background builds wait at their next step."""
-    global _renders
-    with _lock:
-        _renders += 1
-        _no_render.clear()
-    try:
-        yield
-    finally:
-        with _lock:
-            _renders -= 1
-            if not _renders:
-                _no_render.set()
-
-
-def between_steps() -> None:
-    """A background build's pause point: wait while a group renders (at most MAX_STEP_WAIT_S)."""
-    _no_render.wait(MAX_STEP_WAIT_S)
 
 
 def _build_thread() -> ThreadPoolExecutor:

@@ -28,7 +28,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from openpano_ros.core.formation.layer_builds import rendering
 from openpano_ros.core.formation.render_threads import lower_thread_priority
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
@@ -189,8 +188,7 @@ class ScheduledStitcher:
         if self._process is not None:
             self._process.pause()  # the job continues between renders
         try:
-            with rendering():  # so do background layer builds
-                erp = self.formation.render(group.images)
+            erp = self.formation.render(group.images)
         finally:
             if self._process is not None:
                 self._process.resume()
