@@ -32,9 +32,9 @@ def evaluated(tmp_path_factory):
     return evaluation, out
 
 
-def test_field_photometry_renders_unequal_cameras_and_depth_still_aligns_the_bands():
+def test_depth_keeps_its_gain_over_ours_under_field_photometry():
     """Low flight with per-camera gains, vignetting and noise (`--photometric field`): the
-    per-pixel depth keeps its gain over one radius per overlap (measured P90 0.60 against 7.3 px)."""
+    per-pixel depth keeps its gain over one radius per overlap (measured P90 0.59 against 7.3 px)."""
     evaluation = evaluate(_args('--synthetic', 'low_flight', '--groups', '3', '--methods', 'ours', 'depth',
                                 '--photometric', 'field', '--no-ablation'))
     assert 'field photometry' in evaluation.condition
