@@ -121,14 +121,24 @@ def test_shiftable_cost_windows_keep_a_match_beside_an_occluding_edge():
     assert np.all(shiftable[10:30, 50:70] > 0.5 * fixed[10:30, 50:70].mean())  # no match stays no match
 
 
-def test_epipolar_direction_runs_along_the_rows_at_the_horizon_for_cameras_side_by_side(bank, estimator):
+@pytest.mark.parametrize('calib', [None, 'docs/rigs/stacked_omni_1280x720.yaml'])
+def test_epipolar_direction_follows_the_baseline_as_seen_from_the_band(bank, calib):
+    """At the horizon the direction's vertical part is the baseline's part across the ray: none for
+    cameras side by side (the built-in rig), about half for stacked cameras (8 cm up, 14 cm across)."""
+    if calib is not None:
+        bank = ProjectionBank(load_camchain(SOURCE_ROOT / calib).scaled(0.5), GRID)
+    estimator = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+    horizon = GRID.height // 2
     for overlap in bank.overlaps:
         fb = estimator.flow_band(overlap)
-        horizon = fb.valid.shape[0] // 2
+        column = round(overlap.centre_column - fb.start) % GRID.width
+        ray = GRID.rays()[horizon, round(overlap.centre_column) % GRID.width]
+        baseline = bank.rig.cameras[overlap.right].center_body - bank.rig.cameras[overlap.left].center_body
+        across = baseline - (baseline @ ray) * ray
         for side in (0, 1):
-            direction = fb.epipolar[side][horizon - 5:horizon + 5][fb.valid[horizon - 5:horizon + 5]]
-            assert np.all(np.abs(direction[:, 0]) > 0.99), (overlap.index, side)
-            assert np.allclose(np.linalg.norm(direction, axis=-1), 1.0, atol=1e-5)
+            direction = fb.epipolar[side][horizon, column]
+            assert np.isclose(np.linalg.norm(direction), 1.0, atol=1e-5)
+            assert abs(abs(direction[1]) - abs(across[1]) / np.linalg.norm(across)) < 0.05, (overlap.index, side)
 
 
 def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(rig, bank, estimator):
