@@ -37,7 +37,6 @@ from openpano_ros.ros import conversions
 from openpano_ros.ros.topics import camera_topics
 
 
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser('bench', help='time the bank, every method and the paced pipeline')
     parser.add_argument('--calib', default=None,
