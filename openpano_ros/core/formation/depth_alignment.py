@@ -58,7 +58,7 @@ from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationPa
                                                     SeamFormation, StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
-from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, Overlap, ProjectionBank
 from openpano_ros.core.geometry.rig import Camera, Rig
 from openpano_ros.core.pipeline.job_process import PortableJob
@@ -81,6 +81,11 @@ class _FlowBand:
     near_shift: float  # the column shift (sign) of near points from the left to the right layer
     magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
     epipolar: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 2) left, right: unit direction a match slides along with depth
+
+
+def layer_pixels(grid: ErpGrid, centre: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels of `grid` where the 30 m layer of a camera at `centre` shows body points (..., 3)."""
+    return grid.pixels(sphere_intersection(centre, unit(points - centre), BASE_RADIUS_M)[0])
 
 
 def _sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
@@ -146,10 +151,8 @@ class SeenTable:
 
     def exact(self, rays: np.ndarray, s: np.ndarray) -> np.ndarray:
         """(N, 2) coordinates for rays (N, 3) at inverse depths s (N,)."""
-        at_30, _ = sphere_intersection(self.centre, unit(rays / s[:, None] - self.centre), BASE_RADIUS_M)
-        pix = self.grid.pixels(at_30)
-        width = self.grid.width
-        pix[:, 0] = np.mod(pix[:, 0] - self.start - self.middle + width / 2, width) - width / 2 + self.middle
+        pix = layer_pixels(self.grid, self.centre, rays / s[:, None])
+        pix[:, 0] = wrapped_column_delta(pix[:, 0], self.start + self.middle, self.grid.width) + self.middle
         return pix
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,10 +252,9 @@ class DepthEstimator:
         """Unit flow-grid direction (x, y) along which the other camera's 30 m layer shows the
         points of these rays as their distance goes from the bank's farthest to its nearest (0, 0
         where it cannot)."""
-        seen = (sphere_intersection(other, unit(centre + d * rays - other), BASE_RADIUS_M)[0] for d in self.depth_range)
-        near, far = (self.flow_grid.pixels(points) for points in seen)
-        shift, width = near - far, self.flow_grid.width
-        shift[..., 0] = np.mod(shift[..., 0] + width / 2, width) - width / 2
+        near, far = (layer_pixels(self.flow_grid, other, centre + d * rays) for d in self.depth_range)
+        shift = near - far
+        shift[..., 0] = wrapped_column_delta(near[..., 0], far[..., 0], self.flow_grid.width)
         with np.errstate(invalid='ignore'):
             return np.nan_to_num(unit(shift)).astype(np.float32)  # none where the rays miss the sphere
 
@@ -262,8 +264,7 @@ class DepthEstimator:
         point = self.depth_range[0] * np.array([np.sin(theta), 0.0, np.cos(theta)])
         u_left, u_right = (self.flow_grid.pixels(point - self.rig.cameras[c].center_body)[0]
                            for c in (overlap.left, overlap.right))
-        return float(np.sign((u_right - u_left + self.flow_grid.width / 2) % self.flow_grid.width
-                             - self.flow_grid.width / 2))
+        return float(np.sign(wrapped_column_delta(u_right, u_left, self.flow_grid.width)))
 
     def output_band(self, overlap: Overlap) -> _OutputBand:
         if overlap.index not in self._output_bands:
@@ -351,8 +352,8 @@ class DepthEstimator:
                 moved_points = ob.coarse_rays[taken] / start[taken][:, None]
                 maps = [_reprojected(self.rig.cameras[c], m, taken, moved_points) for c, m in zip(cameras, maps)]
         valid, samplers = np.ones(s0.shape, bool), []
+        further = ob.coarse_rays / (start * (1 + REFINE_DELTA))[..., None]
         for grey, c, (x0, y0, ok0) in zip(greys, cameras, maps):
-            further = ob.coarse_rays / (start * (1 + REFINE_DELTA))[..., None]
             x1, y1, ok1 = project_body_points(self.rig.cameras[c], further)
             valid &= ok0 & ok1
             samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
