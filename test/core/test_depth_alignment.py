@@ -8,7 +8,7 @@ import pytest
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
 from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, DepthParams, PhotometricCost, depth_search,
-                                                    epipolar_texture, sweep_refine)
+                                                    epipolar_texture, propagate, sweep_refine)
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
@@ -190,10 +190,35 @@ def test_depth_search_finds_the_depth_the_flow_got_wrong(rig, bank, estimator):
     """Thin poles in front of a far background: the flow smears them, the search finds them."""
     group = first_group(rig, 'poles', syn.Photometric())
     scene = syn.SyntheticScene(scenes.scene_config('poles'))
-    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(search_depths=0))
+    search_only, without = (DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), params)
+                            for params in (DepthParams(propagate_px=()), DepthParams(search_depths=0, propagate_px=())))
+    share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
+                 for est in (without, search_only)]
+    assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 16 % -> 8 %
+
+
+def test_propagation_moves_an_occluders_depth_back_onto_its_side_of_the_edge():
+    truth = np.where(np.arange(60) < 30, 0.5, 0.25).astype(np.float32)[None].repeat(20, 0)  # occluder | background
+    start = truth.copy()
+    start[:, 30:33] = 0.5  # the occluder's depth spread 3 px over the background
+    start[5, 45] = 0.26  # a pixel only slightly off: no neighbour is clearly better
+
+    def cost_at(s):
+        return cv2.GaussianBlur(np.abs(s - truth), (0, 0), 0.7) + 0.01
+
+    result = propagate(cost_at, start, (2, 1), gain=0.5, min_contrast=1e-3)
+    assert np.array_equal(result[:, 30:33], truth[:, 30:33])
+    assert result[5, 45] == pytest.approx(0.26) and np.array_equal(result[:, :30], truth[:, :30])
+
+
+@pytest.mark.parametrize('kind', ['near', 'poles'])
+def test_propagation_cuts_the_wrong_depths_beside_occluding_edges(rig, bank, estimator, kind):
+    group = first_group(rig, kind)
+    scene = syn.SyntheticScene(scenes.scene_config(kind))
+    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(propagate_px=()))
     share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, estimator)]
-    assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 16 % -> 8 %
+    assert share_off[1] <= 0.9 * share_off[0], share_off  # measured 5.0 -> 3.8 % (near), 9.3 -> 7.7 % (poles)
 
 
 def test_depth_search_takes_a_clear_better_minimum_only():
@@ -335,7 +360,9 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
                                              ({'flow_preset': 'slow'}, 'flow_preset'),
                                              ({'refine_span': 1.5}, 'refine_span'),
                                              ({'refine_median': 7}, 'refine_median'),
-                                             ({'search_depths': 1}, 'search_depths')])
+                                             ({'search_depths': 1}, 'search_depths'),
+                                             ({'propagate_px': (4.0, 0.0)}, 'propagate_px'),
+                                             ({'propagate_gain': 1.5}, 'propagate_gain')])
 def test_depth_params_refuse_nonsense_naming_the_setting(settings, named):
     with pytest.raises(ValueError, match=named):
         DepthParams(**settings)

@@ -52,8 +52,8 @@ import numpy as np
 from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, DepthParams, OverlapDepth,
                                                     PhotometricCost, combine_sides, depth_search, dis_flow,
                                                     epipolar_texture, normalized_grey, occlusion_fill,
-                                                    project_body_points, row_profile, sweep_refine, triangulate, unit,
-                                                    weighted_guided_filter)
+                                                    project_body_points, propagate, row_profile, sweep_refine,
+                                                    triangulate, unit, weighted_guided_filter)
 from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
                                                     SeamFormation, StateEstimator, StateJob, kept, record_job)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
@@ -66,6 +66,7 @@ from openpano_ros.core.pipeline.scheduler import Group
 
 RESAMPLE_DEPTHS = 33  # inverse depths of the resampling table (linear between them: < 0.01 px off)
 REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
+PROPAGATE_CHANGE = 0.002  # relative inverse-depth change below which propagation's candidates reuse the maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 
 
@@ -95,6 +96,8 @@ def _sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray
 def _reprojected(camera: Camera, maps: tuple[np.ndarray, np.ndarray, np.ndarray], where: np.ndarray,
                  points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`project_body_points` maps (x, y, valid) with the pixels `where` projected anew from `points` (N, 3)."""
+    if not where.any():
+        return maps
     x, y, valid = (a.copy() for a in maps)
     x[where], y[where], valid[where] = project_body_points(camera, points)
     return x, y, valid
@@ -329,32 +332,40 @@ class DepthEstimator:
     def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """The combined estimate refined photometrically along each body ray: where one of the
         `search_depths` inverse depths over the bank's range fits both cameras clearly better
-        (`depth_search`) it is taken as the start, then `sweep_refine` moves it to its cost minimum
-        within +-`refine_span` (both cameras' source images sampled at the points s0 * (1 + rel), the
-        maps linear in rel), and a median filter removes the lone outliers left. The images are
-        blurred to the flow grid's sampling first (no aliasing between the two views; measured at
-        640x320 with sigma 0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 /
-        0.29 px)."""
+        (`depth_search`) it is taken as the start, each pixel tries its neighbours' depths
+        (`propagate`: an occluder's or its background's depth reaches the pixels beside the edge that
+        got the other one), then `sweep_refine` moves it to its cost minimum within +-`refine_span`
+        (both cameras' source images sampled at the points s0 * (1 + rel), the maps linear in rel),
+        and a median filter removes the lone outliers left. The images are blurred to the flow
+        grid's sampling first (no aliasing between the two views; measured at 640x320 with sigma
+        0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
         p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
         cameras = (overlap.left, overlap.right)
         greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
         cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
                                round(self._flow_px(p.refine_shift_px)))
-        s0 = depth.inverse_depth
-        start = s0
-        maps = [project_body_points(self.rig.cameras[c], ob.coarse_rays / s0[..., None]) for c in cameras]
+        start = depth.inverse_depth
         if p.search_depths:
+            maps = self._maps(cameras, ob, start)
             weight = (maps[0][2] & maps[1][2]).astype(np.float32)
             cost0 = cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
-            costs = np.stack([self._search_cost(greys, ob, k, cost) for k in range(p.search_depths)])
-            start, taken = depth_search(costs, ob.search_depths, s0, cost0, p.search_gain, p.search_distinct)
-            if taken.any():  # only the pixels the search moved are projected again
-                moved_points = ob.coarse_rays[taken] / start[taken][:, None]
-                maps = [_reprojected(self.rig.cameras[c], m, taken, moved_points) for c, m in zip(cameras, maps)]
-        valid, samplers = np.ones(s0.shape, bool), []
-        further = ob.coarse_rays / (start * (1 + REFINE_DELTA))[..., None]
-        for grey, c, (x0, y0, ok0) in zip(greys, cameras, maps):
-            x1, y1, ok1 = project_body_points(self.rig.cameras[c], further)
+            costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
+                              for k in range(p.search_depths)])
+            start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
+        if p.propagate_px:
+            before = self._maps(cameras, ob, start)
+
+            def cost_at(candidate: np.ndarray) -> np.ndarray:  # only the pixels whose depth changed are projected
+                changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
+                moved = ob.coarse_rays[changed] / candidate[changed][:, None]
+                maps = [_reprojected(self.rig.cameras[c], m, changed, moved) for c, m in zip(cameras, before)]
+                return self._map_cost(greys, cost, maps)
+
+            start = propagate(cost_at, start, [max(1, round(self._flow_px(r))) for r in p.propagate_px],
+                              p.propagate_gain, p.refine_min_contrast)
+        valid, samplers = np.ones(start.shape, bool), []
+        near, further = self._maps(cameras, ob, start), self._maps(cameras, ob, start * (1 + REFINE_DELTA))
+        for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, near, further):
             valid &= ok0 & ok1
             samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
 
@@ -366,9 +377,15 @@ class DepthEstimator:
             refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
 
-    def _search_cost(self, greys: Sequence[np.ndarray], ob: _OutputBand, k: int, cost: PhotometricCost) -> np.ndarray:
-        """The photometric cost of every band pixel at the k-th search depth (inf where unseen)."""
-        (xa, ya, va), (xb, yb, vb) = ob.search_maps[0][k], ob.search_maps[1][k]
+    def _maps(self, cameras: Sequence[int], ob: _OutputBand, inverse_depth: np.ndarray) -> list:
+        """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""
+        points = ob.coarse_rays / inverse_depth[..., None]
+        return [project_body_points(self.rig.cameras[c], points) for c in cameras]
+
+    @staticmethod
+    def _map_cost(greys: Sequence[np.ndarray], cost: PhotometricCost, maps) -> np.ndarray:
+        """The photometric cost of every band pixel with both cameras' (x, y, valid) maps (inf where unseen)."""
+        (xa, ya, va), (xb, yb, vb) = maps
         seen = va & vb
         return np.where(seen, cost(_sampled(greys[0], xa, ya), _sampled(greys[1], xb, yb), seen.astype(np.float32)),
                         np.inf)
