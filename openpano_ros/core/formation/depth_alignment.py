@@ -353,16 +353,7 @@ class DepthEstimator:
                               for k in range(p.search_depths)])
             start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
         if p.propagate_px:
-            before = self._maps(cameras, ob, start)
-
-            def cost_at(candidate: np.ndarray) -> np.ndarray:  # only the pixels whose depth changed are projected
-                changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
-                moved = ob.coarse_rays[changed] / candidate[changed][:, None]
-                maps = [_reprojected(self.rig.cameras[c], m, changed, moved) for c, m in zip(cameras, before)]
-                return self._map_cost(greys, cost, maps)
-
-            start = propagate(cost_at, start, [max(1, round(self._flow_px(r))) for r in p.propagate_px],
-                              p.propagate_gain, p.refine_min_contrast)
+            start = self._propagated(greys, cameras, ob, cost, start)
         valid, samplers = np.ones(start.shape, bool), []
         near, further = self._maps(cameras, ob, start), self._maps(cameras, ob, start * (1 + REFINE_DELTA))
         for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, near, further):
@@ -376,6 +367,20 @@ class DepthEstimator:
         if p.refine_median:
             refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
+
+    def _propagated(self, greys: Sequence[np.ndarray], cameras: Sequence[int], ob: _OutputBand,
+                    cost: PhotometricCost, start: np.ndarray) -> np.ndarray:
+        """`start` after `propagate`; a candidate map is projected again only where it differs from `start`."""
+        p, maps = self.params, self._maps(cameras, ob, start)
+
+        def cost_at(candidate: np.ndarray) -> np.ndarray:
+            changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
+            points = ob.coarse_rays[changed] / candidate[changed][:, None]
+            return self._map_cost(greys, cost, [_reprojected(self.rig.cameras[c], m, changed, points)
+                                                for c, m in zip(cameras, maps)])
+
+        return propagate(cost_at, start, [max(1, round(self._flow_px(r))) for r in p.propagate_px],
+                         p.propagate_gain, p.refine_min_contrast)
 
     def _maps(self, cameras: Sequence[int], ob: _OutputBand, inverse_depth: np.ndarray) -> list:
         """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""
