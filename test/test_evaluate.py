@@ -15,7 +15,7 @@ from replay_bags import camera_records, scaled_camchain, stamps, synthetic_image
 
 from openpano_ros.cli.main import build_parser, main  # noqa: E402
 from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
-from openpano_ros.evaluation.experiments import TRUE_DEPTH  # noqa: E402
+from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE  # noqa: E402
 from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
 
 
@@ -40,6 +40,16 @@ def test_depth_keeps_its_gain_over_ours_under_field_photometry():
     assert 'field photometry' in evaluation.condition
     results = evaluation.results
     assert results['depth'].summary[1] < 0.2 * results['ours'].summary[1], {k: r.summary for k, r in results.items()}
+
+
+def test_true_depth_at_the_pipelines_cadence_shows_what_the_moving_rig_leaves_to_a_perfect_estimator():
+    """Indoor drifts 1 cm per group: the true depth, taken on radius turns and accepted later like
+    `depth`'s estimates, is several times the reference (measured P90 0.16 against 0.02 px), and
+    `depth` is above it (0.22)."""
+    results = evaluate(_args('--synthetic', 'indoor', '--groups', '6', '--methods', 'depth', '--no-ablation')).results
+    assert set(results) == {'depth', TRUE_DEPTH, TRUE_DEPTH_CADENCE}
+    truth, cadence, depth = (results[k].summary[1] for k in (TRUE_DEPTH, TRUE_DEPTH_CADENCE, 'depth'))
+    assert 3 * truth < cadence < depth, (truth, cadence, depth)
 
 
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):

@@ -42,8 +42,8 @@ from openpano_ros.evaluation.scenes import scene_config
 from openpano_ros.evaluation.synthetic import (CLOSE_SCENE_KINDS, PHOTOMETRY, SyntheticGroup, SyntheticScene,
                                               load_or_render_sequence)
 from openpano_ros.paths import default_calib
-from openpano_ros.evaluation.experiments import (TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult,
-                                                evaluate_baselines, evaluate_methods, read_bag_groups,
+from openpano_ros.evaluation.experiments import (TRUE_DEPTH, TRUE_DEPTH_CADENCE, BaselineResult, MethodResult,
+                                                TemporalResult, evaluate_baselines, evaluate_methods, read_bag_groups,
                                                 temporal_ablation)
 from openpano_ros.evaluation.figures import write_figures
 from openpano_ros.evaluation.report import baseline_table, markdown_table, style_table, temporal_table
@@ -126,7 +126,8 @@ def evaluate(args: argparse.Namespace) -> Evaluation:
     scored = len(groups) - args.warmup
     print(f'{len(args.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
     synthetic = scene is not None and all(isinstance(g, SyntheticGroup) for g in groups)
-    methods = list(args.methods) + ([TRUE_DEPTH] if synthetic and all(g.depth is not None for g in groups) else [])
+    references = [TRUE_DEPTH] + ([TRUE_DEPTH_CADENCE] if 'depth' in args.methods else [])
+    methods = list(args.methods) + (references if synthetic and all(g.depth is not None for g in groups) else [])
     evaluation = Evaluation(name, condition, bank, scored,
                             evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames,
                                              line=line), figure_frames)

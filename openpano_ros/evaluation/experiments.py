@@ -22,12 +22,15 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.seams import straight_seams
-from openpano_ros.core.formation.depth_alignment import TrueDepthFormation
+from openpano_ros.core.formation.depth_alignment import CadenceTrueDepthFormation, TrueDepthFormation
 from openpano_ros.evaluation.synthetic import SyntheticGroup, SyntheticScene
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',
-         'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)'}
+         'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)',
+         'true_depth_cadence': 'True depth at depth\'s cadence'}
 TRUE_DEPTH = 'true_depth'  # reference row on synthetic scenes: each layer's bands at the scene's true depth
+TRUE_DEPTH_CADENCE = 'true_depth_cadence'  # `depth` with its estimates replaced by their source group's true depth
+REFERENCES = {TRUE_DEPTH: TrueDepthFormation, TRUE_DEPTH_CADENCE: CadenceTrueDepthFormation}
 
 OVERLAY_HALF_PX = 72.0  # overlay band half-width at W = 1280 (the geometry band)
 
@@ -121,14 +124,14 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
     runs.update(params or {})
     results = {}
     for result_name, (method, formation_params) in runs.items():
-        pipeline = evaluation_pipeline(bank, 'depth' if method == TRUE_DEPTH else method, formation_params)
-        if method == TRUE_DEPTH:
-            pipeline.routing.swap(TrueDepthFormation(bank, pipeline.formation_params))
+        pipeline = evaluation_pipeline(bank, 'depth' if method in REFERENCES else method, formation_params)
+        if method in REFERENCES:
+            pipeline.routing.swap(REFERENCES[method](bank, pipeline.formation_params))
         stitcher = pipeline.scheduler
         result = MethodResult(result_name)
         try:
             for k, group in enumerate(groups):
-                if method == TRUE_DEPTH:
+                if method in REFERENCES:
                     pipeline.routing.formation.set_true_depth(group.depth)
                 output = stitcher.process(Group(group.stamp_ns, group.images))
                 stitcher.wait_for_jobs()

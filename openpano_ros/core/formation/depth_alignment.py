@@ -179,7 +179,8 @@ class _OutputBand:
     beta: np.ndarray  # (1, Wb) weight of the depth warp (1 inside, raised cosine to 0)
     rays: np.ndarray  # (H, Wb, 3) body rays
     base: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # camera -> 30 m (x, y, valid)
-    coarse_rays: np.ndarray  # (Hf, Wf, 3) body rays of the band on the flow grid (where depth is resampled)
+    coarse_columns: np.ndarray  # (Wf,) flow-grid columns of the band on the flow grid
+    coarse_rays: np.ndarray  # (Hf, Wf, 3) their body rays (where depth is resampled)
     upsample: tuple[np.ndarray, np.ndarray]  # (H, Wb) flow-grid band coordinates of the output band pixels
     seen_at: tuple[SeenTable, SeenTable]  # left, right: where that camera sees the point of each coarse ray
     search_depths: np.ndarray  # (K,) the inverse depths of the photometric search
@@ -290,8 +291,8 @@ class DepthEstimator:
             searched = self.params.search_depths if self.params.refine_steps else 0  # the search is the refinement's
             depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
             search = tuple([project_body_points(self.rig.cameras[c], coarse_rays / d) for d in depths] for c in pair)
-            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse_rays, upsample, seen_at,
-                                                            depths, search)
+            self._output_bands[overlap.index] = _OutputBand(columns, beta, rays, base, coarse, coarse_rays, upsample,
+                                                            seen_at, depths, search)
         return self._output_bands[overlap.index]
 
     def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
@@ -513,16 +514,34 @@ class DepthEstimator:
     def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float],
                  accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Smoothed depth of every overlap and the composed band of both its cameras."""
-        depths, patches, views = {}, {}, GreyViews(images)
+        views = GreyViews(images)
+        measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
+                    if images[o.left] is not None and images[o.right] is not None}
+        return self.settled(measured, accepted)
+
+    def settled(self, measured: dict[int, OverlapDepth],
+                accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Measured overlaps smoothed against the accepted maps, and both cameras' composed bands."""
+        depths, patches = {}, {}
         for overlap in self.overlaps:
-            if images[overlap.left] is None or images[overlap.right] is None:
+            if overlap.index not in measured:
                 continue
-            measured = self.measure(views, overlap, radii.get(overlap.index, BASE_RADIUS_M))
-            depth = self.smoothed(measured, accepted.get(overlap.index))
+            depth = self.smoothed(measured[overlap.index], accepted.get(overlap.index))
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):
                 patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)
         return depths, patches
+
+    def true_measure(self, inverse_depth: np.ndarray) -> dict[int, OverlapDepth]:
+        """A true ERP inverse depth (H, W of the output grid) as every overlap's flow-grid measurement."""
+        fg = self.flow_grid
+        if inverse_depth.shape != fg.shape:
+            inverse_depth = cv2.resize(inverse_depth, (fg.width, fg.height), interpolation=cv2.INTER_NEAREST)
+        measured = {}
+        for overlap in self.overlaps:
+            band = np.ascontiguousarray(inverse_depth[:, self.output_band(overlap).coarse_columns], np.float32)
+            measured[overlap.index] = OverlapDepth(band, np.ones_like(band), np.full(band.shape, MEASURED, np.uint8))
+        return measured
 
 
 _DEPTH_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
@@ -637,6 +656,12 @@ def paste_patches(layer: Layer, patches: Iterable[BandPatch]) -> Layer:
     return layer
 
 
+def true_inverse_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
+    """float32 inverse of a true ERP depth (inf: sky), clamped to the bank's range."""
+    low, high = depth_range
+    return (1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)).astype(np.float32)
+
+
 class TrueDepthFormation(DepthFormation):
     """Reference: every layer's bands projected at the scene's true depth (`set_true_depth` per group)."""
 
@@ -645,13 +670,45 @@ class TrueDepthFormation(DepthFormation):
 
     def set_true_depth(self, depth: np.ndarray) -> None:
         """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""
-        low, high = self.depth.depth_range
-        inverse = 1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)
+        inverse = true_inverse_depth(depth, self.depth.depth_range)
         for overlap in self.bank.overlaps:
-            band = inverse[:, self.depth.output_band(overlap).columns].astype(np.float32)
+            band = inverse[:, self.depth.output_band(overlap).columns]
             for camera in (overlap.left, overlap.right):
                 self._patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, band)
         self._recompose(set(range(self.n)))
 
     def radius_job(self, group: Group):
         return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
+
+
+@dataclass(frozen=True)
+class TrueDepthJob(DepthJob):
+    """A depth job whose measurement is its group's true ERP inverse depth (a reference)."""
+
+    truth: np.ndarray | None = None
+
+    def __call__(self) -> DepthResult:
+        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
+        return DepthResult(self.source_index, radius, *self.depth.settled(self.depth.true_measure(self.truth),
+                                                                          self.accepted))
+
+
+class CadenceTrueDepthFormation(DepthFormation):
+    """Reference: `depth` with each estimate replaced by its source group's true depth (`set_true_depth`
+    per group): what a perfect estimator reaches at the pipeline's cadence, where an estimate is taken
+    on a radius turn and accepted on a later group while the rig moves on."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
+        super().__init__(bank, params)
+        self._truth: np.ndarray | None = None
+
+    def set_true_depth(self, depth: np.ndarray) -> None:
+        """The true ERP depth (H, W) of the next group."""
+        self._truth = true_inverse_depth(depth, self.depth.depth_range)
+
+    def radius_job(self, group: Group):
+        job = super().radius_job(group)
+        if not isinstance(job, DepthJob):
+            return job
+        return TrueDepthJob(job.estimator, job.depth, job.source_index, job.images, job.current, job.accepted,
+                            self._truth)
