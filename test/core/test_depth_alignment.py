@@ -304,6 +304,14 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
 
 
+def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank):
+    group = first_group(rig, 'indoor')
+    fresh = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+    job = DepthJob(DepthFormation(bank).estimator, fresh, 0, tuple(group.images))
+    first, second = job().cpu_s, job().cpu_s
+    assert first < 1.5 * second + 0.05, (first, second)  # the geometry alone costs several estimates
+
+
 def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(bank):
     params = DepthParams(depth_every=7)  # a recipe of its own: nothing cached yet
     formation = DepthFormation(bank, FormationParams(depth=params))

@@ -566,6 +566,7 @@ class DepthJob(PortableJob):
 
     def __call__(self) -> DepthResult:
         radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
+        self.depth.prepare()  # the geometry, built once (~2 s at 1280x640), is not the estimate's cost
         start = time.thread_time()
         depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
         return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
