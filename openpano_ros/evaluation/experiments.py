@@ -22,7 +22,7 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.seams import straight_seams
-from openpano_ros.core.formation.depth_alignment import CadenceTrueDepthFormation, TrueDepthFormation
+from openpano_ros.evaluation.references import CadenceTrueDepthFormation, TrueDepthFormation
 from openpano_ros.evaluation.synthetic import SyntheticGroup, SyntheticScene
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',

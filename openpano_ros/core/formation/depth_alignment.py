@@ -532,17 +532,6 @@ class DepthEstimator:
                 patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)
         return depths, patches
 
-    def true_measure(self, inverse_depth: np.ndarray) -> dict[int, OverlapDepth]:
-        """A true ERP inverse depth (H, W of the output grid) as every overlap's flow-grid measurement."""
-        fg = self.flow_grid
-        if inverse_depth.shape != fg.shape:
-            inverse_depth = cv2.resize(inverse_depth, (fg.width, fg.height), interpolation=cv2.INTER_NEAREST)
-        measured = {}
-        for overlap in self.overlaps:
-            band = np.ascontiguousarray(inverse_depth[:, self.output_band(overlap).coarse_columns], np.float32)
-            measured[overlap.index] = OverlapDepth(band, np.ones_like(band), np.full(band.shape, MEASURED, np.uint8))
-        return measured
-
 
 _DEPTH_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
 
@@ -655,61 +644,3 @@ def paste_patches(layer: Layer, patches: Iterable[BandPatch]) -> Layer:
         layer.map1[:, cols], layer.map2[:, cols], layer.valid[:, cols] = patch.map1, patch.map2, patch.valid
         layer.weight[:, cols] = np.where(patch.valid, np.maximum(layer.weight[:, cols], 1e-3), 0.0)
     return layer
-
-
-def true_inverse_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
-    """float32 inverse of a true ERP depth (inf: sky), clamped to the bank's range."""
-    low, high = depth_range
-    return (1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)).astype(np.float32)
-
-
-class TrueDepthFormation(DepthFormation):
-    """Reference: every layer's bands projected at the scene's true depth (`set_true_depth` per group)."""
-
-    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
-        super().__init__(bank, replace(params, background_builds=False))  # each group's own true depth
-
-    def set_true_depth(self, depth: np.ndarray) -> None:
-        """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""
-        inverse = true_inverse_depth(depth, self.depth.depth_range)
-        for overlap in self.bank.overlaps:
-            band = inverse[:, self.depth.output_band(overlap).columns]
-            for camera in (overlap.left, overlap.right):
-                self._patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, band)
-        self._recompose(set(range(self.n)))
-
-    def radius_job(self, group: Group):
-        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
-
-
-@dataclass(frozen=True)
-class TrueDepthJob(DepthJob):
-    """A depth job whose measurement is its group's true ERP inverse depth (a reference)."""
-
-    truth: np.ndarray | None = None
-
-    def __call__(self) -> DepthResult:
-        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
-        return DepthResult(self.source_index, radius, *self.depth.settled(self.depth.true_measure(self.truth),
-                                                                          self.accepted))
-
-
-class CadenceTrueDepthFormation(DepthFormation):
-    """Reference: `depth` with each estimate replaced by its source group's true depth (`set_true_depth`
-    per group): what a perfect estimator reaches at the pipeline's cadence, where an estimate is taken
-    on a radius turn and accepted on a later group while the rig moves on."""
-
-    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
-        super().__init__(bank, params)
-        self._truth: np.ndarray | None = None
-
-    def set_true_depth(self, depth: np.ndarray) -> None:
-        """The true ERP depth (H, W) of the next group."""
-        self._truth = true_inverse_depth(depth, self.depth.depth_range)
-
-    def radius_job(self, group: Group):
-        job = super().radius_job(group)
-        if not isinstance(job, DepthJob):
-            return job
-        return TrueDepthJob(job.estimator, job.depth, job.source_index, job.images, job.current, job.accepted,
-                            self._truth)

@@ -1,0 +1,90 @@
+"""Reference formations of `openpano evaluate` on synthetic scenes (rows next to the methods):
+
+- `TrueDepthFormation`: every layer's bands projected at each group's own true depth, what the true
+  geometry reaches (the `true_depth` row);
+- `CadenceTrueDepthFormation`: `depth` with each estimate replaced by its source group's true depth,
+  what a perfect estimator reaches at the pipeline's cadence, where an estimate is taken on a
+  radius turn and accepted on a later group while the rig moves on (`true_depth_cadence`).
+
+Both take the group's true depth through `set_true_depth` before the group is processed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.formation.depth_alignment import DepthEstimator, DepthFormation, DepthJob, DepthResult
+from openpano_ros.core.formation.depth_field import MEASURED, OverlapDepth
+from openpano_ros.core.formation.formations import FormationParams, StateJob
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.pipeline.group import Group
+
+
+def true_inverse_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
+    """float32 inverse of a true ERP depth (inf: sky), clamped to the bank's range."""
+    low, high = depth_range
+    return (1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)).astype(np.float32)
+
+
+def true_measurements(estimator: DepthEstimator, inverse_depth: np.ndarray) -> dict[int, OverlapDepth]:
+    """A true ERP inverse depth (H, W of the output grid) as every overlap's flow-grid measurement."""
+    fg = estimator.flow_grid
+    if inverse_depth.shape != fg.shape:
+        inverse_depth = cv2.resize(inverse_depth, (fg.width, fg.height), interpolation=cv2.INTER_NEAREST)
+    measured = {}
+    for overlap in estimator.overlaps:
+        band = np.ascontiguousarray(inverse_depth[:, estimator.output_band(overlap).coarse_columns], np.float32)
+        measured[overlap.index] = OverlapDepth(band, np.ones_like(band), np.full(band.shape, MEASURED, np.uint8))
+    return measured
+
+
+class TrueDepthFormation(DepthFormation):
+    """Every layer's bands projected at the scene's true depth of each group."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
+        super().__init__(bank, replace(params, background_builds=False))  # each group's own true depth
+
+    def set_true_depth(self, depth: np.ndarray) -> None:
+        """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""
+        inverse = true_inverse_depth(depth, self.depth.depth_range)
+        for overlap in self.bank.overlaps:
+            band = inverse[:, self.depth.output_band(overlap).columns]
+            for camera in (overlap.left, overlap.right):
+                self._patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, band)
+        self._recompose(set(range(self.n)))
+
+    def radius_job(self, group: Group):
+        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
+
+
+@dataclass(frozen=True)
+class TrueDepthJob(DepthJob):
+    """A depth job whose measurement is its group's true ERP inverse depth."""
+
+    truth: np.ndarray | None = None
+
+    def __call__(self) -> DepthResult:
+        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
+        depths, patches = self.depth.settled(true_measurements(self.depth, self.truth), self.accepted)
+        return DepthResult(self.source_index, radius, depths, patches)
+
+
+class CadenceTrueDepthFormation(DepthFormation):
+    """`depth` whose estimates are the true depth of their source groups."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
+        super().__init__(bank, params)
+        self._truth: np.ndarray | None = None
+
+    def set_true_depth(self, depth: np.ndarray) -> None:
+        """The true ERP depth (H, W) of the next group."""
+        self._truth = true_inverse_depth(depth, self.depth.depth_range)
+
+    def radius_job(self, group: Group):
+        job = super().radius_job(group)
+        if not isinstance(job, DepthJob):
+            return job
+        return TrueDepthJob(job.estimator, job.depth, job.source_index, job.images, job.current, job.accepted,
+                            self._truth)
