@@ -14,9 +14,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records  # noqa: E402
 
 from openpano_ros.cli.main import build_parser, main  # noqa: E402
+from openpano_ros.core.formation.depth_alignment import DepthEstimator, depth_range  # noqa: E402
+from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
+from openpano_ros.core.geometry.projection_bank import ProjectionBank  # noqa: E402
+from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
 from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
 from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE  # noqa: E402
 from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
+from openpano_ros.evaluation.references import true_measurements  # noqa: E402
+from openpano_ros.paths import default_calib  # noqa: E402
 
 
 def _args(*argv):
@@ -127,3 +133,16 @@ def test_bag_input_scores_every_method(tmp_path):
     assert main(['evaluate', '--bag', str(bag), '--calib', str(calib), '--groups', '4', '--out', str(tmp_path / 'e'),
                  '--methods', 'ours', '--no-ablation']) == 0
     assert len(list((tmp_path / 'e').glob('quality_*.md'))) == 1
+
+
+def test_true_measurements_take_the_true_depth_of_the_flow_grid_band_whatever_the_output_size():
+    """At 1280 columns the depth runs on a 640-column flow grid: the truth is sampled there."""
+    rig = load_camchain(default_calib())
+    grid = ErpGrid(1280, 640)
+    bank = ProjectionBank(rig, grid)
+    estimator = DepthEstimator(rig, grid, bank.overlaps, depth_range(bank))
+    inverse = np.broadcast_to(np.linspace(0.05, 0.9, grid.width, dtype=np.float32), grid.shape).copy()
+    measured = true_measurements(estimator, inverse)
+    for overlap in bank.overlaps:
+        band = estimator.output_band(overlap).coarse_columns
+        assert np.allclose(measured[overlap.index].inverse_depth, inverse[::2, 2 * band], atol=1e-3)
