@@ -333,6 +333,29 @@ def test_runtime_method_change_is_validated(small):
         graph.close()
 
 
+def test_diagnostics_count_the_accepted_depth_updates_per_overlap(small):
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], method='depth', diagnostics_period_s=0.25) | SMALL_ERP)))
+        cams = FakeCameras(graph, small)
+        graph.start()
+        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
+        cams.start()
+        keys = [f'depth_updates_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
+        assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
+        published = diag_values(got['diag'][-1])
+        counted = stitcher.routing.formation.depth_updates
+        assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
+        cams.stop()
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+
+
 def test_sectors_compressed_output_and_latched_coverage(small, bank):
     graph = Graph()
     try:

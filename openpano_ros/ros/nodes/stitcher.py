@@ -436,6 +436,8 @@ class Stitcher(Node):
                 values[f'radius_overlap{k}_m'] = round(float(radius), 3)
             for i, gain in enumerate(state.get('gains', [])):
                 values[f'gain_cam{i}'] = ','.join(f'{float(g):.3f}' for g in np.atleast_1d(gain))
+            for k, updates in sorted(state.get('depth_updates', {}).items()):
+                values[f'depth_updates_overlap{k}'] = int(updates)
         except Exception as exc:  # diagnostics must not fail on a formation's state
             values['state_error'] = f'{type(exc).__name__}: {exc}'
         if self.last_error:
