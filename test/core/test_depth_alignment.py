@@ -1,5 +1,6 @@
 """Depth-aligned overlap bands (core.formation.depth_alignment) against the synthetic scenes' true depth."""
 import pickle
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -24,6 +25,7 @@ from openpano_ros.paths import SOURCE_ROOT
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
 NEAR_M = 12.0  # true depths up to the bank's 12 m layer are scored relative to their inverse depth
 FAR_ERROR = 0.03  # 1/m beyond: ~0.6 px of ERP misalignment at 640 columns for a 0.2 m baseline
+NO_PROPAGATION = DepthParams(propagate_px=(), propagate_vertical_px=())
 
 
 def first_group(rig, kind, photometric=syn.FIELD_PHOTOMETRIC):
@@ -191,7 +193,7 @@ def test_depth_search_finds_the_depth_the_flow_got_wrong(rig, bank, estimator):
     group = first_group(rig, 'poles', syn.Photometric())
     scene = syn.SyntheticScene(scenes.scene_config('poles'))
     search_only, without = (DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), params)
-                            for params in (DepthParams(propagate_px=()), DepthParams(search_depths=0, propagate_px=())))
+                            for params in (NO_PROPAGATION, replace(NO_PROPAGATION, search_depths=0)))
     share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, search_only)]
     assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 16 % -> 8 %
@@ -206,7 +208,7 @@ def test_propagation_moves_an_occluders_depth_back_onto_its_side_of_the_edge():
     def cost_at(s):
         return cv2.GaussianBlur(np.abs(s - truth), (0, 0), 0.7) + 0.01
 
-    result = propagate(cost_at, start, (2, 1), gain=0.5, min_contrast=1e-3)
+    result = propagate(cost_at, start, ((0, 2), (0, -2), (0, 1), (0, -1)), gain=0.5, min_contrast=1e-3)
     assert np.array_equal(result[:, 30:33], truth[:, 30:33])
     assert result[5, 45] == pytest.approx(0.26) and np.array_equal(result[:, :30], truth[:, :30])
 
@@ -215,10 +217,10 @@ def test_propagation_moves_an_occluders_depth_back_onto_its_side_of_the_edge():
 def test_propagation_cuts_the_wrong_depths_beside_occluding_edges(rig, bank, estimator, kind):
     group = first_group(rig, kind)
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(propagate_px=()))
+    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), NO_PROPAGATION)
     share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, estimator)]
-    assert share_off[1] <= 0.9 * share_off[0], share_off  # measured 5.0 -> 3.8 % (near), 9.3 -> 7.7 % (poles)
+    assert share_off[1] <= 0.9 * share_off[0], share_off  # measured 5.0 -> 4.0 % (near), 9.3 -> 7.6 % (poles)
 
 
 def test_depth_search_takes_a_clear_better_minimum_only():
@@ -370,6 +372,7 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
                                              ({'refine_median': 7}, 'refine_median'),
                                              ({'search_depths': 1}, 'search_depths'),
                                              ({'propagate_px': (4.0, 0.0)}, 'propagate_px'),
+                                             ({'propagate_vertical_px': (-1.0,)}, 'propagate_vertical_px'),
                                              ({'propagate_gain': 1.5}, 'propagate_gain')])
 def test_depth_params_refuse_nonsense_naming_the_setting(settings, named):
     with pytest.raises(ValueError, match=named):

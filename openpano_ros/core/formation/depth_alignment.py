@@ -353,7 +353,7 @@ class DepthEstimator:
             costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
                               for k in range(p.search_depths)])
             start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
-        if p.propagate_px:
+        if p.propagate_px or p.propagate_vertical_px:
             start = self._propagated(greys, cameras, ob, cost, start)
         valid, samplers = np.ones(start.shape, bool), []
         near, further = self._maps(cameras, ob, start), self._maps(cameras, ob, start * (1 + REFINE_DELTA))
@@ -380,8 +380,11 @@ class DepthEstimator:
             return self._map_cost(greys, cost, [_reprojected(self.rig.cameras[c], m, changed, points)
                                                 for c, m in zip(cameras, maps)])
 
-        return propagate(cost_at, start, [max(1, round(self._flow_px(r))) for r in p.propagate_px],
-                         p.propagate_gain, p.refine_min_contrast)
+        reach = {r: max(1, round(self._flow_px(r))) for r in p.propagate_px + p.propagate_vertical_px}
+        shifts = sorted([(0, reach[r]) for r in p.propagate_px] + [(reach[r], 0) for r in p.propagate_vertical_px],
+                        key=lambda shift: -max(shift))  # the farthest first
+        shifts = [d for dy, dx in shifts for d in ((dy, dx), (-dy, -dx))]
+        return propagate(cost_at, start, shifts, p.propagate_gain, p.refine_min_contrast)
 
     def _maps(self, cameras: Sequence[int], ob: _OutputBand, inverse_depth: np.ndarray) -> list:
         """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""

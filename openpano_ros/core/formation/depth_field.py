@@ -68,8 +68,9 @@ class DepthParams:
     search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
     search_gain: float = 0.5  # ... whose least cost replaces the estimate where below this fraction of its cost
     search_distinct: float = 0.5  # ... and below this fraction of the median cost over the search
-    propagate_px: tuple[float, ...] = (8.0, 4.0, 2.0)  # then each pixel tries the depths of the pixels this far left,
-    # right, above and below, in turn (none: no propagation)...
+    propagate_px: tuple[float, ...] = (8.0, 4.0, 2.0)  # then each pixel tries the depths of the pixels this far left
+    # and right, in turn (none: no propagation)...
+    propagate_vertical_px: tuple[float, ...] = (4.0,)  # ... and this far above and below...
     propagate_gain: float = 0.9  # ... and takes one whose cost is below this fraction of its own
     side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
@@ -89,9 +90,9 @@ class DepthParams:
         if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0 or self.refine_median not in (0, 3, 5):
             raise ValueError(f'refine_steps must be >= 0, refine_span in (0, 1) and refine_median 0, 3 or 5, got '
                              f'{self.refine_steps}, {self.refine_span}, {self.refine_median}')
-        if any(r <= 0 for r in self.propagate_px) or not 0.0 < self.propagate_gain <= 1.0:
-            raise ValueError(f'propagate_px must be > 0 and propagate_gain in (0, 1], got {self.propagate_px}, '
-                             f'{self.propagate_gain}')
+        if any(r <= 0 for r in self.propagate_px + self.propagate_vertical_px) or not 0.0 < self.propagate_gain <= 1.0:
+            raise ValueError(f'propagate_px and propagate_vertical_px must be > 0 and propagate_gain in (0, 1], got '
+                             f'{self.propagate_px}, {self.propagate_vertical_px}, {self.propagate_gain}')
         if self.flow_preset not in FLOW_PRESETS:
             raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
 
@@ -204,20 +205,19 @@ def depth_search(costs: np.ndarray, depths: np.ndarray, s0: np.ndarray, cost0: n
     return np.where(taken, depths[best], s0).astype(np.float32), taken
 
 
-def propagate(cost_at: Callable[[np.ndarray], np.ndarray], s: np.ndarray, reaches, gain: float,
+def propagate(cost_at: Callable[[np.ndarray], np.ndarray], s: np.ndarray, shifts, gain: float,
               min_contrast: float) -> np.ndarray:
-    """Each pixel's inverse depth replaced by a neighbour's (`reaches` px left, right, above, below,
-    in turn) where the photometric cost `cost_at(map)` of the shifted map is below `gain` x its own
-    (and lower by at least `min_contrast`): a depth right on one side of an occluding edge spreads
-    to the pixels of that side that were wrong."""
+    """Each pixel's inverse depth replaced by a neighbour's (the pixel `shifts` (dy, dx) away, in turn)
+    where the photometric cost `cost_at(map)` of the shifted map is below `gain` x its own (and lower
+    by at least `min_contrast`): a depth right on one side of an occluding edge spreads to the
+    pixels of that side that were wrong."""
     current = cost_at(s)
-    for reach in reaches:
-        for dy, dx in ((0, reach), (0, -reach), (reach, 0), (-reach, 0)):
-            candidate = shifted(s, dy, dx)
-            cost = cost_at(candidate)
-            better = (cost < gain * current) & (cost + min_contrast < current)
-            s = np.where(better, candidate, s)
-            current = np.where(better, cost, current)
+    for dy, dx in shifts:
+        candidate = shifted(s, dy, dx)
+        cost = cost_at(candidate)
+        better = (cost < gain * current) & (cost + min_contrast < current)
+        s = np.where(better, candidate, s)
+        current = np.where(better, cost, current)
     return s
 
 
