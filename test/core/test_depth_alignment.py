@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation import depth_alignment
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
                                                          depth_range)
 from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, DepthParams, PhotometricCost, depth_search,
@@ -306,12 +307,22 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
 
 
-def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank):
-    group = first_group(rig, 'indoor')
+def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, monkeypatch):
+    """A fresh estimator builds its geometry (~2 s at 1280x640) in its first job: a clock that the
+    geometry advances by 100 s must not show in the job's CPU figure."""
+    clock = [0.0]
+    monkeypatch.setattr(depth_alignment.time, 'thread_time', lambda: clock[0])
     fresh = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
-    job = DepthJob(DepthFormation(bank).estimator, fresh, 0, tuple(group.images))
-    first, second = job().cpu_s, job().cpu_s
-    assert first < 1.5 * second + 0.05, (first, second)  # the geometry alone costs several estimates
+    build = fresh.output_band
+
+    def timed_build(overlap):
+        clock[0] += 100.0 * (overlap.index not in fresh._output_bands)
+        return build(overlap)
+
+    monkeypatch.setattr(fresh, 'output_band', timed_build)
+    group = first_group(rig, 'indoor')
+    result = DepthJob(DepthFormation(bank).estimator, fresh, 0, tuple(group.images))()
+    assert clock[0] == 100.0 * len(bank.overlaps) and result.cpu_s == 0.0
 
 
 def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(bank):
