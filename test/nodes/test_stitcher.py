@@ -3,6 +3,7 @@ a silenced camera (degraded output, diagnostics, recovery), bad input, runtime m
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -303,18 +304,30 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
     assert ('calibration resolution' in errors[0]) if fault == 'size' else ('16UC1' in errors[0])
 
 
-def test_runtime_method_change_is_validated(small):
+@contextmanager
+def _fed_stitcher(small, rate_hz=20.0, **params):
+    """A started stitcher (`params` over the small rig's) fed by FakeCameras once it subscribes:
+    yields the graph, the stitcher, the cameras and what the probe received."""
     graph = Graph()
     cams = None
     try:
         _, got = _probe(graph)
-        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], method='fixed_feather', diagnostics_period_s=0.25) | SMALL_ERP)))
-        cams = FakeCameras(graph, small)
+        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(
+            dict(calib=small['calib'], **params) | SMALL_ERP)))
+        cams = FakeCameras(graph, small, rate_hz)
         graph.start()
         # generous deadlines (conditions, not sleeps): a busy machine only makes this slower
         assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
         cams.start()
+        yield graph, stitcher, cams, got
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+
+
+def test_runtime_method_change_is_validated(small):
+    with _fed_stitcher(small, method='fixed_feather', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         assert graph.wait_for(lambda: len(got['erp']) >= 3, 30)
         result = stitcher.set_parameters([Parameter('method', value='no_such_method')])[0]
         assert not result.successful and 'fixed_feather' in result.reason
@@ -326,34 +339,15 @@ def test_runtime_method_change_is_validated(small):
         assert _wait_diag(graph, got, lambda d: d['method'] == target, 30)
         count = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)  # renders on with the new method
-        cams.stop()
-    finally:
-        if cams is not None:
-            cams.stop()
-        graph.close()
 
 
 def test_diagnostics_count_the_accepted_depth_updates_per_overlap(small):
-    graph = Graph()
-    cams = None
-    try:
-        _, got = _probe(graph)
-        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], method='depth', diagnostics_period_s=0.25) | SMALL_ERP)))
-        cams = FakeCameras(graph, small)
-        graph.start()
-        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
-        cams.start()
+    with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         keys = [f'depth_updates_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
         assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
         published = diag_values(got['diag'][-1])
         counted = stitcher.routing.formation.depth_updates
         assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
-        cams.stop()
-    finally:
-        if cams is not None:
-            cams.stop()
-        graph.close()
 
 
 def test_sectors_compressed_output_and_latched_coverage(small, bank):
@@ -404,17 +398,8 @@ def test_diagnostics_levels_follow_the_output(small):
     """OK while rendering keeps up; ERROR once input arrives but nothing is output for
     error_no_output_s (a render that hangs); WARN while a slow render makes the queue drop groups;
     the status is named after the node and carries the camchain as hardware_id."""
-    graph = Graph()
-    cams = None
-    try:
-        _, got = _probe(graph)
-        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
-            job_runner='thread') | SMALL_ERP)))
-        cams = FakeCameras(graph, small, rate_hz=10.0)
-        graph.start()
-        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
-        cams.start()
+    with _fed_stitcher(small, rate_hz=10.0, method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
+                       job_runner='thread') as (graph, stitcher, _, got):
         assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 30)
         d = diag_values(got['diag'][-1])
         assert d['_name'] == '/stitcher: ERP output' and got['diag'][-1].status[0].hardware_id == 'camchain_small.yaml'
@@ -428,7 +413,3 @@ def test_diagnostics_levels_follow_the_output(small):
         assert _wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)
         formation.render = render
         assert _wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 5, 30)
-    finally:
-        if cams is not None:
-            cams.stop()
-        graph.close()
