@@ -346,18 +346,20 @@ class DepthEstimator:
         cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
                                round(self._flow_px(p.refine_shift_px)))
         start = depth.inverse_depth
+        maps = self._maps(cameras, ob, start)  # kept with `start`: only the pixels a step moves are projected again
         if p.search_depths:
-            maps = self._maps(cameras, ob, start)
             weight = (maps[0][2] & maps[1][2]).astype(np.float32)
             cost0 = cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
             costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
                               for k in range(p.search_depths)])
-            start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
+            searched, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
+            start, maps = searched, self._moved(cameras, ob, maps, start, searched)
         if p.propagate_px or p.propagate_vertical_px:
-            start = self._propagated(greys, cameras, ob, cost, start)
+            propagated = self._propagated(greys, cameras, ob, cost, start, maps)
+            start, maps = propagated, self._moved(cameras, ob, maps, start, propagated)
         valid, samplers = np.ones(start.shape, bool), []
-        near, further = self._maps(cameras, ob, start), self._maps(cameras, ob, start * (1 + REFINE_DELTA))
-        for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, near, further):
+        further = self._maps(cameras, ob, start * (1 + REFINE_DELTA))
+        for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, maps, further):
             valid &= ok0 & ok1
             samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
 
@@ -370,21 +372,28 @@ class DepthEstimator:
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
 
     def _propagated(self, greys: Sequence[np.ndarray], cameras: Sequence[int], ob: _OutputBand,
-                    cost: PhotometricCost, start: np.ndarray) -> np.ndarray:
-        """`start` after `propagate`; a candidate map is projected again only where it differs from `start`."""
-        p, maps = self.params, self._maps(cameras, ob, start)
+                    cost: PhotometricCost, start: np.ndarray, maps: list) -> np.ndarray:
+        """`start` (projected as `maps`) after `propagate`, the farthest reach first; a candidate map
+        is projected again only where it differs from `start` by more than PROPAGATE_CHANGE."""
+        p = self.params
 
         def cost_at(candidate: np.ndarray) -> np.ndarray:
             changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
-            points = ob.coarse_rays[changed] / candidate[changed][:, None]
-            return self._map_cost(greys, cost, [_reprojected(self.rig.cameras[c], m, changed, points)
-                                                for c, m in zip(cameras, maps)])
+            return self._map_cost(greys, cost, self._moved(cameras, ob, maps, start, candidate, changed))
 
-        reach = {r: max(1, round(self._flow_px(r))) for r in p.propagate_px + p.propagate_vertical_px}
-        shifts = sorted([(0, reach[r]) for r in p.propagate_px] + [(reach[r], 0) for r in p.propagate_vertical_px],
-                        key=lambda shift: -max(shift))  # the farthest first
-        shifts = [d for dy, dx in shifts for d in ((dy, dx), (-dy, -dx))]
+        shifts = []
+        for r in sorted(set(p.propagate_px + p.propagate_vertical_px), reverse=True):
+            k = max(1, round(self._flow_px(r)))
+            shifts += [(0, k), (0, -k)] * (r in p.propagate_px) + [(k, 0), (-k, 0)] * (r in p.propagate_vertical_px)
         return propagate(cost_at, start, shifts, p.propagate_gain, p.refine_min_contrast)
+
+    def _moved(self, cameras: Sequence[int], ob: _OutputBand, maps: list, before: np.ndarray, after: np.ndarray,
+               where: np.ndarray | None = None) -> list:
+        """`maps` of the inverse depths `before` as maps of `after`: the pixels `where` (default: where
+        they differ) projected again."""
+        where = after != before if where is None else where
+        points = ob.coarse_rays[where] / after[where][:, None]
+        return [_reprojected(self.rig.cameras[c], m, where, points) for c, m in zip(cameras, maps)]
 
     def _maps(self, cameras: Sequence[int], ob: _OutputBand, inverse_depth: np.ndarray) -> list:
         """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""
