@@ -24,6 +24,7 @@ import nav_synthetic as syn  # noqa: E402
 import replay_bags as rb  # noqa: E402
 
 from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.cli.replay.single import StopSignals  # noqa: E402
 from openpano_ros.ros import bag_io  # noqa: E402
 from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
 
@@ -166,7 +167,7 @@ def test_second_signal_does_not_tear_the_bag(rig, tmp_path, storage, signum, who
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err
-    assert 'closing the outputs first' in err and 'cli/replay' not in err and 'bag_writer' not in err
+    assert 'cli/replay' not in err and 'bag_writer' not in err  # (the second may come after the closing)
     if not whole_group:  # (the group's SIGINT also reaches the job process, whose traceback is its own)
         assert 'Traceback' not in err
     written = rosbags_stamps(out)['/pano/erp']
@@ -174,6 +175,25 @@ def test_second_signal_does_not_tear_the_bag(rig, tmp_path, storage, signum, who
     if storage == 'mcap':
         assert mcap_stamps(storage_file(out))['/pano/erp'] == written
     assert json.loads(stats.read_text())['groups']['written'] == len(written)
+
+
+def test_later_signals_are_answered_not_raised(capfd):
+    """In-process, without the race of the test above: the first signal sets the stop, later ones
+    are counted and answered with one line each, and restore() puts the previous handlers back."""
+    previous = signal.getsignal(signal.SIGTERM)
+    stop = StopSignals()
+    stop.install()
+    try:
+        for _ in range(3):
+            os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        while stop.repeated < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        stop.restore()
+    assert stop.event.is_set() and stop.signal == signal.SIGTERM and stop.repeated == 2
+    assert capfd.readouterr().err.count('closing the outputs first') == 2
+    assert signal.getsignal(signal.SIGTERM) is previous
 
 
 # ---------------------------------------------------------------- torn, unclosed and corrupt bags
