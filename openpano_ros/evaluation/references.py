@@ -58,6 +58,9 @@ class TrueDepthFormation(DepthFormation):
     def radius_job(self, group: Group):
         return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
 
+    def depth_job(self, group: Group):
+        return None
+
 
 @dataclass(frozen=True)
 class TrueDepthJob(DepthJob):
@@ -66,9 +69,9 @@ class TrueDepthJob(DepthJob):
     truth: np.ndarray | None = None
 
     def __call__(self) -> DepthResult:
-        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
-        depths, patches = self.depth.settled(true_measurements(self.depth, self.truth), self.accepted)
-        return DepthResult(self.source_index, radius, depths, patches)
+        measured = true_measurements(self.depth, self.truth)
+        depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted)
+        return DepthResult(self.source_index, depths, patches)
 
 
 class CadenceTrueDepthFormation(DepthFormation):
@@ -82,9 +85,6 @@ class CadenceTrueDepthFormation(DepthFormation):
         """The true ERP depth (H, W) of the next group."""
         self._truth = true_inverse_depth(depth, self.depth.depth_range)
 
-    def radius_job(self, group: Group):
-        job = super().radius_job(group)
-        if not isinstance(job, DepthJob):
-            return job
-        return TrueDepthJob(job.estimator, job.depth, job.source_index, job.images, job.current, job.accepted,
-                            self._truth)
+    def depth_job(self, group: Group):
+        job = super().depth_job(group)
+        return None if job is None else TrueDepthJob(**vars(job), truth=self._truth)

@@ -280,9 +280,9 @@ def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, b
     noise = [band_change(a, b, bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]
     # the depth maps add at most 15 % to the frame-to-frame change that the sensor noise alone makes
     assert np.mean(flicker) <= 1.15 * np.mean(noise), (flicker, noise)
-    # every overlap: the first group's (taken at once) and one per later group but the last (its job
-    # is accepted at the next group)
-    assert depth.depth_updates == {o.index: 7 for o in bank.overlaps}
+    # every overlap the first group's (taken at once), then one overlap a group in turn, from group 1
+    # to 6 (group 7's job is accepted at the next group)
+    assert depth.depth_updates == {0: 3, 1: 3, 2: 2, 3: 2}
     assert depth.fast_updates == {o.index: 1 for o in bank.overlaps}
     assert depth.state()['depth_updates'] == depth.depth_updates
 
@@ -290,8 +290,8 @@ def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, b
 def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates(rig, bank):
     group = first_group(rig, 'indoor')
     formation = DepthFormation(bank)
-    job = formation.radius_job(Group(0, group.images, index=0))
-    assert isinstance(job, DepthJob) and job.portable
+    job = formation.depth_job(Group(0, group.images, index=0))
+    assert isinstance(job, DepthJob) and job.portable and job.overlaps == (0, 1, 2, 3)  # none estimated yet: all
     result = pickle.loads(pickle.dumps(job))()  # what a job process runs
     assert isinstance(result, DepthResult) and result.source_index == 0
     assert set(result.depths) == {o.index for o in bank.overlaps}
@@ -301,10 +301,25 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     # a camera at the body origin sees each ERP ray the same way at any depth: only the others change
     moved = [np.linalg.norm(c.center_body) > 1e-9 for c in rig.cameras]
     assert [not np.array_equal(b, layer.map1) for b, layer in zip(before, formation.layers)] == moved
-    # the next turns within depth_every groups are radius-only jobs
-    assert not isinstance(formation.radius_job(Group(0, group.images, index=2)), DepthJob)
-    assert isinstance(formation.radius_job(Group(0, group.images, index=5)), DepthJob)
+    assert formation.depth_updates == {o.index: 1 for o in bank.overlaps}
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
+
+
+def test_depth_jobs_take_one_overlap_in_turn_and_radius_jobs_wait_for_a_round(bank):
+    formation = DepthFormation(bank, FormationParams(depth=DepthParams(depth_every=3)))
+    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
+    jobs = {}
+    for k in range(10):
+        if (job := formation.depth_job(Group(0, images, index=k))) is not None:
+            jobs[k] = job.overlaps
+    # all at first, then the one estimated longest ago once 3 groups have passed (4 overlaps: 4 apart)
+    assert jobs == {0: (0, 1, 2, 3), 3: (0,), 4: (1,), 5: (2,), 6: (3,), 7: (0,), 8: (1,), 9: (2,)}
+    radius_turns = []
+    for k in range(10, 19):
+        if formation.radius_job(Group(0, images, index=k)) is not None:
+            radius_turns.append(k)
+        formation.depth_job(Group(0, images, index=k))
+    assert radius_turns == [10, 14, 18]  # each once every overlap has had a depth job since the last
 
 
 def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, monkeypatch):
@@ -321,7 +336,7 @@ def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, 
 
     monkeypatch.setattr(fresh, 'output_band', timed_build)
     group = first_group(rig, 'indoor')
-    result = DepthJob(DepthFormation(bank).estimator, fresh, 0, tuple(group.images))()
+    result = DepthJob(fresh, 0, tuple(group.images), tuple(o.index for o in bank.overlaps))()
     assert clock[0] == 100.0 * len(bank.overlaps) and result.cpu_s == 0.0
 
 
@@ -333,7 +348,7 @@ def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuil
     assert rebuilt is not formation.depth and not rebuilt._output_bands
     warm_up()
     assert set(rebuilt._output_bands) == {o.index for o in bank.overlaps}
-    job = formation.radius_job(Group(0, [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]))
+    job = formation.depth_job(Group(0, [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]))
     assert pickle.loads(pickle.dumps(job)).depth is rebuilt  # the first estimate finds the tables built
 
 
@@ -348,8 +363,8 @@ def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_
         assert formation.depth.params.depth_every == 3 and formation.depth.flow_grid.width == 320
         assert formation.depth.params.refine_steps == 0
         images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
-        depth_turns = [k for k in range(10) if isinstance(formation.radius_job(Group(0, images, index=k)), DepthJob)]
-        assert depth_turns == [0, 3, 6, 9]
+        depth_turns = [k for k in range(10) if formation.depth_job(Group(0, images, index=k)) is not None]
+        assert depth_turns == [0, 3, 4, 5, 6, 7, 8, 9]
         assert pipeline.make_formation('depth').depth_params == formation.depth_params  # runtime method change
     finally:
         pipeline.close()

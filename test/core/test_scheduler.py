@@ -36,6 +36,13 @@ class ScriptedFormation:
         self.events.append(('submit exposure', group.index))
         return lambda: ('exposure', group.index)
 
+    def depth_job(self, group):
+        """Due on the groups in `depth_due` (none by default)."""
+        if group.index not in getattr(self, 'depth_due', ()):
+            return None
+        self.events.append(('submit depth', group.index))
+        return lambda: ('depth', group.index)
+
     def accept(self, result, group_index):
         self.events.append(('accept', result, group_index))
         self.state = f'{result[0]}@{result[1]}'
@@ -88,6 +95,24 @@ def test_schedule_of_jobs_and_acceptance():
     finally:
         stitcher.close()
     assert not any(t.name.startswith('openpano-state') for t in threading.enumerate())
+
+
+def test_depth_jobs_are_asked_for_on_every_group_and_counted_by_kind():
+    formation = ScriptedFormation()
+    formation.depth_due = {0, 3, 4, 7}
+    stitcher = ScheduledStitcher(formation, radius_every=100, exposure_every=100)
+    try:
+        stitcher.process(group(0))
+        assert ('accept', ('depth', 0), 0) in formation.events  # initialized with the others
+        for k in range(1, 9):
+            stitcher.process(group(k))
+            stitcher.wait_for_jobs()
+        assert [e[1] for e in formation.events if e[0] == 'submit depth'] == [0, 3, 4, 7]
+        assert [(e[1][1], e[2]) for e in formation.events if e[0] == 'accept' and e[1][0] == 'depth'] == [
+            (0, 0), (3, 4), (4, 5), (7, 8)]
+        assert stitcher.counters.accepted_by_kind == {'exposure': 1, 'radius': 1, 'depth': 4}
+    finally:
+        stitcher.close()
 
 
 def test_failed_job_keeps_state_and_is_counted():

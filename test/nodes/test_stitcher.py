@@ -341,13 +341,16 @@ def test_runtime_method_change_is_validated(small):
         assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)  # renders on with the new method
 
 
-def test_diagnostics_count_the_accepted_depth_updates_per_overlap(small):
+def test_diagnostics_count_the_accepted_depth_updates_per_overlap_and_jobs_per_kind(small):
     with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         keys = [f'depth_updates_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
         assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
         published = diag_values(got['diag'][-1])
         counted = stitcher.routing.formation.depth_updates
         assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
+        # one overlap a job after the first: at least the 4 + 1 depth jobs that made 2 updates each
+        accepted = {kind: int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius', 'depth')}
+        assert accepted['depth'] >= 5 and accepted['exposure'] >= 1, accepted
 
 
 def test_sectors_compressed_output_and_latched_coverage(small, bank):

@@ -111,6 +111,9 @@ class RoutingFormation:
     def exposure_job(self, group):
         return self._job(self.formation.exposure_job, group)
 
+    def depth_job(self, group):
+        return self._job(self.formation.depth_job, group)
+
     def warm_up_job(self):
         return self.formation.warm_up_job()
 

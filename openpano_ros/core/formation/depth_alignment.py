@@ -33,8 +33,8 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
 
 The render side accepts the result tagged with its source group (`DepthFormation.accept`) and
 pastes the composed band tables into the layers; seams and two-band fusion then run on them.
-Depth runs inside the radius job (radius candidates stay the fallback and the mesh is off),
-on the first radius turn at least `depth_every` groups after the last estimate.
+A depth job of its own estimates one overlap at a time, each at least `depth_every` groups after
+its last (radius candidates stay the fallback and the mesh is off).
 
 Longer than most modules (~590 lines): the estimate (steps 1-5), its state job and the formation
 that accepts it are one method; the numeric helpers are in core.formation.depth_field.
@@ -54,8 +54,7 @@ from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, De
                                                     epipolar_texture, normalized_grey, occlusion_fill,
                                                     project_body_points, propagate, row_profile, sweep_refine,
                                                     triangulate, unit, weighted_guided_filter)
-from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, RadiusResult,
-                                                    SeamFormation, StateEstimator, StateJob, kept, record_job)
+from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, SeamFormation, kept)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
@@ -199,13 +198,12 @@ class BandPatch:
 
 @dataclass(frozen=True, eq=False)
 class DepthResult:
-    """A depth job's output: the radius candidates, the smoothed maps and the composed bands."""
+    """A depth job's output: the smoothed maps and the composed bands of its overlaps."""
 
     source_index: int
-    radius: RadiusResult
     depths: dict[int, OverlapDepth]
     patches: dict[tuple[int, int], BandPatch]  # (overlap, camera) -> composed band
-    cpu_s: float = float('nan')  # CPU seconds of the depth part of the job
+    cpu_s: float = float('nan')  # CPU seconds of the estimate
 
 
 class DepthEstimator:
@@ -523,12 +521,15 @@ class DepthEstimator:
         map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         return BandPatch(ob.columns, map1, map2, valid)
 
-    def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float],
-                 accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
-        """Smoothed depth of every overlap and the composed band of both its cameras."""
-        views = GreyViews(images)
+    def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float], accepted: dict[int, np.ndarray],
+                 overlaps: Iterable[int] | None = None
+                 ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Smoothed depth of the `overlaps` (indices; default all) and the composed band of both
+        cameras of each."""
+        views, wanted = GreyViews(images), None if overlaps is None else set(overlaps)
         measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
-                    if images[o.left] is not None and images[o.right] is not None}
+                    if (wanted is None or o.index in wanted) and images[o.left] is not None
+                    and images[o.right] is not None}
         return self.settled(measured, accepted)
 
     def settled(self, measured: dict[int, OverlapDepth],
@@ -556,21 +557,20 @@ def rebuilt_depth_estimator(rig: Rig, grid: ErpGrid, overlaps, depth_range, para
 
 @dataclass(frozen=True)
 class DepthJob(PortableJob):
-    """Radius candidates and band depth from one group, runnable in a job process."""
+    """Band depth of some overlaps from one group, runnable in a job process."""
 
-    estimator: StateEstimator
     depth: DepthEstimator
     source_index: int
     images: tuple[np.ndarray, ...]
-    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap
+    overlaps: tuple[int, ...]
+    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (the fallback)
     accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
 
     def __call__(self) -> DepthResult:
-        radius = StateJob(self.estimator, 'radius', self.source_index, self.images, self.current)()
         self.depth.prepare()  # the geometry, built once (~2 s at 1280x640), is not the estimate's cost
         start = time.thread_time()
-        depths, patches = self.depth.estimate(self.images, self.current, self.accepted)
-        return DepthResult(self.source_index, radius, depths, patches, time.thread_time() - start)
+        depths, patches = self.depth.estimate(self.images, self.current, self.accepted, self.overlaps)
+        return DepthResult(self.source_index, depths, patches, time.thread_time() - start)
 
 
 @dataclass(frozen=True)
@@ -589,7 +589,13 @@ def depth_range(bank: ProjectionBank) -> tuple[float, float]:
 
 
 class DepthFormation(SeamFormation):
-    """`ours` with per-pixel depth in every overlap band (the gated mesh is replaced by it)."""
+    """`ours` with per-pixel depth in every overlap band (the gated mesh is replaced by it).
+
+    A depth job estimates one overlap: the one estimated longest ago, once `depth_every` groups
+    have passed since (every overlap at once while none has an estimate yet), so exposure and
+    radius jobs, which share the one worker, wait for one overlap's estimate, not four. A radius
+    job (the fallback inside the estimate) waits until every overlap has had a depth job since the
+    last one."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
         super().__init__(bank, params, MethodSpec('per_overlap', adaptive_seams=True))
@@ -599,7 +605,8 @@ class DepthFormation(SeamFormation):
         self._patches: dict[tuple[int, int], BandPatch] = {}
         self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
         self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
-        self._last_depth_group: int | None = None
+        self._estimated_at: dict[int, int] = {}  # overlap -> source group of its last depth job
+        self._since_radius: set[int] = {o.index for o in bank.overlaps}  # overlaps given a depth job since
 
     def state(self) -> dict:
         return {**super().state(), 'depth_updates': dict(self.depth_updates)}
@@ -608,30 +615,36 @@ class DepthFormation(SeamFormation):
         return DepthWarmUp(self.estimator, self.depth)
 
     def radius_job(self, group: Group):
-        due = self._last_depth_group is None or group.index - self._last_depth_group >= self.depth_params.depth_every
-        if not due:
-            return super().radius_job(group)
-        self._last_depth_group = group.index
-        return DepthJob(self.estimator, self.depth, group.index, tuple(group.images), self.radii,
+        if len(self._since_radius) < len(self.bank.overlaps):
+            return None
+        self._since_radius = set()
+        return super().radius_job(group)
+
+    def depth_job(self, group: Group) -> DepthJob | None:
+        overlaps = tuple(o.index for o in self.bank.overlaps if o.index not in self._estimated_at)
+        if not overlaps:
+            oldest = min(self._estimated_at, key=self._estimated_at.get)
+            if group.index - self._estimated_at[oldest] < self.depth_params.depth_every:
+                return None
+            overlaps = (oldest,)
+        for p in overlaps:
+            self._estimated_at[p] = group.index
+        self._since_radius.update(overlaps)
+        return DepthJob(self.depth, group.index, tuple(group.images), overlaps, self.radii,
                         {p: d.inverse_depth for p, d in self.depths.items()})
 
     def accept(self, result, group_index: int) -> None:
-        super().accept(result, group_index)
-        if isinstance(result, DepthResult):
-            record_job(self.stage_times, result.radius)
-            self.stage_times.job('depth', result.cpu_s)
-
-    def _accept(self, result, group_index: int) -> None:
         if not isinstance(result, DepthResult):
-            super()._accept(result, group_index)
+            super().accept(result, group_index)
             return
-        for p, depth in result.depths.items():
-            self.depths[p] = depth
-            self.depth_updates[p] += 1
-            self.fast_updates[p] += depth.fast
-        self._patches.update(result.patches)
-        self._dirty |= {camera for _, camera in result.patches}
-        super()._accept(result.radius, group_index)  # builds these layers and those whose radius changed
+        with self.stage_times.stage('accept'):
+            for p, depth in result.depths.items():
+                self.depths[p] = depth
+                self.depth_updates[p] += 1
+                self.fast_updates[p] += depth.fast
+            self._patches.update(result.patches)
+            self._recompose({camera for _, camera in result.patches})
+        self.stage_times.job('depth', result.cpu_s)
 
     def _snapshot(self) -> dict:
         return {**super()._snapshot(), 'patches': dict(self._patches)}

@@ -263,6 +263,9 @@ class FeatherFormation:
     def exposure_job(self, group: Group):
         return self.exposure.job(group)
 
+    def depth_job(self, group: Group):
+        return None
+
     def warm_up_job(self) -> EstimatorWarmUp:
         return EstimatorWarmUp(self.exposure.estimator)
 
@@ -382,6 +385,9 @@ class SeamFormation:
 
     def exposure_job(self, group: Group):
         return self.exposure.job(group)
+
+    def depth_job(self, group: Group):
+        return None
 
     def warm_up_job(self) -> EstimatorWarmUp:
         return EstimatorWarmUp(self.estimator)

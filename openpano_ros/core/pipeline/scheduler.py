@@ -2,7 +2,9 @@
 
 Events are separate: a group is taken from the queue and gets the next processed-group index;
 every `radius_every` groups a state job is submitted to the worker thread if none is running;
-every `exposure_every` groups an exposure job likewise; a finished job's candidates carry
+every `exposure_every` groups an exposure job likewise, and on every group a depth job where the
+formation has one due (method `depth`: one overlap a job, so the other jobs wait for one overlap's
+estimate, not four, in the one worker); a finished job's candidates carry
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
 accepted state. The first group is initialized synchronously (`inline_first_estimate`, the
@@ -23,7 +25,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,6 +35,7 @@ from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
+JOB_KINDS = ('exposure', 'radius', 'depth')
 
 
 @dataclass
@@ -67,6 +70,9 @@ class Formation(Protocol):
 
     def exposure_job(self, group: Group) -> Callable[[], Any] | None: ...
 
+    def depth_job(self, group: Group) -> Callable[[], Any] | None:
+        """A band-depth job reading `group` where one is due (asked on every group), or None."""
+
     def warm_up_job(self) -> Callable[[], Any] | None:
         """A job that readies the job process (estimator built, kernels compiled), or None."""
 
@@ -87,6 +93,7 @@ class Counters:
     jobs_submitted: int = 0
     jobs_accepted: int = 0
     jobs_failed: int = 0
+    accepted_by_kind: dict[str, int] = field(default_factory=lambda: dict.fromkeys(JOB_KINDS, 0))
 
     @property
     def drop_rate(self) -> float:
@@ -185,6 +192,7 @@ class ScheduledStitcher:
                 self._maybe_submit('radius', self.formation.radius_job, group)
             if group.index % self.exposure_every == 0:
                 self._maybe_submit('exposure', self.formation.exposure_job, group)
+            self._maybe_submit('depth', self.formation.depth_job, group)
         if self._process is not None:
             self._process.pause()  # the job continues between renders
         try:
@@ -201,8 +209,9 @@ class ScheduledStitcher:
 
     def _initialize(self, group: Group) -> None:
         """Run the first group's jobs inline and accept their results before rendering it."""
-        jobs = (('exposure', self.formation.exposure_job(group)), ('radius', self.formation.radius_job(group)))
-        for kind, job in jobs:
+        f = self.formation
+        for kind, job in (('exposure', f.exposure_job(group)), ('radius', f.radius_job(group)),
+                          ('depth', f.depth_job(group))):
             if job is None:
                 continue
             done: Future = Future()
@@ -243,6 +252,7 @@ class ScheduledStitcher:
                 continue
             self.formation.accept(result, index)
             self.counters.jobs_accepted += 1
+            self.counters.accepted_by_kind[kind] += 1
 
     @property
     def job_restarts(self) -> int:

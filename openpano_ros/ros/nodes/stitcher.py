@@ -414,6 +414,7 @@ class Stitcher(Node):
             'stamp_jumps_followed': s.reanchored,
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
+            **{f'jobs_accepted_{kind}': n for kind, n in c.accepted_by_kind.items()},
             'job_restarts': self.scheduler.job_restarts,
             'memory_releases': self.memory_releases,
             # per render stage (core.formation.stage_times) 'median/p95' ms, and the render budget's counters
