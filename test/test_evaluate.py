@@ -49,7 +49,7 @@ def test_depth_keeps_its_gain_over_ours_under_field_photometry():
 
 
 def test_true_depth_at_the_pipelines_cadence_shows_what_the_moving_rig_leaves_to_a_perfect_estimator():
-    """Indoor drifts 1 cm per group: the true depth, taken on radius turns and accepted later like
+    """Indoor drifts 1 cm per group: the true depth, taken every few groups and accepted later like
     `depth`'s estimates, is several times the reference (measured P90 0.16 against 0.02 px), and
     `depth` is above it (0.22)."""
     results = evaluate(_args('--synthetic', 'indoor', '--groups', '6', '--methods', 'depth', '--no-ablation')).results

@@ -3,8 +3,8 @@
 - `TrueDepthFormation`: every layer's bands projected at each group's own true depth, what the true
   geometry reaches (the `true_depth` row);
 - `CadenceTrueDepthFormation`: `depth` with each estimate replaced by its source group's true depth,
-  what a perfect estimator reaches at the pipeline's cadence, where an estimate is taken on a
-  radius turn and accepted on a later group while the rig moves on (`true_depth_cadence`).
+  what a perfect estimator reaches at the pipeline's cadence, where an overlap's estimate is taken
+  every `depth_every` groups and accepted on a later group while the rig moves on (`true_depth_cadence`).
 
 Both take the group's true depth through `set_true_depth` before the group is processed.
 """

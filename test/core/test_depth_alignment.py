@@ -280,9 +280,9 @@ def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, b
     noise = [band_change(a, b, bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]
     # the depth maps add at most 15 % to the frame-to-frame change that the sensor noise alone makes
     assert np.mean(flicker) <= 1.15 * np.mean(noise), (flicker, noise)
-    # every overlap the first group's (taken at once), then one overlap a group in turn, from group 1
-    # to 6 (group 7's job is accepted at the next group)
-    assert depth.depth_updates == {0: 3, 1: 3, 2: 2, 3: 2}
+    # every overlap: the first group's (taken at once) and one per later group but the last (its job
+    # is accepted at the next group)
+    assert depth.depth_updates == {o.index: 7 for o in bank.overlaps}
     assert depth.fast_updates == {o.index: 1 for o in bank.overlaps}
     assert depth.state()['depth_updates'] == depth.depth_updates
 
@@ -305,21 +305,15 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert formation.render(group.images).shape == (*bank.grid.shape, 3)
 
 
-def test_depth_jobs_take_one_overlap_in_turn_and_radius_jobs_wait_for_a_round(bank):
+def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(bank):
     formation = DepthFormation(bank, FormationParams(depth=DepthParams(depth_every=3)))
     images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
-    jobs = {}
-    for k in range(10):
-        if (job := formation.depth_job(Group(0, images, index=k))) is not None:
-            jobs[k] = job.overlaps
-    # all at first, then the one estimated longest ago once 3 groups have passed (4 overlaps: 4 apart)
-    assert jobs == {0: (0, 1, 2, 3), 3: (0,), 4: (1,), 5: (2,), 6: (3,), 7: (0,), 8: (1,), 9: (2,)}
-    radius_turns = []
-    for k in range(10, 19):
-        if formation.radius_job(Group(0, images, index=k)) is not None:
-            radius_turns.append(k)
-        formation.depth_job(Group(0, images, index=k))
-    assert radius_turns == [10, 14, 18]  # each once every overlap has had a depth job since the last
+    group = Group(0, images, index=0)
+    assert formation.depth_job(group).overlaps == (0, 1, 2, 3)
+    formation._estimated_at[2] = -5  # as if its last estimate had been taken earlier
+    jobs = {k: job.overlaps for k in range(1, 7) if (job := formation.depth_job(Group(0, images, index=k)))}
+    assert jobs == {1: (2,), 3: (0, 1, 3), 4: (2,), 6: (0, 1, 3)}
+    assert formation.radius_job(group) is not None  # radius candidates stay (the estimate's fallback)
 
 
 def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, monkeypatch):
@@ -364,7 +358,7 @@ def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_
         assert formation.depth.params.refine_steps == 0
         images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
         depth_turns = [k for k in range(10) if formation.depth_job(Group(0, images, index=k)) is not None]
-        assert depth_turns == [0, 3, 4, 5, 6, 7, 8, 9]
+        assert depth_turns == [0, 3, 6, 9]
         assert pipeline.make_formation('depth').depth_params == formation.depth_params  # runtime method change
     finally:
         pipeline.close()

@@ -348,9 +348,9 @@ def test_diagnostics_count_the_accepted_depth_updates_per_overlap_and_jobs_per_k
         published = diag_values(got['diag'][-1])
         counted = stitcher.routing.formation.depth_updates
         assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
-        # one overlap a job after the first: at least the 4 + 1 depth jobs that made 2 updates each
+        # the two depth jobs (all overlaps each) that made 2 updates each, and the other kinds
         accepted = {kind: int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius', 'depth')}
-        assert accepted['depth'] >= 5 and accepted['exposure'] >= 1, accepted
+        assert accepted['depth'] >= 2 and accepted['exposure'] >= 1 and accepted['radius'] >= 1, accepted
 
 
 def test_sectors_compressed_output_and_latched_coverage(small, bank):

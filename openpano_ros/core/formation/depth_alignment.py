@@ -33,8 +33,8 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
 
 The render side accepts the result tagged with its source group (`DepthFormation.accept`) and
 pastes the composed band tables into the layers; seams and two-band fusion then run on them.
-A depth job of its own estimates one overlap at a time, each at least `depth_every` groups after
-its last (radius candidates stay the fallback and the mesh is off).
+A depth job of its own (next to the radius and exposure jobs) estimates the overlaps whose last
+estimate is `depth_every` groups old (radius candidates stay the fallback and the mesh is off).
 
 Longer than most modules (~590 lines): the estimate (steps 1-5), its state job and the formation
 that accepts it are one method; the numeric helpers are in core.formation.depth_field.
@@ -591,11 +591,8 @@ def depth_range(bank: ProjectionBank) -> tuple[float, float]:
 class DepthFormation(SeamFormation):
     """`ours` with per-pixel depth in every overlap band (the gated mesh is replaced by it).
 
-    A depth job estimates one overlap: the one estimated longest ago, once `depth_every` groups
-    have passed since (every overlap at once while none has an estimate yet), so exposure and
-    radius jobs, which share the one worker, wait for one overlap's estimate, not four. A radius
-    job (the fallback inside the estimate) waits until every overlap has had a depth job since the
-    last one."""
+    A depth job estimates the overlaps whose last estimate is at least `depth_every` groups old
+    (all of them at first)."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
         super().__init__(bank, params, MethodSpec('per_overlap', adaptive_seams=True))
@@ -606,7 +603,6 @@ class DepthFormation(SeamFormation):
         self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
         self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
         self._estimated_at: dict[int, int] = {}  # overlap -> source group of its last depth job
-        self._since_radius: set[int] = {o.index for o in bank.overlaps}  # overlaps given a depth job since
 
     def state(self) -> dict:
         return {**super().state(), 'depth_updates': dict(self.depth_updates)}
@@ -614,22 +610,12 @@ class DepthFormation(SeamFormation):
     def warm_up_job(self) -> DepthWarmUp:
         return DepthWarmUp(self.estimator, self.depth)
 
-    def radius_job(self, group: Group):
-        if len(self._since_radius) < len(self.bank.overlaps):
-            return None
-        self._since_radius = set()
-        return super().radius_job(group)
-
     def depth_job(self, group: Group) -> DepthJob | None:
-        overlaps = tuple(o.index for o in self.bank.overlaps if o.index not in self._estimated_at)
+        overlaps = tuple(o.index for o in self.bank.overlaps if group.index - self._estimated_at.get(o.index, -10**9)
+                         >= self.depth_params.depth_every)
         if not overlaps:
-            oldest = min(self._estimated_at, key=self._estimated_at.get)
-            if group.index - self._estimated_at[oldest] < self.depth_params.depth_every:
-                return None
-            overlaps = (oldest,)
-        for p in overlaps:
-            self._estimated_at[p] = group.index
-        self._since_radius.update(overlaps)
+            return None
+        self._estimated_at.update(dict.fromkeys(overlaps, group.index))
         return DepthJob(self.depth, group.index, tuple(group.images), overlaps, self.radii,
                         {p: d.inverse_depth for p, d in self.depths.items()})
 

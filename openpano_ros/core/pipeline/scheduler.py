@@ -3,8 +3,7 @@
 Events are separate: a group is taken from the queue and gets the next processed-group index;
 every `radius_every` groups a state job is submitted to the worker thread if none is running;
 every `exposure_every` groups an exposure job likewise, and on every group a depth job where the
-formation has one due (method `depth`: one overlap a job, so the other jobs wait for one overlap's
-estimate, not four, in the one worker); a finished job's candidates carry
+formation has one due (method `depth`); a finished job's candidates carry
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
 accepted state. The first group is initialized synchronously (`inline_first_estimate`, the

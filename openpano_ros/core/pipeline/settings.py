@@ -122,8 +122,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('queue_size', 2, 'input queue of groups (drop-oldest)', low=1, high=100),
     S('radius_every', 5, 'radius/seam state job every N processed groups', low=1, high=100000),
     S('exposure_every', 10, 'exposure job every N processed groups', low=1, high=100000),
-    S('depth_every', 5, "method 'depth': band depth estimated at least N groups apart, on the radius job turns "
-      '(so at most as often as radius_every)', low=1, high=100000),
+    S('depth_every', 5, "method 'depth': each overlap's band depth estimated at least N groups apart (a depth job "
+      'takes the overlaps that are due)', low=1, high=100000),
     S('depth_flow_width', 640, "method 'depth': ERP width of the grid the band correspondence and depth maps are "
       'computed on (cost grows with its square)', low=64, high=16384),
     S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined "
