@@ -17,7 +17,7 @@ import numpy as np
 
 from openpano_ros.core.formation.depth_alignment import DepthEstimator, DepthFormation, DepthJob, DepthResult
 from openpano_ros.core.formation.depth_field import MEASURED, OverlapDepth
-from openpano_ros.core.formation.formations import FormationParams, StateJob
+from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 
@@ -54,9 +54,6 @@ class TrueDepthFormation(DepthFormation):
             for camera in (overlap.left, overlap.right):
                 self._patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, band)
         self._recompose(set(range(self.n)))
-
-    def radius_job(self, group: Group):
-        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
 
     def depth_job(self, group: Group):
         return None
