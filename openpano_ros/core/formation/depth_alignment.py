@@ -611,8 +611,9 @@ class DepthFormation(SeamFormation):
         return DepthWarmUp(self.estimator, self.depth)
 
     def depth_job(self, group: Group) -> DepthJob | None:
-        overlaps = tuple(o.index for o in self.bank.overlaps if group.index - self._estimated_at.get(o.index, -10**9)
-                         >= self.depth_params.depth_every)
+        last = self._estimated_at
+        overlaps = tuple(o.index for o in self.bank.overlaps
+                         if o.index not in last or group.index - last[o.index] >= self.depth_params.depth_every)
         if not overlaps:
             return None
         self._estimated_at.update(dict.fromkeys(overlaps, group.index))

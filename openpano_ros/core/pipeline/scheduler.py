@@ -90,9 +90,12 @@ class Counters:
     dropped: int = 0
     late: int = 0
     jobs_submitted: int = 0
-    jobs_accepted: int = 0
     jobs_failed: int = 0
     accepted_by_kind: dict[str, int] = field(default_factory=lambda: dict.fromkeys(JOB_KINDS, 0))
+
+    @property
+    def jobs_accepted(self) -> int:
+        return sum(self.accepted_by_kind.values())
 
     @property
     def drop_rate(self) -> float:
@@ -250,7 +253,6 @@ class ScheduledStitcher:
                 self.last_job_error = f'{kind} job: {type(exc).__name__}: {exc}'
                 continue
             self.formation.accept(result, index)
-            self.counters.jobs_accepted += 1
             self.counters.accepted_by_kind[kind] += 1
 
     @property
