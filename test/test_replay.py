@@ -327,8 +327,8 @@ def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(rig, tmp_p
             replayed = assemble(settings)
             try:
                 for a, b in ((node.scheduler, replayed.scheduler),):
-                    assert (a.radius_every, a.exposure_every, a.late_after_s, a._process is None) == \
-                        (b.radius_every, b.exposure_every, b.late_after_s, b._process is None) == (4, 10, 0.1, True)
+                    assert (a.radius_every, a.exposure_every, a.late_after_s, a.job_runner) == \
+                        (b.radius_every, b.exposure_every, b.late_after_s, b.job_runner) == (4, 10, 0.1, 'thread')
                 assert node.pipeline.formation_params == replayed.formation_params
                 assert replayed.formation_params.render_threads == 3
                 assert type(node.routing.formation) is type(replayed.routing.formation)

@@ -16,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
+
 PROC = Path('/proc')
 # the issue's done-when for a 30-minute soak
 MAX_RSS_GROWTH_PERCENT = 5.0
 MAX_SLICE_DROP_PERCENT = 0.1
 MAX_SLICE_MEDIAN_LATENCY_MS = 50.0
-JOB_PROCESS_MARKER = 'openpano_ros.core.pipeline.job_process'  # in the stitcher's job process command line
 PROBE = 'probe'  # bench-nodes' own process: reported, not judged (it keeps every stamp it receives)
 
 
@@ -99,10 +100,13 @@ class RssSampler:
 
 def graph_processes(stitcher: int, camera: int,
                     camera_name: str = 'camera_group') -> dict[str, Callable[[], int | None]]:
-    """What bench-nodes samples: the camera input and stitcher processes, the stitcher's job process
-    (found anew at each sample: it is restarted after a crash) and this process (the probe)."""
-    return {camera_name: lambda: camera, 'stitcher': lambda: stitcher,
-            'job process': lambda: child_pid(stitcher, JOB_PROCESS_MARKER), PROBE: os.getpid}
+    """What bench-nodes samples: the camera input and stitcher processes, the stitcher's job processes
+    of each lane (found anew at each sample: one is restarted after a crash) and this process (the
+    probe)."""
+    def job_process(lane: str) -> Callable[[], int | None]:
+        return lambda: child_pid(stitcher, LANE_ARGUMENT + lane)
+    return {camera_name: lambda: camera, 'stitcher': lambda: stitcher, 'job process': job_process('state'),
+            'depth job process': job_process('depth'), PROBE: os.getpid}
 
 
 def sampling_period_s(seconds: float) -> float:

@@ -337,7 +337,7 @@ def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, 
 def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(bank):
     params = DepthParams(depth_every=7)  # a recipe of its own: nothing cached yet
     formation = DepthFormation(bank, FormationParams(depth=params))
-    warm_up = pickle.loads(pickle.dumps(formation.warm_up_job()))  # as a job process receives it
+    warm_up = pickle.loads(pickle.dumps(formation.warm_up_jobs()['depth']))  # as a job process receives it
     rebuilt = warm_up.depth
     assert rebuilt is not formation.depth and not rebuilt._output_bands
     warm_up()

@@ -108,12 +108,14 @@ def test_a_crashed_child_fails_its_job_and_is_restarted(process):
     assert process.run(Environment())[0] != first
 
 
-def test_every_restart_is_reported_and_counted():
+def test_every_restart_is_reported_and_counted_under_its_lane():
     messages = []
-    runner = JobProcess(on_restart=messages.append)
+    runner = JobProcess(on_restart=messages.append, lane='depth')
     try:
         first = runner.run(Environment())[0]
         assert runner.restarts == 0 and messages == []  # the first start is no restart
+        with open(f'/proc/{first}/cmdline', 'rb') as f:
+            assert f.read().split(b'\0')[-2] == b'openpano-job-lane=depth'  # what process monitors find
         with pytest.raises(RuntimeError, match='exit code 3'):
             runner.run(Exits())
         second = runner.run(Environment())[0]
@@ -123,9 +125,9 @@ def test_every_restart_is_reported_and_counted():
     finally:
         runner.close()
     assert len({first, second, third}) == 3 and runner.restarts == 2
-    assert messages == [f'state job process restarted (restart 1; the previous pid {first} ended during a job '
+    assert messages == [f'depth job process restarted (restart 1; the previous pid {first} ended during a job '
                         f'(exit code 3)), now pid {second}',
-                        f'state job process restarted (restart 2; the previous pid {second} ended while idle '
+                        f'depth job process restarted (restart 2; the previous pid {second} ended while idle '
                         f'(exit code -9)), now pid {third}']
 
 

@@ -15,6 +15,8 @@ class ScriptedFormation:
         self.events = []
         self.release = threading.Event()
         self.release.set()
+        self.depth_release = threading.Event()
+        self.depth_release.set()
         self.state = 'initial'
 
     def render(self, images):
@@ -41,7 +43,12 @@ class ScriptedFormation:
         if group.index not in getattr(self, 'depth_due', ()):
             return None
         self.events.append(('submit depth', group.index))
-        return lambda: ('depth', group.index)
+        source = group.index
+
+        def job():
+            self.depth_release.wait(5)
+            return ('depth', source)
+        return job
 
     def accept(self, result, group_index):
         self.events.append(('accept', result, group_index))
@@ -94,7 +101,7 @@ def test_schedule_of_jobs_and_acceptance():
         assert stitcher.counters.published == stitcher.counters.processed == 17
     finally:
         stitcher.close()
-    assert not any(t.name.startswith('openpano-state') for t in threading.enumerate())
+    assert not any(t.name.startswith(('openpano-state', 'openpano-depth')) for t in threading.enumerate())
 
 
 def test_depth_jobs_are_asked_for_on_every_group_and_counted_by_kind():
@@ -111,6 +118,29 @@ def test_depth_jobs_are_asked_for_on_every_group_and_counted_by_kind():
         assert [(e[1][1], e[2]) for e in formation.events if e[0] == 'accept' and e[1][0] == 'depth'] == [
             (0, 0), (3, 4), (4, 5), (7, 8)]
         assert stitcher.counters.accepted_by_kind == {'exposure': 1, 'radius': 1, 'depth': 4}
+    finally:
+        stitcher.close()
+
+
+def test_a_running_depth_job_does_not_hold_back_exposure_and_radius_jobs():
+    formation = ScriptedFormation()
+    formation.depth_due = {1}
+    stitcher = ScheduledStitcher(formation, radius_every=2, exposure_every=2)
+    try:
+        stitcher.process(group(0))
+        formation.depth_release.clear()  # the depth job of group 1 keeps running
+        for k in range(1, 8):
+            stitcher.process(group(k))
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not all(  # all but the depth job done
+                    future.done() for kind, future in stitcher._pending.items() if kind != 'depth'):
+                time.sleep(0.01)
+        accepted = stitcher.counters.accepted_by_kind
+        assert accepted['depth'] == 0 and accepted['exposure'] == accepted['radius'] == 1 + 3  # groups 0, 2, 4, 6
+        formation.depth_release.set()
+        stitcher.wait_for_jobs()
+        stitcher.process(group(8))
+        assert ('accept', ('depth', 1), 8) in formation.events
     finally:
         stitcher.close()
 
@@ -181,8 +211,23 @@ def test_process_runner_starts_its_job_process_before_the_first_group(bank):
     stitcher = ScheduledStitcher(make_formation('ours', bank), job_runner='process')
     try:
         deadline = time.monotonic() + 10
-        while stitcher._process.pid is None and time.monotonic() < deadline:
+        while stitcher._lanes['state'].process.pid is None and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert stitcher._process.pid is not None and stitcher.counters.processed == 0
+        assert stitcher._lanes['state'].process.pid is not None and stitcher.counters.processed == 0
+        assert stitcher._lanes['depth'].process.pid is None  # 'ours' has no depth jobs
+    finally:
+        stitcher.close()
+
+
+def test_depth_jobs_get_a_job_process_of_their_own(bank):
+    from openpano_ros.core.formation.methods import make_formation
+    stitcher = ScheduledStitcher(make_formation('depth', bank), job_runner='process')
+    lanes = stitcher._lanes
+    try:
+        deadline = time.monotonic() + 30
+        while None in (lanes['state'].process.pid, lanes['depth'].process.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert None not in (lanes['state'].process.pid, lanes['depth'].process.pid)
+        assert lanes['state'].process.pid != lanes['depth'].process.pid
     finally:
         stitcher.close()

@@ -45,7 +45,7 @@ def test_params_file_and_assembly_give_the_node_settings(tmp_path):
     pipeline = assemble(read_params_file(path))
     try:
         scheduler = pipeline.scheduler
-        assert scheduler._process is None  # job_runner thread
+        assert scheduler.job_runner == 'thread' and all(lane.process is None for lane in scheduler._lanes.values())
         assert pipeline.formation_params.render_threads == 3
         assert (scheduler.radius_every, scheduler.exposure_every, scheduler.late_after_s) == (7, 10, 0.1)
         assert (pipeline.grid.width, pipeline.grid.height) == (320, 160)

@@ -114,8 +114,8 @@ class RoutingFormation:
     def depth_job(self, group):
         return self._job(self.formation.depth_job, group)
 
-    def warm_up_job(self):
-        return self.formation.warm_up_job()
+    def warm_up_jobs(self):
+        return self.formation.warm_up_jobs()
 
     def accept(self, result: Any, group_index: int) -> None:
         if isinstance(result, _Tagged):

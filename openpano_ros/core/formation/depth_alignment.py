@@ -54,7 +54,7 @@ from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, De
                                                     epipolar_texture, normalized_grey, occlusion_fill,
                                                     project_body_points, propagate, row_profile, sweep_refine,
                                                     triangulate, unit, weighted_guided_filter)
-from openpano_ros.core.formation.formations import (EstimatorWarmUp, FormationParams, MethodSpec, SeamFormation, kept)
+from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, SeamFormation, kept)
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
@@ -574,8 +574,8 @@ class DepthJob(PortableJob):
 
 
 @dataclass(frozen=True)
-class DepthWarmUp(EstimatorWarmUp):
-    """Also builds the depth estimator's geometry in the job process before its first estimate."""
+class DepthWarmUp(PortableJob):
+    """Builds the depth estimator's geometry in the depth job process before its first estimate."""
 
     depth: DepthEstimator
 
@@ -607,8 +607,8 @@ class DepthFormation(SeamFormation):
     def state(self) -> dict:
         return {**super().state(), 'depth_updates': dict(self.depth_updates)}
 
-    def warm_up_job(self) -> DepthWarmUp:
-        return DepthWarmUp(self.estimator, self.depth)
+    def warm_up_jobs(self) -> dict[str, PortableJob]:
+        return {**super().warm_up_jobs(), 'depth': DepthWarmUp(self.depth)}
 
     def depth_job(self, group: Group) -> DepthJob | None:
         last = self._estimated_at

@@ -266,8 +266,8 @@ class FeatherFormation:
     def depth_job(self, group: Group):
         return None
 
-    def warm_up_job(self) -> EstimatorWarmUp:
-        return EstimatorWarmUp(self.exposure.estimator)
+    def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:
+        return {'exposure': EstimatorWarmUp(self.exposure.estimator)}
 
     def accept(self, result, group_index: int) -> None:
         if isinstance(result, ExposureResult):
@@ -389,8 +389,8 @@ class SeamFormation:
     def depth_job(self, group: Group):
         return None
 
-    def warm_up_job(self) -> EstimatorWarmUp:
-        return EstimatorWarmUp(self.estimator)
+    def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:
+        return {'radius': EstimatorWarmUp(self.estimator)}
 
     # -- acceptance (render thread) ---------------------------------------------------------------
     def accept(self, result, group_index: int) -> None:

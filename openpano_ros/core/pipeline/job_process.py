@@ -1,4 +1,4 @@
-"""Helper process for the state jobs (radius candidates, exposure gains).
+"""Helper processes for the state jobs (radius candidates, exposure gains, band depth).
 
 A nice'd worker *thread* cannot keep the CPU free for rendering on a small CPU: it shares the
 GIL with the render thread (a starved low-priority thread holding the GIL stalls rendering), and
@@ -6,7 +6,8 @@ OpenCV's thread pool and OpenBLAS's spinning threads run its parallel parts at n
 `JobProcess` runs jobs in a child process at nice +19 (Linux: SCHED_IDLE, which measured 30 vs
 38 ms median render while it ran) with one OpenCV, BLAS and numba thread; the
 scheduler's worker thread hands a job over and waits for its result, so the scheduling (Sec. IV-E)
-is unchanged. Jobs travel pickled (protocol 5); their large buffers (the group's images) are
+is unchanged; the scheduler has one such process for each lane of jobs (`lane`, named in the
+child's command line). Jobs travel pickled (protocol 5); their large buffers (the group's images) are
 copied once into a shared-memory arena the child maps (Linux memfd) instead of through the pipe,
 which measured 23 + 26 ms of CPU per 16 MB group (pipe writes, reads and fresh pages) against
 ~3 ms. Only portable jobs (`PortableJob.portable`) go, any other runs in the worker thread itself.
@@ -55,6 +56,7 @@ SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
 # `python -c` puts '' (the working directory) first on sys.path: the child takes it off before any import
 CHILD_MAIN = ("import sys; sys.path[:] = [p for p in sys.path if p]; "
               "from openpano_ros.core.pipeline.job_process import serve; serve(*map(int, sys.argv[1:5]))")
+LANE_ARGUMENT = 'openpano-job-lane='  # the child's last argument names its lane (for process monitors)
 _ALIGN = 64
 
 
@@ -123,8 +125,10 @@ class JobProcess:
     ended is replaced; `restarts` counts them.
     """
 
-    def __init__(self, nice: int = 19, on_restart: Callable[[str], None] | None = None) -> None:
+    def __init__(self, nice: int = 19, on_restart: Callable[[str], None] | None = None,
+                 lane: str = 'state') -> None:
         self.nice = nice
+        self.lane = lane
         self.on_restart = on_restart
         self.restarts = 0
         self._ended: str | None = None  # how the last child ended, until it is replaced
@@ -145,7 +149,8 @@ class JobProcess:
         self._arena = Arena.create()
         arena_fd = self._arena.fd if self._arena is not None else -1
         self._child = subprocess.Popen(
-            [sys.executable, '-c', CHILD_MAIN, str(job_read), str(result_write), str(arena_fd), str(self.nice)],
+            [sys.executable, '-c', CHILD_MAIN, str(job_read), str(result_write), str(arena_fd), str(self.nice),
+             LANE_ARGUMENT + self.lane],
             pass_fds=(job_read, result_write) + ((arena_fd,) if arena_fd >= 0 else ()), env=env,
             stdin=subprocess.DEVNULL)
         os.close(job_read)
@@ -166,7 +171,7 @@ class JobProcess:
                 if self._ended is not None:
                     self.restarts += 1
                     if self.on_restart is not None:
-                        self.on_restart(f'state job process restarted (restart {self.restarts}; the previous '
+                        self.on_restart(f'{self.lane} job process restarted (restart {self.restarts}; the previous '
                                         f'{self._ended}), now pid {self._child.pid}')
                     self._ended = None
             try:
@@ -176,7 +181,7 @@ class JobProcess:
                 pid, code = self._child.pid, self._child.wait()
                 self._ended = f'pid {pid} ended during a job (exit code {code})'
                 self._discard()
-                raise RuntimeError(f'state job process ended (exit code {code})') from exc
+                raise RuntimeError(f'{self.lane} job process ended (exit code {code})') from exc
         if status == 'error':
             raise RuntimeError(value)
         return value

@@ -11,10 +11,12 @@ paper's order, for replay and evaluation, which call `warm_up` before their cloc
 a live node, its jobs go to the worker and it renders with the default state, so the groups that
 arrive during the first estimate are rendered, not dropped.
 
-With `job_runner='process'` the worker thread hands portable jobs to a nice'd job process
-(core.pipeline.job_process) and waits for their results, so estimation cannot slow rendering down through
-the GIL or shared thread pools; the process is paused while a group renders, so jobs take the
-time between renders. The schedule and the acceptance are the same (a job still running at its
+Jobs run in two lanes, each a worker thread: exposure and radius jobs in one, depth jobs (seconds
+live) in the other, so that a depth estimate does not hold the short jobs back. With
+`job_runner='process'` each worker thread hands portable jobs to a nice'd job process of its own
+(core.pipeline.job_process) and waits for their results, so estimation cannot slow rendering down
+through the GIL or shared thread pools; the processes are paused while a group renders, so jobs
+take the time between renders. The schedule and the acceptance are the same (a job still running at its
 next turn is not resubmitted).
 """
 from __future__ import annotations
@@ -35,6 +37,8 @@ from openpano_ros.core.pipeline.job_process import JobProcess
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
 JOB_KINDS = ('exposure', 'radius', 'depth')
+# a depth estimate takes seconds live: its own lane keeps the short exposure and radius jobs coming
+LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth'}
 
 
 @dataclass
@@ -72,8 +76,9 @@ class Formation(Protocol):
     def depth_job(self, group: Group) -> Callable[[], Any] | None:
         """A band-depth job reading `group` where one is due (asked on every group), or None."""
 
-    def warm_up_job(self) -> Callable[[], Any] | None:
-        """A job that readies the job process (estimator built, kernels compiled), or None."""
+    def warm_up_jobs(self) -> dict[str, Callable[[], Any]]:
+        """Per job kind, a job that readies the process its jobs run in (estimator built, kernels
+        compiled); empty when none needs it."""
 
     def accept(self, result: Any, group_index: int) -> None:
         """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
@@ -138,6 +143,44 @@ class GroupQueue:
             return len(self._items)
 
 
+class Lane:
+    """One worker thread for some job kinds and, with the process runner, the job process it hands
+    portable jobs to; one job at a time."""
+
+    def __init__(self, name: str, nice: int, in_process: bool,
+                 on_restart: Callable[[str], None] | None = None) -> None:
+        # jobs take idle CPU time from rendering instead of stalling it
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f'openpano-{name}',
+                                          initializer=lower_thread_priority, initargs=(nice,))
+        self.process = JobProcess(nice, on_restart, name) if in_process else None
+
+    def submit(self, job: Callable[[], Any]) -> Future:
+        return self._worker.submit(self._run, job)
+
+    def _run(self, job: Callable[[], Any]) -> Any:
+        """Worker thread: run the job here, or in the job process when it is portable."""
+        if self.process is not None and getattr(job, 'portable', False):
+            return self.process.run(job)
+        return job()
+
+    @property
+    def restarts(self) -> int:
+        return self.process.restarts if self.process is not None else 0
+
+    def pause(self) -> None:
+        if self.process is not None:
+            self.process.pause()
+
+    def resume(self) -> None:
+        if self.process is not None:
+            self.process.resume()
+
+    def close(self) -> None:
+        if self.process is not None:
+            self.process.close()
+        self._worker.shutdown(wait=True, cancel_futures=True)
+
+
 class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
@@ -149,19 +192,18 @@ class ScheduledStitcher:
             raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
         self.formation = formation
         self.radius_every, self.exposure_every = radius_every, exposure_every
+        self.job_runner = job_runner
         self.late_after_s = late_after_s
         self.inline_first_estimate = inline_first_estimate
         self.queue = GroupQueue(queue_size)
         self.counters = Counters()
         self.last_submit = -float('inf')  # time.monotonic() of the last submitted group
         self._lock = threading.Lock()
-        # state jobs take idle CPU time from rendering instead of stalling it
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-state',
-                                          initializer=lower_thread_priority, initargs=(job_nice,))
-        self._process = JobProcess(job_nice, on_job_restart) if job_runner == 'process' else None
-        warm_up = formation.warm_up_job() if self._process is not None else None
-        if warm_up is not None:  # start the job process now, not when the first job waits for it
-            self._worker.submit(self._run_job, warm_up)  # a failure here recurs, counted, in the first job
+        self._lanes = {name: Lane(name, job_nice, job_runner == 'process', on_job_restart)
+                       for name in set(LANE_OF_KIND.values())}
+        if job_runner == 'process':  # start the job processes now, not when the first job waits for them
+            for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
+                self._lanes[LANE_OF_KIND[kind]].submit(warm_up)
         self._pending: dict[str, Future] = {}
         self.last_job_error = ''
         self._next_index = 0
@@ -195,13 +237,13 @@ class ScheduledStitcher:
             if group.index % self.exposure_every == 0:
                 self._maybe_submit('exposure', self.formation.exposure_job, group)
             self._maybe_submit('depth', self.formation.depth_job, group)
-        if self._process is not None:
-            self._process.pause()  # the job continues between renders
+        for lane in self._lanes.values():
+            lane.pause()  # its job continues between renders
         try:
             erp = self.formation.render(group.images)
         finally:
-            if self._process is not None:
-                self._process.resume()
+            for lane in self._lanes.values():
+                lane.resume()
         output = Output(group, erp, time.monotonic(), started)
         with self._lock:
             self.counters.processed += 1
@@ -231,14 +273,8 @@ class ScheduledStitcher:
         job = make_job(group)
         if job is None:
             return
-        self._pending[kind] = self._worker.submit(self._run_job, job)
+        self._pending[kind] = self._lanes[LANE_OF_KIND[kind]].submit(job)
         self.counters.jobs_submitted += 1
-
-    def _run_job(self, job: Callable[[], Any]) -> Any:
-        """Worker thread: run the job here, or in the job process when it is portable."""
-        if self._process is not None and getattr(job, 'portable', False):
-            return self._process.run(job)
-        return job()
 
     def _collect_finished(self, index: int) -> None:
         """Offer finished jobs' candidates (tagged with their source group) to the formation."""
@@ -257,8 +293,8 @@ class ScheduledStitcher:
 
     @property
     def job_restarts(self) -> int:
-        """How often the job process was restarted after it died."""
-        return self._process.restarts if self._process is not None else 0
+        """How often a job process was restarted after it died."""
+        return sum(lane.restarts for lane in self._lanes.values())
 
     def warm_up(self, group: Group) -> None:
         """Take `group` as the first group before any clock starts (compiled kernels, the job
@@ -281,8 +317,7 @@ class ScheduledStitcher:
                 pass
 
     def close(self) -> None:
-        """Stop accepting work, stop the job process and join the worker thread."""
+        """Stop accepting work, stop the job processes and join the worker threads."""
         self.queue.close()
-        if self._process is not None:
-            self._process.close()
-        self._worker.shutdown(wait=True, cancel_futures=True)
+        for lane in self._lanes.values():
+            lane.close()

@@ -132,8 +132,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       'within +-10 % inverse depth (0 = none)', low=0, high=64),
     S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "
       'smoothing; a scene change is taken at once)', low=0.01, high=1.0),
-    S('job_runner', 'process', "where state jobs compute: 'process' (a SCHED_IDLE helper process the worker "
-      "thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)",
+    S('job_runner', 'process', "where state jobs compute: 'process' (SCHED_IDLE helper processes the worker "
+      "threads wait on, one for exposure and radius jobs, one for depth jobs; keeps rendering on time on "
+      "small CPUs) or 'thread' (the worker threads themselves)",
       choices=JOB_RUNNERS),
     S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
       'output does not depend on it)', low=1, high=64),
