@@ -297,7 +297,9 @@ def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates
     assert set(result.depths) == {o.index for o in bank.overlaps}
     assert set(result.patches) == {(o.index, c) for o in bank.overlaps for c in (o.left, o.right)}
     before = [layer.map1.copy() for layer in formation.layers]
+    assert formation.radius_job(Group(0, group.images, index=1)) is not None  # the fallback, until depth is there
     formation.accept(result, 1)
+    assert formation.radius_job(Group(0, group.images, index=5)) is None  # the idle CPU goes to the depth jobs
     # a camera at the body origin sees each ERP ray the same way at any depth: only the others change
     moved = [np.linalg.norm(c.center_body) > 1e-9 for c in rig.cameras]
     assert [not np.array_equal(b, layer.map1) for b, layer in zip(before, formation.layers)] == moved
@@ -313,7 +315,7 @@ def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(b
     formation._estimated_at[2] = -5  # as if its last estimate had been taken earlier
     jobs = {k: job.overlaps for k in range(1, 7) if (job := formation.depth_job(Group(0, images, index=k)))}
     assert jobs == {1: (2,), 3: (0, 1, 3), 4: (2,), 6: (0, 1, 3)}
-    assert formation.radius_job(group) is not None  # radius candidates stay (the estimate's fallback)
+    assert formation.radius_job(group) is not None  # no depth accepted yet: radius candidates are the fallback
 
 
 def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, monkeypatch):

@@ -54,7 +54,7 @@ from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, ROW, De
                                                     epipolar_texture, normalized_grey, occlusion_fill,
                                                     project_body_points, propagate, row_profile, sweep_refine,
                                                     triangulate, unit, weighted_guided_filter)
-from openpano_ros.core.formation.formations import (FormationParams, MethodSpec, SeamFormation, kept)
+from openpano_ros.core.formation.formations import FormationParams, MethodSpec, SeamFormation, StateJob, kept
 from openpano_ros.core.formation.overlap_bands import BandParams, band_profile, compose_layer
 from openpano_ros.core.formation.radius_selection import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
@@ -609,6 +609,11 @@ class DepthFormation(SeamFormation):
 
     def warm_up_jobs(self) -> dict[str, PortableJob]:
         return {**super().warm_up_jobs(), 'depth': DepthWarmUp(self.depth)}
+
+    def radius_job(self, group: Group) -> StateJob | None:
+        """Radius candidates until every overlap has an accepted depth map (afterwards the radius
+        last accepted stays the fallback of unconfident pixels, and the depth jobs get the idle CPU)."""
+        return None if len(self.depths) == len(self.bank.overlaps) else super().radius_job(group)
 
     def depth_job(self, group: Group) -> DepthJob | None:
         last = self._estimated_at
