@@ -15,7 +15,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from openpano_ros.core.formation.depth_alignment import DepthEstimator, DepthFormation, DepthJob, DepthResult
+from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
+                                                      GreyViews)
 from openpano_ros.core.formation.depth_field import MEASURED, OverlapDepth
 from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
@@ -67,7 +68,8 @@ class TrueDepthJob(DepthJob):
 
     def __call__(self) -> DepthResult:
         measured = true_measurements(self.depth, self.truth)
-        depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted)
+        depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted,
+                                             GreyViews(self.images))
         return DepthResult(self.source_index, depths, patches)
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from openpano_ros.core.formation import depth_alignment
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
-                                                         depth_range)
+                                                         GreyViews, depth_range)
 from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, DepthParams, PhotometricCost, depth_search,
                                                     epipolar_texture, propagate, sweep_refine)
 from openpano_ros.core.formation.formations import FormationParams
@@ -21,6 +21,7 @@ from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation import scenes
 from openpano_ros.evaluation import synthetic as syn
 from openpano_ros.evaluation.metrics import band_rows
+from openpano_ros.evaluation.references import true_measurements
 from openpano_ros.paths import SOURCE_ROOT
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
@@ -285,6 +286,26 @@ def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, b
     assert depth.depth_updates == {o.index: 7 for o in bank.overlaps}
     assert depth.fast_updates == {o.index: 1 for o in bank.overlaps}
     assert depth.state()['depth_updates'] == depth.depth_updates
+
+
+def test_a_new_map_is_taken_at_once_where_it_fits_the_images_clearly_better(rig, bank, estimator):
+    group = first_group(rig, 'indoor')
+    truth = true_measurements(estimator, (1.0 / group.depth).astype(np.float32))
+    views = GreyViews(group.images)
+    for overlap in bank.overlaps:
+        right = truth[overlap.index].inverse_depth
+        wrong = right * 1.15
+        assert estimator.fits_better(views, overlap, right, wrong).mean() > 0.9, overlap.index
+        assert estimator.fits_better(views, overlap, wrong, right).mean() < 0.05, overlap.index
+    new = truth[0]
+    old = new.inverse_depth * 1.1  # within the scene-change bound: blended, not taken at once
+    better = np.zeros(old.shape, bool)
+    better[:, : old.shape[1] // 2] = True
+    smoothed = estimator.smoothed(new, old, better)
+    assert not smoothed.fast
+    assert np.allclose(smoothed.inverse_depth[better], new.inverse_depth[better])
+    blend = old + estimator.params.smoothing * (new.inverse_depth - old)
+    assert np.allclose(smoothed.inverse_depth[~better], blend[~better])
 
 
 def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates(rig, bank):

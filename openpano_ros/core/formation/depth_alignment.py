@@ -26,7 +26,8 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    cost windows are shiftable, so an occluder's depth does not spread beside it), and a 5x5 median
    removes the lone outliers left;
 6. smooths the map over time in inverse depth against the accepted map (a blend; a scene change,
-   many confident pixels moving by more than `scene_change`, is taken at once) and composes each
+   many confident pixels moving by more than `scene_change`, is taken at once, and so is every pixel
+   where the new map fits this group's images clearly better than the accepted one) and composes each
    camera's band remap from it on the flow grid, interpolated to the output band and joined to the
    30 m base by the band's raised-cosine transition (as `overlap_bands`), so a group still costs
    one remap per camera.
@@ -67,6 +68,7 @@ RESAMPLE_DEPTHS = 33  # inverse depths of the resampling table (linear between t
 REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
 PROPAGATE_CHANGE = 0.002  # relative inverse-depth change below which propagation's candidates reuse the maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
+BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
 
 
 # ------------------------------------------------------------------------------ per overlap geometry
@@ -338,11 +340,8 @@ class DepthEstimator:
         and a median filter removes the lone outliers left. The images are blurred to the flow
         grid's sampling first (no aliasing between the two views; measured at 640x320 with sigma
         0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
-        p, fb, ob = self.params, self.flow_band(overlap), self.output_band(overlap)
-        cameras = (overlap.left, overlap.right)
-        greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
-        cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
-                               round(self._flow_px(p.refine_shift_px)))
+        p, ob = self.params, self.output_band(overlap)
+        cameras, greys, cost = self._photometry(views, overlap)
         start = depth.inverse_depth
         maps = self._maps(cameras, ob, start)  # kept with `start`: only the pixels a step moves are projected again
         if p.search_depths:
@@ -368,6 +367,15 @@ class DepthEstimator:
         if p.refine_median:
             refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
+
+    def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, PhotometricCost]:
+        """The overlap's cameras, their images blurred to the flow grid's sampling, and the cost."""
+        p, fb = self.params, self.flow_band(overlap)
+        cameras = (overlap.left, overlap.right)
+        greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
+        cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
+                               round(self._flow_px(p.refine_shift_px)))
+        return cameras, greys, cost
 
     def _propagated(self, greys: Sequence[np.ndarray], cameras: Sequence[int], ob: _OutputBand,
                     cost: PhotometricCost, start: np.ndarray, maps: list) -> np.ndarray:
@@ -485,8 +493,10 @@ class DepthEstimator:
                           borderValue=FALLBACK)
         return OverlapDepth(np.clip(s, self.s_min, self.s_max), confidence, where.astype(np.uint8))
 
-    def smoothed(self, new: OverlapDepth, accepted: np.ndarray | None) -> OverlapDepth:
-        """Temporal blend in inverse depth against the accepted map; a scene change is taken at once."""
+    def smoothed(self, new: OverlapDepth, accepted: np.ndarray | None,
+                 better: np.ndarray | None = None) -> OverlapDepth:
+        """Temporal blend in inverse depth against the accepted map; a scene change is taken at once,
+        and so are the pixels `better` (where the new map fits the images clearly better)."""
         if accepted is None:
             return OverlapDepth(new.inverse_depth, new.confidence, new.source, fast=True)
         p = self.params
@@ -494,8 +504,17 @@ class DepthEstimator:
         moved = np.abs(new.inverse_depth - accepted) > p.scene_change * accepted
         fast = bool(confident.any() and moved[confident].mean() > p.scene_change_fraction)
         alpha = 1.0 if fast else p.smoothing
+        if better is not None and not fast:
+            alpha = np.where(better, 1.0, alpha)
         blended = (accepted + alpha * (new.inverse_depth - accepted)).astype(np.float32)
         return OverlapDepth(blended, new.confidence, new.source, fast)
+
+    def fits_better(self, views: GreyViews, overlap: Overlap, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+        """Where inverse depth `new` fits both cameras' images clearly better than `old` (the
+        refinement's photometric cost below BETTER_FIT of the other's)."""
+        (cameras, greys, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
+        new_cost, old_cost = (self._map_cost(greys, cost, self._maps(cameras, ob, s)) for s in (new, old))
+        return new_cost < BETTER_FIT * old_cost
 
     # -- composition ------------------------------------------------------------------------------
     def patch(self, overlap: Overlap, camera_index: int, inverse_depth: np.ndarray) -> BandPatch:
@@ -530,16 +549,21 @@ class DepthEstimator:
         measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
                     if (wanted is None or o.index in wanted) and images[o.left] is not None
                     and images[o.right] is not None}
-        return self.settled(measured, accepted)
+        return self.settled(measured, accepted, views)
 
-    def settled(self, measured: dict[int, OverlapDepth],
-                accepted: dict[int, np.ndarray]) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
-        """Measured overlaps smoothed against the accepted maps, and both cameras' composed bands."""
+    def settled(self, measured: dict[int, OverlapDepth], accepted: dict[int, np.ndarray], views: GreyViews | None = None
+                ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Measured overlaps smoothed against the accepted maps (with `views`, the group's images,
+        taken at once where they fit clearly better), and both cameras' composed bands."""
         depths, patches = {}, {}
         for overlap in self.overlaps:
             if overlap.index not in measured:
                 continue
-            depth = self.smoothed(measured[overlap.index], accepted.get(overlap.index))
+            new, old = measured[overlap.index], accepted.get(overlap.index)
+            better = None
+            if views is not None and old is not None:
+                better = self.fits_better(views, overlap, new.inverse_depth, old)
+            depth = self.smoothed(new, old, better)
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):
                 patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)

@@ -131,7 +131,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('depth_refine_steps', 4, "method 'depth': photometric refinement of each estimate, hypotheses on each side "
       'within +-10 % inverse depth (0 = none)', low=0, high=64),
     S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "
-      'smoothing; a scene change is taken at once)', low=0.01, high=1.0),
+      'smoothing; a scene change, and any pixel where the new estimate fits the images clearly better, is '
+      'taken at once)', low=0.01, high=1.0),
     S('job_runner', 'process', "where state jobs compute: 'process' (SCHED_IDLE helper processes the worker "
       "threads wait on, one for exposure and radius jobs, one for depth jobs; keeps rendering on time on "
       "small CPUs) or 'thread' (the worker threads themselves)",
