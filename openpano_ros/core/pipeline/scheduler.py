@@ -35,7 +35,7 @@ from openpano_ros.core.formation.render_threads import lower_thread_priority
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
 
-JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker thread, or a job process it waits on
+JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
 JOB_KINDS = ('exposure', 'radius', 'depth')
 # a depth estimate takes seconds live: its own lane keeps the short exposure and radius jobs coming
 LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth'}
@@ -200,7 +200,7 @@ class ScheduledStitcher:
         self.last_submit = -float('inf')  # time.monotonic() of the last submitted group
         self._lock = threading.Lock()
         self._lanes = {name: Lane(name, job_nice, job_runner == 'process', on_job_restart)
-                       for name in set(LANE_OF_KIND.values())}
+                       for name in dict.fromkeys(LANE_OF_KIND.values())}
         if job_runner == 'process':  # start the job processes now, not when the first job waits for them
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
                 self._lanes[LANE_OF_KIND[kind]].submit(warm_up)
