@@ -1,3 +1,4 @@
+import os
 import threading
 import time
 
@@ -6,6 +7,7 @@ import pytest
 
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import GroupQueue, ScheduledStitcher
+from openpano_ros.evaluation.soak import graph_processes
 
 
 class ScriptedFormation:
@@ -229,5 +231,9 @@ def test_depth_jobs_get_a_job_process_of_their_own(bank):
             time.sleep(0.05)
         assert None not in (lanes['state'].process.pid, lanes['depth'].process.pid)
         assert lanes['state'].process.pid != lanes['depth'].process.pid
+        # what bench-nodes' memory sampler finds under each name
+        sampled = graph_processes(os.getpid(), os.getpid())
+        assert (sampled['job process'](), sampled['depth job process']()) == (
+            lanes['state'].process.pid, lanes['depth'].process.pid)
     finally:
         stitcher.close()
