@@ -21,7 +21,7 @@ from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation import scenes
 from openpano_ros.evaluation import synthetic as syn
 from openpano_ros.evaluation.metrics import band_rows
-from openpano_ros.evaluation.references import true_measurements
+from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
 from openpano_ros.paths import SOURCE_ROOT
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
@@ -290,7 +290,7 @@ def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, b
 
 def test_a_new_map_is_taken_at_once_where_it_fits_the_images_clearly_better(rig, bank, estimator):
     group = first_group(rig, 'indoor')
-    truth = true_measurements(estimator, (1.0 / group.depth).astype(np.float32))
+    truth = true_measurements(estimator, true_inverse_depth(group.depth, estimator.depth_range))
     views = GreyViews(group.images)
     for overlap in bank.overlaps:
         right = truth[overlap.index].inverse_depth

@@ -560,9 +560,7 @@ class DepthEstimator:
             if overlap.index not in measured:
                 continue
             new, old = measured[overlap.index], accepted.get(overlap.index)
-            better = None
-            if views is not None and old is not None:
-                better = self.fits_better(views, overlap, new.inverse_depth, old)
+            better = None if views is None or old is None else self.fits_better(views, overlap, new.inverse_depth, old)
             depth = self.smoothed(new, old, better)
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):
