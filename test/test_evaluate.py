@@ -48,14 +48,20 @@ def test_depth_keeps_its_gain_over_ours_under_field_photometry():
     assert results['depth'].summary[1] < 0.2 * results['ours'].summary[1], {k: r.summary for k, r in results.items()}
 
 
-def test_true_depth_at_the_pipelines_cadence_shows_what_the_moving_rig_leaves_to_a_perfect_estimator():
+def test_true_depth_at_the_pipelines_cadence_reaches_the_reference_when_the_depth_moves_with_the_rig():
     """Indoor drifts 1 cm per group: the true depth, taken every few groups and accepted later like
-    `depth`'s estimates, is several times the reference (measured P90 0.16 against 0.02 px), and
-    `depth` is above it (0.22)."""
-    results = evaluate(_args('--synthetic', 'indoor', '--groups', '6', '--methods', 'depth', '--no-ablation')).results
-    assert set(results) == {'depth', TRUE_DEPTH, TRUE_DEPTH_CADENCE}
-    truth, cadence, depth = (results[k].summary[1] for k in (TRUE_DEPTH, TRUE_DEPTH_CADENCE, 'depth'))
-    assert 3 * truth < cadence < depth, (truth, cadence, depth)
+    `depth`'s estimates, is several times the reference where it stays where it was estimated
+    (measured P90 0.16 against 0.02 px, `--no-poses`), and near it where the rig's poses carry it
+    (0.02); `depth` gains from the poses too (0.22 -> 0.19)."""
+    def run(*extra):
+        argv = ('--synthetic', 'indoor', '--groups', '6', '--methods', 'depth', '--no-ablation', *extra)
+        results = evaluate(_args(*argv)).results
+        assert set(results) == {'depth', TRUE_DEPTH, TRUE_DEPTH_CADENCE}
+        return [results[k].summary[1] for k in (TRUE_DEPTH, TRUE_DEPTH_CADENCE, 'depth')]
+
+    (truth, carried, depth), (_, stale, depth_stale) = run(), run('--no-poses')
+    assert 3 * truth < stale < depth_stale, (truth, stale, depth_stale)
+    assert carried < 1.5 * truth and depth < 0.95 * depth_stale, (truth, carried, depth, depth_stale)
 
 
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):

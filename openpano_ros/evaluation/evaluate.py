@@ -71,6 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--figure-frames', type=int, nargs='*', default=None,
                         help='group indices for overlay / seam figures (default: the last)')
     parser.add_argument('--no-ablation', action='store_true', help='skip the temporal-policy ablation')
+    parser.add_argument('--no-poses', action='store_true',
+                        help="synthetic: withhold the rig's poses (as a stitcher without navigation data)")
     parser.set_defaults(func=run)
 
 
@@ -130,7 +132,7 @@ def evaluate(args: argparse.Namespace) -> Evaluation:
     methods = list(args.methods) + (references if synthetic and all(g.depth is not None for g in groups) else [])
     evaluation = Evaluation(name, condition, bank, scored,
                             evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames,
-                                             line=line), figure_frames)
+                                             line=line, poses=not args.no_poses), figure_frames)
     if synthetic and all(g.erp is not None for g in groups):
         evaluation.truth_continuity = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))
     if not args.no_ablation:

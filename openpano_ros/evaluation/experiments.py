@@ -113,11 +113,13 @@ def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: For
 
 def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScene | None = None,
                      warmup: int = 1, step: int = 2, figure_frames=(), params: dict | None = None,
-                     line: LineContinuity | None = None, lines_only: bool = False) -> dict[str, MethodResult]:
+                     line: LineContinuity | None = None, lines_only: bool = False,
+                     poses: bool = True) -> dict[str, MethodResult]:
     """Run each method over the groups and score every group after `warmup`.
 
     `params` maps a result name to (method, FormationParams) for variants (the temporal ablation);
-    `lines_only` skips everything but line continuity and latency.
+    `lines_only` skips everything but line continuity and latency; `poses` False withholds the
+    groups' rig poses (a stitcher without navigation data).
     """
     line = line or LineContinuity.for_bank(bank)
     runs = {name: (name, None) for name in methods}
@@ -133,7 +135,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
             for k, group in enumerate(groups):
                 if method in REFERENCES:
                     pipeline.routing.formation.set_true_depth(group.depth)
-                output = stitcher.process(Group(group.stamp_ns, group.images))
+                output = stitcher.process(Group(group.stamp_ns, group.images, pose=group.pose if poses else None))
                 stitcher.wait_for_jobs()
                 formation = pipeline.routing.formation
                 if output.group.index < warmup:

@@ -67,10 +67,9 @@ class TrueDepthJob(DepthJob):
     truth: np.ndarray | None = None
 
     def __call__(self) -> DepthResult:
-        measured = true_measurements(self.depth, self.truth)
-        depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted,
-                                             GreyViews(self.images))
-        return DepthResult(self.source_index, depths, patches)
+        measured, views = true_measurements(self.depth, self.truth), GreyViews(self.images)
+        depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted_here(views), views)
+        return DepthResult(self.source_index, depths, patches, pose=self.pose)
 
 
 class CadenceTrueDepthFormation(DepthFormation):

@@ -39,6 +39,7 @@ import numpy as np
 from openpano_ros.core.geometry.camera_models import CameraModel
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays
 from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.evaluation import scene_primitives as prim
 
@@ -98,20 +99,11 @@ FIELD_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.85, 0.9, 0.95), (1.1,
 PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'none': Photometric()}  # by name (CLI and node parameters)
 
 
-@dataclass(frozen=True, eq=False)
-class Pose:
-    """Body pose in the world: X_world = R_world_body @ X_body + p_world_body."""
-
-    R_world_body: np.ndarray = field(default_factory=lambda: np.eye(3))
-    p_world_body: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-
 @dataclass(eq=False)
 class SyntheticGroup(Group):
     """A group of a synthetic sequence (`index` its place in it) with its ground truth: the rig's
-    pose, and with a grid the true ERP and true depth along each ERP ray."""
+    pose (`pose`), and with a grid the true ERP and true depth along each ERP ray."""
 
-    pose: Pose | None = None
     erp: np.ndarray | None = None
     depth: np.ndarray | None = None
 

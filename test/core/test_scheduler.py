@@ -52,6 +52,13 @@ class ScriptedFormation:
             return ('depth', source)
         return job
 
+    def transport_job(self, group):
+        """Due on the groups in `transport_due` (none by default)."""
+        if group.index not in getattr(self, 'transport_due', ()):
+            return None
+        self.events.append(('submit transport', group.index))
+        return lambda: ('transport', group.index)
+
     def accept(self, result, group_index):
         self.events.append(('accept', result, group_index))
         self.state = f'{result[0]}@{result[1]}'
@@ -106,9 +113,9 @@ def test_schedule_of_jobs_and_acceptance():
     assert not any(t.name.startswith(('openpano-state', 'openpano-depth')) for t in threading.enumerate())
 
 
-def test_depth_jobs_are_asked_for_on_every_group_and_counted_by_kind():
+def test_depth_and_transport_jobs_are_asked_for_on_every_group_and_counted_by_kind():
     formation = ScriptedFormation()
-    formation.depth_due = {0, 3, 4, 7}
+    formation.depth_due, formation.transport_due = {0, 3, 4, 7}, {2, 5}
     stitcher = ScheduledStitcher(formation, radius_every=100, exposure_every=100)
     try:
         stitcher.process(group(0))
@@ -119,7 +126,9 @@ def test_depth_jobs_are_asked_for_on_every_group_and_counted_by_kind():
         assert [e[1] for e in formation.events if e[0] == 'submit depth'] == [0, 3, 4, 7]
         assert [(e[1][1], e[2]) for e in formation.events if e[0] == 'accept' and e[1][0] == 'depth'] == [
             (0, 0), (3, 4), (4, 5), (7, 8)]
-        assert stitcher.counters.accepted_by_kind == {'exposure': 1, 'radius': 1, 'depth': 4}
+        assert [(e[1][1], e[2]) for e in formation.events if e[0] == 'accept' and e[1][0] == 'transport'] == [
+            (2, 3), (5, 6)]
+        assert stitcher.counters.accepted_by_kind == {'exposure': 1, 'radius': 1, 'depth': 4, 'transport': 2}
     finally:
         stitcher.close()
 

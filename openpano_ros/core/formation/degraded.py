@@ -114,6 +114,9 @@ class RoutingFormation:
     def depth_job(self, group):
         return self._job(self.formation.depth_job, group)
 
+    def transport_job(self, group):
+        return self._job(self.formation.transport_job, group)
+
     def warm_up_jobs(self):
         return self.formation.warm_up_jobs()
 

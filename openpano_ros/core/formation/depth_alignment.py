@@ -61,6 +61,7 @@ from openpano_ros.core.formation.radius_selection import gray, sphere_intersecti
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, Overlap, ProjectionBank
 from openpano_ros.core.geometry.rig import Camera, Rig
+from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.job_process import PortableJob
 from openpano_ros.core.pipeline.scheduler import Group
 
@@ -69,6 +70,7 @@ REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear ma
 PROPAGATE_CHANGE = 0.002  # relative inverse-depth change below which propagation's candidates reuse the maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
+CARRY_MIN_DEG, CARRY_MIN_M = 0.05, 0.002  # smaller rig motions since an estimate leave its map where it is
 
 
 # ------------------------------------------------------------------------------ per overlap geometry
@@ -131,6 +133,10 @@ class GreyViews:
         if key not in self._blurred:
             self._blurred[key] = cv2.GaussianBlur(self.grey(camera).astype(np.float32), (0, 0), sigma)
         return self._blurred[key]
+
+
+def grey_views(images: Sequence[np.ndarray] | GreyViews) -> GreyViews:
+    return images if isinstance(images, GreyViews) else GreyViews(images)
 
 
 class SeenTable:
@@ -206,6 +212,17 @@ class DepthResult:
     depths: dict[int, OverlapDepth]
     patches: dict[tuple[int, int], BandPatch]  # (overlap, camera) -> composed band
     cpu_s: float = float('nan')  # CPU seconds of the estimate
+    pose: Pose | None = None  # the rig's pose at the source group
+
+
+@dataclass(frozen=True, eq=False)
+class TransportResult:
+    """A transport job's output: the composed bands of the accepted maps carried to a later pose."""
+
+    source_index: int
+    based_on: dict[int, int]  # overlap -> source group of the estimate it carried
+    patches: dict[tuple[int, int], BandPatch]
+    cpu_s: float = float('nan')
 
 
 class DepthEstimator:
@@ -312,7 +329,7 @@ class DepthEstimator:
         """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
         field per camera of the pair, each resampled through its own camera centre, then combined and
         refined photometrically. `images` are the group's images or its `GreyViews`."""
-        views = images if isinstance(images, GreyViews) else GreyViews(images)
+        views = grey_views(images)
         fb = self.flow_band(overlap)
         greys = [cv2.remap(views.grey(c), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                  for k, c in enumerate((overlap.left, overlap.right))]
@@ -509,12 +526,47 @@ class DepthEstimator:
         blended = (accepted + alpha * (new.inverse_depth - accepted)).astype(np.float32)
         return OverlapDepth(blended, new.confidence, new.source, fast)
 
+    def _costs(self, views: GreyViews, overlap: Overlap, *inverse_depths: np.ndarray) -> list[np.ndarray]:
+        """The refinement's photometric cost of each flow-grid band map on both cameras' images."""
+        (cameras, greys, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
+        return [self._map_cost(greys, cost, self._maps(cameras, ob, s)) for s in inverse_depths]
+
     def fits_better(self, views: GreyViews, overlap: Overlap, new: np.ndarray, old: np.ndarray) -> np.ndarray:
         """Where inverse depth `new` fits both cameras' images clearly better than `old` (the
         refinement's photometric cost below BETTER_FIT of the other's)."""
-        (cameras, greys, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
-        new_cost, old_cost = (self._map_cost(greys, cost, self._maps(cameras, ob, s)) for s in (new, old))
+        new_cost, old_cost = self._costs(views, overlap, new, old)
         return new_cost < BETTER_FIT * old_cost
+
+    # -- rig motion -------------------------------------------------------------------------------
+    def transported(self, overlap: Overlap, inverse_depth: np.ndarray, rotation: np.ndarray,
+                    translation: np.ndarray) -> np.ndarray:
+        """A flow-grid band map of a source pose seen from another pose (X_source = rotation @ X +
+        translation): per ray the fixed point where the point at the current inverse depth, seen from
+        the source, takes the source map's depth along its direction (`resample_iterations`)."""
+        ob, fg = self.output_band(overlap), self.flow_grid
+        middle = inverse_depth.shape[1] / 2
+        s = inverse_depth
+        for _ in range(self.params.resample_iterations):
+            seen = (ob.coarse_rays / s[..., None]) @ rotation.T + translation
+            direction = unit(seen)
+            pixels = fg.pixels(direction)
+            column = wrapped_column_delta(pixels[..., 0], ob.coarse_columns[0] + middle, fg.width) + middle
+            s_source = cv2.remap(inverse_depth, column.astype(np.float32), pixels[..., 1].astype(np.float32),
+                                 cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            surface = direction / s_source[..., None] - translation
+            s = (1.0 / np.linalg.norm(surface, axis=-1)).astype(np.float32)
+        return np.clip(s, self.s_min, self.s_max)
+
+    def carried(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray, source: Pose,
+                seen: Pose, ahead: Pose | None = None) -> np.ndarray:
+        """A map estimated at pose `source` moved with the rig to pose `ahead` (default `seen`) where,
+        moved to `seen`, it fits the images `views` taken there no worse than unmoved (a part of the
+        scene that rides with the rig, or a wrong pose, keeps its place)."""
+        moved = self.transported(overlap, inverse_depth, *seen.relative_to(source))
+        moved_cost, still_cost = self._costs(views, overlap, moved, inverse_depth)
+        if ahead is not None:
+            moved = self.transported(overlap, inverse_depth, *ahead.relative_to(source))
+        return np.where(moved_cost <= still_cost, moved, inverse_depth)
 
     # -- composition ------------------------------------------------------------------------------
     def patch(self, overlap: Overlap, camera_index: int, inverse_depth: np.ndarray) -> BandPatch:
@@ -540,15 +592,15 @@ class DepthEstimator:
         map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         return BandPatch(ob.columns, map1, map2, valid)
 
-    def estimate(self, images: Sequence[np.ndarray], radii: dict[int, float], accepted: dict[int, np.ndarray],
-                 overlaps: Iterable[int] | None = None
+    def estimate(self, images: Sequence[np.ndarray] | GreyViews, radii: dict[int, float],
+                 accepted: dict[int, np.ndarray], overlaps: Iterable[int] | None = None
                  ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Smoothed depth of the `overlaps` (indices; default all) and the composed band of both
-        cameras of each."""
-        views, wanted = GreyViews(images), None if overlaps is None else set(overlaps)
+        cameras of each; `images` are the group's images or its `GreyViews`."""
+        views, wanted = grey_views(images), None if overlaps is None else set(overlaps)
         measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
-                    if (wanted is None or o.index in wanted) and images[o.left] is not None
-                    and images[o.right] is not None}
+                    if (wanted is None or o.index in wanted) and views.images[o.left] is not None
+                    and views.images[o.right] is not None}
         return self.settled(measured, accepted, views)
 
     def settled(self, measured: dict[int, OverlapDepth], accepted: dict[int, np.ndarray], views: GreyViews | None = None
@@ -587,12 +639,50 @@ class DepthJob(PortableJob):
     overlaps: tuple[int, ...]
     current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (the fallback)
     accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
+    pose: Pose | None = None  # the rig's pose at the source group
+    accepted_poses: dict[int, Pose] = field(default_factory=dict)  # where each accepted map was estimated
 
     def __call__(self) -> DepthResult:
         self.depth.prepare()  # the geometry, built once (~2 s at 1280x640), is not the estimate's cost
         start = time.thread_time()
-        depths, patches = self.depth.estimate(self.images, self.current, self.accepted, self.overlaps)
-        return DepthResult(self.source_index, depths, patches, time.thread_time() - start)
+        views = GreyViews(self.images)
+        depths, patches = self.depth.estimate(views, self.current, self.accepted_here(views), self.overlaps)
+        return DepthResult(self.source_index, depths, patches, time.thread_time() - start, self.pose)
+
+    def accepted_here(self, views: GreyViews) -> dict[int, np.ndarray]:
+        """The accepted maps of this job's overlaps carried to its group's pose, where both poses are
+        known (the temporal blend compares maps of one pose)."""
+        accepted = dict(self.accepted)
+        for overlap in self.depth.overlaps:
+            if self.pose is not None and overlap.index in self.overlaps and overlap.index in self.accepted_poses:
+                accepted[overlap.index] = self.depth.carried(views, overlap, accepted[overlap.index],
+                                                             self.accepted_poses[overlap.index], self.pose)
+        return accepted
+
+
+@dataclass(frozen=True)
+class TransportJob(PortableJob):
+    """The accepted depth maps carried from their estimates' poses to the pose a later group is
+    predicted to have (`ahead`), chosen per pixel on the images of this group (`seen`), composed."""
+
+    depth: DepthEstimator
+    source_index: int
+    images: tuple[np.ndarray, ...]
+    seen: Pose
+    ahead: Pose
+    estimates: dict[int, tuple[np.ndarray, Pose]]  # overlap -> accepted inverse depth and its pose
+    based_on: dict[int, int]  # overlap -> the estimate's source group
+
+    def __call__(self) -> TransportResult:
+        self.depth.prepare()
+        start = time.thread_time()
+        views, patches = GreyViews(self.images), {}
+        for overlap in self.depth.overlaps:
+            if overlap.index in self.estimates:
+                carried = self.depth.carried(views, overlap, *self.estimates[overlap.index], self.seen, self.ahead)
+                for camera in (overlap.left, overlap.right):
+                    patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, carried)
+        return TransportResult(self.source_index, self.based_on, patches, time.thread_time() - start)
 
 
 @dataclass(frozen=True)
@@ -625,9 +715,14 @@ class DepthFormation(SeamFormation):
         self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
         self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
         self._estimated_at: dict[int, int] = {}  # overlap -> source group of its last depth job
+        self.depth_poses: dict[int, Pose] = {}  # overlap -> the rig's pose where its accepted map was estimated
+        self._accepted_from: dict[int, int] = {}  # overlap -> source group of its accepted map
+        self.transports = {o.index: 0 for o in bank.overlaps}  # accepted maps carried to a later pose
+        self._transport_lag = 1  # groups from a transport job's source to its acceptance, last seen
+        self._last_pose: tuple[int, Pose] | None = None  # (index, pose) of the last group asked for a transport
 
     def state(self) -> dict:
-        return {**super().state(), 'depth_updates': dict(self.depth_updates)}
+        return {**super().state(), 'depth_updates': dict(self.depth_updates), 'depth_transports': dict(self.transports)}
 
     def warm_up_jobs(self) -> dict[str, PortableJob]:
         return {**super().warm_up_jobs(), 'depth': DepthWarmUp(self.depth)}
@@ -645,9 +740,27 @@ class DepthFormation(SeamFormation):
             return None
         self._estimated_at.update(dict.fromkeys(overlaps, group.index))
         return DepthJob(self.depth, group.index, tuple(group.images), overlaps, self.radii,
-                        {p: d.inverse_depth for p, d in self.depths.items()})
+                        {p: d.inverse_depth for p, d in self.depths.items()}, group.pose, dict(self.depth_poses))
+
+    def transport_job(self, group: Group) -> TransportJob | None:
+        """Where the rig moved since an accepted map's estimate: the maps carried to the pose
+        predicted (constant velocity since the last group asked) for the group that will accept
+        the result, `_transport_lag` groups on."""
+        last, self._last_pose = self._last_pose, None if group.pose is None else (group.index, group.pose)
+        if group.pose is None or last is None or not self.depth_poses:
+            return None
+        ahead = group.pose.extrapolated(last[1], self._transport_lag / max(1, group.index - last[0]))
+        estimates = {p: (self.depths[p].inverse_depth, pose) for p, pose in self.depth_poses.items()}
+        motions = [ahead.motion_from(pose) for pose in self.depth_poses.values()]
+        if all(degrees < CARRY_MIN_DEG and metres < CARRY_MIN_M for degrees, metres in motions):
+            return None
+        return TransportJob(self.depth, group.index, tuple(group.images), group.pose, ahead, estimates,
+                            {p: self._accepted_from[p] for p in estimates})
 
     def accept(self, result, group_index: int) -> None:
+        if isinstance(result, TransportResult):
+            self._accept_transport(result, group_index)
+            return
         if not isinstance(result, DepthResult):
             super().accept(result, group_index)
             return
@@ -656,9 +769,26 @@ class DepthFormation(SeamFormation):
                 self.depths[p] = depth
                 self.depth_updates[p] += 1
                 self.fast_updates[p] += depth.fast
+                self._accepted_from[p] = result.source_index
+                if result.pose is None:
+                    self.depth_poses.pop(p, None)
+                else:
+                    self.depth_poses[p] = result.pose
             self._patches.update(result.patches)
             self._recompose({camera for _, camera in result.patches})
         self.stage_times.job('depth', result.cpu_s)
+
+    def _accept_transport(self, result: TransportResult, group_index: int) -> None:
+        """The carried bands of the overlaps whose accepted map is still the one carried."""
+        self._transport_lag = max(1, group_index - result.source_index)
+        current = {p for p, source in result.based_on.items() if self._accepted_from.get(p) == source}
+        patches = {key: patch for key, patch in result.patches.items() if key[0] in current}
+        with self.stage_times.stage('accept'):
+            for p in current:
+                self.transports[p] += 1
+            self._patches.update(patches)
+            self._recompose({camera for _, camera in patches})
+        self.stage_times.job('transport', result.cpu_s)
 
     def _snapshot(self) -> dict:
         return {**super()._snapshot(), 'patches': dict(self._patches)}

@@ -266,6 +266,9 @@ class FeatherFormation:
     def depth_job(self, group: Group):
         return None
 
+    def transport_job(self, group: Group):
+        return None
+
     def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:
         return {'exposure': EstimatorWarmUp(self.exposure.estimator)}
 
@@ -387,6 +390,9 @@ class SeamFormation:
         return self.exposure.job(group)
 
     def depth_job(self, group: Group):
+        return None
+
+    def transport_job(self, group: Group):
         return None
 
     def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from openpano_ros.core.navigation.rig_poses import Pose
+
 
 @dataclass
 class Group:
@@ -15,10 +17,12 @@ class Group:
 
     `stamp_ns` is None only for a live source that stamps when it publishes; `stamps_ns` holds the
     cameras' own stamps where they differ (approximate synchronization); `index` is the
-    processed-group index the scheduler sets (or a source's running index before that)."""
+    processed-group index the scheduler sets (or a source's running index before that); `pose` is
+    the rig's pose at the group's stamp where the navigation data gives one."""
 
     stamp_ns: int | None
     images: Sequence[np.ndarray | None]
     arrival: float = field(default_factory=time.monotonic)  # when all views were available
     index: int = -1
     stamps_ns: Sequence[int] = ()
+    pose: Pose | None = None

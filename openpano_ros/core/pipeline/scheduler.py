@@ -2,8 +2,8 @@
 
 Events are separate: a group is taken from the queue and gets the next processed-group index;
 every `radius_every` groups a state job is submitted to the worker thread if none is running;
-every `exposure_every` groups an exposure job likewise, and on every group a depth job where the
-formation has one due (method `depth`); a finished job's candidates carry
+every `exposure_every` groups an exposure job likewise, and on every group a depth job and a transport
+job where the formation has one due (method `depth`); a finished job's candidates carry
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
 accepted state. The first group is initialized synchronously (`inline_first_estimate`, the
@@ -11,7 +11,7 @@ paper's order, for replay and evaluation, which call `warm_up` before their cloc
 a live node, its jobs go to the worker and it renders with the default state, so the groups that
 arrive during the first estimate are rendered, not dropped.
 
-Jobs run in two lanes, each a worker thread: exposure and radius jobs in one, depth jobs (seconds
+Jobs run in two lanes, each a worker thread: exposure, radius and transport jobs in one, depth jobs (seconds
 live) in the other, so that a depth estimate does not hold the short jobs back. With
 `job_runner='process'` each worker thread hands portable jobs to a nice'd job process of its own
 (core.pipeline.job_process) and waits for their results, so estimation cannot slow rendering down
@@ -36,9 +36,9 @@ from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
-JOB_KINDS = ('exposure', 'radius', 'depth')
-# a depth estimate takes seconds live: its own lane keeps the short exposure and radius jobs coming
-LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth'}
+JOB_KINDS = ('exposure', 'radius', 'depth', 'transport')
+# a depth estimate takes seconds live: its own lane keeps the short exposure, radius and transport jobs coming
+LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth', 'transport': 'state'}
 
 
 @dataclass
@@ -75,6 +75,10 @@ class Formation(Protocol):
 
     def depth_job(self, group: Group) -> Callable[[], Any] | None:
         """A band-depth job reading `group` where one is due (asked on every group), or None."""
+
+    def transport_job(self, group: Group) -> Callable[[], Any] | None:
+        """A job carrying the accepted band depth to `group`'s pose where it moved (asked on every
+        group), or None."""
 
     def warm_up_jobs(self) -> dict[str, Callable[[], Any]]:
         """Per job kind, a job that readies the process its jobs run in (estimator built, kernels
@@ -237,6 +241,7 @@ class ScheduledStitcher:
             if group.index % self.exposure_every == 0:
                 self._maybe_submit('exposure', self.formation.exposure_job, group)
             self._maybe_submit('depth', self.formation.depth_job, group)
+            self._maybe_submit('transport', self.formation.transport_job, group)
         for lane in self._lanes.values():
             lane.pause()  # its job continues between renders
         try:
