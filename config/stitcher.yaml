@@ -33,6 +33,8 @@ stitcher:
     sector_size: [640, 480]                   # sector width, height (px)
     sector_frame_prefix: "pano_sector"        # sector frame ids are <prefix>{k}
     coverage_topic: "/pano/erp/coverage"      # coverage mask topic (published once, transient-local)
+    pose_topic: /pano/nav/pose                # rig pose (PoseStamped, FLU body); method depth carries its depth with it
+    rig_mounting: [0.0, 0.0, 0.0]             # ERP body on the FLU body: roll, pitch, yaw deg [, x, y, z m]
     queue_size: 2                             # input queue of groups (drop-oldest)
     radius_every: 5                           # radius/seam state job every N processed groups
     exposure_every: 10                        # exposure job every N processed groups

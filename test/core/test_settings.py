@@ -24,6 +24,7 @@ def test_unknown_key_in_params_file_names_key_and_file(tmp_path):
     ('late_after_s', float('nan'), 'late_after_s: must be finite'),
     ('sector_size', [640], 'sector_size: expected 2 values'),
     ('erp_width', 12.5, 'erp_width: expected an integer'),
+    ('rig_mounting', [0.0, 90.0], r'rig_mounting: expected \[roll, pitch, yaw\]'),
 ])
 def test_bad_values_are_refused_with_the_key(key, value, message):
     with pytest.raises(ValueError, match=message):

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
@@ -351,6 +352,48 @@ def test_diagnostics_count_the_accepted_depth_updates_per_overlap_and_jobs_per_k
         # the two depth jobs (all overlaps each) that made 2 updates each, and the other kinds
         accepted = {kind: int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius', 'depth')}
         assert accepted['depth'] >= 2 and accepted['exposure'] >= 1 and accepted['radius'] >= 1, accepted
+
+
+def _pose(stamp_ns, yaw_rad, x_m):
+    msg = PoseStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.pose.position.x = x_m
+    msg.pose.orientation.z, msg.pose.orientation.w = np.sin(yaw_rad / 2), np.cos(yaw_rad / 2)
+    return msg
+
+
+def test_navigation_poses_carry_the_depth_and_a_garbage_pose_is_counted_and_logged_once(small):
+    """The rig turning 20 deg/s and flying 1 m/s on /pano/nav/pose: the accepted band depth is
+    carried to later groups' poses (transport jobs accepted); non-finite or non-unit poses are
+    rejected, counted, logged once, and the node renders on."""
+    with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
+        warnings = []
+        logger = stitcher.get_logger()
+        original = logger.warning
+        logger.warning = lambda text, *a, **k: (warnings.append(text), original(text, *a, **k))[1]
+        navigation = graph.add(Node('fake_nav', context=graph.ctx))
+        publisher = navigation.create_publisher(PoseStamped, '/pano/nav/pose', qos('reliable', 10))
+        start = time.time_ns()
+
+        def publish():
+            now = time.time_ns()
+            t = (now - start) * 1e-9
+            publisher.publish(_pose(now, np.radians(20.0) * t, 1.0 * t))
+
+        navigation.create_timer(0.02, publish)
+        keys = [f'depth_transports_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
+        assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 1 for k in keys), 90)
+        bad = _pose(time.time_ns(), 0.0, 0.0)
+        bad.pose.orientation.w = 2.0
+        for garbage in (bad, _pose(time.time_ns(), float('nan'), 0.0)):
+            publisher.publish(garbage)
+        assert _wait_diag(graph, got, lambda d: int(d['poses_rejected']) == 2, 30)
+        count = len(got['erp'])
+        assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)
+        d = diag_values(got['diag'][-1])
+        assert int(d['poses_received']) >= 20 and int(d['jobs_accepted_transport']) >= 1
+    rejected = [w for w in warnings if 'pose rejected' in w]
+    assert len(rejected) == 1 and '/pano/nav/pose' in rejected[0]
 
 
 def test_sectors_compressed_output_and_latched_coverage(small, bank):

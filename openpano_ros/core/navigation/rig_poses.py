@@ -93,17 +93,18 @@ class PoseTrack:
 
     def at(self, stamp_ns: int) -> Pose | None:
         """The pose at `stamp_ns`, or None where the track cannot tell."""
-        stamps = [s for s, _ in self._poses]
+        poses = self._poses  # `add` replaces it whole: one snapshot for a reader on another thread
+        stamps = [s for s, _ in poses]
         if not stamps:
             return None
         k = int(np.searchsorted(stamps, stamp_ns))
         if k < len(stamps) and stamps[k] == stamp_ns:
-            return self._poses[k][1]
+            return poses[k][1]
         if 0 < k < len(stamps):
-            (s0, p0), (s1, p1) = self._poses[k - 1], self._poses[k]
+            (s0, p0), (s1, p1) = poses[k - 1], poses[k]
             return _between(p0, p1, (stamp_ns - s0) / (s1 - s0))
         if k == len(stamps) and len(stamps) >= 2 and (stamp_ns - stamps[-1]) * 1e-9 <= self.max_extrapolation_s:
-            (s0, p0), (s1, p1) = self._poses[-2], self._poses[-1]
+            (s0, p0), (s1, p1) = poses[-2], poses[-1]
             return p1.extrapolated(p0, (stamp_ns - s1) / (s1 - s0))
         return None
 

@@ -34,6 +34,7 @@ import numpy as np
 from openpano_ros.core.formation.render_threads import lower_thread_priority
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess
+from openpano_ros.core.navigation.rig_poses import PoseTrack
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
 JOB_KINDS = ('exposure', 'radius', 'depth', 'transport')
@@ -209,6 +210,7 @@ class ScheduledStitcher:
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
                 self._lanes[LANE_OF_KIND[kind]].submit(warm_up)
         self._pending: dict[str, Future] = {}
+        self.poses = PoseTrack()  # the rig's poses a live source adds; a group without one takes its stamp's
         self.last_job_error = ''
         self._next_index = 0
 
@@ -232,6 +234,8 @@ class ScheduledStitcher:
         started = time.monotonic()
         group.index = self._next_index
         self._next_index += 1
+        if group.pose is None and group.stamp_ns is not None:
+            group.pose = self.poses.at(group.stamp_ns)
         if group.index == 0 and self.inline_first_estimate:
             self._initialize(group)
         else:

@@ -13,6 +13,7 @@ from typing import Any
 from openpano_ros.core.formation.depth_field import FLOW_PRESETS
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
+from openpano_ros.core.navigation.rig_poses import mounting_from_setting
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
 
 DEFAULT_METHOD = 'ours'
@@ -119,6 +120,10 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('sector_size', [640, 480], 'sector width, height (px)', length=2, element=int, low=16, high=16384),
     S('sector_frame_prefix', 'pano_sector', 'sector frame ids are <prefix>{k}'),
     S('coverage_topic', '/pano/erp/coverage', 'coverage mask topic (published once, transient-local)'),
+    S('pose_topic', '/pano/nav/pose', "the rig's navigation pose (geometry_msgs/PoseStamped of the FLU body, "
+      "nav_bridge's); method 'depth' carries its band depth with it between estimates ('' = off)"),
+    S('rig_mounting', [0.0, 0.0, 0.0], "the ERP body frame on the pose topic's FLU body: roll, pitch, yaw (deg, "
+      'about FLU x, y, z) from looking forward along x, then optionally x, y, z (m) of its origin', element=float),
     S('queue_size', 2, 'input queue of groups (drop-oldest)', low=1, high=100),
     S('radius_every', 5, 'radius/seam state job every N processed groups', low=1, high=100000),
     S('exposure_every', 10, 'exposure job every N processed groups', low=1, high=100000),
@@ -181,6 +186,7 @@ def resolve(overrides: Mapping[str, Any] = (), source: str = 'settings') -> dict
     if 0 < settings['max_future_s'] <= settings['sync_tolerance_s']:
         raise ValueError(f"{source}: max_future_s ({settings['max_future_s']}) must exceed sync_tolerance_s "
                          f"({settings['sync_tolerance_s']}) or be 0")
+    mounting_from_setting(settings['rig_mounting'], f'{source}: rig_mounting')
     return settings
 
 

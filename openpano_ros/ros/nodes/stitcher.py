@@ -47,11 +47,12 @@ import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
-from geometry_msgs.msg import TransformStamped
+from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
+from openpano_ros.core.navigation.rig_poses import mounting_from_setting
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
@@ -164,6 +165,10 @@ class Stitcher(Node):
         else:
             self.input_topics = [p['fourup_topic'] + suffix]
             self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
+        self.mounting = mounting_from_setting(p['rig_mounting'], 'rig_mounting')
+        self.poses_received = self.poses_rejected = 0
+        if p['pose_topic']:
+            self.create_subscription(PoseStamped, p['pose_topic'], self._on_pose, qos('reliable', 10))
         self.hardware_id = p['hardware_id'] or os.path.basename(self.calib)
         self.health = HealthWindow()
         self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
@@ -228,6 +233,21 @@ class Stitcher(Node):
             self._reject(cam, topic, self.sync.last_implausible[cam], 'stamp')
         for group in groups:
             self._submit(group)
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        """A navigation pose of the FLU body, kept as the rig's at its stamp; a non-finite or
+        non-unit orientation is counted and the first one logged."""
+        o, q = msg.pose.position, msg.pose.orientation
+        position, quaternion = np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))
+                and abs(np.linalg.norm(quaternion) - 1.0) < 0.01):
+            self.poses_rejected += 1
+            if self.poses_rejected == 1:
+                self.get_logger().warning(f"{self.p['pose_topic']}: pose rejected (position {position.tolist()}, "
+                                          f'orientation {quaternion.tolist()}: not finite or not a unit quaternion)')
+            return
+        self.poses_received += 1
+        self.scheduler.poses.add(conversions.stamp_ns(msg), self.mounting.rig_pose(quaternion, position))
 
     def _on_fourup(self, raw: bytes) -> None:
         try:
@@ -416,6 +436,8 @@ class Stitcher(Node):
             'jobs_failed': c.jobs_failed,
             **{f'jobs_accepted_{kind}': n for kind, n in c.accepted_by_kind.items()},
             'job_restarts': self.scheduler.job_restarts,
+            'poses_received': self.poses_received,
+            'poses_rejected': self.poses_rejected,
             'memory_releases': self.memory_releases,
             # per render stage (core.formation.stage_times) 'median/p95' ms, and the render budget's counters
             **{f'stage_{name}': f'{median:.2f}/{p95:.2f}'
@@ -439,6 +461,8 @@ class Stitcher(Node):
                 values[f'gain_cam{i}'] = ','.join(f'{float(g):.3f}' for g in np.atleast_1d(gain))
             for k, updates in sorted(state.get('depth_updates', {}).items()):
                 values[f'depth_updates_overlap{k}'] = int(updates)
+            for k, carried in sorted(state.get('depth_transports', {}).items()):
+                values[f'depth_transports_overlap{k}'] = int(carried)
         except Exception as exc:  # diagnostics must not fail on a formation's state
             values['state_error'] = f'{type(exc).__name__}: {exc}'
         if self.last_error:
