@@ -36,9 +36,14 @@ The render side accepts the result tagged with its source group (`DepthFormation
 pastes the composed band tables into the layers; seams and two-band fusion then run on them.
 A depth job of its own (next to the radius and exposure jobs) estimates the overlaps whose last
 estimate is `depth_every` groups old (radius candidates stay the fallback and the mesh is off).
+Where groups carry the rig's pose, a transport job carries the accepted maps from their
+estimates' poses to the pose predicted for the group that accepts it, per pixel only where the
+moved map fits the newest group's images no worse than the unmoved one (what rides with the rig,
+or a wrong pose, keeps its place); an estimate is blended against the accepted map carried to
+its own pose.
 
-Longer than most modules (~590 lines): the estimate (steps 1-5), its state job and the formation
-that accepts it are one method; the numeric helpers are in core.formation.depth_field.
+Longer than most modules (~800 lines): the estimate (steps 1-5), its state jobs and the formation
+that accepts them are one method; the numeric helpers are in core.formation.depth_field.
 """
 from __future__ import annotations
 
