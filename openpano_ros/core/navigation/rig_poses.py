@@ -88,9 +88,6 @@ class PoseTrack:
         poses = [(s, p) for s, p in self._poses if s != stamp_ns] + [(stamp_ns, pose)]
         self._poses = deque(sorted(poses, key=lambda sp: sp[0]), maxlen=self._poses.maxlen)
 
-    def __len__(self) -> int:
-        return len(self._poses)
-
     def at(self, stamp_ns: int) -> Pose | None:
         """The pose at `stamp_ns`, or None where the track cannot tell."""
         poses = self._poses  # `add` replaces it whole: one snapshot for a reader on another thread
