@@ -14,7 +14,8 @@ def turned(axis, degrees):
 
 def steady(k):
     """A rig turning 2 degrees per step about a tilted axis while moving 0.1 m per step."""
-    return Pose(turned(np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1]), 2.0 * k), np.array([0.1, 0.0, 0.05]) * k)
+    axis = np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1])
+    return Pose(turned(axis, 2.0 * k), np.array([0.1, 0.0, 0.05]) * k)
 
 
 def test_relative_motion_takes_a_body_point_to_the_same_world_point():
