@@ -88,7 +88,8 @@ def test_an_accepted_transport_aligns_the_later_group_and_a_stale_one_is_dropped
     depths, patches = formation.depth.settled(measured, {})
     formation.accept(DepthResult(0, depths, patches, pose=earlier.pose), 1)
     stale = frame_summary(true_overlap_misalignment(bank, formation.layers, scene, later.pose))[1]
-    formation._last_pose = (LATER - 1, later.pose)  # the group before: no motion to extrapolate over one group
+    # the group before at the same pose (it asks for none: nothing to extrapolate from), then this one
+    assert formation.transport_job(Group(0, later.images, index=LATER - 1, pose=later.pose)) is None
     job = formation.transport_job(Group(0, later.images, index=LATER, pose=later.pose))
     assert isinstance(job, TransportJob) and job.portable
     result = pickle.loads(pickle.dumps(job))()

@@ -47,6 +47,14 @@ def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+def quaternion_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix of a quaternion (x, y, z, w), normalized first (the inverse of `quaternion_xyzw`)."""
+    x, y, z, w = np.asarray(q_xyzw, np.float64) / np.linalg.norm(q_xyzw)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
 @dataclass(frozen=True, eq=False)
 class StaticFrame:
     """One static transform parent -> child (see module docstring)."""

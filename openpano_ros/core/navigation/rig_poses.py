@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from openpano_ros.core.geometry.frames import quaternion_xyzw
+from openpano_ros.core.geometry.frames import quaternion_matrix, quaternion_xyzw
+from openpano_ros.core.navigation.enu_frames import euler_to_quat
 from openpano_ros.core.navigation.pose_association import slerp
 
 # B (x right, y down, z forward) in the FLU body of a rig mounted looking forward: B's axes as columns
@@ -43,13 +44,6 @@ class Pose:
         return Pose(turned, self.p_world_body - steps * self.R_world_body @ translation)
 
 
-def _quaternion_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q_xyzw, float) / np.linalg.norm(q_xyzw)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 @dataclass(frozen=True)
 class Mounting:
     """The rig's body frame B in the flight controller's FLU body: X_flu = R_flu_body @ X_B + t_flu_body."""
@@ -59,7 +53,7 @@ class Mounting:
 
     def rig_pose(self, q_world_flu_xyzw: np.ndarray, p_world_flu: np.ndarray) -> Pose:
         """The rig's pose from the FLU body's (orientation quaternion x, y, z, w and position)."""
-        r_world_flu = _quaternion_matrix(q_world_flu_xyzw)
+        r_world_flu = quaternion_matrix(q_world_flu_xyzw)
         return Pose(r_world_flu @ self.R_flu_body, np.asarray(p_world_flu, float) + r_world_flu @ self.t_flu_body)
 
 
@@ -69,9 +63,7 @@ def mounting_from_setting(values: list[float], where: str) -> Mounting:
     if len(values) not in (3, 6) or not np.all(np.isfinite(values)):
         raise ValueError(f'{where}: expected [roll, pitch, yaw] degrees and optionally [x, y, z] metres, '
                          f'got {values!r}')
-    roll, pitch, yaw = np.radians(values[:3])
-    turn = (cv2.Rodrigues(np.array([0.0, 0.0, yaw]))[0] @ cv2.Rodrigues(np.array([0.0, pitch, 0.0]))[0]
-            @ cv2.Rodrigues(np.array([roll, 0.0, 0.0]))[0])
+    turn = quaternion_matrix(euler_to_quat(*np.radians(values[:3])))  # yaw about z, pitch about y, roll about x
     return Mounting(turn @ FLU_FROM_BODY, np.asarray(values[3:6] if len(values) == 6 else [0.0] * 3, float))
 
 
@@ -108,4 +100,4 @@ class PoseTrack:
 
 def _between(p0: Pose, p1: Pose, fraction: float) -> Pose:
     q = slerp(quaternion_xyzw(p0.R_world_body), quaternion_xyzw(p1.R_world_body), fraction)
-    return Pose(_quaternion_matrix(q), (1 - fraction) * p0.p_world_body + fraction * p1.p_world_body)
+    return Pose(quaternion_matrix(q), (1 - fraction) * p0.p_world_body + fraction * p1.p_world_body)
