@@ -1,7 +1,8 @@
 """`openpano bench-nodes`: node-level benchmark over real DDS between processes.
 
 For each method: a camera_group process publishes the synthetic rig (4 x 1088x1280 rgb8 by
-default) at 20 Hz, a stitcher process renders /pano/erp, and this process subscribes /pano/group
+default) at 20 Hz with its true pose per group on the stitcher's pose_topic (as nav_bridge would;
+`--no-poses`: none), a stitcher process renders /pano/erp, and this process subscribes /pano/group
 and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * output rate: ERPs received per second;
   * drop %: groups published in the window without an ERP (with their stamp) at the subscriber;
@@ -38,9 +39,11 @@ import numpy as np
 from openpano_ros.ros.conversions import parse_image, stamp_ns
 from openpano_ros.paths import default_calib
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
 
-WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups')
+WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
+                 'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
 
 
 def register(subparsers) -> None:
@@ -58,6 +61,8 @@ def register(subparsers) -> None:
     p.add_argument('--cache-dir', default='', help='synthetic cache (default: $OPENPANO_CACHE or ~/.cache)')
     p.add_argument('--erp-width', type=int, default=1280)
     p.add_argument('--erp-height', type=int, default=640)
+    p.add_argument('--no-poses', action='store_true',
+                   help="synthetic input: camera_group publishes no rig poses on the stitcher's pose_topic")
     p.add_argument('--stitcher-param', action='append', default=[], metavar='NAME:=VALUE',
                    help='extra stitcher parameter (repeatable)')
     p.add_argument('--slice-s', type=float, default=300.0,
@@ -254,7 +259,8 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
         else:
             camera = _spawn('openpano_ros.ros.nodes.camera_group', {
                 'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
-                'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1})
+                'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1,
+                'pose_topic': '' if getattr(args, 'no_poses', False) else SETTINGS['pose_topic'].default})
         return measure(probe, args.seconds, args.warmup,
                        alive=lambda: stitcher.poll() is None and camera.poll() is None,
                        processes=graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group'),

@@ -70,3 +70,12 @@ def test_the_default_mounting_looks_forward_along_the_flu_body():
 def test_a_nonsense_mounting_is_refused_naming_the_setting(values):
     with pytest.raises(ValueError, match='rig_mounting'):
         mounting_from_setting(values, 'rig_mounting')
+
+
+def test_the_flu_pose_of_a_rig_pose_gives_that_rig_pose_back():
+    mounting = mounting_from_setting([5, -20, 40, 0.2, 0.0, -0.1], 'rig_mounting')
+    pose = steady(7)
+    quaternion, position = mounting.flu_pose(pose)
+    back = mounting.rig_pose(quaternion, position)
+    assert np.allclose(back.R_world_body, pose.R_world_body) and np.allclose(back.p_world_body, pose.p_world_body)
+    assert not np.allclose(position, pose.p_world_body)  # the lever arm moved the FLU body's origin

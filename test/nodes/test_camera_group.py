@@ -12,6 +12,7 @@ import yaml
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
+from geometry_msgs.msg import PoseStamped
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
@@ -25,6 +26,7 @@ from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E4
 from openpano_ros.ros.topics import camera_info_topic, camera_topics, waiting_for_images  # noqa: E402
 from openpano_ros.core.geometry.frames import rig_frames  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
+from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
 N_GROUPS = 6
@@ -45,7 +47,7 @@ def test_config_file_matches_declared_parameters():
 def _probe(graph, n_cams, compressed=False):
     probe = graph.add(Node('probe', context=graph.ctx))
     got = {'image': {i: [] for i in range(n_cams)}, 'info': {i: [] for i in range(n_cams)},
-           'jpeg': {i: [] for i in range(n_cams)}, 'group': []}
+           'jpeg': {i: [] for i in range(n_cams)}, 'group': [], 'pose': []}
     q = qos('reliable', 100)
     for i in range(n_cams):
         probe.create_subscription(Image, f'/pano/cam{i}/image_raw', lambda m, i=i: got['image'][i].append(m), q)
@@ -54,6 +56,7 @@ def _probe(graph, n_cams, compressed=False):
             probe.create_subscription(CompressedImage, f'/pano/cam{i}/image_raw/compressed',
                                       lambda m, i=i: got['jpeg'][i].append(m), q)
     probe.create_subscription(Header, '/pano/group', lambda m: got['group'].append(m), q)
+    probe.create_subscription(PoseStamped, '/test/nav/pose', lambda m: got['pose'].append(m), q)
     return got
 
 
@@ -63,10 +66,20 @@ def test_synthetic_groups_share_one_stamp_per_group(small):
         got = _probe(graph, 4, compressed=True)
         node = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=N_GROUPS, rate_hz=50.0,
-            max_groups=8, wait_for_subscribers=1, publish_compressed=True, depth=20))))
+            max_groups=8, wait_for_subscribers=1, publish_compressed=True, depth=20, pose_topic='/test/nav/pose'))))
         graph.start()
-        assert graph.wait_for(lambda: len(got['group']) >= 8 and all(len(v) >= 8 for v in got['jpeg'].values()), 15)
+        assert graph.wait_for(lambda: len(got['group']) >= 8 and all(len(v) >= 8 for v in got['jpeg'].values())
+                              and len(got['pose']) >= 8, 15)
         group_stamps = [stamp_of(h) for h in got['group']]
+        # the synthetic rig's true pose per group, as the FLU body's in 'map' (nav_bridge's convention)
+        assert [stamp_of(m) for m in got['pose']] == group_stamps
+        for k, msg in enumerate(got['pose']):
+            o, q = msg.pose.position, msg.pose.orientation
+            pose = Mounting().rig_pose(np.array([q.x, q.y, q.z, q.w]), np.array([o.x, o.y, o.z]))
+            truth = small['poses'][k % N_GROUPS]
+            assert msg.header.frame_id == 'map' and pose.motion_from(truth)[0] < 1e-6
+            assert np.allclose(pose.p_world_body, truth.p_world_body)
+        assert got['pose'][1].pose.position != got['pose'][0].pose.position  # the rig moves
         assert len(group_stamps) == 8 and group_stamps == sorted(set(group_stamps))
         assert all(h.frame_id == 'pano_body' for h in got['group'])
         # 50 Hz pacing: 7 intervals of 20 ms (stamps are the publish clock)

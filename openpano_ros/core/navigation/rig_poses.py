@@ -56,6 +56,11 @@ class Mounting:
         r_world_flu = quaternion_matrix(q_world_flu_xyzw)
         return Pose(r_world_flu @ self.R_flu_body, np.asarray(p_world_flu, float) + r_world_flu @ self.t_flu_body)
 
+    def flu_pose(self, rig_pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """The FLU body's (quaternion x, y, z, w, position) of a rig pose: `rig_pose`'s inverse."""
+        r_world_flu = rig_pose.R_world_body @ self.R_flu_body.T
+        return quaternion_xyzw(r_world_flu), rig_pose.p_world_body - r_world_flu @ self.t_flu_body
+
 
 def mounting_from_setting(values: list[float], where: str) -> Mounting:
     """A `Mounting` from [roll, pitch, yaw] degrees of B against its forward-looking mount (the

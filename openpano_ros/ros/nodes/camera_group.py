@@ -14,6 +14,9 @@ stamped when published):
   * ``<image topic>/compressed`` JPEG (``publish_compressed``)
   * ``fourup_topic``: the four images side by side (``fourup_layout`` 1x4) or 2x2, when set
   * ``group_topic`` std_msgs/Header (stamp = group stamp, frame_id ``group_frame_id``)
+  * ``pose_topic`` geometry_msgs/PoseStamped, where the source knows the rig's pose (the synthetic
+    rig's true trajectory): the FLU body in frame ``map`` through the default mounting, as
+    nav_bridge's ``/pano/nav/pose``, published before the group's images
 Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible).
 """
 from __future__ import annotations
@@ -25,12 +28,14 @@ from collections.abc import Callable
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.navigation.rig_poses import Mounting
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
@@ -74,6 +79,8 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'frame_id_prefix': ('pano_cam', 'camera frame ids are <frame_id_prefix>{i}'),
     'group_topic': ('/pano/group', 'per-group std_msgs/Header topic (empty = off)'),
     'group_frame_id': ('pano_body', 'frame_id of the per-group header'),
+    'pose_topic': ('', "per-group geometry_msgs/PoseStamped of the FLU body where the source knows the rig's "
+                   "pose (synthetic), as nav_bridge's /pano/nav/pose (empty = off)"),
     'reliability': ('reliable', "publisher reliability: 'reliable' (serves reliable and best-effort "
                     "subscribers) or 'best_effort'"),
     'depth': (2, 'publisher history depth'),
@@ -130,6 +137,8 @@ class CameraGroup(Node):
                            if p['fourup_layout'] else None)
         self.group_pub = self.create_publisher(Header, p['group_topic'], qos('reliable', 10)) \
             if p['group_topic'] else None
+        self.pose_pub = self.create_publisher(PoseStamped, p['pose_topic'], qos('reliable', 10)) \
+            if p['pose_topic'] else None
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
 
         self.published = 0
@@ -218,6 +227,9 @@ class CameraGroup(Node):
         stamp = group.stamp_ns if group.stamp_ns is not None else now_ns(self)
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
         self.last_stamp_ns = stamp
+        if self.pose_pub is not None and group.pose is not None:
+            quaternion, position = Mounting().flu_pose(group.pose)
+            self.pose_pub.publish(conversions.serialize_pose_stamped(stamp, 'map', position, quaternion))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
             self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):

@@ -64,14 +64,15 @@ class SyntheticSource(Source):
         if progress and cached < n_groups:
             progress(f'rendered in {time.monotonic() - start:.1f} s')
         self.images = [[np.ascontiguousarray(im) for im in g.images] for g in groups]
+        self.poses = [g.pose for g in groups]  # the rig's true trajectory, looped with the images
         self.loop = loop
         self.description = f'synthetic {scene} scene, {n_groups} cached groups{" looped" if loop else ""}'
 
     def __iter__(self) -> Iterator[Group]:
         index = 0
         while True:
-            for images in self.images:
-                yield Group(None, images, index=index)
+            for images, pose in zip(self.images, self.poses):
+                yield Group(None, images, index=index, pose=pose)
                 index += 1
             if not self.loop:
                 return
