@@ -262,6 +262,27 @@ def test_dataset_export_with_navigation_and_power(rig, tmp_path):
     assert len(topics['/pano/sector1/image_raw']) == 6 and len(topics['/pano/sector1/camera_info']) == 6
 
 
+def test_the_flight_log_gives_each_group_the_rig_pose_and_depth_moves_with_it(rig, tmp_path):
+    """With --mavlink each group carries the logged pose (through rig_mounting), as the node's
+    groups do from /pano/nav/pose: `depth` then carries its accepted maps along the flight."""
+    flight = syn.Flight()
+    flight.write_tlog(str(tmp_path / 'flight.tlog'))
+    stamps = flight.group_stamps_ns(rate=20.0)[100:112]
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images']))
+    nav = ['--mavlink', str(tmp_path / 'flight.tlog'), '--clock', 'fixed', '--clock-a', repr(flight.a),
+           '--clock-b', repr(flight.b)]
+    stats = {}
+    for name, extra in (('with', nav), ('without', [])):
+        rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / f'out_{name}'),
+                   '--method', 'depth', '--sync-jobs', '--stats', str(tmp_path / f'{name}.json'), *extra, *SMALL])
+        assert rc == 0
+        stats[name] = json.loads((tmp_path / f'{name}.json').read_text())
+    assert stats['with']['groups_with_pose'] == 12 and stats['without']['groups_with_pose'] == 0
+    assert stats['with']['jobs']['accepted_by_kind']['transport'] >= 3
+    assert stats['without']['jobs']['accepted_by_kind']['transport'] == 0
+    assert stats['with']['jobs']['accepted_by_kind']['depth'] >= 2
+
+
 def test_folder_of_bags_in_parallel_processes(rig, tmp_path):
     folder = tmp_path / 'bags'
     folder.mkdir()

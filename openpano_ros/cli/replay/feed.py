@@ -5,9 +5,11 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from openpano_ros.cli.replay.report import ErrorReport, Progress
+from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
 from openpano_ros.ros import bag_io
@@ -84,8 +86,11 @@ class ReplayRun:
     """One bag through the scheduled stitcher into the sink, `--fast` or paced at `--rate`."""
 
     def __init__(self, stitcher, sink, feed: GroupFeed, stop: threading.Event, progress: Progress,
-                 errors: ErrorReport, export_images: bool) -> None:
+                 errors: ErrorReport, export_images: bool,
+                 pose_at: Callable[[int], Pose | None] = lambda stamp_ns: None) -> None:
         self.stitcher, self.sink, self.feed, self.stop = stitcher, sink, feed, stop
+        self.pose_at = pose_at  # the rig's pose at a group stamp (the navigation log's), or None
+        self.posed = 0  # groups given a pose
         self.progress, self.errors, self.export_images = progress, errors, export_images
         self.latencies: list[float] = []
         self.arrivals: list[float] = []
@@ -105,13 +110,18 @@ class ReplayRun:
         self.completions.append(output.completed)
         self.sink.put(output.group.stamp_ns, output.erp, output.group.images if self.export_images else None)
 
+    def _group(self, item) -> Group:
+        pose = self.pose_at(item.stamp_ns)
+        self.posed += pose is not None
+        return Group(item.stamp_ns, item.images, pose=pose)
+
     def fast(self, sync_jobs: bool) -> None:
         """Every group in turn, as fast as possible."""
         while not self.stop.is_set():
             item = self.feed.take()
             if item is None:
                 break
-            group = Group(item.stamp_ns, item.images)
+            group = self._group(item)
             self.arrivals.append(group.arrival)
             self._render(group)
             if sync_jobs:
@@ -140,7 +150,7 @@ class ReplayRun:
                     delay = due - time.monotonic()
                     if delay > 0 and self.stop.wait(delay):
                         break
-                    group = Group(item.stamp_ns, item.images)
+                    group = self._group(item)
                     self.arrivals.append(group.arrival)
                     dropped = self.stitcher.counters.dropped
                     self.stitcher.submit(group)

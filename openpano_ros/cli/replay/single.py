@@ -17,6 +17,7 @@ from openpano_ros.cli.replay.options import resolve_settings
 from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary, replay_stats
 from openpano_ros.cli.replay.sink import OutputSink
 from openpano_ros.core.navigation.pose_association import associate_groups
+from openpano_ros.core.navigation.rig_poses import mounting_from_setting, rig_pose_of
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.process_tuning import tune_process
 from openpano_ros.ros import bag_io
@@ -66,6 +67,17 @@ def navigation(args: argparse.Namespace):
         return None
     return load_navigation(args.mavlink, args.input, time_source=args.time_source, clock=args.clock,
                            clock_a=args.clock_a, clock_b=args.clock_b, imu_topic=args.imu_topic)
+
+
+def group_poses(nav_source, settings: dict, args: argparse.Namespace):
+    """The rig's pose at a group stamp from --mavlink through `rig_mounting` (None where the log
+    has none), as the node gets it from nav_bridge's /pano/nav/pose; without a log, always None."""
+    if nav_source is None:
+        return lambda stamp_ns: None
+    records, clock = nav_source
+    mounting = mounting_from_setting(settings['rig_mounting'], 'rig_mounting')
+    return lambda stamp_ns: rig_pose_of(associate_groups([stamp_ns], records, clock, args.max_gap,
+                                                         args.gnss_max_gap)[0], mounting)
 
 
 def power_channel(args: argparse.Namespace):
@@ -145,7 +157,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
             rig.cameras[camera].check_image_shape(shape, topic)
 
         feed = GroupFeed(bag, topics, settings, check, errors, counters, stop.event, args.max_groups)
-        run = ReplayRun(pipeline.scheduler, sink, feed, stop.event, progress, errors, exporter is not None)
+        run = ReplayRun(pipeline.scheduler, sink, feed, stop.event, progress, errors, exporter is not None,
+                        group_poses(nav_source, settings, args))
         feed.thread.start()
         if args.rate is None:  # --fast
             run.fast(args.sync_jobs)

@@ -12,7 +12,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.frames import quaternion_matrix, quaternion_xyzw
 from openpano_ros.core.navigation.enu_frames import euler_to_quat
-from openpano_ros.core.navigation.pose_association import slerp
+from openpano_ros.core.navigation.pose_association import OK, GroupNav, slerp
 
 # B (x right, y down, z forward) in the FLU body of a rig mounted looking forward: B's axes as columns
 FLU_FROM_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -70,6 +70,13 @@ def mounting_from_setting(values: list[float], where: str) -> Mounting:
                          f'got {values!r}')
     turn = quaternion_matrix(euler_to_quat(*np.radians(values[:3])))  # yaw about z, pitch about y, roll about x
     return Mounting(turn @ FLU_FROM_BODY, np.asarray(values[3:6] if len(values) == 6 else [0.0] * 3, float))
+
+
+def rig_pose_of(nav: GroupNav, mounting: Mounting) -> Pose | None:
+    """The rig's pose of a group's associated navigation (None unless its status is ok)."""
+    if nav.status != OK:
+        return None
+    return mounting.rig_pose(np.asarray(nav.orientation, float), np.asarray(nav.position, float))
 
 
 class PoseTrack:
