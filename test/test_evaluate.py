@@ -4,6 +4,7 @@ side), then the report written from them and the bag input."""
 import math
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,9 @@ from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import ProjectionBank  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
 from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
-from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE  # noqa: E402
+from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
+from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups  # noqa: E402
+from openpano_ros.ros.conversions import serialize_pose_stamped  # noqa: E402
 from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
 from openpano_ros.evaluation.references import true_measurements  # noqa: E402
 from openpano_ros.paths import default_calib  # noqa: E402
@@ -139,6 +142,24 @@ def test_bag_input_scores_every_method(tmp_path):
     assert main(['evaluate', '--bag', str(bag), '--calib', str(calib), '--groups', '4', '--out', str(tmp_path / 'e'),
                  '--methods', 'ours', '--no-ablation']) == 0
     assert len(list((tmp_path / 'e').glob('quality_*.md'))) == 1
+
+
+def test_bag_groups_carry_the_poses_the_bag_records():
+    """A bag with nav_bridge's /pano/nav/pose: each group gets the rig's pose (default mounting),
+    interpolated between two poses, extrapolated a little past the last, none beyond."""
+    topics = [f'/rig/cam{i}/image_raw' for i in range(4)]
+    with tempfile.TemporaryDirectory() as folder:
+        calib = scaled_camchain(Path(folder) / 'rig.yaml', topics)
+        group_stamps = stamps(8)
+        poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', group_stamps[k],
+                  serialize_pose_stamped(group_stamps[k], 'map', [k, 0, 2], [0, 0, 0, 1])) for k in (0, 2)]
+        bag = write_records(Path(folder) / 'flight', camera_records(topics, group_stamps, synthetic_images(3)) + poses)
+        groups = read_bag_groups(str(bag), str(calib), 8)
+    assert groups[7].pose is None  # 0.25 s past the last pose
+    for k in range(4):  # 1 m per group: group 1 interpolated, group 3 extrapolated
+        expected = Mounting().rig_pose(np.array([0, 0, 0, 1.0]), np.array([k, 0, 2.0]))
+        assert np.allclose(groups[k].pose.p_world_body, expected.p_world_body)
+        assert np.allclose(groups[k].pose.R_world_body, expected.R_world_body)
 
 
 def test_true_measurements_take_the_true_depth_of_the_flow_grid_band_whatever_the_output_size():

@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import nav_synthetic as syn  # noqa: E402
 import replay_bags as rb  # noqa: E402
 
+from openpano_ros.ros import bag_io, conversions  # noqa: E402
 from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
 from openpano_ros.cli.main import main  # noqa: E402
 from openpano_ros.cli.power import PowerSampler, find_channel  # noqa: E402
@@ -281,6 +282,32 @@ def test_the_flight_log_gives_each_group_the_rig_pose_and_depth_moves_with_it(ri
     assert stats['with']['jobs']['accepted_by_kind']['transport'] >= 3
     assert stats['without']['jobs']['accepted_by_kind']['transport'] == 0
     assert stats['with']['jobs']['accepted_by_kind']['depth'] >= 2
+
+
+def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(rig, tmp_path, capsys):
+    """A bag recorded beside nav_bridge holds /pano/nav/pose: without --mavlink replay uses those."""
+    stamps = rb.stamps(12)
+    t = np.arange(12) * 0.05
+    positions, attitudes = syn.position_enu(t + 20.0), syn.attitude_enu(t + 20.0)
+    poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 5_000_000,
+              conversions.serialize_pose_stamped(s, 'map', p, q)) for s, p, q in zip(stamps, positions, attitudes)]
+    poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[3] + 6_000_000,
+                  conversions.serialize_pose_stamped(stamps[3] + 1, 'map', positions[3], [0, 0, 0, 2.0])))
+    poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[5] + 6_000_000, b'\x00\x01\x00\x00\x07'))
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images']) + poses)
+    read, rejected = bag_io.read_poses(bag, '/pano/nav/pose')
+    assert [s for s, _, _ in read] == stamps and rejected == 2
+    assert np.allclose([p for _, p, _ in read], positions) and np.allclose([q for _, _, q in read], attitudes)
+    assert bag_io.read_poses(bag, '/elsewhere') == ([], 0)
+    capsys.readouterr()
+    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--method', 'depth',
+               '--sync-jobs', '--stats', str(tmp_path / 'stats.json'), *SMALL])
+    assert rc == 0
+    stats = json.loads((tmp_path / 'stats.json').read_text())
+    assert stats['groups_with_pose'] == 12 and stats['poses_rejected'] == 2
+    assert stats['jobs']['accepted_by_kind']['transport'] >= 3
+    err = capsys.readouterr().err
+    assert err.count('/pano/nav/pose at') == 2 and 'not a unit quaternion' in err and 'corrupt' in err
 
 
 def test_folder_of_bags_in_parallel_processes(rig, tmp_path):

@@ -20,6 +20,8 @@ from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_ov
                                       sequence_summary, true_overlap_misalignment, worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.navigation.rig_poses import mounting_from_setting
+from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.seams import straight_seams
 from openpano_ros.evaluation.references import CadenceTrueDepthFormation, TrueDepthFormation
@@ -280,15 +282,19 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
 
 
 def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, start: int = 0) -> list[Group]:
-    """Complete image groups of the camchain's topics from a bag (every `stride`-th, at most `max_groups`)."""
+    """Complete image groups of the camchain's topics from a bag (every `stride`-th, at most `max_groups`),
+    each with the rig's pose where the bag records the stitcher's default `pose_topic`."""
     from openpano_ros.ros import bag_io
     topics = bag_io.camchain_topics(calib)
+    track, _ = bag_io.read_pose_track(bag, SETTINGS['pose_topic'].default,
+                                      mounting_from_setting(SETTINGS['rig_mounting'].default, 'rig_mounting'))
     groups = []
     with bag_io.open_bag(bag) as reader:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
         for k, g in enumerate(bag_io.iter_image_groups(reader, topics, connections)):
             if k < start or (k - start) % stride:
                 continue
+            g.pose = track.at(g.stamp_ns)
             groups.append(g)
             if len(groups) >= max_groups:
                 break

@@ -21,12 +21,14 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.core.geometry.rig import camchain_rostopics
+from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
 from openpano_ros.ros.conversions import compressed_size, stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 IMU_TYPE = 'sensor_msgs/msg/Imu'
+POSE_TYPE = 'geometry_msgs/msg/PoseStamped'
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,40 @@ def read_imu(bag: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
             w.append((msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z))
     order = np.argsort(t, kind='stable')
     return np.array(t)[order], np.array(w, float).reshape(-1, 3)[order]
+
+
+def read_poses(bag: str | Path, topic: str) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int]:
+    """(header stamp ns, position, quaternion x, y, z, w) of the geometry_msgs/PoseStamped messages
+    on `topic` in stamp order ([] where the bag has no such topic), and how many were left out: a
+    corrupt message (one line each) or a pose that is not finite or not a unit quaternion (one line
+    for the first)."""
+    poses, rejected = [], 0
+    with _open(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic and c.msgtype == POSE_TYPE]
+        for conn, log_ns, raw in reader.messages(conns) if conns else ():  # no connections: messages() reads all
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # corrupt serialization
+                rejected += 1
+                _report(bag, _corrupt(reader, conn, log_ns, raw, exc))
+                continue
+            o, q = msg.pose.position, msg.pose.orientation
+            position, quaternion = np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
+            if not usable_nav_pose(position, quaternion):
+                rejected += 1
+                if rejected == 1:
+                    _report(bag, BagMessageError(topic, stamp_ns(msg), f'pose {position.tolist()}, orientation '
+                                                 f'{quaternion.tolist()}: not finite or not a unit quaternion'))
+                continue
+            poses.append((stamp_ns(msg), position, quaternion))
+    return sorted(poses, key=lambda p: p[0]), rejected
+
+
+def read_pose_track(bag: str | Path, topic: str, mounting: Mounting) -> tuple[PoseTrack, int]:
+    """The rig's poses of the bag's `topic` (the FLU body's, nav_bridge's /pano/nav/pose) through
+    `mounting`, and how many `read_poses` left out; an empty track where `topic` is '' or absent."""
+    poses, rejected = read_poses(bag, topic) if topic else ([], 0)
+    return PoseTrack(None, poses=[(stamp, mounting.rig_pose(q, p)) for stamp, p, q in poses]), rejected
 
 
 # ---------------------------------------------------------------- image groups (bag replay)

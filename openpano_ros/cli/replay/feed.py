@@ -87,10 +87,10 @@ class ReplayRun:
 
     def __init__(self, stitcher, sink, feed: GroupFeed, stop: threading.Event, progress: Progress,
                  errors: ErrorReport, export_images: bool,
-                 pose_at: Callable[[int], Pose | None] = lambda stamp_ns: None) -> None:
+                 pose_at: Callable[[int], Pose | None] = lambda stamp_ns: None, poses_rejected: int = 0) -> None:
         self.stitcher, self.sink, self.feed, self.stop = stitcher, sink, feed, stop
-        self.pose_at = pose_at  # the rig's pose at a group stamp (the navigation log's), or None
-        self.posed = 0  # groups given a pose
+        self.pose_at = pose_at  # the rig's pose at a group stamp (navigation log or bag), or None
+        self.posed, self.poses_rejected = 0, poses_rejected  # groups given a pose; bag poses left out
         self.progress, self.errors, self.export_images = progress, errors, export_images
         self.latencies: list[float] = []
         self.arrivals: list[float] = []

@@ -165,6 +165,7 @@ def replay_stats(args, settings: dict, bag: Path, out: Path, run: ReplayRun, for
         'jobs': {'submitted': c.jobs_submitted, 'accepted': c.jobs_accepted, 'failed': c.jobs_failed,
                  'accepted_by_kind': dict(c.accepted_by_kind)},
         'groups_with_pose': run.posed,
+        'poses_rejected': run.poses_rejected,
         'elapsed_s': elapsed,
         'peak_rss_mb': peak_rss_mb(),
         'power': sampler.summary(written) if sampler is not None else None,

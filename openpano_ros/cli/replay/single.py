@@ -69,15 +69,17 @@ def navigation(args: argparse.Namespace):
                            clock_a=args.clock_a, clock_b=args.clock_b, imu_topic=args.imu_topic)
 
 
-def group_poses(nav_source, settings: dict, args: argparse.Namespace):
-    """The rig's pose at a group stamp from --mavlink through `rig_mounting` (None where the log
-    has none), as the node gets it from nav_bridge's /pano/nav/pose; without a log, always None."""
-    if nav_source is None:
-        return lambda stamp_ns: None
-    records, clock = nav_source
+def group_poses(nav_source, settings: dict, args: argparse.Namespace, bag: Path) -> tuple:
+    """(pose at a group stamp or None, poses rejected): the rig's pose through `rig_mounting`, as
+    the node gets it from `pose_topic`: from --mavlink where given, else from the bag's own
+    PoseStamped messages on `pose_topic` (a bag recorded beside nav_bridge), else none."""
     mounting = mounting_from_setting(settings['rig_mounting'], 'rig_mounting')
-    return lambda stamp_ns: rig_pose_of(associate_groups([stamp_ns], records, clock, args.max_gap,
-                                                         args.gnss_max_gap)[0], mounting)
+    if nav_source is not None:
+        records, clock = nav_source
+        return (lambda stamp_ns: rig_pose_of(associate_groups([stamp_ns], records, clock, args.max_gap,
+                                                              args.gnss_max_gap)[0], mounting)), 0
+    track, rejected = bag_io.read_pose_track(bag, settings['pose_topic'], mounting)
+    return track.at, rejected
 
 
 def power_channel(args: argparse.Namespace):
@@ -158,7 +160,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
 
         feed = GroupFeed(bag, topics, settings, check, errors, counters, stop.event, args.max_groups)
         run = ReplayRun(pipeline.scheduler, sink, feed, stop.event, progress, errors, exporter is not None,
-                        group_poses(nav_source, settings, args))
+                        *group_poses(nav_source, settings, args, bag))
         feed.thread.start()
         if args.rate is None:  # --fast
             run.fast(args.sync_jobs)

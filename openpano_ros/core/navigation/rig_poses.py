@@ -4,7 +4,8 @@ FLU body (nav_bridge's `/pano/nav/pose`) turned into rig poses through the rig's
 """
 from __future__ import annotations
 
-from collections import deque
+from bisect import bisect_left
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import cv2
@@ -72,6 +73,12 @@ def mounting_from_setting(values: list[float], where: str) -> Mounting:
     return Mounting(turn @ FLU_FROM_BODY, np.asarray(values[3:6] if len(values) == 6 else [0.0] * 3, float))
 
 
+def usable_nav_pose(position: np.ndarray, quaternion_xyzw: np.ndarray) -> bool:
+    """A navigation pose that can be used: finite, with a unit orientation quaternion (within 1 %)."""
+    return bool(np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion_xyzw))
+                and abs(np.linalg.norm(quaternion_xyzw) - 1.0) < 0.01)
+
+
 def rig_pose_of(nav: GroupNav, mounting: Mounting) -> Pose | None:
     """The rig's pose of a group's associated navigation (None unless its status is ok)."""
     if nav.status != OK:
@@ -80,33 +87,36 @@ def rig_pose_of(nav: GroupNav, mounting: Mounting) -> Pose | None:
 
 
 class PoseTrack:
-    """The last `size` stamped rig poses; the pose at a stamp interpolated between them (SLERP and
-    linear), or extrapolated from the last two by at most `max_extrapolation_s`."""
+    """The last `size` stamped rig poses (None: all, e.g. a whole recording's); the pose at a stamp
+    interpolated between them (SLERP and linear), or extrapolated from the last two by at most
+    `max_extrapolation_s`."""
 
-    def __init__(self, size: int = 64, max_extrapolation_s: float = 0.2) -> None:
-        self._poses: deque[tuple[int, Pose]] = deque(maxlen=size)
-        self.max_extrapolation_s = max_extrapolation_s
+    def __init__(self, size: int | None = 64, max_extrapolation_s: float = 0.2,
+                 poses: Iterable[tuple[int, Pose]] = ()) -> None:
+        self.size, self.max_extrapolation_s = size, max_extrapolation_s
+        self._track = self._ordered(poses)
+
+    def _ordered(self, poses: Iterable[tuple[int, Pose]]) -> tuple[list[int], list[Pose]]:
+        kept = sorted(poses, key=lambda sp: sp[0])[-self.size:] if self.size else sorted(poses, key=lambda sp: sp[0])
+        return [s for s, _ in kept], [p for _, p in kept]
 
     def add(self, stamp_ns: int, pose: Pose) -> None:
         """Add a pose; one older than the newest is inserted in stamp order, one at a known stamp replaces it."""
-        poses = [(s, p) for s, p in self._poses if s != stamp_ns] + [(stamp_ns, pose)]
-        self._poses = deque(sorted(poses, key=lambda sp: sp[0]), maxlen=self._poses.maxlen)
+        stamps, poses = self._track
+        self._track = self._ordered([(s, p) for s, p in zip(stamps, poses) if s != stamp_ns] + [(stamp_ns, pose)])
 
     def at(self, stamp_ns: int) -> Pose | None:
         """The pose at `stamp_ns`, or None where the track cannot tell."""
-        poses = self._poses  # `add` replaces it whole: one snapshot for a reader on another thread
-        stamps = [s for s, _ in poses]
+        stamps, poses = self._track  # `add` replaces it whole: one snapshot for a reader on another thread
         if not stamps:
             return None
-        k = int(np.searchsorted(stamps, stamp_ns))
+        k = bisect_left(stamps, stamp_ns)
         if k < len(stamps) and stamps[k] == stamp_ns:
-            return poses[k][1]
+            return poses[k]
         if 0 < k < len(stamps):
-            (s0, p0), (s1, p1) = poses[k - 1], poses[k]
-            return _between(p0, p1, (stamp_ns - s0) / (s1 - s0))
+            return _between(poses[k - 1], poses[k], (stamp_ns - stamps[k - 1]) / (stamps[k] - stamps[k - 1]))
         if k == len(stamps) and len(stamps) >= 2 and (stamp_ns - stamps[-1]) * 1e-9 <= self.max_extrapolation_s:
-            (s0, p0), (s1, p1) = poses[-2], poses[-1]
-            return p1.extrapolated(p0, (stamp_ns - s1) / (s1 - s0))
+            return poses[-1].extrapolated(poses[-2], (stamp_ns - stamps[-1]) / (stamps[-1] - stamps[-2]))
         return None
 
 

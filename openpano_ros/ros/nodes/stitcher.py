@@ -52,7 +52,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
-from openpano_ros.core.navigation.rig_poses import mounting_from_setting
+from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
@@ -239,8 +239,7 @@ class Stitcher(Node):
         non-unit orientation is counted and the first one logged."""
         o, q = msg.pose.position, msg.pose.orientation
         position, quaternion = np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))
-                and abs(np.linalg.norm(quaternion) - 1.0) < 0.01):
+        if not usable_nav_pose(position, quaternion):
             self.poses_rejected += 1
             if self.poses_rejected == 1:
                 self.get_logger().warning(f"{self.p['pose_topic']}: pose rejected (position {position.tolist()}, "
