@@ -97,7 +97,8 @@ class PoseTrack:
         self._track = self._ordered(poses)
 
     def _ordered(self, poses: Iterable[tuple[int, Pose]]) -> tuple[list[int], list[Pose]]:
-        kept = sorted(poses, key=lambda sp: sp[0])[-self.size:] if self.size else sorted(poses, key=lambda sp: sp[0])
+        kept = sorted(poses, key=lambda sp: sp[0])
+        kept = kept[-self.size:] if self.size else kept
         return [s for s, _ in kept], [p for _, p in kept]
 
     def add(self, stamp_ns: int, pose: Pose) -> None:
