@@ -299,6 +299,8 @@ def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(
     assert [s for s, _, _ in read] == stamps and rejected == 2
     assert np.allclose([p for _, p, _ in read], positions) and np.allclose([q for _, _, q in read], attitudes)
     assert bag_io.read_poses(bag, '/elsewhere') == ([], 0)
+    assert bag_io.read_poses(bag, TOPICS[0]) == ([], 0)  # an image topic: named in one warning
+    assert f'{TOPICS[0]} is sensor_msgs/msg/Image, not geometry_msgs/msg/PoseStamped' in capsys.readouterr().err
     capsys.readouterr()
     rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--method', 'depth',
                '--sync-jobs', '--stats', str(tmp_path / 'stats.json'), *SMALL])

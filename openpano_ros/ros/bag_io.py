@@ -201,6 +201,9 @@ def read_poses(bag: str | Path, topic: str) -> tuple[list[tuple[int, np.ndarray,
     poses, rejected = [], 0
     with _open(bag) as reader:
         conns = [c for c in reader.connections if c.topic == topic and c.msgtype == POSE_TYPE]
+        other = sorted({c.msgtype for c in reader.connections if c.topic == topic} - {POSE_TYPE})
+        if other:
+            warn_once(bag, f'bag {bag}: {topic} is {", ".join(other)}, not {POSE_TYPE}: its poses are not read')
         for conn, log_ns, raw in reader.messages(conns) if conns else ():  # no connections: messages() reads all
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
