@@ -30,6 +30,6 @@ camera_group:
     frame_id_prefix: "pano_cam"               # camera frame ids are <frame_id_prefix>{i}
     group_topic: "/pano/group"                # per-group std_msgs/Header topic (empty = off)
     group_frame_id: "pano_body"               # frame_id of the per-group header
-    pose_topic: ""                            # per-group PoseStamped of the FLU body where the source knows the pose (synthetic); empty = off
+    pose_topic: ""                            # per-group PoseStamped of the FLU body where the source knows the pose (synthetic; bag: its own on this topic); empty = off
     reliability: "reliable"                   # publisher reliability: 'reliable' (serves reliable and best-effort subscribers) or 'best_effort'
     depth: 2                                  # publisher history depth

@@ -301,7 +301,6 @@ def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(
     assert bag_io.read_poses(bag, '/elsewhere') == ([], 0)
     assert bag_io.read_poses(bag, TOPICS[0]) == ([], 0)  # an image topic: named in one warning
     assert f'{TOPICS[0]} is sensor_msgs/msg/Image, not geometry_msgs/msg/PoseStamped' in capsys.readouterr().err
-    capsys.readouterr()
     rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--method', 'depth',
                '--sync-jobs', '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0

@@ -100,4 +100,4 @@ def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
     groups = synthetic.load_or_render_sequence(rig, synthetic.SceneConfig('near'), n_groups,
                                                synthetic.FIELD_PHOTOMETRIC, None, cache)
     return {'calib': str(calib), 'cache': str(cache), 'rig': rig, 'images': [g.images for g in groups],
-            'poses': [g.pose for g in groups],             'n_groups': n_groups}
+            'poses': [g.pose for g in groups], 'n_groups': n_groups}

@@ -16,6 +16,8 @@ from geometry_msgs.msg import PoseStamped
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from replay_bags import write_records  # noqa: E402
 
 from openpano_ros.ros import conversions  # noqa: E402
 from openpano_ros.ros.nodes import camera_sources  # noqa: E402
@@ -195,7 +197,28 @@ def test_bag_source_groups_by_stamp(tmp_path):
     groups = list(source)
     assert [g.stamp_ns for g in groups] == [10, 30]
     assert [g.images[1][0, 0].tolist() for g in groups] == [[1, 1, 1], [21, 21, 21]]
-    assert source.incomplete == 1
+    assert source.incomplete == 1 and all(g.pose is None for g in groups)
+
+
+def test_bag_source_gives_the_groups_the_poses_the_bag_records(tmp_path):
+    """A bag recorded beside nav_bridge: camera_group republishes its /pano/nav/pose with the groups."""
+    topics = [f'/cam{i}/image' for i in range(2)]
+    stamps = [1_000_000_000 + k * 50_000_000 for k in range(3)]
+    image = np.zeros((2, 3, 3), np.uint8)
+    records = [(t, 'sensor_msgs/msg/Image', s + i, conversions.serialize_image(image, s, 'c'))
+               for s in stamps for i, t in enumerate(topics)]
+    records += [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 10,
+                 conversions.serialize_pose_stamped(s, 'map', [k, 2.0 * k, 1.0], [0, 0, 0, 1]))
+                for k, s in enumerate(stamps) if k != 1]
+    records.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[1] + 10,
+                    conversions.serialize_pose_stamped(stamps[1], 'map', [float('nan')] * 3, [0, 0, 0, 1])))
+    bag = write_records(tmp_path / 'bag', records)
+    source = camera_sources.BagSource(bag, topics, pose_topic='/pano/nav/pose')
+    groups = list(source)
+    assert source.poses_rejected == 1
+    for k, group in enumerate(groups):  # group 1: between its neighbours' poses
+        _, position = Mounting().flu_pose(group.pose)
+        assert np.allclose(position, [k, 2.0 * k, 1.0])
 
 
 # ---------------------------------------------------------------- one topic rule, camera_group -> stitcher

@@ -15,8 +15,8 @@ stamped when published):
   * ``fourup_topic``: the four images side by side (``fourup_layout`` 1x4) or 2x2, when set
   * ``group_topic`` std_msgs/Header (stamp = group stamp, frame_id ``group_frame_id``)
   * ``pose_topic`` geometry_msgs/PoseStamped, where the source knows the rig's pose (the synthetic
-    rig's true trajectory): the FLU body in frame ``map`` through the default mounting, as
-    nav_bridge's ``/pano/nav/pose``, published before the group's images
+    rig's true trajectory; a bag's own PoseStamped on ``pose_topic``): the FLU body in frame ``map``
+    through the default mounting, as nav_bridge's ``/pano/nav/pose``, before the group's images
 Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible).
 """
 from __future__ import annotations
@@ -80,7 +80,8 @@ PARAMETERS = {  # name: (default, description); [] = string list, unset by defau
     'group_topic': ('/pano/group', 'per-group std_msgs/Header topic (empty = off)'),
     'group_frame_id': ('pano_body', 'frame_id of the per-group header'),
     'pose_topic': ('', "per-group geometry_msgs/PoseStamped of the FLU body where the source knows the rig's "
-                   "pose (synthetic), as nav_bridge's /pano/nav/pose (empty = off)"),
+                   "pose (synthetic; 'bag': the bag's own on this topic), as nav_bridge's /pano/nav/pose "
+                   "(empty = off)"),
     'reliability': ('reliable', "publisher reliability: 'reliable' (serves reliable and best-effort "
                     "subscribers) or 'best_effort'"),
     'depth': (2, 'publisher history depth'),
@@ -170,7 +171,7 @@ class CameraGroup(Node):
         topics = list(p['bag_topics']) or [cam.rostopic for cam in self.rig.cameras]
         if not all(topics):
             raise ValueError('bag_topics unset and the camchain has no rostopic for every camera')
-        return camera_sources.BagSource(p['bag'], topics, bool(p['loop']))
+        return camera_sources.BagSource(p['bag'], topics, bool(p['loop']), pose_topic=p['pose_topic'])
 
     # ------------------------------------------------------------ publishing
     def _wait_for_subscribers(self) -> None:
@@ -250,6 +251,8 @@ class CameraGroup(Node):
     def _publish_diagnostics(self) -> None:
         values = {'source': self.p['source'], 'groups_published': self.published,
                   'late_ticks': self.late_ticks, 'error': self.error}
+        if hasattr(self.source, 'poses_rejected'):
+            values['poses_rejected'] = self.source.poses_rejected
         grouper = getattr(self.source, 'grouper', None)
         if grouper is not None:
             values.update(dropped_groups=grouper.dropped_groups, dropped_frames=grouper.dropped_frames)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.navigation.rig_poses import Mounting
 from openpano_ros.core.pipeline.group import Group
 
 LOG = logging.getLogger(__name__)
@@ -262,13 +263,17 @@ class V4L2Source(Source):
 # ---------------------------------------------------------------- bag
 
 class BagSource(Source):
-    """Image groups of a ROS 2 / ROS 1 bag (rosbags), grouped by identical header stamp, in order."""
+    """Image groups of a ROS 2 / ROS 1 bag (rosbags), grouped by identical header stamp, in order;
+    with `pose_topic`, each with the rig's pose from the bag's PoseStamped there (nav_bridge's)."""
 
-    def __init__(self, bag: str | Path, topics: list[str], loop: bool = False, max_pending: int = 32) -> None:
+    def __init__(self, bag: str | Path, topics: list[str], loop: bool = False, max_pending: int = 32,
+                 pose_topic: str = '') -> None:
         from rosbags.highlevel import AnyReader  # noqa: F401  (fail early when missing)
+        from openpano_ros.ros.bag_io import read_pose_track
         if not Path(bag).exists():
             raise FileNotFoundError(f'bag not found: {bag}')
         self.bag, self.topics, self.loop, self.max_pending = Path(bag), list(topics), loop, max_pending
+        self.poses, self.poses_rejected = read_pose_track(bag, pose_topic, Mounting())
         self.incomplete = 0
         self.bad = 0
         self.description = f'bag {bag}: topics {", ".join(topics)}'
@@ -302,7 +307,8 @@ class BagSource(Source):
                         del pending[old]
                         self.incomplete += 1
                     images = pending.pop(stamp)
-                    yield Group(stamp, [images[i] for i in range(len(self.topics))], index=index)
+                    yield Group(stamp, [images[i] for i in range(len(self.topics))], index=index,
+                                pose=self.poses.at(stamp))
                     index += 1
                 while len(pending) > self.max_pending:
                     del pending[min(pending)]
