@@ -1,5 +1,7 @@
 """`openpano bench --bag` and the bench-nodes bag publisher's message handling, on a small bag of
 the scaled synthetic rig with its own topics (bgr8, as drivers publish)."""
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -62,3 +64,40 @@ def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
         assert stage in lines, stage
     assert float(lines['input'][0]) > 0  # bgr8 -> RGB on every group
     assert 'render budget: degrade_level' in out
+
+
+def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, tmp_path):
+    """bench-nodes --bag: a bag recorded beside nav_bridge keeps its poses, restamped with the groups."""
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+    sys.path.insert(0, str(Path(__file__).resolve().parent / 'nodes'))
+    from graph_helpers import Graph, stamp_of
+    from openpano_ros.ros.nodes.common import qos
+    stamps = rb.stamps(3)
+    poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 10,
+              conversions.serialize_pose_stamped(s, 'map', [float(k), 0.0, 2.0], [0, 0, 0, 1]))
+             for k, s in enumerate(stamps)]
+    bag = rb.write_records(tmp_path / 'bag', rb.camera_records(TOPICS, stamps, recorded['images'],
+                                                                encodings=['bgr8'] * 4) + poses)
+    graph = Graph()
+    got = {'pose': [], 'group': []}
+    probe = graph.add(Node('probe', context=graph.ctx))
+    probe.create_subscription(PoseStamped, '/pano/nav/pose', got['pose'].append, qos('reliable', 100))
+    probe.create_subscription(Header, '/pano/group', got['group'].append, qos('reliable', 100))
+    for topic in TOPICS:  # the publisher starts when every camera topic has a subscriber
+        probe.create_subscription(Image, topic, lambda m: None, qos('reliable', 2))
+    graph.start()
+    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.evaluation.node_bench', 'publish-bag', str(bag),
+                             '--calib', str(recorded['chain']), '--rate', '20', '--groups', '3'])
+    try:
+        assert graph.wait_for(lambda: len(got['pose']) >= 8 and len(got['group']) >= 8, 60)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+        graph.close()
+    group_stamps = {stamp_of(h) for h in got['group']}
+    assert all(stamp_of(m) in group_stamps for m in got['pose'] if stamp_of(m) <= max(group_stamps))
+    xs = [m.pose.position.x for m in got['pose']]
+    assert set(xs) == {0.0, 1.0, 2.0} and all(b == (a + 1) % 3 for a, b in zip(xs, xs[1:]))

@@ -17,8 +17,8 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
 With `--bag`, a publisher process (`python -m openpano_ros.evaluation.node_bench publish-bag`)
 replaces camera_group: it reads the bag's first `--groups` complete groups on the camchain's
 topics, serializes them once (ros.conversions, the bag's encoding) and publishes them looped at
-`--rate`, restamped to the wall clock (only the stamp bytes change), with /pano/group, costing
-little CPU like a C++ driver.
+`--rate`, restamped to the wall clock (only the stamp bytes change), with /pano/group and the
+bag's own poses on pose_topic where it records them, costing little CPU like a C++ driver.
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 """
 from __future__ import annotations
@@ -190,11 +190,15 @@ def publish_bag(argv: list[str]) -> int:
     """The `publish-bag` process: the bag's groups pre-serialized, published looped at --rate."""
     import rclpy
     from rclpy.node import Node
+    from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CompressedImage, Image
     from std_msgs.msg import Header
 
     from openpano_ros.core.geometry.rig import load_camchain
     from openpano_ros.evaluation.bench import bag_groups, serialized
+    from openpano_ros.core.navigation.rig_poses import Mounting
+    from openpano_ros.ros.bag_io import read_pose_track
+    from openpano_ros.ros.conversions import serialize_pose_stamped
     from openpano_ros.ros.nodes.common import qos
     from openpano_ros.ros.topics import camera_topics
     parser = argparse.ArgumentParser(prog='node_bench publish-bag')
@@ -208,11 +212,14 @@ def publish_bag(argv: list[str]) -> int:
     groups, encoding, compressed = bag_groups(args.bag, rig, args.groups)
     messages = serialized(groups, encoding, compressed)
     topics = [t + ('/compressed' if compressed else '') for t in camera_topics(rig)]
+    track, _ = read_pose_track(args.bag, SETTINGS['pose_topic'].default, Mounting())
+    poses = [track.at(g.stamp_ns) for g in groups]  # the bag's own navigation poses, republished
     rclpy.init()
     node = Node('openpano_bench_bag_publisher')
     try:
         pubs = [node.create_publisher(CompressedImage if compressed else Image, t, qos('reliable', 2)) for t in topics]
         group_pub = node.create_publisher(Header, '/pano/group', qos('reliable', 10))
+        pose_pub = node.create_publisher(PoseStamped, SETTINGS['pose_topic'].default, qos('reliable', 10))
         deadline = time.monotonic() + 10.0
         while rclpy.ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -225,6 +232,9 @@ def publish_bag(argv: list[str]) -> int:
             if delay > 0:
                 time.sleep(delay)
             stamp = time.time_ns()
+            if (pose := poses[k % len(poses)]) is not None:
+                quaternion, position = Mounting().flu_pose(pose)
+                pose_pub.publish(serialize_pose_stamped(stamp, 'map', position, quaternion))
             for pub, raw in zip(pubs, messages[k % len(messages)]):
                 pub.publish(restamped(raw, stamp))
             header = Header(frame_id='pano_body')
