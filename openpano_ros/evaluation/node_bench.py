@@ -182,7 +182,8 @@ def _spawn_bag_publisher(bag: str, calib: str, rate: float, groups: int) -> subp
 
 
 def restamped(raw: bytes, stamp: int) -> bytes:
-    """Serialized Image/CompressedImage with another header stamp (bytes 4..12 after the CDR header)."""
+    """A serialized message that starts with a header (Image, CompressedImage, PoseStamped) with
+    another header stamp (bytes 4..12 after the CDR header)."""
     return b''.join((raw[:4], struct.pack('<iI', *divmod(stamp, 1_000_000_000)), memoryview(raw)[12:]))
 
 
@@ -213,7 +214,14 @@ def publish_bag(argv: list[str]) -> int:
     messages = serialized(groups, encoding, compressed)
     topics = [t + ('/compressed' if compressed else '') for t in camera_topics(rig)]
     track, _ = read_pose_track(args.bag, SETTINGS['pose_topic'].default, Mounting())
-    poses = [track.at(g.stamp_ns) for g in groups]  # the bag's own navigation poses, republished
+
+    def pose_message(pose) -> bytes | None:
+        if pose is None:
+            return None
+        quaternion, position = Mounting().flu_pose(pose)
+        return serialize_pose_stamped(0, 'map', position, quaternion)
+
+    pose_messages = [pose_message(track.at(g.stamp_ns)) for g in groups]  # the bag's own poses, republished
     rclpy.init()
     node = Node('openpano_bench_bag_publisher')
     try:
@@ -232,9 +240,8 @@ def publish_bag(argv: list[str]) -> int:
             if delay > 0:
                 time.sleep(delay)
             stamp = time.time_ns()
-            if (pose := poses[k % len(poses)]) is not None:
-                quaternion, position = Mounting().flu_pose(pose)
-                pose_pub.publish(serialize_pose_stamped(stamp, 'map', position, quaternion))
+            if (pose := pose_messages[k % len(pose_messages)]) is not None:
+                pose_pub.publish(restamped(pose, stamp))
             for pub, raw in zip(pubs, messages[k % len(messages)]):
                 pub.publish(restamped(raw, stamp))
             header = Header(frame_id='pano_body')
