@@ -199,7 +199,7 @@ def publish_bag(argv: list[str]) -> int:
     from openpano_ros.evaluation.bench import bag_groups, serialized
     from openpano_ros.core.navigation.rig_poses import Mounting
     from openpano_ros.ros.bag_io import read_pose_track
-    from openpano_ros.ros.conversions import serialize_pose_stamped
+    from openpano_ros.ros.conversions import serialize_rig_pose
     from openpano_ros.ros.nodes.common import qos
     from openpano_ros.ros.topics import camera_topics
     parser = argparse.ArgumentParser(prog='node_bench publish-bag')
@@ -214,14 +214,8 @@ def publish_bag(argv: list[str]) -> int:
     messages = serialized(groups, encoding, compressed)
     topics = [t + ('/compressed' if compressed else '') for t in camera_topics(rig)]
     track, _ = read_pose_track(args.bag, SETTINGS['pose_topic'].default, Mounting())
-
-    def pose_message(pose) -> bytes | None:
-        if pose is None:
-            return None
-        quaternion, position = Mounting().flu_pose(pose)
-        return serialize_pose_stamped(0, 'map', position, quaternion)
-
-    pose_messages = [pose_message(track.at(g.stamp_ns)) for g in groups]  # the bag's own poses, republished
+    pose_messages = [None if (pose := track.at(g.stamp_ns)) is None else serialize_rig_pose(0, pose)
+                     for g in groups]  # the bag's own poses, republished
     rclpy.init()
     node = Node('openpano_bench_bag_publisher')
     try:

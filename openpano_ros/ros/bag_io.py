@@ -24,7 +24,7 @@ from openpano_ros.core.geometry.rig import camchain_rostopics
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
-from openpano_ros.ros.conversions import compressed_size, stamp_ns
+from openpano_ros.ros.conversions import compressed_size, pose_fields, stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 IMU_TYPE = 'sensor_msgs/msg/Imu'
@@ -211,8 +211,7 @@ def read_poses(bag: str | Path, topic: str) -> tuple[list[tuple[int, np.ndarray,
                 rejected += 1
                 _report(bag, _corrupt(reader, conn, log_ns, raw, exc))
                 continue
-            o, q = msg.pose.position, msg.pose.orientation
-            position, quaternion = np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
+            position, quaternion = pose_fields(msg)
             if not usable_nav_pose(position, quaternion):
                 rejected += 1
                 if rejected == 1:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
+from openpano_ros.core.navigation.rig_poses import Mounting, Pose
 
 # ROS Bayer names give the 2x2 pattern from the top-left pixel; OpenCV's codes name the pattern of
 # the second row's second and third pixels, hence the shift (as in cv_bridge).
@@ -397,6 +398,19 @@ def serialize_pose_stamped(stamp: Any, frame_id: str, position: Any, orientation
     body = _cdr_header(stamp, frame_id)
     _put_float64s(body, [*position, *orientation_xyzw])
     return _CDR_LE + bytes(body)
+
+
+def serialize_rig_pose(stamp: Any, pose: Pose) -> bytes:
+    """CDR bytes of the PoseStamped (frame 'map') of the FLU body that a rig pose has through the
+    default mounting: nav_bridge's /pano/nav/pose convention."""
+    quaternion, position = Mounting().flu_pose(pose)
+    return serialize_pose_stamped(stamp, 'map', position, quaternion)
+
+
+def pose_fields(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(position, quaternion x, y, z, w) of a geometry_msgs/PoseStamped."""
+    o, q = msg.pose.position, msg.pose.orientation
+    return np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
 
 
 def serialize_nav_sat_fix(stamp: Any, frame_id: str, status: int, service: int, lat_lon_alt: Any,

@@ -35,7 +35,6 @@ from std_msgs.msg import Header
 
 from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.core.navigation.rig_poses import Mounting
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
@@ -229,8 +228,7 @@ class CameraGroup(Node):
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
         self.last_stamp_ns = stamp
         if self.pose_pub is not None and group.pose is not None:
-            quaternion, position = Mounting().flu_pose(group.pose)
-            self.pose_pub.publish(conversions.serialize_pose_stamped(stamp, 'map', position, quaternion))
+            self.pose_pub.publish(conversions.serialize_rig_pose(stamp, group.pose))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
             self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):

@@ -237,8 +237,7 @@ class Stitcher(Node):
     def _on_pose(self, msg: PoseStamped) -> None:
         """A navigation pose of the FLU body, kept as the rig's at its stamp; a non-finite or
         non-unit orientation is counted and the first one logged."""
-        o, q = msg.pose.position, msg.pose.orientation
-        position, quaternion = np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
+        position, quaternion = conversions.pose_fields(msg)
         if not usable_nav_pose(position, quaternion):
             self.poses_rejected += 1
             if self.poses_rejected == 1:
