@@ -17,7 +17,8 @@ from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, band_rows, frame_summary,
                                       nan_median, policy_ablation, pooled_continuity,
                                       radius_depth_error, replay_policies, seam_colour_differences,
-                                      sequence_summary, true_overlap_misalignment, worst_overlap_p90)
+                                      sequence_summary, true_erp_flow_misalignment, true_overlap_misalignment,
+                                      worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting
@@ -57,6 +58,7 @@ class _ContinuityAndLatency:
 class MethodResult(_ContinuityAndLatency):
     name: str
     frames: list[tuple[float, float]] = field(default_factory=list)  # true geometry (median, P90)
+    flow: list[tuple[float, float]] = field(default_factory=list)  # flow from the true ERP (median, P90)
     akaze: list[tuple[float, float]] = field(default_factory=list)  # mutual AKAZE (median, P90)
     worst_p90: list[float] = field(default_factory=list)  # per frame, largest overlap AKAZE P90
     seam_rgb: list[float] = field(default_factory=list)
@@ -78,6 +80,10 @@ class MethodResult(_ContinuityAndLatency):
     @property
     def akaze_summary(self) -> tuple[float, float]:
         return sequence_summary(self.akaze)
+
+    @property
+    def flow_summary(self) -> tuple[float, float]:
+        return sequence_summary(self.flow)
 
 
 def overlay_bands(bank: ProjectionBank, warped, gains, errors) -> list[tuple[np.ndarray, str]]:
@@ -162,6 +168,8 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.ciede.append(de)
                 if truth is not None and truth.erp is not None:
                     result.erp_error.append(true_erp_error(output.erp, truth.erp, bank.grid))
+                    flow = true_erp_flow_misalignment(output.erp, truth.erp, bank, record.layers)
+                    result.flow.append(frame_summary(flow))
                 if truth is not None and truth.depth is not None:
                     radii = formation.state()['radii']
                     depth = radius_depth_error(radii, bank, truth.depth)

@@ -85,6 +85,45 @@ def true_overlap_misalignment(bank: ProjectionBank, layers: Sequence[Layer], sce
     return errors
 
 
+def true_erp_flow_misalignment(erp: np.ndarray, true_erp: np.ndarray, bank: ProjectionBank,
+                               layers: Sequence[Layer], half_width_px: float = 72.0,
+                               max_elevation_deg: float = 60.0, margin_px: float = 48.0,
+                               texture_sigma_px: float = 3.0, min_texture: float = 1.0) -> dict[int, np.ndarray]:
+    """Per overlap, the optical flow (ERP px) from the true ERP to the output at the band pixels
+    both layers see and where flow is defined: the misalignment a user sees against the true panorama.
+
+    Dense DIS flow (OpenCV's medium preset refined to full resolution) on grey band crops that
+    reach `margin_px` beyond the band on each side. Flow counts where the true ERP has texture in
+    two directions: the smaller eigenvalue of its structure tensor (Gaussian window
+    `texture_sigma_px`) at least `min_texture` grey levels squared per pixel squared. Pixel
+    lengths and the texture threshold are at W = 1280 and scale with the ERP width.
+    """
+    width = bank.grid.width
+    rows = band_rows(bank.grid, max_elevation_deg)
+    half, margin = int(round(scaled_px(half_width_px, width))), int(round(scaled_px(margin_px, width)))
+    sigma, threshold = scaled_px(texture_sigma_px, width), min_texture * (1280.0 / width) ** 2
+    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    flow.setFinestScale(0)
+    inner = slice(margin, margin + 2 * half + 1)
+    errors = {}
+    for overlap in bank.overlaps:
+        cols = band_columns(overlap.centre_column, half + margin, width)
+        truth, output = (np.ascontiguousarray(gray(image)[np.ix_(rows, cols)]) for image in (true_erp, erp))
+        magnitude = np.linalg.norm(flow.calc(truth, output, None), axis=2)[:, inner]
+        textured = _smaller_structure_eigenvalue(truth, sigma)[:, inner] >= threshold
+        both = (layers[overlap.left].valid & layers[overlap.right].valid)[np.ix_(rows, cols[inner])]
+        errors[overlap.index] = magnitude[both & textured].astype(np.float64)
+    return errors
+
+
+def _smaller_structure_eigenvalue(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Smaller eigenvalue of the structure tensor (grey levels squared / px squared) per pixel."""
+    grey = image.astype(np.float32)
+    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0) / 8.0, cv2.Sobel(grey, cv2.CV_32F, 0, 1) / 8.0
+    xx, yy, xy = (cv2.GaussianBlur(v, (0, 0), sigma) for v in (gx * gx, gy * gy, gx * gy))
+    return 0.5 * (xx + yy - np.sqrt((xx - yy) ** 2 + 4.0 * xy * xy))
+
+
 def akaze_overlap_errors(warped: Sequence[np.ndarray], layers: Sequence[Layer], bank: ProjectionBank,
                          half_width_px: float = 72.0, max_elevation_deg: float = 60.0,
                          max_error_px: float = 64.0) -> dict[int, np.ndarray]:

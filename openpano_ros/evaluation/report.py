@@ -37,6 +37,10 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return '\n'.join(lines)
 
 
+def _ratio(value: float, base: float) -> str:
+    return _fmt(value / base) if math.isfinite(value) and math.isfinite(base) and base > 0 else '--'
+
+
 def _change(value: tuple[float, float], base: tuple[float, float] | None) -> str:
     if base is None or not all(math.isfinite(x) and x > 0 for x in base) or not all(map(math.isfinite, value)):
         return ''
@@ -49,27 +53,28 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
     synthetic = any(r.frames for r in results.values())
     header = ['Method', 'AKAZE Med.', 'AKAZE P90', 'S. RGB med.', 'Line cont. (%)']
     if synthetic:
-        header += ['True Med.', 'True P90', 'ERP err.', 'Depth err. (1/m)']
+        header += ['True Med.', 'True P90', 'Flow P90', 'ERP err.', 'Depth err. (1/m)']
     header += ['Switches', 'Latency (ms)', f'AKAZE vs {reference}']
     truth = results.get(TRUE_DEPTH)
     if synthetic:
-        header += [f'True vs {reference}'] + (['True P90 / true depth'] if truth else [])
+        header += [f'True vs {reference}'] + (['True P90 / true depth', 'Flow P90 / true depth'] if truth else [])
     base = results.get(reference)
     rows = []
     for name, r in results.items():
         (am, ap), (tm, tp) = r.akaze_summary, r.summary
         row = [LABEL.get(name, name), _fmt(am), _fmt(ap), _fmt(nan_median(r.seam_rgb)), _fmt(r.continuity, 1, 100)]
         if synthetic:
-            row += [_fmt(tm), _fmt(tp), _fmt(nan_median(r.erp_error)), _fmt(nan_median(r.depth_error), 3)]
+            row += [_fmt(tm), _fmt(tp), _fmt(r.flow_summary[1]), _fmt(nan_median(r.erp_error)),
+                    _fmt(nan_median(r.depth_error), 3)]
         row += [str(r.switches), _fmt(r.latency_ms, 1), _change(r.akaze_summary, base and base.akaze_summary)]
         if synthetic:
             row += [_change(r.summary, base and base.summary)]
             if truth:
-                row += [_fmt(tp / truth.summary[1]) if truth.summary[1] > 0 else '--']
+                row += [_ratio(tp, truth.summary[1]), _ratio(r.flow_summary[1], truth.flow_summary[1])]
         rows.append(row)
     cols, lower = [1, 2, 3, 4], [True, True, True, False]
     if synthetic:
-        cols, lower = cols + [5, 6, 7, 8], lower + [True] * 4
+        cols, lower = cols + [5, 6, 7, 8, 9], lower + [True] * 5
     _mark_best(rows, cols, lower)
     text = _table(header, rows)
     if truth_continuity is not None:

@@ -9,7 +9,8 @@ import pytest
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, ciede2000, frame_summary,
                                       per_output_continuity, policy_ablation, pooled_continuity, replay_policies,
-                                      rgb_to_lab, seam_colour_differences, worst_overlap_p90)
+                                      rgb_to_lab, seam_colour_differences, true_erp_flow_misalignment,
+                                      worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import Overlap
 from openpano_ros.core.formation.radius_selection import RadiusCandidate
 from openpano_ros.core.formation.seams import SeamPath
@@ -133,6 +134,25 @@ def test_akaze_error_is_zero_for_identical_layers_and_recovers_a_known_shift():
     median, p90 = frame_summary(errors)
     assert median == pytest.approx(np.hypot(dx, dy), abs=0.3)
     assert worst_overlap_p90(errors) >= p90 - 1e-9
+
+
+def test_true_erp_flow_is_zero_for_the_truth_recovers_a_subpixel_shift_and_skips_flat_pixels():
+    bank = fake_bank()
+    layers = [SimpleNamespace(valid=np.ones(GRID.shape, bool))] * 3
+    truth = textured(1)
+    truth[:, 100:220] = 128  # overlap 0's band (columns 124-196) without texture: no flow counted
+    same = true_erp_flow_misalignment(truth.copy(), truth, bank, layers)
+    assert same[0].size == 0 and same[1].size > 1000 and np.percentile(same[1], 90) < 0.02
+    truth = textured(1)
+    shift = 0.6  # px, sub-pixel, to the right
+    moved = cv2.warpAffine(truth, np.float32([[1, 0, shift], [0, 1, 0]]), GRID.shape[::-1],
+                           borderMode=cv2.BORDER_WRAP)
+    errors = true_erp_flow_misalignment(moved, truth, bank, layers)
+    assert all(e.size > 1000 for e in errors.values())
+    median, p90 = frame_summary(errors)
+    assert median == pytest.approx(shift, abs=0.05) and p90 < shift + 0.1
+    one_side = [SimpleNamespace(valid=np.full(GRID.shape, k != 1)) for k in range(3)]  # camera 1 sees nothing
+    assert all(e.size == 0 for e in true_erp_flow_misalignment(moved, truth, bank, one_side).values())
 
 
 def test_worst_overlap_p90_takes_the_largest_overlap():
