@@ -6,7 +6,7 @@
 stitcher:
   ros__parameters:
     calib: ""                                 # Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)
-    method: "ours"                            # formation method (the name -> factory table core.formation.methods) (runtime)
+    method: "depth"                           # formation method (the name -> factory table core.formation.methods) (runtime)
     erp_width: 1280                           # ERP width (px)
     erp_height: 640                           # ERP height (px)
     vertical_span_deg: 180.0                  # vertical field of view of the ERP (deg)

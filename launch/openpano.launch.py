@@ -1,7 +1,7 @@
 """camera_group + stitcher (+ nav_bridge when `mavlink_url` is given), each with its shipped params file.
 
     ros2 launch openpano_ros openpano.launch.py [calib:=CAMCHAIN] [source:=synthetic|folder|v4l2|bag]
-        [method:=ours] [mavlink_url:=URL_OR_LOG] [config_dir:=DIR]
+        [method:=depth] [mavlink_url:=URL_OR_LOG] [config_dir:=DIR]
 
 Arguments:
   calib        Kalibr camchain for camera_group and the stitcher ('' = the installed rig); both resolve
@@ -30,7 +30,8 @@ PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES
 ARGUMENTS = {  # name: (default, description)
     'calib': ('', "Kalibr camchain for camera_group and the stitcher ('' = the installed rig)"),
     'source': ('synthetic', "camera_group image source: 'synthetic', 'folder', 'v4l2' or 'bag'"),
-    'method': ('ours', 'stitcher formation method: fixed_feather, fixed_radius, global_radius, per_seam or ours'),
+    'method': ('depth', "stitcher formation method: depth (per-pixel depth in the overlaps), ours (the paper's "
+                        'radii), per_seam, global_radius, fixed_radius or fixed_feather'),
     'mavlink_url': ('', "nav_bridge MAVLink link or log (udpin:/udpout:/tcp: URL, serial device, .tlog/.bin); "
                         "'' = no nav_bridge"),
     'config_dir': (None, 'folder of camera_group.yaml, stitcher.yaml and nav_bridge.yaml (default: the installed '

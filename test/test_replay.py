@@ -23,6 +23,7 @@ import replay_bags as rb  # noqa: E402
 from openpano_ros.ros import bag_io, conversions  # noqa: E402
 from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
 from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD  # noqa: E402
 from openpano_ros.cli.power import PowerSampler, find_channel  # noqa: E402
 from openpano_ros.cli.replay.report import Progress  # noqa: E402
 
@@ -70,7 +71,7 @@ def test_roundtrip_raw_mcap(rig, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / 'png').iterdir()) == [f'{s:019d}.png' for s in complete]
     stats = json.loads((tmp_path / 'stats.json').read_text())
     assert stats['groups']['written'] == 9 and stats['groups']['incomplete'] == 1
-    assert stats['drop_percent'] == 0 and stats['mode'] == 'fast' and stats['method'] == 'ours'
+    assert stats['drop_percent'] == 0 and stats['mode'] == 'fast' and stats['method'] == DEFAULT_METHOD
     assert stats['latency_ms']['median'] > 0 and stats['peak_rss_mb'] > 10
     assert set(stats['radius_switches']['per_overlap']) == {'0', '1', '2', '3'}
     assert '9 ERPs from 9 groups (1 incomplete' in capsys.readouterr().out

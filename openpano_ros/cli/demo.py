@@ -2,7 +2,7 @@
 
 Brings up, over real rclpy / DDS: a camera_group process (the built-in synthetic rig, near scene,
 a cached pre-rendered sequence played in a loop at 20 Hz; rendered on first use) -> a stitcher
-process (method `ours` when available) -> a subscriber in this process that writes every k-th
+process (the stitcher's default method) -> a subscriber in this process that writes every k-th
 ERP and the coverage mask as PNG. After `--seconds` it prints the output rate, drop %, latency
 (group stamp to ERP receipt) and where the images are. Works with any Kalibr camchain (`--calib`):
 the synthetic scene is rendered through that rig.
@@ -17,8 +17,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from openpano_ros.paths import default_calib
+from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD
+from openpano_ros.paths import default_calib
 
 
 def register(subparsers) -> None:
@@ -29,7 +31,8 @@ def register(subparsers) -> None:
     p.add_argument('--out', default='openpano_demo', help='output folder for the PNGs')
     p.add_argument('--every', type=int, default=10, help='write every k-th ERP')
     p.add_argument('--calib', default='', help='Kalibr camchain (default: the installed rig)')
-    p.add_argument('--method', default='', help='formation method (default: ours when available)')
+    p.add_argument('--method', default=DEFAULT_METHOD, choices=tuple(METHODS),
+                   help=f'formation method (default: {DEFAULT_METHOD})')
     p.add_argument('--groups', type=int, default=6, help='synthetic sequence length (rendered once, looped)')
     p.add_argument('--rate', type=float, default=20.0, help='camera group rate (Hz)')
     p.add_argument('--cache-dir', default='', help='synthetic cache (default: $OPENPANO_CACHE or ~/.cache)')
@@ -39,13 +42,10 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from openpano_ros.core.formation.methods import METHODS
     from openpano_ros.evaluation.node_bench import Probe, prepare_synthetic, run_graph
     from openpano_ros.ros.conversions import msg_to_image
     start = time.monotonic()
-    method = args.method or ('ours' if 'ours' in METHODS else 'fixed_feather')
-    if method not in METHODS:
-        raise ValueError(f'unknown method {method!r} (known: {", ".join(METHODS)})')
+    method = args.method
     calib = args.calib or default_calib()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

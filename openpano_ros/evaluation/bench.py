@@ -50,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help='synthetic camera gains, vignetting and noise (as camera_group publishes them)')
     parser.add_argument('--groups', type=int, default=20, help='distinct input groups (cycled)')
     parser.add_argument('--renders', type=int, default=60, help='unpaced groups per method')
-    parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours'],
+    parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours', 'depth'],
                         help='methods for the paced run (none to skip)')
     parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
     parser.add_argument('--radius-every', type=int, default=5, help='paced run: radius job every N groups (paper: 5)')

@@ -50,7 +50,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser('bench-nodes', help='node-level benchmark: camera_group -> stitcher -> subscriber '
                                                   'over DDS, per method',
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--methods', nargs='+', default=['fixed_feather', 'ours'], help='methods to run')
+    p.add_argument('--methods', nargs='+', default=['fixed_feather', 'ours', 'depth'], help='methods to run')
     p.add_argument('--seconds', type=float, default=30.0, help='measured seconds per method')
     p.add_argument('--warmup', type=float, default=3.0, help='seconds after the first ERP before measuring')
     p.add_argument('--rate', type=float, default=20.0, help='camera group rate (Hz)')

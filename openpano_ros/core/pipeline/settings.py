@@ -16,7 +16,7 @@ from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
 
-DEFAULT_METHOD = 'ours'
+DEFAULT_METHOD = 'depth'
 INPUT_MODES = ('separate', 'fourup')
 FOURUP_LAYOUTS = ('1x4', '2x2')
 RELIABILITIES = ('best_effort', 'reliable')
