@@ -6,6 +6,9 @@
   The bands are fixed: the overlap's 72-px half-band (at W = 1280) between elevations of
   +-60 degrees, since towards the poles ERP columns shrink to nothing and pixel distances there
   say little about visible misalignment.
+- `true_erp_flow_misalignment`: on the synthetic rig, the dense optical flow from the true ERP to
+  the output in the same bands, where the true ERP has texture: the misalignment a user sees
+  against the true panorama (its floor at the true depth is the flow's own, ~0.1 px).
 - `akaze_overlap_errors`: the paper's geometry metric, mutual AKAZE matches between the two
   unblended layers inside the same fixed bands; the error is the match's ERP displacement
   (matches displaced by more than `max_error_px`, 64 px at W = 1280, are mismatches and dropped).
