@@ -43,12 +43,16 @@ def evaluated(tmp_path_factory):
 
 def test_depth_keeps_its_gain_over_ours_under_field_photometry():
     """Low flight with per-camera gains, vignetting and noise (`--photometric field`): the
-    per-pixel depth keeps its gain over one radius per overlap (measured P90 0.59 against 7.3 px)."""
+    per-pixel depth keeps its gain over one radius per overlap (measured P90 0.59 against 7.3 px),
+    and against the true panorama it is near what the true depth reaches (flow P90 0.43 against
+    0.28 px, ours 2.48, over 12 groups)."""
     evaluation = evaluate(_args('--synthetic', 'low_flight', '--groups', '3', '--methods', 'ours', 'depth',
                                 '--photometric', 'field', '--no-ablation'))
     assert 'field photometry' in evaluation.condition
     results = evaluation.results
     assert results['depth'].summary[1] < 0.2 * results['ours'].summary[1], {k: r.summary for k, r in results.items()}
+    flow = {k: r.flow_summary[1] for k, r in results.items()}
+    assert flow['depth'] < 0.4 * flow['ours'] and flow['depth'] <= 2 * flow[TRUE_DEPTH], flow
 
 
 def test_true_depth_at_the_pipelines_cadence_reaches_the_reference_when_the_depth_moves_with_the_rig():
@@ -81,6 +85,8 @@ def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
     assert ours_med < 0.7 * fr_med and ours_p90 < 0.7 * fr_p90
     assert nan_median(results['ours'].depth_error) < nan_median(results['fixed_radius'].depth_error)
     assert results[TRUE_DEPTH].summary[1] < ours_p90 / 5  # what the true geometry reaches
+    flow = {k: r.flow_summary[1] for k, r in results.items()}  # against the true panorama
+    assert flow[TRUE_DEPTH] < flow['ours'] / 5 and flow['ours'] < flow['fixed_radius'], flow
 
 
 def test_style_metrics_and_temporal_ablation(evaluated):
@@ -113,6 +119,7 @@ def test_report_tables_figures_and_erps_are_written(evaluated):
     evaluation, out = evaluated
     quality = (out / 'quality_near.md').read_text()
     assert '| Ours |' in quality and '| True depth (reference) |' in quality and 'True P90 / true depth' in quality
+    assert 'Flow P90 / true depth' in quality
     assert '| Ours (this pipeline) |' in (out / 'baselines_near.md').read_text()
     assert (out / 'style_near.md').is_file() and (out / 'temporal_near.md').is_file()
     names = {p.name for p in out.glob('*.png')}
