@@ -170,13 +170,21 @@ def test_bag_groups_carry_the_poses_the_bag_records():
 
 
 def test_true_measurements_take_the_true_depth_of_the_flow_grid_band_whatever_the_output_size():
-    """At 1280 columns the depth runs on a 640-column flow grid: the truth is sampled there."""
+    """At 1280 columns the depth runs on a 640-column flow grid: the truth is sampled there, at the
+    output pixel of each flow-grid ray (its 320 rows span the same poles as the output's 640: row y
+    is output row 639 y / 319, not 2 y)."""
     rig = load_camchain(default_calib())
     grid = ErpGrid(1280, 640)
     bank = ProjectionBank(rig, grid)
     estimator = DepthEstimator(rig, grid, bank.overlaps, depth_range(bank))
-    inverse = np.broadcast_to(np.linspace(0.05, 0.9, grid.width, dtype=np.float32), grid.shape).copy()
-    measured = true_measurements(estimator, inverse)
+    columns = np.linspace(0.05, 0.5, grid.width, dtype=np.float32)
+    rows = np.linspace(0.0, 0.4, grid.height, dtype=np.float32)[:, None]
+    measured = true_measurements(estimator, columns + rows)
+    fg = estimator.flow_grid
+    ray_pixels = grid.pixels(fg.rays())  # where each flow-grid ray lies on the output grid
     for overlap in bank.overlaps:
         band = estimator.output_band(overlap).coarse_columns
-        assert np.allclose(measured[overlap.index].inverse_depth, inverse[::2, 2 * band], atol=1e-3)
+        u, v = ray_pixels[:, band, 0], ray_pixels[:, band, 1]
+        expected = np.interp(np.rint(u), np.arange(grid.width), columns) + np.interp(np.rint(v), np.arange(grid.height),
+                                                                                     rows[:, 0])
+        assert np.allclose(measured[overlap.index].inverse_depth, expected, atol=1e-5)

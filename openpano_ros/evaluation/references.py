@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
@@ -31,9 +30,11 @@ def true_inverse_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> n
 
 def true_measurements(estimator: DepthEstimator, inverse_depth: np.ndarray) -> dict[int, OverlapDepth]:
     """A true ERP inverse depth (H, W of the output grid) as every overlap's flow-grid measurement."""
-    fg = estimator.flow_grid
-    if inverse_depth.shape != fg.shape:
-        inverse_depth = cv2.resize(inverse_depth, (fg.width, fg.height), interpolation=cv2.INTER_NEAREST)
+    fg, grid = estimator.flow_grid, estimator.grid
+    if inverse_depth.shape != fg.shape:  # the output pixel nearest each flow-grid ray (rows span pole to pole)
+        rows = np.rint(np.arange(fg.height) * (grid.height - 1) / (fg.height - 1)).astype(np.intp)
+        columns = np.rint(np.arange(fg.width) * grid.width / fg.width).astype(np.intp) % grid.width
+        inverse_depth = inverse_depth[np.ix_(rows, columns)]
     measured = {}
     for overlap in estimator.overlaps:
         band = np.ascontiguousarray(inverse_depth[:, estimator.output_band(overlap).coarse_columns], np.float32)
