@@ -37,6 +37,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.erp import band_columns, rounded_column, scaled_px, wrapped_pixel_distance
 from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
+from openpano_ros.core.formation.depth_field import dis_flow
 from openpano_ros.core.formation.radius_selection import gray
 from openpano_ros.evaluation.synthetic import Pose, SyntheticScene
 
@@ -95,18 +96,18 @@ def true_erp_flow_misalignment(erp: np.ndarray, true_erp: np.ndarray, bank: Proj
     """Per overlap, the optical flow (ERP px) from the true ERP to the output at the band pixels
     both layers see and where flow is defined: the misalignment a user sees against the true panorama.
 
-    Dense DIS flow (OpenCV's medium preset refined to full resolution) on grey band crops that
-    reach `margin_px` beyond the band on each side. Flow counts where the true ERP has texture in
-    two directions: the smaller eigenvalue of its structure tensor (Gaussian window
-    `texture_sigma_px`) at least `min_texture` grey levels squared per pixel squared. Pixel
-    lengths and the texture threshold are at W = 1280 and scale with the ERP width.
+    Dense DIS flow (preset 'fine' of core.formation.depth_field: OpenCV's medium refined to full
+    resolution) on grey band crops that reach `margin_px` beyond the band on each side. Flow counts
+    where the true ERP has texture in two directions: the smaller eigenvalue of its structure
+    tensor (Gaussian window `texture_sigma_px`) at least `min_texture` grey levels squared per
+    pixel squared. Pixel lengths and the texture threshold are at W = 1280 and scale with the ERP
+    width.
     """
     width = bank.grid.width
     rows = band_rows(bank.grid, max_elevation_deg)
     half, margin = int(round(scaled_px(half_width_px, width))), int(round(scaled_px(margin_px, width)))
     sigma, threshold = scaled_px(texture_sigma_px, width), min_texture * (1280.0 / width) ** 2
-    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    flow.setFinestScale(0)
+    flow = dis_flow('fine')
     inner = slice(margin, margin + 2 * half + 1)
     errors = {}
     for overlap in bank.overlaps:
