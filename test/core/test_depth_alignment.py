@@ -237,6 +237,10 @@ def test_depth_search_takes_a_clear_better_minimum_only():
     start, taken = depth_search(costs, depths, s0, cost0, gain=0.3, distinct=0.5)
     assert taken.tolist() == [[True, False, False, False]]
     assert start.tolist() == [[pytest.approx(0.3), 0.25, 0.25, 0.25]]
+    # on blank images the costs are rounding noise: a minimum of 1e-9 against 3e-9 is not a match
+    noise = np.array([3e-9, 3e-9, 1e-9, 3e-9, 3e-9])[:, None, None]
+    _, taken = depth_search(noise, depths, s0[:, :1], np.full((1, 1), 3e-9), gain=0.5, distinct=0.5, min_contrast=1e-4)
+    assert not taken.any()
 
 
 def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):

@@ -371,7 +371,8 @@ class DepthEstimator:
             cost0 = cost(*(_sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
             costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
                               for k in range(p.search_depths)])
-            searched, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct)
+            searched, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct,
+                                       p.refine_min_contrast)
             start, maps = searched, self._moved(cameras, ob, maps, start, searched)
         if p.propagate_px or p.propagate_vertical_px:
             propagated = self._propagated(greys, cameras, ob, cost, start, maps)

@@ -64,6 +64,7 @@ class DepthParams:
     refine_shift_px: float = 4.0  # ... also centred this far left, right, above and below (shiftable windows; 0: not)
     refine_highpass_px: float = 6.0  # Gaussian sigma of the log-intensity high-pass (gains and vignetting removed)
     refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
+    # (also the least cost gain of the search and the propagation)
     refine_median: int = 5  # the refined map's median filter on the flow grid (3 or 5; 0: none): lone outliers go
     search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
     search_gain: float = 0.5  # ... whose least cost replaces the estimate where below this fraction of its cost
@@ -194,14 +195,16 @@ class PhotometricCost:
 
 
 def depth_search(costs: np.ndarray, depths: np.ndarray, s0: np.ndarray, cost0: np.ndarray, gain: float,
-                 distinct: float) -> tuple[np.ndarray, np.ndarray]:
+                 distinct: float, min_contrast: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel, the inverse depth of `depths` (K,) whose cost (`costs` (K, H, W), inf where a
     camera does not see the point) is least, where that minimum is well below the cost `cost0` of
-    s0 (< gain x) and stands out of the sweep (< distinct x its median), else s0; and where it was taken."""
+    s0 (< gain x, and lower by more than `min_contrast`: on blank images every cost is rounding
+    noise) and stands out of the sweep (< distinct x its median), else s0; and where it was taken."""
     best = np.argmin(costs, axis=0)
     least = np.take_along_axis(costs, best[None], 0)[0]
     median = np.partition(costs, len(costs) // 2, axis=0)[len(costs) // 2]  # the upper median: cheaper
-    taken = np.isfinite(least) & (least < gain * cost0) & (least < distinct * median)
+    taken = (np.isfinite(least) & (least < gain * cost0) & (least + min_contrast < cost0)
+             & (least < distinct * median))
     return np.where(taken, depths[best], s0).astype(np.float32), taken
 
 
