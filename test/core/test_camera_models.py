@@ -169,7 +169,8 @@ def test_camera_info_of_an_omni_camera_works_with_opencv_fisheye():
 
 @pytest.mark.parametrize('kwargs, message', [
     (dict(EQUI, intrinsics=[300.0, float('nan'), 639.5, 543.5]), r'intrinsics\[1\]: must be a finite number, got nan'),
-    (dict(EQUI, intrinsics=[-3.0, 300.0, 639.5, 543.5]), r'intrinsics\[0\]: focal length fu must be > 0, got -3'),
+    (dict(EQUI, intrinsics=[-3.0, 300.0, 639.5, 543.5]),
+     r'intrinsics\[0\]: focal length fu must be > 0 and <= 128000, got -3'),
     (dict(EQUI, distortion_coeffs=[0.0, 0.0, 11.0, 0.0]), r'distortion_coeffs\[2\]: k3 must be >= -10 and <= 10'),
     (dict(EQUI, resolution=(8, 1088)), r'resolution\[0\]: must be an integer within 16..16384, got 8'),
     (dict(EQUI, fov_deg=float('inf')), r'fov_deg: must be in \(0, 360\], got inf'),

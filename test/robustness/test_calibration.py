@@ -5,6 +5,7 @@ import math
 import re
 import time
 import tracemalloc
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +60,8 @@ def assert_same_line_in_calib_check(path: Path, message: str, tmp_path: Path, ca
     ('cam1', 'intrinsics', (0,), math.inf, 'cam1.intrinsics[0]: must be a finite number, got inf'),
     ('cam2', 'distortion_coeffs', (1,), math.nan, 'cam2.distortion_coeffs[1]: must be a finite number, got nan'),
     ('cam2', 'distortion_coeffs', (3,), -math.inf, 'cam2.distortion_coeffs[3]: must be a finite number, got -inf'),
-    ('cam2', 'intrinsics', (0,), -3, 'cam2.intrinsics[0]: focal length fu must be > 0, got -3'),
-    ('cam0', 'intrinsics', (1,), 0.0, 'cam0.intrinsics[1]: focal length fv must be > 0, got 0'),
+    ('cam2', 'intrinsics', (0,), -3, 'cam2.intrinsics[0]: focal length fu must be > 0 and <= 128000, got -3'),
+    ('cam0', 'intrinsics', (1,), 0.0, 'cam0.intrinsics[1]: focal length fv must be > 0 and <= 128000, got 0'),
     ('cam3', 'distortion_coeffs', (0,), 1e6, 'cam3.distortion_coeffs[0]: k1 must be >= -10 and <= 10, got 1e+06'),
     ('cam0', 'intrinsics', (1,), True, 'cam0.intrinsics[1]: must be a number, got True'),
     ('cam1', 'resolution', (0,), False, 'cam1.resolution[0]: must be a number, got False'),
@@ -332,3 +333,89 @@ def test_fuzzed_camchains_load_or_fail_with_one_line(tmp_path):
         loaded += 1
     assert loaded + refused == 1000 and loaded > 50 and refused > 500
     assert time.perf_counter() - start < 60
+
+
+def ros_accepts(name: str) -> bool:
+    """rclpy's own verdict for a subscription of `name` by a node in the root namespace."""
+    from rclpy.expand_topic_name import expand_topic_name
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+    from rclpy.validate_topic_name import validate_topic_name
+    try:
+        validate_topic_name(name)
+        validate_full_topic_name(expand_topic_name(name, 'stitcher', '/'))
+    except Exception:
+        return False
+    return True
+
+
+@pytest.mark.parametrize('topic', ['not a topic!!', '/pano/cam2/', '/pano//cam2', '/pano/2cam/image', '2cam',
+                                   '/pano/cam-2', '/pano/kamera\u00e4', '/' + 'a' * 247, '~/image', '{node}/image'])
+def test_rostopic_must_be_a_ros_topic_name(tmp_path, capsys, topic):
+    """Issue 33 defects 1: calib-check and the loader refuse what rclpy refuses (and private or
+    substitution names, which expand differently in camera_group and the stitcher)."""
+    path = write(tmp_path, edited('cam2', 'rostopic', topic))
+    message = error_of(path)
+    assert message.startswith(f'{path}: cam2.rostopic: ')
+    assert ros_accepts(topic) == (topic[0] in '~{')
+    assert_same_line_in_calib_check(path, message, tmp_path, capsys)
+    with pytest.raises(CalibrationError) as info:
+        camchain_topics(path)
+    assert str(info.value) == message
+
+
+@pytest.mark.parametrize('topic', ['/pano/cam2/image_raw', 'cam2/image_raw', '/A_b/c9/__d', '/' + 'a' * 246])
+def test_valid_ros_topic_names_load(tmp_path, topic):
+    assert ros_accepts(topic)
+    path = write(tmp_path, edited('cam2', 'rostopic', topic))
+    assert load_camchain(path, log_warnings=False).cameras[2].rostopic == topic
+    assert camchain_topics(path)[2] == topic
+
+
+def test_two_cameras_on_one_topic_are_refused(tmp_path, capsys):
+    """Issue 33 defect 3: the stitcher refused it, calib-check said nothing."""
+    path = write(tmp_path, edited('cam3', 'rostopic', BASE['cam1']['rostopic']))
+    message = error_of(path)
+    assert message == (f'{path}: cam3.rostopic: /pano/cam1/image_raw is also the topic of cam1; '
+                       'each camera needs its own topic')
+    assert_same_line_in_calib_check(path, message, tmp_path, capsys)
+    with pytest.raises(CalibrationError) as info:
+        camchain_topics(path)
+    assert str(info.value) == message
+
+
+@pytest.mark.parametrize('stranger', ['camA', 'cam03', 'imu0', 'Cam3'])
+def test_camera_keys_are_cam0_to_camN_and_nothing_else(tmp_path, capsys, stranger):
+    """Issue 33 defect 4: a misspelt `cam3:` was dropped silently, leaving a three-camera rig."""
+    data = copy.deepcopy(BASE)
+    data[stranger] = data.pop('cam3')
+    path = write(tmp_path, data)
+    message = error_of(path)
+    assert message == (f'{path}: {stranger}: not a camera key (the top-level keys must be cam0, cam1, ... '
+                       'and nothing else)')
+    assert_same_line_in_calib_check(path, message, tmp_path, capsys)
+    with pytest.raises(CalibrationError) as info:
+        camchain_topics(path)
+    assert str(info.value) == message
+
+
+@pytest.mark.parametrize('focal', [1e30, 1e308, 128000.5])
+def test_focal_length_has_an_upper_bound_for_the_image_size(tmp_path, capsys, focal):
+    """Issue 33 defect 5: 1e30 passed with a numpy RuntimeWarning; the bound is 100 x the larger side."""
+    path = write(tmp_path, edited('cam1', 'intrinsics', focal, (1,)))
+    message = error_of(path)
+    assert message == f'{path}: cam1.intrinsics[1]: focal length fv must be > 0 and <= 128000, got {focal:g}'
+    assert_same_line_in_calib_check(path, message, tmp_path, capsys)
+
+
+@pytest.mark.parametrize('rig', sorted((CALIB.parents[1] / 'docs' / 'rigs').glob('*.yaml')) + [CALIB])
+def test_focal_lengths_at_the_bound_load_without_numpy_warnings(tmp_path, rig):
+    data = yaml.safe_load(rig.read_text())
+    for entry in data.values():
+        bound = 100.0 * max(entry['resolution'])
+        first_focal = len(entry['intrinsics']) - 4
+        entry['intrinsics'][first_focal:first_focal + 2] = [bound, bound]
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        loaded = load_camchain(write(tmp_path, data), log_warnings=False)
+    assert [c.model.intrinsics[len(c.model.intrinsics) - 4] for c in loaded.cameras] == \
+        [100.0 * max(c.width, c.height) for c in loaded.cameras]

@@ -12,8 +12,9 @@ Supported Kalibr models (camera_model / distortion_model):
 - eucm / none: extended unified, intrinsics [alpha, beta, fu, fv, cu, cv]
 
 `make_camera_model` checks every value: finite; resolution integers within 16..16384; focal
-lengths > 0; the principal point within one image size around the image; the extra intrinsics
-and the distortion coefficients within the bounds of their model (`Limit`).
+lengths > 0 and at most `MAX_FOCAL_PER_PIXEL` x the larger image side; the principal point within
+one image size around the image; the extra intrinsics and the distortion coefficients within the
+bounds of their model (`Limit`).
 """
 from __future__ import annotations
 
@@ -26,6 +27,9 @@ import numpy as np
 
 DEFAULT_FOV_DEG = 200.0
 RESOLUTION_RANGE = (16, 16384)
+# focal lengths above 100 x the larger image side: a pinhole field of view under 1.2 degrees (a
+# telescope, not a panorama camera); the rigs in calib/ and docs/rigs have 0.23..0.6 x
+MAX_FOCAL_PER_PIXEL = 100.0
 _NEWTON_STEPS = 20
 
 
@@ -340,8 +344,9 @@ def _check_values(cls: type[CameraModel], distortion_model: str, intrinsics: Seq
     if not (math.isfinite(fov_deg) and 0.0 < fov_deg <= 360.0):
         raise ValueError(f'fov_deg: must be in (0, 360], got {fov_deg:g}')
     width, height = resolution
-    limits = (*cls.extra_limits, Limit('focal length fu', 0.0, low_open=True),
-              Limit('focal length fv', 0.0, low_open=True),
+    max_focal = MAX_FOCAL_PER_PIXEL * max(width, height)
+    limits = (*cls.extra_limits, Limit('focal length fu', 0.0, max_focal, low_open=True),
+              Limit('focal length fv', 0.0, max_focal, low_open=True),
               Limit('principal point cu (within one image width around the image)', -width, 2 * width),
               Limit('principal point cv (within one image height around the image)', -height, 2 * height))
     for i, (limit, value) in enumerate(zip(limits, intrinsics)):

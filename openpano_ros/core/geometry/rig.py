@@ -20,8 +20,9 @@ respect to the calibration), `fov_deg` (field-of-view limit, default 200).
 Validation: the file is read with the bounded YAML of `camchain_yaml`; every number must be a
 finite number (booleans are not) within its model's range (`camera_models.make_camera_model`);
 transforms must be rigid (|R^T R - I| <= 1e-6, det R > 0, last row 0 0 0 1) with translations
-within 1 km. Every error is one line 'file: camN.key[i]: problem'. Coverage and overlap problems
-are warnings (`coverage.check_coverage`), in `Rig.warnings` and logged.
+within 1 km; the top-level keys are cam0..camN and nothing else; each `rostopic` is a ROS 2
+topic name (`topic_names`) of its own camera. Every error is one line 'file: camN.key[i]: problem'.
+Coverage and overlap problems are warnings (`coverage.check_coverage`), in `Rig.warnings` and logged.
 """
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ import yaml
 from openpano_ros.core.geometry.camchain_yaml import CalibrationError, load_yaml_file, show
 from openpano_ros.core.geometry.camera_models import DEFAULT_FOV_DEG, CameraModel, make_camera_model
 from openpano_ros.core.geometry.coverage import CoverageCheck, check_coverage
+from openpano_ros.core.geometry.topic_names import topic_name_problem
 
 LOG = logging.getLogger(__name__)
 MAX_ROTATION_DISAGREEMENT_DEG = 0.5
@@ -145,7 +147,12 @@ def _invert(t: np.ndarray) -> np.ndarray:
 
 
 def _camera_names(data: dict, where: str) -> list[str]:
-    names = sorted((k for k in data if re.fullmatch(r'cam\d+', str(k))), key=lambda k: int(k[3:]))
+    """cam0..camN in order; any other top-level key (`camA`, `cam01`, `imu0`) is refused."""
+    names = sorted((k for k in data if re.fullmatch(r'cam(0|[1-9]\d*)', str(k))), key=lambda k: int(k[3:]))
+    strangers = [str(k) for k in data if k not in names]
+    if strangers:
+        raise CalibrationError(f'{where}: {strangers[0]}: not a camera key (the top-level keys must be '
+                               'cam0, cam1, ... and nothing else)')
     if not names:
         raise CalibrationError(f'{where}: no camera entries (expected keys cam0, cam1, ...)')
     if len(names) > MAX_CAMERAS:
@@ -258,6 +265,25 @@ def _read_mask(cam: _CamReader, base_dir: Path, model: CameraModel) -> np.ndarra
     return image > 0
 
 
+def _read_rostopic(cam: _CamReader, required: bool) -> str:
+    """The camera's `rostopic`, a valid ROS 2 topic name (`topic_names`), or '' when absent and optional."""
+    topic = cam.text('rostopic', required=required)
+    if cam.has('rostopic') and not topic.strip():
+        raise cam.error('rostopic', 'empty topic name')
+    if topic and (problem := topic_name_problem(topic)) is not None:
+        raise cam.error('rostopic', problem)
+    return topic
+
+
+def _check_one_topic_per_camera(where: str, names: list[str], topics: list[str]) -> None:
+    first: dict[str, str] = {}
+    for name, topic in zip(names, topics):
+        if topic and topic in first:
+            raise CalibrationError(f'{where}: {name}.rostopic: {topic} is also the topic of {first[topic]}; '
+                                   'each camera needs its own topic')
+        first.setdefault(topic, name)
+
+
 def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = '.',
                   body_frame: str = 'auto', body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
                   fingerprint: str = '', log_warnings: bool = True) -> Rig:
@@ -269,6 +295,8 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
     names = _camera_names(data, where)
     readers = [_CamReader(where, name, data[name]) for name in names]
     models = [_read_model(cam) for cam in readers]
+    topics = [_read_rostopic(cam, required=False) for cam in readers]
+    _check_one_topic_per_camera(where, names, topics)
     t_imu = [cam.transform('T_cam_imu') for cam in readers]
     warnings: list[str] = []
     disagreement: dict[str, tuple[float, float]] = {}
@@ -303,12 +331,12 @@ def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = 
     t_c0_body[:3, :3] = r_body_c0.T
 
     cameras = []
-    for cam, model, t_c in zip(readers, models, t_ci_c0):
+    for cam, model, t_c, topic in zip(readers, models, t_ci_c0, topics):
         upside_down = cam.entry.get('upside_down', False)
         if not isinstance(upside_down, bool):
             raise cam.error('upside_down', f'must be true or false, got {show(upside_down)}')
         cameras.append(Camera(name=cam.name, model=model, T_cam_body=t_c @ t_c0_body,
-                              rostopic=cam.text('rostopic', required=False),
+                              rostopic=topic,
                               mask=_read_mask(cam, Path(base_dir), model), upside_down=upside_down))
     coverage = check_coverage(cameras, where)
     warnings.extend(coverage.warnings)
@@ -336,11 +364,7 @@ def camchain_rostopics(path: str | Path) -> list[str]:
     where = str(path)
     if not isinstance(data, dict):
         raise CalibrationError(f'{where}: top level must be a mapping of cam0, cam1, ...')
-    topics = []
-    for name in _camera_names(data, where):
-        cam = _CamReader(where, name, data[name])
-        topic = cam.text('rostopic')
-        if not topic.strip():
-            raise cam.error('rostopic', 'empty topic name')
-        topics.append(topic)
+    names = _camera_names(data, where)
+    topics = [_read_rostopic(_CamReader(where, name, data[name]), required=True) for name in names]
+    _check_one_topic_per_camera(where, names, topics)
     return topics
