@@ -1,12 +1,15 @@
 """What the three nodes share: parameter tables, QoS profiles, diagnostics and main()."""
 from __future__ import annotations
 
+import os
+import re
 import sys
 from collections.abc import Callable, Iterable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -105,35 +108,48 @@ def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray
     return DiagnosticArray(header=Header(stamp=node.get_clock().now().to_msg()), status=list(statuses))
 
 
+def startup_error(exc: Exception) -> str:
+    """One line for what stopped a node from starting (rclpy's name errors add a caret line, rcl's
+    errors the C source locations)."""
+    lines = str(exc).splitlines()[:2 if isinstance(exc, NameValidationException) else None]
+    text = re.sub(r', at /\S+:\d+', '', ' '.join(line.strip() for line in lines)) or repr(exc)
+    known = (ValueError, OSError, NameValidationException, ParameterException)
+    return text if isinstance(exc, known) else f'{type(exc).__name__}: {text}'
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, the node, its
     start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown. A node
-    that cannot start (bad parameter or calibration) prints one line and exits with status 2."""
+    that cannot start (bad argument, parameter, calibration or topic name) prints one line and exits
+    with status 2 (OPENPANO_DEBUG=1 shows the traceback); Ctrl-C before it started exits with 130.
+    Both leave through os._exit: what the half-built node started (job processes, the threads
+    waiting on them) must not hold the exit."""
     tune_for_large_frames()
-    rclpy.init(args=args if args is not None else sys.argv)
     node = None
-    executor = SingleThreadedExecutor()
-    failed = False
+    executor = None
+    exit_status = None
     try:
+        rclpy.init(args=args if args is not None else sys.argv)
+        executor = SingleThreadedExecutor()
         node = factory()
         freeze_startup_objects()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RuntimeError:  # rclpy's RCLError when Ctrl-C shut the context down between two spins
-        if node is None or rclpy.ok():
+        exit_status = 130 if node is None else None
+    except Exception as exc:
+        if node is None and not os.environ.get('OPENPANO_DEBUG'):
+            print(f'{getattr(factory, "__name__", "node")}: error: {startup_error(exc)}', file=sys.stderr, flush=True)
+            exit_status = 2
+        elif not (isinstance(exc, RuntimeError) and not rclpy.ok()):  # RCLError: Ctrl-C between two spins
             raise
-    except (ValueError, OSError) as exc:  # a bad parameter or calibration: one line, no traceback
-        if node is not None:
-            raise
-        print(f'{getattr(factory, "__name__", "node")}: error: {exc}', file=sys.stderr, flush=True)
-        failed = True
     finally:
         if node is not None:
             executor.remove_node(node)
             node.destroy_node()
-        executor.shutdown()
+        if executor is not None:
+            executor.shutdown()
         rclpy.try_shutdown()
-    if failed:
-        sys.exit(2)
+    if exit_status is not None:
+        sys.stdout.flush()
+        os._exit(exit_status)

@@ -1,0 +1,70 @@
+"""Start-up failures of the nodes (issue 33 defects 1, 2): one line naming the parameter, file or
+topic, exit status 2, no traceback and no hang, whatever the half-built node had started."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
+SMALL = ['-p', 'erp_width:=160', '-p', 'erp_height:=80', '-p', 'method:=fixed_feather']
+
+
+def start_node(node: str, *ros_args: str) -> subprocess.CompletedProcess:
+    """Run a node's main() in a fresh interpreter (120 s is the hang detector)."""
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1'}
+    env.pop('OPENPANO_DEBUG', None)
+    return subprocess.run([sys.executable, '-m', f'openpano_ros.ros.nodes.{node}', '--ros-args', *ros_args],
+                          capture_output=True, text=True, timeout=120, env=env)
+
+
+def assert_one_line(result: subprocess.CompletedProcess, node_class: str, *fragments: str) -> str:
+    """Status 2, no traceback, and one error line (after the node's or rcl's own log lines) with `fragments`."""
+    assert result.returncode == 2, result.stderr
+    assert 'Traceback' not in result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if not line.startswith('[')]
+    assert len(errors) == 1 and errors[0].startswith(f'{node_class}: error: '), result.stderr
+    for fragment in fragments:
+        assert fragment in errors[0], errors[0]
+    assert ', at /' not in errors[0]  # rcl's C source locations are left out
+    return errors[0]
+
+
+@pytest.mark.parametrize('value, fragments', [
+    ('-5', ('erp_width', 'out of range', '16', '16384', '-5')),
+    ('abc', ('erp_width', "'abc'", 'INTEGER')),
+])
+def test_stitcher_bad_parameter_is_one_line_and_status_2(value, fragments):
+    assert_one_line(start_node('stitcher', '-p', f'erp_width:={value}'), 'Stitcher', *fragments)
+
+
+def test_stitcher_invalid_camchain_topic_names_the_file_and_camera(tmp_path):
+    data = yaml.safe_load(CALIB.read_text())
+    data['cam2']['rostopic'] = 'not a topic!!'
+    calib = tmp_path / 'rig.yaml'
+    calib.write_text(yaml.safe_dump(data))
+    assert_one_line(start_node('stitcher', '-p', f'calib:={calib}', *SMALL), 'Stitcher',
+                    f'{calib}: cam2.rostopic: ', 'not a topic!!')
+
+
+def test_stitcher_invalid_topic_after_the_pipeline_started_does_not_hang():
+    """`image_topics` is checked by rclpy when the subscriptions are made, after the job processes
+    and their threads exist: still one line, status 2, and the process ends."""
+    topics = "['/a/image', '/b/image', 'bad topic!', '/d/image']"
+    line = assert_one_line(start_node('stitcher', '-p', f'image_topics:={topics}', '-p', 'method:=depth',
+                                      '-p', 'erp_width:=160', '-p', 'erp_height:=80'), 'Stitcher')
+    assert 'topic name must not contain characters other than alphanumerics' in line
+
+
+def test_unparsable_ros_arguments_are_one_line():
+    assert_one_line(start_node('stitcher', '-p', 'erp_width'), 'Stitcher', 'erp_width')
+
+
+@pytest.mark.parametrize('node, node_class, parameter', [
+    ('camera_group', 'CameraGroup', 'rate_hz:=fast'),
+    ('nav_bridge', 'NavBridge', 'poll_rate_hz:=fast'),
+])
+def test_other_nodes_bad_parameter_is_one_line(node, node_class, parameter):
+    assert_one_line(start_node(node, '-p', parameter), node_class, parameter.split(':=')[0], "'fast'")
