@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records  # noqa: E402
 
 from openpano_ros.cli.main import build_parser, main  # noqa: E402
-from openpano_ros.core.formation.depth_alignment import DepthEstimator, depth_range  # noqa: E402
+from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator  # noqa: E402
+from openpano_ros.core.formation.methods.depth import depth_range
 from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import ProjectionBank  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402

@@ -112,7 +112,7 @@ def test_render_threads_do_not_grow_the_heap_per_call():
     """OpenCV keeps per-thread data of every thread that called it: ~1 KB per call when parallel_map
     started fresh threads (measured), none with its persistent helpers."""
     cv2 = pytest.importorskip('cv2')
-    from openpano_ros.core.formation.render_threads import helper_threads_started, parallel_map
+    from openpano_ros.core.formation.runtime.render_threads import helper_threads_started, parallel_map
     try:
         mallinfo2 = ctypes.CDLL(None).mallinfo2
     except (OSError, AttributeError):

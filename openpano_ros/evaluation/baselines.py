@@ -38,10 +38,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.render.gains import apply_gains
+from openpano_ros.core.formation.render.seams import SeamPath, straight_seams
 from openpano_ros.core.geometry.erp import band_columns, scaled_px
-from openpano_ros.core.formation.formations import apply_gains
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
-from openpano_ros.core.formation.seams import SeamPath, straight_seams
 
 SEAM_BAND_PX = 150.0  # half-window (at W = 1280) searched for the seam of a composite: the whole overlap
 ENBLEND_TIMEOUT_S = 120.0
@@ -148,6 +148,9 @@ class Baseline:
         erp = self.compose(warped)
         self.last_seconds = time.perf_counter() - start
         return erp
+
+    def close(self) -> None:
+        """Free what the baseline holds outside the process's memory (nothing by default)."""
 
 
 class OpenCvBaseline(Baseline):

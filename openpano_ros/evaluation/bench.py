@@ -1,5 +1,5 @@
 """`openpano bench`: projection-bank build time, per-group latency of each method with the state
-worker running and its per-stage breakdown (core.formation.stage_times, with the node's input
+worker running and its per-stage breakdown (core.formation.runtime.stage_times, with the node's input
 conversion and ERP serialization), the Fixed Feather standalone render, the external baselines
 (`evaluation.baselines`) composing the same 30 m layers in the same run with their latency ratio to
 `ours`, how latency grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed
@@ -19,18 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from openpano_ros.core.formation.feather import FixedFeather
-from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import METHODS
-from openpano_ros.core.formation.render_budget import budget_params
-from openpano_ros.core.formation.stage_times import format_breakdown
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.render.feather import FixedFeather
+from openpano_ros.core.formation.runtime.render_budget import budget_params
+from openpano_ros.core.formation.runtime.stage_times import format_breakdown
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
-from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.evaluation.synthetic import PHOTOMETRY, SceneConfig, load_or_render_sequence
 from openpano_ros.ros import conversions
@@ -241,9 +241,7 @@ def bench_pipeline(settings: dict, bank: ProjectionBank, name: str, job_runner: 
 
 def formation_report(pipeline) -> tuple[dict, dict]:
     """The stage breakdown (median, P95 ms) and the render budget's counters of a pipeline's formation."""
-    formation = pipeline.routing.formation
-    budget = getattr(formation, 'budget', None)  # seam formations degrade; fixed_feather has nothing to drop
-    return formation.stage_times.summary(), budget.counters() if budget is not None else {}
+    return pipeline.routing.stage_times.summary(), pipeline.routing.counters()
 
 
 def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
@@ -252,7 +250,7 @@ def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, coun
     timed around each render) also the breakdown and budget counters."""
     pipeline = bench_pipeline(settings, bank, name, job_runner)
     try:
-        stages = None if bench_input is None else NodeStages(bench_input, pipeline.routing.formation.stage_times)
+        stages = None if bench_input is None else NodeStages(bench_input, pipeline.routing.stage_times)
         latency = percentiles_ms(unpaced_latencies(pipeline.scheduler, groups, count, stages))
         return latency if bench_input is None else (latency, *formation_report(pipeline))
     finally:
@@ -297,7 +295,7 @@ def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tup
     except Exception as exc:  # noqa: BLE001 (reported, the bench goes on)
         return f'failed: {type(exc).__name__}: {exc}'
     finally:
-        getattr(composer, 'close', lambda: None)()
+        composer.close()
 
 
 def size_scaling(settings: dict, rig, groups, methods, sizes, renders: int,

@@ -10,21 +10,33 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from openpano_ros.evaluation.baselines import LABELS, BaselineUnavailable, make_baseline
-from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
-from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
-from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, band_rows, frame_summary,
-                                      nan_median, policy_ablation, pooled_continuity,
-                                      radius_depth_error, replay_policies, seam_colour_differences,
-                                      sequence_summary, true_erp_flow_misalignment, true_overlap_misalignment,
-                                      worst_overlap_p90)
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.render.seams import straight_seams
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
-from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting
-from openpano_ros.core.pipeline.settings import SETTINGS
+from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.core.formation.seams import straight_seams
+from openpano_ros.core.pipeline.settings import SETTINGS
+from openpano_ros.evaluation.baselines import LABELS, BaselineUnavailable, make_baseline
+from openpano_ros.evaluation.metrics import (
+    LineContinuity,
+    UnitCount,
+    akaze_overlap_errors,
+    band_rows,
+    frame_summary,
+    nan_median,
+    policy_ablation,
+    pooled_continuity,
+    radius_depth_error,
+    replay_policies,
+    seam_colour_differences,
+    sequence_summary,
+    true_erp_flow_misalignment,
+    true_overlap_misalignment,
+    worst_overlap_p90,
+)
 from openpano_ros.evaluation.references import CadenceTrueDepthFormation, TrueDepthFormation
 from openpano_ros.evaluation.synthetic import SyntheticGroup, SyntheticScene
 
@@ -145,7 +157,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                     pipeline.routing.formation.set_true_depth(group.depth)
                 output = stitcher.process(Group(group.stamp_ns, group.images, pose=group.pose if poses else None))
                 stitcher.wait_for_jobs()
-                formation = pipeline.routing.formation
+                formation = pipeline.routing
                 if output.group.index < warmup:
                     continue
                 result.latencies.append(output.latency_s)
@@ -177,7 +189,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.overlays[k] = overlay_bands(bank, record.warped, gains, akaze)
                 if k in figure_frames:
                     result.seam_views[k] = (output.erp.copy(), {p: np.array(s.columns) for p, s in seams.items()})
-            result.events = list(pipeline.routing.formation.events)
+            result.events = list(pipeline.routing.events)
             result.switches = len(result.events)
         finally:
             pipeline.close()
@@ -255,7 +267,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             stitcher.wait_for_jobs()
             if output.group.index < warmup:
                 continue
-            formation, mine = pipeline.routing.formation, results[ours]
+            formation, mine = pipeline.routing, results[ours]
             gains = np.array(formation.state()['gains'], np.float64)
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
@@ -285,7 +297,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
     finally:
         pipeline.close()
         for composer in composers.values():
-            getattr(composer, 'close', lambda: None)()
+            composer.close()
     return results
 
 

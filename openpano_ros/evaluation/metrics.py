@@ -35,10 +35,10 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.estimate.depth.numerics import dis_flow
+from openpano_ros.core.formation.estimate.radius import gray
 from openpano_ros.core.geometry.erp import band_columns, rounded_column, scaled_px, wrapped_pixel_distance
 from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
-from openpano_ros.core.formation.depth_field import dis_flow
-from openpano_ros.core.formation.radius_selection import gray
 from openpano_ros.evaluation.synthetic import Pose, SyntheticScene
 
 
@@ -96,7 +96,7 @@ def true_erp_flow_misalignment(erp: np.ndarray, true_erp: np.ndarray, bank: Proj
     """Per overlap, the optical flow (ERP px) from the true ERP to the output at the band pixels
     both layers see and where flow is defined: the misalignment a user sees against the true panorama.
 
-    Dense DIS flow (preset 'fine' of core.formation.depth_field: OpenCV's medium refined to full
+    Dense DIS flow (preset 'fine' of core.formation.estimate.depth.numerics: OpenCV's medium refined to full
     resolution) on grey band crops that reach `margin_px` beyond the band on each side. Flow counts
     where the true ERP has texture in two directions: the smaller eigenvalue of its structure
     tensor (Gaussian window `texture_sigma_px`) at least `min_texture` grey levels squared per
@@ -500,7 +500,7 @@ def replay_policies(stream: Sequence[tuple[int, Mapping[int, object]]], overlaps
     """Each policy on the same per-frame scores [(group, {overlap: candidate})], candidates rebased
     on that policy's own accepted radius. Returns per policy its `RadiusStates` and the accepted
     states after every retained frame, (T, P) in `overlaps` order."""
-    from openpano_ros.core.formation.temporal_policy import RadiusStates
+    from openpano_ros.core.formation.estimate.temporal_policy import RadiusStates
 
     out = {}
     for name in policies:
@@ -529,7 +529,7 @@ class PolicyAblation:
 
     @property
     def suppression(self) -> float:
-        from openpano_ros.core.formation.temporal_policy import suppression
+        from openpano_ros.core.formation.estimate.temporal_policy import suppression
         return suppression(self.switches.get('ours', 0), self.switches.get('immediate', 0))
 
     @property
@@ -541,7 +541,11 @@ class PolicyAblation:
 def policy_ablation(replayed: Mapping[str, tuple[object, np.ndarray]]) -> PolicyAblation:
     """Switch counts (state changes between consecutive retained frames, pooled over overlaps,
     first frame none) and the paper's classification of Ours' transitions."""
-    from openpano_ros.core.formation.temporal_policy import classify_transitions, count_switches, state_switches
+    from openpano_ros.core.formation.estimate.temporal_policy import (
+        classify_transitions,
+        count_switches,
+        state_switches,
+    )
 
     # the state before the first retained frame is the initial radius: prepend it so that a switch
     # accepted at the first retained frame counts too

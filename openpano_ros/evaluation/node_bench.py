@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from openpano_ros.ros.conversions import parse_image, stamp_ns
-from openpano_ros.paths import default_calib
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
 from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
+from openpano_ros.paths import default_calib
+from openpano_ros.ros.conversions import parse_image, stamp_ns
 
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
@@ -190,14 +190,14 @@ def restamped(raw: bytes, stamp: int) -> bytes:
 def publish_bag(argv: list[str]) -> int:
     """The `publish-bag` process: the bag's groups pre-serialized, published looped at --rate."""
     import rclpy
-    from rclpy.node import Node
     from geometry_msgs.msg import PoseStamped
+    from rclpy.node import Node
     from sensor_msgs.msg import CompressedImage, Image
     from std_msgs.msg import Header
 
     from openpano_ros.core.geometry.rig import load_camchain
-    from openpano_ros.evaluation.bench import bag_groups, serialized
     from openpano_ros.core.navigation.rig_poses import Mounting
+    from openpano_ros.evaluation.bench import bag_groups, serialized
     from openpano_ros.ros.bag_io import read_pose_track
     from openpano_ros.ros.conversions import serialize_rig_pose
     from openpano_ros.ros.nodes.common import qos
@@ -372,7 +372,7 @@ def run(args) -> int:
         print(f'| {method} | {r["input_rate_hz"]:.2f} | {r["output_rate_hz"]:.2f} | {r["drop_percent"]:.2f} | '
               f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {diag.get("render_median_ms", "n/a")} | '
               f'{diag.get("render_p95_ms", "n/a")} | {diag.get("over_deadline", "n/a")} |')
-    for method, r in results.items():  # the stitcher's breakdown (core.formation.stage_times) from its diagnostics
+    for method, r in results.items():  # the stitcher's stage breakdown (runtime.stage_times), from its diagnostics
         stages = {k[len('stage_'):]: v for k, v in r['stitcher_diagnostics'].items() if k.startswith('stage_')}
         if stages:
             print(f'\n{method} stages in the stitcher (median / P95 ms): '
@@ -382,8 +382,8 @@ def run(args) -> int:
     return 0
 
 
-if __name__ == '__main__':
-    if sys.argv[1:2] == ['publish-bag']:
-        sys.exit(publish_bag(sys.argv[2:]))
-    from openpano_ros.cli.main import main
-    sys.exit(main(['bench-nodes', *sys.argv[1:]]))
+if __name__ == '__main__':  # the bag publisher process of `openpano bench-nodes --bag`
+    if sys.argv[1:2] != ['publish-bag']:
+        sys.exit('usage: python -m openpano_ros.evaluation.node_bench publish-bag BAG ... (the bench is '
+                 '`openpano bench-nodes`)')
+    sys.exit(publish_bag(sys.argv[2:]))

@@ -14,10 +14,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
-                                                      GreyViews)
-from openpano_ros.core.formation.depth_field import MEASURED, OverlapDepth
-from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
+from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
+from openpano_ros.core.formation.estimate.depth.jobs import DepthJob
+from openpano_ros.core.formation.estimate.depth.numerics import MEASURED, OverlapDepth
+from openpano_ros.core.formation.estimate.depth.results import DepthResult
+from openpano_ros.core.formation.methods.depth import DepthFormation
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 

@@ -6,11 +6,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from openpano_ros.evaluation import baselines
-from openpano_ros.evaluation.baselines import (BASELINES, BaselineUnavailable, make_baseline, masks_to_seams,
-                                         seam_from_output, wrap_shift)
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import Overlap
+from openpano_ros.evaluation import baselines
+from openpano_ros.evaluation.baselines import (
+    BASELINES,
+    BaselineUnavailable,
+    make_baseline,
+    masks_to_seams,
+    seam_from_output,
+    wrap_shift,
+)
 from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
 
 GRID = ErpGrid(640, 320)

@@ -9,7 +9,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
 from openpano_ros.core.navigation.clock_map import (  # noqa: E402
-    ClockMap, fit_gyro_clock, fit_host_clock, fit_system_time, make_clock_map)
+    ClockMap,
+    fit_gyro_clock,
+    fit_host_clock,
+    fit_system_time,
+    make_clock_map,
+)
 from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
 
 

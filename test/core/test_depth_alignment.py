@@ -1,4 +1,4 @@
-"""Depth-aligned overlap bands (core.formation.depth_alignment) against the synthetic scenes' true depth."""
+"""Depth-aligned overlap bands (core.formation.estimate.depth) against the synthetic scenes' true depth."""
 import pickle
 from dataclasses import replace
 
@@ -6,13 +6,24 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation import depth_alignment
-from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
-                                                         GreyViews, depth_range)
-from openpano_ros.core.formation.depth_field import (FALLBACK, MEASURED, DepthParams, PhotometricCost, depth_search,
-                                                    epipolar_texture, propagate, sweep_refine)
-from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.estimate.depth import jobs as depth_jobs
+from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
+from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
+from openpano_ros.core.formation.estimate.depth.jobs import DepthJob
+from openpano_ros.core.formation.estimate.depth.numerics import (
+    FALLBACK,
+    MEASURED,
+    DepthParams,
+    PhotometricCost,
+    depth_search,
+    epipolar_texture,
+    propagate,
+    sweep_refine,
+)
+from openpano_ros.core.formation.estimate.depth.results import DepthResult
 from openpano_ros.core.formation.methods import make_formation
+from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
@@ -347,7 +358,7 @@ def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, 
     """A fresh estimator builds its geometry (~2 s at 1280x640) in its first job: a clock that the
     geometry advances by 100 s must not show in the job's CPU figure."""
     clock = [0.0]
-    monkeypatch.setattr(depth_alignment.time, 'thread_time', lambda: clock[0])
+    monkeypatch.setattr(depth_jobs.time, 'thread_time', lambda: clock[0])
     fresh = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
     build = fresh.output_band
 

@@ -1,12 +1,15 @@
-"""The band depth carried with the rig's pose (core.formation.depth_alignment transport) against the
+"""The band depth carried with the rig's pose (core.formation.estimate.depth transport) against the
 synthetic scenes' true depth: world-fixed scenes move with the pose, parts that ride with the rig stay."""
 import pickle
 
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation.depth_alignment import (DepthEstimator, DepthFormation, DepthJob, DepthResult,
-                                                         GreyViews, TransportJob, TransportResult, depth_range)
+from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
+from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
+from openpano_ros.core.formation.estimate.depth.jobs import DepthJob, TransportJob
+from openpano_ros.core.formation.estimate.depth.results import DepthResult, TransportResult
+from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher

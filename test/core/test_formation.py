@@ -5,17 +5,23 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.formation.depth_field import DepthParams
-from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.estimate.depth.numerics import DepthParams
+from openpano_ros.core.formation.estimate.radius import RadiusParams
 from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
-from openpano_ros.core.formation.radius_selection import RadiusParams
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
-from openpano_ros.evaluation.synthetic import (NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG, Photometric, SceneConfig,
-                                         SyntheticScene, load_or_render_sequence)
 from openpano_ros.evaluation.experiments import evaluate_synthetic
+from openpano_ros.evaluation.synthetic import (
+    NEAR_DISTANCES,
+    OVERLAP_AZIMUTHS_DEG,
+    Photometric,
+    SceneConfig,
+    SyntheticScene,
+    load_or_render_sequence,
+)
 
 GRID = ErpGrid(640, 320)
 
@@ -60,7 +66,7 @@ def test_known_exposure_gains_are_recovered(rig, bank):
     photometric = Photometric(gains=tuple(true_gains))
     groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, photometric)
     formation = make_formation('fixed_feather', bank)
-    result = formation.exposure_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
+    result = formation.exposure.job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
     formation.accept(result, 0)
     correction = formation.exposure.gains  # applied to camera i's layer
     relative = true_gains / np.exp(np.log(true_gains).mean())
@@ -73,7 +79,7 @@ def test_last_render_warped_times_gains_are_the_corrected_layers(rig, bank, meth
     """What the metrics read: the last render's warped layers, corrected with its record's gains."""
     groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, Photometric(gains=(0.85, 1.15, 0.92, 1.1)))
     formation = make_formation(method, bank)
-    formation.accept(formation.exposure_job(Group(groups[0].stamp_ns, groups[0].images, index=0))(), 0)
+    formation.accept(formation.exposure.job(Group(groups[0].stamp_ns, groups[0].images, index=0))(), 0)
     gains = formation.exposure.gains
     assert np.abs(gains - 1).max() > 0.05
     formation.render(groups[0].images)

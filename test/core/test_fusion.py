@@ -4,12 +4,12 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.render.fusion import FusionParams, TwoBandFusion, fusion_weights
+from openpano_ros.core.formation.render.low_band import low_band
+from openpano_ros.core.formation.render.ownership import ownership_masks, wrapped_feather
+from openpano_ros.core.formation.render.seams import SeamPath
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.formation.fusion import FusionParams, TwoBandFusion, fusion_weights
-from openpano_ros.core.formation.low_band import low_band
-from openpano_ros.core.formation.ownership import ownership_masks, wrapped_feather
 from openpano_ros.core.geometry.projection_bank import Overlap
-from openpano_ros.core.formation.seams import SeamPath
 
 H, W, N = 160, 640, 4
 

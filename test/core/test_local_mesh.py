@@ -3,8 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.estimate.local_mesh import MeshParams, apply_flow, fit_local_mesh, keep_mesh
 from openpano_ros.core.geometry.erp import band_columns
-from openpano_ros.core.formation.local_mesh import MeshParams, apply_flow, fit_local_mesh, keep_mesh
 
 W, H = 1280, 640
 

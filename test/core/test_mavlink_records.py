@@ -13,10 +13,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.core.navigation.enu_frames import (  # noqa: E402
-    euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu)
-from openpano_ros.core.navigation.mavlink_logs import (  # noqa: E402
-    LiveReader, iter_tlog, read_dataflash, read_log, read_tlog)
+from openpano_ros.core.navigation.enu_frames import euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu  # noqa: E402
+from openpano_ros.core.navigation.mavlink_logs import LiveReader, iter_tlog, read_dataflash, read_log, read_tlog  # noqa: E402
 from openpano_ros.core.navigation.mavlink_records import NavCollector, ReadStats  # noqa: E402
 
 

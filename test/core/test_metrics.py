@@ -6,14 +6,25 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.estimate.radius import RadiusCandidate
+from openpano_ros.core.formation.render.seams import SeamPath
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.evaluation.metrics import (LineContinuity, UnitCount, akaze_overlap_errors, ciede2000, frame_summary,
-                                      per_output_continuity, policy_ablation, pooled_continuity, replay_policies,
-                                      rgb_to_lab, seam_colour_differences, true_erp_flow_misalignment,
-                                      worst_overlap_p90)
 from openpano_ros.core.geometry.projection_bank import Overlap
-from openpano_ros.core.formation.radius_selection import RadiusCandidate
-from openpano_ros.core.formation.seams import SeamPath
+from openpano_ros.evaluation.metrics import (
+    LineContinuity,
+    UnitCount,
+    akaze_overlap_errors,
+    ciede2000,
+    frame_summary,
+    per_output_continuity,
+    policy_ablation,
+    pooled_continuity,
+    replay_policies,
+    rgb_to_lab,
+    seam_colour_differences,
+    true_erp_flow_misalignment,
+    worst_overlap_p90,
+)
 
 GRID = ErpGrid(640, 320)
 CENTRES = [0.0, 160.0, 320.0, 480.0]

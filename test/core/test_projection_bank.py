@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.render.feather import FixedFeather, quantize_weights
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.formation.feather import FixedFeather, quantize_weights
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 

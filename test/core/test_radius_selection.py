@@ -5,12 +5,17 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.estimate.radius import (
+    RadiusParams,
+    RadiusSelector,
+    mutual_matches,
+    overlap_image_masks,
+    radius_scores,
+)
+from openpano_ros.core.formation.estimate.temporal_policy import RadiusHysteresis
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays, band_columns, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
-from openpano_ros.core.formation.radius_selection import (RadiusParams, RadiusSelector,
-                                                mutual_matches, overlap_image_masks, radius_scores)
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.core.formation.temporal_policy import RadiusHysteresis
 
 GRID = ErpGrid(640, 320)
 

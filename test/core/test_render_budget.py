@@ -3,10 +3,17 @@ counts every step, and its ERP stays close to the full render (no black seams)."
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation.formations import FormationParams
 from openpano_ros.core.formation.methods import make_formation
-from openpano_ros.core.formation.render_budget import (REUSE_SEAMS, SKIP_MARGIN_STRIPS, SKIP_WIDE_SEAM, STEPS,
-                                                        BudgetParams, RenderBudget, budget_params)
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.runtime.render_budget import (
+    REUSE_SEAMS,
+    SKIP_MARGIN_STRIPS,
+    SKIP_WIDE_SEAM,
+    STEPS,
+    BudgetParams,
+    RenderBudget,
+    budget_params,
+)
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.settings import resolve
 from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
@@ -69,7 +76,7 @@ def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(rig, b
     full = make_formation('ours', bank)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
     for formation in (degraded, full):
-        for job in (formation.exposure_job(first), formation.radius_job(first)):
+        for job in formation.jobs(first, ('exposure', 'radius')).values():
             formation.accept(job(), 0)
         _held_near_band_edges(formation, bank)
     seen = []
@@ -127,7 +134,7 @@ def test_strips_never_warped_are_warped_even_at_the_cheapest_level(rig, bank):
 def test_gain_table_equals_the_multiply_bit_for_bit():
     import cv2
 
-    from openpano_ros.core.formation.seams import apply_gain
+    from openpano_ros.core.formation.render.seams import apply_gain
     image = np.random.default_rng(3).integers(0, 256, (40, 50, 3), dtype=np.uint8)
     for gain in ((0.84, 1.0, 1.18), 1.2, (0.5, 2.0, 0.999)):
         scale = tuple(np.broadcast_to(np.asarray(gain, float), (3,))) + (0.0,)

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from openpano_ros.core.formation.render_threads import helper_threads_started, parallel_map, row_chunks
+from openpano_ros.core.formation.runtime.render_threads import helper_threads_started, parallel_map, row_chunks
 
 
 def test_results_keep_item_order_and_use_the_threads():

@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.protocol import jobs_of
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import GroupQueue, ScheduledStitcher
 from openpano_ros.evaluation.soak import graph_processes
@@ -24,6 +25,11 @@ class ScriptedFormation:
     def render(self, images):
         self.events.append(('render', int(images[0][0, 0]), self.state))
         return np.full((2, 4), int(images[0][0, 0]), np.uint8)
+
+    def jobs(self, group, kinds):
+        makers = {'radius': self.radius_job, 'exposure': self.exposure_job, 'depth': self.depth_job,
+                  'transport': self.transport_job}
+        return jobs_of(makers, group, kinds)
 
     def radius_job(self, group):
         source = group.index

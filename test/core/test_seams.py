@@ -2,9 +2,16 @@
 import numpy as np
 import pytest
 
+from openpano_ros.core.formation.render.seams import (
+    INVALID_COST,
+    SeamParams,
+    SeamTracker,
+    extract_band,
+    robust_path_cost,
+    seam_cost,
+    solve_seam,
+)
 from openpano_ros.core.geometry.erp import band_columns
-from openpano_ros.core.formation.seams import (INVALID_COST, SeamParams, SeamTracker, extract_band, robust_path_cost,
-                                              seam_cost, solve_seam)
 
 P = SeamParams()
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from openpano_ros.core.formation.methods import make_formation
-from openpano_ros.core.formation.stage_times import StageTimes, format_breakdown, is_detail, stage_sum
+from openpano_ros.core.formation.runtime.stage_times import StageTimes, format_breakdown, is_detail, stage_sum
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
 
@@ -37,9 +37,8 @@ def test_render_stages_sum_to_the_measured_render_time(rig, bank, method):
     groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3, FIELD_PHOTOMETRIC)
     formation = make_formation(method, bank)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
-    for job in (formation.exposure_job(first), formation.radius_job(first)):
-        if job is not None:
-            formation.accept(job(), 0)
+    for job in formation.jobs(first, ('exposure', 'radius')).values():
+        formation.accept(job(), 0)
     formation.render(groups[0].images)  # compiled kernels, buffers
     measured = []
     for k in range(6):

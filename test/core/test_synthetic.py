@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.evaluation import synthetic as syn
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.rig import body_rotation, load_camchain
+from openpano_ros.evaluation import synthetic as syn
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(320, 160)

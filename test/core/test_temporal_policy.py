@@ -1,10 +1,20 @@
 """Scripted candidate sequences against each temporal acceptance rule."""
 import pytest
 
-from openpano_ros.core.formation.radius_selection import RadiusCandidate
-from openpano_ros.core.formation.temporal_policy import (POLICIES, RadiusHysteresis, RadiusStates, TemporalPolicy,
-                                               classify_transitions, count_switches, immediate_policy,
-                                               make_policy, replay, state_switches, suppression)
+from openpano_ros.core.formation.estimate.radius import RadiusCandidate
+from openpano_ros.core.formation.estimate.temporal_policy import (
+    POLICIES,
+    RadiusHysteresis,
+    RadiusStates,
+    TemporalPolicy,
+    classify_transitions,
+    count_switches,
+    immediate_policy,
+    make_policy,
+    replay,
+    state_switches,
+    suppression,
+)
 
 
 def cand(radius, improvement=0.3, source='features', overlap=0, current=30.0, source_group=None):

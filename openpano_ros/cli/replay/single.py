@@ -194,7 +194,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
         print(f'{name}: interrupted before the first group', file=sys.stderr)
         return 130
     interrupted = stop.signal is not None
-    stats = replay_stats(args, settings, bag, out, run, pipeline.routing.formation, connections, grid, counters, errors,
+    stats = replay_stats(args, settings, bag, out, run, pipeline.routing, connections, grid, counters, errors,
                           sampler, nav, elapsed, interrupted)
     if args.stats:
         Path(args.stats).parent.mkdir(parents=True, exist_ok=True)

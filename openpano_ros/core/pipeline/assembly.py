@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.formation.degraded import RoutingFormation
-from openpano_ros.core.formation.depth_field import depth_params
-from openpano_ros.core.formation.formations import FormationParams
+from openpano_ros.core.formation.estimate.depth.numerics import depth_params
 from openpano_ros.core.formation.methods import make_formation
-from openpano_ros.core.formation.render_budget import budget_params
+from openpano_ros.core.formation.methods.routing import RoutingFormation
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.runtime.render_budget import budget_params
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.geometry.rig import Rig, load_camchain

@@ -24,20 +24,20 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.formation.render_threads import lower_thread_priority
-from openpano_ros.core.pipeline.group import Group
-from openpano_ros.core.pipeline.job_process import JobProcess
+from openpano_ros.core.formation.protocol import JOB_KINDS, Formation, Job
+from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
 from openpano_ros.core.navigation.rig_poses import PoseTrack
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.job_process import JobProcess, PortableJob
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
-JOB_KINDS = ('exposure', 'radius', 'depth', 'transport')
 # a depth estimate takes seconds live: its own lane keeps the short exposure, radius and transport jobs coming
 LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth', 'transport': 'state'}
 
@@ -58,38 +58,6 @@ class Output:
     def processing_s(self) -> float:
         """Taken from the queue -> ERP complete (acceptance and rendering)."""
         return self.completed - self.started
-
-
-class Formation(Protocol):
-    """What the scheduler drives and what its callers read (core.formation.formations); `events`
-    lists the accepted radius switches (temporal_policy.AcceptEvent)."""
-
-    events: Sequence[Any]
-
-    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
-        """The ERP of one group with the accepted state."""
-
-    def radius_job(self, group: Group) -> Callable[[], Any] | None:
-        """A state job reading `group` (its result is tagged with the group's index), or None."""
-
-    def exposure_job(self, group: Group) -> Callable[[], Any] | None: ...
-
-    def depth_job(self, group: Group) -> Callable[[], Any] | None:
-        """A band-depth job reading `group` where one is due (asked on every group), or None."""
-
-    def transport_job(self, group: Group) -> Callable[[], Any] | None:
-        """A job carrying the accepted band depth to `group`'s pose where it moved (asked on every
-        group), or None."""
-
-    def warm_up_jobs(self) -> dict[str, Callable[[], Any]]:
-        """Per job kind, a job that readies the process its jobs run in (estimator built, kernels
-        compiled); empty when none needs it."""
-
-    def accept(self, result: Any, group_index: int) -> None:
-        """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
-
-    def state(self) -> dict:
-        """The accepted state for diagnostics: 'radii' per overlap (m), 'gains' per camera."""
 
 
 @dataclass
@@ -159,12 +127,12 @@ class Lane:
                                           initializer=lower_thread_priority, initargs=(nice,))
         self.process = JobProcess(nice, on_restart, name) if in_process else None
 
-    def submit(self, job: Callable[[], Any]) -> Future:
+    def submit(self, job: Job) -> Future:
         return self._worker.submit(self._run, job)
 
-    def _run(self, job: Callable[[], Any]) -> Any:
+    def _run(self, job: Job) -> Any:
         """Worker thread: run the job here, or in the job process when it is portable."""
-        if self.process is not None and getattr(job, 'portable', False):
+        if self.process is not None and isinstance(job, PortableJob) and job.portable:
             return self.process.run(job)
         return job()
 
@@ -240,12 +208,7 @@ class ScheduledStitcher:
             self._initialize(group)
         else:
             self._collect_finished(group.index)
-            if group.index % self.radius_every == 0:
-                self._maybe_submit('radius', self.formation.radius_job, group)
-            if group.index % self.exposure_every == 0:
-                self._maybe_submit('exposure', self.formation.exposure_job, group)
-            self._maybe_submit('depth', self.formation.depth_job, group)
-            self._maybe_submit('transport', self.formation.transport_job, group)
+            self._submit_due(group)
         for lane in self._lanes.values():
             lane.pause()  # its job continues between renders
         try:
@@ -262,11 +225,7 @@ class ScheduledStitcher:
 
     def _initialize(self, group: Group) -> None:
         """Run the first group's jobs inline and accept their results before rendering it."""
-        f = self.formation
-        for kind, job in (('exposure', f.exposure_job(group)), ('radius', f.radius_job(group)),
-                          ('depth', f.depth_job(group))):
-            if job is None:
-                continue
+        for kind, job in self.formation.jobs(group, ('exposure', 'radius', 'depth')).items():
             done: Future = Future()
             try:
                 done.set_result(job())
@@ -275,15 +234,16 @@ class ScheduledStitcher:
             self._pending[kind] = done
         self._collect_finished(group.index)
 
-    def _maybe_submit(self, kind: str, make_job: Callable[[Group], Callable[[], Any] | None], group: Group) -> None:
-        """Submit a job of `kind` unless one is still running."""
-        if kind in self._pending:
-            return
-        job = make_job(group)
-        if job is None:
-            return
-        self._pending[kind] = self._lanes[LANE_OF_KIND[kind]].submit(job)
-        self.counters.jobs_submitted += 1
+    def _submit_due(self, group: Group) -> None:
+        """Submit the jobs due on `group` of the kinds none is still running of: radius and exposure
+        every `radius_every` and `exposure_every` groups, depth and transport whenever the formation
+        has one due."""
+        due = {'radius': group.index % self.radius_every == 0, 'exposure': group.index % self.exposure_every == 0,
+               'depth': True, 'transport': True}
+        kinds = [kind for kind, is_due in due.items() if is_due and kind not in self._pending]
+        for kind, job in self.formation.jobs(group, kinds).items():
+            self._pending[kind] = self._lanes[LANE_OF_KIND[kind]].submit(job)
+            self.counters.jobs_submitted += 1
 
     def _collect_finished(self, index: int) -> None:
         """Offer finished jobs' candidates (tagged with their source group) to the formation."""

@@ -43,8 +43,13 @@ from typing import Callable, Literal
 import cv2
 import numpy as np
 
-from openpano_ros.core.geometry.erp import (REFERENCE_WIDTH, ErpGrid, band_columns, wrapped_column_delta,
-                                   wrapped_pixel_distance)
+from openpano_ros.core.geometry.erp import (
+    REFERENCE_WIDTH,
+    ErpGrid,
+    band_columns,
+    wrapped_column_delta,
+    wrapped_pixel_distance,
+)
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Overlap, ProjectionBank
 from openpano_ros.core.geometry.rig import Camera, Rig
 

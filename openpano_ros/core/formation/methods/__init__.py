@@ -11,13 +11,14 @@ All presets share calibration, exposure compensation and ERP sampling:
 from __future__ import annotations
 
 from collections.abc import Callable
-
 from functools import partial
 
-from openpano_ros.core.formation.depth_alignment import DepthFormation
-from openpano_ros.core.formation.formations import FeatherFormation, FormationParams, MethodSpec, SeamFormation
+from openpano_ros.core.formation.methods.depth import DepthFormation
+from openpano_ros.core.formation.methods.feather import FeatherFormation
+from openpano_ros.core.formation.methods.seam import SeamFormation
+from openpano_ros.core.formation.params import FormationParams, MethodSpec
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
-from openpano_ros.core.pipeline.scheduler import Formation
+from openpano_ros.core.formation.protocol import Formation
 
 MethodFactory = Callable[[ProjectionBank, FormationParams], Formation]
 

@@ -13,16 +13,20 @@ formation.
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.formation.feather import FixedFeather
-from openpano_ros.core.formation.formations import apply_gains
-from openpano_ros.core.pipeline.job_process import PortableJob
+from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent
+from openpano_ros.core.formation.protocol import Formation, Job, RenderRecord
+from openpano_ros.core.formation.render.feather import FixedFeather
+from openpano_ros.core.formation.render.gains import apply_gains
+from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, ProjectionBank
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.job_process import PortableJob
 
 
 class DegradedRenderer:
@@ -73,19 +77,21 @@ class _TaggedJob(PortableJob):
 
     @property
     def portable(self) -> bool:
-        return bool(getattr(self.job, 'portable', False))
+        return isinstance(self.job, PortableJob) and self.job.portable
 
 
 class RoutingFormation:
-    """Formation protocol (core.pipeline.scheduler.Formation) over a swappable method formation."""
+    """Formation protocol (core.formation.protocol) over a swappable method formation; what the
+    callers observe of the method (stage times, counters, radius switches, the last render) is read
+    through it."""
 
-    def __init__(self, formation: Any, bank: ProjectionBank) -> None:
+    def __init__(self, formation: Formation, bank: ProjectionBank) -> None:
         self.formation = formation
         self.degraded = DegradedRenderer(bank)
         self.generation = 0
         self.degraded_renders = 0
 
-    def swap(self, formation: Any) -> None:
+    def swap(self, formation: Formation) -> None:
         """Use another formation from the next group on (call between groups, on the render thread)."""
         self.formation = formation
         self.generation += 1
@@ -99,25 +105,13 @@ class RoutingFormation:
         self.degraded_renders += 1
         return self.degraded.render(images, self.gains())
 
-    def _job(self, make, group):
+    def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
+        """The method's jobs, tagged with its generation; none from a group with an absent camera."""
         if not _complete(group.images):
-            return None
-        job = make(group)
-        return None if job is None else _TaggedJob(self.generation, job)
+            return {}
+        return {kind: _TaggedJob(self.generation, job) for kind, job in self.formation.jobs(group, kinds).items()}
 
-    def radius_job(self, group):
-        return self._job(self.formation.radius_job, group)
-
-    def exposure_job(self, group):
-        return self._job(self.formation.exposure_job, group)
-
-    def depth_job(self, group):
-        return self._job(self.formation.depth_job, group)
-
-    def transport_job(self, group):
-        return self._job(self.formation.transport_job, group)
-
-    def warm_up_jobs(self):
+    def warm_up_jobs(self) -> dict[str, Job]:
         return self.formation.warm_up_jobs()
 
     def accept(self, result: Any, group_index: int) -> None:
@@ -129,3 +123,18 @@ class RoutingFormation:
 
     def state(self) -> dict:
         return self.formation.state()
+
+    def counters(self) -> dict[str, int]:
+        return self.formation.counters()
+
+    @property
+    def stage_times(self) -> StageTimes:
+        return self.formation.stage_times
+
+    @property
+    def events(self) -> Sequence[AcceptEvent]:
+        return self.formation.events
+
+    @property
+    def last_render(self) -> RenderRecord | None:
+        return self.formation.last_render

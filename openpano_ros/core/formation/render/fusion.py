@@ -3,7 +3,7 @@
     P = sum_i w_i^wide L_i + sum_i w_i^narrow H_i,
     L_i = G_sigma * (M_i I_i) / (G_sigma * M_i),  H_i = I_i - L_i,  sigma = 8 px, horizontal wrap.
 
-Ownership and feathers: core.formation.ownership (camera i owns, per row, the columns between
+Ownership and feathers: core.formation.render.ownership (camera i owns, per row, the columns between
 its two seams; feathers are ramps of width F centred in front of the seam column).
 
 Validity.  Raw weights are multiplied by the validity masks and renormalised per pixel.  Where no
@@ -11,13 +11,13 @@ camera with a positive raw weight is valid, the confidence weights (`Layer.weigh
 take over, and where those are all zero, equal weights for the valid cameras.  So weights are zero
 outside each camera's valid mask and sum to 1 wherever any camera is valid (0 where none is).
 
-Low band: core.formation.low_band (computed at 1/s resolution and sampled bilinearly).
+Low band: core.formation.render.low_band (computed at 1/s resolution and sampled bilinearly).
 
 Exposure gains g_i (scalar or RGB) multiply each layer before fusion: P(g I) = sum w^n g I +
 sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass).
 
 The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
-`threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.render_threads,
+`threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.runtime.render_threads,
 same result). One instance keeps its buffers, so it serves one caller at a time.
 
 Longer than most modules (~520 lines) because the fused numba kernels and the small inlined
@@ -32,10 +32,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 
+from openpano_ros.core.formation.render.low_band import LowBand, sample_low
+from openpano_ros.core.formation.render.ownership import confidence_owner, ownership_spans, wrapped_feather
+from openpano_ros.core.formation.runtime.render_threads import parallel_map, row_chunks
 from openpano_ros.core.geometry.erp import ErpGrid, scaled_px
-from openpano_ros.core.formation.low_band import LowBand, sample_low
-from openpano_ros.core.formation.ownership import confidence_owner, ownership_spans, wrapped_feather
-from openpano_ros.core.formation.render_threads import parallel_map, row_chunks
 
 ROW_CHUNKS_PER_THREAD = 4  # fusion row chunks per render thread (rows differ in cost)
 
@@ -428,7 +428,7 @@ class TwoBandFusion:
         if n_cameras < 1:
             raise ValueError('need at least one camera')
         self.grid, self.n, self.params, self.channels = grid, int(n_cameras), params, int(channels)
-        self.threads = int(threads)  # core.formation.render_threads; the result does not depend on it
+        self.threads = int(threads)  # core.formation.runtime.render_threads; the result does not depend on it
         self._row_chunks = row_chunks(grid.height, ROW_CHUNKS_PER_THREAD * self.threads)
         height, width = grid.shape
         self._low = [LowBand(height, width, channels, params) for _ in range(n_cameras)]
@@ -502,7 +502,7 @@ class TwoBandFusion:
         started = time.perf_counter()
         lows = tuple(parallel_map(lambda i: self._low[i].compute(layers_t[i], valids[i], needed[i]),
                                   range(n), self.threads))
-        self.low_band_s = time.perf_counter() - started  # the last call's low bands (core.formation.stage_times)
+        self.low_band_s = time.perf_counter() - started  # the last call's low bands (runtime.stage_times)
         target = self._out if out is None else out
         write = weights_out is not None
         weights_out = weights_out if write else np.zeros((2, n, 1, 1), np.float32)

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 if TYPE_CHECKING:
-    from openpano_ros.core.formation.fusion import FusionParams  # sigma, low_band_scale, truncate
+    from openpano_ros.core.formation.render.fusion import FusionParams  # sigma, low_band_scale, truncate
 
 
 def _effective_scale(requested: int, height: int, width: int) -> int:

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.render.ownership import ring_neighbours
 from openpano_ros.core.geometry.erp import rounded_column
-from openpano_ros.core.formation.ownership import ring_neighbours
 from openpano_ros.core.geometry.projection_bank import Layer, Overlap
 
 STRIP_ROWS = 32  # row strips for the pixels outside the full-height columns

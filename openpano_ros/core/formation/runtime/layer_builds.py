@@ -10,7 +10,7 @@ or more groups after the group that accepted it (offline evaluation builds inlin
 paper's order, the accepting group rendered with the new state).
 
 One thread serves every formation of the process, kept for its life (OpenCV keeps per-thread data
-of every thread that ever called it; see core.formation.render_threads).
+of every thread that ever called it; see core.formation.runtime.render_threads).
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Generic, TypeVar
 
-from openpano_ros.core.formation.render_threads import lower_thread_priority
+from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
 
 Built = TypeVar('Built')
 BUILD_NICE = 19

@@ -5,7 +5,7 @@ drop optional work, one more step per render over the deadline, in this order:
 
 1. `skip_wide_seam`: the adaptive seam search tries only the 72 px band, not the 120 px one;
 2. `reuse_seams`: an overlap keeps its last seam path without a search (no cost image, no DP)
-   while the colour difference along the path on the new images (core.formation.seams
+   while the colour difference along the path on the new images (core.formation.render.seams
    SeamTracker.path_difference: mean |RGB difference| / 255 at the path's pixels, winsorized) is at
    most `seam_reuse_difference` above its value when the path was found; otherwise the overlap is
    searched as usual;

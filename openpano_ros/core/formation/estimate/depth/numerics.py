@@ -1,4 +1,4 @@
-"""Numerics of the depth-aligned bands (core.formation.depth_alignment): settings, ray
+"""Numerics of the depth-aligned bands (core.formation.estimate.depth): settings, ray
 triangulation, epipolar texture and photometric confidence, edge-aware filtering, occlusion-aware
 scanline fill, row profiles, and the combination of the two cameras' estimates of one band."""
 from __future__ import annotations

@@ -1,0 +1,505 @@
+"""Depth-aligned overlap bands: per-pixel depth inside every overlap band (method `depth`).
+
+For every overlap p (cameras `left`, `right`) a state job, off the render path:
+1. samples both cameras' 30 m projections over the band plus a search margin on a flow grid
+   (`flow_width` ERP columns, default 640, independent of the output ERP), grey, locally
+   contrast-normalized so camera gains and vignetting do not matter;
+2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow); each
+   camera's pixels get a confidence: forward-backward consistency, photometric residual after the
+   flow, texture along the epipolar line (an edge across it fixes the depth, one along it does
+   not), and none where the patch or the true match of a near point leaves the flow band;
+3. triangulates every correspondence of each camera with the rig geometry (the two camera rays
+   from their own optical centres, midpoint of closest approach): inverse depth 1/|P| from the
+   body origin, clamped to the bank's range, one field per camera over its 30 m layer;
+4. filters each field edge-aware (confidence-weighted guided filter); an unconfident pixel takes
+   the farther of the nearest confident pixels in its row (beside an occluder a camera sees the
+   background its partner cannot), else the row profile: the weighted median over neighbouring
+   rows of both fields, interpolated across untextured rows; the overlap's radius where no row has
+   support;
+5. resamples each field onto the body ray of every band pixel through its own camera centre
+   (fixed point, `resample_iterations`, through a table of where each camera sees a ray's point
+   at a range of inverse depths), and combines the two: their mean where they agree, the farther
+   where they disagree and it is confident (per-camera visibility at occlusions); then refines the
+   result photometrically on both cameras' source images: a search over the bank's range replaces
+   it where another depth fits clearly better, and a +-10 % sweep along each ray finds the cost
+   minimum to a fraction of a step (core.formation.estimate.depth.numerics.depth_search, sweep_refine; the
+   cost windows are shiftable, so an occluder's depth does not spread beside it), and a 5x5 median
+   removes the lone outliers left;
+6. smooths the map over time in inverse depth against the accepted map (a blend; a scene change,
+   many confident pixels moving by more than `scene_change`, is taken at once, and so is every pixel
+   where the new map fits this group's images clearly better than the accepted one) and composes each
+   camera's band remap from it on the flow grid, interpolated to the output band and joined to the
+   30 m base by the band's raised-cosine transition (as `overlap_bands`), so a group still costs
+   one remap per camera.
+
+The render side accepts the result tagged with its source group (`DepthFormation.accept`) and
+pastes the composed band tables into the layers; seams and two-band fusion then run on them.
+A depth job of its own (next to the radius and exposure jobs) estimates the overlaps whose last
+estimate is `depth_every` groups old (radius candidates stay the fallback and the mesh is off).
+Where groups carry the rig's pose, a transport job carries the accepted maps from their
+estimates' poses to the pose predicted for the group that accepts it, per pixel only where the
+moved map fits the newest group's images no worse than the unmoved one (what rides with the rig,
+or a wrong pose, keeps its place); an estimate is blended against the accepted map carried to
+its own pose.
+
+Longer than most modules (~420 lines): the estimator is one class whose steps share its cached
+geometry (core.formation.estimate.depth.geometry); the numeric helpers are in .numerics, the jobs
+in .jobs and the formation that accepts their results in core.formation.methods.depth."""
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from openpano_ros.core.formation.estimate.depth.geometry import (
+    BandPatch,
+    FlowBand,
+    GreyViews,
+    OutputBand,
+    SeenTable,
+    grey_views,
+    layer_pixels,
+    median_magnification,
+    reprojected,
+    sampled,
+)
+from openpano_ros.core.formation.estimate.depth.numerics import (
+    FALLBACK,
+    MEASURED,
+    ROW,
+    DepthParams,
+    OverlapDepth,
+    PhotometricCost,
+    combine_sides,
+    depth_search,
+    dis_flow,
+    epipolar_texture,
+    normalized_grey,
+    occlusion_fill,
+    project_body_points,
+    propagate,
+    row_profile,
+    sweep_refine,
+    triangulate,
+    unit,
+    weighted_guided_filter,
+)
+from openpano_ros.core.formation.estimate.process_cache import kept
+from openpano_ros.core.formation.render.overlap_bands import BandParams, band_profile
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Overlap
+from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.navigation.rig_poses import Pose
+
+REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
+PROPAGATE_CHANGE = 0.002  # relative inverse-depth change below which propagation's candidates reuse the maps
+REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
+BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
+
+
+class DepthEstimator:
+    """Per-pixel band depth of a rig on an ERP grid; pickles as its recipe (rebuilt once per process)."""
+
+    def __init__(self, rig: Rig, grid: ErpGrid, overlaps: Sequence[Overlap], depth_range: tuple[float, float],
+                 params: DepthParams = DepthParams()) -> None:
+        self.rig, self.grid, self.overlaps = rig, grid, tuple(overlaps)
+        self.depth_range, self.params = (float(depth_range[0]), float(depth_range[1])), params
+        self.bands = BandParams(params.half_width_px, params.transition_px)
+        self.s_min, self.s_max = 1.0 / self.depth_range[1], 1.0 / self.depth_range[0]
+        height = max(2, round(params.flow_width * grid.height / grid.width))
+        self.flow_grid = ErpGrid(params.flow_width, height, grid.vertical_span)
+        self.flow_scale = params.flow_width / grid.width
+        self._flow_bands: dict[int, FlowBand] = {}
+        self._output_bands: dict[int, OutputBand] = {}
+
+    def __reduce__(self):
+        return rebuilt_depth_estimator, (self.rig, self.grid, self.overlaps, self.depth_range, self.params)
+
+    # -- cached geometry --------------------------------------------------------------------------
+    def _flow_px(self, pixels: float) -> float:
+        return scaled_px(pixels, self.flow_grid.width)
+
+    def flow_band(self, overlap: Overlap) -> FlowBand:
+        if overlap.index not in self._flow_bands:
+            fg = self.flow_grid
+            half = self._flow_px(self.bands.half_width_px + self.params.search_margin_px)
+            columns = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
+            u, v = np.meshgrid(columns, np.arange(fg.height))
+            rays = fg.rays()[v, u]
+            maps, valid, own_rays = [], np.ones(u.shape, bool), []
+            points = rays * BASE_RADIUS_M
+            for camera_index in (overlap.left, overlap.right):
+                camera = self.rig.cameras[camera_index]
+                mapx, mapy, ok = project_body_points(camera, points)
+                maps.append((mapx, mapy))
+                valid &= ok
+                own_rays.append(unit(points - camera.center_body).astype(np.float32))
+            magnification = tuple(median_magnification(mapx, mapy, valid) for mapx, mapy in maps)
+            pair = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
+            epipolar = tuple(self._epipolar(pair[own], own_rays[own], pair[1 - own]) for own in (0, 1))
+            self._flow_bands[overlap.index] = FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
+                                                        self._near_shift(overlap), magnification, epipolar)
+        return self._flow_bands[overlap.index]
+
+    def _epipolar(self, centre: np.ndarray, rays: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """Unit flow-grid direction (x, y) along which the other camera's 30 m layer shows the
+        points of these rays as their distance goes from the bank's farthest to its nearest (0, 0
+        where it cannot)."""
+        near, far = (layer_pixels(self.flow_grid, other, centre + d * rays) for d in self.depth_range)
+        shift = near - far
+        shift[..., 0] = wrapped_column_delta(near[..., 0], far[..., 0], self.flow_grid.width)
+        with np.errstate(invalid='ignore'):
+            return np.nan_to_num(unit(shift)).astype(np.float32)  # none where the rays miss the sphere
+
+    def _near_shift(self, overlap: Overlap) -> float:
+        """Sign of the flow of a point at the bank's nearest radius on the overlap's centre ray."""
+        theta, _ = self.flow_grid.angles(overlap.centre_column * self.flow_scale, (self.flow_grid.height - 1) / 2)
+        point = self.depth_range[0] * np.array([np.sin(theta), 0.0, np.cos(theta)])
+        u_left, u_right = (self.flow_grid.pixels(point - self.rig.cameras[c].center_body)[0]
+                           for c in (overlap.left, overlap.right))
+        return float(np.sign(wrapped_column_delta(u_right, u_left, self.flow_grid.width)))
+
+    def output_band(self, overlap: Overlap) -> OutputBand:
+        if overlap.index not in self._output_bands:
+            width = self.grid.width
+            columns = band_columns(overlap.centre_column, scaled_px(self.bands.half_width_px, width), width)
+            beta = band_profile(columns, overlap.centre_column, width, self.bands).astype(np.float32)[None, :]
+            rays = self.grid.rays()[:, columns]
+            base = {c: project_body_points(self.rig.cameras[c], rays * BASE_RADIUS_M)
+                    for c in (overlap.left, overlap.right)}
+            fg = self.flow_grid
+            half = self._flow_px(self.bands.half_width_px) + 1
+            coarse = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
+            up_x = np.mod(columns * self.flow_scale - coarse[0], fg.width).astype(np.float32)
+            up_y = np.arange(self.grid.height, dtype=np.float32) * (fg.height - 1) / (self.grid.height - 1)
+            shape = rays.shape[:2]
+            upsample = (np.broadcast_to(up_x, shape).copy(), np.broadcast_to(up_y[:, None], shape).copy())
+            coarse_rays = fg.rays()[:, coarse]
+            pair = (overlap.left, overlap.right)
+            seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in pair)
+            searched = self.params.search_depths if self.params.refine_steps else 0  # the search is the refinement's
+            depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
+            search = tuple([project_body_points(self.rig.cameras[c], coarse_rays / d) for d in depths] for c in pair)
+            self._output_bands[overlap.index] = OutputBand(columns, beta, rays, base, coarse, coarse_rays, upsample,
+                                                            seen_at, depths, search)
+        return self._output_bands[overlap.index]
+
+    def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
+        """Where a camera sees the point at inverse depth s on each ray, tabled over s."""
+        fb = self.flow_band(overlap)
+        return SeenTable(self.rig.cameras[camera_index].center_body, fb.start, fb.valid.shape[1] / 2,
+                         self.flow_grid, (self.s_min, self.s_max), rays)
+
+    def prepare(self) -> None:
+        """Build the cached geometry of every overlap (the tables take ~2 s at 1280x640, once)."""
+        for overlap in self.overlaps:
+            self.output_band(overlap)
+
+    # -- estimation -------------------------------------------------------------------------------
+    def measure(self, images: Sequence[np.ndarray] | GreyViews, overlap: Overlap,
+                fallback_radius: float) -> OverlapDepth:
+        """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
+        field per camera of the pair, each resampled through its own camera centre, then combined and
+        refined photometrically. `images` are the group's images or its `GreyViews`."""
+        views = grey_views(images)
+        fb = self.flow_band(overlap)
+        greys = [cv2.remap(views.grey(c), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                 for k, c in enumerate((overlap.left, overlap.right))]
+        s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
+        fields = self._fields(greys, fb, overlap)
+        p = self.params
+        # one row profile of both cameras' fields (their rows nearly coincide: the baseline runs along them)
+        profile, has_row = row_profile(np.hstack([f[0] for f in fields]), np.hstack([f[1] for f in fields]),
+                                       self.s_min, self.s_max, self._flow_px(p.row_sigma_px), p.row_support)
+        prior = profile if has_row else np.full(len(profile), s_fallback, np.float32)
+        sides = []
+        for side, (s_field, weight) in enumerate(fields):
+            filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
+            sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
+        combined = combine_sides(*sides, p.side_tolerance, p.min_confidence)
+        return self._refined(views, overlap, combined) if p.refine_steps else combined
+
+    def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
+        """The combined estimate refined photometrically along each body ray: where one of the
+        `search_depths` inverse depths over the bank's range fits both cameras clearly better
+        (`depth_search`) it is taken as the start, each pixel tries its neighbours' depths
+        (`propagate`: an occluder's or its background's depth reaches the pixels beside the edge that
+        got the other one), then `sweep_refine` moves it to its cost minimum within +-`refine_span`
+        (both cameras' source images sampled at the points s0 * (1 + rel), the maps linear in rel),
+        and a median filter removes the lone outliers left. The images are blurred to the flow
+        grid's sampling first (no aliasing between the two views; measured at 640x320 with sigma
+        0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
+        p, ob = self.params, self.output_band(overlap)
+        cameras, greys, cost = self._photometry(views, overlap)
+        start = depth.inverse_depth
+        maps = self._maps(cameras, ob, start)  # kept with `start`: only the pixels a step moves are projected again
+        if p.search_depths:
+            weight = (maps[0][2] & maps[1][2]).astype(np.float32)
+            cost0 = cost(*(sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
+            costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
+                              for k in range(p.search_depths)])
+            searched, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct,
+                                       p.refine_min_contrast)
+            start, maps = searched, self._moved(cameras, ob, maps, start, searched)
+        if p.propagate_px or p.propagate_vertical_px:
+            propagated = self._propagated(greys, cameras, ob, cost, start, maps)
+            start, maps = propagated, self._moved(cameras, ob, maps, start, propagated)
+        valid, samplers = np.ones(start.shape, bool), []
+        further = self._maps(cameras, ob, start * (1 + REFINE_DELTA))
+        for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, maps, further):
+            valid &= ok0 & ok1
+            samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
+
+        def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
+            return tuple(sampled(grey, x0 + rel * dx, y0 + rel * dy) for grey, x0, y0, dx, dy in samplers)
+
+        refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
+        if p.refine_median:
+            refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
+        return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
+
+    def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, PhotometricCost]:
+        """The overlap's cameras, their images blurred to the flow grid's sampling, and the cost."""
+        p, fb = self.params, self.flow_band(overlap)
+        cameras = (overlap.left, overlap.right)
+        greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
+        cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
+                               round(self._flow_px(p.refine_shift_px)))
+        return cameras, greys, cost
+
+    def _propagated(self, greys: Sequence[np.ndarray], cameras: Sequence[int], ob: OutputBand,
+                    cost: PhotometricCost, start: np.ndarray, maps: list) -> np.ndarray:
+        """`start` (projected as `maps`) after `propagate`, the farthest reach first; a candidate map
+        is projected again only where it differs from `start` by more than PROPAGATE_CHANGE."""
+        p = self.params
+
+        def cost_at(candidate: np.ndarray) -> np.ndarray:
+            changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
+            return self._map_cost(greys, cost, self._moved(cameras, ob, maps, start, candidate, changed))
+
+        shifts = []
+        for r in sorted(set(p.propagate_px + p.propagate_vertical_px), reverse=True):
+            k = max(1, round(self._flow_px(r)))
+            shifts += [(0, k), (0, -k)] * (r in p.propagate_px) + [(k, 0), (-k, 0)] * (r in p.propagate_vertical_px)
+        return propagate(cost_at, start, shifts, p.propagate_gain, p.refine_min_contrast)
+
+    def _moved(self, cameras: Sequence[int], ob: OutputBand, maps: list, before: np.ndarray, after: np.ndarray,
+               where: np.ndarray | None = None) -> list:
+        """`maps` of the inverse depths `before` as maps of `after`: the pixels `where` (default: where
+        they differ) projected again."""
+        where = after != before if where is None else where
+        points = ob.coarse_rays[where] / after[where][:, None]
+        return [reprojected(self.rig.cameras[c], m, where, points) for c, m in zip(cameras, maps)]
+
+    def _maps(self, cameras: Sequence[int], ob: OutputBand, inverse_depth: np.ndarray) -> list:
+        """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""
+        points = ob.coarse_rays / inverse_depth[..., None]
+        return [project_body_points(self.rig.cameras[c], points) for c in cameras]
+
+    @staticmethod
+    def _map_cost(greys: Sequence[np.ndarray], cost: PhotometricCost, maps) -> np.ndarray:
+        """The photometric cost of every band pixel with both cameras' (x, y, valid) maps (inf where unseen)."""
+        (xa, ya, va), (xb, yb, vb) = maps
+        seen = va & vb
+        return np.where(seen, cost(sampled(greys[0], xa, ya), sampled(greys[1], xb, yb), seen.astype(np.float32)),
+                        np.inf)
+
+    def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
+        """A flow-grid band estimate on the output band (linear; the source nearest)."""
+        up = self.output_band(overlap).upsample
+        inverse, confidence = (cv2.remap(a, *up, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                               for a in (depth.inverse_depth, depth.confidence))
+        source = cv2.remap(depth.source, *up, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        return OverlapDepth(inverse, confidence, source, depth.fast)
+
+    def _filled(self, grey: np.ndarray, s_field: np.ndarray, weight: np.ndarray, row_prior: np.ndarray,
+                has_row: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A camera's field filtered edge-aware; where its confidence is low, the farther of the
+        nearest confident pixels in the row, else the row profile `row_prior` (the fallback where
+        no row has support, `has_row` False); the trust in the measurement and the source."""
+        p = self.params
+        radius = max(1, round(self._flow_px(p.filter_radius_px)))
+        filtered, _ = weighted_guided_filter(grey.astype(np.float32) / 255.0, s_field, weight, radius, p.filter_eps)
+        prior = np.broadcast_to(row_prior[:, None], s_field.shape)
+        confident = weight >= p.min_confidence
+        scan = occlusion_fill(np.where(confident, filtered, np.nan), round(self._flow_px(p.scan_reach_px)))
+        prior = np.where(np.isnan(scan), prior, scan)
+        trust = np.clip(cv2.blur(weight, (3, 3)) / p.min_confidence, 0, 1)
+        filled = np.clip((trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight), self.s_min, self.s_max)
+        source = np.where(trust >= 0.5, MEASURED, ROW if has_row else FALLBACK)
+        return filled.astype(np.float32), trust.astype(np.float32), source.astype(np.float32)
+
+    def _fields(self, greys: list[np.ndarray], fb: FlowBand, overlap: Overlap) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per camera of the pair (left, right): triangulated inverse depth over its flow band
+        layer and its confidence, from the flow towards the other camera."""
+        p = self.params
+        normed = [normalized_grey(g, self._flow_px(8.0)) for g in greys]
+        dis = dis_flow(p.flow_preset)
+        flows = (dis.calc(normed[0], normed[1], None), dis.calc(normed[1], normed[0], None))
+        centres = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
+        rows, cols = np.indices(flows[0].shape[:2], dtype=np.float32)
+        last_col, last_row = flows[0].shape[1] - 1, flows[0].shape[0] - 1
+        window = (2 * max(1, round(self._flow_px(3.0))) + 1,) * 2
+        patch, reach = self._flow_px(p.border_px), self._flow_px(p.search_margin_px)
+        fields = []
+        for own, other in ((0, 1), (1, 0)):
+            flow = flows[own]
+            tx, ty = cols + flow[..., 0], rows + flow[..., 1]
+            back = cv2.remap(flows[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            fb_error = np.hypot(flow[..., 0] + back[..., 0], flow[..., 1] + back[..., 1])
+            fb_conf = np.clip(1.0 - fb_error / self._flow_px(p.fb_tolerance_px), 0, 1)
+            warped = cv2.remap(normed[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            residual = cv2.boxFilter(cv2.absdiff(warped, normed[own]).astype(np.float32), cv2.CV_32F, window)
+            photo_conf = np.clip(1.0 - residual / p.photo_tolerance, 0, 1)
+            texture = epipolar_texture(greys[own], fb.epipolar[own], window)
+            tex_conf = np.clip((texture - p.texture_min) / (p.texture_full - p.texture_min), 0, 1)
+            # DIS is unreliable where its patch or the true match leaves the band: near points'
+            # matches leave it on the side their flow points to
+            outgoing_left = fb.near_shift * (1 if own == 0 else -1) < 0
+            low, high = (reach, patch) if outgoing_left else (patch, reach)
+            inside = ((tx >= patch) & (tx <= last_col - patch) & (cols >= low) & (cols <= last_col - high)
+                      & (ty >= 0) & (ty <= last_row))
+            seen_other = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
+            rays_other = unit(cv2.remap(fb.rays[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+            points, converge = triangulate(centres[own], fb.rays[own], centres[other], rays_other)
+            with np.errstate(invalid='ignore', divide='ignore'):
+                s = 1.0 / np.linalg.norm(points, axis=-1)
+            s = np.where(converge, np.clip(s, self.s_min, self.s_max), self.s_min).astype(np.float32)
+            weight = fb_conf * tex_conf * photo_conf * (fb.valid & inside & seen_other)
+            fields.append((s, weight.astype(np.float32)))
+        return fields
+
+    def _resample(self, overlap: Overlap, fb: FlowBand, side: int, s_field: np.ndarray, trust: np.ndarray,
+                  source: np.ndarray, s_start: float) -> OverlapDepth:
+        """A camera's field at the body ray of every output band pixel (fixed point: the point at
+        the current estimate is looked up where that camera sees it)."""
+        table = self.output_band(overlap).seen_at[side]
+        s = np.full(table.shape, s_start, np.float32)
+        for _ in range(self.params.resample_iterations):
+            mapx, mapy = table.at(s)
+            s = cv2.remap(s_field, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        confidence = cv2.remap(trust, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        where = cv2.remap(source, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=FALLBACK)
+        return OverlapDepth(np.clip(s, self.s_min, self.s_max), confidence, where.astype(np.uint8))
+
+    def smoothed(self, new: OverlapDepth, accepted: np.ndarray | None,
+                 better: np.ndarray | None = None) -> OverlapDepth:
+        """Temporal blend in inverse depth against the accepted map; a scene change is taken at once,
+        and so are the pixels `better` (where the new map fits the images clearly better)."""
+        if accepted is None:
+            return OverlapDepth(new.inverse_depth, new.confidence, new.source, fast=True)
+        p = self.params
+        confident = new.confidence >= p.min_confidence
+        moved = np.abs(new.inverse_depth - accepted) > p.scene_change * accepted
+        fast = bool(confident.any() and moved[confident].mean() > p.scene_change_fraction)
+        alpha = 1.0 if fast else p.smoothing
+        if better is not None and not fast:
+            alpha = np.where(better, 1.0, alpha)
+        blended = (accepted + alpha * (new.inverse_depth - accepted)).astype(np.float32)
+        return OverlapDepth(blended, new.confidence, new.source, fast)
+
+    def _costs(self, views: GreyViews, overlap: Overlap, *inverse_depths: np.ndarray) -> list[np.ndarray]:
+        """The refinement's photometric cost of each flow-grid band map on both cameras' images."""
+        (cameras, greys, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
+        return [self._map_cost(greys, cost, self._maps(cameras, ob, s)) for s in inverse_depths]
+
+    def fits_better(self, views: GreyViews, overlap: Overlap, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+        """Where inverse depth `new` fits both cameras' images clearly better than `old` (the
+        refinement's photometric cost below BETTER_FIT of the other's)."""
+        new_cost, old_cost = self._costs(views, overlap, new, old)
+        return new_cost < BETTER_FIT * old_cost
+
+    # -- rig motion -------------------------------------------------------------------------------
+    def transported(self, overlap: Overlap, inverse_depth: np.ndarray, rotation: np.ndarray,
+                    translation: np.ndarray) -> np.ndarray:
+        """A flow-grid band map of a source pose seen from another pose (X_source = rotation @ X +
+        translation): per ray the fixed point where the point at the current inverse depth, seen from
+        the source, takes the source map's depth along its direction (`resample_iterations`)."""
+        ob, fg = self.output_band(overlap), self.flow_grid
+        middle = inverse_depth.shape[1] / 2
+        s = inverse_depth
+        for _ in range(self.params.resample_iterations):
+            seen = (ob.coarse_rays / s[..., None]) @ rotation.T + translation
+            direction = unit(seen)
+            pixels = fg.pixels(direction)
+            column = wrapped_column_delta(pixels[..., 0], ob.coarse_columns[0] + middle, fg.width) + middle
+            s_source = cv2.remap(inverse_depth, column.astype(np.float32), pixels[..., 1].astype(np.float32),
+                                 cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            surface = direction / s_source[..., None] - translation
+            s = (1.0 / np.linalg.norm(surface, axis=-1)).astype(np.float32)
+        return np.clip(s, self.s_min, self.s_max)
+
+    def carried(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray, source: Pose,
+                seen: Pose, ahead: Pose | None = None) -> np.ndarray:
+        """A map estimated at pose `source` moved with the rig to pose `ahead` (default `seen`) where,
+        moved to `seen`, it fits the images `views` taken there no worse than unmoved (a part of the
+        scene that rides with the rig, or a wrong pose, keeps its place)."""
+        moved = self.transported(overlap, inverse_depth, *seen.relative_to(source))
+        moved_cost, still_cost = self._costs(views, overlap, moved, inverse_depth)
+        if ahead is not None:
+            moved = self.transported(overlap, inverse_depth, *ahead.relative_to(source))
+        return np.where(moved_cost <= still_cost, moved, inverse_depth)
+
+    # -- composition ------------------------------------------------------------------------------
+    def patch(self, overlap: Overlap, camera_index: int, inverse_depth: np.ndarray) -> BandPatch:
+        """Camera `camera_index`'s band remap at the per-pixel depth, joined to its 30 m base; the
+        depth on the output band (projected exactly) or on the flow-grid band (projected there and
+        the maps interpolated to the output band)."""
+        ob = self.output_band(overlap)
+        camera = self.rig.cameras[camera_index]
+        if inverse_depth.shape == ob.rays.shape[:2]:
+            tx, ty, target_valid = project_body_points(camera, ob.rays / inverse_depth[..., None])
+        else:
+            cx, cy, coarse_valid = project_body_points(camera, ob.coarse_rays / inverse_depth[..., None])
+            tx, ty = (cv2.remap(m, *ob.upsample, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for m in (cx, cy))
+            # interpolated next to an invalid sample is invalid
+            target_valid = cv2.remap(coarse_valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE) >= 0.999
+        bx, by, base_valid = ob.base[camera_index]
+        beta = ob.beta
+        mx, my = beta * tx + (1 - beta) * bx, beta * ty + (1 - beta) * by
+        valid = np.where(beta >= 1, target_valid, target_valid & base_valid) | ((beta <= 0) & base_valid)
+        mx[~valid] = -10.0
+        my[~valid] = -10.0
+        map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        return BandPatch(ob.columns, map1, map2, valid)
+
+    def estimate(self, images: Sequence[np.ndarray] | GreyViews, radii: dict[int, float],
+                 accepted: dict[int, np.ndarray], overlaps: Iterable[int] | None = None
+                 ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Smoothed depth of the `overlaps` (indices; default all) and the composed band of both
+        cameras of each; `images` are the group's images or its `GreyViews`."""
+        views, wanted = grey_views(images), None if overlaps is None else set(overlaps)
+        measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
+                    if (wanted is None or o.index in wanted) and views.images[o.left] is not None
+                    and views.images[o.right] is not None}
+        return self.settled(measured, accepted, views)
+
+    def settled(self, measured: dict[int, OverlapDepth], accepted: dict[int, np.ndarray], views: GreyViews | None = None
+                ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+        """Measured overlaps smoothed against the accepted maps (with `views`, the group's images,
+        taken at once where they fit clearly better), and both cameras' composed bands."""
+        depths, patches = {}, {}
+        for overlap in self.overlaps:
+            if overlap.index not in measured:
+                continue
+            new, old = measured[overlap.index], accepted.get(overlap.index)
+            better = None if views is None or old is None else self.fits_better(views, overlap, new.inverse_depth, old)
+            depth = self.smoothed(new, old, better)
+            depths[overlap.index] = depth
+            for camera in (overlap.left, overlap.right):
+                patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)
+        return depths, patches
+
+
+_DEPTH_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
+
+
+def rebuilt_depth_estimator(rig: Rig, grid: ErpGrid, overlaps, depth_range, params: DepthParams) -> DepthEstimator:
+    """The depth estimator of this recipe, built once per process (its geometry is cached in it)."""
+    return kept(_DEPTH_ESTIMATORS, (rig.fingerprint, grid, tuple(overlaps), depth_range, params),
+                lambda: DepthEstimator(rig, grid, overlaps, depth_range, params))

@@ -1,0 +1,149 @@
+"""Radius and exposure estimation from one group (the seam presets' state jobs) and the
+accepted exposure state every method shares.
+
+An estimator pickles as its recipe (rig, grid, radii, parameters): a job process rebuilds an
+equal one once and keeps it (core.formation.estimate.process_cache).
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from functools import partial
+
+import numpy as np
+
+from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
+from openpano_ros.core.formation.estimate.local_mesh import MeshResult, fit_overlap_mesh
+from openpano_ros.core.formation.estimate.process_cache import kept
+from openpano_ros.core.formation.estimate.radius import RadiusCandidate, RadiusSelector
+from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.render.seams import seam_cost
+from openpano_ros.core.formation.runtime.stage_times import StageTimes
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.job_process import PortableJob
+
+
+@dataclass(frozen=True)
+class ExposureResult:
+    source_index: int
+    log_gains: np.ndarray | None
+    cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
+
+
+@dataclass(frozen=True)
+class RadiusResult:
+    """A radius job's output: candidates per overlap (and meshes at the proposed radii)."""
+
+    source_index: int
+    candidates: dict[int, RadiusCandidate]
+    meshes: dict[int, tuple[float, MeshResult]]
+    cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
+
+
+class StateEstimator:
+    """A formation's background estimations from one group's images and the read-only bank:
+    radius candidates (with meshes) and exposure log gains. It pickles as its recipe (rig, grid,
+    radii, parameters), so a job process rebuilds (and keeps) an equal one."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec | None = None) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
+        self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
+        self.selector = None
+        if spec is not None and spec.radius_mode != 'fixed':
+            self.selector = RadiusSelector(bank.rig, bank, params.radius,
+                                           cost_fn=partial(seam_cost, params=params.seams.scaled_to(bank.grid.width)))
+            self.selector.prepare()
+
+    def __reduce__(self):
+        bank = self.bank
+        return rebuilt_estimator, (bank.rig, bank.grid, tuple(bank.radii), bank.cache_dir, self.params, self.spec)
+
+    def radius(self, images: Sequence[np.ndarray], current: dict[int, float], index: int) -> RadiusResult:
+        candidates = self.selector.estimate(list(images), current, source_group=index)
+        meshes = {}
+        if self.spec.mesh:
+            height, width = self.bank.grid.shape
+            half = scaled_px(self.params.bands.half_width_px, width)
+            for overlap in self.bank.overlaps:
+                candidate = candidates[overlap.index]
+                if candidate.source != 'features' or candidate.matches is None:
+                    continue
+                band = band_columns(overlap.centre_column, half, width)
+                meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
+                    candidate.matches, candidate.radius, band, height, width, self.params.mesh))
+        return RadiusResult(index, candidates, meshes)
+
+    def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
+        return ExposureResult(index, self.compensator.estimate(list(images)))
+
+
+_ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
+
+
+def rebuilt_estimator(rig: Rig, grid: ErpGrid, radii: tuple[float, ...], cache_dir, params: FormationParams,
+                      spec: MethodSpec | None) -> StateEstimator:
+    """The estimator of this recipe, built once per process (methods on one bank share it)."""
+    def make() -> StateEstimator:
+        bank = next((e.bank for e in _ESTIMATORS.values()
+                     if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == (rig.fingerprint, grid, radii)),
+                    None)
+        return StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
+    return kept(_ESTIMATORS, (rig.fingerprint, grid, radii, params, spec), make)
+
+
+@dataclass(frozen=True)
+class StateJob(PortableJob):
+    """One background estimation from one group, runnable in a job process."""
+
+    estimator: StateEstimator
+    kind: str  # 'radius' | 'exposure'
+    source_index: int
+    images: tuple[np.ndarray, ...]
+    current: dict[int, float] = field(default_factory=dict)  # accepted radius per overlap (radius jobs)
+
+    def __call__(self) -> RadiusResult | ExposureResult:
+        start = time.thread_time()
+        if self.kind == 'radius':
+            result = self.estimator.radius(self.images, self.current, self.source_index)
+        else:
+            result = self.estimator.exposure(self.images, self.source_index)
+        return replace(result, cpu_s=time.thread_time() - start)
+
+
+def record_job(times: StageTimes, result) -> None:
+    """The CPU time of an accepted radius or exposure update."""
+    if isinstance(result, (RadiusResult, ExposureResult)):
+        times.job('radius' if isinstance(result, RadiusResult) else 'exposure', result.cpu_s)
+
+
+@dataclass(frozen=True)
+class EstimatorWarmUp(PortableJob):
+    """Makes a job process rebuild an estimator (its bank) before the first real job needs it."""
+
+    estimator: StateEstimator
+
+    def __call__(self) -> None:
+        return None
+
+
+class ExposureState:
+    """Accepted exposure gains shared by all methods (measured by the formation's StateEstimator)."""
+
+    def __init__(self, estimator: StateEstimator) -> None:
+        self.estimator = estimator
+        self.compensator = estimator.compensator
+
+    def job(self, group: Group) -> StateJob:
+        return StateJob(self.estimator, 'exposure', group.index, tuple(group.images))
+
+    def accept(self, result: ExposureResult) -> None:
+        self.compensator.update(result.log_gains)
+
+    @property
+    def gains(self) -> np.ndarray:
+        return self.compensator.gains

@@ -1,0 +1,298 @@
+"""The seam presets (fixed_radius, global_radius, per_seam, ours): seam-controlled two-band fusion
+over overlap-band layers composed from the accepted radii (and meshes).
+
+A formation renders every group from its own images with the latest accepted state and creates
+the background jobs the scheduler runs; jobs read only their group's images and the read-only
+projection bank and return results tagged with their source-group index, accepted here on the
+render side.
+
+Longer than most modules (~280 lines of one class): the render's stages, the acceptance and the
+layer builds of the accepted state share the class's buffers.
+"""
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Collection, Sequence
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+
+from openpano_ros.core.formation.estimate.local_mesh import keep_mesh
+from openpano_ros.core.formation.estimate.radius import pooled_candidate
+from openpano_ros.core.formation.estimate.state import (
+    EstimatorWarmUp,
+    ExposureResult,
+    ExposureState,
+    StateEstimator,
+    StateJob,
+    record_job,
+)
+from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent, RadiusStates
+from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.protocol import Job, RenderRecord, jobs_of
+from openpano_ros.core.formation.render.fusion import TwoBandFusion
+from openpano_ros.core.formation.render.gains import unit_gain
+from openpano_ros.core.formation.render.overlap_bands import compose_layer
+from openpano_ros.core.formation.render.partial_warp import PartialWarp, margin_needed, needed_masks
+from openpano_ros.core.formation.render.seams import SeamTracker
+from openpano_ros.core.formation.runtime.layer_builds import LayerBuilds
+from openpano_ros.core.formation.runtime.render_budget import (
+    REUSE_SEAMS,
+    SKIP_MARGIN_STRIPS,
+    SKIP_WIDE_SEAM,
+    RenderBudget,
+)
+from openpano_ros.core.formation.runtime.render_threads import parallel_map
+from openpano_ros.core.formation.runtime.stage_times import StageTimes
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
+from openpano_ros.core.pipeline.group import Group
+
+
+@dataclass(frozen=True)
+class LayerSet:
+    """Layers of one accepted state and their partial warps (cores; margin strips by (overlap, camera))."""
+
+    layers: list[Layer]
+    warps: list[PartialWarp]
+    margin_warps: dict[tuple[int, int], PartialWarp]
+
+
+class SeamFormation:
+    """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
+
+    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec) -> None:
+        self.bank, self.params, self.spec = bank, params, spec
+        self.n = len(bank.rig)
+        self.estimator = StateEstimator(bank, params, spec)
+        self.exposure = ExposureState(self.estimator)
+        width = bank.grid.width
+        self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion.scaled_to(width), threads=params.render_threads)
+        seams = params.seams.scaled_to(width)
+        self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams) for o in bank.overlaps}
+        keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
+        self.states = RadiusStates(params.temporal_policy, keys)
+        self.selector = self.estimator.selector
+        self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
+        self._mesh_trials: dict[int, np.ndarray] = {}
+        self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
+        self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
+        self._dirty: set[int] = set()  # cameras whose accepted state changed since their layer was built
+        self.builds: LayerBuilds[LayerSet] | None = LayerBuilds() if params.background_builds else None
+        self._install(self._build(set(), {}, self.layers))
+        self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
+        self.last_render: RenderRecord | None = None  # warped buffers are reused, written where read
+        self.stage_times = StageTimes()
+        self.budget = RenderBudget(params.budget)
+        self._renders = 0
+        self._strip_warped: dict[tuple[int, int], int] = {}  # margin strip -> render that last warped it
+
+    # -- state ------------------------------------------------------------------------------------
+    @property
+    def radii(self) -> dict[int, float]:
+        """Accepted radius per overlap."""
+        accepted = self.states.radii
+        if self.spec.radius_mode == 'global':
+            return {o.index: accepted[-1] for o in self.bank.overlaps}
+        return accepted
+
+    @property
+    def events(self) -> list[AcceptEvent]:
+        """Every accepted radius switch (for the temporal-policy ablation)."""
+        return self.states.events
+
+    def state(self) -> dict:
+        return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
+
+    def counters(self) -> dict[str, int]:
+        return self.budget.counters()
+
+    # -- layers of the accepted state (inline, or off the render thread: core.formation.runtime.layer_builds)
+    def _snapshot(self) -> dict:
+        """What the layers are composed from, copied on the render thread: radii and kept meshes."""
+        return {'radii': dict(self.radii), 'flows': dict(self.flows)}
+
+    def _compose(self, camera: int, state: dict) -> Layer:
+        return compose_layer(self.bank, camera, state['radii'], state['flows'], self.params.bands)
+
+    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer]) -> LayerSet:
+        """`base` with the layers of `cameras` composed from `state`, and the partial warps of them all:
+        cores and margin strips (core.formation.render.partial_warp)."""
+        layers = [self._compose(c, state) if c in cameras else layer for c, layer in enumerate(base)]
+        cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in layers], self._band,
+                                     self.fusion.read_margin)
+        return LayerSet(layers, [PartialWarp(layer, mask) for layer, mask in zip(layers, cores)],
+                        {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()})
+
+    def _install(self, built: LayerSet) -> None:
+        self.layers, self._warps, self._margin_warps = built.layers, built.warps, built.margin_warps
+        self._strip_warped = {}
+
+    def _recompose(self, cameras: set[int]) -> None:
+        """Rebuild the layers of `cameras` from the accepted state: at once, or on the build thread
+        (installed by a later render's `_install_finished_build`)."""
+        self._dirty |= cameras
+        if not self._dirty:
+            return
+        if self.builds is None:
+            cameras, self._dirty = self._dirty, set()
+            self._install(self._build(cameras, self._snapshot(), self.layers))
+        elif not self.builds.busy:
+            cameras, self._dirty = self._dirty, set()
+            self.builds.start(partial(self._build, cameras, self._snapshot(), tuple(self.layers)))
+
+    def _install_finished_build(self) -> None:
+        """Render start: install a finished background build, then build what was accepted meanwhile."""
+        built = self.builds.take() if self.builds is not None else None
+        if built is not None:
+            self._install(built)
+            self.stage_times.job('build', self.builds.last_cpu_s)
+            self._recompose(set())
+
+    # -- jobs (worker thread) ---------------------------------------------------------------------
+    def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
+        return jobs_of(self._job_makers(), group, kinds)
+
+    def _job_makers(self) -> dict[str, Callable[[Group], Job | None]]:
+        return {'exposure': self.exposure.job, 'radius': self.radius_job}
+
+    def radius_job(self, group: Group) -> StateJob | None:
+        if self.selector is None:
+            return None
+        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
+
+    def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:
+        return {'radius': EstimatorWarmUp(self.estimator)}
+
+    # -- acceptance (render thread) ---------------------------------------------------------------
+    def accept(self, result, group_index: int) -> None:
+        with self.stage_times.stage('accept'):
+            self._accept(result, group_index)
+        record_job(self.stage_times, result)
+
+    def _accept(self, result, group_index: int) -> None:
+        if isinstance(result, ExposureResult):
+            self.exposure.accept(result)
+            return
+        before = self.radii
+        if self.spec.radius_mode == 'global':
+            candidate = pooled_candidate(result.candidates, before[0] if before else BASE_RADIUS_M,
+                                         self.params.radius, self.selector.px_scale)
+            self.states.observe({-1: candidate}, group_index, result.source_index)
+        else:
+            self.states.observe(result.candidates, group_index, result.source_index)
+        after = self.radii
+        changed = {p for p in after if after[p] != before[p]}
+        for p in changed:
+            self.flows.pop(p, None)
+        for p, (radius, mesh) in result.meshes.items():
+            if after[p] != radius:
+                continue
+            if mesh.accepted:
+                self._mesh_trials[p] = mesh.flow
+            elif p in self.flows:
+                self.flows.pop(p)
+                changed.add(p)
+        self._recompose({c for o in self.bank.overlaps if o.index in changed for c in (o.left, o.right)})
+
+    # -- rendering --------------------------------------------------------------------------------
+    def _warp(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        shape = self.bank.grid.shape + images[0].shape[2:]
+        buffers = self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])
+        for warp, image, out in zip(self._warps, images, buffers):
+            warp.warp(image, out)
+        return buffers
+
+    def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict,
+                      skip_recent: bool = False) -> None:
+        """The margin strips the fusion reads because a seam came near its band edge; with
+        `skip_recent` (degraded) not those warped within the last stale_strip_renders renders."""
+        width, margin = self.bank.grid.width, self.fusion.read_margin
+        stale = self.params.budget.stale_strip_renders
+        for key, warp in self._margin_warps.items():
+            p, camera = key
+            if margin_needed(self.bank.overlaps[p], camera, seams[p].columns, width, self._band, margin):
+                if skip_recent and self._renders - self._strip_warped.get(key, -stale - 1) <= stale:
+                    self.budget.strips_skipped += 1
+                    continue
+                warp.warp(images[camera], warped[camera])
+                self._strip_warped[key] = self._renders
+
+    def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains, adaptive: bool | None = None,
+              reuse: bool = False):
+        """The overlap's next seam path (`reuse`: its last path when still within the cost bound)."""
+        left, right = overlap.left, overlap.right
+        gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
+        if reuse:
+            path = tracker.reuse(warped[left], warped[right], layers[left].valid, layers[right].valid,
+                                 self.params.budget.seam_reuse_difference, gain_left, gain_right)
+            if path is not None:
+                return path
+        return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
+                              self.spec.adaptive_seams if adaptive is None else adaptive, gain_left, gain_right)
+
+    def _timed_seam(self, overlap, warped, gains, adaptive: bool, reuse: bool):
+        """_seam on a render thread, its pieces added to the render's stage details."""
+        tracker = self.trackers[overlap.index]
+        tracker.timings = {}
+        path = self._seam(tracker, overlap, warped, self.layers, gains, adaptive, reuse)
+        for name, seconds in tracker.timings.items():
+            self.stage_times.add(f'seams.{name}', seconds)
+        return path
+
+    def _try_meshes(self, images: Sequence[np.ndarray], warped: list[np.ndarray], gains: np.ndarray) -> None:
+        """Apply pending meshes; keep each only if the selected-path cost rises by <= 0.005 (tried
+        on the render thread, once no layer build is pending)."""
+        if self._dirty or (self.builds is not None and self.builds.busy):
+            return
+        for p, flow in list(self._mesh_trials.items()):
+            del self._mesh_trials[p]
+            overlap = self.bank.overlaps[p]
+            trial_layers = list(self.layers)
+            trial_layers[overlap.right] = compose_layer(self.bank, overlap.right, self.radii,
+                                                        {**self.flows, p: flow}, self.params.bands)
+            trial_warped = list(warped)
+            trial_warped[overlap.right] = trial_layers[overlap.right].warp(images[overlap.right])
+            without = self._seam(copy.deepcopy(self.trackers[p]), overlap, warped, self.layers, gains)
+            with_mesh = self._seam(copy.deepcopy(self.trackers[p]), overlap, trial_warped, trial_layers, gains)
+            if keep_mesh(with_mesh.cost, without.cost, self.params.mesh.keep_tolerance):
+                self.flows[p] = flow
+                warped[overlap.right][:] = trial_warped[overlap.right]
+                self._install(self._build(set(), {}, trial_layers))
+
+    def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """The group's ERP; the stages are timed (stage_times) and, over the budget's deadline, the
+        optional work is dropped in the order of core.formation.runtime.render_budget."""
+        if len(images) != self.n:
+            raise ValueError(f'expected {self.n} images, got {len(images)}')
+        times, steps = self.stage_times, self.budget.steps()
+        times.begin()
+        self._install_finished_build()
+        with times.stage('warp'):
+            warped = self._warp(images)
+        gains = self.exposure.gains
+        if self._mesh_trials:
+            with times.stage('mesh'):
+                self._try_meshes(images, warped, gains)
+        adaptive = self.spec.adaptive_seams and SKIP_WIDE_SEAM not in steps
+        if self.spec.adaptive_seams and not adaptive:
+            self.budget.wide_tries_skipped += len(self.bank.overlaps)
+        reuse = REUSE_SEAMS in steps
+        with times.stage('seams'):
+            paths = parallel_map(lambda o: self._timed_seam(o, warped, gains, adaptive, reuse), self.bank.overlaps,
+                                 self.params.render_threads)
+        if reuse:
+            self.budget.seams_reused += sum(np.isnan(path.objective) for path in paths)
+        seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
+        with times.stage('margin_strips'):
+            self._warp_margins(images, warped, seams, SKIP_MARGIN_STRIPS in steps)
+        self.last_render = RenderRecord(warped, tuple(self.layers), seams, gains)
+        start = time.perf_counter()
+        erp = self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
+                          [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
+        times.add('low_band', self.fusion.low_band_s)
+        times.add('fusion', time.perf_counter() - start - self.fusion.low_band_s)
+        self._renders += 1
+        self.budget.observe(times.end(), steps)
+        return erp
