@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.sim import SceneConfig, load_or_render_sequence
 from openpano_ros.paths import default_calib
 
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -11,7 +11,7 @@ import replay_bags as rb  # noqa: E402
 
 from openpano_ros.cli.main import main  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.evaluation.synthetic import Photometric, SceneConfig, load_or_render_sequence  # noqa: E402
+from openpano_ros.sim import Photometric, SceneConfig, load_or_render_sequence  # noqa: E402
 
 TOPICS = ['/rig/a/image', '/rig/b/image', '/rig/c/image', '/rig/d/image']
 

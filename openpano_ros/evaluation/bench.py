@@ -32,9 +32,9 @@ from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
-from openpano_ros.evaluation.synthetic import PHOTOMETRY, SceneConfig, load_or_render_sequence
 from openpano_ros.ros import conversions
 from openpano_ros.ros.topics import camera_topics
+from openpano_ros.sim import PHOTOMETRY, SceneConfig, load_or_render_sequence
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -31,22 +31,35 @@ from pathlib import Path
 
 import cv2
 
-from openpano_ros.evaluation.baselines import BASELINES
-from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.formation.methods import METHODS
-from openpano_ros.evaluation.metrics import (LineContinuity, pooled_continuity)
+from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.evaluation.scenes import scene_config
-from openpano_ros.evaluation.synthetic import (CLOSE_SCENE_KINDS, PHOTOMETRY, SyntheticGroup, SyntheticScene,
-                                              load_or_render_sequence)
-from openpano_ros.paths import default_calib
-from openpano_ros.evaluation.experiments import (TRUE_DEPTH, TRUE_DEPTH_CADENCE, BaselineResult, MethodResult,
-                                                TemporalResult, evaluate_baselines, evaluate_methods, read_bag_groups,
-                                                temporal_ablation)
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.evaluation.baselines import BASELINES
+from openpano_ros.evaluation.experiments import (
+    TRUE_DEPTH,
+    TRUE_DEPTH_CADENCE,
+    BaselineResult,
+    MethodResult,
+    TemporalResult,
+    evaluate_baselines,
+    evaluate_methods,
+    read_bag_groups,
+    temporal_ablation,
+)
 from openpano_ros.evaluation.figures import write_figures
+from openpano_ros.evaluation.metrics import LineContinuity, pooled_continuity
 from openpano_ros.evaluation.report import baseline_table, markdown_table, style_table, temporal_table
+from openpano_ros.paths import default_calib
+from openpano_ros.sim import (
+    CLOSE_SCENE_KINDS,
+    PHOTOMETRY,
+    SyntheticGroup,
+    SyntheticScene,
+    load_or_render_sequence,
+)
+from openpano_ros.sim.scenes import scene_config
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

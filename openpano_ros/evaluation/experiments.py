@@ -38,7 +38,7 @@ from openpano_ros.evaluation.metrics import (
     worst_overlap_p90,
 )
 from openpano_ros.evaluation.references import CadenceTrueDepthFormation, TrueDepthFormation
-from openpano_ros.evaluation.synthetic import SyntheticGroup, SyntheticScene
+from openpano_ros.sim import SyntheticGroup, SyntheticScene
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',
          'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)',

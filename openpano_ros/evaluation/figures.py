@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.erp import rounded_column, scaled_px
-from openpano_ros.evaluation.metrics import (nan_median)
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.evaluation.experiments import LABEL, OVERLAY_HALF_PX, MethodResult
+from openpano_ros.evaluation.metrics import nan_median
 
 
 def _text(image, text, org, scale=0.45, colour=(20, 20, 20), thickness=1):

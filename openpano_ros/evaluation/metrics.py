@@ -39,7 +39,8 @@ from openpano_ros.core.formation.estimate.depth.numerics import dis_flow
 from openpano_ros.core.formation.estimate.radius import gray
 from openpano_ros.core.geometry.erp import band_columns, rounded_column, scaled_px, wrapped_pixel_distance
 from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
-from openpano_ros.evaluation.synthetic import Pose, SyntheticScene
+from openpano_ros.core.navigation.rig_poses import Pose
+from openpano_ros.sim import SyntheticScene
 
 
 def _layer_scene_points(bank: ProjectionBank, camera: int, layer: Layer, rows: np.ndarray,

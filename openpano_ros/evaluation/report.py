@@ -5,8 +5,8 @@ import math
 
 import numpy as np
 
-from openpano_ros.evaluation.metrics import (nan_median)
 from openpano_ros.evaluation.experiments import LABEL, TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult
+from openpano_ros.evaluation.metrics import nan_median
 
 
 def _fmt(value: float, digits: int = 2, scale: float = 1.0) -> str:

@@ -7,10 +7,10 @@ from __future__ import annotations
 import argparse
 
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.evaluation.synthetic import SCENE_KINDS, Photometric, SceneConfig, load_or_render_sequence
 from openpano_ros.ros.bag_writer import BagWriter
 from openpano_ros.ros.conversions import OUTPUT_ENCODINGS, serialize_image
 from openpano_ros.ros.topics import camera_topics
+from openpano_ros.sim import SCENE_KINDS, Photometric, SceneConfig, load_or_render_sequence
 
 STAMP0_NS = 1_700_000_000_000_000_000
 

@@ -17,7 +17,7 @@ from openpano_ros.evaluation.baselines import (
     seam_from_output,
     wrap_shift,
 )
-from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.sim import SceneConfig, load_or_render_sequence
 
 GRID = ErpGrid(640, 320)
 

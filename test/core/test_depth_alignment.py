@@ -29,8 +29,8 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
-from openpano_ros.evaluation import scenes
-from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.sim import scenes
+from openpano_ros import sim as syn
 from openpano_ros.evaluation.metrics import band_rows
 from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
 from openpano_ros.paths import SOURCE_ROOT

@@ -13,8 +13,8 @@ from openpano_ros.core.formation.methods.depth import DepthFormation, depth_rang
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
-from openpano_ros.evaluation import scenes
-from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.sim import scenes
+from openpano_ros import sim as syn
 from openpano_ros.evaluation.metrics import frame_summary, true_overlap_misalignment
 from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
 

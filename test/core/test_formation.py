@@ -14,7 +14,7 @@ from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.evaluation.experiments import evaluate_synthetic
-from openpano_ros.evaluation.synthetic import (
+from openpano_ros.sim import (
     NEAR_DISTANCES,
     OVERLAP_AZIMUTHS_DEG,
     Photometric,

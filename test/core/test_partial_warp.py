@@ -5,7 +5,7 @@ from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.formation.render.partial_warp import PartialWarp, column_span, margin_needed, needed_masks
 from openpano_ros.core.geometry.projection_bank import Overlap
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
+from openpano_ros.sim import SceneConfig, load_or_render_sequence
 
 
 def test_column_span_wraps():

@@ -99,7 +99,7 @@ def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
 
 @pytest.mark.parametrize('radius', [2.0, 12.0])
 def test_layer_of_the_sphere_radius_reproduces_the_true_erp(rig, radius):
-    from openpano_ros.evaluation.synthetic import SceneConfig, SyntheticScene, render_true_erp, render_views
+    from openpano_ros.sim import SceneConfig, SyntheticScene, render_true_erp, render_views
     grid = ErpGrid(320, 160)
     bank = ProjectionBank(rig, grid, radii=(radius, 30.0))
     scene = SyntheticScene(SceneConfig(kind='sphere', sphere_radius=radius))

@@ -16,7 +16,7 @@ from openpano_ros.core.formation.runtime.render_budget import (
 )
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.settings import resolve
-from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
+from openpano_ros.sim import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
 
 
 def test_levels_rise_per_render_over_the_deadline_and_fall_after_calm_renders():

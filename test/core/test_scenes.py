@@ -1,11 +1,11 @@
-"""Close synthetic scenes (evaluation.scenes): their true depth in the overlap bands and their motion."""
+"""Close synthetic scenes (sim.scenes): their true depth in the overlap bands and their motion."""
 import cv2
 import numpy as np
 import pytest
 
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
-from openpano_ros.evaluation import scenes
-from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.sim import scenes
+from openpano_ros import sim as syn
 from openpano_ros.evaluation.metrics import band_rows
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)

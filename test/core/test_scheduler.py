@@ -198,7 +198,7 @@ def test_drop_accounting_with_a_slow_consumer():
 
 def test_process_runner_accepts_the_same_state_as_the_thread(rig, bank):
     from openpano_ros.core.formation.methods import make_formation
-    from openpano_ros.evaluation.synthetic import SceneConfig, load_or_render_sequence
+    from openpano_ros.sim import SceneConfig, load_or_render_sequence
     groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
     radii, erps = {}, {}
     for runner in ('thread', 'process'):

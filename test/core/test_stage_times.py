@@ -7,7 +7,7 @@ import pytest
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.formation.runtime.stage_times import StageTimes, format_breakdown, is_detail, stage_sum
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.evaluation.synthetic import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
+from openpano_ros.sim import FIELD_PHOTOMETRIC, SceneConfig, load_or_render_sequence
 
 
 def test_stage_times_records_carry_pending_stages_and_summarize():

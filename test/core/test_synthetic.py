@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros import sim as syn
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.rig import body_rotation, load_camchain
-from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.core.navigation.rig_poses import Pose
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(320, 160)
@@ -99,7 +100,7 @@ def test_traced_depth_of_camera_rays_lies_on_the_sphere(rig):
     radius = 3.0
     scene = syn.SyntheticScene(syn.SceneConfig(kind='sphere', sphere_radius=radius))
     pose = syn.trajectory(30, seed=1)[-1]
-    pose = syn.Pose(pose.R_world_body, np.array([0.4, -0.2, 0.7]))
+    pose = Pose(pose.R_world_body, np.array([0.4, -0.2, 0.7]))
     rng = np.random.default_rng(0)
     origins, directions = [], []
     for cam in rig.cameras:
@@ -176,7 +177,7 @@ def test_sphere_views_reproject_onto_the_true_erp(rig, moved):
     conventions (a quarter-pixel offset of the sub-samples drops it to ~42 dB).
     """
     scene = syn.SyntheticScene(syn.SceneConfig(kind='sphere', sphere_radius=3.0))
-    pose = syn.Pose(body_rotation(10, 20, 70), np.array([0.5, 0.3, -0.8])) if moved else None
+    pose = Pose(body_rotation(10, 20, 70), np.array([0.5, 0.3, -0.8])) if moved else None
     views = syn.render_views(rig, scene, pose)
     erp, depth = syn.render_true_erp(scene, pose, GRID)
     if not moved:
@@ -200,7 +201,7 @@ def test_true_erp_follows_the_pose_yaw():
     k = 20
     yaw = 2 * np.pi * k / GRID.width
     c, s = np.cos(yaw), np.sin(yaw)
-    pose = syn.Pose(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.zeros(3))
+    pose = Pose(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.zeros(3))
     erp, depth = syn.render_true_erp(scene, None, GRID)
     turned, turned_depth = syn.render_true_erp(scene, pose, GRID)
     assert np.abs(turned.astype(int) - np.roll(erp, -k, axis=1)).max() <= 1

@@ -90,7 +90,7 @@ def black(image: np.ndarray) -> np.ndarray:
 
 def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
     """Scaled camchain and a synthetic cache shared by the node tests of one session."""
-    from openpano_ros.evaluation import synthetic
+    from openpano_ros import sim as synthetic
     from openpano_ros.core.geometry.rig import load_camchain
     base = tmp_path_factory.getbasetemp() / 'openpano_small'
     base.mkdir(exist_ok=True)

@@ -46,7 +46,7 @@ class SyntheticSource(Source):
     def __init__(self, rig: Rig, scene: str = 'near', n_groups: int = 8, loop: bool = True,
                  cache_dir: str | None = None, photometric: str = 'field', seed: int = 0,
                  progress: Callable[[str], None] | None = None) -> None:
-        from openpano_ros.evaluation import synthetic
+        from openpano_ros import sim as synthetic
         if n_groups < 1:
             raise ValueError(f'synthetic_groups must be >= 1, got {n_groups}')
         photo = synthetic.PHOTOMETRY.get(photometric)

@@ -1,5 +1,5 @@
 """Synthetic scenes with close geometry across whole overlap bands, on the ray caster of
-`evaluation.synthetic` (same frames, primitives, texture prefiltering, rendering and cache).
+`sim` (same frames, primitives, texture prefiltering, rendering and cache).
 
 Overlap azimuths are 0, +90, 180, -90 degrees (cam0-1, cam1-2, cam2-3, cam3-0); the body frame
 is x right, y down, z forward.
@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from openpano_ros.evaluation import scene_primitives as prim
-from openpano_ros.evaluation import synthetic as syn
+from openpano_ros.sim import primitives as prim
+from openpano_ros.sim.config import CLOSE_SCENE_KINDS, OVERLAP_AZIMUTHS_DEG, SceneConfig
+from openpano_ros.sim.field_scenes import far_background, occludes
 
 VERSION = 1  # part of the sequence cache key of these kinds: raise it when a scene changes
 # trajectory keywords per close scene kind (synthetic.trajectory)
@@ -115,7 +116,7 @@ def _indoor(rng: np.random.Generator) -> list[prim.Primitive]:
             _furniture(rng, -95.0, 1.6, 0.7, floor - 2.2, floor, 0.3)]  # shelf in the left overlap
 
 
-def _low_flight(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Primitive]:
+def _low_flight(rng: np.random.Generator, cfg: SceneConfig) -> list[prim.Primitive]:
     h = cfg.ground_depth
     near = [prim.Box([3.5, h - 4.0, -15.0], [4.1, h, 25.0], prim.Windows(rng)),  # long wall to the right
             _furniture(rng, 5.0, 6.0, 3.0, h - 2.6, h, 2.5),  # shed ahead
@@ -123,15 +124,15 @@ def _low_flight(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Pri
             _furniture(rng, -88.0, 5.0, 4.5, h - 1.9, h, 1.8)]  # van to the left
     for x, z in ((-3.0, 9.0), (2.5, -6.5), (-2.6, -4.0)):
         near.append(prim.Pole(rng, x, z, rng.uniform(0.08, 0.15), h - rng.uniform(4, 6), h))
-    far = syn.far_background(rng, cfg, pole_lateral=12.0)
+    far = far_background(rng, cfg, pole_lateral=12.0)
     return [prim.Ground(rng, h)] + far + near
 
 
-def _poles(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Primitive]:
+def _poles(rng: np.random.Generator, cfg: SceneConfig) -> list[prim.Primitive]:
     h = cfg.ground_depth
     boxes: list[prim.Primitive] = []  # one per overlap, in the order of OVERLAP_AZIMUTHS_DEG
     poles: list[prim.Primitive] = []
-    for k, az in enumerate(syn.OVERLAP_AZIMUTHS_DEG):
+    for k, az in enumerate(OVERLAP_AZIMUTHS_DEG):
         box_distance = (1.2, 2.0, 3.0, 1.6)[k]
         offset = (-9.0, 8.0, -7.0, 9.0)[k]
         boxes.append(_furniture(rng, az + offset, box_distance, 0.45 * box_distance, -0.6, h, 0.3, attached=True))
@@ -141,11 +142,11 @@ def _poles(rng: np.random.Generator, cfg: syn.SceneConfig) -> list[prim.Primitiv
                              -rng.uniform(3, 6), h)
             pole.attached = True
             poles.append(pole)
-    far = [p for p in syn.far_background(rng, cfg, pole_lateral=12.0) if not syn.occludes(p, boxes)]
+    far = [p for p in far_background(rng, cfg, pole_lateral=12.0) if not occludes(p, boxes)]
     return [prim.Ground(rng, h)] + far + boxes + poles
 
 
-def build(cfg: syn.SceneConfig, rng: np.random.Generator) -> list[prim.Primitive]:
+def build(cfg: SceneConfig, rng: np.random.Generator) -> list[prim.Primitive]:
     """Primitives of a close scene kind (`synthetic.CLOSE_SCENE_KINDS`)."""
     if cfg.kind in ('indoor', 'moving'):
         return _indoor(rng)
@@ -153,11 +154,11 @@ def build(cfg: syn.SceneConfig, rng: np.random.Generator) -> list[prim.Primitive
         return _low_flight(rng, cfg)
     if cfg.kind == 'poles':
         return _poles(rng, cfg)
-    raise ValueError(f'not a close scene kind: {cfg.kind!r} (known: {", ".join(syn.CLOSE_SCENE_KINDS)})')
+    raise ValueError(f'not a close scene kind: {cfg.kind!r} (known: {", ".join(CLOSE_SCENE_KINDS)})')
 
 
-def scene_config(kind: str, seed: int = 0) -> syn.SceneConfig:
+def scene_config(kind: str, seed: int = 0) -> SceneConfig:
     """The SceneConfig of a scene kind with this module's settings (flight height of `low_flight`)."""
     if kind == 'low_flight':
-        return syn.SceneConfig(kind=kind, seed=seed, ground_depth=FLIGHT_HEIGHT_M)
-    return syn.SceneConfig(kind=kind, seed=seed)
+        return SceneConfig(kind=kind, seed=seed, ground_depth=FLIGHT_HEIGHT_M)
+    return SceneConfig(kind=kind, seed=seed)
