@@ -1,13 +1,17 @@
 """Build script: ament_python layout so that `ros2 run openpano_ros <exe>` works after colcon build."""
+import re
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'openpano_ros'
+# the one source of the version is package.xml (what rosdep, colcon and bloom read)
+VERSION = re.search(r'<version>([^<]+)</version>', (Path(__file__).parent / 'package.xml').read_text()).group(1)
 
 setup(
     name=PACKAGE,
-    version='0.1.0',
+    version=VERSION,
     packages=find_packages(exclude=['test', 'test.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),

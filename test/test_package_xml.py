@@ -110,3 +110,11 @@ def test_package_xml_is_an_ament_python_format_3_package():
     assert root.tag == 'package' and root.get('format') == '3'
     assert root.findtext('name') == 'openpano_ros'
     assert root.findtext('export/build_type') == 'ament_python'
+
+
+def test_the_version_has_one_source():
+    """package.xml's version is what setup.py installs and what the package reports."""
+    import openpano_ros
+    declared = ET.parse(REPO / 'package.xml').getroot().findtext('version')
+    assert openpano_ros.__version__ == declared
+    assert "version=VERSION" in (REPO / 'setup.py').read_text() and "version='" not in (REPO / 'setup.py').read_text()

@@ -31,6 +31,7 @@ from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
+from openpano_ros.core.pipeline.statistics import median_p95
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.ros import conversions
 from openpano_ros.ros.topics import camera_topics
@@ -149,7 +150,8 @@ def load_input(args: argparse.Namespace, rig: Rig) -> BenchInput:
 
 
 def percentiles_ms(values: Sequence[float]) -> tuple[float, float]:
-    return float(np.median(values) * 1e3), float(np.percentile(values, 95) * 1e3)
+    """Median and P95 (ms) of durations in seconds."""
+    return median_p95(values, 1e3)
 
 
 def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int, node: NodeStages | None = None) -> list[float]:

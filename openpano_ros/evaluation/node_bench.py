@@ -38,6 +38,7 @@ import numpy as np
 
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
 from openpano_ros.core.pipeline.settings import SETTINGS
+from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
 from openpano_ros.paths import default_calib
 from openpano_ros.ros.conversions import parse_image, stamp_ns
@@ -313,8 +314,8 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         'input_rate_hz': len(groups) / (t1 - t0),
         'output_rate_hz': len(in_window) / (t1 - t0),
         'drop_percent': 100.0 * (1 - len(matched) / len(groups)) if groups else float('nan'),
-        'latency_median_ms': float(np.median(latency_ms)) if latency_ms.size else float('nan'),
-        'latency_p95_ms': float(np.percentile(latency_ms, 95)) if latency_ms.size else float('nan'),
+        'latency_median_ms': percentile(latency_ms, 50),
+        'latency_p95_ms': percentile(latency_ms, 95),
         'stitcher_diagnostics': after,
         # the stitcher's own counts over the window (its diagnostics come once a second)
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS

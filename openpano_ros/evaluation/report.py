@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
+from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.evaluation.experiments import LABEL, TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult
 from openpano_ros.evaluation.metrics import nan_median
 
@@ -116,7 +116,7 @@ def baseline_table(results: dict[str, BaselineResult], ours: str = 'ours') -> st
             rows.append([r.label, '--', '--', '--', '--', '--', '--', '--'])
             notes.append(f'{r.label}: {r.note}')
             continue
-        p95 = float(np.percentile(r.latencies, 95) * 1e3) if r.latencies else math.nan
+        p95 = percentile(r.latencies, 95) * 1e3
         ratio = r.latency_ms / base if math.isfinite(base) and base > 0 else math.nan
         rows.append([r.label, str(r.missed), _fmt(r.continuity, 2, 100), _fmt(nan_median(r.seam_rgb)),
                      _fmt(nan_median(r.ciede), 3), _fmt(r.latency_ms, 1), _fmt(p95, 1),

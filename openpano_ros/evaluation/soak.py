@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
+from openpano_ros.core.pipeline.statistics import median_p95
 
 PROC = Path('/proc')
 # the done-when for a 30-minute soak
@@ -172,8 +173,7 @@ def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[fl
         dropped = len(stamps) - int(latency.size)
         slices.append(SliceSummary(float(start - t0), float(end - t0), len(stamps), dropped,
                                    100.0 * dropped / len(stamps) if stamps else float('nan'),
-                                   float(np.median(latency)) if latency.size else float('nan'),
-                                   float(np.percentile(latency, 95)) if latency.size else float('nan')))
+                                   *median_p95(latency)))
     return slices
 
 
