@@ -50,6 +50,7 @@ stitcher:
     seam_reuse_difference: 0.02               # degraded renders keep a seam path while the colour difference along it (mean |RGB difference| / 255) is at most this much above its value when the path was found
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only
+    memory_limit_mb: 0                        # refuse to start when the memory model needs more (MiB); 0 = 80 % of the memory available
     diagnostics_period_s: 1.0                 # period of /diagnostics (s)
     hardware_id: ""                           # hardware_id of the diagnostics; empty = the camchain file name
     warn_rate_fraction: 0.95                  # diagnostics WARN when the output rate falls below this fraction of the input

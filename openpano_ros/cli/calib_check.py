@@ -1,6 +1,9 @@
 """`openpano calib-check CAMCHAIN`: what the stitcher will make of a calibration.
 
-Errors (a file that cannot be used) exit 2 with one line naming the file, camera and key;
+Errors (a file that cannot be used, or a configuration over the memory limit) exit 2 with one line
+naming the file, camera and key; the checks are the loader's and the nodes' (core.geometry.rig,
+ros.topics), and the memory estimate is the stitcher's (core.pipeline.memory_model) for
+`--width`, `--method` and `--memory-limit-mb`;
 warnings (unseen ERP share, missing or narrow overlaps, T_cam_imu vs chain) are printed and
 exit 1 with `--strict`.
 """
@@ -11,10 +14,14 @@ import argparse
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import Rig, load_camchain
+from openpano_ros.core.pipeline.memory_model import check_memory
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, resolve
+from openpano_ros.ros.topics import camera_topics
 
 # BGR colours for 0, 1, 2, 3 and 4+ cameras
 COVERAGE_COLOURS = np.array([[0, 0, 0], [40, 40, 220], [40, 200, 230], [60, 190, 60], [200, 120, 40]], np.uint8)
@@ -26,6 +33,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--out', default='coverage.png', help='coverage PNG to write (default: %(default)s)')
     parser.add_argument('--width', type=int, default=1280, help='ERP width (height is width/2)')
     parser.add_argument('--body-frame', default='auto', choices=['auto', 'imu', 'cam0'])
+    parser.add_argument('--method', default=DEFAULT_METHOD, choices=list(METHODS),
+                        help='formation method of the memory estimate (default: %(default)s)')
+    parser.add_argument('--memory-limit-mb', type=int, default=0,
+                        help="the stitcher's memory_limit_mb (MiB; 0 = 80 %% of the memory available)")
     parser.add_argument('--strict', action='store_true', help='exit 1 when the calibration has warnings')
     parser.set_defaults(func=run)
 
@@ -70,7 +81,14 @@ def coverage_image(bank: ProjectionBank, rig: Rig) -> np.ndarray:
 
 def run(args: argparse.Namespace) -> int:
     rig = load_camchain(args.camchain, body_frame=args.body_frame, log_warnings=False)  # printed below
+    topics = camera_topics(rig)  # the nodes' rule: a clash with a default topic is an error too
+    settings = resolve({'calib': args.camchain, 'body_frame': args.body_frame, 'method': args.method,
+                        'erp_width': args.width, 'erp_height': args.width // 2,
+                        'memory_limit_mb': args.memory_limit_mb}, 'calib-check')
+    memory = check_memory(settings, rig)  # over the limit: refused here as the stitcher refuses it
     print('\n'.join(describe(rig)))
+    print(f"image topics: {', '.join(topics)}")
+    print(f'memory: {memory}')
     bank = ProjectionBank(rig, ErpGrid(args.width, args.width // 2), radii=(30.0,))
     shares = coverage_shares(bank.coverage())
     print('ERP pixels seen by 0 / 1 / 2 / 3+ cameras (30 m layer): '

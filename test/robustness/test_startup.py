@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from openpano_ros.cli.main import main
+
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 SMALL = ['-p', 'erp_width:=160', '-p', 'erp_height:=80', '-p', 'method:=fixed_feather']
 
@@ -68,3 +70,38 @@ def test_unparsable_ros_arguments_are_one_line():
 ])
 def test_other_nodes_bad_parameter_is_one_line(node, node_class, parameter):
     assert_one_line(start_node(node, '-p', parameter), node_class, parameter.split(':=')[0], "'fast'")
+
+
+def replay(capsys, *args: str) -> tuple[int, str]:
+    capsys.readouterr()
+    rc = main(['replay', *args])
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.parametrize('text, expected', [
+    ('stitcher:\n  method: ours\n', 'stitcher: no ros__parameters (a ROS 2 params file is stitcher: '
+     'ros__parameters: {name: value}; the node would not read this file)'),
+    ('method: ours\n', 'no stitcher parameters (expected a node key stitcher, /stitcher, /** with '
+     'ros__parameters under it)'),
+    ('camera_group:\n  ros__parameters:\n    rate_hz: 5.0\n', 'no stitcher parameters'),
+])
+def test_replay_config_without_ros_parameters_names_the_file(tmp_path, capsys, text, expected):
+    """Issue 33 defect 7: such a file was taken (or ignored) silently; the node would not read it."""
+    config = tmp_path / 'params.yaml'
+    config.write_text(text)
+    rc, err = replay(capsys, str(tmp_path / 'bag'), '--out', str(tmp_path / 'out'), '--config', str(config))
+    assert rc == 2 and err.count('\n') == 1
+    assert err.startswith(f'openpano replay: error: {config}: {expected}')
+
+
+def test_replay_out_under_an_existing_file_names_the_option(tmp_path, capsys):
+    """Issue 33 defect 14: '[Errno 17] File exists' without naming --out."""
+    (tmp_path / 'x.yaml').write_text('a: 1\n')
+    bag = tmp_path / 'bag'
+    bag.mkdir()
+    for option in ('--out', '--export', '--png-dir'):
+        target = tmp_path / 'x.yaml' / 'sub' / 'out'
+        args = ['--out', str(tmp_path / 'o')] if option != '--out' else []
+        rc, err = replay(capsys, str(bag), *args, option, str(target))
+        assert rc == 2 and err == (f'openpano replay: error: {option} {target}: {tmp_path / "x.yaml"} is a file, '
+                                   'not a folder\n')

@@ -36,7 +36,7 @@ import argparse
 from pathlib import Path
 
 from openpano_ros.cli.replay.batch import replay_folder
-from openpano_ros.cli.replay.options import resolve_settings
+from openpano_ros.cli.replay.options import check_output_paths, resolve_settings
 from openpano_ros.cli.replay.single import replay_bag
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.ros import bag_io
@@ -97,6 +97,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     resolve_settings(args)  # a bad params file or option fails before any bag is opened
+    check_output_paths(args)
     path = Path(args.input)
     if not path.exists():
         raise FileNotFoundError(f'bag not found: {path}')

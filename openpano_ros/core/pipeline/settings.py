@@ -157,6 +157,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('late_after_s', 0.1, 'an output later than this after its group was complete counts as late (s)',
       low=0.0, high=3600.0),
     S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),
+    S('memory_limit_mb', 0, 'refuse to start when the memory model (core.pipeline.memory_model) needs more '
+      'than this (MiB); 0 = 80 % of the memory available at start-up', low=0, high=10**9),
     S('diagnostics_period_s', 1.0, 'period of /diagnostics (s)', low=0.01, high=3600.0),
     S('hardware_id', '', 'hardware_id of the diagnostics; empty = the camchain file name'),
     S('warn_rate_fraction', 0.95, 'diagnostics WARN when the output rate falls below this fraction of the input',
@@ -196,8 +198,14 @@ def read_params_file(path: str | Path) -> dict:
     data, _ = load_yaml_file(path, what='parameters')  # bounded: aliases, nesting, size, duplicate keys
     if not isinstance(data, dict):
         raise ValueError(f'{path}: expected a mapping of node names')
-    node = next((data[k] for k in NODE_KEYS if isinstance(data.get(k), dict)), data)
-    params = node.get('ros__parameters', node)
+    key = next((k for k in NODE_KEYS if k in data), None)
+    if key is None:
+        raise ValueError(f"{path}: no stitcher parameters (expected a node key {', '.join(NODE_KEYS)} with "
+                         'ros__parameters under it)')
+    if not isinstance(data[key], dict) or 'ros__parameters' not in data[key]:
+        raise ValueError(f'{path}: {key}: no ros__parameters (a ROS 2 params file is {key}: ros__parameters: '
+                         '{name: value}; the node would not read this file)')
+    params = data[key]['ros__parameters']
     if not isinstance(params, dict):
         raise ValueError(f'{path}: ros__parameters must be a mapping')
     resolve(params, str(path))

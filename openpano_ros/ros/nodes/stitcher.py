@@ -53,7 +53,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
-from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.pipeline.assembly import assemble, load_rig
+from openpano_ros.core.pipeline.memory_model import check_memory
 from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
@@ -107,8 +108,10 @@ class Stitcher(Node):
         super().__init__('stitcher', **kwargs)
         p = self.p = declare_parameters(self, STITCHER_SETTINGS)
         start = time.monotonic()
+        _, rig = load_rig(p)
+        self.get_logger().info(check_memory(p, rig))  # refused (ValueError) before anything is allocated
         # a live node renders the groups that arrive during the first estimate (default state)
-        self.pipeline = assemble(p, inline_first_estimate=False, on_job_restart=self.get_logger().warning)
+        self.pipeline = assemble(p, rig=rig, inline_first_estimate=False, on_job_restart=self.get_logger().warning)
         self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
         self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
         self.sectors = self.pipeline.sectors
