@@ -12,6 +12,8 @@ nav_bridge:
     fit_interval_s: 10.0                 # refit period (s)
     max_gap_s: 0.2                       # paper: associations across gaps > 0.2 s are rejected
     gnss_max_gap_s: 1.0                  # GNSS records are slower (5-10 Hz)
+    max_speed_m_s: 30.0                  # positions implying more are rejected (a multicopter)
+    max_accel_m_s2: 20.0                 # a jump is the new track once held as long as reaching it takes
     wait_s: 1.0                          # longest wait for records after a group stamp (s)
     buffer_s: 60.0                       # live record history (s)
     poll_rate_hz: 50.0                   # live polling / association rate

@@ -10,7 +10,8 @@ associated are left empty.
 Time (default --time-source auto): boot stamps mapped to the image clock by SYSTEM_TIME when it is
 present and agrees with the tlog host stamps, else by a robust affine fit through the lower
 envelope of the host-minus-boot differences (drift, offset, residual and record count printed).
---clock fit (gyro, with --imu-topic) or --clock fixed override it. Every reader counter is
+--clock fit (gyro, with --imu-topic) or --clock fixed override it. Positions are checked against
+--max-speed and --max-accel (core.navigation.mavlink_records.Plausibility). Every reader counter is
 printed; the exit status is 1 (with the reason) when no group could be associated.
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ import sys
 from collections import Counter
 
 from openpano_ros.core.navigation.clock_map import CLOCK_MODES, SessionClocks
-from openpano_ros.core.navigation.mavlink_records import NavRecords, TIME_SOURCES
+from openpano_ros.core.navigation.mavlink_records import NavRecords, Plausibility, TIME_SOURCES
 from openpano_ros.core.navigation.mavlink_logs import read_log
 from openpano_ros.core.navigation.pose_association import OK, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import all_outside_message, clock_from_options
@@ -55,7 +56,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         'stamps, default), boot (message boot time) or host (tlog host stamps)')
     p.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
     p.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
+    add_plausibility_options(p)
     p.set_defaults(func=run)
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f'must be a finite number > 0, got {text!r}')
+    return value
+
+
+def add_plausibility_options(parser) -> None:
+    """--max-speed and --max-accel (nav_bridge: max_speed_m_s, max_accel_m_s2), for associate and replay."""
+    defaults = Plausibility()
+    parser.add_argument('--max-speed', type=_positive, default=defaults.max_speed_m_s, metavar='M_S',
+                        help='positions implying more speed are rejected (m/s, default %(default)g: a multicopter)')
+    parser.add_argument('--max-accel', type=_positive, default=defaults.max_accel_m_s2, metavar='M_S2',
+                        help='a position jump becomes the new track only once held as long as reaching it at '
+                        'this acceleration takes (m/s^2, default %(default)g)')
+
+
+def plausibility_of(args: argparse.Namespace) -> Plausibility:
+    return Plausibility(args.max_speed, args.max_accel)
 
 
 def _image_imu(bag: str, clock: str, imu_topic: str | None):
@@ -68,11 +91,11 @@ def _image_imu(bag: str, clock: str, imu_topic: str | None):
 
 
 def load_navigation(log: str, bag: str, *, time_source: str = 'auto', clock: str = 'direct',
-                    clock_a: float = 1.0, clock_b: float = 0.0,
-                    imu_topic: str | None = None) -> tuple[NavRecords, SessionClocks]:
+                    clock_a: float = 1.0, clock_b: float = 0.0, imu_topic: str | None = None,
+                    plausibility: Plausibility = Plausibility()) -> tuple[NavRecords, SessionClocks]:
     """Read ``log`` and choose its clock maps; ``bag`` holds the ``imu_topic`` of ``clock='fit'``."""
     imu = _image_imu(bag, clock, imu_topic)
-    records = read_log(log, time_source)
+    records = read_log(log, time_source, plausibility)
     return records, clock_from_options(records, time_source=time_source, clock=clock,
                                        clock_a=clock_a, clock_b=clock_b, imu=imu, log=log)
 
@@ -115,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     groups = read_group_stamps(args.bag, topics)
     records, clocks = load_navigation(args.mavlink, args.bag, time_source=args.time_source,
                                       clock=args.clock, clock_a=args.clock_a, clock_b=args.clock_b,
-                                      imu_topic=args.imu_topic)
+                                      imu_topic=args.imu_topic, plausibility=plausibility_of(args))
     nav = associate_groups(groups.stamps_ns, records, clocks, args.max_gap, args.gnss_max_gap)
     write_nav_csv(args.out, nav)
     print(f'{len(nav)} groups from {len(groups.topics)} camera topics '

@@ -98,8 +98,9 @@ def test_host_envelope_fit_drops_the_link_latency():
     assert 0.9e-3 < cm.apply(40.0) - (a * 40.0 + b) < 1.3e-3  # the least latency (1 ms) stays
     assert cm.anchors == 57 and cm.records == len(boot) and cm.residual_s < 0.3e-3
     assert 'records=12000' in cm.describe()
-    with pytest.raises(ValueError, match='only 2 host-stamp anchors'):
-        fit_host_clock(boot[boot < 12.0], boot[boot < 12.0] + b)
+    short = fit_host_clock(boot[boot < 12.0], boot[boot < 12.0] + b + latency[boot < 12.0])  # 2 windows
+    assert short.mode == 'host_offset' and short.a == 1.0 and short.anchors == 2
+    assert 1e-3 <= short.b - b < 1.2e-3  # the least latency, the drift held at zero
     with pytest.raises(ValueError, match='implausible host-stamp drift'):
         fit_host_clock(boot, 1.002 * boot + b)
 

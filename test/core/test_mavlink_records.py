@@ -182,10 +182,13 @@ def test_live_udp_link_skips_garbage():
 def test_position_jumps_speed_checked_and_a_lasting_jump_becomes_the_track():
     mav = mavlink.MAVLink(None)
     c = NavCollector()
-    north = [0.0, 0.02, 0.04, 500.0, 0.08, 0.1, 2000.0, 2000.02, 2000.04, 2000.06]  # 20 ms apart
+    # 20 ms apart: a spike, a 2 km jump held 60 ms (a multicopter needs 67 s), back, then a 3 m
+    # jump held 0.8 s (it needs 0.55 s from rest at 20 m/s^2): the new track with its held records
+    north = [0.0, 0.02, 0.04, 500.0, 0.08, 0.1, 2000.0, 2000.02, 2000.04, 2000.06, 0.2,
+             *(3.22 + 0.02 * k for k in range(40))]
     for k, x in enumerate(north):
         c.add(mav.local_position_ned_encode(1000 + 20 * k, x, 0, 0, 0, 0, 0), 0.0)
     rec = c.records()
-    assert rec.stats.rejected['speed'] == 1  # the spike; the lasting jump is kept
-    np.testing.assert_allclose(rec.position.values[:, 1], [x for x in north if x != 500.0],
+    assert rec.stats.rejected['speed'] == 5  # the spike and the short jump
+    np.testing.assert_allclose(rec.position.values[:, 1], [x for x in north if x < 400],
                                atol=1e-3)

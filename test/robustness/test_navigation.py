@@ -210,3 +210,82 @@ def test_reboot_detection_is_per_sender():
     rec = c.records()
     assert rec.sessions == 2 and c.stats.reboots == 1
     assert rec.attitude.session.tolist().count(1) == 1
+
+
+def _shifted_local_positions(messages, shifted, offset_north_m):
+    """LOCAL_POSITION_NED moved `offset_north_m` north where `shifted(t)`; returns (messages, count)."""
+    out, count = [], 0
+    for t, msg in messages:
+        if msg.get_type() == 'LOCAL_POSITION_NED' and shifted(t):
+            msg = MAV.local_position_ned_encode(msg.time_boot_ms, msg.x + offset_north_m, msg.y, msg.z, 0, 0, 0)
+            count += 1
+        out.append((t, msg))
+    return out, count
+
+
+def test_short_position_spikes_are_rejected_not_taken_as_the_new_track(tmp_path):
+    """Issue 33 defect 15: 1 km jumps for 100 ms every 0.7 s were associated `ok` (each spike's 5
+    consistent records made it "the new track"); a multicopter needs 34 s to get 1 km away."""
+    flight = _plain_flight(outages=[], truncate=0)
+    messages, n_spiked = _shifted_local_positions(flight.messages(), lambda t: (t - flight.t0) % 0.7 > 0.6, 1000.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'), messages)
+    rec = read_tlog(str(tmp_path / 'f.tlog'))
+    assert rec.stats.as_dict()['rejected_speed'] == n_spiked > 250
+    stamps = flight.group_stamps_ns(rate=10.0)
+    nav = associate_groups(stamps, rec, clock_from_options(rec))
+    assert [g.status for g in nav] == ['ok'] * len(stamps)
+    _check_ok(flight, flight.nav_time(np.array(stamps) * 1e-9), [g.position for g in nav],
+              [g.orientation for g in nav])
+
+
+def test_a_lasting_jump_becomes_the_new_track_after_its_reach_time(tmp_path, capsys):
+    """An EKF reset that moves the track 20 m for good: held 1.4 s (20 m from rest at 20 m/s^2),
+    then taken with its held records; with --max-accel 0.5 it would take 9 s and stays rejected
+    for the rest of the log."""
+    flight = _plain_flight(outages=[], truncate=0)
+    jump_at = flight.t0 + 20.0
+    messages, n_shifted = _shifted_local_positions(flight.messages(), lambda t: t >= jump_at, 20.0)
+    flight.write_tlog(str(tmp_path / 'f.tlog'), messages)
+    rec = read_tlog(str(tmp_path / 'f.tlog'))
+    assert rec.stats.as_dict()['rejected_speed'] == 0 and n_shifted > 900
+    stamps = flight.group_stamps_ns(rate=10.0)
+    nav = associate_groups(stamps, rec, clock_from_options(rec))
+    t_nav = flight.nav_time(np.array(stamps) * 1e-9)
+    expected = syn.position_enu(t_nav) + np.where(t_nav[:, None] >= jump_at + 0.02, [0.0, 20.0, 0.0], 0.0)
+    settled = np.abs(t_nav - jump_at) > 0.05  # the group between the last old and first new record
+    assert {g.status for g in nav} == {'ok'}
+    assert np.abs(np.array([g.position for g in nav]) - expected)[settled].max() < 0.01
+    # the options reach the reader: associate --max-accel 0.5 holds the jump for 9 s, then takes it
+    nav_bag.write_group_bag(str(tmp_path / 'bag'), stamps, CAMS)
+    assert main(['associate', '--bag', str(tmp_path / 'bag'), '--mavlink', str(tmp_path / 'f.tlog'),
+                 '--out', str(tmp_path / 'nav.csv'), '--max-accel', '0.5']) == 0
+    assert 'rejected_speed 0' in capsys.readouterr().out  # held, then taken: not rejected in the end
+    assert main(['associate', '--bag', str(tmp_path / 'bag'), '--mavlink', str(tmp_path / 'f.tlog'),
+                 '--out', str(tmp_path / 'nav.csv'), '--max-accel', '0.05']) == 0
+    out = capsys.readouterr().out
+    rejected = int(re.search(r'rejected_speed (\d+)', out).group(1))
+    assert rejected == n_shifted  # 20 m from rest at 0.05 m/s^2 takes 28 s: past the end of the log
+    status = [r['status'] for r in _rows(tmp_path / 'nav.csv')]
+    assert status.count('ok') < len(stamps) // 2 + 5
+
+
+@pytest.mark.parametrize('duration', [1.0, 1.5])
+def test_a_short_tlog_gets_an_offset_only_clock_map(tmp_path, duration):
+    """Issue 33 defect 16: 1 s of 50 Hz records (host stamps 1-6 ms late) failed with 'only 1
+    host-stamp anchors (need 3)'; an offset is enough for a short log, the drift held at zero."""
+    flight = _plain_flight(duration=duration, outages=[], truncate=0)
+    flight.write_tlog(str(tmp_path / 'short.tlog'))
+    rec = read_tlog(str(tmp_path / 'short.tlog'))
+    clocks = clock_from_options(rec)
+    [cmap] = clocks.maps
+    assert cmap.mode == 'host_offset' and cmap.a == 1.0 and cmap.anchors in (1, 2)
+    # the least latency (>= 1 ms) and 35 ppm of drift over 20 s of boot time (0.7 ms) stay in b
+    lag = cmap.b - (flight.image_time(flight.t0) - flight.t0)
+    assert 0.001 <= lag < 0.003
+    assert clocks.notes == (f'host stamps: offset only, drift held at zero ({cmap.anchors} of the 3 one-second '
+                            'windows a drift fit needs)',)
+    stamps = flight.group_stamps_ns(rate=20.0, margin=0.1)
+    nav = associate_groups(stamps, rec, clocks)
+    assert [g.status for g in nav] == ['ok'] * len(stamps) and len(stamps) >= 16
+    t_nav = flight.nav_time(np.array(stamps) * 1e-9)
+    _check_ok(flight, t_nav, [g.position for g in nav], [g.orientation for g in nav])

@@ -92,6 +92,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help='navigation stamps (auto: boot time mapped by SYSTEM_TIME or the log\'s host stamps)')
     nav.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
     nav.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
+    from openpano_ros.cli.associate import add_plausibility_options
+    add_plausibility_options(nav)
     p.set_defaults(func=run, quiet=False)
 
 

@@ -9,7 +9,7 @@ import threading
 import time
 from pathlib import Path
 
-from openpano_ros.cli.associate import load_navigation, write_nav_csv
+from openpano_ros.cli.associate import load_navigation, plausibility_of, write_nav_csv
 from openpano_ros.cli.export import DatasetExporter, dump_json
 from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
 from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun, open_reader
@@ -66,7 +66,8 @@ def navigation(args: argparse.Namespace):
     if not args.mavlink:
         return None
     return load_navigation(args.mavlink, args.input, time_source=args.time_source, clock=args.clock,
-                           clock_a=args.clock_a, clock_b=args.clock_b, imu_topic=args.imu_topic)
+                           clock_a=args.clock_a, clock_b=args.clock_b, imu_topic=args.imu_topic,
+                           plausibility=plausibility_of(args))
 
 
 def group_poses(nav_source, settings: dict, args: argparse.Namespace, bag: Path) -> tuple:

@@ -22,7 +22,8 @@ Two fits map a log's boot stamps to the host clock (mode ``auto``, see ``time_so
   * :func:`fit_host_clock` (``host_envelope``) fits ``t_host = a t_boot + b`` through the lower
     envelope of the host-minus-boot differences: per window of boot time the record that arrived
     with the least latency is one anchor, so the link latency drops out but for its minimum; the
-    same robust line gives a and b;
+    same robust line gives a and b; a log too short for a line gets its offset only
+    (``host_offset``, drift held at zero);
   * :func:`fit_system_time` (``system_time``) fits ``t_unix = a t_boot + b`` through the
     SYSTEM_TIME pairs of the flight controller.
 """
@@ -211,7 +212,9 @@ def fit_host_clock(t_boot: np.ndarray, t_host: np.ndarray, counts: np.ndarray | 
     """Fit ``t_host = a t_boot + b`` through the lower envelope of ``t_host - t_boot``.
 
     ``t_boot``/``t_host`` are record stamps (s), or already one envelope point per window with
-    ``counts`` the records each stands for. Raises ValueError with the reason.
+    ``counts`` the records each stands for. A log of fewer than ``min_anchors`` windows (a short
+    log) gets an offset only (``host_offset``: a = 1, b = the least host-minus-boot difference;
+    the drift is held at zero). Raises ValueError with the reason.
     """
     t_boot, t_host = np.asarray(t_boot, float), np.asarray(t_host, float)
     counts = np.ones(len(t_boot), np.int64) if counts is None else np.asarray(counts, np.int64)
@@ -221,6 +224,11 @@ def fit_host_clock(t_boot: np.ndarray, t_host: np.ndarray, counts: np.ndarray | 
     order = np.lexsort((diff, window))  # per window the least difference first
     first = order[np.append(True, np.diff(window[order]) != 0)]
     x, y = t_boot[first], t_boot[first] + diff[first]
+    if 0 < len(x) < max(min_anchors, 2):
+        b = float(np.min(diff[first]))
+        residual = float(np.sqrt(np.mean((diff[first] - b) ** 2)))
+        return ClockMap(a=1.0, b=b, mode='host_offset', residual_s=residual, anchors=len(x),
+                        records=int(counts.sum()))
     a, b, keep = _checked_line(x, y, 'host-stamp', min_anchors, max_drift_ppm, min_reject_s)
     residual = float(np.sqrt(np.mean((y[keep] - (a * x[keep] + b)) ** 2)))
     return ClockMap(a=a, b=b, mode='host_envelope', residual_s=residual,

@@ -10,7 +10,7 @@ from typing import Any, Callable, Iterator
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords, ReadStats
+from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords, Plausibility, ReadStats
 
 _MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
 
@@ -71,23 +71,23 @@ def iter_tlog(data: bytes, stats: ReadStats) -> Iterator[tuple[float, Any]]:
     stats.garbage_bytes += max(0, n - i)
 
 
-def read_tlog(path: str, time_source: str = 'auto') -> NavRecords:
+def read_tlog(path: str, time_source: str = 'auto', plausibility: Plausibility = Plausibility()) -> NavRecords:
     """Read a telemetry log; raises FileNotFoundError naming the file when it is missing."""
     with open(path, 'rb') as f:
         data = f.read()
-    collector = NavCollector(time_source)
+    collector = NavCollector(time_source, plausibility)
     for host, msg in iter_tlog(data, collector.stats):
         collector.add(msg, host)
     return collector.records()
 
 
-def read_dataflash(path: str) -> NavRecords:
+def read_dataflash(path: str, plausibility: Plausibility = Plausibility()) -> NavRecords:
     """Read an ArduPilot DataFlash ``.bin`` log (stamps are TimeUS boot time)."""
     from pymavlink import DFReader
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f'DataFlash log not found: {path}')
-    collector = NavCollector('boot')
+    collector = NavCollector('boot', plausibility)
     try:
         log = DFReader.DFReader_binary(path, zero_time_base=False)
         while (m := log.recv_msg()) is not None:
@@ -99,13 +99,13 @@ def read_dataflash(path: str) -> NavRecords:
     return collector.records()
 
 
-def read_log(path: str, time_source: str = 'auto') -> NavRecords:
+def read_log(path: str, time_source: str = 'auto', plausibility: Plausibility = Plausibility()) -> NavRecords:
     """Read a ``.bin`` DataFlash log or (any other name) a tlog."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f'MAVLink log not found: {path}')
     if path.lower().endswith('.bin'):
-        return read_dataflash(path)
-    return read_tlog(path, time_source)
+        return read_dataflash(path, plausibility)
+    return read_tlog(path, time_source, plausibility)
 
 
 def is_live_url(url: str) -> bool:
@@ -119,12 +119,12 @@ class LiveReader:
     """Non-blocking reader of a live MAVLink link feeding a :class:`NavCollector`."""
 
     def __init__(self, url: str, baud: int = 115200, time_source: str = 'auto',
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None, plausibility: Plausibility = Plausibility()) -> None:
         from pymavlink import mavutil
         import time
 
         self.url = url
-        self.collector = NavCollector(time_source)
+        self.collector = NavCollector(time_source, plausibility)
         self._clock = clock or time.time
         try:
             self._link = mavutil.mavlink_connection(url, baud=baud, robust_parsing=True)

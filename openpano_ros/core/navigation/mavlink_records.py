@@ -26,8 +26,11 @@ session, and nothing is interpolated across sessions.
 
 Plausibility: records with a non-finite value, a position beyond 1e5 m, a quaternion whose norm
 is off by more than 1 %, a latitude/longitude out of range, or a position (local, global, GNSS
-with a fix) implying more than 150 m/s from the previous record of its stream are rejected and
-counted by reason (a jump is accepted as the new track after 3 mutually consistent records).
+with a fix) implying more than ``max_speed_m_s`` from the previous record of its stream are
+rejected and counted by reason. A jump (an EKF reset, a new GNSS solution) becomes the new track
+once at least 3 mutually plausible records have held it for as long as the vehicle would need to
+cover the jump from rest at ``max_accel_m_s2`` and ``max_speed_m_s`` (:class:`Plausibility`); a
+spike that returns to the track sooner stays rejected. The defaults are a multicopter's.
 
 Frames (core.navigation.enu_frames): MAVLink uses a local NED world frame and an FRD
 (forward-right-down) body frame; records are converted to ROS REP 103: positions ENU
@@ -57,9 +60,33 @@ ENVELOPE_WINDOW_S = 1.0  # boot-time window of one lower-envelope point
 REBOOT_BACKSTEP_S = 1.0  # a boot stamp this far behind the sender's latest one is a reboot
 MAX_POSITION_M = 1e5
 MAX_QUAT_NORM_ERROR = 0.01
-MAX_SPEED_M_S = 150.0
-_JUMP_CONFIRM = 3  # consistent records after a jump that make it the new track
+_JUMP_CONFIRM = 3  # consistent records after a jump that make it the new track, at least
 REJECT_REASONS = ('nonfinite', 'position', 'quaternion', 'latlon', 'speed')
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """Motion bounds of the vehicle. Multicopter defaults: 30 m/s is above the top speed of camera
+    multicopters (23 m/s for a DJI Matrice 300); 20 m/s^2 is about 2 g, twice the horizontal 1 g of
+    the 45 degree tilt flight controllers hold by default (ArduPilot ANGLE_MAX, PX4 MPC_TILTMAX_AIR).
+    A fixed-wing or a car needs its own values."""
+
+    max_speed_m_s: float = 30.0
+    max_accel_m_s2: float = 20.0
+
+    def __post_init__(self) -> None:
+        for name in ('max_speed_m_s', 'max_accel_m_s2'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
+
+    def reach_time_s(self, distance_m: float) -> float:
+        """Least time to cover `distance_m` from rest, accelerating at most max_accel_m_s2 up to
+        max_speed_m_s."""
+        v, a = self.max_speed_m_s, self.max_accel_m_s2
+        if distance_m <= v * v / (2 * a):
+            return math.sqrt(2 * distance_m / a)
+        return distance_m / v + v / (2 * a)
 
 
 @dataclass
@@ -183,10 +210,11 @@ class _Track:
 class NavCollector:
     """Turns MAVLink (or DataFlash) messages into navigation records; usable incrementally."""
 
-    def __init__(self, time_source: str = 'auto') -> None:
+    def __init__(self, time_source: str = 'auto', plausibility: Plausibility = Plausibility()) -> None:
         if time_source not in TIME_SOURCES:
             raise ValueError(f'time_source must be one of {TIME_SOURCES}, got {time_source!r}')
         self.time_source = time_source
+        self.plausibility = plausibility
         self.stats = ReadStats()
         self.session = 0
         self._rows: dict[str, list] = {k: [] for k in (
@@ -250,8 +278,11 @@ class NavCollector:
             rows.append(row)
 
     def _speed_checked(self, rows: list, name: str, row: tuple, xyz: np.ndarray) -> None:
-        """Append ``row`` unless it implies more than MAX_SPEED_M_S from the stream's last one."""
+        """Append ``row`` unless it implies more than max_speed_m_s from the stream's last one; a
+        record that continues the records held after a jump joins them (even once the old track,
+        grown stale, would reach it), and they become the new track as the module docstring says."""
         track, t = self._tracks.get(name), row[1]
+        max_speed = self.plausibility.max_speed_m_s
         if track is None or track.session != self.session:
             self._tracks[name] = _Track(self.session, t, xyz)
             rows.append(row)
@@ -259,18 +290,19 @@ class NavCollector:
         if t <= track.t:  # out of order: no speed to check against
             rows.append(row)
             return
-        if np.linalg.norm(xyz - track.xyz) <= MAX_SPEED_M_S * (t - track.t):
-            track.held.clear()  # a spike: the held records stay rejected
+        held = track.held
+        follows_held = held and t > held[-1][0] and np.linalg.norm(xyz - held[-1][1]) <= max_speed * (t - held[-1][0])
+        if not follows_held and np.linalg.norm(xyz - track.xyz) <= max_speed * (t - track.t):
+            held.clear()  # a spike: the held records stay rejected
             track.t, track.xyz = t, xyz
             rows.append(row)
             return
         self._reject('speed')
-        held = track.held
-        if held and (t <= held[-1][0]
-                     or np.linalg.norm(xyz - held[-1][1]) > MAX_SPEED_M_S * (t - held[-1][0])):
+        if not follows_held:
             held.clear()
         held.append((t, xyz, row))
-        if len(held) >= _JUMP_CONFIRM:  # the jump holds: the new track
+        jump_m = float(np.linalg.norm(held[0][1] - track.xyz))
+        if len(held) >= _JUMP_CONFIRM and t - held[0][0] >= self.plausibility.reach_time_s(jump_m):
             self.stats.rejected['speed'] -= len(held)
             rows.extend(r for _, _, r in held)
             track.t, track.xyz, track.held = t, xyz, []

@@ -55,6 +55,9 @@ def _auto_clock(records: NavRecords) -> tuple[ClockMap, str]:
                       f'(tolerance {SYSTEM_TIME_TOLERANCE_S:g} s)')
     if system is not None:
         return system, ''
+    if host is not None and host.mode == 'host_offset':
+        errors.append(f'host stamps: offset only, drift held at zero ({host.anchors} of the 3 one-second '
+                      'windows a drift fit needs)')
     if host is not None:
         return host, '; '.join(errors)
     raise ValueError('; '.join(errors) or 'no host stamps and no SYSTEM_TIME')

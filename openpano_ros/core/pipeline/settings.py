@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from openpano_ros.core.formation.depth_field import FLOW_PRESETS
+from openpano_ros.core.formation.estimate.depth.numerics import FLOW_PRESETS
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting

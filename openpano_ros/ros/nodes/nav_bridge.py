@@ -43,7 +43,7 @@ from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
 from openpano_ros.core.navigation.clock_map import SessionClocks
-from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords
+from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords, Plausibility
 from openpano_ros.core.navigation.mavlink_logs import LiveReader, is_live_url, read_log
 from openpano_ros.core.navigation.pose_association import OK, OUTSIDE, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import NODE_OPTIONS, all_outside_message, clock_from_options
@@ -66,6 +66,9 @@ PARAMETERS = {  # name: (default, description)
     'fit_interval_s': (10.0, 'seconds between clock refits'),
     'max_gap_s': (0.2, 'longest accepted gap between bracketing navigation records (s)'),
     'gnss_max_gap_s': (1.0, 'longest accepted gap between bracketing GNSS records (s)'),
+    'max_speed_m_s': (30.0, 'positions implying more speed are rejected (m/s; a multicopter)'),
+    'max_accel_m_s2': (20.0, 'a position jump becomes the new track only once held as long as reaching it at '
+                       'this acceleration takes (m/s^2)'),
     'wait_s': (1.0, 'longest wait for navigation records after a group stamp (s)'),
     'buffer_s': (60.0, 'history of live records kept (s)'),
     'poll_rate_hz': (50.0, 'live link polling and association rate (Hz)'),
@@ -127,15 +130,18 @@ class NavBridge(Node):
         try:
             if is_live_url(url):
                 clock = lambda: self.get_clock().now().nanoseconds * 1e-9  # noqa: E731
-                self._live = LiveReader(url, self.p['baud'], self.p['time_source'], clock)
+                self._live = LiveReader(url, self.p['baud'], self.p['time_source'], clock, self._plausibility())
             else:
-                self.records = read_log(url, self.p['time_source'])
+                self.records = read_log(url, self.p['time_source'], self._plausibility())
                 self.get_logger().info(f'{url}: {self.records.stats.summary()} '
                                        f'(sessions {self.records.sessions})')
             return True
         except (OSError, ValueError) as exc:
             self._error(f'MAVLink source {url!r}: {exc}')
             return False
+
+    def _plausibility(self) -> Plausibility:
+        return Plausibility(self.p['max_speed_m_s'], self.p['max_accel_m_s2'])
 
     def _clock_map(self, records: NavRecords, imu: tuple | None = None) -> SessionClocks:
         return clock_from_options(records, time_source=self.p['time_source'],
