@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from openpano_ros.core.pipeline.assembly import load_rig
 from openpano_ros.core.pipeline.memory_model import check_memory
