@@ -1,10 +1,11 @@
-# stitcher: fisheye streams -> /pano/erp (paper Sec. IV-E: queue of 2 groups, radius job every 5 groups,
+# stitcher: fisheye streams -> pano/erp (paper Sec. IV-E: queue of 2 groups, radius job every 5 groups,
 # exposure every 10, 1280x640 ERP). Every parameter of the settings table (core/pipeline/settings.py)
 # at its default (an empty list cannot be written in a params file: commented out); a key not in that
 # table is refused.
 # ros2 run openpano_ros stitcher --ros-args --params-file config/stitcher.yaml
-stitcher:
+/**/stitcher:                                 # any namespace (one rig per drone)
   ros__parameters:
+    managed: false                            # a lifecycle node driven by lifecycle_msgs transitions (false: active at start)
     calib: ""                                 # Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)
     method: "depth"                           # formation method (the name -> factory table core.formation.methods) (runtime)
     erp_width: 1280                           # ERP width (px)
@@ -14,7 +15,7 @@ stitcher:
     body_rpy_deg: [0.0, 0.0, 0.0]             # roll, pitch, yaw (deg) applied to the ERP body frame
     input_mode: "separate"                    # 'separate' (one topic per camera) or 'fourup' (one concatenated image)
     # image_topics: []                        # camera image topics in camera order; empty = the camchain rostopic entries (else /pano/cam{i}/image_raw)
-    fourup_topic: "/pano/fourup/image_raw"    # the 4-up image topic ('fourup' input)
+    fourup_topic: "pano/fourup/image_raw"     # the 4-up image topic ('fourup' input)
     fourup_layout: "1x4"                      # '1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])
     compressed_input: false                   # subscribe sensor_msgs/CompressedImage on <topic>/compressed
     input_reliability: "best_effort"          # image subscriptions: 'best_effort' (sensor-data QoS) or 'reliable'
@@ -23,17 +24,17 @@ stitcher:
     sync_buffer: 10                           # pending stamps kept by the synchronizer
     max_future_s: 1.0                         # stamps further than this from the newest complete group (ahead or behind) are rejected unless most cameras agree on the jump (s); 0 = off; more than sync_tolerance_s
     camera_timeout_s: 0.5                     # a camera silent this long is absent: render from the others (0 = wait forever)
-    erp_topic: "/pano/erp"                    # ERP output topic
+    erp_topic: "pano/erp"                     # ERP output topic (relative: in the node namespace)
     erp_frame_id: "pano_body"                 # frame_id of the ERP (the body frame B)
     erp_depth: 2                              # ERP publisher history depth (reliable)
     publish_compressed: false                 # also publish JPEG <erp_topic>/compressed (runtime)
     jpeg_quality: 80                          # JPEG quality of <erp_topic>/compressed (runtime)
-    sectors: 0                                # number of perspective sectors /pano/sector{k}/image_raw (0 = off)
+    sectors: 0                                # number of perspective sectors pano/sector{k}/image_raw (0 = off)
     sector_fov_deg: 90.0                      # horizontal field of view of a sector (deg)
     sector_size: [640, 480]                   # sector width, height (px)
     sector_frame_prefix: "pano_sector"        # sector frame ids are <prefix>{k}
-    coverage_topic: "/pano/erp/coverage"      # coverage mask topic (published once, transient-local)
-    pose_topic: /pano/nav/pose                # rig pose (PoseStamped, FLU body); method depth carries its depth with it
+    coverage_topic: ""                        # coverage mask topic (published once, transient-local); empty = <erp_topic>/coverage
+    pose_topic: pano/nav/pose                 # rig pose (PoseStamped, FLU body); method depth carries its depth with it
     rig_mounting: [0.0, 0.0, 0.0]             # ERP body on the FLU body: roll, pitch, yaw deg [, x, y, z m]
     queue_size: 2                             # input queue of groups (drop-oldest)
     radius_every: 5                           # radius/seam state job every N processed groups
@@ -55,4 +56,5 @@ stitcher:
     hardware_id: ""                           # hardware_id of the diagnostics; empty = the camchain file name
     warn_rate_fraction: 0.95                  # diagnostics WARN when the output rate falls below this fraction of the input
     warn_drop_percent: 1.0                    # diagnostics WARN above this share of dropped groups (%, last 5 s)
-    error_no_output_s: 1.0                    # diagnostics ERROR when input arrives but nothing was output for this long (s)
+    error_no_output_s: 1.0                    # diagnostics ERROR when images arrive but no ERP was published for this long (s), with the reason
+    state_stale_s: 10.0                       # diagnostics WARN when a state job waits and none finished for this long (s), with each kind's age

@@ -12,8 +12,9 @@ from openpano_ros.ros.nodes import camera_group, nav_bridge
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = REPO / 'launch' / 'openpano.launch.py'
-NODE_PARAMETERS = {'camera_group': set(camera_group.PARAMETERS), 'stitcher': set(SETTINGS),
-                   'nav_bridge': set(nav_bridge.PARAMETERS)}
+CAMERA_GROUP = {s.name: s for s in camera_group.PARAMETERS}
+NODE_PARAMETERS = {'camera_group': set(CAMERA_GROUP), 'stitcher': set(SETTINGS),
+                   'nav_bridge': {s.name for s in nav_bridge.PARAMETERS}}
 
 
 def launch_names(path: Path = LAUNCH_FILE) -> dict:
@@ -42,7 +43,8 @@ def test_launch_file_names_what_exists():
     assert set(names['nodes']) <= console_scripts()
     for executable, params_file in names['PARAMS_FILES'].items():
         params = yaml.safe_load((REPO / 'config' / params_file).read_text())
-        assert list(params) == [executable] and 'ros__parameters' in params[executable]  # keyed by the node name
+        key = f'/**/{executable}'  # the node name in any namespace
+        assert list(params) == [key] and 'ros__parameters' in params[key]
     assert (REPO / 'config' / names['FASTDDS_PROFILE']).is_file()
     for executable, overrides in names['nodes'].items():
         assert set(overrides) <= NODE_PARAMETERS[executable], executable
@@ -52,15 +54,18 @@ def test_launch_file_names_what_exists():
 def test_launch_arguments_are_few_and_documented():
     names = launch_names()
     arguments = names['ARGUMENTS']
-    assert len(arguments) <= 6
+    assert len(arguments) <= 7
     used = {argument for overrides in names['nodes'].values() for argument in overrides.values()}
-    assert used | {'config_dir'} == set(arguments)
+    assert used | {'config_dir', 'namespace'} == set(arguments)  # namespace: of the nodes, not a parameter
+    assert set(names['MANAGED']) == {'stitcher', 'camera_group'} and arguments['managed'][0] == 'false'
+    assert all(overrides.get('managed') == 'managed' for name, overrides in names['nodes'].items()
+               if name in names['MANAGED'])
     for name, (default, description) in arguments.items():
         assert len(description) > 20 and f'{name}:=' in names['docstring'], name
     # the defaults are the nodes' own (the launch changes nothing by itself)
     assert arguments['method'][0] == SETTINGS['method'].default
-    assert arguments['source'][0] == camera_group.PARAMETERS['source'][0]
-    assert arguments['calib'][0] == camera_group.PARAMETERS['calib'][0] == SETTINGS['calib'].default == ''
+    assert arguments['source'][0] == CAMERA_GROUP['source'].default
+    assert arguments['calib'][0] == CAMERA_GROUP['calib'].default == SETTINGS['calib'].default == ''
 
 
 @pytest.mark.skipif(importlib.util.find_spec('launch_ros') is None,

@@ -22,10 +22,11 @@ import math
 import sys
 from collections import Counter
 
-from openpano_ros.core.navigation.clock_map import CLOCK_MODES, SessionClocks
-from openpano_ros.core.navigation.mavlink_records import NavRecords, Plausibility, TIME_SOURCES
+from openpano_ros.core.navigation.clock_map import SessionClocks
+from openpano_ros.core.navigation.mavlink_records import NavRecords, Plausibility
 from openpano_ros.core.navigation.mavlink_logs import read_log
 from openpano_ros.core.navigation.pose_association import OK, GroupNav, associate_groups
+from openpano_ros.core.navigation.options import add_cli_options
 from openpano_ros.core.navigation.time_source import all_outside_message, clock_from_options
 from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps, read_imu
 
@@ -45,36 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument('--mavlink', required=True, help='MAVLink log: .tlog or ArduPilot .bin')
     p.add_argument('--out', required=True, help='output CSV path')
     p.add_argument('--calib', help='Kalibr camchain YAML: camera topics (default: all images)')
-    p.add_argument('--clock', choices=CLOCK_MODES, default='direct',
-                   help='navigation -> image clock: direct (with --time-source auto: from the log), '
-                        'fit (gyro, needs --imu-topic), fixed')
-    p.add_argument('--clock-a', type=float, default=1.0, help='drift a for --clock fixed')
-    p.add_argument('--clock-b', type=float, default=0.0, help='offset b (s) for --clock fixed')
-    p.add_argument('--imu-topic', help='sensor_msgs/Imu topic on the image clock (--clock fit)')
-    p.add_argument('--time-source', choices=TIME_SOURCES, default='auto',
-                   help='navigation stamps: auto (boot time mapped by SYSTEM_TIME or the tlog host '
-                        'stamps, default), boot (message boot time) or host (tlog host stamps)')
-    p.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
-    p.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
-    add_plausibility_options(p)
+    p.add_argument('--imu-topic', help='sensor_msgs/Imu topic of the bag on the image clock (--clock fit)')
+    add_cli_options(p)  # the navigation options table, shared with nav_bridge and replay
     p.set_defaults(func=run)
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'must be a finite number > 0, got {text!r}')
-    return value
-
-
-def add_plausibility_options(parser) -> None:
-    """--max-speed and --max-accel (nav_bridge: max_speed_m_s, max_accel_m_s2), for associate and replay."""
-    defaults = Plausibility()
-    parser.add_argument('--max-speed', type=_positive, default=defaults.max_speed_m_s, metavar='M_S',
-                        help='positions implying more speed are rejected (m/s, default %(default)g: a multicopter)')
-    parser.add_argument('--max-accel', type=_positive, default=defaults.max_accel_m_s2, metavar='M_S2',
-                        help='a position jump becomes the new track only once held as long as reaching it at '
-                        'this acceleration takes (m/s^2, default %(default)g)')
 
 
 def plausibility_of(args: argparse.Namespace) -> Plausibility:

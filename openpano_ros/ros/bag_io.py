@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.core.geometry.rig import camchain_rostopics
+from openpano_ros.ros.topics import root_name
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
@@ -42,8 +43,9 @@ class GroupStamps:
 
 
 def camchain_topics(path: str | Path) -> list[str]:
-    """``rostopic`` of cam0, cam1, ... in a Kalibr camchain YAML (bounded YAML; errors name file, camera, key)."""
-    return camchain_rostopics(path)
+    """``rostopic`` of cam0, cam1, ... in a Kalibr camchain YAML (bounded YAML; errors name file, camera, key),
+    a relative one as a node in the root namespace records it (``pano/cam0/image_raw`` -> ``/pano/...``)."""
+    return [root_name(topic) for topic in camchain_rostopics(path)]
 
 
 _warned: set[tuple[str, str]] = set()

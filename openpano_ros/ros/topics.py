@@ -3,6 +3,11 @@
 camera_group publishes on `camera_topics(rig, ...)`, the stitcher subscribes to the same list, so two
 nodes started with the same camchain (and the same `image_topics` override, if any) always connect.
 CameraInfo sits beside each image topic (the image_transport convention), JPEG under `<image>/compressed`.
+
+Default names are relative (`pano/cam0/image_raw`): a node resolves them in its namespace, so
+`__ns:=/drone1` or a launch PushRosNamespace moves them to `/drone1/pano/...`; an absolute name (a
+camchain `rostopic`, a parameter) stays where it is. A bag has no namespace: its topics are the names
+as a node in the root namespace resolves them (`root_name`, the default of `camera_topics`).
 """
 from __future__ import annotations
 
@@ -10,13 +15,20 @@ from collections.abc import Iterable, Sequence
 
 from openpano_ros.core.geometry.rig import Rig
 
-DEFAULT_PREFIX = '/pano'
+DEFAULT_PREFIX = 'pano'
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 
 
-def camera_topics(rig: Rig, override: Sequence[str] = (), prefix: str = DEFAULT_PREFIX) -> list[str]:
+def root_name(topic: str) -> str:
+    """The name a node in the root namespace gives `topic`: `pano/erp` -> `/pano/erp`."""
+    return topic if topic.startswith('/') else f'/{topic}'
+
+
+def camera_topics(rig: Rig, override: Sequence[str] = (), prefix: str = DEFAULT_PREFIX,
+                  in_root: bool = True) -> list[str]:
     """Image topic of each camera, in camera order: `override` when given (one per camera), else the
-    camchain's `rostopic` of the camera, else `<prefix>/cam{i}/image_raw`."""
+    camchain's `rostopic` of the camera, else `<prefix>/cam{i}/image_raw`; resolved in the root
+    namespace (a bag's names) unless `in_root` is False (a node resolves them in its namespace)."""
     where = rig.source or 'camchain'
     if override:
         topics = [str(t) for t in override]
@@ -31,7 +43,7 @@ def camera_topics(rig: Rig, override: Sequence[str] = (), prefix: str = DEFAULT_
     repeated = sorted({t for t in topics if topics.count(t) > 1})
     if repeated:
         raise ValueError(f'{where}: several cameras on the image topic(s) {repeated}')
-    return topics
+    return [root_name(t) for t in topics] if in_root else topics
 
 
 def camera_info_topic(image_topic: str) -> str:

@@ -25,7 +25,7 @@ from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup 
 from openpano_ros.ros.nodes.common import qos  # noqa: E402
 from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
 from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E402
-from openpano_ros.ros.topics import camera_info_topic, camera_topics, waiting_for_images  # noqa: E402
+from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images  # noqa: E402
 from openpano_ros.core.geometry.frames import rig_frames  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
 from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
@@ -40,9 +40,11 @@ def small(tmp_path_factory):
 
 
 def test_config_file_matches_declared_parameters():
-    params = yaml.safe_load(CONFIG.read_text())['camera_group']['ros__parameters']
-    expected = {k: d for k, (d, _) in PARAMETERS.items() if not (isinstance(d, list) and not d)}
+    params = yaml.safe_load(CONFIG.read_text())['/**/camera_group']['ros__parameters']
+    expected = {s.name: s.default for s in PARAMETERS if s.default != []}
     assert params == expected
+    for setting in PARAMETERS:
+        assert setting.check(params.get(setting.name, setting.default), str(CONFIG)) == setting.default
     assert params['source'] == 'synthetic' and params['rate_hz'] == 20.0
 
 
@@ -224,6 +226,7 @@ def test_bag_source_gives_the_groups_the_poses_the_bag_records(tmp_path):
 # ---------------------------------------------------------------- one topic rule, camera_group -> stitcher
 
 RIG_TOPICS = ['/rig/front_left/image', '/rig/front_right/image', 'rear_right/image', '/rig/rear_left/image']
+RESOLVED_TOPICS = [root_name(t) for t in RIG_TOPICS]  # by a node in the root namespace
 SMALL_ERP = dict(erp_width=320, erp_height=160)
 
 
@@ -231,6 +234,8 @@ def _camchain_with_topics(small, folder: Path, topics) -> Path:
     data = yaml.safe_load(Path(small['calib']).read_text())
     for i, topic in enumerate(topics):
         data[f'cam{i}']['rostopic'] = topic
+        if not topic:  # no rostopic: the prefix rule
+            del data[f'cam{i}']['rostopic']
     path = folder / 'camchain_topics.yaml'
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -238,11 +243,15 @@ def _camchain_with_topics(small, folder: Path, topics) -> Path:
 
 def test_camera_topics_rule(small, tmp_path):
     rig = load_camchain(_camchain_with_topics(small, tmp_path, RIG_TOPICS))
-    assert camera_topics(rig) == RIG_TOPICS
+    assert camera_topics(rig, in_root=False) == RIG_TOPICS
+    assert camera_topics(rig) == RESOLVED_TOPICS == ['/rig/front_left/image', '/rig/front_right/image',
+                                                     '/rear_right/image', '/rig/rear_left/image']
     assert camera_topics(rig, ['/a', '/b', '/c', '/d']) == ['/a', '/b', '/c', '/d']
     plain = load_camchain(_camchain_with_topics(small, tmp_path, ['', '/x/image', '', '']))
     assert camera_topics(plain, prefix='/drone/') == ['/drone/cam0/image_raw', '/x/image', '/drone/cam2/image_raw',
                                                       '/drone/cam3/image_raw']
+    assert camera_topics(plain, in_root=False) == ['pano/cam0/image_raw', '/x/image', 'pano/cam2/image_raw',
+                                                   'pano/cam3/image_raw']
     with pytest.raises(ValueError, match='3 image topics'):
         camera_topics(rig, ['/a', '/b', '/c'])
     with pytest.raises(ValueError, match=r"several cameras on the image topic\(s\) \['/a'\]"):
@@ -280,16 +289,16 @@ def test_camera_group_and_stitcher_connect_through_camchain_rostopics(small, tmp
         q = qos('reliable', 50)
         probe.create_subscription(Image, '/pano/erp', got['erp'].append, q)
         probe.create_subscription(CameraInfo, '/rig/front_left/camera_info', got['info'].append, q)
-        for topic in RIG_TOPICS:  # camera_group waits for the stitcher and the probe on every camera topic
-            probe.create_subscription(Image, topic, got['image'].append if topic == 'rear_right/image' else id, q)
+        for topic in RESOLVED_TOPICS:  # camera_group waits for the stitcher and the probe on every camera topic
+            probe.create_subscription(Image, topic, got['image'].append if topic == '/rear_right/image' else id, q)
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=calib, method='fixed_feather', input_reliability='reliable', input_depth=20, queue_size=20)
             | SMALL_ERP)))
         camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=calib, source='folder', folder=str(folder), rate_hz=10.0, max_groups=6, wait_for_subscribers=2,
             depth=20))))
-        assert camera.image_topics == RIG_TOPICS
-        assert stitcher.input_topics == RIG_TOPICS
+        assert camera.image_topics == RESOLVED_TOPICS
+        assert stitcher.input_topics == RESOLVED_TOPICS
         graph.start()
         assert graph.wait_for(lambda: len(got['erp']) >= 6 and len(got['info']) >= 6, 30)
         assert probe.count_publishers('/pano/cam0/image_raw') == 0

@@ -26,8 +26,10 @@ CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'nav_bridge.yaml'
 
 
 def test_config_file_matches_declared_parameters():
-    params = yaml.safe_load(CONFIG.read_text())['nav_bridge']['ros__parameters']
-    assert params == {name: default for name, (default, _) in PARAMETERS.items()}
+    params = yaml.safe_load(CONFIG.read_text())['/**/nav_bridge']['ros__parameters']
+    assert params == {s.name: s.default for s in PARAMETERS}
+    for setting in PARAMETERS:
+        assert setting.check(params[setting.name], str(CONFIG)) == setting.default
     assert params['max_gap_s'] == 0.2
 
 

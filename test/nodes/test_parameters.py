@@ -1,5 +1,7 @@
 """`ros2 param list / get / describe` through the parameter services, for every node: every
-parameter has a value and a type, restart-only ones are read_only, numeric ranges are declared."""
+parameter has a value and a type, restart-only ones are read_only, numeric ranges and string choices
+are declared; the three tables themselves are complete, and the README and the params files follow them."""
+import re
 import sys
 from pathlib import Path
 
@@ -11,10 +13,38 @@ from rclpy.node import Node
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, overrides, small_setup  # noqa: E402
 
-from openpano_ros.core.pipeline.settings import SETTINGS  # noqa: E402
+from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows  # noqa: E402
+from openpano_ros.ros.nodes import camera_group, nav_bridge  # noqa: E402
 from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
 from openpano_ros.ros.nodes.nav_bridge import NavBridge  # noqa: E402
 from openpano_ros.ros.nodes.stitcher import Stitcher  # noqa: E402
+
+TABLES = {'stitcher': STITCHER_SETTINGS, 'camera_group': camera_group.PARAMETERS, 'nav_bridge': nav_bridge.PARAMETERS}
+README = Path(__file__).resolve().parents[2] / 'README.md'
+ENUMERATION = re.compile(r"'[A-Za-z0-9_]+',? (or|\|) '")  # "'a' or 'b'": a fixed set of strings in prose
+
+
+@pytest.mark.parametrize('kind', list(TABLES))
+def test_every_parameter_has_a_type_a_description_and_its_range_or_choices(kind):
+    for s in TABLES[kind]:
+        element = s.element if s.kind is list else s.kind
+        assert s.kind in (bool, int, float, str, list) and element in (bool, int, float, str), s.name
+        assert len(s.description) > 10, s.name
+        if element in (int, float):
+            assert s.low is not None and s.high is not None and s.low < s.high, f'{kind}.{s.name}: no range'
+        if s.allowed() is not None:
+            assert element is str and all(s.check(d, kind) == d for d in ([s.default] if s.kind is str else s.default))
+        elif element is str:  # free text (a path, topic, frame or id), not a set of strings in prose
+            assert not ENUMERATION.search(s.description), f'{kind}.{s.name}: choices in prose only'
+        assert s.check(s.default, kind) == s.default, s.name
+    if kind != 'stitcher':  # nothing of camera_group and nav_bridge changes live: all read_only
+        assert not any(s.runtime for s in TABLES[kind])
+
+
+@pytest.mark.parametrize('kind', list(TABLES))
+def test_readme_tables_follow_the_settings_tables(kind):
+    table = '| parameter | default | runtime | range / choices | description |\n|---|---|---|---|---|\n'
+    assert table + '\n'.join(markdown_rows(TABLES[kind])) + '\n\n' in README.read_text(), f'README {kind} table'
 
 
 @pytest.fixture(scope='module')
@@ -65,14 +95,18 @@ def test_list_get_and_describe_cover_every_parameter(small, kind, tmp_path):
             value, descriptor = by_name[name]
             assert value.type != ParameterType.PARAMETER_NOT_SET, name
             assert descriptor.description, name
+        for setting in TABLES[kind]:
+            value, descriptor = by_name[setting.name]
+            assert descriptor.read_only == (not setting.runtime), setting.name
+            if setting.low is not None and (setting.element or setting.kind) is int:
+                assert descriptor.integer_range[0].from_value == setting.low, setting.name
+                assert descriptor.integer_range[0].to_value == setting.high, setting.name
+            if setting.low is not None and (setting.element or setting.kind) is float:
+                assert descriptor.floating_point_range[0].from_value == setting.low, setting.name
+                assert descriptor.floating_point_range[0].to_value == setting.high, setting.name
+            if setting.allowed() is not None:
+                assert descriptor.additional_constraints.startswith('one of: '), setting.name
         if kind == 'stitcher':
-            for name, setting in SETTINGS.items():
-                value, descriptor = by_name[name]
-                assert descriptor.read_only == (not setting.runtime), name
-                if setting.low is not None and setting.kind is int:
-                    assert descriptor.integer_range[0].from_value == setting.low, name
-                if setting.low is not None and setting.kind is float:
-                    assert descriptor.floating_point_range[0].to_value == setting.high, name
             value, _ = by_name['image_topics']
             assert value.type == ParameterType.PARAMETER_STRING_ARRAY and list(value.string_array_value) == []
     finally:

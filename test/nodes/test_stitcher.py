@@ -83,6 +83,7 @@ def _run_pipeline(small, camera_params, stitcher_params, n_groups=12):
         graph.start()
         graph.wait_for(lambda: len(got['erp']) >= n_groups and len(got['group']) >= n_groups, 25)
         time.sleep(0.3)  # nothing more may arrive
+        got['dropped'] = stitcher.scheduler.counters.dropped
         return got, camera, stitcher
     finally:
         graph.close()
@@ -113,7 +114,7 @@ def test_erp_per_group_with_group_stamps(small, bank):
     got, camera, stitcher = _run_pipeline(small, {}, {})
     erp = _check_one_erp_per_group(got, small, bank)
     np.testing.assert_array_equal(erp, _offline_first_erp(small, bank, small['images'][0]))
-    assert stitcher.scheduler.counters.dropped == 0 and stitcher.published == 12
+    assert got['dropped'] == 0 and stitcher.published == 12
 
 
 @pytest.mark.parametrize('layout', ['1x4', '2x2'])
@@ -292,10 +293,12 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
         cams.start()
         assert _wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 8)
         assert len(got['erp']) == 0  # every group had a bad image: skipped, nothing rendered
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
+            'while images arrive: no complete group (no image accepted from cameras 1)'), 8)
         cams.bad = {}
         assert graph.wait_for(lambda: len(got['erp']) >= 5, 5)  # and the node kept running
-        d = diag_values(got['diag'][-1])
-        assert int(d['skipped_groups']) >= 10 and d['_level'] == 1
+        assert _wait_diag(graph, got, lambda d: int(d['skipped_groups']) >= 10 and d['_level'] == 1
+                          and 'input images rejected' in d['_message'], 8)
         cams.stop()
     finally:
         if cams is not None:
@@ -453,7 +456,8 @@ def test_diagnostics_levels_follow_the_output(small):
         release = threading.Event()
         render = formation.render
         formation.render = lambda images: (release.wait(30), render(images))[1]
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and 'no output' in d['_message'], 30)
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
+            'while images arrive: rendering stalled (groups complete, none rendered)'), 30)
         release.set()
         formation.render = lambda images: (time.sleep(0.25), render(images))[1]  # 4 Hz against 10 Hz in
         assert _wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)

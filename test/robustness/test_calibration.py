@@ -125,8 +125,8 @@ def test_duplicate_camera_key(tmp_path, capsys):
 
 
 def test_duplicate_key_inside_a_camera(tmp_path):
-    text = CALIB.read_text().replace('  rostopic: /pano/cam2/image_raw\n',
-                                     '  rostopic: /pano/cam2/image_raw\n  rostopic: /other/image_raw\n')
+    text = CALIB.read_text().replace('  rostopic: pano/cam2/image_raw\n',
+                                     '  rostopic: pano/cam2/image_raw\n  rostopic: /other/image_raw\n')
     path = tmp_path / 'rig.yaml'
     path.write_text(text)
     assert error_of(path).startswith(f'{path}: cam2.rostopic: duplicate key (lines ')
@@ -143,7 +143,7 @@ def alias_bomb(levels: int = 9) -> str:
 @pytest.mark.parametrize('key', ['rostopic', 'camera_model'])
 def test_alias_bomb_fails_fast_and_small(tmp_path, capsys, key):
     text = CALIB.read_text()
-    target = f'  {key}: ' + ('/pano/cam0/image_raw' if key == 'rostopic' else 'pinhole')
+    target = f'  {key}: ' + ('pano/cam0/image_raw' if key == 'rostopic' else 'pinhole')
     assert target in text
     path = tmp_path / 'bomb.yaml'
     path.write_text(text.replace(target, f'  {key}:\n{alias_bomb()}', 1))
@@ -368,14 +368,14 @@ def test_valid_ros_topic_names_load(tmp_path, topic):
     assert ros_accepts(topic)
     path = write(tmp_path, edited('cam2', 'rostopic', topic))
     assert load_camchain(path, log_warnings=False).cameras[2].rostopic == topic
-    assert camchain_topics(path)[2] == topic
+    assert camchain_topics(path)[2] == '/' + topic.lstrip('/')  # as a node in the root namespace resolves it
 
 
 def test_two_cameras_on_one_topic_are_refused(tmp_path, capsys):
     """Issue 33 defect 3: the stitcher refused it, calib-check said nothing."""
     path = write(tmp_path, edited('cam3', 'rostopic', BASE['cam1']['rostopic']))
     message = error_of(path)
-    assert message == (f'{path}: cam3.rostopic: /pano/cam1/image_raw is also the topic of cam1; '
+    assert message == (f'{path}: cam3.rostopic: pano/cam1/image_raw is also the topic of cam1; '
                        'each camera needs its own topic')
     assert_same_line_in_calib_check(path, message, tmp_path, capsys)
     with pytest.raises(CalibrationError) as info:

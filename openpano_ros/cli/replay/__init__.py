@@ -44,8 +44,6 @@ from openpano_ros.ros import bag_io
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from openpano_ros.cli.export import IMAGE_FORMATS
-    from openpano_ros.core.navigation.clock_map import CLOCK_MODES
-    from openpano_ros.core.navigation.mavlink_records import TIME_SOURCES
     p = subparsers.add_parser('replay', help='replay a bag of camera groups into panoramas (bag, PNGs, dataset)',
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('input', metavar='INPUT_BAG', help='rosbag2 folder, ROS 1 .bag, or a folder of bags')
@@ -84,16 +82,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     nav = p.add_argument_group('navigation (--mavlink, see openpano associate)')
     nav.add_argument('--mavlink', metavar='LOG',
                      help='MAVLink .tlog / ArduPilot .bin (for a folder of bags: a folder of <bag name>.tlog/.bin)')
-    nav.add_argument('--clock', choices=CLOCK_MODES, default='direct', help='navigation -> image clock')
-    nav.add_argument('--clock-a', type=float, default=1.0, help='drift a for --clock fixed')
-    nav.add_argument('--clock-b', type=float, default=0.0, help='offset b (s) for --clock fixed')
-    nav.add_argument('--imu-topic', help='sensor_msgs/Imu topic on the image clock (--clock fit)')
-    nav.add_argument('--time-source', choices=TIME_SOURCES, default='auto',
-                     help='navigation stamps (auto: boot time mapped by SYSTEM_TIME or the log\'s host stamps)')
-    nav.add_argument('--max-gap', type=float, default=0.2, help='max navigation gap (s)')
-    nav.add_argument('--gnss-max-gap', type=float, default=1.0, help='max GNSS gap (s)')
-    from openpano_ros.cli.associate import add_plausibility_options
-    add_plausibility_options(nav)
+    nav.add_argument('--imu-topic', help='sensor_msgs/Imu topic of the bag on the image clock (--clock fit)')
+    from openpano_ros.core.navigation.options import add_cli_options
+    add_cli_options(nav)  # the navigation options table, shared with nav_bridge and associate
     p.set_defaults(func=run, quiet=False)
 
 

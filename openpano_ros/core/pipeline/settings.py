@@ -28,7 +28,8 @@ LAYER_BUILDS = ('background', 'render')
 class Setting:
     """One stitcher setting. `choices` names the allowed strings (`method` takes the names of the
     methods table, which grows); `low`/`high` bound numbers (and list elements); `length` fixes a
-    list's length; `element` is the type of a list's elements."""
+    list's length; `element` is the type of a list's elements; `cli` is the command-line flag of a
+    setting the CLIs share (the navigation options)."""
 
     name: str
     default: Any
@@ -39,6 +40,7 @@ class Setting:
     high: float | None = None
     length: int | None = None
     element: type | None = None
+    cli: str | None = None
 
     @property
     def kind(self) -> type:
@@ -84,6 +86,8 @@ class Setting:
 
 S = Setting
 STITCHER_SETTINGS: tuple[Setting, ...] = (
+    S('managed', False, 'a lifecycle node: configure, activate, deactivate and cleanup by lifecycle_msgs '
+      'transitions (false: configured and active at start)'),
     S('calib', '', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
     S('method', DEFAULT_METHOD, 'formation method (the name -> factory table core.formation.methods)', runtime=True),
     S('erp_width', 1280, 'ERP width (px)', low=16, high=16384),
@@ -95,8 +99,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('input_mode', 'separate', "'separate' (one topic per camera) or 'fourup' (one concatenated image)",
       choices=INPUT_MODES),
     S('image_topics', [], 'camera image topics in camera order; empty = the camchain rostopic entries '
-      '(else /pano/cam{i}/image_raw)', element=str),
-    S('fourup_topic', '/pano/fourup/image_raw', "the 4-up image topic ('fourup' input)"),
+      '(else pano/cam{i}/image_raw)', element=str),
+    S('fourup_topic', 'pano/fourup/image_raw', "the 4-up image topic ('fourup' input)"),
     S('fourup_layout', '1x4', "'1x4' ([cam0|cam1|cam2|cam3]) or '2x2' ([[cam0, cam1], [cam2, cam3]])",
       choices=FOURUP_LAYOUTS),
     S('compressed_input', False, 'subscribe sensor_msgs/CompressedImage on <topic>/compressed'),
@@ -110,20 +114,21 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       'rejected unless most cameras agree on the jump (s); 0 = off; more than sync_tolerance_s', low=0.0, high=1e6),
     S('camera_timeout_s', 0.5, 'a camera silent this long is absent: render from the others (0 = wait forever)',
       low=0.0, high=3600.0),
-    S('erp_topic', '/pano/erp', 'ERP output topic'),
+    S('erp_topic', 'pano/erp', 'ERP output topic (relative: in the node namespace)'),
     S('erp_frame_id', 'pano_body', 'frame_id of the ERP (the body frame B)'),
     S('erp_depth', 2, 'ERP publisher history depth (reliable)', low=1, high=1000),
     S('publish_compressed', False, 'also publish JPEG <erp_topic>/compressed', runtime=True),
     S('jpeg_quality', 80, 'JPEG quality of <erp_topic>/compressed', runtime=True, low=1, high=100),
-    S('sectors', 0, 'number of perspective sectors /pano/sector{k}/image_raw (0 = off)', low=0, high=64),
+    S('sectors', 0, 'number of perspective sectors pano/sector{k}/image_raw (0 = off)', low=0, high=64),
     S('sector_fov_deg', 90.0, 'horizontal field of view of a sector (deg)', low=1.0, high=179.0),
     S('sector_size', [640, 480], 'sector width, height (px)', length=2, element=int, low=16, high=16384),
     S('sector_frame_prefix', 'pano_sector', 'sector frame ids are <prefix>{k}'),
-    S('coverage_topic', '/pano/erp/coverage', 'coverage mask topic (published once, transient-local)'),
-    S('pose_topic', '/pano/nav/pose', "the rig's navigation pose (geometry_msgs/PoseStamped of the FLU body, "
+    S('coverage_topic', '', 'coverage mask topic (published once, transient-local); empty = <erp_topic>/coverage'),
+    S('pose_topic', 'pano/nav/pose', "the rig's navigation pose (geometry_msgs/PoseStamped of the FLU body, "
       "nav_bridge's); method 'depth' carries its band depth with it between estimates ('' = off)"),
     S('rig_mounting', [0.0, 0.0, 0.0], "the ERP body frame on the pose topic's FLU body: roll, pitch, yaw (deg, "
-      'about FLU x, y, z) from looking forward along x, then optionally x, y, z (m) of its origin', element=float),
+      'about FLU x, y, z) from looking forward along x, then optionally x, y, z (m) of its origin', element=float,
+      low=-360.0, high=360.0),
     S('queue_size', 2, 'input queue of groups (drop-oldest)', low=1, high=100),
     S('radius_every', 5, 'radius/seam state job every N processed groups', low=1, high=100000),
     S('exposure_every', 10, 'exposure job every N processed groups', low=1, high=100000),
@@ -150,7 +155,7 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       choices=LAYER_BUILDS),
     S('deadline_ms', 45.0, 'render budget (ms): after a render over it the next renders drop optional work in '
       'order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; '
-      'core.formation.render_budget); 0 = never degrade', low=0.0, high=10000.0),
+      'core.formation.runtime.render_budget); 0 = never degrade', low=0.0, high=10000.0),
     S('seam_reuse_difference', 0.02, 'degraded renders keep a seam path while the colour difference along it '
       '(mean |RGB difference| / 255) is at most this much above its value when the path was found', low=0.0,
       high=1.0),
@@ -165,13 +170,31 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       low=0.0, high=1.0),
     S('warn_drop_percent', 1.0, 'diagnostics WARN above this share of dropped groups (%, last 5 s)', low=0.0,
       high=100.0),
-    S('error_no_output_s', 1.0, 'diagnostics ERROR when input arrives but nothing was output for this long (s)',
-      low=0.01, high=3600.0),
+    S('error_no_output_s', 1.0, 'diagnostics ERROR when images arrive but no ERP was published for this long (s), '
+      'with the reason: all images rejected, no complete group, or rendering stalled', low=0.01, high=3600.0),
+    S('state_stale_s', 10.0, 'diagnostics WARN when a state job is waiting and none has finished for this long '
+      '(s): starved job processes; the age of each job kind\'s last update is reported', low=0.1, high=86400.0),
 )
 del S
 SETTINGS: dict[str, Setting] = {s.name: s for s in STITCHER_SETTINGS}
 RUNTIME_SETTINGS = tuple(s.name for s in STITCHER_SETTINGS if s.runtime)
-NODE_KEYS = ('stitcher', '/stitcher', '/**')  # params-file keys that hold the stitcher's parameters
+NODE_KEYS = ('/**/stitcher', 'stitcher', '/stitcher', '/**')  # params-file keys of the stitcher's parameters
+
+
+def markdown_rows(settings: tuple[Setting, ...]) -> list[str]:
+    """README table rows of a node's parameters: name, default, runtime, range or choices, description."""
+    def cell(value) -> str:
+        text = '""' if value == '' else str(value).lower() if isinstance(value, bool) else str(value)
+        return text.replace('|', '\\|')
+
+    rows = []
+    for s in settings:
+        allowed = s.allowed()
+        bounds = (', '.join(a or "''" for a in allowed) if allowed is not None
+                  else f'{s.low:g} .. {s.high:g}' if s.low is not None else '')
+        rows.append(f"| `{s.name}` | {cell(s.default)} | {'yes' if s.runtime else ''} | {bounds} | "
+                    f'{cell(s.description)} |')
+    return rows
 
 
 def defaults() -> dict:

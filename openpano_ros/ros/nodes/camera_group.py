@@ -6,9 +6,10 @@ set), ``v4l2`` (hardware-triggered V4L2/UVC devices; frames grouped by capture t
 frames are more than ``max_group_spread_s`` apart are dropped and counted) and ``bag``.
 
 Camera i's image topic follows the one rule of ros.topics, shared with the stitcher: ``image_topics``
-when set, else the camchain's ``rostopic`` of camera i, else ``<topic_prefix>/cam{i}/image_raw``.
-Per group, with one identical header stamp (the capture time; synthetic and folder groups are
-stamped when published):
+when set, else the camchain's ``rostopic`` of camera i, else ``<topic_prefix>/cam{i}/image_raw``;
+relative names (the defaults) resolve in the node's namespace, and ``camera_info`` and
+``compressed`` are formed from each image topic's resolved name. Per group, with one identical
+header stamp (the capture time; synthetic and folder groups are stamped when published):
   * ``<image topic>`` sensor_msgs/Image (``encoding``), frame_id ``<frame_id_prefix>{i}``
   * ``camera_info`` beside it (``/ns/cam0/image_raw`` -> ``/ns/cam0/camera_info``) from the camchain
   * ``<image topic>/compressed`` JPEG (``publish_compressed``)
@@ -16,8 +17,9 @@ stamped when published):
   * ``group_topic`` std_msgs/Header (stamp = group stamp, frame_id ``group_frame_id``)
   * ``pose_topic`` geometry_msgs/PoseStamped, where the source knows the rig's pose (the synthetic
     rig's true trajectory; a bag's own PoseStamped on ``pose_topic``): the FLU body in frame ``map``
-    through the default mounting, as nav_bridge's ``/pano/nav/pose``, before the group's images
-Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible).
+    through the default mounting, as nav_bridge's ``pano/nav/pose``, before the group's images
+Publishing runs in its own thread, paced at ``rate_hz`` (0: as fast as possible); with
+``use_sim_time`` it starts at the first /clock (nothing is stamped before it).
 """
 from __future__ import annotations
 
@@ -29,7 +31,6 @@ from collections.abc import Callable
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
@@ -37,59 +38,67 @@ from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.nodes import camera_sources
-from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
-from openpano_ros.ros.topics import camera_info_topic, camera_topics
+from openpano_ros.core.pipeline.settings import RELIABILITIES, Setting
+from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
+from openpano_ros.ros.nodes.managed import ManagedNode
+from openpano_ros.ros.topics import DEFAULT_PREFIX, camera_info_topic, camera_topics, root_name
 from openpano_ros.paths import default_calib
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
 FOURUP_LAYOUTS = ('1x4', '2x2')
 
-PARAMETERS = {  # name: (default, description); [] = string list, unset by default
-    'source': ('synthetic', "image source: 'synthetic' (built-in synthetic rig), 'folder', 'v4l2' or 'bag'"),
-    'rate_hz': (20.0, 'group rate (Hz); 0 publishes as fast as possible (unpaced)'),
-    'calib': ('', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
-    'hardware_id': ('', 'hardware_id of the diagnostics; empty = the camchain file name'),
-    'folder': ('', "image folder ('folder' source): cam0..cam3 subfolders or <key>_cam<i>.png files"),
-    'devices': (['/dev/video0', '/dev/video1', '/dev/video2', '/dev/video3'],
-                "V4L2 devices in camera order ('v4l2' source)"),
-    'v4l2_fourcc': ('', "V4L2 pixel format to request, e.g. 'MJPG'; empty = driver default"),
-    'max_group_spread_s': (0.005, "'v4l2': longest capture-time spread of one trigger's frames (s)"),
-    'bag': ('', "bag path ('bag' source)"),
-    'bag_topics': ([], "image topics in the bag in camera order; unset = the camchain's rostopic entries"),
-    'encoding': ('rgb8', 'published encoding: rgb8, bgr8, mono8 or bayer_rggb8/bggr8/gbrg8/grbg8'),
-    'publish_separate': (True, 'publish the per-camera image_raw and camera_info topics'),
-    'publish_compressed': (False, 'also publish JPEG <image topic>/compressed per camera'),
-    'jpeg_quality': (90, 'JPEG quality of the compressed topics (1-100)'),
-    'fourup_layout': ('', "also publish the four images as one: '' (off), '1x4' (side by side) or '2x2'"),
-    'fourup_topic': ('/pano/fourup/image_raw', 'topic of the 4-up image'),
-    'synthetic_scene': ('near', "synthetic scene: 'near' (obstacles in the overlaps) or 'far'"),
-    'synthetic_groups': (8, 'length of the cached synthetic sequence (groups, played in a loop)'),
-    'synthetic_photometric': ('field', "synthetic camera gains/vignetting/noise: 'field' or 'none'"),
-    'synthetic_cache_dir': ('', 'cache of rendered synthetic sequences; empty = $OPENPANO_CACHE/synthetic '
-                            'or ~/.cache/openpano_ros/synthetic'),
-    'loop': (True, 'replay folder/bag/synthetic sequences in a loop'),
-    'max_groups': (0, 'stop publishing after this many groups (0 = unlimited)'),
-    'wait_for_subscribers': (0, 'before the first group, wait up to 10 s for this many subscribers '
-                             'on the first image topic'),
-    'image_topics': ([], 'image topics to publish in camera order; unset = the camchain rostopic entries '
-                     '(else <topic_prefix>/cam{i}/image_raw); camera_info beside each'),
-    'topic_prefix': ('/pano', "image topics are <topic_prefix>/cam{i}/image_raw for cameras without image_topics "
-                     "or a camchain rostopic"),
-    'frame_id_prefix': ('pano_cam', 'camera frame ids are <frame_id_prefix>{i}'),
-    'group_topic': ('/pano/group', 'per-group std_msgs/Header topic (empty = off)'),
-    'group_frame_id': ('pano_body', 'frame_id of the per-group header'),
-    'pose_topic': ('', "per-group geometry_msgs/PoseStamped of the FLU body where the source knows the rig's "
-                   "pose (synthetic; 'bag': the bag's own on this topic), as nav_bridge's /pano/nav/pose "
-                   "(empty = off)"),
-    'reliability': ('reliable', "publisher reliability: 'reliable' (serves reliable and best-effort "
-                    "subscribers) or 'best_effort'"),
-    'depth': (2, 'publisher history depth'),
-}
+S = Setting
+PARAMETERS: tuple[Setting, ...] = (
+    S('managed', False, 'a lifecycle node: configure, activate, deactivate and cleanup by lifecycle_msgs '
+      'transitions (false: configured and active at start)'),
+    S('source', 'synthetic', "image source: 'synthetic' (built-in synthetic rig), 'folder', 'v4l2' or 'bag'",
+      choices=SOURCES),
+    S('rate_hz', 20.0, 'group rate (Hz); 0 publishes as fast as possible (unpaced)', low=0.0, high=10000.0),
+    S('calib', '', 'Kalibr camchain YAML; empty = the installed default rig (calib/openpano_rig.yaml)'),
+    S('hardware_id', '', 'hardware_id of the diagnostics; empty = the camchain file name'),
+    S('folder', '', "image folder ('folder' source): cam0..cam3 subfolders or <key>_cam<i>.png files"),
+    S('devices', ['/dev/video0', '/dev/video1', '/dev/video2', '/dev/video3'],
+      "V4L2 devices in camera order ('v4l2' source)", element=str),
+    S('v4l2_fourcc', '', "V4L2 pixel format to request, e.g. 'MJPG'; empty = driver default"),
+    S('max_group_spread_s', 0.005, "'v4l2': longest capture-time spread of one trigger's frames (s)",
+      low=0.0, high=1.0),
+    S('bag', '', "bag path ('bag' source)"),
+    S('bag_topics', [], "image topics in the bag in camera order; unset = the camchain's rostopic entries "
+      '(a relative one as recorded in the root namespace)', element=str),
+    S('encoding', 'rgb8', 'published encoding', choices=conversions.OUTPUT_ENCODINGS),
+    S('publish_separate', True, 'publish the per-camera image_raw and camera_info topics'),
+    S('publish_compressed', False, 'also publish JPEG <image topic>/compressed per camera'),
+    S('jpeg_quality', 90, 'JPEG quality of the compressed topics', low=1, high=100),
+    S('fourup_layout', '', "also publish the four images as one: '' (off), '1x4' (side by side) or '2x2'",
+      choices=('', *FOURUP_LAYOUTS)),
+    S('fourup_topic', 'pano/fourup/image_raw', 'topic of the 4-up image'),
+    S('synthetic_scene', 'near', "synthetic scene: 'near' (obstacles in the overlaps) or 'far'",
+      choices=('near', 'far')),
+    S('synthetic_groups', 8, 'length of the cached synthetic sequence (groups, played in a loop)', low=1,
+      high=10000),
+    S('synthetic_photometric', 'field', "synthetic camera gains/vignetting/noise: 'field' or 'none'",
+      choices=('field', 'none')),
+    S('synthetic_cache_dir', '', 'cache of rendered synthetic sequences; empty = $OPENPANO_CACHE/synthetic '
+      'or ~/.cache/openpano_ros/synthetic'),
+    S('loop', True, 'replay folder/bag/synthetic sequences in a loop'),
+    S('max_groups', 0, 'stop publishing after this many groups (0 = unlimited)', low=0, high=2**31 - 1),
+    S('wait_for_subscribers', 0, 'before the first group, wait up to 10 s for this many subscribers on the first '
+      'image topic', low=0, high=1000),
+    S('image_topics', [], 'image topics to publish in camera order; unset = the camchain rostopic entries '
+      '(else <topic_prefix>/cam{i}/image_raw); camera_info beside each', element=str),
+    S('topic_prefix', DEFAULT_PREFIX, 'image topics are <topic_prefix>/cam{i}/image_raw for cameras without '
+      'image_topics or a camchain rostopic (relative: in the node namespace)'),
+    S('frame_id_prefix', 'pano_cam', 'camera frame ids are <frame_id_prefix>{i}'),
+    S('group_topic', 'pano/group', 'per-group std_msgs/Header topic (empty = off)'),
+    S('group_frame_id', 'pano_body', 'frame_id of the per-group header'),
+    S('pose_topic', '', "per-group geometry_msgs/PoseStamped of the FLU body where the source knows the rig's "
+      "pose (synthetic; 'bag': the bag's own on this topic), as nav_bridge's pano/nav/pose (empty = off)"),
+    S('reliability', 'reliable', "publisher reliability: 'reliable' (serves reliable and best-effort "
+      "subscribers) or 'best_effort'", choices=RELIABILITIES),
+    S('depth', 2, 'publisher history depth', low=1, high=1000),
+)
+del S
 
-
-# ---------------------------------------------------------------- shared node helpers
-
-# ---------------------------------------------------------------- node
 
 def fourup(images: list[np.ndarray], layout: str) -> np.ndarray:
     """Concatenate camera images: '1x4' = [cam0 | cam1 | cam2 | cam3], '2x2' = [[cam0, cam1], [cam2, cam3]]."""
@@ -103,32 +112,35 @@ def fourup(images: list[np.ndarray], layout: str) -> np.ndarray:
     raise ValueError(f"fourup_layout must be one of {FOURUP_LAYOUTS}, got {layout!r}")
 
 
-class CameraGroup(Node):
-    """Publishes image groups of the selected source (see module docstring)."""
+class CameraGroup(ManagedNode):
+    """Publishes image groups of the selected source (see module docstring). Managed: configure
+    loads the camchain, opens the source and creates the publishers; activate starts publishing
+    (where the source left off); deactivate pauses it; cleanup closes the source."""
 
     def __init__(self, progress: Callable[[str], None] | None = None, **kwargs) -> None:
-        super().__init__('camera_group', **kwargs)
-        p = self.p = declare_parameters(self, PARAMETERS)
-        if p['source'] not in SOURCES:
-            raise ValueError(f"source must be one of {SOURCES}, got {p['source']!r}")
-        if p['encoding'] not in conversions.OUTPUT_ENCODINGS:
-            raise ValueError(f"encoding must be one of {conversions.OUTPUT_ENCODINGS}, got {p['encoding']!r}")
-        if p['fourup_layout'] and p['fourup_layout'] not in FOURUP_LAYOUTS:
-            raise ValueError(f"fourup_layout must be '', '1x4' or '2x2', got {p['fourup_layout']!r}")
+        self._progress = progress
+        self.source = self._thread = self._diag_timer = None
+        self.published = self.late_ticks = self._losses_reported = 0
+        super().__init__('camera_group', PARAMETERS, **kwargs)
+
+    def setup(self) -> None:
+        p = self.p
         self.calib = p['calib'] or default_calib()
         self.rig = load_camchain(self.calib)
         n = len(self.rig)
         self.frame_ids = [f"{p['frame_id_prefix']}{i}" for i in range(n)]
-        self.image_topics = camera_topics(self.rig, p['image_topics'], p['topic_prefix'])
+        self.image_topics = [self.resolve_topic_name(t)
+                             for t in camera_topics(self.rig, p['image_topics'], p['topic_prefix'], in_root=False)]
         self.infos = [conversions.camera_info_fields(cam) for cam in self.rig.cameras]
-        self.source = self._make_source(progress or (lambda text: self.get_logger().info(text)))
+        self.source = self._make_source(self._progress or (lambda text: self.get_logger().info(text)))
+        self._groups = iter(self.source)
         self.get_logger().info(f'{self.source.description}; {n} cameras from {self.calib} on '
                                f'{", ".join(self.image_topics)}')
 
         out_qos = qos(p['reliability'], p['depth'])
         self.image_pubs, self.info_pubs, self.jpeg_pubs = [], [], []
         if p['publish_separate']:
-            for topic in self.image_topics:
+            for topic in self.image_topics:  # resolved: camera_info and compressed follow a namespace or remap
                 self.image_pubs.append(self.create_publisher(Image, topic, out_qos))
                 self.info_pubs.append(self.create_publisher(CameraInfo, camera_info_topic(topic), out_qos))
                 if p['publish_compressed']:
@@ -140,17 +152,34 @@ class CameraGroup(Node):
         self.pose_pub = self.create_publisher(PoseStamped, p['pose_topic'], qos('reliable', 10)) \
             if p['pose_topic'] else None
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
-
         self.published = 0
         self.last_stamp_ns = 0
         self.late_ticks = 0
+        self._losses_reported = 0
         self.error = ''
         self.done = threading.Event()
+
+    def start(self) -> None:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._publish_loop, name='camera_group', daemon=True)
         self._thread.start()
-        self._losses_reported = 0
-        self.create_timer(1.0, self._publish_diagnostics)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        self.destroy_timer(self._diag_timer)
+
+    def release(self) -> None:
+        if self.source is not None:
+            self.source.close()
+        for pub in [*getattr(self, 'image_pubs', ()), *getattr(self, 'info_pubs', ()), *getattr(self, 'jpeg_pubs', ()),
+                    *(getattr(self, name, None) for name in ('fourup_pub', 'group_pub', 'pose_pub', 'diag_pub'))]:
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.image_pubs, self.info_pubs, self.jpeg_pubs = [], [], []
+        self.fourup_pub = self.group_pub = self.pose_pub = self.diag_pub = self.source = None
 
     def _make_source(self, progress) -> camera_sources.Source:
         p = self.p
@@ -167,7 +196,7 @@ class CameraGroup(Node):
                                              p['v4l2_fourcc'])
         if not p['bag']:
             raise ValueError("source 'bag' needs the parameter 'bag'")
-        topics = list(p['bag_topics']) or [cam.rostopic for cam in self.rig.cameras]
+        topics = list(p['bag_topics']) or [cam.rostopic and root_name(cam.rostopic) for cam in self.rig.cameras]
         if not all(topics):
             raise ValueError('bag_topics unset and the camchain has no rostopic for every camera')
         return camera_sources.BagSource(p['bag'], topics, bool(p['loop']), pose_topic=p['pose_topic'])
@@ -195,11 +224,14 @@ class CameraGroup(Node):
     def _publish_loop(self) -> None:
         try:
             self._wait_for_subscribers()
+            while not clock_started(self):  # use_sim_time: nothing is stamped before the first /clock
+                if self._stop.wait(0.02):
+                    return
             rate = float(self.p['rate_hz'])
             period = 1.0 / rate if rate > 0 else 0.0
             limit = int(self.p['max_groups'])
             next_tick = time.monotonic()
-            for group in self.source:
+            for group in self._groups:
                 if self._stop.is_set():
                     break
                 if period:
@@ -270,14 +302,6 @@ class CameraGroup(Node):
                                   hardware_id=self.p['hardware_id'] or os.path.basename(self.calib),
                                   level=level, message=message, values=key_values(values))
         self.diag_pub.publish(diagnostic_array(self, status))
-
-    def destroy_node(self) -> None:
-        self._stop.set()
-        self.source.close()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        super().destroy_node()
-
 
 def main(args: list[str] | None = None) -> None:
     """`ros2 run openpano_ros camera_group [--ros-args ...]`."""

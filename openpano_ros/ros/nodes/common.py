@@ -24,15 +24,6 @@ ARRAY_TYPES = {str: Parameter.Type.STRING_ARRAY, int: Parameter.Type.INTEGER_ARR
                float: Parameter.Type.DOUBLE_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
 
 
-def as_settings(table: dict | Iterable[Setting]) -> list[Setting]:
-    """A node's parameter table as Settings: a `{name: (default, description)}` dict (every entry
-    restart-only; an empty-list default is a string list) or Settings already."""
-    if isinstance(table, dict):
-        return [Setting(name, default, description, element=str if default == [] else None)
-                for name, (default, description) in table.items()]
-    return list(table)
-
-
 def descriptor(setting: Setting) -> ParameterDescriptor:
     """Description, read-only unless runtime-changeable, the allowed strings and a number range."""
     notes = []
@@ -53,7 +44,7 @@ def descriptor(setting: Setting) -> ParameterDescriptor:
     return d
 
 
-def declare_parameters(node: Node, table: dict | Iterable[Setting]) -> dict:
+def declare_parameters(node: Node, table: Iterable[Setting]) -> dict:
     """Declare every parameter with a value, a type and its descriptor; returns name -> value,
     each checked against its setting (a bad value raises ValueError naming the parameter).
 
@@ -62,7 +53,7 @@ def declare_parameters(node: Node, table: dict | Iterable[Setting]) -> dict:
     list through rclpy's declaration path (`_set_parameters_atomically_common` with the
     descriptor, as `declare_parameter` itself does); `ros2 param dump/get` then work for it."""
     values = {}
-    for setting in as_settings(table):
+    for setting in table:
         d = descriptor(setting)
         if setting.default == []:
             array = ARRAY_TYPES[setting.element or str]
@@ -96,6 +87,11 @@ def qos(reliability: str = 'reliable', depth: int = 2, transient_local: bool = F
 
 def now_ns(node: Node) -> int:
     return node.get_clock().now().nanoseconds
+
+
+def clock_started(node: Node) -> bool:
+    """False while the node's clock reads zero: with use_sim_time, before the first /clock."""
+    return node.get_clock().now().nanoseconds > 0
 
 
 def key_values(values: dict) -> list[KeyValue]:

@@ -5,12 +5,12 @@ Subscribes ``group_topic`` (std_msgs/Header per image group, stamp = group image
 ``mavlink_url``: a live link (``udpin:``, ``udpout:``, ``tcp:``, a serial device with ``baud``)
 polled without blocking in a timer, or a ``.tlog`` / ``.bin`` log read at start-up.
 
-Publishes, stamped with the group stamp:
-  * ``/pano/nav/pose`` geometry_msgs/PoseStamped, the FLU body in the local ENU frame
+Publishes, stamped with the group stamp (relative names, in the node's namespace):
+  * ``pano/nav/pose`` geometry_msgs/PoseStamped, the FLU body in the local ENU frame
     ``frame_id`` (only for groups whose pose status is ``ok``);
-  * ``/pano/nav/fix`` sensor_msgs/NavSatFix (frame_id of the group; status NO_FIX unless the
+  * ``pano/nav/fix`` sensor_msgs/NavSatFix (frame_id of the group; status NO_FIX unless the
     fix associates ``ok``; diagonal covariance from the receiver accuracies when reported);
-  * ``/pano/nav/status`` diagnostic_msgs/DiagnosticStatus per group with key/values ``status``,
+  * ``pano/nav/status`` diagnostic_msgs/DiagnosticStatus per group with key/values ``status``,
     ``fix_status``, ``group_stamp``, ``nav_stamp_prev``, ``nav_stamp_next`` (attitude stream),
     ``pos_stamp_prev``, ``pos_stamp_next``, ``gnss_stamp_prev``, ``gnss_stamp_next``
     (original navigation-clock stamps, ns; empty when none);
@@ -26,7 +26,8 @@ stamps), computed once for a log file and every ``fit_interval_s`` over the last
 last ``fit_window_s`` of both gyros. Groups before the first map get ``no_clock``. When the first
 10 groups or more all fall outside the navigation interval, one warning says so and names the
 parameters. Bad input (missing log, unopenable link, corrupt stream, failed fit) is logged once,
-counted and reported on /diagnostics; the node keeps running.
+counted and reported on /diagnostics; the node keeps running. What it waits for is logged once:
+no ``mavlink_url`` (no navigation source), or a live link with no record NAV_WAIT_S after start.
 """
 from __future__ import annotations
 
@@ -48,34 +49,30 @@ from openpano_ros.core.navigation.mavlink_logs import LiveReader, is_live_url, r
 from openpano_ros.core.navigation.pose_association import OK, OUTSIDE, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import NODE_OPTIONS, all_outside_message, clock_from_options
 from openpano_ros.ros.conversions import stamp_ns
+from openpano_ros.core.navigation.options import NAVIGATION_SETTINGS
+from openpano_ros.core.pipeline.settings import Setting
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, run_node
 
-PARAMETERS = {  # name: (default, description)
-    'mavlink_url': ('udpin:0.0.0.0:14550', 'MAVLink source: udpin:/udpout:/tcp: URL, serial '
-                    'device, or a .tlog/.bin log file'),
-    'baud': (115200, 'serial baud rate'),
-    'time_source': ('auto', "navigation stamps: 'auto' (boot time fields mapped by SYSTEM_TIME or "
-                    "the host stamps), 'boot' (message time fields) or 'host' (tlog stamp / "
-                    'receive time)'),
-    'clock_mode': ('direct', "navigation -> image clock: 'direct' (with time_source auto: from the "
-                   "log), 'fit' (gyro) or 'fixed'"),
-    'clock_a': (1.0, "drift a of t_img = a t_nav + b ('fixed' mode)"),
-    'clock_b': (0.0, "offset b (s) of t_img = a t_nav + b ('fixed' mode)"),
-    'imu_topic': ('/imu/data', "sensor_msgs/Imu on the image clock for 'fit' mode"),
-    'fit_window_s': (60.0, 'history used by the clock fit of a live link or the gyro fit (s)'),
-    'fit_interval_s': (10.0, 'seconds between clock refits'),
-    'max_gap_s': (0.2, 'longest accepted gap between bracketing navigation records (s)'),
-    'gnss_max_gap_s': (1.0, 'longest accepted gap between bracketing GNSS records (s)'),
-    'max_speed_m_s': (30.0, 'positions implying more speed are rejected (m/s; a multicopter)'),
-    'max_accel_m_s2': (20.0, 'a position jump becomes the new track only once held as long as reaching it at '
-                       'this acceleration takes (m/s^2)'),
-    'wait_s': (1.0, 'longest wait for navigation records after a group stamp (s)'),
-    'buffer_s': (60.0, 'history of live records kept (s)'),
-    'poll_rate_hz': (50.0, 'live link polling and association rate (Hz)'),
-    'diagnostics_period_s': (1.0, 'period of /diagnostics (s)'),
-    'group_topic': ('/pano/group', 'per-group std_msgs/Header topic'),
-    'frame_id': ('map', 'frame of the published poses (local ENU)'),
-}
+NAV_WAIT_S = 5.0  # a live link silent this long after start: say once what is waited for
+
+S = Setting
+PARAMETERS: tuple[Setting, ...] = (
+    S('mavlink_url', 'udpin:0.0.0.0:14550', "MAVLink source: udpin:/udpout:/tcp: URL, serial device, or a "
+      ".tlog/.bin log file; '' = none (groups get no pose)"),
+    S('baud', 115200, 'serial baud rate', low=50, high=20_000_000),
+    *NAVIGATION_SETTINGS,
+    S('imu_topic', 'imu/data', "sensor_msgs/Imu on the image clock for clock_mode 'fit'"),
+    S('fit_window_s', 60.0, 'history used by the clock fit of a live link or the gyro fit (s)', low=1.0,
+      high=86400.0),
+    S('fit_interval_s', 10.0, 'seconds between clock refits', low=0.1, high=86400.0),
+    S('wait_s', 1.0, 'longest wait for navigation records after a group stamp (s)', low=0.0, high=600.0),
+    S('buffer_s', 60.0, 'history of live records kept (s)', low=1.0, high=86400.0),
+    S('poll_rate_hz', 50.0, 'live link polling and association rate (Hz)', low=1.0, high=1000.0),
+    S('diagnostics_period_s', 1.0, 'period of /diagnostics (s)', low=0.01, high=3600.0),
+    S('group_topic', 'pano/group', 'per-group std_msgs/Header topic'),
+    S('frame_id', 'map', 'frame of the published poses (local ENU)'),
+)
+del S
 
 
 class NavBridge(Node):
@@ -109,14 +106,28 @@ class NavBridge(Node):
             self.create_subscription(  # best effort matches either publisher kind
                 Imu, self.p['imu_topic'], self._on_imu,
                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.pose_pub = self.create_publisher(PoseStamped, '/pano/nav/pose', 10)
-        self.fix_pub = self.create_publisher(NavSatFix, '/pano/nav/fix', 10)
-        self.status_pub = self.create_publisher(DiagnosticStatus, '/pano/nav/status', 10)
+        self.pose_pub = self.create_publisher(PoseStamped, 'pano/nav/pose', 10)
+        self.fix_pub = self.create_publisher(NavSatFix, 'pano/nav/fix', 10)
+        self.status_pub = self.create_publisher(DiagnosticStatus, 'pano/nav/status', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(Header, self.p['group_topic'], self._on_group,
                                  QoSProfile(depth=100))
         self.create_timer(1.0 / self.p['poll_rate_hz'], self._tick)
         self.create_timer(self.p['diagnostics_period_s'], self._publish_diagnostics)
+        self._received = 0  # records read from a live link
+        if self._live is not None:
+            self._wait_timer = self.create_timer(NAV_WAIT_S, self._report_waiting)
+
+    def _report_waiting(self) -> str | None:
+        """Once, NAV_WAIT_S after start: with no record from the live link yet, log (and return)
+        what the node waits for."""
+        self._wait_timer.cancel()
+        if self._received:
+            return None
+        text = (f"no MAVLink message on {self.p['mavlink_url']} (mavlink_url) for {NAV_WAIT_S:g} s; waiting for it "
+                f"and for groups on {self.resolve_topic_name(self.p['group_topic'])}")
+        self.get_logger().warning(text)
+        return text
 
     # ------------------------------------------------------------------ inputs
     def _error(self, text: str) -> None:
@@ -127,6 +138,11 @@ class NavBridge(Node):
 
     def _open_source(self) -> bool:
         url = self.p['mavlink_url']
+        if not url:
+            self.get_logger().warning(f"no mavlink_url: no navigation source, the groups on "
+                                      f"{self.resolve_topic_name(self.p['group_topic'])} get no pose or fix "
+                                      f"(set mavlink_url to a link or a .tlog/.bin log)")
+            return False
         try:
             if is_live_url(url):
                 clock = lambda: self.get_clock().now().nanoseconds * 1e-9  # noqa: E731
@@ -161,7 +177,9 @@ class NavBridge(Node):
     # ------------------------------------------------------------------ work
     def _tick(self) -> None:
         if self._live is not None:
-            self._dirty |= self._live.poll() > 0
+            received = self._live.poll()
+            self._received += received
+            self._dirty |= received > 0
             if self._dirty and self._pending:
                 self._refresh_live()
         if self._refit and time.monotonic() - self._last_fit >= self.p['fit_interval_s']:
@@ -297,7 +315,8 @@ class NavBridge(Node):
         if self._logged:
             level, message = DiagnosticStatus.ERROR, sorted(self._logged)[-1]
         elif self.clock is None:
-            level, message = DiagnosticStatus.WARN, self._fit_error or 'no clock map yet'
+            level, message = DiagnosticStatus.WARN, self._fit_error or (
+                'no clock map yet' if self.p['mavlink_url'] else 'no mavlink_url: no navigation source')
         elif self._outside_warning:
             level, message = DiagnosticStatus.WARN, self._outside_warning
         else:

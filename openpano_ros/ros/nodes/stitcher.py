@@ -2,7 +2,7 @@
 
 Inputs (``input_mode``): ``separate`` subscribes the camera topics of ros.topics.camera_topics, the
 rule camera_group publishes by (``image_topics``, else the camchain's ``rostopic`` entries, else
-``/pano/cam{i}/image_raw``) and matches them by
+``pano/cam{i}/image_raw``) and matches them by
 exact header stamp (core.pipeline.group_sync; ``sync_tolerance_s`` > 0 for approximate matching);
 ``fourup`` subscribes one image with the four views side by side (``fourup_layout`` 1x4) or 2x2.
 ``compressed_input`` subscribes ``<topic>/compressed`` (sensor_msgs/CompressedImage, JPEG/PNG)
@@ -12,24 +12,28 @@ The subscription callbacks only convert and enqueue. They take the serialized me
 subscriptions; the pixels are parsed in place by conversions.parse_image, no message objects) and
 put synchronized groups into the core's bounded drop-oldest queue (core.pipeline.scheduler); one render
 thread takes groups, renders them with the method's formation and publishes (serialized, one copy
-of the pixels):
-  * ``/pano/erp`` sensor_msgs/Image rgb8, stamp = the group's source stamp, frame_id ``erp_frame_id``
-  * ``/pano/erp/compressed`` JPEG (``publish_compressed``)
-  * ``/pano/sector{k}/image_raw`` + ``camera_info``: ``sectors`` perspective views at 360/K degree yaw
+of the pixels; default names are relative, in the node's namespace, and the derived ones are formed
+from the resolved name of their base, so they follow a namespace or a remap):
+  * ``pano/erp`` sensor_msgs/Image rgb8, stamp = the group's source stamp, frame_id ``erp_frame_id``
+  * ``<erp>/compressed`` JPEG (``publish_compressed``)
+  * ``pano/sector{k}/image_raw`` + ``camera_info``: ``sectors`` perspective views at 360/K degree yaw
     steps (``sector_fov_deg``, ``sector_size``)
-  * ``/pano/erp/coverage`` mono8, once, transient-local: number of cameras seeing each ERP pixel
+  * ``<erp>/coverage`` (``coverage_topic``) mono8, once, transient-local: number of cameras seeing each ERP pixel
   * ``/tf_static`` once (transient-local, reliable, like tf2_ros' static broadcaster): ``erp_frame_id`` ->
     ``pano_cam{i}`` and ``-> <sector_frame_prefix>{k}`` (core.geometry.frames) whenever tf2_msgs imports
     (it ships with every ROS 2 install, not with the PyPI wheels; otherwise TF is off and logged once)
   * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
     to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
-    gains, input stamp and arrival spread, absent cameras, rejected images.
+    gains, input stamp and arrival spread, absent cameras, arriving and rejected images per camera,
+    the age of each state job kind's last update (core.pipeline.health: ERROR with its reason when
+    images arrive and no ERP is published, WARN when the state jobs are starved).
+With ``use_sim_time`` nothing is stamped (coverage, /tf_static, /diagnostics) before the first /clock.
 With no image on any input topic for INPUT_WAIT_S after start, the topics waited on and the image
 topics that have publishers are logged once.
 A camera silent for ``camera_timeout_s`` is reported absent and the ERP is rendered from the
-cameras present (renormalized feathering, core.formation.degraded) until it returns. A rejected image (unparseable
-message, undecodable pixels, wrong size, implausible stamp: core.pipeline.group_sync ``max_future_s``) is counted
-per camera and kind and the first of each kind on each camera is logged; a bad image's group is skipped.
+cameras present (renormalized feathering, core.formation.methods.routing) until it returns. A rejected image
+(unparseable message, undecodable pixels, wrong size, implausible stamp: core.pipeline.group_sync ``max_future_s``) is
+counted per camera and kind and the first of each kind on each camera is logged; a bad image's group is skipped.
 ``method`` can be changed at runtime (validated against core.formation.methods.METHODS); the new formation
 is built in the background and swapped in between groups.
 
@@ -48,29 +52,27 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from geometry_msgs.msg import PoseStamped, TransformStamped
-from rclpy.node import Node
+from rclpy.timer import Timer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.memory_model import check_memory
-from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, judge
+from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, JobAges, Since, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
+from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.ros import conversions
-from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, now_ns, qos, run_node
-from openpano_ros.ros.topics import camera_topics, waiting_for_images
+from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
+from openpano_ros.ros.nodes.managed import ManagedNode
+from openpano_ros.ros.topics import camera_info_topic, camera_topics, waiting_for_images
 
 WINDOW = 600  # outputs kept for the rate, latency and render statistics (30 s at 20 Hz)
 FREEZE_AFTER = 20  # outputs after which the objects alive are frozen out of the garbage collector
 INPUT_WAIT_S = 5.0  # no image on any input topic this long after start: log what is waited on, once
-
-
-def _percentile(values, q: float) -> float:
-    return float(np.percentile(np.asarray(values, float), q)) if len(values) else float('nan')
 
 
 def split_fourup(image: np.ndarray, layout: str, n: int = 4) -> list[np.ndarray]:
@@ -101,12 +103,21 @@ def transform_msgs(frames: list[StaticFrame], stamp) -> list[TransformStamped]:
     return msgs
 
 
-class Stitcher(Node):
-    """ERP formation node (see module docstring)."""
+class Stitcher(ManagedNode):
+    """ERP formation node (see module docstring). Managed: configure loads and checks the camchain
+    and builds the bank, the formation and the publishers; activate subscribes and starts the
+    render thread; deactivate stops both and keeps the bank; cleanup frees it."""
 
     def __init__(self, **kwargs) -> None:
-        super().__init__('stitcher', **kwargs)
-        p = self.p = declare_parameters(self, STITCHER_SETTINGS)
+        self.pipeline = self._thread = None
+        self._inputs: list = []  # subscriptions and timers of the active state
+        self._pending_formation: tuple[str, object] | None = None
+        self._requested = 0
+        super().__init__('stitcher', STITCHER_SETTINGS, **kwargs)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def setup(self) -> None:
+        p = self.p
         start = time.monotonic()
         _, rig = load_rig(p)
         self.get_logger().info(check_memory(p, rig))  # refused (ValueError) before anything is allocated
@@ -130,6 +141,9 @@ class Stitcher(Node):
         self.render_s: deque[float] = deque(maxlen=WINDOW)  # taken from the queue -> ERP ready
         self.stamp_spreads_ns: deque[int] = deque(maxlen=WINDOW)
         self.arrival_spreads_s: deque[float] = deque(maxlen=WINDOW)
+        self.arrived = [0] * self.n  # images (messages) arriving per camera
+        self.last_image = -float('inf')  # time.monotonic() of the last arriving image
+        self.last_accepted = [-float('inf')] * self.n  # ... of each camera's last accepted image
         self.bad_input = [0] * self.n
         self.failures: list[dict[str, int]] = [{} for _ in range(self.n)]  # per camera: failure kind -> count
         self.render_errors = 0
@@ -140,50 +154,90 @@ class Stitcher(Node):
         self._dropped_at_release = 0
         self.memory_releases = 0  # heap trims after a backlog
 
-        # publishers
+        # publishers; derived names from the resolved ERP topic (they follow a namespace or a remap)
         self.erp_pub = self.create_publisher(Image, p['erp_topic'], qos('reliable', p['erp_depth']))
-        self.erp_jpeg_pub = self.create_publisher(CompressedImage, f"{p['erp_topic']}/compressed",
+        erp_topic = self.erp_pub.topic_name
+        self.erp_jpeg_pub = self.create_publisher(CompressedImage, f'{erp_topic}/compressed',
                                                   qos('reliable', p['erp_depth']))
         self.sector_pubs = []
         if self.sectors is not None:
             for k in range(len(self.sectors)):
-                self.sector_pubs.append((self.create_publisher(Image, f'/pano/sector{k}/image_raw', qos('reliable', 2)),
-                                         self.create_publisher(CameraInfo, f'/pano/sector{k}/camera_info',
-                                                               qos('reliable', 2))))
-        self.coverage_pub = self.create_publisher(Image, p['coverage_topic'], qos('reliable', 1, transient_local=True))
-        self.coverage_pub.publish(conversions.serialize_image(self.bank.coverage(), now_ns(self),
-                                                              p['erp_frame_id'], 'mono8'))
+                image_pub = self.create_publisher(Image, f'pano/sector{k}/image_raw', qos('reliable', 2))
+                self.sector_pubs.append((image_pub, self.create_publisher(
+                    CameraInfo, camera_info_topic(image_pub.topic_name), qos('reliable', 2))))
+        self.coverage_pub = self.create_publisher(Image, p['coverage_topic'] or f'{erp_topic}/coverage',
+                                                  qos('reliable', 1, transient_local=True))
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', qos('reliable', 10))
+        self.tf_static_pub = None
+        self._latched = False  # coverage and /tf_static, published once the clock runs
 
-        # subscriptions
-        # best_effort + keep-last 5 + volatile = rclpy's qos_profile_sensor_data
-        in_qos = qos(p['input_reliability'], p['input_depth'])
-        msg_type, suffix = (CompressedImage, '/compressed') if p['compressed_input'] else (Image, '')
+        suffix = '/compressed' if p['compressed_input'] else ''
         if p['input_mode'] == 'separate':
-            self.input_topics = [t + suffix for t in camera_topics(self.rig, p['image_topics'])]
-            for i, topic in enumerate(self.input_topics):
-                self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
-                                         raw=True)
-            self.create_timer(0.1, self._poll_sync)  # camera timeouts (camera_timeout_s, default 0.5 s)
+            topics = camera_topics(self.rig, p['image_topics'], in_root=False)
         else:
-            self.input_topics = [p['fourup_topic'] + suffix]
-            self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos, raw=True)
+            topics = [p['fourup_topic']]
+        self.input_topics = [self.resolve_topic_name(t) + suffix for t in topics]
         self.mounting = mounting_from_setting(p['rig_mounting'], 'rig_mounting')
         self.poses_received = self.poses_rejected = 0
-        if p['pose_topic']:
-            self.create_subscription(PoseStamped, p['pose_topic'], self._on_pose, qos('reliable', 10))
         self.hardware_id = p['hardware_id'] or os.path.basename(self.calib)
         self.health = HealthWindow()
-        self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics)
-        self._publish_static_tf()
-        self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
+        self.job_ages = JobAges(time.monotonic())
 
-        self._pending_formation: tuple[str, object] | None = None
-        self._requested = 0
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+    def start(self) -> None:
+        p = self.p
+        # best_effort + keep-last 5 + volatile = rclpy's qos_profile_sensor_data
+        in_qos = qos(p['input_reliability'], p['input_depth'])
+        msg_type = CompressedImage if p['compressed_input'] else Image
+        if p['input_mode'] == 'separate':
+            self._inputs = [self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
+                                                     raw=True) for i, topic in enumerate(self.input_topics)]
+            self._inputs.append(self.create_timer(0.1, self._poll_sync))  # camera timeouts (camera_timeout_s)
+        else:
+            self._inputs = [self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos,
+                                                     raw=True)]
+        if p['pose_topic']:
+            self._inputs.append(self.create_subscription(PoseStamped, p['pose_topic'], self._on_pose,
+                                                         qos('reliable', 10)))
+        self._inputs.append(self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics))
+        self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
+        self._inputs.append(self._input_wait_timer)
+        if not self._latched:
+            self._latch_timer = self.create_timer(0.05, self._publish_latched)
+            self._inputs.append(self._latch_timer)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._render_loop, name='stitcher-render', daemon=True)
         self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        for entity in self._inputs:
+            (self.destroy_timer if isinstance(entity, Timer) else self.destroy_subscription)(entity)
+        self._inputs = []
+
+    def release(self) -> None:
+        if self.pipeline is not None:
+            self.pipeline.close()
+        for name in ('erp_pub', 'erp_jpeg_pub', 'coverage_pub', 'diag_pub', 'tf_static_pub'):
+            if getattr(self, name, None) is not None:
+                self.destroy_publisher(getattr(self, name))
+                setattr(self, name, None)
+        for pubs in getattr(self, 'sector_pubs', ()):
+            for pub in pubs:
+                self.destroy_publisher(pub)
+        self.sector_pubs = []
+        self.pipeline = self.bank = self.routing = self.scheduler = self.sectors = None
+
+    def _publish_latched(self) -> None:
+        """Coverage and /tf_static once, when the clock runs (use_sim_time: after the first /clock)."""
+        if not clock_started(self):
+            return
+        self._latched = True
+        self._latch_timer.cancel()
+        self.coverage_pub.publish(conversions.serialize_image(self.bank.coverage(), now_ns(self),
+                                                              self.p['erp_frame_id'], 'mono8'))
+        self._publish_static_tf()
 
     # ------------------------------------------------------------ input (executor thread)
     def _parse(self, raw: bytes):
@@ -211,9 +265,18 @@ class Stitcher(Node):
             self.get_logger().error(f'{topic}: {problem}; {effect} (first {kind} failure of camera {cam}: logged '
                                     f'once per camera and kind, counted in /diagnostics rejections)')
 
+    def _arrived(self, cams: range | list[int]) -> float:
+        now = time.monotonic()
+        with self._lock:
+            for cam in cams:
+                self.arrived[cam] += 1
+            self.last_image = now
+        return now
+
     def _on_image(self, cam: int, raw: bytes) -> None:
         topic = self.input_topics[cam]
         started = time.perf_counter()
+        arrived = self._arrived([cam])
         try:
             fields = self._parse(raw)
         except ValueError as exc:
@@ -229,11 +292,13 @@ class Stitcher(Node):
             self._reject(cam, topic, exc, kind)
             self.sync.reject(cam, fields.stamp)
             return
-        self.routing.formation.stage_times.add('input', time.perf_counter() - started)
+        self.routing.stage_times.add('input', time.perf_counter() - started)
         implausible = self.sync.counters.implausible[cam]
         groups = self.sync.add(cam, fields.stamp, image)
         if self.sync.counters.implausible[cam] != implausible:
             self._reject(cam, topic, self.sync.last_implausible[cam], 'stamp')
+        else:
+            self.last_accepted[cam] = arrived
         for group in groups:
             self._submit(group)
 
@@ -244,13 +309,15 @@ class Stitcher(Node):
         if not usable_nav_pose(position, quaternion):
             self.poses_rejected += 1
             if self.poses_rejected == 1:
-                self.get_logger().warning(f"{self.p['pose_topic']}: pose rejected (position {position.tolist()}, "
-                                          f'orientation {quaternion.tolist()}: not finite or not a unit quaternion)')
+                topic = self.resolve_topic_name(self.p['pose_topic'])
+                self.get_logger().warning(f'{topic}: pose rejected (position {position.tolist()}, orientation '
+                                          f'{quaternion.tolist()}: not finite or not a unit quaternion)')
             return
         self.poses_received += 1
         self.scheduler.poses.add(conversions.stamp_ns(msg), self.mounting.rig_pose(quaternion, position))
 
     def _on_fourup(self, raw: bytes) -> None:
+        arrived = self._arrived(range(self.n))  # one 4-up image carries an image of every camera
         try:
             fields = self._parse(raw)
             images = split_fourup(self._image(fields, None), self.p['fourup_layout'], self.n)
@@ -259,6 +326,7 @@ class Stitcher(Node):
         except ValueError as exc:
             self._reject(0, self.input_topics[0], exc)
             return
+        self.last_accepted = [arrived] * self.n
         self.scheduler.submit(Group(fields.stamp, images))
 
     def _poll_sync(self) -> None:
@@ -318,7 +386,7 @@ class Stitcher(Node):
         p, stamp = self.p, out.group.stamp_ns
         started = time.perf_counter()
         self.erp_pub.publish(conversions.serialize_image(out.erp, stamp, p['erp_frame_id']))
-        self.routing.formation.stage_times.add_to_last('publish', time.perf_counter() - started)
+        self.routing.stage_times.add_to_last('publish', time.perf_counter() - started)
         published_ns = now_ns(self)
         if p['publish_compressed']:
             self.erp_jpeg_pub.publish(conversions.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
@@ -351,7 +419,7 @@ class Stitcher(Node):
                 return SetParametersResult(successful=False, reason=str(exc))
         for param in params:
             self.p[param.name] = param.value
-            if param.name == 'method':
+            if param.name == 'method' and self.pipeline is not None:  # unconfigured: configure builds it
                 self._requested += 1
                 threading.Thread(target=self._build_formation, args=(param.value, self._requested),
                                  name='stitcher-method', daemon=True).start()
@@ -386,11 +454,11 @@ class Stitcher(Node):
         """Once, INPUT_WAIT_S after start: with no image yet on any input topic, log (and return) the
         topics waited on and the image topics that have publishers on the graph."""
         self._input_wait_timer.cancel()
-        if sum(self.sync.counters.received) + self.scheduler.counters.input + sum(self.bad_input):
+        if sum(self.arrived):
             return None
         graph = [(topic, msg_type, self.count_publishers(topic))
                  for topic, types in self.get_topic_names_and_types() for msg_type in types]
-        text = waiting_for_images([self.resolve_topic_name(t) for t in self.input_topics], graph, INPUT_WAIT_S)
+        text = waiting_for_images(self.input_topics, graph, INPUT_WAIT_S)
         self.get_logger().warning(text)
         return text
 
@@ -415,18 +483,19 @@ class Stitcher(Node):
             'dropped': c.dropped,
             'drop_percent': round(100.0 * c.drop_rate, 3),
             'late': c.late,
-            'latency_median_ms': round(1e3 * _percentile(latencies, 50), 2),
-            'latency_p95_ms': round(1e3 * _percentile(latencies, 95), 2),
-            'processing_median_ms': round(1e3 * _percentile(processing, 50), 2),
-            'render_median_ms': round(1e3 * _percentile(render, 50), 2),
-            'render_p95_ms': round(1e3 * _percentile(render, 95), 2),
+            'latency_median_ms': round(1e3 * percentile(latencies, 50), 2),
+            'latency_p95_ms': round(1e3 * percentile(latencies, 95), 2),
+            'processing_median_ms': round(1e3 * percentile(processing, 50), 2),
+            'render_median_ms': round(1e3 * percentile(render, 50), 2),
+            'render_p95_ms': round(1e3 * percentile(render, 95), 2),
             'stamp_spread_max_ms': round(1e-6 * max(spreads, default=0), 3),
-            'arrival_spread_median_ms': round(1e3 * _percentile(arrivals, 50), 2) if arrivals else 0.0,
+            'arrival_spread_median_ms': round(1e3 * percentile(arrivals, 50), 2) if arrivals else 0.0,
             'absent_cameras': ','.join(str(i) for i in self.sync.absent()),
             'degraded_published': self.degraded_published,
             'incomplete_groups': s.incomplete,
             'late_images': s.late,
             'skipped_groups': s.skipped,
+            'arrived_images': ','.join(str(a) for a in self.arrived),
             'rejected_images': ','.join(str(b) for b in self.bad_input),
             'rejections': self._rejections(),
             'implausible_stamps': ','.join(str(k) for k in s.implausible),
@@ -440,10 +509,10 @@ class Stitcher(Node):
             'poses_received': self.poses_received,
             'poses_rejected': self.poses_rejected,
             'memory_releases': self.memory_releases,
-            # per render stage (core.formation.stage_times) 'median/p95' ms, and the render budget's counters
+            # per render stage (core.formation.runtime.stage_times) 'median/p95' ms, and the render budget's counters
             **{f'stage_{name}': f'{median:.2f}/{p95:.2f}'
-               for name, (median, p95) in self.routing.formation.stage_times.summary().items()},
-            **(budget.counters() if (budget := getattr(self.routing.formation, 'budget', None)) is not None else {}),
+               for name, (median, p95) in self.routing.stage_times.summary().items()},
+            **self.routing.counters(),
         }
 
     def _rejections(self) -> str:
@@ -453,6 +522,8 @@ class Stitcher(Node):
                              for cam, counts in enumerate(self.failures) if counts)
 
     def _publish_diagnostics(self) -> None:
+        if not clock_started(self):  # use_sim_time before the first /clock: nothing to stamp it with
+            return
         values = self.statistics()
         try:
             state = self.routing.state()
@@ -483,23 +554,22 @@ class Stitcher(Node):
             latencies = list(self.latencies_s)[-max(1, round(5 * input_hz)):]
             last_output = self.publish_times[-1] if self.publish_times else -float('inf')
         thresholds = HealthThresholds(p['warn_rate_fraction'], p['warn_drop_percent'], p['late_after_s'],
-                                      p['error_no_output_s'])
+                                      p['error_no_output_s'], p['state_stale_s'])
         absent = self.sync.absent() if p['input_mode'] == 'separate' else []
-        level, problems = judge(input_hz, output_hz, drop_percent, _percentile(latencies, 50), absent, rejected,
-                                now - last_output, now - self.scheduler.last_submit, thresholds)
+        since = Since(now - last_output, now - self.last_image, now - max(self.last_accepted),
+                      now - self.scheduler.last_submit)
+        silent = [cam for cam, t in enumerate(self.last_accepted) if now - t >= thresholds.stall_s]
+        self.job_ages.update(now, c.accepted_by_kind, c.jobs_failed)
+        for kind, age in self.job_ages.ages(now).items():
+            values[f'state_age_{kind}_s'] = round(age, 2) if age < float('inf') else 'never'
+        stale = self.job_ages.stale(now, c.jobs_submitted > c.jobs_accepted + c.jobs_failed, p['state_stale_s'])
+        level, problems = judge(input_hz, output_hz, drop_percent, percentile(latencies, 50), absent, rejected,
+                                since, thresholds, silent, stale)
         if len(absent) == self.n:
             problems = ['no input images']
         if self.render_errors:
             problems.append(f'{self.render_errors} render errors')
         return level, '; '.join(problems) or f'{output_hz:.2f} Hz, method {self.method}'
-
-    def destroy_node(self) -> None:
-        self._stop.set()
-        self.pipeline.close()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        super().destroy_node()
-
 
 def main(args: list[str] | None = None) -> None:
     """`ros2 run openpano_ros stitcher [--ros-args ...]`."""
