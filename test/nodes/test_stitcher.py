@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of  # noqa: E402
 
 from openpano_ros.ros import conversions  # noqa: E402
-from openpano_ros.core.formation.degraded import DegradedRenderer, RoutingFormation  # noqa: E402
+from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation  # noqa: E402
 from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.formation.methods import METHODS, make_formation  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
