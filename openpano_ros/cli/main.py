@@ -11,6 +11,7 @@ SUBCOMMANDS = {
     'calib-check': 'openpano_ros.cli.calib_check',
     'associate': 'openpano_ros.cli.associate',
     'replay': 'openpano_ros.cli.replay',
+    'reindex': 'openpano_ros.cli.reindex',
     'bench': 'openpano_ros.evaluation.bench',
     'evaluate': 'openpano_ros.evaluation.evaluate',
     'bench-nodes': 'openpano_ros.evaluation.node_bench',

@@ -10,6 +10,7 @@ a message that does not deserialize is skipped with one line naming its topic an
 """
 from __future__ import annotations
 
+import re
 import struct
 import sys
 from collections import defaultdict
@@ -24,7 +25,7 @@ from openpano_ros.core.geometry.rig import camchain_rostopics
 from openpano_ros.ros.topics import root_name
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.ros.bag_recovery import RecoveredReader, storage_files
+from openpano_ros.ros.bag_recovery import RecoveredReader, Recovery, storage_files
 from openpano_ros.ros.conversions import compressed_size, pose_fields, stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
@@ -61,31 +62,54 @@ def warn_once(bag: str | Path, text: str) -> None:
 
 class BagReader:
     """rosbags ``AnyReader`` of a bag (its ``connections``, ``messages``, ``deserialize``, ``is2``), which
-    reads a torn or unclosed rosbag2 recording (and bare ``.mcap`` / ``.db3`` files) from its storage
-    files up to the last complete message, and ends the messages at a storage error, warning once."""
+    reads a torn, unclosed or damaged rosbag2 recording (and bare ``.mcap`` / ``.db3`` files, and a folder
+    of them without ``metadata.yaml``) from its storage files: a storage error while reading resumes
+    there after the damage; one warning says what was recovered and what was lost (`lost`)."""
 
     def __init__(self, bag: str | Path, warn=None) -> None:
         self.bag = Path(bag)
-        self.warn = warn or (lambda text: warn_once(self.bag, text))
+        self._warn = warn or (lambda text: warn_once(self.bag, text))
+        self._warned: set[str] = set()
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._reader: AnyReader | RecoveredReader | None = None
+        self._recovered: RecoveredReader | None = None  # opened when reading the indexed bag failed
+        self.lost: list[tuple[int | None, int | None, int | None]] = []  # (messages, first, last log time)
+
+    def warn(self, text: str) -> None:
+        """Each warning once per reader (its messages may be read more than once)."""
+        if text not in self._warned:
+            self._warned.add(text)
+            self._warn(text)
+
+    def _any_reader_paths(self, files: list[Path]) -> list[Path]:
+        """What rosbags reads itself: a ROS 1 bag, a closed rosbag2 folder, MCAP files without metadata.yaml."""
+        if self.bag.suffix == '.bag':
+            return [self.bag]
+        if any(Path(f'{f}-wal').is_file() for f in files):
+            return []  # an unmerged sqlite3 write-ahead log: rosbags reads the main file only
+        if self.bag.is_dir() and (self.bag / 'metadata.yaml').is_file():
+            return [self.bag]
+        return files if files and all(f.suffix == '.mcap' for f in files) else []
 
     def open(self) -> None:
         if not self.bag.exists():
             raise FileNotFoundError(f'bag not found: {self.bag}')
-        failure = 'no metadata.yaml (the recording was not closed)'
-        if self.bag.suffix == '.bag' or (self.bag / 'metadata.yaml').is_file():
-            reader = AnyReader([self.bag], default_typestore=self.typestore)
+        files = [] if self.bag.suffix == '.bag' else storage_files(self.bag)
+        failure = None if self.bag.is_file() else 'no metadata.yaml (the recording was not closed)'
+        if any(Path(f'{f}-wal').is_file() for f in files):
+            failure = 'sqlite3 write-ahead log not merged (the recording was not closed)'
+        paths = self._any_reader_paths(files)
+        if paths:
+            reader = AnyReader(paths, default_typestore=self.typestore)
             try:
                 reader.open()
                 self._reader = reader
                 return
             except Exception as exc:  # rosbags' reader and storage errors, sqlite3's
-                if self.bag.suffix == '.bag' or not storage_files(self.bag):
+                if self.bag.suffix == '.bag' or not files:
                     raise ValueError(f'cannot read bag {self.bag}: {exc}') from None
-                failure = f'{type(exc).__name__}: {str(exc).rstrip(".")}'
-        elif self.bag.is_file():
-            failure = None  # a bare .mcap / .db3: read front to back, warn only if torn
+                if (self.bag / 'metadata.yaml').is_file():
+                    failure = f'{type(exc).__name__}: {str(exc).rstrip(".")}'
         recovered = RecoveredReader(self.bag, self.typestore)
         try:
             recovered.open()
@@ -93,11 +117,10 @@ class BagReader:
             recovered.close()
             raise ValueError(f'cannot read bag {self.bag}: {failure or exc}') from None
         got = recovered.recovery
-        if got.torn is not None or failure is not None:
-            last = format_stamp(got.last_ns) if got.last_ns is not None else 'none'
+        self.lost = list(got.lost)
+        if got.torn is not None or got.lost or failure is not None:
             why = '; '.join(w for w in (failure, got.torn and f'torn: {got.torn}') if w)
-            self.warn(f'bag {self.bag}: {why}; recovered {got.messages} complete messages, '
-                      f'the last logged at {last}')
+            self.warn(f'bag {self.bag}: {why + "; " if why else ""}{recovery_text(got)}')
         self._reader = recovered
 
     @property
@@ -109,24 +132,42 @@ class BagReader:
         return self._reader.is2
 
     def messages(self, connections=None):
-        """(connection, log time ns, serialized bytes); a storage error ends them with one warning."""
-        n, last = 0, None
+        """(connection, log time ns, serialized bytes); after a storage error of the indexed reader they
+        resume from the storage files after the damage (one warning), else they end there (one warning)."""
+        n, last, at_last = 0, None, 0
         try:
             for item in self._reader.messages(connections) if connections is not None else self._reader.messages():
-                n, last = n + 1, item[1]
+                n, at_last, last = n + 1, at_last + 1 if item[1] == last else 1, item[1]
                 yield item
-        except Exception as exc:  # a damaged storage file: keep what came before
-            at = format_stamp(last) if last is not None else 'none'
-            self.warn(f'bag {self.bag}: reading stopped after {n} messages (the last logged at {at}): '
-                      f'{type(exc).__name__}: {exc}')
+            return
+        except Exception as exc:  # a damaged storage file
+            error = f'{type(exc).__name__}: {exc}'
+        at = format_stamp(last) if last is not None else 'none'
+        if isinstance(self._reader, RecoveredReader) or self.bag.suffix == '.bag':
+            self.warn(f'bag {self.bag}: reading stopped after {n} messages (the last logged at {at}): {error}')
+            return
+        if self._recovered is None:
+            self._recovered = RecoveredReader(self.bag, self.typestore)
+            self._recovered.open()
+            self.lost = list(self._recovered.recovery.lost)
+        self.warn(f'bag {self.bag}: {error.rstrip(".")} after {n} messages (the last logged at {at}); read on '
+                  f'from its storage files: {recovery_text(self._recovered.recovery)}')
+        wanted = {(c.topic, c.msgtype): c for c in (connections if connections is not None else self.connections)}
+        for conn, log_ns, raw in self._recovered.messages(
+                [c for c in self._recovered.connections if (c.topic, c.msgtype) in wanted]):
+            if last is not None and (log_ns < last or (log_ns == last and at_last > 0)):
+                at_last -= log_ns == last  # delivered before the error
+                continue
+            yield wanted[(conn.topic, conn.msgtype)], log_ns, raw
 
     def deserialize(self, raw, msgtype: str):
         return self._reader.deserialize(raw, msgtype)
 
     def close(self) -> None:
-        if self._reader is not None:
-            self._reader.close()
-            self._reader = None
+        for reader in (self._reader, self._recovered):
+            if reader is not None:
+                reader.close()
+        self._reader = self._recovered = None
 
     def __enter__(self) -> BagReader:
         self.open()
@@ -134,6 +175,29 @@ class BagReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def recovery_text(got: Recovery) -> str:
+    """'recovered N complete messages, the last logged at T[; M messages lost (logged from A to B) in K damaged
+    stretches]' of a storage scan."""
+    last = format_stamp(got.last_ns) if got.last_ns is not None else 'none'
+    text = f'recovered {got.messages} complete messages, the last logged at {last}'
+    return text + (f'; {lost_text(got.lost)}' if got.lost else '')
+
+
+def lost_text(lost: list[tuple[int | None, int | None, int | None]]) -> str:
+    """'M messages lost (logged from A to B) in K damaged stretches' (M unknown where an index was damaged too)."""
+    counts = [n for n, _, _ in lost]
+    count = f'{sum(counts)} messages' if None not in counts else 'messages'
+    span = lost_span(lost)
+    span = f' (logged from {format_stamp(span[0])} to {format_stamp(span[1])})' if span else ''
+    return f'{count} lost{span} in {len(lost)} damaged stretch{"es" if len(lost) > 1 else ""}'
+
+
+def lost_span(lost: list[tuple[int | None, int | None, int | None]]) -> list[int] | None:
+    """[first, last] log time of the damaged stretches, None when none (or no time is known)."""
+    times = [t for _, a, b in lost for t in (a, b) if t is not None]
+    return [min(times), max(times)] if times else None
 
 
 def _open(bag: str | Path) -> BagReader:
@@ -263,11 +327,16 @@ class ReadCounters:
     implausible: int = 0  # stamps outside the synchronizer's plausibility window (max_future_s)
     errors: int = 0
     errors_by_topic: dict[str, int] | None = None
+    jumps: int = 0  # stamp jumps of the whole rig: a new epoch each
+    reorder_depth: int = 0  # messages held to pass them on in stamp order (0: stored in stamp order)
+    lost: int = 0  # messages lost to damaged storage (where an index still counted them)
+    lost_span_ns: list[int] | None = None  # first and last log time of what was lost
 
     def as_dict(self) -> dict:
         return {'messages': self.messages, 'groups': self.groups, 'incomplete': self.incomplete,
                 'skipped': self.skipped, 'late': self.late, 'implausible': self.implausible, 'errors': self.errors,
-                'errors_by_topic': dict(self.errors_by_topic or {})}
+                'errors_by_topic': dict(self.errors_by_topic or {}), 'jumps': self.jumps,
+                'reorder_depth': self.reorder_depth, 'lost': self.lost, 'lost_span_ns': self.lost_span_ns}
 
 
 def open_bag(bag: str | Path) -> BagReader:
@@ -277,15 +346,22 @@ def open_bag(bag: str | Path) -> BagReader:
 
 
 def is_bag(path: str | Path) -> bool:
-    """A rosbag2 folder (metadata.yaml, or none but storage files named after the folder as rosbag2
-    names them: an unclosed recording), a ROS 1 ``.bag`` or a bare ``.mcap`` / ``.db3`` file."""
+    """A rosbag2 folder (metadata.yaml; or none, as an unclosed or copied recording leaves it, and the
+    storage files of one recording: files named after the folder as rosbag2 names them, a single
+    ``.mcap`` / ``.db3``, or the splits ``<name>_<N>`` of one name, and no bag folders beside them), a
+    ROS 1 ``.bag`` or a bare ``.mcap`` / ``.db3`` file."""
     path = Path(path)
     if path.is_file():
         return path.suffix in ('.bag', '.mcap', '.db3')
     if not path.is_dir():
         return False
-    return (path / 'metadata.yaml').is_file() or any(
-        f.stem == path.name or f.stem.startswith(f'{path.name}_') for f in storage_files(path))
+    if (path / 'metadata.yaml').is_file():
+        return True
+    files = storage_files(path)
+    if not files or any(p.is_dir() and is_bag(p) for p in path.iterdir()):
+        return False
+    split = all(re.search(r'_\d+$', f.stem) for f in files) and len({re.sub(r'_\d+$', '', f.stem) for f in files}) == 1
+    return len(files) == 1 or split or any(f.stem == path.name or f.stem.startswith(f'{path.name}_') for f in files)
 
 
 def find_bags(folder: str | Path) -> list[Path]:
@@ -346,26 +422,90 @@ def estimate_groups(reader: BagReader, connections: list[list]) -> int:
     return min(sum(c.msgcount for c in conns) for conns in connections) if connections else 0
 
 
+REORDER_MAX_BYTES = 512 << 20  # messages held to restore stamp order; beyond this the oldest goes on (may be late)
+MIN_EPOCH_GROUPS = 3  # a stretch of stamps is an epoch when most cameras have this many messages in it
+
+
+@dataclass(frozen=True)
+class StampPlan:
+    """A first pass over the stamps: the messages (storage index) whose stamps lie in no epoch, how many
+    messages a buffer must hold to pass the rest on in stamp order, and the jumps between epochs."""
+
+    stamps: list[int | None]
+    implausible: frozenset[int]
+    depth: int
+    jumps: int
+
+
+def reorder_depth(stamps: list[int]) -> int:
+    """The most messages stored before one that have later stamps than it (a Fenwick tree over stamp ranks)."""
+    if all(a <= b for a, b in zip(stamps, stamps[1:])):
+        return 0
+    ranks = {s: r for r, s in enumerate(sorted(set(stamps)), 1)}
+    tree = [0] * (len(ranks) + 1)
+    depth = 0
+    for n, stamp in enumerate(stamps):
+        i = rank = ranks[stamp]
+        not_later = 0
+        while i:
+            not_later, i = not_later + tree[i], i & (i - 1)
+        depth = max(depth, n - not_later)
+        while rank < len(tree):
+            tree[rank], rank = tree[rank] + 1, rank + (rank & -rank)
+    return depth
+
+
+def plan_stamps(stamps: list[int | None], cameras: list[int], n_cameras: int, window_ns: int) -> StampPlan:
+    """Epochs are the stretches of the sorted stamps split where they jump by more than `window_ns` (or
+    four frame periods, the median step of a camera's stamps, where that is longer; 0: no split): the
+    longest stretch, and every one where most cameras have MIN_EPOCH_GROUPS messages or more. The
+    messages of the other stretches are implausible."""
+    known = sorted((s, cameras[i], i) for i, s in enumerate(stamps) if s is not None)
+    steps = []
+    for camera in range(n_cameras):
+        own = [s for s, cam, _ in known if cam == camera]
+        steps += [b - a for a, b in zip(own, own[1:]) if b > a]
+    gap = max(window_ns, 4 * int(np.median(steps))) if window_ns > 0 and steps else None
+    cuts = [k for k in range(1, len(known)) if gap is not None and known[k][0] - known[k - 1][0] > gap]
+    stretches = [known[a:b] for a, b in zip([0, *cuts], [*cuts, len(known)])]
+    longest = max(stretches, key=len, default=[])
+    implausible: set[int] = set()
+    epochs = 0
+    for stretch in stretches:
+        per_camera = np.bincount([cam for _, cam, _ in stretch], minlength=n_cameras)
+        if stretch is longest or 2 * int(np.sum(per_camera >= MIN_EPOCH_GROUPS)) > n_cameras:
+            epochs += 1
+        else:
+            implausible.update(i for _, _, i in stretch)
+    kept = [s for i, s in enumerate(stamps) if s is not None and i not in implausible]
+    return StampPlan(stamps, frozenset(implausible), reorder_depth(kept), max(epochs - 1, 0))
+
+
 def iter_image_groups(reader: BagReader, topics: list[str], connections: list[list], *,
                       tolerance_ns: int = 0, max_pending: int = 10, on_error=None,
-                      check=None, counters: ReadCounters | None = None, stop=None):
-    """Yield complete :class:`Group` s (header stamp of camera 0, RGB images) in bag order from an
-    opened reader, memory bounded by ``max_pending``.
+                      check=None, counters: ReadCounters | None = None, stop=None, max_future_s: float = 1.0):
+    """Yield complete :class:`Group` s (header stamp of camera 0, RGB images) in stamp order from an
+    opened reader, memory bounded by ``max_pending`` and REORDER_MAX_BYTES.
 
-    Messages are kept serialized-and-parsed (not decoded) until their group is complete; older
-    incomplete slots are evicted (counted). ``on_error(BagMessageError)`` is called for a message
-    that does not deserialize or decode (its group is skipped); ``check(camera, shape, topic)`` may
-    raise ValueError for images that do not fit the rig: it sees the (height, width) an Image or the
-    PNG/JPEG header declares before anything is decoded, then the decoded shape. ``stop()`` -> True
-    ends the reading early.
+    A first pass reads the header stamps (no decoding; :func:`plan_stamps`): stamps in no epoch (beyond
+    ``max_future_s`` of the rest, on too few cameras to be a jump of the rig) are left out and counted
+    implausible, and the messages are passed on in stamp order through a buffer just deep enough for
+    the bag's storage order. Messages are kept serialized until passed on, then parsed (not decoded)
+    until their group is complete; older incomplete slots are evicted (counted). ``on_error(BagMessageError)``
+    is called for a message that does not deserialize or decode (its group is skipped);
+    ``check(camera, shape, topic)`` may raise ValueError for images that do not fit the rig: it sees the
+    (height, width) an Image or the PNG/JPEG header declares before anything is decoded, then the decoded
+    shape. ``stop()`` -> True ends the reading early.
     """
+    import heapq
+
     from openpano_ros.core.pipeline.group_sync import GroupSynchronizer
 
     counters = counters if counters is not None else ReadCounters()
     counters.errors_by_topic = counters.errors_by_topic if counters.errors_by_topic is not None else {}
     camera_of = {conn.id: i for i, conns in enumerate(connections) for conn in conns}
     all_conns = [conn for conns in connections for conn in conns]
-    sync = GroupSynchronizer(len(topics), max_pending, int(tolerance_ns), camera_timeout_s=0.0)
+    sync = GroupSynchronizer(len(topics), max_pending, int(tolerance_ns), camera_timeout_s=0.0, max_future_s=0.0)
 
     def fail(err: BagMessageError, camera: int | None = None) -> None:
         counters.errors += 1
@@ -375,44 +515,70 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
         if on_error is not None:
             on_error(err)
 
-    finished = False
+    def deliver(conn, log_ns: int, raw):
+        cam = camera_of[conn.id]
+        try:
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamp = stamp_ns(msg)
+        except Exception as exc:  # corrupt or truncated serialization
+            fail(_corrupt(reader, conn, log_ns, raw, exc), cam)
+            return
+        for synced in sync.add(cam, stamp, (conn.topic, conn.msgtype, msg)):
+            images = []
+            for k, (topic, msgtype, item) in enumerate(synced.items):
+                try:
+                    if check is not None:  # the declared size, before decoding allocates it
+                        compressed = msgtype.endswith('CompressedImage')
+                        width, height = compressed_size(item.data) if compressed else (item.width, item.height)
+                        check(k, (int(height), int(width)), topic)
+                    image = decode_image_msg(item, msgtype)
+                    if check is not None:
+                        check(k, image.shape, topic)
+                except ValueError as exc:
+                    fail(BagMessageError(topic, synced.stamps_ns[k], str(exc)))
+                    counters.skipped += 1
+                    break
+                images.append(image)
+            else:
+                counters.groups += 1
+                yield Group(synced.stamp_ns, images, stamps_ns=[int(s) for s in synced.stamps_ns])
+
+    stamps, cameras = [], []
+    for conn, _, raw in reader.messages(all_conns):
+        if stop is not None and stop():
+            return
+        stamps.append(_peek_stamp(raw, reader.is2))
+        cameras.append(camera_of[conn.id])
+    plan = plan_stamps(stamps, cameras, len(topics), round(max_future_s * 1e9))
+    counters.reorder_depth, counters.jumps = plan.depth, plan.jumps
+    counters.lost, counters.lost_span_ns = sum(n or 0 for n, _, _ in reader.lost), lost_span(reader.lost)
+    held: list[tuple[int, int, object, int, object]] = []  # (stamp, storage index, connection, log time, raw)
+    held_bytes, finished, implausible = 0, False, 0
     try:
-        for conn, log_ns, raw in reader.messages(all_conns):
+        for index, (conn, log_ns, raw) in enumerate(reader.messages(all_conns)):
             if stop is not None and stop():
                 break
             counters.messages += 1
-            cam = camera_of[conn.id]
-            try:
-                msg = reader.deserialize(raw, conn.msgtype)
-                stamp = stamp_ns(msg)
-            except Exception as exc:  # corrupt or truncated serialization
-                fail(_corrupt(reader, conn, log_ns, raw, exc), cam)
+            stamp = plan.stamps[index] if index < len(plan.stamps) else None
+            if index in plan.implausible:
+                implausible += 1
                 continue
-            for synced in sync.add(cam, stamp, (conn.topic, conn.msgtype, msg)):
-                images, bad = [], False
-                for k, (topic, msgtype, item) in enumerate(synced.items):
-                    try:
-                        if check is not None:  # the declared size, before decoding allocates it
-                            compressed = msgtype.endswith('CompressedImage')
-                            width, height = compressed_size(item.data) if compressed else (item.width, item.height)
-                            check(k, (int(height), int(width)), topic)
-                        image = decode_image_msg(item, msgtype)
-                        if check is not None:
-                            check(k, image.shape, topic)
-                    except ValueError as exc:
-                        fail(BagMessageError(topic, synced.stamps_ns[k], str(exc)))
-                        bad = True
-                        break
-                    images.append(image)
-                if bad:
-                    counters.skipped += 1
-                    continue
-                counters.groups += 1
-                yield Group(synced.stamp_ns, images, stamps_ns=[int(s) for s in synced.stamps_ns])
+            if stamp is None:  # no readable header stamp: passed on as it comes (it will not deserialize)
+                yield from deliver(conn, log_ns, raw)
+                continue
+            heapq.heappush(held, (stamp, index, conn, log_ns, raw))
+            held_bytes += len(raw)
+            while len(held) > plan.depth or held_bytes > REORDER_MAX_BYTES:
+                _, _, conn, log_ns, raw = heapq.heappop(held)
+                held_bytes -= len(raw)
+                yield from deliver(conn, log_ns, raw)
         else:
+            while held:
+                _, _, conn, log_ns, raw = heapq.heappop(held)
+                yield from deliver(conn, log_ns, raw)
             finished = True
     finally:  # also when the caller stops early (slots still pending then are not counted)
         counters.incomplete = sync.counters.incomplete + (sync.pending() if finished else 0)
         counters.skipped += sync.counters.skipped
         counters.late = sync.counters.late_groups
-        counters.implausible = sum(sync.counters.implausible)
+        counters.implausible = implausible

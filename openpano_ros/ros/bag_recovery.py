@@ -1,18 +1,23 @@
-"""Reading what a cut-off rosbag2 recording holds: an MCAP without its summary or footer, or ending
-inside a record; a sqlite3 file truncated or left with its write-ahead log; a folder without
-``metadata.yaml``. Messages come in file order up to the last complete one, with a `Recovery`
-saying how many there were, the last log time and why the file ended there.
+"""Reading what a cut-off or damaged rosbag2 recording holds: an MCAP without its summary or footer,
+ending inside a record or with damaged chunks; a sqlite3 file truncated, with damaged pages or left
+with its write-ahead log; a folder without ``metadata.yaml``. Messages come in file order; what is
+damaged is skipped (an MCAP resumes at the next intact chunk, found through the summary's chunk index
+or by a scan for the next chunk record; sqlite3 at the next readable row), and a `Recovery` says how
+many messages there were, what was lost, the last log time and why the file ended where it did.
 """
 from __future__ import annotations
 
+import mmap
+import re
 import shutil
 import sqlite3
 import struct
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rosbags.interfaces import Connection, ConnectionExtRosbag2, MessageDefinition, MessageDefinitionFormat
+from rosbags.rosbag2.metadata import parse_qos
 from rosbags.rosbag2.storage_mcap import decompress
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -21,18 +26,23 @@ MAX_CHUNK_BYTES = 1 << 31  # a larger declared chunk is taken for a corrupt leng
 
 @dataclass
 class Recovery:
-    """What a scan found: complete messages, the last log time (ns), why it ended early (None: complete)."""
+    """What a scan found: complete messages, the last log time (ns), why it ended early (None: complete)
+    and the damaged stretches skipped: (messages lost or None when unknown, first and last log time or None)."""
 
     messages: int = 0
     last_ns: int | None = None
     torn: str | None = None
+    lost: list[tuple[int | None, int | None, int | None]] = field(default_factory=list)
 
 
 def _chunk_records(data: bytes, compression: str, size: int, crc: int) -> bytes:
-    """A chunk's records, decompressed (rosbags' codecs) and checked against size and CRC."""
+    """A chunk's records, decompressed (rosbags' codecs) and checked against size and CRC (ValueError)."""
     if size > MAX_CHUNK_BYTES:
         raise ValueError(f'chunk declares {size} uncompressed bytes')
-    return decompress(data, compression, size, crc)
+    try:
+        return decompress(data, compression, size, crc)
+    except Exception as exc:  # rosbags' ReaderError, a codec's error
+        raise ValueError(str(exc).rstrip('.')) from None
 
 
 class _Fields:
@@ -75,56 +85,149 @@ def _records(data: memoryview):
         pos += 9 + length
 
 
+MCAP_OPCODES = range(0x01, 0x11)
+CHUNK_CANDIDATE = re.compile(rb'\x06.{4}\x00{4}', re.DOTALL)  # a chunk record header, length < 4 GiB
+
+
 class McapScan:
-    """The schemas, channels and messages of an MCAP file read front to back, without its index."""
+    """The schemas, channels and messages of an MCAP file read front to back, without relying on its
+    index; a damaged chunk or record is skipped up to the next intact chunk."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.schemas: dict[int, tuple[str, str]] = {}  # id -> (type name, definition)
         self.channels: dict[int, tuple[str, int, dict]] = {}  # id -> (topic, schema id, metadata)
+        self._chunk_index: list[tuple[int, dict[int, int]]] | None = None  # summary: (offset, message indexes)
 
-    def _top_records(self, f, recovery: Recovery):
-        size = self.path.stat().st_size
-        if f.read(8) != MCAP_MAGIC:
-            raise ValueError(f'{self.path} is not an MCAP file (no magic)')
+    def _chunk(self, body) -> list:
+        """The (opcode, body) records of a chunk record's body; ValueError when damaged."""
+        fields = _Fields(body)
+        start, end, usize, crc = fields.unpack('QQQI')
+        compression = fields.string()
+        packed = fields.take(fields.unpack('Q')[0])
+        if start > end or fields.pos != len(fields.data):
+            raise ValueError('inconsistent chunk header')
+        records = list(_records(memoryview(_chunk_records(bytes(packed), compression, usize, crc))))
+        if any(opcode not in MCAP_OPCODES for opcode, _ in records):
+            raise ValueError('unknown record in chunk')
+        return records
+
+    def _summary_chunks(self, f, size: int) -> list[tuple[int, dict[int, int]]]:
+        """Chunk offsets and their message index offsets from the summary, and the channels and schemas
+        it repeats where the data section's own are damaged; [] without a readable summary."""
+        if self._chunk_index is None:
+            self._chunk_index = []
+            try:
+                f.seek(size - 37)
+                tail = f.read(37)
+                if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != 0x02:
+                    return []
+                summary_start, = struct.unpack_from('<Q', tail, 9)
+                f.seek(summary_start)
+                for opcode, body in _records(memoryview(f.read(size - 37 - summary_start))):
+                    if opcode == 0x08:
+                        fields = _Fields(body)
+                        _, _, offset, _ = fields.unpack('QQQQ')
+                        index = _Fields(fields.take(fields.unpack('I')[0]))
+                        offsets = dict(index.unpack('HQ') for _ in range(len(index.data) // 10))
+                        self._chunk_index.append((offset, offsets))
+                    elif opcode in (0x03, 0x04):
+                        self._record(opcode, body)
+            except (ValueError, struct.error, OSError):
+                pass  # a damaged summary: scan for the chunks instead
+        return self._chunk_index
+
+    def _next_chunk(self, f, after: int, size: int) -> int | None:
+        """Offset of the next intact chunk after byte `after`: a scan for a chunk record that decodes (an
+        index may be damaged too, and the next chunk is near)."""
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            for match in CHUNK_CANDIDATE.finditer(data, after + 1):
+                pos = match.start()
+                length, = struct.unpack_from('<Q', data, pos + 1)
+                if length < 40 or pos + 9 + length > size:
+                    continue
+                try:
+                    if self._chunk(data[pos + 9:pos + 9 + length]):
+                        return pos
+                except (ValueError, struct.error):
+                    continue
+        return None
+
+    def _lost(self, f, pos: int, body, size: int) -> tuple[int | None, int | None, int | None]:
+        """(messages, first and last log time) of a damaged chunk at `pos`, from its header and the
+        summary's message indexes where they are readable; None for what is unknown."""
+        times = struct.unpack_from('<QQ', body) if body is not None and len(body) >= 16 else (None, None)
+        offsets = next((o for offset, o in self._summary_chunks(f, size) if offset == pos), None)
+        if offsets is None:
+            return None, *times
+        count, logs = 0, []
+        try:
+            for offset in offsets.values():
+                f.seek(offset)
+                opcode, length = struct.unpack('<BQ', f.read(9))
+                fields = _Fields(f.read(length))
+                if opcode != 0x07:
+                    return None, *times
+                fields.unpack('H')
+                pairs = _Fields(fields.take(fields.unpack('I')[0]))
+                entries = [pairs.unpack('QQ')[0] for _ in range(len(pairs.data) // 16)]
+                count, logs = count + len(entries), logs + entries
+        except (ValueError, struct.error):
+            return None, *times
+        return count, min(logs, default=times[0]), max(logs, default=times[1])
+
+    def scan(self, recovery: Recovery, wanted: set[int] | None = None):
+        """Yield (channel id, log time, data) of complete messages; fills `recovery` and the channels."""
+        with open(self.path, 'rb') as f:
+            magic = f.read(8) == MCAP_MAGIC  # where it is damaged, the chunks decide whether this is MCAP
+            yield from self._scan(f, self.path.stat().st_size, recovery, wanted)
+        if not magic and not recovery.messages:
+            raise ValueError(f'{self.path} is not an MCAP file (no magic, no message)')
+
+    def _scan(self, f, size: int, recovery: Recovery, wanted: set[int] | None):
         pos = 8
         while True:
+            f.seek(pos)
             head = f.read(9)
             if len(head) < 9:
                 recovery.torn = f'ends inside a record header at byte {pos}' if head else 'ends without a footer'
                 return
             opcode, length = struct.unpack('<BQ', head)
-            if opcode == 0x02:  # footer: the data section is complete
+            if opcode in (0x02, 0x0F):  # footer / DataEnd: the data section is complete
                 return
-            if opcode == 0x0F:  # DataEnd: what follows is the summary
-                return
-            if pos + 9 + length > size:
-                recovery.torn = f'record at byte {pos} ends {pos + 9 + length - size} bytes past the end of the file'
-                return
-            yield opcode, f.read(length), pos
-            pos += 9 + length
+            end = pos + 9 + length
+            body, damage = None, None
+            if opcode not in MCAP_OPCODES:
+                damage = f'unknown record 0x{opcode:02x} at byte {pos}'
+            elif end > size:
+                damage = f'record at byte {pos} ends {end - size} bytes past the end of the file'
+            else:
+                body = f.read(length)
+                try:
+                    messages = [m for o, b in (self._chunk(body) if opcode == 0x06 else [(opcode, body)])
+                                if (m := self._record(o, b)) is not None]
+                except (ValueError, struct.error) as exc:
+                    what = 'chunk' if opcode == 0x06 else f'record 0x{opcode:02x}'
+                    damage = f'{what} at byte {pos} is damaged ({exc})'
+            if damage is not None:
+                resume = self._next_chunk(f, pos, size)
+                if resume is not None or opcode == 0x06 and body is not None:
+                    recovery.lost.append(self._lost(f, pos, body if opcode == 0x06 else None, size))
+                if resume is None:
+                    recovery.torn = damage
+                    return
+                pos = resume
+                self._summary_chunks(f, size)  # its channels, where those of the data section were damaged
+                continue
+            for channel_id, log_ns, data in messages:
+                recovery.messages += 1
+                recovery.last_ns = log_ns
+                if wanted is None or channel_id in wanted:
+                    yield channel_id, log_ns, data
+            pos = end
 
-    def scan(self, recovery: Recovery, wanted: set[int] | None = None):
-        """Yield (channel id, log time, data) of complete messages; fills `recovery` and the channels."""
-        with open(self.path, 'rb') as f:
-            for opcode, body, pos in self._top_records(f, recovery):
-                if opcode == 0x06:
-                    fields = _Fields(body)
-                    _, _, usize, crc = fields.unpack('QQQI')
-                    try:
-                        compression = fields.string()
-                        packed = fields.take(fields.unpack('Q')[0])
-                        records = _chunk_records(bytes(packed), compression, usize, crc)
-                        inner = list(_records(memoryview(records)))
-                    except Exception as exc:  # a damaged chunk: the file is unusable from here
-                        recovery.torn = f'chunk at byte {pos} is damaged ({exc})'
-                        return
-                    for inner_opcode, inner_body in inner:
-                        yield from self._record(inner_opcode, inner_body, recovery, wanted)
-                else:
-                    yield from self._record(opcode, body, recovery, wanted)
-
-    def _record(self, opcode: int, body, recovery: Recovery, wanted):
+    def _record(self, opcode: int, body) -> tuple[int, int, bytes] | None:
+        """A message record's (channel id, log time, data); schemas and channels are kept; ValueError when short."""
         fields = _Fields(body)
         if opcode == 0x03:
             schema_id, = fields.unpack('H')
@@ -136,15 +239,13 @@ class McapScan:
             self.channels[channel_id] = (topic, schema_id, fields.string_map())
         elif opcode == 0x05:
             channel_id, _, log_ns, _ = fields.unpack('HIQQ')
-            recovery.messages += 1
-            recovery.last_ns = log_ns
-            if wanted is None or channel_id in wanted:
-                yield channel_id, log_ns, bytes(fields.data[fields.pos:])
+            return channel_id, log_ns, bytes(fields.data[fields.pos:])
+        return None
 
-    def topics(self) -> list[tuple[int, str, str, str, str]]:
-        """(id, topic, type, definition, RIHS01 hash) of every channel seen."""
-        return [(cid, topic, *self.schemas.get(schema, ('', '')), meta.get('topic_type_hash', ''))
-                for cid, (topic, schema, meta) in sorted(self.channels.items())]
+    def topics(self) -> list[tuple[int, str, str, str, str, str]]:
+        """(id, topic, type, definition, RIHS01 hash, offered QoS YAML) of every channel seen."""
+        return [(cid, topic, *self.schemas.get(schema, ('', '')), meta.get('topic_type_hash', ''),
+                 meta.get('offered_qos_profiles', '')) for cid, (topic, schema, meta) in sorted(self.channels.items())]
 
 
 class Sqlite3Scan:
@@ -171,37 +272,105 @@ class Sqlite3Scan:
             with open(self.copy, 'r+b') as f:
                 f.truncate(declared)  # sparse zeros: the missing pages read as damaged, not absent
         self.db = sqlite3.connect(self.copy)
-        rows = self.db.execute('SELECT id, name, type FROM topics ORDER BY id').fetchall()
+        try:
+            rows = self.db.execute('SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id').fetchall()
+        except sqlite3.OperationalError:  # schema version 1 has no QoS column
+            rows = [(*row, '') for row in self.db.execute('SELECT id, name, type FROM topics ORDER BY id')]
         definitions = {}
         try:
             definitions = {t: (d, h) for t, d, h in self.db.execute(
                 'SELECT topic_type, encoded_message_definition, type_description_hash FROM message_definitions')}
         except sqlite3.DatabaseError:
             pass  # older schema versions have none
-        self._topics = [(i, name, msgtype, *definitions.get(msgtype, ('', ''))) for i, name, msgtype in rows]
+        self._topics = [(i, name, msgtype, *definitions.get(msgtype, ('', '')), qos) for i, name, msgtype, qos in rows]
 
-    def topics(self) -> list[tuple[int, str, str, str, str]]:
+    def topics(self) -> list[tuple[int, str, str, str, str, str]]:
         return self._topics
 
-    def scan(self, recovery: Recovery, wanted: set[int] | None = None):
-        last_id = 0
+    def _first_row(self, row_id: int) -> list | None:
+        """[the first row at or after `row_id`] ([] past the last one), None when reading it fails."""
         try:
-            for row_id, topic_id, log_ns, data in self.db.execute(
-                    'SELECT id, topic_id, timestamp, data FROM messages ORDER BY id'):
-                last_id = row_id
-                recovery.messages += 1
-                recovery.last_ns = log_ns
-                if wanted is None or topic_id in wanted:
-                    yield topic_id, log_ns, data
-        except sqlite3.DatabaseError as exc:
-            recovery.torn = f'damaged after message row {last_id} ({exc})'
-            return
+            return self.db.execute('SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ? ORDER BY id '
+                                   'LIMIT 1', (row_id,)).fetchall()
+        except sqlite3.DatabaseError:
+            return None
+
+    def _next_readable(self, row_id: int) -> int | None:
+        """The first row id after the unreadable `row_id` from which rows read again (a search that doubles
+        its step, then halves it), None when nothing after it reads."""
+        failed, step = row_id, 1
+        while self._first_row(row_id + step) is None:
+            failed, step = row_id + step, 2 * step
+            if step > 1 << 62:
+                return None
+        good = row_id + step
+        while good - failed > 1:
+            mid = (good + failed) // 2
+            if self._first_row(mid) is None:
+                failed = mid
+            else:
+                good = mid
+        found = self._first_row(good)
+        return found[0][0] if found else None
+
+    def _rows(self):
+        """(id, topic id, log time, data) of each row that reads, in id order; (None, n) where n unreadable
+        rows were skipped, (None, None) where none reads after them."""
+        row_id = 1  # rosbag2 counts from 1
+        while True:
+            try:
+                for row in self.db.execute('SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ? '
+                                           'ORDER BY id', (row_id,)):
+                    row_id = row[0] + 1
+                    yield row
+                return
+            except sqlite3.DatabaseError:
+                pass
+            alone = self._first_row(row_id)  # the cursor reads a row ahead: the one before the damage may read alone
+            if alone == []:
+                return
+            if alone:
+                row_id = alone[0][0] + 1
+                yield alone[0]
+                continue
+            resume = self._next_readable(row_id)
+            yield None, resume and resume - row_id
+            if resume is None:
+                return
+            row_id = resume
+
+    def scan(self, recovery: Recovery, wanted: set[int] | None = None):
+        """Rows in id order; a stretch of unreadable rows (damaged pages) is skipped and counted."""
+        gap = None  # (rows, log time before) of a skipped stretch, until the log time after it is known
+        for row_id, *row in self._rows():
+            if row_id is None:
+                if row[0] is None:
+                    recovery.torn = f'unreadable after {recovery.messages} messages'
+                    return
+                gap = (row[0], recovery.last_ns)
+                continue
+            topic_id, log_ns, data = row
+            if gap is not None:
+                recovery.lost.append((*gap, log_ns))
+                gap = None
+            recovery.messages += 1
+            recovery.last_ns = log_ns
+            if wanted is None or topic_id in wanted:
+                yield topic_id, log_ns, data
         if self.short_by:
             recovery.torn = f'file is {self.short_by} bytes shorter than its header says'
 
     def close(self) -> None:
         self.db.close()
         self._tmp.cleanup()
+
+
+def _qos(text: str) -> list:
+    """rosbags' QoS profiles of an ``offered_qos_profiles`` string ([] where it does not parse)."""
+    try:
+        return parse_qos(text)
+    except Exception:  # rosbags' ReaderError, or YAML that is not a list of profiles
+        return []
 
 
 def storage_files(bag: Path) -> list[Path]:
@@ -236,10 +405,10 @@ class RecoveredReader:
                 counts[channel] = counts.get(channel, 0) + 1
             if self.recovery.torn is not None:
                 self.recovery.torn = f'{path.name}: {self.recovery.torn}'
-            for cid, topic, msgtype, msgdef, digest in scan.topics():
+            for cid, topic, msgtype, msgdef, digest, qos in scan.topics():
                 conn = Connection(id=len(self.connections) + 1, topic=topic, msgtype=msgtype,
                                   msgdef=MessageDefinition(MessageDefinitionFormat.MSG, msgdef), digest=digest,
-                                  msgcount=counts.get(cid, 0), ext=ConnectionExtRosbag2('cdr', []), owner=self)
+                                  msgcount=counts.get(cid, 0), ext=ConnectionExtRosbag2('cdr', _qos(qos)), owner=self)
                 self.connections.append(conn)
                 self._ids[(k, cid)] = conn
             if self.recovery.torn is not None:

@@ -2,17 +2,22 @@
 
 Per topic: the message definition, its RIHS01 type hash and the offered QoS profiles in the rosbag2
 YAML form (MCAP channel metadata ``offered_qos_profiles`` / ``topic_type_hash``, sqlite3 ``topics``
-table); ``metadata.yaml`` (version 9, ``ros_distro: jazzy``) is written on close, and in MCAP also as
-the ``rosbag2`` metadata record. The messages come as CDR bytes (``conversions.serialize_*``).
+table); ``metadata.yaml`` (version 9, ``ros_distro: jazzy``), and in MCAP also the ``rosbag2`` metadata
+record. The messages come as CDR bytes (``conversions.serialize_*``).
 
-Written for being cut off: MCAP chunks reach the file as they fill (and every message larger than a
-chunk on its own), sqlite3 commits every message to its write-ahead log, so whatever was written
-before a crash stays readable by ``bag_io``'s torn-bag reader.
+Written for being cut off: ``metadata.yaml`` is written at the start and rewritten (atomically) as
+the bag grows; MCAP chunks reach the file (unbuffered) as they fill or at ``flush()``, sqlite3 commits
+every message to its write-ahead log. After SIGKILL the bag holds every flushed chunk and
+``bag_io``'s torn-bag reader reads it (``openpano reindex`` completes it for every reader); after a
+write error (disk full) ``close()`` cuts the MCAP back to its last complete chunk and writes the
+summary and footer, so the bag is complete with every chunk written before the error.
 """
 from __future__ import annotations
 
+import os
 import sqlite3
 import struct
+import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +29,7 @@ METADATA_VERSION = 9  # rosbag2 on Jazzy
 SQLITE_SCHEMA_VERSION = 4
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 MCAP_CHUNK_SIZE = 768 * 1024  # rosbag2_storage_mcap's default chunk size
+METADATA_PERIOD_S = 1.0  # metadata.yaml is rewritten at most this often while the bag grows
 INFINITE = {'sec': 9223372036, 'nsec': 854775807}  # rmw's infinite duration, as ros2 bag records it
 
 
@@ -80,25 +86,38 @@ class _McapStorage:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.file = open(path, 'xb')
+        self.file = open(path, 'xb', buffering=0)  # what was emitted is in the file, whatever happens next
         self.crc = 0  # data-section CRC over everything written before DataEnd
         self.schemas: dict[str, int] = {}
         self.schema_records: list[bytes] = []
         self.channel_records: list[bytes] = []
         self.chunk_indexes: list[bytes] = []
-        self.counts: dict[int, int] = {}
-        self.start, self.end = 0, 0
+        self.counts: dict[int, int] = {}  # messages in complete chunks, per channel
+        self.start, self.end = 2**64 - 1, 0  # of the messages in complete chunks
+        self.complete, self.complete_crc = 0, 0  # file offset after the last complete record, the CRC there
+        self.failed = False  # a write failed: the file is valid up to `complete`
         self._new_chunk()
         self._emit(MCAP_MAGIC + _record(0x01, _string('ros2') + _string(f'openpano_ros; rosbag2 {ROS_DISTRO}')))
+        self._completed()
 
     def _emit(self, data: bytes) -> None:
-        self.file.write(data)
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[self.file.write(view):]
+        except BaseException:
+            self.failed = True
+            raise
         self.crc = zlib.crc32(data, self.crc)
 
     def _new_chunk(self) -> None:
         self.chunk = bytearray()
         self.chunk_index: dict[int, list[tuple[int, int]]] = {}
         self.chunk_start, self.chunk_end = 2**64 - 1, 0
+
+    @property
+    def messages(self) -> int:
+        return sum(self.counts.values())
 
     def add_topic(self, topic: Topic) -> None:
         if topic.msgtype not in self.schemas:
@@ -112,21 +131,19 @@ class _McapStorage:
                                             + _string(topic.name) + _string('cdr') + _string_map(metadata)))
         self._emit(self.channel_records[-1])
         self.counts[topic.id] = 0
+        self._completed()
 
     def write(self, topic: Topic, log_ns: int, data: bytes) -> None:
         self.chunk_index.setdefault(topic.id, []).append((log_ns, len(self.chunk)))
         self.chunk += struct.pack('<BQHIQQ', 0x05, 22 + len(data), topic.id, topic.count, log_ns, log_ns)
         self.chunk += data
-        first = not any(self.counts.values())
-        self.counts[topic.id] += 1
         self.chunk_start, self.chunk_end = min(self.chunk_start, log_ns), max(self.chunk_end, log_ns)
-        self.start = log_ns if first else min(self.start, log_ns)
-        self.end = max(self.end, log_ns)
         if len(self.chunk) >= MCAP_CHUNK_SIZE:
-            self._flush_chunk()
+            self.flush()
 
-    def _flush_chunk(self) -> None:
-        if not self.chunk:
+    def flush(self) -> None:
+        """Write the pending chunk (its records, message indexes; the chunk index kept for the summary)."""
+        if not self.chunk or self.failed:
             return
         chunk_offset = self.file.tell()
         records = bytes(self.chunk)
@@ -145,23 +162,51 @@ class _McapStorage:
                                                             chunk_length) + struct.pack('<I', len(offsets)) + offsets
                                           + struct.pack('<Q', index_length) + _string('')
                                           + struct.pack('<QQ', len(records), len(records))))
-        self.file.flush()
+        for channel, entries in self.chunk_index.items():
+            self.counts[channel] += len(entries)
+        self.start, self.end = min(self.start, self.chunk_start), max(self.end, self.chunk_end)
+        self._completed()
         self._new_chunk()
 
-    def close(self, metadata_text: str) -> None:
-        self._flush_chunk()
+    def _completed(self) -> None:
+        self.complete, self.complete_crc = self.file.tell(), self.crc
+
+    def close(self, metadata_text) -> None:
+        """Flush, then write the summary and footer; after a failed write, cut the file back to its last
+        complete chunk first (and there again when the summary does not fit either)."""
+        error = None
+        try:
+            self.flush()
+        except OSError as exc:  # raised once the bag is complete without the chunk
+            error = exc
+        if self.failed:
+            os.ftruncate(self.file.fileno(), self.complete)
+            self.file.seek(self.complete)
+            self.crc, self.failed = self.complete_crc, False
+        try:
+            self._summary(metadata_text())
+        except BaseException:
+            os.ftruncate(self.file.fileno(), self.complete)
+            raise
+        finally:
+            self.file.close()
+        if error is not None:
+            raise error
+
+    def _summary(self, metadata_text: str) -> None:
         metadata_offset = self.file.tell()
         metadata = _record(0x0C, _string('rosbag2') + _string_map({'serialized_metadata': metadata_text,
                                                                   'ROS_DISTRO': ROS_DISTRO}))
         self._emit(metadata)
-        self.file.write(_record(0x0F, struct.pack('<I', self.crc)))
+        self._emit(_record(0x0F, struct.pack('<I', self.crc)))
         summary_start = self.file.tell()
         channel_counts = b''.join(struct.pack('<HQ', c, n) for c, n in sorted(self.counts.items()))
         groups = [
             (0x03, self.schema_records), (0x04, self.channel_records),
-            (0x0B, [_record(0x0B, struct.pack('<QHIIIIQQ', sum(self.counts.values()), len(self.schema_records),
-                                              len(self.channel_records), 0, 1, len(self.chunk_indexes), self.start,
-                                              self.end) + struct.pack('<I', len(channel_counts)) + channel_counts)]),
+            (0x0B, [_record(0x0B, struct.pack('<QHIIIIQQ', self.messages, len(self.schema_records),
+                                              len(self.channel_records), 0, 1, len(self.chunk_indexes),
+                                              min(self.start, self.end), self.end)
+                            + struct.pack('<I', len(channel_counts)) + channel_counts)]),
             (0x08, self.chunk_indexes),
             (0x0D, [_record(0x0D, struct.pack('<QQ', metadata_offset, len(metadata)) + _string('rosbag2'))]),
         ]
@@ -176,8 +221,7 @@ class _McapStorage:
             summary += _record(0x0E, struct.pack('<BQQ', opcode, offset, length))
         footer_head = struct.pack('<BQQQ', 0x02, 20, summary_start, summary_offset_start)
         summary_crc = zlib.crc32(bytes(summary) + footer_head)
-        self.file.write(bytes(summary) + footer_head + struct.pack('<I', summary_crc) + MCAP_MAGIC)
-        self.file.close()
+        self._emit(bytes(summary) + footer_head + struct.pack('<I', summary_crc) + MCAP_MAGIC)
 
 
 class _Sqlite3Storage:
@@ -204,6 +248,8 @@ class _Sqlite3Storage:
         self.db.executescript(self.SCHEMA)
         self.db.execute('INSERT INTO schema VALUES (?, ?)', (SQLITE_SCHEMA_VERSION, ROS_DISTRO))
         self.types: set[str] = set()
+        self.start, self.end = 2**64 - 1, 0
+        self.checkpointed = time.monotonic()
 
     def add_topic(self, topic: Topic) -> None:
         if topic.msgtype not in self.types:
@@ -216,19 +262,30 @@ class _Sqlite3Storage:
 
     def write(self, topic: Topic, log_ns: int, data: bytes) -> None:
         self.db.execute('INSERT INTO messages (topic_id, timestamp, data) VALUES (?, ?, ?)', (topic.id, log_ns, data))
+        self.start, self.end = min(self.start, log_ns), max(self.end, log_ns)
 
-    def close(self, metadata_text: str) -> None:
-        self.db.execute('INSERT INTO metadata (metadata_version, metadata) VALUES (?, ?)',
-                        (METADATA_VERSION, metadata_text))
-        self.db.execute('PRAGMA journal_mode=DELETE')  # checkpoint: one self-contained .db3 file
-        self.db.close()
+    def flush(self) -> None:
+        """Every message is committed already; at most every METADATA_PERIOD_S the write-ahead log goes
+        into the main file too, for readers that open it immutable (as rosbags does)."""
+        if time.monotonic() - self.checkpointed >= METADATA_PERIOD_S:
+            self.db.execute('PRAGMA wal_checkpoint(PASSIVE)')
+            self.checkpointed = time.monotonic()
+
+    def close(self, metadata_text) -> None:
+        try:
+            self.db.execute('INSERT INTO metadata (metadata_version, metadata) VALUES (?, ?)',
+                            (METADATA_VERSION, metadata_text()))
+            self.db.execute('PRAGMA journal_mode=DELETE')  # checkpoint: one self-contained .db3 file
+        finally:
+            self.db.close()
 
 
 class BagWriter:
     """A new rosbag2 folder ``path`` (``<name>/<name>.mcap`` or ``.db3`` and ``metadata.yaml``).
 
-    ``add_topic`` once per topic, then ``write(topic, log time ns, CDR bytes)``; ``close`` writes the
-    metadata. One thread writes (sqlite3 connections belong to the thread that made them).
+    ``add_topic`` once per topic, then ``write(topic, log time ns, CDR bytes)``, ``flush()`` where what
+    was written must reach the file (a replay's group); ``close`` completes the bag, also after a write
+    error. One thread writes (sqlite3 connections belong to the thread that made them).
     """
 
     def __init__(self, path: str | Path, storage: str = 'mcap') -> None:
@@ -244,39 +301,64 @@ class BagWriter:
         self.file = self.path / f'{self.path.name}.{"mcap" if storage == "mcap" else "db3"}'
         self._store = _McapStorage(self.file) if storage == 'mcap' else _Sqlite3Storage(self.file)
         self.topics: dict[str, Topic] = {}
-        self.start_ns, self.end_ns = 0, 0
         self.closed = False
+        self._metadata_at = 0.0
+        self.write_metadata()
 
-    def add_topic(self, name: str, msgtype: str, qos: QosProfile | None = None) -> Topic:
-        """Register a topic (its definition and RIHS01 hash from the Jazzy typestore)."""
+    def add_topic(self, name: str, msgtype: str, qos: QosProfile | list[QosProfile] | None = None,
+                  msgdef: str | None = None, type_hash: str | None = None) -> Topic:
+        """Register a topic (its definition and RIHS01 hash from the Jazzy typestore unless given)."""
         if name in self.topics:
             raise ValueError(f'bag {self.path}: topic {name} added twice')
-        msgdef, _ = self.typestore.generate_msgdef(msgtype, ros_version=2)
-        topic = Topic(len(self.topics) + 1, name, msgtype, [qos or QosProfile()],
-                      self.typestore.hash_rihs01(msgtype), msgdef)
+        if msgdef is None:
+            msgdef, _ = self.typestore.generate_msgdef(msgtype, ros_version=2)
+        profiles = qos if isinstance(qos, list) else [qos or QosProfile()]
+        topic = Topic(len(self.topics) + 1, name, msgtype, profiles, type_hash or self.typestore.hash_rihs01(msgtype),
+                      msgdef)
         self._store.add_topic(topic)
         self.topics[name] = topic
+        self.write_metadata()
         return topic
 
     def write(self, topic: Topic, log_ns: int, data: bytes) -> None:
-        log_ns = int(log_ns)
-        self._store.write(topic, log_ns, data)
-        first = not any(t.count for t in self.topics.values())
-        self.start_ns = log_ns if first else min(self.start_ns, log_ns)
-        self.end_ns = log_ns if first else max(self.end_ns, log_ns)
+        self._store.write(topic, int(log_ns), data)
         topic.count += 1
 
+    def flush(self) -> None:
+        """What was written reaches the file (MCAP: as one chunk); metadata.yaml follows, at most every
+        METADATA_PERIOD_S."""
+        self._store.flush()
+        if time.monotonic() - self._metadata_at >= METADATA_PERIOD_S:
+            self.write_metadata()
+
+    def write_metadata(self) -> None:
+        """metadata.yaml of what the storage file holds now, replacing the previous one atomically."""
+        tmp = self.path / 'metadata.yaml.tmp'
+        tmp.write_text(yaml.safe_dump(self.metadata(), sort_keys=False), encoding='utf-8')
+        tmp.replace(self.path / 'metadata.yaml')
+        self._metadata_at = time.monotonic()
+
+    def _held(self) -> tuple[dict[int, int], int, int]:
+        """(messages per topic id, first and last log time) of what the storage file holds."""
+        store = self._store
+        if isinstance(store, _McapStorage):
+            counts, start, end = dict(store.counts), store.start, store.end
+        else:
+            counts, start, end = {t.id: t.count for t in self.topics.values()}, store.start, store.end
+        return counts, (start if sum(counts.values()) else 0), (end if sum(counts.values()) else 0)
+
     def metadata(self) -> dict:
-        """``metadata.yaml`` of what was written so far."""
-        count = sum(t.count for t in self.topics.values())
+        """``metadata.yaml`` of what the storage file holds (MCAP: its complete chunks)."""
+        counts, start_ns, end_ns = self._held()
+        count = sum(counts.values())
         topics = [{'topic_metadata': {'name': t.name, 'type': t.msgtype, 'serialization_format': 'cdr',
                                       'offered_qos_profiles': [q.as_dict() for q in t.qos],
                                       'type_description_hash': t.type_hash},
-                   'message_count': t.count} for t in self.topics.values()]
+                   'message_count': counts.get(t.id, 0)} for t in self.topics.values()]
 
         def span() -> dict:  # fresh dicts each time: YAML would write anchors for shared ones
-            return {'starting_time': {'nanoseconds_since_epoch': self.start_ns},
-                    'duration': {'nanoseconds': self.end_ns - self.start_ns}}
+            return {'starting_time': {'nanoseconds_since_epoch': start_ns},
+                    'duration': {'nanoseconds': end_ns - start_ns}}
         return {'rosbag2_bagfile_information': {
             'version': METADATA_VERSION, 'storage_identifier': self.storage, **span(), 'message_count': count,
             'topics_with_message_count': topics, 'compression_format': '', 'compression_mode': '',
@@ -285,12 +367,12 @@ class BagWriter:
             'custom_data': {}, 'ros_distro': ROS_DISTRO}}
 
     def close(self) -> None:
-        """Finish the storage file and write metadata.yaml (the bag is complete from here on)."""
+        """Finish the storage file and write metadata.yaml (the bag is complete from here on; after a
+        write error with what the file held before it)."""
         if self.closed:
             return
         self.closed = True
-        text = yaml.safe_dump(self.metadata(), sort_keys=False)
-        self._store.close(text)
-        tmp = self.path / 'metadata.yaml.tmp'
-        tmp.write_text(text, encoding='utf-8')
-        tmp.replace(self.path / 'metadata.yaml')
+        try:
+            self._store.close(lambda: yaml.safe_dump(self.metadata(), sort_keys=False))
+        finally:
+            self.write_metadata()

@@ -265,7 +265,8 @@ def test_truncated_bag_is_read_up_to_the_last_complete_message(rig, tmp_path, ca
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_killed_writer_leaves_a_readable_recording(rig, tmp_path, capfd, storage):
-    """A recorder that dies (SIGKILL: no close, no metadata.yaml) leaves what it had flushed."""
+    """A recorder that dies (SIGKILL: no close) leaves what it had flushed, and the metadata.yaml written
+    at its start (issue 33 defect 13)."""
     stamps = rb.stamps(30)
     records = sorted(rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'), key=lambda r: r[2])
     (tmp_path / 'records.json').write_text(json.dumps([(t, m, s, raw.hex()) for t, m, s, raw in records]))
@@ -281,7 +282,7 @@ def test_killed_writer_leaves_a_readable_recording(rig, tmp_path, capfd, storage
             'os.kill(os.getpid(), signal.SIGKILL)\n')
     env = {**os.environ, 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
     assert subprocess.run([sys.executable, '-c', code], env=env).returncode == -signal.SIGKILL
-    assert not (bag / 'metadata.yaml').exists() and bag_io.is_bag(bag)
+    assert (bag / 'metadata.yaml').exists() and bag_io.is_bag(bag)
     warnings = []
     with bag_io.BagReader(bag, warn=warnings.append) as reader:
         got = [(c.topic, log_ns, bytes(raw)) for c, log_ns, raw in reader.messages()]
@@ -291,9 +292,10 @@ def test_killed_writer_leaves_a_readable_recording(rig, tmp_path, capfd, storage
     else:  # every message committed to the write-ahead log
         assert n == len(records)
     assert got == [(t, log_ns, raw) for t, _, log_ns, raw in records[:n]]
-    assert len(warnings) == 1 and 'no metadata.yaml (the recording was not closed)' in warnings[0]
+    assert len(warnings) == 1 and f'recovered {n} complete messages' in warnings[0]
+    assert ('File end magic is invalid' if storage == 'mcap' else 'the recording was not closed') in warnings[0]
     assert replay(rig, bag, tmp_path / 'out') == 0
-    assert capfd.readouterr().err.count('no metadata.yaml') == 1
+    assert capfd.readouterr().err.count(f'recovered {n} complete messages') == 1
     assert rosbags_stamps(tmp_path / 'out')['/pano/erp'] == groups_in(records, n)
 
 

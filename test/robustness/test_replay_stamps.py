@@ -38,14 +38,16 @@ def test_future_stamps_on_one_camera_do_not_stall_the_replay(tmp_path, capsys):
     assert '15 implausible stamps' in capsys.readouterr().out
 
 
-def test_descending_stamps_are_counted(tmp_path, capsys):
+def test_descending_stamps_are_put_in_order(tmp_path, capsys):
+    """Each group stored older than the one before: grouped by stamp (issue 33 defect 9), nothing late."""
     stamps = rb.stamps(10)
     images = rb.synthetic_images(2)
     records = [_message(topic, images[k % 2][i], stamps[9 - k], stamps[k] + 1000 * i)  # each group older
                for k in range(10) for i, topic in enumerate(TOPICS)]
     rc, stats = _replay(tmp_path, records, 'descending')
-    assert rc == 0 and stats['groups']['written'] == 1 and stats['groups']['late'] == 9
-    assert '1 ERPs from 1 groups (0 incomplete, 0 skipped, 9 late' in capsys.readouterr().out
+    assert rc == 0 and stats['groups']['written'] == 10 and stats['groups']['late'] == 0
+    assert stats['groups']['reorder_depth'] == 36  # the last group's 4 messages come after 36 later ones
+    assert '10 ERPs from 10 groups (0 incomplete, 0 skipped, 0 late' in capsys.readouterr().out
 
 
 def test_a_bag_without_one_complete_group_exits_non_zero(tmp_path, capsys):

@@ -58,7 +58,7 @@ class GroupFeed:
                     reader, self.topics, connections,
                     tolerance_ns=round(float(self.settings['sync_tolerance_s']) * 1e9),
                     max_pending=int(self.settings['sync_buffer']), on_error=self.errors, check=self.check,
-                    counters=self.counters, stop=self.stop.is_set)
+                    counters=self.counters, stop=self.stop.is_set, max_future_s=float(self.settings['max_future_s']))
                 for n, group in enumerate(groups, 1):
                     self._put(group)
                     if self.stop.is_set() or (self.max_groups and n >= self.max_groups):

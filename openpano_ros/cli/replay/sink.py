@@ -76,6 +76,7 @@ class OutputSink:
                 self.writer.write(image_topic, stamp, conversions.serialize_image(view, stamp, frame))
                 info = conversions.pinhole_info_fields(view.shape[1], view.shape[0], self.sectors.K)
                 self.writer.write(info_topic, stamp, conversions.serialize_camera_info(info, stamp, frame))
+        self.writer.flush()  # in the file before the other outputs of this group: a kill loses no ERP written
         if self.png_dir is not None:
             write_image(self.png_dir / stamp_name(stamp, self.image_format), erp, self.image_format,
                         self.image_quality)
