@@ -81,7 +81,7 @@ def replay(capsys, *args: str) -> tuple[int, str]:
 @pytest.mark.parametrize('text, expected', [
     ('stitcher:\n  method: ours\n', 'stitcher: no ros__parameters (a ROS 2 params file is stitcher: '
      'ros__parameters: {name: value}; the node would not read this file)'),
-    ('method: ours\n', 'no stitcher parameters (expected a node key stitcher, /stitcher, /** with '
+    ('method: ours\n', 'no stitcher parameters (expected a node key /**/stitcher, stitcher, /stitcher, /** with '
      'ros__parameters under it)'),
     ('camera_group:\n  ros__parameters:\n    rate_hz: 5.0\n', 'no stitcher parameters'),
 ])
