@@ -32,6 +32,7 @@ from openpano_ros.evaluation.metrics import (
     radius_depth_error,
     replay_policies,
     seam_colour_differences,
+    tear_share,
     sequence_summary,
     true_erp_flow_misalignment,
     true_overlap_misalignment,
@@ -75,6 +76,7 @@ class MethodResult(_ContinuityAndLatency):
     worst_p90: list[float] = field(default_factory=list)  # per frame, largest overlap AKAZE P90
     seam_rgb: list[float] = field(default_factory=list)
     ciede: list[float] = field(default_factory=list)
+    tears: list[float] = field(default_factory=list)  # per frame, share of band pixels that tear (metrics.tears)
     lines: list[list[UnitCount]] = field(default_factory=list)  # per frame, one unit per band
     erp_error: list[float] = field(default_factory=list)  # mean |ERP - true ERP| (synthetic)
     depth_error: list[float] = field(default_factory=list)  # mean |1/r - 1/d| over overlaps (1/m)
@@ -178,6 +180,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 rgb, de = seam_colour_differences(record.warped, record.layers, bank.overlaps, seams, gains)
                 result.seam_rgb.append(rgb)
                 result.ciede.append(de)
+                result.tears.append(tear_share(record.layers, group.images, bank))
                 if truth is not None and truth.erp is not None:
                     result.erp_error.append(true_erp_error(output.erp, truth.erp, bank.grid))
                     flow = true_erp_flow_misalignment(output.erp, truth.erp, bank, record.layers)

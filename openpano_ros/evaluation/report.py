@@ -51,7 +51,7 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
                    truth_continuity: float | None = None) -> str:
     """Table-3-style rows: AKAZE Med./P90 (px), seam RGB, line continuity, true geometry, change vs reference."""
     synthetic = any(r.frames for r in results.values())
-    header = ['Method', 'AKAZE Med.', 'AKAZE P90', 'S. RGB med.', 'Line cont. (%)']
+    header = ['Method', 'AKAZE Med.', 'AKAZE P90', 'S. RGB med.', 'Line cont. (%)', 'Tears (%)']
     if synthetic:
         header += ['True Med.', 'True P90', 'Flow P90', 'ERP err.', 'Depth err. (1/m)']
     header += ['Switches', 'Latency (ms)', f'AKAZE vs {reference}']
@@ -62,7 +62,8 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
     rows = []
     for name, r in results.items():
         (am, ap), (tm, tp) = r.akaze_summary, r.summary
-        row = [LABEL.get(name, name), _fmt(am), _fmt(ap), _fmt(nan_median(r.seam_rgb)), _fmt(r.continuity, 1, 100)]
+        row = [LABEL.get(name, name), _fmt(am), _fmt(ap), _fmt(nan_median(r.seam_rgb)), _fmt(r.continuity, 1, 100),
+               _fmt(nan_median(r.tears), 3, 100)]
         if synthetic:
             row += [_fmt(tm), _fmt(tp), _fmt(r.flow_summary[1]), _fmt(nan_median(r.erp_error)),
                     _fmt(nan_median(r.depth_error), 3)]
@@ -72,9 +73,9 @@ def markdown_table(results: dict[str, MethodResult], reference: str = 'fixed_rad
             if truth:
                 row += [_ratio(tp, truth.summary[1]), _ratio(r.flow_summary[1], truth.flow_summary[1])]
         rows.append(row)
-    cols, lower = [1, 2, 3, 4], [True, True, True, False]
+    cols, lower = [1, 2, 3, 4, 5], [True, True, True, False, True]
     if synthetic:
-        cols, lower = cols + [5, 6, 7, 8, 9], lower + [True] * 5
+        cols, lower = cols + [6, 7, 8, 9, 10], lower + [True] * 5
     _mark_best(rows, cols, lower)
     text = _table(header, rows)
     if truth_continuity is not None:

@@ -4,23 +4,14 @@ and close scenes, ray casting (tracer), trajectories, rendering into any rig (re
 sequence cache.
 """
 from openpano_ros.sim.cache import default_cache_dir, load_or_render_sequence, sequence_key
-from openpano_ros.sim.config import (
-                                     CLOSE_SCENE_KINDS,
-                                     FIELD_PHOTOMETRIC,
-                                     NEAR_DISTANCES,
-                                     OVERLAP_AZIMUTHS_DEG,
-                                     PHOTOMETRY,
-                                     SCENE_KINDS,
-                                     Photometric,
-                                     SceneConfig,
-                                     SyntheticGroup,
-)
+from openpano_ros.sim.config import (CLOSE_SCENE_KINDS, FIELD_PHOTOMETRIC, NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG,
+                                     PHOTOMETRY, SCENE_KINDS, STAMP0_NS, Photometric, SceneConfig, SyntheticGroup)
 from openpano_ros.sim.field_scenes import far_background, obstacle_depth, occludes
 from openpano_ros.sim.renderer import render_true_erp, render_views
 from openpano_ros.sim.tracer import SyntheticScene
 from openpano_ros.sim.trajectory import scene_motion, trajectory
 
 __all__ = ['CLOSE_SCENE_KINDS', 'FIELD_PHOTOMETRIC', 'NEAR_DISTANCES', 'OVERLAP_AZIMUTHS_DEG', 'PHOTOMETRY',
-           'SCENE_KINDS', 'Photometric', 'SceneConfig', 'SyntheticGroup', 'SyntheticScene', 'default_cache_dir',
-           'far_background', 'load_or_render_sequence', 'obstacle_depth', 'occludes', 'render_true_erp',
-           'render_views', 'scene_motion', 'sequence_key', 'trajectory']
+           'Photometric', 'SCENE_KINDS', 'STAMP0_NS', 'SceneConfig', 'SyntheticGroup', 'SyntheticScene',
+           'default_cache_dir', 'far_background', 'load_or_render_sequence', 'obstacle_depth', 'occludes',
+           'render_true_erp', 'render_views', 'scene_motion', 'sequence_key', 'trajectory']

@@ -10,6 +10,7 @@ from openpano_ros import sim as syn
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.rig import body_rotation, load_camchain
 from openpano_ros.core.navigation.rig_poses import Pose
+from openpano_ros.sim import cache as sim_cache
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(320, 160)
@@ -272,8 +273,8 @@ def test_sequence_is_cached_and_reused(rig, tmp_path, monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError('rendered instead of loading the cache')
 
-    monkeypatch.setattr(syn, 'render_views', fail)
-    monkeypatch.setattr(syn, 'render_true_erp', fail)
+    monkeypatch.setattr(sim_cache, 'render_views', fail)
+    monkeypatch.setattr(sim_cache, 'render_true_erp', fail)
     loaded = syn.load_or_render_sequence(rig, config, 2, grid=GRID, cache_dir=tmp_path)
     for a, b in zip(groups, loaded):
         assert a.stamp_ns == b.stamp_ns
@@ -318,7 +319,7 @@ def test_unreadable_cached_group_is_rendered_again(rig, tmp_path, monkeypatch):
     (folder / '00001_cam3.png').write_bytes(b'not a png')
     calls = []
     render = syn.render_views
-    monkeypatch.setattr(syn, 'render_views', lambda *a, **k: calls.append(k['frame']) or render(*a, **k))
+    monkeypatch.setattr(sim_cache, 'render_views', lambda *a, **k: calls.append(k['frame']) or render(*a, **k))
     again = syn.load_or_render_sequence(rig, config, 3, cache_dir=tmp_path)  # also extends the sequence
     assert calls == [1, 2]
     np.testing.assert_array_equal(again[1].images[3], first[1].images[3])

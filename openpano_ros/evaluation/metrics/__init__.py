@@ -22,8 +22,10 @@
 - `replay_policies` / `policy_ablation`: the same radius scores through the three temporal
   policies (Table adaptive-state): switches, accelerated / confirmed, suppression.
 - `radius_depth_error`: on the synthetic rig, accepted radius against the true band depth.
+- `tear_share`: the share of band pixels where a layer's remap jumps in the source image without an
+  edge there (no ground truth needed; definition in the tears module).
 
-One module per concept (alignment, summaries, colour, lines, policies); the tables
+One module per concept (alignment, summaries, colour, lines, policies, tears); the tables
 import them from here.
 """
 from openpano_ros.evaluation.metrics.alignment import (band_rows, true_overlap_misalignment, true_erp_flow_misalignment,
@@ -33,10 +35,11 @@ from openpano_ros.evaluation.metrics.colour import (seam_colour_pairs, seam_rgb_
                                                     rgb_to_lab, ciede2000)
 from openpano_ros.evaluation.metrics.lines import (LineParams, UnitCount, LineContinuity, pooled_continuity,
                                                    per_output_continuity)
+from openpano_ros.evaluation.metrics.tears import tear_share
 from openpano_ros.evaluation.metrics.policies import rebased_candidate, replay_policies, PolicyAblation, policy_ablation
 
 __all__ = ['LineContinuity', 'LineParams', 'PolicyAblation', 'UnitCount', 'akaze_overlap_errors', 'band_rows',
            'ciede2000', 'frame_summary', 'nan_median', 'per_output_continuity', 'policy_ablation', 'pooled_continuity',
            'radius_depth_error', 'rebased_candidate', 'replay_policies', 'rgb_to_lab', 'seam_colour_differences',
-           'seam_colour_pairs', 'seam_rgb_difference', 'sequence_summary', 'true_erp_flow_misalignment',
+           'seam_colour_pairs', 'seam_rgb_difference', 'sequence_summary', 'tear_share', 'true_erp_flow_misalignment',
            'true_overlap_misalignment', 'worst_overlap_p90']
