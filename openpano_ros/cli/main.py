@@ -29,7 +29,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:  # importing the subcommands takes a second or more: a Ctrl-C then is one line too
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:
+        print('openpano: interrupted', file=sys.stderr)
+        return 130
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -1,14 +1,20 @@
 """Start-up failures of the nodes (issue 33 defects 1, 2): one line naming the parameter, file or
 topic, exit status 2, no traceback and no hang, whatever the half-built node had started."""
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
-from openpano_ros.cli.main import main
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import replay_bags as rb  # noqa: E402
+
+from openpano_ros.cli.main import main  # noqa: E402
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 SMALL = ['-p', 'erp_width:=160', '-p', 'erp_height:=80', '-p', 'method:=fixed_feather']
@@ -105,3 +111,88 @@ def test_replay_out_under_an_existing_file_names_the_option(tmp_path, capsys):
         rc, err = replay(capsys, str(bag), *args, option, str(target))
         assert rc == 2 and err == (f'openpano replay: error: {option} {target}: {tmp_path / "x.yaml"} is a file, '
                                    'not a folder\n')
+
+
+@pytest.fixture(scope='module')
+def long_bag(tmp_path_factory):
+    """A scaled-rig bag of 400 groups (20 s at 20 Hz): a replay of it is still running when Ctrl-C comes."""
+    root = tmp_path_factory.mktemp('interrupt')
+    topics = [f'/cam{i}/image_raw' for i in range(4)]
+    chain = rb.scaled_camchain(root / 'chain.yaml', topics)
+    rng = np.random.default_rng(0)
+    images = [[rng.integers(0, 255, (272, 320, 3), np.uint8) for _ in range(4)] for _ in range(2)]
+    return chain, rb.write_records(root / 'bag', rb.camera_records(topics, rb.stamps(400), images))
+
+
+def job_processes_of(pid: int) -> list[int]:
+    """Children of `pid` (any of its threads') whose command line names a job lane (core.pipeline.job_process)."""
+    found = []
+    for task in Path(f'/proc/{pid}/task').glob('*'):
+        try:
+            children = (task / 'children').read_text().split()
+        except OSError:
+            continue
+        for child in children:
+            try:
+                if b'openpano-job-lane=' in Path(f'/proc/{child}/cmdline').read_bytes():
+                    found.append(int(child))
+            except OSError:
+                continue
+    return found
+
+
+def interrupted_replay(long_bag, tmp_path, when) -> subprocess.CompletedProcess:
+    """`openpano replay` of `long_bag` in a process group of its own, sent a terminal's Ctrl-C (SIGINT to
+    the whole group) as soon as `when(pid)` is true (polled every millisecond, for 120 s at most)."""
+    chain, bag = long_bag
+    env = {k: v for k, v in os.environ.items() if k != 'OPENPANO_DEBUG'}
+    process = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib',
+                                str(chain), '--out', str(tmp_path / 'out'), '--erp-size', '320', '160',
+                                '--rate', '20', '--no-progress'], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=env, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not when(process.pid) and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.001)
+    os.killpg(process.pid, signal.SIGINT)
+    out, err = process.communicate(timeout=120)
+    return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+
+def assert_clean_interrupt(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 130, result.stderr
+    assert 'Traceback' not in result.stderr and 'Fatal Python error' not in result.stderr, result.stderr
+    assert len(result.stderr.splitlines()) == 1 and 'interrupted' in result.stderr, result.stderr
+
+
+def test_ctrl_c_while_a_job_process_starts(long_bag, tmp_path):
+    """Issue 33 defect 12: the terminal's SIGINT reached a job process still starting its
+    interpreter ('Fatal Python error: init_import_site', a KeyboardInterrupt traceback). A job
+    process now has a process group of its own, out of reach of the terminal's SIGINT."""
+    groups = []
+
+    def job_process_started(pid: int) -> bool:
+        children = job_processes_of(pid)
+        for child in children:
+            try:
+                groups.append((os.getpgid(pid), os.getpgid(child)))
+            except ProcessLookupError:  # ended meanwhile
+                pass
+        return bool(children)
+    assert_clean_interrupt(interrupted_replay(long_bag, tmp_path, job_process_started))
+    assert groups and all(parent != child for parent, child in groups)
+
+
+def loaded(library: str):
+    def when(pid: int) -> bool:
+        try:
+            return library in Path(f'/proc/{pid}/maps').read_text()
+        except OSError:
+            return False
+    return when
+
+
+@pytest.mark.parametrize('library', ['_multiarray_umath', 'cv2'])
+def test_ctrl_c_while_the_command_imports(long_bag, tmp_path, library):
+    """Issue 33 defect 12: Ctrl-C in the first second (the subcommands importing numpy, OpenCV, ...)
+    left a KeyboardInterrupt traceback; now one line and status 130."""
+    assert_clean_interrupt(interrupted_replay(long_bag, tmp_path, loaded(library)))

@@ -15,8 +15,9 @@ The scheduler pauses the child while it renders (`pause` / `resume`): SCHED_IDLE
 keep a running job from slowing OpenCV's parallel loops on the other core (measured in
 `openpano bench-nodes`, ours: render median 44 ms -> 31 ms in alternating windows of one run).
 The child does not import from the caller's working directory (a stray `cv2.py` there): its path is
-the package's and the parent's absolute `sys.path`. Every restart after a crash is counted
-(`restarts`) and reported to `on_restart`.
+the package's and the parent's absolute `sys.path`. The child has a session of its own (a
+terminal's Ctrl-C is the parent's to handle) and dies with the parent (PR_SET_PDEATHSIG). Every
+restart after a crash is counted (`restarts`) and reported to `on_restart`.
 """
 from __future__ import annotations
 
@@ -152,7 +153,7 @@ class JobProcess:
             [sys.executable, '-c', CHILD_MAIN, str(job_read), str(result_write), str(arena_fd), str(self.nice),
              LANE_ARGUMENT + self.lane],
             pass_fds=(job_read, result_write) + ((arena_fd,) if arena_fd >= 0 else ()), env=env,
-            stdin=subprocess.DEVNULL)
+            stdin=subprocess.DEVNULL, start_new_session=True)  # out of reach of a terminal's Ctrl-C
         os.close(job_read)
         os.close(result_write)
         self._to_child = Connection(job_write, readable=False)
@@ -234,8 +235,9 @@ def _die_with_parent() -> None:
 
 
 def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
-    """Child side: run jobs until the parent closes the pipe (a terminal's Ctrl-C reaches the whole
-    process group: the parent handles it and closes the pipe)."""
+    """Child side: run jobs until the parent closes the pipe. The child runs in a session of its own,
+    so a terminal's Ctrl-C (sent to the foreground process group) never reaches it, not even while
+    its interpreter starts; the parent handles it and stops the child."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
     if nice > 0:
