@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from openpano_ros.core.pipeline.job_process import JobProcess, PortableJob
+from openpano_ros.core.pipeline.scheduler import job_niceness
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,20 @@ def test_child_runs_idle_with_one_thread(process):
     assert pid != os.getpid() and pid == process.pid
     assert nice == 19 and policy == os.SCHED_IDLE
     assert cv_threads == 1 and blas == '1'
+
+
+def test_a_nice_level_priority_keeps_normal_scheduling():
+    """job_priority '5': the child takes a share of a busy CPU (SCHED_OTHER at nice +5), not only idle time."""
+    nice, idle = job_niceness('5')
+    child = JobProcess(nice, idle=idle)
+    try:
+        _, child_nice, policy, _, _ = child.run(Environment())
+    finally:
+        child.close()
+    assert child_nice == min(19, os.nice(0) + 5) and policy == os.SCHED_OTHER
+    assert job_niceness('idle') == (19, True)
+    with pytest.raises(ValueError, match="'idle' or a nice level 0..19"):
+        job_niceness('20')
 
 
 def test_job_errors_are_reported_and_the_child_lives_on(process):

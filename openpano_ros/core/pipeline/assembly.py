@@ -70,7 +70,8 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
                      background_builds=settings['layer_builds'] == 'background')
     routing = RoutingFormation(make_formation(settings['method'], bank, params), bank)
     scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
-                                  settings['queue_size'], settings['late_after_s'], job_runner=settings['job_runner'],
+                                  settings['queue_size'], settings['late_after_s'], settings['job_priority'],
+                                  job_runner=settings['job_runner'],
                                   inline_first_estimate=inline_first_estimate, on_job_restart=on_job_restart)
     sectors = None
     if settings['sectors'] > 0:

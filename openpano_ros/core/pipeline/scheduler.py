@@ -38,6 +38,9 @@ from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import JobProcess, PortableJob
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
+# how the state jobs share the CPU: 'idle' (nice 19 and, on Linux, SCHED_IDLE: only CPU time nothing else
+# wants) or a nice level at normal scheduling (a share of a CPU that other processes keep busy)
+JOB_PRIORITIES = ('idle', *map(str, range(20)))
 # a depth estimate takes seconds live: its own lane keeps the short exposure, radius and transport jobs coming
 LANE_OF_KIND = {'exposure': 'state', 'radius': 'state', 'depth': 'depth', 'transport': 'state'}
 
@@ -116,16 +119,24 @@ class GroupQueue:
             return len(self._items)
 
 
+def job_niceness(priority: str) -> tuple[int, bool]:
+    """(nice increment, SCHED_IDLE) of a job priority (JOB_PRIORITIES); ValueError names the choices."""
+    if priority not in JOB_PRIORITIES:
+        raise ValueError(f"job_priority must be 'idle' or a nice level 0..19, got {priority!r}")
+    return (19, True) if priority == 'idle' else (int(priority), False)
+
+
 class Lane:
     """One worker thread for some job kinds and, with the process runner, the job process it hands
     portable jobs to; one job at a time."""
 
-    def __init__(self, name: str, nice: int, in_process: bool,
+    def __init__(self, name: str, priority: str, in_process: bool,
                  on_restart: Callable[[str], None] | None = None) -> None:
+        nice, idle = job_niceness(priority)
         # jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f'openpano-{name}',
                                           initializer=lower_thread_priority, initargs=(nice,))
-        self.process = JobProcess(nice, on_restart, name) if in_process else None
+        self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
 
     def submit(self, job: Job) -> Future:
         return self._worker.submit(self._run, job)
@@ -158,7 +169,7 @@ class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
-                 queue_size: int = 2, late_after_s: float = 0.1, job_nice: int = 19,
+                 queue_size: int = 2, late_after_s: float = 0.1, job_priority: str = 'idle',
                  job_runner: str = 'thread', inline_first_estimate: bool = True,
                  on_job_restart: Callable[[str], None] | None = None) -> None:
         if job_runner not in JOB_RUNNERS:
@@ -172,7 +183,7 @@ class ScheduledStitcher:
         self.counters = Counters()
         self.last_submit = -float('inf')  # time.monotonic() of the last submitted group
         self._lock = threading.Lock()
-        self._lanes = {name: Lane(name, job_nice, job_runner == 'process', on_job_restart)
+        self._lanes = {name: Lane(name, job_priority, job_runner == 'process', on_job_restart)
                        for name in dict.fromkeys(LANE_OF_KIND.values())}
         if job_runner == 'process':  # start the job processes now, not when the first job waits for them
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
