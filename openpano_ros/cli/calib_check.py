@@ -14,6 +14,7 @@ import argparse
 import cv2
 import numpy as np
 
+from openpano_ros.cli import masks
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
 from openpano_ros.core.geometry.erp import ErpGrid
@@ -38,6 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--memory-limit-mb', type=int, default=0,
                         help="the stitcher's memory_limit_mb (MiB; 0 = 80 %% of the memory available)")
     parser.add_argument('--strict', action='store_true', help='exit 1 when the calibration has warnings')
+    masks.add_arguments(parser)
     parser.set_defaults(func=run)
 
 
@@ -80,6 +82,8 @@ def coverage_image(bank: ProjectionBank, rig: Rig) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.masks_from:
+        return masks.run(args)
     rig = load_camchain(args.camchain, body_frame=args.body_frame, log_warnings=False)  # printed below
     topics = camera_topics(rig)  # the nodes' rule: a clash with a default topic is an error too
     settings = resolve({'calib': args.camchain, 'body_frame': args.body_frame, 'method': args.method,
