@@ -4,7 +4,8 @@ A nice'd worker *thread* cannot keep the CPU free for rendering on a small CPU: 
 GIL with the render thread (a starved low-priority thread holding the GIL stalls rendering), and
 OpenCV's thread pool and OpenBLAS's spinning threads run its parallel parts at normal priority.
 `JobProcess` runs jobs in a child process at nice +19 (Linux: SCHED_IDLE, which measured 30 vs
-38 ms median render while it ran) with one OpenCV, BLAS and numba thread; the
+38 ms median render while it ran; `idle` False keeps normal scheduling at the given nice level, so
+the jobs get a share of a CPU that other software keeps busy) with one OpenCV, BLAS and numba thread; the
 scheduler's worker thread hands a job over and waits for its result, so the scheduling (Sec. IV-E)
 is unchanged; the scheduler has one such process for each lane of jobs (`lane`, named in the
 child's command line). Jobs travel pickled (protocol 5); their large buffers (the group's images) are
@@ -56,7 +57,7 @@ PR_SET_PDEATHSIG = 1
 SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
 # `python -c` puts '' (the working directory) first on sys.path: the child takes it off before any import
 CHILD_MAIN = ("import sys; sys.path[:] = [p for p in sys.path if p]; "
-              "from openpano_ros.core.pipeline.job_process import serve; serve(*map(int, sys.argv[1:5]))")
+              "from openpano_ros.core.pipeline.job_process import serve; serve(*map(int, sys.argv[1:6]))")
 LANE_ARGUMENT = 'openpano-job-lane='  # the child's last argument names its lane (for process monitors)
 _ALIGN = 64
 
@@ -127,8 +128,8 @@ class JobProcess:
     """
 
     def __init__(self, nice: int = 19, on_restart: Callable[[str], None] | None = None,
-                 lane: str = 'state') -> None:
-        self.nice = nice
+                 lane: str = 'state', idle: bool = True) -> None:
+        self.nice, self.idle = nice, idle
         self.lane = lane
         self.on_restart = on_restart
         self.restarts = 0
@@ -151,7 +152,7 @@ class JobProcess:
         arena_fd = self._arena.fd if self._arena is not None else -1
         self._child = subprocess.Popen(
             [sys.executable, '-c', CHILD_MAIN, str(job_read), str(result_write), str(arena_fd), str(self.nice),
-             LANE_ARGUMENT + self.lane],
+             str(int(self.idle)), LANE_ARGUMENT + self.lane],
             pass_fds=(job_read, result_write) + ((arena_fd,) if arena_fd >= 0 else ()), env=env,
             stdin=subprocess.DEVNULL, start_new_session=True)  # out of reach of a terminal's Ctrl-C
         os.close(job_read)
@@ -234,7 +235,7 @@ def _die_with_parent() -> None:
         pass
 
 
-def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
+def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int, idle: int = 1) -> None:
     """Child side: run jobs until the parent closes the pipe. The child runs in a session of its own,
     so a terminal's Ctrl-C (sent to the foreground process group) never reaches it, not even while
     its interpreter starts; the parent handles it and stops the child."""
@@ -242,8 +243,8 @@ def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int) -> None:
     _die_with_parent()
     if nice > 0:
         os.nice(nice)
-        if hasattr(os, 'SCHED_IDLE'):  # Linux: run only when a CPU would otherwise idle
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    if idle and hasattr(os, 'SCHED_IDLE'):  # Linux: run only when a CPU would otherwise idle
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     import cv2
 
     from openpano_ros.core.pipeline.process_tuning import reuse_freed_frames

@@ -14,7 +14,7 @@ from openpano_ros.core.formation.estimate.depth.numerics import FLOW_PRESETS
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.camchain_yaml import load_yaml_file
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting
-from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS
+from openpano_ros.core.pipeline.scheduler import JOB_PRIORITIES, JOB_RUNNERS
 
 DEFAULT_METHOD = 'depth'
 INPUT_MODES = ('separate', 'fourup')
@@ -147,6 +147,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       "threads wait on, one for exposure and radius jobs, one for depth jobs; keeps rendering on time on "
       "small CPUs) or 'thread' (the worker threads themselves)",
       choices=JOB_RUNNERS),
+    S('job_priority', 'idle', "how the state jobs share the CPU: 'idle' (nice 19 and SCHED_IDLE: only CPU time "
+      "nothing else wants, so they stop while other software keeps the CPU busy) or a nice level 0..19 at normal "
+      "scheduling (a share of a busy CPU)", choices=JOB_PRIORITIES),
     S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
       'output does not depend on it)', low=1, high=64),
     S('layer_builds', 'background', "where an accepted state change's layers and warp plans are built: "
