@@ -263,8 +263,8 @@ def read_poses(bag: str | Path, topic: str) -> tuple[list[tuple[int, np.ndarray,
     """(header stamp ns, position, quaternion x, y, z, w) of the geometry_msgs/PoseStamped messages
     on `topic` in stamp order ([] where the bag has no such topic), and how many were left out: a
     corrupt message (one line each) or a pose that is not finite or not a unit quaternion (one line
-    for the first)."""
-    poses, rejected = [], 0
+    for the first). A relative `topic` is the root namespace's (`pano/nav/pose` -> `/pano/nav/pose`)."""
+    poses, rejected, topic = [], 0, root_name(topic)
     with _open(bag) as reader:
         conns = [c for c in reader.connections if c.topic == topic and c.msgtype == POSE_TYPE]
         other = sorted({c.msgtype for c in reader.connections if c.topic == topic} - {POSE_TYPE})

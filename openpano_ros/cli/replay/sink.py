@@ -11,6 +11,7 @@ import numpy as np
 
 from openpano_ros.ros import conversions
 from openpano_ros.ros.bag_writer import BagWriter, QosProfile
+from openpano_ros.ros.topics import root_name
 
 NAV_POSE_TOPIC, NAV_FIX_TOPIC, NAV_FRAME = '/pano/nav/pose', '/pano/nav/fix', 'map'
 NO_FIX, FIX, SBAS_FIX, GBAS_FIX, SERVICE_GPS = -1, 0, 1, 2, 1  # sensor_msgs/NavSatStatus
@@ -51,7 +52,7 @@ class OutputSink:
 
     def _open(self) -> None:
         self.writer = BagWriter(self.out, self.storage)
-        settings, topic = self.settings, self.settings['erp_topic']
+        settings, topic = self.settings, root_name(self.settings['erp_topic'])  # a bag has no namespace
         erp_qos = QosProfile(depth=int(settings['erp_depth']))  # the stitcher node's publishers
         self.erp_topic = self.writer.add_topic(topic, 'sensor_msgs/msg/Image', erp_qos)
         self.jpeg_topic = (self.writer.add_topic(f'{topic}/compressed', 'sensor_msgs/msg/CompressedImage', erp_qos)
