@@ -68,8 +68,8 @@ def _transition(node: LifecycleNode, transition_id: int) -> EmitEvent:
 
 def _bring_up(nodes: list) -> list:
     """Configure the first node; each node reaching inactive is activated, each reaching active
-    configures the next: the nodes come up one after the other, in order."""
-    actions = [_transition(nodes[0], Transition.TRANSITION_CONFIGURE)]
+    configures the next: the nodes come up one after the other, in order (handlers first)."""
+    actions = []
     for k, node in enumerate(nodes):
         actions.append(RegisterEventHandler(OnStateTransition(
             target_lifecycle_node=node, goal_state='inactive',
@@ -78,7 +78,7 @@ def _bring_up(nodes: list) -> list:
             actions.append(RegisterEventHandler(OnStateTransition(
                 target_lifecycle_node=node, goal_state='active',
                 entities=[_transition(nodes[k + 1], Transition.TRANSITION_CONFIGURE)])))
-    return actions
+    return actions + [_transition(nodes[0], Transition.TRANSITION_CONFIGURE)]
 
 
 def generate_launch_description() -> LaunchDescription:

@@ -44,7 +44,8 @@ def test_every_parameter_has_a_type_a_description_and_its_range_or_choices(kind)
 @pytest.mark.parametrize('kind', list(TABLES))
 def test_readme_tables_follow_the_settings_tables(kind):
     table = '| parameter | default | runtime | range / choices | description |\n|---|---|---|---|---|\n'
-    assert table + '\n'.join(markdown_rows(TABLES[kind])) + '\n\n' in README.read_text(), f'README {kind} table'
+    rows = '\n'.join(markdown_rows(TABLES[kind]))
+    assert table + rows + '\n\n' in README.read_text(), f'README {kind} table differs from the settings; it is:\n{rows}'
 
 
 @pytest.fixture(scope='module')
