@@ -61,9 +61,12 @@ def test_stitcher_invalid_topic_after_the_pipeline_started_does_not_hang():
     """`image_topics` is checked by rclpy when the subscriptions are made, after the job processes
     and their threads exist: still one line, status 2, and the process ends."""
     topics = "['/a/image', '/b/image', 'bad topic!', '/d/image']"
-    line = assert_one_line(start_node('stitcher', '-p', f'image_topics:={topics}', '-p', 'method:=depth',
-                                      '-p', 'erp_width:=160', '-p', 'erp_height:=80'), 'Stitcher')
+    result = start_node('stitcher', '-p', f'image_topics:={topics}', '-p', 'method:=depth', '-p', 'erp_width:=160',
+                        '-p', 'erp_height:=80')
+    line = assert_one_line(result, 'Stitcher')
     assert 'topic name must not contain characters other than alphanumerics' in line
+    # the memory model's line was logged before anything was allocated (issue 33 defect 6)
+    assert '[stitcher]: ERP 160x80, 4 cameras, method depth: needs about ' in result.stderr
 
 
 def test_unparsable_ros_arguments_are_one_line():
