@@ -5,8 +5,10 @@ camera topic is an incomplete group, counted and left out. Camera topics come fr
 camchain (``camN.rostopic``) or default to every image topic in the bag.
 
 A recording that was cut off (torn MCAP, truncated sqlite3, no ``metadata.yaml``) is read up to
-its last complete message (``ros.bag_recovery``), with one warning saying how much was recovered;
-a message that does not deserialize is skipped with one line naming its topic and stamp, and counted.
+its last complete message and a damaged one around its damage (``ros.bag_recovery``), with one
+warning saying how much was recovered and lost; a message that does not deserialize is skipped with
+one line naming its topic and stamp, and counted. Replay groups are formed in stamp order whatever
+the storage order (:func:`iter_image_groups`).
 """
 from __future__ import annotations
 
@@ -61,10 +63,12 @@ def warn_once(bag: str | Path, text: str) -> None:
 
 
 class BagReader:
-    """rosbags ``AnyReader`` of a bag (its ``connections``, ``messages``, ``deserialize``, ``is2``), which
-    reads a torn, unclosed or damaged rosbag2 recording (and bare ``.mcap`` / ``.db3`` files, and a folder
-    of them without ``metadata.yaml``) from its storage files: a storage error while reading resumes
-    there after the damage; one warning says what was recovered and what was lost (`lost`)."""
+    """A bag's ``connections``, ``messages``, ``deserialize`` and ``is2``, as rosbags' ``AnyReader`` has
+    them. ROS 1 bags and MCAP recordings (a folder, bare files, files without ``metadata.yaml``) are read
+    by ``AnyReader``; sqlite3 files, and MCAP files it cannot open (torn, unclosed, damaged), by the
+    storage scans of ``bag_recovery`` (sqlite3 by row id: its timestamp index may be damaged). A storage
+    error while ``AnyReader`` reads resumes in the scan after the damage; one warning says what was
+    recovered and what was lost (`lost`)."""
 
     def __init__(self, bag: str | Path, warn=None) -> None:
         self.bag = Path(bag)
@@ -81,35 +85,31 @@ class BagReader:
             self._warned.add(text)
             self._warn(text)
 
-    def _any_reader_paths(self, files: list[Path]) -> list[Path]:
-        """What rosbags reads itself: a ROS 1 bag, a closed rosbag2 folder, MCAP files without metadata.yaml."""
-        if self.bag.suffix == '.bag':
-            return [self.bag]
-        if any(Path(f'{f}-wal').is_file() for f in files):
-            return []  # an unmerged sqlite3 write-ahead log: rosbags reads the main file only
-        if self.bag.is_dir() and (self.bag / 'metadata.yaml').is_file():
-            return [self.bag]
-        return files if files and all(f.suffix == '.mcap' for f in files) else []
-
     def open(self) -> None:
         if not self.bag.exists():
             raise FileNotFoundError(f'bag not found: {self.bag}')
-        files = [] if self.bag.suffix == '.bag' else storage_files(self.bag)
-        failure = None if self.bag.is_file() else 'no metadata.yaml (the recording was not closed)'
+        if self.bag.suffix == '.bag':
+            self._reader = AnyReader([self.bag], default_typestore=self.typestore)
+            try:
+                self._reader.open()
+            except Exception as exc:  # rosbags' reader errors
+                self._reader = None
+                raise ValueError(f'cannot read bag {self.bag}: {exc}') from None
+            return
+        files = storage_files(self.bag)
+        indexed = self.bag.is_file() or (self.bag / 'metadata.yaml').is_file()
+        failure = None if indexed else 'no metadata.yaml (the recording was not closed)'
         if any(Path(f'{f}-wal').is_file() for f in files):
             failure = 'sqlite3 write-ahead log not merged (the recording was not closed)'
-        paths = self._any_reader_paths(files)
-        if paths:
-            reader = AnyReader(paths, default_typestore=self.typestore)
+        elif files and all(f.suffix == '.mcap' for f in files):  # rosbags reads MCAP through its index
+            reader = AnyReader([self.bag] if self.bag.is_dir() and indexed else files,
+                               default_typestore=self.typestore)
             try:
                 reader.open()
                 self._reader = reader
                 return
-            except Exception as exc:  # rosbags' reader and storage errors, sqlite3's
-                if self.bag.suffix == '.bag' or not files:
-                    raise ValueError(f'cannot read bag {self.bag}: {exc}') from None
-                if (self.bag / 'metadata.yaml').is_file():
-                    failure = f'{type(exc).__name__}: {str(exc).rstrip(".")}'
+            except Exception as exc:  # rosbags' reader and storage errors
+                failure = failure or f'{type(exc).__name__}: {str(exc).rstrip(".")}'
         recovered = RecoveredReader(self.bag, self.typestore)
         try:
             recovered.open()

@@ -86,7 +86,7 @@ def _records(data: memoryview):
 
 
 MCAP_OPCODES = range(0x01, 0x11)
-CHUNK_CANDIDATE = re.compile(rb'\x06.{4}\x00{4}', re.DOTALL)  # a chunk record header, length < 4 GiB
+RESYNC_CANDIDATE = re.compile(rb'[\x03\x04\x06].{4}\x00{4}', re.DOTALL)  # schema, channel, chunk: length < 4 GiB
 
 
 class McapScan:
@@ -137,17 +137,19 @@ class McapScan:
                 pass  # a damaged summary: scan for the chunks instead
         return self._chunk_index
 
-    def _next_chunk(self, f, after: int, size: int) -> int | None:
-        """Offset of the next intact chunk after byte `after`: a scan for a chunk record that decodes (an
-        index may be damaged too, and the next chunk is near)."""
+    def _next_record(self, f, after: int, size: int) -> int | None:
+        """Offset of the next intact chunk, schema or channel record after byte `after` (a recording adds
+        channels between chunks): a scan for one that decodes, to its last byte (an index may be damaged
+        too, and the next chunk is near)."""
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            for match in CHUNK_CANDIDATE.finditer(data, after + 1):
+            for match in RESYNC_CANDIDATE.finditer(data, after + 1):
                 pos = match.start()
-                length, = struct.unpack_from('<Q', data, pos + 1)
-                if length < 40 or pos + 9 + length > size:
+                opcode, length = struct.unpack_from('<BQ', data, pos)
+                if pos + 9 + length > size:
                     continue
                 try:
-                    if self._chunk(data[pos + 9:pos + 9 + length]):
+                    body = data[pos + 9:pos + 9 + length]
+                    if self._chunk(body) if opcode == 0x06 else self._record(opcode, body, keep=False) is None:
                         return pos
                 except (ValueError, struct.error):
                     continue
@@ -210,7 +212,7 @@ class McapScan:
                     what = 'chunk' if opcode == 0x06 else f'record 0x{opcode:02x}'
                     damage = f'{what} at byte {pos} is damaged ({exc})'
             if damage is not None:
-                resume = self._next_chunk(f, pos, size)
+                resume = self._next_record(f, pos, size)
                 if resume is not None or opcode == 0x06 and body is not None:
                     recovery.lost.append(self._lost(f, pos, body if opcode == 0x06 else None, size))
                 if resume is None:
@@ -226,17 +228,26 @@ class McapScan:
                     yield channel_id, log_ns, data
             pos = end
 
-    def _record(self, opcode: int, body) -> tuple[int, int, bytes] | None:
-        """A message record's (channel id, log time, data); schemas and channels are kept; ValueError when short."""
+    def _record(self, opcode: int, body, keep: bool = True) -> tuple[int, int, bytes] | None:
+        """A message record's (channel id, log time, data); schemas and channels are kept (`keep`);
+        ValueError when the fields do not fill the record exactly."""
         fields = _Fields(body)
         if opcode == 0x03:
             schema_id, = fields.unpack('H')
             name, _encoding = fields.string(), fields.string()
-            self.schemas[schema_id] = (name, bytes(fields.take(fields.unpack('I')[0])).decode(errors='replace'))
+            schema = (name, bytes(fields.take(fields.unpack('I')[0])).decode(errors='replace'))
+            if fields.pos != len(fields.data):
+                raise ValueError('schema record longer than its fields')
+            if keep:
+                self.schemas[schema_id] = schema
         elif opcode == 0x04:
             channel_id, schema_id = fields.unpack('HH')
             topic, _encoding = fields.string(), fields.string()
-            self.channels[channel_id] = (topic, schema_id, fields.string_map())
+            channel = (topic, schema_id, fields.string_map())
+            if fields.pos != len(fields.data):
+                raise ValueError('channel record longer than its fields')
+            if keep:
+                self.channels[channel_id] = channel
         elif opcode == 0x05:
             channel_id, _, log_ns, _ = fields.unpack('HIQQ')
             return channel_id, log_ns, bytes(fields.data[fields.pos:])
@@ -249,18 +260,14 @@ class McapScan:
 
 
 class Sqlite3Scan:
-    """The topics and messages (in insertion order) of a rosbag2 sqlite3 file that may be truncated:
-    read from a copy zero-filled to the page count in its header, with its write-ahead log."""
+    """The topics and messages (in insertion order, by row id: an index may be damaged) of a rosbag2
+    sqlite3 file, read in place (immutable), or where it is truncated or has a write-ahead log, from a
+    copy zero-filled to the page count in its header, with its log."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._tmp = tempfile.TemporaryDirectory(prefix='openpano-recover-')
-        self.copy = Path(self._tmp.name) / path.name
-        shutil.copyfile(path, self.copy)
-        for suffix in ('-wal', '-shm'):
-            if Path(f'{path}{suffix}').is_file():
-                shutil.copyfile(f'{path}{suffix}', f'{self.copy}{suffix}')
-        with open(self.copy, 'rb') as f:
+        self._tmp = None
+        with open(path, 'rb') as f:
             head = f.read(100)
         if len(head) < 100 or not head.startswith(b'SQLite format 3\0'):
             raise ValueError(f'{path} is not an sqlite3 file')
@@ -268,10 +275,19 @@ class Sqlite3Scan:
         pages = struct.unpack('>I', head[28:32])[0]
         declared = (65536 if page == 1 else page) * pages
         self.short_by = max(0, declared - path.stat().st_size)
-        if self.short_by:
-            with open(self.copy, 'r+b') as f:
-                f.truncate(declared)  # sparse zeros: the missing pages read as damaged, not absent
-        self.db = sqlite3.connect(self.copy)
+        logs = [suffix for suffix in ('-wal', '-shm') if Path(f'{path}{suffix}').is_file()]
+        if not self.short_by and not logs:
+            self.db = sqlite3.connect(f'file:{path}?immutable=1', uri=True)
+        else:
+            self._tmp = tempfile.TemporaryDirectory(prefix='openpano-recover-')
+            copy = Path(self._tmp.name) / path.name
+            shutil.copyfile(path, copy)
+            for suffix in logs:
+                shutil.copyfile(f'{path}{suffix}', f'{copy}{suffix}')
+            if self.short_by:
+                with open(copy, 'r+b') as f:
+                    f.truncate(declared)  # sparse zeros: the missing pages read as damaged, not absent
+            self.db = sqlite3.connect(copy)
         try:
             rows = self.db.execute('SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id').fetchall()
         except sqlite3.OperationalError:  # schema version 1 has no QoS column
@@ -350,6 +366,9 @@ class Sqlite3Scan:
                 gap = (row[0], recovery.last_ns)
                 continue
             topic_id, log_ns, data = row
+            if not (isinstance(topic_id, int) and isinstance(log_ns, int) and isinstance(data, bytes)):
+                gap = (gap[0] + 1 if gap else 1, gap[1] if gap else recovery.last_ns)  # a damaged row of wrong types
+                continue
             if gap is not None:
                 recovery.lost.append((*gap, log_ns))
                 gap = None
@@ -362,7 +381,8 @@ class Sqlite3Scan:
 
     def close(self) -> None:
         self.db.close()
-        self._tmp.cleanup()
+        if self._tmp is not None:
+            self._tmp.cleanup()
 
 
 def _qos(text: str) -> list:
