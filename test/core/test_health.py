@@ -24,6 +24,9 @@ RUNNING = Since(output_s=0.05, image_s=0.01, accepted_s=0.01, group_s=0.03)
      'no ERP for 1000000.0 s while images arrive: every image rejected (90 in the window)'),
     ({'silent': [1, 3]}, {'output_s': 2.0, 'group_s': 2.0}, ERROR,
      'no ERP for 2.0 s while images arrive: no complete group (no image accepted from cameras 1,3)'),
+    ({}, {'paused_s': 3.0, 'image_s': 3.2, 'output_s': 3.1}, ERROR,
+     'no ERP for 3.0 s while images arrived: the node stalled'),  # SIGSTOP: a judgement 3 s overdue
+    ({}, {'paused_s': 3.0, 'image_s': 9.0, 'output_s': 9.0, 'accepted_s': 9.0, 'group_s': 9.0}, OK, ''),
     ({'input_hz': 0.0, 'output_hz': 0.0}, {'output_s': 5.0, 'image_s': 5.0, 'accepted_s': 5.0, 'group_s': 5.0},
      OK, ''),  # no input: idle
 ])

@@ -1,14 +1,19 @@
 """The stitcher's /diagnostics when something goes wrong: ERROR with its reason when images arrive
-but no ERP is published (every image rejected, no complete group; the stalled render is in
-test_stitcher's levels test), WARN while the state jobs are starved, with each kind's age."""
+but no ERP is published (every image rejected, no complete group, the stitcher process stopped by
+SIGSTOP; a render thread that hangs in-process is in test_stitcher's levels test), WARN while the
+state jobs are starved, with each kind's age."""
+import os
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import diag_values, small_setup  # noqa: E402
-from test_stitcher import _fed_stitcher, _wait_diag  # noqa: E402
+from graph_helpers import Graph, diag_values, small_setup  # noqa: E402
+from test_stitcher import FakeCameras, _fed_stitcher, _probe, _wait_diag  # noqa: E402
 
 from openpano_ros.core.pipeline import job_process  # noqa: E402
 
@@ -72,3 +77,42 @@ def test_starved_state_jobs_warn_with_the_age_of_each_kind(small, monkeypatch):
         assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and d['state_age_radius_s'] != 'never', 60)
         d = diag_values(got['diag'][-1])
         assert float(d['state_age_radius_s']) < 1.5 and int(d['jobs_accepted_radius']) >= 1
+
+
+def test_a_sigstop_of_the_stitcher_process_is_an_error_once_it_runs_again(small, tmp_path):
+    """The stitcher in its own process (as `ros2 run` starts it), fed at 10 Hz, stopped by SIGSTOP for
+    3 s (render thread, executor and all) and continued: while stopped it can say nothing; its first
+    judgement after is ERROR naming the stall, and then it renders on."""
+    log = (tmp_path / 'stitcher.log').open('w')
+    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args',
+                             '-p', f"calib:={small['calib']}", '-p', 'method:=fixed_feather', '-p', 'erp_width:=320',
+                             '-p', 'erp_height:=160', '-p', 'job_runner:=thread', '-p', 'diagnostics_period_s:=0.2'],
+                            stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED='1'))
+    graph = Graph()
+    cams = None
+    try:
+        _, got = _probe(graph)
+        cams = FakeCameras(graph, small, 10.0)
+        graph.start()
+        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 60)
+        cams.start()
+        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 60)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(3.0)  # the stimulus: 3 s stopped (images keep coming)
+        before = len(got['diag'])
+        os.kill(proc.pid, signal.SIGCONT)
+        after = lambda: [diag_values(m) for m in got['diag'][before:]]  # noqa: E731
+        assert graph.wait_for(lambda: any(d['_level'] == 2 for d in after()), 30)
+        error = next(d for d in after() if d['_level'] == 2)
+        assert error['_message'].endswith('while images arrived: the node stalled (its process stopped or starved; '
+                                          'no diagnostics either)'), error['_message']
+        assert 2.5 <= float(error['_message'].split('no ERP for ')[1].split(' s')[0]) < 10  # the 3 s, measured
+        assert _wait_diag(graph, got, lambda d: d['_level'] < 2 and float(d['output_rate_hz']) > 5, 30)  # renders on
+    finally:
+        if cams is not None:
+            cams.stop()
+        graph.close()
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        proc.wait(timeout=30)
+        log.close()

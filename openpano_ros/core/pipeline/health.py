@@ -4,8 +4,9 @@ WARN when the output rate falls below `min_rate_fraction` of the input rate, mor
 `max_drop_percent` of the window's groups were dropped, the median latency exceeds
 `max_median_latency_s`, a camera is absent, input images were rejected, or state jobs are starved
 (`JobAges`: one is waiting and none finished for `state_stale_s`); ERROR when images arrive but no
-ERP was published for `stall_s`, with the reason: every image rejected, no complete group, or
-rendering stalled. The counts are cumulative; the window keeps samples of them, so a drop at
+ERP was published for `stall_s`, with the reason: every image rejected, no complete group,
+rendering stalled, or the node itself stalled (a judgement overdue by `stall_s`: its process was
+stopped, as by SIGSTOP, or starved, so it could not say so while it lasted). The counts are cumulative; the window keeps samples of them, so a drop at
 start-up does not hold the level at WARN for the rest of the run.
 """
 from __future__ import annotations
@@ -30,12 +31,14 @@ class HealthThresholds:
 @dataclass(frozen=True)
 class Since:
     """Seconds since the last published ERP, arriving image, accepted image and complete group
-    (inf: never)."""
+    (inf: never), and how long the node itself did not run before this judgement (its periodic
+    diagnostics overdue by that much: the process was stopped or starved)."""
 
     output_s: float
     image_s: float
     accepted_s: float
     group_s: float
+    paused_s: float = 0.0
 
 
 @dataclass
@@ -97,6 +100,9 @@ def judge(input_hz: float, output_hz: float, drop_percent: float, median_latency
           stale: str = '') -> tuple[int, list[str]]:
     """(level, problems) of one diagnostics period. `silent` are the cameras with no accepted image
     for `stall_s`, `stale` the JobAges text."""
+    if since.paused_s >= th.stall_s and since.image_s - since.paused_s < th.stall_s:
+        return ERROR, [f'no ERP for {since.paused_s:.1f} s while images arrived: the node stalled (its process '
+                       'stopped or starved; no diagnostics either)']
     if since.image_s < th.stall_s and since.output_s >= th.stall_s:
         if since.accepted_s >= th.stall_s:
             reason = f'every image rejected ({rejected} in the window)'

@@ -59,7 +59,7 @@ from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, 
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.memory_model import check_memory
-from openpano_ros.core.pipeline.health import HealthThresholds, HealthWindow, JobAges, Since, judge
+from openpano_ros.core.pipeline.health import ERROR, HealthThresholds, HealthWindow, JobAges, Since, judge
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
@@ -199,6 +199,7 @@ class Stitcher(ManagedNode):
             self._inputs.append(self.create_subscription(PoseStamped, p['pose_topic'], self._on_pose,
                                                          qos('reliable', 10)))
         self._inputs.append(self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics))
+        self._last_health = time.monotonic()  # a later judgement overdue by more than a period: the node stalled
         self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
         self._inputs.append(self._input_wait_timer)
         if not self._latched:
@@ -556,8 +557,9 @@ class Stitcher(ManagedNode):
         thresholds = HealthThresholds(p['warn_rate_fraction'], p['warn_drop_percent'], p['late_after_s'],
                                       p['error_no_output_s'], p['state_stale_s'])
         absent = self.sync.absent() if p['input_mode'] == 'separate' else []
+        paused, self._last_health = max(0.0, now - self._last_health - float(p['diagnostics_period_s'])), now
         since = Since(now - last_output, now - self.last_image, now - max(self.last_accepted),
-                      now - self.scheduler.last_submit)
+                      now - self.scheduler.last_submit, paused)
         silent = [cam for cam, t in enumerate(self.last_accepted) if now - t >= thresholds.stall_s]
         self.job_ages.update(now, c.accepted_by_kind, c.jobs_failed)
         for kind, age in self.job_ages.ages(now).items():
@@ -565,7 +567,7 @@ class Stitcher(ManagedNode):
         stale = self.job_ages.stale(now, c.jobs_submitted > c.jobs_accepted + c.jobs_failed, p['state_stale_s'])
         level, problems = judge(input_hz, output_hz, drop_percent, percentile(latencies, 50), absent, rejected,
                                 since, thresholds, silent, stale)
-        if len(absent) == self.n:
+        if len(absent) == self.n and level != ERROR:  # an outage of every camera, not a stall of this node
             problems = ['no input images']
         if self.render_errors:
             problems.append(f'{self.render_errors} render errors')
