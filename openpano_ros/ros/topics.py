@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 
 from openpano_ros.core.geometry.rig import Rig
+from openpano_ros.core.geometry.topic_names import topic_name_problem
 
 DEFAULT_PREFIX = 'pano'
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
@@ -38,8 +39,8 @@ def camera_topics(rig: Rig, override: Sequence[str] = (), prefix: str = DEFAULT_
         base = prefix.rstrip('/')
         topics = [cam.rostopic or f'{base}/cam{i}/image_raw' for i, cam in enumerate(rig.cameras)]
     for i, topic in enumerate(topics):
-        if not topic or topic.endswith('/'):
-            raise ValueError(f'{where}: cam{i}: invalid image topic {topic!r}')
+        if (problem := topic_name_problem(topic)) is not None:  # the ROS 2 rules, as rclpy applies them
+            raise ValueError(f"{f'image_topics[{i}]' if override else f'{where}: cam{i}'}: {problem}")
     repeated = sorted({t for t in topics if topics.count(t) > 1})
     if repeated:
         raise ValueError(f'{where}: several cameras on the image topic(s) {repeated}')

@@ -63,8 +63,7 @@ def test_stitcher_invalid_topic_after_the_pipeline_started_does_not_hang():
     topics = "['/a/image', '/b/image', 'bad topic!', '/d/image']"
     result = start_node('stitcher', '-p', f'image_topics:={topics}', '-p', 'method:=depth', '-p', 'erp_width:=160',
                         '-p', 'erp_height:=80')
-    line = assert_one_line(result, 'Stitcher')
-    assert 'topic name must not contain characters other than alphanumerics' in line
+    assert_one_line(result, 'Stitcher', "image_topics[2]: 'bad topic!' is not a ROS topic name: character ' ' at 3")
     # the memory model's line was logged before anything was allocated (issue 33 defect 6)
     assert '[stitcher]: ERP 160x80, 4 cameras, method depth: needs about ' in result.stderr
 
