@@ -161,6 +161,43 @@ def test_missing_log_is_reported_not_fatal(tmp_path):
     assert diag.level == DiagnosticStatus.ERROR and missing in diag.message
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize('url', ['', 'udpin'])
+def test_what_it_waits_for_is_logged_once(url, monkeypatch):
+    """Without mavlink_url: one warning that there is no navigation source (WARN on /diagnostics, no
+    error); a live link that sends nothing: one warning NAV_WAIT_S after start naming the URL, the
+    parameter and the (resolved) group topic."""
+    from openpano_ros.ros.nodes import nav_bridge
+    monkeypatch.setattr(nav_bridge, 'NAV_WAIT_S', 0.3)
+    mavlink_url = f'udpin:127.0.0.1:{_free_udp_port()}' if url else ''
+    warnings = []
+
+    def prepare(probe, spin):
+        spin(1.0)  # past NAV_WAIT_S: the live link's report, if any, is due
+    original = nav_bridge.NavBridge.get_logger
+
+    def logger(self):
+        log = original(self)
+        log.warning = lambda text, *a, **k: warnings.append(text)
+        return log
+    monkeypatch.setattr(nav_bridge.NavBridge, 'get_logger', logger)
+    got = _run({'mavlink_url': mavlink_url, 'diagnostics_period_s': 0.1}, [10**18], lambda g: len(g['diag']) >= 3,
+               prepare=prepare)
+    assert len(warnings) == 1, warnings
+    if url:
+        assert warnings[0] == (f'no MAVLink message on {mavlink_url} (mavlink_url) for 0.3 s; waiting for it and '
+                               'for groups on /pano/group')
+    else:
+        assert warnings[0].startswith('no mavlink_url: no navigation source, the groups on /pano/group get no pose')
+        diag = got['diag'][-1].status[0]
+        assert diag.level == DiagnosticStatus.WARN and diag.message == 'no mavlink_url: no navigation source'
+
+
 def test_live_udp_link(tmp_path):
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(('127.0.0.1', 0))
