@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.node import Node
@@ -195,21 +196,31 @@ def test_a_failed_configure_is_the_transition_result_not_a_traceback(small, tmp_
 # ---------------------------------------------------------------- sim time
 
 def test_with_sim_time_nothing_is_stamped_before_the_first_clock(small):
+    """camera_group and the stitcher with use_sim_time: no image, group, ERP, coverage or
+    diagnostics before the first /clock; after it, everything on the simulated clock."""
     graph = Graph()
     try:
         probe = graph.add(Node('sim', context=graph.ctx))
-        images, headers = [], []
-        probe.create_subscription(Image, '/pano/cam0/image_raw', images.append, qos('reliable', 50))
-        probe.create_subscription(Header, '/pano/group', headers.append, qos('reliable', 50))
+        got = {'image': [], 'group': [], 'erp': [], 'coverage': [], 'diag': []}
+        for key, kind, topic, profile in (
+                ('image', Image, '/pano/cam0/image_raw', qos('reliable', 50)),
+                ('group', Header, '/pano/group', qos('reliable', 50)),
+                ('erp', Image, '/pano/erp', qos('reliable', 50)),
+                ('coverage', Image, '/pano/erp/coverage', qos('reliable', 1, transient_local=True)),
+                ('diag', DiagnosticArray, '/diagnostics', qos('reliable', 50))):
+            probe.create_subscription(kind, topic, got[key].append, profile)
         clock = probe.create_publisher(Clock, '/clock', qos('reliable', 10))
+        stitcher = _stitcher(graph, small, use_sim_time=True, diagnostics_period_s=0.2)
         camera = _camera(graph, small, rate_hz=20.0, use_sim_time=True)
         graph.start()
-        assert graph.wait_for(lambda: camera.count_publishers('/clock') == 1, 30)
-        assert not graph.wait_for(lambda: images or headers, 1.5)  # no /clock yet: nothing stamped
+        assert graph.wait_for(lambda: camera.count_publishers('/clock') == stitcher.count_publishers('/clock') == 1, 30)
+        assert not graph.wait_for(lambda: any(got.values()), 1.5)  # no /clock yet: nothing stamped
         assert camera.published == 0
         clock.publish(Clock(clock=Time(sec=1000, nanosec=5)))
-        assert graph.wait_for(lambda: len(headers) >= 3, 30)
-        assert all(stamp_of(h) >= 1_000_000_000_005 for h in headers)  # on the simulated clock
-        assert stamp_of(images[0]) == stamp_of(headers[0])
+        assert graph.wait_for(lambda: len(got['erp']) >= 3 and got['coverage'] and got['diag'], 60)
+        for key in ('image', 'group', 'erp', 'coverage'):  # on the simulated clock
+            assert all(1_000_000_000_005 <= stamp_of(m) < 1_001_000_000_000 for m in got[key]), key
+        assert stamp_of(got['image'][0]) == stamp_of(got['group'][0]) == stamp_of(got['erp'][0])
+        assert stamp_of(got['diag'][0]) >= 1_000_000_000_005
     finally:
         graph.close()
