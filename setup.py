@@ -23,11 +23,12 @@ setup(
     package_data={PACKAGE: ['data/*']},
     python_requires='>=3.10',
     install_requires=['numpy>=1.24', 'opencv-python-headless>=4.8,<5', 'PyYAML>=6', 'pymavlink>=2.4', 'rosbags>=0.10',
-                      'numba>=0.59'],
+                      'numba>=0.59', 'av>=12'],  # av: PyAV (FFmpeg's libraries in its wheels), replay --video
     extras_require={
         'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
         'test': ['pytest>=7', 'colcon-core', 'colcon-ros', 'colcon-python-setup-py', 'colcon-recursive-crawl',
                  'catkin_pkg', 'scikit-image', 'mcap', 'ruff==0.17.7'],
+        'cluster': ['ray>=2.9'],  # replay --engine ray: a folder of bags on a Ray cluster
     },
     zip_safe=True,
     maintainer='openpano_ros developers',

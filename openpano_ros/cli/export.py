@@ -5,6 +5,7 @@ Per sequence (one input bag) ``DIR/<sequence>/``::
     erp/<stamp_ns>.png            one ERP per complete group, named by the group's source stamp (ns)
     raw/cam<i>/<stamp_ns>.png     the decoded camera views (``--export-raw``)
     nav.csv                       navigation state per group (``--mavlink``; columns of ``openpano associate``)
+    pano.mp4, pano.csv, pano.gpx  the 360-degree video, its frames' navigation, the fixes (``--video``, bare)
     calib/<camchain>.yaml         a copy of the calibration used
     manifest.json                 source bag, method, parameters, software version, counts, stamps
     stats.json                    the replay statistics (rates, drops, latency, cost)
@@ -111,11 +112,12 @@ class DatasetExporter:
         return self.dir / 'nav.csv'
 
     def finish(self, *, bag: Path, method: str, parameters: dict, counts: dict, stats: dict,
-               nav_rows: int | None, interrupted: bool) -> Path:
-        """Write stats.json and manifest.json; returns the manifest path."""
+               nav_rows: int | None, interrupted: bool, files_extra: dict | None = None) -> Path:
+        """Write stats.json and manifest.json; returns the manifest path. `files_extra`: more files of
+        the sequence (name -> path in the sequence folder, e.g. the video)."""
         dump_json(self.dir / 'stats.json', stats)
         files = {'erp': f'erp/{{stamp_ns}}.{self.fmt}', 'calibration': str(self.calib_copy.relative_to(self.dir)),
-                 'stats': 'stats.json'}
+                 'stats': 'stats.json', **(files_extra or {})}
         if self.raw:
             files['raw'] = f'raw/cam{{i}}/{{stamp_ns}}.{self.fmt}'
         if nav_rows is not None:

@@ -26,8 +26,13 @@ rgb8, the source group stamp as header stamp and bag time), ``/pano/erp/compress
 group stamps. ``--png-dir`` writes ``<stamp_ns>.png`` (``--image-format jpg``); ``--export DIR``
 writes the dataset layout (see openpano_ros.cli.export); ``--stats`` the statistics JSON.
 
-INPUT_BAG may be a folder of bags: each is replayed in its own process (``--jobs``), outputs go
-to ``OUTPUT_BAG/<bag name>`` (the statistics next to them as ``<bag name>.stats.json``).
+``--video FILE.mp4`` also writes the 360-degree video (H.264 / H.265, spherical metadata V1 + V2),
+FILE.csv (navigation per frame) and with ``--video-gpx`` FILE.gpx; ``--out`` is optional then.
+
+INPUT_BAG may be a folder of bags: each is replayed in its own process (``--jobs``; ``--engine
+ray``: one Ray task per bag, ``--address`` of a cluster), outputs go to ``OUTPUT_BAG/<bag name>``
+(the statistics next to them as ``<bag name>.stats.json``, the job record as ``<bag
+name>.job.json``; ``--resume`` skips the complete bags).
 Ctrl-C stops cleanly: the output bag is closed (readable) with everything written so far.
 """
 from __future__ import annotations
@@ -36,7 +41,7 @@ import argparse
 from pathlib import Path
 
 from openpano_ros.cli.replay.batch import replay_folder
-from openpano_ros.cli.replay.options import check_output_paths, resolve_settings
+from openpano_ros.cli.replay.options import check_output_options, check_output_paths, resolve_settings
 from openpano_ros.cli.replay.single import replay_bag
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.ros import bag_io
@@ -48,7 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('input', metavar='INPUT_BAG', help='rosbag2 folder, ROS 1 .bag, or a folder of bags')
     p.add_argument('--calib', help='Kalibr camchain YAML (default: the config\'s calib, else the installed rig)')
-    p.add_argument('--out', required=True, metavar='OUTPUT_BAG', help='output rosbag2 folder (must not exist)')
+    p.add_argument('--out', metavar='OUTPUT_BAG',
+                   help='output rosbag2 folder (must not exist); optional where --video, --export or --png-dir '
+                   'is given')
     p.add_argument('--config', help='stitcher params file (stitcher: ros__parameters: ...); every stitcher '
                    'parameter is honoured, an unknown key is an error')
     p.add_argument('--method', choices=list(METHODS), help='formation method (default: config, else ours)')
@@ -79,6 +86,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument('--power-sysfs', metavar='DIR',
                    help=f'INA3221 sysfs folder (default: {"/sys/bus/i2c/drivers/ina3221"} when present)')
     p.add_argument('--power-label', default='VDD_IN', help='INA3221 channel label to sample')
+    from openpano_ros.cli.replay.video import CODECS, PRESETS, TIMINGS
+    video = p.add_argument_group('360-degree video (--video, see openpano_ros.cli.replay.video)')
+    video.add_argument('--video', nargs='?', const='', metavar='FILE.mp4',
+                       help='also write an MP4 with spherical metadata, its frames\' navigation in FILE.csv; '
+                       'bare with --export: DIR/<sequence>/pano.mp4; for a folder of bags: a folder of <bag name>.mp4')
+    video.add_argument('--video-codec', choices=list(CODECS), default='h264', help='H.264 (default) or H.265')
+    video.add_argument('--video-quality', type=int, metavar='CRF',
+                       help='constant rate factor 0..51, lower is better (default: 18 for h264, 22 for h265)')
+    video.add_argument('--video-bitrate', metavar='RATE', help='average bitrate (e.g. 8M) instead of a quality')
+    video.add_argument('--video-preset', choices=PRESETS, default='medium', help='encoder speed / size trade-off')
+    video.add_argument('--video-timing', choices=TIMINGS, default='cfr',
+                       help='cfr: constant --video-fps, a dropped or missing group repeats the previous frame; '
+                       'stamps: variable frame rate at the exact group stamps')
+    video.add_argument('--video-fps', type=float, default=20.0, metavar='HZ', help='frame rate of --video-timing cfr')
+    video.add_argument('--video-gpx', action='store_true', help='also FILE.gpx, a track of the GNSS fixes (--mavlink)')
+    from openpano_ros.cli.replay.fleet import ENGINES
+    fleet = p.add_argument_group('folder of bags (see openpano_ros.cli.replay.fleet)')
+    fleet.add_argument('--engine', choices=ENGINES, default='local',
+                       help='local: --jobs processes on this machine (default); ray: one Ray task per bag')
+    fleet.add_argument('--address', metavar='ADDR',
+                       help='--engine ray: the cluster to join (ray.init(address=...); default: a local instance)')
+    fleet.add_argument('--resume', action='store_true',
+                       help='skip the bags whose job record says complete (and those that failed on unchanged '
+                       'input, unless --retry-failed); the partial outputs of an unfinished bag are removed first')
+    fleet.add_argument('--retry-failed', action='store_true', help='with --resume: run the failed bags again')
+    fleet.add_argument('--ray-cpus', type=int, metavar='N',
+                       help='--engine ray without --address: CPUs of the local Ray instance (default: all)')
+    fleet.add_argument('--task-cpus', type=float, metavar='N',
+                       help='--engine ray: CPUs per bag (default: the render_threads setting)')
+    fleet.add_argument('--task-memory', type=float, metavar='MB',
+                       help='--engine ray: memory per bag (default: the estimate of fleet.memory_estimate_mb)')
     nav = p.add_argument_group('navigation (--mavlink, see openpano associate)')
     nav.add_argument('--mavlink', metavar='LOG',
                      help='MAVLink .tlog / ArduPilot .bin (for a folder of bags: a folder of <bag name>.tlog/.bin)')
@@ -90,6 +128,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     resolve_settings(args)  # a bad params file or option fails before any bag is opened
+    check_output_options(args)
     check_output_paths(args)
     path = Path(args.input)
     if not path.exists():

@@ -28,11 +28,56 @@ def resolve_settings(args: argparse.Namespace) -> dict:
 
 
 def check_output_paths(args: argparse.Namespace) -> None:
-    """ValueError naming the option when a folder above --out, --export or --png-dir is a file
+    """ValueError naming the option when a folder above --out, --export, --png-dir or --video is a file
     (creating it would fail with only '[Errno 17] File exists')."""
-    for option, value in (('--out', args.out), ('--export', args.export), ('--png-dir', args.png_dir)):
+    for option, value in (('--out', args.out), ('--export', args.export), ('--png-dir', args.png_dir),
+                          ('--video', getattr(args, 'video', None))):
         if not value:
             continue
         existing = next(parent for parent in Path(value).absolute().parents if parent.exists())
         if not existing.is_dir():
             raise ValueError(f'{option} {value}: {existing} is a file, not a folder')
+
+
+def sequence_name(bag: Path) -> str:
+    """A bag's name in the outputs: the folder's name, or a file's stem."""
+    bag = Path(bag)
+    return bag.stem if bag.is_file() else bag.name
+
+
+def video_path(args: argparse.Namespace, bag: Path) -> Path | None:
+    """The MP4 of --video: its path, or DIR/<sequence>/pano.mp4 for a bare --video with --export."""
+    video = getattr(args, 'video', None)
+    if video is None:
+        return None
+    if video:
+        return Path(video)
+    if not args.export:
+        raise ValueError('--video needs a file name (FILE.mp4), or --export DIR to write DIR/<sequence>/pano.mp4')
+    return Path(args.export) / sequence_name(bag) / 'pano.mp4'
+
+
+def video_options(args: argparse.Namespace, bag: Path):
+    """The VideoOptions of a replay (None without --video); checked against the ERP size later."""
+    path = video_path(args, bag)
+    if path is None:
+        return None
+    from openpano_ros.cli.replay.video import VideoOptions, parse_bitrate
+    return VideoOptions(path=path, codec=args.video_codec, quality=args.video_quality,
+                        bitrate=parse_bitrate(args.video_bitrate), preset=args.video_preset,
+                        timing=args.video_timing, fps=args.video_fps, gpx=args.video_gpx)
+
+
+def check_output_options(args: argparse.Namespace) -> None:
+    """At least one output, and video options that parse (before any bag is opened)."""
+    if not (args.out or args.export or args.png_dir or getattr(args, 'video', None) is not None):
+        raise ValueError('no output: give --out OUTPUT_BAG, --video FILE.mp4, --export DIR or --png-dir DIR')
+    if getattr(args, 'video', None) is not None:
+        from openpano_ros.cli.replay.video import parse_bitrate, require_av
+        require_av()
+        parse_bitrate(args.video_bitrate)
+        if args.video == '' and not args.export:
+            raise ValueError('--video needs a file name (FILE.mp4), or --export DIR to write '
+                             'DIR/<sequence>/pano.mp4')
+    if getattr(args, 'retry_failed', False) and not getattr(args, 'resume', False):
+        raise ValueError('--retry-failed goes with --resume')

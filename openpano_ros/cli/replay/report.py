@@ -21,17 +21,31 @@ MAX_ERRORS_SHOWN = 5  # per topic; the rest are counted
 
 
 class Progress:
-    """One stderr line, redrawn with \\r: groups done / total, rate, ETA."""
+    """One stderr line, redrawn with \\r: groups done / total, rate, ETA. `on_update(done, total)`, where
+    given, hears of the progress even when the line is not drawn (at most twice a second, and at the
+    end): a folder run's single display (fleet) is fed by it."""
 
-    def __init__(self, label: str, total: int, enabled: bool, stream=None) -> None:
+    def __init__(self, label: str, total: int, enabled: bool, stream=None, on_update=None) -> None:
         self.label, self.total, self.enabled = label, total, enabled
         self.stream = stream or sys.stderr
         self.start = time.monotonic()
         self._last_draw = 0.0
         self._shown = False
         self.lock = threading.Lock()
+        self.on_update, self._last_told = on_update, 0.0
+
+    def _tell(self, done: int, force: bool) -> None:
+        now = time.monotonic()
+        if force or now - self._last_told >= 0.5:
+            self._last_told = now
+            try:
+                self.on_update(done, self.total)
+            except Exception:  # a display that went away does not stop the replay
+                self.on_update = None
 
     def update(self, done: int, extra: str = '', force: bool = False) -> None:
+        if self.on_update is not None:
+            self._tell(done, force)
         if not self.enabled:
             return
         self._extra = extra = extra or getattr(self, '_extra', '')
@@ -61,6 +75,8 @@ class Progress:
             self.stream.flush()
 
     def finish(self, done: int) -> None:
+        if self.on_update is not None:
+            self._tell(done, True)
         if self.enabled and self._shown:
             self.update(done, force=True)
             with self.lock:
@@ -146,7 +162,7 @@ def replay_stats(args, settings: dict, bag: Path, out: Path, run: ReplayRun, for
     state = formation.state()
     written = run.sink.written
     return {
-        'input_bag': str(bag), 'output_bag': str(out), 'storage': args.storage,
+        'input_bag': str(bag), 'output_bag': str(out) if out is not None else None, 'storage': args.storage,
         'method': settings['method'], 'mode': 'fast' if fast else 'rate', 'rate_hz': args.rate,
         'camera_topics': [c_.topic for conns in connections for c_ in conns[:1]],
         'erp_size': [grid.width, grid.height],

@@ -13,7 +13,7 @@ from openpano_ros.cli.associate import load_navigation, plausibility_of, write_n
 from openpano_ros.cli.export import DatasetExporter, dump_json
 from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
 from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun, open_reader
-from openpano_ros.cli.replay.options import resolve_settings
+from openpano_ros.cli.replay.options import check_output_options, resolve_settings, sequence_name, video_options
 from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary, replay_stats
 from openpano_ros.cli.replay.sink import OutputSink
 from openpano_ros.core.navigation.pose_association import associate_groups
@@ -94,13 +94,16 @@ def power_channel(args: argparse.Namespace):
     return find_channel(DEFAULT_SYSFS, args.power_label) if Path(DEFAULT_SYSFS).is_dir() else None
 
 
-def check_outputs(args: argparse.Namespace, bag: Path, out: Path) -> None:
-    if out.exists():
+def check_outputs(args: argparse.Namespace, bag: Path, out: Path | None, video=None) -> None:
+    check_output_options(args)
+    if out is not None and out.exists():
         raise ValueError(f'output {out} exists already (rosbag2 writers do not overwrite)')
     if args.export:
-        seq_dir = Path(args.export) / (bag.stem if bag.is_file() else bag.name)
+        seq_dir = Path(args.export) / sequence_name(bag)
         if (seq_dir / 'manifest.json').exists():
             raise ValueError(f'{seq_dir} holds an export already (manifest.json); remove it first')
+    if video is not None and video.path.exists():
+        raise ValueError(f'video {video.path} exists already; remove it first')
     if args.rate is not None and not args.rate > 0:
         raise ValueError(f'--rate must be > 0, got {args.rate}')
 
@@ -117,7 +120,7 @@ def replay_bag(args: argparse.Namespace) -> int:
 
 
 def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
-    bag, out = Path(args.input), Path(args.out)
+    bag, out = Path(args.input), (Path(args.out) if args.out else None)
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
@@ -126,7 +129,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
         tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)
     topics = camera_topics(rig, settings['image_topics'])  # the rule of the nodes
-    check_outputs(args, bag, out)
+    video_opts = video_options(args, bag)
+    check_outputs(args, bag, out, video_opts)
     channel = power_channel(args)
     nav_source = navigation(args)
     reader = open_reader(bag)
@@ -137,19 +141,22 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
         reader.close()
     if args.max_groups:
         total = min(total, args.max_groups)
-    sink = exporter = pipeline = sampler = run = nav = None
+    sink = exporter = pipeline = sampler = run = nav = video = None
     counters = ReadCounters()
-    progress = Progress(name, 0, False)
+    progress = Progress(name, 0, False, on_update=getattr(args, 'progress_hook', None))
     errors = ErrorReport(progress, name)
     start = time.monotonic()
     try:
         pipeline = assemble(settings, rig=rig)  # the node's stitcher, from the same settings
         grid = pipeline.grid
         if args.export:
-            exporter = DatasetExporter(args.export, bag.stem if bag.is_file() else bag.name, settings['calib'],
+            exporter = DatasetExporter(args.export, sequence_name(bag), settings['calib'],
                                        raw=args.export_raw, fmt=args.image_format, quality=args.image_quality)
+        if video_opts is not None:
+            video = open_video(video_opts, settings, grid, rig)
         sink = OutputSink(out, args.storage, settings, grid, png_dir=Path(args.png_dir) if args.png_dir else None,
-                          image_format=args.image_format, image_quality=args.image_quality, exporter=exporter)
+                          image_format=args.image_format, image_quality=args.image_quality, exporter=exporter,
+                          video=video)
         progress.total = total
         progress.enabled = not args.no_progress and (args.progress or sys.stderr.isatty()) and not args.quiet
         if channel is not None:
@@ -186,6 +193,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
         finally:
             if sink is not None:
                 sink.close()
+            elif video is not None:  # the sink did not open: no partial file left
+                video.abort()
             if pipeline is not None:
                 pipeline.close()
             if sampler is not None:
@@ -197,20 +206,23 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     interrupted = stop.signal is not None
     stats = replay_stats(args, settings, bag, out, run, pipeline.routing, connections, grid, counters, errors,
                           sampler, nav, elapsed, interrupted)
+    if video is not None:
+        stats['video'] = finish_video(video, nav, settings, args, bag)
     if args.stats:
         Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
         dump_json(Path(args.stats), stats)
     if exporter is not None:
         finish_export(exporter, args, settings, bag, counters, stats, nav, interrupted)
     written = sink.written
+    where = out if out is not None else video.options.path if video is not None else args.export or args.png_dir
     if not args.quiet:
-        print_summary(bag, out, stats, counters)
+        print_summary(bag, where, stats, counters)
     args._stats = stats
     if interrupted:
-        print(f'{name}: interrupted: {written} ERPs written, {out} closed', file=sys.stderr)
+        print(f'{name}: interrupted: {written} ERPs written, {where} closed', file=sys.stderr)
         return 130
     if run.feed.fatal:
-        raise ValueError(f'{run.feed.fatal[0]} ({written} ERPs written to {out})')
+        raise ValueError(f'{run.feed.fatal[0]} ({written} ERPs written to {where})')
     if not written:
         raise ValueError(f'{bag}: no ERP written: {counters.groups} groups ({counters.incomplete} incomplete, '
                          f'{counters.skipped} skipped, {counters.late} late, {counters.implausible} implausible '
@@ -228,5 +240,47 @@ def finish_export(exporter, args, settings: dict, bag: Path, counters: ReadCount
               'errors': counters.errors, 'dropped': stats['dropped'], 'erp': stats['groups']['written']}
     params = {**settings, 'mode': stats['mode'], 'rate_hz': args.rate, 'sync_jobs': args.sync_jobs,
               'storage': args.storage}
+    files = {}
+    video = stats.get('video')
+    if video and video['frames']:
+        for key, name in (('video', 'path'), ('video_frames', 'frames_csv'), ('video_gpx', 'gpx')):
+            path = Path(video[name]) if video.get(name) else None
+            if path is not None and path.exists() and path.resolve().parent == exporter.dir.resolve():
+                files[key] = path.name
     exporter.finish(bag=bag, method=settings['method'], parameters=params, counts=counts, stats=stats,
-                    nav_rows=nav_rows, interrupted=interrupted)
+                    nav_rows=nav_rows, interrupted=interrupted, files_extra=files)
+
+
+def open_video(options, settings: dict, grid, rig):
+    """The VideoWriter of --video at the ERP size, its spherical metadata from the settings."""
+    from openpano_ros import __version__
+    from openpano_ros.cli.replay.spherical_mp4 import SphericalInfo
+    from openpano_ros.cli.replay.video import VideoWriter
+    info = SphericalInfo(software=f'openpano_ros {__version__} ({settings["method"]})',
+                         vertical_span_deg=float(settings['vertical_span_deg']), source_count=len(rig.cameras),
+                         width=grid.width, height=grid.height)
+    return VideoWriter(options, grid.width, grid.height, info)
+
+
+def finish_video(video, nav, settings: dict, args: argparse.Namespace, bag: Path) -> dict:
+    """The frames' CSV (navigation per frame) and the GPX of --video; returns the video's statistics."""
+    from openpano_ros.cli.replay.video import frames_csv_path, gpx_path, write_frames_csv, write_gpx
+    summary = video.summary()
+    if not video.stats.frames:
+        return summary
+    pose_at = None
+    if nav is None:  # the bag's own poses (nav_bridge's /pano/nav/pose), as the replay used them
+        mounting = mounting_from_setting(settings['rig_mounting'], 'rig_mounting')
+        track, _ = bag_io.read_pose_track(bag, settings['pose_topic'], mounting)
+
+        def pose_at(stamp_ns: int):
+            pose = track.at(stamp_ns)
+            if pose is None:
+                return None
+            quaternion, position = mounting.flu_pose(pose)
+            return position, quaternion
+    summary['frames_with_pose'] = write_frames_csv(frames_csv_path(video.options.path), video.stats.records, nav,
+                                                   pose_at)
+    if video.options.gpx:
+        summary['gpx_points'] = write_gpx(gpx_path(video.options.path), nav, sequence_name(bag))
+    return summary

@@ -18,16 +18,19 @@ NO_FIX, FIX, SBAS_FIX, GBAS_FIX, SERVICE_GPS = -1, 0, 1, 2, 1  # sensor_msgs/Nav
 
 
 class OutputSink:
-    """Writes outputs (bag, PNGs, dataset) in its own thread, in order; closed by `close()`."""
+    """Writes outputs (bag, PNGs, dataset, video) in its own thread, in order; closed by `close()`.
+    `out` None: no bag. `video`: a video.VideoWriter, closed (metadata written) with the sink."""
 
-    def __init__(self, out: Path, storage: str, settings: dict, grid, *, png_dir: Path | None = None,
-                 image_format: str = 'png', image_quality: int = 90, exporter=None) -> None:
+    def __init__(self, out: Path | None, storage: str, settings: dict, grid, *, png_dir: Path | None = None,
+                 image_format: str = 'png', image_quality: int = 90, exporter=None, video=None) -> None:
         self.settings, self.grid = settings, grid
         self.png_dir, self.image_format, self.image_quality = png_dir, image_format, image_quality
-        self.exporter = exporter
-        if out.exists():
+        self.exporter, self.video = exporter, video
+        self.writer = None
+        if out is not None and out.exists():
             raise ValueError(f'output {out} exists already (rosbag2 writers do not overwrite)')
-        out.parent.mkdir(parents=True, exist_ok=True)
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
         if png_dir is not None:
             png_dir.mkdir(parents=True, exist_ok=True)
         self.out, self.storage = out, storage
@@ -51,6 +54,8 @@ class OutputSink:
             raise self.error
 
     def _open(self) -> None:
+        if self.out is None:
+            return
         self.writer = BagWriter(self.out, self.storage)
         settings, topic = self.settings, root_name(self.settings['erp_topic'])  # a bag has no namespace
         erp_qos = QosProfile(depth=int(settings['erp_depth']))  # the stitcher node's publishers
@@ -65,6 +70,19 @@ class OutputSink:
 
     def _write_output(self, stamp: int, erp: np.ndarray, images) -> None:
         from openpano_ros.cli.export import stamp_name, write_image
+        if self.writer is not None:
+            self._write_bag(stamp, erp)
+        if self.png_dir is not None:
+            write_image(self.png_dir / stamp_name(stamp, self.image_format), erp, self.image_format,
+                        self.image_quality)
+        if self.exporter is not None:
+            self.exporter.write(stamp, erp, images)
+        if self.video is not None:
+            self.video.write(stamp, erp)
+        self.written += 1
+        self.stamps.append(int(stamp))
+
+    def _write_bag(self, stamp: int, erp: np.ndarray) -> None:
         s = self.settings
         self.writer.write(self.erp_topic, stamp, conversions.serialize_image(erp, stamp, s['erp_frame_id']))
         if self.jpeg_topic is not None:
@@ -78,13 +96,6 @@ class OutputSink:
                 info = conversions.pinhole_info_fields(view.shape[1], view.shape[0], self.sectors.K)
                 self.writer.write(info_topic, stamp, conversions.serialize_camera_info(info, stamp, frame))
         self.writer.flush()  # in the file before the other outputs of this group: a kill loses no ERP written
-        if self.png_dir is not None:
-            write_image(self.png_dir / stamp_name(stamp, self.image_format), erp, self.image_format,
-                        self.image_quality)
-        if self.exporter is not None:
-            self.exporter.write(stamp, erp, images)
-        self.written += 1
-        self.stamps.append(int(stamp))
 
     def _loop(self) -> None:
         # signals go to the main thread, which answers them by stopping; this thread finishes the bag
@@ -115,7 +126,13 @@ class OutputSink:
                     self.error = exc
         finally:
             try:
-                self.writer.close()  # metadata: the bag is readable from here on
+                if self.writer is not None:
+                    self.writer.close()  # metadata: the bag is readable from here on
+            except BaseException as exc:
+                self.error = self.error or exc
+            try:
+                if self.video is not None:
+                    self.video.close()  # encoder flushed, spherical metadata written, file in place
             except BaseException as exc:
                 self.error = self.error or exc
 
@@ -140,6 +157,8 @@ class OutputSink:
     # -- navigation and close
     def _write_nav(self, nav) -> None:
         from openpano_ros.core.navigation.pose_association import OK
+        if self.writer is None:
+            return
         nav_qos = QosProfile(depth=10)  # nav_bridge's publishers
         pose_topic = self.writer.add_topic(NAV_POSE_TOPIC, 'geometry_msgs/msg/PoseStamped', nav_qos)
         fix_topic = self.writer.add_topic(NAV_FIX_TOPIC, 'sensor_msgs/msg/NavSatFix', nav_qos)
@@ -167,4 +186,5 @@ class OutputSink:
             self._thread.join()
         if self.error is not None:
             error, self.error = self.error, None
-            raise OSError(f'writing {self.out}: {type(error).__name__}: {error}')
+            where = self.out if self.out is not None else self.video.options.path if self.video else 'the outputs'
+            raise OSError(f'writing {where}: {type(error).__name__}: {error}')
