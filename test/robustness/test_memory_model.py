@@ -12,7 +12,7 @@ import pytest
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.core.pipeline.memory_model import DEFAULT_SHARE, MIB, estimate, limit_bytes
+from openpano_ros.core.pipeline.memory_model import CALIBRATION, DEFAULT_SHARE, MIB, estimate, limit_bytes
 from openpano_ros.paths import default_calib
 
 FACTOR = 1.5  # the estimate is within this factor of the measured growth
@@ -56,6 +56,12 @@ def test_estimate_is_within_a_factor_of_the_measured_growth(method, width):
     growth = measured_growth(method, width)
     assert growth / FACTOR < model < growth * FACTOR, (model / MIB, growth / MIB)
     assert need.buffers == 4 * 4 * 1280 * 1088 * 3  # queue 2 + 2 groups of four 1280x1088 RGB images
+
+
+def test_a_method_without_calibration_gets_an_upper_bound():
+    rig = load_camchain(default_calib())
+    unknown = estimate(rig, 1280, 640, 'a_new_method').total
+    assert all(unknown >= estimate(rig, 1280, 640, method).total for method in CALIBRATION)
 
 
 def test_default_limit_is_a_share_of_the_available_memory():

@@ -38,6 +38,8 @@ CALIBRATION: dict[str, tuple[float, float]] = {
     'ours': (79.0, 109e6),
     'depth': (123.0, 308e6),
 }
+# a method added without a calibration: the largest of both parts (an upper bound)
+UNCALIBRATED = (max(p for p, _ in CALIBRATION.values()), max(f for _, f in CALIBRATION.values()))
 DEPTH_FLOW_WIDTH = 640  # the depth job's fixed part was measured at this depth_flow_width
 JOB_PROCESS_BYTES = 70e6  # one job process's interpreter and imports (issue 33: 70 MB at start)
 GROUPS_IN_FLIGHT = 2  # beyond the queue: the group rendered and the group being assembled
@@ -71,14 +73,13 @@ def bank_layers(rig: Rig) -> int:
 def estimate(rig: Rig, erp_width: int, erp_height: int, method: str, queue_size: int = 2,
              depth_flow_width: int = DEPTH_FLOW_WIDTH, job_runner: str = 'process') -> MemoryEstimate:
     """The memory of the stitcher of these settings (module docstring); nothing is allocated."""
-    if method not in CALIBRATION:
-        raise ValueError(f'memory model: no calibration for method {method!r} (have {", ".join(CALIBRATION)})')
     pixels = erp_width * erp_height
-    per_pixel, fixed = CALIBRATION[method]
+    per_pixel, fixed = CALIBRATION.get(method, UNCALIBRATED)
     if method == 'depth':  # its state job works on a grid depth_flow_width wide
         fixed *= (depth_flow_width / DEPTH_FLOW_WIDTH) ** 2
     group = sum(cam.width * cam.height * 3 for cam in rig.cameras)
-    processes = (2 if method == 'depth' else 1) if job_runner == 'process' else 0
+    lanes = 1 if method in CALIBRATION and method != 'depth' else 2  # depth jobs have a lane of their own
+    processes = lanes if job_runner == 'process' else 0
     return MemoryEstimate(bank=bank_layers(rig) * pixels * LAYER_BYTES_PER_PIXEL,
                           tables=round(per_pixel * pixels + fixed), buffers=(queue_size + GROUPS_IN_FLIGHT) * group,
                           job_processes=round(processes * JOB_PROCESS_BYTES))
