@@ -16,6 +16,8 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>
+  <!-- managed nodes (rclpy.lifecycle) and the launch file's lifecycle transitions -->
+  <exec_depend>lifecycle_msgs</exec_depend>
   <!-- launch/openpano.launch.py and `ros2 launch` -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
@@ -30,6 +32,8 @@
   <exec_depend>python3-pymavlink-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>builtin_interfaces</test_depend>
+  <test_depend>rosgraph_msgs</test_depend>
   <test_depend>python3-skimage</test_depend>
 
   <export>

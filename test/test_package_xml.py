@@ -14,6 +14,7 @@ IMPORT_KEYS = {
     'rclpy': 'rclpy', 'rcl_interfaces': 'rcl_interfaces', 'ament_index_python': 'ament_index_python',
     'std_msgs': 'std_msgs', 'sensor_msgs': 'sensor_msgs', 'geometry_msgs': 'geometry_msgs',
     'diagnostic_msgs': 'diagnostic_msgs', 'tf2_msgs': 'tf2_msgs', 'launch': 'launch', 'launch_ros': 'launch_ros',
+    'lifecycle_msgs': 'lifecycle_msgs', 'builtin_interfaces': 'builtin_interfaces', 'rosgraph_msgs': 'rosgraph_msgs',
     'numpy': 'python3-numpy', 'cv2': 'python3-opencv', 'yaml': 'python3-yaml', 'numba': 'python3-numba',
     'rosbags': 'python3-rosbags-pip', 'pymavlink': 'python3-pymavlink-pip',
     'pytest': 'python3-pytest', 'skimage': 'python3-skimage',
