@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import socket
 import sys
@@ -105,7 +106,7 @@ def planned_outputs(sub: argparse.Namespace) -> list[str]:
     if video is not None:
         from openpano_ros.cli.replay.video import frames_csv_path, gpx_path
         paths += [str(video), str(frames_csv_path(video)), str(gpx_path(video))]
-    return [str(p) for p in paths if p]
+    return [os.path.abspath(p) for p in paths if p]
 
 
 def read_job(path: Path) -> dict | None:
@@ -122,8 +123,15 @@ def write_job(path: Path, record: dict) -> None:
     dump_json(path, {'format': JOB_FORMAT, **record})
 
 
-def _remove(path: str) -> None:
-    target = Path(path)
+def output_folders(args: argparse.Namespace) -> list[Path]:
+    """The folders a folder run writes into (what --resume may clear things from)."""
+    return [Path(os.path.abspath(v)) for v in (args.out, args.export, args.video, args.png_dir) if v]
+
+
+def _remove(path: str, folders: list[Path]) -> None:
+    target = Path(os.path.abspath(path))
+    if not any(target != folder and target.is_relative_to(folder) for folder in folders):
+        return  # a record naming something outside this run's output folders is not acted on
     if target.is_dir() and not target.is_symlink():
         shutil.rmtree(target)
     elif target.exists() or target.is_symlink():
@@ -156,7 +164,7 @@ def plan(args: argparse.Namespace, subs: list[argparse.Namespace], root: Path) -
                 result.skipped.append((sub.input, f'failed before: {record.get("error")}', record))
                 continue
             for path in record.get('outputs', []):  # what the unfinished (or outdated) run left
-                _remove(path)
+                _remove(path, output_folders(args))
         sub._identity = identity
         result.run.append(sub)
     return result
