@@ -6,8 +6,9 @@ WARN when the output rate falls below `min_rate_fraction` of the input rate, mor
 (`JobAges`: one is waiting and none finished for `state_stale_s`); ERROR when images arrive but no
 ERP was published for `stall_s`, with the reason: every image rejected, no complete group,
 rendering stalled, or the node itself stalled (a judgement overdue by `stall_s`: its process was
-stopped, as by SIGSTOP, or starved, so it could not say so while it lasted). The counts are cumulative; the window keeps samples of them, so a drop at
-start-up does not hold the level at WARN for the rest of the run.
+stopped, as by SIGSTOP, or starved, so it could not say so while it lasted). The counts are
+cumulative; the window keeps samples of them, so a drop at start-up does not hold the level at WARN
+for the rest of the run.
 """
 from __future__ import annotations
 
@@ -111,7 +112,7 @@ def judge(input_hz: float, output_hz: float, drop_percent: float, median_latency
                                             if silent else '')
         else:
             reason = 'rendering stalled (groups complete, none rendered)'
-        return ERROR, [f'no ERP for {min(since.output_s, 1e6):.1f} s while images arrive: {reason}']
+        return ERROR, [f'no ERP for {since.output_s:.1f} s while images arrive: {reason}']
     problems = []
     if input_hz > 0 and output_hz < th.min_rate_fraction * input_hz:
         problems.append(f'output {output_hz:.2f} Hz < {100 * th.min_rate_fraction:.0f} % of input {input_hz:.2f} Hz')

@@ -199,7 +199,8 @@ class Stitcher(ManagedNode):
             self._inputs.append(self.create_subscription(PoseStamped, p['pose_topic'], self._on_pose,
                                                          qos('reliable', 10)))
         self._inputs.append(self.create_timer(float(p['diagnostics_period_s']), self._publish_diagnostics))
-        self._last_health = time.monotonic()  # a later judgement overdue by more than a period: the node stalled
+        self._last_health = self._active_since = time.monotonic()  # a judgement overdue by more than a period:
+        # the node stalled; no ERP is counted from activation (start-up, a re-activation), not from never
         self._input_wait_timer = self.create_timer(INPUT_WAIT_S, self._report_missing_input)
         self._inputs.append(self._input_wait_timer)
         if not self._latched:
@@ -553,7 +554,7 @@ class Stitcher(ManagedNode):
         input_hz, output_hz, drop_percent, rejected = self.health.rates()
         with self._lock:
             latencies = list(self.latencies_s)[-max(1, round(5 * input_hz)):]
-            last_output = self.publish_times[-1] if self.publish_times else -float('inf')
+            last_output = max(self.publish_times[-1] if self.publish_times else -float('inf'), self._active_since)
         thresholds = HealthThresholds(p['warn_rate_fraction'], p['warn_drop_percent'], p['late_after_s'],
                                       p['error_no_output_s'], p['state_stale_s'])
         absent = self.sync.absent() if p['input_mode'] == 'separate' else []
