@@ -17,7 +17,7 @@ from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
 from openpano_ros.ros.bag_writer import BagWriter
 from openpano_ros.ros.conversions import serialize_image
-from openpano_ros.sim.rig_body import rig_body_sequence
+from openpano_ros.sim import rig_body_sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import replay_bags as rb  # noqa: E402

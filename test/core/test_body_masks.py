@@ -7,7 +7,7 @@ import pytest
 
 from openpano_ros.core.geometry.body_masks import StillRecording, field_of_view, find_body
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.sim.rig_body import body_view, rig_body_sequence
+from openpano_ros.sim import body_view, rig_body_sequence
 
 ROOT = Path(__file__).resolve().parents[2]
 RIGS = {'built-in': ROOT / 'calib' / 'openpano_rig.yaml',
