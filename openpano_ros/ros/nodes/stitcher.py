@@ -37,8 +37,8 @@ counted per camera and kind and the first of each kind on each camera is logged;
 ``method`` can be changed at runtime (validated against core.formation.methods.METHODS); the new formation
 is built in the background and swapped in between groups.
 
-Longer than most modules (~470 lines): the node's input checks, diagnostics and parameter
-handling; everything it renders with is assembled by core.pipeline.assembly.
+Longer than most modules (~590 lines): the node's input checks, diagnostics, parameter handling and
+its four lifecycle steps; everything it renders with is assembled by core.pipeline.assembly.
 """
 from __future__ import annotations
 
