@@ -29,7 +29,7 @@ def descriptor(setting: Setting) -> ParameterDescriptor:
     notes = []
     allowed = setting.allowed()
     if allowed:
-        notes.append(f"one of: {', '.join(allowed)}")
+        notes.append(f"one of: {', '.join(a or repr(a) for a in allowed)}")  # '' shown as ''
     if setting.length is not None:
         notes.append(f'{setting.length} values')
     d = ParameterDescriptor(description=setting.description, read_only=not setting.runtime,
