@@ -101,3 +101,18 @@ def test_a_bag_without_the_topics_is_one_line(tmp_path, rig, capsys):
     assert run(camchain, write_bag(tmp_path / 'bag', sequence.groups)) == 2
     err = capsys.readouterr().err.strip()
     assert err.count('\n') == 0 and '/other/cam0' in err
+
+
+def test_an_upside_down_camera_gets_its_mask_in_the_calibrated_orientation(tmp_path, rig, capsys):
+    sequence = rig_body_sequence(rig, 'low_flight', pairs=PAIRS)
+    for group in sequence.groups:  # cam1's driver delivers its images turned by 180 degrees
+        group.images[1] = np.ascontiguousarray(group.images[1][::-1, ::-1])
+    camchain = rb.scaled_camchain(tmp_path / 'camchain.yaml', TOPICS)
+    chain = yaml.safe_load(camchain.read_text())
+    chain['cam1']['upside_down'] = True
+    camchain.write_text(yaml.safe_dump(chain, sort_keys=False))
+    assert run(camchain, write_bag(tmp_path / 'flight', sequence.groups)) == 0
+    body = cv2.imread(str(tmp_path / 'cam1_mask.png'), cv2.IMREAD_GRAYSCALE) == 0
+    truth, valid = sequence.truth[1], field_of_view(rig.cameras[1])
+    assert (body & truth).sum() >= 0.9 * truth.sum()
+    assert (body & ~truth & valid).sum() <= 0.01 * (valid & ~truth).sum()

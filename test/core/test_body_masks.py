@@ -56,5 +56,5 @@ def test_the_body_is_deterministic_and_differs_per_camera():
 
 def test_too_few_pairs_are_refused():
     image = np.zeros((40, 50, 3), np.uint8)
-    with pytest.raises(ValueError, match='at least 3 pairs'):
+    with pytest.raises(ValueError, match='at least 6 pairs'):
         find_body([(image, image)] * 2)

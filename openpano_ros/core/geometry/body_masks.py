@@ -35,7 +35,7 @@ TEXTURE = 3.0  # grey levels of local standard deviation
 ENCLOSED = 0.6  # share of a static untextured region's border that is body
 MIN_CHANGING = 0.5  # share of the textured pixels that must change
 FLICKER_SHARE = 0.3  # of the pairs
-MIN_PAIRS = 3
+MIN_PAIRS = 6  # the flicker test needs a few pairs with and without a change
 SOLIDITY = 0.6  # share of its convex hull a cluster of flicker covers to count as one disc
 _F32 = np.float32
 
