@@ -174,6 +174,25 @@ def test_managed_bring_up_drives_every_transition(small):
         graph.close()
 
 
+def test_shutdown_from_active_stops_and_frees(small):
+    graph = Graph()
+    try:
+        probe = graph.add(Node('manager', context=graph.ctx))
+        camera = _camera(graph, small, managed=True, rate_hz=50.0)
+        graph.start()
+        lifecycle = Lifecycle(graph, probe, 'camera_group')
+        assert lifecycle.transition(Transition.TRANSITION_CONFIGURE)
+        assert lifecycle.transition(Transition.TRANSITION_ACTIVATE)
+        assert graph.wait_for(lambda: camera.published >= 3, 30)
+        thread = camera._thread
+        assert lifecycle.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN) and lifecycle.state() == 'finalized'
+        assert not thread.is_alive() and camera.source is None
+        published = camera.published
+        assert not graph.wait_for(lambda: camera.published > published, 0.5)
+    finally:
+        graph.close()
+
+
 def test_a_failed_configure_is_the_transition_result_not_a_traceback(small, tmp_path, capfd):
     missing = tmp_path / 'missing.yaml'
     graph = Graph()
