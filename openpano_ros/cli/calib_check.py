@@ -5,7 +5,7 @@ naming the file, camera and key; the checks are the loader's and the nodes' (cor
 ros.topics), and the memory estimate is the stitcher's (core.pipeline.memory_model) for
 `--width`, `--method` and `--memory-limit-mb`;
 warnings (unseen ERP share, missing or narrow overlaps, T_cam_imu vs chain) are printed and
-exit 1 with `--strict`.
+exit 1 with `--strict`. `--masks-from BAG` makes masks of the rig's body instead (cli.masks).
 """
 from __future__ import annotations
 
