@@ -81,6 +81,7 @@ def _capsule(q: np.ndarray, a, b, half_width: float) -> tuple[np.ndarray, np.nda
 
 
 def _over(colour: np.ndarray, alpha: np.ndarray, part: np.ndarray, coverage: np.ndarray) -> None:
+    """Composite a part with its coverage over the layers so far (in place)."""
     colour[:] = colour * (1 - coverage[..., None]) + part * coverage[..., None]
     alpha[:] = alpha + coverage * (1 - alpha)
 
@@ -92,7 +93,10 @@ def body_view(camera: Camera, seed: int = 0, index: int = 0) -> BodyView:
     jitter = rng.uniform(-0.04, 0.04, 6)
     q, step = _disc_coordinates(camera)
     q = q * np.array([side, 1.0])  # the layout mirrored left-right per camera
-    cover = lambda sdf: np.clip(0.5 - sdf / step, 0, 1).astype(_F32)  # noqa: E731
+
+    def cover(sdf: np.ndarray) -> np.ndarray:  # pixel coverage of a shape from its signed distance
+        return np.clip(0.5 - sdf / step, 0, 1).astype(_F32)
+
     colour = np.zeros(q.shape[:2] + (3,), _F32)
     alpha = np.zeros(q.shape[:2], _F32)
 
@@ -114,7 +118,8 @@ def body_view(camera: Camera, seed: int = 0, index: int = 0) -> BodyView:
     distance = np.linalg.norm(rel, axis=-1)
     angle = np.arctan2(rel[..., 1], rel[..., 0]).astype(_F32)
     hub = cover(distance - hub_radius)
-    _over(colour, alpha, (0.3 + 0.15 * np.sign(np.sin(6 * angle)))[..., None].astype(_F32) * np.ones(3, _F32), hub)
+    hub_rgb = np.repeat((0.3 + 0.15 * np.sign(np.sin(6 * angle)))[..., None], 3, axis=-1).astype(_F32)
+    _over(colour, alpha, hub_rgb, hub)  # the motor: radial stripes
     blades = cover(distance - radius) * (1 - hub)
     valid = field_of_view(camera)
     truth = valid & ((alpha >= 0.5) | (cover(distance - radius) >= 0.5))
