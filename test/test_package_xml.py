@@ -25,6 +25,10 @@ NOT_DEPENDENCIES = {
     'colcon_core': 'colcon, the build tool that test_install drives (skipped without it)',
     'colcon_ros': 'colcon, the build tool that test_install drives (skipped without it)',
     'mcap': 'pip test extra only: the second MCAP reader in test/robustness/test_bags.py (skipped without it)',
+    'av': 'pip only (no rosdep key in rosdep/python.yaml): `replay --video`, imported when asked for, one line '
+          'naming `pip install av` without it',
+    'ray': "pip extra `cluster` only (no rosdep key): `replay --engine ray`, imported when asked for, one line naming "
+           "`pip install 'openpano_ros[cluster]'` without it",
 }
 # declared, but never imported
 DECLARED_WITHOUT_IMPORT = {'ros2launch': 'the `ros2 launch` command that runs launch/openpano.launch.py'}

@@ -87,7 +87,7 @@ class VideoOptions:
 def require_av():
     try:
         import av
-    except ImportError:  # pragma: no cover - av is an install requirement
+    except ImportError:  # a colcon install: rosdep has no key for PyAV
         raise ValueError('--video needs PyAV: pip install av') from None
     return av
 
