@@ -69,6 +69,7 @@ def reindex(bag: Path) -> tuple[int, int, str]:
             if old.name != new.name:
                 old.unlink()
         os.replace(writer.path / 'metadata.yaml', bag / 'metadata.yaml')
+        (bag / 'metadata.yaml.tmp').unlink(missing_ok=True)  # a writer killed while it replaced metadata.yaml
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     return messages, len(topics), storage

@@ -27,7 +27,7 @@ from openpano_ros.core.geometry.rig import camchain_rostopics
 from openpano_ros.ros.topics import root_name
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.ros.bag_recovery import RecoveredReader, Recovery, storage_files
+from openpano_ros.ros.bag_recovery import RecoveredReader, Recovery, mcap_summary_damaged, storage_files
 from openpano_ros.ros.conversions import compressed_size, pose_fields, stamp_ns
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
@@ -101,6 +101,8 @@ class BagReader:
         failure = None if indexed else 'no metadata.yaml (the recording was not closed)'
         if any(Path(f'{f}-wal').is_file() for f in files):
             failure = 'sqlite3 write-ahead log not merged (the recording was not closed)'
+        elif any(mcap_summary_damaged(f) for f in files if f.suffix == '.mcap'):
+            failure = 'its MCAP summary fails its CRC'
         elif files and all(f.suffix == '.mcap' for f in files):  # rosbags reads MCAP through its index
             reader = AnyReader([self.bag] if self.bag.is_dir() and indexed else files,
                                default_typestore=self.typestore)
@@ -147,9 +149,15 @@ class BagReader:
             self.warn(f'bag {self.bag}: reading stopped after {n} messages (the last logged at {at}): {error}')
             return
         if self._recovered is None:
-            self._recovered = RecoveredReader(self.bag, self.typestore)
-            self._recovered.open()
-            self.lost = list(self._recovered.recovery.lost)
+            recovered = RecoveredReader(self.bag, self.typestore)
+            try:
+                recovered.open()
+            except Exception as exc:  # the storage files do not scan either: keep what came before
+                recovered.close()
+                self.warn(f'bag {self.bag}: reading stopped after {n} messages (the last logged at {at}): {error}; '
+                          f'{type(exc).__name__}: {exc}')
+                return
+            self._recovered, self.lost = recovered, list(recovered.recovery.lost)
         self.warn(f'bag {self.bag}: {error.rstrip(".")} after {n} messages (the last logged at {at}); read on '
                   f'from its storage files: {recovery_text(self._recovered.recovery)}')
         wanted = {(c.topic, c.msgtype): c for c in (connections if connections is not None else self.connections)}

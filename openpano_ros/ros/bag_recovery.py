@@ -13,6 +13,7 @@ import shutil
 import sqlite3
 import struct
 import tempfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,22 @@ def _records(data: memoryview):
         pos += 9 + length
 
 
+def mcap_summary_damaged(path: Path) -> bool:
+    """Whether the summary of an MCAP file fails the CRC its footer gives (rosbags reads the summary
+    unchecked: a damaged chunk index or count there makes it skip intact chunks without a word)."""
+    size = path.stat().st_size
+    with open(path, 'rb') as f:
+        f.seek(max(size - 37, 0))
+        tail = f.read(37)
+        if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != 0x02:
+            return False  # no footer: the indexed reader refuses the file itself
+        summary_start, _, crc = struct.unpack_from('<QQI', tail, 9)
+        if not crc or not 8 <= summary_start <= size - 37:
+            return False
+        f.seek(summary_start)
+        return zlib.crc32(f.read(size - 37 - summary_start) + tail[:25]) != crc
+
+
 MCAP_OPCODES = range(0x01, 0x11)
 RESYNC_CANDIDATE = re.compile(rb'[\x03\x04\x06].{4}\x00{4}', re.DOTALL)  # schema, channel, chunk: length < 4 GiB
 
@@ -117,12 +134,16 @@ class McapScan:
         it repeats where the data section's own are damaged; [] without a readable summary."""
         if self._chunk_index is None:
             self._chunk_index = []
+            if mcap_summary_damaged(self.path):
+                return []
             try:
                 f.seek(size - 37)
                 tail = f.read(37)
                 if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != 0x02:
                     return []
                 summary_start, = struct.unpack_from('<Q', tail, 9)
+                if not 8 <= summary_start <= size - 37:
+                    return []
                 f.seek(summary_start)
                 for opcode, body in _records(memoryview(f.read(size - 37 - summary_start))):
                     if opcode == 0x08:
@@ -165,11 +186,11 @@ class McapScan:
         count, logs = 0, []
         try:
             for offset in offsets.values():
-                f.seek(offset)
+                f.seek(min(offset, size))
                 opcode, length = struct.unpack('<BQ', f.read(9))
-                fields = _Fields(f.read(length))
-                if opcode != 0x07:
+                if opcode != 0x07 or offset + 9 + length > size:
                     return None, *times
+                fields = _Fields(f.read(length))
                 fields.unpack('H')
                 pairs = _Fields(fields.take(fields.unpack('I')[0]))
                 entries = [pairs.unpack('QQ')[0] for _ in range(len(pairs.data) // 16)]
@@ -259,6 +280,11 @@ class McapScan:
                  meta.get('offered_qos_profiles', '')) for cid, (topic, schema, meta) in sorted(self.channels.items())]
 
 
+# rosbag2's messages: rowid (= id), then (id, topic_id, timestamp, data) by position (a damaged schema
+# text may misspell a name)
+MESSAGE_ROWS = 'SELECT rowid, * FROM messages WHERE rowid >= ? ORDER BY rowid'
+
+
 class Sqlite3Scan:
     """The topics and messages (in insertion order, by row id: an index may be damaged) of a rosbag2
     sqlite3 file, read in place (immutable), or where it is truncated or has a write-ahead log, from a
@@ -288,10 +314,8 @@ class Sqlite3Scan:
                 with open(copy, 'r+b') as f:
                     f.truncate(declared)  # sparse zeros: the missing pages read as damaged, not absent
             self.db = sqlite3.connect(copy)
-        try:
-            rows = self.db.execute('SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id').fetchall()
-        except sqlite3.OperationalError:  # schema version 1 has no QoS column
-            rows = [(*row, '') for row in self.db.execute('SELECT id, name, type FROM topics ORDER BY id')]
+        # rowid (= id), then (id, name, type, serialization_format[, offered_qos_profiles, ...]) by position
+        rows = [(r[0], r[2], r[3], r[5] if len(r) > 5 else '') for r in self.db.execute('SELECT rowid, * FROM topics')]
         definitions = {}
         try:
             definitions = {t: (d, h) for t, d, h in self.db.execute(
@@ -306,8 +330,7 @@ class Sqlite3Scan:
     def _first_row(self, row_id: int) -> list | None:
         """[the first row at or after `row_id`] ([] past the last one), None when reading it fails."""
         try:
-            return self.db.execute('SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ? ORDER BY id '
-                                   'LIMIT 1', (row_id,)).fetchall()
+            return self.db.execute(f'{MESSAGE_ROWS} LIMIT 1', (row_id,)).fetchall()
         except sqlite3.DatabaseError:
             return None
 
@@ -335,10 +358,9 @@ class Sqlite3Scan:
         row_id = 1  # rosbag2 counts from 1
         while True:
             try:
-                for row in self.db.execute('SELECT id, topic_id, timestamp, data FROM messages WHERE id >= ? '
-                                           'ORDER BY id', (row_id,)):
+                for row in self.db.execute(MESSAGE_ROWS, (row_id,)):
                     row_id = row[0] + 1
-                    yield row
+                    yield row[0], *row[2:5]
                 return
             except sqlite3.DatabaseError:
                 pass
@@ -347,7 +369,7 @@ class Sqlite3Scan:
                 return
             if alone:
                 row_id = alone[0][0] + 1
-                yield alone[0]
+                yield alone[0][0], *alone[0][2:5]
                 continue
             resume = self._next_readable(row_id)
             yield None, resume and resume - row_id

@@ -132,7 +132,7 @@ def test_fuzz_bags(tmp_path):
     stamps = rb.stamps(GROUPS)
     messages = [(topic, rb.IMAGE, stamp, conversions.serialize_image(images[i], stamp, topic))
                 for stamp in stamps for i, topic in enumerate(TOPICS)]
-    counts, slowest = Counter(), 0.0
+    counts, slowest, failures = Counter(), 0.0, []
     for case in range(FUZZ_BAG_CASES):
         storage = ('mcap', 'sqlite3')[case % 2]
         order = list(range(len(messages)))
@@ -162,14 +162,18 @@ def test_fuzz_bags(tmp_path):
         except ValueError:
             got = []
             counts['refused'] += 1
+        except Exception as exc:  # a traceback: the defect this test is for
+            got = []
+            failures.append((case, storage, shuffle, touched, cut, f'{type(exc).__name__}: {exc}'))
         slowest = max(slowest, time.monotonic() - start)
         missing = sorted(set(expected) - set(got))
-        assert not missing, (case, storage, shuffle, touched, cut, len(clean), missing)
-        assert set(got) <= set(stamps) and got == sorted(got), (case, got)
+        if missing or not set(got) <= set(stamps) or got != sorted(got):
+            failures.append((case, storage, shuffle, touched, cut, len(clean), 'missing', missing, 'got', got))
         counts['groups'] += len(got)
         counts['intact groups'] += len(expected)
         counts['damaged'] += bool(touched) or cut < len(clean)
         shutil.rmtree(bag)
-    print(f'fuzz bags: {FUZZ_BAG_CASES} cases, {dict(counts)}, slowest {slowest:.2f} s')
+    print(f'fuzz bags: {FUZZ_BAG_CASES} cases, {dict(counts)}, {len(failures)} failed, slowest {slowest:.2f} s')
+    assert not failures, failures[:5]
     assert counts['read'] + counts['refused'] == FUZZ_BAG_CASES and counts['damaged'] > FUZZ_BAG_CASES // 2
     assert slowest < 10.0
