@@ -340,12 +340,10 @@ class BagWriter:
 
     def _held(self) -> tuple[dict[int, int], int, int]:
         """(messages per topic id, first and last log time) of what the storage file holds."""
-        store = self._store
-        if isinstance(store, _McapStorage):
-            counts, start, end = dict(store.counts), store.start, store.end
-        else:
-            counts, start, end = {t.id: t.count for t in self.topics.values()}, store.start, store.end
-        return counts, (start if sum(counts.values()) else 0), (end if sum(counts.values()) else 0)
+        store = self._store  # MCAP: its complete chunks; sqlite3: every message, each committed
+        mcap = isinstance(store, _McapStorage)
+        counts = dict(store.counts) if mcap else {t.id: t.count for t in self.topics.values()}
+        return (counts, store.start, store.end) if sum(counts.values()) else (counts, 0, 0)
 
     def metadata(self) -> dict:
         """``metadata.yaml`` of what the storage file holds (MCAP: its complete chunks)."""
