@@ -169,9 +169,11 @@ def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(rig, bank, estima
 def test_median_of_the_refined_map_removes_lone_outliers(rig, bank, estimator, kind):
     group = first_group(rig, kind)
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    unfiltered = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(refine_median=0))
+    unfiltered, median_only = (DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank),
+                                              DepthParams(refine_median=median, flat_filter_px=0.0))
+                               for median in (0, 5))  # the median alone, without the untear filter after it
     before, after = (np.percentile(relative_errors(rig, bank, est, group, scene, confident_only=False), 90)
-                     for est in (unfiltered, estimator))
+                     for est in (unfiltered, median_only))
     assert after <= 0.95 * before, (before, after)  # measured 12.2 -> 10.8 % (poles), 1.95 -> 1.79 % (indoor)
 
 
@@ -252,6 +254,24 @@ def test_depth_search_takes_a_clear_better_minimum_only():
     noise = np.array([3e-9, 3e-9, 1e-9, 3e-9, 3e-9])[:, None, None]
     _, taken = depth_search(noise, depths, s0[:, :1], np.full((1, 1), 3e-9), gain=0.5, distinct=0.5, min_contrast=1e-4)
     assert not taken.any()
+
+
+def test_steps_that_would_tear_on_a_flat_image_are_smoothed_and_steps_at_image_edges_kept(estimator):
+    """A depth step in the middle of a band: on a flat image it is spread out (no tear), at an
+    image edge it stays; far from it the map is untouched."""
+    shape = (60, 80)
+    inverse_depth = np.where(np.arange(shape[1]) < 40, 0.5, 0.25).astype(np.float32)[None].repeat(shape[0], 0)
+    valid = np.ones(shape, bool)
+    flat = np.full(shape, 0.4, np.float32)
+    edge = np.where(np.arange(shape[1]) < 40, 0.2, 0.8).astype(np.float32)[None].repeat(shape[0], 0)
+    smoothed = estimator._untorn(inverse_depth, flat, valid, offset=0.2)
+    kept = estimator._untorn(inverse_depth, edge, valid, offset=0.2)
+    assert np.abs(np.diff(smoothed, axis=1)).max() < 0.25 / 3  # the 0.25 step spread over more than 3 pixels
+    assert np.array_equal(smoothed[:, :25], inverse_depth[:, :25]) and np.array_equal(smoothed[:, 55:],
+                                                                                       inverse_depth[:, 55:])
+    assert np.abs(kept - inverse_depth).max() < 0.01  # an occlusion edge the image shows
+    # a rig whose camera sits at the body origin sees no parallax: nothing to smooth
+    assert np.array_equal(estimator._untorn(inverse_depth, flat, valid, offset=0.0), inverse_depth)
 
 
 def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):

@@ -259,7 +259,34 @@ class DepthEstimator:
         refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
         if p.refine_median:
             refined = np.where(valid, cv2.medianBlur(refined, p.refine_median), refined)
+        if p.flat_filter_px:
+            offset = max(float(np.linalg.norm(self.rig.cameras[c].center_body)) for c in cameras)
+            refined = self._untorn(refined, sampled(greys[0], *maps[0][:2]) / 255.0, valid, offset)
         return replace(depth, inverse_depth=np.clip(refined, self.s_min, self.s_max))
+
+    def _untorn(self, inverse_depth: np.ndarray, guide: np.ndarray, valid: np.ndarray, offset: float) -> np.ndarray:
+        """The refined map where it would tear a layer, filtered edge-aware with the image it shows as
+        the guide: a step between neighbouring pixels that moves a camera `offset` m from the body
+        origin by more than half a flow-grid pixel, where that image has no edge (the search's
+        discrete depths and the propagation leave such steps on flat walls and floors), is smoothed
+        out over `flat_filter_px`; a step at an image edge (an occlusion) stays, and so does the map
+        everywhere else."""
+        p = self.params
+        radius = max(1, round(self._flow_px(p.flat_filter_px)))
+        step = np.zeros(inverse_depth.shape, np.float32)
+        for axis in (0, 1):
+            jump = np.abs(np.diff(inverse_depth, axis=axis, append=np.take(inverse_depth, [-1], axis=axis)))
+            step = np.maximum(step, jump)
+        gx, gy = (cv2.Sobel(guide.astype(np.float32), cv2.CV_32F, dx, dy, ksize=3, scale=1 / 8)
+                  for dx, dy in ((1, 0), (0, 1)))
+        flat = cv2.magnitude(gx, gy) < p.flat_gradient / 255.0
+        torn = (step * offset > 0.5 * np.pi / self.flow_grid.width) & flat & valid
+        if not torn.any():
+            return inverse_depth
+        near_tear = cv2.dilate(torn.astype(np.uint8), np.ones((2 * radius + 1,) * 2, np.uint8)) > 0
+        filtered, _ = weighted_guided_filter(guide.astype(np.float32), inverse_depth, valid.astype(np.float32),
+                                             radius, p.flat_filter_eps)
+        return np.where(near_tear & valid, filtered, inverse_depth).astype(np.float32)
 
     def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, PhotometricCost]:
         """The overlap's cameras, their images blurred to the flow grid's sampling, and the cost."""

@@ -74,6 +74,10 @@ class DepthParams:
     propagate_vertical_px: tuple[float, ...] = (4.0,)  # ... and this far above and below...
     propagate_gain: float = 0.9  # ... and takes one whose cost is below this fraction of its own
     side_tolerance: float = 0.15  # relative inverse-depth difference within which the two cameras' estimates agree
+    flat_filter_px: float = 4.0  # steps that would tear a layer where the image is flat: filtered edge-aware over
+    # this radius, guided by the image the map shows (0: none)...
+    flat_filter_eps: float = 0.002  # ... its regularization (grey / 255 squared): image steps below ~0.045 are flat
+    flat_gradient: float = 3.0  # ... where the image's gradient is below this (grey levels per flow-grid px)
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
     scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
