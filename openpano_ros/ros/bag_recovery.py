@@ -314,6 +314,7 @@ class Sqlite3Scan:
                 with open(copy, 'r+b') as f:
                     f.truncate(declared)  # sparse zeros: the missing pages read as damaged, not absent
             self.db = sqlite3.connect(copy)
+        self.db.text_factory = lambda raw: raw.decode('utf-8', errors='replace')  # damaged text is still text
         # rowid (= id), then (id, name, type, serialization_format[, offered_qos_profiles, ...]) by position
         rows = [(r[0], r[2], r[3], r[5] if len(r) > 5 else '') for r in self.db.execute('SELECT rowid, * FROM topics')]
         definitions = {}
