@@ -86,20 +86,31 @@ def _records(data: memoryview):
         pos += 9 + length
 
 
-def mcap_summary_damaged(path: Path) -> bool:
-    """Whether the summary of an MCAP file fails the CRC its footer gives (rosbags reads the summary
-    unchecked: a damaged chunk index or count there makes it skip intact chunks without a word)."""
+def mcap_summary(path: Path) -> bytes | None:
+    """The summary section of an MCAP file; None without an intact footer (the indexed reader refuses
+    such a file itself); ValueError where it fails the CRC the footer gives."""
     size = path.stat().st_size
     with open(path, 'rb') as f:
         f.seek(max(size - 37, 0))
         tail = f.read(37)
-        if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != 0x02:
-            return False  # no footer: the indexed reader refuses the file itself
-        summary_start, _, crc = struct.unpack_from('<QQI', tail, 9)
-        if not crc or not 8 <= summary_start <= size - 37:
-            return False
+        summary_start, _, crc = struct.unpack_from('<QQI', tail, 9) if len(tail) == 37 else (0, 0, 0)
+        if tail[-8:] != MCAP_MAGIC or tail[0] != 0x02 or not 8 <= summary_start <= size - 37:
+            return None
         f.seek(summary_start)
-        return zlib.crc32(f.read(size - 37 - summary_start) + tail[:25]) != crc
+        summary = f.read(size - 37 - summary_start)
+    if crc and zlib.crc32(summary + tail[:25]) != crc:
+        raise ValueError('MCAP summary fails its CRC')
+    return summary
+
+
+def mcap_summary_damaged(path: Path) -> bool:
+    """Whether the summary fails its CRC (rosbags reads the summary unchecked: a damaged chunk index or
+    count there makes it skip intact chunks without a word)."""
+    try:
+        mcap_summary(path)
+        return False
+    except ValueError:
+        return True
 
 
 MCAP_OPCODES = range(0x01, 0x11)
@@ -108,7 +119,7 @@ RESYNC_CANDIDATE = re.compile(rb'[\x03\x04\x06].{4}\x00{4}', re.DOTALL)  # schem
 
 class McapScan:
     """The schemas, channels and messages of an MCAP file read front to back, without relying on its
-    index; a damaged chunk or record is skipped up to the next intact chunk."""
+    index; a damaged chunk or record is skipped up to the next intact chunk, schema or channel record."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -129,23 +140,13 @@ class McapScan:
             raise ValueError('unknown record in chunk')
         return records
 
-    def _summary_chunks(self, f, size: int) -> list[tuple[int, dict[int, int]]]:
+    def _summary_chunks(self) -> list[tuple[int, dict[int, int]]]:
         """Chunk offsets and their message index offsets from the summary, and the channels and schemas
         it repeats where the data section's own are damaged; [] without a readable summary."""
         if self._chunk_index is None:
             self._chunk_index = []
-            if mcap_summary_damaged(self.path):
-                return []
             try:
-                f.seek(size - 37)
-                tail = f.read(37)
-                if len(tail) != 37 or tail[-8:] != MCAP_MAGIC or tail[0] != 0x02:
-                    return []
-                summary_start, = struct.unpack_from('<Q', tail, 9)
-                if not 8 <= summary_start <= size - 37:
-                    return []
-                f.seek(summary_start)
-                for opcode, body in _records(memoryview(f.read(size - 37 - summary_start))):
+                for opcode, body in _records(memoryview(mcap_summary(self.path) or b'')):
                     if opcode == 0x08:
                         fields = _Fields(body)
                         _, _, offset, _ = fields.unpack('QQQQ')
@@ -180,7 +181,7 @@ class McapScan:
         """(messages, first and last log time) of a damaged chunk at `pos`, from its header and the
         summary's message indexes where they are readable; None for what is unknown."""
         times = struct.unpack_from('<QQ', body) if body is not None and len(body) >= 16 else (None, None)
-        offsets = next((o for offset, o in self._summary_chunks(f, size) if offset == pos), None)
+        offsets = next((o for offset, o in self._summary_chunks() if offset == pos), None)
         if offsets is None:
             return None, *times
         count, logs = 0, []
@@ -240,7 +241,7 @@ class McapScan:
                     recovery.torn = damage
                     return
                 pos = resume
-                self._summary_chunks(f, size)  # its channels, where those of the data section were damaged
+                self._summary_chunks()  # its channels, where those of the data section were damaged
                 continue
             for channel_id, log_ns, data in messages:
                 recovery.messages += 1
