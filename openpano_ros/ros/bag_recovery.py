@@ -209,7 +209,9 @@ class McapScan:
             raise ValueError(f'{self.path} is not an MCAP file (no magic, no message)')
 
     def _scan(self, f, size: int, recovery: Recovery, wanted: set[int] | None):
-        pos = 8
+        # the record to read, and the last one read: a resync scans from there (bytes deleted inside it
+        # leave the next record's start behind its end)
+        pos, previous = 8, 8
         while True:
             f.seek(pos)
             head = f.read(9)
@@ -234,7 +236,7 @@ class McapScan:
                     what = 'chunk' if opcode == 0x06 else f'record 0x{opcode:02x}'
                     damage = f'{what} at byte {pos} is damaged ({exc})'
             if damage is not None:
-                resume = self._next_record(f, pos, size)
+                resume = self._next_record(f, min(previous, pos), size)
                 if resume is not None or opcode == 0x06 and body is not None:
                     recovery.lost.append(self._lost(f, pos, body if opcode == 0x06 else None, size))
                 if resume is None:
@@ -248,7 +250,7 @@ class McapScan:
                 recovery.last_ns = log_ns
                 if wanted is None or channel_id in wanted:
                     yield channel_id, log_ns, data
-            pos = end
+            previous, pos = pos, end
 
     def _record(self, opcode: int, body, keep: bool = True) -> tuple[int, int, bytes] | None:
         """A message record's (channel id, log time, data); schemas and channels are kept (`keep`);

@@ -102,8 +102,12 @@ def mcap_intact(path: Path, touched, cut, shifted, chunk_of) -> list[bool]:
 
 
 def sqlite_intact(path: Path, records) -> list[bool]:
-    """Per message: whether its row reads back alone, unchanged."""
+    """Per message: whether its row reads back alone, unchanged, and the topics table (its channel) reads."""
     db = sqlite3.connect(f'file:{path}?immutable=1', uri=True)
+    try:
+        db.execute('SELECT * FROM topics').fetchall()
+    except sqlite3.DatabaseError:
+        return [False] * len(records)
     out = []
     for row_id, (_, _, _, raw) in enumerate(records, 1):
         try:
