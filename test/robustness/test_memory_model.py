@@ -3,7 +3,6 @@ process, and a configuration over the limit refused at start-up with the figure,
 is allocated (8192x4096 grew replay past 5 GB)."""
 import json
 import os
-import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -85,15 +84,19 @@ def test_calib_check_prints_the_estimate_and_refuses_8192_under_a_small_limit(tm
 def test_stitcher_refuses_8192_before_allocating():
     """The node: one line with the figure, status 2, and the process never grew near the estimate."""
     env = {k: v for k, v in os.environ.items() if k != 'OPENPANO_DEBUG'}
-    result = subprocess.run([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args', '-p',
-                             'erp_width:=8192', '-p', 'erp_height:=4096', '-p', 'memory_limit_mb:=1000'],
-                            capture_output=True, text=True, timeout=120, env=env)
-    assert result.returncode == 2 and 'Traceback' not in result.stderr
+    # a fresh parent reports the stitcher's own peak RSS (this process's RUSAGE_CHILDREN holds every earlier child's)
+    measure = ('import resource, subprocess, sys; code = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL); '
+               'print(code, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)')
+    result = subprocess.run([sys.executable, '-c', measure, sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher',
+                             '--ros-args', '-p', 'erp_width:=8192', '-p', 'erp_height:=4096', '-p',
+                             'memory_limit_mb:=1000'], capture_output=True, text=True, timeout=120, env=env)
+    code, max_rss_kib = map(int, result.stdout.split())
+    assert code == 2 and 'Traceback' not in result.stderr
     [line] = [x for x in result.stderr.splitlines() if not x.startswith('[')]
     assert line.startswith('Stitcher: error: ERP 8192x4096, 4 cameras, method depth: needs about ')
     assert line.endswith('limit 1000 MiB (memory_limit_mb 1000): refused (a smaller ERP, or a larger '
                          'memory_limit_mb)')
-    assert resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 < 1000 * MIB
+    assert max_rss_kib * 1024 < 1000 * MIB
 
 
 def test_replay_refuses_8192_from_its_config(tmp_path, capsys):
