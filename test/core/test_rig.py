@@ -30,7 +30,7 @@ def test_default_rig_geometry():
     # optical centres 0.14 m from the frame centre on the diagonals: 0.198 m apart around the ring
     spacing = [np.linalg.norm(rig.cameras[i].center_body - rig.cameras[i - 1].center_body) for i in range(4)]
     assert np.allclose(spacing, 0.14 * np.sqrt(2), atol=1e-6)
-    assert [c.rostopic for c in rig.cameras] == [f'pano/cam{i}/image_raw' for i in range(4)]  # relative: a namespace moves them
+    assert [c.rostopic for c in rig.cameras] == [f'pano/cam{i}/image_raw' for i in range(4)]  # a namespace moves them
 
 
 def test_body_frame_choices(camchain):
