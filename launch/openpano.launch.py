@@ -17,11 +17,11 @@ Arguments:
                up in order (stitcher configure, activate, then camera_group configure, activate), as a
                lifecycle manager would
 The shipped large-SHM Fast DDS profile is set for every process unless a profile variable is set already.
+
 """
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler, SetEnvironmentVariable
 from launch.conditions import IfCondition
 from launch.events import matches_action
@@ -31,6 +31,8 @@ from launch_ros.event_handlers import OnStateTransition
 from launch_ros.events.lifecycle import ChangeState
 from launch_ros.parameter_descriptions import ParameterValue
 from lifecycle_msgs.msg import Transition
+
+from launch import LaunchDescription
 
 PACKAGE = 'openpano_ros'
 PARAMS_FILES = {'camera_group': 'camera_group.yaml', 'stitcher': 'stitcher.yaml', 'nav_bridge': 'nav_bridge.yaml'}

@@ -10,10 +10,11 @@ camchain with relative (or distinct) topics.
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, IncludeLaunchDescription
 from launch.launch_description_sources import PythonLaunchDescriptionSource
 from launch.substitutions import LaunchConfiguration
+
+from launch import LaunchDescription
 
 DRONES = {'drone1': 'calib1', 'drone2': 'calib2'}  # namespace: its camchain argument
 

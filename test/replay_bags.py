@@ -9,10 +9,10 @@ import yaml
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.sim import SceneConfig, load_or_render_sequence
 from openpano_ros.paths import default_calib
+from openpano_ros.ros import conversions
+from openpano_ros.sim import SceneConfig, load_or_render_sequence
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types

@@ -10,8 +10,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import nav_bag  # noqa: E402
 import nav_synthetic as syn  # noqa: E402
 
-from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps  # noqa: E402
 from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps  # noqa: E402
 
 CAMS = [f'/cam{i}/image_raw' for i in range(4)]
 

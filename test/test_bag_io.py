@@ -63,7 +63,7 @@ def test_encodings_and_compressed_formats_decode_to_rgb(tmp_path):
 def test_tolerance_groups_separately_stamped_cameras(tmp_path):
     stamps = rb.stamps(5)
     records = []
-    for k, stamp in enumerate(stamps):
+    for stamp in stamps:
         for i, topic in enumerate(TOPICS):
             s = stamp + i * 2_000_000  # each camera stamped 2 ms later
             records.append((topic, rb.IMAGE, s, rb.serialize(rb.image_msg(_tiny(i), s, f'c{i}'), rb.IMAGE)))

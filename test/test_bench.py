@@ -74,6 +74,7 @@ def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, 
     from std_msgs.msg import Header
     sys.path.insert(0, str(Path(__file__).resolve().parent / 'nodes'))
     from graph_helpers import Graph, stamp_of
+
     from openpano_ros.ros.nodes.common import qos
     stamps = rb.stamps(3)
     poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 10,

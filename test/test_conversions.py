@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.ros import conversions as conv
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
+from openpano_ros.ros import conversions as conv
 
 
 def _rgb(h=6, w=8, seed=0):

@@ -20,13 +20,13 @@ from openpano_ros.core.formation.methods.depth import depth_range
 from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import ProjectionBank  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
 from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
+from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
 from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups  # noqa: E402
-from openpano_ros.ros.conversions import serialize_pose_stamped  # noqa: E402
 from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
 from openpano_ros.evaluation.references import true_measurements  # noqa: E402
 from openpano_ros.paths import default_calib  # noqa: E402
+from openpano_ros.ros.conversions import serialize_pose_stamped  # noqa: E402
 
 
 def _args(*argv):

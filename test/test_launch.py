@@ -60,7 +60,7 @@ def test_launch_arguments_are_few_and_documented():
     assert set(names['MANAGED']) == {'stitcher', 'camera_group'} and arguments['managed'][0] == 'false'
     assert all(overrides.get('managed') == 'managed' for name, overrides in names['nodes'].items()
                if name in names['MANAGED'])
-    for name, (default, description) in arguments.items():
+    for name, (_, description) in arguments.items():
         assert len(description) > 20 and f'{name}:=' in names['docstring'], name
     # the defaults are the nodes' own (the launch changes nothing by itself)
     assert arguments['method'][0] == SETTINGS['method'].default
@@ -71,9 +71,10 @@ def test_launch_arguments_are_few_and_documented():
 @pytest.mark.skipif(importlib.util.find_spec('launch_ros') is None,
                     reason='launch / launch_ros are not installed (they come with ROS 2, not with the PyPI wheels)')
 def test_launch_description_builds(monkeypatch, tmp_path):
-    from launch import LaunchDescription
     from launch.actions import DeclareLaunchArgument
     from launch_ros.actions import Node
+
+    from launch import LaunchDescription
     index = tmp_path / 'share' / 'ament_index' / 'resource_index' / 'packages'
     index.mkdir(parents=True)
     (index / 'openpano_ros').touch()  # a prefix that has the package: only its share path is formed

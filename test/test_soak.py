@@ -9,8 +9,17 @@ import time
 import numpy as np
 import pytest
 
-from openpano_ros.evaluation.soak import (RssSampler, child_pid, drift_lines, parent_pid, rss_mb, rss_trend,
-                                          slice_summaries, soak_problems, window_drift)
+from openpano_ros.evaluation.soak import (
+    RssSampler,
+    child_pid,
+    drift_lines,
+    parent_pid,
+    rss_mb,
+    rss_trend,
+    slice_summaries,
+    soak_problems,
+    window_drift,
+)
 
 STAMP0 = 1_700_000_000_000_000_000
 

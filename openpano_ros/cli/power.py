@@ -75,7 +75,7 @@ class PowerSampler:
             if self._stop.wait(self.period_s):
                 break
 
-    def start(self) -> 'PowerSampler':
+    def start(self) -> PowerSampler:
         self._thread = threading.Thread(target=self._loop, name='openpano-power', daemon=True)
         self._thread.start()
         return self

@@ -32,8 +32,8 @@ from openpano_ros.evaluation.metrics import (
     radius_depth_error,
     replay_policies,
     seam_colour_differences,
-    tear_share,
     sequence_summary,
+    tear_share,
     true_erp_flow_misalignment,
     true_overlap_misalignment,
     worst_overlap_p90,
@@ -265,7 +265,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
     pipeline = evaluation_pipeline(bank, ours)
     stitcher = pipeline.scheduler
     try:
-        for k, group in enumerate(groups):
+        for group in groups:
             output = stitcher.process(Group(group.stamp_ns, group.images))
             stitcher.wait_for_jobs()
             if output.group.index < warmup:

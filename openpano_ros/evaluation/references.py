@@ -1,4 +1,4 @@
-"""Reference formations of `openpano evaluate` on synthetic scenes (rows next to the methods):
+"""Reference formations of `openpano evaluate` on synthetic scenes (rows next to the methods).
 
 - `TrueDepthFormation`: every layer's bands projected at each group's own true depth, what the true
   geometry reaches (the `true_depth` row);

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 
-
 from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.evaluation.experiments import LABEL, TRUE_DEPTH, BaselineResult, MethodResult, TemporalResult
 from openpano_ros.evaluation.metrics import nan_median

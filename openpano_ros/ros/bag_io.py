@@ -24,11 +24,11 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.core.geometry.rig import camchain_rostopics
-from openpano_ros.ros.topics import root_name
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.ros.bag_recovery import RecoveredReader, Recovery, mcap_summary_damaged, storage_files
 from openpano_ros.ros.conversions import compressed_size, pose_fields, stamp_ns
+from openpano_ros.ros.topics import root_name
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 IMU_TYPE = 'sensor_msgs/msg/Imu'

@@ -463,7 +463,7 @@ class RecoveredReader:
 
     def messages(self, connections=None):
         """(connection, log time ns, CDR bytes) in file order, up to the last complete message."""
-        chosen = set(id(c) for c in (connections if connections is not None else self.connections))
+        chosen = {id(c) for c in (connections if connections is not None else self.connections)}
         for k, scan in enumerate(self._scans):
             wanted = {cid for (file, cid), c in self._ids.items() if file == k and id(c) in chosen}
             for cid, log_ns, data in scan.scan(Recovery(), wanted):

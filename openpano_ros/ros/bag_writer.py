@@ -86,7 +86,7 @@ class _McapStorage:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.file = open(path, 'xb', buffering=0)  # what was emitted is in the file, whatever happens next
+        self.file = open(path, 'xb', buffering=0)  # noqa: SIM115 (open for the writer's life) - what was emitted stays
         self.crc = 0  # data-section CRC over everything written before DataEnd
         self.schemas: dict[str, int] = {}
         self.schema_records: list[bytes] = []

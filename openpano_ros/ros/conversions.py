@@ -42,7 +42,7 @@ BAYER_CELLS = {
     'bayer_gbrg8': {'R': (1, 0), 'G': ((0, 0), (1, 1)), 'B': (0, 1)},
     'bayer_grbg8': {'R': (0, 1), 'G': ((0, 0), (1, 1)), 'B': (1, 0)},
 }
-CHANNELS = {'rgb8': 3, 'bgr8': 3, 'rgba8': 4, 'bgra8': 4, 'mono8': 1, **{k: 1 for k in BAYER_TO_RGB}}
+CHANNELS = {'rgb8': 3, 'bgr8': 3, 'rgba8': 4, 'bgra8': 4, 'mono8': 1, **dict.fromkeys(BAYER_TO_RGB, 1)}
 INPUT_ENCODINGS = tuple(CHANNELS)
 OUTPUT_ENCODINGS = ('rgb8', 'bgr8', 'mono8', *BAYER_TO_RGB)
 
@@ -322,6 +322,7 @@ _CDR_BE = b'\x00\x00\x00\x00'
 
 class ImageFields(NamedTuple):
     """sensor_msgs/Image parsed from CDR; `stamp` in ns, `data` a view of the serialized bytes."""
+
     stamp: int
     frame_id: str
     height: int
@@ -333,6 +334,7 @@ class ImageFields(NamedTuple):
 
 class CompressedFields(NamedTuple):
     """sensor_msgs/CompressedImage parsed from CDR; `stamp` in ns, `data` a view."""
+
     stamp: int
     frame_id: str
     format: str

@@ -4,8 +4,18 @@ and close scenes, ray casting (tracer), trajectories, rendering into any rig (re
 sequence cache, and the rig's own body painted into its views with its true mask (rig_body).
 """
 from openpano_ros.sim.cache import default_cache_dir, load_or_render_sequence, sequence_key
-from openpano_ros.sim.config import (CLOSE_SCENE_KINDS, FIELD_PHOTOMETRIC, NEAR_DISTANCES, OVERLAP_AZIMUTHS_DEG,
-                                     PHOTOMETRY, SCENE_KINDS, STAMP0_NS, Photometric, SceneConfig, SyntheticGroup)
+from openpano_ros.sim.config import (
+    CLOSE_SCENE_KINDS,
+    FIELD_PHOTOMETRIC,
+    NEAR_DISTANCES,
+    OVERLAP_AZIMUTHS_DEG,
+    PHOTOMETRY,
+    SCENE_KINDS,
+    STAMP0_NS,
+    Photometric,
+    SceneConfig,
+    SyntheticGroup,
+)
 from openpano_ros.sim.field_scenes import far_background, obstacle_depth, occludes
 from openpano_ros.sim.renderer import render_true_erp, render_views
 from openpano_ros.sim.rig_body import RigBodySequence, body_view, rig_body_sequence

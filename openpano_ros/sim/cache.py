@@ -97,7 +97,7 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
             scene = scene or SyntheticScene(config)
             erp, depth = render_true_erp(scene, pose, grid)
             _write_png(erp_path, erp)
-            _atomic(depth_path, lambda tmp: np.save(tmp, depth))
+            _atomic(depth_path, lambda tmp, depth=depth: np.save(tmp, depth))
         groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / rate_hz), images, index=k, pose=pose, erp=erp,
                                      depth=depth))
     return groups

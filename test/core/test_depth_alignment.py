@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from openpano_ros import sim as syn
 from openpano_ros.core.formation.estimate.depth import jobs as depth_jobs
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
@@ -29,11 +30,10 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
-from openpano_ros.sim import scenes
-from openpano_ros import sim as syn
 from openpano_ros.evaluation.metrics import band_rows
 from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
 from openpano_ros.paths import SOURCE_ROOT
+from openpano_ros.sim import scenes
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
 NEAR_M = 12.0  # true depths up to the bank's 12 m layer are scored relative to their inverse depth

@@ -5,6 +5,7 @@ import pickle
 import numpy as np
 import pytest
 
+from openpano_ros import sim as syn
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
 from openpano_ros.core.formation.estimate.depth.jobs import DepthJob, TransportJob
@@ -13,10 +14,9 @@ from openpano_ros.core.formation.methods.depth import DepthFormation, depth_rang
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
-from openpano_ros.sim import scenes
-from openpano_ros import sim as syn
 from openpano_ros.evaluation.metrics import frame_summary, true_overlap_misalignment
 from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
+from openpano_ros.sim import scenes
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
 LATER = 3  # the later group of each pair

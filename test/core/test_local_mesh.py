@@ -49,7 +49,7 @@ def test_rejects_unstructured_noise():
     for seed in range(6):
         rng = np.random.default_rng(100 + seed)
 
-        def noise(x, y):
+        def noise(x, y, rng=rng):
             angle = rng.uniform(0, 2 * np.pi, len(x))
             size = rng.uniform(9.0, 15.0, len(x))
             return np.stack([size * np.cos(angle), size * np.sin(angle)], axis=1)

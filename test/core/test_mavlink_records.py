@@ -72,7 +72,7 @@ def test_tlog_host_time_source(flight_tlog):
     flight, path = flight_tlog
     rec = read_tlog(path, time_source='host')
     lag = rec.attitude.t - flight.image_time(read_tlog(path).attitude.t)
-    assert 0 <= lag.min() and lag.max() <= 0.03
+    assert lag.min() >= 0 and lag.max() <= 0.03
 
 
 def _frame(mav, msg, host=1_700_000_000.0):

@@ -175,7 +175,7 @@ def test_worst_overlap_p90_takes_the_largest_overlap():
 # ------------------------------------------------------------------------------ temporal ablation
 def scored(best, gain, current=30.0, source='features'):
     """A candidate whose scores make `best` better than every other radius by `gain` px."""
-    scores = {r: 1.0 + gain for r in (1.0, 2.0, 4.0, 12.0, 30.0)}
+    scores = dict.fromkeys((1.0, 2.0, 4.0, 12.0, 30.0), 1.0 + gain)
     scores[best] = 1.0
     return RadiusCandidate(overlap=0, radius=best, scores=scores, n_matches=30, source=source,
                            improvement=gain, current=current, best=best, accelerate_px=0.5)

@@ -3,10 +3,10 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
-from openpano_ros.sim import scenes
 from openpano_ros import sim as syn
+from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.evaluation.metrics import band_rows
+from openpano_ros.sim import scenes
 
 GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
 
@@ -27,7 +27,7 @@ def test_indoor_room_bands_are_all_between_one_and_a_half_and_four_metres_with_f
     group = sequence(rig, 'indoor')[0]
     for p, d in band_depths(bank, group.depth).items():
         assert np.isfinite(d).all(), p  # no sky indoors
-        assert 1.3 <= d.min() and d.max() <= 4.3, p
+        assert d.min() >= 1.3 and d.max() <= 4.3, p
         # furniture in front of the walls: the depth jumps by > 0.5 m between neighbouring columns
         assert (np.abs(np.diff(d, axis=1)) > 0.5).sum() >= 20, p
     assert group.erp.std() > 20

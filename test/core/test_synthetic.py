@@ -88,7 +88,7 @@ def test_trajectory_is_deterministic_smooth_forward_flight():
     assert all(np.array_equal(a.p_world_body, b.p_world_body) for a, b in zip(poses, again))
     positions = np.array([p.p_world_body for p in poses])
     speed = np.linalg.norm(np.diff(positions, axis=0), axis=1) * 20.0
-    assert 2.0 <= speed.min() and speed.max() <= 4.0 and np.ptp(speed) < 1e-3
+    assert speed.min() >= 2.0 and speed.max() <= 4.0 and np.ptp(speed) < 1e-3
     assert positions[-1, 2] > 5.0 and np.abs(positions[:, 1]).max() == 0
     yaw = np.degrees([np.arctan2(p.R_world_body[0, 2], p.R_world_body[2, 2]) for p in poses])
     assert np.abs(yaw).max() < 12 and np.abs(np.diff(yaw)).max() < 1.0
@@ -113,7 +113,7 @@ def test_traced_depth_of_camera_rays_lies_on_the_sphere(rig):
     rgb, depth = scene.trace(origins, directions)
     hit = origins + depth[:, None].astype(float) * directions
     np.testing.assert_allclose(np.linalg.norm(hit, axis=1), radius, rtol=1e-6)
-    assert rgb.dtype == np.float32 and rgb.shape == (2000, 3) and 0 <= rgb.min() and rgb.max() <= 1
+    assert rgb.dtype == np.float32 and rgb.shape == (2000, 3) and rgb.min() >= 0 and rgb.max() <= 1
 
 
 def test_ground_and_sky_depths_are_analytic():

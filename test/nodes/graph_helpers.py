@@ -20,7 +20,7 @@ SCALE = 0.25  # 1280x1088 -> 320x272
 def scaled_camchain(folder: Path, factor: float = SCALE) -> Path:
     """The default camchain with every camera resampled by `factor` (Camera.scaled's formula)."""
     data = yaml.safe_load(Path(default_calib()).read_text())
-    for key, cam in data.items():
+    for cam in data.values():
         fu, fv, cu, cv = cam['intrinsics'][-4:]
         cam['intrinsics'] = cam['intrinsics'][:-4] + [fu * factor, fv * factor, (cu + 0.5) * factor - 0.5,
                                                       (cv + 0.5) * factor - 0.5]

@@ -9,26 +9,27 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
-from geometry_msgs.msg import PoseStamped
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from replay_bags import write_records  # noqa: E402
 
-from openpano_ros.ros import conversions  # noqa: E402
-from openpano_ros.ros.nodes import camera_sources  # noqa: E402
-from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
-from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E402
-from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images  # noqa: E402
 from openpano_ros.core.geometry.frames import rig_frames  # noqa: E402
 from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
 from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
+from openpano_ros.ros import conversions  # noqa: E402
+from openpano_ros.ros.nodes import camera_sources  # noqa: E402
+from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
+from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
+from openpano_ros.ros.nodes.common import qos  # noqa: E402
+from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E402
+from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
 N_GROUPS = 6

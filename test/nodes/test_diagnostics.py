@@ -36,7 +36,7 @@ def test_no_erp_while_images_arrive_is_an_error_naming_why(small, fault):
                        camera_timeout_s=0.0, job_runner='thread') as (graph, stitcher, cams, got):
         assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and len(got['erp']) >= 3, 30)
         if fault == 'every_image_rejected':
-            cams.bad = {i: 'size' for i in range(4)}
+            cams.bad = dict.fromkeys(range(4), 'size')
             reason = 'every image rejected ('
         else:
             cams.skip = {3}

@@ -18,17 +18,17 @@ from std_msgs.msg import Header
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of  # noqa: E402
 
-from openpano_ros.ros import conversions  # noqa: E402
+from openpano_ros.core.formation.methods import METHODS, make_formation  # noqa: E402
 from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation  # noqa: E402
 from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
-from openpano_ros.core.formation.methods import METHODS, make_formation  # noqa: E402
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
 from openpano_ros.core.pipeline.group import Group  # noqa: E402
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher  # noqa: E402
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file  # noqa: E402
+from openpano_ros.ros import conversions  # noqa: E402
+from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
 from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
 from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
-from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file  # noqa: E402
 from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'

@@ -70,9 +70,9 @@ def test_fuzz_readers(tmp_path):
     for k in range(PER_KIND):
         raw = mutate(rng, seeds[k % 2])
         if k % 2 == 0:
-            outcome(counts, lambda: conversions.msg_to_image(conversions.parse_image(raw)))
+            outcome(counts, lambda raw=raw: conversions.msg_to_image(conversions.parse_image(raw)))
         else:
-            outcome(counts, lambda: conversions.decode_compressed(
+            outcome(counts, lambda raw=raw: conversions.decode_compressed(
                 (fields := conversions.parse_compressed(raw)).format, fields.data, max_size=(32, 24)))
     assert counts['refused'] > PER_KIND // 4 and counts['ok'] > 0
     totals['cdr'] = counts
@@ -107,7 +107,8 @@ def test_fuzz_readers(tmp_path):
     encoded = [conversions.encode_jpeg(images[2], 90), cv2.imencode('.png', images[3])[1].tobytes()]
     for k in range(PER_KIND):
         data = mutate(rng, encoded[k % 2])
-        outcome(counts, lambda: conversions.decode_compressed('png' if k % 2 else 'jpeg', data, max_size=(32, 24)))
+        outcome(counts, lambda k=k, data=data: conversions.decode_compressed('png' if k % 2 else 'jpeg', data,
+                                                                          max_size=(32, 24)))
     assert counts['refused'] > 0 and counts['ok'] > 0
     totals['image'] = counts
 

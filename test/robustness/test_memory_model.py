@@ -64,7 +64,8 @@ def test_a_method_without_calibration_gets_an_upper_bound():
 
 
 def test_default_limit_is_a_share_of_the_available_memory():
-    available = next(int(line.split()[1]) * 1024 for line in open('/proc/meminfo') if line.startswith('MemAvailable'))
+    with open('/proc/meminfo') as meminfo:
+        available = next(int(line.split()[1]) * 1024 for line in meminfo if line.startswith('MemAvailable'))
     limit, source = limit_bytes(0)
     assert abs(limit - DEFAULT_SHARE * available) < 0.05 * available and 'available' in source
     assert limit_bytes(512) == (512 * MIB, 'memory_limit_mb 512')

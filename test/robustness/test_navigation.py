@@ -15,8 +15,8 @@ import nav_bag  # noqa: E402
 import nav_synthetic as syn  # noqa: E402
 
 from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.core.navigation.mavlink_records import NavCollector  # noqa: E402
 from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
+from openpano_ros.core.navigation.mavlink_records import NavCollector  # noqa: E402
 from openpano_ros.core.navigation.pose_association import associate_groups  # noqa: E402
 from openpano_ros.core.navigation.time_source import clock_from_options  # noqa: E402
 

@@ -334,7 +334,7 @@ def run_ray(args: argparse.Namespace, subs: list[argparse.Namespace], root: Path
         started = True
     try:
         resources = [task_resources(args, sub) for sub in subs]
-        for cpus, memory in {r for r in resources}:
+        for cpus, memory in set(resources):
             _check_feasible(ray, cpus, memory)
         board = ray.remote(num_cpus=0)(_Board).remote()
         task = ray.remote(max_retries=0)(_task)

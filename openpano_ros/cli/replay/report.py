@@ -21,7 +21,7 @@ MAX_ERRORS_SHOWN = 5  # per topic; the rest are counted
 
 
 class Progress:
-    """One stderr line, redrawn with \\r: groups done / total, rate, ETA. `on_update(done, total)`, where
+    r"""One stderr line, redrawn with \\r: groups done / total, rate, ETA. `on_update(done, total)`, where
     given, hears of the progress even when the line is not drawn (at most twice a second, and at the
     end): a folder run's single display (fleet) is fed by it."""
 

@@ -116,7 +116,7 @@ class CameraModel(ABC):
         u, v = uv[..., 0], uv[..., 1]
         return (u >= -0.5) & (u <= self.width - 0.5) & (v >= -0.5) & (v <= self.height - 0.5)
 
-    def scaled(self, factor: float) -> 'CameraModel':
+    def scaled(self, factor: float) -> CameraModel:
         """The same lens on an image resampled by `factor` (e.g. 0.5 for half resolution)."""
         intr = self.intrinsics.copy()
         intr[-4:-2] *= factor

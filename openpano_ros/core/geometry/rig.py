@@ -90,7 +90,7 @@ class Camera:
             raise ValueError(f'{self.name}{where}: image is {got}, calibration resolution is '
                              f'{self.width}x{self.height}')
 
-    def scaled(self, factor: float) -> 'Camera':
+    def scaled(self, factor: float) -> Camera:
         mask = None
         if self.mask is not None:
             size = (round(self.width * factor), round(self.height * factor))
@@ -114,7 +114,7 @@ class Rig:
     def __len__(self) -> int:
         return len(self.cameras)
 
-    def scaled(self, factor: float) -> 'Rig':
+    def scaled(self, factor: float) -> Rig:
         """The rig with every image resampled by `factor` (for fast tests and previews)."""
         return replace(self, cameras=tuple(c.scaled(factor) for c in self.cameras),
                        fingerprint=f'{self.fingerprint}@{factor:g}')

@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 
-
 _Q_ENU_NED = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0])
 
 _Q_FRD_FLU = np.array([1.0, 0.0, 0.0, 0.0])

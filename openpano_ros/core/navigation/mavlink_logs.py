@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import os
 import struct
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -120,8 +121,9 @@ class LiveReader:
 
     def __init__(self, url: str, baud: int = 115200, time_source: str = 'auto',
                  clock: Callable[[], float] | None = None, plausibility: Plausibility = Plausibility()) -> None:
-        from pymavlink import mavutil
         import time
+
+        from pymavlink import mavutil
 
         self.url = url
         self.collector = NavCollector(time_source, plausibility)

@@ -46,8 +46,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -160,7 +161,7 @@ class NavRecords:
     system_time: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     sessions: int = 1
 
-    def session(self, k: int, t_min: float = -math.inf) -> 'NavRecords':
+    def session(self, k: int, t_min: float = -math.inf) -> NavRecords:
         """The records of boot session ``k`` (stamped at or after ``t_min``) as a one-session log
         (session 0)."""
         def part(s: Series) -> Series:
@@ -411,7 +412,7 @@ class NavCollector:
         if m.tc1 != 0:  # a reply: tc1 is the flight controller's time, ts1 the requester's
             self._rows['timesync'].append((self.session, m.ts1 * 1e-9, (m.ts1, m.tc1)))
 
-    _HANDLERS: dict[str, Callable[['NavCollector', Any, float], None]] = {
+    _HANDLERS: dict[str, Callable[[NavCollector, Any, float], None]] = {
         'ATTITUDE_QUATERNION': _att_q, 'ATTITUDE': _att_euler, 'LOCAL_POSITION_NED': _local,
         'GLOBAL_POSITION_INT': _global, 'GPS_RAW_INT': _gps, 'SCALED_IMU': _scaled_imu,
         'SCALED_IMU2': _scaled_imu, 'SCALED_IMU3': _scaled_imu, 'RAW_IMU': _raw_imu,

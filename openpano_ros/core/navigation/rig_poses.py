@@ -38,7 +38,7 @@ class Pose:
         return float(angle), float(np.linalg.norm(translation))
 
     def extrapolated(self, previous: Pose, steps: float) -> Pose:
-        """This pose moved on by `steps` times the motion from `previous` (constant velocity, body frame)."""
+        """The pose moved on by `steps` times the motion from `previous` (constant velocity, body frame)."""
         rotation, translation = previous.relative_to(self)  # previous body -> this body
         step = cv2.Rodrigues(rotation.T)[0] * steps  # this body -> next body, per step
         turned = self.R_world_body @ cv2.Rodrigues(step)[0]

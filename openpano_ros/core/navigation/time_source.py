@@ -20,8 +20,14 @@ from __future__ import annotations
 import numpy as np
 
 from openpano_ros.core.navigation.clock_map import (
-    ClockMap, SessionClocks, fit_gyro_clock, fit_host_clock, fit_system_time, make_clock_map)
-from openpano_ros.core.navigation.mavlink_records import ENVELOPE_WINDOW_S, NavRecords, TIME_SOURCES
+    ClockMap,
+    SessionClocks,
+    fit_gyro_clock,
+    fit_host_clock,
+    fit_system_time,
+    make_clock_map,
+)
+from openpano_ros.core.navigation.mavlink_records import ENVELOPE_WINDOW_S, TIME_SOURCES, NavRecords
 from openpano_ros.core.navigation.pose_association import OUTSIDE, GroupNav, session_interval
 
 SYSTEM_TIME_TOLERANCE_S = 0.05

@@ -31,12 +31,12 @@ from __future__ import annotations
 
 import threading
 import time
-
-import numpy as np
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 
 @dataclass
@@ -247,9 +247,9 @@ class GroupSynchronizer:
         if slot is None and self.tolerance_ns:
             best = None
             for key, candidate in self._slots.items():
-                if camera not in candidate.items and self._matches(key, stamp_ns):
-                    if best is None or abs(key - stamp_ns) < abs(best.stamp_ns - stamp_ns):
-                        best = candidate
+                if (camera not in candidate.items and self._matches(key, stamp_ns)
+                        and (best is None or abs(key - stamp_ns) < abs(best.stamp_ns - stamp_ns))):
+                    best = candidate
             slot = best
         if slot is None:
             slot = _Slot(stamp_ns)

@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-THREAD_LIMITS = {name: '1' for name in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS',
-                                         'NUMBA_NUM_THREADS', 'OPENCV_FOR_THREADS_NUM')}
+THREAD_LIMITS = dict.fromkeys(('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS', 'NUMBA_NUM_THREADS',
+                               'OPENCV_FOR_THREADS_NUM'), '1')
 
 
 class PortableJob:

@@ -89,7 +89,7 @@ class LineContinuity:
         self._lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
 
     @classmethod
-    def for_bank(cls, bank: ProjectionBank, params: LineParams = LineParams()) -> 'LineContinuity':
+    def for_bank(cls, bank: ProjectionBank, params: LineParams = LineParams()) -> LineContinuity:
         return cls(bank.grid, {o.index: o.centre_column for o in bank.overlaps}, params)
 
     def _scaled(self, pixels: float) -> float:

@@ -34,15 +34,15 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from openpano_ros.ros import conversions
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.core.pipeline.settings import RELIABILITIES, Setting
+from openpano_ros.paths import default_calib
+from openpano_ros.ros import conversions
+from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.nodes.managed import ManagedNode
 from openpano_ros.ros.topics import DEFAULT_PREFIX, camera_info_topic, camera_topics, root_name
-from openpano_ros.paths import default_calib
 
 SOURCES = ('synthetic', 'folder', 'v4l2', 'bag')
 FOURUP_LAYOUTS = ('1x4', '2x2')

@@ -269,6 +269,7 @@ class BagSource(Source):
     def __init__(self, bag: str | Path, topics: list[str], loop: bool = False, max_pending: int = 32,
                  pose_topic: str = '') -> None:
         from rosbags.highlevel import AnyReader  # noqa: F401  (fail early when missing)
+
         from openpano_ros.ros.bag_io import read_pose_track
         if not Path(bag).exists():
             raise FileNotFoundError(f'bag not found: {bag}')

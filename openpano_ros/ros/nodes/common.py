@@ -19,7 +19,6 @@ from std_msgs.msg import Header
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, tune_for_large_frames
 from openpano_ros.core.pipeline.settings import Setting
 
-
 ARRAY_TYPES = {str: Parameter.Type.STRING_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
                float: Parameter.Type.DOUBLE_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
 

@@ -44,13 +44,13 @@ from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
 from openpano_ros.core.navigation.clock_map import SessionClocks
-from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords, Plausibility
 from openpano_ros.core.navigation.mavlink_logs import LiveReader, is_live_url, read_log
+from openpano_ros.core.navigation.mavlink_records import NavCollector, NavRecords, Plausibility
+from openpano_ros.core.navigation.options import NAVIGATION_SETTINGS
 from openpano_ros.core.navigation.pose_association import OK, OUTSIDE, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import NODE_OPTIONS, all_outside_message, clock_from_options
-from openpano_ros.ros.conversions import stamp_ns
-from openpano_ros.core.navigation.options import NAVIGATION_SETTINGS
 from openpano_ros.core.pipeline.settings import Setting
+from openpano_ros.ros.conversions import stamp_ns
 from openpano_ros.ros.nodes.common import declare_parameters, diagnostic_array, key_values, run_node
 
 NAV_WAIT_S = 5.0  # a live link silent this long after start: say once what is waited for

@@ -50,21 +50,21 @@ from collections import deque
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rcl_interfaces.msg import SetParametersResult
 from geometry_msgs.msg import PoseStamped, TransformStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.timer import Timer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
-from openpano_ros.core.pipeline.memory_model import check_memory
-from openpano_ros.core.pipeline.health import ERROR, HealthThresholds, HealthWindow, JobAges, Since, judge
-from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
+from openpano_ros.core.pipeline.health import ERROR, HealthThresholds, HealthWindow, JobAges, Since, judge
+from openpano_ros.core.pipeline.memory_model import check_memory
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
-from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
+from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.nodes.managed import ManagedNode

@@ -36,9 +36,10 @@ photometric fallback form one estimator of the paper.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -434,7 +435,7 @@ class RadiusSelector:
     def photometric_scores(self, overlap: Overlap, images: list[np.ndarray]) -> dict[float, float]:
         """Median per-pixel cost over the band where both r-layers are valid, per bank radius."""
         img_l, img_r = images[overlap.left], images[overlap.right]
-        scores = {r: math.nan for r in self.radii}
+        scores = dict.fromkeys(self.radii, math.nan)
         if img_l is None or img_r is None:
             return scores
         cols = band_columns(overlap.centre_column, self.params.photometric_band_px * self.px_scale,

@@ -17,8 +17,8 @@ from openpano_ros.core.formation.methods.depth import DepthFormation
 from openpano_ros.core.formation.methods.feather import FeatherFormation
 from openpano_ros.core.formation.methods.seam import SeamFormation
 from openpano_ros.core.formation.params import FormationParams, MethodSpec
-from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.formation.protocol import Formation
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
 
 MethodFactory = Callable[[ProjectionBank, FormationParams], Formation]
 

@@ -57,7 +57,7 @@ class FusionParams:
         if self.low_band_scale < 1:
             raise ValueError('low_band_scale must be >= 1')
 
-    def scaled_to(self, width: int) -> 'FusionParams':
+    def scaled_to(self, width: int) -> FusionParams:
         """The same angular settings on an ERP `width` columns wide: sigma, both feathers and the
         low-band reduction scale with the width."""
         return replace(self, sigma=scaled_px(self.sigma, width), wide_feather=scaled_px(self.wide_feather, width),

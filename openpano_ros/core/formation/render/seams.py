@@ -85,7 +85,7 @@ class SeamParams:
         if self.max_row_step < 0 or self.max_frame_step < 0:
             raise ValueError('seam step limits must be non-negative')
 
-    def scaled_to(self, width: int) -> 'SeamParams':
+    def scaled_to(self, width: int) -> SeamParams:
         """The same angular settings on an ERP `width` columns wide: band half-widths, the
         frame-to-frame step, the smoothing sigma and the max-filter radii scale with the width
         (the row step |s_y - s_{y-1}| is a slope and stays)."""
@@ -331,7 +331,7 @@ class SeamTracker:
         self.timings: dict[str, float] = {}
 
     @classmethod
-    def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> 'SeamTracker':
+    def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> SeamTracker:
         return cls(overlap.centre_column, width, params)
 
     @property

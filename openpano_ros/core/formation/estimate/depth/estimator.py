@@ -201,7 +201,7 @@ class DepthEstimator:
     # -- estimation -------------------------------------------------------------------------------
     def measure(self, images: Sequence[np.ndarray] | GreyViews, overlap: Overlap,
                 fallback_radius: float) -> OverlapDepth:
-        """This group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
+        """The group's inverse depth on the flow-grid band of one overlap (no temporal smoothing): a
         field per camera of the pair, each resampled through its own camera centre, then combined and
         refined photometrically. `images` are the group's images or its `GreyViews`."""
         views = grey_views(images)
