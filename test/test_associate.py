@@ -1,17 +1,13 @@
 """`openpano associate`: one CSV row per image group of a bag, with its status."""
 import csv
-import sys
-from pathlib import Path
 
+import nav_bag
+import nav_synthetic as syn
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import nav_bag  # noqa: E402
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps
 
 CAMS = [f'/cam{i}/image_raw' for i in range(4)]
 

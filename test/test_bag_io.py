@@ -1,17 +1,13 @@
 """Streaming image-group reader of bag_io: encodings, compressed fallback, tolerance, bounded
 pending slots, corrupt messages and missing topics (small synthetic bags written with rosbags)."""
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import replay_bags as rb
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.ros import bag_io  # noqa: E402
-from openpano_ros.ros.bag_io import ReadCounters, format_stamp  # noqa: E402
+from openpano_ros.ros import bag_io
+from openpano_ros.ros.bag_io import ReadCounters, format_stamp
 
 TOPICS = [f'/c{i}/image_raw' for i in range(4)]
 

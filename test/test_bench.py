@@ -3,19 +3,16 @@ the scaled synthetic rig with its own topics (bgr8, as drivers publish)."""
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+import replay_bags as rb
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.evaluation.bench import bag_groups, convert, serialized  # noqa: E402
-from openpano_ros.evaluation.node_bench import restamped  # noqa: E402
-from openpano_ros.ros import conversions  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.evaluation.bench import bag_groups, convert, serialized
+from openpano_ros.evaluation.node_bench import restamped
+from openpano_ros.ros import conversions
 
 TOPICS = [f'/rig/cam{i}/image' for i in range(4)]
 
@@ -69,11 +66,10 @@ def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
 def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, tmp_path):
     """bench-nodes --bag: a bag recorded beside nav_bridge keeps its poses, restamped with the groups."""
     from geometry_msgs.msg import PoseStamped
+    from graph_helpers import Graph, stamp_of
     from rclpy.node import Node
     from sensor_msgs.msg import Image
     from std_msgs.msg import Header
-    sys.path.insert(0, str(Path(__file__).resolve().parent / 'nodes'))
-    from graph_helpers import Graph, stamp_of
 
     from openpano_ros.ros.nodes.common import qos
     stamps = rb.stamps(3)

@@ -2,13 +2,10 @@
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent / 'nodes'))
-from graph_helpers import small_setup  # noqa: E402
+from graph_helpers import small_setup
 
 
 @pytest.fixture(scope='session')

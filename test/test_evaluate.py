@@ -3,30 +3,27 @@ tied on geometry, its gain over Fixed Radius, the temporal ablation, external ba
 side), then the report written from them and the bag input."""
 import math
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records  # noqa: E402
-
-from openpano_ros.cli.main import build_parser, main  # noqa: E402
-from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator  # noqa: E402
+from openpano_ros.cli.main import build_parser, main
+from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.methods.depth import depth_range
-from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
-from openpano_ros.core.geometry.projection_bank import ProjectionBank  # noqa: E402
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
-from openpano_ros.evaluation.evaluate import evaluate, write_report  # noqa: E402
-from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups  # noqa: E402
-from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
-from openpano_ros.evaluation.references import true_measurements  # noqa: E402
-from openpano_ros.paths import default_calib  # noqa: E402
-from openpano_ros.ros.conversions import serialize_pose_stamped  # noqa: E402
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.navigation.rig_poses import Mounting
+from openpano_ros.evaluation.evaluate import evaluate, write_report
+from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups
+from openpano_ros.evaluation.metrics import nan_median
+from openpano_ros.evaluation.references import true_measurements
+from openpano_ros.paths import default_calib
+from openpano_ros.ros.conversions import serialize_pose_stamped
 
 
 def _args(*argv):

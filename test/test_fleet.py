@@ -1,18 +1,15 @@
 """A folder of bags at fleet scale: `--engine ray` (a local Ray instance of 2 CPUs) against `--engine local`,
 a damaged bag, job records and `--resume`."""
 import json
-import sys
 from pathlib import Path
 
 import pytest
+import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.cli.replay import fleet  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.cli.replay import fleet
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 COMMON = ['--method', 'fixed_feather', '--erp-size', '320', '160', '--no-progress']

@@ -6,9 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_launch import launch_names  # noqa: E402
+from test_launch import launch_names
 
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('camera_group', 'stitcher', 'nav_bridge')

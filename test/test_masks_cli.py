@@ -1,12 +1,12 @@
 """`openpano calib-check CAMCHAIN --masks-from BAG`: body masks from a bag of the synthetic rig-body
 scene, written beside the camchain, refused over existing files and for a still recording; the printed
 camchain lines load with the camchain loader, which then applies the masks."""
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import replay_bags as rb
 import yaml
 
 from openpano_ros.cli.main import main
@@ -18,9 +18,6 @@ from openpano_ros.paths import default_calib
 from openpano_ros.ros.bag_writer import BagWriter
 from openpano_ros.ros.conversions import serialize_image
 from openpano_ros.sim import rig_body_sequence
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import replay_bags as rb  # noqa: E402
 
 PAIRS = 8
 TOPICS = [f'/rig/cam{i}/image_raw' for i in range(4)]

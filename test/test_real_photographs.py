@@ -1,18 +1,15 @@
 """`openpano evaluate` on real photographs (../shared/real_data, read-only; skipped where absent):
 the stacked Ricoh Theta S office rig, four omni-radtan lenses, its one instant repeated as a bag."""
-import sys
 from pathlib import Path
 
 import cv2
 import pytest
+from replay_bags import camera_records, stamps, write_records
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from replay_bags import camera_records, stamps, write_records  # noqa: E402
-
-from openpano_ros.cli.main import build_parser  # noqa: E402
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.evaluation.evaluate import evaluate  # noqa: E402
-from openpano_ros.evaluation.metrics import nan_median  # noqa: E402
+from openpano_ros.cli.main import build_parser
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.evaluation.evaluate import evaluate
+from openpano_ros.evaluation.metrics import nan_median
 
 RICOH = Path(__file__).resolve().parents[2] / 'shared' / 'real_data' / 'ricoh_theta_s_stereo'
 

@@ -11,21 +11,19 @@ import sys
 import time
 from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
+import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import nav_synthetic as syn  # noqa: E402
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.cli.power import PowerSampler, find_channel  # noqa: E402
-from openpano_ros.cli.replay.report import Progress  # noqa: E402
-from openpano_ros.core.pipeline.settings import DEFAULT_METHOD  # noqa: E402
-from openpano_ros.ros import bag_io, conversions  # noqa: E402
-from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.cli.power import PowerSampler, find_channel
+from openpano_ros.cli.replay.report import Progress
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD
+from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros.bag_io import format_stamp
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 CUSTOM = ['/rig/front_left/image', '/rig/front_right/image', '/rig/rear_right/image', '/rig/rear_left/image']

@@ -1,17 +1,13 @@
 """`openpano synthetic-bag`: the synthetic scene through a camchain into a raw bag that replay reads."""
-import sys
-from pathlib import Path
 
 import numpy as np
+import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.sim import Photometric, SceneConfig, load_or_render_sequence  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.sim import Photometric, SceneConfig, load_or_render_sequence
 
 TOPICS = ['/rig/a/image', '/rig/b/image', '/rig/c/image', '/rig/d/image']
 

@@ -7,7 +7,6 @@ import csv
 import glob
 import json
 import struct
-import sys
 import xml.etree.ElementTree as ET
 from fractions import Fraction
 from pathlib import Path
@@ -18,12 +17,11 @@ import pytest
 
 av = pytest.importorskip('av')
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import nav_synthetic as syn  # noqa: E402
-import replay_bags as rb  # noqa: E402
+import nav_synthetic as syn  # noqa: E402 (after the importorskip of av)
+import replay_bags as rb  # noqa: E402 (after the importorskip of av)
 
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.cli.replay import spherical_mp4  # noqa: E402
+from openpano_ros.cli.main import main  # noqa: E402 (after the importorskip of av)
+from openpano_ros.cli.replay import spherical_mp4  # noqa: E402 (after the importorskip of av)
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 V1_UUID = bytes.fromhex('ffcc8263f8554a938814587a02521fdd')

@@ -1,21 +1,17 @@
 """Clock map: gyro-magnitude fit on a synthetic tlog, fixed/direct maps, refusals."""
-import sys
-from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.core.navigation.clock_map import (  # noqa: E402
+from openpano_ros.core.navigation.clock_map import (
     ClockMap,
     fit_gyro_clock,
     fit_host_clock,
     fit_system_time,
     make_clock_map,
 )
-from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
+from openpano_ros.core.navigation.mavlink_logs import read_tlog
 
 
 @pytest.fixture(scope='module')

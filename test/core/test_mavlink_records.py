@@ -1,21 +1,17 @@
 """MAVLink readers: frame conversions, tlog framing with bad bytes, DataFlash, a live UDP link."""
 import math
 import struct
-import sys
 import time
-from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.core.navigation.enu_frames import euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu  # noqa: E402
-from openpano_ros.core.navigation.mavlink_logs import LiveReader, iter_tlog, read_dataflash, read_log, read_tlog  # noqa: E402
-from openpano_ros.core.navigation.mavlink_records import NavCollector, ReadStats  # noqa: E402
+from openpano_ros.core.navigation.enu_frames import euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu
+from openpano_ros.core.navigation.mavlink_logs import LiveReader, iter_tlog, read_dataflash, read_log, read_tlog
+from openpano_ros.core.navigation.mavlink_records import NavCollector, ReadStats
 
 
 def _yaw(q):

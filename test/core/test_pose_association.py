@@ -1,18 +1,14 @@
 """Pose association: SLERP edge cases, interval and gap rules, GNSS fix, the synthetic flight."""
 import math
-import sys
-from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock  # noqa: E402
-from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
-from openpano_ros.core.navigation.mavlink_records import NavRecords, ReadStats, Series  # noqa: E402
-from openpano_ros.core.navigation.pose_association import associate_groups, bracket, slerp  # noqa: E402
+from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock
+from openpano_ros.core.navigation.mavlink_logs import read_tlog
+from openpano_ros.core.navigation.mavlink_records import NavRecords, ReadStats, Series
+from openpano_ros.core.navigation.pose_association import associate_groups, bracket, slerp
 
 
 def _qz(angle):

@@ -2,7 +2,6 @@
 topic rule it shares with the stitcher (camchain rostopic entries), the stitcher's report of missing
 input and its /tf_static."""
 import importlib.util
-import sys
 from pathlib import Path
 
 import cv2
@@ -10,26 +9,22 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped
+from graph_helpers import Graph, overrides, small_setup, stamp_of
 from rclpy.node import Node
+from replay_bags import write_records
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from replay_bags import write_records  # noqa: E402
-
-from openpano_ros.core.geometry.frames import rig_frames  # noqa: E402
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.core.navigation.rig_poses import Mounting  # noqa: E402
-from openpano_ros.ros import conversions  # noqa: E402
-from openpano_ros.ros.nodes import camera_sources  # noqa: E402
-from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
-from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup  # noqa: E402
-from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs  # noqa: E402
-from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images  # noqa: E402
+from openpano_ros.core.geometry.frames import rig_frames
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.navigation.rig_poses import Mounting
+from openpano_ros.ros import conversions
+from openpano_ros.ros.nodes import camera_sources
+from openpano_ros.ros.nodes import stitcher as stitcher_module
+from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup
+from openpano_ros.ros.nodes.common import qos
+from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs
+from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
 N_GROUPS = 6

@@ -7,15 +7,12 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
+from graph_helpers import Graph, diag_values, small_setup
+from test_stitcher import FakeCameras, _fed_stitcher, _probe, _wait_diag
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import Graph, diag_values, small_setup  # noqa: E402
-from test_stitcher import FakeCameras, _fed_stitcher, _probe, _wait_diag  # noqa: E402
-
-from openpano_ros.core.pipeline import job_process  # noqa: E402
+from openpano_ros.core.pipeline import job_process
 
 
 @pytest.fixture(scope='module')

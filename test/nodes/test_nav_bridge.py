@@ -1,9 +1,9 @@
 """nav_bridge node: one pose per group header with the group's stamp (log and live link)."""
 import socket
-import sys
 import time
 from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
 import rclpy
@@ -17,10 +17,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.ros.nodes.nav_bridge import PARAMETERS, NavBridge  # noqa: E402
+from openpano_ros.ros.nodes.nav_bridge import PARAMETERS, NavBridge
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'nav_bridge.yaml'
 

@@ -2,22 +2,19 @@
 parameter has a value and a type, restart-only ones are read_only, numeric ranges and string choices
 are declared; the three tables themselves are complete, and the README and the params files follow them."""
 import re
-import sys
 from pathlib import Path
 
 import pytest
+from graph_helpers import Graph, overrides, small_setup
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.node import Node
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import Graph, overrides, small_setup  # noqa: E402
-
-from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows  # noqa: E402
-from openpano_ros.ros.nodes import camera_group, nav_bridge  # noqa: E402
-from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
-from openpano_ros.ros.nodes.nav_bridge import NavBridge  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher  # noqa: E402
+from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows
+from openpano_ros.ros.nodes import camera_group, nav_bridge
+from openpano_ros.ros.nodes.camera_group import CameraGroup
+from openpano_ros.ros.nodes.nav_bridge import NavBridge
+from openpano_ros.ros.nodes.stitcher import Stitcher
 
 TABLES = {'stitcher': STITCHER_SETTINGS, 'camera_group': camera_group.PARAMETERS, 'nav_bridge': nav_bridge.PARAMETERS}
 README = Path(__file__).resolve().parents[2] / 'README.md'

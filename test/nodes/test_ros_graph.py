@@ -1,11 +1,10 @@
 """The nodes on a ROS graph as a drone stack runs them: two rigs in two namespaces of one domain,
 managed (lifecycle) bring-up through the lifecycle_msgs services, and sim time."""
-import sys
-from pathlib import Path
 
 import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
+from graph_helpers import Graph, overrides, small_setup, stamp_of
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.node import Node
@@ -13,12 +12,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import Graph, overrides, small_setup, stamp_of  # noqa: E402
-
-from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
-from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher  # noqa: E402
+from openpano_ros.ros.nodes.camera_group import CameraGroup
+from openpano_ros.ros.nodes.common import qos
+from openpano_ros.ros.nodes.stitcher import Stitcher
 
 SMALL = dict(method='fixed_feather', erp_width=160, erp_height=80, job_runner='thread')
 SHARED = {'/diagnostics', '/tf_static', '/clock', '/parameter_events', '/rosout'}  # absolute by design

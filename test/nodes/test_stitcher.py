@@ -10,26 +10,24 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of  # noqa: E402
-
-from openpano_ros.core.formation.methods import METHODS, make_formation  # noqa: E402
-from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation  # noqa: E402
-from openpano_ros.core.geometry.erp import ErpGrid  # noqa: E402
-from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank  # noqa: E402
-from openpano_ros.core.pipeline.group import Group  # noqa: E402
-from openpano_ros.core.pipeline.scheduler import ScheduledStitcher  # noqa: E402
-from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file  # noqa: E402
-from openpano_ros.ros import conversions  # noqa: E402
-from openpano_ros.ros.nodes import stitcher as stitcher_module  # noqa: E402
-from openpano_ros.ros.nodes.camera_group import CameraGroup  # noqa: E402
-from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup  # noqa: E402
+from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
+from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file
+from openpano_ros.ros import conversions
+from openpano_ros.ros.nodes import stitcher as stitcher_module
+from openpano_ros.ros.nodes.camera_group import CameraGroup
+from openpano_ros.ros.nodes.common import qos
+from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
 GRID = ErpGrid(320, 160)

@@ -13,20 +13,18 @@ import time
 import zlib
 from pathlib import Path
 
+import nav_synthetic as syn
 import numpy as np
 import pytest
+import replay_bags as rb
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.cli.replay.single import StopSignals  # noqa: E402
-from openpano_ros.ros import bag_io  # noqa: E402
-from openpano_ros.ros.bag_io import format_stamp  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.cli.replay.single import StopSignals
+from openpano_ros.ros import bag_io
+from openpano_ros.ros.bag_io import format_stamp
 
 mcap_reader = pytest.importorskip('mcap.reader')  # the mcap package: the second reader of every MCAP here
 StreamReader = pytest.importorskip('mcap.stream_reader').StreamReader

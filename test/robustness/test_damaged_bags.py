@@ -15,17 +15,15 @@ import time
 from pathlib import Path
 
 import pytest
+import replay_bags as rb
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.ros import bag_io  # noqa: E402
-from openpano_ros.ros.bag_io import ReadCounters  # noqa: E402
-from openpano_ros.ros.bag_writer import BagWriter  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.ros import bag_io
+from openpano_ros.ros.bag_io import ReadCounters
+from openpano_ros.ros.bag_writer import BagWriter
 
 mcap_reader = pytest.importorskip('mcap.reader')
 stream_reader = pytest.importorskip('mcap.stream_reader')

@@ -1,24 +1,21 @@
 """Mutated inputs through the real readers (issue 18): bag message CDR bytes (the stitcher's raw parser and
 bag_io's group reader), JPEG/PNG bytes, MAVLink tlog bytes and camchain YAML. Seeded; every input ends in a
 result or the project's own ValueError (counted), nothing else, within a time bound."""
-import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import cv2
+import nav_synthetic as syn
 import numpy as np
+import replay_bags as rb
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_synthetic as syn  # noqa: E402
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.core.geometry.rig import load_camchain  # noqa: E402
-from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
-from openpano_ros.paths import default_calib  # noqa: E402
-from openpano_ros.ros import bag_io, conversions  # noqa: E402
-from openpano_ros.ros.bag_io import ReadCounters  # noqa: E402
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.navigation.mavlink_logs import read_tlog
+from openpano_ros.paths import default_calib
+from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros.bag_io import ReadCounters
 
 SEED = 20240518
 PER_KIND = 260  # 4 kinds: > 1000 inputs

@@ -10,20 +10,17 @@ import os
 import random
 import shutil
 import sqlite3
-import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
+import replay_bags as rb
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.ros import bag_io, conversions  # noqa: E402
-from openpano_ros.ros.bag_io import ReadCounters  # noqa: E402
-from openpano_ros.ros.bag_writer import BagWriter  # noqa: E402
+from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros.bag_io import ReadCounters
+from openpano_ros.ros.bag_writer import BagWriter
 
 mcap_reader = pytest.importorskip('mcap.reader')
 

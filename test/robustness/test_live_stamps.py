@@ -2,22 +2,18 @@
 size, then of an unsupported encoding, then stamps 1000 s in the future for longer than the
 synchronizer's buffer lasts, then good ones. Each failure kind is logged once and counted per camera
 and kind; the ERP output comes back within 1 s of the first good group."""
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
+from graph_helpers import Graph, diag_values, overrides, small_setup, stamp_of
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'nodes'))
-from graph_helpers import Graph, diag_values, overrides, small_setup, stamp_of  # noqa: E402
-
-from openpano_ros.ros import conversions  # noqa: E402
-from openpano_ros.ros.nodes.common import qos  # noqa: E402
-from openpano_ros.ros.nodes.stitcher import Stitcher  # noqa: E402
+from openpano_ros.ros import conversions
+from openpano_ros.ros.nodes.common import qos
+from openpano_ros.ros.nodes.stitcher import Stitcher
 
 FUTURE_NS = 1000 * 10**9
 RATE_HZ = 20.0

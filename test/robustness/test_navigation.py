@@ -3,22 +3,18 @@ records and a flight-controller reboot (issue 18 item 9), counters and exit code
 import csv
 import math
 import re
-import sys
-from pathlib import Path
 
+import nav_bag
+import nav_synthetic as syn
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import nav_bag  # noqa: E402
-import nav_synthetic as syn  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
-from openpano_ros.core.navigation.mavlink_logs import read_tlog  # noqa: E402
-from openpano_ros.core.navigation.mavlink_records import NavCollector  # noqa: E402
-from openpano_ros.core.navigation.pose_association import associate_groups  # noqa: E402
-from openpano_ros.core.navigation.time_source import clock_from_options  # noqa: E402
+from openpano_ros.cli.main import main
+from openpano_ros.core.navigation.mavlink_logs import read_tlog
+from openpano_ros.core.navigation.mavlink_records import NavCollector
+from openpano_ros.core.navigation.pose_association import associate_groups
+from openpano_ros.core.navigation.time_source import clock_from_options
 
 CAMS = [f'/cam{i}/image_raw' for i in range(4)]
 DRIFT_PPM = 35.0

@@ -1,13 +1,10 @@
 """Replay of bags with bad stamps (issue 18, classes 1 and 2): future stamps do not stall the
 output and descending stamps are counted, not lost silently; nothing usable -> a non-zero exit."""
 import json
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import replay_bags as rb  # noqa: E402
+import replay_bags as rb
 
-from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.cli.main import main
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 SMALL = ['--erp-size', '160', '80', '--no-progress', '--method', 'fixed_feather']

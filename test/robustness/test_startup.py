@@ -9,12 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import replay_bags as rb
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import replay_bags as rb  # noqa: E402
-
-from openpano_ros.cli.main import main  # noqa: E402
+from openpano_ros.cli.main import main
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 SMALL = ['-p', 'erp_width:=160', '-p', 'erp_height:=80', '-p', 'method:=fixed_feather']
