@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import replay_bags as rb
 
-from openpano_ros.ros import bag_io
+from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import ReadCounters, format_stamp
 
 TOPICS = [f'/c{i}/image_raw' for i in range(4)]
@@ -22,7 +22,7 @@ def _read(bag, topics=TOPICS, **kwargs):
     errors = []
     with bag_io.open_bag(bag) as reader:
         conns = bag_io.resolve_camera_connections(reader, topics, bag)
-        groups = list(bag_io.iter_image_groups(reader, topics, conns, counters=counters,
+        groups = list(bag_groups.iter_image_groups(reader, topics, conns, counters=counters,
                                                on_error=errors.append, **kwargs))
     return groups, counters, errors
 

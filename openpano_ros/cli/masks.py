@@ -16,7 +16,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.body_masks import MIN_PAIRS, StillRecording, field_of_view, find_body
 from openpano_ros.core.geometry.rig import Rig, load_camchain
-from openpano_ros.ros import bag_io
+from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.topics import camera_topics
 
 
@@ -42,10 +42,10 @@ def read_pairs(bag: str | Path, rig: Rig, count: int, tolerance_s: float = 0.0) 
     kept: dict[int, list] = {}
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
-        total = bag_io.estimate_groups(reader, connections)
+        total = bag_groups.estimate_groups(reader, connections)
         starts = {int(s) for s in np.linspace(0, max(total - 2, 0), count).round()}
         wanted = starts | {s + 1 for s in starts}
-        groups = bag_io.iter_image_groups(reader, topics, connections, tolerance_ns=round(tolerance_s * 1e9),
+        groups = bag_groups.iter_image_groups(reader, topics, connections, tolerance_ns=round(tolerance_s * 1e9),
                                           on_error=lambda e: errors.append(str(e)),
                                           check=lambda k, shape, topic: rig.cameras[k].check_image_shape(shape, topic))
         for n, group in enumerate(groups):

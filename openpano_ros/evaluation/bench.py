@@ -105,7 +105,7 @@ def convert(raw: Sequence[bytes], compressed: bool) -> list[np.ndarray]:
 def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()) -> tuple[list, str, bool]:
     """The first `count` complete groups of a bag on the rig's camera topics (ros.topics: the
     camchain's rostopic entries unless `topics`), with camera 0's encoding and whether it is compressed."""
-    from openpano_ros.ros import bag_io
+    from openpano_ros.ros import bag_groups, bag_io
     topics = camera_topics(rig, topics)
     reader = bag_io.open_bag(bag)
     try:
@@ -120,7 +120,7 @@ def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()
         compressed = connections[0][0].msgtype.endswith('CompressedImage')
         encoding = 'rgb8' if compressed else msg.encoding
         groups = []
-        for group in bag_io.iter_image_groups(reader, topics, connections, on_error=lambda e: errors.append(str(e)),
+        for group in bag_groups.iter_image_groups(reader, topics, connections, on_error=lambda e: errors.append(str(e)),
                                               check=lambda k, shape, topic: rig.cameras[k].check_image_shape(
                                                   shape, topic)):
             groups.append(group)

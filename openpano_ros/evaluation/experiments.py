@@ -307,14 +307,14 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
 def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, start: int = 0) -> list[Group]:
     """Complete image groups of the camchain's topics from a bag (every `stride`-th, at most `max_groups`),
     each with the rig's pose where the bag records the stitcher's default `pose_topic`."""
-    from openpano_ros.ros import bag_io
+    from openpano_ros.ros import bag_groups, bag_io
     topics = bag_io.camchain_topics(calib)
     track, _ = bag_io.read_pose_track(bag, SETTINGS['pose_topic'].default,
                                       mounting_from_setting(SETTINGS['rig_mounting'].default, 'rig_mounting'))
     groups = []
     with bag_io.open_bag(bag) as reader:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
-        for k, g in enumerate(bag_io.iter_image_groups(reader, topics, connections)):
+        for k, g in enumerate(bag_groups.iter_image_groups(reader, topics, connections)):
             if k < start or (k - start) % stride:
                 continue
             g.pose = track.at(g.stamp_ns)

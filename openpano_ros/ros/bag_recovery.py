@@ -4,6 +4,9 @@ with its write-ahead log; a folder without ``metadata.yaml``. Messages come in f
 damaged is skipped (an MCAP resumes at the next intact chunk, found through the summary's chunk index
 or by a scan for the next chunk record; sqlite3 at the next readable row), and a `Recovery` says how
 many messages there were, what was lost, the last log time and why the file ended where it did.
+
+Longer than most modules (~480 lines): the MCAP and sqlite3 scans fill one `Recovery` record and serve
+one reader (`RecoveredReader`, rosbags' reader interface), and each scan is a single class.
 """
 from __future__ import annotations
 

@@ -21,7 +21,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from openpano_ros.cli.main import main
-from openpano_ros.ros import bag_io
+from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.bag_writer import BagWriter
 
@@ -50,7 +50,7 @@ def read_groups(bag: Path) -> tuple[list[int], ReadCounters, list[str]]:
     counters, warnings = ReadCounters(), []
     with bag_io.BagReader(bag, warn=warnings.append) as reader:
         conns = bag_io.resolve_camera_connections(reader, TOPICS, bag)
-        stamps = [g.stamp_ns for g in bag_io.iter_image_groups(reader, TOPICS, conns, counters=counters)]
+        stamps = [g.stamp_ns for g in bag_groups.iter_image_groups(reader, TOPICS, conns, counters=counters)]
     return stamps, counters, warnings
 
 

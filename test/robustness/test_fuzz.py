@@ -14,7 +14,7 @@ import yaml
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.mavlink_logs import read_tlog
 from openpano_ros.paths import default_calib
-from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros import bag_groups, bag_io, conversions
 from openpano_ros.ros.bag_io import ReadCounters
 
 SEED = 20240518
@@ -92,7 +92,7 @@ def test_fuzz_readers(tmp_path):
         def check(camera, shape, topic):
             if tuple(shape[:2]) != (24, 32):
                 raise ValueError(f'{topic}: image is {shape[1]}x{shape[0]}, calibration resolution is 32x24')
-        for group in bag_io.iter_image_groups(reader, topics, conns, on_error=errors.append, check=check,
+        for group in bag_groups.iter_image_groups(reader, topics, conns, on_error=errors.append, check=check,
                                               counters=read):
             shapes.update(im.shape for im in group.images)
     assert read.messages == len(records) and read.errors == len(errors) > 0

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import replay_bags as rb
 
-from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros import bag_groups, bag_io, conversions
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.bag_writer import BagWriter
 
@@ -122,7 +122,7 @@ def read_groups(bag: Path) -> list[int]:
             raise ValueError(f'{topic}: image is {shape[1]}x{shape[0]}, calibration resolution is 32x24')
     with bag_io.BagReader(bag, warn=lambda text: None) as reader:
         conns = bag_io.resolve_camera_connections(reader, TOPICS, bag)
-        return [g.stamp_ns for g in bag_io.iter_image_groups(reader, TOPICS, conns, check=check,
+        return [g.stamp_ns for g in bag_groups.iter_image_groups(reader, TOPICS, conns, check=check,
                                                               on_error=lambda err: None, counters=ReadCounters())]
 
 

@@ -12,7 +12,7 @@ from openpano_ros.cli.replay.report import ErrorReport, Progress
 from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
-from openpano_ros.ros import bag_io
+from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import BagMessageError, ReadCounters
 
 END = object()  # the feed's end marker
@@ -54,7 +54,7 @@ class GroupFeed:
             reader = open_reader(self.bag)
             try:
                 connections = bag_io.resolve_camera_connections(reader, self.topics, self.bag)
-                groups = bag_io.iter_image_groups(
+                groups = bag_groups.iter_image_groups(
                     reader, self.topics, connections,
                     tolerance_ns=round(float(self.settings['sync_tolerance_s']) * 1e9),
                     max_pending=int(self.settings['sync_buffer']), on_error=self.errors, check=self.check,

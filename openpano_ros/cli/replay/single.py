@@ -20,7 +20,7 @@ from openpano_ros.core.navigation.pose_association import associate_groups
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, rig_pose_of
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.process_tuning import tune_process
-from openpano_ros.ros import bag_io
+from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.topics import camera_topics
 
@@ -136,7 +136,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     reader = open_reader(bag)
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
-        total = bag_io.estimate_groups(reader, connections)
+        total = bag_groups.estimate_groups(reader, connections)
     finally:
         reader.close()
     if args.max_groups:
