@@ -33,11 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def read_pairs(bag: str | Path, rig: Rig, count: int, tolerance_s: float = 0.0) -> list[list[tuple]]:
     """Per camera, the images of `count` pairs of consecutive groups spread evenly over the bag."""
     topics = camera_topics(rig)
-    reader = bag_io.open_bag(bag)
-    try:
-        reader.open()
-    except Exception as exc:
-        raise ValueError(f'cannot read bag {bag}: {exc}') from None
+    reader = bag_io.opened_bag(bag)
     errors: list[str] = []
     kept: dict[int, list] = {}
     try:

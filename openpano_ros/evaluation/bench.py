@@ -107,11 +107,7 @@ def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()
     camchain's rostopic entries unless `topics`), with camera 0's encoding and whether it is compressed."""
     from openpano_ros.ros import bag_groups, bag_io
     topics = camera_topics(rig, topics)
-    reader = bag_io.open_bag(bag)
-    try:
-        reader.open()
-    except Exception as exc:
-        raise ValueError(f'cannot read bag {bag}: {exc}') from None
+    reader = bag_io.opened_bag(bag)
     errors: list[str] = []
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)

@@ -351,6 +351,16 @@ def open_bag(bag: str | Path) -> BagReader:
     return _open(bag)
 
 
+def opened_bag(bag: str | Path) -> BagReader:
+    """The opened :class:`BagReader` of `bag`; ValueError names the bag and why it cannot be read."""
+    reader = open_bag(bag)
+    try:
+        reader.open()
+    except Exception as exc:
+        raise ValueError(f'cannot read bag {bag}: {exc}') from None
+    return reader
+
+
 def is_bag(path: str | Path) -> bool:
     """A rosbag2 folder (metadata.yaml; or none, as an unclosed or copied recording leaves it, and the
     storage files of one recording: files named after the folder as rosbag2 names them, a single

@@ -18,15 +18,6 @@ from openpano_ros.ros.bag_io import BagMessageError, ReadCounters
 END = object()  # the feed's end marker
 
 
-def open_reader(bag: Path):
-    reader = bag_io.open_bag(bag)
-    try:
-        reader.open()
-    except Exception as exc:
-        raise ValueError(f'cannot read bag {bag}: {exc}') from None
-    return reader
-
-
 class GroupFeed:
     """The bag's synchronized groups, read ahead by a thread into a small queue. The thread opens
     the bag itself (sqlite3 objects are bound to their thread); a read failure ends the feed and
@@ -51,7 +42,7 @@ class GroupFeed:
 
     def _read(self) -> None:
         try:
-            reader = open_reader(self.bag)
+            reader = bag_io.opened_bag(self.bag)
             try:
                 connections = bag_io.resolve_camera_connections(reader, self.topics, self.bag)
                 groups = bag_groups.iter_image_groups(

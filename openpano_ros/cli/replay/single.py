@@ -12,7 +12,7 @@ from pathlib import Path
 from openpano_ros.cli.associate import load_navigation, plausibility_of, write_nav_csv
 from openpano_ros.cli.export import DatasetExporter, dump_json
 from openpano_ros.cli.power import DEFAULT_SYSFS, PowerSampler, find_channel
-from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun, open_reader
+from openpano_ros.cli.replay.feed import GroupFeed, ReplayRun
 from openpano_ros.cli.replay.options import check_output_options, resolve_settings, sequence_name, video_options
 from openpano_ros.cli.replay.report import ErrorReport, Progress, print_summary, replay_stats
 from openpano_ros.cli.replay.sink import OutputSink
@@ -133,7 +133,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     check_outputs(args, bag, out, video_opts)
     channel = power_channel(args)
     nav_source = navigation(args)
-    reader = open_reader(bag)
+    reader = bag_io.opened_bag(bag)
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
         total = bag_groups.estimate_groups(reader, connections)
