@@ -12,7 +12,7 @@ from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.bench import bag_groups, convert, serialized
 from openpano_ros.evaluation.node_bench import restamped
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 
 TOPICS = [f'/rig/cam{i}/image' for i in range(4)]
 
@@ -41,8 +41,8 @@ def test_bag_groups_come_from_the_camchain_topics_with_the_bag_encoding(recorded
 
 def test_restamping_changes_only_the_stamp():
     image = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
-    raw = conversions.serialize_image(image, 5, 'cam0', 'bgr8')
-    fields = conversions.parse_image(restamped(raw, 1_700_000_000_123_456_789))
+    raw = cdr.serialize_image(image, 5, 'cam0', 'bgr8')
+    fields = cdr.parse_image(restamped(raw, 1_700_000_000_123_456_789))
     assert fields.stamp == 1_700_000_000_123_456_789 and fields.frame_id == 'cam0' and fields.encoding == 'bgr8'
     assert np.array_equal(conversions.msg_to_image(fields), image)
 
@@ -74,7 +74,7 @@ def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, 
     from openpano_ros.ros.nodes.common import qos
     stamps = rb.stamps(3)
     poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 10,
-              conversions.serialize_pose_stamped(s, 'map', [float(k), 0.0, 2.0], [0, 0, 0, 1]))
+              cdr.serialize_pose_stamped(s, 'map', [float(k), 0.0, 2.0], [0, 0, 0, 1]))
              for k, s in enumerate(stamps)]
     bag = rb.write_records(tmp_path / 'bag', rb.camera_records(TOPICS, stamps, recorded['images'],
                                                                 encodings=['bgr8'] * 4) + poses)

@@ -8,6 +8,7 @@ import pytest
 
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
+from openpano_ros.ros import cdr
 from openpano_ros.ros import conversions as conv
 
 
@@ -127,12 +128,12 @@ def test_serialized_image_matches_rclpy_both_ways(encoding, frame_id):
     serialization = pytest.importorskip('rclpy.serialization')
     from sensor_msgs.msg import Image
     rgb, stamp = _rgb(5, 7), 1_700_000_000_123_456_789
-    ours = conv.serialize_image(rgb, stamp, frame_id, encoding)
+    ours = cdr.serialize_image(rgb, stamp, frame_id, encoding)
     theirs = serialization.serialize_message(conv.image_to_msg(rgb, stamp, frame_id, encoding))
     assert len(ours) == len(theirs)
     msg = serialization.deserialize_message(ours, Image)
     assert (conv.stamp_ns(msg), msg.header.frame_id, msg.encoding) == (stamp, frame_id, encoding)
-    fields = conv.parse_image(theirs)
+    fields = cdr.parse_image(theirs)
     assert (conv.stamp_ns(fields), fields.frame_id, fields.encoding, fields.height, fields.width) == \
         (stamp, frame_id, encoding, 5, 7)
     np.testing.assert_array_equal(conv.msg_to_image(fields), conv.msg_to_image(msg))
@@ -142,9 +143,9 @@ def test_serialized_compressed_matches_rclpy_both_ways():
     serialization = pytest.importorskip('rclpy.serialization')
     from sensor_msgs.msg import CompressedImage
     rgb = cv2.GaussianBlur(_rgb(16, 24), (5, 5), 2)
-    msg = serialization.deserialize_message(conv.serialize_compressed(rgb, 42, 'cam', 95), CompressedImage)
+    msg = serialization.deserialize_message(cdr.serialize_compressed(rgb, 42, 'cam', 95), CompressedImage)
     assert (conv.stamp_ns(msg), msg.header.frame_id, msg.format) == (42, 'cam', 'rgb8; jpeg compressed bgr8')
-    fields = conv.parse_compressed(serialization.serialize_message(msg))
+    fields = cdr.parse_compressed(serialization.serialize_message(msg))
     assert (fields.stamp, fields.format) == (42, msg.format)
     assert np.abs(conv.decode_compressed(fields.format, fields.data).astype(int) - rgb).mean() < 4
 
@@ -153,19 +154,19 @@ def test_serialized_compressed_matches_rclpy_both_ways():
 def test_any_cdr_options_bytes_parse(options):
     """XTypes keeps the end padding in the options bytes: ``00 01 00 03`` is plain little-endian CDR."""
     rgb = _rgb(3, 5)
-    image = conv.serialize_image(rgb, 1_700_000_000_123_456_789, 'cam0')
-    fields = conv.parse_image(image[:2] + options + image[4:] + b'\0' * options[1])
+    image = cdr.serialize_image(rgb, 1_700_000_000_123_456_789, 'cam0')
+    fields = cdr.parse_image(image[:2] + options + image[4:] + b'\0' * options[1])
     assert (fields.stamp, fields.frame_id, fields.height, fields.width) == (1_700_000_000_123_456_789, 'cam0', 3, 5)
     np.testing.assert_array_equal(conv.msg_to_image(fields), rgb)
-    jpeg = conv.serialize_compressed(rgb, 7, 'cam1')
-    assert conv.parse_compressed(jpeg[:2] + options + jpeg[4:]).stamp == 7
+    jpeg = cdr.serialize_compressed(rgb, 7, 'cam1')
+    assert cdr.parse_compressed(jpeg[:2] + options + jpeg[4:]).stamp == 7
 
 
 def test_big_endian_cdr_parses():
     from rosbags.typesys import Stores, get_typestore
     ts = get_typestore(Stores.ROS2_JAZZY)
-    msg = ts.deserialize_cdr(conv.serialize_image(_rgb(2, 3), 5_000_000_001, 'c'), 'sensor_msgs/msg/Image')
-    fields = conv.parse_image(bytes(ts.serialize_cdr(msg, 'sensor_msgs/msg/Image', little_endian=False)))
+    msg = ts.deserialize_cdr(cdr.serialize_image(_rgb(2, 3), 5_000_000_001, 'c'), 'sensor_msgs/msg/Image')
+    fields = cdr.parse_image(bytes(ts.serialize_cdr(msg, 'sensor_msgs/msg/Image', little_endian=False)))
     assert (fields.stamp, fields.height, fields.width, fields.step) == (5_000_000_001, 2, 3, 9)
 
 
@@ -174,9 +175,9 @@ def test_serializers_match_rosbags_byte_for_byte():
     ts = get_typestore(Stores.ROS2_JAZZY)
     k = np.array([[500.0, 0, 320], [0, 501.0, 240], [0, 0, 1]])
     cases = {
-        'sensor_msgs/msg/CameraInfo': conv.serialize_camera_info(conv.pinhole_info_fields(640, 480, k), 12, 's0'),
-        'geometry_msgs/msg/PoseStamped': conv.serialize_pose_stamped(13, 'map', (1.5, -2, 3), (0, 0, 0.6, 0.8)),
-        'sensor_msgs/msg/NavSatFix': conv.serialize_nav_sat_fix(14, 'body', 2, 1, (47.5, 8.25, 401.0),
+        'sensor_msgs/msg/CameraInfo': cdr.serialize_camera_info(conv.pinhole_info_fields(640, 480, k), 12, 's0'),
+        'geometry_msgs/msg/PoseStamped': cdr.serialize_pose_stamped(13, 'map', (1.5, -2, 3), (0, 0, 0.6, 0.8)),
+        'sensor_msgs/msg/NavSatFix': cdr.serialize_nav_sat_fix(14, 'body', 2, 1, (47.5, 8.25, 401.0),
                                                                 [4.0, 0, 0, 0, 4.0, 0, 0, 0, 9.0], 2),
     }
     for msgtype, raw in cases.items():
@@ -194,17 +195,17 @@ def test_serializers_match_rosbags_byte_for_byte():
 
 
 def test_malformed_serialized_messages_raise():
-    good = conv.serialize_image(_rgb(4, 4), 1, 'cam0')
+    good = cdr.serialize_image(_rgb(4, 4), 1, 'cam0')
     with pytest.raises(ValueError, match='truncated'):
-        conv.parse_image(good[:-5])
+        cdr.parse_image(good[:-5])
     with pytest.raises(ValueError, match='not a plain-CDR'):
-        conv.parse_image(b'\x01\x02' + good[2:])
+        cdr.parse_image(b'\x01\x02' + good[2:])
     with pytest.raises(ValueError, match='sensor_msgs/CompressedImage'):
-        conv.parse_compressed(b'\x00\x01\x00\x00\x01')
+        cdr.parse_compressed(b'\x00\x01\x00\x00\x01')
     with pytest.raises(ValueError, match='need at least'):  # fields parse, data too short for the size
         bad = bytearray(good)
         bad[bad.find(b'rgb8') - 8:bad.find(b'rgb8') - 4] = (9).to_bytes(4, 'little')  # height 4 -> 9
-        conv.msg_to_image(conv.parse_image(bytes(bad)))
+        conv.msg_to_image(cdr.parse_image(bytes(bad)))
 
 
 def test_camera_info_equidistant():

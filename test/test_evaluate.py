@@ -23,7 +23,7 @@ from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, 
 from openpano_ros.evaluation.metrics import nan_median
 from openpano_ros.evaluation.references import true_measurements
 from openpano_ros.paths import default_calib
-from openpano_ros.ros.conversions import serialize_pose_stamped
+from openpano_ros.ros.cdr import serialize_pose_stamped
 
 
 def _args(*argv):

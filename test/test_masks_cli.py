@@ -16,7 +16,7 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
 from openpano_ros.ros.bag_writer import BagWriter
-from openpano_ros.ros.conversions import serialize_image
+from openpano_ros.ros.cdr import serialize_image
 from openpano_ros.sim import rig_body_sequence
 
 PAIRS = 8

@@ -22,7 +22,7 @@ from openpano_ros.cli.main import main
 from openpano_ros.cli.power import PowerSampler, find_channel
 from openpano_ros.cli.replay.report import Progress
 from openpano_ros.core.pipeline.settings import DEFAULT_METHOD
-from openpano_ros.ros import bag_io, conversions
+from openpano_ros.ros import bag_io, cdr
 from openpano_ros.ros.bag_io import format_stamp
 
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
@@ -289,9 +289,9 @@ def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(
     t = np.arange(12) * 0.05
     positions, attitudes = syn.position_enu(t + 20.0), syn.attitude_enu(t + 20.0)
     poses = [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 5_000_000,
-              conversions.serialize_pose_stamped(s, 'map', p, q)) for s, p, q in zip(stamps, positions, attitudes)]
+              cdr.serialize_pose_stamped(s, 'map', p, q)) for s, p, q in zip(stamps, positions, attitudes)]
     poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[3] + 6_000_000,
-                  conversions.serialize_pose_stamped(stamps[3] + 1, 'map', positions[3], [0, 0, 0, 2.0])))
+                  cdr.serialize_pose_stamped(stamps[3] + 1, 'map', positions[3], [0, 0, 0, 2.0])))
     poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[5] + 6_000_000, b'\x00\x01\x00\x00\x07'))
     bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images']) + poses)
     read, rejected = bag_io.read_poses(bag, '/pano/nav/pose')

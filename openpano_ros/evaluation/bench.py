@@ -33,7 +33,7 @@ from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
 from openpano_ros.core.pipeline.statistics import median_p95
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.topics import camera_topics
 from openpano_ros.sim import PHOTOMETRY, SceneConfig, load_or_render_sequence
 
@@ -84,8 +84,8 @@ class BenchInput:
 def serialized(groups, encoding: str, compressed: bool) -> list[list[bytes]]:
     """Each group's images as sensor_msgs Image of `encoding` (or JPEG CompressedImage) CDR bytes."""
     if compressed:
-        return [[conversions.serialize_compressed(im, 0, f'cam{i}') for i, im in enumerate(g.images)] for g in groups]
-    return [[conversions.serialize_image(im, 0, f'cam{i}', encoding) for i, im in enumerate(g.images)]
+        return [[cdr.serialize_compressed(im, 0, f'cam{i}') for i, im in enumerate(g.images)] for g in groups]
+    return [[cdr.serialize_image(im, 0, f'cam{i}', encoding) for i, im in enumerate(g.images)]
             for g in groups]
 
 
@@ -94,10 +94,10 @@ def convert(raw: Sequence[bytes], compressed: bool) -> list[np.ndarray]:
     images = []
     for data in raw:
         if compressed:
-            fields = conversions.parse_compressed(data)
+            fields = cdr.parse_compressed(data)
             image = conversions.decode_compressed(fields.format, fields.data)
         else:
-            image = conversions.msg_to_image(conversions.parse_image(data))
+            image = conversions.msg_to_image(cdr.parse_image(data))
         images.append(np.ascontiguousarray(np.repeat(image[:, :, None], 3, axis=2)) if image.ndim == 2 else image)
     return images
 
@@ -178,7 +178,7 @@ class NodeStages:
 
     def published(self, output) -> None:
         start = time.perf_counter()
-        conversions.serialize_image(output.erp, output.group.stamp_ns, 'pano_body')
+        cdr.serialize_image(output.erp, output.group.stamp_ns, 'pano_body')
         self.times.add_to_last('publish', time.perf_counter() - start)
         self.times.add_to_last('input', self._conversion)
 

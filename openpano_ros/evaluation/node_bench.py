@@ -41,7 +41,8 @@ from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.core.pipeline.statistics import percentile
 from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
 from openpano_ros.paths import default_calib
-from openpano_ros.ros.conversions import parse_image, stamp_ns
+from openpano_ros.ros.cdr import parse_image
+from openpano_ros.ros.conversions import stamp_ns
 
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
@@ -200,7 +201,7 @@ def publish_bag(argv: list[str]) -> int:
     from openpano_ros.core.navigation.rig_poses import Mounting
     from openpano_ros.evaluation.bench import bag_groups, serialized
     from openpano_ros.ros.bag_io import read_pose_track
-    from openpano_ros.ros.conversions import serialize_rig_pose
+    from openpano_ros.ros.cdr import serialize_rig_pose
     from openpano_ros.ros.nodes.common import qos
     from openpano_ros.ros.topics import camera_topics
     parser = argparse.ArgumentParser(prog='node_bench publish-bag')

@@ -8,7 +8,8 @@ import argparse
 
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.ros.bag_writer import BagWriter
-from openpano_ros.ros.conversions import OUTPUT_ENCODINGS, serialize_image
+from openpano_ros.ros.cdr import serialize_image
+from openpano_ros.ros.conversions import OUTPUT_ENCODINGS
 from openpano_ros.ros.topics import camera_topics
 from openpano_ros.sim import SCENE_KINDS, Photometric, SceneConfig, load_or_render_sequence
 

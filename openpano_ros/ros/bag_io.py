@@ -25,7 +25,8 @@ from rosbags.typesys import Stores, get_typestore
 from openpano_ros.core.geometry.rig import camchain_rostopics
 from openpano_ros.core.navigation.rig_poses import Mounting, PoseTrack, usable_nav_pose
 from openpano_ros.ros.bag_recovery import RecoveredReader, Recovery, mcap_summary_damaged, storage_files
-from openpano_ros.ros.conversions import pose_fields, stamp_ns
+from openpano_ros.ros.cdr import pose_fields
+from openpano_ros.ros.conversions import stamp_ns
 from openpano_ros.ros.topics import root_name
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')

@@ -5,27 +5,20 @@ The field-level functions (`image_from_fields`, `decode_compressed`, `encode_pix
 objects carry the same field names) and ROS-free tests use them too; the `*_msg` functions import
 the sensor_msgs classes when called.
 
-`serialize_image` / `parse_image` (and the CompressedImage pair) read and write the CDR bytes of
-sensor_msgs/Image directly, for rclpy's raw publish and raw subscriptions: the pixels are copied
-once into the serialized message and parsed back as a view, where message classes copy them into
-and out of Python objects.
+The serialized (CDR) messages of the nodes' raw publish and subscriptions are in ``ros.cdr``.
 
 Images in the core are uint8 RGB (H, W, 3) or mono (H, W).
-
-Longer than most modules (~460 lines): the CDR parsers and serializers of the message types the
-nodes and bags use belong together (one wire format, one set of byte-level tests).
 """
 from __future__ import annotations
 
 import array
 import struct
-from typing import Any, NamedTuple
+from typing import Any
 
 import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
-from openpano_ros.core.navigation.rig_poses import Mounting, Pose
 
 # ROS Bayer names give the 2x2 pattern from the top-left pixel; OpenCV's codes name the pattern of
 # the second row's second and third pixels, hence the shift (as in cv_bridge).
@@ -47,7 +40,7 @@ INPUT_ENCODINGS = tuple(CHANNELS)
 OUTPUT_ENCODINGS = ('rgb8', 'bgr8', 'mono8', *BAYER_TO_RGB)
 
 
-def _stamp_ns(stamp: Any) -> int:
+def stamp_to_ns(stamp: Any) -> int:
     if isinstance(stamp, (int, np.integer)):
         return int(stamp)
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
@@ -56,7 +49,7 @@ def _stamp_ns(stamp: Any) -> int:
 def stamp_ns(msg_or_header: Any) -> int:
     """Header stamp (ns) of a message or header."""
     header = getattr(msg_or_header, 'header', msg_or_header)
-    return _stamp_ns(header.stamp)
+    return stamp_to_ns(header.stamp)
 
 
 def _set_stamp(header: Any, stamp: Any) -> None:
@@ -240,7 +233,7 @@ def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
     return buffer.tobytes()
 
 
-def _jpeg_format(image: np.ndarray) -> str:
+def jpeg_format(image: np.ndarray) -> str:
     return 'mono8; jpeg compressed mono8' if image.ndim == 2 else 'rgb8; jpeg compressed bgr8'
 
 
@@ -250,7 +243,7 @@ def compressed_to_msg(image: np.ndarray, stamp: Any, frame_id: str, quality: int
     msg = CompressedImage()
     _set_stamp(msg.header, stamp)
     msg.header.frame_id = frame_id
-    msg.format = _jpeg_format(image)
+    msg.format = jpeg_format(image)
     msg.data = _byte_array(np.frombuffer(encode_jpeg(image, quality), np.uint8))
     return msg
 
@@ -312,171 +305,3 @@ def pinhole_info_fields(width: int, height: int, k: np.ndarray) -> dict:
 def pinhole_info_msg(width: int, height: int, k: np.ndarray, stamp: Any, frame_id: str):
     """CameraInfo of an undistorted pinhole view (perspective sectors)."""
     return camera_info_msg(pinhole_info_fields(width, height, k), stamp, frame_id)
-
-
-# ---------------------------------------------------------------- serialized (CDR) messages
-
-_CDR_LE = b'\x00\x01\x00\x00'  # encapsulation: plain CDR, little endian
-_CDR_BE = b'\x00\x00\x00\x00'
-
-
-class ImageFields(NamedTuple):
-    """sensor_msgs/Image parsed from CDR; `stamp` in ns, `data` a view of the serialized bytes."""
-
-    stamp: int
-    frame_id: str
-    height: int
-    width: int
-    encoding: str
-    step: int
-    data: memoryview
-
-
-class CompressedFields(NamedTuple):
-    """sensor_msgs/CompressedImage parsed from CDR; `stamp` in ns, `data` a view."""
-
-    stamp: int
-    frame_id: str
-    format: str
-    data: memoryview
-
-
-def _pad(body: bytearray, align: int) -> bytearray:
-    body += b'\0' * (-len(body) % align)
-    return body
-
-
-def _put_string(body: bytearray, text: str) -> None:
-    raw = text.encode() + b'\0'
-    _pad(body, 4).extend(struct.pack('<I', len(raw)) + raw)
-
-
-def _cdr_header(stamp: Any, frame_id: str) -> bytearray:
-    body = bytearray(struct.pack('<iI', *divmod(_stamp_ns(stamp), 1_000_000_000)))
-    _put_string(body, frame_id)
-    return body
-
-
-def serialize_image(image: np.ndarray, stamp: Any, frame_id: str, encoding: str = 'rgb8') -> bytes:
-    """Core image -> CDR bytes of sensor_msgs/Image of `encoding` (for `Publisher.publish(bytes)`)."""
-    pixels = encode_pixels(image, encoding)
-    body = _pad(_cdr_header(stamp, frame_id), 4)
-    body += struct.pack('<II', pixels.shape[0], pixels.shape[1])
-    _put_string(body, encoding)
-    body.append(0)  # is_bigendian
-    _pad(body, 4).extend(struct.pack('<II', pixels.strides[0], pixels.nbytes))
-    return b''.join((_CDR_LE, body, pixels.data))
-
-
-def serialize_compressed(image: np.ndarray, stamp: Any, frame_id: str, quality: int = 90) -> bytes:
-    """Core image -> CDR bytes of a JPEG sensor_msgs/CompressedImage (see `compressed_to_msg`)."""
-    body = _cdr_header(stamp, frame_id)
-    _put_string(body, _jpeg_format(image))
-    jpeg = encode_jpeg(image, quality)
-    _pad(body, 4).extend(struct.pack('<I', len(jpeg)))
-    return b''.join((_CDR_LE, body, jpeg))
-
-
-def _put_float64s(body: bytearray, values: Any) -> None:
-    values = [float(v) for v in values]
-    _pad(body, 8).extend(struct.pack(f'<{len(values)}d', *values))
-
-
-def serialize_camera_info(fields: dict, stamp: Any, frame_id: str) -> bytes:
-    """CDR bytes of sensor_msgs/CameraInfo from `camera_info_fields` / `pinhole_info_fields` (no binning, no ROI)."""
-    body = _pad(_cdr_header(stamp, frame_id), 4)
-    body += struct.pack('<II', int(fields['height']), int(fields['width']))
-    _put_string(body, fields['distortion_model'])
-    _pad(body, 4).extend(struct.pack('<I', len(fields['d'])))
-    for name in ('d', 'k', 'r', 'p'):
-        _put_float64s(body, fields[name])
-    _pad(body, 4).extend(struct.pack('<6I', 0, 0, 0, 0, 0, 0))  # binning_x, binning_y, roi offsets and size
-    body.append(0)  # roi.do_rectify
-    return _CDR_LE + bytes(body)
-
-
-def serialize_pose_stamped(stamp: Any, frame_id: str, position: Any, orientation_xyzw: Any) -> bytes:
-    """CDR bytes of geometry_msgs/PoseStamped (position in m, quaternion x, y, z, w)."""
-    body = _cdr_header(stamp, frame_id)
-    _put_float64s(body, [*position, *orientation_xyzw])
-    return _CDR_LE + bytes(body)
-
-
-def serialize_rig_pose(stamp: Any, pose: Pose) -> bytes:
-    """CDR bytes of the PoseStamped (frame 'map') of the FLU body that a rig pose has through the
-    default mounting: nav_bridge's /pano/nav/pose convention."""
-    quaternion, position = Mounting().flu_pose(pose)
-    return serialize_pose_stamped(stamp, 'map', position, quaternion)
-
-
-def pose_fields(msg: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(position, quaternion x, y, z, w) of a geometry_msgs/PoseStamped."""
-    o, q = msg.pose.position, msg.pose.orientation
-    return np.array([o.x, o.y, o.z]), np.array([q.x, q.y, q.z, q.w])
-
-
-def serialize_nav_sat_fix(stamp: Any, frame_id: str, status: int, service: int, lat_lon_alt: Any,
-                          covariance: Any = (0.0,) * 9, covariance_type: int = 0) -> bytes:
-    """CDR bytes of sensor_msgs/NavSatFix (deg, deg, m; covariance in m^2, row-major ENU)."""
-    body = _cdr_header(stamp, frame_id)
-    body.extend(struct.pack('<b', int(status)))
-    _pad(body, 2).extend(struct.pack('<H', int(service)))
-    _put_float64s(body, [*lat_lon_alt, *covariance])
-    body.append(int(covariance_type))
-    return _CDR_LE + bytes(body)
-
-
-class _CdrReader:
-    """Sequential reader of a CDR message body with bounds checks.
-
-    The encapsulation header is a 2-byte representation (plain CDR, big or little endian) and 2
-    option bytes, which are ignored (XTypes keeps the end padding there, e.g. ``00 01 00 03``).
-    """
-
-    def __init__(self, raw: Any, what: str) -> None:
-        self.view = memoryview(raw).cast('B')
-        self.what = what
-        if len(self.view) < 4 or bytes(self.view[:2]) not in (_CDR_LE[:2], _CDR_BE[:2]):
-            kind = bytes(self.view[:2]).hex(' ') if len(self.view) >= 2 else 'none'
-            raise ValueError(f'{what}: not a plain-CDR serialized message (representation {kind}, '
-                             f'{len(self.view)} bytes)')
-        self.order = '<' if self.view[1] else '>'
-        self.pos = 0  # in the body, after the 4-byte encapsulation
-
-    def take(self, size: int, align: int = 1) -> memoryview:
-        self.pos += -self.pos % align
-        start = 4 + self.pos
-        if size < 0 or start + size > len(self.view):
-            raise ValueError(f'{self.what}: serialized message truncated ({len(self.view)} bytes)')
-        self.pos += size
-        return self.view[start:start + size]
-
-    def uint32(self) -> int:
-        return struct.unpack(self.order + 'I', self.take(4, 4))[0]
-
-    def string(self) -> str:
-        return bytes(self.take(self.uint32())).rstrip(b'\0').decode(errors='replace')
-
-    def stamp(self) -> int:
-        sec, nanosec = struct.unpack(self.order + 'iI', self.take(8, 4))
-        return sec * 1_000_000_000 + nanosec
-
-
-def parse_image(raw: Any) -> ImageFields:
-    """CDR bytes of sensor_msgs/Image -> `ImageFields` (no pixel copy); ValueError if malformed."""
-    r = _CdrReader(raw, 'sensor_msgs/Image')
-    stamp, frame_id = r.stamp(), r.string()
-    height, width = r.uint32(), r.uint32()
-    encoding = r.string()
-    r.take(1)  # is_bigendian: irrelevant for 8-bit encodings
-    step = r.uint32()
-    data = r.take(r.uint32())
-    return ImageFields(stamp, frame_id, height, width, encoding, step, data)
-
-
-def parse_compressed(raw: Any) -> CompressedFields:
-    """CDR bytes of sensor_msgs/CompressedImage -> `CompressedFields`; ValueError if malformed."""
-    r = _CdrReader(raw, 'sensor_msgs/CompressedImage')
-    stamp, frame_id = r.stamp(), r.string()
-    fmt = r.string()
-    return CompressedFields(stamp, frame_id, fmt, r.take(r.uint32()))

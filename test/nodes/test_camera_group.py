@@ -18,7 +18,7 @@ from std_msgs.msg import Header
 from openpano_ros.core.geometry.frames import rig_frames
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.rig_poses import Mounting
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes import stitcher as stitcher_module
 from openpano_ros.ros.nodes.camera_group import PARAMETERS, CameraGroup, fourup
@@ -203,13 +203,13 @@ def test_bag_source_gives_the_groups_the_poses_the_bag_records(tmp_path):
     topics = [f'/cam{i}/image' for i in range(2)]
     stamps = [1_000_000_000 + k * 50_000_000 for k in range(3)]
     image = np.zeros((2, 3, 3), np.uint8)
-    records = [(t, 'sensor_msgs/msg/Image', s + i, conversions.serialize_image(image, s, 'c'))
+    records = [(t, 'sensor_msgs/msg/Image', s + i, cdr.serialize_image(image, s, 'c'))
                for s in stamps for i, t in enumerate(topics)]
     records += [('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', s + 10,
-                 conversions.serialize_pose_stamped(s, 'map', [k, 2.0 * k, 1.0], [0, 0, 0, 1]))
+                 cdr.serialize_pose_stamped(s, 'map', [k, 2.0 * k, 1.0], [0, 0, 0, 1]))
                 for k, s in enumerate(stamps) if k != 1]
     records.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[1] + 10,
-                    conversions.serialize_pose_stamped(stamps[1], 'map', [float('nan')] * 3, [0, 0, 0, 1])))
+                    cdr.serialize_pose_stamped(stamps[1], 'map', [float('nan')] * 3, [0, 0, 0, 1])))
     bag = write_records(tmp_path / 'bag', records)
     source = camera_sources.BagSource(bag, topics, pose_topic='/pano/nav/pose')
     groups = list(source)

@@ -14,7 +14,7 @@ import yaml
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.mavlink_logs import read_tlog
 from openpano_ros.paths import default_calib
-from openpano_ros.ros import bag_groups, bag_io, conversions
+from openpano_ros.ros import bag_groups, bag_io, cdr, conversions
 from openpano_ros.ros.bag_io import ReadCounters
 
 SEED = 20240518
@@ -61,16 +61,16 @@ def test_fuzz_readers(tmp_path):
     totals = {}
 
     # 1. serialized messages: the stitcher's raw parsers, and the bag reader over a bag of mutants
-    seeds = [conversions.serialize_image(images[0], 1_700_000_000_000_000_000, 'cam0', 'bgr8'),
-             conversions.serialize_compressed(images[1], 1_700_000_000_000_000_000, 'cam1')]
+    seeds = [cdr.serialize_image(images[0], 1_700_000_000_000_000_000, 'cam0', 'bgr8'),
+             cdr.serialize_compressed(images[1], 1_700_000_000_000_000_000, 'cam1')]
     counts = Counter()
     for k in range(PER_KIND):
         raw = mutate(rng, seeds[k % 2])
         if k % 2 == 0:
-            outcome(counts, lambda raw=raw: conversions.msg_to_image(conversions.parse_image(raw)))
+            outcome(counts, lambda raw=raw: conversions.msg_to_image(cdr.parse_image(raw)))
         else:
             outcome(counts, lambda raw=raw: conversions.decode_compressed(
-                (fields := conversions.parse_compressed(raw)).format, fields.data, max_size=(32, 24)))
+                (fields := cdr.parse_compressed(raw)).format, fields.data, max_size=(32, 24)))
     assert counts['refused'] > PER_KIND // 4 and counts['ok'] > 0
     totals['cdr'] = counts
     topics = [f'/c{i}' for i in range(4)]
@@ -79,8 +79,8 @@ def test_fuzz_readers(tmp_path):
     for k, stamp in enumerate(stamps):  # every other group has one mutated message
         for i, topic in enumerate(topics):
             msgtype = rb.IMAGE if i < 2 else rb.COMPRESSED
-            raw = (conversions.serialize_image(images[i], stamp, topic) if i < 2
-                   else conversions.serialize_compressed(images[i], stamp, topic))
+            raw = (cdr.serialize_image(images[i], stamp, topic) if i < 2
+                   else cdr.serialize_compressed(images[i], stamp, topic))
             records.append((topic, msgtype, stamp + i, mutate(rng, raw) if k % 2 and i == k // 2 % 4 else raw))
     bag = rb.write_records(tmp_path / 'fuzz_bag', records)
     read = ReadCounters()

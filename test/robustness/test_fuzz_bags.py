@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import replay_bags as rb
 
-from openpano_ros.ros import bag_groups, bag_io, conversions
+from openpano_ros.ros import bag_groups, bag_io, cdr
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.bag_writer import BagWriter
 
@@ -131,7 +131,7 @@ def test_fuzz_bags(tmp_path):
     images = [np.ascontiguousarray(np.random.default_rng(i).integers(0, 256, (24, 32, 3), dtype=np.uint8))
               for i in range(4)]
     stamps = rb.stamps(GROUPS)
-    messages = [(topic, rb.IMAGE, stamp, conversions.serialize_image(images[i], stamp, topic))
+    messages = [(topic, rb.IMAGE, stamp, cdr.serialize_image(images[i], stamp, topic))
                 for stamp in stamps for i, topic in enumerate(TOPICS)]
     counts, slowest, failures = Counter(), 0.0, []
     for case in range(FUZZ_BAG_CASES):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.bag_writer import BagWriter, QosProfile
 from openpano_ros.ros.topics import root_name
 
@@ -84,17 +84,17 @@ class OutputSink:
 
     def _write_bag(self, stamp: int, erp: np.ndarray) -> None:
         s = self.settings
-        self.writer.write(self.erp_topic, stamp, conversions.serialize_image(erp, stamp, s['erp_frame_id']))
+        self.writer.write(self.erp_topic, stamp, cdr.serialize_image(erp, stamp, s['erp_frame_id']))
         if self.jpeg_topic is not None:
-            self.writer.write(self.jpeg_topic, stamp, conversions.serialize_compressed(
+            self.writer.write(self.jpeg_topic, stamp, cdr.serialize_compressed(
                 erp, stamp, s['erp_frame_id'], int(s['jpeg_quality'])))
         if self.sectors is not None:
             for k, (image_topic, info_topic) in enumerate(self.sector_topics):
                 frame = f"{s['sector_frame_prefix']}{k}"
                 view = self.sectors.render_one(erp, k)
-                self.writer.write(image_topic, stamp, conversions.serialize_image(view, stamp, frame))
+                self.writer.write(image_topic, stamp, cdr.serialize_image(view, stamp, frame))
                 info = conversions.pinhole_info_fields(view.shape[1], view.shape[0], self.sectors.K)
-                self.writer.write(info_topic, stamp, conversions.serialize_camera_info(info, stamp, frame))
+                self.writer.write(info_topic, stamp, cdr.serialize_camera_info(info, stamp, frame))
         self.writer.flush()  # in the file before the other outputs of this group: a kill loses no ERP written
 
     def _loop(self) -> None:
@@ -164,7 +164,7 @@ class OutputSink:
         fix_topic = self.writer.add_topic(NAV_FIX_TOPIC, 'sensor_msgs/msg/NavSatFix', nav_qos)
         for g in nav:
             if g.status == OK:
-                self.writer.write(pose_topic, g.stamp_ns, conversions.serialize_pose_stamped(
+                self.writer.write(pose_topic, g.stamp_ns, cdr.serialize_pose_stamped(
                     g.stamp_ns, NAV_FRAME, g.position, g.orientation))
             cov, cov_type = (0.0,) * 9, 0  # NavSatFix COVARIANCE_TYPE_UNKNOWN
             if g.fix_status != OK:
@@ -176,7 +176,7 @@ class OutputSink:
                 h, v = g.gnss['h_acc'], g.gnss['v_acc']
                 if math.isfinite(h) and math.isfinite(v):
                     cov, cov_type = (h * h, 0, 0, 0, h * h, 0, 0, 0, v * v), 2  # COVARIANCE_TYPE_DIAGONAL_KNOWN
-            self.writer.write(fix_topic, g.stamp_ns, conversions.serialize_nav_sat_fix(
+            self.writer.write(fix_topic, g.stamp_ns, cdr.serialize_nav_sat_fix(
                 g.stamp_ns, self.settings['erp_frame_id'], status, SERVICE_GPS, lat, cov, cov_type))
 
     def close(self) -> None:

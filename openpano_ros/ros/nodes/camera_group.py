@@ -38,7 +38,7 @@ from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.settings import RELIABILITIES, Setting
 from openpano_ros.paths import default_calib
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.nodes import camera_sources
 from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.nodes.managed import ManagedNode
@@ -260,16 +260,16 @@ class CameraGroup(ManagedNode):
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
         self.last_stamp_ns = stamp
         if self.pose_pub is not None and group.pose is not None:
-            self.pose_pub.publish(conversions.serialize_rig_pose(stamp, group.pose))
+            self.pose_pub.publish(cdr.serialize_rig_pose(stamp, group.pose))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
-            self.image_pubs[i].publish(conversions.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
+            self.image_pubs[i].publish(cdr.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
         for i, image in enumerate(group.images[:len(self.image_pubs)]):
             self.info_pubs[i].publish(conversions.camera_info_msg(self.infos[i], stamp, self.frame_ids[i]))
             if self.jpeg_pubs:
-                self.jpeg_pubs[i].publish(conversions.serialize_compressed(image, stamp, self.frame_ids[i],
+                self.jpeg_pubs[i].publish(cdr.serialize_compressed(image, stamp, self.frame_ids[i],
                                                                            int(p['jpeg_quality'])))
         if self.fourup_pub is not None:
-            self.fourup_pub.publish(conversions.serialize_image(fourup(list(group.images), p['fourup_layout']),
+            self.fourup_pub.publish(cdr.serialize_image(fourup(list(group.images), p['fourup_layout']),
                                                                 stamp, p['group_frame_id'], p['encoding']))
         if self.group_pub is not None:
             header = Header(frame_id=p['group_frame_id'])

@@ -9,7 +9,7 @@ exact header stamp (core.pipeline.group_sync; ``sync_tolerance_s`` > 0 for appro
 instead. Encodings rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8.
 
 The subscription callbacks only convert and enqueue. They take the serialized messages (rclpy raw
-subscriptions; the pixels are parsed in place by conversions.parse_image, no message objects) and
+subscriptions; the pixels are parsed in place by cdr.parse_image, no message objects) and
 put synchronized groups into the core's bounded drop-oldest queue (core.pipeline.scheduler); one render
 thread takes groups, renders them with the method's formation and publishes (serialized, one copy
 of the pixels; default names are relative, in the node's namespace, and the derived ones are formed
@@ -65,7 +65,7 @@ from openpano_ros.core.pipeline.memory_model import check_memory
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.core.pipeline.statistics import percentile
-from openpano_ros.ros import conversions
+from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.nodes.managed import ManagedNode
 from openpano_ros.ros.topics import camera_info_topic, camera_topics, waiting_for_images
@@ -237,18 +237,18 @@ class Stitcher(ManagedNode):
             return
         self._latched = True
         self._latch_timer.cancel()
-        self.coverage_pub.publish(conversions.serialize_image(self.bank.coverage(), now_ns(self),
+        self.coverage_pub.publish(cdr.serialize_image(self.bank.coverage(), now_ns(self),
                                                               self.p['erp_frame_id'], 'mono8'))
         self._publish_static_tf()
 
     # ------------------------------------------------------------ input (executor thread)
     def _parse(self, raw: bytes):
         """Serialized message -> ImageFields / CompressedFields (no pixel copy)."""
-        return (conversions.parse_compressed if self.p['compressed_input'] else conversions.parse_image)(raw)
+        return (cdr.parse_compressed if self.p['compressed_input'] else cdr.parse_image)(raw)
 
     def _image(self, fields, max_size: tuple[int, int] | None) -> np.ndarray:
         """Decoded RGB image; a JPEG/PNG larger than `max_size` (width, height) is refused before decoding."""
-        if isinstance(fields, conversions.CompressedFields):
+        if isinstance(fields, cdr.CompressedFields):
             image = conversions.decode_compressed(fields.format, fields.data, max_size)
         else:
             image = conversions.msg_to_image(fields)
@@ -307,7 +307,7 @@ class Stitcher(ManagedNode):
     def _on_pose(self, msg: PoseStamped) -> None:
         """A navigation pose of the FLU body, kept as the rig's at its stamp; a non-finite or
         non-unit orientation is counted and the first one logged."""
-        position, quaternion = conversions.pose_fields(msg)
+        position, quaternion = cdr.pose_fields(msg)
         if not usable_nav_pose(position, quaternion):
             self.poses_rejected += 1
             if self.poses_rejected == 1:
@@ -387,17 +387,17 @@ class Stitcher(ManagedNode):
     def _publish(self, out) -> None:
         p, stamp = self.p, out.group.stamp_ns
         started = time.perf_counter()
-        self.erp_pub.publish(conversions.serialize_image(out.erp, stamp, p['erp_frame_id']))
+        self.erp_pub.publish(cdr.serialize_image(out.erp, stamp, p['erp_frame_id']))
         self.routing.stage_times.add_to_last('publish', time.perf_counter() - started)
         published_ns = now_ns(self)
         if p['publish_compressed']:
-            self.erp_jpeg_pub.publish(conversions.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
+            self.erp_jpeg_pub.publish(cdr.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
                                                                        int(p['jpeg_quality'])))
         if self.sectors is not None:
             for k, (image_pub, info_pub) in enumerate(self.sector_pubs):
                 frame = f"{p['sector_frame_prefix']}{k}"
                 view = self.sectors.render_one(out.erp, k)
-                image_pub.publish(conversions.serialize_image(view, stamp, frame))
+                image_pub.publish(cdr.serialize_image(view, stamp, frame))
                 info_pub.publish(conversions.pinhole_info_msg(view.shape[1], view.shape[0], self.sectors.K,
                                                               stamp, frame))
         with self._lock:
