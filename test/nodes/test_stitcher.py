@@ -198,9 +198,11 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
     cams = None
     try:
         _, got = _probe(graph)
+        # one exposure estimate only (the first group's), accepted before the camera goes silent: the
+        # degraded ERPs are then rendered with the gains read at the end, however slowly a busy machine runs jobs
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], method=DEFAULT_METHOD, camera_timeout_s=0.4, diagnostics_period_s=0.25)
-            | SMALL_ERP)))
+            calib=small['calib'], method=DEFAULT_METHOD, camera_timeout_s=0.4, diagnostics_period_s=0.25,
+            exposure_every=100000) | SMALL_ERP)))
         cams = FakeCameras(graph, small)
         graph.start()
         assert graph.wait_for(lambda: stitcher.erp_pub.get_subscription_count() and
@@ -209,6 +211,7 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
         assert graph.wait_for(lambda: len(got['erp']) >= 10, 10)
         # (a busy machine may drop a group: only the absence decides the level here)
         assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
+        assert _wait_diag(graph, got, lambda d: int(d['jobs_accepted_exposure']) >= 1, 60)
 
         cams.skip = {2}
         assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 5)
