@@ -51,14 +51,14 @@ def _atomic(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _write_png(path: Path, rgb: np.ndarray) -> None:
+def write_png(path: Path, rgb: np.ndarray) -> None:
     def write(tmp: Path) -> None:
         if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
             raise OSError(f'cannot write {tmp}')
     _atomic(path, write)
 
 
-def _read_png(path: Path) -> np.ndarray | None:
+def read_png(path: Path) -> np.ndarray | None:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.exists() else None
     return None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
@@ -85,18 +85,18 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
     for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, **scene_motion(config.kind))):
         cams = [folder / f'{k:05d}_cam{i}.png' for i in range(len(rig.cameras))]
         erp_path, depth_path = folder / f'{k:05d}_erp.png', folder / f'{k:05d}_depth.npy'
-        images = [_read_png(p) for p in cams]
-        erp = _read_png(erp_path) if grid is not None else None
+        images = [read_png(p) for p in cams]
+        erp = read_png(erp_path) if grid is not None else None
         depth = _read_npy(depth_path) if grid is not None else None
         if any(im is None for im in images):
             scene = scene or SyntheticScene(config)
             images = render_views(rig, scene, pose, photometric, frame=k)
             for path, image in zip(cams, images):
-                _write_png(path, image)
+                write_png(path, image)
         if grid is not None and (erp is None or depth is None):
             scene = scene or SyntheticScene(config)
             erp, depth = render_true_erp(scene, pose, grid)
-            _write_png(erp_path, erp)
+            write_png(erp_path, erp)
             _atomic(depth_path, lambda tmp, depth=depth: np.save(tmp, depth))
         groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / rate_hz), images, index=k, pose=pose, erp=erp,
                                      depth=depth))

@@ -17,7 +17,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.body_masks import field_of_view
 from openpano_ros.core.geometry.rig import Camera, Rig
-from openpano_ros.sim.cache import _read_png, _write_png, default_cache_dir, sequence_key
+from openpano_ros.sim.cache import default_cache_dir, read_png, sequence_key, write_png
 from openpano_ros.sim.config import FIELD_PHOTOMETRIC, STAMP0_NS, Photometric, SyntheticGroup
 from openpano_ros.sim.renderer import render_views
 from openpano_ros.sim.scenes import scene_config
@@ -161,12 +161,12 @@ def rig_body_sequence(rig: Rig, kind: str = 'low_flight', pairs: int = 8, spacin
     for n, k in enumerate(frames):
         shown = 0 if still else k
         paths = [folder / f'{shown:05d}_cam{i}.png' for i in range(len(rig))]
-        images = [_read_png(p) for p in paths]
+        images = [read_png(p) for p in paths]
         if any(im is None for im in images):
             scene = scene or SyntheticScene(config)
             images = render_views(rig, scene, poses[shown], photometric, frame=shown)
             for path, image in zip(paths, images):
-                _write_png(path, image)
+                write_png(path, image)
         painted = [paint_body(image, view, cam, photometric.gain(i), k, seed, i)
                    for i, (image, view, cam) in enumerate(zip(images, views, rig.cameras))]
         groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / RATE_HZ), painted, index=n, pose=poses[shown]))

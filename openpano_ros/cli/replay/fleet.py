@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 
 from openpano_ros.cli.replay.options import sequence_name, video_path
+from openpano_ros.cli.replay.report import eta_text, progress_bar, redraw_line
 
 ENGINES = ('local', 'ray')
 JOB_FORMAT = 'openpano_replay_job/1'
@@ -200,8 +201,6 @@ class FolderProgress:
     """One stderr line for a folder run: bags done / total, running, failed, groups, ETA."""
 
     def __init__(self, total_bags: int, enabled: bool, stream=None) -> None:
-        from openpano_ros.cli.replay.report import duration
-        self._duration = duration
         self.total, self.enabled = total_bags, enabled
         self.stream = stream or sys.stderr
         self.start = time.monotonic()
@@ -235,19 +234,14 @@ class FolderProgress:
         elapsed = now - self.start
         frac = (self.done + sum(d / t for d, t in self.running.values() if t)) / max(self.total, 1)
         eta = elapsed * (1 - frac) / frac if frac > 0 else float('nan')
-        filled = int(24 * min(frac, 1.0))
-        text = (f'replay [{"#" * filled}{"." * (24 - filled)}] {self.done}/{self.total} bags, '
-                f'{len(self.running)} running, {self.failed} failed, {groups} groups '
-                f'{groups / elapsed if elapsed > 0 else 0:5.1f} Hz ETA '
-                f'{self._duration(eta) if eta == eta else "--:--"}')
-        self.stream.write(f'\r{text}\x1b[K')
-        self.stream.flush()
+        redraw_line(self.stream, f'replay {progress_bar(frac)} {self.done}/{self.total} bags, '
+                                 f'{len(self.running)} running, {self.failed} failed, {groups} groups '
+                                 f'{groups / elapsed if elapsed > 0 else 0:5.1f} Hz ETA {eta_text(eta)}')
         self._shown = True
 
     def clear(self) -> None:
         if self.enabled and self._shown:
-            self.stream.write('\r\x1b[K')
-            self.stream.flush()
+            redraw_line(self.stream, '')
             self._shown = False
 
     def close(self) -> None:

@@ -57,22 +57,18 @@ class Progress:
         rate = done / elapsed if elapsed > 0 else 0.0
         if self.total:
             frac = min(done / self.total, 1.0)
-            filled = int(24 * frac)
             eta = (self.total - done) / rate if rate > 0 else float('nan')
-            eta_text = duration(eta) if math.isfinite(eta) else '--:--'
-            line = (f'{self.label} [{"#" * filled}{"." * (24 - filled)}] {done}/{self.total} groups '
-                    f'{rate:5.1f} Hz ETA {eta_text}')
+            line = (f'{self.label} {progress_bar(frac)} {done}/{self.total} groups '
+                    f'{rate:5.1f} Hz ETA {eta_text(eta)}')
         else:
             line = f'{self.label} {done} groups {rate:5.1f} Hz'
         with self.lock:
-            self.stream.write(f'\r{line}{extra}\x1b[K')
-            self.stream.flush()
+            redraw_line(self.stream, f'{line}{extra}')
             self._shown = True
 
     def clear(self) -> None:
         if self.enabled and self._shown:
-            self.stream.write('\r\x1b[K')
-            self.stream.flush()
+            redraw_line(self.stream, '')
 
     def finish(self, done: int) -> None:
         if self.on_update is not None:
@@ -83,6 +79,22 @@ class Progress:
                 self.stream.write('\n')
                 self.stream.flush()
             self._shown = False
+
+
+def progress_bar(frac: float, width: int = 24) -> str:
+    """`[####....]` filled to `frac` (0..1)."""
+    filled = int(width * min(frac, 1.0))
+    return f'[{"#" * filled}{"." * (width - filled)}]'
+
+
+def redraw_line(stream, text: str) -> None:
+    """Replace the terminal's current line by `text` (empty: clear it)."""
+    stream.write(f'\r{text}\x1b[K')
+    stream.flush()
+
+
+def eta_text(seconds: float) -> str:
+    return duration(seconds) if math.isfinite(seconds) else '--:--'
 
 
 def duration(seconds: float) -> str:
