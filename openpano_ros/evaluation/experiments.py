@@ -125,11 +125,11 @@ def true_erp_error(erp: np.ndarray, truth: np.ndarray, grid: ErpGrid) -> float:
 
 def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: FormationParams | None = None):
     """The stitcher assembly every entry point uses, for `method` on `bank`; state jobs in the
-    worker thread, no render budget and layers built before the accepting group's render (the
+    worker thread, no render budget nor job CPU budget and layers built before the accepting group's render (the
     evaluation waits for each job: results do not depend on the machine's speed)."""
     settings = {'method': method, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
                 'vertical_span_deg': float(np.degrees(bank.grid.vertical_span)), 'job_runner': 'thread',
-                'deadline_ms': 0.0, 'layer_builds': 'render'}
+                'deadline_ms': 0.0, 'layer_builds': 'render', 'job_cpu_cores': 0.0}
     return assemble(settings, rig=bank.rig, bank=bank, formation_params=formation_params)
 
 

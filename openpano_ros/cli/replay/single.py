@@ -124,7 +124,8 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
-        settings.update(deadline_ms=0.0, layer_builds='render')  # accepted layers show at the accepting group
+        # accepted layers show at the accepting group; the jobs take the CPU they need
+        settings.update(deadline_ms=0.0, layer_builds='render', job_cpu_cores=0.0)
     else:
         tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)

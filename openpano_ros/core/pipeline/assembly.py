@@ -72,7 +72,8 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
     scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
                                   settings['queue_size'], settings['late_after_s'], settings['job_priority'],
                                   job_runner=settings['job_runner'],
-                                  inline_first_estimate=inline_first_estimate, on_job_restart=on_job_restart)
+                                  inline_first_estimate=inline_first_estimate, on_job_restart=on_job_restart,
+                                  job_cpu_cores=settings['job_cpu_cores'])
     sectors = None
     if settings['sectors'] > 0:
         width, height = settings['sector_size']

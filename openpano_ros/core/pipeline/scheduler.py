@@ -3,7 +3,8 @@
 Events are separate: a group is taken from the queue and gets the next processed-group index;
 every `radius_every` groups a state job is submitted to the worker thread if none is running;
 every `exposure_every` groups an exposure job likewise, and on every group a depth job and a transport
-job where the formation has one due (method `depth`); a finished job's candidates carry
+job where the formation has one due (method `depth`), while the jobs are within their CPU budget
+(`job_cpu_cores`, core.pipeline.job_budget; else they are due again on a later group); a finished job's candidates carry
 their source-group index and are offered to the formation on a later group (acceptance happens
 here, on the render side); then the group is rendered from its own images with the latest
 accepted state. The first group is initialized synchronously (`inline_first_estimate`, the
@@ -35,6 +36,7 @@ from openpano_ros.core.formation.protocol import JOB_KINDS, Formation, Job
 from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
 from openpano_ros.core.navigation.rig_poses import PoseTrack
 from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.job_budget import JobBudget, process_cpu_s
 from openpano_ros.core.pipeline.job_process import JobProcess, PortableJob
 
 JOB_RUNNERS = ('thread', 'process')  # where state jobs compute: the worker threads, or job processes they wait on
@@ -72,6 +74,7 @@ class Counters:
     late: int = 0
     jobs_submitted: int = 0
     jobs_failed: int = 0
+    jobs_deferred: int = 0  # groups whose due jobs waited for the CPU budget (job_cpu_cores)
     accepted_by_kind: dict[str, int] = field(default_factory=lambda: dict.fromkeys(JOB_KINDS, 0))
 
     @property
@@ -131,21 +134,35 @@ class Lane:
     portable jobs to; one job at a time."""
 
     def __init__(self, name: str, priority: str, in_process: bool,
-                 on_restart: Callable[[str], None] | None = None) -> None:
+                 on_restart: Callable[[str], None] | None = None, budget: JobBudget | None = None) -> None:
         nice, idle = job_niceness(priority)
         # jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f'openpano-{name}',
                                           initializer=lower_thread_priority, initargs=(nice,))
         self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
+        self.budget = budget or JobBudget(0.0)
 
     def submit(self, job: Job) -> Future:
         return self._worker.submit(self._run, job)
 
     def _run(self, job: Job) -> Any:
-        """Worker thread: run the job here, or in the job process when it is portable."""
+        """Worker thread: run the job here, or in the job process when it is portable; charge the
+        budget the CPU time it took (the job process's, or this thread's)."""
         if self.process is not None and isinstance(job, PortableJob) and job.portable:
-            return self.process.run(job)
-        return job()
+            pid, started = self.process.pid, time.monotonic()
+            before = process_cpu_s(pid) if pid is not None else 0.0  # a child started for this job: all of it
+            try:
+                return self.process.run(job)
+            finally:
+                after = process_cpu_s(self.process.pid) if self.process.pid == pid or pid is None else None
+                # without /proc (or after a restart) the job's wall time stands in for its CPU time
+                self.budget.charge(after - before if after is not None and before is not None
+                                   else time.monotonic() - started)
+        started = time.thread_time()
+        try:
+            return job()
+        finally:
+            self.budget.charge(time.thread_time() - started)
 
     @property
     def restarts(self) -> int:
@@ -171,7 +188,7 @@ class ScheduledStitcher:
     def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
                  queue_size: int = 2, late_after_s: float = 0.1, job_priority: str = 'idle',
                  job_runner: str = 'thread', inline_first_estimate: bool = True,
-                 on_job_restart: Callable[[str], None] | None = None) -> None:
+                 on_job_restart: Callable[[str], None] | None = None, job_cpu_cores: float = 0.0) -> None:
         if job_runner not in JOB_RUNNERS:
             raise ValueError(f'job_runner must be one of {JOB_RUNNERS}, got {job_runner!r}')
         self.formation = formation
@@ -183,7 +200,8 @@ class ScheduledStitcher:
         self.counters = Counters()
         self.last_submit = -float('inf')  # time.monotonic() of the last submitted group
         self._lock = threading.Lock()
-        self._lanes = {name: Lane(name, job_priority, job_runner == 'process', on_job_restart)
+        self.budget = JobBudget(job_cpu_cores)  # shared by the lanes
+        self._lanes = {name: Lane(name, job_priority, job_runner == 'process', on_job_restart, self.budget)
                        for name in dict.fromkeys(LANE_OF_KIND.values())}
         if job_runner == 'process':  # start the job processes now, not when the first job waits for them
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
@@ -248,10 +266,13 @@ class ScheduledStitcher:
     def _submit_due(self, group: Group) -> None:
         """Submit the jobs due on `group` of the kinds none is still running of: radius and exposure
         every `radius_every` and `exposure_every` groups, depth and transport whenever the formation
-        has one due."""
+        has one due; none while the jobs are over their CPU budget."""
         due = {'radius': group.index % self.radius_every == 0, 'exposure': group.index % self.exposure_every == 0,
                'depth': True, 'transport': True}
         kinds = [kind for kind, is_due in due.items() if is_due and kind not in self._pending]
+        if kinds and not self.budget.available():  # over the CPU budget: due again on a later group
+            self.counters.jobs_deferred += 1
+            return
         for kind, job in self.formation.jobs(group, kinds).items():
             self._pending[kind] = self._lanes[LANE_OF_KIND[kind]].submit(job)
             self.counters.jobs_submitted += 1

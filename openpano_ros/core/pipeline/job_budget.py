@@ -1,0 +1,64 @@
+"""The state jobs' CPU budget (`job_cpu_cores`): on average they use at most that many cores.
+
+Each finished job is charged the CPU time it took (its job process's CPU time over the job, read
+from /proc, which includes receiving the group; or the worker thread's own CPU time when it ran
+in the thread). The balance refills at `cores` CPU-seconds per second of wall time up to a burst
+of `BURST_S` seconds' worth; new jobs are submitted only while it is positive. A job is never cut
+short, so one estimate may take the balance below zero, and the next jobs wait until it is paid
+back: over any long window the jobs' CPU is at most `cores` × the window plus one burst and the
+largest job. Offline evaluation passes 0 (no budget), so its schedule does not depend on timing.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+BURST_S = 2.0  # wall seconds of budget an idle lane may save up
+_TICKS_PER_S = os.sysconf('SC_CLK_TCK') if hasattr(os, 'sysconf') else 100
+
+
+def process_cpu_s(pid: int, proc: Path = Path('/proc')) -> float | None:
+    """User + system CPU seconds of process `pid` (all its threads) from /proc/<pid>/stat; None when
+    it is gone or there is no /proc."""
+    try:
+        stat = (proc / str(pid) / 'stat').read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(')') + 2:].split()  # the command name may hold spaces and ')'
+    return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
+
+
+class JobBudget:
+    """CPU-seconds available to the state jobs; thread-safe. `cores` <= 0: no budget."""
+
+    def __init__(self, cores: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.cores = float(cores)
+        self.clock = clock
+        self.cap = self.cores * BURST_S
+        self._balance = self.cap
+        self._at = clock()
+        self.spent_s = 0.0  # CPU seconds charged so far
+        self._lock = threading.Lock()
+
+    def _refill(self) -> None:
+        now = self.clock()
+        self._balance = min(self.cap, self._balance + self.cores * (now - self._at))
+        self._at = now
+
+    def available(self) -> bool:
+        """Whether a new job may be submitted now."""
+        if self.cores <= 0:
+            return True
+        with self._lock:
+            self._refill()
+            return self._balance > 0
+
+    def charge(self, cpu_s: float) -> None:
+        """A finished job took `cpu_s` CPU seconds."""
+        with self._lock:
+            self._refill()
+            self._balance -= max(0.0, cpu_s)
+            self.spent_s += max(0.0, cpu_s)
