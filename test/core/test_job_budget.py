@@ -125,3 +125,19 @@ def test_jobs_over_the_budget_wait_and_their_cpu_stays_within_it(runner):
     assert spent <= cores * (elapsed + BURST_S) + 2 * job_s  # a job charged late, at its end
     assert jobs >= 2 and spent >= 0.8 * jobs * job_s  # each charged about what it burnt
     assert stitcher.counters.jobs_deferred > 0.5 * 20 * seconds  # most groups found the budget spent
+
+
+@linux_only
+def test_a_warm_up_is_not_charged():
+    """The job processes' start (imports, geometry, compiled kernels) is not the estimates' cost."""
+    formation = BurningFormation(0.05, portable=True)
+    formation.warm_up_jobs = lambda: {'radius': Burns(0.5)}
+    stitcher = ScheduledStitcher(formation, radius_every=1, job_runner='process', job_cpu_cores=0.2)
+    try:
+        stitcher.process(Group(stamp_ns=0, images=[np.zeros((2, 2), np.uint8)]))  # the first, inline: uncharged
+        stitcher.process(Group(stamp_ns=1, images=[np.zeros((2, 2), np.uint8)]))  # queued behind the warm-up
+        stitcher.wait_for_jobs(timeout=60)
+    finally:
+        stitcher.close()
+    assert stitcher.counters.jobs_submitted == 1
+    assert 0.04 <= stitcher.budget.spent_s < 0.3  # the one 0.05 s job (and receiving it), not the 0.5 s warm-up

@@ -142,12 +142,13 @@ class Lane:
         self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
         self.budget = budget or JobBudget(0.0)
 
-    def submit(self, job: Job) -> Future:
-        return self._worker.submit(self._run, job)
+    def submit(self, job: Job, charged: bool = True) -> Future:
+        """Queue `job`; `charged`: its CPU time is charged to the budget (a warm-up's is not)."""
+        return self._worker.submit(self._run, job, self.budget if charged else JobBudget(0.0))
 
-    def _run(self, job: Job) -> Any:
-        """Worker thread: run the job here, or in the job process when it is portable; charge the
-        budget the CPU time it took (the job process's, or this thread's)."""
+    def _run(self, job: Job, budget: JobBudget) -> Any:
+        """Worker thread: run the job here, or in the job process when it is portable; charge
+        `budget` the CPU time it took (the job process's, or this thread's)."""
         if self.process is not None and isinstance(job, PortableJob) and job.portable:
             pid, started = self.process.pid, time.monotonic()
             before = process_cpu_s(pid) if pid is not None else 0.0  # a child started for this job: all of it
@@ -156,13 +157,13 @@ class Lane:
             finally:
                 after = process_cpu_s(self.process.pid) if self.process.pid == pid or pid is None else None
                 # without /proc (or after a restart) the job's wall time stands in for its CPU time
-                self.budget.charge(after - before if after is not None and before is not None
-                                   else time.monotonic() - started)
+                budget.charge(after - before if after is not None and before is not None
+                              else time.monotonic() - started)
         started = time.thread_time()
         try:
             return job()
         finally:
-            self.budget.charge(time.thread_time() - started)
+            budget.charge(time.thread_time() - started)
 
     @property
     def restarts(self) -> int:
@@ -205,7 +206,7 @@ class ScheduledStitcher:
                        for name in dict.fromkeys(LANE_OF_KIND.values())}
         if job_runner == 'process':  # start the job processes now, not when the first job waits for them
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
-                self._lanes[LANE_OF_KIND[kind]].submit(warm_up)
+                self._lanes[LANE_OF_KIND[kind]].submit(warm_up, charged=False)
         self._pending: dict[str, Future] = {}
         self.poses = PoseTrack()  # the rig's poses a live source adds; a group without one takes its stamp's
         self.last_job_error = ''
