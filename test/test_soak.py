@@ -1,5 +1,6 @@
-"""Soak arithmetic (evaluation.soak) on fabricated samples, RSS read by pid from /proc, and the render
-threads' leak guard: no heap growth per render from threads started per call (OpenCV per-thread data)."""
+"""Soak arithmetic (evaluation.soak) on fabricated samples, RSS and CPU time read by pid from /proc, and
+the render threads' leak guard: no heap growth per render from threads started per call (OpenCV
+per-thread data)."""
 import ctypes
 import os
 import subprocess
@@ -8,12 +9,17 @@ import time
 
 import numpy as np
 import pytest
+from cpu_spinner import spin, spinner
 
+from openpano_ros.core.pipeline.cpu_usage import parent_pid
 from openpano_ros.evaluation.soak import (
+    CPU_COLUMNS,
+    CpuSampler,
     RssSampler,
     child_pid,
+    cpu_cores,
     drift_lines,
-    parent_pid,
+    format_cpu,
     rss_mb,
     rss_trend,
     slice_summaries,
@@ -115,6 +121,51 @@ def test_rss_of_a_known_pid_and_its_child_are_read_from_proc():
         child.wait()
     assert rss_mb(child.pid) is None  # reaped: no such process
     assert parent_pid('12 (a b) c) S 34 12 12 0') == 34
+
+
+def test_cpu_time_of_a_process_over_the_window_and_of_one_restarted_in_it():
+    steady, first, second = spinner(), spinner(), None
+    try:
+        spin(steady, 0.01)  # started: their interpreters' start-up is before the window
+        spin(first, 0.01)
+        job = {'pid': first.pid}
+        sampler = CpuSampler({'steady': lambda: steady.pid, 'job': lambda: job['pid'], 'none': lambda: None},
+                             period_s=60.0)
+        sampler.start()
+        spin(steady, 0.5)
+        spin(first, 0.3)
+        sampler.sample()  # the job process before it ends
+        first.stdin.close()
+        first.wait()
+        second = spinner()
+        job['pid'] = second.pid
+        spin(second, 0.2)
+        sampler.stop()
+        shares = sampler.shares()
+        spun = shares['steady']
+        assert spun.cpu_s == pytest.approx(0.5, abs=0.04) and spun.complete and spun.pids == (steady.pid,)
+        assert spun.cores == pytest.approx(spun.cpu_s / spun.wall_s) and spun.wall_s >= 0.5
+        restarted = shares['job']  # the first's 0.3 s up to its last sample, the second's start-up and 0.2 s
+        assert restarted.pids == (first.pid, second.pid) and not restarted.complete
+        assert 0.48 <= restarted.cpu_s <= 0.7, restarted
+        assert shares['none'] is None
+        as_dicts = {name: None if s is None else s.__dict__ for name, s in shares.items()}
+        line = format_cpu(as_dicts, 60.0)
+        assert line == (f'CPU cores over the window (user + system time from /proc): steady {spun.cores:.2f}, '
+                        f'job {restarted.cores:.2f} (restarted in the window, pids {first.pid}, {second.pid}; '
+                        f"counted while running: an ended process's last <= 60 s of CPU missing), none n/a")
+        assert cpu_cores(as_dicts, lambda name: name in ('steady', 'job')) == pytest.approx(
+            spun.cores + restarted.cores)
+        assert cpu_cores(as_dicts, CPU_COLUMNS[0]) is None  # no stitcher
+    finally:
+        for child in (steady, first, second):
+            if child is not None:
+                child.kill()
+                child.wait()
+    gone = CpuSampler({'gone': lambda: first.pid}, period_s=60.0)  # reaped: no such process
+    gone.start()
+    gone.stop()
+    assert gone.shares() == {'gone': None}
 
 
 def test_render_threads_do_not_grow_the_heap_per_call():

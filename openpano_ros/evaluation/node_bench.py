@@ -13,13 +13,21 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
   * drift (evaluation.soak): RSS of camera_group, stitcher, its job process and this probe at the
     start and end of the window and its growth per minute, drops and latency per `--slice-s`
     slice, and the 30-minute soak's thresholds checked (RSS growth <= 5 %, slices <= 0.1 % drop and
-    <= 50 ms median latency).
+    <= 50 ms median latency);
+  * CPU cores of each process over the window (evaluation.soak.CpuSampler: user + system time of all
+    its threads from /proc over the window's wall time): camera_group or bag publisher, stitcher, its
+    job processes, this probe and the `--load` processes.
+`--load N` starts N busy processes (a Python spin loop each) at normal priority with the graph and
+stops them with it, to compete for the CPU as the drone's other software would.
 With `--bag`, a publisher process (`python -m openpano_ros.evaluation.node_bench publish-bag`)
 replaces camera_group: it reads the bag's first `--groups` complete groups on the camchain's
 topics, serializes them once (ros.conversions, the bag's encoding) and publishes them looped at
 `--rate`, restamped to the wall clock (only the stamp bytes change), with /pano/group and the
 bag's own poses on pose_topic where it records them, costing little CPU like a C++ driver.
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
+
+Longer than most modules (~440 lines): the benchmark's processes (the bag publisher's code is here, run
+as its own process), its measurement and its report.
 """
 from __future__ import annotations
 
@@ -32,6 +40,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +48,29 @@ import numpy as np
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
 from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.core.pipeline.statistics import percentile
-from openpano_ros.evaluation.soak import RssSampler, drift_lines, graph_processes, sampling_period_s, window_drift
+from openpano_ros.evaluation.soak import (
+    CPU_COLUMNS,
+    CpuSampler,
+    RssSampler,
+    cpu_cores,
+    drift_lines,
+    format_cores,
+    format_cpu,
+    graph_processes,
+    sampling_period_s,
+    window_drift,
+)
 from openpano_ros.paths import default_calib
 from openpano_ros.ros.cdr import parse_image
 from openpano_ros.ros.conversions import stamp_ns
 
+# a busy process of `--load`: killed when its parent ends (Linux PR_SET_PDEATHSIG), even by SIGKILL
+LOAD_CODE = ('import ctypes, os, signal, sys\n'
+             'ctypes.CDLL(None).prctl(1, signal.SIGKILL)\n'
+             'if os.getppid() != int(sys.argv[1]):\n'
+             '    sys.exit()\n'  # the parent ended before the prctl
+             'while True:\n'
+             '    pass\n')
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
 
@@ -69,6 +96,8 @@ def register(subparsers) -> None:
                    help='extra stitcher parameter (repeatable)')
     p.add_argument('--slice-s', type=float, default=300.0,
                    help='drops and median latency also per slice of this many seconds of the window (drift)')
+    p.add_argument('--load', type=int, default=0, metavar='N',
+                   help='N busy processes at normal priority compete for the CPU while the graph runs')
     p.add_argument('--json', default='', help='write the results as JSON to this file')
     p.set_defaults(func=run)
 
@@ -100,6 +129,13 @@ def _stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def _spawn_load() -> subprocess.Popen:
+    """One busy process of `--load` at this process's priority, in a session of its own (a terminal's
+    Ctrl-C reaches only bench-nodes, which kills it)."""
+    return subprocess.Popen([sys.executable, '-c', LOAD_CODE, str(os.getpid())], stdin=subprocess.DEVNULL,
+                            start_new_session=True)
 
 
 def prepare_synthetic(calib: str, groups: int, cache_dir: str, log=print) -> None:
@@ -260,10 +296,14 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
     """Start the stitcher and camera_group (synthetic) or bag publisher (`args.bag`) processes,
     `measure` at `probe`, stop them.
 
-    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds, warmup and bag (the CLI's)."""
+    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds, warmup, bag and load (the
+    CLI's); the `load` busy processes run from before the stitcher starts until it has stopped."""
     camera = stitcher = None
     bag = getattr(args, 'bag', '')
+    load: list[subprocess.Popen] = []
     try:
+        for _ in range(getattr(args, 'load', 0)):
+            load.append(_spawn_load())
         stitcher = _spawn('openpano_ros.ros.nodes.stitcher', {
             'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
             stitcher_params)
@@ -274,20 +314,27 @@ def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list
                 'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
                 'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1,
                 'pose_topic': '' if getattr(args, 'no_poses', False) else SETTINGS['pose_topic'].default})
+        processes = graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group')
+        processes.update({f'load {k + 1}': lambda pid=proc.pid: pid for k, proc in enumerate(load)})
         return measure(probe, args.seconds, args.warmup,
                        alive=lambda: stitcher.poll() is None and camera.poll() is None,
-                       processes=graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group'),
-                       slice_s=getattr(args, 'slice_s', 300.0))
+                       processes=processes, slice_s=getattr(args, 'slice_s', 300.0))
     finally:
-        for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
-            if proc is not None:
-                _stop(proc)
+        try:
+            for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
+                if proc is not None:
+                    _stop(proc)
+        finally:  # a second Ctrl-C while the nodes stop leaves no busy process behind
+            for proc in load:
+                proc.kill()
+                proc.wait()
 
 
 def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
             alive=lambda: True, processes=None, slice_s: float = 300.0) -> dict:
     """Wait for the first ERP, warm up, measure a window of `seconds`; with `processes` (name -> pid
-    callable, soak.graph_processes) their RSS over the window too, and drops and latency per `slice_s`."""
+    callable, soak.graph_processes) their RSS and CPU over the window too, and drops and latency per
+    `slice_s`."""
     deadline = time.monotonic() + timeout
     while not probe.erps:
         if time.monotonic() > deadline or not alive():
@@ -295,11 +342,14 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         time.sleep(0.1)
     time.sleep(warmup)
     t0 = time.monotonic()
-    sampler = RssSampler(processes or {}, sampling_period_s(seconds))
+    period = sampling_period_s(seconds)
+    sampler, cpu = RssSampler(processes or {}, period), CpuSampler(processes or {}, period)
     sampler.start()
+    cpu.start()
     before = dict(probe.diagnostics)
     time.sleep(seconds)
     t1 = time.monotonic()
+    cpu.stop()
     sampler.stop()
     time.sleep(1.0)  # ERPs of the window's last groups still in flight
     after = dict(probe.diagnostics)
@@ -322,6 +372,8 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
                             if key in after and key in before},
         'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s),
+        'cpu': {name: asdict(share) if share is not None else None for name, share in cpu.shares().items()},
+        'cpu_period_s': period,
     }
 
 
@@ -363,17 +415,19 @@ def run(args) -> int:
         if r['stitcher_window']:
             print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
                   flush=True)
+        print(f'   {format_cpu(r["cpu"], r["cpu_period_s"])}', flush=True)
         for line in drift_lines(r['drift']):
             print(f'   {line}', flush=True)
     print()
     print('| method | input Hz | output Hz | drop % | median latency ms | P95 latency ms | render median ms | '
-          'render P95 ms | over deadline |')
-    print('|---|---|---|---|---|---|---|---|---|')
+          'render P95 ms | over deadline | stitcher cores | job cores | load cores |')
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|')
     for method, r in results.items():
-        diag = r['stitcher_diagnostics']
+        diag, cpu = r['stitcher_diagnostics'], r['cpu']
         print(f'| {method} | {r["input_rate_hz"]:.2f} | {r["output_rate_hz"]:.2f} | {r["drop_percent"]:.2f} | '
               f'{r["latency_median_ms"]:.1f} | {r["latency_p95_ms"]:.1f} | {diag.get("render_median_ms", "n/a")} | '
-              f'{diag.get("render_p95_ms", "n/a")} | {diag.get("over_deadline", "n/a")} |')
+              f'{diag.get("render_p95_ms", "n/a")} | {diag.get("over_deadline", "n/a")} | '
+              f'{" | ".join(format_cores(cpu_cores(cpu, column)) for column in CPU_COLUMNS)} |')
     for method, r in results.items():  # the stitcher's stage breakdown (runtime.stage_times), from its diagnostics
         stages = {k[len('stage_'):]: v for k, v in r['stitcher_diagnostics'].items() if k.startswith('stage_')}
         if stages:

@@ -1,9 +1,11 @@
-"""Long-run drift of a node graph (issue 18, soak): resident memory of processes, sampled by pid from
-/proc (Linux), and drops and latency per time slice of a measured window (`openpano bench-nodes`).
+"""Long-run drift of a node graph (issue 18, soak) and its CPU use: resident memory and CPU time of
+processes, sampled by pid from /proc (Linux), and drops and latency per time slice of a measured window
+(`openpano bench-nodes`).
 
 A drift shows as RSS that keeps growing after the warm-up (a leak, not the allocator's retention:
 process_tuning keeps up to 512 MB of freed heap mapped, which levels off) or as slices whose drop
-rate or median latency rise over the run.
+rate or median latency rise over the run. The CPU cores of a process over the window are its CPU
+time (user + system, all threads, not its children) over the window's wall time.
 """
 from __future__ import annotations
 
@@ -16,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from openpano_ros.core.pipeline.cpu_usage import PROC, child_pids
+from openpano_ros.core.pipeline.job_budget import process_cpu_s
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.statistics import median_p95
 
-PROC = Path('/proc')
 # the issue's done-when for a 30-minute soak
 MAX_RSS_GROWTH_PERCENT = 5.0
 MAX_SLICE_DROP_PERCENT = 0.1
@@ -40,48 +43,34 @@ def rss_mb(pid: int, proc: Path = PROC) -> float | None:
     return None
 
 
-def parent_pid(stat_line: str) -> int:
-    """The ppid field of a /proc/<pid>/stat line (after the command name, which may hold spaces and ')')."""
-    return int(stat_line[stat_line.rindex(')') + 2:].split()[1])
-
-
 def child_pid(parent: int, marker: str, proc: Path = PROC) -> int | None:
     """A child of `parent` whose command line contains `marker`, or None."""
-    for entry in proc.iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            if parent_pid((entry / 'stat').read_text()) != parent:
-                continue
-            if marker in (entry / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace'):
-                return int(entry.name)
-        except (OSError, ValueError):  # ended meanwhile
-            continue
-    return None
+    return next(iter(child_pids(parent, marker, proc)), None)
 
 
-class RssSampler:
-    """RSS of named processes every `period_s` on a daemon thread, from `start` to `stop` (both take a
+class ProcessSampler:
+    """Named processes sampled every `period_s` on a daemon thread, from `start` to `stop` (both take a
     sample). `processes` maps a name to a callable giving its pid now (None: not running), so a
-    restarted job process is followed; `samples[name]` is [(clock s, MiB)]."""
+    restarted job process is followed; subclasses `record` what they sample of one process."""
 
     def __init__(self, processes: Mapping[str, Callable[[], int | None]], period_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if period_s <= 0:
-            raise ValueError(f'RSS sampling period must be > 0 s, got {period_s}')
+            raise ValueError(f'sampling period must be > 0 s, got {period_s}')
         self.processes = dict(processes)
         self.period_s = period_s
         self.clock = clock
-        self.samples: dict[str, list[tuple[float, float]]] = {name: [] for name in self.processes}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def record(self, name: str, pid: int) -> None:
+        raise NotImplementedError
 
     def sample(self) -> None:
         for name, pid_of in self.processes.items():
             pid = pid_of()
-            value = rss_mb(pid) if pid is not None else None
-            if value is not None:
-                self.samples[name].append((self.clock(), value))
+            if pid is not None:
+                self.record(name, pid)
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -89,7 +78,7 @@ class RssSampler:
 
     def start(self) -> None:
         self.sample()
-        self._thread = threading.Thread(target=self._loop, name='openpano-rss', daemon=True)
+        self._thread = threading.Thread(target=self._loop, name=f'openpano-{type(self).__name__}', daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
@@ -97,6 +86,105 @@ class RssSampler:
         if self._thread is not None:
             self._thread.join()
         self.sample()
+
+
+class RssSampler(ProcessSampler):
+    """RSS of named processes (ProcessSampler); `samples[name]` is [(clock s, MiB)]."""
+
+    def __init__(self, processes: Mapping[str, Callable[[], int | None]], period_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__(processes, period_s, clock)
+        self.samples: dict[str, list[tuple[float, float]]] = {name: [] for name in self.processes}
+
+    def record(self, name: str, pid: int) -> None:
+        value = rss_mb(pid)
+        if value is not None:
+            self.samples[name].append((self.clock(), value))
+
+
+@dataclass(frozen=True)
+class CpuShare:
+    """A named process's CPU over a window: `cpu_s` over `wall_s` = `cores`. `pids` are the processes
+    seen under the name (more than one: restarted); `complete` is False when one of them ended in the
+    window, whose CPU after its last sample (up to one sampling period) is then missing."""
+
+    cores: float
+    cpu_s: float
+    wall_s: float
+    pids: tuple[int, ...]
+    complete: bool
+
+
+class CpuSampler(ProcessSampler):
+    """CPU time of named processes (ProcessSampler) over the window from `start` to `stop`. A process
+    first seen after the first sample started in the window and counts from its start; one that
+    ended counts up to its last sample."""
+
+    def __init__(self, processes: Mapping[str, Callable[[], int | None]], period_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__(processes, period_s, clock)
+        self._readings: dict[str, dict[int, list[float]]] = {name: {} for name in self.processes}  # pid: [from, last]
+        self._span: tuple[float, float] | None = None  # the clock at the first and the last sample
+        self._seen: dict[str, set[int]] = {}  # the pids the last sample found
+        self._first = True
+
+    def sample(self) -> None:
+        now = self.clock()
+        self._first = self._span is None
+        self._span = (now if self._first else self._span[0], now)
+        self._seen = {name: set() for name in self.processes}
+        super().sample()
+
+    def record(self, name: str, pid: int) -> None:
+        cpu = process_cpu_s(pid)
+        if cpu is not None:
+            self._readings[name].setdefault(pid, [cpu if self._first else 0.0, cpu])[1] = cpu
+            self._seen[name].add(pid)
+
+    def shares(self) -> dict[str, CpuShare | None]:
+        """Per name its CpuShare over the window (None: never seen); call after `stop`."""
+        wall = self._span[1] - self._span[0] if self._span is not None else 0.0
+        out: dict[str, CpuShare | None] = {}
+        for name, readings in self._readings.items():
+            if not readings:
+                out[name] = None
+                continue
+            cpu = sum(last - first for first, last in readings.values())
+            out[name] = CpuShare(cpu / wall if wall > 0 else float('nan'), cpu, wall, tuple(readings),
+                                 set(readings) <= self._seen[name])
+        return out
+
+
+def format_cpu(shares: Mapping[str, Mapping | None], period_s: float) -> str:
+    """One line: each process's CPU cores over the window (`CpuSampler.shares` as dicts; n/a: not
+    running), and what a restart left out."""
+    parts = []
+    for name, share in shares.items():
+        if share is None:
+            parts.append(f'{name} n/a')
+            continue
+        pids = share['pids']
+        notes = [f'restarted in the window, pids {", ".join(map(str, pids))}'] if len(pids) > 1 else []
+        if not share['complete']:
+            notes.append(f'counted while running: an ended process\'s last <= {period_s:g} s of CPU missing')
+        parts.append(f'{name} {format_cores(share["cores"])}' + (f' ({"; ".join(notes)})' if notes else ''))
+    return 'CPU cores over the window (user + system time from /proc): ' + ', '.join(parts)
+
+
+# bench-nodes' table: the stitcher, its job processes together and the --load processes together
+CPU_COLUMNS: tuple[Callable[[str], bool], ...] = (lambda name: name == 'stitcher',
+                                                  lambda name: name.endswith('job process'),
+                                                  lambda name: name.startswith('load '))
+
+
+def cpu_cores(shares: Mapping[str, Mapping | None], column: Callable[[str], bool]) -> float | None:
+    """The CPU cores of the processes whose name is in `column` together; None when none of them ran."""
+    found = [share['cores'] for name, share in shares.items() if share is not None and column(name)]
+    return sum(found) if found else None
+
+
+def format_cores(cores: float | None) -> str:
+    return 'n/a' if cores is None else f'{cores:.2f}'
 
 
 def graph_processes(stitcher: int, camera: int,
