@@ -6,10 +6,11 @@ import pytest
 
 from openpano_ros.core.formation.render.feather import FixedFeather, quantize_weights
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
+from openpano_ros.core.geometry.projection_bank import BORDER_RAMP_FRACTION, RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
+DOC_RIGS = CALIB.parents[1] / 'docs' / 'rigs'
 
 
 @pytest.fixture(scope='module')
@@ -52,6 +53,47 @@ def test_coverage_of_the_default_rig(bank):
     assert shares[2] + shares[3] + shares[4] == pytest.approx(1)
     assert np.allclose([o.centre_column for o in bank.overlaps], [80, 160, 240, 0])
     assert [(o.left, o.right) for o in bank.overlaps] == [(3, 0), (0, 1), (1, 2), (2, 3)]
+
+
+def fixed_point(map1, map2):
+    """cv2.remap's CV_16SC2 maps as integer positions in 1/32 px, (H, W, 2)."""
+    fraction = np.stack([map2 & 31, map2 >> 5], axis=-1).astype(np.int32)
+    return map1.astype(np.int32) * 32 + fraction
+
+
+def reference_layer(camera, grid, radius):
+    """The layer by its definition: every ERP ray projected at once, weights from the angle off the
+    optical axis and the distance to the image border, invalid pixels mapped to (-10, -10)."""
+    points = grid.rays().reshape(-1, 3) * radius @ camera.T_cam_body[:3, :3].T + camera.T_cam_body[:3, 3]
+    uv, valid = camera.model.project(points)
+    valid &= camera.model.in_image(uv)
+    angle = np.arccos(np.clip(points[:, 2] / np.linalg.norm(points, axis=1), -1, 1))
+    u, v = uv[:, 0], uv[:, 1]
+    border = np.minimum(np.minimum(u, camera.width - 1 - u), np.minimum(v, camera.height - 1 - v)) + 0.5
+    weight = (np.clip(1 - angle / np.radians(camera.model.fov_deg / 2), 0, 1)
+              * np.clip(border / (BORDER_RAMP_FRACTION * min(camera.width, camera.height)), 0, 1))
+    valid = valid.reshape(grid.shape)
+    weight = np.where(valid, weight.reshape(grid.shape), 0).astype(np.float32)
+    mapx, mapy = (np.where(valid, c.reshape(grid.shape), -10).astype(np.float32) for c in (u, v))
+    return valid, weight, cv2.convertMaps(mapx, mapy, cv2.CV_16SC2)
+
+
+@pytest.mark.parametrize('rig_file', ['omni_radtan_1280x720.yaml', 'ds_960x960.yaml'])
+def test_chunked_culled_build_matches_the_reference_construction(rig_file):
+    # the bank projects row blocks, only the rays inside each field of view, on several threads;
+    # on this machine it is bit-identical to the reference; allowed: one 1/32 px step of a map on
+    # 0.01 % of the pixels, 1e-6 of weight, 0.001 % of the validity (last-bit rounding elsewhere)
+    rig = load_camchain(DOC_RIGS / rig_file)
+    grid = ErpGrid(400, 200)
+    bank = ProjectionBank(rig, grid, radii=(2.0, 30.0))
+    for (index, radius), layer in bank._layers.items():
+        valid, weight, (map1, map2) = reference_layer(rig.cameras[index], grid, radius)
+        assert 0.3 < valid.mean() < 0.9
+        assert (layer.valid != valid).mean() <= 1e-5
+        both = layer.valid & valid
+        assert np.abs(layer.weight - weight)[both].max() <= 1e-6
+        steps = np.abs(fixed_point(layer.map1, layer.map2) - fixed_point(map1, map2)).max(axis=-1)[both]
+        assert steps.max() <= 1 and (steps > 0).mean() <= 1e-4
 
 
 def test_upside_down_and_mask(rig):

@@ -84,6 +84,11 @@ class CameraModel(ABC):
         fu, fv, cu, cv = self.intrinsics[-4:]
         self.fu, self.fv, self.cu, self.cv = float(fu), float(fv), float(cu), float(cv)
 
+    @property
+    def cos_half_fov(self) -> float:
+        """Cosine of half the field of view: points with z < cos_half_fov * |p| are not seen."""
+        return float(self._cos_half_fov)
+
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project camera-frame points (..., 3) to pixels (..., 2) and a validity mask (...)."""
         points = _check_last_dim(points, 3, 'points')
@@ -195,7 +200,7 @@ class PinholeEquidistant(CameraModel):
         return 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
 
     def _project_normalized(self, x, y, z, norm):
-        r = np.hypot(x, y)
+        r = np.sqrt(x * x + y * y)
         theta = np.arctan2(r, z)
         scale = np.where(r > 0, self._theta_d(theta) / r, 1.0)
         return x * scale, y * scale, theta < self.max_theta

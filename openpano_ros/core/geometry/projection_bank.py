@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ RADIUS_BANK_M = (1.0, 2.0, 4.0, 12.0, 30.0)
 BASE_RADIUS_M = 30.0
 BORDER_RAMP_FRACTION = 0.03  # weight ramp at the image border, as a fraction of min(W, H)
 _CACHE_VERSION = 1
+_CHUNK_PIXELS = 1 << 16  # rays per projection step: its temporaries stay in the CPU caches
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,17 +69,18 @@ class ProjectionBank:
             radii = tuple(sorted({*radii, BASE_RADIUS_M}))
         self.rig, self.grid, self.radii = rig, grid, tuple(float(r) for r in radii)
         self.cache_dir = Path(cache_dir) if cache_dir else None
-        self._rays = grid.rays().reshape(-1, 3)
-        self._layers: dict[tuple[int, float], Layer] = {}
-        for index, camera in enumerate(rig.cameras):
-            # a camera at the body origin sees the same directions at every radius
-            at_origin = np.linalg.norm(camera.center_body) < 1e-9
-            first = None
-            for radius in self.radii:
-                layer = first if at_origin and first else self._load_or_build(index, camera, radius)
-                first = first or layer
-                self._layers[(index, radius)] = layer
-        self._rays = None
+        theta, phi = grid.angles(np.arange(grid.width), np.arange(grid.height))
+        self._sin_theta, self._cos_theta = np.sin(theta), np.cos(theta)
+        self._sin_phi, self._cos_phi = np.sin(phi), np.cos(phi)
+        # a camera at the body origin sees the same directions at every radius: one table serves all
+        sources = {(index, radius): (index, self.radii[0] if np.linalg.norm(camera.center_body) < 1e-9 else radius)
+                   for index, camera in enumerate(rig.cameras) for radius in self.radii}
+        unique = sorted(set(sources.values()))
+        # NumPy releases the GIL inside its loops: one thread per core builds (or loads) layers
+        with ThreadPoolExecutor(max(1, min(len(unique), len(os.sched_getaffinity(0))))) as pool:
+            layers = dict(zip(unique, pool.map(lambda key: self._load_or_build(key[0], rig.cameras[key[0]], key[1]),
+                                               unique)))
+        self._layers: dict[tuple[int, float], Layer] = {key: layers[source] for key, source in sources.items()}
         self.overlaps = self._ring_overlaps()
 
     def layer(self, camera_index: int, radius: float) -> Layer:
@@ -116,23 +119,20 @@ class ProjectionBank:
 
     def _build(self, camera: Camera, radius: float) -> Layer:
         height, width = self.grid.shape
-        rotation, translation = camera.T_cam_body[:3, :3], camera.T_cam_body[:3, 3]
-        points = (self._rays * radius) @ rotation.T + translation
-        uv, valid = camera.model.project(points)
-        valid &= camera.model.in_image(uv)
-        norm = np.linalg.norm(points, axis=1)
-        angle = np.arccos(np.clip(points[:, 2] / np.maximum(norm, 1e-12), -1.0, 1.0))
-        half_fov = np.radians(camera.model.fov_deg / 2)
-        weight = np.clip(1.0 - angle / half_fov, 0.0, 1.0)
-        ramp = BORDER_RAMP_FRACTION * min(camera.width, camera.height)
-        u, v = uv[:, 0], uv[:, 1]
-        border = np.minimum(np.minimum(u, camera.width - 1 - u), np.minimum(v, camera.height - 1 - v)) + 0.5
-        weight *= np.clip(border / ramp, 0.0, 1.0)
-        mapx = u.reshape(height, width).astype(np.float32)
-        mapy = v.reshape(height, width).astype(np.float32)
-        valid = valid.reshape(height, width)
-        weight = weight.reshape(height, width).astype(np.float32)
+        mapx = np.full((height, width), -10.0, np.float32)
+        mapy = mapx.copy()
+        weight = np.zeros((height, width), np.float32)
+        valid = np.zeros((height, width), bool)
+        rows = max(1, _CHUNK_PIXELS // width)
+        for top in range(0, height, rows):
+            block = slice(top, min(top + rows, height))
+            seen, u, v, seen_weight, seen_valid = self._project_rows(camera, radius, block)
+            for out, values in ((mapx, u), (mapy, v), (weight, seen_weight), (valid, seen_valid)):
+                out[block].reshape(-1)[seen] = values
+        mapx[~valid] = -10.0
+        mapy[~valid] = -10.0
         if camera.mask is not None:
+            ramp = BORDER_RAMP_FRACTION * min(camera.width, camera.height)
             mask_distance = cv2.distanceTransform(camera.mask.astype(np.uint8), cv2.DIST_L2, 5)
             mask_weight = cv2.remap(np.clip(mask_distance / ramp, 0, 1).astype(np.float32), mapx, mapy,
                                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -146,6 +146,35 @@ class ProjectionBank:
         weight[~valid] = 0.0
         map1, map2 = cv2.convertMaps(mapx, mapy, cv2.CV_16SC2)
         return Layer(map1, map2, valid, weight)
+
+    def _project_rows(self, camera: Camera, radius: float, rows: slice
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Flat indices (within `rows`) of the ERP pixels inside the camera's field of view at
+        `radius`, their pixel positions u, v, confidence weights and validity (the weights and
+        positions of invalid pixels are meaningless); the rays outside are not projected."""
+        cos_phi = self._cos_phi[rows, None]
+        shape = (cos_phi.shape[0], self.grid.width)
+        ray_x = (cos_phi * self._sin_theta).reshape(-1) * radius
+        ray_y = np.broadcast_to(self._sin_phi[rows, None], shape).reshape(-1) * radius
+        ray_z = (cos_phi * self._cos_theta).reshape(-1) * radius
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = camera.T_cam_body[:3, :3]
+        t0, t1, t2 = camera.T_cam_body[:3, 3]
+        x = ray_x * r00 + ray_y * r01 + ray_z * r02 + t0
+        y = ray_x * r10 + ray_y * r11 + ray_z * r12 + t1
+        z = ray_x * r20 + ray_y * r21 + ray_z * r22 + t2
+        norm = np.sqrt(x * x + y * y + z * z)
+        seen = np.flatnonzero(z >= camera.model.cos_half_fov * norm)  # the model rejects the others
+        z, norm = z[seen], norm[seen]
+        uv, valid = camera.model.project(np.stack([x[seen], y[seen], z], axis=-1))
+        valid &= camera.model.in_image(uv)
+        with np.errstate(invalid='ignore'):
+            angle = np.arccos(np.clip(z / np.maximum(norm, 1e-12), -1.0, 1.0))
+            weight = np.clip(1.0 - angle / np.radians(camera.model.fov_deg / 2), 0.0, 1.0)
+            ramp = BORDER_RAMP_FRACTION * min(camera.width, camera.height)
+            u, v = uv[:, 0], uv[:, 1]
+            border = np.minimum(np.minimum(u, camera.width - 1 - u), np.minimum(v, camera.height - 1 - v)) + 0.5
+            weight *= np.clip(border / ramp, 0.0, 1.0)
+        return seen, u, v, weight, valid
 
     def _ring_overlaps(self) -> list[Overlap]:
         """Adjacent pairs around the horizontal ring of optical axes, centred on the bisectors."""
