@@ -1,5 +1,6 @@
 """stitcher node over real rclpy/DDS: ERPs with the group stamps, 4-up and compressed inputs,
 a silenced camera (degraded output, diagnostics, recovery), bad input, runtime method change."""
+import os
 import sys
 import threading
 import time
@@ -346,7 +347,7 @@ def test_runtime_method_change_is_validated(small):
         assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)  # renders on with the new method
 
 
-def test_diagnostics_count_the_accepted_depth_updates_per_overlap_and_jobs_per_kind(small):
+def test_diagnostics_count_the_depth_updates_per_overlap_jobs_per_kind_and_cpu_cores(small):
     with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         keys = [f'depth_updates_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
         assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
@@ -356,6 +357,10 @@ def test_diagnostics_count_the_accepted_depth_updates_per_overlap_and_jobs_per_k
         # the two depth jobs (all overlaps each) that made 2 updates each, and the other kinds
         accepted = {kind: int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius', 'depth')}
         assert accepted['depth'] >= 2 and accepted['exposure'] >= 1 and accepted['radius'] >= 1, accepted
+        # CPU cores per diagnostics period: this (test) process's threads, and the job processes' estimates
+        cpu = [(float(d['cpu_cores']), float(d['cpu_cores_jobs'])) for d in map(diag_values, got['diag'])]
+        assert all(0 < own < os.cpu_count() and 0 <= jobs < os.cpu_count() for own, jobs in cpu), cpu
+        assert sum(jobs for _, jobs in cpu) > 0, cpu
 
 
 def _pose(stamp_ns, yaw_rad, x_m):

@@ -25,6 +25,8 @@ from the resolved name of their base, so they follow a namespace or a remap):
   * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
     to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
     gains, input stamp and arrival spread, absent cameras, arriving and rejected images per camera,
+    the CPU cores this process (``cpu_cores``: all its threads) and its job processes (``cpu_cores_jobs``)
+    used over the last period (core.pipeline.cpu_usage),
     the age of each state job kind's last update (core.pipeline.health: ERROR with its reason when
     images arrive and no ERP is published, WARN when the state jobs are starved).
 With ``use_sim_time`` nothing is stamped (coverage, /tf_static, /diagnostics) before the first /clock.
@@ -58,9 +60,11 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
+from openpano_ros.core.pipeline.cpu_usage import CpuRates
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.health import ERROR, HealthThresholds, HealthWindow, JobAges, Since, judge
+from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.memory_model import check_memory
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
@@ -153,6 +157,7 @@ class Stitcher(ManagedNode):
         self.last_absent: list[int] = []
         self._dropped_at_release = 0
         self.memory_releases = 0  # heap trims after a backlog
+        self.cpu_rates = CpuRates(LANE_ARGUMENT)  # this process's and its job processes' CPU per diagnostics period
 
         # publishers; derived names from the resolved ERP topic (they follow a namespace or a remap)
         self.erp_pub = self.create_publisher(Image, p['erp_topic'], qos('reliable', p['erp_depth']))
@@ -527,6 +532,7 @@ class Stitcher(ManagedNode):
         if not clock_started(self):  # use_sim_time before the first /clock: nothing to stamp it with
             return
         values = self.statistics()
+        values['cpu_cores'], values['cpu_cores_jobs'] = (round(cores, 3) for cores in self.cpu_rates.update())
         try:
             state = self.routing.state()
             for k, radius in sorted(state.get('radii', {}).items()):
