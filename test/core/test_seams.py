@@ -6,6 +6,9 @@ from openpano_ros.core.formation.render.seams import (
     INVALID_COST,
     SeamParams,
     SeamTracker,
+    apply_gain,
+    band_terms,
+    channel_tables,
     extract_band,
     robust_path_cost,
     seam_cost,
@@ -243,3 +246,33 @@ def test_params_scale_with_the_erp_width():
     assert (double.smooth_sigma, double.max_radius_x, double.max_radius_y) == (8.0, 36, 12)
     assert (double.max_row_step, double.lambda_c, double.w_max) == (2, 0.10, 0.35)  # a slope and weights
     assert params.scaled_to(100).half_width == 6 and params.scaled_to(10).half_width == 1
+
+
+@pytest.mark.parametrize('start, gains', [(100, (None, None)), (600, ((0.8, 1.25, 1.0), 1.1)),
+                                          (639, (2.5, (0.5, 0.9, 1.6)))])
+def test_band_terms_equal_the_cv2_steps_bit_for_bit(start, gains):
+    """One pass (band cut with wrap, gains, D_c, grey, validity) = the cv2 steps it replaces."""
+    import cv2
+    height, width, band = 60, 640, 145
+    rng = np.random.default_rng(start)
+    a, b = (rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(2))
+    va, vb = (rng.random((height, width)) > 0.2 for _ in range(2))
+    cols = np.mod(np.arange(start, start + band), width)
+    cut = [layer[:, cols] if gain is None else apply_gain(np.ascontiguousarray(layer[:, cols]), gain)
+           for layer, gain in zip((a, b), gains)]
+    dc, grey_a, grey_b, both = band_terms(a, b, va, vb, start, band, *(channel_tables(g) for g in gains))
+    expected_dc = cv2.absdiff(*cut).astype(np.float32).sum(axis=2) * np.float32(1 / 765)
+    assert np.array_equal(dc, expected_dc)
+    assert np.array_equal(grey_a, cv2.cvtColor(cut[0], cv2.COLOR_RGB2GRAY))
+    assert np.array_equal(grey_b, cv2.cvtColor(cut[1], cv2.COLOR_RGB2GRAY))
+    assert np.array_equal(both, va[:, cols] & vb[:, cols])
+
+
+def test_band_terms_grey_is_cv2s_for_every_colour():
+    """The 15-bit grey weights reproduce cv2.cvtColor RGB2GRAY for all 2^24 colours."""
+    import cv2
+    code = np.arange(1 << 24, dtype=np.uint32)
+    image = np.stack([code >> 16, (code >> 8) & 255, code & 255], axis=-1).astype(np.uint8).reshape(4096, 4096, 3)
+    valid = np.ones((4096, 4096), bool)
+    _, grey, _, _ = band_terms(image, image, valid, valid, 0, 4096)
+    assert np.array_equal(grey, cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))

@@ -134,17 +134,35 @@ def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np
 # image cost
 
 
-@njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
-def _channel_mean(diff, channels, out):
-    """D_c from the absolute difference (H, Wb, C) uint8: channel mean / 255 into out (H, Wb)."""
-    flat = diff.ravel()
-    dst = out.ravel()
-    scale = np.float32(1.0 / (255.0 * channels))
-    for i in range(dst.size):
-        total = np.uint16(0)
-        for c in range(channels):
-            total += np.uint16(flat[channels * i + c])
-        dst[i] = np.float32(total) * scale
+@njit(cache=True, error_model='numpy', nogil=True)
+def _band_terms(layer_a, layer_b, valid_a, valid_b, start, table_a, table_b, dc, grey_a, grey_b, both):
+    """One pass over the band columns start .. start + Wb - 1 (wrapping) of two (H, W, 3) uint8
+    layers, each byte mapped through its gain table (C, 256): D_c (channel mean of |a - b| / 255)
+    into dc (H, Wb) float32, the grey images (cv2's RGB2GRAY: 15-bit weights, rounded) and the
+    validity of both layers. Each row is two runs of columns (before and after the wrap)."""
+    height, band = dc.shape
+    width = layer_a.shape[1]
+    scale = np.float32(1.0 / (255.0 * 3))
+    ta0, ta1, ta2 = table_a[0], table_a[1], table_a[2]
+    tb0, tb1, tb2 = table_b[0], table_b[1], table_b[2]
+    first = min(band, width - start)
+    for y in range(height):
+        for x0, k0, n in ((start, 0, first), (0, first, band - first)):
+            ra = layer_a[y, x0:x0 + n].ravel()
+            rb = layer_b[y, x0:x0 + n].ravel()
+            va = valid_a[y, x0:x0 + n]
+            vb = valid_b[y, x0:x0 + n]
+            d = dc[y, k0:k0 + n]
+            qa = grey_a[y, k0:k0 + n]
+            qb = grey_b[y, k0:k0 + n]
+            bo = both[y, k0:k0 + n]
+            for i in range(n):
+                a0, a1, a2 = np.int32(ta0[ra[3 * i]]), np.int32(ta1[ra[3 * i + 1]]), np.int32(ta2[ra[3 * i + 2]])
+                b0, b1, b2 = np.int32(tb0[rb[3 * i]]), np.int32(tb1[rb[3 * i + 1]]), np.int32(tb2[rb[3 * i + 2]])
+                d[i] = np.float32(abs(a0 - b0) + abs(a1 - b1) + abs(a2 - b2)) * scale
+                qa[i] = np.uint8((a0 * 9798 + a1 * 19235 + a2 * 3735 + 16384) >> 15)
+                qb[i] = np.uint8((b0 * 9798 + b1 * 19235 + b2 * 3735 + 16384) >> 15)
+                bo[i] = va[i] & vb[i]
 
 
 @njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
@@ -167,8 +185,58 @@ def _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, valid, w_s, w_f, w_g, w_e, inv
             out[y, x] = value if valid[y, x] else invalid_cost
 
 
+@njit(cache=True, error_model='numpy', nogil=True)
+def _path_values(layer_a, layer_b, valid_a, valid_b, columns, gain_a, gain_b, invalid_cost, out):
+    """Per row y, at column columns[y]: mean over channels of |min(g_a a, 255) - min(g_b b, 255)| / 255
+    in float32 (channels summed in order), invalid_cost where not both layers are valid."""
+    channels = layer_a.shape[2]
+    top = np.float32(255.0)
+    for y in range(columns.shape[0]):
+        x = columns[y]
+        if not (valid_a[y, x] and valid_b[y, x]):
+            out[y] = invalid_cost
+            continue
+        total = np.float32(0.0)
+        for c in range(channels):
+            a = min(np.float32(layer_a[y, x, c]) * gain_a[c], top)
+            b = min(np.float32(layer_b[y, x, c]) * gain_b[c], top)
+            total += abs(a - b)
+        out[y] = total / np.float32(channels) / top
+
+
+def _channel_gains(gain, layer: np.ndarray) -> np.ndarray:
+    """A scalar or per-channel gain (None: 1) as one float32 per channel of `layer`."""
+    channels = layer.shape[2] if layer.ndim == 3 else 1
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(1.0 if gain is None else gain, np.float32).reshape(-1),
+                                                (channels,)))
+
+
 def _gaussian_ksize(sigma: float) -> int:
     return 2 * int(np.ceil(3.0 * sigma)) + 1
+
+
+IDENTITY_TABLE = np.repeat(np.arange(256, dtype=np.uint8)[None, :], 3, axis=0)  # (C, 256): no gain
+
+
+def band_terms(layer_a: np.ndarray, layer_b: np.ndarray, valid_a: np.ndarray, valid_b: np.ndarray, start: int,
+               band: int, table_a: np.ndarray = IDENTITY_TABLE,
+               table_b: np.ndarray = IDENTITY_TABLE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(D_c, grey a, grey b, valid both), each (H, band), of the columns start .. start + band - 1
+    (wrapping) of two uint8 RGB layers (H, W, 3) with gain tables (3, 256) (`channel_tables`):
+    the same values as cutting the bands, multiplying them by the gains (cv2.multiply), taking
+    their cv2.absdiff channel mean and cv2.cvtColor RGB2GRAY, in one pass without copies."""
+    if layer_a.ndim != 3 or layer_a.shape[2] != 3 or layer_a.shape != layer_b.shape:
+        raise ValueError(f'seam layers must be RGB (H, W, 3) of one shape, got {layer_a.shape}, {layer_b.shape}')
+    if band > layer_a.shape[1]:
+        raise ValueError(f'band of {band} columns does not fit layers {layer_a.shape[1]} wide')
+    height = layer_a.shape[0]
+    dc = np.empty((height, band), np.float32)
+    grey_a, grey_b = np.empty((height, band), np.uint8), np.empty((height, band), np.uint8)
+    both = np.empty((height, band), np.bool_)
+    layers = (np.ascontiguousarray(layer_a), np.ascontiguousarray(layer_b))
+    valids = (np.ascontiguousarray(valid_a, dtype=np.bool_), np.ascontiguousarray(valid_b, dtype=np.bool_))
+    _band_terms(*layers, *valids, int(start) % layer_a.shape[1], table_a, table_b, dc, grey_a, grey_b, both)
+    return dc, grey_a, grey_b, both
 
 
 def seam_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray,
@@ -176,22 +244,25 @@ def seam_cost(band_a: np.ndarray, band_b: np.ndarray, valid_both: np.ndarray,
     """Image cost C (H, Wb) float32 of two uint8 RGB bands (H, Wb, 3); `valid_both` (H, Wb) bool."""
     if band_a.shape != band_b.shape or band_a.shape[:2] != valid_both.shape:
         raise ValueError(f'band shapes differ: {band_a.shape}, {band_b.shape}, {valid_both.shape}')
-    height, width = valid_both.shape
-    dc = np.empty((height, width), np.float32)
-    diff = cv2.absdiff(band_a, band_b)
-    _channel_mean(diff, diff.shape[2] if diff.ndim == 3 else 1, dc)
+    dc, grey_a, grey_b, _ = band_terms(np.ascontiguousarray(band_a), np.ascontiguousarray(band_b), valid_both,
+                                       valid_both, 0, band_a.shape[1])
+    return cost_from_terms(dc, grey_a, grey_b, valid_both, params)
+
+
+def cost_from_terms(dc: np.ndarray, grey_a: np.ndarray, grey_b: np.ndarray, valid_both: np.ndarray,
+                    params: SeamParams = SeamParams()) -> np.ndarray:
+    """Image cost C (H, Wb) float32 from `band_terms`: the smoothed and max-filtered D_c, the
+    gradient terms of the grey images, INVALID_COST where not both are valid."""
     k = _gaussian_ksize(params.smooth_sigma)
     ds = cv2.GaussianBlur(dc, (k, k), params.smooth_sigma, borderType=cv2.BORDER_REFLECT_101)
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT,
                                        (2 * params.max_radius_x + 1, 2 * params.max_radius_y + 1))
     df = cv2.dilate(dc, kernel, borderType=cv2.BORDER_REPLICATE)
-    grey_a = cv2.cvtColor(band_a, cv2.COLOR_RGB2GRAY)
-    grey_b = cv2.cvtColor(band_b, cv2.COLOR_RGB2GRAY)
     gxa = cv2.Sobel(grey_a, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
     gya = cv2.Sobel(grey_a, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
     gxb = cv2.Sobel(grey_b, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101)
     gyb = cv2.Sobel(grey_b, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101)
-    out = np.empty((height, width), np.float32)
+    out = np.empty(dc.shape, np.float32)
     _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, np.ascontiguousarray(valid_both, dtype=np.bool_),
                   np.float32(params.w_smooth), np.float32(params.w_max), np.float32(params.w_gradient),
                   np.float32(params.w_edge), np.float32(params.invalid_cost), out)
@@ -327,7 +398,7 @@ class SeamTracker:
         self._previous: np.ndarray | None = None  # absolute columns (H,)
         self._found: SeamPath | None = None  # the last path a search found from layers (update)
         self._found_difference = float('inf')  # its path_difference then (reuse compares with it)
-        # seconds by piece (extract, gains, cost, narrow/wide_try, reuse_check), summed until the caller clears it
+        # seconds by piece (terms, cost, narrow/wide_try, reuse_check), summed until the caller clears it
         self.timings: dict[str, float] = {}
 
     @classmethod
@@ -352,48 +423,30 @@ class SeamTracker:
                valid_right: np.ndarray, adaptive: bool = True, gain_left=None, gain_right=None) -> SeamPath:
         """Next seam from full ERP layers (H, W, 3) uint8 and validity masks (H, W) bool.
 
-        Optional exposure gains (scalar or RGB) are applied to the band copies before the cost.
+        Optional exposure gains (scalar or RGB) multiply the band pixels (saturated) before the cost.
         """
         half = self.band_half_width(adaptive)
         start = time.perf_counter()
-        cost = self._band_cost(layer_left, layer_right, valid_left, valid_right, half, gain_left, gain_right)
-        self.timings['cost'] = time.perf_counter() - start - self.timings['extract'] - self.timings['gains']
+        terms = band_terms(layer_left, layer_right, valid_left, valid_right, rounded_column(self.centre_column) - half,
+                           2 * half + 1, channel_tables(gain_left), channel_tables(gain_right))
+        self.timings['terms'] = (termed := time.perf_counter()) - start
+        cost = cost_from_terms(*terms, self.params)
+        self.timings['cost'] = time.perf_counter() - termed
         path = self.update_from_cost(cost, adaptive)
         self._found_difference = self.path_difference(layer_left, layer_right, valid_left, valid_right, path.columns,
                                                       gain_left, gain_right)
         return path
 
-    def _band_cost(self, layer_left, layer_right, valid_left, valid_right, half: int, gain_left,
-                   gain_right) -> np.ndarray:
-        """Image cost of the band of half-width `half` (timings: extract, gains)."""
-        start = time.perf_counter()
-        c = self.centre_column
-        band_a = extract_band(layer_left, c, half)
-        band_b = extract_band(layer_right, c, half)
-        extracted = time.perf_counter()
-        if gain_left is not None:
-            band_a = apply_gain(band_a, gain_left)
-        if gain_right is not None:
-            band_b = apply_gain(band_b, gain_right)
-        gained = time.perf_counter()
-        both = extract_band(valid_left, c, half) & extract_band(valid_right, c, half)
-        self.timings.update(extract=extracted - start + time.perf_counter() - gained, gains=gained - extracted)
-        return seam_cost(band_a, band_b, both, self.params)
-
     def path_difference(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
                         valid_right: np.ndarray, columns: np.ndarray, gain_left=None, gain_right=None) -> float:
         """Mean colour difference D_c of the two layers at a path's pixels (one per row, gains applied,
         rows not valid in both at INVALID_COST), winsorized like the path cost: what `reuse` compares."""
-        rows = np.arange(columns.shape[0])
-        a = layer_left[rows, columns].astype(np.float32).reshape(rows.size, -1)
-        b = layer_right[rows, columns].astype(np.float32).reshape(rows.size, -1)
-        if gain_left is not None:
-            a *= np.asarray(gain_left, np.float32).reshape(1, -1)
-        if gain_right is not None:
-            b *= np.asarray(gain_right, np.float32).reshape(1, -1)
-        values = np.abs(np.minimum(a, 255) - np.minimum(b, 255)).mean(axis=1) / 255.0
-        values[~(valid_left[rows, columns] & valid_right[rows, columns])] = self.params.invalid_cost
-        return robust_path_cost(values[:, None], np.zeros(rows.size, np.int64), self.params.robust_percentile)
+        values = np.empty(columns.shape[0], np.float32)
+        as_3d = [layer.reshape(layer.shape[:2] + (-1,)) for layer in (layer_left, layer_right)]
+        gains = _channel_gains(gain_left, layer_left), _channel_gains(gain_right, layer_right)
+        _path_values(*as_3d, valid_left, valid_right, np.asarray(columns, np.int64), *gains,
+                     np.float32(self.params.invalid_cost), values)
+        return robust_path_cost(values[:, None], np.zeros(values.size, np.int64), self.params.robust_percentile)
 
     def reuse(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
               valid_right: np.ndarray, bound: float, gain_left=None, gain_right=None) -> SeamPath | None:
@@ -456,6 +509,13 @@ def gain_table(gain, channels: int) -> np.ndarray:
     gain = np.broadcast_to(np.asarray(gain, dtype=np.float64).reshape(-1), (channels,))
     ramp = np.repeat(np.arange(256, dtype=np.uint8).reshape(1, 256, 1), channels, axis=2)
     return cv2.multiply(ramp, tuple(float(g) for g in gain) + (0.0,) * (4 - channels)).reshape(1, 256, channels)
+
+
+def channel_tables(gain, channels: int = 3) -> np.ndarray:
+    """`gain_table` as (C, 256) rows, one per channel (the identity for None)."""
+    if gain is None:
+        return IDENTITY_TABLE if channels == 3 else np.repeat(IDENTITY_TABLE[:1], channels, axis=0)
+    return np.ascontiguousarray(gain_table(gain, channels)[0].T)
 
 
 def apply_gain(image: np.ndarray, gain, dst: np.ndarray | None = None) -> np.ndarray:
