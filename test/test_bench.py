@@ -60,6 +60,10 @@ def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
                   'fusion', 'total', 'publish', 'job.exposure', 'gains', 'blend'):
         assert stage in lines, stage
     assert float(lines['input'][0]) > 0  # bgr8 -> RGB on every group
+    # wall median, wall P95 and, for a top-level stage, its CPU median (ms)
+    assert 'wall median ms' in out and 'CPU median ms' in out
+    assert float(lines['input'][2]) > 0 and float(lines['warp'][2]) > 0 and float(lines['total'][2]) > 0
+    assert len(lines['seams.wide_try']) == 2 and len(lines['job.exposure']) == 2  # a detail, a job: no CPU column
     assert 'render budget: degrade_level' in out
 
 

@@ -1,6 +1,6 @@
 """`openpano bench`: projection-bank build time, per-group latency of each method with the state
-worker running and its per-stage breakdown (core.formation.runtime.stage_times, with the node's input
-conversion and ERP serialization), the Fixed Feather standalone render, the external baselines
+worker running and its per-stage breakdown of wall and CPU time (core.formation.runtime.stage_times,
+with the node's input conversion and ERP serialization), the Fixed Feather standalone render, the external baselines
 (`evaluation.baselines`) composing the same 30 m layers in the same run with their latency ratio to
 `ours`, how latency grows with the ERP size (`--sizes`), and the scheduled pipeline fed at a fixed
 rate (output rate, drops, latency, breakdown and the render budget's degradation counters).
@@ -168,19 +168,19 @@ class NodeStages:
     conversion of the group's serialized images and the serialization of the ERP for publishing."""
 
     def __init__(self, bench_input: BenchInput, stage_times) -> None:
-        self.input, self.times, self._conversion = bench_input, stage_times, 0.0
+        self.input, self.times, self._conversion = bench_input, stage_times, (0.0, 0.0)  # wall, CPU seconds
 
     def images(self, k: int) -> list[np.ndarray]:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         images = convert(self.input.raw[k % len(self.input.raw)], self.input.compressed)
-        self._conversion = time.perf_counter() - start
+        self._conversion = (time.perf_counter() - start, time.process_time() - cpu_start)
         return images
 
     def published(self, output) -> None:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         cdr.serialize_image(output.erp, output.group.stamp_ns, 'pano_body')
-        self.times.add_to_last('publish', time.perf_counter() - start)
-        self.times.add_to_last('input', self._conversion)
+        self.times.add_to_last('publish', time.perf_counter() - start, time.process_time() - cpu_start)
+        self.times.add_to_last('input', *self._conversion)
 
 
 def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, warmup: float = 10.0) -> dict:
@@ -237,15 +237,17 @@ def bench_pipeline(settings: dict, bank: ProjectionBank, name: str, job_runner: 
                     formation_params=FormationParams(budget=budget_params(settings)))
 
 
-def formation_report(pipeline) -> tuple[dict, dict]:
-    """The stage breakdown (median, P95 ms) and the render budget's counters of a pipeline's formation."""
-    return pipeline.routing.stage_times.summary(), pipeline.routing.counters()
+def formation_report(pipeline) -> tuple[dict, dict, dict]:
+    """The stage breakdown (median, P95 ms of wall time), the stages' CPU time (the same) and the
+    render budget's counters of a pipeline's formation."""
+    times = pipeline.routing.stage_times
+    return times.summary(), times.cpu_summary(), pipeline.routing.counters()
 
 
 def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
                    job_runner: str = 'thread', bench_input: BenchInput | None = None):
     """Median / P95 latency ms, and with `bench_input` (the node's conversion and serialization
-    timed around each render) also the breakdown and budget counters."""
+    timed around each render) also the breakdown, its CPU times and the budget counters."""
     pipeline = bench_pipeline(settings, bank, name, job_runner)
     try:
         stages = None if bench_input is None else NodeStages(bench_input, pipeline.routing.stage_times)
@@ -255,11 +257,13 @@ def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, coun
         pipeline.close()
 
 
-def print_breakdown(summary: dict, counters: dict, indent: str = '    ') -> None:
+def print_breakdown(summary: dict, counters: dict, cpu: dict, indent: str = '    ') -> None:
     print(f'{indent}stages (median / P95 over the renders; `seams.*` are thread times inside `seams`, narrow/wide_try '
           f'the 72 / 120 px tries at W = 1280; input and publish are the node\'s conversion and ERP serialization, '
-          f'outside the render total; job.* CPU per estimation update):')
-    for line in format_breakdown(summary, indent):
+          f'outside the render total; CPU: this process\'s CPU time in a top-level stage, the render thread\'s and '
+          f'its helpers\' (job processes are not in it), n/a where the stage is timed without it; job.* CPU per '
+          f'estimation update):')
+    for line in format_breakdown(summary, indent, cpu):
         print(line)
     if counters:
         print(f'{indent}render budget: ' + ', '.join(f'{k} {v}' for k, v in counters.items()))
@@ -336,15 +340,15 @@ def run(args: argparse.Namespace) -> int:
     medians: dict[str, float] = {}
     breakdowns = {}
     for name in args.methods:
-        (median, p95), summary, counters = method_latency(settings, bank, name, groups, args.renders,
-                                                          args.job_runners[0], bench_input)
+        (median, p95), summary, cpu, counters = method_latency(settings, bank, name, groups, args.renders,
+                                                               args.job_runners[0], bench_input)
         baseline = baseline or median
         medians[name] = median
-        breakdowns[name] = summary, counters
+        breakdowns[name] = summary, counters, cpu
         print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
-    for name, (summary, counters) in breakdowns.items():
+    for name, (summary, counters, cpu) in breakdowns.items():
         print(f'\n  {name} breakdown, unpaced:')
-        print_breakdown(summary, counters)
+        print_breakdown(summary, counters, cpu)
     if args.feather_renders:
         median, p95 = feather_render_ms(bank, groups, args.feather_renders)
         print(f'\nFixed Feather standalone render ({args.feather_renders} renders, {grid.width}x{grid.height} from '
@@ -368,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
         pipeline = bench_pipeline(settings, bank, name, runner)
         try:
             stats = paced_run(pipeline.scheduler, groups, args.rate, args.seconds, args.warmup)
-            summary, counters = formation_report(pipeline)
+            summary, cpu, counters = formation_report(pipeline)
         finally:
             pipeline.close()
         print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}, '
@@ -376,5 +380,5 @@ def run(args: argparse.Namespace) -> int:
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
               f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
               f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')
-        print_breakdown(summary, counters)
+        print_breakdown(summary, counters, cpu)
     return 0
