@@ -5,8 +5,10 @@ from /proc, which includes receiving the group; or the worker thread's own CPU t
 in the thread). The balance refills at `cores` CPU-seconds per second of wall time up to a burst
 of `BURST_S` seconds' worth; new jobs are submitted only while it is positive. A job is never cut
 short, so one estimate may take the balance below zero, and the next jobs wait until it is paid
-back: over any long window the jobs' CPU is at most `cores` × the window plus one burst and the
-largest job. Offline evaluation passes 0 (no budget), so its schedule does not depend on timing.
+back, but never longer than `MAX_WAIT_S` (a job process's first jobs compile kernels: seconds of
+CPU that no later job costs). So over a long window the jobs' CPU is at most `cores` × the window
+plus one burst and the largest job, for jobs of up to `cores` × MAX_WAIT_S CPU seconds each.
+Offline evaluation passes 0 (no budget), so its schedule does not depend on timing.
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-BURST_S = 2.0  # wall seconds of budget an idle lane may save up
+BURST_S = 2.0  # wall seconds of budget idle jobs may save up
+MAX_WAIT_S = 10.0  # the longest the jobs wait for the budget after one long job
 _TICKS_PER_S = os.sysconf('SC_CLK_TCK') if hasattr(os, 'sysconf') else 100
 
 
@@ -37,7 +40,7 @@ class JobBudget:
     def __init__(self, cores: float, clock: Callable[[], float] = time.monotonic) -> None:
         self.cores = float(cores)
         self.clock = clock
-        self.cap = self.cores * BURST_S
+        self.cap, self.floor = self.cores * BURST_S, -self.cores * MAX_WAIT_S
         self._balance = self.cap
         self._at = clock()
         self.spent_s = 0.0  # CPU seconds charged so far
@@ -60,5 +63,5 @@ class JobBudget:
         """A finished job took `cpu_s` CPU seconds."""
         with self._lock:
             self._refill()
-            self._balance -= max(0.0, cpu_s)
+            self._balance = max(self.floor, self._balance - max(0.0, cpu_s))
             self.spent_s += max(0.0, cpu_s)
