@@ -60,6 +60,8 @@ class StageTimes:
         with self._lock:
             self._current, self._pending = self._pending, ({}, {})
             wall, cpu = self._current
+            # the wall clock around the CPU clock: a preemption at the process_time system call is
+            # in the render's (or stage's) wall time, not between two stages
             self._started = time.perf_counter() - sum(v for k, v in wall.items() if not is_detail(k))
             self._cpu_started = time.process_time() - sum(cpu.values())
 
@@ -69,8 +71,8 @@ class StageTimes:
             record, self._current = self._current, None
             if record is None:
                 return 0.0
-            record[0]['total'] = time.perf_counter() - self._started
             record[1]['total'] = time.process_time() - self._cpu_started
+            record[0]['total'] = time.perf_counter() - self._started
             self._history.append(record)
             return record[0]['total']
 
@@ -93,11 +95,12 @@ class StageTimes:
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        start, cpu_start = time.perf_counter(), time.process_time()
+        start, cpu_start = time.perf_counter(), time.process_time()  # the wall clock around the CPU clock
         try:
             yield
         finally:
-            self.add(name, time.perf_counter() - start, time.process_time() - cpu_start)
+            cpu_s = time.process_time() - cpu_start
+            self.add(name, time.perf_counter() - start, cpu_s)
 
     def job(self, kind: str, cpu_seconds: float) -> None:
         """CPU seconds of one estimation update of `kind` (radius, exposure)."""
