@@ -1,5 +1,6 @@
 """`openpano bench --bag` and the bench-nodes bag publisher's message handling, on a small bag of
-the scaled synthetic rig with its own topics (bgr8, as drivers publish)."""
+the scaled synthetic rig with its own topics (bgr8, as drivers publish), and bench-nodes' --load
+processes."""
 import signal
 import subprocess
 import sys
@@ -102,3 +103,50 @@ def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, 
     assert all(stamp_of(m) in group_stamps for m in got['pose'] if stamp_of(m) <= max(group_stamps))
     xs = [m.pose.position.x for m in got['pose']]
     assert set(xs) == {0.0, 1.0, 2.0} and all(b == (a + 1) % 3 for a, b in zip(xs, xs[1:]))
+
+
+def _running(pid: int) -> bool:
+    """Whether `pid` is a live process (not a zombie)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return False
+
+
+def test_load_processes_burn_cpu_and_are_never_left_behind(monkeypatch):
+    """bench-nodes --load: busy processes that use a core each, killed when the graph fails to start,
+    and killed by the kernel when bench-nodes itself is killed."""
+    import time
+    from types import SimpleNamespace
+
+    from openpano_ros.core.pipeline.job_budget import process_cpu_s
+    from openpano_ros.evaluation import node_bench
+    started = []
+    spawn_load = node_bench._spawn_load
+    monkeypatch.setattr(node_bench, '_spawn_load', lambda: started.append(spawn_load()) or started[-1])
+
+    def no_stitcher(*args, **kwargs):
+        time.sleep(0.5)
+        raise OSError('no stitcher')
+    monkeypatch.setattr(node_bench, '_spawn', no_stitcher)
+    with pytest.raises(OSError, match='no stitcher'):
+        node_bench.run_graph(None, SimpleNamespace(load=2, erp_width=64, erp_height=32), 'calib.yaml', 'ours')
+    assert len(started) == 2 and all(p.returncode is not None for p in started)  # killed and reaped
+    assert not any(_running(p.pid) for p in started)
+    # bench-nodes killed (SIGKILL, no finally): its load processes die with it
+    parent = subprocess.Popen([sys.executable, '-c', 'import time\nfrom openpano_ros.evaluation.node_bench import '
+                               '_spawn_load\nprint(_spawn_load().pid, flush=True)\ntime.sleep(60)'],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        load = int(parent.stdout.readline())
+        cpu_before = process_cpu_s(load)
+        time.sleep(0.5)
+        assert process_cpu_s(load) - cpu_before >= 0.1  # busy (on a shared machine, at least a fifth of a core)
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 5
+    while _running(load) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(load)
