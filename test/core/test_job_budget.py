@@ -134,13 +134,14 @@ def test_jobs_over_the_budget_wait_and_their_cpu_stays_within_it(runner):
         stitcher.close()
     spent, jobs = stitcher.budget.spent_s, stitcher.counters.jobs_submitted
     assert spent <= cores * (elapsed + BURST_S) + 2 * job_s  # a job charged late, at its end
-    assert jobs >= 2 and spent >= 0.8 * jobs * job_s  # each charged about what it burnt
+    assert jobs >= 3 and spent >= 0.8 * (jobs - 1) * job_s  # each but the first charged about what it burnt
     assert stitcher.counters.jobs_deferred > 0
 
 
 @linux_only
 def test_a_warm_up_is_not_charged():
-    """The job processes' start (imports, geometry, compiled kernels) is not the estimates' cost."""
+    """The job processes' start (imports, geometry, compiled kernels) is not the estimates' cost: the
+    first job of a type in a process is not charged (here the warm-up), the next ones are."""
     formation = BurningFormation(0.05, portable=True)
     formation.warm_up_jobs = lambda: {'radius': Burns(0.5)}
     stitcher = ScheduledStitcher(formation, radius_every=1, job_runner='process', job_cpu_cores=0.2)

@@ -141,14 +141,15 @@ class Lane:
                                           initializer=lower_thread_priority, initargs=(nice,))
         self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
         self.budget = budget or JobBudget(0.0)
+        self._ran: set[tuple[int | None, type]] = set()  # (job process or None, job type) run so far
 
-    def submit(self, job: Job, charged: bool = True) -> Future:
-        """Queue `job`; `charged`: its CPU time is charged to the budget (a warm-up's is not)."""
-        return self._worker.submit(self._run, job, self.budget if charged else JobBudget(0.0))
+    def submit(self, job: Job) -> Future:
+        return self._worker.submit(self._run, job)
 
-    def _run(self, job: Job, budget: JobBudget) -> Any:
-        """Worker thread: run the job here, or in the job process when it is portable; charge
-        `budget` the CPU time it took (the job process's, or this thread's)."""
+    def _run(self, job: Job) -> Any:
+        """Worker thread: run the job here, or in the job process when it is portable; charge the
+        budget the CPU time it took (the job process's, or this thread's), except for the first job
+        of its type in a process: that one imports and compiles (a warm-up, or the first estimate)."""
         if self.process is not None and isinstance(job, PortableJob) and job.portable:
             pid, started = self.process.pid, time.monotonic()
             before = process_cpu_s(pid) if pid is not None else 0.0  # a child started for this job: all of it
@@ -157,13 +158,19 @@ class Lane:
             finally:
                 after = process_cpu_s(self.process.pid) if self.process.pid == pid or pid is None else None
                 # without /proc (or after a restart) the job's wall time stands in for its CPU time
-                budget.charge(after - before if after is not None and before is not None
-                              else time.monotonic() - started)
+                self._charge(self.process.pid, job, after - before if after is not None and before is not None
+                             else time.monotonic() - started)
         started = time.thread_time()
         try:
             return job()
         finally:
-            budget.charge(time.thread_time() - started)
+            self._charge(None, job, time.thread_time() - started)
+
+    def _charge(self, pid: int | None, job: Job, cpu_s: float) -> None:
+        first = (pid, type(job)) not in self._ran
+        self._ran.add((pid, type(job)))
+        if not first:
+            self.budget.charge(cpu_s)
 
     @property
     def restarts(self) -> int:
@@ -206,7 +213,7 @@ class ScheduledStitcher:
                        for name in dict.fromkeys(LANE_OF_KIND.values())}
         if job_runner == 'process':  # start the job processes now, not when the first job waits for them
             for kind, warm_up in formation.warm_up_jobs().items():  # a failure recurs, counted, in a job
-                self._lanes[LANE_OF_KIND[kind]].submit(warm_up, charged=False)
+                self._lanes[LANE_OF_KIND[kind]].submit(warm_up)
         self._pending: dict[str, Future] = {}
         self.poses = PoseTrack()  # the rig's poses a live source adds; a group without one takes its stamp's
         self.last_job_error = ''
