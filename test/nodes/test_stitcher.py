@@ -363,6 +363,17 @@ def test_diagnostics_count_the_depth_updates_per_overlap_jobs_per_kind_and_cpu_c
         assert sum(jobs for _, jobs in cpu) > 0, cpu
 
 
+def test_jobs_over_their_cpu_budget_wait_and_are_counted(small):
+    """job_cpu_cores 0.001: after the first jobs (free: they compile) each job's charge holds the next
+    ones back for seconds, while every group renders; the waits are counted in /diagnostics."""
+    with _fed_stitcher(small, method='ours', radius_every=1, exposure_every=1, job_cpu_cores=0.001,
+                       diagnostics_period_s=0.25) as (graph, stitcher, _, got):
+        assert _wait_diag(graph, got, lambda d: int(d.get('jobs_deferred', 0)) >= 20, 60)
+        published = diag_values(got['diag'][-1])
+        accepted = sum(int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius'))
+        assert accepted <= 4 < int(published['published']), published  # two free, then one at most each
+
+
 def _pose(stamp_ns, yaw_rad, x_m):
     msg = PoseStamped()
     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)

@@ -511,6 +511,7 @@ class Stitcher(ManagedNode):
             'stamp_jumps_followed': s.reanchored,
             'render_errors': self.render_errors,
             'jobs_failed': c.jobs_failed,
+            'jobs_deferred': c.jobs_deferred,  # groups whose due jobs waited for the CPU budget (job_cpu_cores)
             **{f'jobs_accepted_{kind}': n for kind, n in c.accepted_by_kind.items()},
             'job_restarts': self.scheduler.job_restarts,
             'poses_received': self.poses_received,
