@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from openpano_ros.core.formation.render.fusion import FusionParams, TwoBandFusion, fusion_weights
+from openpano_ros.core.formation.render.fusion import FusionParams, TwoBandFusion, fusion_masks, fusion_weights
 from openpano_ros.core.formation.render.low_band import low_band
 from openpano_ros.core.formation.render.ownership import ownership_masks, wrapped_feather
 from openpano_ros.core.formation.render.seams import SeamPath
@@ -236,3 +236,44 @@ def test_params_scale_with_the_erp_width():
     assert params.scaled_to(1280) == params
     half = params.scaled_to(640)
     assert (half.sigma, half.wide_feather, half.narrow_feather, half.low_band_scale) == (4.0, 8.0, 1.5, 2)
+
+
+def test_fusion_masks_hold_every_invalid_run_and_the_fallback_fills_them():
+    """The invalid runs of FusionMasks rebuild each mask exactly; a camera's holes inside its span
+    take the fallback camera (identical layers: the image itself), pixels no camera sees are black."""
+    overlaps = ring()
+    rng = np.random.default_rng(5)
+    masks = ring_masks()
+    for mask in masks:
+        for _ in range(40):
+            y, x = rng.integers(0, H - 8), rng.integers(0, W - 30)
+            mask[y:y + rng.integers(1, 8), x:x + rng.integers(1, 30)] = False
+    masks[0][:, 0] = False
+    masks[N - 1][:, 0] = False  # column 0: seen by no camera
+    prepared = fusion_masks(masks)
+    for i, mask in enumerate(masks):
+        rebuilt = np.ones_like(mask)
+        for y in range(H):
+            for k in range(prepared.gap_rows[i][y], prepared.gap_rows[i][y + 1]):
+                rebuilt[y, prepared.gap_starts[i][k]:prepared.gap_stops[i][k]] = False
+        assert np.array_equal(rebuilt, mask)
+    seams = wavy_seams(overlaps)
+    layers = [textured(H, W, 20 + i) for i in range(N)]
+    for layer, mask in zip(layers, masks):
+        layer[~mask] = (255, 0, 255)  # a camera's pixels where it is invalid must never be read
+    fusion = TwoBandFusion(ErpGrid(W, H), N)
+    confidence = ring_confidence(masks)
+    out = fusion(layers, prepared, seams, overlaps, confidence)
+    assert np.array_equal(out, fusion(layers, masks, seams, overlaps, confidence))
+    owners = ownership_masks(overlaps, seams, N, H, W)
+    x = np.arange(W)
+    far = np.ones((H, W), bool)  # beyond the feathers and low-band reach of every seam
+    for path in seams.values():
+        far &= np.abs(np.mod(x[None, :] - path.columns[:, None] + W // 2, W) - W // 2) > 12
+    seen = np.logical_or.reduce(masks)
+    holes = far & seen & np.logical_or.reduce([o & ~m for o, m in zip(owners, masks)])
+    assert holes.sum() > 500
+    _, narrow = fusion.weights(masks, seams, overlaps, confidence)
+    expected = np.floor(sum(w[:, :, None].astype(np.float64) * layer for w, layer in zip(narrow, layers)) + 0.5)
+    assert np.abs(out[holes] - expected[holes]).max() <= 1
+    assert np.all(out[~seen] == 0) and (~seen).sum() >= H

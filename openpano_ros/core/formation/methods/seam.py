@@ -32,7 +32,7 @@ from openpano_ros.core.formation.estimate.state import (
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent, RadiusStates
 from openpano_ros.core.formation.params import FormationParams, MethodSpec
 from openpano_ros.core.formation.protocol import Job, RenderRecord, jobs_of
-from openpano_ros.core.formation.render.fusion import TwoBandFusion
+from openpano_ros.core.formation.render.fusion import FusionMasks, TwoBandFusion, fusion_masks
 from openpano_ros.core.formation.render.gains import unit_gain
 from openpano_ros.core.formation.render.overlap_bands import compose_layer
 from openpano_ros.core.formation.render.partial_warp import PartialWarp, margin_needed, needed_masks
@@ -52,11 +52,13 @@ from openpano_ros.core.pipeline.group import Group
 
 @dataclass(frozen=True)
 class LayerSet:
-    """Layers of one accepted state and their partial warps (cores; margin strips by (overlap, camera))."""
+    """Layers of one accepted state, their partial warps (cores; margin strips by (overlap, camera))
+    and the fusion's data of their validity masks."""
 
     layers: list[Layer]
     warps: list[PartialWarp]
     margin_warps: dict[tuple[int, int], PartialWarp]
+    masks: FusionMasks
 
 
 class SeamFormation:
@@ -123,10 +125,12 @@ class SeamFormation:
         cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in layers], self._band,
                                      self.fusion.read_margin)
         return LayerSet(layers, [PartialWarp(layer, mask) for layer, mask in zip(layers, cores)],
-                        {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()})
+                        {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()},
+                        fusion_masks([layer.valid for layer in layers]))
 
     def _install(self, built: LayerSet) -> None:
         self.layers, self._warps, self._margin_warps = built.layers, built.warps, built.margin_warps
+        self._masks = built.masks
         self._strip_warped = {}
 
     def _recompose(self, cameras: set[int]) -> None:
@@ -289,7 +293,7 @@ class SeamFormation:
             self._warp_margins(images, warped, seams, SKIP_MARGIN_STRIPS in steps)
         self.last_render = RenderRecord(warped, tuple(self.layers), seams, gains)
         start = time.perf_counter()
-        erp = self.fusion(warped, [layer.valid for layer in self.layers], seams, self.bank.overlaps,
+        erp = self.fusion(warped, self._masks, seams, self.bank.overlaps,
                           [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
         times.add('low_band', self.fusion.low_band_s)
         times.add('fusion', time.perf_counter() - start - self.fusion.low_band_s)

@@ -20,7 +20,7 @@ The per-group path is one numba kernel over the ERP plus small per-camera low-ba
 `threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.runtime.render_threads,
 same result). One instance keeps its buffers, so it serves one caller at a time.
 
-Longer than most modules (~520 lines) because the fused numba kernels and the small inlined
+Longer than most modules (~580 lines) because the fused numba kernels and the small inlined
 helpers they share (`_pair_pixel`, `_emit`, `_normalise_pair`) must be read together.
 """
 from __future__ import annotations
@@ -268,9 +268,12 @@ def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, y0
 @njit(cache=True, error_model='numpy', nogil=True)
 def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
                  raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, lows,
-                 rows0, rows1, fy, cols0, cols1, fx, structured_rows, y0, y1, out, write_weights, weights_out):
+                 rows0, rows1, fy, cols0, cols1, fx, structured_rows, y0, y1, out, write_weights, weights_out,
+                 gap_rows, gap_starts, gap_stops):
     """Every pixel of rows y0 .. y1 - 1 outside the span interiors _interior_kernel wrote; a pixel no
-    camera sees (`seen` False) is black at once (the fallback over all cameras would find no one)."""
+    camera sees (`seen` False) is black at once (the fallback over all cameras would find no one).
+    In a span interior only the runs where its camera is invalid (`FusionMasks` gaps) are visited,
+    every pixel when weights are written."""
     width, channels = out.shape[1], out.shape[2]
     n = gains.shape[0]
     raw_n = np.zeros(n)
@@ -331,24 +334,29 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                 count = lengths[b, y] - 2 * radius
                 runs = ((first, min(first + count, width)), (0, max(first + count - width, 0)))
                 for run in runs:  # the valid pixels were written by _interior_kernel
-                    for x in range(run[0], run[1]):
-                        if not seen[y, x]:
-                            for c in range(channels):
-                                out[y, x, c] = 0
-                            if write_weights:
+                    gaps = (0, 1) if write_weights else (gap_rows[b][y], gap_rows[b][y + 1])
+                    for k in range(gaps[0], gaps[1]):
+                        lo, hi = run
+                        if not write_weights:
+                            lo, hi = max(lo, gap_starts[b][k]), min(hi, gap_stops[b][k])
+                        for x in range(lo, hi):
+                            if not seen[y, x]:
+                                for c in range(channels):
+                                    out[y, x, c] = 0
+                                if write_weights:
+                                    for i in range(n):
+                                        weights_out[0, i, y, x] = 0.0
+                                        weights_out[1, i, y, x] = 0.0
+                            elif not valid_b[y, x]:
+                                _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
+                                _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1,
+                                      fx, acc, out, write_weights, weights_out)
+                            elif write_weights:
                                 for i in range(n):
                                     weights_out[0, i, y, x] = 0.0
                                     weights_out[1, i, y, x] = 0.0
-                        elif not valid_b[y, x]:
-                            _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
-                            _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1,
-                                  fx, acc, out, write_weights, weights_out)
-                        elif write_weights:
-                            for i in range(n):
-                                weights_out[0, i, y, x] = 0.0
-                                weights_out[1, i, y, x] = 0.0
-                            weights_out[0, b, y, x] = 1.0
-                            weights_out[1, b, y, x] = 1.0
+                                weights_out[0, b, y, x] = 1.0
+                                weights_out[1, b, y, x] = 1.0
             continue
         for x in range(width):  # general pixel rule
             if use_spans:
@@ -381,6 +389,57 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
 
 def _as_tuple(arrays: Sequence[np.ndarray], dtype) -> tuple[np.ndarray, ...]:
     return tuple(np.ascontiguousarray(a, dtype=dtype) for a in arrays)
+
+
+@dataclass(frozen=True, eq=False)
+class FusionMasks:
+    """What the fusion derives from one set of validity masks (`fusion_masks`): the masks, where any
+    camera sees, and per camera the runs of invalid pixels of each row (row r's runs are
+    gap_starts[i][k], gap_stops[i][k] for k in gap_rows[i][r] .. gap_rows[i][r + 1] - 1)."""
+
+    valids: tuple[np.ndarray, ...]
+    seen: np.ndarray
+    gap_rows: tuple[np.ndarray, ...]
+    gap_starts: tuple[np.ndarray, ...]
+    gap_stops: tuple[np.ndarray, ...]
+
+
+@njit(cache=True, nogil=True)
+def _gap_runs(valid, rows, starts, stops):
+    """Runs [start, stop) of False in each row of `valid` (H, W): row y's are entries rows[y] ..
+    rows[y + 1] - 1 of starts/stops (sized for the worst case); returns the number of runs."""
+    height, width = valid.shape
+    count = 0
+    for y in range(height):
+        rows[y] = count
+        x = 0
+        while x < width:
+            if valid[y, x]:
+                x += 1
+                continue
+            starts[count] = x
+            while x < width and not valid[y, x]:
+                x += 1
+            stops[count] = x
+            count += 1
+    rows[height] = count
+    return count
+
+
+def fusion_masks(valid_masks: Sequence[np.ndarray]) -> FusionMasks:
+    """The mask data of `valid_masks` (N bool (H, W)); computed once per layer set, it may be
+    passed to TwoBandFusion in place of the masks."""
+    valids = _as_tuple(valid_masks, np.bool_)
+    rows, starts, stops = [], [], []
+    for valid in valids:
+        height, width = valid.shape
+        row, start, stop = np.empty(height + 1, np.int32), *(np.empty(height * (width // 2 + 1), np.int32)
+                                                               for _ in range(2))
+        count = _gap_runs(valid, row, start, stop)
+        rows.append(row)
+        starts.append(start[:count].copy())
+        stops.append(stop[:count].copy())
+    return FusionMasks(valids, np.logical_or.reduce(valids), tuple(rows), tuple(starts), tuple(stops))
 
 
 def _zone_radius(params: FusionParams) -> int:
@@ -448,7 +507,8 @@ class TwoBandFusion:
                  gains=None, out: np.ndarray | None = None) -> np.ndarray:
         """Fused ERP (H, W, C) uint8.
 
-        layers: N uint8 (H, W, C) warped images; valid_masks: N bool (H, W); seams: dict overlap
+        layers: N uint8 (H, W, C) warped images; valid_masks: N bool (H, W) (or their
+        `fusion_masks`, kept with a layer set); seams: dict overlap
         index -> SeamPath (or list by overlap index, None entries allowed) for `overlaps`
         (ProjectionBank.overlaps); fallback_weights: N float32 confidence maps (Layer.weight);
         gains: N scalars or N x C per-channel exposure gains.  The result is a kept buffer
@@ -469,15 +529,16 @@ class TwoBandFusion:
     def _run(self, layers, valid_masks, seams, overlaps, fallback_weights, gains, out, weights_out):
         height, width = self.grid.shape
         n, params = self.n, self.params
-        if len(layers) != n or len(valid_masks) != n:
-            raise ValueError(f'expected {n} layers and masks, got {len(layers)} and {len(valid_masks)}')
+        count = len(valid_masks.valids if isinstance(valid_masks, FusionMasks) else valid_masks)
+        if len(layers) != n or count != n:
+            raise ValueError(f'expected {n} layers and masks, got {len(layers)} and {count}')
         layers_t = tuple(np.ascontiguousarray(a) for a in layers)
         for layer in layers_t:
             if layer.shape != (height, width, self.channels) or layer.dtype != np.uint8:
                 raise ValueError(f'layers must be uint8 {(height, width, self.channels)}, got '
                                  f'{layer.dtype} {layer.shape}')
-        valids = _as_tuple(valid_masks, np.bool_)
-        seen = np.logical_or.reduce(valids)  # ~0.3 ms; the kernel skips the pixels no camera sees
+        masks = valid_masks if isinstance(valid_masks, FusionMasks) else fusion_masks(valid_masks)
+        valids, seen = masks.valids, masks.seen  # the kernel skips the pixels no camera sees
         has_fallback = fallback_weights is not None
         fallbacks = _as_tuple(fallback_weights, np.float32) if has_fallback \
             else tuple(np.zeros((1, 1), np.float32) for _ in range(n))
@@ -517,7 +578,8 @@ class TwoBandFusion:
             _fuse_kernel(layers_t, valids, seen, fallbacks, has_fallback, spans is not None, starts, lengths,
                          prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
                          float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables,
-                         structured, *rows, target, write, weights_out)
+                         structured, *rows, target, write, weights_out, masks.gap_rows, masks.gap_starts,
+                         masks.gap_stops)
 
         parallel_map(fuse_rows, self._row_chunks, self.threads)
         return target
