@@ -209,3 +209,34 @@ def test_a_paused_child_dies_with_its_parent():
     while os.path.exists(f'/proc/{pid}') and _state(pid) != 'Z' and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not os.path.exists(f'/proc/{pid}') or _state(pid) == 'Z'
+
+
+def test_under_a_file_size_limit_the_images_take_the_pipe(process):
+    """`ulimit -f`: the shared arena (a memfd) cannot grow past the limit; the job still runs, its
+    images through the pipe (it hung before: the arena's error left the parent waiting on a live child)."""
+    import resource
+    images = (np.full((600, 800, 3), 3, np.uint8),)
+    assert process.run(ChannelSums(images[:0])) == []  # the child runs, its arena still empty
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 16, hard))
+    try:
+        sums = process.run(ChannelSums(images))
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    assert sums[0].tolist() == [3 * 600 * 800] * 3 and process.restarts == 0
+
+
+def test_a_job_that_cannot_be_sent_fails_at_once_and_the_child_is_replaced(process, monkeypatch):
+    from openpano_ros.core.pipeline import job_process
+    assert process.run(ChannelSums(())) == []
+    first = process.pid
+
+    def broken(*args):
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(job_process, 'send', broken)
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match='could not be sent.*No space left'):
+        process.run(ChannelSums(()))
+    assert time.monotonic() - started < 10  # not waiting for the live child to end
+    monkeypatch.undo()
+    assert process.run(ChannelSums(())) == [] and process.pid != first and process.restarts == 1

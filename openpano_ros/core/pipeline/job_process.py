@@ -94,16 +94,21 @@ def send(connection: Connection, value: Any, arena: Arena | None = None) -> None
     buffers: list[pickle.PickleBuffer] = []
     payload = pickle.dumps(value, protocol=5, buffer_callback=buffers.append)
     raws = [buffer.raw() for buffer in buffers]
-    if arena is None or sum(raw.nbytes for raw in raws) < SHARED_MIN_BYTES:
-        connection.send((payload, len(raws), None))
-        for raw in raws:
-            connection.send_bytes(raw)
-        return
     spans, end = [], 0
     for raw in raws:
         spans.append((end, raw.nbytes))
         end += raw.nbytes + (-raw.nbytes % _ALIGN)
-    shared = arena.view(end)
+    shared = None
+    if arena is not None and end >= SHARED_MIN_BYTES:
+        try:
+            shared = arena.view(end)
+        except OSError:  # the arena cannot grow (a file size limit, no memory): the pipe carries them
+            shared = None
+    if shared is None:
+        connection.send((payload, len(raws), None))
+        for raw in raws:
+            connection.send_bytes(raw)
+        return
     for (offset, size), raw in zip(spans, raws):  # numpy copies without holding the GIL
         np.copyto(np.frombuffer(shared, np.uint8, size, offset), np.frombuffer(raw, np.uint8))
     connection.send((payload, len(raws), spans))
@@ -178,6 +183,13 @@ class JobProcess:
                     self._ended = None
             try:
                 send(self._to_child, job, self._arena)
+            except OSError as exc:  # a job half sent leaves the pipe unreadable: the child goes, never waited on
+                self._ended = f'pid {self._child.pid} stopped after a job could not be sent ({exc})'
+                self._child.kill()
+                self._child.wait()
+                self._discard()
+                raise RuntimeError(f'{self.lane} job could not be sent to its process: {exc}') from exc
+            try:
                 status, value = receive(self._from_child)
             except (EOFError, OSError) as exc:
                 pid, code = self._child.pid, self._child.wait()
