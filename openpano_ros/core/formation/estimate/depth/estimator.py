@@ -1,9 +1,10 @@
 """Depth-aligned overlap bands: per-pixel depth inside every overlap band (method `depth`).
 
 For every overlap p (cameras `left`, `right`) a state job, off the render path:
-1. samples both cameras' 30 m projections over the band plus a search margin on a flow grid
-   (`flow_width` ERP columns, default 640, independent of the output ERP), grey, locally
-   contrast-normalized so camera gains and vignetting do not matter;
+1. samples both cameras' 30 m projections over the band plus a search margin on a match grid
+   (`match_width` ERP columns, at most the depth map's flow grid of `flow_width`; default 640 both,
+   independent of the output ERP), grey, locally contrast-normalized so camera gains and vignetting
+   do not matter;
 2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow); each
    camera's pixels get a confidence: forward-backward consistency, photometric residual after the
    flow, texture along the epipolar line (an edge across it fixes the depth, one along it does
@@ -16,7 +17,7 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    background its partner cannot), else the row profile: the weighted median over neighbouring
    rows of both fields, interpolated across untextured rows; the overlap's radius where no row has
    support;
-5. resamples each field onto the body ray of every band pixel through its own camera centre
+5. resamples each field onto the body ray of every flow-grid band pixel through its own camera centre
    (fixed point, `resample_iterations`, through a table of where each camera sees a ray's point
    at a range of inverse depths), and combines the two: their mean where they agree, the farther
    where they disagree and it is confident (per-camera visibility at occlusions); then refines the
@@ -59,13 +60,14 @@ from openpano_ros.core.formation.estimate.depth.geometry import (
     FlowBand,
     GreyViews,
     OutputBand,
+    ProjectionTable,
     SeenTable,
     grey_views,
     layer_pixels,
     median_magnification,
-    reprojected,
     sampled,
 )
+from openpano_ros.core.formation.estimate.depth.kernels import transported_map
 from openpano_ros.core.formation.estimate.depth.numerics import (
     FALLBACK,
     MEASURED,
@@ -95,7 +97,6 @@ from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.navigation.rig_poses import Pose
 
 REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
-PROPAGATE_CHANGE = 0.002  # relative inverse-depth change below which propagation's candidates reuse the maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
 
@@ -112,6 +113,9 @@ class DepthEstimator:
         height = max(2, round(params.flow_width * grid.height / grid.width))
         self.flow_grid = ErpGrid(params.flow_width, height, grid.vertical_span)
         self.flow_scale = params.flow_width / grid.width
+        match = min(params.match_width, params.flow_width)
+        self.match_grid = ErpGrid(match, max(2, round(match * grid.height / grid.width)), grid.vertical_span)
+        self.match_scale = match / grid.width
         self._flow_bands: dict[int, FlowBand] = {}
         self._output_bands: dict[int, OutputBand] = {}
 
@@ -122,11 +126,14 @@ class DepthEstimator:
     def _flow_px(self, pixels: float) -> float:
         return scaled_px(pixels, self.flow_grid.width)
 
+    def _match_px(self, pixels: float) -> float:
+        return scaled_px(pixels, self.match_grid.width)
+
     def flow_band(self, overlap: Overlap) -> FlowBand:
         if overlap.index not in self._flow_bands:
-            fg = self.flow_grid
-            half = self._flow_px(self.bands.half_width_px + self.params.search_margin_px)
-            columns = band_columns(overlap.centre_column * self.flow_scale, half, fg.width)
+            fg = self.match_grid
+            half = self._match_px(self.bands.half_width_px + self.params.search_margin_px)
+            columns = band_columns(overlap.centre_column * self.match_scale, half, fg.width)
             u, v = np.meshgrid(columns, np.arange(fg.height))
             rays = fg.rays()[v, u]
             maps, valid, own_rays = [], np.ones(u.shape, bool), []
@@ -145,22 +152,22 @@ class DepthEstimator:
         return self._flow_bands[overlap.index]
 
     def _epipolar(self, centre: np.ndarray, rays: np.ndarray, other: np.ndarray) -> np.ndarray:
-        """Unit flow-grid direction (x, y) along which the other camera's 30 m layer shows the
+        """Unit match-grid direction (x, y) along which the other camera's 30 m layer shows the
         points of these rays as their distance goes from the bank's farthest to its nearest (0, 0
         where it cannot)."""
-        near, far = (layer_pixels(self.flow_grid, other, centre + d * rays) for d in self.depth_range)
+        near, far = (layer_pixels(self.match_grid, other, centre + d * rays) for d in self.depth_range)
         shift = near - far
-        shift[..., 0] = wrapped_column_delta(near[..., 0], far[..., 0], self.flow_grid.width)
+        shift[..., 0] = wrapped_column_delta(near[..., 0], far[..., 0], self.match_grid.width)
         with np.errstate(invalid='ignore'):
             return np.nan_to_num(unit(shift)).astype(np.float32)  # none where the rays miss the sphere
 
     def _near_shift(self, overlap: Overlap) -> float:
         """Sign of the flow of a point at the bank's nearest radius on the overlap's centre ray."""
-        theta, _ = self.flow_grid.angles(overlap.centre_column * self.flow_scale, (self.flow_grid.height - 1) / 2)
+        mg = self.match_grid
+        theta, _ = mg.angles(overlap.centre_column * self.match_scale, (mg.height - 1) / 2)
         point = self.depth_range[0] * np.array([np.sin(theta), 0.0, np.cos(theta)])
-        u_left, u_right = (self.flow_grid.pixels(point - self.rig.cameras[c].center_body)[0]
-                           for c in (overlap.left, overlap.right))
-        return float(np.sign(wrapped_column_delta(u_right, u_left, self.flow_grid.width)))
+        u_left, u_right = (mg.pixels(point - self.rig.cameras[c].center_body)[0] for c in (overlap.left, overlap.right))
+        return float(np.sign(wrapped_column_delta(u_right, u_left, mg.width)))
 
     def output_band(self, overlap: Overlap) -> OutputBand:
         if overlap.index not in self._output_bands:
@@ -182,16 +189,17 @@ class DepthEstimator:
             seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in pair)
             searched = self.params.search_depths if self.params.refine_steps else 0  # the search is the refinement's
             depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
-            search = tuple([project_body_points(self.rig.cameras[c], coarse_rays / d) for d in depths] for c in pair)
+            projection = tuple(ProjectionTable(self.rig.cameras[c], (self.s_min, self.s_max), coarse_rays)
+                               for c in pair)
             self._output_bands[overlap.index] = OutputBand(columns, beta, rays, base, coarse, coarse_rays, upsample,
-                                                            seen_at, depths, search)
+                                                            seen_at, depths, projection)
         return self._output_bands[overlap.index]
 
     def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
         """Where a camera sees the point at inverse depth s on each ray, tabled over s."""
         fb = self.flow_band(overlap)
         return SeenTable(self.rig.cameras[camera_index].center_body, fb.start, fb.valid.shape[1] / 2,
-                         self.flow_grid, (self.s_min, self.s_max), rays)
+                         self.match_grid, (self.s_min, self.s_max), rays)
 
     def prepare(self) -> None:
         """Build the cached geometry of every overlap (the tables take ~2 s at 1280x640, once)."""
@@ -213,7 +221,7 @@ class DepthEstimator:
         p = self.params
         # one row profile of both cameras' fields (their rows nearly coincide: the baseline runs along them)
         profile, has_row = row_profile(np.hstack([f[0] for f in fields]), np.hstack([f[1] for f in fields]),
-                                       self.s_min, self.s_max, self._flow_px(p.row_sigma_px), p.row_support)
+                                       self.s_min, self.s_max, self._match_px(p.row_sigma_px), p.row_support)
         prior = profile if has_row else np.full(len(profile), s_fallback, np.float32)
         sides = []
         for side, (s_field, weight) in enumerate(fields):
@@ -233,28 +241,25 @@ class DepthEstimator:
         grid's sampling first (no aliasing between the two views; measured at 640x320 with sigma
         0.4 / 0.65 / 0.9 / 1.6 of a grid step: indoor P90 0.40 / 0.29 / 0.26 / 0.29 px)."""
         p, ob = self.params, self.output_band(overlap)
-        cameras, greys, cost = self._photometry(views, overlap)
+        cameras, greys, logs, cost = self._photometry(views, overlap)
         start = depth.inverse_depth
-        maps = self._maps(cameras, ob, start)  # kept with `start`: only the pixels a step moves are projected again
         if p.search_depths:
-            weight = (maps[0][2] & maps[1][2]).astype(np.float32)
-            cost0 = cost(*(sampled(g, m[0], m[1]) for g, m in zip(greys, maps)), weight)
-            costs = np.stack([self._map_cost(greys, cost, (ob.search_maps[0][k], ob.search_maps[1][k]))
-                              for k in range(p.search_depths)])
-            searched, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct,
-                                       p.refine_min_contrast)
-            start, maps = searched, self._moved(cameras, ob, maps, start, searched)
+            cost0 = cost.of_difference(*self._difference(logs, ob, start))
+            costs = np.stack([self._map_cost(logs, cost, ob, np.full(start.shape, d, np.float32))
+                              for d in ob.search_depths])
+            start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct,
+                                    p.refine_min_contrast)
         if p.propagate_px or p.propagate_vertical_px:
-            propagated = self._propagated(greys, cameras, ob, cost, start, maps)
-            start, maps = propagated, self._moved(cameras, ob, maps, start, propagated)
+            start = propagate(lambda candidate: self._map_cost(logs, cost, ob, candidate), start,
+                              self._propagation_shifts(), p.propagate_gain, p.refine_min_contrast)
         valid, samplers = np.ones(start.shape, bool), []
-        further = self._maps(cameras, ob, start * (1 + REFINE_DELTA))
-        for grey, (x0, y0, ok0), (x1, y1, ok1) in zip(greys, maps, further):
+        maps, further = self._maps(ob, start), self._maps(ob, start * (1 + REFINE_DELTA))
+        for log, (x0, y0, ok0), (x1, y1, ok1) in zip(logs, maps, further):
             valid &= ok0 & ok1
-            samplers.append((grey, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
+            samplers.append((log, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
 
         def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
-            return tuple(sampled(grey, x0 + rel * dx, y0 + rel * dy) for grey, x0, y0, dx, dy in samplers)
+            return tuple(sampled(log, x0 + rel * dx, y0 + rel * dy) for log, x0, y0, dx, dy in samplers)
 
         refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
         if p.refine_median:
@@ -288,51 +293,46 @@ class DepthEstimator:
                                              radius, p.flat_filter_eps)
         return np.where(near_tear & valid, filtered, inverse_depth).astype(np.float32)
 
-    def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, PhotometricCost]:
-        """The overlap's cameras, their images blurred to the flow grid's sampling, and the cost."""
+    def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, list, PhotometricCost]:
+        """The overlap's cameras, their images blurred to the flow grid's sampling and the logs of
+        those, and the cost (of log samples)."""
         p, fb = self.params, self.flow_band(overlap)
         cameras = (overlap.left, overlap.right)
-        greys = [views.blurred(c, REFINE_BLUR * max(fb.magnification[side], 1.0)) for side, c in enumerate(cameras)]
+        per_px = self.match_grid.width / self.flow_grid.width  # the magnification is per match-grid px
+        sigmas = [REFINE_BLUR * max(fb.magnification[side] * per_px, 1.0) for side in (0, 1)]
+        greys = [views.blurred(c, sigma) for c, sigma in zip(cameras, sigmas)]
+        logs = [views.blurred_log(c, sigma) for c, sigma in zip(cameras, sigmas)]
         cost = PhotometricCost(self._flow_px(p.refine_window_px), self._flow_px(p.refine_highpass_px),
-                               round(self._flow_px(p.refine_shift_px)))
-        return cameras, greys, cost
+                               round(self._flow_px(p.refine_shift_px)), logged=True)
+        return cameras, greys, logs, cost
 
-    def _propagated(self, greys: Sequence[np.ndarray], cameras: Sequence[int], ob: OutputBand,
-                    cost: PhotometricCost, start: np.ndarray, maps: list) -> np.ndarray:
-        """`start` (projected as `maps`) after `propagate`, the farthest reach first; a candidate map
-        is projected again only where it differs from `start` by more than PROPAGATE_CHANGE."""
-        p = self.params
-
-        def cost_at(candidate: np.ndarray) -> np.ndarray:
-            changed = np.abs(candidate - start) > PROPAGATE_CHANGE * start
-            return self._map_cost(greys, cost, self._moved(cameras, ob, maps, start, candidate, changed))
-
-        shifts = []
+    def _propagation_shifts(self) -> list[tuple[int, int]]:
+        """The (dy, dx) of `propagate`'s candidates on the flow grid, the farthest reach first."""
+        p, shifts = self.params, []
         for r in sorted(set(p.propagate_px + p.propagate_vertical_px), reverse=True):
             k = max(1, round(self._flow_px(r)))
             shifts += [(0, k), (0, -k)] * (r in p.propagate_px) + [(k, 0), (-k, 0)] * (r in p.propagate_vertical_px)
-        return propagate(cost_at, start, shifts, p.propagate_gain, p.refine_min_contrast)
-
-    def _moved(self, cameras: Sequence[int], ob: OutputBand, maps: list, before: np.ndarray, after: np.ndarray,
-               where: np.ndarray | None = None) -> list:
-        """`maps` of the inverse depths `before` as maps of `after`: the pixels `where` (default: where
-        they differ) projected again."""
-        where = after != before if where is None else where
-        points = ob.coarse_rays[where] / after[where][:, None]
-        return [reprojected(self.rig.cameras[c], m, where, points) for c, m in zip(cameras, maps)]
-
-    def _maps(self, cameras: Sequence[int], ob: OutputBand, inverse_depth: np.ndarray) -> list:
-        """Per camera the (x, y, valid) of the flow-grid band's body rays at per-pixel inverse depths."""
-        points = ob.coarse_rays / inverse_depth[..., None]
-        return [project_body_points(self.rig.cameras[c], points) for c in cameras]
+        return shifts
 
     @staticmethod
-    def _map_cost(greys: Sequence[np.ndarray], cost: PhotometricCost, maps) -> np.ndarray:
-        """The photometric cost of every band pixel with both cameras' (x, y, valid) maps (inf where unseen)."""
-        (xa, ya, va), (xb, yb, vb) = maps
-        seen = va & vb
-        return np.where(seen, cost(sampled(greys[0], xa, ya), sampled(greys[1], xb, yb), seen.astype(np.float32)),
-                        np.inf)
+    def _maps(ob: OutputBand, inverse_depth: np.ndarray) -> list:
+        """Per camera of the pair the (x, y, valid) of the flow-grid band's body rays at per-pixel
+        inverse depths (from the projection tables)."""
+        return [table.at(inverse_depth) for table in ob.projection]
+
+    @staticmethod
+    def _difference(logs: Sequence[np.ndarray], ob: OutputBand, inverse_depth: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Both cameras' log images at the band's points of per-pixel inverse depths: their difference
+        and where both see the point (1, else 0)."""
+        return ob.projection[0].difference(logs[0], ob.projection[1], logs[1], inverse_depth)
+
+    @classmethod
+    def _map_cost(cls, logs: Sequence[np.ndarray], cost: PhotometricCost, ob: OutputBand,
+                  inverse_depth: np.ndarray) -> np.ndarray:
+        """The photometric cost of every band pixel at per-pixel inverse depths (inf where unseen)."""
+        difference, weight = cls._difference(logs, ob, inverse_depth)
+        return np.where(weight > 0, cost.of_difference(difference, weight), np.inf)
 
     def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """A flow-grid band estimate on the output band (linear; the source nearest)."""
@@ -348,11 +348,11 @@ class DepthEstimator:
         nearest confident pixels in the row, else the row profile `row_prior` (the fallback where
         no row has support, `has_row` False); the trust in the measurement and the source."""
         p = self.params
-        radius = max(1, round(self._flow_px(p.filter_radius_px)))
+        radius = max(1, round(self._match_px(p.filter_radius_px)))
         filtered, _ = weighted_guided_filter(grey.astype(np.float32) / 255.0, s_field, weight, radius, p.filter_eps)
         prior = np.broadcast_to(row_prior[:, None], s_field.shape)
         confident = weight >= p.min_confidence
-        scan = occlusion_fill(np.where(confident, filtered, np.nan), round(self._flow_px(p.scan_reach_px)))
+        scan = occlusion_fill(np.where(confident, filtered, np.nan), round(self._match_px(p.scan_reach_px)))
         prior = np.where(np.isnan(scan), prior, scan)
         trust = np.clip(cv2.blur(weight, (3, 3)) / p.min_confidence, 0, 1)
         filled = np.clip((trust * filtered + p.prior_weight * prior) / (trust + p.prior_weight), self.s_min, self.s_max)
@@ -363,21 +363,21 @@ class DepthEstimator:
         """Per camera of the pair (left, right): triangulated inverse depth over its flow band
         layer and its confidence, from the flow towards the other camera."""
         p = self.params
-        normed = [normalized_grey(g, self._flow_px(8.0)) for g in greys]
+        normed = [normalized_grey(g, self._match_px(8.0)) for g in greys]
         dis = dis_flow(p.flow_preset)
         flows = (dis.calc(normed[0], normed[1], None), dis.calc(normed[1], normed[0], None))
         centres = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
         rows, cols = np.indices(flows[0].shape[:2], dtype=np.float32)
         last_col, last_row = flows[0].shape[1] - 1, flows[0].shape[0] - 1
-        window = (2 * max(1, round(self._flow_px(3.0))) + 1,) * 2
-        patch, reach = self._flow_px(p.border_px), self._flow_px(p.search_margin_px)
+        window = (2 * max(1, round(self._match_px(3.0))) + 1,) * 2
+        patch, reach = self._match_px(p.border_px), self._match_px(p.search_margin_px)
         fields = []
         for own, other in ((0, 1), (1, 0)):
             flow = flows[own]
             tx, ty = cols + flow[..., 0], rows + flow[..., 1]
             back = cv2.remap(flows[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             fb_error = np.hypot(flow[..., 0] + back[..., 0], flow[..., 1] + back[..., 1])
-            fb_conf = np.clip(1.0 - fb_error / self._flow_px(p.fb_tolerance_px), 0, 1)
+            fb_conf = np.clip(1.0 - fb_error / self._match_px(p.fb_tolerance_px), 0, 1)
             warped = cv2.remap(normed[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             residual = cv2.boxFilter(cv2.absdiff(warped, normed[own]).astype(np.float32), cv2.CV_32F, window)
             photo_conf = np.clip(1.0 - residual / p.photo_tolerance, 0, 1)
@@ -431,8 +431,8 @@ class DepthEstimator:
 
     def _costs(self, views: GreyViews, overlap: Overlap, *inverse_depths: np.ndarray) -> list[np.ndarray]:
         """The refinement's photometric cost of each flow-grid band map on both cameras' images."""
-        (cameras, greys, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
-        return [self._map_cost(greys, cost, self._maps(cameras, ob, s)) for s in inverse_depths]
+        (_, _, logs, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
+        return [self._map_cost(logs, cost, ob, s) for s in inverse_depths]
 
     def fits_better(self, views: GreyViews, overlap: Overlap, new: np.ndarray, old: np.ndarray) -> np.ndarray:
         """Where inverse depth `new` fits both cameras' images clearly better than `old` (the
@@ -447,18 +447,11 @@ class DepthEstimator:
         translation): per ray the fixed point where the point at the current inverse depth, seen from
         the source, takes the source map's depth along its direction (`resample_iterations`)."""
         ob, fg = self.output_band(overlap), self.flow_grid
-        middle = inverse_depth.shape[1] / 2
-        s = inverse_depth
-        for _ in range(self.params.resample_iterations):
-            seen = (ob.coarse_rays / s[..., None]) @ rotation.T + translation
-            direction = unit(seen)
-            pixels = fg.pixels(direction)
-            column = wrapped_column_delta(pixels[..., 0], ob.coarse_columns[0] + middle, fg.width) + middle
-            s_source = cv2.remap(inverse_depth, column.astype(np.float32), pixels[..., 1].astype(np.float32),
-                                 cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            surface = direction / s_source[..., None] - translation
-            s = (1.0 / np.linalg.norm(surface, axis=-1)).astype(np.float32)
-        return np.clip(s, self.s_min, self.s_max)
+        rotation, translation = (np.ascontiguousarray(a, np.float64) for a in (rotation, translation))
+        moved = transported_map(ob.coarse_rays, np.ascontiguousarray(inverse_depth, np.float32), rotation, translation,
+                                float(ob.coarse_columns[0]), fg.width, fg.height, fg.vertical_span,
+                                self.params.resample_iterations)
+        return np.clip(moved, self.s_min, self.s_max)
 
     def carried(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray, source: Pose,
                 seen: Pose, ahead: Pose | None = None) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The cached geometry of the depth estimate per overlap: its flow-grid band (both cameras' 30 m
 maps, rays, validity, epipolar directions), its output band (rays, transition weights, the
-resampling and search tables) and the group's grey views."""
+resampling and projection tables) and the group's grey views."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -9,25 +9,29 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from openpano_ros.core.formation.estimate.depth.numerics import project_body_points, unit
+from openpano_ros.core.formation.estimate.depth.kernels import table_lookup, tabled_difference, tabled_maps
+from openpano_ros.core.formation.estimate.depth.numerics import log_grey, project_body_points, unit
 from openpano_ros.core.formation.estimate.radius import gray, sphere_intersection
 from openpano_ros.core.geometry.erp import ErpGrid, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M
 from openpano_ros.core.geometry.rig import Camera
 
 RESAMPLE_DEPTHS = 33  # inverse depths of the resampling table (linear between them: < 0.01 px off)
+PROJECTION_DEPTHS = 17  # inverse depths of the projection tables (linear between them: < 0.02 source px off
+# on the built-in rig at 960 columns)
 
 
 @dataclass(frozen=True, eq=False)
 class FlowBand:
-    """The flow-grid region of one overlap: the left and right 30 m maps and the left rays."""
+    """The match-grid region of one overlap (where the correspondence is computed): the left and
+    right 30 m maps, rays, validity and epipolar directions."""
 
     start: int  # first flow-grid column (wrapped)
     maps: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]  # left, right (x, y)
     valid: np.ndarray  # (Hf, Wb) both cameras see it
     rays: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 3) left, right camera rays (body frame, from their centres)
     near_shift: float  # the column shift (sign) of near points from the left to the right layer
-    magnification: tuple[float, float]  # left, right: median source pixels per flow-grid pixel over the band
+    magnification: tuple[float, float]  # left, right: median source pixels per match-grid pixel over the band
     epipolar: tuple[np.ndarray, np.ndarray]  # (Hf, Wb, 2) left, right: unit direction a match slides along with depth
 
 
@@ -40,16 +44,6 @@ def sampled(grey: np.ndarray, mapx: np.ndarray, mapy: np.ndarray) -> np.ndarray:
     return cv2.remap(grey, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def reprojected(camera: Camera, maps: tuple[np.ndarray, np.ndarray, np.ndarray], where: np.ndarray,
-                 points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`project_body_points` maps (x, y, valid) with the pixels `where` projected anew from `points` (N, 3)."""
-    if not where.any():
-        return maps
-    x, y, valid = (a.copy() for a in maps)
-    x[where], y[where], valid[where] = project_body_points(camera, points)
-    return x, y, valid
-
-
 def median_magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) -> float:
     """Median length (source pixels) of one grid step along the band's rows over valid pixels."""
     step = np.hypot(np.diff(mapx, axis=1), np.diff(mapy, axis=1))[valid[:, 1:] & valid[:, :-1]]
@@ -57,13 +51,14 @@ def median_magnification(mapx: np.ndarray, mapy: np.ndarray, valid: np.ndarray) 
 
 
 class GreyViews:
-    """One group's images as the depth estimate reads them: per camera its grey and blurred copies
-    of it, each computed once (a camera serves two overlaps)."""
+    """One group's images as the depth estimate reads them: per camera its grey, blurred copies of
+    it and their logs, each computed once (a camera serves two overlaps)."""
 
     def __init__(self, images: Sequence[np.ndarray]) -> None:
         self.images = images
         self._greys: dict[int, np.ndarray] = {}
         self._blurred: dict[tuple[int, float], np.ndarray] = {}
+        self._logs: dict[tuple[int, float], np.ndarray] = {}
 
     def grey(self, camera: int) -> np.ndarray:
         """uint8 grey of a camera's image."""
@@ -77,6 +72,13 @@ class GreyViews:
         if key not in self._blurred:
             self._blurred[key] = cv2.GaussianBlur(self.grey(camera).astype(np.float32), (0, 0), sigma)
         return self._blurred[key]
+
+    def blurred_log(self, camera: int, sigma: float) -> np.ndarray:
+        """log(1 + grey blurred by `sigma`), float32."""
+        key = (camera, round(sigma, 2))
+        if key not in self._logs:
+            self._logs[key] = log_grey(self.blurred(camera, sigma))
+        return self._logs[key]
 
 
 def grey_views(images: Sequence[np.ndarray] | GreyViews) -> GreyViews:
@@ -111,15 +113,40 @@ class SeenTable:
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Remap maps (x, y float32, the band's shape) at inverse depths s (the band's shape)."""
-        s = np.clip(s, self.s_min, self.s_max).reshape(-1)
-        position = (s - self.s_min) * ((len(self.table) - 1) / (self.s_max - self.s_min))
-        below = np.minimum(position.astype(np.intp), len(self.table) - 2)
-        frac = (position - below)[:, None]
-        index = np.arange(len(s))
-        pix = (1 - frac) * self.table[below, index] + frac * self.table[below + 1, index]
+        s = np.ascontiguousarray(s, np.float32).reshape(-1)
+        pix = table_lookup(self.table, s, self.s_min, self.s_max)
         pix[self.exact_index] = self.exact(self.exact_rays, s[self.exact_index])
         return (np.ascontiguousarray(pix[:, 0].reshape(self.shape), np.float32),
                 np.ascontiguousarray(pix[:, 1].reshape(self.shape), np.float32))
+
+
+class ProjectionTable:
+    """Where one camera's image shows the point at inverse depth s on each of the band's body rays
+    (`project_body_points`), tabled at `PROJECTION_DEPTHS` values of s over the range and
+    interpolated linearly (a numba lookup instead of a projection per map)."""
+
+    def __init__(self, camera: Camera, s_range: tuple[float, float], rays: np.ndarray) -> None:
+        self.s_min, self.s_max = s_range
+        self.shape = rays.shape[:2]
+        self.depths = np.linspace(self.s_min, self.s_max, PROJECTION_DEPTHS)
+        maps = [project_body_points(camera, rays / d) for d in self.depths]
+        self.xy = np.stack([np.stack([x.ravel(), y.ravel()], axis=-1) for x, y, _ in maps]).astype(np.float32)
+        self.valid = np.stack([v.ravel() for _, _, v in maps])
+
+    def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Maps (x, y float32) and validity of the points at inverse depths s (the band's shape)."""
+        x, y, valid = tabled_maps(self.xy, self.valid, np.ascontiguousarray(s, np.float32).reshape(-1),
+                                  self.s_min, self.s_max)
+        return x.reshape(self.shape), y.reshape(self.shape), valid.reshape(self.shape)
+
+    def difference(self, image: np.ndarray, other: ProjectionTable, other_image: np.ndarray,
+                   s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`image` where this camera shows the points at inverse depths s less `other_image` where
+        the other camera does (bilinear), and 1 where both see them, else 0 (the band's shape)."""
+        difference, weight = tabled_difference(image, self.xy, self.valid, other_image, other.xy, other.valid,
+                                               np.ascontiguousarray(s, np.float32).reshape(-1), self.s_min,
+                                               self.s_max)
+        return difference.reshape(self.shape), weight.reshape(self.shape)
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +162,8 @@ class OutputBand:
     upsample: tuple[np.ndarray, np.ndarray]  # (H, Wb) flow-grid band coordinates of the output band pixels
     seen_at: tuple[SeenTable, SeenTable]  # left, right: where that camera sees the point of each coarse ray
     search_depths: np.ndarray  # (K,) the inverse depths of the photometric search
-    search_maps: tuple[list, list]  # left, right: per search depth the camera's (x, y, valid) of the coarse rays
+    projection: tuple[ProjectionTable, ProjectionTable]  # left, right: where that camera's image shows the coarse
+    # rays' points
 
 
 @dataclass(frozen=True, eq=False)

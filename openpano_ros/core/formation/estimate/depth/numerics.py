@@ -40,7 +40,9 @@ class DepthParams:
     depth_every: int = 5  # groups between estimates (at least; they ride on the radius job)
     half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
     transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
-    flow_width: int = 640  # ERP width of the grid the correspondence (and the depth map) is computed on
+    flow_width: int = 640  # ERP width of the grid the depth map is computed (and refined) on...
+    match_width: int = 640  # ... and of the grid its correspondence (DIS flow, triangulation, filtering) is
+    # computed on, at most flow_width (a 960-wide depth grid refined from a 640-wide flow: 1/3 less CPU)
     flow_preset: str = 'fine'  # DIS optical flow preset: ultrafast | fast | medium | fine (FLOW_PRESETS)
     search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
     border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
@@ -87,8 +89,8 @@ class DepthParams:
             raise ValueError(f'depth_every must be >= 1, got {self.depth_every}')
         if not 0.0 < self.smoothing <= 1.0:
             raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
-        if self.flow_width < 64:
-            raise ValueError(f'flow_width must be >= 64, got {self.flow_width}')
+        if self.flow_width < 64 or self.match_width < 64:
+            raise ValueError(f'flow_width and match_width must be >= 64, got {self.flow_width}, {self.match_width}')
         if self.search_depths < 0 or self.search_depths == 1 or self.search_gain <= 0 or self.search_distinct <= 0:
             raise ValueError(f'search_depths must be 0 or >= 2 and search_gain, search_distinct > 0, got '
                              f'{self.search_depths}, {self.search_gain}, {self.search_distinct}')
@@ -170,10 +172,9 @@ def epipolar_texture(grey: np.ndarray, direction: np.ndarray, window: tuple[int,
     return np.sqrt(np.maximum(cv2.boxFilter(along * along, cv2.CV_32F, window), 0))
 
 
-def log_highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
-    """log(1 + grey) less its Gaussian local mean: camera gains and smooth vignetting drop out."""
-    log = np.log1p(grey.astype(np.float32))
-    return log - cv2.GaussianBlur(log, (0, 0), sigma)
+def log_grey(grey: np.ndarray) -> np.ndarray:
+    """log(1 + grey), float32 (OpenCV's vectorized log)."""
+    return cv2.log(grey.astype(np.float32) + 1.0)
 
 
 @dataclass(frozen=True)
@@ -183,12 +184,18 @@ class PhotometricCost:
     window: float  # Gaussian sigma of the cost window
     highpass: float  # Gaussian sigma of the log-intensity high-pass
     shift: int = 0  # also the windows centred this far left, right, above and below: the least wins
+    logged: bool = False  # the samples are log intensities already (log_grey)
 
     def __call__(self, a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
         """The cost of every pixel (`weight`: 1 where both samples are valid). With a shift the
         windows are shiftable: one that leaves an occluding edge wins, so an occluder's depth does
         not spread over the background beside it."""
-        difference = log_highpass(a, self.highpass) - log_highpass(b, self.highpass)
+        return self.of_difference(a - b if self.logged else log_grey(a) - log_grey(b), weight)
+
+    def of_difference(self, difference: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """The cost from the difference of the two samples' log intensities (the high-pass is linear:
+        that of the difference is the difference of the high-passes)."""
+        difference = difference - cv2.GaussianBlur(difference, (0, 0), self.highpass)
         cost = cv2.GaussianBlur(weight * difference * difference, (0, 0), self.window)
         if not self.shift:
             return cost
