@@ -139,7 +139,7 @@ def _band_terms(layer_a, layer_b, valid_a, valid_b, start, table_a, table_b, dc,
     """One pass over the band columns start .. start + Wb - 1 (wrapping) of two (H, W, 3) uint8
     layers, each byte mapped through its gain table (C, 256): D_c (channel mean of |a - b| / 255)
     into dc (H, Wb) float32, the grey images (cv2's RGB2GRAY: 15-bit weights, rounded) and the
-    validity of both layers. Each row is two runs of columns (before and after the wrap)."""
+    validity of both layers."""
     height, band = dc.shape
     width = layer_a.shape[1]
     scale = np.float32(1.0 / (255.0 * 3))
@@ -147,22 +147,18 @@ def _band_terms(layer_a, layer_b, valid_a, valid_b, start, table_a, table_b, dc,
     tb0, tb1, tb2 = table_b[0], table_b[1], table_b[2]
     first = min(band, width - start)
     for y in range(height):
-        for x0, k0, n in ((start, 0, first), (0, first, band - first)):
-            ra = layer_a[y, x0:x0 + n].ravel()
-            rb = layer_b[y, x0:x0 + n].ravel()
-            va = valid_a[y, x0:x0 + n]
-            vb = valid_b[y, x0:x0 + n]
-            d = dc[y, k0:k0 + n]
-            qa = grey_a[y, k0:k0 + n]
-            qb = grey_b[y, k0:k0 + n]
-            bo = both[y, k0:k0 + n]
-            for i in range(n):
-                a0, a1, a2 = np.int32(ta0[ra[3 * i]]), np.int32(ta1[ra[3 * i + 1]]), np.int32(ta2[ra[3 * i + 2]])
-                b0, b1, b2 = np.int32(tb0[rb[3 * i]]), np.int32(tb1[rb[3 * i + 1]]), np.int32(tb2[rb[3 * i + 2]])
-                d[i] = np.float32(abs(a0 - b0) + abs(a1 - b1) + abs(a2 - b2)) * scale
-                qa[i] = np.uint8((a0 * 9798 + a1 * 19235 + a2 * 3735 + 16384) >> 15)
-                qb[i] = np.uint8((b0 * 9798 + b1 * 19235 + b2 * 3735 + 16384) >> 15)
-                bo[i] = va[i] & vb[i]
+        ra, rb = layer_a[y].ravel(), layer_b[y].ravel()  # views: the layers are C-contiguous
+        va, vb = valid_a[y], valid_b[y]
+        d, qa, qb, bo = dc[y], grey_a[y], grey_b[y], both[y]
+        for k in range(band):
+            x = np.uint64(start + k if k < first else k - first)  # unsigned: no negative-index wrap tests
+            i, j, m = np.uint64(3) * x, np.uint64(3) * x + np.uint64(1), np.uint64(3) * x + np.uint64(2)
+            a0, a1, a2 = np.int32(ta0[ra[i]]), np.int32(ta1[ra[j]]), np.int32(ta2[ra[m]])
+            b0, b1, b2 = np.int32(tb0[rb[i]]), np.int32(tb1[rb[j]]), np.int32(tb2[rb[m]])
+            d[k] = np.float32(abs(a0 - b0) + abs(a1 - b1) + abs(a2 - b2)) * scale
+            qa[k] = np.uint8((a0 * 9798 + a1 * 19235 + a2 * 3735 + 16384) >> 15)
+            qb[k] = np.uint8((b0 * 9798 + b1 * 19235 + b2 * 3735 + 16384) >> 15)
+            bo[k] = va[x] & vb[x]
 
 
 @njit(cache=True, fastmath=True, error_model='numpy', nogil=True)
