@@ -401,3 +401,37 @@ def test_paced_replay_warms_up_and_loses_no_group_at_start(rig, tmp_path):
     stats = json.loads((tmp_path / 'stats.json').read_text())
     assert stats['lost_at_startup'] == 0 and stats['groups']['input'] == 30
     assert stats['groups']['written'] + stats['dropped'] == 30
+
+
+def test_depth_at_20_hz_leaves_no_start_up_work_to_the_clock(rig, tmp_path, monkeypatch):
+    # issue 30: depth lost groups at start-up; the job processes' first estimates (imports, compiled
+    # kernels, tables) and the layer builds of the first accepted state ran after the clock had started
+    from openpano_ros.core.formation.methods.routing import RoutingFormation
+    from openpano_ros.core.formation.runtime import layer_builds
+    from openpano_ros.core.pipeline import job_process, scheduler
+    events = []
+
+    def recorded(name, function):
+        def wrapper(*args, **kwargs):
+            result = function(*args, **kwargs)
+            events.append((name, time.monotonic(), args))
+            return result
+        return wrapper
+
+    monkeypatch.setattr(layer_builds, '_timed', recorded('build', layer_builds._timed))
+    monkeypatch.setattr(RoutingFormation, 'accept', recorded('accept', RoutingFormation.accept))
+    monkeypatch.setattr(scheduler.ScheduledStitcher, 'warm_up', recorded('clock', scheduler.ScheduledStitcher.warm_up))
+    monkeypatch.setattr(job_process.JobProcess, 'run', recorded('job', job_process.JobProcess.run))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, rb.stamps(60), rig['images']))
+    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '20',
+               '--method', 'depth', '--stats', str(tmp_path / 'stats.json'), *SMALL])
+    assert rc == 0
+    stats = json.loads((tmp_path / 'stats.json').read_text())
+    assert stats['groups']['input'] == 60
+    assert stats['lost_at_startup'] == 0 and stats['dropped'] == stats['dropped_after_first_second']
+    clock = next(t for name, t, _ in events if name == 'clock')
+    before = {(args[0].lane, type(getattr(args[1], 'job', args[1])).__name__)
+              for name, t, args in events if name == 'job' and t < clock}
+    assert {('state', 'StateJob'), ('depth', 'DepthJob')} <= before
+    first_accept = min([t for name, t, _ in events if name == 'accept' and t > clock], default=float('inf'))
+    assert not [t for name, t, _ in events if name == 'build' and clock < t < first_accept]

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from openpano_ros.core.formation.protocol import JOB_KINDS, Formation, Job
+from openpano_ros.core.formation.runtime.layer_builds import wait_for_builds
 from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
 from openpano_ros.core.navigation.rig_poses import PoseTrack
 from openpano_ros.core.pipeline.group import Group
@@ -261,14 +262,13 @@ class ScheduledStitcher:
         return output
 
     def _initialize(self, group: Group) -> None:
-        """Run the first group's jobs inline and accept their results before rendering it."""
+        """Run the first group's jobs and accept their results before rendering it. They run in their
+        lanes (the job processes with the process runner, which so pay their first job's imports and
+        kernel compilations here, before any clock starts) and are waited for; they are accepted in
+        the order asked, as inline."""
         for kind, job in self.formation.jobs(group, ('exposure', 'radius', 'depth')).items():
-            done: Future = Future()
-            try:
-                done.set_result(job())
-            except Exception as exc:
-                done.set_exception(exc)
-            self._pending[kind] = done
+            self._pending[kind] = self._lanes[LANE_OF_KIND[kind]].submit(job)
+        self.wait_for_jobs()
         self._collect_finished(group.index)
 
     def _submit_due(self, group: Group) -> None:
@@ -306,11 +306,18 @@ class ScheduledStitcher:
         return sum(lane.restarts for lane in self._lanes.values())
 
     def warm_up(self, group: Group) -> None:
-        """Take `group` as the first group before any clock starts (compiled kernels, the job
-        process, the first estimate accepted), then zero the counters: the next group is the
-        second of the schedule and nothing of the warm-up shows in the statistics."""
+        """Take `group` as the first group before any clock starts, then zero the counters: the next
+        group is the second of the schedule and nothing of the warm-up shows in the statistics.
+        Nothing of the start-up is left for the clock: the render kernels are compiled, the job
+        processes have run a job of each kind (core.pipeline.job_process), the results are accepted
+        (also where the first estimate is not inline) and the layers built from them installed (a
+        build in flight, then one of all accepted meanwhile: two renders of the group install them)."""
         self.process(Group(group.stamp_ns, group.images))
         self.wait_for_jobs()
+        self._collect_finished(0)
+        for _ in range(2):
+            wait_for_builds()
+            self.formation.render(group.images)
         with self._lock:
             self.counters = Counters()
 

@@ -38,6 +38,14 @@ def _build_thread() -> ThreadPoolExecutor:
         return _worker
 
 
+def wait_for_builds() -> None:
+    """Block until the builds started so far have finished (a warm-up, before a clock starts)."""
+    with _lock:
+        worker = _worker
+    if worker is not None:
+        worker.submit(int).result()
+
+
 def _timed(build: Callable[[], Built]) -> tuple[Built, float]:
     start = time.thread_time()
     return build(), time.thread_time() - start
