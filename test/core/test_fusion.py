@@ -277,3 +277,18 @@ def test_fusion_masks_hold_every_invalid_run_and_the_fallback_fills_them():
     expected = np.floor(sum(w[:, :, None].astype(np.float64) * layer for w, layer in zip(narrow, layers)) + 0.5)
     assert np.abs(out[holes] - expected[holes]).max() <= 1
     assert np.all(out[~seen] == 0) and (~seen).sum() >= H
+
+
+def test_one_channel_fusion_is_each_channel_of_the_rgb_fusion():
+    """The per-channel arithmetic does not depend on the channel count (the RGB path is unrolled)."""
+    overlaps = ring()
+    masks = ring_masks()
+    seams = wavy_seams(overlaps)
+    grey = [textured(H, W, 30 + i)[:, :, :1].copy() for i in range(N)]
+    gains = [1.2, 0.85, 1.0, 1.6]
+    rgb = TwoBandFusion(ErpGrid(W, H), N)([np.repeat(g, 3, axis=2) for g in grey], masks, seams, overlaps,
+                                          ring_confidence(masks), [(g, g, g) for g in gains])
+    mono = TwoBandFusion(ErpGrid(W, H), N, channels=1)(grey, masks, seams, overlaps, ring_confidence(masks), gains)
+    assert rgb.std() > 10
+    for c in range(3):
+        assert np.array_equal(mono[:, :, 0], rgb[:, :, c])

@@ -150,25 +150,16 @@ def _store(value):
     return np.uint8(v)
 
 
-@njit(cache=True, inline='always', nogil=True)
-def _scaled_copy(image, y, gain, out, start, stop):
-    """out[y, start:stop] = clip(round(gain * image[y, start:stop])) for (H, W, C) uint8 images."""
-    channels = image.shape[2]
-    src = image[y].ravel()
-    dst = out[y].ravel()
+@njit(cache=True, fastmath=True, nogil=True)
+def _gain_tables(gains, out):
+    """out[i, c, v] = clip(round(gains[i, c] * v)) for every byte v (float32, as the pixel rule)."""
     top = np.float32(255.0)
     half = np.float32(0.5)
-    if channels == 3:
-        g0, g1, g2 = np.float32(gain[0]), np.float32(gain[1]), np.float32(gain[2])
-        for x in range(start, stop):
-            dst[3 * x] = np.uint8(min(np.float32(src[3 * x]) * g0 + half, top))
-            dst[3 * x + 1] = np.uint8(min(np.float32(src[3 * x + 1]) * g1 + half, top))
-            dst[3 * x + 2] = np.uint8(min(np.float32(src[3 * x + 2]) * g2 + half, top))
-    else:
-        for x in range(start, stop):
-            for c in range(channels):
-                dst[channels * x + c] = np.uint8(min(np.float32(src[channels * x + c]) * np.float32(gain[c])
-                                                     + half, top))
+    for i in range(gains.shape[0]):
+        for c in range(gains.shape[1]):
+            gain = np.float32(gains[i, c])
+            for v in range(256):
+                out[i, c, v] = np.uint8(min(np.float32(np.uint8(v)) * gain + half, top))
 
 
 @njit(cache=True, inline='always', nogil=True)
@@ -246,23 +237,35 @@ def _structured_rows(starts, lengths, prev_of, radius, width, out):
         out[y] = ok and total == width
 
 
-@njit(cache=True, fastmath=True, nogil=True)
-def _interior_kernel(layers, gains, starts, lengths, radius, structured_rows, y0, y1, out):
-    """Span interiors of structured rows y0 .. y1 - 1: out = g_b I_b (validity is fixed up by
-    _fuse_kernel)."""
+@njit(cache=True, nogil=True)
+def _interior_kernel(layers, tables, starts, lengths, radius, structured_rows, y0, y1, out):
+    """Span interiors of structured rows y0 .. y1 - 1: out = g_b I_b through camera b's gain tables
+    (N, C, 256) (`_gain_tables`); validity is fixed up by _fuse_kernel."""
     n = starts.shape[0]
-    width = out.shape[1]
+    width, channels = out.shape[1], out.shape[2]
     for y in range(y0, y1):
         if not structured_rows[y]:
             continue
+        dst = out[y].ravel()
         for b in range(n):
+            src = layers[b][y].ravel()
+            table = tables[b]
             first = starts[b, y] + radius
             if first >= width:
                 first -= width
             stop = first + lengths[b, y] - 2 * radius
-            _scaled_copy(layers[b], y, gains[b], out, first, min(stop, width))
-            if stop > width:
-                _scaled_copy(layers[b], y, gains[b], out, 0, stop - width)
+            for lo, hi in ((first, min(stop, width)), (0, max(stop - width, 0))):
+                # unsigned byte indices: no negative-index tests
+                if channels == 3:
+                    t0, t1, t2 = table[0], table[1], table[2]
+                    for i in range(np.uint64(3 * lo), np.uint64(3 * hi), np.uint64(3)):
+                        dst[i] = t0[src[i]]
+                        dst[i + np.uint64(1)] = t1[src[i + np.uint64(1)]]
+                        dst[i + np.uint64(2)] = t2[src[i + np.uint64(2)]]
+                    continue
+                for x in range(np.uint64(lo), np.uint64(hi)):
+                    for c in range(np.uint64(channels)):
+                        dst[x * np.uint64(channels) + c] = table[c, src[x * np.uint64(channels) + c]]
 
 
 @njit(cache=True, error_model='numpy', nogil=True)
@@ -572,9 +575,12 @@ class TwoBandFusion:
         if spans is not None:
             _structured_rows(starts, lengths, prev_of, self._radius, width, structured)
 
+        tables = np.empty((n, self.channels, 256), np.uint8)
+        _gain_tables(gain_array, tables)
+
         def fuse_rows(rows: tuple[int, int]) -> None:
             if spans is not None:
-                _interior_kernel(layers_t, gain_array, starts, lengths, self._radius, structured, *rows, target)
+                _interior_kernel(layers_t, tables, starts, lengths, self._radius, structured, *rows, target)
             _fuse_kernel(layers_t, valids, seen, fallbacks, has_fallback, spans is not None, starts, lengths,
                          prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
                          float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables,
