@@ -1,10 +1,12 @@
-"""Rendered sequences cached on disk, one file per image, written atomically."""
+"""Rendered sequences cached on disk, one file per image, written atomically; the scene at each
+group's time (moving primitives), each camera at its trigger time, and the `rig_body` kind's body
+painted in."""
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import cv2
@@ -16,9 +18,10 @@ from openpano_ros.sim import scenes
 from openpano_ros.sim.config import CLOSE_SCENE_KINDS, STAMP0_NS, Photometric, SceneConfig, SyntheticGroup
 from openpano_ros.sim.renderer import render_true_erp, render_views
 from openpano_ros.sim.tracer import SyntheticScene
-from openpano_ros.sim.trajectory import scene_motion, trajectory
+from openpano_ros.sim.trajectory import camera_pose, scene_motion, trajectory
 
 CACHE_VERSION = 1
+_KEYED_CONFIG_FIELDS = 6  # SceneConfig's fields when the key was made; later ones count only off their defaults
 
 
 def default_cache_dir() -> Path:
@@ -34,12 +37,23 @@ def sequence_key(rig: Rig, config: SceneConfig, photometric: Photometric, grid: 
                 cam.model.fov_deg, np.round(cam.T_cam_body, 9).tolist(), cam.upside_down,
                 None if cam.mask is None else hashlib.sha256(np.packbits(cam.mask)).hexdigest()]
                for cam in rig.cameras]
-    data = dict(version=CACHE_VERSION, rig=rig.fingerprint, cameras=cameras, config=asdict(config),
+    added = {f.name: f.default for f in fields(SceneConfig)[_KEYED_CONFIG_FIELDS:]}
+    config_data = {k: v for k, v in asdict(config).items() if k not in added or v != added[k]}
+    data = dict(version=CACHE_VERSION, rig=rig.fingerprint, cameras=cameras, config=config_data,
                 photometric=asdict(photometric), rate_hz=rate_hz,
                 grid=None if grid is None else [grid.width, grid.height, grid.vertical_span])
     if config.kind in CLOSE_SCENE_KINDS:
         data['scenes_version'] = scenes.VERSION
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def paint_rig_body(rig: Rig, images: list[np.ndarray], photometric: Photometric, frame: int,
+                   seed: int) -> list[np.ndarray]:
+    """The `rig_body` scene's views: `sim.rig_body`'s body painted into rendered views."""
+    from openpano_ros.sim.rig_body import body_view, paint_body  # rig_body reads and writes this cache
+
+    return [paint_body(image, body_view(cam, seed, i), cam, photometric.gain(i), frame, seed, i)
+            for i, (image, cam) in enumerate(zip(images, rig.cameras))]
 
 
 def _atomic(path: Path, write) -> None:
@@ -77,12 +91,14 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
 
     Each group is stored as PNG files (and a .npy depth); missing or unreadable groups are rendered.
     """
+    photometric = scenes.scene_photometric(config.kind, photometric)
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     folder = root / sequence_key(rig, config, photometric, grid, rate_hz)
     folder.mkdir(parents=True, exist_ok=True)
     scene = None
     groups = []
-    for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, **scene_motion(config.kind))):
+    motion = scene_motion(config.kind)
+    for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, **motion)):
         cams = [folder / f'{k:05d}_cam{i}.png' for i in range(len(rig.cameras))]
         erp_path, depth_path = folder / f'{k:05d}_erp.png', folder / f'{k:05d}_depth.npy'
         images = [read_png(p) for p in cams]
@@ -90,12 +106,19 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
         depth = _read_npy(depth_path) if grid is not None else None
         if any(im is None for im in images):
             scene = scene or SyntheticScene(config)
-            images = render_views(rig, scene, pose, photometric, frame=k)
+            at = None
+            if config.trigger_offsets_s or scene.at(k / rate_hz) is not scene:
+                times = [config.trigger_offset(i) for i in range(len(rig.cameras))]
+                at = [(scene.at(k / rate_hz + dt), camera_pose(k, dt, rate_hz, config.seed, **motion))
+                      for dt in times]
+            images = render_views(rig, scene, pose, photometric, frame=k, at=at)
+            if config.kind == 'rig_body':
+                images = paint_rig_body(rig, images, photometric, k, config.seed)
             for path, image in zip(cams, images):
                 write_png(path, image)
         if grid is not None and (erp is None or depth is None):
             scene = scene or SyntheticScene(config)
-            erp, depth = render_true_erp(scene, pose, grid)
+            erp, depth = render_true_erp(scene.at(k / rate_hz), pose, grid)
             write_png(erp_path, erp)
             _atomic(depth_path, lambda tmp, depth=depth: np.save(tmp, depth))
         groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / rate_hz), images, index=k, pose=pose, erp=erp,

@@ -13,6 +13,14 @@ z forward). The ground is the plane y = +ground_depth. Scene kinds:
   smooth texture of direction (sequences of this kind only rotate, so depth stays r).
 - `indoor`, `low_flight`, `poles`, `moving`: scenes with close geometry across whole overlap
   bands, built in `sim.scenes` from the primitives here (with their own motions).
+- `specular`, `blank_walls`, `walkers`, `exposure`, `rig_body`: what real images have and the
+  scenes above do not (a shiny floor, untextured walls, people moving while the cameras are
+  triggered at different times, per-camera exposure and white balance, the rig's body in view),
+  also built in `sim.scenes`.
+
+Trigger offsets: camera i of a group is exposed `trigger_offsets_s[i % n]` after the group's
+nominal stamp (the rig and the moving objects where they are then); the group's stamp, pose,
+true ERP and true depth are those of the nominal time.
 
 Textures are band-limited: each ray carries its angular sample spacing ("footprint") and the
 procedural texture is prefiltered with a Gaussian of the footprint's size at the hit.
@@ -26,7 +34,8 @@ import numpy as np
 
 from openpano_ros.core.pipeline.group import Group
 
-CLOSE_SCENE_KINDS = ('indoor', 'low_flight', 'poles', 'moving')  # built by sim.scenes
+CLOSE_SCENE_KINDS = ('indoor', 'low_flight', 'poles', 'moving',  # built by sim.scenes
+                     'specular', 'blank_walls', 'walkers', 'exposure', 'rig_body')
 SCENE_KINDS = ('far', 'near', 'sphere') + CLOSE_SCENE_KINDS
 OVERLAP_AZIMUTHS_DEG = (0.0, 90.0, 180.0, -90.0)  # overlaps cam0-1, cam1-2, cam2-3, cam3-0
 NEAR_DISTANCES = (1.5, 3.0, 8.0, 25.0)
@@ -43,6 +52,8 @@ class SceneConfig:
     sphere_radius: float = 4.0
     ground_depth: float = 4.0  # flight height above the ground plane (m)
     extent: float = 60.0  # length (m) of the flight corridor along +z that the scene covers
+    # fields below were added later: at their defaults they are left out of the cache key
+    trigger_offsets_s: tuple[float, ...] = ()  # per camera (cycled), after the nominal stamp; empty: all 0
 
     def __post_init__(self) -> None:
         if self.kind not in SCENE_KINDS:
@@ -52,11 +63,21 @@ class SceneConfig:
         if len(dist) != 4 or min(dist) <= 0:
             raise ValueError(f'obstacle_distances: need 4 positive values, got {dist}')
         object.__setattr__(self, 'obstacle_distances', dist)
+        object.__setattr__(self, 'trigger_offsets_s', tuple(float(t) for t in self.trigger_offsets_s))
+
+    def trigger_offset(self, index: int) -> float:
+        """Seconds between the nominal stamp and camera `index`'s exposure."""
+        offsets = self.trigger_offsets_s
+        return offsets[index % len(offsets)] if offsets else 0.0
 
 
 @dataclass(frozen=True)
 class Photometric:
-    """Per-camera gains (scalar or RGB each; empty = 1), vignetting strength, noise (8-bit units)."""
+    """Per-camera gains, vignetting strength, noise (8-bit units).
+
+    `gains[i]` multiplies camera i's linear image: a scalar is an exposure difference, an RGB
+    triple (r, g, b) an exposure and white-balance difference (`EXPOSURE_PHOTOMETRIC`); empty = 1.
+    """
 
     gains: tuple[float | tuple[float, float, float], ...] = ()
     vignetting: float = 0.0  # brightness at the edge of the field of view is 1 - vignetting
@@ -74,7 +95,12 @@ class Photometric:
 # field-like photometry: unequal colour gains, fisheye vignetting and sensor noise
 FIELD_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.85, 0.9, 0.95), (1.1, 1.06, 1.0),
                                        (0.92, 0.97, 0.88)), vignetting=0.35, noise_sigma=1.5)
-PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'none': Photometric()}  # by name (CLI and node parameters)
+# auto exposure and auto white balance per camera, as unsynchronized consumer cameras deliver them:
+# exposure steps up to ~0.6 stop and colour casts up to ~25 % between neighbours (the `exposure` scene)
+EXPOSURE_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.74, 0.78, 0.92), (1.22, 1.12, 0.94),
+                                          (0.88, 1.0, 1.18)))
+PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'exposure': EXPOSURE_PHOTOMETRIC,
+              'none': Photometric()}  # by name (CLI and node parameters)
 
 
 @dataclass(eq=False)

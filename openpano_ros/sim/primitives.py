@@ -68,6 +68,8 @@ def spread(footprint: np.ndarray, t: np.ndarray, cos_incidence: np.ndarray | flo
 class Primitive:
     attached = False  # True: fixed in the body frame
     bound: tuple[np.ndarray, float] | None = None  # bounding sphere (centre, radius); None = everywhere
+    reflective = False  # True: `reflect(p, d) -> (mirrored directions, weight (n,))` mixes in what they see
+    moving = False  # True: `at(time_s)` gives the primitive where it is at that scene time
 
 
 class Ground(Primitive):

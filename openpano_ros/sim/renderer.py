@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -77,6 +78,8 @@ def _view_band(job: tuple[int, int, int]) -> np.ndarray:
     """Pixel rows r0..r1 of camera i, linear colour with vignetting, (rows, W, 3) float32."""
     i, r0, r1 = job
     scene, pose, rig, photometric = (_SHARED[k] for k in ('scene', 'pose', 'rig', 'photometric'))
+    if _SHARED['at'] is not None:
+        scene, pose = _SHARED['at'][i]
     cam = rig.cameras[i]
     cr = _camera_rays(cam.model)
     s, w = SUPERSAMPLE, cam.width
@@ -132,16 +135,19 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
 
 
 def render_views(rig: Rig, scene: SyntheticScene, pose: Pose | None = None,
-                 photometric: Photometric = Photometric(), frame: int = 0) -> list[np.ndarray]:
+                 photometric: Photometric = Photometric(), frame: int = 0,
+                 at: Sequence[tuple[SyntheticScene, Pose]] | None = None) -> list[np.ndarray]:
     """uint8 RGB (H, W, 3) image of every rig camera; black outside the field of view and the mask.
 
-    The mask applies in the calibrated orientation; upside-down cameras are then turned by 180
-    degrees. Noise is seeded by (scene seed, frame, camera index).
+    `at`: per camera, the scene and pose it is exposed at (cameras triggered at different times;
+    `SyntheticScene.at`, `trajectory.camera_pose`) instead of `scene` and `pose`. The mask applies in
+    the calibrated orientation; upside-down cameras are then turned by 180 degrees. Noise is seeded
+    by (scene seed, frame, camera index).
     """
     for cam in rig.cameras:
         _camera_rays(cam.model)  # computed once, before forking
     jobs = [(i, *band) for i, cam in enumerate(rig.cameras) for band in _bands(cam.height, cam.width)]
-    bands = _run(_view_band, jobs, scene=scene, pose=pose or Pose(), rig=rig, photometric=photometric)
+    bands = _run(_view_band, jobs, scene=scene, pose=pose or Pose(), rig=rig, photometric=photometric, at=at)
     images = []
     for i, cam in enumerate(rig.cameras):
         image = np.concatenate([b for job, b in zip(jobs, bands) if job[0] == i]) * photometric.gain(i)

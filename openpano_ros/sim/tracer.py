@@ -1,6 +1,8 @@
-"""Ray casting of a scene: world rays -> colour and hit distance (near obstacles follow the body pose)."""
+"""Ray casting of a scene: world rays -> colour and hit distance (near obstacles follow the body pose,
+reflective surfaces mix in one mirrored bounce, moving primitives are placed by `SyntheticScene.at`)."""
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +77,15 @@ class SyntheticScene:
     def __post_init__(self) -> None:
         object.__setattr__(self, 'primitives', tuple(build_scene(self.config)))
 
+    def at(self, time_s: float) -> SyntheticScene:
+        """The scene at scene time `time_s` (its moving primitives moved; itself if none move).
+        A scene as built is the scene at time 0."""
+        if not any(p.moving for p in self.primitives):
+            return self
+        scene = copy.copy(self)
+        object.__setattr__(scene, 'primitives', tuple(p.at(time_s) if p.moving else p for p in self.primitives))
+        return scene
+
     def trace(self, origins: np.ndarray, directions: np.ndarray, pose: Pose | None = None,
               footprint: float | np.ndarray = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Colour (N,3) float32 in [0,1] and hit distance (N,) float32 (inf: sky) of world rays.
@@ -133,6 +144,11 @@ class SyntheticScene:
                 po, pd = frames[primitive.attached]
                 ds, ts = pd[:, sel], best[sel]
                 rgb[:, sel] = primitive.shade(_take(po, sel) + ts * ds, ds, ts, fp[sel])
+                if primitive.reflective:  # one bounce, in the world frame
+                    points = _take(po, sel) + ts * ds
+                    mirrored, weight = primitive.reflect(points, ds)
+                    seen, _ = self.trace_columns(points, mirrored, pose, fp[sel])
+                    rgb[:, sel] += (seen - rgb[:, sel]) * weight
         np.clip(rgb, 0, 1, out=rgb)
         if sectors is None:
             return rgb, best.astype(_F32)
