@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
@@ -21,7 +21,8 @@ from openpano_ros.sim.tracer import SyntheticScene
 from openpano_ros.sim.trajectory import camera_pose, scene_motion, trajectory
 
 CACHE_VERSION = 1
-_KEYED_CONFIG_FIELDS = 6  # SceneConfig's fields when the key was made; later ones count only off their defaults
+# SceneConfig fields added after the key was made, and the values at which they are left out of it
+_NEUTRAL = {'trigger_offsets_s': ()}
 
 
 def default_cache_dir() -> Path:
@@ -37,8 +38,7 @@ def sequence_key(rig: Rig, config: SceneConfig, photometric: Photometric, grid: 
                 cam.model.fov_deg, np.round(cam.T_cam_body, 9).tolist(), cam.upside_down,
                 None if cam.mask is None else hashlib.sha256(np.packbits(cam.mask)).hexdigest()]
                for cam in rig.cameras]
-    added = {f.name: f.default for f in fields(SceneConfig)[_KEYED_CONFIG_FIELDS:]}
-    config_data = {k: v for k, v in asdict(config).items() if k not in added or v != added[k]}
+    config_data = {k: v for k, v in asdict(config).items() if k not in _NEUTRAL or v != _NEUTRAL[k]}
     data = dict(version=CACHE_VERSION, rig=rig.fingerprint, cameras=cameras, config=config_data,
                 photometric=asdict(photometric), rate_hz=rate_hz,
                 grid=None if grid is None else [grid.width, grid.height, grid.vertical_span])

@@ -40,6 +40,7 @@ SCENE_KINDS = ('far', 'near', 'sphere') + CLOSE_SCENE_KINDS
 OVERLAP_AZIMUTHS_DEG = (0.0, 90.0, 180.0, -90.0)  # overlaps cam0-1, cam1-2, cam2-3, cam3-0
 NEAR_DISTANCES = (1.5, 3.0, 8.0, 25.0)
 STAMP0_NS = 1_700_000_000_000_000_000
+WALKERS_TRIGGER_OFFSETS_S = (0.0, 0.005, 0.015, 0.020)  # neighbouring cameras 5-20 ms apart
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,9 @@ class SceneConfig:
     sphere_radius: float = 4.0
     ground_depth: float = 4.0  # flight height above the ground plane (m)
     extent: float = 60.0  # length (m) of the flight corridor along +z that the scene covers
-    # fields below were added later: at their defaults they are left out of the cache key
-    trigger_offsets_s: tuple[float, ...] = ()  # per camera (cycled), after the nominal stamp; empty: all 0
+    # fields below were added later: at their neutral values (sim.cache) they are left out of the cache key
+    # per camera (cycled), after the nominal stamp; () all 0; None: the kind's (`walkers`: 0, 5, 15, 20 ms)
+    trigger_offsets_s: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in SCENE_KINDS:
@@ -63,7 +65,10 @@ class SceneConfig:
         if len(dist) != 4 or min(dist) <= 0:
             raise ValueError(f'obstacle_distances: need 4 positive values, got {dist}')
         object.__setattr__(self, 'obstacle_distances', dist)
-        object.__setattr__(self, 'trigger_offsets_s', tuple(float(t) for t in self.trigger_offsets_s))
+        offsets = self.trigger_offsets_s
+        if offsets is None:
+            offsets = WALKERS_TRIGGER_OFFSETS_S if self.kind == 'walkers' else ()
+        object.__setattr__(self, 'trigger_offsets_s', tuple(float(t) for t in offsets))
 
     def trigger_offset(self, index: int) -> float:
         """Seconds between the nominal stamp and camera `index`'s exposure."""

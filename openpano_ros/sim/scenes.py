@@ -59,7 +59,6 @@ MOTIONS: dict[str, dict[str, float]] = {
     'blank_walls': dict(_SLOW), 'walkers': dict(_SLOW), 'exposure': dict(_SLOW),
     'rig_body': {'speed': 3.0, 'yaw_amp_deg': 4.0, 'yaw_period_s': 8.0},
 }
-WALKERS_TRIGGER_OFFSETS_S = (0.0, 0.005, 0.015, 0.020)  # neighbouring cameras 5-20 ms apart
 LOBBY_LO, LOBBY_HI = (-3.4, -2.2, -2.6), (2.8, 1.3, 4.0)
 BLANK_LO, BLANK_HI = (-1.6, -1.4, -1.7), (1.5, 1.3, 2.0)
 ROOM_LO = (-2.0, -1.4, -2.4)  # room corners (m): x left wall, y ceiling, z back wall
@@ -293,13 +292,10 @@ def build(cfg: SceneConfig, rng: np.random.Generator) -> list[prim.Primitive]:
 
 def scene_config(kind: str, seed: int = 0, trigger_offsets_s: tuple[float, ...] | None = None) -> SceneConfig:
     """The SceneConfig of a scene kind with this module's settings (flight height of `low_flight` and
-    `rig_body`, trigger offsets of `walkers`); `trigger_offsets_s` overrides the kind's."""
-    if trigger_offsets_s is None:
-        trigger_offsets_s = WALKERS_TRIGGER_OFFSETS_S if kind == 'walkers' else ()
-    extra = {'trigger_offsets_s': tuple(trigger_offsets_s)}
+    `rig_body`); `trigger_offsets_s` (per camera, s) overrides the kind's (`SceneConfig`)."""
     if kind in ('low_flight', 'rig_body'):
-        return SceneConfig(kind=kind, seed=seed, ground_depth=FLIGHT_HEIGHT_M, **extra)
-    return SceneConfig(kind=kind, seed=seed, **extra)
+        return SceneConfig(kind=kind, seed=seed, ground_depth=FLIGHT_HEIGHT_M, trigger_offsets_s=trigger_offsets_s)
+    return SceneConfig(kind=kind, seed=seed, trigger_offsets_s=trigger_offsets_s)
 
 
 def scene_photometric(kind: str, photometric: Photometric) -> Photometric:
