@@ -1,5 +1,6 @@
-"""The package's layers, read from its imports: no import circles, and what flies (core), the ROS
-layer (ros) and the synthetic scenes (sim) never import evaluation or the CLI."""
+"""The package's layers, read from its imports: no import circles, what flies (core), the ROS
+layer (ros) and the synthetic scenes (sim) never import evaluation or the CLI, and argparse (its
+parsers and Namespaces) only in the CLI."""
 import ast
 from pathlib import Path
 
@@ -84,6 +85,27 @@ def test_the_graph_sees_the_known_imports():
     assert 'openpano_ros.core.formation.protocol' in GRAPH['openpano_ros.core.pipeline.scheduler']
     assert 'openpano_ros.core.formation.methods.seam' in GRAPH['openpano_ros.core.formation.methods.depth']
     assert 'openpano_ros.evaluation.bench' in GRAPH['openpano_ros.evaluation.node_bench']  # function level
+
+
+def outside_imports(name: str) -> set[str]:
+    """The top-level names of what `name` imports from outside the package (every import, typing-only too)."""
+    found = set()
+    for node in ast.walk(ast.parse(MODULES[name].read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name.split('.')[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.add(node.module.split('.')[0])
+    return found
+
+
+def test_only_the_cli_imports_argparse():
+    """Parsers and Namespaces stay in cli/; the modules below take typed options."""
+    cli = 'openpano_ros.cli'
+    outside = sorted(name for name in MODULES if name != cli and not name.startswith(cli + '.')
+                     and 'argparse' in outside_imports(name))
+    assert not outside, outside
+    assert 'argparse' in outside_imports('openpano_ros.cli.main')  # the reader sees it
+    assert 'argparse' in outside_imports('openpano_ros.cli.navigation')
 
 
 def test_long_modules_say_why():

@@ -1,6 +1,9 @@
 """`openpano bench --bag` and the bench-nodes bag publisher's message handling, on a small bag of
 the scaled synthetic rig with its own topics (bgr8, as drivers publish), and bench-nodes' --load
 processes."""
+import contextlib
+import io
+import json
 import signal
 import subprocess
 import sys
@@ -12,7 +15,7 @@ import replay_bags as rb
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.bench import bag_groups, convert, serialized
-from openpano_ros.evaluation.node_bench import restamped
+from openpano_ros.evaluation.node_bench import restamped, spawn_bag_publisher
 from openpano_ros.ros import cdr, conversions
 
 TOPICS = [f'/rig/cam{i}/image' for i in range(4)]
@@ -48,11 +51,21 @@ def test_restamping_changes_only_the_stamp():
     assert np.array_equal(conversions.msg_to_image(fields), image)
 
 
-def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
-    code = main(['bench', '--bag', str(recorded['bag']), '--calib', str(recorded['chain']), '--config',
-                 str(recorded['params']), '--methods', 'fixed_feather', 'ours', '--groups', '2', '--renders', '6',
-                 '--feather-renders', '0', '--baselines', '--sizes', '--paced', '--job-runners', 'thread'])
-    out = capsys.readouterr().out
+@pytest.fixture(scope='module')
+def benched(recorded, tmp_path_factory):
+    """`openpano bench --bag ... --json FILE`: its exit code, printed report and figures."""
+    figures = tmp_path_factory.mktemp('bench_json') / 'bench.json'
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(['bench', '--bag', str(recorded['bag']), '--calib', str(recorded['chain']), '--config',
+                     str(recorded['params']), '--methods', 'fixed_feather', 'ours', '--groups', '2', '--renders', '6',
+                     '--feather-renders', '0', '--baselines', '--sizes', '160x80', '320x160', '--size-renders', '3',
+                     '--paced', '--job-runners', 'thread', '--json', str(figures)])
+    return code, out.getvalue(), json.loads(figures.read_text()) if figures.exists() else None
+
+
+def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, benched):
+    code, out, _ = benched
     assert code == 0, out
     assert f'2 groups of bag {recorded["bag"]} (bgr8) of 4 x 320x272 RGB' in out
     assert str(recorded['chain']) in out and '320x160' in out
@@ -66,6 +79,44 @@ def test_bench_on_a_bag_prints_the_breakdown_and_the_budget(recorded, capsys):
     assert float(lines['input'][2]) > 0 and float(lines['warp'][2]) > 0 and float(lines['total'][2]) > 0
     assert len(lines['seams.wide_try']) == 2 and len(lines['job.exposure']) == 2  # a detail, a job: no CPU column
     assert 'render budget: degrade_level' in out
+
+
+def test_bench_json_holds_the_printed_figures(benched):
+    """--json: the bank build time, per method the latency median / P95 and every stage's wall (and
+    top-level CPU) medians, per ERP size the bank build and median latency, as printed."""
+    code, out, figures = benched
+    assert code == 0 and figures is not None, out
+    bank = figures['bank']
+    assert (bank['width'], bank['height'], bank['cameras']) == (320, 160, 4)
+    assert f'built in {bank["build_s"]:.2f} s' in out and bank['build_s'] > 0
+    assert list(figures['methods']) == ['fixed_feather', 'ours']
+    for name, method in figures['methods'].items():
+        assert 0 < method['latency_median_ms'] <= method['latency_p95_ms']
+        assert (f'  {name:14s} median {method["latency_median_ms"]:6.1f} ms  p95 {method["latency_p95_ms"]:6.1f} ms'
+                in out)
+        printed = out.split(f'  {name} breakdown, unpaced:\n', 1)[1].split('\n\n', 1)[0]
+        rows = {line.split()[0]: line.split()[1:] for line in printed.splitlines()[2:] if line.startswith('    ')
+                and not line.strip().startswith('render budget')}
+        assert set(rows) == set(method['stages']) and {'input', 'warp', 'total', 'publish'} <= set(rows)
+        for stage, cells in rows.items():
+            got = method['stages'][stage]
+            assert cells[:2] == [f'{got["wall_median_ms"]:.2f}', f'{got["wall_p95_ms"]:.2f}'], stage
+            assert ('cpu_median_ms' in got) == (len(cells) == 3), stage
+            if len(cells) == 3:
+                assert cells[2] == ('n/a' if got['cpu_median_ms'] is None else f'{got["cpu_median_ms"]:.2f}'), stage
+        assert method['stages']['total']['cpu_median_ms'] > 0
+    assert set(figures['methods']['ours']['render_budget']) >= {'degrade_level', 'over_deadline'}
+    assert list(figures['sizes']) == ['160x80', '320x160']
+    first = figures['sizes']['160x80']['latency_median_ms']
+    for size, row in figures['sizes'].items():
+        width, height = size.split('x')
+        cells = '  '.join(f'{name} {median:7.1f} ms (x{median / first[name]:.2f})'
+                          for name, median in row['latency_median_ms'].items())
+        assert f'  {int(width):5d}x{int(height):<5d} bank {row["bank_build_s"]:5.1f} s  {cells}' in out
+        assert list(row['latency_median_ms']) == ['fixed_feather', 'ours']
+        assert min(row['latency_median_ms'].values()) > 0
+    assert figures['sizes']['320x160']['bank_build_s'] < 0.01  # the bench's own bank, not built again
+    assert figures['paced'] == [] and figures['baselines'] == {} and 'feather' not in figures
 
 
 def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, tmp_path):
@@ -91,8 +142,7 @@ def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, 
     for topic in TOPICS:  # the publisher starts when every camera topic has a subscriber
         probe.create_subscription(Image, topic, lambda m: None, qos('reliable', 2))
     graph.start()
-    proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.evaluation.node_bench', 'publish-bag', str(bag),
-                             '--calib', str(recorded['chain']), '--rate', '20', '--groups', '3'])
+    proc = spawn_bag_publisher(str(bag), str(recorded['chain']), 20.0, 3)  # as bench-nodes --bag starts it
     try:
         assert graph.wait_for(lambda: len(got['pose']) >= 8 and len(got['group']) >= 8, 60)
     finally:
@@ -118,7 +168,6 @@ def test_load_processes_burn_cpu_and_are_never_left_behind(monkeypatch):
     """bench-nodes --load: busy processes that use a core each, killed when the graph fails to start,
     and killed by the kernel when bench-nodes itself is killed."""
     import time
-    from types import SimpleNamespace
 
     from openpano_ros.core.pipeline.job_budget import process_cpu_s
     from openpano_ros.evaluation import node_bench
@@ -131,7 +180,8 @@ def test_load_processes_burn_cpu_and_are_never_left_behind(monkeypatch):
         raise OSError('no stitcher')
     monkeypatch.setattr(node_bench, '_spawn', no_stitcher)
     with pytest.raises(OSError, match='no stitcher'):
-        node_bench.run_graph(None, SimpleNamespace(load=2, erp_width=64, erp_height=32), 'calib.yaml', 'ours')
+        node_bench.run_graph(None, node_bench.GraphOptions(load=2, erp_width=64, erp_height=32), 'calib.yaml',
+                             'ours')
     assert len(started) == 2 and all(p.returncode is not None for p in started)  # killed and reaped
     assert not any(_running(p.pid) for p in started)
     # bench-nodes killed (SIGKILL, no finally): its load processes die with it

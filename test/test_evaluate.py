@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records
 
+from openpano_ros.cli.evaluate import options
 from openpano_ros.cli.main import build_parser, main
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.methods.depth import depth_range
@@ -27,7 +28,8 @@ from openpano_ros.ros.cdr import serialize_pose_stamped
 
 
 def _args(*argv):
-    return build_parser().parse_args(['evaluate', *argv])
+    """evaluate's options from `openpano evaluate` flags."""
+    return options(build_parser().parse_args(['evaluate', *argv]))
 
 
 @pytest.fixture(scope='module')

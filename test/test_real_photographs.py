@@ -6,6 +6,7 @@ import cv2
 import pytest
 from replay_bags import camera_records, stamps, write_records
 
+from openpano_ros.cli.evaluate import options
 from openpano_ros.cli.main import build_parser
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.evaluation.evaluate import evaluate
@@ -25,7 +26,7 @@ def ricoh(tmp_path_factory):
                         camera_records([c.rostopic for c in rig.cameras], stamps(4), images * 4))
     args = build_parser().parse_args(['evaluate', '--bag', str(bag), '--calib', str(RICOH / 'camchain.yaml'),
                                       '--groups', '4', '--methods', 'ours', 'depth', '--no-ablation'])
-    return evaluate(args).results
+    return evaluate(options(args)).results
 
 
 def test_depth_is_the_best_method_on_the_office_photographs(ricoh):

@@ -22,10 +22,10 @@ import math
 import sys
 from collections import Counter
 
+from openpano_ros.cli.navigation import add_cli_options
 from openpano_ros.core.navigation.clock_map import SessionClocks
 from openpano_ros.core.navigation.mavlink_logs import read_log
 from openpano_ros.core.navigation.mavlink_records import NavRecords, Plausibility
-from openpano_ros.core.navigation.options import add_cli_options
 from openpano_ros.core.navigation.pose_association import OK, GroupNav, associate_groups
 from openpano_ros.core.navigation.time_source import all_outside_message, clock_from_options
 from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps, read_imu

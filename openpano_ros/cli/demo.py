@@ -42,7 +42,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from openpano_ros.evaluation.node_bench import Probe, prepare_synthetic, run_graph
+    from openpano_ros.cli.typed import options_from
+    from openpano_ros.evaluation.node_bench import GraphOptions, Probe, prepare_synthetic, run_graph
     from openpano_ros.ros.conversions import msg_to_image
     start = time.monotonic()
     method = args.method
@@ -70,7 +71,7 @@ def run(args) -> int:
     print(f'  starting camera_group (synthetic, {args.rate:g} Hz) -> stitcher ({method}) -> PNG writer', flush=True)
     probe = Probe(on_erp=on_erp, on_coverage=on_coverage)
     try:
-        result = run_graph(probe, args, calib, method)
+        result = run_graph(probe, options_from(GraphOptions, args), calib, method)
     finally:
         probe.close()
     erps = sorted(p for p in set(written) if p.name.startswith('erp_'))

@@ -12,11 +12,11 @@ SUBCOMMANDS = {
     'associate': 'openpano_ros.cli.associate',
     'replay': 'openpano_ros.cli.replay',
     'reindex': 'openpano_ros.cli.reindex',
-    'bench': 'openpano_ros.evaluation.bench',
-    'evaluate': 'openpano_ros.evaluation.evaluate',
-    'bench-nodes': 'openpano_ros.evaluation.node_bench',
+    'bench': 'openpano_ros.cli.bench',
+    'evaluate': 'openpano_ros.cli.evaluate',
+    'bench-nodes': 'openpano_ros.cli.bench_nodes',
     'demo': 'openpano_ros.cli.demo',
-    'synthetic-bag': 'openpano_ros.evaluation.synthetic_bag',
+    'synthetic-bag': 'openpano_ros.cli.synthetic_bag',
 }
 
 

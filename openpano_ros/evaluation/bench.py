@@ -7,10 +7,9 @@ rate (output rate, drops, latency, breakdown and the render budget's degradation
 
 Input: the synthetic scene rendered through the rig of `--calib` (default), or the first
 `--groups` complete groups of a recorded bag (`--bag`, camera topics from the camchain), looped
-and restamped to the wall clock."""
+and restamped to the wall clock. `bench` prints the report and returns its figures (`--json`, cli.bench)."""
 from __future__ import annotations
 
-import argparse
 import threading
 import time
 from collections.abc import Sequence
@@ -29,7 +28,7 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.core.pipeline.scheduler import JOB_RUNNERS, ScheduledStitcher
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
 from openpano_ros.core.pipeline.statistics import median_p95
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
@@ -38,37 +37,29 @@ from openpano_ros.ros.topics import camera_topics
 from openpano_ros.sim import PHOTOMETRY, SceneConfig, load_or_render_sequence
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser('bench', help='time the bank, every method and the paced pipeline')
-    parser.add_argument('--calib', default=None,
-                        help='Kalibr camchain (default: the config\'s, else the installed rig)')
-    parser.add_argument('--config', help='stitcher params file (every stitcher parameter; default: the table)')
-    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
-    parser.add_argument('--bag', default=None, help='recorded bag as the camera input (camera topics from the '
-                                                    'camchain; else the synthetic scene through the rig)')
-    parser.add_argument('--scene', default='near', choices=['near', 'far'])
-    parser.add_argument('--photometric', default='field', choices=list(PHOTOMETRY),
-                        help='synthetic camera gains, vignetting and noise (as camera_group publishes them)')
-    parser.add_argument('--groups', type=int, default=20, help='distinct input groups (cycled)')
-    parser.add_argument('--renders', type=int, default=60, help='unpaced groups per method')
-    parser.add_argument('--paced', nargs='*', default=['fixed_feather', 'ours', 'depth'],
-                        help='methods for the paced run (none to skip)')
-    parser.add_argument('--rate', type=float, default=20.0, help='paced input rate (Hz)')
-    parser.add_argument('--radius-every', type=int, default=5, help='paced run: radius job every N groups (paper: 5)')
-    parser.add_argument('--job-runners', nargs='+', default=['process', 'thread'], choices=list(JOB_RUNNERS),
-                        help='where state jobs compute in the paced runs (each is run; the first also for '
-                             'the unpaced latencies)')
-    parser.add_argument('--warmup', type=float, default=10.0, help='paced run: first seconds not scored (paper: 10)')
-    parser.add_argument('--seconds', type=float, default=60.0, help='paced run length per method')
-    parser.add_argument('--feather-renders', type=int, default=50, help='Fixed Feather standalone renders')
-    parser.add_argument('--baselines', nargs='*', default=list(BASELINES), choices=list(BASELINES),
-                        help='external baselines timed in the same run (none to skip)')
-    parser.add_argument('--baseline-renders', type=int, default=5, help='renders per external baseline')
-    parser.add_argument('--sizes', nargs='*', default=['640x320', '1280x640', '2560x1280'],
-                        help='ERP sizes WxH for the scaling table (none to skip)')
-    parser.add_argument('--size-renders', type=int, default=10,
-                        help='unpaced groups per method and size (halved above 1280x640)')
-    parser.set_defaults(func=run)
+@dataclass(frozen=True)
+class BenchOptions:
+    """What `bench` measures (the `openpano bench` flags, cli.bench)."""
+
+    calib: str | None = None  # Kalibr camchain (None: the config's, else the installed rig)
+    config: str | None = None  # stitcher params file
+    methods: tuple[str, ...] = tuple(METHODS)
+    bag: str | None = None  # recorded camera input (else the synthetic scene through the rig)
+    scene: str = 'near'
+    photometric: str = 'field'
+    groups: int = 20  # distinct input groups (cycled)
+    renders: int = 60  # unpaced groups per method
+    paced: tuple[str, ...] = ('fixed_feather', 'ours', 'depth')
+    rate: float = 20.0  # paced input rate (Hz)
+    radius_every: int = 5
+    job_runners: tuple[str, ...] = ('process', 'thread')  # the first also for the unpaced latencies
+    warmup: float = 10.0  # paced: first seconds not scored
+    seconds: float = 60.0  # paced run length per method
+    feather_renders: int = 50
+    baselines: tuple[str, ...] = tuple(BASELINES)
+    baseline_renders: int = 5
+    sizes: tuple[str, ...] = ('640x320', '1280x640', '2560x1280')
+    size_renders: int = 10  # halved above 1280x640
 
 
 @dataclass
@@ -132,14 +123,15 @@ def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()
     return groups, encoding, compressed
 
 
-def load_input(args: argparse.Namespace, rig: Rig) -> BenchInput:
-    if args.bag:
-        groups, encoding, compressed = bag_groups(args.bag, rig, args.groups)
-        what = f'{len(groups)} groups of bag {args.bag} ({"JPEG" if compressed else encoding})'
+def load_input(options: BenchOptions, rig: Rig) -> BenchInput:
+    if options.bag:
+        groups, encoding, compressed = bag_groups(options.bag, rig, options.groups)
+        what = f'{len(groups)} groups of bag {options.bag} ({"JPEG" if compressed else encoding})'
     else:
-        groups = load_or_render_sequence(rig, SceneConfig(kind=args.scene), args.groups, PHOTOMETRY[args.photometric])
+        groups = load_or_render_sequence(rig, SceneConfig(kind=options.scene), options.groups,
+                                         PHOTOMETRY[options.photometric])
         encoding, compressed = 'rgb8', False
-        what = f'{len(groups)} synthetic {args.scene}-field groups (photometric {args.photometric})'
+        what = f'{len(groups)} synthetic {options.scene}-field groups (photometric {options.photometric})'
     size = groups[0].images[0].shape
     return BenchInput(f'{what} of {len(rig)} x {size[1]}x{size[0]} RGB, cycled', groups,
                       serialized(groups, encoding, compressed), compressed)
@@ -301,84 +293,120 @@ def baseline_latency(bank: ProjectionBank, name: str, groups, count: int) -> tup
 
 
 def size_scaling(settings: dict, rig, groups, methods, sizes, renders: int,
-                 reference: ProjectionBank | None = None, job_runner: str = 'thread') -> list[str]:
-    """Per ERP size: bank build time and each method's median latency, relative to the smallest size."""
-    lines, first = [], {}
+                 reference: ProjectionBank | None = None, job_runner: str = 'thread') -> dict[str, dict]:
+    """Per ERP size 'WxH': bank build time (s) and each method's median latency (ms)."""
+    rows = {}
     for text in sizes:
         grid = parse_size(text)
         start = time.perf_counter()
         bank = reference if reference is not None and reference.grid == grid else ProjectionBank(rig, grid)
         built = time.perf_counter() - start
         count = renders if grid.width * grid.height <= 1280 * 640 else max(3, renders // 2)
-        cells = []
-        for name in methods:
-            sized = {**settings, 'erp_width': grid.width, 'erp_height': grid.height}
-            median, _ = method_latency(sized, bank, name, groups, count, job_runner)
-            first.setdefault(name, median)
-            cells.append(f'{name} {median:7.1f} ms (x{median / first[name]:.2f})')
-        lines.append(f'  {grid.width:5d}x{grid.height:<5d} bank {built:5.1f} s  ' + '  '.join(cells))
+        sized = {**settings, 'erp_width': grid.width, 'erp_height': grid.height}
+        rows[f'{grid.width}x{grid.height}'] = {
+            'bank_build_s': built,
+            'latency_median_ms': {name: method_latency(sized, bank, name, groups, count, job_runner)[0]
+                                  for name in methods}}
         del bank
+    return rows
+
+
+def size_lines(rows: dict[str, dict]) -> list[str]:
+    """The scaling table: per size the bank build time and each method's median, relative to the first size."""
+    first = next(iter(rows.values()))['latency_median_ms'] if rows else {}
+    lines = []
+    for size, row in rows.items():
+        width, height = size.split('x')
+        cells = [f'{name} {median:7.1f} ms (x{median / first[name]:.2f})'
+                 for name, median in row['latency_median_ms'].items()]
+        lines.append(f'  {int(width):5d}x{int(height):<5d} bank {row["bank_build_s"]:5.1f} s  ' + '  '.join(cells))
     return lines
 
 
-def run(args: argparse.Namespace) -> int:
-    settings = resolve({**(read_params_file(args.config) if args.config else {}),
-                        **({'calib': args.calib} if args.calib else {}), 'radius_every': args.radius_every}, 'bench')
+def stage_figures(summary: dict, cpu: dict) -> dict[str, dict]:
+    """Per stage its wall median / P95 and, for a top-level stage, its CPU median (ms; NaN: timed without CPU)."""
+    return {name: {'wall_median_ms': median, 'wall_p95_ms': p95,
+                   **({'cpu_median_ms': cpu[name][0]} if name in cpu else {})}
+            for name, (median, p95) in summary.items()}
+
+
+def bench(options: BenchOptions) -> dict:
+    """Run the bench, print its report, and return its figures: the bank (build time), per method
+    the unpaced latency median / P95 and the stages' wall and CPU medians, the feather render,
+    the baselines, per ERP size the bank build time and the methods' medians, and the paced runs."""
+    settings = resolve({**(read_params_file(options.config) if options.config else {}),
+                        **({'calib': options.calib} if options.calib else {}), 'radius_every': options.radius_every},
+                       'bench')
     calib, rig = load_rig(settings)
     grid = ErpGrid(settings['erp_width'], settings['erp_height'], np.radians(settings['vertical_span_deg']))
     start = time.perf_counter()
     bank = ProjectionBank(rig, grid)
+    built = time.perf_counter() - start
     print(f'rig {calib}; projection bank: {len(rig)} cameras x {len(bank.radii)} radii at {grid.width}x{grid.height} '
-          f'built in {time.perf_counter() - start:.2f} s')
-    bench_input = load_input(args, rig)
+          f'built in {built:.2f} s')
+    bench_input = load_input(options, rig)
     groups = bench_input.groups
     size = groups[0].images[0].shape
+    figures: dict = {'rig': str(calib), 'input': bench_input.description,
+                     'bank': {'width': grid.width, 'height': grid.height, 'cameras': len(rig),
+                              'radii': len(bank.radii), 'build_s': built},
+                     'methods': {}, 'baselines': {}, 'sizes': {}, 'paced': []}
     print(f'input: {bench_input.description}; deadline_ms {settings["deadline_ms"]:g}')
-    print(f'\nper-group latency, unpaced, state jobs running ({args.job_runners[0]}, {args.renders} groups, the '
+    print(f'\nper-group latency, unpaced, state jobs running ({options.job_runners[0]}, {options.renders} groups, the '
           f'node\'s input conversion and ERP serialization timed around each):')
     baseline = None
     medians: dict[str, float] = {}
     breakdowns = {}
-    for name in args.methods:
-        (median, p95), summary, cpu, counters = method_latency(settings, bank, name, groups, args.renders,
-                                                               args.job_runners[0], bench_input)
+    for name in options.methods:
+        (median, p95), summary, cpu, counters = method_latency(settings, bank, name, groups, options.renders,
+                                                               options.job_runners[0], bench_input)
         baseline = baseline or median
         medians[name] = median
         breakdowns[name] = summary, counters, cpu
-        print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs {args.methods[0]}')
+        figures['methods'][name] = {'job_runner': options.job_runners[0], 'renders': options.renders,
+                                    'latency_median_ms': median, 'latency_p95_ms': p95,
+                                    'stages': stage_figures(summary, cpu), 'render_budget': counters}
+        print(f'  {name:14s} median {median:6.1f} ms  p95 {p95:6.1f} ms  x{median / baseline:.2f} vs '
+              f'{options.methods[0]}')
     for name, (summary, counters, cpu) in breakdowns.items():
         print(f'\n  {name} breakdown, unpaced:')
         print_breakdown(summary, counters, cpu)
-    if args.feather_renders:
-        median, p95 = feather_render_ms(bank, groups, args.feather_renders)
-        print(f'\nFixed Feather standalone render ({args.feather_renders} renders, {grid.width}x{grid.height} from '
+    if options.feather_renders:
+        median, p95 = feather_render_ms(bank, groups, options.feather_renders)
+        figures['feather'] = {'renders': options.feather_renders, 'median_ms': median, 'p95_ms': p95}
+        print(f'\nFixed Feather standalone render ({options.feather_renders} renders, {grid.width}x{grid.height} from '
               f'{len(rig)} x {size[1]}x{size[0]} RGB): median {median:.1f} ms  p95 {p95:.1f} ms (target < 12 ms)')
-    if args.baselines:
+    if options.baselines:
         ours = medians.get('ours')
-        print(f'\nexternal baselines on the same 30 m layers, same run ({args.baseline_renders} renders each):')
-        for name in args.baselines:
-            stats = baseline_latency(bank, name, groups, args.baseline_renders)
+        print(f'\nexternal baselines on the same 30 m layers, same run ({options.baseline_renders} renders each):')
+        for name in options.baselines:
+            stats = baseline_latency(bank, name, groups, options.baseline_renders)
             if isinstance(stats, str):
+                figures['baselines'][name] = {'skipped': stats}
                 print(f'  {name:22s} {stats}')
                 continue
+            figures['baselines'][name] = {'median_ms': stats[0], 'p95_ms': stats[1]}
             ratio = f'x{stats[0] / ours:.1f} vs ours' if ours else '(ours not run)'
             print(f'  {name:22s} median {stats[0]:8.1f} ms  p95 {stats[1]:8.1f} ms  {ratio}')
-    if args.sizes:
-        print(f'\nlatency vs ERP size (unpaced median, {args.size_renders} groups, halved above 1280x640):')
-        for line in size_scaling(settings, rig, groups, args.methods, args.sizes, args.size_renders, bank,
-                                 args.job_runners[0]):
+    if options.sizes:
+        print(f'\nlatency vs ERP size (unpaced median, {options.size_renders} groups, halved above 1280x640):')
+        figures['sizes'] = size_scaling(settings, rig, groups, options.methods, options.sizes, options.size_renders,
+                                        bank, options.job_runners[0])
+        for line in size_lines(figures['sizes']):
             print(line)
-    for name, runner in ((n, r) for n in args.paced or [] for r in args.job_runners):
+    for name, runner in ((n, r) for n in options.paced for r in options.job_runners):
         pipeline = bench_pipeline(settings, bank, name, runner)
         try:
-            stats = paced_run(pipeline.scheduler, groups, args.rate, args.seconds, args.warmup)
+            stats = paced_run(pipeline.scheduler, groups, options.rate, options.seconds, options.warmup)
             summary, cpu, counters = formation_report(pipeline)
         finally:
             pipeline.close()
-        print(f'\npaced {args.rate:g} Hz for {args.seconds:g} s after {args.warmup:g} s warm-up, {name}, '
+        figures['paced'].append({'method': name, 'job_runner': runner, **stats,
+                                 'stages': stage_figures(summary, cpu), 'render_budget': counters})
+        print(f'\npaced {options.rate:g} Hz for {options.seconds:g} s after {options.warmup:g} s warm-up, {name}, '
               f'jobs in a {runner}: input {stats["input_hz"]:.2f} Hz, '
               f'output {stats["output_hz"]:.2f} Hz, drop {stats["drop_percent"]:.2f} %, late {stats["late"]}, '
               f'latency median {stats["median_ms"]:.1f} ms p95 {stats["p95_ms"]:.1f} ms, '
               f'render median {stats["render_median_ms"]:.1f} ms p95 {stats["render_p95_ms"]:.1f} ms')
         print_breakdown(summary, counters, cpu)
-    return 0
+    return figures

@@ -25,7 +25,6 @@ ERPs of the last scored group.
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,41 +51,28 @@ from openpano_ros.evaluation.figures import write_figures
 from openpano_ros.evaluation.metrics import LineContinuity, pooled_continuity
 from openpano_ros.evaluation.report import baseline_table, markdown_table, style_table, temporal_table
 from openpano_ros.paths import default_calib
-from openpano_ros.sim import (
-    CLOSE_SCENE_KINDS,
-    PHOTOMETRY,
-    SyntheticGroup,
-    SyntheticScene,
-    load_or_render_sequence,
-)
+from openpano_ros.sim import PHOTOMETRY, SyntheticGroup, SyntheticScene, load_or_render_sequence
 from openpano_ros.sim.scenes import scene_config
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser('evaluate', help='compare the methods (and external baselines) on identical inputs')
-    source = parser.add_mutually_exclusive_group()
-    source.add_argument('--synthetic', choices=['near', 'far', *CLOSE_SCENE_KINDS], default=None,
-                        help='synthetic scene (default near)')
-    source.add_argument('--bag', default=None, help='recorded rosbag2 folder / ROS 1 bag (needs --calib)')
-    parser.add_argument('--calib', default=None, help='Kalibr camchain (default: the installed rig)')
-    parser.add_argument('--out', default='openpano_eval', help='output folder for tables, figures and ERPs')
-    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=list(METHODS))
-    parser.add_argument('--baselines', nargs='*', default=None, choices=list(BASELINES),
-                        help='also run external baselines (no names: all)')
-    parser.add_argument('--groups', type=int, default=12, help='groups to evaluate')
-    parser.add_argument('--stride', type=int, default=1, help='bag: use every stride-th group')
-    parser.add_argument('--start', type=int, default=0, help='bag: skip this many groups first')
-    parser.add_argument('--scale', type=float, default=None,
-                        help='image and ERP scale (default 0.5 synthetic, 1 bag; ERP 1280x640 at 1)')
-    parser.add_argument('--warmup', type=int, default=1, help='unscored groups at the start')
-    parser.add_argument('--photometric', default='none', choices=list(PHOTOMETRY),
-                        help="synthetic: 'field' renders per-camera gains, vignetting and noise (default none)")
-    parser.add_argument('--figure-frames', type=int, nargs='*', default=None,
-                        help='group indices for overlay / seam figures (default: the last)')
-    parser.add_argument('--no-ablation', action='store_true', help='skip the temporal-policy ablation')
-    parser.add_argument('--no-poses', action='store_true',
-                        help="synthetic: withhold the rig's poses (as a stitcher without navigation data)")
-    parser.set_defaults(func=run)
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """What `evaluate` runs on (the `openpano evaluate` flags, cli.evaluate)."""
+
+    synthetic: str | None = None  # scene kind (None: near unless `bag`)
+    bag: str | None = None  # recorded rosbag2 folder / ROS 1 bag (needs `calib`)
+    calib: str | None = None  # Kalibr camchain (None: the installed rig)
+    methods: tuple[str, ...] = tuple(METHODS)
+    baselines: tuple[str, ...] | None = None  # external baselines (empty: all)
+    groups: int = 12
+    stride: int = 1  # bag: every stride-th group
+    start: int = 0  # bag: groups skipped first
+    scale: float | None = None  # image and ERP scale (None: 0.5 synthetic, 1 bag)
+    warmup: int = 1  # unscored groups at the start
+    photometric: str = 'none'
+    figure_frames: tuple[int, ...] | None = None  # group indices for the figures (None: the last)
+    no_ablation: bool = False
+    no_poses: bool = False  # synthetic: the rig's poses withheld
 
 
 @dataclass
@@ -104,57 +90,57 @@ class Evaluation:
     baselines: dict[str, BaselineResult] | None = None
 
 
-def load_groups(args: argparse.Namespace, rig, grid: ErpGrid) -> tuple[str, str, list, SyntheticScene | None]:
+def load_groups(options: EvaluateOptions, rig, grid: ErpGrid) -> tuple[str, str, list, SyntheticScene | None]:
     """(name, condition, groups, scene) of a bag (needs --calib) or a synthetic scene."""
-    if args.bag:
-        name = Path(args.bag).name.replace('.', '_') or 'bag'
-        print(f'reading up to {args.groups} groups from {args.bag} ...', flush=True)
-        groups = read_bag_groups(args.bag, args.calib, args.groups, args.stride, args.start)
+    if options.bag:
+        name = Path(options.bag).name.replace('.', '_') or 'bag'
+        print(f'reading up to {options.groups} groups from {options.bag} ...', flush=True)
+        groups = read_bag_groups(options.bag, options.calib, options.groups, options.stride, options.start)
         groups = [Group(g.stamp_ns, [im if im.shape[:2] == (c.height, c.width) else  # the rig at --scale
                                      cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
                                      for im, c in zip(g.images, rig.cameras)]) for g in groups]
-        if len(groups) <= args.warmup:
-            raise ValueError(f'bag {args.bag}: only {len(groups)} complete groups (need more than --warmup)')
+        if len(groups) <= options.warmup:
+            raise ValueError(f'bag {options.bag}: only {len(groups)} complete groups (need more than --warmup)')
         return name, 'Recorded', groups, None
-    kind = args.synthetic or 'near'
+    kind = options.synthetic or 'near'
     config = scene_config(kind)
-    print(f'rendering / loading {args.groups} synthetic {kind}-field groups (photometric {args.photometric}) ...',
+    print(f'rendering / loading {options.groups} synthetic {kind}-field groups (photometric {options.photometric}) ...',
           flush=True)
-    groups = load_or_render_sequence(rig, config, args.groups, PHOTOMETRY[args.photometric], grid=grid)
-    field = ', field photometry' if args.photometric == 'field' else ''
+    groups = load_or_render_sequence(rig, config, options.groups, PHOTOMETRY[options.photometric], grid=grid)
+    field = ', field photometry' if options.photometric == 'field' else ''
     return kind, f'{kind.capitalize()}-field (synthetic{field})', groups, SyntheticScene(config)
 
 
-def evaluate(args: argparse.Namespace) -> Evaluation:
+def evaluate(options: EvaluateOptions) -> Evaluation:
     """Every method (and the asked-for ablation and baselines) on the same groups."""
-    if args.bag and not args.calib:
+    if options.bag and not options.calib:
         raise ValueError('--bag needs --calib CAMCHAIN (the camchain names the camera topics)')
-    scale = args.scale if args.scale is not None else (1.0 if args.bag else 0.5)
-    rig = load_camchain(args.calib or default_calib())
+    scale = options.scale if options.scale is not None else (1.0 if options.bag else 0.5)
+    rig = load_camchain(options.calib or default_calib())
     if scale != 1:
         rig = rig.scaled(scale)
     grid = ErpGrid(int(round(1280 * scale)), int(round(640 * scale)))
-    name, condition, groups, scene = load_groups(args, rig, grid)
+    name, condition, groups, scene = load_groups(options, rig, grid)
     bank = ProjectionBank(rig, grid)
     line = LineContinuity.for_bank(bank)
-    figure_frames = args.figure_frames if args.figure_frames is not None else [len(groups) - 1]
-    scored = len(groups) - args.warmup
-    print(f'{len(args.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
+    figure_frames = list(options.figure_frames) if options.figure_frames is not None else [len(groups) - 1]
+    scored = len(groups) - options.warmup
+    print(f'{len(options.methods)} methods on {scored} scored groups at {grid.width}x{grid.height} ...', flush=True)
     synthetic = scene is not None and all(isinstance(g, SyntheticGroup) for g in groups)
-    references = [TRUE_DEPTH] + ([TRUE_DEPTH_CADENCE] if 'depth' in args.methods else [])
-    methods = list(args.methods) + (references if synthetic and all(g.depth is not None for g in groups) else [])
+    references = [TRUE_DEPTH] + ([TRUE_DEPTH_CADENCE] if 'depth' in options.methods else [])
+    methods = list(options.methods) + (references if synthetic and all(g.depth is not None for g in groups) else [])
     evaluation = Evaluation(name, condition, bank, scored,
-                            evaluate_methods(bank, groups, methods, scene, args.warmup, figure_frames=figure_frames,
-                                             line=line, poses=not args.no_poses), figure_frames)
+                            evaluate_methods(bank, groups, methods, scene, options.warmup, figure_frames=figure_frames,
+                                             line=line, poses=not options.no_poses), figure_frames)
     if synthetic and all(g.erp is not None for g in groups):
-        evaluation.truth_continuity = pooled_continuity(u for g in groups[args.warmup:] for u in line.units(g.erp))
-    if not args.no_ablation:
+        evaluation.truth_continuity = pooled_continuity(u for g in groups[options.warmup:] for u in line.units(g.erp))
+    if not options.no_ablation:
         print('temporal ablation ...', flush=True)
-        evaluation.temporal = temporal_ablation(bank, groups, args.warmup, closed_loop='ours' in METHODS, line=line)
-    if args.baselines is not None:
-        names = args.baselines or list(BASELINES)
+        evaluation.temporal = temporal_ablation(bank, groups, options.warmup, closed_loop='ours' in METHODS, line=line)
+    if options.baselines is not None:
+        names = options.baselines or list(BASELINES)
         print(f'external baselines {", ".join(names)} side by side with ours ...', flush=True)
-        evaluation.baselines = evaluate_baselines(bank, groups, names, args.warmup, line=line)
+        evaluation.baselines = evaluate_baselines(bank, groups, names, options.warmup, line=line)
     return evaluation
 
 
@@ -187,14 +173,3 @@ def write_report(evaluation: Evaluation, out: Path) -> list[str]:
             cv2.imwrite(str(out / f'erp_{e.name}_{method}.png'), cv2.cvtColor(erp, cv2.COLOR_RGB2BGR))
     write_figures(out, e.name, e.results, e.bank, e.figure_frames)
     return sections
-
-
-def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    evaluation = evaluate(args)
-    sections = write_report(evaluation, out)
-    print('\n\n'.join(sections))
-    figures = len(list(out.glob(f'fig_*_{evaluation.name}*.png')))
-    print(f'\nwritten to {out}/: {figures} figures, tables ' +
-          ', '.join(p.name for p in sorted(out.glob(f'*_{evaluation.name}.md'))))
-    return 0

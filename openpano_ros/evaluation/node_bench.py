@@ -19,20 +19,18 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
     job processes, this probe and the `--load` processes.
 `--load N` starts N busy processes (a Python spin loop each) at normal priority with the graph and
 stops them with it, to compete for the CPU as the drone's other software would.
-With `--bag`, a publisher process (`python -m openpano_ros.evaluation.node_bench publish-bag`)
+With `--bag`, a publisher process (`python -m openpano_ros.cli.bench_nodes publish-bag`)
 replaces camera_group: it reads the bag's first `--groups` complete groups on the camchain's
 topics, serializes them once (ros.conversions, the bag's encoding) and publishes them looped at
 `--rate`, restamped to the wall clock (only the stamp bytes change), with /pano/group and the
 bag's own poses on pose_topic where it records them, costing little CPU like a C++ driver.
 Processes use the shipped large-SHM Fast DDS profile unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 
-Longer than most modules (~440 lines): the benchmark's processes (the bag publisher's code is here, run
+Longer than most modules (~430 lines): the benchmark's processes (the bag publisher's code is here, run
 as its own process), its measurement and its report.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import signal
 import struct
@@ -40,8 +38,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict
-from pathlib import Path
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -75,31 +73,30 @@ WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_gro
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser('bench-nodes', help='node-level benchmark: camera_group -> stitcher -> subscriber '
-                                                  'over DDS, per method',
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--methods', nargs='+', default=['fixed_feather', 'ours', 'depth'], help='methods to run')
-    p.add_argument('--seconds', type=float, default=30.0, help='measured seconds per method')
-    p.add_argument('--warmup', type=float, default=3.0, help='seconds after the first ERP before measuring')
-    p.add_argument('--rate', type=float, default=20.0, help='camera group rate (Hz)')
-    p.add_argument('--calib', default='', help='Kalibr camchain (default: the installed rig)')
-    p.add_argument('--bag', default='', help='recorded bag published as the camera input (camera topics from the '
-                                             'camchain) instead of the synthetic scene')
-    p.add_argument('--groups', type=int, default=8, help='synthetic sequence length, or bag groups (looped)')
-    p.add_argument('--cache-dir', default='', help='synthetic cache (default: $OPENPANO_CACHE or ~/.cache)')
-    p.add_argument('--erp-width', type=int, default=1280)
-    p.add_argument('--erp-height', type=int, default=640)
-    p.add_argument('--no-poses', action='store_true',
-                   help="synthetic input: camera_group publishes no rig poses on the stitcher's pose_topic")
-    p.add_argument('--stitcher-param', action='append', default=[], metavar='NAME:=VALUE',
-                   help='extra stitcher parameter (repeatable)')
-    p.add_argument('--slice-s', type=float, default=300.0,
-                   help='drops and median latency also per slice of this many seconds of the window (drift)')
-    p.add_argument('--load', type=int, default=0, metavar='N',
-                   help='N busy processes at normal priority compete for the CPU while the graph runs')
-    p.add_argument('--json', default='', help='write the results as JSON to this file')
-    p.set_defaults(func=run)
+@dataclass(frozen=True)
+class GraphOptions:
+    """What `run_graph` starts and measures (the `openpano bench-nodes` flags; `demo` sets some)."""
+
+    rate: float = 20.0  # camera group rate (Hz)
+    groups: int = 8  # synthetic sequence length, or bag groups (looped)
+    cache_dir: str = ''  # synthetic cache ('': $OPENPANO_CACHE or ~/.cache)
+    erp_width: int = 1280
+    erp_height: int = 640
+    seconds: float = 30.0  # measured seconds
+    warmup: float = 3.0  # seconds after the first ERP before measuring
+    bag: str = ''  # recorded bag published as the camera input ('': the synthetic scene)
+    no_poses: bool = False  # synthetic input: no rig poses on the stitcher's pose_topic
+    slice_s: float = 300.0  # drops and median latency also per slice of this many seconds
+    load: int = 0  # busy processes competing for the CPU while the graph runs
+
+
+@dataclass(frozen=True)
+class NodeBenchOptions(GraphOptions):
+    """What `bench_nodes` runs: the graph of each method."""
+
+    methods: tuple[str, ...] = ('fixed_feather', 'ours', 'depth')
+    calib: str = ''  # Kalibr camchain ('': the installed rig)
+    stitcher_param: tuple[str, ...] = ()  # extra stitcher parameters NAME:=VALUE
 
 
 def _ros_args(params: dict) -> list[str]:
@@ -213,8 +210,9 @@ class Probe:
         self.executor.shutdown()
 
 
-def _spawn_bag_publisher(bag: str, calib: str, rate: float, groups: int) -> subprocess.Popen:
-    cmd = [sys.executable, '-m', 'openpano_ros.evaluation.node_bench', 'publish-bag', bag, '--calib', calib,
+def spawn_bag_publisher(bag: str, calib: str, rate: float, groups: int) -> subprocess.Popen:
+    """The bag publisher process of `--bag` (cli.bench_nodes publish-bag: `publish_bag`), in a session of its own."""
+    cmd = [sys.executable, '-m', 'openpano_ros.cli.bench_nodes', 'publish-bag', bag, '--calib', calib,
            '--rate', str(rate), '--groups', str(groups)]
     return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
 
@@ -225,8 +223,9 @@ def restamped(raw: bytes, stamp: int) -> bytes:
     return b''.join((raw[:4], struct.pack('<iI', *divmod(stamp, 1_000_000_000)), memoryview(raw)[12:]))
 
 
-def publish_bag(argv: list[str]) -> int:
-    """The `publish-bag` process: the bag's groups pre-serialized, published looped at --rate."""
+def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> int:
+    """The `publish-bag` process: the first `groups` groups of `bag` on the camchain's topics,
+    pre-serialized, published looped at `rate` Hz."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.node import Node
@@ -240,20 +239,14 @@ def publish_bag(argv: list[str]) -> int:
     from openpano_ros.ros.cdr import serialize_rig_pose
     from openpano_ros.ros.nodes.common import qos
     from openpano_ros.ros.topics import camera_topics
-    parser = argparse.ArgumentParser(prog='node_bench publish-bag')
-    parser.add_argument('bag')
-    parser.add_argument('--calib', required=True)
-    parser.add_argument('--rate', type=float, default=20.0)
-    parser.add_argument('--groups', type=int, default=8)
-    args = parser.parse_args(argv)
     tune_for_large_frames()
-    rig = load_camchain(args.calib)
-    groups, encoding, compressed = bag_groups(args.bag, rig, args.groups)
-    messages = serialized(groups, encoding, compressed)
+    rig = load_camchain(calib)
+    bag_input, encoding, compressed = bag_groups(bag, rig, groups)
+    messages = serialized(bag_input, encoding, compressed)
     topics = [t + ('/compressed' if compressed else '') for t in camera_topics(rig)]
-    track, _ = read_pose_track(args.bag, SETTINGS['pose_topic'].default, Mounting())
+    track, _ = read_pose_track(bag, SETTINGS['pose_topic'].default, Mounting())
     pose_messages = [None if (pose := track.at(g.stamp_ns)) is None else serialize_rig_pose(0, pose)
-                     for g in groups]  # the bag's own poses, republished
+                     for g in bag_input]  # the bag's own poses, republished
     rclpy.init()
     node = Node('openpano_bench_bag_publisher')
     try:
@@ -264,9 +257,9 @@ def publish_bag(argv: list[str]) -> int:
         while rclpy.ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
             time.sleep(0.02)
         time.sleep(0.2)  # the remaining endpoints' discovery
-        print(f'publish-bag: {len(groups)} groups of {args.bag} ({"JPEG" if compressed else encoding}) on '
-              f'{", ".join(topics)} at {args.rate:g} Hz', flush=True)
-        period, due, k = 1.0 / args.rate, time.monotonic(), 0
+        print(f'publish-bag: {len(bag_input)} groups of {bag} ({"JPEG" if compressed else encoding}) on '
+              f'{", ".join(topics)} at {rate:g} Hz', flush=True)
+        period, due, k = 1.0 / rate, time.monotonic(), 0
         while rclpy.ok():
             delay = due - time.monotonic()
             if delay > 0:
@@ -292,33 +285,32 @@ def publish_bag(argv: list[str]) -> int:
     return 0
 
 
-def run_graph(probe: Probe, args, calib: str, method: str, stitcher_params: list[str] = ()) -> dict:
-    """Start the stitcher and camera_group (synthetic) or bag publisher (`args.bag`) processes,
-    `measure` at `probe`, stop them.
-
-    `args` carries rate, groups, cache_dir, erp_width, erp_height, seconds, warmup, bag and load (the
-    CLI's); the `load` busy processes run from before the stitcher starts until it has stopped."""
+def run_graph(probe: Probe, options: GraphOptions, calib: str, method: str,
+              stitcher_params: Sequence[str] = ()) -> dict:
+    """Start the stitcher and camera_group (synthetic) or bag publisher (`options.bag`) processes,
+    `measure` at `probe`, stop them; the `load` busy processes run from before the stitcher starts
+    until it has stopped."""
     camera = stitcher = None
-    bag = getattr(args, 'bag', '')
+    bag = options.bag
     load: list[subprocess.Popen] = []
     try:
-        for _ in range(getattr(args, 'load', 0)):
+        for _ in range(options.load):
             load.append(_spawn_load())
         stitcher = _spawn('openpano_ros.ros.nodes.stitcher', {
-            'calib': calib, 'method': method, 'erp_width': args.erp_width, 'erp_height': args.erp_height},
+            'calib': calib, 'method': method, 'erp_width': options.erp_width, 'erp_height': options.erp_height},
             stitcher_params)
         if bag:
-            camera = _spawn_bag_publisher(bag, calib, float(args.rate), args.groups)
+            camera = spawn_bag_publisher(bag, calib, float(options.rate), options.groups)
         else:
             camera = _spawn('openpano_ros.ros.nodes.camera_group', {
-                'calib': calib, 'rate_hz': float(args.rate), 'synthetic_groups': args.groups,
-                'synthetic_cache_dir': args.cache_dir, 'wait_for_subscribers': 1,
-                'pose_topic': '' if getattr(args, 'no_poses', False) else SETTINGS['pose_topic'].default})
+                'calib': calib, 'rate_hz': float(options.rate), 'synthetic_groups': options.groups,
+                'synthetic_cache_dir': options.cache_dir, 'wait_for_subscribers': 1,
+                'pose_topic': '' if options.no_poses else SETTINGS['pose_topic'].default})
         processes = graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group')
         processes.update({f'load {k + 1}': lambda pid=proc.pid: pid for k, proc in enumerate(load)})
-        return measure(probe, args.seconds, args.warmup,
+        return measure(probe, options.seconds, options.warmup,
                        alive=lambda: stitcher.poll() is None and camera.poll() is None,
-                       processes=processes, slice_s=getattr(args, 'slice_s', 300.0))
+                       processes=processes, slice_s=options.slice_s)
     finally:
         try:
             for proc in (stitcher, camera):  # the stitcher first: it would warn about absent cameras
@@ -377,35 +369,37 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
     }
 
 
-def run(args) -> int:
+def bench_nodes(options: NodeBenchOptions) -> dict:
+    """Each method's graph measured (`run_graph`), printed as it goes and as a table; returns the
+    results per method."""
     from openpano_ros.core.formation.methods import METHODS
-    missing = [m for m in args.methods if m not in METHODS]
+    missing = [m for m in options.methods if m not in METHODS]
     if missing:
         print(f'bench-nodes: skipping unknown methods {missing} (known: {", ".join(METHODS)})', file=sys.stderr)
-    methods = [m for m in args.methods if m in METHODS]
+    methods = [m for m in options.methods if m in METHODS]
     if not methods:
-        raise ValueError(f'no known method in {args.methods}')
+        raise ValueError(f'no known method in {list(options.methods)}')
     tune_for_large_frames()
-    calib = args.calib or default_calib()
-    if args.bag:
+    calib = options.calib or default_calib()
+    if options.bag:
         from openpano_ros.core.geometry.rig import load_camchain
         from openpano_ros.evaluation.bench import bag_groups
-        groups, encoding, compressed = bag_groups(args.bag, load_camchain(calib), args.groups)  # fails here, early
-        if compressed:
-            args.stitcher_param = [*args.stitcher_param, 'compressed_input:=true']
-        source = f'bag {args.bag}, {len(groups)} groups {"JPEG" if compressed else encoding}'
+        groups, encoding, compressed = bag_groups(options.bag, load_camchain(calib), options.groups)  # fails early
+        stitcher_params = [*options.stitcher_param, *(['compressed_input:=true'] if compressed else [])]
+        source = f'bag {options.bag}, {len(groups)} groups {"JPEG" if compressed else encoding}'
         del groups
     else:
-        prepare_synthetic(calib, args.groups, args.cache_dir)
+        stitcher_params = list(options.stitcher_param)
+        prepare_synthetic(calib, options.groups, options.cache_dir)
         source = 'synthetic'
     import rclpy  # noqa: F401  (after the profile variable is set)
     results = {}
     for method in methods:
-        print(f'== {method}: {"bag publisher" if args.bag else "camera_group"} ({source}, {args.rate:g} Hz) -> '
-              f'stitcher -> subscriber, {args.seconds:g} s', flush=True)
+        print(f'== {method}: {"bag publisher" if options.bag else "camera_group"} ({source}, {options.rate:g} Hz) -> '
+              f'stitcher -> subscriber, {options.seconds:g} s', flush=True)
         probe = Probe()
         try:
-            results[method] = run_graph(probe, args, calib, method, args.stitcher_param)
+            results[method] = run_graph(probe, options, calib, method, stitcher_params)
         finally:
             probe.close()
         r = results[method]
@@ -433,13 +427,4 @@ def run(args) -> int:
         if stages:
             print(f'\n{method} stages in the stitcher (median / P95 ms): '
                   + ', '.join(f'{k} {v}' for k, v in stages.items()))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
-    return 0
-
-
-if __name__ == '__main__':  # the bag publisher process of `openpano bench-nodes --bag`
-    if sys.argv[1:2] != ['publish-bag']:
-        sys.exit('usage: python -m openpano_ros.evaluation.node_bench publish-bag BAG ... (the bench is '
-                 '`openpano bench-nodes`)')
-    sys.exit(publish_bag(sys.argv[2:]))
+    return results

@@ -121,7 +121,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     nav.add_argument('--mavlink', metavar='LOG',
                      help='MAVLink .tlog / ArduPilot .bin (for a folder of bags: a folder of <bag name>.tlog/.bin)')
     nav.add_argument('--imu-topic', help='sensor_msgs/Imu topic of the bag on the image clock (--clock fit)')
-    from openpano_ros.core.navigation.options import add_cli_options
+    from openpano_ros.cli.navigation import add_cli_options
     add_cli_options(nav)  # the navigation options table, shared with nav_bridge and associate
     p.set_defaults(func=run, quiet=False)
 

@@ -1,9 +1,8 @@
 """The navigation options, one table for nav_bridge's parameters and the `associate` / `replay`
 command lines (core.pipeline.settings.Setting: name, default, description, range or choices, and
-the CLI flag), so the three read navigation the same way with the same defaults."""
+the CLI flag, from which cli.navigation derives the command-line options), so the three read
+navigation the same way with the same defaults."""
 from __future__ import annotations
-
-import argparse
 
 from openpano_ros.core.navigation.clock_map import CLOCK_MODES
 from openpano_ros.core.navigation.mavlink_records import TIME_SOURCES
@@ -28,19 +27,3 @@ NAVIGATION_SETTINGS: tuple[Setting, ...] = (
       'this acceleration takes (m/s^2)', low=0.01, high=1e5, cli='--max-accel'),
 )
 del S
-
-
-def add_cli_options(parser, settings: tuple[Setting, ...] = NAVIGATION_SETTINGS) -> None:
-    """One option per setting with a `cli` flag: its type, default, choices and description; a
-    value outside the setting's range is an argparse error naming the flag."""
-    for setting in settings:
-        if setting.cli is None:
-            continue
-
-        def parse(text: str, setting: Setting = setting):
-            try:
-                return setting.check(float(text) if setting.kind is float else setting.kind(text), setting.cli)
-            except ValueError as exc:  # argparse names the flag: 'argument --max-gap: max_gap_s: must be ...'
-                raise argparse.ArgumentTypeError(str(exc).removeprefix(f'{setting.cli}: ')) from None
-        parser.add_argument(setting.cli, type=parse, default=setting.default, choices=setting.choices,
-                            help=f'{setting.description} (default {setting.default})')
