@@ -200,3 +200,18 @@ def test_load_processes_burn_cpu_and_are_never_left_behind(monkeypatch):
     while _running(load) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _running(load)
+
+
+def test_the_command_lines_default_to_the_options_defaults():
+    """`openpano bench` / `bench-nodes` with no flags run the options' defaults (one source of them)."""
+    from openpano_ros.cli.main import build_parser
+    from openpano_ros.cli.typed import options_from
+    from openpano_ros.evaluation.bench import BenchOptions
+    from openpano_ros.evaluation.node_bench import GraphOptions, NodeBenchOptions
+    parser = build_parser()
+    assert options_from(BenchOptions, parser.parse_args(['bench'])) == BenchOptions()
+    assert options_from(NodeBenchOptions, parser.parse_args(['bench-nodes'])) == NodeBenchOptions()
+    demo = options_from(GraphOptions, parser.parse_args(['demo', '--rate', '10']))
+    assert (demo.seconds, demo.groups, demo.rate, demo.load, demo.bag) == (10.0, 6, 10.0, 0, '')  # demo's own defaults
+    flags = options_from(BenchOptions, parser.parse_args(['bench', '--methods', 'ours', '--paced', '--sizes', '64x32']))
+    assert (flags.methods, flags.paced, flags.sizes, flags.renders) == (('ours',), (), ('64x32',), 60)

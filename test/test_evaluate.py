@@ -19,7 +19,7 @@ from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.rig_poses import Mounting
-from openpano_ros.evaluation.evaluate import evaluate, write_report
+from openpano_ros.evaluation.evaluate import EvaluateOptions, evaluate, write_report
 from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups
 from openpano_ros.evaluation.metrics import nan_median
 from openpano_ros.evaluation.references import true_measurements
@@ -30,6 +30,12 @@ from openpano_ros.ros.cdr import serialize_pose_stamped
 def _args(*argv):
     """evaluate's options from `openpano evaluate` flags."""
     return options(build_parser().parse_args(['evaluate', *argv]))
+
+
+def test_the_command_line_defaults_to_the_options_defaults():
+    assert _args() == EvaluateOptions()
+    assert _args('--baselines', '--figure-frames', '2', '3').baselines == ()
+    assert _args('--figure-frames', '2', '3').figure_frames == (2, 3)
 
 
 @pytest.fixture(scope='module')

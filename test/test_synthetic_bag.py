@@ -33,3 +33,13 @@ def test_bag_holds_the_rendered_groups_cycled_on_the_camchain_topics(tmp_path):
         assert np.diff(stamps).tolist() == [100_000_000] * 4
         for k, (_, image) in enumerate(seen[topic]):
             assert np.array_equal(image, truth[k % 2].images[i])
+
+
+def test_the_command_line_defaults_to_the_options_defaults():
+    from openpano_ros.cli.main import build_parser
+    from openpano_ros.cli.typed import options_from
+    from openpano_ros.evaluation.synthetic_bag import SyntheticBagOptions
+    args = build_parser().parse_args(['synthetic-bag', 'out', '--calib', 'rig.yaml'])
+    assert options_from(SyntheticBagOptions, args) == SyntheticBagOptions()
+    args = build_parser().parse_args(['synthetic-bag', 'out', '--calib', 'rig.yaml', '--gains', '0.9', '1.1'])
+    assert options_from(SyntheticBagOptions, args).gains == (0.9, 1.1)
