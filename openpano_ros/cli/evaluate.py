@@ -38,6 +38,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument('--no-ablation', action='store_true', help='skip the temporal-policy ablation')
     parser.add_argument('--no-poses', action='store_true',
                         help="synthetic: withhold the rig's poses (as a stitcher without navigation data)")
+    parser.add_argument('--perturb-extrinsics', dest='perturb_extrinsics_deg', type=float,
+                        default=D.perturb_extrinsics_deg, metavar='DEG',
+                        help="stitch with every camera's extrinsic rotation turned DEG degrees about a random "
+                             'axis (the images stay those of the true rig): a calibration slightly off')
+    parser.add_argument('--perturb-seed', type=int, default=D.perturb_seed, help='seed of the turns\' axes')
     parser.set_defaults(func=run)
 
 

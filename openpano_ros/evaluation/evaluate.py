@@ -73,6 +73,8 @@ class EvaluateOptions:
     figure_frames: tuple[int, ...] | None = None  # group indices for the figures (None: the last)
     no_ablation: bool = False
     no_poses: bool = False  # synthetic: the rig's poses withheld
+    perturb_extrinsics_deg: float = 0.0  # the stitcher's camchain: every camera turned this much (the images: true)
+    perturb_seed: int = 0  # of the turns' axes
 
 
 @dataclass
@@ -121,6 +123,10 @@ def evaluate(options: EvaluateOptions) -> Evaluation:
         rig = rig.scaled(scale)
     grid = ErpGrid(int(round(1280 * scale)), int(round(640 * scale)))
     name, condition, groups, scene = load_groups(options, rig, grid)
+    if options.perturb_extrinsics_deg:  # the images of the true rig, stitched with a calibration slightly off
+        degrees, seed = options.perturb_extrinsics_deg, options.perturb_seed
+        rig = rig.rotations_perturbed(degrees, seed)
+        name, condition = f'{name}_turned{degrees:g}', f'{condition}, camchain turned {degrees:g}° (seed {seed})'
     bank = ProjectionBank(rig, grid)
     line = LineContinuity.for_bank(bank)
     figure_frames = list(options.figure_frames) if options.figure_frames is not None else [len(groups) - 1]

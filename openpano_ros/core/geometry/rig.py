@@ -119,6 +119,21 @@ class Rig:
         return replace(self, cameras=tuple(c.scaled(factor) for c in self.cameras),
                        fingerprint=f'{self.fingerprint}@{factor:g}')
 
+    def rotations_perturbed(self, degrees: float, seed: int = 0) -> Rig:
+        """The rig with each camera turned by `degrees` about its optical centre, about an axis drawn
+        at random (seeded): a calibration that is slightly off, for evaluation."""
+        rng = np.random.default_rng(seed)
+        cameras = []
+        for cam in self.cameras:
+            axis = rng.normal(size=3)
+            turn, _ = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(degrees))
+            transform = cam.T_cam_body.copy()
+            transform[:3, :3] = turn @ cam.T_cam_body[:3, :3]
+            transform[:3, 3] = -transform[:3, :3] @ cam.center_body
+            cameras.append(replace(cam, T_cam_body=transform))
+        return replace(self, cameras=tuple(cameras),
+                       fingerprint=f'{self.fingerprint}|turned {degrees:g} deg seed {seed}')
+
     def camera(self, name: str) -> Camera:
         for cam in self.cameras:
             if cam.name == name:
