@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import yaml
 
-from openpano_ros.core.geometry.rig import CalibrationError, load_camchain, rig_from_dict
+from openpano_ros.core.geometry.rig import CalibrationError, load_camchain, rig_from_dict, rotation_angle_deg
 
 CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 
@@ -135,3 +135,20 @@ def test_coverage_warnings_are_logged(caplog, camchain):
 def test_rostopics_of_the_built_in_rig():
     from openpano_ros.core.geometry.rig import camchain_rostopics
     assert camchain_rostopics(CALIB) == [f'pano/cam{i}/image_raw' for i in range(4)]
+
+
+def test_a_perturbed_rig_turns_every_camera_by_the_angle_about_its_centre():
+    rig = load_camchain(CALIB)
+    turned = rig.rotations_perturbed(0.5, seed=3)
+    axes = []
+    for cam, off in zip(rig.cameras, turned.cameras):
+        relative = off.T_cam_body[:3, :3] @ cam.T_cam_body[:3, :3].T
+        assert rotation_angle_deg(relative) == pytest.approx(0.5, abs=1e-6)
+        np.testing.assert_allclose(off.center_body, cam.center_body, atol=1e-12)
+        axes.append(cv2.Rodrigues(relative)[0].ravel())
+    assert min(np.linalg.norm(a - b) for a, b in zip(axes, axes[1:])) > 1e-4  # an axis of its own each
+    again = rig.rotations_perturbed(0.5, seed=3)
+    assert all(np.array_equal(a.T_cam_body, b.T_cam_body) for a, b in zip(turned.cameras, again.cameras))
+    other = rig.rotations_perturbed(0.5, seed=4)
+    assert not np.array_equal(other.cameras[0].T_cam_body, turned.cameras[0].T_cam_body)
+    assert len({rig.fingerprint, turned.fingerprint, other.fingerprint}) == 3  # bank caches keep them apart
