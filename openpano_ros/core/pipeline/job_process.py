@@ -11,7 +11,8 @@ is unchanged; the scheduler has one such process for each lane of jobs (`lane`, 
 child's command line). Jobs travel pickled (protocol 5); their large buffers (the group's images) are
 copied once into a shared-memory arena the child maps (Linux memfd) instead of through the pipe,
 which measured 23 + 26 ms of CPU per 16 MB group (pipe writes, reads and fresh pages) against
-~3 ms; where the arena cannot grow (a file size limit) they take the pipe. Only portable jobs (`PortableJob.portable`) go, any other runs in the worker thread itself.
+~3 ms; where the arena cannot grow (a file size limit) they take the pipe. Only portable jobs
+(`PortableJob.portable`) go, any other runs in the worker thread itself.
 The scheduler pauses the child while it renders (`pause` / `resume`): SCHED_IDLE alone does not
 keep a running job from slowing OpenCV's parallel loops on the other core (measured in
 `openpano bench-nodes`, ours: render median 44 ms -> 31 ms in alternating windows of one run).
