@@ -331,3 +331,40 @@ def test_default_cache_dir_honours_the_environment(monkeypatch, tmp_path):
     assert syn.default_cache_dir() == tmp_path / 'synthetic'
     monkeypatch.delenv('OPENPANO_CACHE')
     assert syn.default_cache_dir() == Path.home() / '.cache' / 'openpano_ros' / 'synthetic'
+
+
+# ---------------------------------------------------------------- the existing scenes stay as they were
+
+# sequence key (field photometry, 160x80 grid) and sha256 of the views and true ERP / depth of group 2,
+# rig at 1/8 scale, recorded before the scenes of real-image effects were added (sim.scenes)
+GOLDEN = {
+    'far': ('7947b4a3927573eeccb3', 'bc03ee155fc1c597'),
+    'near': ('6d6be0e811c7fd663c1e', '6a805d69ac3342f0'),
+    'sphere': ('8c61efa41f25ef6bbdb6', '7d1e1402a1f000c0'),
+    'indoor': ('e718fc16b3ab4f75c41d', 'a58b64f06919d417'),
+    'low_flight': ('3675b469e10e7dc0a15f', '7e3ea2180cb8faf5'),
+    'poles': ('12f389266818a6c4a88a', '451d1e4e6df74f9f'),
+    'moving': ('328664cb6ad16b349436', '5b9b3468bf02fc1a'),
+}
+
+
+@pytest.mark.parametrize('kind', list(GOLDEN))
+def test_existing_scenes_keep_their_cache_keys_and_render_bit_for_bit(kind):
+    import hashlib
+
+    from openpano_ros.sim import scenes
+
+    rig, grid = load_camchain(CALIB).scaled(0.125), ErpGrid(160, 80)
+    config = scenes.scene_config(kind)
+    pose = syn.trajectory(3, 20.0, 0, **syn.scene_motion(kind))[2]
+    at_trigger = syn.camera_pose(2, 0.0, 20.0, 0, **syn.scene_motion(kind))  # a camera triggered on time
+    assert np.array_equal(at_trigger.R_world_body, pose.R_world_body)
+    assert np.array_equal(at_trigger.p_world_body, pose.p_world_body)
+    scene = syn.SyntheticScene(config)
+    digest = hashlib.sha256()
+    for image in syn.render_views(rig, scene, pose, syn.FIELD_PHOTOMETRIC, frame=2):
+        digest.update(image.tobytes())
+    erp, depth = syn.render_true_erp(scene, pose, grid)
+    digest.update(erp.tobytes())
+    digest.update(depth.tobytes())
+    assert (syn.sequence_key(rig, config, syn.FIELD_PHOTOMETRIC, grid), digest.hexdigest()[:16]) == GOLDEN[kind]
