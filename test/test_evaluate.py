@@ -77,6 +77,17 @@ def test_true_depth_at_the_pipelines_cadence_reaches_the_reference_when_the_dept
     assert carried < 1.5 * truth and depth < 0.95 * depth_stale, (truth, carried, depth, depth_stale)
 
 
+def test_with_a_camchain_turned_half_a_degree_depth_is_no_worse_than_ours():
+    """Every camera of the stitcher's camchain turned 0.5° (the images: the true rig's): even the true
+    depth misaligns now (measured Flow P90 0.91 against 0.15 px untouched), and `depth` stays at least
+    as good as one radius per overlap (1.13 against 1.32 px)."""
+    evaluation = evaluate(_args('--synthetic', 'near', '--groups', '4', '--methods', 'ours', 'depth', '--no-ablation',
+                                '--perturb-extrinsics', '0.5', '--perturb-seed', '1'))
+    assert 'turned 0.5°' in evaluation.condition and evaluation.name == 'near_turned0.5'
+    flow = {k: r.flow_summary[1] for k, r in evaluation.results.items()}
+    assert flow[TRUE_DEPTH] > 0.5 and flow['depth'] <= flow['ours'], flow
+
+
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
     results = evaluated[0].results
     assert set(results) == {'fixed_feather', 'fixed_radius', 'ours', TRUE_DEPTH}

@@ -4,6 +4,7 @@ plus the sector sampler. The node, replay, bench and evaluate all build their st
 """
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
@@ -41,6 +42,15 @@ class Pipeline:
     def make_formation(self, method: str) -> Any:
         """A fresh formation of `method` on this pipeline's bank (for a runtime method change)."""
         return make_formation(method, self.bank, self.formation_params)
+
+    def warm_render(self) -> float:
+        """Render blank images once on a formation of its own (this pipeline's state, seams and
+        statistics untouched), so that the render's compiled kernels are loaded before the first
+        group arrives; returns the seconds it took."""
+        blank = [np.zeros((cam.height, cam.width, 3), np.uint8) for cam in self.rig.cameras]
+        start = time.perf_counter()
+        RoutingFormation(self.make_formation(self.settings['method']), self.bank).render(blank)
+        return time.perf_counter() - start
 
     def close(self) -> None:
         self.scheduler.close()

@@ -127,6 +127,7 @@ class Stitcher(ManagedNode):
         self.get_logger().info(check_memory(p, rig))  # refused (ValueError) before anything is allocated
         # a live node renders the groups that arrive during the first estimate (default state)
         self.pipeline = assemble(p, rig=rig, inline_first_estimate=False, on_job_restart=self.get_logger().warning)
+        self.pipeline.warm_render()  # the first group renders as fast as the next ones, losing none behind it
         self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
         self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
         self.sectors = self.pipeline.sectors
