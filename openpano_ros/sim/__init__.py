@@ -2,8 +2,9 @@
 (the synthetic camera source) and evaluation: scene configuration (config), primitives, the field
 and close scenes, ray casting (tracer), trajectories, rendering into any rig (renderer), the
 sequence cache (each camera at its trigger time), and the rig's own body painted into its views
-with its true mask (rig_body, also the `rig_body` scene kind).
+with its true mask (body; the mask maker's sequences in rig_body, and the `rig_body` scene kind).
 """
+from openpano_ros.sim.body import body_view
 from openpano_ros.sim.cache import default_cache_dir, load_or_render_sequence, sequence_key
 from openpano_ros.sim.config import (
     CLOSE_SCENE_KINDS,
@@ -21,7 +22,7 @@ from openpano_ros.sim.config import (
 )
 from openpano_ros.sim.field_scenes import far_background, obstacle_depth, occludes
 from openpano_ros.sim.renderer import render_true_erp, render_views
-from openpano_ros.sim.rig_body import RigBodySequence, body_view, rig_body_sequence
+from openpano_ros.sim.rig_body import RigBodySequence, rig_body_sequence
 from openpano_ros.sim.tracer import SyntheticScene
 from openpano_ros.sim.trajectory import camera_pose, scene_motion, trajectory
 

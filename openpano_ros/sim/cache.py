@@ -15,6 +15,7 @@ import numpy as np
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.sim import scenes
+from openpano_ros.sim.body import body_view, paint_body
 from openpano_ros.sim.config import CLOSE_SCENE_KINDS, STAMP0_NS, Photometric, SceneConfig, SyntheticGroup
 from openpano_ros.sim.renderer import render_true_erp, render_views
 from openpano_ros.sim.tracer import SyntheticScene
@@ -49,9 +50,7 @@ def sequence_key(rig: Rig, config: SceneConfig, photometric: Photometric, grid: 
 
 def paint_rig_body(rig: Rig, images: list[np.ndarray], photometric: Photometric, frame: int,
                    seed: int) -> list[np.ndarray]:
-    """The `rig_body` scene's views: `sim.rig_body`'s body painted into rendered views."""
-    from openpano_ros.sim.rig_body import body_view, paint_body  # rig_body reads and writes this cache
-
+    """The `rig_body` scene's views: `sim.body`'s rig body painted into rendered views."""
     return [paint_body(image, body_view(cam, seed, i), cam, photometric.gain(i), frame, seed, i)
             for i, (image, cam) in enumerate(zip(images, rig.cameras))]
 
