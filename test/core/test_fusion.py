@@ -292,3 +292,23 @@ def test_one_channel_fusion_is_each_channel_of_the_rgb_fusion():
     assert rgb.std() > 10
     for c in range(3):
         assert np.array_equal(mono[:, :, 0], rgb[:, :, c])
+
+
+def test_low_bands_of_the_needed_columns_only_give_the_same_erp(monkeypatch):
+    """Block means and blur evaluated on the runs of needed columns only (what a render does) give
+    the ERP of low bands evaluated everywhere, bit for bit."""
+    import openpano_ros.core.formation.render.fusion as fusion_module
+    overlaps = ring()
+    masks = ring_masks()
+    seams = wavy_seams(overlaps, amplitude=25, seed=3)
+    layers = [textured(H, W, 40 + i) for i in range(N)]
+    gains = [(1.1, 0.9, 1.0), (0.8, 1.0, 1.2), (1.0, 1.0, 1.0), (1.3, 1.1, 0.7)]
+    needed = fusion_module._needed_low_columns
+    partial = TwoBandFusion(ErpGrid(W, H), N)
+    parts = needed(fusion_module.ownership_spans(overlaps, seams, N, H, W), N, W, partial._low[0].scale,
+                   partial._low[0].w, partial._radius + 1, partial._low[0].pad)
+    assert all(0 < p.sum() < p.size for p in parts)  # the runs are a part of the columns
+    expected = partial(layers, masks, seams, overlaps, ring_confidence(masks), gains).copy()
+    monkeypatch.setattr(fusion_module, '_needed_low_columns', lambda spans, n, *rest: needed(None, n, *rest))
+    full = TwoBandFusion(ErpGrid(W, H), N)(layers, masks, seams, overlaps, ring_confidence(masks), gains)
+    assert np.array_equal(full, expected)

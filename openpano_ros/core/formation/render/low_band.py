@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from openpano_ros.core.formation.render.partial_warp import flag_runs
+
 if TYPE_CHECKING:
     from openpano_ros.core.formation.render.fusion import FusionParams  # sigma, low_band_scale, truncate
 
@@ -123,21 +125,29 @@ class LowBand:
         self.ksize = 2 * self.radius + 1
         self.pad = self.radius
         self.buffer = np.zeros((self.h, self.w + 2 * self.pad, channels + 1), np.float32)
+        self.blurred = np.zeros_like(self.buffer)  # blurred runs of columns (`compute`)
         rows = _sampling_tables(height, self.h, self.scale, wrap=False)
         cols = _sampling_tables(width, self.w, self.scale, wrap=True, pad=self.pad)
         self.tables = (*rows, *cols)
 
     def compute(self, image: np.ndarray, valid: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
-        """Blurred (num, den) image (h, w + 2 pad, C + 1); only `columns` (padded) are refreshed."""
+        """Blurred (num, den) image (h, w + 2 pad, C + 1); only `columns` (padded) are refreshed, and
+        the blur is evaluated on their runs: exact more than `pad` columns inside a run (where the
+        fusion reads, `fusion._needed_low_columns`), stale or border-reflected nearer its ends."""
         if columns is None:
             columns = np.ones(self.buffer.shape[1], np.bool_)
         _block_average(image, valid, self.scale, self.pad, columns, self.buffer)
-        channels = self.buffer.shape[2]
-        if channels <= 4:
-            return cv2.GaussianBlur(self.buffer, (self.ksize, self.ksize), self.sigma,
-                                    borderType=cv2.BORDER_REFLECT_101)
-        planes = [cv2.GaussianBlur(np.ascontiguousarray(self.buffer[:, :, c]), (self.ksize, self.ksize),
-                                   self.sigma, borderType=cv2.BORDER_REFLECT_101) for c in range(channels)]
+        if columns.all():
+            return self._blur(self.buffer)
+        for start, stop in flag_runs(columns, 2 * self.radius + 1):
+            self.blurred[:, start:stop] = self._blur(np.ascontiguousarray(self.buffer[:, start:stop]))
+        return self.blurred
+
+    def _blur(self, source: np.ndarray) -> np.ndarray:
+        if source.shape[2] <= 4:
+            return cv2.GaussianBlur(source, (self.ksize, self.ksize), self.sigma, borderType=cv2.BORDER_REFLECT_101)
+        planes = [cv2.GaussianBlur(np.ascontiguousarray(source[:, :, c]), (self.ksize, self.ksize), self.sigma,
+                                   borderType=cv2.BORDER_REFLECT_101) for c in range(source.shape[2])]
         return np.stack(planes, axis=2)
 
 

@@ -86,7 +86,7 @@ def margin_needed(overlap: Overlap, camera: int, seam_columns: np.ndarray, width
     return int(offsets.max()) + margin > band
 
 
-def _runs(flags: np.ndarray, merge_gap: int) -> list[tuple[int, int]]:
+def flag_runs(flags: np.ndarray, merge_gap: int) -> list[tuple[int, int]]:
     """[start, stop) runs of True in a 1-D array, gaps shorter than `merge_gap` bridged."""
     edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
     runs: list[tuple[int, int]] = []
@@ -107,11 +107,11 @@ class PartialWarp:
         self.layer = layer
         height = needed.shape[0]
         full = needed.all(axis=0)
-        rects = [(slice(0, height), slice(a, b)) for a, b in _runs(full, MERGE_GAP)]
+        rects = [(slice(0, height), slice(a, b)) for a, b in flag_runs(full, MERGE_GAP)]
         rest = needed & ~full[None, :]
         for top in range(0, height, STRIP_ROWS):
             rows = slice(top, min(top + STRIP_ROWS, height))
-            rects += [(rows, slice(a, b)) for a, b in _runs(rest[rows].any(axis=0), MERGE_GAP)]
+            rects += [(rows, slice(a, b)) for a, b in flag_runs(rest[rows].any(axis=0), MERGE_GAP)]
         self.rects = [_Rect(r, c, np.ascontiguousarray(layer.map1[r, c]), np.ascontiguousarray(layer.map2[r, c]))
                       for r, c in rects]
         self.fraction = sum((r.rows.stop - r.rows.start) * (r.cols.stop - r.cols.start) for r in self.rects) \
