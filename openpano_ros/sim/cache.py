@@ -106,7 +106,7 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
         if any(im is None for im in images):
             scene = scene or SyntheticScene(config)
             at = None
-            if config.trigger_offsets_s or scene.at(k / rate_hz) is not scene:
+            if config.trigger_offsets_s or scene.moving:  # each camera at its own time
                 times = [config.trigger_offset(i) for i in range(len(rig.cameras))]
                 at = [(scene.at(k / rate_hz + dt), camera_pose(k, dt, rate_hz, config.seed, **motion))
                       for dt in times]

@@ -101,7 +101,7 @@ class Photometric:
 FIELD_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.85, 0.9, 0.95), (1.1, 1.06, 1.0),
                                        (0.92, 0.97, 0.88)), vignetting=0.35, noise_sigma=1.5)
 # auto exposure and auto white balance per camera, as unsynchronized consumer cameras deliver them:
-# exposure steps up to ~0.6 stop and colour casts up to ~25 % between neighbours (the `exposure` scene)
+# exposure steps up to ~0.5 stop and colour casts up to ~30 % between neighbours (the `exposure` scene)
 EXPOSURE_PHOTOMETRIC = Photometric(gains=((1.0, 1.0, 1.0), (0.74, 0.78, 0.92), (1.22, 1.12, 0.94),
                                           (0.88, 1.0, 1.18)))
 PHOTOMETRY = {'field': FIELD_PHOTOMETRIC, 'exposure': EXPOSURE_PHOTOMETRIC,

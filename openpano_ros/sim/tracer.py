@@ -77,10 +77,15 @@ class SyntheticScene:
     def __post_init__(self) -> None:
         object.__setattr__(self, 'primitives', tuple(build_scene(self.config)))
 
+    @property
+    def moving(self) -> bool:
+        """True if some of its primitives move (people): `at` places them."""
+        return any(p.moving for p in self.primitives)
+
     def at(self, time_s: float) -> SyntheticScene:
         """The scene at scene time `time_s` (its moving primitives moved; itself if none move).
         A scene as built is the scene at time 0."""
-        if not any(p.moving for p in self.primitives):
+        if not self.moving:
             return self
         scene = copy.copy(self)
         object.__setattr__(scene, 'primitives', tuple(p.at(time_s) if p.moving else p for p in self.primitives))
