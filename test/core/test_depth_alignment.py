@@ -113,6 +113,20 @@ def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(rig, b
     assert np.median(after) <= np.median(before)
 
 
+def test_a_coarser_match_grid_still_measures_the_band_depth(rig, bank, estimator):
+    """The correspondence on a 320-wide match grid under the 640-wide depth grid (`match_width`):
+    fields resampled across grids, the refinement at the depth grid's resolution (measured: relative
+    error median 0.84 % against 0.61 %, P90 9.5 % against 4.7 % on the flow grid's own)."""
+    group, scene = first_group(rig, 'near'), syn.SyntheticScene(scenes.scene_config('near'))
+    coarse = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(match_width=320))
+    assert coarse.match_grid.width == 320 and coarse.flow_grid.width == estimator.flow_grid.width == 640
+    assert coarse.flow_band(bank.overlaps[0]).valid.shape[1] < estimator.flow_band(bank.overlaps[0]).valid.shape[1]
+    fine = relative_errors(rig, bank, estimator, group, scene, confident_only=False)
+    errors = relative_errors(rig, bank, coarse, group, scene, confident_only=False)
+    assert np.median(errors) <= min(0.012, 1.6 * np.median(fine))
+    assert np.percentile(errors, 90) <= min(0.12, 2.5 * np.percentile(fine, 90))
+
+
 def test_epipolar_texture_trusts_edges_across_the_epipolar_line_only():
     columns = np.indices((40, 40))[1]
     across = (128 + 40 * np.sin(0.8 * columns)).astype(np.uint8)  # vertical stripes
@@ -449,6 +463,8 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
                                              ({'refine_span': 1.5}, 'refine_span'),
                                              ({'refine_median': 7}, 'refine_median'),
                                              ({'search_depths': 1}, 'search_depths'),
+                                             ({'search_step': 0}, 'search_step'),
+                                             ({'match_width': 32}, 'match_width'),
                                              ({'propagate_px': (4.0, 0.0)}, 'propagate_px'),
                                              ({'propagate_vertical_px': (-1.0,)}, 'propagate_vertical_px'),
                                              ({'propagate_gain': 1.5}, 'propagate_gain')])

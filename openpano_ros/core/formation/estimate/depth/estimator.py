@@ -2,9 +2,8 @@
 
 For every overlap p (cameras `left`, `right`) a state job, off the render path:
 1. samples both cameras' 30 m projections over the band plus a search margin on a match grid
-   (`match_width` ERP columns, at most the depth map's flow grid of `flow_width`; default 640 both,
-   independent of the output ERP), grey, locally contrast-normalized so camera gains and vignetting
-   do not matter;
+   (`match_width` ERP columns, by default the depth map's flow grid of `flow_width`, 640; independent
+   of the output ERP), grey, locally contrast-normalized so camera gains and vignetting do not matter;
 2. computes dense correspondence left -> right and right -> left (OpenCV DIS optical flow); each
    camera's pixels get a confidence: forward-backward consistency, photometric residual after the
    flow, texture along the epipolar line (an edge across it fixes the depth, one along it does
@@ -113,7 +112,7 @@ class DepthEstimator:
         height = max(2, round(params.flow_width * grid.height / grid.width))
         self.flow_grid = ErpGrid(params.flow_width, height, grid.vertical_span)
         self.flow_scale = params.flow_width / grid.width
-        match = min(params.match_width, params.flow_width)
+        match = min(params.match_width or params.flow_width, params.flow_width)
         self.match_grid = ErpGrid(match, max(2, round(match * grid.height / grid.width)), grid.vertical_span)
         self.match_scale = match / grid.width
         self._flow_bands: dict[int, FlowBand] = {}
@@ -191,8 +190,9 @@ class DepthEstimator:
             depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
             projection = tuple(ProjectionTable(self.rig.cameras[c], (self.s_min, self.s_max), coarse_rays)
                                for c in pair)
+            search = tuple(table.decimated(self.params.search_step) for table in projection)
             self._output_bands[overlap.index] = OutputBand(columns, beta, rays, base, coarse, coarse_rays, upsample,
-                                                            seen_at, depths, projection)
+                                                            seen_at, depths, projection, search)
         return self._output_bands[overlap.index]
 
     def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
@@ -244,13 +244,9 @@ class DepthEstimator:
         cameras, greys, logs, cost = self._photometry(views, overlap)
         start = depth.inverse_depth
         if p.search_depths:
-            cost0 = cost.of_difference(*self._difference(logs, ob, start))
-            costs = np.stack([self._map_cost(logs, cost, ob, np.full(start.shape, d, np.float32))
-                              for d in ob.search_depths])
-            start, _ = depth_search(costs, ob.search_depths, start, cost0, p.search_gain, p.search_distinct,
-                                    p.refine_min_contrast)
+            start = self._searched(logs, cost, ob, start)
         if p.propagate_px or p.propagate_vertical_px:
-            start = propagate(lambda candidate: self._map_cost(logs, cost, ob, candidate), start,
+            start = propagate(lambda candidate: self._map_cost(logs, cost, ob.projection, candidate), start,
                               self._propagation_shifts(), p.propagate_gain, p.refine_min_contrast)
         valid, samplers = np.ones(start.shape, bool), []
         maps, further = self._maps(ob, start), self._maps(ob, start * (1 + REFINE_DELTA))
@@ -306,6 +302,28 @@ class DepthEstimator:
                                round(self._flow_px(p.refine_shift_px)), logged=True)
         return cameras, greys, logs, cost
 
+    def _searched(self, logs: Sequence[np.ndarray], cost: PhotometricCost, ob: OutputBand,
+                  start: np.ndarray) -> np.ndarray:
+        """`start` where `depth_search` takes one of the search depths, searched on every
+        `search_step`-th row and column (the cost's lengths scaled with it) and taken there by the
+        step x step block of pixels: coarse to fine, the propagation and the sweep that follow
+        work at the full resolution."""
+        p, step, tables = self.params, self.params.search_step, ob.search_projection
+        coarse = replace(cost, window=cost.window / step, highpass=cost.highpass / step,
+                         shift=max(1, round(cost.shift / step)) if cost.shift else 0)
+        sub = np.ascontiguousarray(start[::step, ::step])
+        cost0 = coarse.of_difference(*tables[0].difference(logs[0], tables[1], logs[1], sub))
+        costs = np.stack([self._map_cost(logs, coarse, tables, np.full(sub.shape, d, np.float32))
+                          for d in ob.search_depths])
+        searched, taken = depth_search(costs, ob.search_depths, sub, cost0, p.search_gain, p.search_distinct,
+                                       p.refine_min_contrast)
+        if step == 1:
+            return searched
+        height, width = start.shape
+        block = np.ones((step, step), np.uint8)
+        taken, searched = (np.kron(a, block)[:height, :width] for a in (taken.astype(np.uint8), searched))
+        return np.where(taken > 0, searched, start).astype(np.float32)
+
     def _propagation_shifts(self) -> list[tuple[int, int]]:
         """The (dy, dx) of `propagate`'s candidates on the flow grid, the farthest reach first."""
         p, shifts = self.params, []
@@ -321,17 +339,11 @@ class DepthEstimator:
         return [table.at(inverse_depth) for table in ob.projection]
 
     @staticmethod
-    def _difference(logs: Sequence[np.ndarray], ob: OutputBand, inverse_depth: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Both cameras' log images at the band's points of per-pixel inverse depths: their difference
-        and where both see the point (1, else 0)."""
-        return ob.projection[0].difference(logs[0], ob.projection[1], logs[1], inverse_depth)
-
-    @classmethod
-    def _map_cost(cls, logs: Sequence[np.ndarray], cost: PhotometricCost, ob: OutputBand,
+    def _map_cost(logs: Sequence[np.ndarray], cost: PhotometricCost, tables: Sequence[ProjectionTable],
                   inverse_depth: np.ndarray) -> np.ndarray:
-        """The photometric cost of every band pixel at per-pixel inverse depths (inf where unseen)."""
-        difference, weight = cls._difference(logs, ob, inverse_depth)
+        """The photometric cost of every band pixel of both cameras' projection `tables` at per-pixel
+        inverse depths (inf where unseen)."""
+        difference, weight = tables[0].difference(logs[0], tables[1], logs[1], inverse_depth)
         return np.where(weight > 0, cost.of_difference(difference, weight), np.inf)
 
     def upsampled(self, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
@@ -432,7 +444,7 @@ class DepthEstimator:
     def _costs(self, views: GreyViews, overlap: Overlap, *inverse_depths: np.ndarray) -> list[np.ndarray]:
         """The refinement's photometric cost of each flow-grid band map on both cameras' images."""
         (_, _, logs, cost), ob = self._photometry(views, overlap), self.output_band(overlap)
-        return [self._map_cost(logs, cost, ob, s) for s in inverse_depths]
+        return [self._map_cost(logs, cost, ob.projection, s) for s in inverse_depths]
 
     def fits_better(self, views: GreyViews, overlap: Overlap, new: np.ndarray, old: np.ndarray) -> np.ndarray:
         """Where inverse depth `new` fits both cameras' images clearly better than `old` (the

@@ -139,6 +139,20 @@ class ProjectionTable:
                                   self.s_min, self.s_max)
         return x.reshape(self.shape), y.reshape(self.shape), valid.reshape(self.shape)
 
+    def decimated(self, step: int) -> ProjectionTable:
+        """The table of every `step`-th row and column of the band (itself for 1)."""
+        if step == 1:
+            return self
+        table = object.__new__(ProjectionTable)
+        table.s_min, table.s_max, table.depths = self.s_min, self.s_max, self.depths
+        rows, cols = self.shape
+        xy = self.xy.reshape(len(self.depths), rows, cols, 2)[:, ::step, ::step]
+        table.shape = xy.shape[1:3]
+        table.xy = np.ascontiguousarray(xy.reshape(len(self.depths), -1, 2))
+        table.valid = np.ascontiguousarray(self.valid.reshape(len(self.depths), rows, cols)[:, ::step, ::step]
+                                           .reshape(len(self.depths), -1))
+        return table
+
     def difference(self, image: np.ndarray, other: ProjectionTable, other_image: np.ndarray,
                    s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`image` where this camera shows the points at inverse depths s less `other_image` where
@@ -164,6 +178,7 @@ class OutputBand:
     search_depths: np.ndarray  # (K,) the inverse depths of the photometric search
     projection: tuple[ProjectionTable, ProjectionTable]  # left, right: where that camera's image shows the coarse
     # rays' points
+    search_projection: tuple[ProjectionTable, ProjectionTable]  # the same on the search's rows and columns
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,8 +41,9 @@ class DepthParams:
     half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
     transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
     flow_width: int = 640  # ERP width of the grid the depth map is computed (and refined) on...
-    match_width: int = 640  # ... and of the grid its correspondence (DIS flow, triangulation, filtering) is
-    # computed on, at most flow_width (a 960-wide depth grid refined from a 640-wide flow: 1/3 less CPU)
+    match_width: int = 0  # ... and of the grid its correspondence (DIS flow, triangulation, filtering) is
+    # computed on, at most flow_width (0: flow_width; a 640-wide flow under a 960-wide depth grid costs ~30 % less
+    # CPU but near's Flow P90 0.42 -> 0.46 px at 1280x640)
     flow_preset: str = 'fine'  # DIS optical flow preset: ultrafast | fast | medium | fine (FLOW_PRESETS)
     search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
     border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
@@ -71,6 +72,7 @@ class DepthParams:
     search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
     search_gain: float = 0.5  # ... whose least cost replaces the estimate where below this fraction of its cost
     search_distinct: float = 0.5  # ... and below this fraction of the median cost over the search
+    search_step: int = 2  # ... its costs on every this many rows and columns (coarse to fine; 1: all)
     propagate_px: tuple[float, ...] = (8.0, 4.0, 2.0)  # then each pixel tries the depths of the pixels this far left
     # and right, in turn (none: no propagation)...
     propagate_vertical_px: tuple[float, ...] = (4.0,)  # ... and this far above and below...
@@ -89,11 +91,14 @@ class DepthParams:
             raise ValueError(f'depth_every must be >= 1, got {self.depth_every}')
         if not 0.0 < self.smoothing <= 1.0:
             raise ValueError(f'smoothing must be in (0, 1], got {self.smoothing}')
-        if self.flow_width < 64 or self.match_width < 64:
-            raise ValueError(f'flow_width and match_width must be >= 64, got {self.flow_width}, {self.match_width}')
-        if self.search_depths < 0 or self.search_depths == 1 or self.search_gain <= 0 or self.search_distinct <= 0:
-            raise ValueError(f'search_depths must be 0 or >= 2 and search_gain, search_distinct > 0, got '
-                             f'{self.search_depths}, {self.search_gain}, {self.search_distinct}')
+        if self.flow_width < 64 or not (self.match_width == 0 or self.match_width >= 64):
+            raise ValueError(f'flow_width must be >= 64 and match_width 0 or >= 64, got {self.flow_width}, '
+                             f'{self.match_width}')
+        if (self.search_depths < 0 or self.search_depths == 1 or self.search_gain <= 0 or self.search_distinct <= 0
+                or self.search_step < 1):
+            raise ValueError(f'search_depths must be 0 or >= 2, search_gain, search_distinct > 0 and search_step >= 1, '
+                             f'got {self.search_depths}, {self.search_gain}, {self.search_distinct}, '
+                             f'{self.search_step}')
         if self.refine_steps < 0 or not 0.0 < self.refine_span < 1.0 or self.refine_median not in (0, 3, 5):
             raise ValueError(f'refine_steps must be >= 0, refine_span in (0, 1) and refine_median 0, 3 or 5, got '
                              f'{self.refine_steps}, {self.refine_span}, {self.refine_median}')
