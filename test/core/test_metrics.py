@@ -22,6 +22,7 @@ from openpano_ros.evaluation.metrics import (
     replay_policies,
     rgb_to_lab,
     seam_colour_differences,
+    sequence_summary,
     true_erp_flow_misalignment,
     worst_overlap_p90,
 )
@@ -196,3 +197,11 @@ def test_same_scores_through_three_policies_count_switches_and_kinds():
     assert ablation.suppression == pytest.approx(50.0)
     assert ablation.opportunities == 7
     assert ablation.events['ours'].accelerated == 1 and ablation.events['ours'].confirmed == 1
+
+
+def test_a_frame_without_any_match_has_no_summary_and_the_sequence_skips_it():
+    """blank_walls: no AKAZE match in any overlap of a frame (it stopped `evaluate` before)."""
+    empty = {0: np.zeros(0), 1: np.zeros(0)}
+    assert all(np.isnan(frame_summary(empty))) and all(np.isnan(frame_summary({})))
+    frames = [frame_summary(empty), frame_summary({0: np.array([1.0, 2.0, 3.0])})]
+    assert sequence_summary(frames) == (2.0, pytest.approx(2.8))

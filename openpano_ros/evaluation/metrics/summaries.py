@@ -18,7 +18,7 @@ def worst_overlap_p90(errors: Mapping[int, np.ndarray], min_matches: int = 1) ->
 
 def frame_summary(errors: Mapping[int, np.ndarray]) -> tuple[float, float]:
     """Median and P90 of one frame's errors pooled over the overlaps."""
-    pooled = np.concatenate([e for e in errors.values() if e.size]) if errors else np.zeros(0)
+    pooled = np.concatenate([e for e in errors.values() if e.size] or [np.zeros(0)])
     if not pooled.size:
         return float('nan'), float('nan')
     return float(np.median(pooled)), float(np.percentile(pooled, 90))
