@@ -50,6 +50,7 @@
     render_threads: 2                         # threads one render may use (seams, low bands and fusion rows in parallel; the output does not depend on it)
     layer_builds: background                  # where an accepted state change's layers and warp plans are built: 'background' (a nice'd thread; installed at a later render, so the render keeps its time) or 'render' (on the render thread before the accepting group's render: the paper's order, used by evaluate)
     deadline_ms: 45.0                         # render budget (ms): after a render over it the next renders drop optional work in order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; core.formation.render_budget); 0 = never degrade
+    seam_every: 4                             # seams searched on every N-th render, kept between while they still fit; 1 = every render
     seam_reuse_difference: 0.02               # degraded renders keep a seam path while the colour difference along it (mean |RGB difference| / 255) is at most this much above its value when the path was found
     late_after_s: 0.1                         # an output later than this after its group was complete counts as late (s)
     bank_cache_dir: ""                        # on-disk cache of the projection bank; empty = memory only

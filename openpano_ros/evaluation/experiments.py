@@ -129,7 +129,7 @@ def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: For
     evaluation waits for each job: results do not depend on the machine's speed)."""
     settings = {'method': method, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
                 'vertical_span_deg': float(np.degrees(bank.grid.vertical_span)), 'job_runner': 'thread',
-                'deadline_ms': 0.0, 'layer_builds': 'render', 'job_cpu_cores': 0.0}
+                'deadline_ms': 0.0, 'seam_every': 1, 'layer_builds': 'render', 'job_cpu_cores': 0.0}
     return assemble(settings, rig=bank.rig, bank=bank, formation_params=formation_params)
 
 

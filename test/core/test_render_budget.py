@@ -43,10 +43,34 @@ def test_levels_rise_per_render_over_the_deadline_and_fall_after_calm_renders():
 
 def test_settings_give_the_budget():
     params = budget_params(resolve({'deadline_ms': 30.0}))
-    assert params == BudgetParams(deadline_ms=30.0, seam_reuse_difference=0.02)
+    assert params == BudgetParams(deadline_ms=30.0, seam_reuse_difference=0.02, seam_every=4)
     assert budget_params(resolve()).deadline_ms == 45.0
     with pytest.raises(ValueError, match='deadline_ms'):
         resolve({'deadline_ms': -1.0})
+
+
+def test_seams_are_searched_on_every_nth_render_and_kept_between_where_they_fit(rig, bank):
+    """seam_every 3 on a moving sequence (no deadline): renders 0, 3, 6 search every overlap, the
+    others keep the paths that still fit; the ERP stays near the one of a search on every render."""
+    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 7, FIELD_PHOTOMETRIC)
+    every_third = make_formation('ours', bank, FormationParams(budget=BudgetParams(seam_every=3)))
+    every = make_formation('ours', bank)
+    for formation in (every_third, every):
+        first = Group(groups[0].stamp_ns, groups[0].images, index=0)
+        for job in formation.jobs(first, ('exposure', 'radius')).values():
+            formation.accept(job(), 0)
+    reused = []
+    for k, group in enumerate(groups):
+        before = every_third.budget.seams_reused
+        erp, reference = every_third.render(group.images), every.render(group.images)
+        reused.append(every_third.budget.seams_reused - before)
+        difference = np.abs(erp.astype(np.int16) - reference).max(axis=2)
+        assert not difference[:, ~_seam_bands(every_third, bank)].any(), k  # the same ERP outside the bands
+        assert difference.mean() < 0.5, k
+    overlaps = len(bank.overlaps)
+    assert [reused[k] for k in (0, 3, 6)] == [0, 0, 0] and every.budget.seams_reused == 0
+    assert sum(reused) >= overlaps * 4 - 2  # kept on 4 renders, where the scene's motion lets them
+    assert every_third.budget.steps(1) == (REUSE_SEAMS,) and every_third.budget.steps(3) == ()
 
 
 def _dark(erp: np.ndarray) -> np.ndarray:

@@ -125,7 +125,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
         # accepted layers show at the accepting group; the jobs take the CPU they need
-        settings.update(deadline_ms=0.0, layer_builds='render', job_cpu_cores=0.0)
+        settings.update(deadline_ms=0.0, seam_every=1, layer_builds='render', job_cpu_cores=0.0)
     else:
         tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)

@@ -165,6 +165,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('seam_reuse_difference', 0.02, 'degraded renders keep a seam path while the colour difference along it '
       '(mean |RGB difference| / 255) is at most this much above its value when the path was found', low=0.0,
       high=1.0),
+    S('seam_every', 4, 'seams are searched on every N-th render; the renders between keep each overlap\'s last '
+      'path while it still fits (seam_reuse_difference), else search it; 1 = every render (offline evaluation)',
+      low=1, high=1000),
     S('late_after_s', 0.1, 'an output later than this after its group was complete counts as late (s)',
       low=0.0, high=3600.0),
     S('bank_cache_dir', '', 'on-disk cache of the projection bank; empty = memory only'),

@@ -270,7 +270,7 @@ class SeamFormation:
         optional work is dropped in the order of core.formation.runtime.render_budget."""
         if len(images) != self.n:
             raise ValueError(f'expected {self.n} images, got {len(images)}')
-        times, steps = self.stage_times, self.budget.steps()
+        times, steps = self.stage_times, self.budget.steps(self._renders)
         times.begin()
         self._install_finished_build()
         with times.stage('warp'):

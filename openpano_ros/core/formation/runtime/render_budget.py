@@ -14,6 +14,8 @@ drop optional work, one more step per render over the deadline, in this order:
    that earlier warp of the same camera; a strip never warped, or older, is still warped, so no
    pixel the fusion reads is left black).
 
+Step 2 is also taken on every render but each `seam_every`-th (a live setting, 1 offline): a seam
+search is the render's largest optional cost, and a path that still fits its overlap needs none.
 One step is undone after `recover_renders` consecutive renders under `recover_fraction` of the
 deadline. A group is dropped (by the scheduler's drop-oldest queue) only when even the cheapest
 render cannot keep up. `deadline_ms` 0 never degrades. Every step is counted.
@@ -35,6 +37,7 @@ class BudgetParams:
 
     deadline_ms: float = 0.0
     seam_reuse_difference: float = 0.02  # allowed rise of a kept path's colour difference (/255)
+    seam_every: int = 1  # seams searched on every seam_every-th render, kept where they still fit between
     recover_fraction: float = 0.7
     recover_renders: int = 20
     stale_strip_renders: int = 10
@@ -42,13 +45,17 @@ class BudgetParams:
     def __post_init__(self) -> None:
         if self.deadline_ms < 0 or self.seam_reuse_difference < 0:
             raise ValueError('deadline_ms and seam_reuse_difference must be >= 0')
-        if not 0 < self.recover_fraction <= 1 or self.recover_renders < 1 or self.stale_strip_renders < 1:
-            raise ValueError('recover_fraction must be in (0, 1], recover_renders and stale_strip_renders >= 1')
+        if not 0 < self.recover_fraction <= 1 or min(self.recover_renders, self.stale_strip_renders,
+                                                     self.seam_every) < 1:
+            raise ValueError('recover_fraction must be in (0, 1], recover_renders, stale_strip_renders and '
+                             'seam_every >= 1')
 
 
 def budget_params(settings: Mapping[str, Any]) -> BudgetParams:
-    """The budget of the stitcher settings (core.pipeline.settings: deadline_ms, seam_reuse_difference)."""
-    return BudgetParams(float(settings['deadline_ms']), float(settings['seam_reuse_difference']))
+    """The budget of the stitcher settings (core.pipeline.settings: deadline_ms, seam_reuse_difference,
+    seam_every)."""
+    return BudgetParams(float(settings['deadline_ms']), float(settings['seam_reuse_difference']),
+                        int(settings['seam_every']))
 
 
 class RenderBudget:
@@ -64,9 +71,12 @@ class RenderBudget:
         self.strips_skipped = 0
         self._calm = 0
 
-    def steps(self) -> tuple[str, ...]:
-        """The steps the next render takes."""
-        return STEPS[:self.level]
+    def steps(self, render: int = 0) -> tuple[str, ...]:
+        """The steps render number `render` takes (seams kept between every `seam_every`-th)."""
+        steps = STEPS[:self.level]
+        if render % self.params.seam_every and REUSE_SEAMS not in steps:
+            steps += (REUSE_SEAMS,)
+        return steps
 
     def observe(self, seconds: float, steps: tuple[str, ...] = ()) -> None:
         """A render took `seconds` with `steps` on: count them, then raise or lower the level."""
