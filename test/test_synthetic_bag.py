@@ -1,6 +1,7 @@
 """`openpano synthetic-bag`: the synthetic scene through a camchain into a raw bag that replay reads."""
 
 import numpy as np
+import pytest
 import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -43,3 +44,20 @@ def test_the_command_line_defaults_to_the_options_defaults():
     assert options_from(SyntheticBagOptions, args) == SyntheticBagOptions()
     args = build_parser().parse_args(['synthetic-bag', 'out', '--calib', 'rig.yaml', '--gains', '0.9', '1.1'])
     assert options_from(SyntheticBagOptions, args).gains == (0.9, 1.1)
+
+
+def test_a_scene_kind_is_rendered_with_its_own_settings(tmp_path, monkeypatch):
+    """low_flight flies at the scene library's height (scenes.scene_config), not SceneConfig's default."""
+    from openpano_ros.evaluation import synthetic_bag
+    from openpano_ros.sim.scenes import scene_config
+    seen = []
+
+    def capture(rig, config, *args, **kwargs):
+        seen.append(config)
+        raise RuntimeError('captured')
+    monkeypatch.setattr(synthetic_bag, 'load_or_render_sequence', capture)
+    calib = rb.scaled_camchain(tmp_path / 'rig.yaml', TOPICS, factor=0.125)
+    with pytest.raises(RuntimeError, match='captured'):
+        synthetic_bag.write_synthetic_bag(str(tmp_path / 'bag'), str(calib),
+                                          synthetic_bag.SyntheticBagOptions(scene='low_flight'))
+    assert seen == [scene_config('low_flight')] and seen[0] != SceneConfig(kind='low_flight')

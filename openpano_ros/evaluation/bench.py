@@ -34,7 +34,8 @@ from openpano_ros.core.pipeline.statistics import median_p95
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.topics import camera_topics
-from openpano_ros.sim import PHOTOMETRY, SceneConfig, load_or_render_sequence
+from openpano_ros.sim import PHOTOMETRY, load_or_render_sequence
+from openpano_ros.sim.scenes import scene_config
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,7 @@ def load_input(options: BenchOptions, rig: Rig) -> BenchInput:
         groups, encoding, compressed = bag_groups(options.bag, rig, options.groups)
         what = f'{len(groups)} groups of bag {options.bag} ({"JPEG" if compressed else encoding})'
     else:
-        groups = load_or_render_sequence(rig, SceneConfig(kind=options.scene), options.groups,
+        groups = load_or_render_sequence(rig, scene_config(options.scene), options.groups,
                                          PHOTOMETRY[options.photometric])
         encoding, compressed = 'rgb8', False
         what = f'{len(groups)} synthetic {options.scene}-field groups (photometric {options.photometric})'

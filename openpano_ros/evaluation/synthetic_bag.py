@@ -10,7 +10,8 @@ from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.ros.bag_writer import BagWriter
 from openpano_ros.ros.cdr import serialize_image
 from openpano_ros.ros.topics import camera_topics
-from openpano_ros.sim import Photometric, SceneConfig, load_or_render_sequence
+from openpano_ros.sim import Photometric, load_or_render_sequence
+from openpano_ros.sim.scenes import scene_config
 
 STAMP0_NS = 1_700_000_000_000_000_000
 
@@ -36,7 +37,7 @@ def write_synthetic_bag(out: str, calib: str, options: SyntheticBagOptions = Syn
     if options.groups < 1 or options.distinct < 1 or not options.rate > 0:
         raise ValueError('--groups and --distinct must be >= 1 and --rate > 0')
     gains = tuple(options.gains[i % len(options.gains)] for i in range(len(rig)))
-    groups = load_or_render_sequence(rig, SceneConfig(kind=options.scene), min(options.distinct, options.groups),
+    groups = load_or_render_sequence(rig, scene_config(options.scene), min(options.distinct, options.groups),
                                      Photometric(gains=gains, noise_sigma=options.noise), rate_hz=options.rate)
     topics = camera_topics(rig, ())
     writer = BagWriter(out, options.storage)

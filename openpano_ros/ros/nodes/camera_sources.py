@@ -52,7 +52,7 @@ class SyntheticSource(Source):
         photo = synthetic.PHOTOMETRY.get(photometric)
         if photo is None:
             raise ValueError(f"synthetic_photometric must be 'field' or 'none', got {photometric!r}")
-        config = synthetic.SceneConfig(kind=scene, seed=seed)
+        config = synthetic.scenes.scene_config(scene, seed)
         root = cache_dir or synthetic.default_cache_dir()
         folder = Path(root) / synthetic.sequence_key(rig, config, photo, None)
         cached = sum(all((folder / f'{k:05d}_cam{i}.png').exists() for i in range(len(rig)))
