@@ -88,6 +88,16 @@ def test_with_a_camchain_turned_half_a_degree_depth_is_no_worse_than_ours():
     assert flow[TRUE_DEPTH] > 0.5 and flow['depth'] <= flow['ours'], flow
 
 
+def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_worse_than_ours():
+    """`moving` with every other camera 20 ms late: the images of one overlap disagree by the motion, so
+    even the true depth leaves flow (measured 2.86 px against 0.07 synchronous), and `depth` stays at
+    or below one radius per overlap (4.05 against 5.17 px over 6 groups)."""
+    evaluation = evaluate(_args('--synthetic', 'moving', '--groups', '4', '--methods', 'ours', 'depth', '--no-ablation',
+                                '--trigger-offsets-ms', '0', '20'))
+    flow = {k: r.flow_summary[1] for k, r in evaluation.results.items()}
+    assert flow[TRUE_DEPTH] > 1.0 and flow['depth'] <= flow['ours'], flow
+
+
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
     results = evaluated[0].results
     assert set(results) == {'fixed_feather', 'fixed_radius', 'ours', TRUE_DEPTH}

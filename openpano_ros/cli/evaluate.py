@@ -43,6 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="stitch with every camera's extrinsic rotation turned DEG degrees about a random "
                              'axis (the images stay those of the true rig): a calibration slightly off')
     parser.add_argument('--perturb-seed', type=int, default=D.perturb_seed, help='seed of the turns\' axes')
+    parser.add_argument('--trigger-offsets-ms', type=float, nargs='+', default=D.trigger_offsets_ms, metavar='MS',
+                        help='synthetic: each camera triggered this long after the group stamp (cycled over the '
+                             "cameras; default the scene's: walkers 0 5 15 20); the True columns trace the rig at "
+                             'the stamp')
     parser.set_defaults(func=run)
 
 

@@ -75,6 +75,7 @@ class EvaluateOptions:
     no_poses: bool = False  # synthetic: the rig's poses withheld
     perturb_extrinsics_deg: float = 0.0  # the stitcher's camchain: every camera turned this much (the images: true)
     perturb_seed: int = 0  # of the turns' axes
+    trigger_offsets_ms: tuple[float, ...] | None = None  # synthetic: per-camera trigger delays (None: the kind's)
 
 
 @dataclass
@@ -105,7 +106,8 @@ def load_groups(options: EvaluateOptions, rig, grid: ErpGrid) -> tuple[str, str,
             raise ValueError(f'bag {options.bag}: only {len(groups)} complete groups (need more than --warmup)')
         return name, 'Recorded', groups, None
     kind = options.synthetic or 'near'
-    config = scene_config(kind)
+    offsets = options.trigger_offsets_ms
+    config = scene_config(kind, trigger_offsets_s=None if offsets is None else tuple(ms * 1e-3 for ms in offsets))
     print(f'rendering / loading {options.groups} synthetic {kind}-field groups (photometric {options.photometric}) ...',
           flush=True)
     groups = load_or_render_sequence(rig, config, options.groups, PHOTOMETRY[options.photometric], grid=grid)

@@ -39,7 +39,7 @@ from openpano_ros.evaluation.metrics import (
     worst_overlap_p90,
 )
 from openpano_ros.evaluation.references import CadenceTrueDepthFormation, TrueDepthFormation
-from openpano_ros.sim import SyntheticGroup, SyntheticScene
+from openpano_ros.sim import STAMP0_NS, SyntheticGroup, SyntheticScene
 
 LABEL = {'fixed_feather': 'Fixed Feather', 'fixed_radius': 'Fixed Radius', 'global_radius': 'Global Radius',
          'per_seam': 'Per-seam', 'ours': 'Ours', 'depth': 'Depth', 'true_depth': 'True depth (reference)',
@@ -171,7 +171,8 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 gains = record.gains  # None where the warped layers carry them
                 truth = group if isinstance(group, SyntheticGroup) else None
                 if scene is not None and truth is not None:
-                    errors = true_overlap_misalignment(bank, record.layers, scene, truth.pose, step=step)
+                    at = scene.at((truth.stamp_ns - STAMP0_NS) * 1e-9)  # moving people where they are now
+                    errors = true_overlap_misalignment(bank, record.layers, at, truth.pose, step=step)
                     result.frames.append(frame_summary(errors))
                 akaze = akaze_overlap_errors(record.warped, record.layers, bank)
                 result.akaze.append(frame_summary(akaze))
