@@ -74,10 +74,10 @@ def test_the_budget_refills_at_its_rate_up_to_a_burst_and_any_job_may_overdraw_i
 
 
 def test_one_long_job_holds_the_next_back_at_most_the_longest_wait():
-    """A first job that compiles kernels for a minute of CPU: the jobs wait MAX_WAIT_S, not four minutes."""
+    """A job that compiles kernels for four minutes of CPU: the jobs wait MAX_WAIT_S, not sixteen."""
     now = [0.0]
     budget = JobBudget(0.25, clock=lambda: now[0])
-    budget.charge(60.0)
+    budget.charge(240.0)
     now[0] = MAX_WAIT_S - 0.1
     assert not budget.available()
     now[0] = MAX_WAIT_S + 0.1

@@ -20,7 +20,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 BURST_S = 2.0  # wall seconds of budget idle jobs may save up
-MAX_WAIT_S = 10.0  # the longest the jobs wait for the budget after one long job
+MAX_WAIT_S = 60.0  # the longest the jobs wait for the budget after one long job: debt beyond it is forgiven
+# (10 s forgave most of a round of a depth estimate, a transport and a radius job started together: 0.32
+# cores charged against 0.25)
 _TICKS_PER_S = os.sysconf('SC_CLK_TCK') if hasattr(os, 'sysconf') else 100
 
 
