@@ -215,3 +215,14 @@ def test_the_command_lines_default_to_the_options_defaults():
     assert (demo.seconds, demo.groups, demo.rate, demo.load, demo.bag) == (10.0, 6, 10.0, 0, '')  # demo's own defaults
     flags = options_from(BenchOptions, parser.parse_args(['bench', '--methods', 'ours', '--paced', '--sizes', '64x32']))
     assert (flags.methods, flags.paced, flags.sizes, flags.renders) == (('ours',), (), ('64x32',), 60)
+
+
+def test_the_stitchers_levels_over_the_window_count_each_and_keep_the_first_warning():
+    from openpano_ros.evaluation.node_bench import levels_line, window_levels
+    levels = [(9.0, 'WARN', 'before the window'), (10.0, 'OK', '20.00 Hz'), (12.5, 'WARN', 'state jobs starved'),
+              (13.0, 'WARN', 'later'), (14.0, 'OK', '20.00 Hz'), (20.0, 'ERROR', 'after the window')]
+    summary = window_levels(levels, 10.0, 20.0)
+    assert summary == {'counts': {'OK': 2, 'WARN': 2}, 'first': {'WARN': (2.5, 'state jobs starved')}}
+    assert levels_line(summary) == ('stitcher diagnostics over the window: OK 2, WARN 2 (first at 2.5 s: '
+                                    'state jobs starved)')
+    assert levels_line(window_levels([], 0.0, 1.0)).endswith('none received')

@@ -69,6 +69,7 @@ LOAD_CODE = ('import ctypes, os, signal, sys\n'
              '    sys.exit()\n'  # the parent ended before the prctl
              'while True:\n'
              '    pass\n')
+LEVEL_NAMES = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}  # diagnostic_msgs/DiagnosticStatus levels
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
 
@@ -171,6 +172,7 @@ class Probe:
         self.groups: list[tuple[float, int]] = []  # (receive monotonic, stamp)
         self.erps: list[tuple[float, int, int]] = []  # (receive monotonic, stamp, receive wall ns)
         self.diagnostics: dict = {}
+        self.levels: list[tuple[float, str, str]] = []  # (receive monotonic, level name, message) of the stitcher's
         self.node.create_subscription(Header, '/pano/group', self._on_group, qos('reliable', 50))
         self.node.create_subscription(Image, '/pano/erp', self._on_erp, qos('reliable', 5), raw=True)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos('reliable', 10))
@@ -196,11 +198,13 @@ class Probe:
         for status in msg.status:
             if status.name.startswith('/stitcher:'):
                 self.diagnostics = {kv.key: kv.value for kv in status.values}
+                self.levels.append((time.monotonic(), LEVEL_NAMES.get(status.level[0], '?'), status.message))
 
     def reset(self) -> None:
         self.groups.clear()
         self.erps.clear()
         self.diagnostics = {}
+        self.levels.clear()
 
     def close(self) -> None:
         self.executor.remove_node(self.node)
@@ -363,10 +367,31 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         # the stitcher's own counts over the window (its diagnostics come once a second)
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
                             if key in after and key in before},
+        'levels': window_levels(probe.levels, t0, t1),
         'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s),
         'cpu': {name: asdict(share) if share is not None else None for name, share in cpu.shares().items()},
         'cpu_period_s': period,
     }
+
+
+def window_levels(levels: list[tuple[float, str, str]], t0: float, t1: float) -> dict:
+    """The stitcher's diagnostics levels in [t0, t1): count per level, and the first message of each
+    level other than OK with its second in the window."""
+    counts: dict[str, int] = {}
+    first: dict[str, tuple[float, str]] = {}
+    for t, level, message in levels:
+        if t0 <= t < t1:
+            counts[level] = counts.get(level, 0) + 1
+            if level != 'OK':
+                first.setdefault(level, (round(t - t0, 1), message))
+    return {'counts': counts, 'first': first}
+
+
+def levels_line(levels: dict) -> str:
+    """'diagnostics over the window: OK 20, WARN 9 (first at 12.3 s: ...)'."""
+    parts = [f'{level} {n}' + (f' (first at {levels["first"][level][0]} s: {levels["first"][level][1]})'
+                               if level in levels['first'] else '') for level, n in levels['counts'].items()]
+    return 'stitcher diagnostics over the window: ' + (', '.join(parts) or 'none received')
 
 
 def bench_nodes(options: NodeBenchOptions) -> dict:
@@ -410,6 +435,7 @@ def bench_nodes(options: NodeBenchOptions) -> dict:
             print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
                   flush=True)
         print(f'   {format_cpu(r["cpu"], r["cpu_period_s"])}', flush=True)
+        print(f'   {levels_line(r["levels"])}', flush=True)
         for line in drift_lines(r['drift']):
             print(f'   {line}', flush=True)
     print()
