@@ -287,7 +287,7 @@ class SeamFormation:
             paths = parallel_map(lambda o: self._timed_seam(o, warped, gains, adaptive, reuse), self.bank.overlaps,
                                  self.params.render_threads)
         if reuse:
-            self.budget.seams_reused += sum(np.isnan(path.objective) for path in paths)
+            self.budget.seams_reused += sum(bool(np.isnan(path.objective)) for path in paths)
         seams = {o.index: path for o, path in zip(self.bank.overlaps, paths)}
         with times.stage('margin_strips'):
             self._warp_margins(images, warped, seams, SKIP_MARGIN_STRIPS in steps)
