@@ -69,3 +69,12 @@ def test_readme_lists_every_stitcher_setting_with_its_default():
         assert default == ('""' if setting.default == '' else '[]' if setting.default == []
                            else str(setting.default).lower() if isinstance(setting.default, bool)
                            else str(setting.default)), (name, default)
+
+
+def test_a_nice_level_may_come_as_an_integer_and_only_as_one_of_the_levels():
+    priority = SETTINGS['job_priority']
+    assert priority.numeric_choices and priority.check(10, 'p') == '10' and priority.check('idle', 'p') == 'idle'
+    for bad in (25, True, 1.5):
+        with pytest.raises(ValueError, match='job_priority'):
+            priority.check(bad, 'p')
+    assert not SETTINGS['method'].numeric_choices and not SETTINGS['erp_width'].numeric_choices

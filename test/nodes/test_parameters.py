@@ -74,7 +74,9 @@ def test_list_get_and_describe_cover_every_parameter(small, kind, tmp_path):
     try:
         if kind == 'stitcher':
             node = Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
-                calib=small['calib'], method='fixed_feather', erp_width=160, erp_height=80, job_runner='thread')))
+                calib=small['calib'], method='fixed_feather', erp_width=160, erp_height=80, job_runner='thread',
+                job_priority=10)))  # `-p job_priority:=10`: digits come as an integer
+            assert node.p['job_priority'] == '10'
         elif kind == 'camera_group':
             node = CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
                 calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=2, rate_hz=0.0,

@@ -49,6 +49,12 @@ class Setting:
     def allowed(self) -> tuple[str, ...] | None:
         return tuple(METHODS) if self.name == 'method' else self.choices
 
+    @property
+    def numeric_choices(self) -> bool:
+        """A string setting some of whose choices are integers (job_priority '0'..'19'), which takes an
+        integer for them too."""
+        return self.kind is str and any(choice.isdigit() for choice in self.allowed() or ())
+
     def check(self, value: Any, source: str) -> Any:
         """`value` converted to this setting's type; ValueError naming `source` and the key."""
         where = f'{source}: {self.name}'
@@ -76,9 +82,11 @@ class Setting:
             if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
                 raise ValueError(f'{where}: must be within [{self.low}, {self.high}], got {value!r}')
             return value
+        allowed = self.allowed()
+        if self.numeric_choices and isinstance(value, int) and not isinstance(value, bool):
+            value = str(value)  # `-p job_priority:=10` (a ROS override types digits as an integer)
         if not isinstance(value, str):
             raise ValueError(f'{where}: expected a string, got {value!r}')
-        allowed = self.allowed()
         if allowed is not None and value not in allowed:
             raise ValueError(f'{where}: must be one of {", ".join(allowed)}, got {value!r}')
         return value

@@ -32,7 +32,7 @@ def descriptor(setting: Setting) -> ParameterDescriptor:
     if setting.length is not None:
         notes.append(f'{setting.length} values')
     d = ParameterDescriptor(description=setting.description, read_only=not setting.runtime,
-                            additional_constraints='; '.join(notes))
+                            additional_constraints='; '.join(notes), dynamic_typing=setting.numeric_choices)
     kind = setting.element if setting.kind is list else setting.kind
     if setting.low is not None and setting.high is not None and kind in (int, float):
         if kind is int:
