@@ -7,12 +7,12 @@ import sys
 import pytest
 
 
-def test_tuning_shortens_the_gil_switch_interval():
-    code = ('import sys\n'
+def test_tuning_shortens_the_gil_switch_interval_and_keeps_opencv_on_one_thread():
+    code = ('import sys, cv2\n'
             'from openpano_ros.core.pipeline.process_tuning import GIL_SWITCH_INTERVAL_S, tune_for_large_frames\n'
             'assert sys.getswitchinterval() == 0.005\n'
             'tune_for_large_frames()\n'
-            'assert sys.getswitchinterval() == GIL_SWITCH_INTERVAL_S == 0.0005\n')
+            'assert sys.getswitchinterval() == GIL_SWITCH_INTERVAL_S == 0.0005 and cv2.getNumThreads() == 1\n')
     subprocess.run([sys.executable, '-c', code], check=True)
 
 

@@ -11,6 +11,8 @@ import ctypes
 import gc
 import sys
 
+import cv2
+
 from openpano_ros.paths import use_large_shm_profile
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameters
@@ -45,11 +47,15 @@ def release_freed_memory() -> bool:
 
 
 def tune_process() -> None:
-    """Allocator reuse (above) and a short GIL switch interval: a thread returning from OpenCV or
-    numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread (an executor, a reader) to
-    hand over."""
+    """Allocator reuse (above), a short GIL switch interval (a thread returning from OpenCV or
+    numba waits at most 0.5 ms, not 5 ms, for a Python-busy thread, an executor or a reader, to
+    hand over) and OpenCV on one thread: the render runs its pieces (the cameras' warps, seams, low
+    bands, fusion rows) on its own render threads, and OpenCV's pool under them woke a worker for
+    every call (`bench-nodes --methods depth`, two alternated rounds: stitcher 0.80 / 0.84 against
+    0.94 / 0.89 cores, median latency 32.5 / 35.7 against 40.6 / 35.9 ms)."""
     reuse_freed_frames()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    cv2.setNumThreads(1)
 
 
 def tune_for_large_frames() -> None:

@@ -202,10 +202,10 @@ class SeamFormation:
 
     # -- rendering --------------------------------------------------------------------------------
     def _warp(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """The cameras' partial warps, one camera a render thread."""
         shape = self.bank.grid.shape + images[0].shape[2:]
         buffers = self._buffers.setdefault(shape, [np.zeros(shape, np.uint8) for _ in range(self.n)])
-        for warp, image, out in zip(self._warps, images, buffers):
-            warp.warp(image, out)
+        parallel_map(lambda k: self._warps[k].warp(images[k], buffers[k]), range(self.n), self.params.render_threads)
         return buffers
 
     def _warp_margins(self, images: Sequence[np.ndarray], warped: list[np.ndarray], seams: dict,
