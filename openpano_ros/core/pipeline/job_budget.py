@@ -3,12 +3,13 @@
 Each finished job is charged the CPU time it took (its job process's CPU time over the job, read
 from /proc, which includes receiving the group; or the worker thread's own CPU time when it ran
 in the thread), except the first job of each type in a process, which imports and compiles
-(core.pipeline.scheduler.Lane). The balance refills at `cores` CPU-seconds per second of wall time up to a burst
-of `BURST_S` seconds' worth; new jobs are submitted only while it is positive. A job is never cut
-short, so one estimate may take the balance below zero, and the next jobs wait until it is paid
-back, but never longer than `MAX_WAIT_S` (a kernel compiled late, for a new case, costs seconds
-of CPU that no later job costs). So over a long window the jobs' CPU is at most `cores` × the window
-plus one burst and the largest job, for jobs of up to `cores` × MAX_WAIT_S CPU seconds each.
+(core.pipeline.scheduler.Lane). The balance refills at `cores` CPU-seconds per second of wall time
+up to a burst of `BURST_S` seconds' worth; new jobs are submitted only while it is positive. A job
+is never cut short, so the jobs started together (one per lane) may take the balance below zero,
+and the next ones wait until it is paid back, but never longer than `MAX_WAIT_S` (a kernel compiled
+late, for a new case, costs seconds of CPU that no later job costs). So over a long window the
+jobs' CPU is at most `cores` × the window plus one burst and the jobs still running, as long as
+one round of jobs costs at most `cores` × MAX_WAIT_S CPU seconds.
 Offline evaluation passes 0 (no budget), so its schedule does not depend on timing.
 """
 from __future__ import annotations
