@@ -17,8 +17,10 @@ live) in the other, so that a depth estimate does not hold the short jobs back. 
 `job_runner='process'` each worker thread hands portable jobs to a nice'd job process of its own
 (core.pipeline.job_process) and waits for their results, so estimation cannot slow rendering down
 through the GIL or shared thread pools; the processes are paused while a group renders, so jobs
-take the time between renders. The schedule and the acceptance are the same (a job still running at its
-next turn is not resubmitted).
+take the time between renders. At a nice level (`job_priority` other than 'idle') they are paused only
+while the stitcher keeps up: when a group already waits at the start of a render there is no time
+between renders, and the jobs take their nice level's share of the busy CPU instead of none. The
+schedule and the acceptance are the same (a job still running at its next turn is not resubmitted).
 """
 from __future__ import annotations
 
@@ -141,6 +143,7 @@ class Lane:
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f'openpano-{name}',
                                           initializer=lower_thread_priority, initargs=(nice,))
         self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
+        self.idle = idle
         self.budget = budget or JobBudget(0.0)
         self._ran: set[tuple[int | None, type]] = set()  # (job process or None, job type) run so far
 
@@ -177,9 +180,13 @@ class Lane:
     def restarts(self) -> int:
         return self.process.restarts if self.process is not None else 0
 
-    def pause(self) -> None:
-        if self.process is not None:
-            self.process.pause()
+    def pause(self, behind: bool = False) -> bool:
+        """Stop the job process for a render, unless the stitcher is `behind` (a group waits) and the
+        jobs run at a nice level, which then shares the busy CPU. Whether it was paused."""
+        if self.process is None or (behind and not self.idle):
+            return False
+        self.process.pause()
+        return True
 
     def resume(self) -> None:
         if self.process is not None:
@@ -247,12 +254,12 @@ class ScheduledStitcher:
         else:
             self._collect_finished(group.index)
             self._submit_due(group)
-        for lane in self._lanes.values():
-            lane.pause()  # its job continues between renders
+        behind = len(self.queue) > 0
+        paused = [lane for lane in self._lanes.values() if lane.pause(behind)]  # their jobs go on between renders
         try:
             erp = self.formation.render(group.images)
         finally:
-            for lane in self._lanes.values():
+            for lane in paused:
                 lane.resume()
         output = Output(group, erp, time.monotonic(), started)
         with self._lock:

@@ -157,7 +157,8 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       choices=JOB_RUNNERS),
     S('job_priority', 'idle', "how the state jobs share the CPU: 'idle' (nice 19 and SCHED_IDLE: only CPU time "
       "nothing else wants, so they stop while other software keeps the CPU busy) or a nice level 0..19 at normal "
-      "scheduling (a share of a busy CPU)", choices=JOB_PRIORITIES),
+      "scheduling (a share of a busy CPU, taken beside the render while the stitcher is behind)",
+      choices=JOB_PRIORITIES),
     S('job_cpu_cores', 0.25, 'CPU the state jobs may use on average (cores; each job is charged its measured CPU '
       'time, new jobs wait while they are over it: room for the drone\'s other software); 0 = no limit (offline '
       'evaluation, whose schedule must not depend on timing)', low=0.0, high=1024.0),

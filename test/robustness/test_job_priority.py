@@ -1,0 +1,88 @@
+"""job_priority against a stitcher that falls behind: at 'idle' the job processes stop for every render;
+at a nice level they stop only while the stitcher keeps up, so a CPU that other processes keep busy
+still gives the state jobs their nice level's share (issue 33, case 18)."""
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from openpano_ros.core.pipeline.cpu_usage import child_pids
+from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT, PortableJob
+from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
+
+pytestmark = pytest.mark.skipif(not Path('/proc/self/stat').exists(), reason='reads process states from /proc')
+
+
+@dataclass(frozen=True)
+class Ready(PortableJob):
+    """Starts a job process and returns at once."""
+
+    def __call__(self) -> None:
+        return None
+
+
+def process_state(pid: int) -> str:
+    """The state letter of /proc/<pid>/stat ('T': stopped)."""
+    line = Path(f'/proc/{pid}/stat').read_text()
+    return line[line.rindex(')') + 2]
+
+
+class StateProbe:
+    """A formation without jobs whose render records whether every job process is stopped."""
+
+    stage_times = None
+    last_render = None
+    events = ()
+
+    def __init__(self) -> None:
+        self.stopped: list[list[bool]] = []  # per render, per job process
+
+    def warm_up_jobs(self) -> dict:
+        return {'radius': Ready(), 'depth': Ready()}
+
+    def jobs(self, group, kinds) -> dict:
+        return {}
+
+    def accept(self, result, group_index) -> None:
+        raise AssertionError('no job was submitted')
+
+    def render(self, images) -> np.ndarray:
+        """Records whether each job process is stopped within 2 s (a SIGSTOP takes effect asynchronously)."""
+        pids = child_pids(os.getpid(), LANE_ARGUMENT)
+        deadline = time.monotonic() + 2.0
+        while not all(process_state(pid) == 'T' for pid in pids) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self.stopped.append([process_state(pid) == 'T' for pid in pids])
+        return np.zeros((2, 4, 3), np.uint8)
+
+    def state(self) -> dict:
+        return {}
+
+    def counters(self) -> dict:
+        return {}
+
+
+@pytest.mark.parametrize('priority, stopped_when_behind', [('idle', True), ('10', False)])
+def test_job_processes_stop_for_renders_unless_a_nice_level_and_a_group_waits(priority, stopped_when_behind):
+    probe = StateProbe()
+    stitcher = ScheduledStitcher(probe, job_runner='process', job_priority=priority, inline_first_estimate=False,
+                                 queue_size=4)
+    try:
+        deadline = time.monotonic() + 120
+        while len(child_pids(os.getpid(), LANE_ARGUMENT)) < 2:  # both job processes started
+            assert time.monotonic() < deadline, 'the job processes did not start'
+            time.sleep(0.05)
+        images = [np.zeros((2, 2, 3), np.uint8)]
+        for _ in range(3):
+            stitcher.submit(Group(0, images))
+        for _ in range(3):  # two renders with a group waiting, then one with the queue empty
+            stitcher.process_next(timeout=5)
+    finally:
+        stitcher.close()
+    behind, keeping_up = probe.stopped[:2], probe.stopped[2]
+    assert keeping_up == [True, True]
+    assert behind == [[stopped_when_behind] * 2] * 2
