@@ -27,7 +27,8 @@ setup(
     extras_require={
         'ros': ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp'],
         'test': ['pytest>=7', 'colcon-core', 'colcon-ros', 'colcon-python-setup-py', 'colcon-recursive-crawl',
-                 'catkin_pkg', 'scikit-image', 'mcap', 'ruff==0.17.7'],
+                 'catkin_pkg', 'scikit-image', 'mcap', 'ruff==0.17.7',
+                 'pyright[nodejs]==1.1.414'],  # type checker (.ci/run); nodejs: Node from a wheel, no npm
         'cluster': ['ray>=2.9'],  # replay --engine ray: a folder of bags on a Ray cluster
     },
     zip_safe=True,
