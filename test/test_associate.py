@@ -1,10 +1,10 @@
 """`openpano associate`: one CSV row per image group of a bag, with its status."""
 import csv
 
-import nav_bag
-import nav_synthetic as syn
 import numpy as np
 import pytest
+from support import nav_bag
+from support import nav_synthetic as syn
 
 from openpano_ros.cli.main import main
 from openpano_ros.ros.bag_io import camchain_topics, read_group_stamps

@@ -4,7 +4,7 @@ pending slots, corrupt messages and missing topics (small synthetic bags written
 import cv2
 import numpy as np
 import pytest
-import replay_bags as rb
+from support import replay_bags as rb
 
 from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import ReadCounters, format_stamp

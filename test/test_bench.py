@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-import replay_bags as rb
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain
@@ -122,10 +122,10 @@ def test_bench_json_holds_the_printed_figures(benched):
 def test_the_bag_publisher_republishes_the_bags_poses_with_its_groups(recorded, tmp_path):
     """bench-nodes --bag: a bag recorded beside nav_bridge keeps its poses, restamped with the groups."""
     from geometry_msgs.msg import PoseStamped
-    from graph_helpers import Graph, stamp_of
     from rclpy.node import Node
     from sensor_msgs.msg import Image
     from std_msgs.msg import Header
+    from support.graph import Graph, stamp_of
 
     from openpano_ros.ros.nodes.common import qos
     stamps = rb.stamps(3)

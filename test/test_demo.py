@@ -5,7 +5,7 @@ import sys
 
 import cv2
 import pytest
-from graph_helpers import small_setup
+from support.graph import small_setup
 
 
 @pytest.fixture(scope='session')

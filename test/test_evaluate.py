@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records
+from support.replay_bags import camera_records, scaled_camchain, stamps, synthetic_images, write_records
 
 from openpano_ros.cli.evaluate import options
 from openpano_ros.cli.main import build_parser, main

@@ -4,9 +4,9 @@ import json
 from pathlib import Path
 
 import pytest
-import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.cli.replay import fleet

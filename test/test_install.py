@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_launch import launch_names
+from support.launch_file import launch_names
 
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('camera_group', 'stitcher', 'nav_bridge')

@@ -6,27 +6,15 @@ from pathlib import Path
 
 import pytest
 import yaml
+from support.launch_file import LAUNCH_FILE, launch_names
 
 from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.ros.nodes import camera_group, nav_bridge
 
 REPO = Path(__file__).resolve().parents[1]
-LAUNCH_FILE = REPO / 'launch' / 'openpano.launch.py'
 CAMERA_GROUP = {s.name: s for s in camera_group.PARAMETERS}
 NODE_PARAMETERS = {'camera_group': set(CAMERA_GROUP), 'stitcher': set(SETTINGS),
                    'nav_bridge': {s.name for s in nav_bridge.PARAMETERS}}
-
-
-def launch_names(path: Path = LAUNCH_FILE) -> dict:
-    """The launch file's module constants (PACKAGE, PARAMS_FILES, FASTDDS_PROFILE, ARGUMENTS, ...) and its
-    `_node(executable, {parameter: argument})` calls, read from its syntax tree."""
-    tree = ast.parse(path.read_text(), str(path))
-    names = {target.id: ast.literal_eval(node.value) for node in tree.body if isinstance(node, ast.Assign)
-             for target in node.targets if isinstance(target, ast.Name)}
-    names['nodes'] = {call.args[0].value: ast.literal_eval(call.args[1]) for call in ast.walk(tree)
-                      if isinstance(call, ast.Call) and getattr(call.func, 'id', '') == '_node'}
-    names['docstring'] = ast.get_docstring(tree)
-    return names
 
 
 def console_scripts() -> set[str]:

@@ -6,8 +6,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import replay_bags as rb
 import yaml
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.body_masks import field_of_view

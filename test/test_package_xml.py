@@ -57,8 +57,10 @@ def imported_names(path: Path) -> set[str]:
 
 
 def third_party_imports(root: str) -> dict[str, set[str]]:
-    """import name -> files under `root` that import it (standard library and test helper modules left out)."""
-    local = {p.stem for p in (REPO / TEST_ROOT).rglob('*.py')} | {TEST_ROOT}
+    """import name -> files under `root` that import it (standard library and the tests' own modules and
+    helper package left out)."""
+    tests = REPO / TEST_ROOT
+    local = {p.stem for p in tests.rglob('*.py')} | {p.parent.name for p in tests.rglob('__init__.py')} | {TEST_ROOT}
     found: dict[str, set[str]] = {}
     for path in sorted((REPO / root).rglob('*.py')):
         for name in imported_names(path) - set(sys.stdlib_module_names) - local:
@@ -86,7 +88,7 @@ def test_the_scan_sees_the_imports():
     runtime = {name for root in RUNTIME_ROOTS for name in third_party_imports(root)}
     assert {'rclpy', 'numpy', 'cv2', 'pymavlink', 'rosbags', 'rcl_interfaces', 'launch_ros', 'tf2_msgs'} <= runtime
     assert {'pytest', 'skimage'} <= set(third_party_imports(TEST_ROOT))
-    assert 'graph_helpers' not in third_party_imports(TEST_ROOT) and 'os' not in runtime
+    assert 'support' not in third_party_imports(TEST_ROOT) and 'os' not in runtime
 
 
 def test_package_xml_declares_what_the_code_imports_and_nothing_else():

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import cv2
 import pytest
-from replay_bags import camera_records, stamps, write_records
+from support.replay_bags import camera_records, stamps, write_records
 
 from openpano_ros.cli.evaluate import options
 from openpano_ros.cli.main import build_parser

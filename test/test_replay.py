@@ -11,12 +11,12 @@ import sys
 import time
 from pathlib import Path
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
-import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from support import nav_synthetic as syn
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.cli.power import PowerSampler, find_channel

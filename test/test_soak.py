@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from cpu_spinner import spin, spinner
+from support.cpu_spinner import spin, spinner
 
 from openpano_ros.core.pipeline.cpu_usage import parent_pid
 from openpano_ros.evaluation.soak import (

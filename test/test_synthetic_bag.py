@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-import replay_bags as rb
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain

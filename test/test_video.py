@@ -17,8 +17,8 @@ import pytest
 
 av = pytest.importorskip('av')
 
-import nav_synthetic as syn  # noqa: E402 (after the importorskip of av)
-import replay_bags as rb  # noqa: E402 (after the importorskip of av)
+from support import nav_synthetic as syn  # noqa: E402 (after the importorskip of av)
+from support import replay_bags as rb  # noqa: E402 (after the importorskip of av)
 
 from openpano_ros.cli.main import main  # noqa: E402 (after the importorskip of av)
 from openpano_ros.cli.replay import spherical_mp4  # noqa: E402 (after the importorskip of av)

@@ -1,8 +1,8 @@
 """Clock map: gyro-magnitude fit on a synthetic tlog, fixed/direct maps, refusals."""
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
+from support import nav_synthetic as syn
 
 from openpano_ros.core.navigation.clock_map import (
     ClockMap,

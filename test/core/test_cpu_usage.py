@@ -6,7 +6,7 @@ import threading
 import time
 
 import pytest
-from cpu_spinner import spin, spinner
+from support.cpu_spinner import spin, spinner
 
 from openpano_ros.core.pipeline.cpu_usage import CpuRates, child_pids
 

@@ -3,11 +3,11 @@ import math
 import struct
 import time
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from support import nav_synthetic as syn
 
 from openpano_ros.core.navigation.enu_frames import euler_to_quat, frd_to_flu, ned_frd_to_enu_flu, ned_to_enu
 from openpano_ros.core.navigation.mavlink_logs import LiveReader, iter_tlog, read_dataflash, read_log, read_tlog

@@ -1,9 +1,9 @@
 """Pose association: SLERP edge cases, interval and gap rules, GNSS fix, the synthetic flight."""
 import math
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
+from support import nav_synthetic as syn
 
 from openpano_ros.core.navigation.clock_map import ClockMap, fit_gyro_clock
 from openpano_ros.core.navigation.mavlink_logs import read_tlog

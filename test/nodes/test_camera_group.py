@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import yaml
 from geometry_msgs.msg import PoseStamped
-from graph_helpers import Graph, overrides, small_setup, stamp_of
 from rclpy.node import Node
-from replay_bags import write_records
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
+from support.graph import Graph, overrides, small_setup, stamp_of
+from support.replay_bags import write_records
 
 from openpano_ros.core.geometry.frames import rig_frames
 from openpano_ros.core.geometry.rig import load_camchain

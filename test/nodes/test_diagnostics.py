@@ -9,8 +9,8 @@ import sys
 import time
 
 import pytest
-from graph_helpers import Graph, diag_values, small_setup
-from test_stitcher import FakeCameras, _fed_stitcher, _probe, _wait_diag
+from support.graph import Graph, diag_values, small_setup
+from support.stitcher_feed import FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
 from openpano_ros.core.pipeline import job_process
 
@@ -29,16 +29,16 @@ def test_no_erp_while_images_arrive_is_an_error_naming_why(small, fault):
     """Good groups first, then the fault: every image of every camera the wrong size, or camera 3
     silent with camera_timeout_s 0 (groups wait for it forever). Images keep arriving, counted per
     camera, no ERP is published, and after error_no_output_s the level is ERROR with the reason."""
-    with _fed_stitcher(small, rate_hz=10.0, method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
+    with fed_stitcher(small, rate_hz=10.0, method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
                        camera_timeout_s=0.0, job_runner='thread') as (graph, stitcher, cams, got):
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and len(got['erp']) >= 3, 30)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 0 and len(got['erp']) >= 3, 30)
         if fault == 'every_image_rejected':
             cams.bad = dict.fromkeys(range(4), 'size')
             reason = 'every image rejected ('
         else:
             cams.skip = {3}
             reason = 'no complete group (no image accepted from cameras 3)'
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and reason in d['_message'], 30)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 2 and reason in d['_message'], 30)
         d = diag_values(got['diag'][-1])
         assert d['_message'].startswith('no ERP for ') and f' s while images arrive: {reason}' in d['_message']
         erps = len(got['erp'])
@@ -51,7 +51,7 @@ def test_no_erp_while_images_arrive_is_an_error_naming_why(small, fault):
         else:
             assert arrived[3] < arrived[0] - 5 and rejected == [0, 0, 0, 0]
         cams.bad, cams.skip = {}, set()
-        assert _wait_diag(graph, got, lambda d: d['_level'] < 2 and len(got['erp']) > erps + 3, 30)  # recovers
+        assert wait_diag(graph, got, lambda d: d['_level'] < 2 and len(got['erp']) > erps + 3, 30)  # recovers
 
 
 def test_starved_state_jobs_warn_with_the_age_of_each_kind(small, monkeypatch):
@@ -59,10 +59,10 @@ def test_starved_state_jobs_warn_with_the_age_of_each_kind(small, monkeypatch):
     pauses them for each render (SIGSTOP) and its resume is made a no-op, so no job finishes. The ERP
     keeps coming; after state_stale_s the level is WARN naming the kinds' ages; resumed, it clears."""
     monkeypatch.setattr(job_process.JobProcess, 'resume', lambda self: None)
-    with _fed_stitcher(small, rate_hz=10.0, method='ours', diagnostics_period_s=0.2, state_stale_s=1.5,
+    with fed_stitcher(small, rate_hz=10.0, method='ours', diagnostics_period_s=0.2, state_stale_s=1.5,
                        job_runner='process', warn_drop_percent=100.0, warn_rate_fraction=0.0,
                        late_after_s=100.0) as (graph, stitcher, cams, got):
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 1 and 'state jobs starved' in d['_message'], 60)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 1 and 'state jobs starved' in d['_message'], 60)
         d = diag_values(got['diag'][-1])
         assert 'state jobs starved: none finished for ' in d['_message'] and 'radius never' in d['_message']
         assert d['state_age_radius_s'] == d['state_age_exposure_s'] == 'never'
@@ -71,7 +71,7 @@ def test_starved_state_jobs_warn_with_the_age_of_each_kind(small, monkeypatch):
         d = diag_values(got['diag'][-1])
         assert int(d['jobs_accepted_radius']) == 0 and 'state jobs starved' in d['_message']  # ... starved
         monkeypatch.undo()  # the next render's resume lets the jobs run
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and d['state_age_radius_s'] != 'never', 60)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 0 and d['state_age_radius_s'] != 'never', 60)
         d = diag_values(got['diag'][-1])
         assert float(d['state_age_radius_s']) < 1.5 and int(d['jobs_accepted_radius']) >= 1
 
@@ -88,12 +88,12 @@ def test_a_sigstop_of_the_stitcher_process_is_an_error_once_it_runs_again(small,
     graph = Graph()
     cams = None
     try:
-        _, got = _probe(graph)
+        _, got = probe_outputs(graph)
         cams = FakeCameras(graph, small, 10.0)
         graph.start()
         assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 60)
         cams.start()
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 60)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 60)
         os.kill(proc.pid, signal.SIGSTOP)
         time.sleep(3.0)  # the stimulus: 3 s stopped (images keep coming)
         before = len(got['diag'])
@@ -104,7 +104,7 @@ def test_a_sigstop_of_the_stitcher_process_is_an_error_once_it_runs_again(small,
         assert error['_message'].endswith('while images arrived: the node stalled (its process stopped or starved; '
                                           'no diagnostics either)'), error['_message']
         assert 2.5 <= float(error['_message'].split('no ERP for ')[1].split(' s')[0]) < 10  # the 3 s, measured
-        assert _wait_diag(graph, got, lambda d: d['_level'] < 2 and float(d['output_rate_hz']) > 5, 30)  # renders on
+        assert wait_diag(graph, got, lambda d: d['_level'] < 2 and float(d['output_rate_hz']) > 5, 30)  # renders on
     finally:
         if cams is not None:
             cams.stop()

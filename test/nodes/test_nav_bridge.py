@@ -3,7 +3,6 @@ import socket
 import time
 from pathlib import Path
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
 import rclpy
@@ -16,6 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
+from support import nav_synthetic as syn
 
 from openpano_ros.ros.nodes.nav_bridge import PARAMETERS, NavBridge
 

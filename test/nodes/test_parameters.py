@@ -5,10 +5,10 @@ import re
 from pathlib import Path
 
 import pytest
-from graph_helpers import Graph, overrides, small_setup
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.node import Node
+from support.graph import Graph, overrides, small_setup
 
 from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows
 from openpano_ros.ros.nodes import camera_group, nav_bridge

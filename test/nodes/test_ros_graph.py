@@ -4,13 +4,13 @@ managed (lifecycle) bring-up through the lifecycle_msgs services, and sim time."
 import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from graph_helpers import Graph, overrides, small_setup, stamp_of
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
+from support.graph import Graph, overrides, small_setup, stamp_of
 
 from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos

@@ -1,25 +1,21 @@
 """stitcher node over real rclpy/DDS: ERPs with the group stamps, 4-up and compressed inputs,
 a silenced camera (degraded output, diagnostics, recovery), bad input, runtime method change."""
 import os
-import sys
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from graph_helpers import Graph, black, diag_values, overrides, small_setup, stamp_of
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header
+from sensor_msgs.msg import CameraInfo, Image
+from support.graph import Graph, black, diag_values, overrides, small_setup, stamp_of
+from support.stitcher_feed import GRID, SMALL_ERP, FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
 from openpano_ros.core.formation.methods import METHODS, make_formation
 from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation
-from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
@@ -31,8 +27,6 @@ from openpano_ros.ros.nodes.common import qos
 from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup
 
 CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
-GRID = ErpGrid(320, 160)
-SMALL_ERP = dict(erp_width=GRID.width, erp_height=GRID.height)
 
 
 @pytest.fixture(scope='session')
@@ -54,25 +48,13 @@ def test_config_file_matches_declared_parameters():
     assert (params['erp_width'], params['erp_height']) == (1280, 640)
 
 
-def _probe(graph):
-    probe = graph.add(Node('probe', context=graph.ctx))
-    got = {'erp': [], 'group': [], 'diag': [], 'jpeg': [], 'coverage': []}
-    q = qos('reliable', 200)
-    probe.create_subscription(Image, '/pano/erp', got['erp'].append, q)
-    probe.create_subscription(Header, '/pano/group', got['group'].append, q)
-    probe.create_subscription(CompressedImage, '/pano/erp/compressed', got['jpeg'].append, q)
-    probe.create_subscription(DiagnosticArray, '/diagnostics',
-                              lambda m: got['diag'].append(m) if m.status[0].name.startswith('/stitcher:') else None, q)
-    return probe, got
-
-
 UNPACED = dict(queue_size=100, input_reliability='reliable', input_depth=100, sync_buffer=100, erp_depth=100)
 
 
 def _run_pipeline(small, camera_params, stitcher_params, n_groups=12):
     graph = Graph()
     try:
-        _, got = _probe(graph)
+        _, got = probe_outputs(graph)
         # camera_group first: it renders/loads before any thread of this test runs
         camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
@@ -143,62 +125,11 @@ def test_split_fourup_views():
 
 # ---------------------------------------------------------------- failures
 
-class FakeCameras:
-    """Publishes the cached groups at `rate_hz` on the four camera topics; `skip` / `bad` per camera."""
-
-    def __init__(self, graph, small, rate_hz=20.0):
-        self.node = graph.add(Node('fake_cameras', context=graph.ctx))
-        self.pubs = [self.node.create_publisher(Image, f'/pano/cam{i}/image_raw', qos('reliable', 5))
-                     for i in range(4)]
-        self.small, self.period = small, 1.0 / rate_hz
-        self.skip: set[int] = set()
-        self.bad: dict[int, str] = {}
-        self.stamps: list[tuple[int, frozenset]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def start(self):
-        self._thread.start()
-
-    def _run(self):
-        k, next_t = 0, time.monotonic()
-        while not self._stop.is_set():
-            stamp = time.time_ns()
-            images = self.small['images'][k % self.small['n_groups']]
-            for i, pub in enumerate(self.pubs):
-                if i in self.skip:
-                    continue
-                image = images[i]
-                if self.bad.get(i) == 'size':
-                    image = image[:-8]
-                msg = conversions.image_to_msg(image, stamp, f'pano_cam{i}')
-                if self.bad.get(i) == 'encoding':
-                    msg.encoding = '16UC1'
-                pub.publish(msg)
-            self.stamps.append((stamp, frozenset(self.skip), k % self.small['n_groups']))
-            k += 1
-            next_t += self.period
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
-
-    def stop(self):
-        self._stop.set()
-        self._thread.join(timeout=5)
-
-
-def _wait_diag(graph, got, predicate, timeout):
-    """Wait for a diagnostics message that satisfies `predicate`; on a timeout, print the last one."""
-    if graph.wait_for(lambda: got['diag'] and predicate(diag_values(got['diag'][-1])), timeout):
-        return True
-    last = diag_values(got['diag'][-1]) if got['diag'] else {}
-    print('last diagnostics:', {k: last.get(k) for k in ('_level', '_message', 'absent_cameras')}, file=sys.stderr)
-    return False
-
-
 def test_silenced_camera_degrades_reports_and_recovers(small, bank):
     graph = Graph()
     cams = None
     try:
-        _, got = _probe(graph)
+        _, got = probe_outputs(graph)
         # one exposure estimate only (the first group's), accepted before the camera goes silent: the
         # degraded ERPs are then rendered with the gains read at the end, however slowly a busy machine runs jobs
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
@@ -211,20 +142,20 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
         cams.start()
         assert graph.wait_for(lambda: len(got['erp']) >= 10, 10)
         # (a busy machine may drop a group: only the absence decides the level here)
-        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
-        assert _wait_diag(graph, got, lambda d: int(d['jobs_accepted_exposure']) >= 1, 60)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
+        assert wait_diag(graph, got, lambda d: int(d['jobs_accepted_exposure']) >= 1, 60)
 
         cams.skip = {2}
-        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 5)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 5)
         silenced = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= silenced + 10, 5)  # output continues
-        assert _wait_diag(graph, got, lambda d: int(d['degraded_published']) >= 10, 2)
+        assert wait_diag(graph, got, lambda d: int(d['degraded_published']) >= 10, 2)
         degraded_diag = diag_values(got['diag'][-1])
         assert degraded_diag['_level'] == 1 and 'cameras 2 absent' in degraded_diag['_message']
 
         cams.skip = set()
         # (a busy machine may drop a group: only the absence decides the level here)
-        assert _wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
         recovered = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= recovered + 5, 5)
         cams.stop()
@@ -281,7 +212,7 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
     graph = Graph()
     cams = None
     try:
-        _, got = _probe(graph)
+        _, got = probe_outputs(graph)
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], method=DEFAULT_METHOD, diagnostics_period_s=0.25) | SMALL_ERP)))
         errors = []
@@ -293,13 +224,13 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
         graph.start()
         assert graph.wait_for(lambda: cams.pubs[1].get_subscription_count(), 5)
         cams.start()
-        assert _wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 8)
+        assert wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 8)
         assert len(got['erp']) == 0  # every group had a bad image: skipped, nothing rendered
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
+        assert wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
             'while images arrive: no complete group (no image accepted from cameras 1)'), 8)
         cams.bad = {}
         assert graph.wait_for(lambda: len(got['erp']) >= 5, 5)  # and the node kept running
-        assert _wait_diag(graph, got, lambda d: int(d['skipped_groups']) >= 10 and d['_level'] == 1
+        assert wait_diag(graph, got, lambda d: int(d['skipped_groups']) >= 10 and d['_level'] == 1
                           and 'input images rejected' in d['_message'], 8)
         cams.stop()
     finally:
@@ -310,30 +241,8 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
     assert ('calibration resolution' in errors[0]) if fault == 'size' else ('16UC1' in errors[0])
 
 
-@contextmanager
-def _fed_stitcher(small, rate_hz=20.0, **params):
-    """A started stitcher (`params` over the small rig's) fed by FakeCameras once it subscribes:
-    yields the graph, the stitcher, the cameras and what the probe received."""
-    graph = Graph()
-    cams = None
-    try:
-        _, got = _probe(graph)
-        stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(
-            dict(calib=small['calib'], **params) | SMALL_ERP)))
-        cams = FakeCameras(graph, small, rate_hz)
-        graph.start()
-        # generous deadlines (conditions, not sleeps): a busy machine only makes this slower
-        assert graph.wait_for(lambda: cams.pubs[0].get_subscription_count(), 30)
-        cams.start()
-        yield graph, stitcher, cams, got
-    finally:
-        if cams is not None:
-            cams.stop()
-        graph.close()
-
-
 def test_runtime_method_change_is_validated(small):
-    with _fed_stitcher(small, method='fixed_feather', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
+    with fed_stitcher(small, method='fixed_feather', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         assert graph.wait_for(lambda: len(got['erp']) >= 3, 30)
         result = stitcher.set_parameters([Parameter('method', value='no_such_method')])[0]
         assert not result.successful and 'fixed_feather' in result.reason
@@ -342,15 +251,15 @@ def test_runtime_method_change_is_validated(small):
         assert not result.successful and 'read-only' in result.reason  # restart-only: read_only descriptor
         target = DEFAULT_METHOD if DEFAULT_METHOD != 'fixed_feather' else next(iter(METHODS))
         assert stitcher.set_parameters([Parameter('method', value=target)])[0].successful
-        assert _wait_diag(graph, got, lambda d: d['method'] == target, 30)
+        assert wait_diag(graph, got, lambda d: d['method'] == target, 30)
         count = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)  # renders on with the new method
 
 
 def test_diagnostics_count_the_depth_updates_per_overlap_jobs_per_kind_and_cpu_cores(small):
-    with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
+    with fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         keys = [f'depth_updates_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
-        assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
+        assert wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 2 for k in keys), 60)
         published = diag_values(got['diag'][-1])
         counted = stitcher.routing.formation.depth_updates
         assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
@@ -366,9 +275,9 @@ def test_diagnostics_count_the_depth_updates_per_overlap_jobs_per_kind_and_cpu_c
 def test_jobs_over_their_cpu_budget_wait_and_are_counted(small):
     """job_cpu_cores 0.001: after the first jobs (free: they compile) each job's charge holds the next
     ones back for seconds, while every group renders; the waits are counted in /diagnostics."""
-    with _fed_stitcher(small, method='ours', radius_every=1, exposure_every=1, job_cpu_cores=0.001,
+    with fed_stitcher(small, method='ours', radius_every=1, exposure_every=1, job_cpu_cores=0.001,
                        diagnostics_period_s=0.25) as (graph, stitcher, _, got):
-        assert _wait_diag(graph, got, lambda d: int(d.get('jobs_deferred', 0)) >= 20, 60)
+        assert wait_diag(graph, got, lambda d: int(d.get('jobs_deferred', 0)) >= 20, 60)
         published = diag_values(got['diag'][-1])
         accepted = sum(int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius'))
         assert accepted <= 4 < int(published['published']), published  # two free, then one at most each
@@ -386,7 +295,7 @@ def test_navigation_poses_carry_the_depth_and_a_garbage_pose_is_counted_and_logg
     """The rig turning 20 deg/s and flying 1 m/s on /pano/nav/pose: the accepted band depth is
     carried to later groups' poses (transport jobs accepted); non-finite or non-unit poses are
     rejected, counted, logged once, and the node renders on."""
-    with _fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
+    with fed_stitcher(small, method='depth', diagnostics_period_s=0.25) as (graph, stitcher, _, got):
         warnings = []
         logger = stitcher.get_logger()
         original = logger.warning
@@ -402,12 +311,12 @@ def test_navigation_poses_carry_the_depth_and_a_garbage_pose_is_counted_and_logg
 
         navigation.create_timer(0.02, publish)
         keys = [f'depth_transports_overlap{o.index}' for o in stitcher.routing.formation.bank.overlaps]
-        assert _wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 1 for k in keys), 90)
+        assert wait_diag(graph, got, lambda d: all(int(d.get(k, 0)) >= 1 for k in keys), 90)
         bad = _pose(time.time_ns(), 0.0, 0.0)
         bad.pose.orientation.w = 2.0
         for garbage in (bad, _pose(time.time_ns(), float('nan'), 0.0)):
             publisher.publish(garbage)
-        assert _wait_diag(graph, got, lambda d: int(d['poses_rejected']) == 2, 30)
+        assert wait_diag(graph, got, lambda d: int(d['poses_rejected']) == 2, 30)
         count = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= count + 5, 30)
         d = diag_values(got['diag'][-1])
@@ -419,7 +328,7 @@ def test_navigation_poses_carry_the_depth_and_a_garbage_pose_is_counted_and_logg
 def test_sectors_compressed_output_and_latched_coverage(small, bank):
     graph = Graph()
     try:
-        _, got = _probe(graph)
+        _, got = probe_outputs(graph)
         sectors = {k: [] for k in range(4)}
         infos = []
         graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
@@ -464,19 +373,19 @@ def test_diagnostics_levels_follow_the_output(small):
     """OK while rendering keeps up; ERROR once input arrives but nothing is output for
     error_no_output_s (a render that hangs); WARN while a slow render makes the queue drop groups;
     the status is named after the node and carries the camchain as hardware_id."""
-    with _fed_stitcher(small, rate_hz=10.0, method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
+    with fed_stitcher(small, rate_hz=10.0, method='fixed_feather', diagnostics_period_s=0.2, error_no_output_s=0.6,
                        job_runner='thread') as (graph, stitcher, _, got):
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 30)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 0 and float(d['output_rate_hz']) > 5, 30)
         d = diag_values(got['diag'][-1])
         assert d['_name'] == '/stitcher: ERP output' and got['diag'][-1].status[0].hardware_id == 'camchain_small.yaml'
         formation = stitcher.routing.formation
         release = threading.Event()
         render = formation.render
         formation.render = lambda images: (release.wait(30), render(images))[1]
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
+        assert wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
             'while images arrive: rendering stalled (groups complete, none rendered)'), 30)
         release.set()
         formation.render = lambda images: (time.sleep(0.25), render(images))[1]  # 4 Hz against 10 Hz in
-        assert _wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)
+        assert wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)
         formation.render = render
-        assert _wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 5, 30)
+        assert wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 5, 30)

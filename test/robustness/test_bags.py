@@ -13,13 +13,13 @@ import time
 import zlib
 from pathlib import Path
 
-import nav_synthetic as syn
 import numpy as np
 import pytest
-import replay_bags as rb
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from support import nav_synthetic as syn
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.cli.replay.single import StopSignals

@@ -15,10 +15,10 @@ import time
 from pathlib import Path
 
 import pytest
-import replay_bags as rb
 import yaml
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 from openpano_ros.ros import bag_groups, bag_io

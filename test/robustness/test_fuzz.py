@@ -6,10 +6,10 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
-import nav_synthetic as syn
 import numpy as np
-import replay_bags as rb
 import yaml
+from support import nav_synthetic as syn
+from support import replay_bags as rb
 
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.mavlink_logs import read_tlog

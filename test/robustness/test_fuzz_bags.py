@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import replay_bags as rb
+from support import replay_bags as rb
 
 from openpano_ros.ros import bag_groups, bag_io, cdr
 from openpano_ros.ros.bag_io import ReadCounters

@@ -7,9 +7,9 @@ import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from graph_helpers import Graph, diag_values, overrides, small_setup, stamp_of
 from rclpy.node import Node
 from sensor_msgs.msg import Image
+from support.graph import Graph, diag_values, overrides, small_setup, stamp_of
 
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import qos

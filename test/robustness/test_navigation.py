@@ -4,11 +4,11 @@ import csv
 import math
 import re
 
-import nav_bag
-import nav_synthetic as syn
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from support import nav_bag
+from support import nav_synthetic as syn
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.navigation.mavlink_logs import read_tlog

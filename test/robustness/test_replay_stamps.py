@@ -2,7 +2,7 @@
 output and descending stamps are counted, not lost silently; nothing usable -> a non-zero exit."""
 import json
 
-import replay_bags as rb
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 

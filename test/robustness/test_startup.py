@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import replay_bags as rb
 import yaml
+from support import replay_bags as rb
 
 from openpano_ros.cli.main import main
 

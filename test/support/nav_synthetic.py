@@ -5,7 +5,7 @@ stamps are the image clock plus a link latency drawn from ``latency`` (default 0
 garbage bytes sit between some records. ``outages`` are navigation-time spans without any message,
 ``truncate`` cuts bytes off the last record, ``system_time`` chooses the SYSTEM_TIME messages:
 ``unrelated`` (UNIX 1.7e9 s + boot time, not the image clock), ``image`` (the image clock) or
-``none``. Import with ``sys.path`` pointing at this folder.
+``none``.
 """
 from __future__ import annotations
 

@@ -1,33 +1,16 @@
-"""Helpers of the node tests: a scaled-down camchain and an in-process ROS graph."""
+"""An in-process ROS graph for the node tests, and the small rig they run on (scaled camchain, cached groups)."""
 from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import rclpy
-import yaml
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from openpano_ros.evaluation.node_bench import spin_until_shutdown
-from openpano_ros.paths import default_calib
-
-SCALE = 0.25  # 1280x1088 -> 320x272
-
-
-def scaled_camchain(folder: Path, factor: float = SCALE) -> Path:
-    """The default camchain with every camera resampled by `factor` (Camera.scaled's formula)."""
-    data = yaml.safe_load(Path(default_calib()).read_text())
-    for cam in data.values():
-        fu, fv, cu, cv = cam['intrinsics'][-4:]
-        cam['intrinsics'] = cam['intrinsics'][:-4] + [fu * factor, fv * factor, (cu + 0.5) * factor - 0.5,
-                                                      (cv + 0.5) * factor - 0.5]
-        cam['resolution'] = [round(r * factor) for r in cam['resolution']]
-    path = folder / 'camchain_small.yaml'
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+from support.replay_bags import scaled_camchain
 
 
 def overrides(values: dict) -> list[Parameter]:
@@ -94,7 +77,7 @@ def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
     from openpano_ros.core.geometry.rig import load_camchain
     base = tmp_path_factory.getbasetemp() / 'openpano_small'
     base.mkdir(exist_ok=True)
-    calib = scaled_camchain(base)
+    calib = scaled_camchain(base / 'camchain_small.yaml')
     cache = base / 'synthetic'
     rig = load_camchain(calib)
     groups = synthetic.load_or_render_sequence(rig, synthetic.SceneConfig('near'), n_groups,
