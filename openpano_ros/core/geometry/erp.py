@@ -31,7 +31,7 @@ class ErpGrid:
     def shape(self) -> tuple[int, int]:
         return self.height, self.width
 
-    def angles(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def angles(self, u: np.ndarray | float, v: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Longitude theta and elevation phi (radians) of pixel coordinates."""
         theta = 2 * np.pi * np.asarray(u, dtype=np.float64) / self.width - np.pi
         phi = self.vertical_span * (np.asarray(v, dtype=np.float64) / (self.height - 1) - 0.5)
@@ -88,7 +88,7 @@ def band_columns(centre_column: float, half_width: float, width: int) -> np.ndar
     return np.mod(np.arange(start, start + 2 * half + 1), width)
 
 
-def wrapped_column_delta(a: np.ndarray, b: np.ndarray, width: int) -> np.ndarray:
+def wrapped_column_delta(a: np.ndarray | float, b: np.ndarray | float, width: int) -> np.ndarray:
     """Signed circular column displacement a - b on an ERP of `width` columns, in [-W/2, W/2)."""
     return np.mod(np.asarray(a, dtype=np.float64) - b + width / 2, width) - width / 2
 

@@ -39,7 +39,7 @@ import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -177,7 +177,7 @@ def displacement_table(rays_left: np.ndarray, centre_left: np.ndarray, rays_righ
 
 
 def _fits_some_layer(disp: np.ndarray, outlier_px: float | None) -> np.ndarray:
-    finite = np.isfinite(disp).any(axis=1)
+    finite = np.asarray(np.isfinite(disp).any(axis=1))
     if outlier_px is None:
         return finite
     best = np.where(np.isfinite(disp), disp, np.inf).min(axis=1)
@@ -286,7 +286,7 @@ def detect_region(image: np.ndarray, mask: np.ndarray, max_features: int, scale:
         size = (max(1, round(crop.shape[1] * scale)), max(1, round(crop.shape[0] * scale)))
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
         crop_mask = cv2.resize(crop_mask, size, interpolation=cv2.INTER_NEAREST)
-    sift = cv2.SIFT_create(nfeatures=max_features)
+    sift = cv2.SIFT.create(nfeatures=max_features)
     keypoints, descriptors = sift.detectAndCompute(crop, crop_mask)
     if descriptors is None or not keypoints:
         return np.zeros((0, 2)), None
@@ -398,7 +398,7 @@ class RadiusSelector:
                                source_group: int | None = None) -> RadiusCandidate:
         """Feature candidate when enough inliers, else the photometric fallback (needs images)."""
         p = self.params
-        common = dict(overlap=overlap.index, current=current, source_group=source_group,
+        common: dict[str, Any] = dict(overlap=overlap.index, current=current, source_group=source_group,
                       accelerate_px=p.accelerate_px * self.px_scale, matches=matches)
         if matches.n_inliers >= p.min_matches:
             radii = self.radii if current in self.radii else (*self.radii, current)
@@ -411,7 +411,7 @@ class RadiusSelector:
             scores, counts = _scores_from_table(disp, matches.inliers, radii, p.percentile)
             bank_scores = {r: scores[r] for r in self.radii if counts[r] >= p.min_matches}
             if bank_scores and math.isfinite(scores[current]):
-                best = min(bank_scores, key=bank_scores.get)
+                best = min(bank_scores, key=bank_scores.__getitem__)
                 improvement = scores[current] - bank_scores[best]
                 radius = best if improvement >= p.min_improvement_px * self.px_scale else current
                 return RadiusCandidate(radius=radius, scores=scores, n_matches=matches.n_inliers,
@@ -420,7 +420,7 @@ class RadiusSelector:
             scores = self.photometric_scores(overlap, images)
             finite = {r: s for r, s in scores.items() if math.isfinite(s)}
             if finite:
-                best = min(finite, key=finite.get)
+                best = min(finite, key=finite.__getitem__)
                 cur_score = scores.get(current, math.nan)
                 if not math.isfinite(cur_score):  # current radius unscorable: any valid radius improves
                     improvement, radius = math.inf, best
@@ -464,7 +464,7 @@ def pooled_candidate(candidates: dict[int, RadiusCandidate], current: float, par
     overlaps' photometric scores. The candidate's overlap index is -1.
     """
     sets = [c.matches for c in candidates.values() if c.matches is not None and c.matches.n_inliers]
-    common = dict(overlap=-1, current=current, accelerate_px=params.accelerate_px * px_scale,
+    common: dict[str, Any] = dict(overlap=-1, current=current, accelerate_px=params.accelerate_px * px_scale,
                   source_group=next(iter(candidates.values())).source_group if candidates else None)
     if sum(m.n_inliers for m in sets) >= params.min_matches:
         radii = sets[0].radii
@@ -473,7 +473,7 @@ def pooled_candidate(candidates: dict[int, RadiusCandidate], current: float, par
         scores, counts = _scores_from_table(table, keep, radii, params.percentile)
         usable = {r: scores[r] for r in radii if counts[r] >= params.min_matches}
         if usable and current in scores and math.isfinite(scores[current]):
-            best = min(usable, key=usable.get)
+            best = min(usable, key=usable.__getitem__)
             improvement = scores[current] - usable[best]
             radius = best if improvement >= params.min_improvement_px * px_scale else current
             return RadiusCandidate(radius=radius, scores=scores, n_matches=len(table), source='features',
@@ -483,7 +483,7 @@ def pooled_candidate(candidates: dict[int, RadiusCandidate], current: float, par
         scores = {r: float(np.nanmean([s.get(r, math.nan) for s in photometric])) for r in photometric[0]}
         finite = {r: s for r, s in scores.items() if math.isfinite(s)}
         if finite:
-            best = min(finite, key=finite.get)
+            best = min(finite, key=finite.__getitem__)
             improvement = scores.get(current, math.inf) - finite[best]
             radius = best if improvement >= params.min_photometric_improvement else current
             return RadiusCandidate(radius=radius, scores=scores, n_matches=0, source='photometric',

@@ -135,7 +135,8 @@ class DepthEstimator:
             columns = band_columns(overlap.centre_column * self.match_scale, half, fg.width)
             u, v = np.meshgrid(columns, np.arange(fg.height))
             rays = fg.rays()[v, u]
-            maps, valid, own_rays = [], np.ones(u.shape, bool), []
+            maps: list[tuple[np.ndarray, np.ndarray]] = []
+            valid, own_rays = np.ones(u.shape, bool), []
             points = rays * BASE_RADIUS_M
             for camera_index in (overlap.left, overlap.right):
                 camera = self.rig.cameras[camera_index]
@@ -143,10 +144,11 @@ class DepthEstimator:
                 maps.append((mapx, mapy))
                 valid &= ok
                 own_rays.append(unit(points - camera.center_body).astype(np.float32))
-            magnification = tuple(median_magnification(mapx, mapy, valid) for mapx, mapy in maps)
+            (map_l, map_r), (rays_l, rays_r) = maps, own_rays
+            magnification = (median_magnification(*map_l, valid), median_magnification(*map_r, valid))
             pair = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
-            epipolar = tuple(self._epipolar(pair[own], own_rays[own], pair[1 - own]) for own in (0, 1))
-            self._flow_bands[overlap.index] = FlowBand(int(columns[0]), tuple(maps), valid, tuple(own_rays),
+            epipolar = (self._epipolar(pair[0], rays_l, pair[1]), self._epipolar(pair[1], rays_r, pair[0]))
+            self._flow_bands[overlap.index] = FlowBand(int(columns[0]), (map_l, map_r), valid, (rays_l, rays_r),
                                                         self._near_shift(overlap), magnification, epipolar)
         return self._flow_bands[overlap.index]
 
@@ -185,14 +187,14 @@ class DepthEstimator:
             upsample = (np.broadcast_to(up_x, shape).copy(), np.broadcast_to(up_y[:, None], shape).copy())
             coarse_rays = fg.rays()[:, coarse]
             pair = (overlap.left, overlap.right)
-            seen_at = tuple(self._seen_at(overlap, camera, coarse_rays) for camera in pair)
+            seen_l, seen_r = (self._seen_at(overlap, camera, coarse_rays) for camera in pair)
             searched = self.params.search_depths if self.params.refine_steps else 0  # the search is the refinement's
             depths = np.linspace(self.s_min, self.s_max, searched).astype(np.float32)
-            projection = tuple(ProjectionTable(self.rig.cameras[c], (self.s_min, self.s_max), coarse_rays)
-                               for c in pair)
-            search = tuple(table.decimated(self.params.search_step) for table in projection)
+            proj_l, proj_r = (ProjectionTable(self.rig.cameras[c], (self.s_min, self.s_max), coarse_rays)
+                              for c in pair)
+            search = (proj_l.decimated(self.params.search_step), proj_r.decimated(self.params.search_step))
             self._output_bands[overlap.index] = OutputBand(columns, beta, rays, base, coarse, coarse_rays, upsample,
-                                                            seen_at, depths, projection, search)
+                                                            (seen_l, seen_r), depths, (proj_l, proj_r), search)
         return self._output_bands[overlap.index]
 
     def _seen_at(self, overlap: Overlap, camera_index: int, rays: np.ndarray) -> SeenTable:
@@ -227,7 +229,8 @@ class DepthEstimator:
         for side, (s_field, weight) in enumerate(fields):
             filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
             sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
-        combined = combine_sides(*sides, p.side_tolerance, p.min_confidence)
+        left, right = sides
+        combined = combine_sides(left, right, p.side_tolerance, p.min_confidence)
         return self._refined(views, overlap, combined) if p.refine_steps else combined
 
     def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
@@ -255,7 +258,8 @@ class DepthEstimator:
             samplers.append((log, x0, y0, (x1 - x0) / REFINE_DELTA, (y1 - y0) / REFINE_DELTA))
 
         def sample_pair(rel: float) -> tuple[np.ndarray, np.ndarray]:
-            return tuple(sampled(log, x0 + rel * dx, y0 + rel * dy) for log, x0, y0, dx, dy in samplers)
+            left, right = (sampled(log, x0 + rel * dx, y0 + rel * dy) for log, x0, y0, dx, dy in samplers)
+            return left, right
 
         refined, _ = sweep_refine(sample_pair, start, valid, p.refine_steps, p.refine_span, cost, p.refine_min_contrast)
         if p.refine_median:
@@ -377,11 +381,14 @@ class DepthEstimator:
         p = self.params
         normed = [normalized_grey(g, self._match_px(8.0)) for g in greys]
         dis = dis_flow(p.flow_preset)
-        flows = (dis.calc(normed[0], normed[1], None), dis.calc(normed[1], normed[0], None))
+        # cv2's stubs make calc's flow argument required; None (OpenCV allocates it) is the documented call
+        flows = (dis.calc(normed[0], normed[1], None),  # pyright: ignore[reportCallIssue, reportArgumentType]
+                 dis.calc(normed[1], normed[0], None))  # pyright: ignore[reportCallIssue, reportArgumentType]
         centres = [self.rig.cameras[c].center_body for c in (overlap.left, overlap.right)]
         rows, cols = np.indices(flows[0].shape[:2], dtype=np.float32)
         last_col, last_row = flows[0].shape[1] - 1, flows[0].shape[0] - 1
-        window = (2 * max(1, round(self._match_px(3.0))) + 1,) * 2
+        side = 2 * max(1, round(self._match_px(3.0))) + 1
+        window = (side, side)
         patch, reach = self._match_px(p.border_px), self._match_px(p.search_margin_px)
         fields = []
         for own, other in ((0, 1), (1, 0)):

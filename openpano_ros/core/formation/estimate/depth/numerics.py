@@ -27,7 +27,7 @@ FLOW_PRESETS = {'ultrafast': (cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, None),
 def dis_flow(preset: str) -> cv2.DISOpticalFlow:
     """An OpenCV DIS optical flow of one of FLOW_PRESETS."""
     base, finest_scale = FLOW_PRESETS[preset]
-    flow = cv2.DISOpticalFlow_create(base)
+    flow = cv2.DISOpticalFlow.create(base)
     if finest_scale is not None:
         flow.setFinestScale(finest_scale)
     return flow
@@ -173,7 +173,7 @@ def epipolar_texture(grey: np.ndarray, direction: np.ndarray, window: tuple[int,
     (vertical, for cameras side by side) fixes it; one along it, or a uniform area, does not."""
     gx = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(grey.astype(np.float32), cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    along = gx * direction[..., 0] + gy * direction[..., 1]
+    along: np.ndarray = gx * direction[..., 0] + gy * direction[..., 1]
     return np.sqrt(np.maximum(cv2.boxFilter(along * along, cv2.CV_32F, window), 0))
 
 
