@@ -1,4 +1,4 @@
-"""Frozen parameters of the formation methods: the shared ones and what tells the seam presets apart."""
+"""Frozen parameters shared by the formation methods (what tells the seam presets apart: core.formation.composition)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -35,11 +35,3 @@ class FormationParams:
         if self.render_threads < 1:
             raise ValueError(f'render_threads must be >= 1, got {self.render_threads}')
 
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """What distinguishes the seam-based presets."""
-
-    radius_mode: str  # 'fixed' (30 m) | 'global' (one radius) | 'per_overlap'
-    adaptive_seams: bool = False  # try B_s = 72 and 120
-    mesh: bool = False  # gated local mesh

@@ -281,14 +281,8 @@ class CameraGroup(ManagedNode):
     def _publish_diagnostics(self) -> None:
         values = {'source': self.p['source'], 'groups_published': self.published,
                   'late_ticks': self.late_ticks, 'error': self.error}
-        if hasattr(self.source, 'poses_rejected'):
-            values['poses_rejected'] = self.source.poses_rejected
-        grouper = getattr(self.source, 'grouper', None)
-        if grouper is not None:
-            values.update(dropped_groups=grouper.dropped_groups, dropped_frames=grouper.dropped_frames)
-        for key in ('incomplete', 'bad'):
-            if hasattr(self.source, key):
-                values[f'bag_{key}'] = getattr(self.source, key)
+        if self.source is not None:
+            values.update(self.source.counters())
         lost = values['late_ticks'] + values.get('dropped_groups', 0) + values.get('bag_incomplete', 0) + \
             values.get('bag_bad', 0)
         new_losses, self._losses_reported = lost - self._losses_reported, lost

@@ -37,6 +37,10 @@ class Source:
     def close(self) -> None:
         pass
 
+    def counters(self) -> dict[str, int]:
+        """What the source lost or rejected so far, by name (camera_group's /diagnostics)."""
+        return {}
+
 
 # ---------------------------------------------------------------- synthetic
 
@@ -250,6 +254,9 @@ class V4L2Source(Source):
                     continue
             yield group
 
+    def counters(self) -> dict[str, int]:
+        return {'dropped_groups': self.grouper.dropped_groups, 'dropped_frames': self.grouper.dropped_frames}
+
     def close(self) -> None:
         self._stop.set()
         with self._ready:
@@ -278,6 +285,9 @@ class BagSource(Source):
         self.incomplete = 0
         self.bad = 0
         self.description = f'bag {bag}: topics {", ".join(topics)}'
+
+    def counters(self) -> dict[str, int]:
+        return {'poses_rejected': self.poses_rejected, 'bag_incomplete': self.incomplete, 'bag_bad': self.bad}
 
     def _one_pass(self) -> Iterator[Group]:
         from openpano_ros.ros.bag_io import open_bag

@@ -14,14 +14,15 @@ from functools import partial
 
 import numpy as np
 
+from openpano_ros.core.formation.composition import Composition
 from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
-from openpano_ros.core.formation.estimate.local_mesh import MeshResult, fit_overlap_mesh
+from openpano_ros.core.formation.estimate.local_mesh import MeshResult
 from openpano_ros.core.formation.estimate.process_cache import kept
 from openpano_ros.core.formation.estimate.radius import RadiusCandidate, RadiusSelector
-from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.render.seams import seam_cost
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
-from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
+from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.group import Group
@@ -47,35 +48,30 @@ class RadiusResult:
 
 class StateEstimator:
     """A formation's background estimations from one group's images and the read-only bank:
-    radius candidates (with meshes) and exposure log gains. It pickles as its recipe (rig, grid,
-    radii, parameters), so a job process rebuilds (and keeps) an equal one."""
+    radius candidates (with meshes) and exposure log gains; a formation without a `composition` (the
+    feather) has exposure only. It pickles as its recipe (rig, grid, radii, parameters, composition),
+    so a job process rebuilds (and keeps) an equal one."""
 
-    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec | None = None) -> None:
-        self.bank, self.params, self.spec = bank, params, spec
+    def __init__(self, bank: ProjectionBank, params: FormationParams, composition: Composition | None = None) -> None:
+        self.bank, self.params, self.composition = bank, params, composition
         self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
         self.selector = None
-        if spec is not None and spec.radius_mode != 'fixed':
+        if composition is not None and composition.radius.estimates:
             self.selector = RadiusSelector(bank.rig, bank, params.radius,
                                            cost_fn=partial(seam_cost, params=params.seams.scaled_to(bank.grid.width)))
             self.selector.prepare()
 
     def __reduce__(self):
         bank = self.bank
-        return rebuilt_estimator, (bank.rig, bank.grid, tuple(bank.radii), bank.cache_dir, self.params, self.spec)
+        return rebuilt_estimator, (bank.rig, bank.grid, tuple(bank.radii), bank.cache_dir, self.params,
+                                   self.composition)
 
     def radius(self, images: Sequence[np.ndarray], current: dict[int, float], index: int) -> RadiusResult:
+        if self.selector is None or self.composition is None:
+            raise RuntimeError('this estimator chooses no radius')
         candidates = self.selector.estimate(list(images), current, source_group=index)
-        meshes = {}
-        if self.spec.mesh:
-            height, width = self.bank.grid.shape
-            half = scaled_px(self.params.bands.half_width_px, width)
-            for overlap in self.bank.overlaps:
-                candidate = candidates[overlap.index]
-                if candidate.source != 'features' or candidate.matches is None:
-                    continue
-                band = band_columns(overlap.centre_column, half, width)
-                meshes[overlap.index] = (candidate.radius, fit_overlap_mesh(
-                    candidate.matches, candidate.radius, band, height, width, self.params.mesh))
+        meshes = self.composition.mesh.fit(candidates, self.bank.overlaps, self.bank.grid, self.params.bands,
+                                           self.params.mesh)
         return RadiusResult(index, candidates, meshes)
 
     def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
@@ -86,14 +82,14 @@ _ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most rec
 
 
 def rebuilt_estimator(rig: Rig, grid: ErpGrid, radii: tuple[float, ...], cache_dir, params: FormationParams,
-                      spec: MethodSpec | None) -> StateEstimator:
+                      composition: Composition | None) -> StateEstimator:
     """The estimator of this recipe, built once per process (methods on one bank share it)."""
     def make() -> StateEstimator:
         bank = next((e.bank for e in _ESTIMATORS.values()
                      if (e.bank.rig.fingerprint, e.bank.grid, tuple(e.bank.radii)) == (rig.fingerprint, grid, radii)),
                     None)
-        return StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, spec)
-    return kept(_ESTIMATORS, (rig.fingerprint, grid, radii, params, spec), make)
+        return StateEstimator(bank or ProjectionBank(rig, grid, radii, cache_dir), params, composition)
+    return kept(_ESTIMATORS, (rig.fingerprint, grid, radii, params, composition), make)
 
 
 @dataclass(frozen=True)

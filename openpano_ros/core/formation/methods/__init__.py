@@ -1,6 +1,7 @@
 """Method presets of paper Sec. V-A, selectable by name through one name -> factory table.
 
-All presets share calibration, exposure compensation and ERP sampling:
+All presets share calibration, exposure compensation and ERP sampling; the seam presets are
+compositions of stages (core.formation.composition):
 - fixed_feather: 30 m projection, confidence feathering, no seam search
 - fixed_radius:  30 m projection, dynamic seams (72 px), two-band fusion
 - global_radius: one radius for the whole panorama, seams (72 px), two-band fusion
@@ -13,10 +14,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from functools import partial
 
+from openpano_ros.core.formation.composition import (
+    AdaptiveSeams,
+    Composition,
+    FixedRadius,
+    GatedMesh,
+    GlobalRadius,
+    PerOverlapRadius,
+)
 from openpano_ros.core.formation.methods.depth import DepthFormation
 from openpano_ros.core.formation.methods.feather import FeatherFormation
 from openpano_ros.core.formation.methods.seam import SeamFormation
-from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.protocol import Formation
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 
@@ -24,10 +33,10 @@ MethodFactory = Callable[[ProjectionBank, FormationParams], Formation]
 
 METHODS: dict[str, MethodFactory] = {
     'fixed_feather': FeatherFormation,
-    'fixed_radius': partial(SeamFormation, spec=MethodSpec('fixed')),
-    'global_radius': partial(SeamFormation, spec=MethodSpec('global')),
-    'per_seam': partial(SeamFormation, spec=MethodSpec('per_overlap')),
-    'ours': partial(SeamFormation, spec=MethodSpec('per_overlap', adaptive_seams=True, mesh=True)),
+    'fixed_radius': partial(SeamFormation, composition=Composition(FixedRadius())),
+    'global_radius': partial(SeamFormation, composition=Composition(GlobalRadius())),
+    'per_seam': partial(SeamFormation, composition=Composition(PerOverlapRadius())),
+    'ours': partial(SeamFormation, composition=Composition(PerOverlapRadius(), AdaptiveSeams(), GatedMesh())),
     'depth': DepthFormation,
 }
 

@@ -7,6 +7,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from openpano_ros.core.formation.composition import AdaptiveSeams, Composition, PerOverlapRadius
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import BandPatch
 from openpano_ros.core.formation.estimate.depth.jobs import DepthJob, DepthWarmUp, TransportJob
@@ -14,7 +15,7 @@ from openpano_ros.core.formation.estimate.depth.numerics import OverlapDepth
 from openpano_ros.core.formation.estimate.depth.results import DepthResult, TransportResult
 from openpano_ros.core.formation.estimate.state import StateJob
 from openpano_ros.core.formation.methods.seam import SeamFormation
-from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.protocol import Job
 from openpano_ros.core.formation.render.overlap_bands import compose_layer
 from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
@@ -36,7 +37,7 @@ class DepthFormation(SeamFormation):
     (all of them at first)."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
-        super().__init__(bank, params, MethodSpec('per_overlap', adaptive_seams=True))
+        super().__init__(bank, params, Composition(PerOverlapRadius(), AdaptiveSeams()))
         self.depth_params = depth_params = params.depth
         self.depth = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), depth_params)
         self.depths: dict[int, OverlapDepth] = {}  # accepted per overlap

@@ -19,8 +19,8 @@ from functools import partial
 
 import numpy as np
 
+from openpano_ros.core.formation.composition import Composition
 from openpano_ros.core.formation.estimate.local_mesh import keep_mesh
-from openpano_ros.core.formation.estimate.radius import pooled_candidate
 from openpano_ros.core.formation.estimate.state import (
     EstimatorWarmUp,
     ExposureResult,
@@ -30,7 +30,7 @@ from openpano_ros.core.formation.estimate.state import (
     record_job,
 )
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent, RadiusStates
-from openpano_ros.core.formation.params import FormationParams, MethodSpec
+from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.protocol import Job, RenderRecord, jobs_of
 from openpano_ros.core.formation.render.fusion import FusionMasks, TwoBandFusion, fusion_masks
 from openpano_ros.core.formation.render.gains import unit_gain
@@ -38,15 +38,10 @@ from openpano_ros.core.formation.render.overlap_bands import compose_layer
 from openpano_ros.core.formation.render.partial_warp import PartialWarp, margin_needed, needed_masks
 from openpano_ros.core.formation.render.seams import SeamTracker
 from openpano_ros.core.formation.runtime.layer_builds import LayerBuilds
-from openpano_ros.core.formation.runtime.render_budget import (
-    REUSE_SEAMS,
-    SKIP_MARGIN_STRIPS,
-    SKIP_WIDE_SEAM,
-    RenderBudget,
-)
+from openpano_ros.core.formation.runtime.render_budget import REUSE_SEAMS, SKIP_MARGIN_STRIPS, RenderBudget
 from openpano_ros.core.formation.runtime.render_threads import parallel_map
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
-from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
+from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 
 
@@ -62,24 +57,24 @@ class LayerSet:
 
 
 class SeamFormation:
-    """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours)."""
+    """Seam-controlled two-band fusion over overlap-band layers (fixed_radius ... ours), of the stages
+    `composition` names (core.formation.composition)."""
 
-    def __init__(self, bank: ProjectionBank, params: FormationParams, spec: MethodSpec) -> None:
-        self.bank, self.params, self.spec = bank, params, spec
+    def __init__(self, bank: ProjectionBank, params: FormationParams, composition: Composition) -> None:
+        self.bank, self.params, self.composition = bank, params, composition
         self.n = len(bank.rig)
-        self.estimator = StateEstimator(bank, params, spec)
+        self.estimator = StateEstimator(bank, params, composition)
         self.exposure = ExposureState(self.estimator)
         width = bank.grid.width
         self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion.scaled_to(width), threads=params.render_threads)
         seams = params.seams.scaled_to(width)
         self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams) for o in bank.overlaps}
-        keys = [-1] if spec.radius_mode == 'global' else [o.index for o in bank.overlaps]
-        self.states = RadiusStates(params.temporal_policy, keys)
+        self.states = RadiusStates(params.temporal_policy, composition.radius.keys(bank.overlaps))
         self.selector = self.estimator.selector
         self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
-        self._band = max(t.band_half_width(spec.adaptive_seams) for t in self.trackers.values())
+        self._band = max(t.band_half_width(composition.seams.adaptive) for t in self.trackers.values())
         self._dirty: set[int] = set()  # cameras whose accepted state changed since their layer was built
         self.builds: LayerBuilds[LayerSet] | None = LayerBuilds() if params.background_builds else None
         self._install(self._build(set(), {}, self.layers))
@@ -94,10 +89,7 @@ class SeamFormation:
     @property
     def radii(self) -> dict[int, float]:
         """Accepted radius per overlap."""
-        accepted = self.states.radii
-        if self.spec.radius_mode == 'global':
-            return {o.index: accepted[-1] for o in self.bank.overlaps}
-        return accepted
+        return self.composition.radius.per_overlap(self.states.radii, self.bank.overlaps)
 
     @property
     def events(self) -> list[AcceptEvent]:
@@ -180,12 +172,9 @@ class SeamFormation:
             self.exposure.accept(result)
             return
         before = self.radii
-        if self.spec.radius_mode == 'global':
-            candidate = pooled_candidate(result.candidates, before[0] if before else BASE_RADIUS_M,
-                                         self.params.radius, self.selector.px_scale)
-            self.states.observe({-1: candidate}, group_index, result.source_index)
-        else:
-            self.states.observe(result.candidates, group_index, result.source_index)
+        candidates = self.composition.radius.candidates(result.candidates, before, self.params.radius,
+                                                        self.selector.px_scale)
+        self.states.observe(candidates, group_index, result.source_index)
         after = self.radii
         changed = {p for p in after if after[p] != before[p]}
         for p in changed:
@@ -234,7 +223,7 @@ class SeamFormation:
             if path is not None:
                 return path
         return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                              self.spec.adaptive_seams if adaptive is None else adaptive, gain_left, gain_right)
+                              self.composition.seams.adaptive if adaptive is None else adaptive, gain_left, gain_right)
 
     def _timed_seam(self, overlap, warped, gains, adaptive: bool, reuse: bool):
         """_seam on a render thread, its pieces added to the render's stage details."""
@@ -279,8 +268,8 @@ class SeamFormation:
         if self._mesh_trials:
             with times.stage('mesh'):
                 self._try_meshes(images, warped, gains)
-        adaptive = self.spec.adaptive_seams and SKIP_WIDE_SEAM not in steps
-        if self.spec.adaptive_seams and not adaptive:
+        adaptive = self.composition.seams.tries_wide(steps)
+        if self.composition.seams.adaptive and not adaptive:
             self.budget.wide_tries_skipped += len(self.bank.overlaps)
         reuse = REUSE_SEAMS in steps
         with times.stage('seams'):

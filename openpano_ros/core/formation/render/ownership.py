@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.render.seams import SeamPath
 from openpano_ros.core.geometry.erp import rounded_column
 
 
@@ -31,7 +32,7 @@ def _seam_columns(seams, overlap) -> np.ndarray | None:
         path = seams[overlap.index] if overlap.index < len(seams) else None
     if path is None:
         return None
-    return np.asarray(getattr(path, 'columns', path))
+    return np.asarray(path.columns if isinstance(path, SeamPath) else path)
 
 
 def ring_neighbours(overlaps: Sequence, n_cameras: int) -> tuple[dict, dict] | None:
