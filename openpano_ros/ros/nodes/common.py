@@ -1,6 +1,7 @@
 """What the three nodes share: parameter tables, QoS profiles, diagnostics and main()."""
 from __future__ import annotations
 
+import copy
 import os
 import re
 import sys
@@ -48,18 +49,21 @@ def declare_parameters(node: Node, table: Iterable[Setting]) -> dict:
     each checked against its setting (a bad value raises ValueError naming the parameter).
 
     An empty list cannot carry its element type in rclpy (it would be a byte array), so such a
-    parameter is declared typed and, when no override gave it a value, set to a typed empty
-    list through rclpy's declaration path (`_set_parameters_atomically_common` with the
-    descriptor, as `declare_parameter` itself does); `ros2 param dump/get` then work for it."""
+    parameter is declared typed and writable and, when no override gave it a value, set to a typed
+    empty list; then it gets its own descriptor (read-only where it is not runtime-changeable).
+    `ros2 param dump/get` then work for it."""
     values = {}
     for setting in table:
         d = descriptor(setting)
         if setting.default == []:
             array = ARRAY_TYPES[setting.element or str]
-            node.declare_parameter(setting.name, array, d)
+            d.type = array.value
+            writable = copy.copy(d)
+            writable.read_only = False
+            node.declare_parameter(setting.name, array, writable)
             if node.get_parameter_or(setting.name).type_ == Parameter.Type.NOT_SET:
-                node._set_parameters_atomically_common([Parameter(setting.name, array, [])], {setting.name: d},
-                                                      allow_not_set_type=True)
+                node.set_parameters([Parameter(setting.name, array, [])])
+            node.set_descriptor(setting.name, d)
         else:
             node.declare_parameter(setting.name, setting.default, d)
         values[setting.name] = setting.check(get_parameter(node, setting.name), f'parameter {node.get_name()}')
