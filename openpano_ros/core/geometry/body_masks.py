@@ -76,9 +76,10 @@ def _local_std(image: np.ndarray, weight: np.ndarray, size: int) -> np.ndarray:
 def _enclosed(candidates: np.ndarray, body: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """The connected regions of `candidates` whose valid 4-neighbours outside them are at least
     ENCLOSED body."""
+    labels: np.ndarray  # cv2's Mat is an ndarray
     count, labels = cv2.connectedComponents(candidates.astype(np.uint8), connectivity=4)
     height, width = labels.shape
-    padded = [np.pad(a, 1) for a in (labels, body, valid)]
+    padded: list[np.ndarray] = [np.pad(a, 1) for a in (labels, body, valid)]
     inside, outside = np.zeros(count), np.zeros(count)
     for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
         label, is_body, is_valid = (a[1 + dy:height + 1 + dy, 1 + dx:width + 1 + dx] for a in padded)
@@ -91,6 +92,7 @@ def _enclosed(candidates: np.ndarray, body: np.ndarray, valid: np.ndarray) -> np
 
 
 def _drop_specks(mask: np.ndarray, min_area: int) -> np.ndarray:
+    labels: np.ndarray  # cv2's Mat is an ndarray
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     keep = stats[:, cv2.CC_STAT_AREA] >= min_area
     keep[0] = False

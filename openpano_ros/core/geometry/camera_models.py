@@ -72,7 +72,7 @@ class CameraModel(ABC):
     kalibr_distortion: str = 'none'
     extra_limits: tuple[Limit, ...] = ()  # the intrinsics before fu, fv, cu, cv
 
-    def __init__(self, intrinsics: Sequence[float], distortion: Sequence[float],
+    def __init__(self, intrinsics: Sequence[float] | np.ndarray, distortion: Sequence[float] | np.ndarray,
                  resolution: Sequence[int], fov_deg: float = DEFAULT_FOV_DEG) -> None:
         self.intrinsics = np.asarray(intrinsics, dtype=np.float64)
         self.distortion = np.asarray(distortion, dtype=np.float64)

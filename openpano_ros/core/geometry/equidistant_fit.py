@@ -122,6 +122,6 @@ def fit_equidistant(model: CameraModel) -> EquidistantFit:
         if worst < best_max:
             best, best_max = params, worst
     errors = _errors(best, theta, cos_psi, sin_psi, uv)
-    fx, fy, cx, cy, *k = (float(p) for p in best)
-    return EquidistantFit(fx, fy, cx, cy, tuple(k), float(np.degrees(theta.max())),
+    fx, fy, cx, cy, k1, k2, k3, k4 = (float(p) for p in best)
+    return EquidistantFit(fx, fy, cx, cy, (k1, k2, k3, k4), float(np.degrees(theta.max())),
                           float(np.sqrt(np.mean(errors ** 2))), float(errors.max()))

@@ -56,7 +56,7 @@ class Overlap:
 
 def _write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp.npz')
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **arrays)  # pyright: ignore[reportArgumentType]  # numpy's stubs bind **arrays to allow_pickle
     os.replace(tmp, path)
 
 
@@ -95,7 +95,7 @@ class ProjectionBank:
 
     def coverage(self, radius: float = BASE_RADIUS_M) -> np.ndarray:
         """Number of cameras seeing each ERP pixel, (H, W) uint8."""
-        return sum(self.layer(i, radius).valid.astype(np.uint8) for i in range(len(self.rig)))
+        return np.asarray(sum(self.layer(i, radius).valid.astype(np.uint8) for i in range(len(self.rig))))
 
     def _cache_path(self, index: int, radius: float) -> Path | None:
         if self.cache_dir is None:
@@ -188,5 +188,5 @@ class ProjectionBank:
             right = order[(k + 1) % len(order)]
             span = np.mod(azimuth[right] - azimuth[left], 2 * np.pi)
             centre = azimuth[left] + span / 2
-            overlaps.append(Overlap(k, int(left), int(right), self.grid.column_of(centre)))
+            overlaps.append(Overlap(k, int(left), int(right), self.grid.column_of(float(centre))))
         return overlaps

@@ -33,6 +33,7 @@ import numbers
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal, overload
 
 import cv2
 import numpy as np
@@ -205,6 +206,12 @@ class _CamReader:
             raise self.error(key, f'must be a finite number, got {show(value)}')
         return number
 
+    @overload
+    def vector(self, key: str, length: int | None = None, required: Literal[True] = True) -> list[float]: ...
+
+    @overload
+    def vector(self, key: str, length: int | None = None, *, required: bool) -> list[float] | None: ...
+
     def vector(self, key: str, length: int | None = None, required: bool = True) -> list[float] | None:
         if not self.has(key):
             if required:
@@ -299,7 +306,7 @@ def _check_one_topic_per_camera(where: str, names: list[str], topics: list[str])
         first.setdefault(topic, name)
 
 
-def rig_from_dict(data: dict, where: str = '<camchain>', base_dir: Path | str = '.',
+def rig_from_dict(data: object, where: str = '<camchain>', base_dir: Path | str = '.',
                   body_frame: str = 'auto', body_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
                   fingerprint: str = '', log_warnings: bool = True) -> Rig:
     """Build a rig from a parsed camchain (see module docstring for frames and keys)."""

@@ -30,6 +30,7 @@ Two fits map a log's boot stamps to the host clock (mode ``auto``, see ``time_so
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 
@@ -46,6 +47,12 @@ class ClockMap:
     residual_s: float = 0.0
     anchors: int = 0
     records: int = 0  # records behind the anchors (host-envelope fit)
+
+    @overload
+    def apply(self, t_nav: np.ndarray) -> np.ndarray: ...
+
+    @overload
+    def apply(self, t_nav: float) -> float: ...
 
     def apply(self, t_nav: np.ndarray | float) -> np.ndarray | float:
         """Navigation stamps (s) -> image-clock stamps (s)."""

@@ -232,7 +232,10 @@ class NavCollector:
         """The record's stamp; tracks reboots and the host clock envelope on the way."""
         if boot_s is not None and math.isfinite(boot_s):
             self._track_boot(_sender(m), boot_s, host_t)
-        return host_t if self.time_source == 'host' or boot_s is None else boot_s
+        stamp = host_t if self.time_source == 'host' or boot_s is None else boot_s
+        if stamp is None:  # DataFlash logs (no host times) are read with time_source 'boot'
+            raise ValueError("time_source 'host' needs host receive times")
+        return stamp
 
     def _track_boot(self, sender: Any, boot_s: float, host_t: float | None) -> None:
         latest = self._boot_latest.get(sender)
@@ -273,7 +276,7 @@ class NavCollector:
             self._reject('nonfinite')
             return
         row = (self.session, t, tuple(float(v) for v in values))
-        if track:
+        if track and xyz is not None:  # the tracked streams pass their position
             self._speed_checked(rows, track, row, xyz)
         else:
             rows.append(row)
@@ -401,7 +404,7 @@ class NavCollector:
         self._gyro_sample(m, 'HIGHRES_IMU', self._usec_to_boot(m.time_usec), host_t,
                           (m.xgyro, m.ygyro, m.zgyro))
 
-    def _system_time(self, m: Any, host_t: float) -> None:
+    def _system_time_message(self, m: Any, host_t: float) -> None:
         boot_s = m.time_boot_ms * 1e-3
         self._stamp(m, host_t, boot_s)
         if m.time_unix_usec > 0:
@@ -416,7 +419,7 @@ class NavCollector:
         'ATTITUDE_QUATERNION': _att_q, 'ATTITUDE': _att_euler, 'LOCAL_POSITION_NED': _local,
         'GLOBAL_POSITION_INT': _global, 'GPS_RAW_INT': _gps, 'SCALED_IMU': _scaled_imu,
         'SCALED_IMU2': _scaled_imu, 'SCALED_IMU3': _scaled_imu, 'RAW_IMU': _raw_imu,
-        'HIGHRES_IMU': _highres_imu, 'SYSTEM_TIME': _system_time, 'TIMESYNC': _timesync,
+        'HIGHRES_IMU': _highres_imu, 'SYSTEM_TIME': _system_time_message, 'TIMESYNC': _timesync,
     }
 
     # ----------------------------------------------------------------- DataFlash

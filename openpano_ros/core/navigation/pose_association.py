@@ -171,13 +171,15 @@ def _associate_session(stamps: list[int], records: NavRecords, clock: ClockMap |
     out = []
     for i, stamp in enumerate(stamps):
         status = _worse(att.status[i], pos.status[i])
-        position, orientation = (np.nan,) * 3, (np.nan,) * 4
+        position, orientation = (np.nan, np.nan, np.nan), (np.nan, np.nan, np.nan, np.nan)
         if status == OK:
             p0, p1 = records.position.values[pos.prev[i]], records.position.values[pos.next[i]]
-            position = tuple(float(v) for v in (1 - pos.lam[i]) * p0 + pos.lam[i] * p1)
+            x, y, z = (float(v) for v in (1 - pos.lam[i]) * p0 + pos.lam[i] * p1)
+            position = (x, y, z)
             q = slerp(records.attitude.values[att.prev[i]], records.attitude.values[att.next[i]],
                       att.lam[i])
-            orientation = tuple(float(v) for v in q)
+            qx, qy, qz, qw = (float(v) for v in q)
+            orientation = (qx, qy, qz, qw)
         fix_status, gnss = _gnss_at(records.gnss, gps, i)
         out.append(GroupNav(
             stamp_ns=stamp, status=status, position=position, orientation=orientation,
@@ -192,7 +194,7 @@ def _associate_session(stamps: list[int], records: NavRecords, clock: ClockMap |
 
 
 def _gnss_at(gnss: Series, br: Bracket, i: int) -> tuple[str, dict[str, float]]:
-    empty = dict.fromkeys(GNSS_COLUMNS, np.nan)
+    empty: dict[str, float] = dict.fromkeys(GNSS_COLUMNS, np.nan)
     if br.status[i] != OK:
         return br.status[i], empty
     g0, g1, lam = gnss.values[br.prev[i]], gnss.values[br.next[i]], br.lam[i]
@@ -205,5 +207,5 @@ def _gnss_at(gnss: Series, br: Bracket, i: int) -> tuple[str, dict[str, float]]:
 
 
 def _unassociated(stamp: int, status: str) -> GroupNav:
-    return GroupNav(stamp, status, (np.nan,) * 3, (np.nan,) * 4, None, None, None, None, status,
-                    dict.fromkeys(GNSS_COLUMNS, np.nan), None, None)
+    return GroupNav(stamp, status, (np.nan, np.nan, np.nan), (np.nan, np.nan, np.nan, np.nan), None, None, None, None,
+                    status, dict.fromkeys(GNSS_COLUMNS, np.nan), None, None)

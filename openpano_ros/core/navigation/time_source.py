@@ -96,6 +96,7 @@ def clock_from_options(records: NavRecords, *, time_source: str = 'auto', clock:
             if clock == 'fit':
                 if not len(session.gyro):
                     raise ValueError(f'clock fit: {log} has no gyroscope messages')
+                assert imu is not None  # checked above: clock fit needs a gyro
                 maps.append(fit_gyro_clock(session.gyro.t, session.gyro.values, *imu))
             else:
                 cmap, note = _auto_clock(session)

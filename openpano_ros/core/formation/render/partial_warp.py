@@ -106,12 +106,12 @@ class PartialWarp:
             raise ValueError(f'needed mask {needed.shape} does not match the layer {layer.valid.shape}')
         self.layer = layer
         height = needed.shape[0]
-        full = needed.all(axis=0)
+        full = np.asarray(needed.all(axis=0))
         rects = [(slice(0, height), slice(a, b)) for a, b in flag_runs(full, MERGE_GAP)]
         rest = needed & ~full[None, :]
         for top in range(0, height, STRIP_ROWS):
             rows = slice(top, min(top + STRIP_ROWS, height))
-            rects += [(rows, slice(a, b)) for a, b in flag_runs(rest[rows].any(axis=0), MERGE_GAP)]
+            rects += [(rows, slice(a, b)) for a, b in flag_runs(np.asarray(rest[rows].any(axis=0)), MERGE_GAP)]
         self.rects = [_Rect(r, c, np.ascontiguousarray(layer.map1[r, c]), np.ascontiguousarray(layer.map2[r, c]))
                       for r, c in rects]
         self.fraction = sum((r.rows.stop - r.rows.start) * (r.cols.stop - r.cols.start) for r in self.rects) \

@@ -438,9 +438,9 @@ class SeamTracker:
         """Mean colour difference D_c of the two layers at a path's pixels (one per row, gains applied,
         rows not valid in both at INVALID_COST), winsorized like the path cost: what `reuse` compares."""
         values = np.empty(columns.shape[0], np.float32)
-        as_3d = [layer.reshape(layer.shape[:2] + (-1,)) for layer in (layer_left, layer_right)]
-        gains = _channel_gains(gain_left, layer_left), _channel_gains(gain_right, layer_right)
-        _path_values(*as_3d, valid_left, valid_right, np.asarray(columns, np.int64), *gains,
+        left_3d, right_3d = (layer.reshape(layer.shape[:2] + (-1,)) for layer in (layer_left, layer_right))
+        _path_values(left_3d, right_3d, valid_left, valid_right, np.asarray(columns, np.int64),
+                     _channel_gains(gain_left, layer_left), _channel_gains(gain_right, layer_right),
                      np.float32(self.params.invalid_cost), values)
         return robust_path_cost(values[:, None], np.zeros(values.size, np.int64), self.params.robust_percentile)
 
@@ -471,6 +471,8 @@ class SeamTracker:
         if best is None:  # previous path unreachable: restart without the temporal term
             self._previous = None
             best = self._solve(cost, half, adaptive)
+        if best is None:  # solve_seam fails only on the temporal constraint, dropped above
+            raise RuntimeError('no seam path without a previous path')
         self._previous = best.columns
         self._found = best
         self._found_difference = float('inf')  # set by update, which has the layers
@@ -504,7 +506,9 @@ def gain_table(gain, channels: int) -> np.ndarray:
     saturated, rounded product, so a LUT pass equals the multiply bit for bit (in half its time)."""
     gain = np.broadcast_to(np.asarray(gain, dtype=np.float64).reshape(-1), (channels,))
     ramp = np.repeat(np.arange(256, dtype=np.uint8).reshape(1, 256, 1), channels, axis=2)
-    return cv2.multiply(ramp, tuple(float(g) for g in gain) + (0.0,) * (4 - channels)).reshape(1, 256, channels)
+    scalar = tuple(float(g) for g in gain) + (0.0,) * (4 - channels)
+    # cv2's stubs type src2 as a Mat only; a Scalar (4 floats) is what OpenCV takes here
+    return cv2.multiply(ramp, scalar).reshape(1, 256, channels)  # pyright: ignore[reportCallIssue, reportArgumentType]
 
 
 def channel_tables(gain, channels: int = 3) -> np.ndarray:

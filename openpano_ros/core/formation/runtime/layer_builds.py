@@ -76,8 +76,9 @@ class LayerBuilds(Generic[Built]):
     def take(self) -> Built | None:
         """The finished build's result (once; its error re-raised), or None while it runs or when
         none is in flight."""
-        if not self.ready:
+        running = self._running
+        if running is None or not running.done():
             return None
-        running, self._running = self._running, None
+        self._running = None
         built, self.last_cpu_s = running.result()
         return built

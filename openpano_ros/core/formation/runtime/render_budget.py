@@ -65,7 +65,7 @@ class RenderBudget:
         self.params = params
         self.level = 0
         self.over_deadline = 0  # renders over the deadline
-        self.renders_at = dict.fromkeys(STEPS, 0)  # renders that ran with each step on
+        self.renders_at: dict[str, int] = dict.fromkeys(STEPS, 0)  # renders that ran with each step on
         self.wide_tries_skipped = 0
         self.seams_reused = 0
         self.strips_skipped = 0
