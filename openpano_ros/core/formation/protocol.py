@@ -38,33 +38,47 @@ class RenderRecord:
 class Formation(Protocol):
     """One formation method's state, jobs and render."""
 
-    stage_times: StageTimes  # per-stage render times and accepted jobs' CPU times
-    last_render: RenderRecord | None
+    @property
+    def stage_times(self) -> StageTimes:
+        """Per-stage render times and accepted jobs' CPU times."""
+        ...
+
+    @property
+    def last_render(self) -> RenderRecord | None:
+        """What the last render did (None before the first)."""
+        ...
 
     @property
     def events(self) -> Sequence[AcceptEvent]:
         """The accepted radius switches (empty where the radius never switches)."""
+        ...
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """The ERP of one group with the accepted state."""
+        ...
 
     def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
         """The jobs of `kinds` (of JOB_KINDS, in that order of asking) this formation has due on
         `group`, by kind. Making a job may advance the formation's own schedule (a depth job marks
         its overlaps as estimated), so the scheduler asks only for kinds it will submit."""
+        ...
 
     def warm_up_jobs(self) -> dict[str, Job]:
         """Per job kind, a job that readies the process its jobs run in (estimator built, kernels
         compiled); empty when none needs it."""
+        ...
 
     def accept(self, result: Any, group_index: int) -> None:
         """Offer a finished job's result (which carries its source-group index) at group `group_index`."""
+        ...
 
     def state(self) -> dict:
         """The accepted state for diagnostics: 'radii' per overlap (m), 'gains' per camera."""
+        ...
 
     def counters(self) -> dict[str, int]:
         """Counters of what the renders did (the render budget's degradations; empty where none)."""
+        ...
 
 
 def jobs_of(makers: dict[str, Callable[[Group], Job | None]], group: Group, kinds: Collection[str]) -> dict[str, Job]:

@@ -58,7 +58,8 @@ class Pipeline:
 
 def load_rig(settings: Mapping[str, Any]) -> tuple[str, Rig]:
     calib = settings['calib'] or default_calib()
-    return calib, load_camchain(calib, settings['body_frame'], tuple(float(v) for v in settings['body_rpy_deg']))
+    roll, pitch, yaw = (float(v) for v in settings['body_rpy_deg'])
+    return calib, load_camchain(calib, settings['body_frame'], (roll, pitch, yaw))
 
 
 def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: ProjectionBank | None = None,

@@ -290,8 +290,9 @@ class GroupSynchronizer:
                 self._drop(key)
                 continue
             groups.append(self._group(self._slots.pop(key), now))
-        if self._window_ns > 0:  # slots beyond the window of the new reference will not complete in time
-            for key in [k for k in self._slots if k - self._last_emitted > self._window_ns]:
+        last = self._last_emitted  # set by the groups just emitted
+        if self._window_ns > 0 and last is not None:  # slots beyond the new reference's window will not complete
+            for key in [k for k in self._slots if k - last > self._window_ns]:
                 self._drop(key)
         return groups
 

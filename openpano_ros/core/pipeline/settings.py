@@ -219,10 +219,10 @@ def defaults() -> dict:
     return {s.name: (list(s.default) if isinstance(s.default, list) else s.default) for s in STITCHER_SETTINGS}
 
 
-def resolve(overrides: Mapping[str, Any] = (), source: str = 'settings') -> dict:
+def resolve(overrides: Mapping[str, Any] | None = None, source: str = 'settings') -> dict:
     """Defaults updated by `overrides`, every value checked; an unknown key is an error naming it."""
     settings = defaults()
-    for key, value in dict(overrides).items():
+    for key, value in dict(overrides or {}).items():
         if key not in SETTINGS:
             raise ValueError(f'{source}: unknown stitcher parameter {key!r}')
         settings[key] = SETTINGS[key].check(value, source)
