@@ -74,7 +74,7 @@ def load_navigation(log: str, bag: str, *, time_source: str = 'auto', clock: str
                                        clock_a=clock_a, clock_b=clock_b, imu=imu, log=log)
 
 
-def _cell(value: object, integer: bool = False) -> str:
+def _cell(value: float | int | str | None, integer: bool = False) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ''
     if integer:

@@ -16,6 +16,7 @@ import numpy as np
 
 from openpano_ros.cli import masks
 from openpano_ros.core.formation.methods import METHODS
+from openpano_ros.core.geometry.coverage import CoverageCheck
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
@@ -72,11 +73,18 @@ def coverage_shares(coverage: np.ndarray) -> list[float]:
     return [float((coverage == k).mean()) for k in range(3)] + [float((coverage >= 3).mean())]
 
 
+def _coverage(rig: Rig) -> CoverageCheck:
+    if rig.coverage is None:  # load_camchain always checks it
+        raise ValueError('the rig has no coverage check (not loaded from a camchain)')
+    return rig.coverage
+
+
 def coverage_image(bank: ProjectionBank, rig: Rig) -> np.ndarray:
     """Camera count colours with the ring overlaps' centre columns in white."""
     image = COVERAGE_COLOURS[np.minimum(bank.coverage(), 4)].copy()
-    for overlap in rig.coverage.overlaps:
-        column = int(round(overlap.centre_column * bank.grid.width / rig.coverage.width)) % bank.grid.width
+    coverage = _coverage(rig)
+    for overlap in coverage.overlaps:
+        column = int(round(overlap.centre_column * bank.grid.width / coverage.width)) % bank.grid.width
         image[:, column] = 255
     return image
 
@@ -97,8 +105,9 @@ def run(args: argparse.Namespace) -> int:
     shares = coverage_shares(bank.coverage())
     print('ERP pixels seen by 0 / 1 / 2 / 3+ cameras (30 m layer): '
           + ' / '.join(f'{100 * s:.1f} %' for s in shares))
-    scale = args.width / rig.coverage.width
-    for index, overlap in enumerate(rig.coverage.overlaps):
+    coverage = _coverage(rig)
+    scale = args.width / coverage.width
+    for index, overlap in enumerate(coverage.overlaps):
         print(f'  overlap {index}: {rig.cameras[overlap.left].name} | {rig.cameras[overlap.right].name} '
               f'at column {overlap.centre_column * scale:.1f}, {overlap.width_px * scale:.0f} px wide on the horizon')
     if not cv2.imwrite(args.out, coverage_image(bank, rig)):

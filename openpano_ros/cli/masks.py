@@ -9,6 +9,7 @@ was found; an existing mask file is kept unless `--force`.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -35,7 +36,7 @@ def read_pairs(bag: str | Path, rig: Rig, count: int, tolerance_s: float = 0.0) 
     topics = camera_topics(rig)
     reader = bag_io.opened_bag(bag)
     errors: list[str] = []
-    kept: dict[int, list] = {}
+    kept: dict[int, Sequence[np.ndarray | None]] = {}
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
         total = bag_groups.estimate_groups(reader, connections)

@@ -15,10 +15,10 @@ def add_cli_options(parser, settings: tuple[Setting, ...] = NAVIGATION_SETTINGS)
         if setting.cli is None:
             continue
 
-        def parse(text: str, setting: Setting = setting):
+        def parse(text: str, setting: Setting = setting, cli: str = setting.cli):
             try:
-                return setting.check(float(text) if setting.kind is float else setting.kind(text), setting.cli)
+                return setting.check(float(text) if setting.kind is float else setting.kind(text), cli)
             except ValueError as exc:  # argparse names the flag: 'argument --max-gap: max_gap_s: must be ...'
-                raise argparse.ArgumentTypeError(str(exc).removeprefix(f'{setting.cli}: ')) from None
+                raise argparse.ArgumentTypeError(str(exc).removeprefix(f'{cli}: ')) from None
         parser.add_argument(setting.cli, type=parse, default=setting.default, choices=setting.choices,
                             help=f'{setting.description} (default {setting.default})')

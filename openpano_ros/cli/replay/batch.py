@@ -10,6 +10,7 @@ import queue
 import signal
 import sys
 import time
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 from openpano_ros.cli.replay import fleet
@@ -137,7 +138,7 @@ def _run_local(args: argparse.Namespace, subs: list[argparse.Namespace], root: P
     results, progress = ctx.Queue(), ctx.Queue(maxsize=1000)
     pending = list(subs)
     by_bag = {sub.input: sub for sub in subs}
-    running: dict[str, multiprocessing.Process] = {}
+    running: dict[str, BaseProcess] = {}
     starts: dict[str, float] = {}
     stop = StopSignals()
     stop.install()

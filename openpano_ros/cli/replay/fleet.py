@@ -345,7 +345,9 @@ def run_ray(args: argparse.Namespace, subs: list[argparse.Namespace], root: Path
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
                 try:
-                    for bag, (done, total) in ray.get(board.snapshot.remote(), timeout=5).items():
+                    # ray's stubs: get() of one ref is typed as a list; it is the value (the board's dict)
+                    snapshot: dict = ray.get(board.snapshot.remote(), timeout=5)  # pyright: ignore[reportAssignmentType]
+                    for bag, (done, total) in snapshot.items():
                         if bag in {s.input for s in pending.values()}:
                             display.update(bag, done, total)
                 except Exception:

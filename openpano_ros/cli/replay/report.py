@@ -39,7 +39,8 @@ class Progress:
         if force or now - self._last_told >= 0.5:
             self._last_told = now
             try:
-                self.on_update(done, self.total)
+                if self.on_update is not None:
+                    self.on_update(done, self.total)
             except Exception:  # a display that went away does not stop the replay
                 self.on_update = None
 
@@ -163,7 +164,7 @@ def switch_stats(formation, state: dict) -> dict:
             'by_kind': {str(k): int(v) for k, v in Counter(str(e.kind) for e in events).items()}}
 
 
-def replay_stats(args, settings: dict, bag: Path, out: Path, run: ReplayRun, formation, connections, grid,
+def replay_stats(args, settings: dict, bag: Path, out: Path | None, run: ReplayRun, formation, connections, grid,
                   counters: ReadCounters, errors: ErrorReport, sampler, nav, elapsed: float,
                   interrupted: bool) -> dict:
     """The statistics JSON of one replay."""

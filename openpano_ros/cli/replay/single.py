@@ -7,7 +7,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from openpano_ros.cli.associate import load_navigation, plausibility_of, write_nav_csv
 from openpano_ros.cli.export import DatasetExporter, dump_json
@@ -35,7 +38,7 @@ class StopSignals:
         self.event = threading.Event()
         self.signal: int | None = None
         self.repeated = 0
-        self._previous: dict[int, object] = {}
+        self._previous: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}
 
     def _handler(self, signum, frame) -> None:
         if self.event.is_set():
@@ -201,7 +204,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
             if sampler is not None:
                 sampler.stop()
     elapsed = time.monotonic() - start
-    if run is None:  # interrupted before the output was opened
+    if run is None or pipeline is None or sink is None:  # interrupted before the output was opened (run comes last)
         print(f'{name}: interrupted before the first group', file=sys.stderr)
         return 130
     interrupted = stop.signal is not None
@@ -274,12 +277,14 @@ def finish_video(video, nav, settings: dict, args: argparse.Namespace, bag: Path
         mounting = mounting_from_setting(settings['rig_mounting'], 'rig_mounting')
         track, _ = bag_io.read_pose_track(bag, settings['pose_topic'], mounting)
 
-        def pose_at(stamp_ns: int):
+        def bag_pose_at(stamp_ns: int):
             pose = track.at(stamp_ns)
             if pose is None:
                 return None
             quaternion, position = mounting.flu_pose(pose)
             return position, quaternion
+
+        pose_at = bag_pose_at
     summary['frames_with_pose'] = write_frames_csv(frames_csv_path(video.options.path), video.stats.records, nav,
                                                    pose_at)
     if video.options.gpx:

@@ -71,7 +71,7 @@ class OutputSink:
     def _write_output(self, stamp: int, erp: np.ndarray, images) -> None:
         from openpano_ros.cli.export import stamp_name, write_image
         if self.writer is not None:
-            self._write_bag(stamp, erp)
+            self._write_bag(self.writer, stamp, erp)
         if self.png_dir is not None:
             write_image(self.png_dir / stamp_name(stamp, self.image_format), erp, self.image_format,
                         self.image_quality)
@@ -82,20 +82,20 @@ class OutputSink:
         self.written += 1
         self.stamps.append(int(stamp))
 
-    def _write_bag(self, stamp: int, erp: np.ndarray) -> None:
+    def _write_bag(self, writer: BagWriter, stamp: int, erp: np.ndarray) -> None:
         s = self.settings
-        self.writer.write(self.erp_topic, stamp, cdr.serialize_image(erp, stamp, s['erp_frame_id']))
+        writer.write(self.erp_topic, stamp, cdr.serialize_image(erp, stamp, s['erp_frame_id']))
         if self.jpeg_topic is not None:
-            self.writer.write(self.jpeg_topic, stamp, cdr.serialize_compressed(
+            writer.write(self.jpeg_topic, stamp, cdr.serialize_compressed(
                 erp, stamp, s['erp_frame_id'], int(s['jpeg_quality'])))
         if self.sectors is not None:
             for k, (image_topic, info_topic) in enumerate(self.sector_topics):
                 frame = f"{s['sector_frame_prefix']}{k}"
                 view = self.sectors.render_one(erp, k)
-                self.writer.write(image_topic, stamp, cdr.serialize_image(view, stamp, frame))
+                writer.write(image_topic, stamp, cdr.serialize_image(view, stamp, frame))
                 info = conversions.pinhole_info_fields(view.shape[1], view.shape[0], self.sectors.K)
-                self.writer.write(info_topic, stamp, cdr.serialize_camera_info(info, stamp, frame))
-        self.writer.flush()  # in the file before the other outputs of this group: a kill loses no ERP written
+                writer.write(info_topic, stamp, cdr.serialize_camera_info(info, stamp, frame))
+        writer.flush()  # in the file before the other outputs of this group: a kill loses no ERP written
 
     def _loop(self) -> None:
         # signals go to the main thread, which answers them by stopping; this thread finishes the bag

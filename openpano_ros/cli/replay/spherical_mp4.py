@@ -234,6 +234,8 @@ def add_spherical(moov: Box, info: SphericalInfo) -> int:
                 at = next((i + 1 for i, c in enumerate(kids) if c.type in CODEC_CONFIGS), len(kids))
                 entry.children = kids[:at] + [st3d_box(0), sv3d_box(info)] + kids[at:]
                 changed += 1
+        if trak.children is None:  # a video trak holds its handler box
+            raise ValueError('trak box without children')
         trak.children = [c for c in trak.children if not (c.type == b'uuid' and c.payload[:16] == SPHERICAL_V1_UUID)]
         trak.children.append(v1_uuid_box(info))
     return changed
@@ -242,7 +244,8 @@ def add_spherical(moov: Box, info: SphericalInfo) -> int:
 def shift_chunk_offsets(moov: Box, delta: int) -> None:
     """Move every chunk offset by delta; a 32-bit table that would overflow becomes co64."""
     for box in moov.walk():
-        for i, child in enumerate(box.children or ()):
+        children = box.children or []
+        for i, child in enumerate(children):
             if child.type not in (b'stco', b'co64'):
                 continue
             wide = child.type == b'co64'
@@ -252,7 +255,7 @@ def shift_chunk_offsets(moov: Box, delta: int) -> None:
             if min(moved, default=0) < 0:
                 raise ValueError('chunk offset below zero after the move')
             wide = wide or max(moved, default=0) > 0xFFFFFFFF
-            box.children[i] = Box(b'co64' if wide else b'stco', child.payload[:8] + struct.pack(
+            children[i] = Box(b'co64' if wide else b'stco', child.payload[:8] + struct.pack(
                 f'>{count}{"Q" if wide else "I"}', *moved))
 
 

@@ -21,10 +21,14 @@ import time
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from openpano_ros.cli.replay.spherical_mp4 import SphericalInfo, inject_spherical
+
+if TYPE_CHECKING:
+    from av.video.stream import VideoStream
 
 CODECS = {'h264': 'libx264', 'h265': 'libx265'}
 TIMINGS = ('cfr', 'stamps')
@@ -134,11 +138,15 @@ class VideoWriter:
             self.tmp.unlink(missing_ok=True)
             raise
 
-    def _add_stream(self, av):
+    def _add_stream(self, av) -> VideoStream:
+        from av.video.stream import VideoStream  # av is optional: imported once it is known to be there
+
         o = self.options
         cfr = o.timing == 'cfr'
         rate = Fraction(o.fps).limit_denominator(1001)
         stream = self.container.add_stream(CODECS[o.codec], rate=rate)
+        if not isinstance(stream, VideoStream):  # a video codec of CODECS
+            raise TypeError(f'{CODECS[o.codec]} made a {type(stream).__name__}, not a video stream')
         stream.width, stream.height, stream.pix_fmt = self.width, self.height, 'yuv420p'
         ctx = stream.codec_context
         ctx.time_base = (1 / rate) if cfr else VFR_TIME_BASE
@@ -147,7 +155,7 @@ class VideoWriter:
             ctx.thread_count = o.threads
         ctx.colorspace = ctx.color_primaries = ctx.color_trc = 1  # BT.709
         ctx.color_range = 1  # limited ("tv", "mpeg")
-        opts = {'preset': o.preset}
+        opts: dict[str, object] = {'preset': o.preset}
         if o.bitrate:
             ctx.bit_rate = o.bitrate
             opts['maxrate'] = str(int(o.bitrate * 1.5))
@@ -199,6 +207,8 @@ class VideoWriter:
                 stats.collided += 1
                 return
             for missing in range(self._last_slot + 1, slot):  # dropped / missing groups: the previous frame again
+                if self._last_frame is None:  # the first group is at slot 0
+                    raise RuntimeError('no previous frame to repeat')
                 self._emit(self._last_frame, missing, missing / self.options.fps, self._last_stamp, True)
                 stats.repeated += 1
             self._emit(erp, slot, slot / self.options.fps, stamp_ns, False)
