@@ -4,6 +4,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+from support.paths import CALIB
 
 from openpano_ros.core.formation.estimate.radius import (
     RadiusParams,
@@ -22,7 +23,7 @@ GRID = ErpGrid(640, 320)
 
 @pytest.fixture(scope='module')
 def rig():
-    return load_camchain('calib/openpano_rig.yaml').scaled(0.5)
+    return load_camchain(CALIB).scaled(0.5)
 
 
 @pytest.fixture(scope='module')

@@ -2,16 +2,14 @@
 where the camchain's own model projects known rays land, in the rectified view, where the pinhole
 matrix P puts the same rays."""
 import re
-from pathlib import Path
 
 import cv2
 import numpy as np
+from support.paths import README
 
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.paths import default_calib
 from openpano_ros.ros import conversions
-
-README = Path(__file__).resolve().parents[2] / 'README.md'
 
 
 def readme_rectify():

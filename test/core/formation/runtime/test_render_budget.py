@@ -122,7 +122,7 @@ def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(rig, b
     assert budget.over_deadline == 6 and budget.level == 3
     assert budget.wide_tries_skipped == 5 * len(bank.overlaps)
     assert budget.seams_reused >= len(bank.overlaps)  # group 0 again: every path still fits
-    assert all(path.half_width == degraded.trackers[p]._narrow for p, path in degraded.last_render.seams.items())
+    assert all(path.half_width == degraded.trackers[p].band_half_width(adaptive=False) for p, path in degraded.last_render.seams.items())
     assert budget.counters()['margin_strips_skipped'] == budget.strips_skipped
 
 

@@ -2,13 +2,13 @@
 parameter has a value and a type, restart-only ones are read_only, numeric ranges and string choices
 are declared; the three tables themselves are complete, and the README and the params files follow them."""
 import re
-from pathlib import Path
 
 import pytest
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.node import Node
 from support.graph import Graph, overrides, small_setup
+from support.paths import README
 
 from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows
 from openpano_ros.ros.nodes import camera_group, nav_bridge
@@ -17,7 +17,6 @@ from openpano_ros.ros.nodes.nav_bridge import NavBridge
 from openpano_ros.ros.nodes.stitcher import Stitcher
 
 TABLES = {'stitcher': STITCHER_SETTINGS, 'camera_group': camera_group.PARAMETERS, 'nav_bridge': nav_bridge.PARAMETERS}
-README = Path(__file__).resolve().parents[2] / 'README.md'
 ENUMERATION = re.compile(r"'[A-Za-z0-9_]+',? (or|\|) '")  # "'a' or 'b'": a fixed set of strings in prose
 
 

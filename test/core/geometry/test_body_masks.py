@@ -1,17 +1,16 @@
 """The body mask maker (core.geometry.body_masks) on the synthetic rig-body scene (sim.rig_body):
 the rig's plate, arm, landing gear and propeller painted over low_flight, per-frame exposure and noise."""
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support.paths import REPO
 
 from openpano_ros.core.geometry.body_masks import StillRecording, field_of_view, find_body
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.sim import body_view, rig_body_sequence
 
-ROOT = Path(__file__).resolve().parents[2]
-RIGS = {'built-in': ROOT / 'calib' / 'openpano_rig.yaml',
-        'omni_radtan': ROOT / 'docs' / 'rigs' / 'omni_radtan_1280x720.yaml'}
+RIGS = {'built-in': REPO / 'calib' / 'openpano_rig.yaml',
+        'omni_radtan': REPO / 'docs' / 'rigs' / 'omni_radtan_1280x720.yaml'}
 PAIRS = 8
 
 

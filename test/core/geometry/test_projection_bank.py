@@ -1,15 +1,14 @@
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from support.paths import CALIB
 
 from openpano_ros.core.formation.render.feather import FixedFeather, quantize_weights
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import BORDER_RAMP_FRACTION, RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 DOC_RIGS = CALIB.parents[1] / 'docs' / 'rigs'
 
 

@@ -1,9 +1,11 @@
 """stitcher node over real rclpy/DDS: ERPs with the group stamps, 4-up and compressed inputs,
-a silenced camera (degraded output, diagnostics, recovery), bad input, runtime method change."""
+a silenced camera (degraded output, diagnostics, recovery), bad input, runtime method change, a bad calibration
+at start-up."""
 import os
+import subprocess
+import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from support.graph import Graph, black, diag_values, overrides, small_setup, stamp_of
+from support.paths import CONFIG
 from support.stitcher_feed import GRID, SMALL_ERP, FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
 from openpano_ros.core.formation.methods import METHODS, make_formation
@@ -26,7 +29,7 @@ from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos
 from openpano_ros.ros.nodes.stitcher import Stitcher, split_fourup
 
-CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
+STITCHER_YAML = CONFIG / 'stitcher.yaml'
 
 
 @pytest.fixture(scope='session')
@@ -40,10 +43,10 @@ def bank(small):
 
 
 def test_config_file_matches_declared_parameters():
-    params = read_params_file(CONFIG)
+    params = read_params_file(STITCHER_YAML)
     # every setting at the table's default; rcl cannot read an empty list, so those are comments
     assert params == {k: v for k, v in defaults().items() if v != []}
-    assert '# image_topics: []' in CONFIG.read_text()
+    assert '# image_topics: []' in STITCHER_YAML.read_text()
     assert (params['queue_size'], params['radius_every'], params['exposure_every']) == (2, 5, 10)
     assert (params['erp_width'], params['erp_height']) == (1280, 640)
 
@@ -389,3 +392,14 @@ def test_diagnostics_levels_follow_the_output(small):
         assert wait_diag(graph, got, lambda d: d['_level'] == 1 and 'of groups dropped' in d['_message'], 30)
         formation.render = render
         assert wait_diag(graph, got, lambda d: d['_level'] in (0, 1) and float(d['output_rate_hz']) > 5, 30)
+
+
+def test_a_node_with_a_bad_calibration_prints_one_line_and_exits_2(tmp_path):
+    calib = tmp_path / 'bad.yaml'
+    calib.write_text('cam0:\n  camera_model: pinhole\n  intrinsics: [-3, 400, 320, 240]\n')
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(1 + (os.getpid() + 7) % 100)}
+    proc = subprocess.run([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args', '-p',
+                           f'calib:={calib}'], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith('Stitcher: error: ') and 'bad.yaml' in lines[0], proc.stderr

@@ -17,6 +17,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from support import nav_synthetic as syn
 from support import replay_bags as rb
+from support.paths import REPO
 
 from openpano_ros.cli.main import main
 from openpano_ros.cli.power import PowerSampler, find_channel
@@ -28,7 +29,6 @@ from openpano_ros.ros.bag_io import format_stamp
 TOPICS = [f'/pano/cam{i}/image_raw' for i in range(4)]
 CUSTOM = ['/rig/front_left/image', '/rig/front_right/image', '/rig/rear_right/image', '/rig/rear_left/image']
 SMALL = ['--erp-size', '320', '160', '--no-progress']
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope='module')

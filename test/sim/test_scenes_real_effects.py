@@ -2,18 +2,17 @@
 people moving while the cameras are triggered at different times, per-camera exposure and white
 balance, and the rig's body in view; each one's true depth and ERP against its rendered views."""
 import copy
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from support.paths import CALIB
 
 from openpano_ros import sim as syn
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.sim import scenes
 
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(320, 160)
 
 

@@ -4,10 +4,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from support.paths import CALIB
 
 from openpano_ros.core.geometry.rig import CalibrationError, load_camchain, rig_from_dict, rotation_angle_deg
-
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 
 
 @pytest.fixture()

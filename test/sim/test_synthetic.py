@@ -5,6 +5,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from support.paths import CALIB
 
 from openpano_ros import sim as syn
 from openpano_ros.core.geometry.erp import ErpGrid
@@ -12,7 +13,6 @@ from openpano_ros.core.geometry.rig import body_rotation, load_camchain
 from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.sim import cache as sim_cache
 
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 GRID = ErpGrid(320, 160)
 DISTANCES = (2.0, 5.0, 10.0, 20.0)
 

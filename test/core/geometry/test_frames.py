@@ -1,15 +1,13 @@
 """Static TF frames against the rig: camera poses, the rig's own projection, sectors, quaternions."""
-from pathlib import Path
 
 import numpy as np
 import pytest
+from support.paths import CALIB
 
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.frames import quaternion_xyzw, rig_frames
 from openpano_ros.core.geometry.rig import load_camchain, rig_from_dict
 from openpano_ros.core.geometry.sectors import SectorSampler
-
-CALIB = Path(__file__).resolve().parents[2] / 'calib' / 'openpano_rig.yaml'
 
 
 def _matrix(q):

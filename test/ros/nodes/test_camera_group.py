@@ -13,6 +13,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 from support.graph import Graph, overrides, small_setup, stamp_of
+from support.paths import CONFIG
 from support.replay_bags import write_records
 
 from openpano_ros.core.geometry.frames import rig_frames
@@ -26,7 +27,7 @@ from openpano_ros.ros.nodes.common import qos
 from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs
 from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images
 
-CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'camera_group.yaml'
+CAMERA_GROUP_YAML = CONFIG / 'camera_group.yaml'
 N_GROUPS = 6
 
 
@@ -36,11 +37,11 @@ def small(tmp_path_factory):
 
 
 def test_config_file_matches_declared_parameters():
-    params = yaml.safe_load(CONFIG.read_text())['/**/camera_group']['ros__parameters']
+    params = yaml.safe_load(CAMERA_GROUP_YAML.read_text())['/**/camera_group']['ros__parameters']
     expected = {s.name: s.default for s in PARAMETERS if s.default != []}
     assert params == expected
     for setting in PARAMETERS:
-        assert setting.check(params.get(setting.name, setting.default), str(CONFIG)) == setting.default
+        assert setting.check(params.get(setting.name, setting.default), str(CAMERA_GROUP_YAML)) == setting.default
     assert params['source'] == 'synthetic' and params['rate_hz'] == 20.0
 
 

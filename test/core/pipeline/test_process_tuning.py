@@ -1,5 +1,4 @@
-"""Process settings for large frames (GIL switch interval, allocator) and how a node fails to start."""
-import os
+"""Process settings for large frames (core.pipeline.process_tuning): GIL switch interval, allocator."""
 import platform
 import subprocess
 import sys
@@ -58,14 +57,3 @@ def test_freed_frames_kept_by_the_tuned_heap_are_released_after_a_backlog():
     base, kept, released = map(int, out.stdout.split())
     assert kept - base > 120  # 160 MB of frames kept after free
     assert released - base < 40
-
-
-def test_a_node_with_a_bad_calibration_prints_one_line_and_exits_2(tmp_path):
-    calib = tmp_path / 'bad.yaml'
-    calib.write_text('cam0:\n  camera_model: pinhole\n  intrinsics: [-3, 400, 320, 240]\n')
-    env = {**os.environ, 'ROS_DOMAIN_ID': str(1 + (os.getpid() + 7) % 100)}
-    proc = subprocess.run([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args', '-p',
-                           f'calib:={calib}'], capture_output=True, text=True, timeout=120, env=env)
-    assert proc.returncode == 2
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith('Stitcher: error: ') and 'bad.yaml' in lines[0], proc.stderr

@@ -1,15 +1,13 @@
-from pathlib import Path
 
 import cv2
 import numpy as np
+from support.paths import CALIB
 
 from openpano_ros.cli.calib_check import coverage_shares
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
-
-CALIB = Path(__file__).resolve().parents[1] / 'calib' / 'openpano_rig.yaml'
 
 
 def expected_coverage(rig, grid: ErpGrid, radius: float = 30.0) -> np.ndarray:

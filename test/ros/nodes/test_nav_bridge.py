@@ -1,7 +1,6 @@
 """nav_bridge node: one pose per group header with the group's stamp (log and live link)."""
 import socket
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,17 +15,18 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 from support import nav_synthetic as syn
+from support.paths import CONFIG
 
 from openpano_ros.ros.nodes.nav_bridge import PARAMETERS, NavBridge
 
-CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'nav_bridge.yaml'
+NAV_BRIDGE_YAML = CONFIG / 'nav_bridge.yaml'
 
 
 def test_config_file_matches_declared_parameters():
-    params = yaml.safe_load(CONFIG.read_text())['/**/nav_bridge']['ros__parameters']
+    params = yaml.safe_load(NAV_BRIDGE_YAML.read_text())['/**/nav_bridge']['ros__parameters']
     assert params == {s.name: s.default for s in PARAMETERS}
     for setting in PARAMETERS:
-        assert setting.check(params[setting.name], str(CONFIG)) == setting.default
+        assert setting.check(params[setting.name], str(NAV_BRIDGE_YAML)) == setting.default
     assert params['max_gap_s'] == 0.2
 
 

@@ -1,12 +1,12 @@
 """The stitcher settings table: checking, params files, and one assembly for every entry point."""
-from pathlib import Path
 
 import pytest
+from support.paths import CONFIG, README
 
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.settings import SETTINGS, defaults, read_params_file, resolve
 
-CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'stitcher.yaml'
+STITCHER_YAML = CONFIG / 'stitcher.yaml'
 
 
 def test_unknown_key_in_params_file_names_key_and_file(tmp_path):
@@ -40,7 +40,7 @@ def test_integers_are_accepted_for_floats_and_every_default_passes_its_own_check
 def test_params_file_and_assembly_give_the_node_settings(tmp_path):
     """What replay / bench / evaluate build from config/stitcher.yaml is what the node builds."""
     path = tmp_path / 'p.yaml'
-    path.write_text(CONFIG.read_text().replace('job_runner: "process"', 'job_runner: "thread"')
+    path.write_text(STITCHER_YAML.read_text().replace('job_runner: "process"', 'job_runner: "thread"')
                     .replace('render_threads: 2', 'render_threads: 3').replace('erp_width: 1280', 'erp_width: 320')
                     .replace('erp_height: 640', 'erp_height: 160').replace('radius_every: 5', 'radius_every: 7'))
     pipeline = assemble(read_params_file(path))
@@ -61,7 +61,7 @@ def test_future_window_must_exceed_the_sync_tolerance():
 
 
 def test_readme_lists_every_stitcher_setting_with_its_default():
-    readme = (Path(__file__).resolve().parents[2] / 'README.md').read_text()
+    readme = README.read_text()
     for name, setting in SETTINGS.items():
         row = next((line for line in readme.splitlines() if line.startswith(f'| `{name}` |')), None)
         assert row is not None, f'README parameters table lacks {name}'
