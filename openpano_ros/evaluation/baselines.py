@@ -168,21 +168,23 @@ class OpenCvBaseline(Baseline):
     def _find_seams(self, rolled: list[np.ndarray], masks: list[np.ndarray]) -> list[np.ndarray]:
         if self.seam is None:
             return masks
-        finder = (cv2.detail_DpSeamFinder('COLOR') if self.seam == 'dp'
-                  else cv2.detail_GraphCutSeamFinder('COST_COLOR'))
+        finder = (cv2.detail.DpSeamFinder('COLOR') if self.seam == 'dp'
+                  else cv2.detail.GraphCutSeamFinder('COST_COLOR'))
         corners = [(0, 0)] * len(rolled)
-        umasks = [cv2.UMat(m) for m in masks]
-        found = finder.find([cv2.UMat(im.astype(np.float32)) for im in rolled], corners, umasks)
+        # cv2's stubs miss UMat(ndarray) and blend(None, None) (OpenCV allocates the outputs)
+        umasks = [cv2.UMat(m) for m in masks]  # pyright: ignore[reportCallIssue, reportArgumentType]
+        found = finder.find([cv2.UMat(im.astype(np.float32))  # pyright: ignore[reportCallIssue, reportArgumentType]
+                             for im in rolled], corners, umasks)
         result = found if found is not None else umasks
         return [np.ascontiguousarray(cv2.UMat.get(m) if isinstance(m, cv2.UMat) else m) for m in result]
 
     def _blender(self):
         height, width = self.bank.grid.shape
         if self.blender == 'feather':
-            blender = cv2.detail_FeatherBlender(1.0 / self.blend_width)
+            blender = cv2.detail.FeatherBlender(1.0 / self.blend_width)
         else:
             bands = max(1, int(math.ceil(math.log2(self.blend_width)) - 1))
-            blender = cv2.detail_MultiBandBlender(0, bands)
+            blender = cv2.detail.MultiBandBlender(0, bands)
         blender.prepare((0, 0, width, height))
         return blender
 
@@ -193,7 +195,7 @@ class OpenCvBaseline(Baseline):
         blender = self._blender()
         for image, mask in zip(rolled, seam_masks):
             blender.feed(image.astype(np.int16), mask, (0, 0))
-        result, _ = blender.blend(None, None)
+        result, _ = blender.blend(None, None)  # pyright: ignore[reportCallIssue, reportArgumentType]  # cv2 stubs: None
         erp = self.input.unroll(np.clip(result, 0, 255).astype(np.uint8))
         self.last_masks = [self.input.unroll(m) for m in seam_masks]
         if self.seam is None:

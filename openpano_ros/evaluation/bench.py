@@ -15,6 +15,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import numpy as np
 
@@ -106,7 +107,7 @@ def bag_groups(bag: str | Path, rig: Rig, count: int, topics: Sequence[str] = ()
         _, _, first = next(reader.messages(connections[0]))
         msg = reader.deserialize(first, connections[0][0].msgtype)
         compressed = connections[0][0].msgtype.endswith('CompressedImage')
-        encoding = 'rgb8' if compressed else msg.encoding
+        encoding = 'rgb8' if compressed else msg.encoding  # pyright: ignore[reportAttributeAccessIssue]  # rosbags: object
         groups = []
         for group in bag_groups.iter_image_groups(reader, topics, connections, on_error=lambda e: errors.append(str(e)),
                                               check=lambda k, shape, topic: rig.cameras[k].check_image_shape(
@@ -133,7 +134,10 @@ def load_input(options: BenchOptions, rig: Rig) -> BenchInput:
                                          PHOTOMETRY[options.photometric])
         encoding, compressed = 'rgb8', False
         what = f'{len(groups)} synthetic {options.scene}-field groups (photometric {options.photometric})'
-    size = groups[0].images[0].shape
+    first = groups[0].images[0]
+    if first is None:  # bag_groups and the synthetic sequences have every camera's image
+        raise ValueError('the first group has no image of camera 0')
+    size = first.shape
     return BenchInput(f'{what} of {len(rig)} x {size[1]}x{size[0]} RGB, cycled', groups,
                       serialized(groups, encoding, compressed), compressed)
 
@@ -235,6 +239,16 @@ def formation_report(pipeline) -> tuple[dict, dict, dict]:
     render budget's counters of a pipeline's formation."""
     times = pipeline.routing.stage_times
     return times.summary(), times.cpu_summary(), pipeline.routing.counters()
+
+
+@overload
+def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
+                   job_runner: str = 'thread', bench_input: None = None) -> tuple[float, float]: ...
+
+
+@overload
+def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,
+                   job_runner: str, bench_input: BenchInput) -> tuple[tuple[float, float], dict, dict, dict]: ...
 
 
 def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, count: int,

@@ -115,14 +115,16 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
     from openpano_ros.core.pipeline.group_sync import GroupSynchronizer
 
     counters = counters if counters is not None else ReadCounters()
-    counters.errors_by_topic = counters.errors_by_topic if counters.errors_by_topic is not None else {}
+    if counters.errors_by_topic is None:
+        counters.errors_by_topic = {}
+    errors_by_topic = counters.errors_by_topic
     camera_of = {conn.id: i for i, conns in enumerate(connections) for conn in conns}
     all_conns = [conn for conns in connections for conn in conns]
     sync = GroupSynchronizer(len(topics), max_pending, int(tolerance_ns), camera_timeout_s=0.0, max_future_s=0.0)
 
     def fail(err: BagMessageError, camera: int | None = None) -> None:
         counters.errors += 1
-        counters.errors_by_topic[err.topic] = counters.errors_by_topic.get(err.topic, 0) + 1
+        errors_by_topic[err.topic] = errors_by_topic.get(err.topic, 0) + 1
         if camera is not None and err.stamp_ns is not None and not err.recorded:
             sync.reject(camera, err.stamp_ns)
         if on_error is not None:

@@ -124,20 +124,26 @@ class BagReader:
             self.warn(f'bag {self.bag}: {why + "; " if why else ""}{recovery_text(got)}')
         self._reader = recovered
 
+    def _opened(self) -> AnyReader | RecoveredReader:
+        if self._reader is None:
+            raise RuntimeError(f'bag {self.bag} is not open')
+        return self._reader
+
     @property
     def connections(self) -> list:
-        return self._reader.connections
+        return self._opened().connections
 
     @property
     def is2(self) -> bool:
-        return self._reader.is2
+        return self._opened().is2
 
     def messages(self, connections=None):
         """(connection, log time ns, serialized bytes); after a storage error of the indexed reader they
         resume from the storage files after the damage (one warning), else they end there (one warning)."""
         n, last, at_last = 0, None, 0
+        reader = self._opened()
         try:
-            for item in self._reader.messages(connections) if connections is not None else self._reader.messages():
+            for item in reader.messages(connections) if connections is not None else reader.messages():
                 n, at_last, last = n + 1, at_last + 1 if item[1] == last else 1, item[1]
                 yield item
             return
@@ -168,7 +174,7 @@ class BagReader:
             yield wanted[(conn.topic, conn.msgtype)], log_ns, raw
 
     def deserialize(self, raw, msgtype: str):
-        return self._reader.deserialize(raw, msgtype)
+        return self._opened().deserialize(raw, msgtype)
 
     def close(self) -> None:
         for reader in (self._reader, self._recovered):
@@ -195,7 +201,7 @@ def recovery_text(got: Recovery) -> str:
 def lost_text(lost: list[tuple[int | None, int | None, int | None]]) -> str:
     """'M messages lost (logged from A to B) in K damaged stretches' (M unknown where an index was damaged too)."""
     counts = [n for n, _, _ in lost]
-    count = f'{sum(counts)} messages' if None not in counts else 'messages'
+    count = f'{sum(n for n in counts if n is not None)} messages' if None not in counts else 'messages'
     span = lost_span(lost)
     span = f' (logged from {format_stamp(span[0])} to {format_stamp(span[1])})' if span else ''
     return f'{count} lost{span} in {len(lost)} damaged stretch{"es" if len(lost) > 1 else ""}'
@@ -261,7 +267,8 @@ def read_imu(bag: str | Path, topic: str) -> tuple[np.ndarray, np.ndarray]:
                 _report(bag, corrupt_message(reader, conn, log_ns, raw, exc))
                 continue
             t.append(stamp_ns(msg) * 1e-9)
-            w.append((msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z))
+            velocity = msg.angular_velocity  # pyright: ignore[reportAttributeAccessIssue]  # rosbags: an Imu
+            w.append((velocity.x, velocity.y, velocity.z))
     order = np.argsort(t, kind='stable')
     return np.array(t)[order], np.array(w, float).reshape(-1, 3)[order]
 

@@ -183,7 +183,8 @@ class McapScan:
     def _lost(self, f, pos: int, body, size: int) -> tuple[int | None, int | None, int | None]:
         """(messages, first and last log time) of a damaged chunk at `pos`, from its header and the
         summary's message indexes where they are readable; None for what is unknown."""
-        times = struct.unpack_from('<QQ', body) if body is not None and len(body) >= 16 else (None, None)
+        first, last = struct.unpack_from('<QQ', body) if body is not None and len(body) >= 16 else (None, None)
+        times: tuple[int | None, int | None] = (first, last)
         offsets = next((o for offset, o in self._summary_chunks() if offset == pos), None)
         if offsets is None:
             return None, *times

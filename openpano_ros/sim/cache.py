@@ -37,7 +37,7 @@ def sequence_key(rig: Rig, config: SceneConfig, photometric: Photometric, grid: 
     """Cache key of a sequence (its groups do not depend on its length)."""
     cameras = [[cam.model.intrinsics.tolist(), cam.model.distortion.tolist(), cam.width, cam.height,
                 cam.model.fov_deg, np.round(cam.T_cam_body, 9).tolist(), cam.upside_down,
-                None if cam.mask is None else hashlib.sha256(np.packbits(cam.mask)).hexdigest()]
+                None if cam.mask is None else hashlib.sha256(np.packbits(cam.mask).tobytes()).hexdigest()]
                for cam in rig.cameras]
     config_data = {k: v for k, v in asdict(config).items() if k not in _NEUTRAL or v != _NEUTRAL[k]}
     data = dict(version=CACHE_VERSION, rig=rig.fingerprint, cameras=cameras, config=config_data,

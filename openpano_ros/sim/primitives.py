@@ -71,6 +71,21 @@ class Primitive:
     reflective = False  # True: `reflect(p, d) -> (mirrored directions, weight (n,))` mixes in what they see
     moving = False  # True: `at(time_s)` gives the primitive where it is at that scene time
 
+    # what every primitive has, or has where its flag above says so
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Distance along the rays o (3,) or (3, N) + t d (3, N) to the first hit (inf where none)."""
+        raise NotImplementedError
+
+    def shade(self, p: np.ndarray, d: np.ndarray, t: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """Colour (3, N) of the hit points p seen along d at distance t."""
+        raise NotImplementedError
+
+    def reflect(self, p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def at(self, time_s: float) -> Primitive:
+        raise NotImplementedError
+
 
 class Ground(Primitive):
     def __init__(self, rng: np.random.Generator, height: float) -> None:

@@ -71,7 +71,7 @@ def _box_filter(sub: np.ndarray, rows: int, width: int) -> np.ndarray:
     s = SUPERSAMPLE
     grid = sub.reshape(3, rows, s, width, s)
     total = sum(grid[:, :, i, :, j] for i in range(s) for j in range(s))
-    return np.moveaxis(total / (s * s), 0, -1)
+    return np.moveaxis(np.asarray(total / (s * s)), 0, -1)
 
 
 def _view_band(job: tuple[int, int, int]) -> np.ndarray:

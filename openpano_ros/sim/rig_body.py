@@ -49,12 +49,14 @@ def rig_body_sequence(rig: Rig, kind: str = 'low_flight', pairs: int = 8, spacin
     for n, k in enumerate(frames):
         shown = 0 if still else k
         paths = [folder / f'{shown:05d}_cam{i}.png' for i in range(len(rig))]
-        images = [read_png(p) for p in paths]
-        if any(im is None for im in images):
+        loaded = [read_png(p) for p in paths]
+        if any(im is None for im in loaded):
             scene = scene or SyntheticScene(config)
             images = render_views(rig, scene, poses[shown], photometric, frame=shown)
             for path, image in zip(paths, images):
                 write_png(path, image)
+        else:
+            images = [im for im in loaded if im is not None]
         painted = [paint_body(image, view, cam, photometric.gain(i), k, seed, i)
                    for i, (image, view, cam) in enumerate(zip(images, views, rig.cameras))]
         groups.append(SyntheticGroup(STAMP0_NS + round(k * 1e9 / RATE_HZ), painted, index=n, pose=poses[shown]))

@@ -245,10 +245,11 @@ def _walkers(rng: np.random.Generator) -> list[prim.Primitive]:
 
 def _low_flight(rng: np.random.Generator, cfg: SceneConfig) -> list[prim.Primitive]:
     h = cfg.ground_depth
-    near = [prim.Box([3.5, h - 4.0, -15.0], [4.1, h, 25.0], prim.Windows(rng)),  # long wall to the right
-            _furniture(rng, 5.0, 6.0, 3.0, h - 2.6, h, 2.5),  # shed ahead
-            _furniture(rng, 178.0, 4.5, 2.5, h - 2.2, h, 2.0),  # shed behind
-            _furniture(rng, -88.0, 5.0, 4.5, h - 1.9, h, 1.8)]  # van to the left
+    near: list[prim.Primitive] = [
+        prim.Box([3.5, h - 4.0, -15.0], [4.1, h, 25.0], prim.Windows(rng)),  # long wall to the right
+        _furniture(rng, 5.0, 6.0, 3.0, h - 2.6, h, 2.5),  # shed ahead
+        _furniture(rng, 178.0, 4.5, 2.5, h - 2.2, h, 2.0),  # shed behind
+        _furniture(rng, -88.0, 5.0, 4.5, h - 1.9, h, 1.8)]  # van to the left
     for x, z in ((-3.0, 9.0), (2.5, -6.5), (-2.6, -4.0)):
         near.append(prim.Pole(rng, x, z, rng.uniform(0.08, 0.15), h - rng.uniform(4, 6), h))
     far = far_background(rng, cfg, pole_lateral=12.0)

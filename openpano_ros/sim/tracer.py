@@ -51,7 +51,7 @@ class _Sectors:
         if hi - lo >= _AZ_BINS - 1:
             return [(0, len(self.order))]
         spans = [(lo, hi)] if lo >= 0 and hi < _AZ_BINS else [(lo % _AZ_BINS, _AZ_BINS - 1), (0, hi % _AZ_BINS)]
-        return [(self.edges[a], self.edges[b + 1]) for a, b in spans]
+        return [(int(self.edges[a]), int(self.edges[b + 1])) for a, b in spans]
 
 
 def _cull(o: np.ndarray, d: np.ndarray, bound: tuple[np.ndarray, float], slack: float) -> np.ndarray:
@@ -132,7 +132,9 @@ class SyntheticScene:
                 best[idx[keep]] = t[keep]
                 which[idx[keep]] = k
                 continue
-            for a, b in sectors.runs(primitive.bound) if primitive.bound is not None else [(0, n)]:
+            # a bound here means not attached, and then sectors exist
+            runs = sectors.runs(primitive.bound) if primitive.bound is not None and sectors is not None else [(0, n)]
+            for a, b in runs:
                 t = primitive.hit(po[:, a:b] if po.ndim == 2 else po, pd[:, a:b])
                 closer = t < best[a:b]
                 best[a:b][closer] = t[closer]
