@@ -111,7 +111,7 @@ def _ros_args(params: dict) -> list[str]:
     return args
 
 
-def _spawn(module: str, params: dict, extra: list[str] = ()) -> subprocess.Popen:
+def _spawn(module: str, params: dict, extra: Sequence[str] = ()) -> subprocess.Popen:
     cmd = [sys.executable, '-m', module, *_ros_args(params)]
     for item in extra:
         cmd += ['-p', item]
@@ -158,15 +158,15 @@ class Probe:
     """Subscriber of /pano/group and /pano/erp in its own context and executor thread."""
 
     def __init__(self, on_erp=None, on_coverage=None) -> None:
-        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from sensor_msgs.msg import Image
         from std_msgs.msg import Header
 
         from openpano_ros.ros.nodes.common import qos
-        self.ctx = rclpy.Context()
+        self.ctx = Context()
         self.ctx.init()
         self.node = Node('openpano_bench_probe', context=self.ctx)
         self.groups: list[tuple[float, int]] = []  # (receive monotonic, stamp)
@@ -233,6 +233,7 @@ def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> in
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.node import Node
+    from rclpy.utilities import ok, try_shutdown
     from sensor_msgs.msg import CompressedImage, Image
     from std_msgs.msg import Header
 
@@ -258,13 +259,13 @@ def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> in
         group_pub = node.create_publisher(Header, '/pano/group', qos('reliable', 10))
         pose_pub = node.create_publisher(PoseStamped, SETTINGS['pose_topic'].default, qos('reliable', 10))
         deadline = time.monotonic() + 10.0
-        while rclpy.ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
+        while ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
             time.sleep(0.02)
         time.sleep(0.2)  # the remaining endpoints' discovery
         print(f'publish-bag: {len(bag_input)} groups of {bag} ({"JPEG" if compressed else encoding}) on '
               f'{", ".join(topics)} at {rate:g} Hz', flush=True)
         period, due, k = 1.0 / rate, time.monotonic(), 0
-        while rclpy.ok():
+        while ok():
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -281,11 +282,11 @@ def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> in
     except KeyboardInterrupt:
         pass
     except RuntimeError:  # rclpy's RCLError when Ctrl-C shut the context down mid-publish
-        if rclpy.ok():
+        if ok():
             raise
     finally:
         node.destroy_node()
-        rclpy.try_shutdown()
+        try_shutdown()
     return 0
 
 

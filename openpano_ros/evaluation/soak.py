@@ -131,7 +131,7 @@ class CpuSampler(ProcessSampler):
     def sample(self) -> None:
         now = self.clock()
         self._first = self._span is None
-        self._span = (now if self._first else self._span[0], now)
+        self._span = (now if self._span is None else self._span[0], now)
         self._seen = {name: set() for name in self.processes}
         super().sample()
 

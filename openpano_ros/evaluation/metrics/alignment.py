@@ -100,7 +100,9 @@ def true_erp_flow_misalignment(erp: np.ndarray, true_erp: np.ndarray, bank: Proj
     for overlap in bank.overlaps:
         cols = band_columns(overlap.centre_column, half + margin, width)
         truth, output = (np.ascontiguousarray(gray(image)[np.ix_(rows, cols)]) for image in (true_erp, erp))
-        magnitude = np.linalg.norm(flow.calc(truth, output, None), axis=2)[:, inner]
+        # cv2's stubs make calc's flow argument required; None (OpenCV allocates it) is the documented call
+        estimate = flow.calc(truth, output, None)  # pyright: ignore[reportCallIssue, reportArgumentType]
+        magnitude = np.linalg.norm(estimate, axis=2)[:, inner]
         textured = _smaller_structure_eigenvalue(truth, sigma)[:, inner] >= threshold
         both = (layers[overlap.left].valid & layers[overlap.right].valid)[np.ix_(rows, cols[inner])]
         errors[overlap.index] = magnitude[both & textured].astype(np.float64)
@@ -110,7 +112,8 @@ def true_erp_flow_misalignment(erp: np.ndarray, true_erp: np.ndarray, bank: Proj
 def _smaller_structure_eigenvalue(image: np.ndarray, sigma: float) -> np.ndarray:
     """Smaller eigenvalue of the structure tensor (grey levels squared / px squared) per pixel."""
     grey = image.astype(np.float32)
-    gx, gy = cv2.Sobel(grey, cv2.CV_32F, 1, 0) / 8.0, cv2.Sobel(grey, cv2.CV_32F, 0, 1) / 8.0
+    gx: np.ndarray = cv2.Sobel(grey, cv2.CV_32F, 1, 0) / 8.0
+    gy: np.ndarray = cv2.Sobel(grey, cv2.CV_32F, 0, 1) / 8.0
     xx, yy, xy = (cv2.GaussianBlur(v, (0, 0), sigma) for v in (gx * gx, gy * gy, gx * gy))
     return 0.5 * (xx + yy - np.sqrt((xx - yy) ** 2 + 4.0 * xy * xy))
 
@@ -121,7 +124,7 @@ def akaze_overlap_errors(warped: Sequence[np.ndarray], layers: Sequence[Layer], 
     """Per overlap, ERP displacement (px) of mutual AKAZE matches between the two layers' bands."""
     width = bank.grid.width
     rows = band_rows(bank.grid, max_elevation_deg)
-    detector = cv2.AKAZE_create()
+    detector = cv2.AKAZE.create()
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
     errors = {}
     for overlap in bank.overlaps:

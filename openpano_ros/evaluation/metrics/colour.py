@@ -10,11 +10,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from openpano_ros.core.formation.render.seams import SeamPath
 from openpano_ros.core.geometry.projection_bank import Layer
 
 
 def seam_colour_pairs(warped: Sequence[np.ndarray], layers: Sequence[Layer], overlaps,
-                      seams: Mapping[int, object], gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      seams: Mapping[int, SeamPath], gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) float RGB of the left and right layers on the seam pixels both cameras see (gains applied)."""
     lefts, rights = [], []
     for overlap in overlaps:
@@ -36,14 +37,14 @@ def seam_colour_pairs(warped: Sequence[np.ndarray], layers: Sequence[Layer], ove
 
 
 def seam_rgb_difference(warped: Sequence[np.ndarray], layers: Sequence[Layer], overlaps,
-                        seams: Mapping[int, object], gains: np.ndarray | None = None) -> float:
+                        seams: Mapping[int, SeamPath], gains: np.ndarray | None = None) -> float:
     """Mean |I_left - I_right| (8-bit RGB units) on the seam pixels both cameras see."""
     a, b = seam_colour_pairs(warped, layers, overlaps, seams, gains)
     return float(np.abs(a - b).mean()) if a.size else float('nan')
 
 
 def seam_colour_differences(warped: Sequence[np.ndarray], layers: Sequence[Layer], overlaps,
-                            seams: Mapping[int, object], gains: np.ndarray | None = None) -> tuple[float, float]:
+                            seams: Mapping[int, SeamPath], gains: np.ndarray | None = None) -> tuple[float, float]:
     """(mean |RGB difference|, mean CIEDE2000) of the two layers on the seam pixels both see.
 
     Gain-corrected values are clipped to [0, 255] before the Lab conversion (what a display shows).

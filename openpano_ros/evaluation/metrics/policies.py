@@ -8,8 +8,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from openpano_ros.core.formation.estimate.temporal_policy import RadiusStates, SwitchSummary
 
 
 def rebased_candidate(candidate, current: float, min_improvement: float, min_photometric_improvement: float):
@@ -35,7 +39,7 @@ def rebased_candidate(candidate, current: float, min_improvement: float, min_pho
 def replay_policies(stream: Sequence[tuple[int, Mapping[int, object]]], overlaps: Sequence[int],
                     min_improvement: float, min_photometric_improvement: float,
                     policies: Sequence[str] = ('immediate', 'two_confirmation', 'ours'),
-                    initial_radius: float = 30.0) -> dict[str, tuple[object, np.ndarray]]:
+                    initial_radius: float = 30.0) -> dict[str, tuple[RadiusStates, np.ndarray]]:
     """Each policy on the same per-frame scores [(group, {overlap: candidate})], candidates rebased
     on that policy's own accepted radius. Returns per policy its `RadiusStates` and the accepted
     states after every retained frame, (T, P) in `overlaps` order."""
@@ -64,7 +68,7 @@ class PolicyAblation:
     confirmed: int
     other: int
     opportunities: int
-    events: dict[str, object] = field(default_factory=dict)  # per policy: SwitchSummary of its events
+    events: dict[str, SwitchSummary] = field(default_factory=dict)  # per policy: the summary of its events
 
     @property
     def suppression(self) -> float:
@@ -77,7 +81,7 @@ class PolicyAblation:
         return self.accelerated / total if total else float('nan')
 
 
-def policy_ablation(replayed: Mapping[str, tuple[object, np.ndarray]]) -> PolicyAblation:
+def policy_ablation(replayed: Mapping[str, tuple[RadiusStates, np.ndarray]]) -> PolicyAblation:
     """Switch counts (state changes between consecutive retained frames, pooled over overlaps,
     first frame none) and the paper's classification of Ours' transitions."""
     from openpano_ros.core.formation.estimate.temporal_policy import (

@@ -51,8 +51,8 @@ def layer_tears(layer: Layer, base: Layer, image: np.ndarray, rows: np.ndarray, 
     wrapped band's columns are neighbours), and where the layer is valid there."""
     coords, base_coords = source_coordinates(layer, rows, columns), source_coordinates(base, rows, columns)
     valid = layer.valid[np.ix_(rows, columns)]
-    gradient = cv2.remap(_source_gradient(image), *(np.ascontiguousarray(coords[..., k]) for k in (0, 1)),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    map_x, map_y = (np.ascontiguousarray(coords[..., k]) for k in (0, 1))
+    gradient = cv2.remap(_source_gradient(image), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     tears = np.zeros(valid.shape, bool)
     for head, tail, axis in (((slice(None, -1), slice(None)), (slice(1, None), slice(None)), 0),
                              ((slice(None), slice(None, -1)), (slice(None), slice(1, None)), 1)):

@@ -13,6 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -51,12 +52,13 @@ class SyntheticSource(Source):
                  cache_dir: str | None = None, photometric: str = 'field', seed: int = 0,
                  progress: Callable[[str], None] | None = None) -> None:
         from openpano_ros import sim as synthetic
+        from openpano_ros.sim import scenes
         if n_groups < 1:
             raise ValueError(f'synthetic_groups must be >= 1, got {n_groups}')
         photo = synthetic.PHOTOMETRY.get(photometric)
         if photo is None:
             raise ValueError(f"synthetic_photometric must be 'field' or 'none', got {photometric!r}")
-        config = synthetic.scenes.scene_config(scene, seed)
+        config = scenes.scene_config(scene, seed)
         root = cache_dir or synthetic.default_cache_dir()
         folder = Path(root) / synthetic.sequence_key(rig, config, photo, None)
         cached = sum(all((folder / f'{k:05d}_cam{i}.png').exists() for i in range(len(rig)))
@@ -211,7 +213,7 @@ class V4L2Source(Source):
                 self.close()
                 raise ValueError(f'cannot open video device {dev} for {cam.name}')
             if fourcc:
-                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*fourcc))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, cam.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cam.height)
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 2)
@@ -301,7 +303,7 @@ class BagSource(Source):
             pending: dict[int, dict[int, np.ndarray]] = {}
             index = 0
             for conn, _, raw in reader.messages(conns):
-                msg = reader.deserialize(raw, conn.msgtype)
+                msg: Any = reader.deserialize(raw, conn.msgtype)  # rosbags: an Image or a CompressedImage
                 try:
                     if conn.msgtype.endswith('CompressedImage'):
                         image = decode_compressed(msg.format, msg.data)

@@ -6,6 +6,7 @@ import os
 import re
 import sys
 from collections.abc import Callable, Iterable
+from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -15,6 +16,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import ok, try_shutdown  # what rclpy re-exports (without __all__)
 from std_msgs.msg import Header
 
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, tune_for_large_frames
@@ -71,7 +73,7 @@ def declare_parameters(node: Node, table: Iterable[Setting]) -> dict:
 
 
 def get_parameter(node: Node, name: str):
-    value = node.get_parameter(name).value
+    value: Any = node.get_parameter(name).value  # a parameter's value is of its declared type
     return list(value) if isinstance(value, (list, tuple)) or type(value).__name__ == 'array' else value
 
 
@@ -140,15 +142,16 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         if node is None and not os.environ.get('OPENPANO_DEBUG'):
             print(f'{getattr(factory, "__name__", "node")}: error: {startup_error(exc)}', file=sys.stderr, flush=True)
             exit_status = 2
-        elif not (isinstance(exc, RuntimeError) and not rclpy.ok()):  # RCLError: Ctrl-C between two spins
+        elif not (isinstance(exc, RuntimeError) and not ok()):  # RCLError: Ctrl-C between two spins
             raise
     finally:
         if node is not None:
-            executor.remove_node(node)
+            if executor is not None:  # made before the node
+                executor.remove_node(node)
             node.destroy_node()
         if executor is not None:
             executor.shutdown()
-        rclpy.try_shutdown()
+        try_shutdown()
     if exit_status is not None:
         sys.stdout.flush()
         os._exit(exit_status)

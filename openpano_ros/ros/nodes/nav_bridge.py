@@ -181,14 +181,14 @@ class NavBridge(Node):
             self._received += received
             self._dirty |= received > 0
             if self._dirty and self._pending:
-                self._refresh_live()
+                self._refresh_live(self._live)
         if self._refit and time.monotonic() - self._last_fit >= self.p['fit_interval_s']:
             self._fit()
         self._associate_ready()
 
-    def _refresh_live(self) -> None:
+    def _refresh_live(self, live: LiveReader) -> None:
         """Snapshot of the live records: the current boot session only."""
-        collector = self._live.collector
+        collector = live.collector
         records, self._dirty = collector.records(), False
         self.records = records.session(records.sessions - 1) if records.sessions > 1 else records
         if len(self.records.attitude):
@@ -198,7 +198,7 @@ class NavBridge(Node):
         self._last_fit = time.monotonic()
         records, imu = self.records, None
         if self._live is not None:  # a log is searched whole, a live link over the fit window
-            self._refresh_live()
+            self._refresh_live(self._live)
             records = self.records
             latest = records.gyro.t if self.p['clock_mode'] == 'fit' else records.host_envelope[:, 1]
             if not len(latest):
@@ -247,8 +247,8 @@ class NavBridge(Node):
     def _warn_if_all_outside(self, nav: list[GroupNav]) -> None:
         """Once: the first 10 or more groups all outside the navigation interval."""
         total = sum(v for k, v in self.counts.items() if k.startswith('pose_'))
-        if self._outside_warning or total < 10 or self.counts[f'pose_{OUTSIDE}'] != total:
-            return
+        if self._outside_warning or total < 10 or self.counts[f'pose_{OUTSIDE}'] != total or self.clock is None:
+            return  # (without a clock map no group is outside)
         message = all_outside_message(nav, self.records, self.clock, NODE_OPTIONS)
         if message:
             self._outside_warning = f'{total} groups, none associated: {message}'
@@ -300,7 +300,7 @@ class NavBridge(Node):
     def _publish_diagnostics(self) -> None:
         stats = (self._live.collector.stats if self._live is not None
                  else self.records.stats).as_dict()
-        values = {**dict(sorted(self.counts.items())), **stats, 'sessions': self.records.sessions,
+        values: dict[str, object] = {**dict(sorted(self.counts.items())), **stats, 'sessions': self.records.sessions,
                   'pending': len(self._pending)}
         if self.p['clock_mode'] == 'fit':
             values['imu_samples'] = len(self._imu)
