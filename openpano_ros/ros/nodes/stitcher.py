@@ -24,7 +24,8 @@ from the resolved name of their base, so they follow a namespace or a remap):
     (it ships with every ROS 2 install, not with the PyPI wheels; otherwise TF is off and logged once)
   * ``/diagnostics`` once per ``diagnostics_period_s``: output rate, drop %, latency from group stamp
     to publish (median, P95), render time (median, P95), accepted radius per overlap, exposure
-    gains, input stamp and arrival spread, absent cameras, arriving and rejected images per camera,
+    gains and lens fall-off (``vignetting_edge_cam<i>``: brightness at the edge of the view), input stamp
+    and arrival spread, absent cameras, arriving and rejected images per camera,
     the CPU cores this process (``cpu_cores``: all its threads) and its job processes (``cpu_cores_jobs``)
     used over the last period (core.pipeline.cpu_usage),
     the age of each state job kind's last update (core.pipeline.health: ERROR with its reason when
@@ -541,6 +542,8 @@ class Stitcher(ManagedNode):
                 values[f'radius_overlap{k}_m'] = round(float(radius), 3)
             for i, gain in enumerate(state.get('gains', [])):
                 values[f'gain_cam{i}'] = ','.join(f'{float(g):.3f}' for g in np.atleast_1d(gain))
+            for i, edge in enumerate(state.get('vignetting_edge', [])):  # lens brightness at the edge of its view
+                values[f'vignetting_edge_cam{i}'] = round(float(edge), 3)
             for k, updates in sorted(state.get('depth_updates', {}).items()):
                 values[f'depth_updates_overlap{k}'] = int(updates)
             for k, carried in sorted(state.get('depth_transports', {}).items()):

@@ -19,6 +19,7 @@ from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
 from openpano_ros.core.formation.estimate.local_mesh import MeshResult
 from openpano_ros.core.formation.estimate.process_cache import kept
 from openpano_ros.core.formation.estimate.radius import RadiusCandidate, RadiusSelector
+from openpano_ros.core.formation.estimate.vignetting import FalloffState, VignettingEstimator
 from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.render.seams import seam_cost
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
@@ -34,6 +35,7 @@ class ExposureResult:
     source_index: int
     log_gains: np.ndarray | None
     cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
+    vignetting: np.ndarray | None = None  # fall-off coefficients per camera (estimate.vignetting), None: not observed
 
 
 @dataclass(frozen=True)
@@ -48,13 +50,14 @@ class RadiusResult:
 
 class StateEstimator:
     """A formation's background estimations from one group's images and the read-only bank:
-    radius candidates (with meshes) and exposure log gains; a formation without a `composition` (the
-    feather) has exposure only. It pickles as its recipe (rig, grid, radii, parameters, composition),
-    so a job process rebuilds (and keeps) an equal one."""
+    radius candidates (with meshes), exposure log gains and the lenses' fall-off; a formation without a
+    `composition` (the feather) has exposure only. It pickles as its recipe (rig, grid, radii, parameters,
+    composition), so a job process rebuilds (and keeps) an equal one."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams, composition: Composition | None = None) -> None:
         self.bank, self.params, self.composition = bank, params, composition
         self.compensator = ExposureCompensator(bank, params.static_gains, params.exposure)
+        self.vignetting = VignettingEstimator(bank, self.compensator.static)
         self.selector = None
         if composition is not None and composition.radius.estimates:
             self.selector = RadiusSelector(bank.rig, bank, params.radius,
@@ -75,7 +78,9 @@ class StateEstimator:
         return RadiusResult(index, candidates, meshes)
 
     def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
-        return ExposureResult(index, self.compensator.estimate(list(images)))
+        fit = self.vignetting.estimate(images)
+        return ExposureResult(index, self.compensator.estimate(list(images)),
+                              vignetting=None if fit is None else fit.coefficients)
 
 
 _ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
@@ -128,18 +133,26 @@ class EstimatorWarmUp(PortableJob):
 
 
 class ExposureState:
-    """Accepted exposure gains shared by all methods (measured by the formation's StateEstimator)."""
+    """Accepted exposure gains and lens fall-off shared by all methods (measured by the formation's
+    StateEstimator); the render applies the gains, the fall-off is reported."""
 
     def __init__(self, estimator: StateEstimator) -> None:
         self.estimator = estimator
         self.compensator = estimator.compensator
+        self.falloff = FalloffState(self.compensator.params.smoothing)
 
     def job(self, group: Group) -> StateJob:
         return StateJob(self.estimator, 'exposure', group.index, tuple(group.images))
 
     def accept(self, result: ExposureResult) -> None:
         self.compensator.update(result.log_gains)
+        self.falloff.update(result.vignetting)
 
     @property
     def gains(self) -> np.ndarray:
         return self.compensator.gains
+
+    @property
+    def vignetting_edge(self) -> list[float]:
+        """Accepted brightness at the edge of each camera's field of view ([] before an estimate)."""
+        return self.falloff.edge

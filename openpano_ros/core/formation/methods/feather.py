@@ -60,8 +60,10 @@ class FeatherFormation:
             record_job(self.stage_times, result)
 
     def state(self) -> dict:
-        """Accepted state for diagnostics: radius per overlap (m) and gains per camera."""
-        return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist()}
+        """Accepted state for diagnostics: radius per overlap (m), gains and fall-off at the edge of the
+        field of view per camera."""
+        return {'radii': {o.index: BASE_RADIUS_M for o in self.bank.overlaps}, 'gains': self.exposure.gains.tolist(),
+                'vignetting_edge': self.exposure.vignetting_edge}
 
     def counters(self) -> dict[str, int]:
         return {}  # nothing to degrade

@@ -97,7 +97,8 @@ class SeamFormation:
         return self.states.events
 
     def state(self) -> dict:
-        return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows)}
+        return {'radii': self.radii, 'gains': self.exposure.gains.tolist(), 'meshes': sorted(self.flows),
+                'vignetting_edge': self.exposure.vignetting_edge}
 
     def counters(self) -> dict[str, int]:
         return self.budget.counters()

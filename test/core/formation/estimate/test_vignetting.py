@@ -1,0 +1,128 @@
+"""Lens fall-off and exposure gains estimated jointly from the overlaps, against the rendered ground truth
+(sim.renderer: V(t) = 1 - v t^2, t the angle from the optical axis over half the field of view)."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from support.paths import REPO
+
+import openpano_ros.sim as syn
+from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
+from openpano_ros.core.formation.estimate.state import ExposureState, StateEstimator
+from openpano_ros.core.formation.estimate.vignetting import VignettingEstimator, camera_angles, falloff
+from openpano_ros.core.formation.methods.feather import FeatherFormation
+from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.geometry.erp import ErpGrid
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.sim import scenes
+
+GROUPS = 3
+TOLERANCE = 0.03  # relative, over each lens's field of view
+_BANKS: dict = {}
+
+
+def _bank(calib: str) -> ProjectionBank:
+    if calib not in _BANKS:
+        _BANKS[calib] = ProjectionBank(load_camchain(REPO / calib).scaled(0.5), ErpGrid(640, 320), (30.0,))
+    return _BANKS[calib]
+
+
+def _true_log_gains(photometric: syn.Photometric, n: int) -> np.ndarray:
+    log_gains = np.log(np.array([photometric.gain(i) for i in range(n)], np.float64))
+    return log_gains - log_gains.mean(axis=0)
+
+
+def _fov_t(bank: ProjectionBank, index: int) -> np.ndarray:
+    """t over the part of the field of view camera `index` images (sampled on its 30 m layer)."""
+    rows, cols = np.nonzero(bank.base(index).valid[::4, ::4])
+    t_max = float(camera_angles(bank, index, rows * 4, cols * 4).max())
+    return np.linspace(0.0, t_max, 64)
+
+
+def _max_relative_error(bank: ProjectionBank, coefficients: np.ndarray, strength: float) -> np.ndarray:
+    errors = []
+    for i in range(len(bank.rig)):
+        t = _fov_t(bank, i)
+        errors.append(np.abs(falloff(coefficients[i], t) / (1 - strength * t ** 2) - 1).max())
+    return np.array(errors)
+
+
+@pytest.mark.parametrize('calib, kind', [
+    ('calib/openpano_rig.yaml', 'near'),
+    ('calib/openpano_rig.yaml', 'indoor'),
+    ('calib/openpano_rig.yaml', 'poles'),  # held out while tuning
+    ('docs/rigs/omni_radtan_1280x720.yaml', 'low_flight'),
+    ('docs/rigs/heldout_equi_1280x1088.yaml', 'far'),  # held out while tuning
+])
+def test_falloff_and_gains_recovered_with_field_photometry(calib, kind):
+    bank = _bank(calib)
+    photometric = syn.FIELD_PHOTOMETRIC
+    groups = syn.load_or_render_sequence(bank.rig, scenes.scene_config(kind), GROUPS, photometric)
+    estimator = VignettingEstimator(bank, np.ones(3))
+    truth = _true_log_gains(photometric, len(bank.rig))
+    for group in groups:
+        fit = estimator.estimate(group.images)
+        assert fit is not None
+        errors = _max_relative_error(bank, fit.coefficients, photometric.vignetting)
+        assert errors.max() <= TOLERANCE, (kind, group.index, errors)
+        assert np.abs(fit.log_gains - truth).max() <= 0.025, (kind, group.index, fit.log_gains - truth)
+
+
+def test_flat_without_vignetting():
+    bank = _bank('calib/openpano_rig.yaml')
+    photometric = replace(syn.FIELD_PHOTOMETRIC, vignetting=0.0)
+    groups = syn.load_or_render_sequence(bank.rig, scenes.scene_config('near'), 2, photometric)
+    estimator = VignettingEstimator(bank, np.ones(3))
+    for group in groups:
+        fit = estimator.estimate(group.images)
+        assert fit is not None
+        assert _max_relative_error(bank, fit.coefficients, 0.0).max() <= 0.01
+        assert np.abs(fit.log_gains - _true_log_gains(photometric, 4)).max() <= 0.01
+
+
+def test_not_observable_is_none():
+    bank = _bank('calib/openpano_rig.yaml')
+    estimator = VignettingEstimator(bank, np.ones(3))
+    rig = bank.rig
+    dark = [np.full((c.height, c.width, 3), 5, np.uint8) for c in rig.cameras]
+    assert estimator.estimate(dark) is None  # every pixel too dark
+    groups = syn.load_or_render_sequence(rig, scenes.scene_config('near'), 1, syn.FIELD_PHOTOMETRIC)
+    images = list(groups[0].images)
+    images[1] = np.full_like(images[1], 255)  # one camera saturated: its fall-off is not seen
+    assert estimator.estimate(images) is None
+
+
+def test_state_job_reports_smoothed_falloff_and_keeps_the_gains():
+    """The exposure job carries the fall-off; the accepted state smooths it; the gains the render applies
+    are the exposure compensator's, unchanged."""
+    bank = _bank('calib/openpano_rig.yaml')
+    groups = syn.load_or_render_sequence(bank.rig, scenes.scene_config('near'), GROUPS, syn.FIELD_PHOTOMETRIC)
+    estimator = StateEstimator(bank, FormationParams())
+    state = ExposureState(estimator)
+    assert state.vignetting_edge == []
+    reference = ExposureCompensator(bank)
+    results = [estimator.exposure(g.images, g.index) for g in groups]
+    state.accept(results[0])
+    np.testing.assert_allclose(state.vignetting_edge, falloff(results[0].vignetting, 1.0))
+    for result in results[1:]:
+        before = np.array(state.falloff.coefficients)
+        state.accept(result)
+        smoothing = estimator.compensator.params.smoothing
+        np.testing.assert_allclose(state.falloff.coefficients, (1 - smoothing) * before + smoothing * result.vignetting)
+    np.testing.assert_allclose(state.vignetting_edge, 1 - syn.FIELD_PHOTOMETRIC.vignetting, atol=0.01)
+    for group in groups:
+        reference.update(reference.estimate(list(group.images)))
+    np.testing.assert_array_equal(state.gains, reference.gains)
+
+
+def test_formation_state_reports_the_falloff_at_the_edge_of_the_view():
+    """What the stitcher's /diagnostics publishes as vignetting_edge_cam<i>."""
+    bank = _bank('calib/openpano_rig.yaml')
+    group = syn.load_or_render_sequence(bank.rig, scenes.scene_config('near'), 1, syn.FIELD_PHOTOMETRIC)[0]
+    formation = FeatherFormation(bank)
+    assert formation.state()['vignetting_edge'] == []
+    formation.accept(formation.jobs(group, ('exposure',))['exposure'](), group.index)
+    edge = formation.state()['vignetting_edge']
+    assert len(edge) == 4
+    np.testing.assert_allclose(edge, 1 - syn.FIELD_PHOTOMETRIC.vignetting, atol=0.01)
