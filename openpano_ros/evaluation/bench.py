@@ -7,7 +7,8 @@ rate (output rate, drops, latency, breakdown and the render budget's degradation
 
 Input: the synthetic scene rendered through the rig of `--calib` (default), or the first
 `--groups` complete groups of a recorded bag (`--bag`, camera topics from the camchain), looped
-and restamped to the wall clock. `bench` prints the report and returns its figures (`--json`, cli.bench)."""
+and restamped to the wall clock. `bench` prints the report and returns its figures (`--json`, cli.bench).
+Longer than most modules: the sections share their inputs, pipelines and figure helpers."""
 from __future__ import annotations
 
 import threading

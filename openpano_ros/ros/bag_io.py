@@ -8,6 +8,8 @@ A recording that was cut off (torn MCAP, truncated sqlite3, no ``metadata.yaml``
 its last complete message and a damaged one around its damage (``ros.bag_recovery``), with one
 warning saying how much was recovered and lost; a message that does not deserialize is skipped with
 one line naming its topic and stamp, and counted. Replay groups in stamp order: ``ros.bag_groups``.
+Longer than most modules: the reader with its recovery fallback, the camera connections and the
+pose / gyro track readers are one API that every bag consumer imports.
 """
 from __future__ import annotations
 
