@@ -98,6 +98,8 @@ def load_groups(options: EvaluateOptions, rig, grid: ErpGrid) -> tuple[str, str,
     if options.bag:
         name = Path(options.bag).name.replace('.', '_') or 'bag'
         print(f'reading up to {options.groups} groups from {options.bag} ...', flush=True)
+        if options.calib is None:  # checked by the caller
+            raise ValueError('a bag needs its calibration (--calib)')
         groups = read_bag_groups(options.bag, options.calib, options.groups, options.stride, options.start)
         groups = [Group(g.stamp_ns, [im if im.shape[:2] == (c.height, c.width) else  # the rig at --scale
                                      cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)

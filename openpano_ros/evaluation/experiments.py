@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from openpano_ros.core.formation.methods import make_formation
+from openpano_ros.core.formation.methods.seam import SeamFormation
 from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.protocol import Formation, RenderRecord
 from openpano_ros.core.formation.render.seams import straight_seams
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
@@ -22,6 +25,7 @@ from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.evaluation.baselines import LABELS, BaselineUnavailable, make_baseline
 from openpano_ros.evaluation.metrics import (
     LineContinuity,
+    PolicyAblation,
     UnitCount,
     akaze_overlap_errors,
     band_rows,
@@ -123,6 +127,13 @@ def true_erp_error(erp: np.ndarray, truth: np.ndarray, grid: ErpGrid) -> float:
     return float(np.abs(erp[rows].astype(np.float32) - truth[rows].astype(np.float32)).mean())
 
 
+def rendered(formation: Formation) -> RenderRecord:
+    """The record of the render the formation just made."""
+    if formation.last_render is None:
+        raise RuntimeError(f'{type(formation).__name__} recorded no render')
+    return formation.last_render
+
+
 def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: FormationParams | None = None):
     """The stitcher assembly every entry point uses, for `method` on `bank`; state jobs in the
     worker thread, no render budget nor job CPU budget and layers built before the accepting group's render (the
@@ -149,14 +160,15 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
     results = {}
     for result_name, (method, formation_params) in runs.items():
         pipeline = evaluation_pipeline(bank, 'depth' if method in REFERENCES else method, formation_params)
-        if method in REFERENCES:
-            pipeline.routing.swap(REFERENCES[method](bank, pipeline.formation_params))
+        reference = REFERENCES[method](bank, pipeline.formation_params) if method in REFERENCES else None
+        if reference is not None:
+            pipeline.routing.swap(reference)
         stitcher = pipeline.scheduler
         result = MethodResult(result_name)
         try:
             for k, group in enumerate(groups):
-                if method in REFERENCES:
-                    pipeline.routing.formation.set_true_depth(group.depth)
+                if reference is not None:  # the routing's formation since the swap
+                    reference.set_true_depth(group.depth)
                 output = stitcher.process(Group(group.stamp_ns, group.images, pose=group.pose if poses else None))
                 stitcher.wait_for_jobs()
                 formation = pipeline.routing
@@ -167,7 +179,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 result.last_erp = output.erp
                 if lines_only:
                     continue
-                record = formation.last_render
+                record = rendered(formation)
                 gains = record.gains  # None where the warped layers carry them
                 truth = group if isinstance(group, SyntheticGroup) else None
                 if scene is not None and truth is not None:
@@ -209,7 +221,7 @@ def evaluate_synthetic(bank: ProjectionBank, scene: SyntheticScene, groups, meth
 
 @dataclass
 class TemporalResult:
-    ablation: object  # evaluation.metrics.PolicyAblation
+    ablation: PolicyAblation
     continuity: dict[str, float]  # closed-loop Ours with each policy: pooled line continuity
 
 
@@ -218,6 +230,8 @@ def temporal_ablation(bank: ProjectionBank, groups, warmup: int = 1, closed_loop
     """Table adaptive-state: per retained frame (every group after warmup) the radius scores of
     every overlap, replayed through immediate / two_confirmation / ours."""
     formation = make_formation('per_seam', bank)
+    if not isinstance(formation, SeamFormation):
+        raise TypeError(f'per_seam is a {type(formation).__name__}, not a SeamFormation')
     stream = []
     for k, group in enumerate(groups):
         if k < warmup:
@@ -250,7 +264,7 @@ class BaselineResult(_ContinuityAndLatency):
     last_erp: np.ndarray | None = None
 
 
-def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, ours: str = 'ours',
+def evaluate_baselines(bank: ProjectionBank, groups, names: Sequence[str], warmup: int = 1, ours: str = 'ours',
                        line: LineContinuity | None = None) -> dict[str, BaselineResult]:
     """Ours and each baseline side by side on every group: Ours renders first (its exposure
     gains are handed to the baselines), then each baseline composes the same 30 m layers."""
@@ -275,7 +289,7 @@ def evaluate_baselines(bank: ProjectionBank, groups, names, warmup: int = 1, our
             gains = np.array(formation.state()['gains'], np.float64)
             mine.latencies.append(output.latency_s)
             mine.lines.append(line.units(output.erp))
-            record = formation.last_render
+            record = rendered(formation)
             seams = record.seams or straight_seams(bank.overlaps, *bank.grid.shape)
             rgb, de = seam_colour_differences(record.warped, record.layers, bank.overlaps, seams, record.gains)
             mine.seam_rgb.append(rgb)

@@ -71,6 +71,8 @@ class TrueDepthJob(DepthJob):
     truth: np.ndarray | None = None
 
     def __call__(self) -> DepthResult:
+        if self.truth is None:  # set_true_depth gives every job its group's truth
+            raise ValueError('a true-depth job without the true depth')
         measured, views = true_measurements(self.depth, self.truth), GreyViews(self.images)
         depths, patches = self.depth.settled({p: measured[p] for p in self.overlaps}, self.accepted_here(views), views)
         return DepthResult(self.source_index, depths, patches, pose=self.pose)

@@ -8,6 +8,7 @@ is left out and counted implausible. The second pass decodes and groups the mess
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -167,7 +168,7 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
     plan = plan_stamps(stamps, cameras, len(topics), round(max_future_s * 1e9))
     counters.reorder_depth, counters.jumps = plan.depth, plan.jumps
     counters.lost, counters.lost_span_ns = sum(n or 0 for n, _, _ in reader.lost), lost_span(reader.lost)
-    held: list[tuple[int, int, object, int, object]] = []  # (stamp, storage index, connection, log time, raw)
+    held: list[tuple[int, int, Any, int, bytes]] = []  # (stamp, storage index, connection, log time, raw)
     held_bytes, finished, implausible = 0, False, 0
     try:
         for index, (conn, log_ns, raw) in enumerate(reader.messages(all_conns)):

@@ -100,10 +100,11 @@ def load_or_render_sequence(rig: Rig, config: SceneConfig, n_groups: int,
     for k, pose in enumerate(trajectory(n_groups, rate_hz, config.seed, **motion)):
         cams = [folder / f'{k:05d}_cam{i}.png' for i in range(len(rig.cameras))]
         erp_path, depth_path = folder / f'{k:05d}_erp.png', folder / f'{k:05d}_depth.npy'
-        images = [read_png(p) for p in cams]
+        loaded = [read_png(p) for p in cams]
         erp = read_png(erp_path) if grid is not None else None
         depth = _read_npy(depth_path) if grid is not None else None
-        if any(im is None for im in images):
+        images = [im for im in loaded if im is not None]
+        if len(images) < len(loaded):
             scene = scene or SyntheticScene(config)
             at = None
             if config.trigger_offsets_s or scene.moving:  # each camera at its own time

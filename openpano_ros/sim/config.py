@@ -28,6 +28,7 @@ Rendering supersamples SUPERSAMPLE x SUPERSAMPLE rays per pixel with a box filte
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,6 +114,8 @@ class SyntheticGroup(Group):
     """A group of a synthetic sequence (`index` its place in it) with its ground truth: the rig's
     pose (`pose`), and with a grid the true ERP and true depth along each ERP ray."""
 
+    stamp_ns: int  # a rendered group has its stamp and every camera's image
+    images: Sequence[np.ndarray]
     erp: np.ndarray | None = None
     depth: np.ndarray | None = None
 
