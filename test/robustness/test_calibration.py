@@ -148,16 +148,16 @@ def test_alias_bomb_fails_fast_and_small(tmp_path, capsys, key):
     path = tmp_path / 'bomb.yaml'
     path.write_text(text.replace(target, f'  {key}:\n{alias_bomb()}', 1))
     tracemalloc.start()
-    start = time.perf_counter()
+    start = time.process_time()  # CPU time: the bound holds on a loaded machine too
     try:
         message = error_of(path)
-        elapsed = time.perf_counter() - start
+        cpu_s = time.process_time() - start
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
     assert message.startswith(f'{path}: cam0.{key}.l')
     assert message.endswith('the aliases expand the document beyond 1048576 values (an alias bomb?); refused')
-    assert elapsed < 1.0 and peak < 20 * 2 ** 20
+    assert cpu_s < 0.5 and peak < 20 * 2 ** 20, (cpu_s, peak)
     assert_same_line_in_calib_check(path, message, tmp_path, capsys)
     with pytest.raises(CalibrationError) as info:
         camchain_topics(path)

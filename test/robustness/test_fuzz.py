@@ -146,4 +146,4 @@ def test_fuzz_readers(tmp_path):
     totals['camchain'] = counts
 
     assert sum(sum(c.values()) - c['damaged'] for c in totals.values()) >= 1000
-    assert time.monotonic() - start < 60, totals
+    assert time.monotonic() - start < 180, totals  # ~11 s on a quiet machine: a hang, not a slow one
