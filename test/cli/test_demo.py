@@ -4,13 +4,6 @@ import subprocess
 import sys
 
 import cv2
-import pytest
-from support.graph import small_setup
-
-
-@pytest.fixture(scope='session')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory)
 
 
 def test_demo_writes_erps_and_reports(small, tmp_path):

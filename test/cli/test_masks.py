@@ -14,7 +14,6 @@ from openpano_ros.core.geometry.body_masks import field_of_view
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
-from openpano_ros.paths import default_calib
 from openpano_ros.ros.bag_writer import BagWriter
 from openpano_ros.ros.cdr import serialize_image
 from openpano_ros.sim import rig_body_sequence
@@ -35,22 +34,17 @@ def write_bag(path: Path, groups) -> Path:
     return path
 
 
-@pytest.fixture(scope='module')
-def rig():
-    return load_camchain(default_calib()).scaled(rb.SCALE)  # as the scaled camchain below
-
-
 def run(camchain: Path, bag: Path, *extra: str) -> int:
     return main(['calib-check', str(camchain), '--masks-from', str(bag), '--mask-pairs', str(PAIRS), *extra])
 
 
-def test_masks_are_written_refused_over_existing_files_and_load(tmp_path, rig, capsys):
-    sequence = rig_body_sequence(rig, 'low_flight', pairs=PAIRS)
+def test_masks_are_written_refused_over_existing_files_and_load(tmp_path, quarter_rig, capsys):
+    sequence = rig_body_sequence(quarter_rig, 'low_flight', pairs=PAIRS)
     camchain = rb.scaled_camchain(tmp_path / 'camchain.yaml', TOPICS)
     bag = write_bag(tmp_path / 'flight', sequence.groups)
     assert run(camchain, bag) == 0
     out = capsys.readouterr().out
-    for i, cam in enumerate(rig.cameras):
+    for i, cam in enumerate(quarter_rig.cameras):
         mask = cv2.imread(str(tmp_path / f'cam{i}_mask.png'), cv2.IMREAD_GRAYSCALE)
         body, valid, truth = mask == 0, field_of_view(cam), sequence.truth[i]
         assert set(np.unique(mask)) == {0, 255}
@@ -75,7 +69,7 @@ def test_masks_are_written_refused_over_existing_files_and_load(tmp_path, rig, c
     camchain.write_text(yaml.safe_dump(chain, sort_keys=False))
     masked = load_camchain(camchain)
     grid = ErpGrid(320, 160)
-    plain, applied = ProjectionBank(rig, grid, radii=(30.0,)), ProjectionBank(masked, grid, radii=(30.0,))
+    plain, applied = ProjectionBank(quarter_rig, grid, radii=(30.0,)), ProjectionBank(masked, grid, radii=(30.0,))
     for i, cam in enumerate(masked.cameras):
         assert np.array_equal(cam.mask, cv2.imread(str(tmp_path / f'cam{i}_mask.png'), cv2.IMREAD_GRAYSCALE) > 0)
         body = (~cam.mask).astype(np.float32)  # the weight the ERP gives each camera's body pixels
@@ -83,8 +77,8 @@ def test_masks_are_written_refused_over_existing_files_and_load(tmp_path, rig, c
         assert seen[0] > 50 and seen[1] <= 0.02 * seen[0], (cam.name, seen)
 
 
-def test_a_still_recording_is_refused_and_nothing_written(tmp_path, rig, capsys):
-    sequence = rig_body_sequence(rig, 'low_flight', pairs=PAIRS, still=True)
+def test_a_still_recording_is_refused_and_nothing_written(tmp_path, quarter_rig, capsys):
+    sequence = rig_body_sequence(quarter_rig, 'low_flight', pairs=PAIRS, still=True)
     camchain = rb.scaled_camchain(tmp_path / 'camchain.yaml', TOPICS)
     assert run(camchain, write_bag(tmp_path / 'hover', sequence.groups)) == 2
     err = capsys.readouterr().err.strip()
@@ -92,16 +86,16 @@ def test_a_still_recording_is_refused_and_nothing_written(tmp_path, rig, capsys)
     assert not list(tmp_path.glob('*_mask.png'))
 
 
-def test_a_bag_without_the_topics_is_one_line(tmp_path, rig, capsys):
-    sequence = rig_body_sequence(rig, 'low_flight', pairs=PAIRS, still=True)
+def test_a_bag_without_the_topics_is_one_line(tmp_path, quarter_rig, capsys):
+    sequence = rig_body_sequence(quarter_rig, 'low_flight', pairs=PAIRS, still=True)
     camchain = rb.scaled_camchain(tmp_path / 'camchain.yaml', [f'/other/cam{i}' for i in range(4)])
     assert run(camchain, write_bag(tmp_path / 'bag', sequence.groups)) == 2
     err = capsys.readouterr().err.strip()
     assert err.count('\n') == 0 and '/other/cam0' in err
 
 
-def test_an_upside_down_camera_gets_its_mask_in_the_calibrated_orientation(tmp_path, rig, capsys):
-    sequence = rig_body_sequence(rig, 'low_flight', pairs=PAIRS)
+def test_an_upside_down_camera_gets_its_mask_in_the_calibrated_orientation(tmp_path, quarter_rig, capsys):
+    sequence = rig_body_sequence(quarter_rig, 'low_flight', pairs=PAIRS)
     for group in sequence.groups:  # cam1's driver delivers its images turned by 180 degrees
         group.images[1] = np.ascontiguousarray(group.images[1][::-1, ::-1])
     camchain = rb.scaled_camchain(tmp_path / 'camchain.yaml', TOPICS)
@@ -110,6 +104,6 @@ def test_an_upside_down_camera_gets_its_mask_in_the_calibrated_orientation(tmp_p
     camchain.write_text(yaml.safe_dump(chain, sort_keys=False))
     assert run(camchain, write_bag(tmp_path / 'flight', sequence.groups)) == 0
     body = cv2.imread(str(tmp_path / 'cam1_mask.png'), cv2.IMREAD_GRAYSCALE) == 0
-    truth, valid = sequence.truth[1], field_of_view(rig.cameras[1])
+    truth, valid = sequence.truth[1], field_of_view(quarter_rig.cameras[1])
     assert (body & truth).sum() >= 0.9 * truth.sum()
     assert (body & ~truth & valid).sum() <= 0.01 * (valid & ~truth).sum()

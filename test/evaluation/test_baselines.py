@@ -23,8 +23,8 @@ GRID = ErpGrid(640, 320)
 
 
 @pytest.fixture(scope='module')
-def far(rig):
-    return load_or_render_sequence(rig, SceneConfig(kind='far'), 2, grid=GRID)
+def far(half_rig):
+    return load_or_render_sequence(half_rig, SceneConfig(kind='far'), 2, grid=GRID)
 
 
 def fake_bank(centres=(0.0, 160.0, 320.0, 480.0)):
@@ -55,12 +55,12 @@ def test_seams_from_masks_and_from_a_hard_composite():
 
 
 @pytest.mark.parametrize('name', ['cv_feather', 'cv_dp_multiband', 'cv_graphcut_multiband', 'enblend'])
-def test_baseline_composes_the_far_field_layers_close_to_the_truth(bank, far, name):
+def test_baseline_composes_the_far_field_layers_close_to_the_truth(half_bank, far, name):
     if name == 'enblend' and shutil.which('enblend') is None:
         with pytest.raises(BaselineUnavailable, match='enblend is not installed'):
-            make_baseline(name, bank)
+            make_baseline(name, half_bank)
         pytest.skip('enblend not installed (apt-get install enblend)')
-    composer = make_baseline(name, bank)
+    composer = make_baseline(name, half_bank)
     group = far[-1]
     erp = composer.render(group.images, np.ones((4, 3)))
     assert erp.shape == group.erp.shape and erp.dtype == np.uint8
@@ -70,23 +70,23 @@ def test_baseline_composes_the_far_field_layers_close_to_the_truth(bank, far, na
     # no seam at the ERP wrap: the columns either side of it match the truth as well as the rest
     wrap = np.abs(erp[rows][:, [-2, -1, 0, 1]].astype(float) - group.erp[rows][:, [-2, -1, 0, 1]]).mean()
     assert wrap < 2.5 * error + 4, (wrap, error)
-    assert set(composer.last_seams) == {o.index for o in bank.overlaps}
+    assert set(composer.last_seams) == {o.index for o in half_bank.overlaps}
     assert composer.last_seconds > 0
     getattr(composer, 'close', lambda: None)()
 
 
-def test_gains_are_applied_to_the_layers(bank, far):
-    composer = make_baseline('cv_feather', bank)
+def test_gains_are_applied_to_the_layers(half_bank, far):
+    composer = make_baseline('cv_feather', half_bank)
     plain = composer.render(far[-1].images).astype(float)
     darker = composer.render(far[-1].images, np.full((4, 3), 0.5)).astype(float)
     rows = slice(GRID.height // 4, GRID.height * 3 // 4)
     assert darker[rows].mean() == pytest.approx(0.5 * plain[rows].mean(), rel=0.03)
 
 
-def test_unknown_and_missing_baselines(bank, monkeypatch):
+def test_unknown_and_missing_baselines(half_bank, monkeypatch):
     with pytest.raises(ValueError, match="unknown baseline 'hugin'"):
-        make_baseline('hugin', bank)
+        make_baseline('hugin', half_bank)
     monkeypatch.setattr(baselines.shutil, 'which', lambda name: None)
     with pytest.raises(BaselineUnavailable):
-        make_baseline('enblend', bank)
+        make_baseline('enblend', half_bank)
     assert set(BASELINES) == {'cv_feather', 'cv_dp_multiband', 'cv_graphcut_multiband', 'enblend'}

@@ -36,12 +36,6 @@ REPO = Path(__file__).resolve().parents[2]
 IMAGE_HASH = 'RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47'  # rclpy on Jazzy
 
 
-@pytest.fixture(scope='module')
-def rig(tmp_path_factory):
-    root = tmp_path_factory.mktemp('bags')
-    return {'root': root, 'images': rb.synthetic_images(3), 'chain': rb.scaled_camchain(root / 'chain.yaml', TOPICS)}
-
-
 def storage_file(bag: Path) -> Path:
     return next(p for p in bag.iterdir() if p.suffix in ('.mcap', '.db3'))
 
@@ -77,11 +71,11 @@ def replay(rig, bag: Path, out: Path, *extra: str) -> int:
 
 # ---------------------------------------------------------------- rosbag2 as Jazzy writes it
 
-def test_mcap_output_has_rosbag2_channel_metadata(rig, tmp_path):
+def test_mcap_output_has_rosbag2_channel_metadata(bag_rig, tmp_path):
     stamps = rb.stamps(4)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg'))
     out = tmp_path / 'out'
-    assert replay(rig, bag, out, '--compressed', '--sectors', '2') == 0
+    assert replay(bag_rig, bag, out, '--compressed', '--sectors', '2') == 0
     expected = {'/pano/erp': 'sensor_msgs/msg/Image', '/pano/erp/compressed': 'sensor_msgs/msg/CompressedImage',
                 '/pano/sector0/image_raw': 'sensor_msgs/msg/Image', '/pano/sector1/image_raw': 'sensor_msgs/msg/Image',
                 '/pano/sector0/camera_info': 'sensor_msgs/msg/CameraInfo',
@@ -117,11 +111,11 @@ def test_mcap_output_has_rosbag2_channel_metadata(rig, tmp_path):
     assert mcap_stamps(storage_file(out))['/pano/erp'] == stamps
 
 
-def test_sqlite3_output_has_the_jazzy_schema(rig, tmp_path):
+def test_sqlite3_output_has_the_jazzy_schema(bag_rig, tmp_path):
     stamps = rb.stamps(3)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg'))
     out = tmp_path / 'out'
-    assert replay(rig, bag, out, '--storage', 'sqlite3') == 0
+    assert replay(bag_rig, bag, out, '--storage', 'sqlite3') == 0
     db = sqlite3.connect(storage_file(out))
     assert db.execute('SELECT schema_version, ros_distro FROM schema').fetchall() == [(4, 'jazzy')]
     ((name, msgtype, fmt, qos, digest),) = db.execute(
@@ -140,15 +134,15 @@ def test_sqlite3_output_has_the_jazzy_schema(rig, tmp_path):
 
 @pytest.mark.parametrize('storage, signum, whole_group', [('mcap', signal.SIGINT, True),
                                                          ('sqlite3', signal.SIGTERM, False)])
-def test_second_signal_does_not_tear_the_bag(rig, tmp_path, storage, signum, whole_group):
+def test_second_signal_does_not_tear_the_bag(bag_rig, tmp_path, storage, signum, whole_group):
     """Two signals 50 ms apart after the first ERPs (with SIGINT to the whole process group, as a
     terminal's Ctrl-C): exit 130, a bag both readers open, and the stats file."""
     stamps = rb.stamps(80)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     out, png, stats = tmp_path / 'out', tmp_path / 'png', tmp_path / 'stats.json'
     env = {**os.environ, 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
     proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib',
-                             str(rig['chain']), '--out', str(out), '--rate', '5', '--method', 'fixed_feather',
+                             str(bag_rig['chain']), '--out', str(out), '--rate', '5', '--method', 'fixed_feather',
                              '--storage', storage, '--png-dir', str(png), '--stats', str(stats), *SMALL],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
                             start_new_session=True)
@@ -226,11 +220,11 @@ def groups_in(records, n: int) -> list[int]:
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 @pytest.mark.parametrize('fraction', [0.5, 0.95])
-def test_truncated_bag_is_read_up_to_the_last_complete_message(rig, tmp_path, capfd, storage, fraction):
+def test_truncated_bag_is_read_up_to_the_last_complete_message(bag_rig, tmp_path, capfd, storage, fraction):
     flight = syn.Flight()
     flight.write_tlog(str(tmp_path / 'flight.tlog'))
     stamps = flight.group_stamps_ns(rate=10.0)[:40]
-    records = sorted(rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'), key=lambda r: r[2])
+    records = sorted(rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg'), key=lambda r: r[2])
     bag = rb.write_records(tmp_path / 'in', records, storage)
     cut = torn_copy(bag, tmp_path, fraction)
     warnings = []
@@ -247,7 +241,7 @@ def test_truncated_bag_is_read_up_to_the_last_complete_message(rig, tmp_path, ca
     warning = f'recovered {n} complete messages, the last logged at {format_stamp(records[n - 1][2])}'
     assert len(warnings) == 1 and warnings[0].endswith(warning) and str(cut) in warnings[0]
 
-    assert replay(rig, cut, tmp_path / 'out', '--stats', str(tmp_path / 'stats.json')) == 0
+    assert replay(bag_rig, cut, tmp_path / 'out', '--stats', str(tmp_path / 'stats.json')) == 0
     err = capfd.readouterr().err
     assert err.count(warning) == 1 and err.count('warning:') == 1, err
     assert rosbags_stamps(tmp_path / 'out')['/pano/erp'] == expected
@@ -262,11 +256,11 @@ def test_truncated_bag_is_read_up_to_the_last_complete_message(rig, tmp_path, ca
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_killed_writer_leaves_a_readable_recording(rig, tmp_path, capfd, storage):
+def test_killed_writer_leaves_a_readable_recording(bag_rig, tmp_path, capfd, storage):
     """A recorder that dies (SIGKILL: no close) leaves what it had flushed, and the metadata.yaml written
     at its start (issue 33 defect 13)."""
     stamps = rb.stamps(30)
-    records = sorted(rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'), key=lambda r: r[2])
+    records = sorted(rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg'), key=lambda r: r[2])
     (tmp_path / 'records.json').write_text(json.dumps([(t, m, s, raw.hex()) for t, m, s, raw in records]))
     bag = tmp_path / 'rec'
     code = ('import json, os, signal, sys\n'
@@ -292,7 +286,7 @@ def test_killed_writer_leaves_a_readable_recording(rig, tmp_path, capfd, storage
     assert got == [(t, log_ns, raw) for t, _, log_ns, raw in records[:n]]
     assert len(warnings) == 1 and f'recovered {n} complete messages' in warnings[0]
     assert ('File end magic is invalid' if storage == 'mcap' else 'the recording was not closed') in warnings[0]
-    assert replay(rig, bag, tmp_path / 'out') == 0
+    assert replay(bag_rig, bag, tmp_path / 'out') == 0
     assert capfd.readouterr().err.count(f'recovered {n} complete messages') == 1
     assert rosbags_stamps(tmp_path / 'out')['/pano/erp'] == groups_in(records, n)
 
@@ -353,15 +347,15 @@ def test_png_bomb_is_refused_before_decoding(tmp_path):
     assert int(lines[2]) < 20_000  # KiB of peak RSS growth (decoding would take 400 MB)
 
 
-def test_oversized_image_in_a_bag_is_refused_with_topic_size_and_expected(rig, tmp_path, capsys):
+def test_oversized_image_in_a_bag_is_refused_with_topic_size_and_expected(bag_rig, tmp_path, capsys):
     stamps = rb.stamps(5)
-    bomb = rb.compressed_msg(rig['images'][0][2], stamps[3], 'cam2', 'png')
+    bomb = rb.compressed_msg(bag_rig['images'][0][2], stamps[3], 'cam2', 'png')
     bomb.data = np.frombuffer(png_bomb(20000), np.uint8)
     topics = [t + '/compressed' for t in TOPICS]
     bag = rb.write_records(tmp_path / 'in', rb.camera_records(
-        topics, stamps, rig['images'], kind='png', replace={(3, 2): rb.serialize(bomb, rb.COMPRESSED)}))
+        topics, stamps, bag_rig['images'], kind='png', replace={(3, 2): rb.serialize(bomb, rb.COMPRESSED)}))
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    assert replay(rig, bag, tmp_path / 'out', '--stats', str(tmp_path / 'stats.json')) == 0
+    assert replay(bag_rig, bag, tmp_path / 'out', '--stats', str(tmp_path / 'stats.json')) == 0
     err = capsys.readouterr().err
     assert f'{topics[2]} at stamp {format_stamp(stamps[3])}: cam2 ({topics[2]}): image is 20000x20000, ' \
            f'calibration resolution is 320x272' in err

@@ -35,12 +35,6 @@ REPO = Path(__file__).resolve().parents[2]
 JUMP_NS = 1000 * 10**9
 
 
-@pytest.fixture(scope='module')
-def rig(tmp_path_factory):
-    root = tmp_path_factory.mktemp('damaged')
-    return {'images': rb.synthetic_images(2), 'chain': rb.scaled_camchain(root / 'chain.yaml', TOPICS)}
-
-
 def storage_file(bag: Path) -> Path:
     return next(p for p in bag.iterdir() if p.suffix in ('.mcap', '.db3'))
 
@@ -94,11 +88,11 @@ def write_openpano_bag(path: Path, records) -> Path:
 
 
 @pytest.mark.parametrize('writer', ['rosbags', 'openpano'])
-def test_a_damaged_mcap_chunk_costs_only_its_groups(rig, tmp_path, writer):
+def test_a_damaged_mcap_chunk_costs_only_its_groups(bag_rig, tmp_path, writer):
     """Garbage over the records of the middle chunk (rosbags writes no chunk CRC, openpano does): the
     groups of every intact chunk are read, the lost messages counted with their log times."""
     stamps = rb.stamps(40)
-    records = rb.camera_records(TOPICS, stamps, rig['images'])
+    records = rb.camera_records(TOPICS, stamps, bag_rig['images'])
     bag = (rb.write_records(tmp_path / 'in', records) if writer == 'rosbags'
            else write_openpano_bag(tmp_path / 'in', records))
     path = storage_file(bag)
@@ -122,15 +116,15 @@ def test_a_damaged_mcap_chunk_costs_only_its_groups(rig, tmp_path, writer):
     assert counters.lost == len(lost) and counters.lost_span_ns == [min(lost), max(lost)]
     assert len(warnings) == 1 and f'{len(lost)} messages lost (logged from {bag_io.format_stamp(min(lost))} to ' \
                                   f'{bag_io.format_stamp(max(lost))}) in 1 damaged stretch' in warnings[0]
-    rc, stats = replay(rig, bag, tmp_path / 'out')
+    rc, stats = replay(bag_rig, bag, tmp_path / 'out')
     assert rc == 0 and erp_stamps(tmp_path / 'out') == expected
     assert stats['groups']['lost'] == len(lost) and stats['groups']['lost_span_ns'] == [min(lost), max(lost)]
 
 
-def test_a_damaged_sqlite3_page_costs_only_its_rows(rig, tmp_path):
+def test_a_damaged_sqlite3_page_costs_only_its_rows(bag_rig, tmp_path):
     """A zeroed table page in the middle of the file: the rows that read back intact are all read."""
     stamps = rb.stamps(40)
-    records = rb.camera_records(TOPICS, stamps, rig['images'])
+    records = rb.camera_records(TOPICS, stamps, bag_rig['images'])
     bag = rb.write_records(tmp_path / 'in', records, 'sqlite3')
     path = storage_file(bag)
     data = bytearray(path.read_bytes())
@@ -159,32 +153,32 @@ def test_a_damaged_sqlite3_page_costs_only_its_rows(rig, tmp_path):
 # ---------------------------------------------------------------- defect 9: storage order
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_storage_order_does_not_matter(rig, tmp_path, storage):
+def test_storage_order_does_not_matter(bag_rig, tmp_path, storage):
     """Valid messages stored (and logged) in a shuffled order: every group, in stamp order."""
     stamps = rb.stamps(40)
-    bag = rb.write_records(tmp_path / 'in', restamped(rb.camera_records(TOPICS, stamps, rig['images']), 9), storage)
+    bag = rb.write_records(tmp_path / 'in', restamped(rb.camera_records(TOPICS, stamps, bag_rig['images']), 9), storage)
     got, counters, _ = read_groups(bag)
     assert got == stamps and counters.late == counters.incomplete == 0 and counters.reorder_depth > 100
-    rc, stats = replay(rig, bag, tmp_path / 'out')
+    rc, stats = replay(bag_rig, bag, tmp_path / 'out')
     assert rc == 0 and erp_stamps(tmp_path / 'out') == stamps and stats['groups']['written'] == 40
 
 
 # ---------------------------------------------------------------- defect 10: jumps and outliers
 
-def test_a_jump_of_the_whole_rig_is_a_new_epoch(rig, tmp_path):
+def test_a_jump_of_the_whole_rig_is_a_new_epoch(bag_rig, tmp_path):
     stamps = rb.stamps(40)
     jumped = stamps[:20] + [s + JUMP_NS for s in stamps[20:]]
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, jumped, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, jumped, bag_rig['images']))
     got, counters, _ = read_groups(bag)
     assert got == jumped and counters.jumps == 1 and counters.implausible == 0
-    rc, stats = replay(rig, bag, tmp_path / 'out')
+    rc, stats = replay(bag_rig, bag, tmp_path / 'out')
     assert rc == 0 and erp_stamps(tmp_path / 'out') == jumped and stats['groups']['jumps'] == 1
 
 
-def test_one_implausible_group_costs_only_itself(rig, tmp_path):
+def test_one_implausible_group_costs_only_itself(bag_rig, tmp_path):
     stamps = rb.stamps(40)
     odd = stamps[:20] + [stamps[20] + JUMP_NS] + stamps[21:]
-    bag = rb.write_records(tmp_path / 'in', restamped(rb.camera_records(TOPICS, odd, rig['images'])))
+    bag = rb.write_records(tmp_path / 'in', restamped(rb.camera_records(TOPICS, odd, bag_rig['images'])))
     got, counters, _ = read_groups(bag)
     assert got == stamps[:20] + stamps[21:] and counters.implausible == 4 and counters.jumps == 0
 
@@ -192,15 +186,15 @@ def test_one_implausible_group_costs_only_itself(rig, tmp_path):
 # ---------------------------------------------------------------- defect 11: no metadata.yaml
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_a_folder_of_storage_files_without_metadata_is_one_bag(rig, tmp_path, capfd, storage):
+def test_a_folder_of_storage_files_without_metadata_is_one_bag(bag_rig, tmp_path, capfd, storage):
     stamps = rb.stamps(6)
-    bag = rb.write_records(tmp_path / 'copied', rb.camera_records(TOPICS, stamps, rig['images']), storage)
+    bag = rb.write_records(tmp_path / 'copied', rb.camera_records(TOPICS, stamps, bag_rig['images']), storage)
     (bag / 'metadata.yaml').unlink()
     path = storage_file(bag)
     path.rename(bag / f'renamed{path.suffix}')  # not named after its folder
     assert bag_io.is_bag(bag)
     out = tmp_path / 'out'
-    rc, stats = replay(rig, bag, out)
+    rc, stats = replay(bag_rig, bag, out)
     assert rc == 0 and (out / 'metadata.yaml').is_file() and erp_stamps(out) == stamps
     assert stats['groups']['written'] == 6
     err = capfd.readouterr().err
@@ -231,11 +225,11 @@ def png_stamps(png: Path) -> list[int]:
     return sorted(int(p.stem) for p in png.glob('*.png'))
 
 
-def test_sigkill_loses_no_erp_written_and_reindex_completes_the_bag(rig, tmp_path, capfd):
+def test_sigkill_loses_no_erp_written_and_reindex_completes_the_bag(bag_rig, tmp_path, capfd):
     stamps = rb.stamps(80)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     out, png = tmp_path / 'out', tmp_path / 'png'
-    proc = replay_process(rig, bag, out, png, '--rate', '5')
+    proc = replay_process(bag_rig, bag, out, png, '--rate', '5')
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and proc.poll() is None and len(png_stamps(png)) < 12:
@@ -259,14 +253,14 @@ def test_sigkill_loses_no_erp_written_and_reindex_completes_the_bag(rig, tmp_pat
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_a_full_disk_leaves_a_complete_bag_of_what_was_written(rig, tmp_path, storage):
+def test_a_full_disk_leaves_a_complete_bag_of_what_was_written(bag_rig, tmp_path, storage):
     """`ulimit -f` (EFBIG) mid-replay: one error line, exit 2, and a bag holding every ERP whose PNG was
     written: an MCAP every reader opens (cut back to its last complete chunk, then summary and footer), a
     sqlite3 file with what its write-ahead log committed."""
     stamps = rb.stamps(30)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     out, png = tmp_path / 'out', tmp_path / 'png'
-    proc = replay_process(rig, bag, out, png, '--storage', storage, limit_bytes=600_000)  # ~ 15 ERPs of 38 KB
+    proc = replay_process(bag_rig, bag, out, png, '--storage', storage, limit_bytes=600_000)  # ~ 15 ERPs of 38 KB
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2, err
     lines = [line for line in err.splitlines() if 'error' in line]
@@ -279,11 +273,11 @@ def test_a_full_disk_leaves_a_complete_bag_of_what_was_written(rig, tmp_path, st
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_reindex_completes_a_killed_recording(rig, tmp_path, capfd, storage):
+def test_reindex_completes_a_killed_recording(bag_rig, tmp_path, capfd, storage):
     """A writer killed mid-recording (no close): `openpano reindex` rewrites it complete, with its
     topics' QoS and type hashes, and every reader gets what bag_io's torn-bag reader got."""
     stamps = rb.stamps(20)
-    records = rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg')
+    records = rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg')
     (tmp_path / 'records.json').write_text(json.dumps([(t, m, s, raw.hex()) for t, m, s, raw in records]))
     rec = tmp_path / 'rec'
     code = ('import json, os, signal\n'

@@ -5,11 +5,10 @@ and kind; the ERP output comes back within 1 s of the first good group."""
 import threading
 import time
 
-import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-from support.graph import Graph, diag_values, overrides, small_setup, stamp_of
+from support.graph import Graph, diag_values, overrides, stamp_of
 
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes.common import qos
@@ -69,11 +68,6 @@ class Cameras:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
-
-
-@pytest.fixture(scope='module')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory)
 
 
 def test_each_failure_kind_logged_once_and_output_back_within_1s_after_future_stamps(small):

@@ -8,7 +8,7 @@ from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.evaluation.metrics import band_rows
 from openpano_ros.sim import scenes
 
-GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
+GRID = ErpGrid(640, 320)  # the grid of half_bank (test/conftest.py)
 
 
 def band_depths(bank, depth, max_elevation_deg=60.0):
@@ -23,9 +23,9 @@ def sequence(rig, kind, n=1):
     return syn.load_or_render_sequence(rig, scenes.scene_config(kind), n, grid=GRID)
 
 
-def test_indoor_room_bands_are_all_between_one_and_a_half_and_four_metres_with_furniture(rig, bank):
-    group = sequence(rig, 'indoor')[0]
-    for p, d in band_depths(bank, group.depth).items():
+def test_indoor_room_bands_are_all_between_one_and_a_half_and_four_metres_with_furniture(half_rig, half_bank):
+    group = sequence(half_rig, 'indoor')[0]
+    for p, d in band_depths(half_bank, group.depth).items():
         assert np.isfinite(d).all(), p  # no sky indoors
         assert d.min() >= 1.3 and d.max() <= 4.3, p
         # furniture in front of the walls: the depth jumps by > 0.5 m between neighbouring columns
@@ -33,21 +33,21 @@ def test_indoor_room_bands_are_all_between_one_and_a_half_and_four_metres_with_f
     assert group.erp.std() > 20
 
 
-def test_low_flight_sees_the_ground_and_near_structures_in_every_band(rig, bank):
+def test_low_flight_sees_the_ground_and_near_structures_in_every_band(half_rig, half_bank):
     config = scenes.scene_config('low_flight')
-    group = sequence(rig, 'low_flight')[0]
-    rays = bank.grid.rays()
+    group = sequence(half_rig, 'low_flight')[0]
+    rays = half_bank.grid.rays()
     ground = np.where(rays[..., 1] > 1e-6, config.ground_depth / np.maximum(rays[..., 1], 1e-6), np.inf)
     assert config.ground_depth == scenes.FLIGHT_HEIGHT_M and np.all(group.depth <= ground * (1 + 1e-5))
-    for p, d in band_depths(bank, group.depth).items():
+    for p, d in band_depths(half_bank, group.depth).items():
         finite = d[np.isfinite(d)]
         assert (finite < 8.0).mean() > 0.45, p  # ground below and structures at 3.5-7 m
         assert (finite > 20.0).any(), p  # the far field beyond them
 
 
-def test_poles_scene_has_thin_near_poles_before_a_far_background_in_every_band(rig, bank):
-    group = sequence(rig, 'poles')[0]
-    for p, d in band_depths(bank, group.depth).items():
+def test_poles_scene_has_thin_near_poles_before_a_far_background_in_every_band(half_rig, half_bank):
+    group = sequence(half_rig, 'poles')[0]
+    for p, d in band_depths(half_bank, group.depth).items():
         near = d < 3.2
         assert near.mean() > 0.05 and (d > 15.0).mean() > 0.1, p
         # thin structures: near pixels outside any near run 9 px wide (a horizontal opening keeps the boxes)
@@ -56,14 +56,14 @@ def test_poles_scene_has_thin_near_poles_before_a_far_background_in_every_band(r
         assert thin.any(axis=1).sum() > 20, p
 
 
-def test_moving_rig_translates_and_turns_so_the_band_depth_changes(rig, bank):
-    groups = sequence(rig, 'moving', 6)
+def test_moving_rig_translates_and_turns_so_the_band_depth_changes(half_rig, half_bank):
+    groups = sequence(half_rig, 'moving', 6)
     first, last = groups[0].pose, groups[-1].pose
     assert np.linalg.norm(last.p_world_body - first.p_world_body) > 0.3
     yaw = np.degrees(np.arctan2(last.R_world_body[0, 2], last.R_world_body[2, 2]))
     assert abs(yaw) > 8.0
     # the walls and furniture (floor and ceiling depths depend on the elevation only)
-    before, after = band_depths(bank, groups[0].depth, 20.0), band_depths(bank, groups[-1].depth, 20.0)
+    before, after = band_depths(half_bank, groups[0].depth, 20.0), band_depths(half_bank, groups[-1].depth, 20.0)
     for p in before:
         change = np.abs(1 / after[p] - 1 / before[p])
         assert np.median(change) > 0.01, p

@@ -17,11 +17,6 @@ GRID = ErpGrid(320, 160)
 
 
 @pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.25)
-
-
-@pytest.fixture(scope='module')
 def cache(tmp_path_factory):
     return tmp_path_factory.mktemp('scenes')
 
@@ -59,7 +54,7 @@ def test_new_kinds_are_offered_with_their_motions():
 
 # ---------------------------------------------------------------- specular floor
 
-def test_specular_floor_mirrors_the_room_and_its_true_depth_is_the_floor(rig):
+def test_specular_floor_mirrors_the_room_and_its_true_depth_is_the_floor(quarter_rig):
     scene = syn.SyntheticScene(scenes.scene_config('specular'))
     erp, depth = syn.render_true_erp(scene, None, GRID)
     rays = GRID.rays()
@@ -89,24 +84,24 @@ def test_specular_floor_mirrors_the_room_and_its_true_depth_is_the_floor(rig):
     assert np.corrcoef(shown.ravel(), expected.ravel())[0, 1] > 0.9
 
 
-def test_specular_views_agree_with_the_true_erp_off_the_floor_but_not_on_it(rig, cache):
-    group = sequence(rig, cache, 'specular')[2]
+def test_specular_views_agree_with_the_true_erp_off_the_floor_but_not_on_it(quarter_rig, cache):
+    group = sequence(quarter_rig, cache, 'specular')[2]
     floor = GRID.rays()[..., 1] > 0.3
-    for i, (cam, image) in enumerate(zip(rig.cameras, group.images)):
+    for i, (cam, image) in enumerate(zip(quarter_rig.cameras, group.images)):
         sampled, ok = reproject(cam, image, group.depth)
         assert psnr(sampled[ok & ~floor], group.erp[ok & ~floor]) >= 32.0, i
     # view-dependent light: the floor's reflection moves with the viewpoint (cameras off the body origin)
     off_floor = [psnr(*(x[ok & ~floor] for x in (s, group.erp))) for s, ok in
-                 (reproject(c, im, group.depth) for c, im in zip(rig.cameras, group.images))]
+                 (reproject(c, im, group.depth) for c, im in zip(quarter_rig.cameras, group.images))]
     on_floor = [psnr(*(x[ok & floor] for x in (s, group.erp))) for s, ok in
-                (reproject(c, im, group.depth) for c, im in zip(rig.cameras, group.images))]
+                (reproject(c, im, group.depth) for c, im in zip(quarter_rig.cameras, group.images))]
     assert np.median(on_floor) < np.median(off_floor) - 2.0
 
 
 # ---------------------------------------------------------------- untextured walls
 
-def test_blank_walls_are_near_and_uniform_in_every_overlap(rig, cache):
-    group = sequence(rig, cache, 'blank_walls')[2]
+def test_blank_walls_are_near_and_uniform_in_every_overlap(quarter_rig, cache):
+    group = sequence(quarter_rig, cache, 'blank_walls')[2]
     elevation = np.degrees(np.arcsin(-GRID.rays()[..., 1]))
     rows = np.flatnonzero(np.abs(elevation[:, 0]) < 20.0)
     grey = cv2.cvtColor(group.erp, cv2.COLOR_RGB2GRAY).astype(float)
@@ -118,7 +113,7 @@ def test_blank_walls_are_near_and_uniform_in_every_overlap(rig, cache):
         # nothing to match: under half a grey level between neighbouring rows, and only the shading of
         # the (one or two) wall faces across the band
         assert np.median(np.abs(np.diff(g, axis=0))) < 0.5 and np.percentile(g, 95) - np.percentile(g, 5) < 12, az
-    for i, (cam, image) in enumerate(zip(rig.cameras, group.images)):
+    for i, (cam, image) in enumerate(zip(quarter_rig.cameras, group.images)):
         sampled, ok = reproject(cam, image, group.depth)
         assert psnr(sampled[ok], group.erp[ok]) >= 34.0, i
 
@@ -131,13 +126,13 @@ def walker_pixels(group, cache, rig):
     return cv2.dilate((group.depth < room.depth - 1e-3).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
 
 
-def test_walkers_true_erp_is_the_nominal_time_and_late_cameras_differ_on_the_walkers(rig, cache):
-    groups = sequence(rig, cache, 'walkers')
+def test_walkers_true_erp_is_the_nominal_time_and_late_cameras_differ_on_the_walkers(quarter_rig, cache):
+    groups = sequence(quarter_rig, cache, 'walkers')
     group = groups[2]
-    people = walker_pixels(group, cache, rig)
+    people = walker_pixels(group, cache, quarter_rig)
     assert 0.02 < people.mean() < 0.3
     assert not np.array_equal(groups[0].depth, group.depth)  # they walk
-    for i, (cam, image) in enumerate(zip(rig.cameras, group.images)):
+    for i, (cam, image) in enumerate(zip(quarter_rig.cameras, group.images)):
         sampled, ok = reproject(cam, image, group.depth)
         assert psnr(sampled[ok & ~people], group.erp[ok & ~people]) >= 30.0, i
         on_people = psnr(sampled[ok & people], group.erp[ok & people])
@@ -197,13 +192,13 @@ def test_trigger_offset_moves_a_walker_by_its_projected_motion(cache):
 
 # ---------------------------------------------------------------- exposure and white balance
 
-def test_exposure_scene_has_per_camera_exposure_and_white_balance(rig, cache):
-    group = sequence(rig, cache, 'exposure')[2]
-    room = sequence(rig, cache, 'indoor')[2]
+def test_exposure_scene_has_per_camera_exposure_and_white_balance(quarter_rig, cache):
+    group = sequence(quarter_rig, cache, 'exposure')[2]
+    room = sequence(quarter_rig, cache, 'indoor')[2]
     assert np.array_equal(group.erp, room.erp) and np.array_equal(group.depth, room.depth)
-    gains = [syn.EXPOSURE_PHOTOMETRIC.gain(i) for i in range(len(rig))]
-    assert len({tuple(np.round(g / g[1], 3)) for g in gains}) == len(rig)  # a colour cast per camera
-    for i, (cam, image) in enumerate(zip(rig.cameras, group.images)):
+    gains = [syn.EXPOSURE_PHOTOMETRIC.gain(i) for i in range(len(quarter_rig))]
+    assert len({tuple(np.round(g / g[1], 3)) for g in gains}) == len(quarter_rig)  # a colour cast per camera
+    for i, (cam, image) in enumerate(zip(quarter_rig.cameras, group.images)):
         sampled, ok = reproject(cam, image, group.depth)
         linear = (group.erp[ok] > 20) & (sampled[ok] < 250)  # not dark, not clipped
         ratio = [np.median(sampled[ok][linear[:, c], c] / group.erp[ok][linear[:, c], c]) for c in range(3)]
@@ -219,11 +214,11 @@ def test_exposure_scene_has_per_camera_exposure_and_white_balance(rig, cache):
 
 # ---------------------------------------------------------------- the rig's body in view
 
-def test_rig_body_scene_is_low_flight_with_the_body_painted_in(rig, cache):
-    group = sequence(rig, cache, 'rig_body')[2]
-    plain = sequence(rig, cache, 'low_flight')[2]
+def test_rig_body_scene_is_low_flight_with_the_body_painted_in(quarter_rig, cache):
+    group = sequence(quarter_rig, cache, 'rig_body')[2]
+    plain = sequence(quarter_rig, cache, 'low_flight')[2]
     assert np.array_equal(group.erp, plain.erp) and np.array_equal(group.depth, plain.depth)  # no body in the truth
-    for i, (cam, image, background) in enumerate(zip(rig.cameras, group.images, plain.images)):
+    for i, (cam, image, background) in enumerate(zip(quarter_rig.cameras, group.images, plain.images)):
         view = syn.body_view(cam, 0, i)
         body = view.truth if not cam.upside_down else view.truth[::-1, ::-1]
         clear = (cv2.dilate((view.alpha + view.blades > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) == 0)

@@ -18,18 +18,13 @@ DISTANCES = (2.0, 5.0, 10.0, 20.0)
 
 
 @pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.25)
-
-
-@pytest.fixture(scope='module')
 def near_scene():
     return syn.SyntheticScene(syn.SceneConfig(kind='near', obstacle_distances=DISTANCES))
 
 
 @pytest.fixture(scope='module')
-def near_views(rig, near_scene):
-    return syn.render_views(rig, near_scene)
+def near_views(quarter_rig, near_scene):
+    return syn.render_views(quarter_rig, near_scene)
 
 
 def pixel_rays(cam):
@@ -63,9 +58,10 @@ def reprojection_psnr(rig, views, erp, depth, grid):
 
 # ---------------------------------------------------------------- determinism
 
-def test_same_seed_renders_identically_and_another_seed_differs(rig, near_views):
-    again = syn.render_views(rig, syn.SyntheticScene(syn.SceneConfig(kind='near', obstacle_distances=DISTANCES)))
-    other = syn.render_views(rig, syn.SyntheticScene(syn.SceneConfig(kind='near', seed=1,
+def test_same_seed_renders_identically_and_another_seed_differs(quarter_rig, near_views):
+    again = syn.render_views(quarter_rig,
+                             syn.SyntheticScene(syn.SceneConfig(kind='near', obstacle_distances=DISTANCES)))
+    other = syn.render_views(quarter_rig, syn.SyntheticScene(syn.SceneConfig(kind='near', seed=1,
                                                                      obstacle_distances=DISTANCES)))
     for a, b, c in zip(near_views, again, other):
         assert a.dtype == np.uint8 and a.shape == (272, 320, 3)
@@ -73,8 +69,8 @@ def test_same_seed_renders_identically_and_another_seed_differs(rig, near_views)
         assert np.abs(a.astype(int) - c).mean() > 5
 
 
-def test_views_are_black_outside_the_field_of_view_and_textured_inside(rig, near_views):
-    for cam, image in zip(rig.cameras, near_views):
+def test_views_are_black_outside_the_field_of_view_and_textured_inside(quarter_rig, near_views):
+    for cam, image in zip(quarter_rig.cameras, near_views):
         outside = cv2.erode((~pixel_rays(cam)[1]).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         assert outside.mean() > 0.3 and image[outside].max() == 0
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
@@ -97,14 +93,14 @@ def test_trajectory_is_deterministic_smooth_forward_flight():
 
 # ---------------------------------------------------------------- ground truth geometry
 
-def test_traced_depth_of_camera_rays_lies_on_the_sphere(rig):
+def test_traced_depth_of_camera_rays_lies_on_the_sphere(quarter_rig):
     radius = 3.0
     scene = syn.SyntheticScene(syn.SceneConfig(kind='sphere', sphere_radius=radius))
     pose = syn.trajectory(30, seed=1)[-1]
     pose = Pose(pose.R_world_body, np.array([0.4, -0.2, 0.7]))
     rng = np.random.default_rng(0)
     origins, directions = [], []
-    for cam in rig.cameras:
+    for cam in quarter_rig.cameras:
         rays, valid = pixel_rays(cam)
         rays = rays[valid][rng.choice(valid.sum(), 500, replace=False)]
         directions.append(rays @ cam.T_cam_body[:3, :3] @ pose.R_world_body.T)
@@ -171,7 +167,7 @@ def test_config_rejects_unknown_kind_and_bad_distances():
 # ---------------------------------------------------------------- reprojection (the key test)
 
 @pytest.mark.parametrize('moved', [False, True])
-def test_sphere_views_reproject_onto_the_true_erp(rig, moved):
+def test_sphere_views_reproject_onto_the_true_erp(quarter_rig, moved):
     """Camera pixels sampled at the projection of each ERP pixel's 3D point match the true ERP.
 
     The project needs >= 35 dB; this texture gives ~52 dB, and 45 dB also guards the sub-pixel
@@ -179,20 +175,20 @@ def test_sphere_views_reproject_onto_the_true_erp(rig, moved):
     """
     scene = syn.SyntheticScene(syn.SceneConfig(kind='sphere', sphere_radius=3.0))
     pose = Pose(body_rotation(10, 20, 70), np.array([0.5, 0.3, -0.8])) if moved else None
-    views = syn.render_views(rig, scene, pose)
+    views = syn.render_views(quarter_rig, scene, pose)
     erp, depth = syn.render_true_erp(scene, pose, GRID)
     if not moved:
         np.testing.assert_allclose(depth, 3.0, rtol=1e-6)
-    for value in reprojection_psnr(rig, views, erp, depth, GRID):
+    for value in reprojection_psnr(quarter_rig, views, erp, depth, GRID):
         assert value >= 45.0
 
 
-def test_far_views_reproject_onto_the_true_erp(rig):
+def test_far_views_reproject_onto_the_true_erp(quarter_rig):
     """Same on the far scene through the true depth (parallax-free up to occlusion edges)."""
     scene = syn.SyntheticScene(syn.SceneConfig(kind='far'))
     erp, depth = syn.render_true_erp(scene, None, GRID)
     depth = np.where(np.isfinite(depth), depth, 1e4)
-    for value in reprojection_psnr(rig, syn.render_views(rig, scene), erp, depth, GRID):
+    for value in reprojection_psnr(quarter_rig, syn.render_views(quarter_rig, scene), erp, depth, GRID):
         assert value >= 32.0
 
 
@@ -211,19 +207,19 @@ def test_true_erp_follows_the_pose_yaw():
 
 # ---------------------------------------------------------------- photometric
 
-def test_gains_scale_the_mean_intensity(rig, near_scene, near_views):
+def test_gains_scale_the_mean_intensity(quarter_rig, near_scene, near_views):
     gains = (0.8, 1.1, (0.9, 1.0, 0.7), 1.0)
-    lit = syn.render_views(rig, near_scene, photometric=syn.Photometric(gains=gains))
-    for cam, plain, gained, gain in zip(rig.cameras, near_views, lit, gains):
+    lit = syn.render_views(quarter_rig, near_scene, photometric=syn.Photometric(gains=gains))
+    for cam, plain, gained, gain in zip(quarter_rig.cameras, near_views, lit, gains):
         valid = pixel_rays(cam)[1]
         ratio = gained[valid].reshape(-1, 3).mean(0) / plain[valid].reshape(-1, 3).mean(0)
         np.testing.assert_allclose(ratio, np.broadcast_to(gain, 3), rtol=0.01)
 
 
-def test_vignetting_darkens_the_periphery_as_specified(rig, near_scene, near_views):
+def test_vignetting_darkens_the_periphery_as_specified(quarter_rig, near_scene, near_views):
     strength = 0.4
-    dark = syn.render_views(rig, near_scene, photometric=syn.Photometric(vignetting=strength))
-    for cam, plain, vignetted in zip(rig.cameras, near_views, dark):
+    dark = syn.render_views(quarter_rig, near_scene, photometric=syn.Photometric(vignetting=strength))
+    for cam, plain, vignetted in zip(quarter_rig.cameras, near_views, dark):
         rays, valid = pixel_rays(cam)
         theta = np.degrees(np.arccos(np.clip(rays[..., 2], -1, 1)))
         for lo, hi in ((0, 15), (60, 70), (85, 95)):
@@ -233,23 +229,24 @@ def test_vignetting_darkens_the_periphery_as_specified(rig, near_scene, near_vie
             assert ratio == pytest.approx(expected, abs=0.02), (cam.name, lo)
 
 
-def test_noise_has_the_requested_sigma_and_is_seeded_per_frame(rig, near_scene, near_views):
-    noisy, one = syn.Photometric(noise_sigma=3.0), replace(rig, cameras=rig.cameras[:1])
+def test_noise_has_the_requested_sigma_and_is_seeded_per_frame(quarter_rig, near_scene, near_views):
+    noisy, one = syn.Photometric(noise_sigma=3.0), replace(quarter_rig, cameras=quarter_rig.cameras[:1])
     first = syn.render_views(one, near_scene, photometric=noisy, frame=5)
     again = syn.render_views(one, near_scene, photometric=noisy, frame=5)
     other = syn.render_views(one, near_scene, photometric=noisy, frame=6)
-    valid = pixel_rays(rig.cameras[0])[1]
+    valid = pixel_rays(quarter_rig.cameras[0])[1]
     diff = first[0][valid].astype(float) - near_views[0][valid]
     assert diff.std() == pytest.approx(3.0, rel=0.05) and abs(diff.mean()) < 0.1
     np.testing.assert_array_equal(first[0], again[0])
     assert not np.array_equal(first[0], other[0])
 
 
-def test_upside_down_camera_and_mask(rig, near_scene, near_views):
-    cam = rig.cameras[1]
+def test_upside_down_camera_and_mask(quarter_rig, near_scene, near_views):
+    cam = quarter_rig.cameras[1]
     mask = np.ones((cam.height, cam.width), bool)
     mask[:, : cam.width // 3] = False
-    turned = replace(rig, cameras=(rig.cameras[0], replace(cam, upside_down=True, mask=mask), *rig.cameras[2:]))
+    cameras = quarter_rig.cameras
+    turned = replace(quarter_rig, cameras=(cameras[0], replace(cam, upside_down=True, mask=mask), *cameras[2:]))
     views = syn.render_views(turned, near_scene)
     expected = near_views[1].copy()
     expected[~mask] = 0
@@ -259,23 +256,23 @@ def test_upside_down_camera_and_mask(rig, near_scene, near_views):
 
 # ---------------------------------------------------------------- cached sequences
 
-def test_sequence_is_cached_and_reused(rig, tmp_path, monkeypatch):
+def test_sequence_is_cached_and_reused(quarter_rig, tmp_path, monkeypatch):
     config = syn.SceneConfig(kind='near', obstacle_distances=DISTANCES)
-    groups = syn.load_or_render_sequence(rig, config, 2, grid=GRID, cache_dir=tmp_path)
+    groups = syn.load_or_render_sequence(quarter_rig, config, 2, grid=GRID, cache_dir=tmp_path)
     assert [g.index for g in groups] == [0, 1] and groups[0].stamp_ns == syn.STAMP0_NS
     assert groups[1].stamp_ns - groups[0].stamp_ns == 50_000_000  # 20 Hz
     poses = syn.trajectory(2, seed=config.seed)
     assert all(np.array_equal(g.pose.p_world_body, p.p_world_body) for g, p in zip(groups, poses))
     np.testing.assert_allclose(groups[0].depth[80, overlap_column(0)], 2.0, rtol=0.01)
-    np.testing.assert_array_equal(groups[1].images[2], syn.render_views(rig, syn.SyntheticScene(config), poses[1],
-                                                                        frame=1)[2])
+    rendered = syn.render_views(quarter_rig, syn.SyntheticScene(config), poses[1], frame=1)
+    np.testing.assert_array_equal(groups[1].images[2], rendered[2])
 
     def fail(*args, **kwargs):
         raise AssertionError('rendered instead of loading the cache')
 
     monkeypatch.setattr(sim_cache, 'render_views', fail)
     monkeypatch.setattr(sim_cache, 'render_true_erp', fail)
-    loaded = syn.load_or_render_sequence(rig, config, 2, grid=GRID, cache_dir=tmp_path)
+    loaded = syn.load_or_render_sequence(quarter_rig, config, 2, grid=GRID, cache_dir=tmp_path)
     for a, b in zip(groups, loaded):
         assert a.stamp_ns == b.stamp_ns
         np.testing.assert_array_equal(a.erp, b.erp)
@@ -283,44 +280,45 @@ def test_sequence_is_cached_and_reused(rig, tmp_path, monkeypatch):
         for x, y in zip(a.images, b.images):
             np.testing.assert_array_equal(x, y)
     with pytest.raises(AssertionError, match='rendered'):
-        syn.load_or_render_sequence(rig, replace(config, seed=1), 1, grid=GRID, cache_dir=tmp_path)
+        syn.load_or_render_sequence(quarter_rig, replace(config, seed=1), 1, grid=GRID, cache_dir=tmp_path)
     assert not list(tmp_path.rglob('*.tmp*'))
 
 
-def test_sphere_sequence_only_turns_so_the_depth_stays_the_radius(rig, tmp_path):
+def test_sphere_sequence_only_turns_so_the_depth_stays_the_radius(quarter_rig, tmp_path):
     config = syn.SceneConfig(kind='sphere', sphere_radius=2.0)
-    groups = syn.load_or_render_sequence(rig, config, 2, grid=GRID, cache_dir=tmp_path)
+    groups = syn.load_or_render_sequence(quarter_rig, config, 2, grid=GRID, cache_dir=tmp_path)
     assert np.abs(groups[1].pose.R_world_body - np.eye(3)).max() > 1e-4
     for group in groups:
         assert np.array_equal(group.pose.p_world_body, np.zeros(3))
         np.testing.assert_allclose(group.depth, 2.0, rtol=1e-6)
 
 
-def test_cache_key_depends_on_what_is_rendered(rig):
+def test_cache_key_depends_on_what_is_rendered(quarter_rig):
     config, grid = syn.SceneConfig(), GRID
-    key = syn.sequence_key(rig, config, syn.Photometric(), grid)
-    assert key == syn.sequence_key(rig, syn.SceneConfig(), syn.Photometric(), ErpGrid(320, 160))
-    others = [syn.sequence_key(rig, replace(config, seed=1), syn.Photometric(), grid),
-              syn.sequence_key(rig, replace(config, kind='far'), syn.Photometric(), grid),
-              syn.sequence_key(rig, replace(config, obstacle_distances=4.0), syn.Photometric(), grid),
-              syn.sequence_key(rig, config, syn.Photometric(vignetting=0.3), grid),
-              syn.sequence_key(rig, config, syn.Photometric(), ErpGrid(640, 320)),
-              syn.sequence_key(rig, config, syn.Photometric(), None),
+    key = syn.sequence_key(quarter_rig, config, syn.Photometric(), grid)
+    assert key == syn.sequence_key(quarter_rig, syn.SceneConfig(), syn.Photometric(), ErpGrid(320, 160))
+    others = [syn.sequence_key(quarter_rig, replace(config, seed=1), syn.Photometric(), grid),
+              syn.sequence_key(quarter_rig, replace(config, kind='far'), syn.Photometric(), grid),
+              syn.sequence_key(quarter_rig, replace(config, obstacle_distances=4.0), syn.Photometric(), grid),
+              syn.sequence_key(quarter_rig, config, syn.Photometric(vignetting=0.3), grid),
+              syn.sequence_key(quarter_rig, config, syn.Photometric(), ErpGrid(640, 320)),
+              syn.sequence_key(quarter_rig, config, syn.Photometric(), None),
               syn.sequence_key(load_camchain(CALIB).scaled(0.5), config, syn.Photometric(), grid),
-              syn.sequence_key(replace(rig, cameras=(replace(rig.cameras[0], upside_down=True), *rig.cameras[1:])),
+              syn.sequence_key(replace(quarter_rig, cameras=(replace(quarter_rig.cameras[0], upside_down=True),
+                                                             *quarter_rig.cameras[1:])),
                                config, syn.Photometric(), grid)]
     assert len({key, *others}) == len(others) + 1
 
 
-def test_unreadable_cached_group_is_rendered_again(rig, tmp_path, monkeypatch):
+def test_unreadable_cached_group_is_rendered_again(quarter_rig, tmp_path, monkeypatch):
     config = syn.SceneConfig(kind='far')
-    first = syn.load_or_render_sequence(rig, config, 2, cache_dir=tmp_path)
-    folder = tmp_path / syn.sequence_key(rig, config, syn.Photometric(), None)
+    first = syn.load_or_render_sequence(quarter_rig, config, 2, cache_dir=tmp_path)
+    folder = tmp_path / syn.sequence_key(quarter_rig, config, syn.Photometric(), None)
     (folder / '00001_cam3.png').write_bytes(b'not a png')
     calls = []
     render = syn.render_views
     monkeypatch.setattr(sim_cache, 'render_views', lambda *a, **k: calls.append(k['frame']) or render(*a, **k))
-    again = syn.load_or_render_sequence(rig, config, 3, cache_dir=tmp_path)  # also extends the sequence
+    again = syn.load_or_render_sequence(quarter_rig, config, 3, cache_dir=tmp_path)  # also extends the sequence
     assert calls == [1, 2]
     np.testing.assert_array_equal(again[1].images[3], first[1].images[3])
     assert again[0].erp is None and again[0].depth is None

@@ -1,4 +1,5 @@
-"""An in-process ROS graph for the node tests, and the small rig they run on (scaled camchain, cached groups)."""
+"""An in-process ROS graph for the node tests: one context and executor, parameter overrides, stamps and
+diagnostics read back."""
 from __future__ import annotations
 
 import threading
@@ -10,7 +11,6 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from openpano_ros.evaluation.node_bench import spin_until_shutdown
-from support.replay_bags import scaled_camchain
 
 
 def overrides(values: dict) -> list[Parameter]:
@@ -69,18 +69,3 @@ def diag_values(msg) -> dict:
 
 def black(image: np.ndarray) -> np.ndarray:
     return image.max(axis=-1) == 0
-
-
-def small_setup(tmp_path_factory, n_groups: int = 6) -> dict:
-    """Scaled camchain and a synthetic cache shared by the node tests of one session."""
-    from openpano_ros import sim as synthetic
-    from openpano_ros.core.geometry.rig import load_camchain
-    base = tmp_path_factory.getbasetemp() / 'openpano_small'
-    base.mkdir(exist_ok=True)
-    calib = scaled_camchain(base / 'camchain_small.yaml')
-    cache = base / 'synthetic'
-    rig = load_camchain(calib)
-    groups = synthetic.load_or_render_sequence(rig, synthetic.SceneConfig('near'), n_groups,
-                                               synthetic.FIELD_PHOTOMETRIC, None, cache)
-    return {'calib': str(calib), 'cache': str(cache), 'rig': rig, 'images': [g.images for g in groups],
-            'poses': [g.pose for g in groups], 'n_groups': n_groups}

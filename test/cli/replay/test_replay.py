@@ -32,11 +32,9 @@ SMALL = ['--erp-size', '320', '160', '--no-progress']
 
 
 @pytest.fixture(scope='module')
-def rig(tmp_path_factory):
-    root = tmp_path_factory.mktemp('replay')
-    return {'root': root, 'images': rb.synthetic_images(3),
-            'chain': rb.scaled_camchain(root / 'chain.yaml', TOPICS),
-            'custom': rb.scaled_camchain(root / 'custom.yaml', CUSTOM)}
+def custom_chain(tmp_path_factory):
+    """The scaled camchain with the topics of another rig (CUSTOM)."""
+    return rb.scaled_camchain(tmp_path_factory.mktemp('replay') / 'custom.yaml', CUSTOM)
 
 
 def read_bag(path):
@@ -50,12 +48,13 @@ def read_bag(path):
     return out
 
 
-def test_roundtrip_raw_mcap(rig, tmp_path, capsys):
+def test_roundtrip_raw_mcap(bag_rig, tmp_path, capsys):
     stamps = rb.stamps(10)
-    other = ('/other', rb.IMAGE, stamps[0], rb.serialize(rb.image_msg(rig['images'][0][0], 1), rb.IMAGE))
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images'], skip={(4, 2)}) + [other])
+    other = ('/other', rb.IMAGE, stamps[0], rb.serialize(rb.image_msg(bag_rig['images'][0][0], 1), rb.IMAGE))
+    records = rb.camera_records(TOPICS, stamps, bag_rig['images'], skip={(4, 2)})
+    bag = rb.write_records(tmp_path / 'in', records + [other])
     out = tmp_path / 'out'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(out), '--fast',
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(out), '--fast',
                '--png-dir', str(tmp_path / 'png'), '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0
     complete = [s for k, s in enumerate(stamps) if k != 4]
@@ -75,16 +74,16 @@ def test_roundtrip_raw_mcap(rig, tmp_path, capsys):
     assert '9 ERPs from 9 groups (1 incomplete' in capsys.readouterr().out
 
 
-def test_roundtrip_compressed_sqlite3_custom_topics(rig, tmp_path):
+def test_roundtrip_compressed_sqlite3_custom_topics(bag_rig, custom_chain, tmp_path):
     stamps = rb.stamps(6, start=rb.STAMP0 + 123_456)
     # the camchain names /rig/*/image; the recorder wrote image_transport's <topic>/compressed
-    records = rb.camera_records([t + '/compressed' for t in CUSTOM], stamps, rig['images'], kind='jpeg')
+    records = rb.camera_records([t + '/compressed' for t in CUSTOM], stamps, bag_rig['images'], kind='jpeg')
     bag = rb.write_records(tmp_path / 'in', records, storage='sqlite3')
     config = tmp_path / 'stitcher.yaml'
     config.write_text('stitcher:\n  ros__parameters:\n    method: "fixed_feather"\n    erp_width: 200\n'
                       '    erp_height: 100\n    queue_size: 3\n    publish_compressed: true\n')
     out = tmp_path / 'out'
-    rc = main(['replay', str(bag), '--calib', str(rig['custom']), '--out', str(out), '--config', str(config),
+    rc = main(['replay', str(bag), '--calib', str(custom_chain), '--out', str(out), '--config', str(config),
                '--storage', 'sqlite3', '--stats', str(tmp_path / 'stats.json'), '--no-progress'])
     assert rc == 0
     assert list(out.glob('*.db3')) and not list(out.glob('*.mcap'))
@@ -97,11 +96,11 @@ def test_roundtrip_compressed_sqlite3_custom_topics(rig, tmp_path):
     assert stats['groups']['incomplete'] == 0 and stats['groups']['written'] == 6
 
 
-def test_rate_20_replay_of_200_groups_measures_drop_and_latency(rig, tmp_path):
+def test_rate_20_replay_of_200_groups_measures_drop_and_latency(bag_rig, tmp_path):
     stamps = rb.stamps(200)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images'], kind='jpeg'))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images'], kind='jpeg'))
     stats_path = tmp_path / 'stats.json'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '20',
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '20',
                '--method', 'fixed_feather', '--stats', str(stats_path), *SMALL])
     assert rc == 0
     stats = json.loads(stats_path.read_text())
@@ -114,10 +113,10 @@ def test_rate_20_replay_of_200_groups_measures_drop_and_latency(rig, tmp_path):
     assert [s for _, s, _ in read_bag(tmp_path / 'out')['/pano/erp']] == stamps
 
 
-def test_rate_faster_than_the_method_drops_oldest(rig, tmp_path):
+def test_rate_faster_than_the_method_drops_oldest(bag_rig, tmp_path):
     stamps = rb.stamps(40)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '1000',
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '1000',
                '--method', 'ours', '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0
     stats = json.loads((tmp_path / 'stats.json').read_text())
@@ -127,13 +126,13 @@ def test_rate_faster_than_the_method_drops_oldest(rig, tmp_path):
     assert written == sorted(written) and set(written) <= set(stamps)
 
 
-def test_sigint_leaves_a_readable_partial_bag(rig, tmp_path):
+def test_sigint_leaves_a_readable_partial_bag(bag_rig, tmp_path):
     stamps = rb.stamps(80)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     out, png = tmp_path / 'out', tmp_path / 'png'
     env = {**os.environ, 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
     proc = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag),
-                             '--calib', str(rig['chain']),
+                             '--calib', str(bag_rig['chain']),
                              '--out', str(out), '--rate', '5', '--method', 'fixed_feather', '--png-dir', str(png),
                              '--stats', str(tmp_path / 'stats.json'), *SMALL],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
@@ -159,17 +158,17 @@ def test_sigint_leaves_a_readable_partial_bag(rig, tmp_path):
     assert stats['interrupted'] is True and stats['groups']['written'] == len(written)
 
 
-def test_corrupt_message_and_bad_jpeg_are_named_and_skipped(rig, tmp_path, capsys):
+def test_corrupt_message_and_bad_jpeg_are_named_and_skipped(bag_rig, tmp_path, capsys):
     stamps = rb.stamps(8)
     topics = [t + '/compressed' for t in TOPICS]
-    good = rb.camera_records(topics, stamps, rig['images'], kind='jpeg')
-    bad_jpeg = rb.compressed_msg(rig['images'][0][2], stamps[5], 'cam2')
+    good = rb.camera_records(topics, stamps, bag_rig['images'], kind='jpeg')
+    bad_jpeg = rb.compressed_msg(bag_rig['images'][0][2], stamps[5], 'cam2')
     bad_jpeg.data = np.frombuffer(b'\xff\xd8\xff\xe0 not really a jpeg', np.uint8)
     replace = {(2, 1): next(r[3] for r in good if r[0] == topics[1] and r[2] == stamps[2] + 1000)[:64],
                (5, 2): rb.serialize(bad_jpeg, rb.COMPRESSED)}
-    records = rb.camera_records(topics, stamps, rig['images'], kind='jpeg', replace=replace)
+    records = rb.camera_records(topics, stamps, bag_rig['images'], kind='jpeg', replace=replace)
     bag = rb.write_records(tmp_path / 'in', records)
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'),
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'),
                '--method', 'fixed_feather', '--stats', str(tmp_path / 'stats.json'), *SMALL])
     err = capsys.readouterr().err
     assert rc == 0, err
@@ -182,18 +181,18 @@ def test_corrupt_message_and_bad_jpeg_are_named_and_skipped(rig, tmp_path, capsy
     assert stats['errors']['count'] == 2 and stats['groups']['skipped'] == 2
 
 
-def test_missing_camera_topic_is_a_named_error(rig, tmp_path):
+def test_missing_camera_topic_is_a_named_error(bag_rig, tmp_path):
     stamps = rb.stamps(2)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS[:3] + ['/wrong'], stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS[:3] + ['/wrong'], stamps, bag_rig['images']))
     result = subprocess.run([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib',
-                             str(rig['chain']), '--out', str(tmp_path / 'out'), *SMALL],
+                             str(bag_rig['chain']), '--out', str(tmp_path / 'out'), *SMALL],
                             capture_output=True, text=True, cwd=REPO, timeout=120)
     assert result.returncode == 2
     assert f'camera topic {TOPICS[3]} (cam3) not found' in result.stderr
     assert '/wrong' in result.stderr and 'Traceback' not in result.stderr
     assert not (tmp_path / 'out').exists()
     # explicit topics replace the camchain's
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'),
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'),
                '--topics', *TOPICS[:3], '/wrong', '--method', 'fixed_feather', *SMALL])
     assert rc == 0 and [s for _, s, _ in read_bag(tmp_path / 'out')['/pano/erp']] == stamps
 
@@ -222,14 +221,14 @@ def test_power_sampler_reads_vdd_in(tmp_path):
     assert summary['j_per_output'] == pytest.approx(summary['energy_j'] / 4)
 
 
-def test_dataset_export_with_navigation_and_power(rig, tmp_path):
+def test_dataset_export_with_navigation_and_power(bag_rig, tmp_path):
     flight = syn.Flight()
     flight.write_tlog(str(tmp_path / 'flight.tlog'))
     stamps = flight.group_stamps_ns(rate=20.0)[100:106]
-    bag = rb.write_records(tmp_path / 'seq_01', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'seq_01', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     power = _fake_ina3221(tmp_path / 'ina3221', (5000, 1000))
     export = tmp_path / 'dataset'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'),
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'),
                '--method', 'fixed_feather', '--export', str(export), '--export-raw', '--image-format', 'jpg',
                '--mavlink', str(tmp_path / 'flight.tlog'), '--clock', 'fixed', '--clock-a', repr(flight.a),
                '--clock-b', repr(flight.b), '--power-sysfs', str(power), '--sectors', '2', *SMALL])
@@ -238,7 +237,7 @@ def test_dataset_export_with_navigation_and_power(rig, tmp_path):
     names = [f'{s:019d}.jpg' for s in stamps]
     assert sorted(p.name for p in (seq / 'erp').iterdir()) == names
     assert sorted(p.name for p in (seq / 'raw' / 'cam3').iterdir()) == names
-    assert (seq / 'calib' / 'chain.yaml').read_text() == rig['chain'].read_text()
+    assert (seq / 'calib' / 'chain.yaml').read_text() == bag_rig['chain'].read_text()
     with open(seq / 'nav.csv', newline='') as f:
         rows = list(csv.DictReader(f))
     assert [int(r['group_stamp_ns']) for r in rows] == stamps and {r['status'] for r in rows} == {'ok'}
@@ -262,18 +261,18 @@ def test_dataset_export_with_navigation_and_power(rig, tmp_path):
     assert len(topics['/pano/sector1/image_raw']) == 6 and len(topics['/pano/sector1/camera_info']) == 6
 
 
-def test_the_flight_log_gives_each_group_the_rig_pose_and_depth_moves_with_it(rig, tmp_path):
+def test_the_flight_log_gives_each_group_the_rig_pose_and_depth_moves_with_it(bag_rig, tmp_path):
     """With --mavlink each group carries the logged pose (through rig_mounting), as the node's
     groups do from /pano/nav/pose: `depth` then carries its accepted maps along the flight."""
     flight = syn.Flight()
     flight.write_tlog(str(tmp_path / 'flight.tlog'))
     stamps = flight.group_stamps_ns(rate=20.0)[100:112]
-    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     nav = ['--mavlink', str(tmp_path / 'flight.tlog'), '--clock', 'fixed', '--clock-a', repr(flight.a),
            '--clock-b', repr(flight.b)]
     stats = {}
     for name, extra in (('with', nav), ('without', [])):
-        rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / f'out_{name}'),
+        rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / f'out_{name}'),
                    '--method', 'depth', '--sync-jobs', '--stats', str(tmp_path / f'{name}.json'), *extra, *SMALL])
         assert rc == 0
         stats[name] = json.loads((tmp_path / f'{name}.json').read_text())
@@ -283,7 +282,7 @@ def test_the_flight_log_gives_each_group_the_rig_pose_and_depth_moves_with_it(ri
     assert stats['with']['jobs']['accepted_by_kind']['depth'] >= 2
 
 
-def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(rig, tmp_path, capsys):
+def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(bag_rig, tmp_path, capsys):
     """A bag recorded beside nav_bridge holds /pano/nav/pose: without --mavlink replay uses those."""
     stamps = rb.stamps(12)
     t = np.arange(12) * 0.05
@@ -293,15 +292,15 @@ def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(
     poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[3] + 6_000_000,
                   cdr.serialize_pose_stamped(stamps[3] + 1, 'map', positions[3], [0, 0, 0, 2.0])))
     poses.append(('/pano/nav/pose', 'geometry_msgs/msg/PoseStamped', stamps[5] + 6_000_000, b'\x00\x01\x00\x00\x07'))
-    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images']) + poses)
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, bag_rig['images']) + poses)
     read, rejected = bag_io.read_poses(bag, '/pano/nav/pose')
     assert [s for s, _, _ in read] == stamps and rejected == 2
     assert np.allclose([p for _, p, _ in read], positions) and np.allclose([q for _, _, q in read], attitudes)
     assert bag_io.read_poses(bag, '/elsewhere') == ([], 0)
     assert bag_io.read_poses(bag, TOPICS[0]) == ([], 0)  # an image topic: named in one warning
     assert f'{TOPICS[0]} is sensor_msgs/msg/Image, not geometry_msgs/msg/PoseStamped' in capsys.readouterr().err
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--method', 'depth',
-               '--sync-jobs', '--stats', str(tmp_path / 'stats.json'), *SMALL])
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'),
+               '--method', 'depth', '--sync-jobs', '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0
     stats = json.loads((tmp_path / 'stats.json').read_text())
     assert stats['groups_with_pose'] == 12 and stats['poses_rejected'] == 2
@@ -310,15 +309,15 @@ def test_poses_recorded_in_the_bag_move_the_depth_and_garbage_poses_are_counted(
     assert err.count('/pano/nav/pose at') == 2 and 'not a unit quaternion' in err and 'corrupt' in err
 
 
-def test_folder_of_bags_in_parallel_processes(rig, tmp_path):
+def test_folder_of_bags_in_parallel_processes(bag_rig, tmp_path):
     folder = tmp_path / 'bags'
     folder.mkdir()
     stamps = {'a': rb.stamps(3), 'b': rb.stamps(4, start=rb.STAMP0 + 10**9)}
     for name, s in stamps.items():
-        rb.write_records(folder / name, rb.camera_records(TOPICS, s, rig['images']))
+        rb.write_records(folder / name, rb.camera_records(TOPICS, s, bag_rig['images']))
     (folder / 'notes.txt').write_text('not a bag')
     out = tmp_path / 'out'
-    rc = main(['replay', str(folder), '--calib', str(rig['chain']), '--out', str(out), '--jobs', '2',
+    rc = main(['replay', str(folder), '--calib', str(bag_rig['chain']), '--out', str(out), '--jobs', '2',
                '--method', 'fixed_feather', '--stats', str(tmp_path / 'all.json'), *SMALL])
     assert rc == 0
     for name, s in stamps.items():
@@ -347,7 +346,7 @@ def _replay_args(argv):
     return build_parser().parse_args(['replay', *argv])
 
 
-def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(rig, tmp_path, capsys):
+def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(bag_rig, tmp_path, capsys):
     """replay --config F resolves exactly the settings the node declares from F, and assembles the
     same scheduler and formation settings."""
     import rclpy
@@ -363,7 +362,7 @@ def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(rig, tmp_p
     config.write_text(text.replace('job_runner: "process"', 'job_runner: "thread"')
                       .replace('render_threads: 2', 'render_threads: 3').replace('radius_every: 5', 'radius_every: 4')
                       .replace('erp_width: 1280', 'erp_width: 320').replace('erp_height: 640', 'erp_height: 160')
-                      .replace('calib: ""', f'calib: "{rig["chain"]}"'))
+                      .replace('calib: ""', f'calib: "{bag_rig["chain"]}"'))
     settings = resolve_settings(_replay_args(['bag', '--out', 'o', '--config', str(config)]))
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -392,10 +391,10 @@ def test_config_builds_the_node_stitcher_and_unknown_keys_are_refused(rig, tmp_p
     assert f"{config}: unknown stitcher parameter 'queue_sise'" in capsys.readouterr().err
 
 
-def test_paced_replay_warms_up_and_loses_no_group_at_start(rig, tmp_path):
+def test_paced_replay_warms_up_and_loses_no_group_at_start(bag_rig, tmp_path):
     stamps = rb.stamps(30)
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, rig['images']))
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '10',
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, stamps, bag_rig['images']))
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '10',
                '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0
     stats = json.loads((tmp_path / 'stats.json').read_text())
@@ -403,7 +402,7 @@ def test_paced_replay_warms_up_and_loses_no_group_at_start(rig, tmp_path):
     assert stats['groups']['written'] + stats['dropped'] == 30
 
 
-def test_depth_at_20_hz_leaves_no_start_up_work_to_the_clock(rig, tmp_path, monkeypatch):
+def test_depth_at_20_hz_leaves_no_start_up_work_to_the_clock(bag_rig, tmp_path, monkeypatch):
     # issue 30: depth lost groups at start-up; the job processes' first estimates (imports, compiled
     # kernels, tables) and the layer builds of the first accepted state ran after the clock had started
     from openpano_ros.core.formation.methods.routing import RoutingFormation
@@ -422,8 +421,8 @@ def test_depth_at_20_hz_leaves_no_start_up_work_to_the_clock(rig, tmp_path, monk
     monkeypatch.setattr(RoutingFormation, 'accept', recorded('accept', RoutingFormation.accept))
     monkeypatch.setattr(scheduler.ScheduledStitcher, 'warm_up', recorded('clock', scheduler.ScheduledStitcher.warm_up))
     monkeypatch.setattr(job_process.JobProcess, 'run', recorded('job', job_process.JobProcess.run))
-    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, rb.stamps(60), rig['images']))
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '20',
+    bag = rb.write_records(tmp_path / 'in', rb.camera_records(TOPICS, rb.stamps(60), bag_rig['images']))
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--out', str(tmp_path / 'out'), '--rate', '20',
                '--method', 'depth', '--stats', str(tmp_path / 'stats.json'), *SMALL])
     assert rc == 0
     stats = json.loads((tmp_path / 'stats.json').read_text())

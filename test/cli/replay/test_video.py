@@ -29,12 +29,6 @@ GSPHERICAL = '{http://ns.google.com/videos/1.0/spherical/}'
 AV_SPHERICAL_EQUIRECTANGULAR, AV_SPHERICAL_EQUIRECTANGULAR_TILE = 0, 2  # libavutil/spherical.h
 
 
-@pytest.fixture(scope='module')
-def rig(tmp_path_factory):
-    root = tmp_path_factory.mktemp('video')
-    return {'images': rb.synthetic_images(3), 'chain': rb.scaled_camchain(root / 'chain.yaml', TOPICS)}
-
-
 # -- an independent minimal box reader
 def boxes(data: bytes, start: int = 0, end: int | None = None):
     """(type, payload start, payload end) of the boxes in data[start:end]."""
@@ -119,16 +113,16 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_cfr_video_at_the_default_erp_size_repeats_dropped_groups(rig, tmp_path):
+def test_cfr_video_at_the_default_erp_size_repeats_dropped_groups(bag_rig, tmp_path):
     """CFR 20 Hz at 1280x640: one frame per 50-ms slot, a missing group repeats the frame before;
     FFmpeg sees equirectangular V2 metadata, the V1 XML says equirectangular, and the middle
     frame is within the codec's error of the ERP PNG of its group."""
     stamps = rb.stamps(9)
     missing = {3, 5, 6}  # incomplete groups: camera 1 of group 3, ... left out
-    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images'],
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, bag_rig['images'],
                                                                skip={(k, k % 4) for k in missing}))
     video, png = tmp_path / 'pano.mp4', tmp_path / 'png'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--video', str(video), '--png-dir', str(png),
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--video', str(video), '--png-dir', str(png),
                '--method', 'fixed_feather', '--stats', str(tmp_path / 'stats.json'), '--no-progress'])
     assert rc == 0
     frames, codec = decode(video)
@@ -155,16 +149,16 @@ def test_cfr_video_at_the_default_erp_size_repeats_dropped_groups(rig, tmp_path)
     assert psnr(frames[8][1], last) >= 35.0
 
 
-def test_vfr_h265_video_keeps_the_exact_stamps(rig, tmp_path):
+def test_vfr_h265_video_keeps_the_exact_stamps(bag_rig, tmp_path):
     """--video-timing stamps: one frame per written group at its own stamp (jittered, with gaps), H.265
     in an hvc1 sample entry with the same metadata."""
     jitter = [0, 3, -4, 11, 0, -7, 2, 9, -2, 5]
     stamps = [s + j * 1_000_000 for s, j in zip(rb.stamps(10), jitter)]
     missing = {2, 6, 7}
-    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, rig['images'],
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, stamps, bag_rig['images'],
                                                                skip={(k, 0) for k in missing}))
     video = tmp_path / 'out' / 'vfr.mp4'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--video', str(video), '--video-timing', 'stamps',
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--video', str(video), '--video-timing', 'stamps',
                '--video-codec', 'h265', '--video-quality', '20', '--method', 'fixed_feather',
                '--stats', str(tmp_path / 'stats.json'), '--erp-size', '320', '160', '--no-progress'])
     assert rc == 0
@@ -183,13 +177,13 @@ def test_vfr_h265_video_keeps_the_exact_stamps(rig, tmp_path):
     assert [float(r['time_s']) for r in rows] == pytest.approx(expected, abs=1e-5)
 
 
-def test_export_gains_the_video_with_navigation_and_gpx(rig, tmp_path):
+def test_export_gains_the_video_with_navigation_and_gpx(bag_rig, tmp_path):
     flight = syn.Flight()
     flight.write_tlog(str(tmp_path / 'flight.tlog'))
     stamps = flight.group_stamps_ns(rate=20.0)[100:106]
-    bag = rb.write_records(tmp_path / 'seq_01', rb.camera_records(TOPICS, stamps, rig['images']))
+    bag = rb.write_records(tmp_path / 'seq_01', rb.camera_records(TOPICS, stamps, bag_rig['images']))
     export = tmp_path / 'dataset'
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--export', str(export), '--video', '--video-gpx',
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--export', str(export), '--video', '--video-gpx',
                '--video-preset', 'veryfast', '--mavlink', str(tmp_path / 'flight.tlog'), '--clock', 'fixed',
                '--clock-a', repr(flight.a), '--clock-b', repr(flight.b), '--method', 'fixed_feather',
                '--erp-size', '320', '160', '--no-progress'])
@@ -259,13 +253,13 @@ def test_chunk_offsets_past_4_gib_become_co64():
     assert struct.unpack('>QQ', moved.payload[8:]) == (100 + 0x200, 0xFFFFFF00 + 0x200)
 
 
-def test_a_replay_needs_an_output_and_an_even_erp(rig, tmp_path, capsys):
-    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, rb.stamps(2), rig['images']))
-    assert main(['replay', str(bag), '--calib', str(rig['chain'])]) == 2
+def test_a_replay_needs_an_output_and_an_even_erp(bag_rig, tmp_path, capsys):
+    bag = rb.write_records(tmp_path / 'seq', rb.camera_records(TOPICS, rb.stamps(2), bag_rig['images']))
+    assert main(['replay', str(bag), '--calib', str(bag_rig['chain'])]) == 2
     assert 'no output: give --out' in capsys.readouterr().err
-    assert main(['replay', str(bag), '--calib', str(rig['chain']), '--video']) == 2
+    assert main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--video']) == 2
     assert '--video needs a file name' in capsys.readouterr().err
-    rc = main(['replay', str(bag), '--calib', str(rig['chain']), '--video', str(tmp_path / 'v.mp4'),
+    rc = main(['replay', str(bag), '--calib', str(bag_rig['chain']), '--video', str(tmp_path / 'v.mp4'),
                '--erp-size', '321', '160', '--no-progress'])
     assert rc == 2 and 'must be even' in capsys.readouterr().err
     assert not (tmp_path / 'v.mp4').exists()

@@ -12,27 +12,17 @@ from openpano_ros.core.geometry.rig import load_camchain
 DOC_RIGS = CALIB.parents[1] / 'docs' / 'rigs'
 
 
-@pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.25)
-
-
-@pytest.fixture(scope='module')
-def bank(rig):
-    return ProjectionBank(rig, ErpGrid(320, 160))
-
-
 def float_maps(layer):
     mapx, mapy = cv2.convertMaps(layer.map1, layer.map2, cv2.CV_32FC1)
     return mapx, mapy
 
 
-def test_layers_project_the_radius_sphere(rig, bank):
-    grid = bank.grid
+def test_layers_project_the_radius_sphere(quarter_rig, quarter_bank):
+    grid = quarter_bank.grid
     rays = grid.rays()
     for radius in RADIUS_BANK_M:
-        for index, camera in enumerate(rig.cameras):
-            layer = bank.layer(index, radius)
+        for index, camera in enumerate(quarter_rig.cameras):
+            layer = quarter_bank.layer(index, radius)
             mapx, mapy = float_maps(layer)
             points = rays[layer.valid] * radius
             cam_points = points @ camera.T_cam_body[:3, :3].T + camera.T_cam_body[:3, 3]
@@ -44,14 +34,14 @@ def test_layers_project_the_radius_sphere(rig, bank):
             assert (layer.weight[~layer.valid] == 0).all() and (layer.weight[layer.valid] >= 0).all()
 
 
-def test_coverage_of_the_default_rig(bank):
-    coverage = bank.coverage()
+def test_coverage_of_the_default_rig(quarter_bank):
+    coverage = quarter_bank.coverage()
     shares = [(coverage == k).mean() for k in range(5)]
     # four 200-degree fisheyes at 90-degree steps: every direction seen at least twice
     assert shares[0] == 0 and shares[1] == 0
     assert shares[2] + shares[3] + shares[4] == pytest.approx(1)
-    assert np.allclose([o.centre_column for o in bank.overlaps], [80, 160, 240, 0])
-    assert [(o.left, o.right) for o in bank.overlaps] == [(3, 0), (0, 1), (1, 2), (2, 3)]
+    assert np.allclose([o.centre_column for o in quarter_bank.overlaps], [80, 160, 240, 0])
+    assert [(o.left, o.right) for o in quarter_bank.overlaps] == [(3, 0), (0, 1), (1, 2), (2, 3)]
 
 
 def fixed_point(map1, map2):
@@ -95,43 +85,43 @@ def test_chunked_culled_build_matches_the_reference_construction(rig_file):
         assert steps.max() <= 1 and (steps > 0).mean() <= 1e-4
 
 
-def test_upside_down_and_mask(rig):
+def test_upside_down_and_mask(quarter_rig):
     from dataclasses import replace
-    flipped_cam = replace(rig.cameras[1], upside_down=True)
-    mask = np.ones((rig.cameras[2].height, rig.cameras[2].width), bool)
+    flipped_cam = replace(quarter_rig.cameras[1], upside_down=True)
+    mask = np.ones((quarter_rig.cameras[2].height, quarter_rig.cameras[2].width), bool)
     mask[: mask.shape[0] // 2] = False
-    masked_cam = replace(rig.cameras[2], mask=mask)
-    changed = replace(rig, cameras=(rig.cameras[0], flipped_cam, masked_cam, rig.cameras[3]),
-                      fingerprint=rig.fingerprint + 'x')
+    masked_cam = replace(quarter_rig.cameras[2], mask=mask)
+    changed = replace(quarter_rig, cameras=(quarter_rig.cameras[0], flipped_cam, masked_cam, quarter_rig.cameras[3]),
+                      fingerprint=quarter_rig.fingerprint + 'x')
     grid = ErpGrid(320, 160)
-    plain, other = ProjectionBank(rig, grid, radii=(30.0,)), ProjectionBank(changed, grid, radii=(30.0,))
+    plain, other = ProjectionBank(quarter_rig, grid, radii=(30.0,)), ProjectionBank(changed, grid, radii=(30.0,))
     px, py = float_maps(plain.base(1))
     fx, fy = float_maps(other.base(1))
     valid = plain.base(1).valid
-    assert np.allclose(fx[valid], rig.cameras[1].width - 1 - px[valid], atol=0.07)
-    assert np.allclose(fy[valid], rig.cameras[1].height - 1 - py[valid], atol=0.07)
+    assert np.allclose(fx[valid], quarter_rig.cameras[1].width - 1 - px[valid], atol=0.07)
+    assert np.allclose(fy[valid], quarter_rig.cameras[1].height - 1 - py[valid], atol=0.07)
     _, my = float_maps(plain.base(2))
     upper = plain.base(2).valid & (my < mask.shape[0] // 2 - 2)
     assert upper.any() and not other.base(2).valid[upper].any()
 
 
-def test_disk_cache_round_trip(rig, tmp_path):
+def test_disk_cache_round_trip(quarter_rig, tmp_path):
     grid = ErpGrid(160, 80)
-    first = ProjectionBank(rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
+    first = ProjectionBank(quarter_rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
     files = sorted(tmp_path.glob('bank_*.npz'))
     assert len(files) == 7  # cam0 sits at the origin: one table serves both radii
-    again = ProjectionBank(rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
+    again = ProjectionBank(quarter_rig, grid, radii=(4.0, 30.0), cache_dir=tmp_path)
     for key, layer in first._layers.items():
         assert np.array_equal(layer.map1, again._layers[key].map1)
         assert np.array_equal(layer.weight, again._layers[key].weight)
 
 
-def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
-    feather = FixedFeather(bank)
-    covered = bank.coverage() > 0
+def test_feather_weights_sum_to_one_and_constant_image_is_kept(quarter_bank):
+    feather = FixedFeather(quarter_bank)
+    covered = quarter_bank.coverage() > 0
     assert np.allclose(np.sum(feather.weights, axis=0)[covered], 1, atol=1e-6)
     assert (np.sum(quantize_weights(feather.weights), axis=0, dtype=np.int32)[covered] == 255).all()
-    images = [np.full((c.height, c.width, 3), (40, 120, 200), np.uint8) for c in bank.rig.cameras]
+    images = [np.full((c.height, c.width, 3), (40, 120, 200), np.uint8) for c in quarter_bank.rig.cameras]
     erp = feather.render(images)
     assert np.abs(erp[covered].astype(int) - (40, 120, 200)).max() <= 1
     with pytest.raises(ValueError, match='expected 4 images, got 3'):
@@ -139,12 +129,12 @@ def test_feather_weights_sum_to_one_and_constant_image_is_kept(bank):
 
 
 @pytest.mark.parametrize('radius', [2.0, 12.0])
-def test_layer_of_the_sphere_radius_reproduces_the_true_erp(rig, radius):
+def test_layer_of_the_sphere_radius_reproduces_the_true_erp(quarter_rig, radius):
     from openpano_ros.sim import SceneConfig, SyntheticScene, render_true_erp, render_views
     grid = ErpGrid(320, 160)
-    bank = ProjectionBank(rig, grid, radii=(radius, 30.0))
+    bank = ProjectionBank(quarter_rig, grid, radii=(radius, 30.0))
     scene = SyntheticScene(SceneConfig(kind='sphere', sphere_radius=radius))
-    views = render_views(rig, scene)
+    views = render_views(quarter_rig, scene)
     truth, depth = render_true_erp(scene, None, grid)
     assert np.allclose(depth, radius, rtol=1e-5)
     for index, view in enumerate(views):

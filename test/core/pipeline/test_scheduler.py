@@ -196,13 +196,13 @@ def test_drop_accounting_with_a_slow_consumer():
         stitcher.close()
 
 
-def test_process_runner_accepts_the_same_state_as_the_thread(rig, bank):
+def test_process_runner_accepts_the_same_state_as_the_thread(half_rig, half_bank):
     from openpano_ros.core.formation.methods import make_formation
     from openpano_ros.sim import SceneConfig, load_or_render_sequence
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 3)
     radii, erps = {}, {}
     for runner in ('thread', 'process'):
-        formation = make_formation('ours', bank)
+        formation = make_formation('ours', half_bank)
         stitcher = ScheduledStitcher(formation, radius_every=2, exposure_every=2, job_runner=runner)
         try:
             for k in range(7):
@@ -223,9 +223,9 @@ def test_unknown_job_runner_is_a_clear_error():
         ScheduledStitcher(ScriptedFormation(), job_runner='gpu')
 
 
-def test_process_runner_starts_its_job_process_before_the_first_group(bank):
+def test_process_runner_starts_its_job_process_before_the_first_group(half_bank):
     from openpano_ros.core.formation.methods import make_formation
-    stitcher = ScheduledStitcher(make_formation('ours', bank), job_runner='process')
+    stitcher = ScheduledStitcher(make_formation('ours', half_bank), job_runner='process')
     try:
         deadline = time.monotonic() + 10
         while stitcher._lanes['state'].process.pid is None and time.monotonic() < deadline:
@@ -236,9 +236,9 @@ def test_process_runner_starts_its_job_process_before_the_first_group(bank):
         stitcher.close()
 
 
-def test_depth_jobs_get_a_job_process_of_their_own(bank):
+def test_depth_jobs_get_a_job_process_of_their_own(half_bank):
     from openpano_ros.core.formation.methods import make_formation
-    stitcher = ScheduledStitcher(make_formation('depth', bank), job_runner='process')
+    stitcher = ScheduledStitcher(make_formation('depth', half_bank), job_runner='process')
     lanes = stitcher._lanes
     try:
         deadline = time.monotonic() + 30

@@ -49,10 +49,10 @@ def test_after_the_warm_render_the_first_group_loads_no_kernel(method):
     assert kernels_loaded_by_the_first_group(method, warm=True) == []
 
 
-def test_the_warm_render_leaves_the_pipelines_state_alone(rig, bank):
+def test_the_warm_render_leaves_the_pipelines_state_alone(half_rig, half_bank):
     from openpano_ros.core.pipeline.assembly import assemble
-    pipeline = assemble({'method': 'ours', 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
-                         'job_runner': 'thread'}, rig=rig, bank=bank)
+    pipeline = assemble({'method': 'ours', 'erp_width': half_bank.grid.width, 'erp_height': half_bank.grid.height,
+                         'job_runner': 'thread'}, rig=half_rig, bank=half_bank)
     try:
         before = pipeline.routing.state()
         assert pipeline.warm_render() > 0

@@ -23,21 +23,21 @@ def _band(bank, overlap):
     return band_rows(bank.grid, 60.0), band_columns(overlap.centre_column, scaled_px(72.0, width), width)
 
 
-def test_the_base_layers_do_not_tear(rig, bank):
-    images = [np.full((c.height, c.width, 3), 128, np.uint8) for c in rig.cameras]
-    assert tear_share([bank.base(i) for i in range(len(rig))], images, bank) == 0.0
+def test_the_base_layers_do_not_tear(half_rig, half_bank):
+    images = [np.full((c.height, c.width, 3), 128, np.uint8) for c in half_rig.cameras]
+    assert tear_share([half_bank.base(i) for i in range(len(half_rig))], images, half_bank) == 0.0
 
 
-def test_a_patch_pasted_on_a_flat_image_tears_along_its_border_only(rig, bank):
-    overlap = bank.overlaps[0]
+def test_a_patch_pasted_on_a_flat_image_tears_along_its_border_only(half_rig, half_bank):
+    overlap = half_bank.overlaps[0]
     camera = overlap.left
-    rows, cols = _band(bank, overlap)
-    base = bank.base(camera)
+    rows, cols = _band(half_bank, overlap)
+    base = half_bank.base(camera)
     valid = base.valid[np.ix_(rows, cols)]
     r = np.flatnonzero(valid.all(axis=1))[len(rows) // 3: len(rows) // 3 + 10]  # 10 rows inside the band
     block_rows, block_cols = rows[r], cols[20:32]  # 10 x 12 pixels
     torn = _patched(base, block_rows, block_cols, 5.0)
-    flat = np.full((rig.cameras[camera].height, rig.cameras[camera].width, 3), 90, np.uint8)
+    flat = np.full((half_rig.cameras[camera].height, half_rig.cameras[camera].width, 3), 90, np.uint8)
     tears, _ = layer_tears(torn, base, flat, rows, cols)
     assert tears.sum() == 2 * 10 + 2 * 12 - 1  # the block's border pixels, each step counted at its first pixel
     # the same jump where the source image has an edge everywhere (a 10 grey-level/px ramp) is no tear

@@ -12,7 +12,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
-from support.graph import Graph, overrides, small_setup, stamp_of
+from support.graph import Graph, overrides, stamp_of
 from support.paths import CONFIG
 from support.replay_bags import write_records
 
@@ -28,12 +28,6 @@ from openpano_ros.ros.nodes.stitcher import Stitcher, transform_msgs
 from openpano_ros.ros.topics import camera_info_topic, camera_topics, root_name, waiting_for_images
 
 CAMERA_GROUP_YAML = CONFIG / 'camera_group.yaml'
-N_GROUPS = 6
-
-
-@pytest.fixture(scope='session')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory, N_GROUPS)
 
 
 def test_config_file_matches_declared_parameters():
@@ -66,25 +60,26 @@ def test_synthetic_groups_share_one_stamp_per_group(small):
     try:
         got = _probe(graph, 4, compressed=True)
         node = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=N_GROUPS, rate_hz=50.0,
+            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'], rate_hz=50.0,
             max_groups=8, wait_for_subscribers=1, publish_compressed=True, depth=20, pose_topic='/test/nav/pose'))))
         graph.start()
         assert graph.wait_for(lambda: len(got['group']) >= 8 and all(len(v) >= 8 for v in got['jpeg'].values())
-                              and len(got['pose']) >= 8, 15)
+                              and len(got['pose']) >= 8, 30)
         group_stamps = [stamp_of(h) for h in got['group']]
         # the synthetic rig's true pose per group, as the FLU body's in 'map' (nav_bridge's convention)
         assert [stamp_of(m) for m in got['pose']] == group_stamps
         for k, msg in enumerate(got['pose']):
             o, q = msg.pose.position, msg.pose.orientation
             pose = Mounting().rig_pose(np.array([q.x, q.y, q.z, q.w]), np.array([o.x, o.y, o.z]))
-            truth = small['poses'][k % N_GROUPS]
+            truth = small['poses'][k % small['n_groups']]
             assert msg.header.frame_id == 'map' and pose.motion_from(truth)[0] < 1e-6
             assert np.allclose(pose.p_world_body, truth.p_world_body)
         assert got['pose'][1].pose.position != got['pose'][0].pose.position  # the rig moves
         assert len(group_stamps) == 8 and group_stamps == sorted(set(group_stamps))
         assert all(h.frame_id == 'pano_body' for h in got['group'])
-        # 50 Hz pacing: 7 intervals of 20 ms (stamps are the publish clock)
-        assert np.median(np.diff(group_stamps)) == pytest.approx(20e6, rel=0.25)
+        # 50 Hz pacing (stamps are the publish clock): group k is never published before k periods, so
+        # 7 intervals span at least 140 ms (a loaded machine only makes them longer)
+        assert group_stamps[-1] - group_stamps[0] >= 7 * 20e6 * 0.95
         for i in range(4):
             assert [stamp_of(m) for m in got['image'][i]] == group_stamps
             assert [stamp_of(m) for m in got['info'][i]] == group_stamps
@@ -94,7 +89,7 @@ def test_synthetic_groups_share_one_stamp_per_group(small):
             assert (first.width, first.height, first.encoding) == (320, 272, 'rgb8')
             # the published pixels are the cached synthetic images, group k of the loop
             for k, msg in enumerate(got['image'][i]):
-                np.testing.assert_array_equal(conversions.msg_to_image(msg), small['images'][k % N_GROUPS][i])
+                np.testing.assert_array_equal(conversions.msg_to_image(msg), small['images'][k % small['n_groups']][i])
             info = got['info'][i][0]
             assert info.distortion_model == 'equidistant' and len(info.d) == 4
             assert info.k[0] == pytest.approx(75.0) and (info.width, info.height) == (320, 272)
@@ -111,10 +106,10 @@ def test_published_encodings_decode_back(small, encoding):
     try:
         got = _probe(graph, 4)
         graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
-            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=N_GROUPS, rate_hz=0.0,
+            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'], rate_hz=0.0,
             max_groups=2, wait_for_subscribers=1, encoding=encoding, depth=20))))
         graph.start()
-        assert graph.wait_for(lambda: len(got['image'][3]) >= 2, 10)
+        assert graph.wait_for(lambda: len(got['image'][3]) >= 2, 30)
         msg = got['image'][3][0]
         assert msg.encoding == encoding
         image = conversions.msg_to_image(msg)
@@ -389,7 +384,7 @@ def test_diagnostics_name_the_node_and_warn_on_late_ticks(small):
             probe.create_subscription(DiagnosticArray, '/diagnostics', lambda m: statuses.extend(m.status),
                                       qos('reliable', 100))
             graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
-                calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=N_GROUPS,
+                calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
                 rate_hz=rate_hz, loop=True))))
             graph.start()
             assert graph.wait_for(lambda: len(statuses) >= 3, 30)

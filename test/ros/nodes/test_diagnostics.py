@@ -9,15 +9,10 @@ import sys
 import time
 
 import pytest
-from support.graph import Graph, diag_values, small_setup
+from support.graph import Graph, diag_values
 from support.stitcher_feed import FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
 from openpano_ros.core.pipeline import job_process
-
-
-@pytest.fixture(scope='module')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory)
 
 
 def _counts(d: dict, key: str) -> list[int]:

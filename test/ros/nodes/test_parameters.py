@@ -7,7 +7,7 @@ import pytest
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rclpy.node import Node
-from support.graph import Graph, overrides, small_setup
+from support.graph import Graph, overrides
 from support.paths import README
 
 from openpano_ros.core.pipeline.settings import STITCHER_SETTINGS, markdown_rows
@@ -42,11 +42,6 @@ def test_readme_tables_follow_the_settings_tables(kind):
     table = '| parameter | default | runtime | range / choices | description |\n|---|---|---|---|---|\n'
     rows = '\n'.join(markdown_rows(TABLES[kind]))
     assert table + rows + '\n\n' in README.read_text(), f'README {kind} table differs from the settings; it is:\n{rows}'
-
-
-@pytest.fixture(scope='module')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory, 2)
 
 
 def _call(graph, client, request):

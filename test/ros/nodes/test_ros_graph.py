@@ -1,7 +1,6 @@
 """The nodes on a ROS graph as a drone stack runs them: two rigs in two namespaces of one domain,
 managed (lifecycle) bring-up through the lifecycle_msgs services, and sim time."""
 
-import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
@@ -10,7 +9,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
-from support.graph import Graph, overrides, small_setup, stamp_of
+from support.graph import Graph, overrides, stamp_of
 
 from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos
@@ -18,11 +17,6 @@ from openpano_ros.ros.nodes.stitcher import Stitcher
 
 SMALL = dict(method='fixed_feather', erp_width=160, erp_height=80, job_runner='thread')
 SHARED = {'/diagnostics', '/tf_static', '/clock', '/parameter_events', '/rosout'}  # absolute by design
-
-
-@pytest.fixture(scope='module')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory, 4)
 
 
 def _ns(namespace: str) -> list[str]:

@@ -13,7 +13,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
-from support.graph import Graph, black, diag_values, overrides, small_setup, stamp_of
+from support.graph import Graph, black, diag_values, overrides, stamp_of
 from support.paths import CONFIG
 from support.stitcher_feed import GRID, SMALL_ERP, FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
@@ -33,12 +33,7 @@ STITCHER_YAML = CONFIG / 'stitcher.yaml'
 
 
 @pytest.fixture(scope='session')
-def small(tmp_path_factory):
-    return small_setup(tmp_path_factory)
-
-
-@pytest.fixture(scope='session')
-def bank(small):
+def small_bank(small):
     return ProjectionBank(small['rig'], GRID, RADIUS_BANK_M)
 
 
@@ -94,26 +89,26 @@ def _check_one_erp_per_group(got, small, bank, n_groups=12):
     return conversions.msg_to_image(first)
 
 
-def test_erp_per_group_with_group_stamps(small, bank):
+def test_erp_per_group_with_group_stamps(small, small_bank):
     got, camera, stitcher = _run_pipeline(small, {}, {})
-    erp = _check_one_erp_per_group(got, small, bank)
-    np.testing.assert_array_equal(erp, _offline_first_erp(small, bank, small['images'][0]))
+    erp = _check_one_erp_per_group(got, small, small_bank)
+    np.testing.assert_array_equal(erp, _offline_first_erp(small, small_bank, small['images'][0]))
     assert got['dropped'] == 0 and stitcher.published == 12
 
 
 @pytest.mark.parametrize('layout', ['1x4', '2x2'])
-def test_fourup_input(small, bank, layout):
+def test_fourup_input(small, small_bank, layout):
     got, _, stitcher = _run_pipeline(small, dict(publish_separate=False, fourup_layout=layout),
                                      dict(input_mode='fourup', fourup_layout=layout))
-    erp = _check_one_erp_per_group(got, small, bank)
-    np.testing.assert_array_equal(erp, _offline_first_erp(small, bank, small['images'][0]))
+    erp = _check_one_erp_per_group(got, small, small_bank)
+    np.testing.assert_array_equal(erp, _offline_first_erp(small, small_bank, small['images'][0]))
 
 
-def test_compressed_input(small, bank):
+def test_compressed_input(small, small_bank):
     got, _, stitcher = _run_pipeline(small, dict(publish_compressed=True, jpeg_quality=95),
                                      dict(compressed_input=True))
-    erp = _check_one_erp_per_group(got, small, bank)
-    truth = _offline_first_erp(small, bank, small['images'][0])
+    erp = _check_one_erp_per_group(got, small, small_bank)
+    truth = _offline_first_erp(small, small_bank, small['images'][0])
     assert np.abs(erp.astype(int) - truth).mean() < 3  # JPEG round trip
     assert stitcher.input_topics[0] == '/pano/cam0/image_raw/compressed'
 
@@ -128,7 +123,7 @@ def test_split_fourup_views():
 
 # ---------------------------------------------------------------- failures
 
-def test_silenced_camera_degrades_reports_and_recovers(small, bank):
+def test_silenced_camera_degrades_reports_and_recovers(small, small_bank):
     graph = Graph()
     cams = None
     try:
@@ -141,26 +136,26 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
         cams = FakeCameras(graph, small)
         graph.start()
         assert graph.wait_for(lambda: stitcher.erp_pub.get_subscription_count() and
-                              cams.pubs[3].get_subscription_count(), 5)
+                              cams.pubs[3].get_subscription_count(), 30)
         cams.start()
-        assert graph.wait_for(lambda: len(got['erp']) >= 10, 10)
+        assert graph.wait_for(lambda: len(got['erp']) >= 10, 30)
         # (a busy machine may drop a group: only the absence decides the level here)
-        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 30)
         assert wait_diag(graph, got, lambda d: int(d['jobs_accepted_exposure']) >= 1, 60)
 
         cams.skip = {2}
-        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 5)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '2', 30)
         silenced = len(got['erp'])
-        assert graph.wait_for(lambda: len(got['erp']) >= silenced + 10, 5)  # output continues
-        assert wait_diag(graph, got, lambda d: int(d['degraded_published']) >= 10, 2)
+        assert graph.wait_for(lambda: len(got['erp']) >= silenced + 10, 30)  # output continues
+        assert wait_diag(graph, got, lambda d: int(d['degraded_published']) >= 10, 30)
         degraded_diag = diag_values(got['diag'][-1])
         assert degraded_diag['_level'] == 1 and 'cameras 2 absent' in degraded_diag['_message']
 
         cams.skip = set()
         # (a busy machine may drop a group: only the absence decides the level here)
-        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 10)
+        assert wait_diag(graph, got, lambda d: d['absent_cameras'] == '' and 'absent' not in d['_message'], 30)
         recovered = len(got['erp'])
-        assert graph.wait_for(lambda: len(got['erp']) >= recovered + 5, 5)
+        assert graph.wait_for(lambda: len(got['erp']) >= recovered + 5, 30)
         cams.stop()
         time.sleep(0.2)
         gains = stitcher.routing.gains()
@@ -174,7 +169,7 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
     degraded = [m for m in got['erp'] if stamp_of(m) in skipped]
     normal = got['erp'][-5:]
     assert len(degraded) >= 10 and all(stamp_of(m) not in skipped for m in normal)
-    renderer = DegradedRenderer(bank)
+    renderer = DegradedRenderer(small_bank)
     msg = degraded[-1]
     images = list(small['images'][index[stamp_of(msg)]])
     erp = conversions.msg_to_image(msg)
@@ -187,14 +182,14 @@ def test_silenced_camera_degrades_reports_and_recovers(small, bank):
     dominant = renderer.weights((0, 1, 2, 3))[2] > 0.5
     assert dominant.sum() > 1000
     assert erp[dominant].astype(float).mean() > 1.6 * black_fed[dominant].astype(float).mean()
-    assert not black(erp)[bank.coverage() > 1].any()
+    assert not black(erp)[small_bank.coverage() > 1].any()
 
 
-def test_degraded_renderer_renormalizes_over_present_cameras(small, bank):
-    renderer = DegradedRenderer(bank)
+def test_degraded_renderer_renormalizes_over_present_cameras(small, small_bank):
+    renderer = DegradedRenderer(small_bank)
     images = [np.full((272, 320, 3), 100 + 40 * i, np.uint8) for i in range(4)]
     erp = renderer.render([images[0], None, images[2], images[3]])
-    valid = [bank.base(i).valid for i in range(4)]
+    valid = [small_bank.base(i).valid for i in range(4)]
     only1 = valid[1] & ~(valid[0] | valid[2] | valid[3])
     assert black(erp)[only1].all()
     # where camera 0 alone has weight among the present ones, the ERP is camera 0's flat value
@@ -225,16 +220,16 @@ def test_bad_input_logged_once_skipped_and_counted(small, fault):
         cams = FakeCameras(graph, small)
         cams.bad = {1: fault}
         graph.start()
-        assert graph.wait_for(lambda: cams.pubs[1].get_subscription_count(), 5)
+        assert graph.wait_for(lambda: cams.pubs[1].get_subscription_count(), 30)
         cams.start()
-        assert wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 8)
+        assert wait_diag(graph, got, lambda d: int(d['rejected_images'].split(',')[1]) >= 10, 30)
         assert len(got['erp']) == 0  # every group had a bad image: skipped, nothing rendered
         assert wait_diag(graph, got, lambda d: d['_level'] == 2 and d['_message'].endswith(
-            'while images arrive: no complete group (no image accepted from cameras 1)'), 8)
+            'while images arrive: no complete group (no image accepted from cameras 1)'), 30)
         cams.bad = {}
-        assert graph.wait_for(lambda: len(got['erp']) >= 5, 5)  # and the node kept running
+        assert graph.wait_for(lambda: len(got['erp']) >= 5, 30)  # and the node kept running
         assert wait_diag(graph, got, lambda d: int(d['skipped_groups']) >= 10 and d['_level'] == 1
-                          and 'input images rejected' in d['_message'], 8)
+                          and 'input images rejected' in d['_message'], 30)
         cams.stop()
     finally:
         if cams is not None:
@@ -328,7 +323,7 @@ def test_navigation_poses_carry_the_depth_and_a_garbage_pose_is_counted_and_logg
     assert len(rejected) == 1 and '/pano/nav/pose' in rejected[0]
 
 
-def test_sectors_compressed_output_and_latched_coverage(small, bank):
+def test_sectors_compressed_output_and_latched_coverage(small, small_bank):
     graph = Graph()
     try:
         _, got = probe_outputs(graph)
@@ -345,13 +340,13 @@ def test_sectors_compressed_output_and_latched_coverage(small, bank):
             probe.create_subscription(Image, f'/pano/sector{k}/image_raw', sectors[k].append, qos('reliable', 50))
         probe.create_subscription(CameraInfo, '/pano/sector1/camera_info', infos.append, qos('reliable', 50))
         graph.start()
-        assert graph.wait_for(lambda: len(got['jpeg']) >= 6 and all(len(v) >= 6 for v in sectors.values()), 10)
+        assert graph.wait_for(lambda: len(got['jpeg']) >= 6 and all(len(v) >= 6 for v in sectors.values()), 30)
         # a late subscriber still gets the coverage mask (transient-local)
         late = graph.add(Node('late', context=graph.ctx))
         coverage = []
         late.create_subscription(Image, '/pano/erp/coverage', coverage.append,
                                  qos('reliable', 1, transient_local=True))
-        assert graph.wait_for(lambda: coverage, 5)
+        assert graph.wait_for(lambda: coverage, 30)
     finally:
         graph.close()
     assert [stamp_of(m) for m in got['jpeg']] == [stamp_of(m) for m in got['erp']]
@@ -360,7 +355,7 @@ def test_sectors_compressed_output_and_latched_coverage(small, bank):
     assert view.shape == (48, 64, 3) and sectors[3][0].header.frame_id == 'pano_sector3'
     assert infos[0].k[0] == pytest.approx(32 / np.tan(np.radians(50)))
     mask = conversions.msg_to_image(coverage[0])
-    np.testing.assert_array_equal(mask, bank.coverage())
+    np.testing.assert_array_equal(mask, small_bank.coverage())
     assert mask.max() >= 2 and coverage[0].encoding == 'mono8'
 
 

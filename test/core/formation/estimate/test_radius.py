@@ -4,7 +4,6 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
-from support.paths import CALIB
 
 from openpano_ros.core.formation.estimate.radius import (
     RadiusParams,
@@ -16,24 +15,13 @@ from openpano_ros.core.formation.estimate.radius import (
 from openpano_ros.core.formation.estimate.temporal_policy import RadiusHysteresis
 from openpano_ros.core.geometry.erp import ErpGrid, angles_to_rays, band_columns, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
-from openpano_ros.core.geometry.rig import load_camchain
 
 GRID = ErpGrid(640, 320)
 
 
 @pytest.fixture(scope='module')
-def rig():
-    return load_camchain(CALIB).scaled(0.5)
-
-
-@pytest.fixture(scope='module')
-def bank(rig):
-    return ProjectionBank(rig, GRID)
-
-
-@pytest.fixture(scope='module')
-def selector(rig, bank):
-    return RadiusSelector(rig, bank)
+def selector(half_rig, half_bank):
+    return RadiusSelector(half_rig, half_bank)
 
 
 def nearest_in_inverse_depth(distance):
@@ -97,16 +85,16 @@ def render_sphere(camera, tex, radius):
 
 
 @pytest.fixture(scope='module')
-def sphere_images(rig):
+def sphere_images(half_rig):
     tex = texture(2 * GRID.width, 2 * GRID.height)
-    return {r: [render_sphere(cam, tex, r) for cam in rig.cameras] for r in (2.0,)}
+    return {r: [render_sphere(cam, tex, r) for cam in half_rig.cameras] for r in (2.0,)}
 
 
 # -- pure scoring -------------------------------------------------------------------------------
 
-def test_radius_scores_vanish_at_the_true_radius(rig, bank):
-    overlap = bank.overlaps[1]
-    cam_l, cam_r = rig.cameras[overlap.left], rig.cameras[overlap.right]
+def test_radius_scores_vanish_at_the_true_radius(half_rig, half_bank):
+    overlap = half_bank.overlaps[1]
+    cam_l, cam_r = half_rig.cameras[overlap.left], half_rig.cameras[overlap.right]
     points = overlap_points(overlap, 4.0, 50, np.random.default_rng(2))
     rays_l = points - cam_l.center_body
     rays_r = points - cam_r.center_body
@@ -121,10 +109,10 @@ def test_radius_scores_vanish_at_the_true_radius(rig, bank):
 
 @pytest.mark.parametrize('distance', [1.5, 3.0, 8.0, 25.0])
 @pytest.mark.parametrize('overlap_index', [0, 1, 2, 3])
-def test_feature_candidate_selects_nearest_inverse_depth(rig, bank, selector, distance, overlap_index):
-    overlap = bank.overlaps[overlap_index]
+def test_feature_candidate_selects_nearest_inverse_depth(half_rig, half_bank, selector, distance, overlap_index):
+    overlap = half_bank.overlaps[overlap_index]
     expected = nearest_in_inverse_depth(distance)
-    uv_l, uv_r, _ = exact_matches(rig, overlap, distance, seed=overlap_index)
+    uv_l, uv_r, _ = exact_matches(half_rig, overlap, distance, seed=overlap_index)
     matches = selector.match_set(overlap, uv_l, uv_r)
     assert matches.n_inliers == len(uv_l)
     for current in (30.0, 1.0):
@@ -139,10 +127,10 @@ def test_feature_candidate_selects_nearest_inverse_depth(rig, bank, selector, di
             assert candidate.improvement == pytest.approx(candidate.scores[current] - candidate.scores[expected])
 
 
-def test_small_improvement_keeps_current(rig, bank, selector):
+def test_small_improvement_keeps_current(half_rig, half_bank, selector):
     # true distance 17 m: 12 m and 30 m layers differ by far less than 0.18 px at this width
-    overlap = bank.overlaps[1]
-    uv_l, uv_r, _ = exact_matches(rig, overlap, 17.0, noise_px=0.0)
+    overlap = half_bank.overlaps[1]
+    uv_l, uv_r, _ = exact_matches(half_rig, overlap, 17.0, noise_px=0.0)
     matches = selector.match_set(overlap, uv_l, uv_r)
     for current in (12.0, 30.0):
         candidate = selector.candidate_from_matches(overlap, matches, current)
@@ -150,9 +138,9 @@ def test_small_improvement_keeps_current(rig, bank, selector):
         assert candidate.radius == current
 
 
-def test_gross_matches_fit_no_layer_and_are_rejected(rig, bank, selector):
-    overlap = bank.overlaps[2]
-    uv_l, uv_r, _ = exact_matches(rig, overlap, 3.0, n=40)
+def test_gross_matches_fit_no_layer_and_are_rejected(half_rig, half_bank, selector):
+    overlap = half_bank.overlaps[2]
+    uv_l, uv_r, _ = exact_matches(half_rig, overlap, 3.0, n=40)
     rng = np.random.default_rng(5)
     n_bad = 25  # > 35 % outliers: the 65th percentile would land on them without rejection
     bad_l = uv_l[:n_bad].copy()
@@ -168,14 +156,14 @@ def test_gross_matches_fit_no_layer_and_are_rejected(rig, bank, selector):
     assert candidate.radius == 4.0
     assert candidate.scores[4.0] < 2.0
     # the same matches without rejection: the score is dominated by the gross errors
-    scores, _ = radius_scores(matches.rays_left, rig.cameras[overlap.left].center_body, matches.rays_right,
-                              rig.cameras[overlap.right].center_body, GRID, RADIUS_BANK_M)
+    scores, _ = radius_scores(matches.rays_left, half_rig.cameras[overlap.left].center_body, matches.rays_right,
+                              half_rig.cameras[overlap.right].center_body, GRID, RADIUS_BANK_M)
     assert scores[4.0] > 6.0
 
 
-def test_few_matches_fall_back(rig, bank, selector, sphere_images):
-    overlap = bank.overlaps[1]
-    uv_l, uv_r, _ = exact_matches(rig, overlap, 2.0, n=7, noise_px=0.0)
+def test_few_matches_fall_back(half_rig, half_bank, selector, sphere_images):
+    overlap = half_bank.overlaps[1]
+    uv_l, uv_r, _ = exact_matches(half_rig, overlap, 2.0, n=7, noise_px=0.0)
     matches = selector.match_set(overlap, uv_l, uv_r)
     assert matches.n_inliers < 8
     none = selector.candidate_from_matches(overlap, matches, 30.0, images=None)
@@ -186,9 +174,9 @@ def test_few_matches_fall_back(rig, bank, selector, sphere_images):
 
 
 @pytest.mark.parametrize('overlap_index', [0, 3])
-def test_photometric_fallback_selects_sphere_after_two_confirmations(rig, bank, selector, sphere_images,
+def test_photometric_fallback_selects_sphere_after_two_confirmations(half_rig, half_bank, selector, sphere_images,
                                                                      overlap_index):
-    overlap = bank.overlaps[overlap_index]  # overlap 3 straddles the ERP seam (column 0)
+    overlap = half_bank.overlaps[overlap_index]  # overlap 3 straddles the ERP seam (column 0)
     images = sphere_images[2.0]
     scores = selector.photometric_scores(overlap, images)
     assert min(scores, key=scores.get) == 2.0
@@ -204,29 +192,29 @@ def test_photometric_fallback_selects_sphere_after_two_confirmations(rig, bank, 
     assert state.radius == 2.0
 
 
-def test_photometric_uses_injected_cost(rig, bank, sphere_images):
+def test_photometric_uses_injected_cost(half_rig, half_bank, sphere_images):
     calls = []
 
     def cost(a, b, valid):
         calls.append(a.shape)
         return np.full(valid.shape, 0.25, np.float32)
 
-    selector = RadiusSelector(rig, bank, cost_fn=cost)
-    scores = selector.photometric_scores(bank.overlaps[0], sphere_images[2.0])
+    selector = RadiusSelector(half_rig, half_bank, cost_fn=cost)
+    scores = selector.photometric_scores(half_bank.overlaps[0], sphere_images[2.0])
     assert len(calls) == len(RADIUS_BANK_M)
     assert calls[0][:2] == (GRID.height, len(band_columns(0, 72 * 0.5, GRID.width)))
     assert all(s == 0.25 for s in scores.values())
-    empty = selector.match_set(bank.overlaps[0], np.zeros((0, 2)), np.zeros((0, 2)))
-    candidate = selector.candidate_from_matches(bank.overlaps[0], empty, 30.0, sphere_images[2.0])
+    empty = selector.match_set(half_bank.overlaps[0], np.zeros((0, 2)), np.zeros((0, 2)))
+    candidate = selector.candidate_from_matches(half_bank.overlaps[0], empty, 30.0, sphere_images[2.0])
     assert candidate.source == 'photometric' and candidate.keeps_current  # no improvement
 
 
 # -- masks and SIFT end to end ------------------------------------------------------------------
 
-def test_overlap_masks_see_the_band(rig, bank):
-    overlap = bank.overlaps[1]
-    mask_l, mask_r = overlap_image_masks(rig, bank, overlap, band_px=60.0)
-    for camera, mask in ((rig.cameras[overlap.left], mask_l), (rig.cameras[overlap.right], mask_r)):
+def test_overlap_masks_see_the_band(half_rig, half_bank):
+    overlap = half_bank.overlaps[1]
+    mask_l, mask_r = overlap_image_masks(half_rig, half_bank, overlap, band_px=60.0)
+    for camera, mask in ((half_rig.cameras[overlap.left], mask_l), (half_rig.cameras[overlap.right], mask_r)):
         assert 0.05 < mask.mean() < 0.4
         vs, us = np.nonzero(mask)
         pick = np.random.default_rng(0).choice(len(us), 200, replace=False)
@@ -234,8 +222,8 @@ def test_overlap_masks_see_the_band(rig, bank):
         columns = GRID.pixels(rays_cam @ camera.T_cam_body[:3, :3])[:, 0]  # directions ~ 30 m points
         assert np.abs(wrapped_column_delta(columns, overlap.centre_column, GRID.width)).max() < 63
     # an upside-down camera gets the rotated mask
-    flipped = replace(rig, cameras=tuple(replace(c, upside_down=(i == overlap.right))
-                                         for i, c in enumerate(rig.cameras)))
+    flipped = replace(half_rig, cameras=tuple(replace(c, upside_down=(i == overlap.right))
+                                         for i, c in enumerate(half_rig.cameras)))
     _, mask_flipped = overlap_image_masks(flipped, ProjectionBank(flipped, GRID), overlap, band_px=60.0)
     assert np.mean(mask_flipped != mask_r[::-1, ::-1]) < 0.002
 
@@ -252,9 +240,9 @@ def test_mutual_matches_are_cross_checked():
     assert len(mutual_matches(a, None)) == 0
 
 
-def test_sift_estimate_finds_sphere_radius(rig, bank, selector, sphere_images):
-    candidates = selector.estimate(sphere_images[2.0], {p.index: 30.0 for p in bank.overlaps}, source_group=7)
-    assert set(candidates) == {p.index for p in bank.overlaps}
+def test_sift_estimate_finds_sphere_radius(half_rig, half_bank, selector, sphere_images):
+    candidates = selector.estimate(sphere_images[2.0], {p.index: 30.0 for p in half_bank.overlaps}, source_group=7)
+    assert set(candidates) == {p.index for p in half_bank.overlaps}
     for candidate in candidates.values():
         assert candidate.source == 'features'
         assert candidate.n_matches >= 50
@@ -266,9 +254,9 @@ def test_sift_estimate_finds_sphere_radius(rig, bank, selector, sphere_images):
         assert len(left) == candidate.n_matches
 
 
-def test_sift_estimate_with_upside_down_camera(rig):
-    cams = tuple(replace(c, upside_down=(i == 1)) for i, c in enumerate(rig.cameras))
-    flipped = replace(rig, cameras=cams)
+def test_sift_estimate_with_upside_down_camera(half_rig):
+    cams = tuple(replace(c, upside_down=(i == 1)) for i, c in enumerate(half_rig.cameras))
+    flipped = replace(half_rig, cameras=cams)
     bank = ProjectionBank(flipped, GRID)
     tex = texture(2 * GRID.width, 2 * GRID.height, seed=3)
     images = [render_sphere(cam, tex, 4.0) for cam in flipped.cameras]

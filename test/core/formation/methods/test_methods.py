@@ -36,36 +36,36 @@ def overlap_distance(overlap, distances) -> float:
     return distances[k]
 
 
-def test_near_obstacles_select_the_nearest_radius_in_inverse_depth(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 1)
-    formation = make_formation('per_seam', bank)
+def test_near_obstacles_select_the_nearest_radius_in_inverse_depth(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 1)
+    formation = make_formation('per_seam', half_bank)
     result = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
-    for overlap in bank.overlaps:
+    for overlap in half_bank.overlaps:
         candidate = result.candidates[overlap.index]
         expected = nearest_in_inverse_depth(overlap_distance(overlap, NEAR_DISTANCES))
         assert candidate.source == 'features' and candidate.n_matches >= 8
         assert candidate.best == expected, (overlap, candidate.scores)
 
 
-def test_too_few_features_fall_back_to_photometric(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 1)
+def test_too_few_features_fall_back_to_photometric(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 1)
     params = FormationParams(radius=RadiusParams(max_features=3))
-    formation = make_formation('per_seam', bank, params)
+    formation = make_formation('per_seam', half_bank, params)
     result = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
     assert {c.source for c in result.candidates.values()} == {'photometric'}
     # the fallback needs two confirmations: nothing is accepted after one estimate
     formation.accept(result, 1)
     assert set(formation.radii.values()) == {30.0}
     formation.accept(result, 2)
-    front = next(o for o in bank.overlaps if abs(o.centre_column - GRID.width / 2) < 1)
+    front = next(o for o in half_bank.overlaps if abs(o.centre_column - GRID.width / 2) < 1)
     assert formation.radii[front.index] < 30.0  # the 1.5 m obstacle ahead pulls the radius in
 
 
-def test_known_exposure_gains_are_recovered(rig, bank):
+def test_known_exposure_gains_are_recovered(half_rig, half_bank):
     true_gains = np.array([0.85, 1.15, 0.92, 1.1])
     photometric = Photometric(gains=tuple(true_gains))
-    groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, photometric)
-    formation = make_formation('fixed_feather', bank)
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='far'), 1, photometric)
+    formation = make_formation('fixed_feather', half_bank)
     result = formation.exposure.job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
     formation.accept(result, 0)
     correction = formation.exposure.gains  # applied to camera i's layer
@@ -75,17 +75,17 @@ def test_known_exposure_gains_are_recovered(rig, bank):
 
 
 @pytest.mark.parametrize('method', ['fixed_feather', 'ours'])
-def test_last_render_warped_times_gains_are_the_corrected_layers(rig, bank, method):
+def test_last_render_warped_times_gains_are_the_corrected_layers(half_rig, half_bank, method):
     """What the metrics read: the last render's warped layers, corrected with its record's gains."""
-    groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 1, Photometric(gains=(0.85, 1.15, 0.92, 1.1)))
-    formation = make_formation(method, bank)
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='far'), 1, Photometric(gains=(0.85, 1.15, 0.92, 1.1)))
+    formation = make_formation(method, half_bank)
     formation.accept(formation.exposure.job(Group(groups[0].stamp_ns, groups[0].images, index=0))(), 0)
     gains = formation.exposure.gains
     assert np.abs(gains - 1).max() > 0.05
     formation.render(groups[0].images)
     record = formation.last_render
     applied = np.ones_like(gains) if record.gains is None else record.gains
-    overlap = bank.overlaps[0]
+    overlap = half_bank.overlaps[0]
     column = int(round(overlap.centre_column))
     for camera in (overlap.left, overlap.right):
         valid = record.layers[camera].valid[:, column]
@@ -94,10 +94,10 @@ def test_last_render_warped_times_gains_are_the_corrected_layers(rig, bank, meth
         assert np.abs(corrected - np.minimum(raw * gains[camera], 255)).max() <= 1.0
 
 
-def test_ours_beats_fixed_radius_on_near_field_geometry(rig, bank):
+def test_ours_beats_fixed_radius_on_near_field_geometry(half_rig, half_bank):
     config = SceneConfig(kind='near')
-    groups = load_or_render_sequence(rig, config, 5)
-    results = evaluate_synthetic(bank, SyntheticScene(config), groups, ['fixed_radius', 'ours'])
+    groups = load_or_render_sequence(half_rig, config, 5)
+    results = evaluate_synthetic(half_bank, SyntheticScene(config), groups, ['fixed_radius', 'ours'])
     (fixed_med, fixed_p90), (ours_med, ours_p90) = results['fixed_radius'].summary, results['ours'].summary
     assert ours_med <= 0.6 * fixed_med and ours_p90 <= 0.6 * fixed_p90
     (fixed_med, fixed_p90), (ours_med, ours_p90) = results['fixed_radius'].akaze_summary, results['ours'].akaze_summary
@@ -105,9 +105,9 @@ def test_ours_beats_fixed_radius_on_near_field_geometry(rig, bank):
 
 
 @pytest.mark.parametrize('name', sorted(METHODS))
-def test_every_method_renders_a_covered_erp_close_to_the_truth(rig, bank, name):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='far'), 2, grid=GRID)
-    stitcher = ScheduledStitcher(make_formation(name, bank))
+def test_every_method_renders_a_covered_erp_close_to_the_truth(half_rig, half_bank, name):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='far'), 2, grid=GRID)
+    stitcher = ScheduledStitcher(make_formation(name, half_bank))
     try:
         outputs = [stitcher.process(Group(g.stamp_ns, g.images)) for g in groups]
     finally:
@@ -120,20 +120,20 @@ def test_every_method_renders_a_covered_erp_close_to_the_truth(rig, bank, name):
     assert error < 6.0, error
 
 
-def test_unknown_method_is_a_clear_error(bank):
+def test_unknown_method_is_a_clear_error(half_bank):
     with pytest.raises(ValueError, match="unknown method 'best' \\(known: fixed_feather, fixed_radius"):
-        make_formation('best', bank)
+        make_formation('best', half_bank)
     with pytest.raises(ValueError, match='render_threads must be >= 1, got 0'):
         FormationParams(render_threads=0)
     with pytest.raises(ValueError, match='unknown temporal policy'):
-        make_formation('ours', bank, replace(FormationParams(), temporal_policy='sometimes'))
+        make_formation('ours', half_bank, replace(FormationParams(), temporal_policy='sometimes'))
 
 
-def test_render_threads_do_not_change_the_erp(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
+def test_render_threads_do_not_change_the_erp(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 3)
     erps = {}
     for threads in (1, 2):
-        formation = make_formation('ours', bank, FormationParams(render_threads=threads))
+        formation = make_formation('ours', half_bank, FormationParams(render_threads=threads))
         job = formation.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))
         formation.accept(job(), 0)
         formation.accept(job(), 1)
@@ -142,9 +142,9 @@ def test_render_threads_do_not_change_the_erp(rig, bank):
     assert all(np.array_equal(a, b) for a, b in zip(erps[1], erps[2]))
 
 
-def test_formations_scale_seam_and_fusion_lengths_to_their_erp(bank):
-    formation = make_formation('ours', bank)  # a 640-wide bank: half the paper's pixel lengths
-    assert bank.grid.width == 640
+def test_formations_scale_seam_and_fusion_lengths_to_their_erp(half_bank):
+    formation = make_formation('ours', half_bank)  # a 640-wide bank: half the paper's pixel lengths
+    assert half_bank.grid.width == 640
     assert {t.band_half_width(True) for t in formation.trackers.values()} == {60}
     assert formation.fusion.params.sigma == 4.0 and formation.params.fusion.sigma == 8.0
 
@@ -157,12 +157,12 @@ def wait_until(condition, timeout_s: float = 60.0) -> None:
 
 
 @pytest.mark.parametrize('method', ['ours', 'depth'])
-def test_background_builds_install_the_inline_layers_at_a_later_render(rig, bank, method):
+def test_background_builds_install_the_inline_layers_at_a_later_render(half_rig, half_bank, method):
     """Off the render thread the accepted layers and warp plans are the same; the render that starts
     after the build has finished installs them, and their CPU time is kept as job.build."""
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 2)
-    inline = make_formation(method, bank, FormationParams(depth=DepthParams(depth_every=1)))
-    background = make_formation(method, bank, FormationParams(depth=DepthParams(depth_every=1),
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 2)
+    inline = make_formation(method, half_bank, FormationParams(depth=DepthParams(depth_every=1)))
+    background = make_formation(method, half_bank, FormationParams(depth=DepthParams(depth_every=1),
                                                               background_builds=True))
     result = inline.radius_job(Group(groups[0].stamp_ns, groups[0].images, index=0))()
     base = list(background.layers)

@@ -37,9 +37,9 @@ def test_margin_is_needed_only_when_the_seam_nears_the_band_edge():
     assert not margin_needed(overlap, 1, seam + 1, 1280, band=20, margin=10)
 
 
-def test_partial_warps_render_the_full_warp_result(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3)
-    partial, full = make_formation('ours', bank), make_formation('ours', bank)
+def test_partial_warps_render_the_full_warp_result(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 3)
+    partial, full = make_formation('ours', half_bank), make_formation('ours', half_bank)
     for formation in (partial, full):
         for k, g in enumerate(groups):
             formation.accept(formation.radius_job(Group(g.stamp_ns, g.images, index=k))(), k)
@@ -51,12 +51,13 @@ def test_partial_warps_render_the_full_warp_result(rig, bank):
         assert np.array_equal(partial.render(g.images), full.render(g.images))
     # seams held near the band edges (the temporal constraint keeps them within the frame step of the
     # previous path) make the fusion read the margin strips
-    width = bank.grid.width
+    width = half_bank.grid.width
     for formation in (partial, full):
         for p, tracker in formation.trackers.items():
             edge = partial._band - 10 if p % 2 else 10 - partial._band
-            tracker._previous = np.full(bank.grid.height, round(tracker.centre_column) + edge) % width
+            tracker._previous = np.full(half_bank.grid.height, round(tracker.centre_column) + edge) % width
     assert np.array_equal(partial.render(groups[0].images), full.render(groups[0].images))
-    assert all(margin_needed(bank.overlaps[p], bank.overlaps[p].left if p % 2 else bank.overlaps[p].right,
+    overlaps = half_bank.overlaps
+    assert all(margin_needed(overlaps[p], overlaps[p].left if p % 2 else overlaps[p].right,
                              path.columns, width, partial._band, partial.fusion.read_margin)
                for p, path in partial.last_render.seams.items())

@@ -49,12 +49,12 @@ def test_settings_give_the_budget():
         resolve({'deadline_ms': -1.0})
 
 
-def test_seams_are_searched_on_every_nth_render_and_kept_between_where_they_fit(rig, bank):
+def test_seams_are_searched_on_every_nth_render_and_kept_between_where_they_fit(half_rig, half_bank):
     """seam_every 3 on a moving sequence (no deadline): renders 0, 3, 6 search every overlap, the
     others keep the paths that still fit; the ERP stays near the one of a search on every render."""
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 7, FIELD_PHOTOMETRIC)
-    every_third = make_formation('ours', bank, FormationParams(budget=BudgetParams(seam_every=3)))
-    every = make_formation('ours', bank)
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 7, FIELD_PHOTOMETRIC)
+    every_third = make_formation('ours', half_bank, FormationParams(budget=BudgetParams(seam_every=3)))
+    every = make_formation('ours', half_bank)
     for formation in (every_third, every):
         first = Group(groups[0].stamp_ns, groups[0].images, index=0)
         for job in formation.jobs(first, ('exposure', 'radius')).values():
@@ -65,9 +65,9 @@ def test_seams_are_searched_on_every_nth_render_and_kept_between_where_they_fit(
         erp, reference = every_third.render(group.images), every.render(group.images)
         reused.append(every_third.budget.seams_reused - before)
         difference = np.abs(erp.astype(np.int16) - reference).max(axis=2)
-        assert not difference[:, ~_seam_bands(every_third, bank)].any(), k  # the same ERP outside the bands
+        assert not difference[:, ~_seam_bands(every_third, half_bank)].any(), k  # the same ERP outside the bands
         assert difference.mean() < 0.5, k
-    overlaps = len(bank.overlaps)
+    overlaps = len(half_bank.overlaps)
     assert [reused[k] for k in (0, 3, 6)] == [0, 0, 0] and every.budget.seams_reused == 0
     assert sum(reused) >= overlaps * 4 - 2  # kept on 4 renders, where the scene's motion lets them
     assert every_third.budget.steps(1) == (REUSE_SEAMS,) and every_third.budget.steps(3) == ()
@@ -94,15 +94,15 @@ def _held_near_band_edges(formation, bank):
         tracker._previous = np.full(bank.grid.height, round(tracker.centre_column) + edge) % bank.grid.width
 
 
-def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
-    degraded = make_formation('ours', bank, FormationParams(budget=BudgetParams(deadline_ms=1e-3)))
-    full = make_formation('ours', bank)
+def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
+    degraded = make_formation('ours', half_bank, FormationParams(budget=BudgetParams(deadline_ms=1e-3)))
+    full = make_formation('ours', half_bank)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
     for formation in (degraded, full):
         for job in formation.jobs(first, ('exposure', 'radius')).values():
             formation.accept(job(), 0)
-        _held_near_band_edges(formation, bank)
+        _held_near_band_edges(formation, half_bank)
     seen = []
     for k in range(6):
         images = groups[min(k, 1)].images  # group 0 twice, then group 1: a path may be reused or not
@@ -110,7 +110,7 @@ def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(rig, b
         erp, reference = degraded.render(images), full.render(images)
         seen.append((steps, dict(degraded.budget.renders_at)))
         difference = np.abs(erp.astype(np.int16) - reference).max(axis=2)
-        bands = _seam_bands(degraded, bank)
+        bands = _seam_bands(degraded, half_bank)
         assert not difference[:, ~bands].any(), (k, steps)  # outside the seam bands: the same ERP
         assert difference[:, bands].mean() < 6.0, (k, steps)  # other seam paths through the same layers
         assert not (_dark(erp) & ~_dark(reference)).any(), (k, steps)  # no black seams or strips
@@ -120,38 +120,39 @@ def test_a_tiny_deadline_takes_the_steps_in_order_and_the_erp_stays_valid(rig, b
     assert seen[-1][1] == {SKIP_WIDE_SEAM: 5, REUSE_SEAMS: 4, SKIP_MARGIN_STRIPS: 3}
     budget = degraded.budget
     assert budget.over_deadline == 6 and budget.level == 3
-    assert budget.wide_tries_skipped == 5 * len(bank.overlaps)
-    assert budget.seams_reused >= len(bank.overlaps)  # group 0 again: every path still fits
-    assert all(path.half_width == degraded.trackers[p].band_half_width(adaptive=False) for p, path in degraded.last_render.seams.items())
+    assert budget.wide_tries_skipped == 5 * len(half_bank.overlaps)
+    assert budget.seams_reused >= len(half_bank.overlaps)  # group 0 again: every path still fits
+    assert all(path.half_width == degraded.trackers[p].band_half_width(adaptive=False)
+               for p, path in degraded.last_render.seams.items())
     assert budget.counters()['margin_strips_skipped'] == budget.strips_skipped
 
 
-def test_skipped_margin_strips_read_their_last_warp(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
-    formation = make_formation('ours', bank, FormationParams(budget=BudgetParams(deadline_ms=1e3)))
-    reference = make_formation('ours', bank)
+def test_skipped_margin_strips_read_their_last_warp(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
+    formation = make_formation('ours', half_bank, FormationParams(budget=BudgetParams(deadline_ms=1e3)))
+    reference = make_formation('ours', half_bank)
     for f in (formation, reference):
-        _held_near_band_edges(f, bank)
+        _held_near_band_edges(f, half_bank)
         f.render(groups[0].images)  # the seams stay near the band edges: margin strips warped
     assert formation._strip_warped and formation.budget.strips_skipped == 0
     formation.budget.level = len(STEPS)  # the edge paths still fit group 1: reused, their strips needed again
     erp, full = formation.render(groups[1].images), reference.render(groups[1].images)
-    assert formation.budget.seams_reused == len(bank.overlaps)
+    assert formation.budget.seams_reused == len(half_bank.overlaps)
     assert formation.budget.strips_skipped == len(formation._strip_warped)
     difference = np.abs(erp.astype(np.int16) - full).max(axis=2)
-    assert not difference[:, ~_seam_bands(formation, bank)].any()
+    assert not difference[:, ~_seam_bands(formation, half_bank)].any()
     assert not (_dark(erp) & ~_dark(full)).any()
 
 
-def test_strips_never_warped_are_warped_even_at_the_cheapest_level(rig, bank):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 1, FIELD_PHOTOMETRIC)
-    formation = make_formation('ours', bank, FormationParams(budget=BudgetParams(deadline_ms=1e-3)))
+def test_strips_never_warped_are_warped_even_at_the_cheapest_level(half_rig, half_bank):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 1, FIELD_PHOTOMETRIC)
+    formation = make_formation('ours', half_bank, FormationParams(budget=BudgetParams(deadline_ms=1e-3)))
     formation.budget.level = len(STEPS)
-    _held_near_band_edges(formation, bank)
+    _held_near_band_edges(formation, half_bank)
     erp = formation.render(groups[0].images)
     assert formation.budget.strips_skipped == 0 and formation._strip_warped
-    reference = make_formation('per_seam', bank)
-    _held_near_band_edges(reference, bank)
+    reference = make_formation('per_seam', half_bank)
+    _held_near_band_edges(reference, half_bank)
     assert not (_dark(erp) & ~_dark(reference.render(groups[0].images))).any()
 
 

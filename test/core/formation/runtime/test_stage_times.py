@@ -73,9 +73,9 @@ def test_stage_cpu_times_beside_the_wall_times():
 
 
 @pytest.mark.parametrize('method', ['ours', 'fixed_feather'])
-def test_render_stages_sum_to_the_measured_render_time(rig, bank, method):
-    groups = load_or_render_sequence(rig, SceneConfig(kind='near'), 3, FIELD_PHOTOMETRIC)
-    formation = make_formation(method, bank)
+def test_render_stages_sum_to_the_measured_render_time(half_rig, half_bank, method):
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 3, FIELD_PHOTOMETRIC)
+    formation = make_formation(method, half_bank)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
     for job in formation.jobs(first, ('exposure', 'radius')).values():
         formation.accept(job(), 0)

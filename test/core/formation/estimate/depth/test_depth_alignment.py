@@ -35,7 +35,7 @@ from openpano_ros.evaluation.references import true_inverse_depth, true_measurem
 from openpano_ros.paths import SOURCE_ROOT
 from openpano_ros.sim import scenes
 
-GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
+GRID = ErpGrid(640, 320)  # the grid of half_bank (test/conftest.py)
 NEAR_M = 12.0  # true depths up to the bank's 12 m layer are scored relative to their inverse depth
 FAR_ERROR = 0.03  # 1/m beyond: ~0.6 px of ERP misalignment at 640 columns for a 0.2 m baseline
 NO_PROPAGATION = DepthParams(propagate_px=(), propagate_vertical_px=())
@@ -46,8 +46,8 @@ def first_group(rig, kind, photometric=syn.FIELD_PHOTOMETRIC):
 
 
 @pytest.fixture(scope='module')
-def estimator(bank):
-    return DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+def estimator(half_bank):
+    return DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank))
 
 
 def seen_by_both(scene, pose, rig, overlap, rays, depth):
@@ -64,16 +64,16 @@ def seen_by_both(scene, pose, rig, overlap, rays, depth):
 
 
 @pytest.mark.parametrize('kind', ['near', 'indoor', 'low_flight'])
-def test_band_depth_matches_the_true_depth_on_textured_pixels(rig, bank, estimator, kind):
-    group = first_group(rig, kind)
+def test_band_depth_matches_the_true_depth_on_textured_pixels(half_rig, half_bank, estimator, kind):
+    group = first_group(half_rig, kind)
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    rows = band_rows(bank.grid, 60.0)
-    for overlap in bank.overlaps:
+    rows = band_rows(half_bank.grid, 60.0)
+    for overlap in half_bank.overlaps:
         depth = estimator.upsampled(overlap, estimator.measure(group.images, overlap, 4.0))
         band = estimator.output_band(overlap)
         true_depth = group.depth[:, band.columns]
         truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
-        both = seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth)
+        both = seen_by_both(scene, group.pose, half_rig, overlap, band.rays, true_depth)
         textured = ((depth.confidence >= 0.5) & both)[rows]
         near = (true_depth <= NEAR_M)[rows]
         error = np.abs(depth.inverse_depth - truth)[rows]
@@ -103,26 +103,29 @@ def relative_errors(rig, bank, estimator, group, scene, confident_only=True):
 
 
 @pytest.mark.parametrize('kind', ['indoor', 'low_flight'])
-def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(rig, bank, estimator, kind):
-    group = first_group(rig, kind)  # field photometry: gains, vignetting and noise differ between cameras
+def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(half_rig, half_bank, estimator, kind):
+    group = first_group(half_rig, kind)  # field photometry: gains, vignetting and noise differ between cameras
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    unrefined = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(refine_steps=0))
-    before = relative_errors(rig, bank, unrefined, group, scene)
-    after = relative_errors(rig, bank, estimator, group, scene)
+    unrefined = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
+                               DepthParams(refine_steps=0))
+    before = relative_errors(half_rig, half_bank, unrefined, group, scene)
+    after = relative_errors(half_rig, half_bank, estimator, group, scene)
     assert np.percentile(after, 90) <= 0.85 * np.percentile(before, 90)
     assert np.median(after) <= np.median(before)
 
 
-def test_a_coarser_match_grid_still_measures_the_band_depth(rig, bank, estimator):
+def test_a_coarser_match_grid_still_measures_the_band_depth(half_rig, half_bank, estimator):
     """The correspondence on a 320-wide match grid under the 640-wide depth grid (`match_width`):
     fields resampled across grids, the refinement at the depth grid's resolution (measured: relative
     error median 0.84 % against 0.61 %, P90 9.5 % against 4.7 % on the flow grid's own)."""
-    group, scene = first_group(rig, 'near'), syn.SyntheticScene(scenes.scene_config('near'))
-    coarse = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), DepthParams(match_width=320))
+    group, scene = first_group(half_rig, 'near'), syn.SyntheticScene(scenes.scene_config('near'))
+    coarse = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
+                            DepthParams(match_width=320))
     assert coarse.match_grid.width == 320 and coarse.flow_grid.width == estimator.flow_grid.width == 640
-    assert coarse.flow_band(bank.overlaps[0]).valid.shape[1] < estimator.flow_band(bank.overlaps[0]).valid.shape[1]
-    fine = relative_errors(rig, bank, estimator, group, scene, confident_only=False)
-    errors = relative_errors(rig, bank, coarse, group, scene, confident_only=False)
+    first = half_bank.overlaps[0]
+    assert coarse.flow_band(first).valid.shape[1] < estimator.flow_band(first).valid.shape[1]
+    fine = relative_errors(half_rig, half_bank, estimator, group, scene, confident_only=False)
+    errors = relative_errors(half_rig, half_bank, coarse, group, scene, confident_only=False)
     assert np.median(errors) <= min(0.012, 1.6 * np.median(fine))
     assert np.percentile(errors, 90) <= min(0.12, 2.5 * np.percentile(fine, 90))
 
@@ -151,18 +154,18 @@ def test_shiftable_cost_windows_keep_a_match_beside_an_occluding_edge():
 
 
 @pytest.mark.parametrize('calib', [None, 'docs/rigs/stacked_omni_1280x720.yaml'])
-def test_epipolar_direction_follows_the_baseline_as_seen_from_the_band(bank, calib):
+def test_epipolar_direction_follows_the_baseline_as_seen_from_the_band(half_bank, calib):
     """At the horizon the direction's vertical part is the baseline's part across the ray: none for
     cameras side by side (the built-in rig), about half for stacked cameras (8 cm up, 14 cm across)."""
     if calib is not None:
-        bank = ProjectionBank(load_camchain(SOURCE_ROOT / calib).scaled(0.5), GRID)
-    estimator = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+        half_bank = ProjectionBank(load_camchain(SOURCE_ROOT / calib).scaled(0.5), GRID)
+    estimator = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank))
     horizon = GRID.height // 2
-    for overlap in bank.overlaps:
+    for overlap in half_bank.overlaps:
         fb = estimator.flow_band(overlap)
         column = round(overlap.centre_column - fb.start) % GRID.width
         ray = GRID.rays()[horizon, round(overlap.centre_column) % GRID.width]
-        baseline = bank.rig.cameras[overlap.right].center_body - bank.rig.cameras[overlap.left].center_body
+        baseline = half_bank.rig.cameras[overlap.right].center_body - half_bank.rig.cameras[overlap.left].center_body
         across = baseline - (baseline @ ray) * ray
         for side in (0, 1):
             direction = fb.epipolar[side][horizon, column]
@@ -170,23 +173,23 @@ def test_epipolar_direction_follows_the_baseline_as_seen_from_the_band(bank, cal
             assert abs(abs(direction[1]) - abs(across[1]) / np.linalg.norm(across)) < 0.05, (overlap.index, side)
 
 
-def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(rig, bank, estimator):
+def test_field_photometry_keeps_the_depth_of_an_edge_only_wall(half_rig, half_bank, estimator):
     """Low flight under field gains, vignetting and noise: a wall whose only texture is the vertical
     edges of its windows. Texture across the weaker structure-tensor direction (no trust on any
     straight edge) left 14.7 % of the near band pixels off by > 10 %; along the epipolar line 10.5 %."""
-    group = first_group(rig, 'low_flight')
+    group = first_group(half_rig, 'low_flight')
     scene = syn.SyntheticScene(scenes.scene_config('low_flight'))
-    assert np.mean(relative_errors(rig, bank, estimator, group, scene, confident_only=False) > 0.10) < 0.125
+    assert np.mean(relative_errors(half_rig, half_bank, estimator, group, scene, confident_only=False) > 0.10) < 0.125
 
 
 @pytest.mark.parametrize('kind', ['poles', 'indoor'])
-def test_median_of_the_refined_map_removes_lone_outliers(rig, bank, estimator, kind):
-    group = first_group(rig, kind)
+def test_median_of_the_refined_map_removes_lone_outliers(half_rig, half_bank, estimator, kind):
+    group = first_group(half_rig, kind)
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    unfiltered, median_only = (DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank),
+    unfiltered, median_only = (DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
                                               DepthParams(refine_median=median, flat_filter_px=0.0))
                                for median in (0, 5))  # the median alone, without the untear filter after it
-    before, after = (np.percentile(relative_errors(rig, bank, est, group, scene, confident_only=False), 90)
+    before, after = (np.percentile(relative_errors(half_rig, half_bank, est, group, scene, confident_only=False), 90)
                      for est in (unfiltered, median_only))
     assert after <= 0.95 * before, (before, after)  # measured 12.2 -> 10.8 % (poles), 1.95 -> 1.79 % (indoor)
 
@@ -217,13 +220,14 @@ def test_sweep_refine_finds_a_sub_step_shift_under_a_gain_and_keeps_flat_pixels(
     assert not moved[flat].any() and np.all(refined[flat] == 0.5)
 
 
-def test_depth_search_finds_the_depth_the_flow_got_wrong(rig, bank, estimator):
+def test_depth_search_finds_the_depth_the_flow_got_wrong(half_rig, half_bank, estimator):
     """Thin poles in front of a far background: the flow smears them, the search finds them."""
-    group = first_group(rig, 'poles', syn.Photometric())
+    group = first_group(half_rig, 'poles', syn.Photometric())
     scene = syn.SyntheticScene(scenes.scene_config('poles'))
-    search_only, without = (DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), params)
+    search_only, without = (DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
+                                           params)
                             for params in (NO_PROPAGATION, replace(NO_PROPAGATION, search_depths=0)))
-    share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
+    share_off = [np.mean(relative_errors(half_rig, half_bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, search_only)]
     assert share_off[1] <= 0.7 * share_off[0], share_off  # measured 16 % -> 8 %
 
@@ -243,11 +247,11 @@ def test_propagation_moves_an_occluders_depth_back_onto_its_side_of_the_edge():
 
 
 @pytest.mark.parametrize('kind', ['near', 'poles'])
-def test_propagation_cuts_the_wrong_depths_beside_occluding_edges(rig, bank, estimator, kind):
-    group = first_group(rig, kind)
+def test_propagation_cuts_the_wrong_depths_beside_occluding_edges(half_rig, half_bank, estimator, kind):
+    group = first_group(half_rig, kind)
     scene = syn.SyntheticScene(scenes.scene_config(kind))
-    without = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank), NO_PROPAGATION)
-    share_off = [np.mean(relative_errors(rig, bank, est, group, scene, confident_only=False) > 0.10)
+    without = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank), NO_PROPAGATION)
+    share_off = [np.mean(relative_errors(half_rig, half_bank, est, group, scene, confident_only=False) > 0.10)
                  for est in (without, estimator)]
     assert share_off[1] <= 0.9 * share_off[0], share_off  # measured 5.0 -> 4.0 % (near), 9.3 -> 7.6 % (poles)
 
@@ -288,14 +292,14 @@ def test_steps_that_would_tear_on_a_flat_image_are_smoothed_and_steps_at_image_e
     assert np.array_equal(estimator._untorn(inverse_depth, flat, valid, offset=0.0), inverse_depth)
 
 
-def test_textureless_bands_fall_back_to_the_overlap_radius(rig, bank, estimator):
-    group = first_group(rig, 'indoor')
+def test_textureless_bands_fall_back_to_the_overlap_radius(half_rig, half_bank, estimator):
+    group = first_group(half_rig, 'indoor')
     blank = [np.full_like(image, 120) for image in group.images]
-    for overlap in bank.overlaps:
+    for overlap in half_bank.overlaps:
         depth = estimator.upsampled(overlap, estimator.measure(blank, overlap, 4.0))
         assert np.all(depth.source == FALLBACK), overlap.index
         np.testing.assert_allclose(depth.inverse_depth, 0.25, rtol=1e-4)
-        source = estimator.measure(group.images, overlap, 4.0).source[band_rows(bank.grid, 60.0)]
+        source = estimator.measure(group.images, overlap, 4.0).source[band_rows(half_bank.grid, 60.0)]
         assert np.mean(source == FALLBACK) < 0.05 and np.mean(source == MEASURED) > 0.5, overlap.index
 
 
@@ -322,26 +326,26 @@ def still_run(formation, images, frames=8):
     return formation, erps
 
 
-def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(rig, bank):
-    images = first_group(rig, 'indoor', syn.Photometric()).images
-    depth, depth_erps = still_run(DepthFormation(bank, FormationParams(depth=DepthParams(depth_every=1))), images)
-    _, ours_erps = still_run(make_formation('ours', bank), images)
-    flicker = [band_change(a, b, bank) for a, b in zip(depth_erps[2:], depth_erps[3:])]
-    noise = [band_change(a, b, bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]
+def test_still_sequence_stays_within_the_flicker_bound_and_counts_updates(half_rig, half_bank):
+    images = first_group(half_rig, 'indoor', syn.Photometric()).images
+    depth, depth_erps = still_run(DepthFormation(half_bank, FormationParams(depth=DepthParams(depth_every=1))), images)
+    _, ours_erps = still_run(make_formation('ours', half_bank), images)
+    flicker = [band_change(a, b, half_bank) for a, b in zip(depth_erps[2:], depth_erps[3:])]
+    noise = [band_change(a, b, half_bank) for a, b in zip(ours_erps[2:], ours_erps[3:])]
     # the depth maps add at most 15 % to the frame-to-frame change that the sensor noise alone makes
     assert np.mean(flicker) <= 1.15 * np.mean(noise), (flicker, noise)
     # every overlap: the first group's (taken at once) and one per later group but the last (its job
     # is accepted at the next group)
-    assert depth.depth_updates == {o.index: 7 for o in bank.overlaps}
-    assert depth.fast_updates == {o.index: 1 for o in bank.overlaps}
+    assert depth.depth_updates == {o.index: 7 for o in half_bank.overlaps}
+    assert depth.fast_updates == {o.index: 1 for o in half_bank.overlaps}
     assert depth.state()['depth_updates'] == depth.depth_updates
 
 
-def test_a_new_map_is_taken_at_once_where_it_fits_the_images_clearly_better(rig, bank, estimator):
-    group = first_group(rig, 'indoor')
+def test_a_new_map_is_taken_at_once_where_it_fits_the_images_clearly_better(half_rig, half_bank, estimator):
+    group = first_group(half_rig, 'indoor')
     truth = true_measurements(estimator, true_inverse_depth(group.depth, estimator.depth_range))
     views = GreyViews(group.images)
-    for overlap in bank.overlaps:
+    for overlap in half_bank.overlaps:
         right = truth[overlap.index].inverse_depth
         wrong = right * 1.15
         assert estimator.fits_better(views, overlap, right, wrong).mean() > 0.9, overlap.index
@@ -357,29 +361,29 @@ def test_a_new_map_is_taken_at_once_where_it_fits_the_images_clearly_better(rig,
     assert np.allclose(smoothed.inverse_depth[~better], blend[~better])
 
 
-def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates(rig, bank):
-    group = first_group(rig, 'indoor')
-    formation = DepthFormation(bank)
+def test_depth_job_is_portable_and_its_result_is_accepted_like_radius_candidates(half_rig, half_bank):
+    group = first_group(half_rig, 'indoor')
+    formation = DepthFormation(half_bank)
     job = formation.depth_job(Group(0, group.images, index=0))
     assert isinstance(job, DepthJob) and job.portable and job.overlaps == (0, 1, 2, 3)  # none estimated yet: all
     result = pickle.loads(pickle.dumps(job))()  # what a job process runs
     assert isinstance(result, DepthResult) and result.source_index == 0
-    assert set(result.depths) == {o.index for o in bank.overlaps}
-    assert set(result.patches) == {(o.index, c) for o in bank.overlaps for c in (o.left, o.right)}
+    assert set(result.depths) == {o.index for o in half_bank.overlaps}
+    assert set(result.patches) == {(o.index, c) for o in half_bank.overlaps for c in (o.left, o.right)}
     before = [layer.map1.copy() for layer in formation.layers]
     assert formation.radius_job(Group(0, group.images, index=1)) is not None  # the fallback, until depth is there
     formation.accept(result, 1)
     assert formation.radius_job(Group(0, group.images, index=5)) is None  # the idle CPU goes to the depth jobs
     # a camera at the body origin sees each ERP ray the same way at any depth: only the others change
-    moved = [np.linalg.norm(c.center_body) > 1e-9 for c in rig.cameras]
+    moved = [np.linalg.norm(c.center_body) > 1e-9 for c in half_rig.cameras]
     assert [not np.array_equal(b, layer.map1) for b, layer in zip(before, formation.layers)] == moved
-    assert formation.depth_updates == {o.index: 1 for o in bank.overlaps}
-    assert formation.render(group.images).shape == (*bank.grid.shape, 3)
+    assert formation.depth_updates == {o.index: 1 for o in half_bank.overlaps}
+    assert formation.render(group.images).shape == (*half_bank.grid.shape, 3)
 
 
-def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(bank):
-    formation = DepthFormation(bank, FormationParams(depth=DepthParams(depth_every=3)))
-    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
+def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(half_bank):
+    formation = DepthFormation(half_bank, FormationParams(depth=DepthParams(depth_every=3)))
+    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in half_bank.rig.cameras]
     group = Group(0, images, index=0)
     assert formation.depth_job(group).overlaps == (0, 1, 2, 3)
     formation._estimated_at[2] = -5  # as if its last estimate had been taken earlier
@@ -388,12 +392,12 @@ def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(b
     assert formation.radius_job(group) is not None  # no depth accepted yet: radius candidates are the fallback
 
 
-def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, monkeypatch):
+def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(half_rig, half_bank, monkeypatch):
     """A fresh estimator builds its geometry (~2 s at 1280x640) in its first job: a clock that the
     geometry advances by 100 s must not show in the job's CPU figure."""
     clock = [0.0]
     monkeypatch.setattr(depth_jobs.time, 'thread_time', lambda: clock[0])
-    fresh = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+    fresh = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank))
     build = fresh.output_band
 
     def timed_build(overlap):
@@ -401,34 +405,34 @@ def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(rig, bank, 
         return build(overlap)
 
     monkeypatch.setattr(fresh, 'output_band', timed_build)
-    group = first_group(rig, 'indoor')
-    result = DepthJob(fresh, 0, tuple(group.images), tuple(o.index for o in bank.overlaps))()
-    assert clock[0] == 100.0 * len(bank.overlaps) and result.cpu_s == 0.0
+    group = first_group(half_rig, 'indoor')
+    result = DepthJob(fresh, 0, tuple(group.images), tuple(o.index for o in half_bank.overlaps))()
+    assert clock[0] == 100.0 * len(half_bank.overlaps) and result.cpu_s == 0.0
 
 
-def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(bank):
+def test_warm_up_builds_the_depth_geometry_of_the_estimator_a_job_process_rebuilds(half_bank):
     params = DepthParams(depth_every=7)  # a recipe of its own: nothing cached yet
-    formation = DepthFormation(bank, FormationParams(depth=params))
+    formation = DepthFormation(half_bank, FormationParams(depth=params))
     warm_up = pickle.loads(pickle.dumps(formation.warm_up_jobs()['depth']))  # as a job process receives it
     rebuilt = warm_up.depth
     assert rebuilt is not formation.depth and not rebuilt._output_bands
     warm_up()
-    assert set(rebuilt._output_bands) == {o.index for o in bank.overlaps}
-    job = formation.depth_job(Group(0, [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]))
+    assert set(rebuilt._output_bands) == {o.index for o in half_bank.overlaps}
+    job = formation.depth_job(Group(0, [np.zeros((c.height, c.width, 3), np.uint8) for c in half_bank.rig.cameras]))
     assert pickle.loads(pickle.dumps(job)).depth is rebuilt  # the first estimate finds the tables built
 
 
-def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_the_settings(bank):
+def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_the_settings(half_bank):
     settings = {'method': 'depth', 'depth_every': 3, 'radius_every': 1, 'depth_flow_width': 320,
-                'depth_refine_steps': 0, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
+                'depth_refine_steps': 0, 'erp_width': half_bank.grid.width, 'erp_height': half_bank.grid.height,
                 'job_runner': 'thread'}
-    pipeline = assemble(settings, rig=bank.rig, bank=bank)
+    pipeline = assemble(settings, rig=half_bank.rig, bank=half_bank)
     try:
         formation = pipeline.routing.formation
         assert isinstance(formation, DepthFormation)
         assert formation.depth.params.depth_every == 3 and formation.depth.flow_grid.width == 320
         assert formation.depth.params.refine_steps == 0
-        images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
+        images = [np.zeros((c.height, c.width, 3), np.uint8) for c in half_bank.rig.cameras]
         depth_turns = [k for k in range(10) if formation.depth_job(Group(0, images, index=k)) is not None]
         assert depth_turns == [0, 3, 6, 9]
         assert pipeline.make_formation('depth').depth_params == formation.depth_params  # runtime method change
@@ -437,9 +441,9 @@ def test_assembled_depth_method_takes_its_cadence_flow_grid_and_refinement_from_
 
 
 @pytest.mark.parametrize('calib', [None, 'docs/rigs/ds_960x960.yaml'])
-def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundredth_of_a_pixel(bank, calib):
-    rig = bank.rig if calib is None else load_camchain(str(SOURCE_ROOT / calib)).scaled(0.5)
-    rig_bank = bank if calib is None else ProjectionBank(rig, GRID)
+def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundredth_of_a_pixel(half_bank, calib):
+    rig = half_bank.rig if calib is None else load_camchain(str(SOURCE_ROOT / calib)).scaled(0.5)
+    rig_bank = half_bank if calib is None else ProjectionBank(rig, GRID)
     estimator = DepthEstimator(rig, GRID, rig_bank.overlaps, depth_range(rig_bank))
     rng = np.random.default_rng(3)
     for overlap in estimator.overlaps:

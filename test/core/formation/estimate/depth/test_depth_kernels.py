@@ -86,10 +86,10 @@ def test_tabled_difference_samples_both_images_bilinearly_where_both_cameras_see
 
 
 @pytest.mark.parametrize('calib', [None, 'docs/rigs/ds_960x960.yaml'])
-def test_projection_tables_give_where_each_camera_sees_the_point_within_two_hundredths_of_a_pixel(bank, calib):
-    rig = bank.rig if calib is None else load_camchain(str(SOURCE_ROOT / calib)).scaled(0.5)
-    rig_bank = bank if calib is None else ProjectionBank(rig, bank.grid)
-    estimator = DepthEstimator(rig, bank.grid, rig_bank.overlaps, depth_range(rig_bank))
+def test_projection_tables_give_where_each_camera_sees_the_point_within_two_hundredths_of_a_pixel(half_bank, calib):
+    rig = half_bank.rig if calib is None else load_camchain(str(SOURCE_ROOT / calib)).scaled(0.5)
+    rig_bank = half_bank if calib is None else ProjectionBank(rig, half_bank.grid)
+    estimator = DepthEstimator(rig, half_bank.grid, rig_bank.overlaps, depth_range(rig_bank))
     rng = np.random.default_rng(4)
     for overlap in estimator.overlaps:
         band = estimator.output_band(overlap)
@@ -115,8 +115,8 @@ def transported_reference(grid, rays, start, inverse_depth, rotation, translatio
     return s
 
 
-def test_transported_map_is_the_fixed_point_of_the_numpy_reference(bank):
-    estimator = DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+def test_transported_map_is_the_fixed_point_of_the_numpy_reference(half_bank):
+    estimator = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank))
     overlap = estimator.overlaps[1]
     band, grid = estimator.output_band(overlap), estimator.flow_grid
     rows, cols = np.indices(band.coarse_rays.shape[:2])

@@ -18,13 +18,13 @@ from openpano_ros.evaluation.metrics import frame_summary, true_overlap_misalign
 from openpano_ros.evaluation.references import true_inverse_depth, true_measurements
 from openpano_ros.sim import scenes
 
-GRID = ErpGrid(640, 320)  # the grid of the session bank (conftest)
+GRID = ErpGrid(640, 320)  # the grid of half_bank (test/conftest.py)
 LATER = 3  # the later group of each pair
 
 
 @pytest.fixture(scope='module')
-def estimator(bank):
-    return DepthEstimator(bank.rig, bank.grid, bank.overlaps, depth_range(bank))
+def estimator(half_bank):
+    return DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank))
 
 
 def pair(rig, kind):
@@ -42,8 +42,8 @@ def relative(a, b):
     return np.abs(a - b) / b
 
 
-def test_a_world_fixed_scene_moves_with_the_pose(rig, estimator):
-    earlier, later = pair(rig, 'moving')  # translation and yaw: ~0.2 m and ~7 degrees apart
+def test_a_world_fixed_scene_moves_with_the_pose(half_rig, estimator):
+    earlier, later = pair(half_rig, 'moving')  # translation and yaw: ~0.2 m and ~7 degrees apart
     degrees, metres = later.pose.motion_from(earlier.pose)
     assert degrees > 3 and metres > 0.1
     before, after = band_truth(estimator, earlier), band_truth(estimator, later)
@@ -57,10 +57,10 @@ def test_a_world_fixed_scene_moves_with_the_pose(rig, estimator):
         assert np.percentile(error, 95) <= 0.2 * np.percentile(stale, 95), overlap.index
 
 
-def test_the_per_pixel_choice_keeps_what_rides_with_the_rig_and_moves_the_rest(rig, estimator):
+def test_the_per_pixel_choice_keeps_what_rides_with_the_rig_and_moves_the_rest(half_rig, estimator):
     """`near`'s obstacles follow the body, its background does not: the pose alone moves the
     obstacles wrongly, the choice on the later group's images keeps them."""
-    earlier, later = pair(rig, 'near')
+    earlier, later = pair(half_rig, 'near')
     before, after = band_truth(estimator, earlier), band_truth(estimator, later)
     views = GreyViews(later.images)
     worst_moved, worst_carried = [], []  # per overlap
@@ -74,30 +74,30 @@ def test_the_per_pixel_choice_keeps_what_rides_with_the_rig_and_moves_the_rest(r
     assert max(worst_carried) <= 0.2 * max(worst_moved), (worst_carried, worst_moved)
 
 
-def test_no_pose_or_a_still_rig_asks_for_no_transport(bank):
-    formation = DepthFormation(bank)
-    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in bank.rig.cameras]
+def test_no_pose_or_a_still_rig_asks_for_no_transport(half_bank):
+    formation = DepthFormation(half_bank)
+    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in half_bank.rig.cameras]
     formation.accept(DepthJob(formation.depth, 0, tuple(images), (0, 1, 2, 3), pose=Pose())(), 1)
     assert formation.transport_job(Group(0, images, index=1)) is None  # no pose
     assert formation.transport_job(Group(0, images, index=2, pose=Pose())) is None  # no motion to extrapolate yet
     assert formation.transport_job(Group(0, images, index=3, pose=Pose())) is None  # not moved
 
 
-def test_an_accepted_transport_aligns_the_later_group_and_a_stale_one_is_dropped(rig, bank):
-    earlier, later = pair(rig, 'moving')
+def test_an_accepted_transport_aligns_the_later_group_and_a_stale_one_is_dropped(half_rig, half_bank):
+    earlier, later = pair(half_rig, 'moving')
     scene = syn.SyntheticScene(scenes.scene_config('moving'))
-    formation = DepthFormation(bank)
+    formation = DepthFormation(half_bank)
     measured = true_measurements(formation.depth, true_inverse_depth(earlier.depth, formation.depth.depth_range))
     depths, patches = formation.depth.settled(measured, {})
     formation.accept(DepthResult(0, depths, patches, pose=earlier.pose), 1)
-    stale = frame_summary(true_overlap_misalignment(bank, formation.layers, scene, later.pose))[1]
+    stale = frame_summary(true_overlap_misalignment(half_bank, formation.layers, scene, later.pose))[1]
     # the group before at the same pose (it asks for none: nothing to extrapolate from), then this one
     assert formation.transport_job(Group(0, later.images, index=LATER - 1, pose=later.pose)) is None
     job = formation.transport_job(Group(0, later.images, index=LATER, pose=later.pose))
     assert isinstance(job, TransportJob) and job.portable
     result = pickle.loads(pickle.dumps(job))()
     assert isinstance(result, TransportResult) and result.based_on == dict.fromkeys(range(4), 0)
-    newer = DepthFormation(bank)  # the same transport after a newer estimate was accepted: not pasted
+    newer = DepthFormation(half_bank)  # the same transport after a newer estimate was accepted: not pasted
     newer.accept(DepthResult(2, depths, patches, pose=earlier.pose), 3)
     before = [layer.map1.copy() for layer in newer.layers]
     newer.accept(result, 4)
@@ -105,13 +105,13 @@ def test_an_accepted_transport_aligns_the_later_group_and_a_stale_one_is_dropped
     assert newer.transports == dict.fromkeys(range(4), 0)
     formation.accept(result, LATER + 1)
     assert formation.transports == dict.fromkeys(range(4), 1) and formation._transport_lag == 1
-    carried = frame_summary(true_overlap_misalignment(bank, formation.layers, scene, later.pose))[1]
+    carried = frame_summary(true_overlap_misalignment(half_bank, formation.layers, scene, later.pose))[1]
     assert stale > 0.5 and carried <= 0.2 * stale, (stale, carried)
 
 
-def test_transport_jobs_run_beside_exposure_jobs_in_the_state_lane(rig, bank):
-    earlier, later = pair(rig, 'moving')
-    formation = DepthFormation(bank)
+def test_transport_jobs_run_beside_exposure_jobs_in_the_state_lane(half_rig, half_bank):
+    earlier, later = pair(half_rig, 'moving')
+    formation = DepthFormation(half_bank)
     stitcher = ScheduledStitcher(formation, radius_every=1, exposure_every=1)
     try:
         for group in (earlier, earlier, later, later):  # the third asks for a transport, the fourth accepts it
