@@ -22,6 +22,7 @@ IMPORT_KEYS = {
 # imported, but not dependencies of the package
 NOT_DEPENDENCIES = {
     'openpano_ros': 'this package',
+    '_typeshed': "the type checkers' stub-only module (no run time package), imported under TYPE_CHECKING",
     'colcon_core': 'colcon, the build tool that test_install drives (skipped without it)',
     'colcon_ros': 'colcon, the build tool that test_install drives (skipped without it)',
     'mcap': 'pip test extra only: the second MCAP reader in test/robustness/test_bags.py (skipped without it)',
