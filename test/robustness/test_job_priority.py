@@ -2,6 +2,7 @@
 at a nice level they stop only while the stitcher keeps up, so a CPU that other processes keep busy
 still gives the state jobs their nice level's share (issue 33, case 18)."""
 import os
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,16 +20,23 @@ pytestmark = pytest.mark.skipif(not Path('/proc/self/stat').exists(), reason='re
 
 @dataclass(frozen=True)
 class Ready(PortableJob):
-    """Starts a job process and returns at once."""
+    """Run in a job process: leaves `marker` (its process is started and its parent holds it)."""
+
+    marker: str
 
     def __call__(self) -> None:
-        return None
+        Path(self.marker).touch()
 
 
-def process_state(pid: int) -> str:
-    """The state letter of /proc/<pid>/stat ('T': stopped)."""
-    line = Path(f'/proc/{pid}/stat').read_text()
-    return line[line.rindex(')') + 2]
+def stopped_or_stopping(pid: int) -> bool:
+    """Whether a process is stopped ('T' in /proc/<pid>/stat) or has a SIGSTOP pending (delivered when it
+    next runs, which a SCHED_IDLE process on a busy CPU may not for a while): no wait, no timing."""
+    stat = Path(f'/proc/{pid}/stat').read_text()
+    if stat[stat.rindex(')') + 2] == 'T':
+        return True
+    status = dict(line.split(':\t', 1) for line in Path(f'/proc/{pid}/status').read_text().splitlines()
+                  if ':\t' in line)
+    return any(int(status[key], 16) >> (signal.SIGSTOP - 1) & 1 for key in ('SigPnd', 'ShdPnd'))
 
 
 class StateProbe:
@@ -38,11 +46,12 @@ class StateProbe:
     last_render = None
     events = ()
 
-    def __init__(self) -> None:
+    def __init__(self, folder: Path) -> None:
         self.stopped: list[list[bool]] = []  # per render, per job process
+        self.markers = {kind: folder / kind for kind in ('radius', 'depth')}  # one per lane
 
     def warm_up_jobs(self) -> dict:
-        return {'radius': Ready(), 'depth': Ready()}
+        return {kind: Ready(str(marker)) for kind, marker in self.markers.items()}
 
     def jobs(self, group, kinds) -> dict:
         return {}
@@ -51,12 +60,7 @@ class StateProbe:
         raise AssertionError('no job was submitted')
 
     def render(self, images) -> np.ndarray:
-        """Records whether each job process is stopped within 2 s (a SIGSTOP takes effect asynchronously)."""
-        pids = child_pids(os.getpid(), LANE_ARGUMENT)
-        deadline = time.monotonic() + 2.0
-        while not all(process_state(pid) == 'T' for pid in pids) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        self.stopped.append([process_state(pid) == 'T' for pid in pids])
+        self.stopped.append([stopped_or_stopping(pid) for pid in child_pids(os.getpid(), LANE_ARGUMENT)])
         return np.zeros((2, 4, 3), np.uint8)
 
     def state(self) -> dict:
@@ -67,13 +71,14 @@ class StateProbe:
 
 
 @pytest.mark.parametrize('priority, stopped_when_behind', [('idle', True), ('10', False)])
-def test_job_processes_stop_for_renders_unless_a_nice_level_and_a_group_waits(priority, stopped_when_behind):
-    probe = StateProbe()
+def test_job_processes_stop_for_renders_unless_a_nice_level_and_a_group_waits(priority, stopped_when_behind,
+                                                                              tmp_path):
+    probe = StateProbe(tmp_path)
     stitcher = ScheduledStitcher(probe, job_runner='process', job_priority=priority, inline_first_estimate=False,
                                  queue_size=4)
     try:
         deadline = time.monotonic() + 120
-        while len(child_pids(os.getpid(), LANE_ARGUMENT)) < 2:  # both job processes started
+        while not all(marker.exists() for marker in probe.markers.values()):  # both job processes ran a job
             assert time.monotonic() < deadline, 'the job processes did not start'
             time.sleep(0.05)
         images = [np.zeros((2, 2, 3), np.uint8)]

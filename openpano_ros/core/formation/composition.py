@@ -25,17 +25,23 @@ WHOLE_PANORAMA = -1  # the one key of a global radius
 class RadiusChoice(Protocol):
     """Which radii the temporal policy keeps, and how a radius job's candidates become theirs."""
 
-    estimates: bool  # whether radius jobs run at all
+    @property
+    def estimates(self) -> bool:
+        """Whether radius jobs run at all."""
+        ...
 
     def keys(self, overlaps: Sequence[Overlap]) -> list[int]:
         """The keys of the kept radii."""
+        ...
 
     def per_overlap(self, accepted: Mapping[int, float], overlaps: Sequence[Overlap]) -> dict[int, float]:
         """The accepted radius of every overlap from the kept ones."""
+        ...
 
     def candidates(self, found: dict[int, RadiusCandidate], accepted: Mapping[int, float], params: RadiusParams,
                    px_scale: float) -> dict[int, RadiusCandidate]:
         """The candidates per kept key from a job's candidates per overlap."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -83,10 +89,14 @@ class GlobalRadius:
 class SeamWidths(Protocol):
     """The seam band half-widths searched (the widths themselves: core.formation.render.seams.SeamParams)."""
 
-    adaptive: bool  # the argument of SeamTracker's searches: whether the wide width is tried
+    @property
+    def adaptive(self) -> bool:
+        """The argument of SeamTracker's searches: whether the wide width is tried at all."""
+        ...
 
     def tries_wide(self, steps: Collection[str]) -> bool:
         """Whether this render tries the wide width, given the render budget's steps."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -116,6 +126,7 @@ class MeshFit(Protocol):
     def fit(self, candidates: dict[int, RadiusCandidate], overlaps: Sequence[Overlap], grid: ErpGrid,
             bands: BandParams, params: MeshParams) -> dict[int, tuple[float, MeshResult]]:
         """(proposed radius, mesh) per overlap."""
+        ...
 
 
 @dataclass(frozen=True)

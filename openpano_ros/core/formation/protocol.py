@@ -81,6 +81,15 @@ class Formation(Protocol):
         ...
 
 
+class RoutedFormation(Formation, Protocol):
+    """What the scheduler drives: a formation that also renders groups with absent cameras (None
+    entries) and makes no jobs from them (core.formation.methods.routing)."""
+
+    def render(self, images: Sequence[np.ndarray | None]) -> np.ndarray:
+        """The ERP of one group with the accepted state."""
+        ...
+
+
 def jobs_of(makers: dict[str, Callable[[Group], Job | None]], group: Group, kinds: Collection[str]) -> dict[str, Job]:
     """`Formation.jobs` from a table kind -> job maker (a maker returns None when nothing is due)."""
     made = {kind: makers[kind](group) for kind in kinds if kind in makers}

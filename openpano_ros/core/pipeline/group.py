@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TypeGuard
 
 import numpy as np
 
@@ -26,3 +27,16 @@ class Group:
     index: int = -1
     stamps_ns: Sequence[int] = ()
     pose: Pose | None = None
+
+    def complete_images(self) -> tuple[np.ndarray, ...]:
+        """The images of a group every camera is in (what a method's state jobs read)."""
+        images = tuple(self.images)
+        if not all_present(images):
+            absent = ', '.join(str(i) for i, image in enumerate(images) if image is None)
+            raise ValueError(f'group {self.index} lacks cameras {absent}')
+        return images
+
+
+def all_present(images: Sequence[np.ndarray | None]) -> TypeGuard[Sequence[np.ndarray]]:
+    """Whether no camera is absent."""
+    return all(image is not None for image in images)

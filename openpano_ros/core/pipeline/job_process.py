@@ -174,26 +174,29 @@ class JobProcess:
             if self._child is not None and self._child.poll() is not None:  # ended while idle
                 self._ended = f'pid {self._child.pid} ended while idle (exit code {self._child.returncode})'
                 self._discard()
-            if self._child is None:
+            started = self._child is None
+            if started:
                 self._start()
-                if self._ended is not None:
-                    self.restarts += 1
-                    if self.on_restart is not None:
-                        self.on_restart(f'{self.lane} job process restarted (restart {self.restarts}; the previous '
-                                        f'{self._ended}), now pid {self._child.pid}')
-                    self._ended = None
+            child, to_child, from_child = self._child, self._to_child, self._from_child
+            assert child is not None and to_child is not None and from_child is not None  # started above
+            if started and self._ended is not None:
+                self.restarts += 1
+                if self.on_restart is not None:
+                    self.on_restart(f'{self.lane} job process restarted (restart {self.restarts}; the previous '
+                                    f'{self._ended}), now pid {child.pid}')
+                self._ended = None
             try:
-                send(self._to_child, job, self._arena)
+                send(to_child, job, self._arena)
             except OSError as exc:  # a job half sent leaves the pipe unreadable: the child goes, never waited on
-                self._ended = f'pid {self._child.pid} stopped after a job could not be sent ({exc})'
-                self._child.kill()
-                self._child.wait()
+                self._ended = f'pid {child.pid} stopped after a job could not be sent ({exc})'
+                child.kill()
+                child.wait()
                 self._discard()
                 raise RuntimeError(f'{self.lane} job could not be sent to its process: {exc}') from exc
             try:
-                status, value = receive(self._from_child)
+                status, value = receive(from_child)
             except (EOFError, OSError) as exc:
-                pid, code = self._child.pid, self._child.wait()
+                pid, code = child.pid, child.wait()
                 self._ended = f'pid {pid} ended during a job (exit code {code})'
                 self._discard()
                 raise RuntimeError(f'{self.lane} job process ended (exit code {code})') from exc

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.formation.protocol import JOB_KINDS, Formation, Job
+from openpano_ros.core.formation.protocol import JOB_KINDS, Job, RoutedFormation
 from openpano_ros.core.formation.runtime.layer_builds import wait_for_builds
 from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
 from openpano_ros.core.navigation.rig_poses import PoseTrack
@@ -160,7 +160,8 @@ class Lane:
             try:
                 return self.process.run(job)
             finally:
-                after = process_cpu_s(self.process.pid) if self.process.pid == pid or pid is None else None
+                now_pid = self.process.pid
+                after = process_cpu_s(now_pid) if now_pid is not None and pid in (now_pid, None) else None
                 # without /proc (or after a restart) the job's wall time stands in for its CPU time
                 self._charge(self.process.pid, job, after - before if after is not None and before is not None
                              else time.monotonic() - started)
@@ -201,7 +202,7 @@ class Lane:
 class ScheduledStitcher:
     """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
 
-    def __init__(self, formation: Formation, radius_every: int = 5, exposure_every: int = 10,
+    def __init__(self, formation: RoutedFormation, radius_every: int = 5, exposure_every: int = 10,
                  queue_size: int = 2, late_after_s: float = 0.1, job_priority: str = 'idle',
                  job_runner: str = 'thread', inline_first_estimate: bool = True,
                  on_job_restart: Callable[[str], None] | None = None, job_cpu_cores: float = 0.0) -> None:

@@ -81,7 +81,7 @@ def solve_log_gains(ratios: Sequence[np.ndarray | None], overlaps: Sequence[Over
 class ExposureCompensator:
     """Holds the smoothed gains; `estimate` measures a group, `update` feeds it, `gains` is the correction."""
 
-    def __init__(self, bank: ProjectionBank, static_gains: np.ndarray | None = None,
+    def __init__(self, bank: ProjectionBank, static_gains: np.ndarray | Sequence[Sequence[float]] | None = None,
                  params: ExposureParams = ExposureParams()) -> None:
         n_cameras = len(bank.rig)
         self.params = params

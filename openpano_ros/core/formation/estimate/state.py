@@ -142,7 +142,7 @@ class ExposureState:
         self.falloff = FalloffState(self.compensator.params.smoothing)
 
     def job(self, group: Group) -> StateJob:
-        return StateJob(self.estimator, 'exposure', group.index, tuple(group.images))
+        return StateJob(self.estimator, 'exposure', group.index, group.complete_images())
 
     def accept(self, result: ExposureResult) -> None:
         self.compensator.update(result.log_gains)

@@ -72,7 +72,7 @@ class DepthFormation(SeamFormation):
         if not overlaps:
             return None
         self._estimated_at.update(dict.fromkeys(overlaps, group.index))
-        return DepthJob(self.depth, group.index, tuple(group.images), overlaps, self.radii,
+        return DepthJob(self.depth, group.index, group.complete_images(), overlaps, self.radii,
                         {p: d.inverse_depth for p, d in self.depths.items()}, group.pose, dict(self.depth_poses))
 
     def transport_job(self, group: Group) -> TransportJob | None:
@@ -87,7 +87,7 @@ class DepthFormation(SeamFormation):
         motions = [ahead.motion_from(pose) for pose in self.depth_poses.values()]
         if all(degrees < CARRY_MIN_DEG and metres < CARRY_MIN_M for degrees, metres in motions):
             return None
-        return TransportJob(self.depth, group.index, tuple(group.images), group.pose, ahead, estimates,
+        return TransportJob(self.depth, group.index, group.complete_images(), group.pose, ahead, estimates,
                             {p: self._accepted_from[p] for p in estimates})
 
     def accept(self, result, group_index: int) -> None:

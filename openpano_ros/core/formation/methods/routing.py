@@ -25,7 +25,7 @@ from openpano_ros.core.formation.render.feather import FixedFeather
 from openpano_ros.core.formation.render.gains import apply_gains
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, ProjectionBank
-from openpano_ros.core.pipeline.group import Group
+from openpano_ros.core.pipeline.group import Group, all_present
 from openpano_ros.core.pipeline.job_process import PortableJob
 
 
@@ -48,14 +48,10 @@ class DegradedRenderer:
         if not present:
             raise ValueError('no camera image to render')
         feather = self._feather(present)
-        layers = feather.warp_all([images[i] for i in present])
+        layers = feather.warp_all([image for image in images if image is not None])  # those of `present`
         if gains is not None:
             apply_gains(layers, np.asarray(gains, np.float64)[list(present)])
         return feather.blend(layers)
-
-
-def _complete(images: Sequence[Any]) -> bool:
-    return all(image is not None for image in images)
 
 
 class _Tagged:
@@ -81,7 +77,7 @@ class _TaggedJob(PortableJob):
 
 
 class RoutingFormation:
-    """Formation protocol (core.formation.protocol) over a swappable method formation; what the
+    """RoutedFormation (core.formation.protocol) over a swappable method formation; what the
     callers observe of the method (stage times, counters, radius switches, the last render) is read
     through it."""
 
@@ -100,14 +96,14 @@ class RoutingFormation:
         return np.asarray(self.formation.state()['gains'], np.float64)
 
     def render(self, images: Sequence[np.ndarray | None]) -> np.ndarray:
-        if _complete(images):
+        if all_present(images):
             return self.formation.render(images)
         self.degraded_renders += 1
         return self.degraded.render(images, self.gains())
 
     def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
         """The method's jobs, tagged with its generation; none from a group with an absent camera."""
-        if not _complete(group.images):
+        if not all_present(group.images):
             return {}
         return {kind: _TaggedJob(self.generation, job) for kind, job in self.formation.jobs(group, kinds).items()}
 

@@ -142,7 +142,7 @@ class SeamFormation:
     def _install_finished_build(self) -> None:
         """Render start: install a finished background build, then build what was accepted meanwhile."""
         built = self.builds.take() if self.builds is not None else None
-        if built is not None:
+        if built is not None and self.builds is not None:
             self._install(built)
             self.stage_times.job('build', self.builds.last_cpu_s)
             self._recompose(set())
@@ -157,7 +157,7 @@ class SeamFormation:
     def radius_job(self, group: Group) -> StateJob | None:
         if self.selector is None:
             return None
-        return StateJob(self.estimator, 'radius', group.index, tuple(group.images), self.radii)
+        return StateJob(self.estimator, 'radius', group.index, group.complete_images(), self.radii)
 
     def warm_up_jobs(self) -> dict[str, EstimatorWarmUp]:
         return {'radius': EstimatorWarmUp(self.estimator)}
@@ -172,6 +172,7 @@ class SeamFormation:
         if isinstance(result, ExposureResult):
             self.exposure.accept(result)
             return
+        assert self.selector is not None  # radius results come from this formation's selector
         before = self.radii
         candidates = self.composition.radius.candidates(result.candidates, before, self.params.radius,
                                                         self.selector.px_scale)

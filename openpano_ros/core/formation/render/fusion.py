@@ -505,7 +505,7 @@ class TwoBandFusion:
         low = self._low[0]
         return self._radius + 1 + (low.pad + 4) * low.scale
 
-    def __call__(self, layers: Sequence[np.ndarray], valid_masks: Sequence[np.ndarray], seams=None,
+    def __call__(self, layers: Sequence[np.ndarray], valid_masks: Sequence[np.ndarray] | FusionMasks, seams=None,
                  overlaps: Sequence | None = None, fallback_weights: Sequence[np.ndarray] | None = None,
                  gains=None, out: np.ndarray | None = None) -> np.ndarray:
         """Fused ERP (H, W, C) uint8.
