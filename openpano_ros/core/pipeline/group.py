@@ -34,7 +34,7 @@ class Group:
         if not all_present(images):
             absent = ', '.join(str(i) for i, image in enumerate(images) if image is None)
             raise ValueError(f'group {self.index} lacks cameras {absent}')
-        return images
+        return tuple(images)
 
 
 def all_present(images: Sequence[np.ndarray | None]) -> TypeGuard[Sequence[np.ndarray]]:
