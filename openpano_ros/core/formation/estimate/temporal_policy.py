@@ -29,6 +29,8 @@ from typing import Literal
 
 import numpy as np
 
+from openpano_ros.core.formation.estimate.radius import RadiusCandidate
+
 AcceptKind = Literal['accelerated', 'confirmed', 'immediate']
 
 
@@ -104,7 +106,8 @@ class RadiusHysteresis:
     def reset(self, radius: float = 30.0) -> None:
         self.radius, self.pending = float(radius), None
 
-    def observe(self, candidate, group: int | None = None, source_group: int | None = None) -> AcceptEvent | None:
+    def observe(self, candidate: RadiusCandidate, group: int | None = None,
+                source_group: int | None = None) -> AcceptEvent | None:
         """Feed one candidate; returns the accepted switch, if any (also appended to `events`).
 
         `group` defaults to a running count of observations; `source_group` to the candidate's
@@ -114,7 +117,7 @@ class RadiusHysteresis:
             group = self._observations
         self._observations += 1
         if source_group is None:
-            source_group = getattr(candidate, 'source_group', None)
+            source_group = candidate.source_group
         if source_group is None:
             source_group = group
         source = candidate.source
@@ -157,7 +160,7 @@ class RadiusStates:
     def events(self) -> list[AcceptEvent]:
         return sorted((e for m in self.machines.values() for e in m.events), key=lambda e: (e.group, e.overlap))
 
-    def observe(self, candidates: Mapping[int, object], group: int | None = None,
+    def observe(self, candidates: Mapping[int, RadiusCandidate], group: int | None = None,
                 source_group: int | None = None) -> list[AcceptEvent]:
         accepted = []
         for p, candidate in candidates.items():
@@ -167,7 +170,7 @@ class RadiusStates:
         return accepted
 
 
-def replay(stream: Iterable[tuple[int, Mapping[int, object]]], overlaps: Iterable[int],
+def replay(stream: Iterable[tuple[int, Mapping[int, RadiusCandidate]]], overlaps: Iterable[int],
            policies: Iterable[str] = ('immediate', 'two_confirmation', 'ours'),
            initial_radius: float = 30.0) -> dict[str, tuple[RadiusStates, list[dict[int, float]]]]:
     """Run the same candidate stream [(group, {overlap: candidate})] through several policies.
