@@ -47,6 +47,7 @@
     job_runner: "process"                     # where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)
     job_priority: "idle"                      # how the state jobs share the CPU: 'idle' (nice 19, SCHED_IDLE) or a nice level 0..19 at normal scheduling
     job_cpu_cores: 0.25                       # CPU the state jobs may use on average (cores); 0 = no limit
+    vignetting: "off"                         # the lenses' radial fall-off: 'off' (reported in /diagnostics only) or 'correct' (divided out of the layers in the gains' pass)
     render_threads: 2                         # threads one render may use (seams, low bands and fusion rows in parallel; the output does not depend on it)
     layer_builds: background                  # where an accepted state change's layers and warp plans are built: 'background' (a nice'd thread; installed at a later render, so the render keeps its time) or 'render' (on the render thread before the accepting group's render: the paper's order, used by evaluate)
     deadline_ms: 45.0                         # render budget (ms): after a render over it the next renders drop optional work in order (the 120 px seam try, then seam searches where the last path still fits, then margin strips; core.formation.render_budget); 0 = never degrade

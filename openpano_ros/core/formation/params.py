@@ -30,6 +30,7 @@ class FormationParams:
     budget: BudgetParams = field(default_factory=BudgetParams)  # degradation over the deadline (render_budget)
     depth: DepthParams = field(default_factory=DepthParams)  # method `depth` (core.formation.estimate.depth.numerics)
     background_builds: bool = False  # accepted layers built off the render thread (core.formation.runtime.layer_builds)
+    vignetting: str = 'off'  # 'off': the lenses' fall-off is estimated and reported; 'correct': also divided out
 
     def __post_init__(self) -> None:
         if self.render_threads < 1:

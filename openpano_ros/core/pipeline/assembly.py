@@ -78,7 +78,7 @@ def assemble(settings: Mapping[str, Any], *, rig: Rig | None = None, bank: Proje
     params = formation_params or FormationParams()
     params = replace(params, render_threads=settings['render_threads'], budget=budget_params(settings),
                      depth=depth_params(settings, params.depth),
-                     background_builds=settings['layer_builds'] == 'background')
+                     background_builds=settings['layer_builds'] == 'background', vignetting=settings['vignetting'])
     routing = RoutingFormation(make_formation(settings['method'], bank, params), bank)
     scheduler = ScheduledStitcher(routing, settings['radius_every'], settings['exposure_every'],
                                   settings['queue_size'], settings['late_after_s'], settings['job_priority'],

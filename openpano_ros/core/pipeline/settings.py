@@ -22,6 +22,7 @@ FOURUP_LAYOUTS = ('1x4', '2x2')
 RELIABILITIES = ('best_effort', 'reliable')
 BODY_FRAMES = ('auto', 'imu', 'cam0')
 LAYER_BUILDS = ('background', 'render')
+VIGNETTING = ('off', 'correct')
 
 
 @dataclass(frozen=True)
@@ -162,6 +163,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('job_cpu_cores', 0.25, 'CPU the state jobs may use on average (cores; each job is charged its measured CPU '
       'time, new jobs wait while they are over it: room for the drone\'s other software); 0 = no limit (offline '
       'evaluation, whose schedule must not depend on timing)', low=0.0, high=1024.0),
+    S('vignetting', 'off', "the lenses' radial fall-off, estimated from the overlaps with the exposure: 'off' "
+      "(reported in /diagnostics only) or 'correct' (divided out of the layers in the gains' pass)",
+      choices=VIGNETTING),
     S('render_threads', 2, 'threads one render may use (seams, low bands and fusion rows in parallel; the '
       'output does not depend on it)', low=1, high=64),
     S('layer_builds', 'background', "where an accepted state change's layers and warp plans are built: "

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 
+import cv2
 import numpy as np
 
 from openpano_ros.core.formation.composition import Composition
@@ -19,15 +20,23 @@ from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
 from openpano_ros.core.formation.estimate.local_mesh import MeshResult
 from openpano_ros.core.formation.estimate.process_cache import kept
 from openpano_ros.core.formation.estimate.radius import RadiusCandidate, RadiusSelector
-from openpano_ros.core.formation.estimate.vignetting import FalloffState, VignettingEstimator
+from openpano_ros.core.formation.estimate.vignetting import (
+    FalloffState,
+    VignettingEstimator,
+    VignettingFit,
+    falloff,
+)
 from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.render.gains import LEVEL_FACTORS, FalloffLevels, correction_levels
 from openpano_ros.core.formation.render.seams import seam_cost
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import PortableJob
+
+T_STEP = 1.1 / 255  # t (angle / half field of view) of the fall-off correction's lookup, 0 .. 1.1
 
 
 @dataclass(frozen=True)
@@ -35,7 +44,7 @@ class ExposureResult:
     source_index: int
     log_gains: np.ndarray | None
     cpu_s: float = float('nan')  # CPU seconds of the job (its thread)
-    vignetting: np.ndarray | None = None  # fall-off coefficients per camera (estimate.vignetting), None: not observed
+    vignetting: VignettingFit | None = None  # fall-off and log gains fitted jointly; None: not observable
 
 
 @dataclass(frozen=True)
@@ -78,9 +87,8 @@ class StateEstimator:
         return RadiusResult(index, candidates, meshes)
 
     def exposure(self, images: Sequence[np.ndarray], index: int) -> ExposureResult:
-        fit = self.vignetting.estimate(images)
         return ExposureResult(index, self.compensator.estimate(list(images)),
-                              vignetting=None if fit is None else fit.coefficients)
+                              vignetting=self.vignetting.estimate(images))
 
 
 _ESTIMATORS: OrderedDict = OrderedDict()  # what a job process rebuilt, most recent last
@@ -134,12 +142,26 @@ class EstimatorWarmUp(PortableJob):
 
 class ExposureState:
     """Accepted exposure gains and lens fall-off shared by all methods (measured by the formation's
-    StateEstimator); the render applies the gains, the fall-off is reported."""
+    StateEstimator). With `vignetting` 'off' the render applies the seam-band gains
+    (estimate.exposure) and the fall-off is only reported; with 'correct' it applies the fall-off's
+    correction (`falloff_levels`) and the gains fitted jointly with it (the seam-band gains absorb part
+    of the fall-off where the seam is not at equal angles from both axes)."""
 
     def __init__(self, estimator: StateEstimator) -> None:
         self.estimator = estimator
         self.compensator = estimator.compensator
         self.falloff = FalloffState(self.compensator.params.smoothing)
+        self._t_index: list[np.ndarray] = []  # per camera t of its image pixels in 256 steps of T_STEP, uint8
+        self._source_levels: list[np.ndarray] = []  # per camera the correction level of its pixels
+        self._warped: tuple[list[np.ndarray], FalloffLevels] | None = None  # for the layers last asked about
+        if estimator.params.vignetting == 'correct':
+            for camera in estimator.bank.rig.cameras:
+                u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                                   np.arange(camera.height, dtype=np.float64))
+                rays, valid = camera.model.unproject(np.stack([u, v], axis=-1))
+                t = np.where(valid, np.arccos(np.clip(rays[..., 2], -1, 1)) / np.radians(camera.model.fov_deg / 2), 0)
+                t = t[::-1, ::-1] if camera.upside_down else t  # the layers' tables read the delivered image
+                self._t_index.append(np.clip(np.rint(t / T_STEP), 0, 255).astype(np.uint8))
 
     def job(self, group: Group) -> StateJob:
         return StateJob(self.estimator, 'exposure', group.index, group.complete_images())
@@ -147,9 +169,28 @@ class ExposureState:
     def accept(self, result: ExposureResult) -> None:
         self.compensator.update(result.log_gains)
         self.falloff.update(result.vignetting)
+        coefficients = self.falloff.coefficients
+        if self._t_index and coefficients is not None and result.vignetting is not None:
+            t = np.arange(256) * T_STEP  # a table per camera from t to the level, then one lookup per pixel
+            self._source_levels = [cv2.LUT(index, correction_levels(np.log(falloff(c, t))))
+                                   for index, c in zip(self._t_index, coefficients)]
+            self._warped = None
+
+    def falloff_levels(self, layers: Sequence[Layer]) -> FalloffLevels | None:
+        """The accepted fall-off correction on these layers' ERP pixels (each camera's level image
+        warped by its layer's tables, once per layer set and estimate); None while it is off or not
+        yet estimated."""
+        if not self._source_levels:
+            return None
+        if self._warped is None or any(a is not layer.map1 for a, layer in zip(self._warped[0], layers)):
+            levels = tuple(layer.warp(source, cv2.INTER_NEAREST) for layer, source in zip(layers, self._source_levels))
+            self._warped = [layer.map1 for layer in layers], FalloffLevels(levels, LEVEL_FACTORS)
+        return self._warped[1]
 
     @property
     def gains(self) -> np.ndarray:
+        if self._source_levels and self.falloff.log_gains is not None:
+            return self.compensator.static * np.exp(-self.falloff.log_gains)
         return self.compensator.gains
 
     @property

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from openpano_ros.core.geometry.erp import angles_to_rays
-from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, ProjectionBank
+from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
 
 LOG_LUT = np.log(np.maximum(np.arange(256), 1)).astype(np.float32)
 
@@ -84,6 +84,11 @@ def camera_angles(bank: ProjectionBank, index: int, rows: np.ndarray, cols: np.n
     return (np.arccos(np.clip(cos_angle, -1, 1)) / np.radians(camera.model.fov_deg / 2)).astype(np.float32)
 
 
+def _row_tables(layer: Layer, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The layer's remap tables at these ERP pixels, as one row."""
+    return np.ascontiguousarray(layer.map1[rows, cols][None]), np.ascontiguousarray(layer.map2[rows, cols][None])
+
+
 def overlap_samples(bank: ProjectionBank, params: VignettingParams) -> list[OverlapSamples]:
     """Per overlap, a regular subgrid of the pixels both 30 m layers see."""
     out = []
@@ -99,10 +104,9 @@ def overlap_samples(bank: ProjectionBank, params: VignettingParams) -> list[Over
         key = bins[0] * (int(bins.max()) + 1) + bins[1]
         order = np.argsort(key, kind='stable')
         rows, cols, t, key = rows[order], cols[order], t[:, order], key[order]
-        maps = tuple(tuple(np.ascontiguousarray(table[rows, cols][None]) for table in (layer.map1, layer.map2))
-                     for layer in layers)
+        maps = (_row_tables(layers[0], rows, cols), _row_tables(layers[1], rows, cols))
         powers = (t ** 2)[..., None] ** np.arange(1, params.degree + 1)
-        out.append(OverlapSamples(overlap.left, overlap.right, maps, key, powers))  # pyright: ignore[reportArgumentType]
+        out.append(OverlapSamples(overlap.left, overlap.right, maps, key, powers))
     return out
 
 
@@ -212,20 +216,23 @@ class VignettingEstimator:
 
 
 class FalloffState:
-    """The accepted fall-off: a moving average of the coefficients (the first estimate taken as is),
-    like the exposure's log gains."""
+    """The accepted joint fit: moving averages of the fall-off coefficients and of the log gains
+    estimated with them (the first estimate taken as is), like the exposure's log gains."""
 
     def __init__(self, smoothing: float) -> None:
         self.smoothing = smoothing
         self.coefficients: np.ndarray | None = None
+        self.log_gains: np.ndarray | None = None
 
-    def update(self, coefficients: np.ndarray | None) -> None:
-        if coefficients is None:
+    def update(self, fit: VignettingFit | None) -> None:
+        if fit is None:
             return
-        if self.coefficients is None:
-            self.coefficients = np.array(coefficients, np.float64)
+        if self.coefficients is None or self.log_gains is None:
+            self.coefficients, self.log_gains = np.array(fit.coefficients), np.array(fit.log_gains)
         else:
-            self.coefficients = (1 - self.smoothing) * self.coefficients + self.smoothing * coefficients
+            alpha = self.smoothing
+            self.coefficients = (1 - alpha) * self.coefficients + alpha * fit.coefficients
+            self.log_gains = (1 - alpha) * self.log_gains + alpha * fit.log_gains
 
     @property
     def edge(self) -> list[float]:

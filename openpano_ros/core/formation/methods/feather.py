@@ -40,7 +40,7 @@ class FeatherFormation:
         with times.stage('warp'):
             layers = self.feather.warp_all(images)
         with times.stage('gains'):
-            apply_gains(layers, self.exposure.gains)
+            apply_gains(layers, self.exposure.gains, self.exposure.falloff_levels(self.layers))
         self.last_render = RenderRecord(layers, self.layers, {}, None)
         with times.stage('blend'):
             erp = self.feather.blend(layers)

@@ -285,7 +285,8 @@ class SeamFormation:
         self.last_render = RenderRecord(warped, tuple(self.layers), seams, gains)
         start = time.perf_counter()
         erp = self.fusion(warped, self._masks, seams, self.bank.overlaps,
-                          [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]))
+                          [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]),
+                          falloff=self.exposure.falloff_levels(self.layers))
         times.add('low_band', self.fusion.low_band_s)
         times.add('fusion', time.perf_counter() - start - self.fusion.low_band_s)
         self._renders += 1

@@ -14,7 +14,10 @@ outside each camera's valid mask and sum to 1 wherever any camera is valid (0 wh
 Low band: core.formation.render.low_band (computed at 1/s resolution and sampled bilinearly).
 
 Exposure gains g_i (scalar or RGB) multiply each layer before fusion: P(g I) = sum w^n g I +
-sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass).
+sum (w^w - w^n) g L by linearity of L, applied per pixel inside the kernel (no extra pass). With the
+lenses' fall-off corrected (render.gains.FalloffLevels) the gain of camera i at a pixel is g_i / V_i
+at its quantised fall-off level there: tables per level, the same lookup; the low band is that of the
+uncorrected layer times the pixel's gain (V varies over hundreds of pixels, sigma is 8).
 
 The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
 `threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.runtime.render_threads,
@@ -32,6 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 
+from openpano_ros.core.formation.render.gains import FalloffLevels
 from openpano_ros.core.formation.render.low_band import LowBand, sample_low
 from openpano_ros.core.formation.render.ownership import confidence_owner, ownership_spans, wrapped_feather
 from openpano_ros.core.formation.runtime.render_threads import parallel_map, row_chunks
@@ -152,14 +156,23 @@ def _store(value):
 
 @njit(cache=True, fastmath=True, nogil=True)
 def _gain_tables(gains, out):
-    """out[i, c, v] = clip(round(gains[i, c] * v)) for every byte v (float32, as the pixel rule)."""
+    """out[i, l, c, v] = clip(round(gains[i, l, c] * v)) for every byte v (float32, as the pixel rule)."""
     top = np.float32(255.0)
     half = np.float32(0.5)
     for i in range(gains.shape[0]):
-        for c in range(gains.shape[1]):
-            gain = np.float32(gains[i, c])
-            for v in range(256):
-                out[i, c, v] = np.uint8(min(np.float32(np.uint8(v)) * gain + half, top))
+        for level in range(gains.shape[1]):
+            for c in range(gains.shape[2]):
+                gain = np.float32(gains[i, level, c])
+                for v in range(256):
+                    out[i, level, c, v] = np.uint8(min(np.float32(np.uint8(v)) * gain + half, top))
+
+
+@njit(cache=True, inline='always', nogil=True)
+def _level(levels, use_levels, i, y, x):
+    """Camera i's fall-off level at (y, x) (0 without fall-off correction)."""
+    if use_levels:
+        return levels[i][y, x]
+    return 0
 
 
 @njit(cache=True, inline='always', nogil=True)
@@ -185,9 +198,10 @@ def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b
 
 
 @njit(cache=True, inline='always', nogil=True)
-def _add_camera(y, x, i, wn, dw, layers, lows, gains, r0, r1, wy, c0, c1, wx, acc):
-    """acc += g_i (wn I_i + dw L_i) at (y, x)."""
+def _add_camera(y, x, i, wn, dw, layers, lows, gains, levels, use_levels, r0, r1, wy, c0, c1, wx, acc):
+    """acc += g_i (wn I_i + dw L_i) at (y, x), g_i at camera i's fall-off level there."""
     channels = acc.shape[0]
+    gain = gains[i, _level(levels, use_levels, i, y, x)]
     if dw != 0.0:
         layer = layers[i]
         low = lows[i]
@@ -197,22 +211,23 @@ def _add_camera(y, x, i, wn, dw, layers, lows, gains, r0, r1, wy, c0, c1, wx, ac
             band = value
             if den > 1e-9:
                 band = sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
-            acc[c] += gains[i, c] * (wn * value + dw * band)
+            acc[c] += gain[c] * (wn * value + dw * band)
     elif wn != 0.0:
         layer = layers[i]
         for c in range(channels):
-            acc[c] += gains[i, c] * wn * layer[y, x, c]
+            acc[c] += gain[c] * wn * layer[y, x, c]
 
 
 @njit(cache=True, inline='always', nogil=True)
-def _emit(y, x, w_narrow, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx, acc, out,
-          write_weights, weights_out):
+def _emit(y, x, w_narrow, w_wide, layers, lows, gains, levels, use_levels, rows0, rows1, fy, cols0, cols1, fx,
+          acc, out, write_weights, weights_out):
     n = w_narrow.shape[0]
     for c in range(acc.shape[0]):
         acc[c] = 0.0
     for i in range(n):
         if w_narrow[i] != 0.0 or w_wide[i] != 0.0:
-            _add_camera(y, x, i, w_narrow[i], w_wide[i] - w_narrow[i], layers, lows, gains, rows0[y], rows1[y],
+            _add_camera(y, x, i, w_narrow[i], w_wide[i] - w_narrow[i], layers, lows, gains, levels, use_levels,
+                        rows0[y], rows1[y],
                         fy[y], cols0[x], cols1[x], fx[x], acc)
     for c in range(acc.shape[0]):
         out[y, x, c] = _store(acc[c])
@@ -238,9 +253,10 @@ def _structured_rows(starts, lengths, prev_of, radius, width, out):
 
 
 @njit(cache=True, nogil=True)
-def _interior_kernel(layers, tables, starts, lengths, radius, structured_rows, y0, y1, out):
+def _interior_kernel(layers, tables, levels, use_levels, starts, lengths, radius, structured_rows, y0, y1, out):
     """Span interiors of structured rows y0 .. y1 - 1: out = g_b I_b through camera b's gain tables
-    (N, C, 256) (`_gain_tables`); validity is fixed up by _fuse_kernel."""
+    (N, L, C, 256) (`_gain_tables`), at its fall-off level per pixel with `use_levels`; validity is fixed
+    up by _fuse_kernel."""
     n = starts.shape[0]
     width, channels = out.shape[1], out.shape[2]
     for y in range(y0, y1):
@@ -249,13 +265,20 @@ def _interior_kernel(layers, tables, starts, lengths, radius, structured_rows, y
         dst = out[y].ravel()
         for b in range(n):
             src = layers[b][y].ravel()
-            table = tables[b]
+            table = tables[b, 0]
+            level = levels[b][y] if use_levels else levels[b][0]
             first = starts[b, y] + radius
             if first >= width:
                 first -= width
             stop = first + lengths[b, y] - 2 * radius
             for lo, hi in ((first, min(stop, width)), (0, max(stop - width, 0))):
                 # unsigned byte indices: no negative-index tests
+                if use_levels:
+                    for x in range(np.uint64(lo), np.uint64(hi)):
+                        leveled = tables[b, level[x]]
+                        for c in range(np.uint64(channels)):
+                            dst[x * np.uint64(channels) + c] = leveled[c, src[x * np.uint64(channels) + c]]
+                    continue
                 if channels == 3:
                     t0, t1, t2 = table[0], table[1], table[2]
                     for i in range(np.uint64(3 * lo), np.uint64(3 * hi), np.uint64(3)):
@@ -270,7 +293,8 @@ def _interior_kernel(layers, tables, starts, lengths, radius, structured_rows, y
 
 @njit(cache=True, error_model='numpy', nogil=True)
 def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, starts, lengths, prev_of,
-                 raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, lows,
+                 raw_wide_maps, raw_narrow_maps, owner, wide_feather, narrow_feather, radius, gains, levels,
+                 use_levels, lows,
                  rows0, rows1, fy, cols0, cols1, fx, structured_rows, y0, y1, out, write_weights, weights_out,
                  gap_rows, gap_starts, gap_stops):
     """Every pixel of rows y0 .. y1 - 1 outside the span interiors _interior_kernel wrote; a pixel no
@@ -308,7 +332,9 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                     if va and vb:
                         nb = _ramp(m, narrow_feather)
                         wb = _ramp(m, wide_feather)
-                        _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gains[a], gains[b], 1.0 - nb, nb,
+                        _pair_pixel(y, x, layer_a, layer_b, low_a, low_b,
+                                    gains[a, _level(levels, use_levels, a, y, x)],
+                                    gains[b, _level(levels, use_levels, b, y, x)], 1.0 - nb, nb,
                                     (1.0 - wb) - (1.0 - nb), wb - nb, rows0[y], rows1[y], fy[y], cols0[x],
                                     cols1[x], fx[x], out)
                         if write_weights:
@@ -328,7 +354,8 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                         w_wide[b] = 1.0
                     elif seen[y, x]:
                         _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
-                    _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx,
+                    _emit(y, x, w_wide, w_wide, layers, lows, gains, levels, use_levels, rows0, rows1, fy, cols0,
+                          cols1, fx,
                           acc, out, write_weights, weights_out)
                 # interior of b's span: b alone where valid (branch-free run, then the gaps)
                 first = s + radius
@@ -352,7 +379,8 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                                         weights_out[1, i, y, x] = 0.0
                             elif not valid_b[y, x]:
                                 _fallback(y, x, valids, fallbacks, has_fallback, w_wide)
-                                _emit(y, x, w_wide, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1,
+                                _emit(y, x, w_wide, w_wide, layers, lows, gains, levels, use_levels, rows0, rows1,
+                                      fy, cols0, cols1,
                                       fx, acc, out, write_weights, weights_out)
                             elif write_weights:
                                 for i in range(n):
@@ -375,14 +403,16 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                     for i in range(n):
                         w_narrow[i] = 0.0
                     w_narrow[o] = 1.0
-                    _emit(y, x, w_narrow, w_narrow, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx,
+                    _emit(y, x, w_narrow, w_narrow, layers, lows, gains, levels, use_levels, rows0, rows1, fy,
+                          cols0, cols1, fx,
                           acc, out, write_weights, weights_out)
                     continue
                 for i in range(n):
                     raw_n[i] = raw_narrow_maps[i, y, x]
                     raw_w[i] = raw_wide_maps[i, y, x]
             _normalise_pair(y, x, valids, fallbacks, has_fallback, raw_n, raw_w, w_narrow, w_wide)
-            _emit(y, x, w_narrow, w_wide, layers, lows, gains, rows0, rows1, fy, cols0, cols1, fx, acc, out,
+            _emit(y, x, w_narrow, w_wide, layers, lows, gains, levels, use_levels, rows0, rows1, fy, cols0, cols1, fx,
+                  acc, out,
                   write_weights, weights_out)
 
 
@@ -507,17 +537,18 @@ class TwoBandFusion:
 
     def __call__(self, layers: Sequence[np.ndarray], valid_masks: Sequence[np.ndarray] | FusionMasks, seams=None,
                  overlaps: Sequence | None = None, fallback_weights: Sequence[np.ndarray] | None = None,
-                 gains=None, out: np.ndarray | None = None) -> np.ndarray:
+                 gains=None, out: np.ndarray | None = None, falloff: FalloffLevels | None = None) -> np.ndarray:
         """Fused ERP (H, W, C) uint8.
 
         layers: N uint8 (H, W, C) warped images; valid_masks: N bool (H, W) (or their
         `fusion_masks`, kept with a layer set); seams: dict overlap
         index -> SeamPath (or list by overlap index, None entries allowed) for `overlaps`
         (ProjectionBank.overlaps); fallback_weights: N float32 confidence maps (Layer.weight);
-        gains: N scalars or N x C per-channel exposure gains.  The result is a kept buffer
+        gains: N scalars or N x C per-channel exposure gains; falloff: the lenses' fall-off correction
+        (render.gains.FalloffLevels), folded into the gains per pixel.  The result is a kept buffer
         (overwritten by the next call) unless `out` is given.
         """
-        return self._run(layers, valid_masks, seams, overlaps, fallback_weights, gains, out, None)
+        return self._run(layers, valid_masks, seams, overlaps, fallback_weights, gains, out, None, falloff)
 
     def weights(self, valid_masks: Sequence[np.ndarray], seams=None, overlaps: Sequence | None = None,
                 fallback_weights: Sequence[np.ndarray] | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -529,7 +560,7 @@ class TwoBandFusion:
                   np.empty((height, width, self.channels), np.uint8), maps)
         return list(maps[0]), list(maps[1])
 
-    def _run(self, layers, valid_masks, seams, overlaps, fallback_weights, gains, out, weights_out):
+    def _run(self, layers, valid_masks, seams, overlaps, fallback_weights, gains, out, weights_out, falloff=None):
         height, width = self.grid.shape
         n, params = self.n, self.params
         count = len(valid_masks.valids if isinstance(valid_masks, FusionMasks) else valid_masks)
@@ -548,6 +579,10 @@ class TwoBandFusion:
         gain_array = np.ones((n, self.channels), np.float64)
         if gains is not None:
             gain_array[:] = np.asarray(gains, np.float64).reshape(n, -1)
+        use_levels = falloff is not None
+        gain_levels = np.ascontiguousarray(gain_array[:, None, :] * falloff.factors[None, :, None] if use_levels
+                                           else gain_array[:, None, :])  # (N, levels, C)
+        levels = falloff.levels if use_levels else tuple(np.zeros((1, 1), np.uint8) for _ in range(n))
         overlaps = list(overlaps or [])
         spans = ownership_spans(overlaps, seams, n, height, width)
         if spans is not None:
@@ -575,15 +610,17 @@ class TwoBandFusion:
         if spans is not None:
             _structured_rows(starts, lengths, prev_of, self._radius, width, structured)
 
-        tables = np.empty((n, self.channels, 256), np.uint8)
-        _gain_tables(gain_array, tables)
+        tables = np.empty((*gain_levels.shape, 256), np.uint8)
+        _gain_tables(gain_levels, tables)
 
         def fuse_rows(rows: tuple[int, int]) -> None:
             if spans is not None:
-                _interior_kernel(layers_t, tables, starts, lengths, self._radius, structured, *rows, target)
+                _interior_kernel(layers_t, tables, levels, use_levels, starts, lengths, self._radius, structured,
+                                 *rows, target)
             _fuse_kernel(layers_t, valids, seen, fallbacks, has_fallback, spans is not None, starts, lengths,
                          prev_of, raw_wide, raw_narrow, owner, float(params.wide_feather),
-                         float(params.narrow_feather), self._radius, gain_array, lows, *sampler.tables,
+                         float(params.narrow_feather), self._radius, gain_levels, levels, use_levels, lows,
+                         *sampler.tables,
                          structured, *rows, target, write, weights_out, masks.gap_rows, masks.gap_starts,
                          masks.gap_stops)
 

@@ -2,6 +2,7 @@
 (sim.renderer: V(t) = 1 - v t^2, t the angle from the optical axis over half the field of view)."""
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from support.paths import REPO
@@ -12,9 +13,14 @@ from openpano_ros.core.formation.estimate.state import ExposureState, StateEstim
 from openpano_ros.core.formation.estimate.vignetting import VignettingEstimator, camera_angles, falloff
 from openpano_ros.core.formation.methods.feather import FeatherFormation
 from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.render.fusion import TwoBandFusion
+from openpano_ros.core.formation.render.gains import LEVEL_FACTORS, FalloffLevels, apply_gains
+from openpano_ros.core.formation.render.seams import straight_seams
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.pipeline.assembly import assemble
+from openpano_ros.core.pipeline.group import Group
 from openpano_ros.sim import scenes
 
 GROUPS = 3
@@ -104,12 +110,13 @@ def test_state_job_reports_smoothed_falloff_and_keeps_the_gains():
     reference = ExposureCompensator(bank)
     results = [estimator.exposure(g.images, g.index) for g in groups]
     state.accept(results[0])
-    np.testing.assert_allclose(state.vignetting_edge, falloff(results[0].vignetting, 1.0))
+    np.testing.assert_allclose(state.vignetting_edge, falloff(results[0].vignetting.coefficients, 1.0))
     for result in results[1:]:
         before = np.array(state.falloff.coefficients)
         state.accept(result)
         smoothing = estimator.compensator.params.smoothing
-        np.testing.assert_allclose(state.falloff.coefficients, (1 - smoothing) * before + smoothing * result.vignetting)
+        np.testing.assert_allclose(state.falloff.coefficients,
+                                   (1 - smoothing) * before + smoothing * result.vignetting.coefficients)
     np.testing.assert_allclose(state.vignetting_edge, 1 - syn.FIELD_PHOTOMETRIC.vignetting, atol=0.01)
     for group in groups:
         reference.update(reference.estimate(list(group.images)))
@@ -126,3 +133,83 @@ def test_formation_state_reports_the_falloff_at_the_edge_of_the_view():
     edge = formation.state()['vignetting_edge']
     assert len(edge) == 4
     np.testing.assert_allclose(edge, 1 - syn.FIELD_PHOTOMETRIC.vignetting, atol=0.01)
+
+
+def _sky_rows(height: int) -> np.ndarray:
+    return np.arange(int(0.05 * height), int(0.2 * height))  # sky in the near scene (above buildings and poles)
+
+
+def _stitched(rig, groups, method: str, vignetting: str):
+    """The last ERP of the offline schedule and the seams it was fused along."""
+    pipeline = assemble(dict(method=method, erp_width=640, erp_height=320, job_runner='thread', layer_builds='render',
+                             deadline_ms=0.0, radius_every=1, exposure_every=1, depth_every=1, job_cpu_cores=0.0,
+                             seam_every=1, vignetting=vignetting), rig=rig)
+    try:
+        for group in groups:
+            erp = pipeline.scheduler.process(Group(group.stamp_ns, list(group.images))).erp
+            pipeline.scheduler.wait_for_jobs()
+        record = pipeline.scheduler.formation.formation.last_render
+        return erp, (record.seams if record is not None else {}), pipeline.bank
+    finally:
+        pipeline.close()
+
+
+def _seam_steps(erp, truth, seams, bank) -> np.ndarray:
+    """Per seam: mean grey step from 4..14 px left of it to 4..14 px right of it over the sky rows,
+    less the true ERP's step there (grey levels)."""
+    grey, true_grey = (cv2.cvtColor(e, cv2.COLOR_RGB2GRAY).astype(np.float64) for e in (erp, truth))
+    rows = _sky_rows(grey.shape[0])
+    steps = []
+    for overlap in bank.overlaps:
+        cols = seams[overlap.index].columns[rows] if seams else np.full(len(rows), round(overlap.centre_column))
+        left, right = ((cols[:, None] + np.arange(*span)) % grey.shape[1] for span in ((-14, -4), (4, 14)))
+        steps.append(np.mean(grey[rows[:, None], right] - grey[rows[:, None], left])
+                     - np.mean(true_grey[rows[:, None], right] - true_grey[rows[:, None], left]))
+    return np.array(steps)
+
+
+def _banding(erp, truth) -> float:
+    """Spread (max - min over columns) of the sky rows' mean grey difference to the true ERP."""
+    rows = _sky_rows(erp.shape[0])
+    difference = cv2.cvtColor(erp, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64) \
+        - cv2.cvtColor(truth, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64)
+    profile = difference.mean(axis=0)
+    return float(profile.max() - profile.min())
+
+
+@pytest.mark.parametrize('method', ['ours', 'fixed_feather'])
+def test_correcting_the_falloff_flattens_the_sky_across_the_seams(method):
+    """Measured (near scene, default rig at half scale, 640x320, 4 groups), grey levels: ours: seam steps
+    off up to 1.14, correct up to 0.26, sky banding 7.71 -> 1.38; fixed_feather: steps 0.20 -> 0.17,
+    banding 2.65 -> 0.83."""
+    rig, grid = _bank('calib/openpano_rig.yaml').rig, ErpGrid(640, 320)
+    groups = syn.load_or_render_sequence(rig, scenes.scene_config('near'), 4, syn.FIELD_PHOTOMETRIC, grid=grid)
+    truth = groups[-1].erp
+    erp_off, seams_off, bank = _stitched(rig, groups, method, 'off')
+    erp_on, seams_on, _ = _stitched(rig, groups, method, 'correct')
+    assert np.abs(_seam_steps(erp_on, truth, seams_on, bank)).max() <= 2.0
+    banding_off, banding_on = _banding(erp_off, truth), _banding(erp_on, truth)
+    assert banding_on <= 2.0 and banding_on <= 0.5 * banding_off, (banding_off, banding_on)
+
+
+def test_falloff_levels_fold_into_the_gains_of_every_fusion_path():
+    """Camera i at level l everywhere fuses exactly as with gain g_i * LEVEL_FACTORS[l] (seam spans and
+    the general pixel rule); the feather's pass agrees to rounding."""
+    bank = _bank('calib/openpano_rig.yaml')
+    group = syn.load_or_render_sequence(bank.rig, scenes.scene_config('near'), 1, syn.FIELD_PHOTOMETRIC)[0]
+    layers = [bank.base(i).warp(image) for i, image in enumerate(group.images)]
+    masks = [bank.base(i).valid for i in range(4)]
+    weights = [bank.base(i).weight for i in range(4)]
+    gains = np.array([[1.0, 0.9, 1.1], [1.2, 1.0, 0.95], [0.8, 0.85, 0.9], [1.05, 1.1, 1.0]])
+    chosen = np.array([0, 40, 120, 255])
+    falloff = FalloffLevels(tuple(np.full(bank.grid.shape, level, np.uint8) for level in chosen), LEVEL_FACTORS)
+    folded = gains * LEVEL_FACTORS[chosen, None]
+    fusion = TwoBandFusion(bank.grid, 4)
+    for seams in (straight_seams(bank.overlaps, *bank.grid.shape), None):
+        expected = fusion(layers, masks, seams, bank.overlaps, weights, folded).copy()
+        np.testing.assert_array_equal(fusion(layers, masks, seams, bank.overlaps, weights, gains, falloff=falloff),
+                                      expected)
+    by_levels, by_gains = [layer.copy() for layer in layers], [layer.copy() for layer in layers]
+    apply_gains(by_levels, gains, falloff)
+    apply_gains(by_gains, folded)
+    assert max(np.abs(a.astype(int) - b).max() for a, b in zip(by_levels, by_gains)) <= 1
