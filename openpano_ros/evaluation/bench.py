@@ -32,7 +32,7 @@ from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.core.pipeline.settings import read_params_file, resolve
-from openpano_ros.core.pipeline.statistics import median_p95
+from openpano_ros.core.pipeline.statistics import OutputStatistics, median_p95, rate_hz
 from openpano_ros.evaluation.baselines import BASELINES, BaselineUnavailable, make_baseline
 from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.topics import camera_topics
@@ -211,12 +211,11 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, 
     feeder.join()
     scored = [o for o in outputs if o.group.arrival >= window['start']]
     n_input = n_total - n_warm
-    completed = [o.completed for o in scored]
-    span = completed[-1] - completed[0] if len(completed) > 1 else float('nan')
-    median, p95 = percentiles_ms([o.latency_s for o in scored])
+    delivered = OutputStatistics(n_input, len(scored), [o.latency_s for o in scored])
+    median, p95 = delivered.latency_ms()
     render_median, render_p95 = percentiles_ms([o.processing_s for o in scored])
-    return {'input_hz': n_input / (window['end'] - window['start']), 'output_hz': (len(scored) - 1) / span,
-            'drop_percent': 100 * (n_input - len(scored)) / n_input,
+    return {'input_hz': n_input / (window['end'] - window['start']),
+            'output_hz': rate_hz([o.completed for o in scored]), 'drop_percent': delivered.drop_percent,
             'late': sum(o.latency_s > stitcher.late_after_s for o in scored), 'median_ms': median, 'p95_ms': p95,
             'render_median_ms': render_median, 'render_p95_ms': render_p95}
 

@@ -41,11 +41,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
 from openpano_ros.core.pipeline.settings import SETTINGS
-from openpano_ros.core.pipeline.statistics import percentile
+from openpano_ros.core.pipeline.statistics import OutputStatistics
 from openpano_ros.evaluation.soak import (
     CPU_COLUMNS,
     CpuSampler,
@@ -355,15 +353,16 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
     erps = list(probe.erps)
     matched = [(t, s, wall) for t, s, wall in erps if s in wanted]
     in_window = [t for t, _, _ in erps if t0 <= t < t1]
-    latency_ms = np.array([(wall - s) * 1e-6 for _, s, wall in matched])
+    window = OutputStatistics(len(groups), len(matched), [(wall - s) * 1e-9 for _, s, wall in matched])
+    latency_median_ms, latency_p95_ms = window.latency_ms()
     return {
         'groups': len(groups),
         'erps': len(matched),
         'input_rate_hz': len(groups) / (t1 - t0),
         'output_rate_hz': len(in_window) / (t1 - t0),
-        'drop_percent': 100.0 * (1 - len(matched) / len(groups)) if groups else float('nan'),
-        'latency_median_ms': percentile(latency_ms, 50),
-        'latency_p95_ms': percentile(latency_ms, 95),
+        'drop_percent': window.drop_percent,
+        'latency_median_ms': latency_median_ms,
+        'latency_p95_ms': latency_p95_ms,
         'stitcher_diagnostics': after,
         # the stitcher's own counts over the window (its diagnostics come once a second)
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS

@@ -21,7 +21,7 @@ import numpy as np
 from openpano_ros.core.pipeline.cpu_usage import PROC, child_pids
 from openpano_ros.core.pipeline.job_budget import process_cpu_s
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
-from openpano_ros.core.pipeline.statistics import median_p95
+from openpano_ros.core.pipeline.statistics import OutputStatistics
 
 # the done-when for a 30-minute soak
 MAX_RSS_GROWTH_PERCENT = 5.0
@@ -257,11 +257,10 @@ def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[fl
     slices = []
     for start, end in zip(edges[:-1], edges[1:]):
         stamps = [s for t, s in groups if start <= t < end]
-        latency = np.array([(received[s] - s) * 1e-6 for s in stamps if s in received])
-        dropped = len(stamps) - int(latency.size)
-        slices.append(SliceSummary(float(start - t0), float(end - t0), len(stamps), dropped,
-                                   100.0 * dropped / len(stamps) if stamps else float('nan'),
-                                   *median_p95(latency)))
+        latency = [(received[s] - s) * 1e-9 for s in stamps if s in received]
+        window = OutputStatistics(len(stamps), len(latency), latency)
+        slices.append(SliceSummary(float(start - t0), float(end - t0), len(stamps), window.dropped,
+                                   window.drop_percent, *window.latency_ms()))
     return slices
 
 

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from openpano_ros.core.pipeline.statistics import OutputStatistics, median_p95, rate_hz
 from openpano_ros.ros.bag_io import ReadCounters
 
 if TYPE_CHECKING:
@@ -134,18 +135,11 @@ class ErrorReport:
 
 
 def percentiles_ms(values: list[float]) -> dict:
+    """Median, P95, mean and maximum latency (ms); None each without values."""
     if not values:
         return {'median': None, 'p95': None, 'mean': None, 'max': None}
-    arr = np.asarray(values) * 1e3
-    return {'median': float(np.median(arr)), 'p95': float(np.percentile(arr, 95)),
-            'mean': float(arr.mean()), 'max': float(arr.max())}
-
-
-def rate(times: list[float]) -> float | None:
-    """Events per second over the span of `times` ((n - 1) intervals)."""
-    if len(times) < 2 or times[-1] <= times[0]:
-        return None
-    return (len(times) - 1) / (times[-1] - times[0])
+    median, p95 = median_p95(values, 1e3)
+    return {'median': median, 'p95': p95, 'mean': 1e3 * float(np.mean(values)), 'max': 1e3 * float(np.max(values))}
 
 
 def peak_rss_mb() -> float:
@@ -181,9 +175,9 @@ def replay_stats(args, settings: dict, bag: Path, out: Path | None, run: ReplayR
         'erp_size': [grid.width, grid.height],
         'groups': {**counters.as_dict(), 'input': n_input, 'processed': c.processed,
                    'written': written, 'render_errors': run.render_errors},
-        'input_rate_hz': rate(run.arrivals),
-        'output_rate_hz': rate(run.completions),
-        'drop_percent': 100.0 * dropped / n_input if n_input else 0.0,
+        'input_rate_hz': rate_hz(run.arrivals, default=None),
+        'output_rate_hz': rate_hz(run.completions, default=None),
+        'drop_percent': OutputStatistics(n_input, n_input - dropped).drop_percent if n_input else 0.0,
         'dropped': dropped,
         'dropped_after_first_second': sum(t - run.arrivals[0] > 1.0 for t in run.drop_times),
         'lost_at_startup': sum(t <= run.completions[0] for t in run.drop_times) if run.completions else 0,

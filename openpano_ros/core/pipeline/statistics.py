@@ -1,8 +1,10 @@
-"""Latency statistics of a stitcher's outputs (ROS-free): the one percentile code of the node's
-diagnostics, bench, bench-nodes, the soak slices and the evaluation report."""
+"""What a stitcher delivered over a window (ROS-free): the drop, rate and latency-percentile arithmetic
+of the node's diagnostics, bench, bench-nodes, the soak slices, the evaluation and replay reports."""
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,3 +19,33 @@ def median_p95(values: Iterable[float], scale: float = 1.0) -> tuple[float, floa
     """Median and 95th percentile of `values` times `scale` (1e3: seconds to ms); NaN where empty."""
     array = np.asarray(list(values) if not isinstance(values, np.ndarray) else values, float) * scale
     return percentile(array, 50), percentile(array, 95)
+
+
+def rate_hz(times: Sequence[float], default: float | None = math.nan) -> float | None:
+    """Events per second over the span of `times` (n - 1 intervals); `default` with fewer than two or no span."""
+    if len(times) < 2 or times[-1] <= times[0]:
+        return default
+    return (len(times) - 1) / (times[-1] - times[0])
+
+
+@dataclass(frozen=True)
+class OutputStatistics:
+    """`groups` offered to a stitcher over a window, `outputs` of them rendered, and the latencies of
+    those (seconds)."""
+
+    groups: int
+    outputs: int
+    latencies_s: Sequence[float] = ()
+
+    @property
+    def dropped(self) -> int:
+        return self.groups - self.outputs
+
+    @property
+    def drop_percent(self) -> float:
+        """Groups without an ERP, % of those offered (NaN without any)."""
+        return 100.0 * self.dropped / self.groups if self.groups else math.nan
+
+    def latency_ms(self) -> tuple[float, float]:
+        """Median and P95 latency (ms); NaN without outputs."""
+        return median_p95(self.latencies_s, 1e3)

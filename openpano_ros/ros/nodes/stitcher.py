@@ -69,7 +69,7 @@ from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.memory_model import check_memory
 from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
-from openpano_ros.core.pipeline.statistics import percentile
+from openpano_ros.core.pipeline.statistics import percentile, rate_hz
 from openpano_ros.ros import cdr, conversions
 from openpano_ros.ros.nodes.common import clock_started, diagnostic_array, key_values, now_ns, qos, run_node
 from openpano_ros.ros.nodes.managed import ManagedNode
@@ -482,7 +482,7 @@ class Stitcher(ManagedNode):
             arrivals = list(self.arrival_spreads_s)
         now = time.monotonic()
         recent = [t for t in times if now - t <= 5.0]
-        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 2 and recent[-1] > recent[0] else 0.0
+        rate = rate_hz(recent, default=0.0)
         c, s = self.scheduler.counters, self.sync.counters
         return {
             'method': self.method,
