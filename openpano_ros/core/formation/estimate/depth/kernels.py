@@ -1,7 +1,8 @@
 """numba kernels of the depth estimate: lookups in tables over inverse depth (where a camera sees
 the point at inverse depth s on each ray), linear between the table's depths, the photometric
 difference of two cameras' images read through them, and the transport of a band map to another
-pose. Compiled nogil and cached; each has a numpy reference in test/core/test_depth_kernels.py."""
+pose. Compiled nogil and cached; each has a numpy reference in
+test/core/formation/estimate/depth/test_depth_kernels.py."""
 from __future__ import annotations
 
 import math
