@@ -103,7 +103,7 @@ def load_groups(options: EvaluateOptions, rig, grid: ErpGrid) -> tuple[str, str,
         groups = read_bag_groups(options.bag, options.calib, options.groups, options.stride, options.start)
         groups = [Group(g.stamp_ns, [im if im.shape[:2] == (c.height, c.width) else  # the rig at --scale
                                      cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
-                                     for im, c in zip(g.images, rig.cameras)]) for g in groups]
+                                     for im, c in zip(g.complete_images(), rig.cameras)]) for g in groups]
         if len(groups) <= options.warmup:
             raise ValueError(f'bag {options.bag}: only {len(groups)} complete groups (need more than --warmup)')
         return name, 'Recorded', groups, None

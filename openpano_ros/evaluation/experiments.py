@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.estimate.state import RadiusResult
 from openpano_ros.core.formation.methods import make_formation
 from openpano_ros.core.formation.methods.seam import SeamFormation
 from openpano_ros.core.formation.params import FormationParams
@@ -182,7 +183,7 @@ def evaluate_methods(bank: ProjectionBank, groups, methods, scene: SyntheticScen
                 record = rendered(formation)
                 gains = record.gains  # None where the warped layers carry them
                 truth = group if isinstance(group, SyntheticGroup) else None
-                if scene is not None and truth is not None:
+                if scene is not None and truth is not None and truth.pose is not None:
                     at = scene.at((truth.stamp_ns - STAMP0_NS) * 1e-9)  # moving people where they are now
                     errors = true_overlap_misalignment(bank, record.layers, at, truth.pose, step=step)
                     result.frames.append(frame_summary(errors))
@@ -232,14 +233,20 @@ def temporal_ablation(bank: ProjectionBank, groups, warmup: int = 1, closed_loop
     formation = make_formation('per_seam', bank)
     if not isinstance(formation, SeamFormation):
         raise TypeError(f'per_seam is a {type(formation).__name__}, not a SeamFormation')
+    selector = formation.selector
+    if selector is None:
+        raise TypeError('per_seam has no radius selector')
     stream = []
     for k, group in enumerate(groups):
         if k < warmup:
             continue
-        result = formation.radius_job(Group(group.stamp_ns, group.images, index=k))()
+        job = formation.radius_job(Group(group.stamp_ns, group.images, index=k))
+        result = job() if job is not None else None
+        if not isinstance(result, RadiusResult):
+            raise TypeError(f'per_seam gave no radius result for group {k}')
         stream.append((k, result.candidates))
     rp = formation.params.radius
-    scale = formation.selector.px_scale
+    scale = selector.px_scale
     replayed = replay_policies(stream, [o.index for o in bank.overlaps], rp.min_improvement_px * scale,
                                rp.min_photometric_improvement)
     continuity = {}
@@ -332,6 +339,7 @@ def read_bag_groups(bag: str, calib: str, max_groups: int, stride: int = 1, star
         for k, g in enumerate(bag_groups.iter_image_groups(reader, topics, connections)):
             if k < start or (k - start) % stride:
                 continue
+            assert g.stamp_ns is not None  # a bag group has the synchronizer's stamp
             g.pose = track.at(g.stamp_ns)
             groups.append(g)
             if len(groups) >= max_groups:

@@ -157,7 +157,8 @@ def iter_image_groups(reader: BagReader, topics: list[str], connections: list[li
                 images.append(image)
             else:
                 counters.groups += 1
-                yield Group(synced.stamp_ns, images, stamps_ns=[int(s) for s in synced.stamps_ns])
+                stamps = [int(s) for s in synced.stamps_ns if s is not None]  # all there: every camera decoded
+                yield Group(synced.stamp_ns, images, stamps_ns=stamps)
 
     stamps, cameras = [], []
     for conn, _, raw in reader.messages(all_conns):

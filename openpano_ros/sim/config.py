@@ -28,7 +28,7 @@ Rendering supersamples SUPERSAMPLE x SUPERSAMPLE rays per pixel with a box filte
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +62,7 @@ class SceneConfig:
         if self.kind not in SCENE_KINDS:
             raise ValueError(f'kind must be one of {SCENE_KINDS}, got {self.kind!r}')
         dist = self.obstacle_distances
-        dist = (float(dist),) * 4 if np.isscalar(dist) else tuple(float(d) for d in dist)
+        dist = tuple(float(d) for d in dist) if isinstance(dist, Iterable) else (float(dist),) * 4
         if len(dist) != 4 or min(dist) <= 0:
             raise ValueError(f'obstacle_distances: need 4 positive values, got {dist}')
         object.__setattr__(self, 'obstacle_distances', dist)
@@ -70,6 +70,12 @@ class SceneConfig:
         if offsets is None:
             offsets = WALKERS_TRIGGER_OFFSETS_S if self.kind == 'walkers' else ()
         object.__setattr__(self, 'trigger_offsets_s', tuple(float(t) for t in offsets))
+
+    @property
+    def distances(self) -> tuple[float, ...]:
+        """The 4 obstacle distances (`obstacle_distances` as `__post_init__` normalized it)."""
+        dist = self.obstacle_distances
+        return dist if isinstance(dist, tuple) else (dist,) * 4
 
     def trigger_offset(self, index: int) -> float:
         """Seconds between the nominal stamp and camera `index`'s exposure."""
@@ -90,7 +96,7 @@ class Photometric:
     noise_sigma: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, 'gains', tuple(float(g) if np.isscalar(g) else tuple(map(float, g))
+        object.__setattr__(self, 'gains', tuple(tuple(map(float, g)) if isinstance(g, Iterable) else float(g)
                                                 for g in self.gains))
 
     def gain(self, index: int) -> np.ndarray:

@@ -14,7 +14,7 @@ def build_field_scene(cfg: SceneConfig, rng: np.random.Generator) -> list[prim.P
     obstacles: list[prim.Primitive] = []
     if cfg.kind == 'near':
         for k, az in enumerate(np.radians(OVERLAP_AZIMUTHS_DEG)):
-            dist = cfg.obstacle_distances[k]
+            dist = cfg.distances[k]
             depth, half_w = obstacle_depth(dist), dist * np.tan(np.radians(14.0))
             axis, lateral = np.array([np.sin(az), 0, np.cos(az)]), np.array([np.cos(az), 0, -np.sin(az)])
             corners = [axis * a + lateral * b for a in (dist, dist + depth) for b in (-half_w, half_w)]
