@@ -169,7 +169,8 @@ class CameraGroup(ManagedNode):
         self._stop.set()
         if self._thread is not None and self._thread.is_alive():
             self._thread.join(timeout=5.0)
-        self.destroy_timer(self._diag_timer)
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
 
     def release(self) -> None:
         if self.source is not None:
@@ -256,20 +257,21 @@ class CameraGroup(ManagedNode):
 
     def publish_group(self, group: Group) -> int:
         p = self.p
+        images = group.complete_images()  # a source yields every camera's image
         stamp = group.stamp_ns if group.stamp_ns is not None else now_ns(self)
         stamp = max(stamp, self.last_stamp_ns + 1)  # strictly increasing group stamps
         self.last_stamp_ns = stamp
         if self.pose_pub is not None and group.pose is not None:
             self.pose_pub.publish(cdr.serialize_rig_pose(stamp, group.pose))
-        for i, image in enumerate(group.images[:len(self.image_pubs)]):  # images first: consumers wait for them
+        for i, image in enumerate(images[:len(self.image_pubs)]):  # images first: consumers wait for them
             self.image_pubs[i].publish(cdr.serialize_image(image, stamp, self.frame_ids[i], p['encoding']))
-        for i, image in enumerate(group.images[:len(self.image_pubs)]):
+        for i, image in enumerate(images[:len(self.image_pubs)]):
             self.info_pubs[i].publish(conversions.camera_info_msg(self.infos[i], stamp, self.frame_ids[i]))
             if self.jpeg_pubs:
                 self.jpeg_pubs[i].publish(cdr.serialize_compressed(image, stamp, self.frame_ids[i],
                                                                            int(p['jpeg_quality'])))
         if self.fourup_pub is not None:
-            self.fourup_pub.publish(cdr.serialize_image(fourup(list(group.images), p['fourup_layout']),
+            self.fourup_pub.publish(cdr.serialize_image(fourup(list(images), p['fourup_layout']),
                                                                 stamp, p['group_frame_id'], p['encoding']))
         if self.group_pub is not None:
             header = Header(frame_id=p['group_frame_id'])
@@ -279,6 +281,9 @@ class CameraGroup(ManagedNode):
         return stamp
 
     def _publish_diagnostics(self) -> None:
+        diag_pub = self.diag_pub
+        if diag_pub is None:  # not configured
+            return
         values = {'source': self.p['source'], 'groups_published': self.published,
                   'late_ticks': self.late_ticks, 'error': self.error}
         if self.source is not None:
@@ -295,7 +300,7 @@ class CameraGroup(ManagedNode):
         status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: camera groups',
                                   hardware_id=self.p['hardware_id'] or os.path.basename(self.calib),
                                   level=level, message=message, values=key_values(values))
-        self.diag_pub.publish(diagnostic_array(self, status))
+        diag_pub.publish(diagnostic_array(self, status))
 
 def main(args: list[str] | None = None) -> None:
     """`ros2 run openpano_ros camera_group [--ros-args ...]`."""

@@ -58,9 +58,10 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.timer import Timer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
+from openpano_ros.core.formation.protocol import Formation
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
-from openpano_ros.core.pipeline.assembly import assemble, load_rig
+from openpano_ros.core.pipeline.assembly import Pipeline, assemble, load_rig
 from openpano_ros.core.pipeline.cpu_usage import CpuRates
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
@@ -116,7 +117,7 @@ class Stitcher(ManagedNode):
     def __init__(self, **kwargs) -> None:
         self.pipeline = self._thread = None
         self._inputs: list = []  # subscriptions and timers of the active state
-        self._pending_formation: tuple[str, object] | None = None
+        self._pending_formation: tuple[str, Formation] | None = None
         self._requested = 0
         super().__init__('stitcher', STITCHER_SETTINGS, **kwargs)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -127,7 +128,7 @@ class Stitcher(ManagedNode):
         _, rig = load_rig(p)
         self.get_logger().info(check_memory(p, rig))  # refused (ValueError) before anything is allocated
         # a live node renders the groups that arrive during the first estimate (default state)
-        self.pipeline = assemble(p, rig=rig, inline_first_estimate=False, on_job_restart=self.get_logger().warning)
+        self.pipeline = assemble(p, rig=rig, inline_first_estimate=False, on_job_restart=self._log_job_restart)
         self.pipeline.warm_render()  # the first group renders as fast as the next ones, losing none behind it
         self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
         self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
@@ -190,14 +191,25 @@ class Stitcher(ManagedNode):
         self.health = HealthWindow()
         self.job_ages = JobAges(time.monotonic())
 
+    def _log_job_restart(self, text: str) -> None:
+        self.get_logger().warning(text)
+
+    def _configured(self) -> Pipeline:
+        """The pipeline (bank, formation, scheduler); the callbacks that read it run only while configured."""
+        if self.pipeline is None:
+            raise RuntimeError('the stitcher is not configured')
+        return self.pipeline
+
     def start(self) -> None:
         p = self.p
         # best_effort + keep-last 5 + volatile = rclpy's qos_profile_sensor_data
         in_qos = qos(p['input_reliability'], p['input_depth'])
         msg_type = CompressedImage if p['compressed_input'] else Image
         if p['input_mode'] == 'separate':
-            self._inputs = [self.create_subscription(msg_type, topic, lambda raw, i=i: self._on_image(i, raw), in_qos,
-                                                     raw=True) for i, topic in enumerate(self.input_topics)]
+            self._inputs = [self.create_subscription(
+                msg_type, topic,
+                lambda raw, i=i: self._on_image(i, raw),  # pyright: ignore[reportArgumentType]  # raw=True: bytes
+                in_qos, raw=True) for i, topic in enumerate(self.input_topics)]
             self._inputs.append(self.create_timer(0.1, self._poll_sync))  # camera timeouts (camera_timeout_s)
         else:
             self._inputs = [self.create_subscription(msg_type, self.input_topics[0], self._on_fourup, in_qos,
@@ -222,7 +234,10 @@ class Stitcher(ManagedNode):
         if self._thread is not None and self._thread.is_alive():
             self._thread.join(timeout=5.0)
         for entity in self._inputs:
-            (self.destroy_timer if isinstance(entity, Timer) else self.destroy_subscription)(entity)
+            if isinstance(entity, Timer):
+                self.destroy_timer(entity)
+            else:
+                self.destroy_subscription(entity)
         self._inputs = []
 
     def release(self) -> None:
@@ -244,7 +259,7 @@ class Stitcher(ManagedNode):
             return
         self._latched = True
         self._latch_timer.cancel()
-        self.coverage_pub.publish(cdr.serialize_image(self.bank.coverage(), now_ns(self),
+        self.coverage_pub.publish(cdr.serialize_image(self._configured().bank.coverage(), now_ns(self),
                                                               self.p['erp_frame_id'], 'mono8'))
         self._publish_static_tf()
 
@@ -301,7 +316,7 @@ class Stitcher(ManagedNode):
             self._reject(cam, topic, exc, kind)
             self.sync.reject(cam, fields.stamp)
             return
-        self.routing.stage_times.add('input', time.perf_counter() - started)
+        self._configured().routing.stage_times.add('input', time.perf_counter() - started)
         implausible = self.sync.counters.implausible[cam]
         groups = self.sync.add(cam, fields.stamp, image)
         if self.sync.counters.implausible[cam] != implausible:
@@ -323,7 +338,7 @@ class Stitcher(ManagedNode):
                                           f'{quaternion.tolist()}: not finite or not a unit quaternion)')
             return
         self.poses_received += 1
-        self.scheduler.poses.add(conversions.stamp_ns(msg), self.mounting.rig_pose(quaternion, position))
+        self._configured().scheduler.poses.add(conversions.stamp_ns(msg), self.mounting.rig_pose(quaternion, position))
 
     def _on_fourup(self, raw: bytes) -> None:
         arrived = self._arrived(range(self.n))  # one 4-up image carries an image of every camera
@@ -336,7 +351,7 @@ class Stitcher(ManagedNode):
             self._reject(0, self.input_topics[0], exc)
             return
         self.last_accepted = [arrived] * self.n
-        self.scheduler.submit(Group(fields.stamp, images))
+        self._configured().scheduler.submit(Group(fields.stamp, images))
 
     def _poll_sync(self) -> None:
         for group in self.sync.poll():
@@ -356,18 +371,19 @@ class Stitcher(ManagedNode):
         with self._lock:
             self.stamp_spreads_ns.append(group.stamp_spread_ns)
             self.arrival_spreads_s.append(group.arrival_spread_s)
-        self.scheduler.submit(Group(group.stamp_ns, group.items, arrival=group.completed))
+        self._configured().scheduler.submit(Group(group.stamp_ns, group.items, arrival=group.completed))
 
     # ------------------------------------------------------------ render thread
     def _render_loop(self) -> None:
+        pipeline = self._configured()  # the render thread runs while active
         while not self._stop.is_set():
             pending, self._pending_formation = self._pending_formation, None
             if pending is not None:
                 self.method = pending[0]
-                self.routing.swap(pending[1])
+                pipeline.routing.swap(pending[1])
                 self.get_logger().info(f'method is now {self.method}')
             try:
-                out = self.scheduler.process_next(timeout=0.1)
+                out = pipeline.scheduler.process_next(timeout=0.1)
                 if out is not None:
                     self._publish(out)
                     if self.published == FREEZE_AFTER:  # warm: the JIT code and first jobs exist now
@@ -386,8 +402,9 @@ class Stitcher(ManagedNode):
         """Once a backlog has cleared (groups were dropped, the queue is empty again), hand the
         heap's freed frame memory back (process_tuning.release_freed_memory), so the stitcher's
         RSS does not keep each stall's high-water mark."""
-        dropped = self.scheduler.counters.dropped
-        if dropped != self._dropped_at_release and len(self.scheduler.queue) == 0:
+        scheduler = self._configured().scheduler
+        dropped = scheduler.counters.dropped
+        if dropped != self._dropped_at_release and len(scheduler.queue) == 0:
             self._dropped_at_release = dropped
             self.memory_releases += release_freed_memory()
 
@@ -395,7 +412,7 @@ class Stitcher(ManagedNode):
         p, stamp = self.p, out.group.stamp_ns
         started = time.perf_counter()
         self.erp_pub.publish(cdr.serialize_image(out.erp, stamp, p['erp_frame_id']))
-        self.routing.stage_times.add_to_last('publish', time.perf_counter() - started)
+        self._configured().routing.stage_times.add_to_last('publish', time.perf_counter() - started)
         published_ns = now_ns(self)
         if p['publish_compressed']:
             self.erp_jpeg_pub.publish(cdr.serialize_compressed(out.erp, stamp, p['erp_frame_id'],
@@ -436,7 +453,7 @@ class Stitcher(ManagedNode):
 
     def _build_formation(self, name: str, request: int) -> None:
         try:
-            formation = self.pipeline.make_formation(name)
+            formation = self._configured().make_formation(name)
         except Exception as exc:
             self.last_error = f'building method {name}: {type(exc).__name__}: {exc}'
             self.get_logger().error(self.last_error)
@@ -448,7 +465,7 @@ class Stitcher(ManagedNode):
     def _publish_static_tf(self) -> None:
         """The rig's static frames once on /tf_static; without tf2_msgs, say once that TF is off."""
         try:
-            from tf2_msgs.msg import TFMessage
+            from tf2_msgs.msg import TFMessage  # pyright: ignore[reportMissingImports]  # ROS 2 installs only
         except ImportError as exc:
             self.tf_static_pub = None
             self.get_logger().info(f'TF off: no /tf_static ({exc}; tf2_msgs comes with every ROS 2 install, '
@@ -482,8 +499,9 @@ class Stitcher(ManagedNode):
             arrivals = list(self.arrival_spreads_s)
         now = time.monotonic()
         recent = [t for t in times if now - t <= 5.0]
-        rate = rate_hz(recent, default=0.0)
-        c, s = self.scheduler.counters, self.sync.counters
+        rate = rate_hz(recent, default=0.0) or 0.0  # a number: the default is one
+        pipeline = self._configured()
+        c, s = pipeline.scheduler.counters, self.sync.counters
         return {
             'method': self.method,
             'output_rate_hz': round(rate, 3),
@@ -515,14 +533,14 @@ class Stitcher(ManagedNode):
             'jobs_failed': c.jobs_failed,
             'jobs_deferred': c.jobs_deferred,  # groups whose due jobs waited for the CPU budget (job_cpu_cores)
             **{f'jobs_accepted_{kind}': n for kind, n in c.accepted_by_kind.items()},
-            'job_restarts': self.scheduler.job_restarts,
+            'job_restarts': pipeline.scheduler.job_restarts,
             'poses_received': self.poses_received,
             'poses_rejected': self.poses_rejected,
             'memory_releases': self.memory_releases,
             # per render stage (core.formation.runtime.stage_times) 'median/p95' ms, and the render budget's counters
             **{f'stage_{name}': f'{median:.2f}/{p95:.2f}'
-               for name, (median, p95) in self.routing.stage_times.summary().items()},
-            **self.routing.counters(),
+               for name, (median, p95) in pipeline.routing.stage_times.summary().items()},
+            **pipeline.routing.counters(),
         }
 
     def _rejections(self) -> str:
@@ -537,7 +555,7 @@ class Stitcher(ManagedNode):
         values = self.statistics()
         values['cpu_cores'], values['cpu_cores_jobs'] = (round(cores, 3) for cores in self.cpu_rates.update())
         try:
-            state = self.routing.state()
+            state = self._configured().routing.state()
             for k, radius in sorted(state.get('radii', {}).items()):
                 values[f'radius_overlap{k}_m'] = round(float(radius), 3)
             for i, gain in enumerate(state.get('gains', [])):
@@ -560,7 +578,8 @@ class Stitcher(ManagedNode):
     def _health(self, values: dict) -> tuple[int, str]:
         """Level and message by core.pipeline.health over the last few seconds; rejected images and
         render errors are reported in the message (their counts are in the values)."""
-        p, now, c = self.p, time.monotonic(), self.scheduler.counters
+        scheduler = self._configured().scheduler
+        p, now, c = self.p, time.monotonic(), scheduler.counters
         self.health.add(now, c.input, c.dropped, self.published, sum(self.bad_input))
         input_hz, output_hz, drop_percent, rejected = self.health.rates()
         with self._lock:
@@ -571,7 +590,7 @@ class Stitcher(ManagedNode):
         absent = self.sync.absent() if p['input_mode'] == 'separate' else []
         paused, self._last_health = max(0.0, now - self._last_health - float(p['diagnostics_period_s'])), now
         since = Since(now - last_output, now - self.last_image, now - max(self.last_accepted),
-                      now - self.scheduler.last_submit, paused)
+                      now - scheduler.last_submit, paused)
         silent = [cam for cam, t in enumerate(self.last_accepted) if now - t >= thresholds.stall_s]
         self.job_ages.update(now, c.accepted_by_kind, c.jobs_failed)
         for kind, age in self.job_ages.ages(now).items():
