@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 
@@ -19,6 +20,14 @@ def median_p95(values: Iterable[float], scale: float = 1.0) -> tuple[float, floa
     """Median and 95th percentile of `values` times `scale` (1e3: seconds to ms); NaN where empty."""
     array = np.asarray(list(values) if not isinstance(values, np.ndarray) else values, float) * scale
     return percentile(array, 50), percentile(array, 95)
+
+
+@overload
+def rate_hz(times: Sequence[float], default: float = math.nan) -> float: ...
+
+
+@overload
+def rate_hz(times: Sequence[float], default: None) -> float | None: ...
 
 
 def rate_hz(times: Sequence[float], default: float | None = math.nan) -> float | None:

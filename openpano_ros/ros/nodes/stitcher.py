@@ -499,7 +499,7 @@ class Stitcher(ManagedNode):
             arrivals = list(self.arrival_spreads_s)
         now = time.monotonic()
         recent = [t for t in times if now - t <= 5.0]
-        rate = rate_hz(recent, default=0.0) or 0.0  # a number: the default is one
+        rate = rate_hz(recent, default=0.0)
         pipeline = self._configured()
         c, s = pipeline.scheduler.counters, self.sync.counters
         return {
