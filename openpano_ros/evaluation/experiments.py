@@ -22,7 +22,7 @@ from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.group import Group
-from openpano_ros.core.pipeline.settings import SETTINGS
+from openpano_ros.core.pipeline.settings import OFFLINE_SCHEDULE, SETTINGS
 from openpano_ros.evaluation.baselines import LABELS, BaselineUnavailable, make_baseline
 from openpano_ros.evaluation.metrics import (
     LineContinuity,
@@ -137,11 +137,11 @@ def rendered(formation: Formation) -> RenderRecord:
 
 def evaluation_pipeline(bank: ProjectionBank, method: str, formation_params: FormationParams | None = None):
     """The stitcher assembly every entry point uses, for `method` on `bank`; state jobs in the
-    worker thread, no render budget nor job CPU budget and layers built before the accepting group's render (the
-    evaluation waits for each job: results do not depend on the machine's speed)."""
+    worker thread, on the offline schedule (core.pipeline.settings.OFFLINE_SCHEDULE: the evaluation waits
+    for each job, so results do not depend on the machine's speed)."""
     settings = {'method': method, 'erp_width': bank.grid.width, 'erp_height': bank.grid.height,
                 'vertical_span_deg': float(np.degrees(bank.grid.vertical_span)), 'job_runner': 'thread',
-                'deadline_ms': 0.0, 'seam_every': 1, 'layer_builds': 'render', 'job_cpu_cores': 0.0}
+                **OFFLINE_SCHEDULE}
     return assemble(settings, rig=bank.rig, bank=bank, formation_params=formation_params)
 
 

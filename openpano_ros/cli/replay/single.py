@@ -23,6 +23,7 @@ from openpano_ros.core.navigation.pose_association import associate_groups
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, rig_pose_of
 from openpano_ros.core.pipeline.assembly import assemble, load_rig
 from openpano_ros.core.pipeline.process_tuning import tune_process
+from openpano_ros.core.pipeline.settings import OFFLINE_SCHEDULE
 from openpano_ros.ros import bag_groups, bag_io
 from openpano_ros.ros.bag_io import ReadCounters
 from openpano_ros.ros.topics import camera_topics
@@ -127,8 +128,7 @@ def _replay_bag(args: argparse.Namespace, stop: StopSignals) -> int:
     name = f'openpano replay {bag.name}' if args.quiet else 'openpano replay'
     settings = resolve_settings(args)
     if args.rate is None:  # --fast: every group at full quality, whatever the machine's speed
-        # accepted layers show at the accepting group; the jobs take the CPU they need
-        settings.update(deadline_ms=0.0, seam_every=1, layer_builds='render', job_cpu_cores=0.0)
+        settings.update(OFFLINE_SCHEDULE)
     else:
         tune_process()  # the node's process settings (allocator reuse, GIL switch interval)
     _, rig = load_rig(settings)

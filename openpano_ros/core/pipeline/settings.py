@@ -200,6 +200,11 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
 del S
 SETTINGS: dict[str, Setting] = {s.name: s for s in STITCHER_SETTINGS}
 RUNTIME_SETTINGS = tuple(s.name for s in STITCHER_SETTINGS if s.runtime)
+# the offline schedule (evaluation, replay --fast): every group at full quality whatever the machine's
+# speed, accepted layers at the accepting group, the jobs at normal priority with no CPU budget (they
+# are waited for: lowering them only slows the run down where other software takes the CPU)
+OFFLINE_SCHEDULE = {'deadline_ms': 0.0, 'seam_every': 1, 'layer_builds': 'render', 'job_cpu_cores': 0.0,
+                    'job_priority': '0'}
 NODE_KEYS = ('/**/stitcher', 'stitcher', '/stitcher', '/**')  # params-file keys of the stitcher's parameters
 
 

@@ -4,7 +4,8 @@ import pytest
 from support.paths import CONFIG, README
 
 from openpano_ros.core.pipeline.assembly import assemble
-from openpano_ros.core.pipeline.settings import SETTINGS, defaults, read_params_file, resolve
+from openpano_ros.core.pipeline.scheduler import job_niceness
+from openpano_ros.core.pipeline.settings import OFFLINE_SCHEDULE, SETTINGS, defaults, read_params_file, resolve
 
 STITCHER_YAML = CONFIG / 'stitcher.yaml'
 
@@ -78,3 +79,11 @@ def test_a_nice_level_may_come_as_an_integer_and_only_as_one_of_the_levels():
         with pytest.raises(ValueError, match='job_priority'):
             priority.check(bad, 'p')
     assert not SETTINGS['method'].numeric_choices and not SETTINGS['erp_width'].numeric_choices
+
+
+def test_the_offline_schedule_is_valid_and_runs_the_jobs_at_normal_priority():
+    """Evaluation and replay --fast wait for every job: at 'idle' they would crawl wherever other software
+    takes the CPU (nice 19 threads, SCHED_IDLE processes)."""
+    resolved = resolve(OFFLINE_SCHEDULE)
+    assert {key: resolved[key] for key in OFFLINE_SCHEDULE} == OFFLINE_SCHEDULE
+    assert job_niceness(OFFLINE_SCHEDULE['job_priority']) == (0, False)
