@@ -141,6 +141,12 @@ def job_processes_of(pid: int) -> list[int]:
     return found
 
 
+def answer_sigint() -> None:
+    """In the child before exec: SIGINT at its default, as at a terminal (a suite started in the background
+    of a non-interactive shell inherits it ignored, and the replay would rightly ignore it too)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupted_replay(long_bag, tmp_path, when) -> subprocess.CompletedProcess:
     """`openpano replay` of `long_bag` in a process group of its own, sent a terminal's Ctrl-C (SIGINT to
     the whole group) as soon as `when(pid)` is true (polled every millisecond, for 120 s at most)."""
@@ -149,7 +155,7 @@ def interrupted_replay(long_bag, tmp_path, when) -> subprocess.CompletedProcess:
     process = subprocess.Popen([sys.executable, '-m', 'openpano_ros.cli.main', 'replay', str(bag), '--calib',
                                 str(chain), '--out', str(tmp_path / 'out'), '--erp-size', '320', '160',
                                 '--rate', '20', '--no-progress'], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               text=True, env=env, start_new_session=True)
+                               text=True, env=env, start_new_session=True, preexec_fn=answer_sigint)
     deadline = time.monotonic() + 120
     while not when(process.pid) and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.001)
