@@ -143,11 +143,6 @@ def load_input(options: BenchOptions, rig: Rig) -> BenchInput:
                       serialized(groups, encoding, compressed), compressed)
 
 
-def percentiles_ms(values: Sequence[float]) -> tuple[float, float]:
-    """Median and P95 (ms) of durations in seconds."""
-    return median_p95(values, 1e3)
-
-
 def unpaced_latencies(stitcher: ScheduledStitcher, groups, count: int, node: NodeStages | None = None) -> list[float]:
     """Per-group time from hand-over to finished ERP, worker thread running; with `node`, each
     group's images come from its serialized messages and the node's stages are timed."""
@@ -213,7 +208,7 @@ def paced_run(stitcher: ScheduledStitcher, groups, rate: float, seconds: float, 
     n_input = n_total - n_warm
     delivered = OutputStatistics(n_input, len(scored), [o.latency_s for o in scored])
     median, p95 = delivered.latency_ms()
-    render_median, render_p95 = percentiles_ms([o.processing_s for o in scored])
+    render_median, render_p95 = median_p95([o.processing_s for o in scored], 1e3)
     return {'input_hz': n_input / (window['end'] - window['start']),
             'output_hz': rate_hz([o.completed for o in scored]), 'drop_percent': delivered.drop_percent,
             'late': sum(o.latency_s > stitcher.late_after_s for o in scored), 'median_ms': median, 'p95_ms': p95,
@@ -258,7 +253,7 @@ def method_latency(settings: dict, bank: ProjectionBank, name: str, groups, coun
     pipeline = bench_pipeline(settings, bank, name, job_runner)
     try:
         stages = None if bench_input is None else NodeStages(bench_input, pipeline.routing.stage_times)
-        latency = percentiles_ms(unpaced_latencies(pipeline.scheduler, groups, count, stages))
+        latency = median_p95(unpaced_latencies(pipeline.scheduler, groups, count, stages), 1e3)
         return latency if bench_input is None else (latency, *formation_report(pipeline))
     finally:
         pipeline.close()
@@ -283,7 +278,7 @@ def render_ms(render, groups, count: int) -> tuple[float, float]:
         start = time.perf_counter()
         render(groups[k % len(groups)].images)
         times.append(time.perf_counter() - start)
-    return percentiles_ms(times)
+    return median_p95(times, 1e3)
 
 
 def feather_render_ms(bank: ProjectionBank, groups, count: int) -> tuple[float, float]:

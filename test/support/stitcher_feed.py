@@ -20,6 +20,9 @@ from support.graph import Graph, diag_values, overrides
 
 GRID = ErpGrid(320, 160)
 SMALL_ERP = dict(erp_width=GRID.width, erp_height=GRID.height)
+# The node tests that wait for job results run the jobs at nice 10, not at the default 'idle': beside busy
+# processes (a loaded CI machine) SCHED_IDLE job processes get almost no CPU. 'idle' has tests of its own.
+WAITED_JOBS = dict(job_priority='10')
 
 
 def probe_outputs(graph):
@@ -95,7 +98,7 @@ def fed_stitcher(small, rate_hz=20.0, **params):
     try:
         _, got = probe_outputs(graph)
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(
-            dict(calib=small['calib'], **params) | SMALL_ERP)))
+            dict(calib=small['calib']) | WAITED_JOBS | params | SMALL_ERP)))
         cams = FakeCameras(graph, small, rate_hz)
         graph.start()
         # generous deadlines (conditions, not sleeps): a busy machine only makes this slower

@@ -12,14 +12,14 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from openpano_ros.core.pipeline.job_budget import process_cpu_s
+from openpano_ros.core.pipeline.job_budget import process_cpu_s, stat_fields
 
 PROC = Path('/proc')
 
 
 def parent_pid(stat_line: str) -> int:
-    """The ppid field of a /proc/<pid>/stat line (after the command name, which may hold spaces and ')')."""
-    return int(stat_line[stat_line.rindex(')') + 2:].split()[1])
+    """The ppid field of a /proc/<pid>/stat line."""
+    return int(stat_fields(stat_line)[1])
 
 
 def _thread_children(parent: int, proc: Path) -> Iterable[int] | None:

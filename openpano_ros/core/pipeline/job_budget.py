@@ -27,6 +27,12 @@ MAX_WAIT_S = 60.0  # the longest the jobs wait for the budget after one long job
 _TICKS_PER_S = os.sysconf('SC_CLK_TCK') if hasattr(os, 'sysconf') else 100
 
 
+def stat_fields(stat_line: str) -> list[str]:
+    """The fields of a /proc/<pid>/stat line after the command name (which may hold spaces and ')'):
+    [0] is the state, [1] the ppid, [11] and [12] the user and system ticks."""
+    return stat_line[stat_line.rindex(')') + 2:].split()
+
+
 def process_cpu_s(pid: int, proc: Path = Path('/proc')) -> float | None:
     """User + system CPU seconds of process `pid` (all its threads) from /proc/<pid>/stat; None when
     it is gone or there is no /proc."""
@@ -34,7 +40,7 @@ def process_cpu_s(pid: int, proc: Path = Path('/proc')) -> float | None:
         stat = (proc / str(pid) / 'stat').read_text()
     except OSError:
         return None
-    fields = stat[stat.rindex(')') + 2:].split()  # the command name may hold spaces and ')'
+    fields = stat_fields(stat)
     return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
 
 

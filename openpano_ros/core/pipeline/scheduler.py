@@ -200,10 +200,11 @@ class Lane:
 
 
 class ScheduledStitcher:
-    """Feed groups with `submit` (from any thread); call `process_next` from one render thread."""
+    """Feed groups with `submit` (from any thread); call `process_next` from one render thread. Built
+    directly (scripts, tests) the jobs run at normal priority; the node and replay pass the settings'."""
 
     def __init__(self, formation: RoutedFormation, radius_every: int = 5, exposure_every: int = 10,
-                 queue_size: int = 2, late_after_s: float = 0.1, job_priority: str = 'idle',
+                 queue_size: int = 2, late_after_s: float = 0.1, job_priority: str = '0',
                  job_runner: str = 'thread', inline_first_estimate: bool = True,
                  on_job_restart: Callable[[str], None] | None = None, job_cpu_cores: float = 0.0) -> None:
         if job_runner not in JOB_RUNNERS:

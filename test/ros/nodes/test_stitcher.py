@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from support.graph import Graph, black, diag_values, overrides, stamp_of
 from support.paths import CONFIG
-from support.stitcher_feed import GRID, SMALL_ERP, FakeCameras, fed_stitcher, probe_outputs, wait_diag
+from support.stitcher_feed import GRID, SMALL_ERP, WAITED_JOBS, FakeCameras, fed_stitcher, probe_outputs, wait_diag
 
 from openpano_ros.core.formation.methods import METHODS, make_formation
 from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation
@@ -132,7 +132,7 @@ def test_silenced_camera_degrades_reports_and_recovers(small, small_bank):
         # degraded ERPs are then rendered with the gains read at the end, however slowly a busy machine runs jobs
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], method=DEFAULT_METHOD, camera_timeout_s=0.4, diagnostics_period_s=0.25,
-            exposure_every=100000) | SMALL_ERP)))
+            exposure_every=100000) | WAITED_JOBS | SMALL_ERP)))
         cams = FakeCameras(graph, small)
         graph.start()
         assert graph.wait_for(lambda: stitcher.erp_pub.get_subscription_count() and
