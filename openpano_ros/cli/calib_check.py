@@ -5,7 +5,8 @@ naming the file, camera and key; the checks are the loader's and the nodes' (cor
 ros.topics), and the memory estimate is the stitcher's (core.pipeline.memory_model) for
 `--width`, `--method` and `--memory-limit-mb`;
 warnings (unseen ERP share, missing or narrow overlaps, T_cam_imu vs chain) are printed and
-exit 1 with `--strict`. `--masks-from BAG` makes masks of the rig's body instead (cli.masks).
+exit 1 with `--strict`. Flat fields (per-camera `vignetting` key) are listed with their fall-off at
+the edge of the view. `--masks-from BAG` makes masks of the rig's body instead (cli.masks).
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 
 from openpano_ros.cli import masks
+from openpano_ros.core.formation.estimate.vignetting import flat_field_edge
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.coverage import CoverageCheck
 from openpano_ros.core.geometry.equidistant_fit import fit_equidistant
@@ -68,6 +70,12 @@ def describe(rig: Rig) -> list[str]:
     return lines
 
 
+def flat_fields(rig: Rig) -> list[str]:
+    """One line per camera with a flat field: its file and the fall-off at the edge of its view."""
+    return [f'  {cam.name}: flat field {cam.flat_field.path}, fall-off at the edge of the view '
+            f'{100 * (1 - flat_field_edge(cam)):.1f} %' for cam in rig.cameras if cam.flat_field is not None]
+
+
 def coverage_shares(coverage: np.ndarray) -> list[float]:
     """Share of ERP pixels seen by 0, 1, 2 and 3+ cameras."""
     return [float((coverage == k).mean()) for k in range(3)] + [float((coverage >= 3).mean())]
@@ -99,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
                         'memory_limit_mb': args.memory_limit_mb}, 'calib-check')
     memory = check_memory(settings, rig)  # over the limit: refused here as the stitcher refuses it
     print('\n'.join(describe(rig)))
+    if lines := flat_fields(rig):
+        print('vignetting from flat fields (the estimate is not used for these cameras):\n' + '\n'.join(lines))
     print(f"image topics: {', '.join(topics)}")
     print(f'memory: {memory}')
     bank = ProjectionBank(rig, ErpGrid(args.width, args.width // 2), radii=(30.0,))

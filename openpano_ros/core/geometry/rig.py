@@ -14,8 +14,9 @@ Frames
   disagree by more than 0.5 degrees or 1 cm). The chain wins.
 
 Optional per-camera keys beyond Kalibr's: `mask` (image path, relative to the camchain file;
-non-zero = valid), `upside_down` (the driver delivers the image rotated by 180 degrees with
-respect to the calibration), `fov_deg` (field-of-view limit, default 200).
+non-zero = valid), `vignetting` (a flat field: a grey image of the lens's fall-off at the calibration
+resolution, relative to the camchain file; `flat_field`), `upside_down` (the driver delivers the image
+rotated by 180 degrees with respect to the calibration), `fov_deg` (field-of-view limit, default 200).
 
 Validation: the file is read with the bounded YAML of `camchain_yaml`; every number must be a
 finite number (booleans are not) within its model's range (`camera_models.make_camera_model`);
@@ -42,6 +43,7 @@ import yaml
 from openpano_ros.core.geometry.camchain_yaml import CalibrationError, load_yaml_file, show
 from openpano_ros.core.geometry.camera_models import DEFAULT_FOV_DEG, CameraModel, make_camera_model
 from openpano_ros.core.geometry.coverage import CoverageCheck, check_coverage
+from openpano_ros.core.geometry.flat_field import FlatField, read_flat_field
 from openpano_ros.core.geometry.topic_names import topic_name_problem
 
 LOG = logging.getLogger(__name__)
@@ -64,6 +66,7 @@ class Camera:
     rostopic: str = ''
     mask: np.ndarray | None = None
     upside_down: bool = False
+    flat_field: FlatField | None = None
 
     @property
     def width(self) -> int:
@@ -92,11 +95,12 @@ class Camera:
                              f'{self.width}x{self.height}')
 
     def scaled(self, factor: float) -> Camera:
+        size = (round(self.width * factor), round(self.height * factor))
         mask = None
         if self.mask is not None:
-            size = (round(self.width * factor), round(self.height * factor))
             mask = cv2.resize(self.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        return replace(self, model=self.model.scaled(factor), mask=mask)
+        flat = None if self.flat_field is None else self.flat_field.scaled(size)
+        return replace(self, model=self.model.scaled(factor), mask=mask, flat_field=flat)
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,6 +291,15 @@ def _read_mask(cam: _CamReader, base_dir: Path, model: CameraModel) -> np.ndarra
     return image > 0
 
 
+def _read_flat_field(cam: _CamReader, base_dir: Path, model: CameraModel) -> FlatField | None:
+    if not cam.has('vignetting'):
+        return None
+    try:
+        return read_flat_field(base_dir / cam.text('vignetting'), model.width, model.height)
+    except ValueError as exc:
+        raise cam.error('vignetting', str(exc)) from None
+
+
 def _read_rostopic(cam: _CamReader, required: bool) -> str:
     """The camera's `rostopic`, a valid ROS 2 topic name (`topic_names`), or '' when absent and optional."""
     topic = cam.text('rostopic', required=required)
@@ -359,7 +372,8 @@ def rig_from_dict(data: object, where: str = '<camchain>', base_dir: Path | str 
             raise cam.error('upside_down', f'must be true or false, got {show(upside_down)}')
         cameras.append(Camera(name=cam.name, model=model, T_cam_body=t_c @ t_c0_body,
                               rostopic=topic,
-                              mask=_read_mask(cam, Path(base_dir), model), upside_down=upside_down))
+                              mask=_read_mask(cam, Path(base_dir), model), upside_down=upside_down,
+                              flat_field=_read_flat_field(cam, Path(base_dir), model)))
     coverage = check_coverage(cameras, where)
     warnings.extend(coverage.warnings)
     for message in warnings if log_warnings else ():

@@ -24,7 +24,9 @@ from openpano_ros.core.formation.estimate.vignetting import (
     FalloffState,
     VignettingEstimator,
     VignettingFit,
+    delivered,
     falloff,
+    pixel_angles,
 )
 from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.render.gains import LEVEL_FACTORS, FalloffLevels, correction_levels
@@ -145,23 +147,24 @@ class ExposureState:
     StateEstimator). With `vignetting` 'off' the render applies the seam-band gains
     (estimate.exposure) and the fall-off is only reported; with 'correct' it applies the fall-off's
     correction (`falloff_levels`) and the gains fitted jointly with it (the seam-band gains absorb part
-    of the fall-off where the seam is not at equal angles from both axes)."""
+    of the fall-off where the seam is not at equal angles from both axes); a camera's flat field, where
+    the camchain has one, replaces its estimated fall-off."""
 
     def __init__(self, estimator: StateEstimator) -> None:
         self.estimator = estimator
         self.compensator = estimator.compensator
         self.falloff = FalloffState(self.compensator.params.smoothing)
         self._t_index: list[np.ndarray] = []  # per camera t of its image pixels in 256 steps of T_STEP, uint8
+        self._flat_levels: list[np.ndarray | None] = []  # per camera its flat field's levels (None: estimated)
         self._source_levels: list[np.ndarray] = []  # per camera the correction level of its pixels
         self._warped: tuple[list[np.ndarray], FalloffLevels] | None = None  # for the layers last asked about
         if estimator.params.vignetting == 'correct':
-            for camera in estimator.bank.rig.cameras:
-                u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
-                                   np.arange(camera.height, dtype=np.float64))
-                rays, valid = camera.model.unproject(np.stack([u, v], axis=-1))
-                t = np.where(valid, np.arccos(np.clip(rays[..., 2], -1, 1)) / np.radians(camera.model.fov_deg / 2), 0)
-                t = t[::-1, ::-1] if camera.upside_down else t  # the layers' tables read the delivered image
+            for camera in estimator.bank.rig.cameras:  # the layers' tables read the delivered image
+                t = delivered(camera, pixel_angles(camera)[0])
                 self._t_index.append(np.clip(np.rint(t / T_STEP), 0, 255).astype(np.uint8))
+                flat = camera.flat_field
+                self._flat_levels.append(None if flat is None else delivered(
+                    camera, correction_levels(np.log(np.maximum(flat.falloff, 1e-6)))))
 
     def job(self, group: Group) -> StateJob:
         return StateJob(self.estimator, 'exposure', group.index, group.complete_images())
@@ -172,8 +175,8 @@ class ExposureState:
         coefficients = self.falloff.coefficients
         if self._t_index and coefficients is not None and result.vignetting is not None:
             t = np.arange(256) * T_STEP  # a table per camera from t to the level, then one lookup per pixel
-            self._source_levels = [cv2.LUT(index, correction_levels(np.log(falloff(c, t))))
-                                   for index, c in zip(self._t_index, coefficients)]
+            self._source_levels = [cv2.LUT(index, correction_levels(np.log(falloff(c, t)))) if flat is None else flat
+                                   for index, c, flat in zip(self._t_index, coefficients, self._flat_levels)]
             self._warped = None
 
     def falloff_levels(self, layers: Sequence[Layer]) -> FalloffLevels | None:

@@ -16,6 +16,11 @@ pulled towards zero. A rig's lenses are nominally one model, so the shared curve
 evidence (each camera is seen by two overlaps only, over part of its field of view), while a camera
 whose lens or aperture differs still gets its own curve where the data demand it.
 
+A camera with a flat field (the camchain's `vignetting` key, core.geometry.flat_field) has a known
+fall-off: its samples are divided by it, its curve is not estimated (the flat field's own
+least-squares curve is reported for it) and pulls the shared curve like a camera's deviation; so the
+gains are fitted with the fall-off that is applied.
+
 The sample pixels and their angles are precomputed once per bank (geometry only); a job samples only
 those pixels (a 1-row remap) and solves a small system: its CPU stays a few ms.
 """
@@ -29,6 +34,7 @@ import numpy as np
 
 from openpano_ros.core.geometry.erp import angles_to_rays
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Layer, ProjectionBank
+from openpano_ros.core.geometry.rig import Camera
 
 LOG_LUT = np.log(np.maximum(np.arange(256), 1)).astype(np.float32)
 
@@ -82,6 +88,35 @@ def camera_angles(bank: ProjectionBank, index: int, rows: np.ndarray, cols: np.n
     points = rays @ camera.T_cam_body[:3, :3].T + camera.T_cam_body[:3, 3]
     cos_angle = points[:, 2] / np.linalg.norm(points, axis=1)
     return (np.arccos(np.clip(cos_angle, -1, 1)) / np.radians(camera.model.fov_deg / 2)).astype(np.float32)
+
+
+def pixel_angles(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """t of every calibration pixel (float64, 0 outside the model) and its validity."""
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+    rays, valid = camera.model.unproject(np.stack([u, v], axis=-1))
+    t = np.where(valid, np.arccos(np.clip(rays[..., 2], -1, 1)) / np.radians(camera.model.fov_deg / 2), 0)
+    return t, valid
+
+
+def delivered(camera: Camera, image: np.ndarray) -> np.ndarray:
+    """A calibration-pixel image in the orientation the layers' tables read (turned when upside down)."""
+    return np.ascontiguousarray(image[::-1, ::-1]) if camera.upside_down else image
+
+
+def flat_field_curve(camera: Camera, degree: int) -> np.ndarray:
+    """Least-squares coefficients of log V = sum_k c_k t^(2k) over the flat field's pixels inside the
+    field of view (t <= 1, V > 0)."""
+    assert camera.flat_field is not None
+    t, valid = pixel_angles(camera)
+    falloff_image = camera.flat_field.falloff
+    use = valid & (t <= 1) & (falloff_image > 0)
+    powers = (t[use] ** 2)[:, None] ** np.arange(1, degree + 1)
+    return np.linalg.lstsq(powers, np.log(falloff_image[use]), rcond=None)[0]
+
+
+def flat_field_edge(camera: Camera) -> float:
+    """V(1) of the flat field's curve (`flat_field_curve`): what vignetting_edge_cam<i> reports for it."""
+    return float(falloff(flat_field_curve(camera, VignettingParams.degree), 1.0))
 
 
 def _row_tables(layer: Layer, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,6 +174,15 @@ class VignettingEstimator:
         self.n_cameras = len(bank.rig)
         self.log_static = np.log(np.broadcast_to(np.asarray(static_gains, np.float64), (self.n_cameras, 3)))
         self.samples = overlap_samples(bank, params)
+        cameras = bank.rig.cameras
+        self.known = np.array([c.flat_field is not None for c in cameras])
+        self.flat_curves = {i: flat_field_curve(c, params.degree) for i, c in enumerate(cameras) if self.known[i]}
+        log_flats = [None if c.flat_field is None else
+                     delivered(c, np.log(np.maximum(c.flat_field.falloff, 1e-3)).astype(np.float32)) for c in cameras]
+        # per overlap, both cameras' known log V at the samples (0 without a flat field)
+        self.known_log = [tuple(np.zeros(len(s.key), np.float32) if log_flats[cam] is None
+                                else cv2.remap(log_flats[cam], *maps, cv2.INTER_LINEAR)[0]
+                                for cam, maps in zip((s.left, s.right), s.maps)) for s in self.samples]
 
     def _equations(self, images: Sequence[np.ndarray]) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray,
                                                                      np.ndarray]]:
@@ -147,20 +191,22 @@ class VignettingEstimator:
         p = self.params
         low, high = (p.dark + 1,) * 3, (p.saturated - 1,) * 3
         out = []
-        for s in self.samples:
+        for s, (known_a, known_b) in zip(self.samples, self.known_log):
             a, b = _sample(images[s.left], s.maps[0]), _sample(images[s.right], s.maps[1])
             usable = np.flatnonzero((cv2.inRange(a[:, None], low, high) > 0) & (cv2.inRange(b[:, None], low, high) > 0))
             if not len(usable):
                 continue
             key = s.key[usable]  # still sorted
             diff = LOG_LUT[a[usable]] - LOG_LUT[b[usable]] + (self.log_static[s.left] - self.log_static[s.right])
+            if self.known[s.left] or self.known[s.right]:
+                diff -= (known_a[usable] - known_b[usable])[:, None]
             starts, counts = _bins(key)
             keep = counts >= p.min_bin_pixels
             if not keep.any():
                 continue
             medians, spread = _run_medians(key, diff, starts[keep], counts[keep])
             mean_a, mean_b = (np.add.reduceat(s.powers[c, usable], starts, axis=0)[keep] / counts[keep, None]
-                              for c in (0, 1))
+                              * (not self.known[cam]) for c, cam in ((0, s.left), (1, s.right)))
             # a bin's weight: its median's precision, from its count and spread (parallax widens it)
             precision = counts[keep, None] / (spread ** 2 + p.spread_floor ** 2)
             out.append((s.left, s.right, mean_a, mean_b, precision, medians))
@@ -175,7 +221,9 @@ class VignettingEstimator:
             for cam, mean in ((left, mean_a), (right, mean_b)):
                 bins[cam] += len(mean)
                 spans[cam].extend(np.sqrt(mean[:, 0]))
-        if np.any(bins < p.min_bins) or any(np.ptp(s) < p.min_t_span for s in spans):
+        estimated = ~self.known
+        if np.any(bins[estimated] < p.min_bins) or any(np.ptp(spans[i]) < p.min_t_span
+                                                       for i in np.flatnonzero(estimated)):
             return None
         # unknowns per channel: log gains (n), then shared curve (k) and deviations (n k), common to channels
         n_unknowns = 3 * n + k + n * k
@@ -197,21 +245,27 @@ class VignettingEstimator:
         for ch in range(3):
             constraints[ch, ch * n:(ch + 1) * n] = 1.0  # zero mean log gain per channel
         constraints[3:, 3 * n + k:] = np.eye(n * k) * p.shrinkage
+        # a flat field's curve pulls the shared one as a camera's deviation does (the lenses are one model)
+        pulls = [np.eye(k, n_unknowns, 3 * n) * p.shrinkage for _ in self.flat_curves]
+        constraints = np.vstack([constraints, *pulls])
+        pulled_to = np.concatenate([np.zeros(3 + n * k), *(c * p.shrinkage for c in self.flat_curves.values())])
         robust = np.ones_like(base_weight)
-        prior = constraints.T @ constraints * scale ** 2
+        prior, prior_rhs = constraints.T @ constraints * scale ** 2, constraints.T @ pulled_to * scale ** 2
         for _ in range(p.iterations):
             w2 = (base_weight * robust) ** 2
             normal = system.T @ (system * w2[:, None]) + prior  # normal equations: the system is small
-            solution, _, rank, _ = np.linalg.lstsq(normal, system.T @ (target * w2), rcond=None)
+            solution, _, rank, _ = np.linalg.lstsq(normal, system.T @ (target * w2) + prior_rhs, rcond=None)
             if rank < n_unknowns:
                 return None
             residual = system @ solution - target
             robust = 1.0 / np.sqrt(1.0 + (residual / p.loss_scale) ** 2)
         log_gains = solution[:3 * n].reshape(3, n).T
         coefficients = solution[3 * n:3 * n + k] + solution[3 * n + k:].reshape(n, k)
-        edge = falloff(coefficients, 1.0)
+        edge = falloff(coefficients, 1.0)[estimated]
         if not np.all((edge >= p.edge_range[0]) & (edge <= p.edge_range[1])):
             return None
+        for i, curve in self.flat_curves.items():
+            coefficients[i] = curve
         return VignettingFit(log_gains, coefficients)
 
 
