@@ -170,6 +170,7 @@ class Probe:
         self.groups: list[tuple[float, int]] = []  # (receive monotonic, stamp)
         self.erps: list[tuple[float, int, int]] = []  # (receive monotonic, stamp, receive wall ns)
         self.diagnostics: dict = {}
+        self.depth_updates: list[tuple[float, int]] = []  # (receive monotonic, depth updates of all overlaps)
         self.levels: list[tuple[float, str, str]] = []  # (receive monotonic, level name, message) of the stitcher's
         self.node.create_subscription(Header, '/pano/group', self._on_group, qos('reliable', 50))
         self.node.create_subscription(Image, '/pano/erp', self._on_erp, qos('reliable', 5), raw=True)
@@ -195,13 +196,17 @@ class Probe:
     def _on_diag(self, msg) -> None:
         for status in msg.status:
             if status.name.startswith('/stitcher:'):
-                self.diagnostics = {kv.key: kv.value for kv in status.values}
+                self.diagnostics = values = {kv.key: kv.value for kv in status.values}
+                updates = [int(v) for k, v in values.items() if k.startswith('depth_updates_overlap')]
+                if updates:  # a method with depth maps
+                    self.depth_updates.append((time.monotonic(), sum(updates)))
                 self.levels.append((time.monotonic(), LEVEL_NAMES.get(status.level[0], '?'), status.message))
 
     def reset(self) -> None:
         self.groups.clear()
         self.erps.clear()
         self.diagnostics = {}
+        self.depth_updates.clear()
         self.levels.clear()
 
     def close(self) -> None:
@@ -368,7 +373,7 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         'stitcher_window': {key: int(after[key]) - int(before[key]) for key in WINDOW_COUNTS
                             if key in after and key in before},
         'levels': window_levels(probe.levels, t0, t1),
-        'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s),
+        'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s, list(probe.depth_updates)),
         'cpu': {name: asdict(share) if share is not None else None for name, share in cpu.shares().items()},
         'cpu_period_s': period,
     }

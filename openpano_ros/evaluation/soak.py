@@ -238,15 +238,26 @@ class SliceSummary:
     drop_percent: float
     latency_median_ms: float
     latency_p95_ms: float
+    depth_updates: int | None = None  # overlaps' depth maps accepted in the slice; None where not reported
+
+
+def count_between(samples: Sequence[tuple[float, int]], start: float, end: float) -> int | None:
+    """How much a reported counter ((receive clock s, value), in order) grew over [start, end): its
+    last value before `end` less its last before `start`; None without a report before `start`."""
+    before = [value for t, value in samples if t < start]
+    upto = [value for t, value in samples if t < end]
+    return upto[-1] - before[-1] if before else None
 
 
 def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[float, int, int]],
-                    t0: float, t1: float, slice_s: float) -> list[SliceSummary]:
+                    t0: float, t1: float, slice_s: float,
+                    depth_updates: Sequence[tuple[float, int]] = ()) -> list[SliceSummary]:
     """Per slice of `slice_s` seconds of the window [t0, t1) (the last one may be shorter, or up to 1 %
     longer, so that the clock's jitter on the window length adds no sliver of a slice): the groups
     received then (`groups`: (receive clock s, stamp ns)), how many of them got an ERP (`erps`:
     (receive clock s, stamp ns, receive wall ns), received at any time) and the latency of those,
-    ERP receive wall time minus group stamp, as bench-nodes measures the whole window."""
+    ERP receive wall time minus group stamp, as bench-nodes measures the whole window; with
+    `depth_updates` (the stitcher's reported depth updates, summed over its overlaps), those of each slice."""
     if slice_s <= 0:
         raise ValueError(f'slice length must be > 0 s, got {slice_s}')
     received: dict[int, int] = {}
@@ -260,7 +271,8 @@ def slice_summaries(groups: Sequence[tuple[float, int]], erps: Sequence[tuple[fl
         latency = [(received[s] - s) * 1e-9 for s in stamps if s in received]
         window = OutputStatistics(len(stamps), len(latency), latency)
         slices.append(SliceSummary(float(start - t0), float(end - t0), len(stamps), window.dropped,
-                                   window.drop_percent, *window.latency_ms()))
+                                   window.drop_percent, *window.latency_ms(),
+                                   count_between(depth_updates, start, end) if depth_updates else None))
     return slices
 
 
@@ -270,7 +282,7 @@ def soak_problems(trends: Mapping[str, RssTrend | None], slices: Sequence[SliceS
                   max_median_ms: float = MAX_SLICE_MEDIAN_LATENCY_MS) -> list[str]:
     """What breaks the soak's done-when: a process (the probe aside) whose RSS grew more than
     `max_growth_percent` over the window, a slice above `max_drop_percent` drops or `max_median_ms`
-    median latency."""
+    median latency, or without a depth update where they are reported."""
     problems = [f'{name} RSS +{trend.growth_percent:.1f} % (> {max_growth_percent:g} %)'
                 for name, trend in trends.items()
                 if name != PROBE and trend is not None and trend.growth_percent > max_growth_percent]
@@ -280,6 +292,8 @@ def soak_problems(trends: Mapping[str, RssTrend | None], slices: Sequence[SliceS
             problems.append(f'{where}: drop {s.drop_percent:.2f} % (> {max_drop_percent:g} %)')
         if s.latency_median_ms > max_median_ms:
             problems.append(f'{where}: median latency {s.latency_median_ms:.1f} ms (> {max_median_ms:g} ms)')
+        if s.depth_updates == 0:
+            problems.append(f'{where}: no depth update')
     return problems
 
 
@@ -293,17 +307,19 @@ def format_rss(trends: Mapping[str, RssTrend | None]) -> str:
 
 def format_slice(s: SliceSummary) -> str:
     return (f'slice {s.start_s:5.0f}-{s.end_s:5.0f} s: drop {s.drop_percent:.2f} % ({s.dropped}/{s.groups}), '
-            f'latency median {s.latency_median_ms:.1f} ms, P95 {s.latency_p95_ms:.1f} ms')
+            f'latency median {s.latency_median_ms:.1f} ms, P95 {s.latency_p95_ms:.1f} ms'
+            + ('' if s.depth_updates is None else f', depth updates {s.depth_updates}'))
 
 
 def window_drift(rss_samples: Mapping[str, Sequence[tuple[float, float]]], groups: Sequence[tuple[float, int]],
-                 erps: Sequence[tuple[float, int, int]], t0: float, t1: float, slice_s: float) -> dict:
+                 erps: Sequence[tuple[float, int, int]], t0: float, t1: float, slice_s: float,
+                 depth_updates: Sequence[tuple[float, int]] = ()) -> dict:
     """The drift of one measured window as JSON-ready dicts: 'rss' per process (RssTrend fields, None
     without two samples), 'slices' (SliceSummary fields) and 'rss_samples' per process ([seconds from
     the window's start, MiB])."""
     trends = {name: rss_trend(samples) for name, samples in rss_samples.items()}
     return {'rss': {name: asdict(trend) if trend is not None else None for name, trend in trends.items()},
-            'slices': [asdict(s) for s in slice_summaries(groups, erps, t0, t1, slice_s)],
+            'slices': [asdict(s) for s in slice_summaries(groups, erps, t0, t1, slice_s, depth_updates)],
             'rss_samples': {name: [(round(t - t0, 3), round(mb, 2)) for t, mb in samples]
                             for name, samples in rss_samples.items()}}
 
@@ -318,6 +334,7 @@ def drift_lines(drift: Mapping) -> list[str]:
         lines += [format_slice(s) for s in slices]
     problems = soak_problems(trends, slices)
     lines.append(f'soak check (RSS growth <= {MAX_RSS_GROWTH_PERCENT:g} % per node process, per slice drop <= '
-                 f'{MAX_SLICE_DROP_PERCENT:g} % and median latency <= {MAX_SLICE_MEDIAN_LATENCY_MS:g} ms): '
+                 f'{MAX_SLICE_DROP_PERCENT:g} % and median latency <= {MAX_SLICE_MEDIAN_LATENCY_MS:g} ms, depth '
+                 'updates in every slice where reported): '
                  + ('; '.join(problems) if problems else 'OK'))
     return lines

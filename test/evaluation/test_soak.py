@@ -20,6 +20,7 @@ from openpano_ros.evaluation.soak import (
     cpu_cores,
     drift_lines,
     format_cpu,
+    format_slice,
     rss_mb,
     rss_trend,
     slice_summaries,
@@ -76,6 +77,19 @@ def test_slices_count_drops_and_latency_per_slice():
     assert [(s.start_s, s.groups) for s in jitter] == [(0.0, 6000), (300.0, 6001)]  # the group at 600 s joins
     with pytest.raises(ValueError, match='slice length'):
         slice_summaries(groups, erps, 0.0, 10.0, 0.0)
+
+
+def test_slices_count_the_depth_updates_reported_in_them():
+    """The stitcher's depth updates (reported once a second, summed over the overlaps): 4 every 10 s in
+    the first slice, none after; each slice counts its own growth, and one without any fails the soak."""
+    groups, erps = _fabricated_window(600)
+    reported = [(t + 0.5, 4 * (max(0, min(t, 299)) // 10)) for t in range(-5, 600)]
+    slices = slice_summaries(groups, erps, 0.0, 600.0, 300.0, reported)
+    assert [s.depth_updates for s in slices] == [116, 0]  # 0 at -0.5 s, 116 at 299.5 s, then flat
+    assert soak_problems({}, slices) == ['slice 300-600 s: no depth update']
+    assert format_slice(slices[0]).endswith(', depth updates 116')
+    assert slice_summaries(groups, erps, 0.0, 600.0, 300.0)[0].depth_updates is None  # a method without depth
+    assert slice_summaries(groups, erps, 0.0, 600.0, 300.0, reported[10:])[0].depth_updates is None  # none before
 
 
 def test_soak_check_names_the_process_and_slice_that_drift():
