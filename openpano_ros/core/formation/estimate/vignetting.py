@@ -180,8 +180,8 @@ class VignettingEstimator:
         log_flats = [None if c.flat_field is None else
                      delivered(c, np.log(np.maximum(c.flat_field.falloff, 1e-3)).astype(np.float32)) for c in cameras]
         # per overlap, both cameras' known log V at the samples (0 without a flat field)
-        self.known_log = [tuple(np.zeros(len(s.key), np.float32) if log_flats[cam] is None
-                                else cv2.remap(log_flats[cam], *maps, cv2.INTER_LINEAR)[0]
+        self.known_log = [tuple(np.zeros(len(s.key), np.float32) if (log_flat := log_flats[cam]) is None
+                                else cv2.remap(log_flat, *maps, cv2.INTER_LINEAR)[0]
                                 for cam, maps in zip((s.left, s.right), s.maps)) for s in self.samples]
 
     def _equations(self, images: Sequence[np.ndarray]) -> list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray,
