@@ -142,6 +142,15 @@ class EstimatorWarmUp(PortableJob):
         return None
 
 
+def warp_levels(layers: Sequence[Layer], source_levels: Sequence[np.ndarray]) -> FalloffLevels | None:
+    """The fall-off correction on these layers' ERP pixels: each camera's level image warped by its
+    layer's tables (None without levels: off or not yet estimated)."""
+    if not source_levels:
+        return None
+    return FalloffLevels(tuple(layer.warp(source, cv2.INTER_NEAREST) for layer, source in zip(layers, source_levels)),
+                         LEVEL_FACTORS)
+
+
 class ExposureState:
     """Accepted exposure gains and lens fall-off shared by all methods (measured by the formation's
     StateEstimator). With `vignetting` 'off' the render applies the seam-band gains
@@ -157,7 +166,7 @@ class ExposureState:
         self._t_index: list[np.ndarray] = []  # per camera t of its image pixels in 256 steps of T_STEP, uint8
         self._flat_levels: list[np.ndarray | None] = []  # per camera its flat field's levels (None: estimated)
         self._source_levels: list[np.ndarray] = []  # per camera the correction level of its pixels
-        self._warped: tuple[list[np.ndarray], FalloffLevels] | None = None  # for the layers last asked about
+        self._warped: tuple[list[np.ndarray], FalloffLevels | None] | None = None  # the layers last asked about
         if estimator.params.vignetting == 'correct':
             for camera in estimator.bank.rig.cameras:  # the layers' tables read the delivered image
                 t = delivered(camera, pixel_angles(camera)[0])
@@ -179,15 +188,17 @@ class ExposureState:
                                    for index, c, flat in zip(self._t_index, coefficients, self._flat_levels)]
             self._warped = None
 
+    @property
+    def source_levels(self) -> list[np.ndarray]:
+        """Per camera the accepted correction level of its image pixels ([] while it is off or not yet
+        estimated); a new list on every change, never changed in place."""
+        return self._source_levels
+
     def falloff_levels(self, layers: Sequence[Layer]) -> FalloffLevels | None:
-        """The accepted fall-off correction on these layers' ERP pixels (each camera's level image
-        warped by its layer's tables, once per layer set and estimate); None while it is off or not
-        yet estimated."""
-        if not self._source_levels:
-            return None
+        """`warp_levels` of the accepted levels on these layers, kept while both stay (the feather's
+        fixed layers: once per estimate)."""
         if self._warped is None or any(a is not layer.map1 for a, layer in zip(self._warped[0], layers)):
-            levels = tuple(layer.warp(source, cv2.INTER_NEAREST) for layer, source in zip(layers, self._source_levels))
-            self._warped = [layer.map1 for layer in layers], FalloffLevels(levels, LEVEL_FACTORS)
+            self._warped = [layer.map1 for layer in layers], warp_levels(layers, self._source_levels)
         return self._warped[1]
 
     @property

@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable, Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -28,12 +28,13 @@ from openpano_ros.core.formation.estimate.state import (
     StateEstimator,
     StateJob,
     record_job,
+    warp_levels,
 )
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent, RadiusStates
 from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.protocol import Job, RenderRecord, jobs_of
 from openpano_ros.core.formation.render.fusion import FusionMasks, TwoBandFusion, fusion_masks
-from openpano_ros.core.formation.render.gains import unit_gain
+from openpano_ros.core.formation.render.gains import FalloffLevels, unit_gain
 from openpano_ros.core.formation.render.overlap_bands import compose_layer
 from openpano_ros.core.formation.render.partial_warp import PartialWarp, margin_needed, needed_masks
 from openpano_ros.core.formation.render.seams import SeamTracker
@@ -47,13 +48,16 @@ from openpano_ros.core.pipeline.group import Group
 
 @dataclass(frozen=True)
 class LayerSet:
-    """Layers of one accepted state, their partial warps (cores; margin strips by (overlap, camera))
-    and the fusion's data of their validity masks."""
+    """Layers of one accepted state, their partial warps (cores; margin strips by (overlap, camera)),
+    the fusion's data of their validity masks and the accepted fall-off correction on them
+    (`vignetting: correct`; warped from the exposure's source levels `levels`)."""
 
     layers: list[Layer]
     warps: list[PartialWarp]
     margin_warps: dict[tuple[int, int], PartialWarp]
     masks: FusionMasks
+    levels: list[np.ndarray]
+    falloff: FalloffLevels | None
 
 
 class SeamFormation:
@@ -77,7 +81,7 @@ class SeamFormation:
         self._band = max(t.band_half_width(composition.seams.adaptive) for t in self.trackers.values())
         self._dirty: set[int] = set()  # cameras whose accepted state changed since their layer was built
         self.builds: LayerBuilds[LayerSet] | None = LayerBuilds() if params.background_builds else None
-        self._install(self._build(set(), {}, self.layers))
+        self._install(self._build(set(), {}, self.layers, self.exposure.source_levels))
         self._buffers: dict[tuple[int, ...], list[np.ndarray]] = {}
         self.last_render: RenderRecord | None = None  # warped buffers are reused, written where read
         self.stage_times = StageTimes()
@@ -111,33 +115,42 @@ class SeamFormation:
     def _compose(self, camera: int, state: dict) -> Layer:
         return compose_layer(self.bank, camera, state['radii'], state['flows'], self.params.bands)
 
-    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer]) -> LayerSet:
-        """`base` with the layers of `cameras` composed from `state`, and the partial warps of them all:
-        cores and margin strips (core.formation.render.partial_warp)."""
+    def _build(self, cameras: set[int], state: dict, base: Sequence[Layer], levels: list[np.ndarray]) -> LayerSet:
+        """`base` with the layers of `cameras` composed from `state`, the partial warps of them all
+        (cores and margin strips, core.formation.render.partial_warp) and the fall-off `levels` on them."""
         layers = [self._compose(c, state) if c in cameras else layer for c, layer in enumerate(base)]
         cores, strips = needed_masks(self.bank.overlaps, [layer.valid for layer in layers], self._band,
                                      self.fusion.read_margin)
         return LayerSet(layers, [PartialWarp(layer, mask) for layer, mask in zip(layers, cores)],
                         {key: PartialWarp(layers[key[1]], mask) for key, mask in strips.items()},
-                        fusion_masks([layer.valid for layer in layers]))
+                        fusion_masks([layer.valid for layer in layers]), levels, warp_levels(layers, levels))
+
+    @staticmethod
+    def _relevel(built: LayerSet, levels: list[np.ndarray]) -> LayerSet:
+        """`built` with a new fall-off estimate's `levels` warped on its layers."""
+        return replace(built, levels=levels, falloff=warp_levels(built.layers, levels))
 
     def _install(self, built: LayerSet) -> None:
-        self.layers, self._warps, self._margin_warps = built.layers, built.warps, built.margin_warps
+        if built.layers is not self.layers:  # (a new fall-off correction keeps the warped margin strips)
+            self._strip_warped = {}
+        self._built, self.layers, self._warps, self._margin_warps = built, built.layers, built.warps, built.margin_warps
         self._masks = built.masks
-        self._strip_warped = {}
 
     def _recompose(self, cameras: set[int]) -> None:
-        """Rebuild the layers of `cameras` from the accepted state: at once, or on the build thread
-        (installed by a later render's `_install_finished_build`)."""
+        """Rebuild the layers of `cameras` from the accepted state, or only the fall-off correction on
+        them when a new one was accepted: at once, or on the build thread (installed by a later render's
+        `_install_finished_build`; meanwhile the render applies the previous correction)."""
         self._dirty |= cameras
-        if not self._dirty:
+        levels = self.exposure.source_levels
+        if (not self._dirty and self._built.levels is levels) or (self.builds is not None and self.builds.busy):
             return
+        cameras, self._dirty = self._dirty, set()
+        build = (partial(self._build, cameras, self._snapshot(), tuple(self.layers), levels) if cameras
+                 else partial(self._relevel, self._built, levels))
         if self.builds is None:
-            cameras, self._dirty = self._dirty, set()
-            self._install(self._build(cameras, self._snapshot(), self.layers))
-        elif not self.builds.busy:
-            cameras, self._dirty = self._dirty, set()
-            self.builds.start(partial(self._build, cameras, self._snapshot(), tuple(self.layers)))
+            self._install(build())
+        else:
+            self.builds.start(build)
 
     def _install_finished_build(self) -> None:
         """Render start: install a finished background build, then build what was accepted meanwhile."""
@@ -171,6 +184,7 @@ class SeamFormation:
     def _accept(self, result, group_index: int) -> None:
         if isinstance(result, ExposureResult):
             self.exposure.accept(result)
+            self._recompose(set())
             return
         assert self.selector is not None  # radius results come from this formation's selector
         before = self.radii
@@ -254,7 +268,7 @@ class SeamFormation:
             if keep_mesh(with_mesh.cost, without.cost, self.params.mesh.keep_tolerance):
                 self.flows[p] = flow
                 warped[overlap.right][:] = trial_warped[overlap.right]
-                self._install(self._build(set(), {}, trial_layers))
+                self._install(self._build(set(), {}, trial_layers, self._built.levels))
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """The group's ERP; the stages are timed (stage_times) and, over the budget's deadline, the
@@ -286,7 +300,7 @@ class SeamFormation:
         start = time.perf_counter()
         erp = self.fusion(warped, self._masks, seams, self.bank.overlaps,
                           [layer.weight for layer in self.layers], gains, out=np.empty_like(warped[0]),
-                          falloff=self.exposure.falloff_levels(self.layers))
+                          falloff=self._built.falloff)
         times.add('low_band', self.fusion.low_band_s)
         times.add('fusion', time.perf_counter() - start - self.fusion.low_band_s)
         self._renders += 1

@@ -1,5 +1,7 @@
 """Lens fall-off and exposure gains estimated jointly from the overlaps, against the rendered ground truth
 (sim.renderer: V(t) = 1 - v t^2, t the angle from the optical axis over half the field of view)."""
+import threading
+import time
 from dataclasses import replace
 
 import cv2
@@ -9,8 +11,9 @@ from support.paths import REPO
 
 import openpano_ros.sim as syn
 from openpano_ros.core.formation.estimate.exposure import ExposureCompensator
-from openpano_ros.core.formation.estimate.state import ExposureState, StateEstimator
+from openpano_ros.core.formation.estimate.state import ExposureState, StateEstimator, warp_levels
 from openpano_ros.core.formation.estimate.vignetting import VignettingEstimator, camera_angles, falloff
+from openpano_ros.core.formation.methods import make_formation, seam
 from openpano_ros.core.formation.methods.feather import FeatherFormation
 from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.formation.render.fusion import TwoBandFusion
@@ -213,3 +216,33 @@ def test_falloff_levels_fold_into_the_gains_of_every_fusion_path():
     apply_gains(by_levels, gains, falloff)
     apply_gains(by_gains, folded)
     assert max(np.abs(a.astype(int) - b).max() for a, b in zip(by_levels, by_gains)) <= 1
+
+
+def test_background_builds_warp_the_falloff_levels_on_the_build_thread(monkeypatch):
+    """With `layer_builds: background` a new fall-off estimate's level maps are warped on the build
+    thread, installed by the next render, and equal the inline ones."""
+    bank = _bank('calib/openpano_rig.yaml')
+    group = syn.load_or_render_sequence(bank.rig, scenes.scene_config('near'), 1, syn.FIELD_PHOTOMETRIC)[0]
+    threads = []
+
+    def recording(layers, levels):
+        threads.append(threading.current_thread().name)
+        return warp_levels(layers, levels)
+    monkeypatch.setattr(seam, 'warp_levels', recording)
+    params = FormationParams(vignetting='correct')
+    inline = make_formation('ours', bank, params)
+    background = make_formation('ours', bank, replace(params, background_builds=True))
+    result = inline.estimator.exposure(group.images, group.index)
+    threads.clear()
+    inline.accept(result, 1)
+    assert threads == ['MainThread'] and inline._built.falloff is not None
+    threads.clear()
+    background.accept(result, 1)
+    assert background._built.falloff is None and background.builds.busy  # accepted, not yet installed
+    while not background.builds.ready:
+        time.sleep(0.01)
+    assert len(threads) == 1 and threads[0].startswith('openpano-build')
+    background.render(group.images)
+    assert background._built.falloff is not None and not background.builds.busy
+    for built, inlined in zip(background._built.falloff.levels, inline._built.falloff.levels):
+        np.testing.assert_array_equal(built, inlined)
