@@ -66,7 +66,7 @@ from openpano_ros.core.formation.estimate.depth.geometry import (
     median_magnification,
     sampled,
 )
-from openpano_ros.core.formation.estimate.depth.kernels import transported_map
+from openpano_ros.core.formation.estimate.depth.kernels import transported_map, triangulated_inverse_depth
 from openpano_ros.core.formation.estimate.depth.numerics import (
     FALLBACK,
     MEASURED,
@@ -84,7 +84,6 @@ from openpano_ros.core.formation.estimate.depth.numerics import (
     propagate,
     row_profile,
     sweep_refine,
-    triangulate,
     unit,
     weighted_guided_filter,
 )
@@ -409,11 +408,9 @@ class DepthEstimator:
             inside = ((tx >= patch) & (tx <= last_col - patch) & (cols >= low) & (cols <= last_col - high)
                       & (ty >= 0) & (ty <= last_row))
             seen_other = cv2.remap(fb.valid.astype(np.uint8), tx, ty, cv2.INTER_NEAREST) > 0
-            rays_other = unit(cv2.remap(fb.rays[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
-            points, converge = triangulate(centres[own], fb.rays[own], centres[other], rays_other)
-            with np.errstate(invalid='ignore', divide='ignore'):
-                s = 1.0 / np.linalg.norm(points, axis=-1)
-            s = np.where(converge, np.clip(s, self.s_min, self.s_max), self.s_min).astype(np.float32)
+            rays_other = cv2.remap(fb.rays[other], tx, ty, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            s = triangulated_inverse_depth(centres[own], fb.rays[own], centres[other], rays_other, self.s_min,
+                                           self.s_max)
             weight = fb_conf * tex_conf * photo_conf * (fb.valid & inside & seen_other)
             fields.append((s, weight.astype(np.float32)))
         return fields

@@ -128,3 +128,43 @@ def transported_map(rays: np.ndarray, inverse_depth: np.ndarray, rotation: np.nd
                 s = np.float32(1.0 / math.sqrt(qx * qx + qy * qy + qz * qz))
             out[r, c] = s
     return out
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _unit64(v: np.ndarray) -> tuple[float, float, float]:
+    """The float64 unit vector of a 3-vector."""
+    x, y, z = np.float64(v[0]), np.float64(v[1]), np.float64(v[2])
+    length = math.sqrt(x * x + y * y + z * z)
+    return x / length, y / length, z / length
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def triangulated_inverse_depth(centre_a: np.ndarray, rays_a: np.ndarray, centre_b: np.ndarray, rays_b: np.ndarray,
+                               s_min: float, s_max: float) -> np.ndarray:
+    """(H, W) float32: per pixel the inverse distance from the body origin of the midpoint of the
+    closest approach of the unit ray `rays_a` (H, W, 3) from `centre_a` and the ray `rays_b` (H, W, 3)
+    from `centre_b`, clipped to [s_min, s_max]; s_min where the rays do not converge in front of both
+    centres. Both rays are normalized in float64 first: a far point's rays are nearly parallel
+    (1 - cos^2 ~ 1e-6 at 20 m), and the 5e-8 by which a float32 unit vector's length is off would
+    move its depth by ~10 %."""
+    rows, cols = rays_a.shape[:2]
+    out = np.empty((rows, cols), np.float32)
+    w0 = centre_a - centre_b
+    for r in range(rows):
+        for c in range(cols):
+            ax, ay, az = _unit64(rays_a[r, c])
+            bx, by, bz = _unit64(rays_b[r, c])
+            cosine = ax * bx + ay * by + az * bz
+            d = ax * w0[0] + ay * w0[1] + az * w0[2]
+            e = bx * w0[0] + by * w0[1] + bz * w0[2]
+            denom = 1.0 - cosine * cosine
+            s = s_min
+            if denom > 1e-12:
+                t_a, t_b = (cosine * e - d) / denom, (e - cosine * d) / denom
+                if t_a > 0 and t_b > 0:
+                    mx = 0.5 * (centre_a[0] + t_a * ax + centre_b[0] + t_b * bx)
+                    my = 0.5 * (centre_a[1] + t_a * ay + centre_b[1] + t_b * by)
+                    mz = 0.5 * (centre_a[2] + t_a * az + centre_b[2] + t_b * bz)
+                    s = min(max(1.0 / math.sqrt(mx * mx + my * my + mz * mz), s_min), s_max)
+            out[r, c] = s
+    return out

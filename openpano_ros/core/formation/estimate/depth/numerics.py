@@ -1,6 +1,6 @@
-"""Numerics of the depth-aligned bands (core.formation.estimate.depth): settings, ray
-triangulation, epipolar texture and photometric confidence, edge-aware filtering, occlusion-aware
-scanline fill, row profiles, and the combination of the two cameras' estimates of one band."""
+"""Numerics of the depth-aligned bands (core.formation.estimate.depth): settings, epipolar texture
+and photometric confidence, edge-aware filtering, occlusion-aware scanline fill, row profiles,
+and the combination of the two cameras' estimates of one band."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -138,24 +138,6 @@ def project_body_points(camera: Camera, points: np.ndarray) -> tuple[np.ndarray,
 
 def unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def triangulate(centre_a: np.ndarray, rays_a: np.ndarray, centre_b: np.ndarray,
-                rays_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Midpoints (..., 3) of the closest approach of unit rays from two centres, and whether the
-    rays converge in front of both centres (elsewhere the midpoint is NaN). Computed in float64."""
-    rays_a, rays_b = np.asarray(rays_a, np.float64), np.asarray(rays_b, np.float64)
-    w0 = centre_a - centre_b
-    c = np.sum(rays_a * rays_b, axis=-1)
-    d, e = rays_a @ w0, rays_b @ w0
-    denom = 1.0 - c * c
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t_a = (c * e - d) / denom
-        t_b = (e - c * d) / denom
-    ok = (denom > 1e-12) & (t_a > 0) & (t_b > 0)
-    mid = 0.5 * (centre_a + t_a[..., None] * rays_a + centre_b + t_b[..., None] * rays_b)
-    mid[~ok] = np.nan
-    return mid, ok
 
 
 def normalized_grey(image: np.ndarray, sigma: float) -> np.ndarray:

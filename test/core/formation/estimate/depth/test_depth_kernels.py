@@ -11,6 +11,7 @@ from openpano_ros.core.formation.estimate.depth.kernels import (
     tabled_difference,
     tabled_maps,
     transported_map,
+    triangulated_inverse_depth,
 )
 from openpano_ros.core.formation.estimate.depth.numerics import project_body_points
 from openpano_ros.core.formation.methods.depth import depth_range
@@ -132,3 +133,48 @@ def test_transported_map_is_the_fixed_point_of_the_numpy_reference(half_bank):
     relative = np.abs(moved - expected) / expected
     # cv2.remap rounds positions to 1/32 px: apart from the few pixels read across the step, within 0.1 %
     assert np.percentile(relative, 95) < 1e-3 and np.mean(relative > 0.01) < 0.01
+
+
+def triangulation_reference(centre_a, rays_a, centre_b, rays_b):
+    """numpy: midpoints of the closest approach of unit rays from two centres; whether they converge in front."""
+    w0 = centre_a - centre_b
+    c = np.sum(rays_a * rays_b, axis=-1)
+    d, e = rays_a @ w0, rays_b @ w0
+    denom = 1.0 - c * c
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t_a, t_b = (c * e - d) / denom, (e - c * d) / denom
+    ok = (denom > 1e-12) & (t_a > 0) & (t_b > 0)
+    return 0.5 * (centre_a + t_a[..., None] * rays_a + centre_b + t_b[..., None] * rays_b), ok
+
+
+def test_triangulated_inverse_depth_is_the_midpoint_of_closest_approach():
+    rng = np.random.default_rng(3)
+    centre_a, centre_b = np.array([0.05, 0.0, 0.02]), np.array([-0.04, 0.01, 0.03])
+    points = rng.uniform(-6, 6, (40, 30, 3))
+    points[0, :5] = centre_a + 1e-3  # nearly on camera a: clipped to the nearest inverse depth
+    rays_a = (points - centre_a) / np.linalg.norm(points - centre_a, axis=-1, keepdims=True)
+    rays_b = 2.5 * (points - centre_b) + rng.normal(0, 0.05, points.shape)  # not unit, slightly off
+    rays_b[0, :5] = points[0, :5] - centre_b
+    rays_b[1, :7] = -rays_b[1, :7]  # behind camera b: no convergence
+    rays_a[2, :3] = rays_b[2, :3] = (0.0, 0.0, 1.0)  # parallel: none either
+    s = triangulated_inverse_depth(centre_a, rays_a.astype(np.float32), centre_b, rays_b.astype(np.float32),
+                                   S_MIN, S_MAX)
+    unit_a, unit_b = (r.astype(np.float32).astype(np.float64) for r in (rays_a, rays_b))
+    unit_a, unit_b = (r / np.linalg.norm(r, axis=-1, keepdims=True) for r in (unit_a, unit_b))
+    mid, ok = triangulation_reference(centre_a, unit_a, centre_b, unit_b)
+    expected = np.where(ok, np.clip(1 / np.linalg.norm(mid, axis=-1), S_MIN, S_MAX), S_MIN)
+    assert not ok[1, :7].any() and not ok[2, :3].any() and ok.mean() > 0.9 and (expected[0, :5] == S_MAX).all()
+    assert np.abs(s - expected).max() < 1e-6
+
+
+def test_triangulated_inverse_depth_of_far_points_is_not_lost_to_float32_rounding():
+    """At 25 m the rays of a 9 cm baseline are 4 mrad apart: normalized in float32 their depth would
+    be off by up to ~1 %."""
+    rng = np.random.default_rng(4)
+    centre_a, centre_b = np.array([0.05, 0.0, 0.02]), np.array([-0.04, 0.01, 0.03])
+    directions = rng.normal(size=(20, 50, 3))
+    points = 25.0 * directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    rays = [((points - c) / np.linalg.norm(points - c, axis=-1, keepdims=True)).astype(np.float32)
+            for c in (centre_a, centre_b)]
+    s = triangulated_inverse_depth(centre_a, rays[0], centre_b, rays[1], 0.02, 1.0)
+    assert np.abs(s * 25.0 - 1).max() < 1e-3
