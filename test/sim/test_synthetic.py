@@ -333,23 +333,43 @@ def test_default_cache_dir_honours_the_environment(monkeypatch, tmp_path):
 
 # ---------------------------------------------------------------- the existing scenes stay as they were
 
-# sequence key (field photometry, 160x80 grid) and sha256 of the views and true ERP / depth of group 2,
-# rig at 1/8 scale, recorded before the scenes of real-image effects were added (sim.scenes)
-GOLDEN = {
-    'far': ('7947b4a3927573eeccb3', 'bc03ee155fc1c597'),
-    'near': ('6d6be0e811c7fd663c1e', '6a805d69ac3342f0'),
-    'sphere': ('8c61efa41f25ef6bbdb6', '7d1e1402a1f000c0'),
-    'indoor': ('e718fc16b3ab4f75c41d', 'a58b64f06919d417'),
-    'low_flight': ('3675b469e10e7dc0a15f', '7e3ea2180cb8faf5'),
-    'poles': ('12f389266818a6c4a88a', '451d1e4e6df74f9f'),
-    'moving': ('328664cb6ad16b349436', '5b9b3468bf02fc1a'),
+# sequence key (field photometry, 160x80 grid) of each scene, and 8x8 block sums of the views and true ERP
+# and block means of the true depth of group 2 (rig at 1/8 scale; scene_blocks.npz), recorded before the
+# scenes of real-image effects were added (sim.scenes). Block sums, not a hash of the bytes: numpy's
+# transcendental functions differ in the last bit between its SIMD paths, and an AVX-512 machine renders
+# one pixel of these views one grey level off the AVX2 machine the hashes were recorded on.
+SCENE_KEYS = {
+    'far': '7947b4a3927573eeccb3',
+    'near': '6d6be0e811c7fd663c1e',
+    'sphere': '8c61efa41f25ef6bbdb6',
+    'indoor': 'e718fc16b3ab4f75c41d',
+    'low_flight': '3675b469e10e7dc0a15f',
+    'poles': '12f389266818a6c4a88a',
+    'moving': '328664cb6ad16b349436',
 }
+SCENE_BLOCKS = Path(__file__).with_name('scene_blocks.npz')
 
 
-@pytest.mark.parametrize('kind', list(GOLDEN))
-def test_existing_scenes_keep_their_cache_keys_and_render_bit_for_bit(kind):
-    import hashlib
+def block_sums(image: np.ndarray) -> np.ndarray:
+    """uint16 sums over 8x8 pixel blocks per channel (the image sides are multiples of 8)."""
+    h, w = image.shape[:2]
+    return image.reshape(h // 8, 8, w // 8, 8, -1).sum(axis=(1, 3), dtype=np.uint16)
 
+
+def depth_blocks(depth: np.ndarray) -> np.ndarray:
+    """float32 means over 8x8 pixel blocks of the depth clipped at 1 km (the sky is infinite)."""
+    h, w = depth.shape
+    return np.minimum(depth, 1e3).reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
+def assert_blocks_match(blocks: np.ndarray, reference: np.ndarray, what: str) -> None:
+    """At most 1 % of the blocks differ, none by more than one grey level on average over its 64 pixels."""
+    difference = np.abs(blocks.astype(np.int32) - reference.astype(np.int32))
+    assert difference.max() <= 64 and np.mean(difference > 0) <= 0.01, (what, difference.max(), np.mean(difference > 0))
+
+
+@pytest.mark.parametrize('kind', list(SCENE_KEYS))
+def test_existing_scenes_keep_their_cache_keys_and_render_as_they_did(kind):
     from openpano_ros.sim import scenes
 
     rig, grid = load_camchain(CALIB).scaled(0.125), ErpGrid(160, 80)
@@ -358,11 +378,11 @@ def test_existing_scenes_keep_their_cache_keys_and_render_bit_for_bit(kind):
     at_trigger = syn.camera_pose(2, 0.0, 20.0, 0, **syn.scene_motion(kind))  # a camera triggered on time
     assert np.array_equal(at_trigger.R_world_body, pose.R_world_body)
     assert np.array_equal(at_trigger.p_world_body, pose.p_world_body)
+    assert syn.sequence_key(rig, config, syn.FIELD_PHOTOMETRIC, grid) == SCENE_KEYS[kind]
+    reference = np.load(SCENE_BLOCKS)
     scene = syn.SyntheticScene(config)
-    digest = hashlib.sha256()
-    for image in syn.render_views(rig, scene, pose, syn.FIELD_PHOTOMETRIC, frame=2):
-        digest.update(image.tobytes())
+    for i, image in enumerate(syn.render_views(rig, scene, pose, syn.FIELD_PHOTOMETRIC, frame=2)):
+        assert_blocks_match(block_sums(image), reference[f'{kind}/view{i}'], f'view {i}')
     erp, depth = syn.render_true_erp(scene, pose, grid)
-    digest.update(erp.tobytes())
-    digest.update(depth.tobytes())
-    assert (syn.sequence_key(rig, config, syn.FIELD_PHOTOMETRIC, grid), digest.hexdigest()[:16]) == GOLDEN[kind]
+    assert_blocks_match(block_sums(erp), reference[f'{kind}/erp'], 'true ERP')
+    np.testing.assert_allclose(depth_blocks(depth), reference[f'{kind}/depth'], rtol=1e-4)

@@ -73,7 +73,10 @@ def test_stage_cpu_times_beside_the_wall_times():
 
 
 @pytest.mark.parametrize('method', ['ours', 'fixed_feather'])
-def test_render_stages_sum_to_the_measured_render_time(half_rig, half_bank, method):
+def test_render_stages_sum_to_the_measured_render_time(half_rig, half_bank, method, monkeypatch):
+    # the stages' clock is the process's CPU time here: a busy machine preempting the render between two
+    # stages adds wall time no stage spent (it failed so under two busy processes), never CPU time
+    monkeypatch.setattr(time, 'perf_counter', time.process_time)
     groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 3, FIELD_PHOTOMETRIC)
     formation = make_formation(method, half_bank)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
@@ -86,7 +89,6 @@ def test_render_stages_sum_to_the_measured_render_time(half_rig, half_bank, meth
         formation.render(groups[k % 3].images)
         measured.append(time.perf_counter() - start)
     records = formation.stage_times.records()[-6:]
-    # over the six renders (a busy machine may preempt one between two stages)
     total = sum(measured)
     assert abs(sum(r['total'] for r in records) - total) <= 0.1 * total
     assert abs(sum(stage_sum(r) for r in records) - total) <= 0.1 * total, records
