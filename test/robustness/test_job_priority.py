@@ -29,14 +29,22 @@ class Ready(PortableJob):
 
 
 def stopped_or_stopping(pid: int) -> bool:
-    """Whether a process is stopped ('T' in /proc/<pid>/stat) or has a SIGSTOP pending (delivered when it
-    next runs, which a SCHED_IDLE process on a busy CPU may not for a while): no wait, no timing."""
-    stat = Path(f'/proc/{pid}/stat').read_text()
-    if stat[stat.rindex(')') + 2] == 'T':
-        return True
+    """Whether a process is stopped or stopping: a SIGSTOP is pending, or one of its threads is stopped
+    ('T' in /proc/<pid>/task/<tid>/stat: the thread that takes the signal stops at once, the others when
+    they next run, which a SCHED_IDLE process on a busy CPU may not for a while). In this order, so a
+    signal taken between the two reads is seen. No wait, no timing."""
     status = dict(line.split(':\t', 1) for line in Path(f'/proc/{pid}/status').read_text().splitlines()
                   if ':\t' in line)
-    return any(int(status[key], 16) >> (signal.SIGSTOP - 1) & 1 for key in ('SigPnd', 'ShdPnd'))
+    if any(int(status[key], 16) >> (signal.SIGSTOP - 1) & 1 for key in ('SigPnd', 'ShdPnd')):
+        return True
+    for task in Path(f'/proc/{pid}/task').iterdir():
+        try:
+            stat = (task / 'stat').read_text()
+        except FileNotFoundError:  # a thread that ended meanwhile
+            continue
+        if stat[stat.rindex(')') + 2] == 'T':
+            return True
+    return False
 
 
 class StateProbe:
