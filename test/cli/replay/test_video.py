@@ -224,21 +224,22 @@ def _encode(path: Path, n: int, faststart: bool) -> None:
 
 def test_injection_moves_chunk_offsets_when_moov_precedes_mdat(tmp_path):
     """A fast-start file (moov first): after the rewrite every chunk offset still points at its
-    frame, so the decoded frames are those of the same file without metadata."""
+    frame, so the decoded frames are those of the same file without metadata (each file against itself:
+    two encodes of the same frames need not be equal byte for byte)."""
     plain, fast = tmp_path / 'plain.mp4', tmp_path / 'fast.mp4'
     _encode(plain, 12, False)
     _encode(fast, 12, True)
     data = fast.read_bytes()
     order = [b[0] for b in boxes(data)]
     assert order.index('moov') < order.index('mdat')
-    before = [f for _, f, _ in decode(fast)[0]]
+    before = {path: [f for _, f, _ in decode(path)[0]] for path in (fast, plain)}
     info = spherical_mp4.SphericalInfo(software='openpano_ros test', source_count=4)
     spherical_mp4.inject_spherical(fast, info)
     spherical_mp4.inject_spherical(plain, info)
     spherical_mp4.inject_spherical(plain, info)  # again: the boxes are replaced, not doubled
     for path in (fast, plain):
         frames, _ = decode(path)
-        assert len(frames) == 12 and all(np.array_equal(a, f) for a, (_, f, _) in zip(before, frames))
+        assert len(frames) == 12 and all(np.array_equal(a, f) for a, (_, f, _) in zip(before[path], frames))
         assert {p for _, _, p in frames} == {AV_SPHERICAL_EQUIRECTANGULAR}
         check_spherical_boxes(path, 'avc1')
 
