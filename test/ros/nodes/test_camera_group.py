@@ -392,7 +392,8 @@ def test_diagnostics_name_the_node_and_warn_on_late_ticks(small):
         finally:
             graph.close()
 
-    fast = run(2000.0)  # a tick every 0.5 ms: the source is late all the time
+    fast = run(10000.0)  # a tick every 0.1 ms, the maximum: the source is late all the time (at 2 kHz a fast
+    # machine published small groups on time now and then)
     assert all(s.name == '/camera_group: camera groups' for s in fast)
     assert fast[-1].hardware_id == Path(small['calib']).name
     assert fast[-1].level == b'\x01' and 'late ticks' in fast[-1].message

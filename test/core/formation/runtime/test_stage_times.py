@@ -39,7 +39,10 @@ def _burn(cpu_s: float) -> None:
         pass
 
 
-def test_stage_cpu_times_beside_the_wall_times():
+def test_stage_cpu_times_beside_the_wall_times(monkeypatch):
+    # the CPU clock is this thread's here: a thread another test left running in this process would add
+    # its CPU time to the stages' (it failed so in a random-order run)
+    monkeypatch.setattr(time, 'process_time', time.thread_time)
     times = StageTimes(window=10)
     with times.stage('accept'):  # before the render: carried into it, CPU too
         _burn(0.01)
