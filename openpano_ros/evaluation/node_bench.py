@@ -141,15 +141,28 @@ def prepare_synthetic(calib: str, groups: int, cache_dir: str, log=print) -> Non
     SyntheticSource(load_camchain(calib), 'near', groups, cache_dir=cache_dir or None, progress=log)
 
 
-def spin_until_shutdown(executor, context, timeout_sec: float = 0.05) -> None:
-    """Spin `executor` until `context` is shut down (an error raised by that shutdown ends it)."""
-    while context.ok():
-        try:
-            executor.spin_once(timeout_sec=timeout_sec)
-        except Exception:
-            if not context.ok():
-                return
-            raise
+class ExecutorThread:
+    """`executor` spun in a daemon thread until `stop()` or until `context` is shut down (an error
+    raised by that shutdown ends it). Stop it before destroying the executor's nodes: a node
+    destroyed while the thread builds its wait set raises there."""
+
+    def __init__(self, executor, context, timeout_sec: float = 0.05) -> None:
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._spin, args=(executor, context, timeout_sec), daemon=True)
+        self._thread.start()
+
+    def _spin(self, executor, context, timeout_sec: float) -> None:
+        while context.ok() and not self._stopping.is_set():
+            try:
+                executor.spin_once(timeout_sec=timeout_sec)
+            except Exception:
+                if not context.ok():
+                    return
+                raise
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stopping.set()
+        self._thread.join(timeout=timeout_s)
 
 
 class Probe:
@@ -181,8 +194,7 @@ class Probe:
                                           qos('reliable', 1, transient_local=True))
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx), daemon=True)
-        self._thread.start()
+        self._spinning = ExecutorThread(self.executor, self.ctx)
 
     def _on_group(self, msg) -> None:
         self.groups.append((time.monotonic(), stamp_ns(msg)))
@@ -210,10 +222,10 @@ class Probe:
         self.levels.clear()
 
     def close(self) -> None:
+        self._spinning.stop()
         self.executor.remove_node(self.node)
         self.node.destroy_node()
         self.ctx.try_shutdown()
-        self._thread.join(timeout=5)
         self.executor.shutdown()
 
 

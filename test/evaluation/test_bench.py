@@ -226,3 +226,21 @@ def test_the_stitchers_levels_over_the_window_count_each_and_keep_the_first_warn
     assert levels_line(summary) == ('stitcher diagnostics over the window: OK 2, WARN 2 (first at 2.5 s: '
                                     'state jobs starved)')
     assert levels_line(window_levels([], 0.0, 1.0)).endswith('none received')
+
+
+def test_the_probe_stops_spinning_before_its_node_is_destroyed():
+    """A node destroyed while the executor thread builds its wait set raises in that thread
+    (InvalidHandle, seen once in a loaded suite): close stops the thread first."""
+    import time
+
+    from openpano_ros.evaluation.node_bench import Probe
+    probe = Probe()
+    spins, destroyed = [], []
+    spin_once, destroy_node = probe.executor.spin_once, probe.node.destroy_node
+    probe.executor.spin_once = lambda **kw: (spins.append(time.monotonic()), spin_once(**kw))
+    probe.node.destroy_node = lambda: (destroyed.append(time.monotonic()), time.sleep(0.2), destroy_node())
+    end = time.monotonic() + 30
+    while not spins and time.monotonic() < end:
+        time.sleep(0.01)
+    probe.close()
+    assert spins and destroyed and all(t < destroyed[0] for t in spins)

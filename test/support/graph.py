@@ -2,7 +2,6 @@
 diagnostics read back."""
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
@@ -10,7 +9,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
-from openpano_ros.evaluation.node_bench import spin_until_shutdown
+from openpano_ros.evaluation.node_bench import ExecutorThread
 
 
 def overrides(values: dict) -> list[Parameter]:
@@ -30,7 +29,7 @@ class Graph:
         self.ctx.init()
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.nodes = []
-        self._thread = None
+        self._spinning: ExecutorThread | None = None
 
     def add(self, node):
         self.nodes.append(node)
@@ -38,9 +37,7 @@ class Graph:
         return node
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=spin_until_shutdown, args=(self.executor, self.ctx, 0.02),
-                                        daemon=True)
-        self._thread.start()
+        self._spinning = ExecutorThread(self.executor, self.ctx, 0.02)
 
     def wait_for(self, predicate, timeout: float) -> bool:
         end = time.monotonic() + timeout
@@ -51,12 +48,12 @@ class Graph:
         return predicate()
 
     def close(self) -> None:
+        if self._spinning is not None:
+            self._spinning.stop()
         for node in reversed(self.nodes):
             self.executor.remove_node(node)
             node.destroy_node()
         self.ctx.try_shutdown()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
         self.executor.shutdown()
 
 
