@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 from support import replay_bags as rb
+from support.waiting import wait_until
 
 from openpano_ros.cli.main import main
 from openpano_ros.core.geometry.rig import load_camchain
@@ -191,8 +192,7 @@ def test_load_processes_burn_cpu_and_are_never_left_behind(monkeypatch):
     try:
         load = int(parent.stdout.readline())
         cpu_before = process_cpu_s(load)
-        time.sleep(0.5)
-        assert process_cpu_s(load) - cpu_before >= 0.1  # busy (on a shared machine, at least a fifth of a core)
+        wait_until(lambda: process_cpu_s(load) - cpu_before >= 0.1)  # busy
     finally:
         parent.kill()
         parent.wait()

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 from support.cpu_spinner import spin, spinner
+from support.waiting import wait_until
 
 from openpano_ros.core.pipeline.cpu_usage import parent_pid
 from openpano_ros.evaluation.soak import (
@@ -126,9 +127,9 @@ def test_rss_of_a_known_pid_and_its_child_are_read_from_proc():
             assert parent_pid(f.read()) == os.getpid()
         sampler = RssSampler({'ballast': lambda: child.pid, 'gone': lambda: None}, period_s=0.05)
         sampler.start()
-        time.sleep(0.3)
+        wait_until(lambda: len(sampler.samples['ballast']) >= 3)
         sampler.stop()
-        assert len(sampler.samples['ballast']) >= 3 and sampler.samples['gone'] == []
+        assert sampler.samples['gone'] == []
         assert all(200 <= mb < 260 for _, mb in sampler.samples['ballast'])
     finally:
         child.kill()

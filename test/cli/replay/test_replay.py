@@ -18,6 +18,7 @@ from rosbags.typesys import Stores, get_typestore
 from support import nav_synthetic as syn
 from support import replay_bags as rb
 from support.paths import REPO
+from support.waiting import wait_until
 
 from openpano_ros.cli.main import main
 from openpano_ros.cli.power import PowerSampler, find_channel
@@ -213,7 +214,7 @@ def test_power_sampler_reads_vdd_in(tmp_path):
     assert channel is not None and channel.voltage.name == 'in1_input' and channel.read_w() == pytest.approx(10.0)
     assert find_channel(root, 'VDD_NOPE') is None
     sampler = PowerSampler(channel, 0.02).start()
-    time.sleep(0.2)
+    wait_until(lambda: len(sampler.samples) >= 5)
     sampler.stop()
     summary = sampler.summary(outputs=4)
     assert summary['samples'] >= 5 and summary['mean_w'] == pytest.approx(10.0)

@@ -1,9 +1,9 @@
 """Formation presets on the synthetic rig, against its ground truth."""
-import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from support.waiting import wait_until
 
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams
 from openpano_ros.core.formation.estimate.radius import RadiusParams
@@ -147,13 +147,6 @@ def test_formations_scale_seam_and_fusion_lengths_to_their_erp(half_bank):
     assert half_bank.grid.width == 640
     assert {t.band_half_width(True) for t in formation.trackers.values()} == {60}
     assert formation.fusion.params.sigma == 4.0 and formation.params.fusion.sigma == 8.0
-
-
-def wait_until(condition, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, 'condition not met in time'
-        time.sleep(0.01)
 
 
 @pytest.mark.parametrize('method', ['ours', 'depth'])
