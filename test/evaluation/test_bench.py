@@ -239,8 +239,6 @@ def test_the_probe_stops_spinning_before_its_node_is_destroyed():
     spin_once, destroy_node = probe.executor.spin_once, probe.node.destroy_node
     probe.executor.spin_once = lambda **kw: (spins.append(time.monotonic()), spin_once(**kw))
     probe.node.destroy_node = lambda: (destroyed.append(time.monotonic()), time.sleep(0.2), destroy_node())
-    end = time.monotonic() + 30
-    while not spins and time.monotonic() < end:
-        time.sleep(0.01)
+    wait_until(lambda: spins)
     probe.close()
     assert spins and destroyed and all(t < destroyed[0] for t in spins)

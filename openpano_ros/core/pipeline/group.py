@@ -30,11 +30,10 @@ class Group:
 
     def complete_images(self) -> tuple[np.ndarray, ...]:
         """The images of a group every camera is in (what a method's state jobs read)."""
-        images = tuple(self.images)
-        if not all_present(images):
-            absent = ', '.join(str(i) for i, image in enumerate(images) if image is None)
+        if not all_present(self.images):
+            absent = ', '.join(str(i) for i, image in enumerate(self.images) if image is None)
             raise ValueError(f'group {self.index} lacks cameras {absent}')
-        return tuple(images)
+        return tuple(self.images)
 
 
 def all_present(images: Sequence[np.ndarray | None]) -> TypeGuard[Sequence[np.ndarray]]:
