@@ -2,14 +2,13 @@
 diagnostics read back."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from openpano_ros.evaluation.node_bench import ExecutorThread
+from support.waiting import waited
 
 
 def overrides(values: dict) -> list[Parameter]:
@@ -40,12 +39,7 @@ class Graph:
         self._spinning = ExecutorThread(self.executor, self.ctx, 0.02)
 
     def wait_for(self, predicate, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if predicate():
-                return True
-            time.sleep(0.02)
-        return predicate()
+        return waited(predicate, timeout)
 
     def close(self) -> None:
         if self._spinning is not None:

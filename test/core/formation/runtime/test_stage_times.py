@@ -40,8 +40,9 @@ def _burn(cpu_s: float) -> None:
 
 
 def test_stage_cpu_times_beside_the_wall_times(monkeypatch):
-    # the CPU clock is this thread's here: a thread another test left running in this process would add
-    # its CPU time to the stages' (it failed so in a random-order run)
+    # the CPU clock is this thread's here: the process's other threads (OpenBLAS's worker spins after a
+    # threaded call of an earlier test) add their CPU time to the process clock (it failed so in a
+    # random-order run)
     monkeypatch.setattr(time, 'process_time', time.thread_time)
     times = StageTimes(window=10)
     with times.stage('accept'):  # before the render: carried into it, CPU too
