@@ -41,6 +41,7 @@ def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
 
 def test_depth_tears_little_on_the_office_photographs(ricoh):
     """Tears (band pixels of a layer whose remap steps without an image edge): 2.70 % before the
-    untear filter, 0.68 % with it; `ours`, whose radius bands only ramp, 0."""
+    untear filter, 0.65 % with it, 0.14 % with the tear guard as well; `ours`, whose radius bands
+    only ramp, 0."""
     assert nan_median(ricoh['ours'].tears) == 0.0
-    assert nan_median(ricoh['depth'].tears) < 0.012
+    assert nan_median(ricoh['depth'].tears) < 0.003

@@ -98,6 +98,16 @@ def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_wors
     assert flow[TRUE_DEPTH] > 1.0 and flow['depth'] <= flow['ours'], flow
 
 
+@pytest.mark.parametrize('kind', ['specular', 'walkers'])
+def test_depth_tears_no_more_than_the_true_depth_on_the_real_effects_scenes(kind):
+    """Tears (band pixels whose remap steps without an image edge) within 1.5x the true depth's:
+    measured over 4 groups specular 0.074 against 0.078 %, walkers 0.174 against 0.188 % with the
+    tear guard (DepthParams.tear_guard), 0.523 and 0.309 % without it."""
+    results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
+    tears = {k: nan_median(r.tears) for k, r in results.items()}
+    assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
+
+
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
     results = evaluated[0].results
     assert set(results) == {'fixed_feather', 'fixed_radius', 'ours', TRUE_DEPTH}

@@ -66,7 +66,7 @@ from openpano_ros.core.formation.estimate.depth.geometry import (
     median_magnification,
     sampled,
 )
-from openpano_ros.core.formation.estimate.depth.kernels import transported_map, triangulated_inverse_depth
+from openpano_ros.core.formation.estimate.depth.kernels import step_pixels, transported_map, triangulated_inverse_depth
 from openpano_ros.core.formation.estimate.depth.numerics import (
     FALLBACK,
     MEASURED,
@@ -291,6 +291,56 @@ class DepthEstimator:
         filtered, _ = weighted_guided_filter(guide.astype(np.float32), inverse_depth, valid.astype(np.float32),
                                              radius, p.flat_filter_eps)
         return np.where(near_tear & valid, filtered, inverse_depth).astype(np.float32)
+
+    def without_tears(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> np.ndarray:
+        """A settled or carried map smoothed where a camera's layer would tear (`_torn`), in up to
+        `tear_guard` passes: blurred over `tear_filter_px` around each tear, at the pixels where a
+        camera's image is flat and the photometric cost stays within `tear_cost_ratio` of the map's
+        (textured pixels keep the depth they align by; a step at an occlusion the images show is no
+        tear). The steps come from the temporal blend, the carried maps and what the untear filter
+        leaves."""
+        p, ob = self.params, self.output_band(overlap)
+        radius = max(1, round(self._flow_px(p.tear_filter_px)))
+        around = np.ones((2 * radius + 1,) * 2, np.uint8)
+        inverse_depth = inverse_depth.astype(np.float32)
+        _, _, logs, cost = self._photometry(views, overlap)
+        original = self._map_cost(logs, cost, ob.projection, inverse_depth)  # the bound: a ratio of the map's cost
+        for _ in range(p.tear_guard):
+            torn, flat = self._torn(views, overlap, inverse_depth)
+            if not torn.any():
+                break
+            smooth = cv2.GaussianBlur(inverse_depth, (0, 0), radius)
+            harmless = self._map_cost(logs, cost, ob.projection, smooth) <= (
+                p.tear_cost_ratio * original + p.refine_min_contrast)
+            inverse_depth = np.where((cv2.dilate(torn.astype(np.uint8), around) > 0) & flat & harmless, smooth,
+                                     inverse_depth)
+        return inverse_depth
+
+    def _torn(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flow-grid band pixels next to which a camera's band patch (`patch`) would tear
+        (evaluation.metrics.tears: on the output band its source point steps, beyond the base
+        layer's step, by more than `tear_jump_px` source pixels while its image is flat at both),
+        and those where either camera's image is flat."""
+        p, ob = self.params, self.output_band(overlap)
+        torn, flat = np.zeros(inverse_depth.shape, bool), np.zeros(inverse_depth.shape, bool)
+        for table, camera in zip(ob.projection, (overlap.left, overlap.right)):
+            x, y, valid = table.at(inverse_depth)
+            flat |= self._flat(views, camera, x, y)
+            tx, ty = (cv2.remap(m, *ob.upsample, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for m in (x, y))
+            seen = cv2.remap(valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE) >= 0.999
+            bx, by, _ = ob.base[camera]
+            tears = step_pixels(ob.beta * (tx - bx), ob.beta * (ty - by),  # offsets as the patch blends them
+                                seen & self._flat(views, camera, tx, ty), p.tear_jump_px)
+            columns, rows = (np.clip(np.rint(m[tears]).astype(int), 0, n - 1)
+                             for m, n in zip(ob.upsample, inverse_depth.shape[::-1]))
+            torn[rows, columns] = True
+        return torn, flat
+
+    def _flat(self, views: GreyViews, camera: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Where the camera's image gradient at source points (x, y) is below `tear_edge_grey`."""
+        gradient = cv2.remap(views.gradient(camera), x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return gradient < self.params.tear_edge_grey
 
     def _photometry(self, views: GreyViews, overlap: Overlap) -> tuple[tuple[int, int], list, list, PhotometricCost]:
         """The overlap's cameras, their images blurred to the flow grid's sampling and the logs of
@@ -526,6 +576,8 @@ class DepthEstimator:
             new, old = measured[overlap.index], accepted.get(overlap.index)
             better = None if views is None or old is None else self.fits_better(views, overlap, new.inverse_depth, old)
             depth = self.smoothed(new, old, better)
+            if views is not None and self.params.tear_guard:
+                depth = replace(depth, inverse_depth=self.without_tears(views, overlap, depth.inverse_depth))
             depths[overlap.index] = depth
             for camera in (overlap.left, overlap.right):
                 patches[(overlap.index, camera)] = self.patch(overlap, camera, depth.inverse_depth)

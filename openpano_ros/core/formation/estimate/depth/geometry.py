@@ -59,6 +59,7 @@ class GreyViews:
         self._greys: dict[int, np.ndarray] = {}
         self._blurred: dict[tuple[int, float], np.ndarray] = {}
         self._logs: dict[tuple[int, float], np.ndarray] = {}
+        self._gradients: dict[int, np.ndarray] = {}
 
     def grey(self, camera: int) -> np.ndarray:
         """uint8 grey of a camera's image."""
@@ -72,6 +73,14 @@ class GreyViews:
         if key not in self._blurred:
             self._blurred[key] = cv2.GaussianBlur(self.grey(camera).astype(np.float32), (0, 0), sigma)
         return self._blurred[key]
+
+    def gradient(self, camera: int) -> np.ndarray:
+        """float32 grey-level gradient magnitude per source pixel (3x3 Sobel)."""
+        if camera not in self._gradients:
+            grey = self.grey(camera).astype(np.float32)
+            gx, gy = (cv2.Sobel(grey, cv2.CV_32F, dx, dy, ksize=3, scale=1 / 8) for dx, dy in ((1, 0), (0, 1)))
+            self._gradients[camera] = cv2.magnitude(gx, gy)
+        return self._gradients[camera]
 
     def blurred_log(self, camera: int, sigma: float) -> np.ndarray:
         """log(1 + grey blurred by `sigma`), float32."""

@@ -63,7 +63,8 @@ class TransportJob(PortableJob):
         views, patches = GreyViews(self.images), {}
         for overlap in self.depth.overlaps:
             if overlap.index in self.estimates:
-                carried = self.depth.carried(views, overlap, *self.estimates[overlap.index], self.seen, self.ahead)
+                carried = self.depth.without_tears(views, overlap, self.depth.carried(
+                    views, overlap, *self.estimates[overlap.index], self.seen, self.ahead))
                 for camera in (overlap.left, overlap.right):
                     patches[(overlap.index, camera)] = self.depth.patch(overlap, camera, carried)
         return TransportResult(self.source_index, self.based_on, patches, time.thread_time() - start)

@@ -82,6 +82,14 @@ class DepthParams:
     # this radius, guided by the image the map shows (0: none)...
     flat_filter_eps: float = 0.002  # ... its regularization (grey / 255 squared): image steps below ~0.045 are flat
     flat_gradient: float = 3.0  # ... where the image's gradient is below this (grey levels per flow-grid px)
+    tear_guard: int = 4  # passes over the settled and the carried maps smoothing them where a band patch would
+    # tear (0: none): where its source point steps between neighbouring output pixels, beyond the base layer's
+    # step, by more than...
+    tear_jump_px: float = 1.0  # ... this many source pixels while...
+    tear_edge_grey: float = 8.0  # ... its image's gradient is below this (grey levels per source pixel) at both,
+    tear_filter_px: float = 2.0  # ... the map is blurred over this radius around the step (Gaussian sigma) at
+    # the pixels where an image is flat and...
+    tear_cost_ratio: float = 3.0  # ... the photometric cost stays within this ratio of the map's
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
     scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
