@@ -88,6 +88,17 @@ def test_with_a_camchain_turned_half_a_degree_depth_is_no_worse_than_ours():
     assert flow[TRUE_DEPTH] > 0.5 and flow['depth'] <= flow['ours'], flow
 
 
+@pytest.mark.parametrize('degrees', [1.0, 2.0])
+def test_with_a_camchain_turned_more_depth_falls_back_to_the_radius_and_is_no_worse_than_ours(degrees):
+    """Turned 1° or 2°, the matches of most overlaps leave their epipolar lines (the calibration
+    check): those keep their radius bands. Measured over 6 groups, Flow P90 depth / ours 3.84 /
+    4.98 px at 1° and 5.81 / 5.88 at 2°; before the check 5.50 / 4.98 and 8.04 / 5.88."""
+    evaluation = evaluate(_args('--synthetic', 'near', '--groups', '4', '--methods', 'ours', 'depth', '--no-ablation',
+                                '--perturb-extrinsics', str(degrees)))
+    flow = {k: r.flow_summary[1] for k, r in evaluation.results.items()}
+    assert flow['depth'] <= flow['ours'], flow
+
+
 def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_worse_than_ours():
     """`moving` with every other camera 20 ms late: the images of one overlap disagree by the motion, so
     even the true depth leaves flow (measured 2.86 px against 0.07 synchronous), and `depth` stays at

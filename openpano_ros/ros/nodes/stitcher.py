@@ -190,6 +190,7 @@ class Stitcher(ManagedNode):
         self.hardware_id = p['hardware_id'] or os.path.basename(self.calib)
         self.health = HealthWindow()
         self.job_ages = JobAges(time.monotonic())
+        self.warned_off_calibration: set[int] = set()  # overlaps whose calibration check failed, logged once
 
     def _log_job_restart(self, text: str) -> None:
         self.get_logger().warning(text)
@@ -566,6 +567,14 @@ class Stitcher(ManagedNode):
                 values[f'depth_updates_overlap{k}'] = int(updates)
             for k, carried in sorted(state.get('depth_transports', {}).items()):
                 values[f'depth_transports_overlap{k}'] = int(carried)
+            for k, off in sorted(state.get('depth_off_calibration', {}).items()):
+                values[f'depth_off_calibration_overlap{k}'] = int(off)
+                if off and k not in self.warned_off_calibration:
+                    self.warned_off_calibration.add(k)
+                    self.get_logger().warning(
+                        f'overlap {k}: the depth matches leave the epipolar lines of {self.calib} (its extrinsics '
+                        f'look off by more than {self._configured().formation_params.depth.calibration_tolerance_deg} '
+                        'deg): the overlap keeps its radius band')
         except Exception as exc:  # diagnostics must not fail on a formation's state
             values['state_error'] = f'{type(exc).__name__}: {exc}'
         if self.last_error:

@@ -261,6 +261,8 @@ def test_diagnostics_count_the_depth_updates_per_overlap_jobs_per_kind_and_cpu_c
         published = diag_values(got['diag'][-1])
         counted = stitcher.routing.formation.depth_updates
         assert all(int(published[k]) <= counted[o] for k, o in zip(keys, sorted(counted)))  # counts only grow
+        # the calibration check passed everywhere on the true camchain
+        assert all(published[f'depth_off_calibration_overlap{o}'] == '0' for o in counted), published
         # the two depth jobs (all overlaps each) that made 2 updates each, and the other kinds
         accepted = {kind: int(published[f'jobs_accepted_{kind}']) for kind in ('exposure', 'radius', 'depth')}
         assert accepted['depth'] >= 2 and accepted['exposure'] >= 1 and accepted['radius'] >= 1, accepted

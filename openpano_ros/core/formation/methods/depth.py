@@ -48,11 +48,14 @@ class DepthFormation(SeamFormation):
         self.depth_poses: dict[int, Pose] = {}  # overlap -> the rig's pose where its accepted map was estimated
         self._accepted_from: dict[int, int] = {}  # overlap -> source group of its accepted map
         self.transports = {o.index: 0 for o in bank.overlaps}  # accepted maps carried to a later pose
+        self.off_calibration = {o.index: 0 for o in bank.overlaps}  # estimates whose matches left the epipolar
+        # lines (the overlap went back to its radius band)
         self._transport_lag = 1  # groups from a transport job's source to its acceptance, last seen
         self._last_pose: tuple[int, Pose] | None = None  # (index, pose) of the last group asked for a transport
 
     def state(self) -> dict:
-        return {**super().state(), 'depth_updates': dict(self.depth_updates), 'depth_transports': dict(self.transports)}
+        return {**super().state(), 'depth_updates': dict(self.depth_updates), 'depth_transports': dict(self.transports),
+                'depth_off_calibration': dict(self.off_calibration)}
 
     def warm_up_jobs(self) -> dict[str, PortableJob]:
         return {**super().warm_up_jobs(), 'depth': DepthWarmUp(self.depth)}
@@ -99,6 +102,10 @@ class DepthFormation(SeamFormation):
             return
         with self.stage_times.stage('accept'):
             for p, depth in result.depths.items():
+                if not depth.calibrated:  # back to the radius band, and to radius jobs
+                    self.off_calibration[p] += 1
+                    self._forget(p)
+                    continue
                 self.depths[p] = depth
                 self.depth_updates[p] += 1
                 self.fast_updates[p] += depth.fast
@@ -108,8 +115,17 @@ class DepthFormation(SeamFormation):
                 else:
                     self.depth_poses[p] = result.pose
             self._patches.update(result.patches)
-            self._recompose({camera for _, camera in result.patches})
+            self._recompose({o.left for o in self.bank.overlaps if o.index in result.depths}
+                            | {o.right for o in self.bank.overlaps if o.index in result.depths})
         self.stage_times.job('depth', result.cpu_s)
+
+    def _forget(self, overlap: int) -> None:
+        """Drop an overlap's accepted depth and its bands (its layers compose its radius band again)."""
+        self.depths.pop(overlap, None)
+        self.depth_poses.pop(overlap, None)
+        self._accepted_from.pop(overlap, None)
+        for key in [key for key in self._patches if key[0] == overlap]:
+            del self._patches[key]
 
     def _accept_transport(self, result: TransportResult, group_index: int) -> None:
         """The carried bands of the overlaps whose accepted map is still the one carried."""

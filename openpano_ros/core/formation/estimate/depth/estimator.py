@@ -94,6 +94,7 @@ from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Overlap
 from openpano_ros.core.geometry.rig import Rig
 from openpano_ros.core.navigation.rig_poses import Pose
 
+MIN_EPIPOLAR_MATCHES = 50  # confident matches the calibration check needs
 REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
@@ -218,8 +219,13 @@ class DepthEstimator:
         greys = [cv2.remap(views.grey(c), *fb.maps[k], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                  for k, c in enumerate((overlap.left, overlap.right))]
         s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
-        fields = self._fields(greys, fb, overlap)
+        fields, across = self._fields(greys, fb, overlap)
         p = self.params
+        if across > p.calibration_tolerance_deg * self.flow_grid.width / 360.0:
+            # the matches leave the epipolar lines: the calibration is off, triangulated depth would be worse
+            shape = self.output_band(overlap).coarse_rays.shape[:2]
+            return OverlapDepth(np.full(shape, s_fallback, np.float32), np.zeros(shape, np.float32),
+                                np.full(shape, FALLBACK, np.float32), across_px=across, calibrated=False)
         # one row profile of both cameras' fields (their rows nearly coincide: the baseline runs along them)
         profile, has_row = row_profile(np.hstack([f[0] for f in fields]), np.hstack([f[1] for f in fields]),
                                        self.s_min, self.s_max, self._match_px(p.row_sigma_px), p.row_support)
@@ -229,7 +235,7 @@ class DepthEstimator:
             filled, trust, source = self._filled(greys[side], s_field, weight, prior, has_row)
             sides.append(self._resample(overlap, fb, side, filled, trust, source, s_fallback))
         left, right = sides
-        combined = combine_sides(left, right, p.side_tolerance, p.min_confidence)
+        combined = replace(combine_sides(left, right, p.side_tolerance, p.min_confidence), across_px=across)
         return self._refined(views, overlap, combined) if p.refine_steps else combined
 
     def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
@@ -405,7 +411,7 @@ class DepthEstimator:
         inverse, confidence = (cv2.remap(a, *up, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                                for a in (depth.inverse_depth, depth.confidence))
         source = cv2.remap(depth.source, *up, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-        return OverlapDepth(inverse, confidence, source, depth.fast)
+        return replace(depth, inverse_depth=inverse, confidence=confidence, source=source)
 
     def _filled(self, grey: np.ndarray, s_field: np.ndarray, weight: np.ndarray, row_prior: np.ndarray,
                 has_row: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -424,9 +430,11 @@ class DepthEstimator:
         source = np.where(trust >= 0.5, MEASURED, ROW if has_row else FALLBACK)
         return filled.astype(np.float32), trust.astype(np.float32), source.astype(np.float32)
 
-    def _fields(self, greys: list[np.ndarray], fb: FlowBand, overlap: Overlap) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _fields(self, greys: list[np.ndarray], fb: FlowBand, overlap: Overlap
+                ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
         """Per camera of the pair (left, right): triangulated inverse depth over its flow band
-        layer and its confidence, from the flow towards the other camera."""
+        layer and its confidence, from the flow towards the other camera; and the median distance
+        (flow-grid px) of the confident matches from their epipolar lines (0 with too few)."""
         p = self.params
         normed = [normalized_grey(g, self._match_px(8.0)) for g in greys]
         dis = dis_flow(p.flow_preset)
@@ -439,7 +447,7 @@ class DepthEstimator:
         side = 2 * max(1, round(self._match_px(3.0))) + 1
         window = (side, side)
         patch, reach = self._match_px(p.border_px), self._match_px(p.search_margin_px)
-        fields = []
+        fields, across = [], []
         for own, other in ((0, 1), (1, 0)):
             flow = flows[own]
             tx, ty = cols + flow[..., 0], rows + flow[..., 1]
@@ -463,7 +471,10 @@ class DepthEstimator:
                                            self.s_max)
             weight = fb_conf * tex_conf * photo_conf * (fb.valid & inside & seen_other)
             fields.append((s, weight.astype(np.float32)))
-        return fields
+            direction = fb.epipolar[own]
+            across.append(np.abs(flow[..., 1] * direction[..., 0] - flow[..., 0] * direction[..., 1])[weight > 0.5])
+        confident = np.concatenate(across)
+        return fields, float(np.median(confident)) if confident.size >= MIN_EPIPOLAR_MATCHES else 0.0
 
     def _resample(self, overlap: Overlap, fb: FlowBand, side: int, s_field: np.ndarray, trust: np.ndarray,
                   source: np.ndarray, s_start: float) -> OverlapDepth:
@@ -484,7 +495,7 @@ class DepthEstimator:
         """Temporal blend in inverse depth against the accepted map; a scene change is taken at once,
         and so are the pixels `better` (where the new map fits the images clearly better)."""
         if accepted is None:
-            return OverlapDepth(new.inverse_depth, new.confidence, new.source, fast=True)
+            return replace(new, fast=True)
         p = self.params
         confident = new.confidence >= p.min_confidence
         moved = np.abs(new.inverse_depth - accepted) > p.scene_change * accepted
@@ -493,7 +504,7 @@ class DepthEstimator:
         if better is not None and not fast:
             alpha = np.where(better, 1.0, alpha)
         blended = (accepted + alpha * (new.inverse_depth - accepted)).astype(np.float32)
-        return OverlapDepth(blended, new.confidence, new.source, fast)
+        return replace(new, inverse_depth=blended, fast=fast)
 
     def _costs(self, views: GreyViews, overlap: Overlap, *inverse_depths: np.ndarray) -> list[np.ndarray]:
         """The refinement's photometric cost of each flow-grid band map on both cameras' images."""
@@ -568,12 +579,16 @@ class DepthEstimator:
     def settled(self, measured: dict[int, OverlapDepth], accepted: dict[int, np.ndarray], views: GreyViews | None = None
                 ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Measured overlaps smoothed against the accepted maps (with `views`, the group's images,
-        taken at once where they fit clearly better), and both cameras' composed bands."""
+        taken at once where they fit clearly better), and both cameras' composed bands; an overlap
+        whose calibration check failed (`calibrated` False) is passed on as measured, without bands."""
         depths, patches = {}, {}
         for overlap in self.overlaps:
             if overlap.index not in measured:
                 continue
             new, old = measured[overlap.index], accepted.get(overlap.index)
+            if not new.calibrated:
+                depths[overlap.index] = new
+                continue
             better = None if views is None or old is None else self.fits_better(views, overlap, new.inverse_depth, old)
             depth = self.smoothed(new, old, better)
             if views is not None and self.params.tear_guard:

@@ -90,6 +90,8 @@ class DepthParams:
     tear_filter_px: float = 2.0  # ... the map is blurred over this radius around the step (Gaussian sigma) at
     # the pixels where an image is flat and...
     tear_cost_ratio: float = 3.0  # ... the photometric cost stays within this ratio of the map's
+    calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
+    # farther than this from their epipolar lines (median): the calibration is off
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
     scene_change: float = 0.25  # relative inverse-depth change of a confident pixel that counts as moved
     scene_change_fraction: float = 0.3  # share of moved confident pixels that takes the estimate at once
@@ -355,3 +357,5 @@ class OverlapDepth:
     confidence: np.ndarray  # (H, Wb) float32 in [0, 1]
     source: np.ndarray  # (H, Wb) uint8 index into SOURCES
     fast: bool = False  # the temporal blend took it at once (scene change)
+    across_px: float = 0.0  # median distance of the measurement's matches from their epipolar lines (flow-grid px)
+    calibrated: bool = True  # False: the matches left the epipolar lines (the map is the fallback radius)

@@ -1,16 +1,22 @@
-"""The tear guard of the settled depth maps (DepthEstimator.settled, DepthParams.tear_guard): a step
-of the inverse depth that would tear a layer where its image is flat is smoothed out; where the
-image has edges it stays."""
+"""The guards of the depth estimate (core.formation.estimate.depth.estimator): the tear guard of the
+settled maps (DepthParams.tear_guard: a step of the inverse depth that would tear a layer where its
+image is flat is smoothed out; where the image has edges it stays) and the calibration check
+(DepthParams.calibration_tolerance_deg: an overlap whose matches leave the epipolar lines keeps its
+radius)."""
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from openpano_ros import sim as syn
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
 from openpano_ros.core.formation.estimate.depth.kernels import step_pixels
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth
-from openpano_ros.core.formation.methods.depth import depth_range
+from openpano_ros.core.formation.estimate.depth.results import DepthResult
+from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.sim import scenes
 
 NEAR, FAR = 1 / 1.5, 1 / 30.0  # inverse depths (1/m): a near plate on the base layer's sphere
 
@@ -77,3 +83,28 @@ def test_step_pixels_flag_a_step_not_a_ramp():
     assert np.array_equal(np.nonzero(flagged[0])[0], [5, 6]) and flagged.sum() == 6
     usable[:, 6] = False  # a pixel of the step not usable (an image edge there): no tear
     assert not step_pixels(zero, step, usable, 1.0).any()
+
+
+@pytest.mark.parametrize('degrees, calibrated', [(0.0, True), (2.0, False)])
+def test_an_overlap_keeps_its_radius_where_the_matches_leave_the_epipolar_lines(half_rig, half_bank, degrees,
+                                                                               calibrated):
+    """The true rig's near images measured with every camera of the camchain turned `degrees`: at 2°
+    the confident matches lie 2-5 flow-grid px off their epipolar lines (0.03-0.10 px untouched), so
+    the estimate is the fallback radius, and the formation composes that overlap's radius band again."""
+    group = syn.load_or_render_sequence(half_rig, scenes.scene_config('near'), 1, syn.FIELD_PHOTOMETRIC,
+                                        grid=half_bank.grid)[0]
+    rig = half_rig.rotations_perturbed(degrees, seed=1) if degrees else half_rig
+    bank = ProjectionBank(rig, half_bank.grid) if degrees else half_bank
+    estimator = DepthEstimator(rig, bank.grid, bank.overlaps, depth_range(bank))
+    overlap = estimator.overlaps[0]
+    depth = estimator.measure(group.images, overlap, 3.0)
+    assert depth.calibrated is calibrated
+    assert (depth.across_px > estimator.params.calibration_tolerance_deg * estimator.flow_grid.width / 360) is (
+        not calibrated)
+    if not calibrated:
+        assert np.all(depth.inverse_depth == np.float32(1 / 3.0)) and not depth.confidence.any()
+        formation = DepthFormation(bank)
+        depths, patches = estimator.settled({overlap.index: depth}, {}, GreyViews(group.images))
+        assert not patches
+        formation.accept(DepthResult(0, depths, patches), 1)
+        assert formation.off_calibration[overlap.index] == 1 and overlap.index not in formation.depths
