@@ -6,7 +6,8 @@ ros.topics), and the memory estimate is the stitcher's (core.pipeline.memory_mod
 `--width`, `--method` and `--memory-limit-mb`;
 warnings (unseen ERP share, missing or narrow overlaps, T_cam_imu vs chain) are printed and
 exit 1 with `--strict`. Flat fields (per-camera `vignetting` key) are listed with their fall-off at
-the edge of the view. `--masks-from BAG` makes masks of the rig's body instead (cli.masks).
+the edge of the view. `--masks-from BAG` makes masks of the rig's body instead (cli.masks), and
+`--epipolar-from BAG` checks the extrinsics against a recording's images (cli.epipolar).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import argparse
 import cv2
 import numpy as np
 
-from openpano_ros.cli import masks
+from openpano_ros.cli import epipolar, masks
 from openpano_ros.core.formation.estimate.vignetting import flat_field_edge
 from openpano_ros.core.formation.methods import METHODS
 from openpano_ros.core.geometry.coverage import CoverageCheck
@@ -43,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the stitcher's memory_limit_mb (MiB; 0 = 80 %% of the memory available)")
     parser.add_argument('--strict', action='store_true', help='exit 1 when the calibration has warnings')
     masks.add_arguments(parser)
+    epipolar.add_arguments(parser)
     parser.set_defaults(func=run)
 
 
@@ -100,6 +102,8 @@ def coverage_image(bank: ProjectionBank, rig: Rig) -> np.ndarray:
 def run(args: argparse.Namespace) -> int:
     if args.masks_from:
         return masks.run(args)
+    if args.epipolar_from:
+        return epipolar.run(args)
     rig = load_camchain(args.camchain, body_frame=args.body_frame, log_warnings=False)  # printed below
     topics = camera_topics(rig)  # the nodes' rule: a clash with a default topic is an error too
     settings = resolve({'calib': args.camchain, 'body_frame': args.body_frame, 'method': args.method,

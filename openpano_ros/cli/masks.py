@@ -9,7 +9,7 @@ was found; an existing mask file is kept unless `--force`.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -31,32 +31,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--force', action='store_true', help='overwrite existing mask files')
 
 
-def read_pairs(bag: str | Path, rig: Rig, count: int, tolerance_s: float = 0.0) -> list[list[tuple]]:
-    """Per camera, the images of `count` pairs of consecutive groups spread evenly over the bag."""
+def read_groups(bag: str | Path, rig: Rig, choose: Callable[[int], set[int]], tolerance_s: float = 0.0
+                ) -> tuple[dict[int, Sequence[np.ndarray | None]], list[str]]:
+    """The images of the complete groups of the bag whose indices `choose` picks from its estimated
+    group count, on the cameras' image topics; and the unusable messages' errors."""
     topics = camera_topics(rig)
     reader = bag_io.opened_bag(bag)
     errors: list[str] = []
     kept: dict[int, Sequence[np.ndarray | None]] = {}
     try:
         connections = bag_io.resolve_camera_connections(reader, topics, bag)
-        total = bag_groups.estimate_groups(reader, connections)
-        starts = {int(s) for s in np.linspace(0, max(total - 2, 0), count).round()}
-        wanted = starts | {s + 1 for s in starts}
+        wanted = choose(bag_groups.estimate_groups(reader, connections))
         groups = bag_groups.iter_image_groups(reader, topics, connections, tolerance_ns=round(tolerance_s * 1e9),
                                           on_error=lambda e: errors.append(str(e)),
                                           check=lambda k, shape, topic: rig.cameras[k].check_image_shape(shape, topic))
         for n, group in enumerate(groups):
             if n in wanted:
                 kept[n] = group.images
-            if n >= max(wanted):
+            if n >= max(wanted, default=0):
                 break
     finally:
         reader.close()
+    return kept, errors
+
+
+def read_pairs(bag: str | Path, rig: Rig, count: int, tolerance_s: float = 0.0) -> list[list[tuple]]:
+    """Per camera, the images of `count` pairs of consecutive groups spread evenly over the bag."""
+    starts: set[int] = set()
+
+    def choose(total: int) -> set[int]:
+        starts.update(int(s) for s in np.linspace(0, max(total - 2, 0), count).round())
+        return starts | {s + 1 for s in starts}
+
+    kept, errors = read_groups(bag, rig, choose, tolerance_s)
     pairs = [(kept[s], kept[s + 1]) for s in sorted(starts) if s in kept and s + 1 in kept]
     if len(pairs) < MIN_PAIRS:
-        raise ValueError(f'bag {bag}: {len(pairs)} pairs of consecutive complete groups on {", ".join(topics)} '
-                         f'(need {MIN_PAIRS})' + (f'; {len(errors)} unusable messages, first: {errors[0]}'
-                                                  if errors else ''))
+        raise ValueError(f'bag {bag}: {len(pairs)} pairs of consecutive complete groups on '
+                         f'{", ".join(camera_topics(rig))} (need {MIN_PAIRS})'
+                         + (f'; {len(errors)} unusable messages, first: {errors[0]}' if errors else ''))
     return [[(a[i], b[i]) for a, b in pairs] for i in range(len(rig))]
 
 
