@@ -88,15 +88,17 @@ def test_with_a_camchain_turned_half_a_degree_depth_is_no_worse_than_ours():
     assert flow[TRUE_DEPTH] > 0.5 and flow['depth'] <= flow['ours'], flow
 
 
-@pytest.mark.parametrize('degrees', [1.0, 2.0])
-def test_with_a_camchain_turned_more_depth_falls_back_to_the_radius_and_is_no_worse_than_ours(degrees):
+@pytest.mark.parametrize('degrees, of_ours', [(1.0, 1.0), (2.0, 1.05)])
+def test_with_a_camchain_turned_more_depth_falls_back_to_the_radius_and_is_no_worse_than_ours(degrees, of_ours):
     """Turned 1° or 2°, the matches of most overlaps leave their epipolar lines (the calibration
-    check): those keep their radius bands. Measured over 6 groups, Flow P90 depth / ours 3.84 /
-    4.98 px at 1° and 5.81 / 5.88 at 2°; before the check 5.50 / 4.98 and 8.04 / 5.88."""
+    check): those keep their radius bands. Flow P90 depth / ours over 4 groups 3.90 / 5.00 px at 1°;
+    at 2° every overlap falls back, so depth is ours up to its band layout (5.82 / 5.84: the bound
+    is 5 % over ours, not equality, which rounding could tip). Before the check 5.50 / 4.98 and
+    8.04 / 5.88 over 6 groups."""
     evaluation = evaluate(_args('--synthetic', 'near', '--groups', '4', '--methods', 'ours', 'depth', '--no-ablation',
                                 '--perturb-extrinsics', str(degrees)))
     flow = {k: r.flow_summary[1] for k, r in evaluation.results.items()}
-    assert flow['depth'] <= flow['ours'], flow
+    assert flow['depth'] <= of_ours * flow['ours'], flow
 
 
 def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_worse_than_ours():
