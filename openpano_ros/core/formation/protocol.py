@@ -14,6 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from openpano_ros.core.formation.estimate.state import ExposureState
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.projection_bank import Layer
@@ -51,6 +52,11 @@ class Formation(Protocol):
     @property
     def events(self) -> Sequence[AcceptEvent]:
         """The accepted radius switches (empty where the radius never switches)."""
+        ...
+
+    @property
+    def exposure(self) -> ExposureState:
+        """The accepted exposure gains and lens fall-off (also what renders a group with an absent camera)."""
         ...
 
     def render(self, images: Sequence[np.ndarray]) -> np.ndarray:

@@ -3,8 +3,8 @@
 A formation expects every camera's image; feeding black for an absent camera would average black
 into the overlaps. `DegradedRenderer` instead feathers the present cameras' 30 m layers with the
 confidence weights renormalized over the present cameras only (one cached `FixedFeather` per set of
-present cameras), with the formation's current exposure gains. Pixels seen only by absent cameras
-are black.
+present cameras), with the formation's current exposure gains and, with `vignetting: correct`, its
+lens fall-off correction. Pixels seen only by absent cameras are black.
 
 `RoutingFormation` is what the scheduler drives: complete groups go to the method's formation,
 groups with a None image to the degraded renderer (no state jobs are made from them). It also
@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from openpano_ros.core.formation.estimate.state import warp_levels
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent
 from openpano_ros.core.formation.protocol import Formation, Job, RenderRecord
 from openpano_ros.core.formation.render.feather import FixedFeather
-from openpano_ros.core.formation.render.gains import apply_gains
+from openpano_ros.core.formation.render.gains import FalloffLevels, apply_gains
 from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, ProjectionBank
 from openpano_ros.core.pipeline.group import Group, all_present
@@ -33,6 +34,7 @@ class DegradedRenderer:
     def __init__(self, bank: ProjectionBank, radius: float = BASE_RADIUS_M) -> None:
         self.bank, self.radius = bank, radius
         self._feathers: dict[tuple[int, ...], FixedFeather] = {}  # at most 2^N - 1 entries
+        self._falloffs: dict[tuple[int, ...], tuple[Sequence[np.ndarray], FalloffLevels | None]] = {}
 
     def _feather(self, present: tuple[int, ...]) -> FixedFeather:
         if present not in self._feathers:
@@ -43,14 +45,25 @@ class DegradedRenderer:
         """Float weights of the present cameras, summing to 1 wherever any of them sees."""
         return self._feather(tuple(present)).weights
 
-    def render(self, images: Sequence[np.ndarray | None], gains: np.ndarray | None = None) -> np.ndarray:
+    def _falloff(self, present: tuple[int, ...], source_levels: Sequence[np.ndarray]) -> FalloffLevels | None:
+        """The fall-off correction on the present cameras' layers, warped once per accepted estimate."""
+        kept = self._falloffs.get(present)
+        if kept is None or kept[0] is not source_levels:  # a new accepted estimate is a new sequence
+            levels = [source_levels[i] for i in present] if source_levels else []
+            kept = self._falloffs[present] = source_levels, warp_levels(self._feather(present).layers, levels)
+        return kept[1]
+
+    def render(self, images: Sequence[np.ndarray | None], gains: np.ndarray | None = None,
+               source_levels: Sequence[np.ndarray] = ()) -> np.ndarray:
+        """The present cameras feathered, times `gains` (N cameras) and the fall-off correction of the
+        accepted `source_levels` (ExposureState.source_levels; none: not corrected)."""
         present = tuple(i for i, image in enumerate(images) if image is not None)
         if not present:
             raise ValueError('no camera image to render')
         feather = self._feather(present)
         layers = feather.warp_all([image for image in images if image is not None])  # those of `present`
         if gains is not None:
-            apply_gains(layers, np.asarray(gains, np.float64)[list(present)])
+            apply_gains(layers, np.asarray(gains, np.float64)[list(present)], self._falloff(present, source_levels))
         return feather.blend(layers)
 
 
@@ -92,14 +105,12 @@ class RoutingFormation:
         self.formation = formation
         self.generation += 1
 
-    def gains(self) -> np.ndarray:
-        return np.asarray(self.formation.state()['gains'], np.float64)
-
     def render(self, images: Sequence[np.ndarray | None]) -> np.ndarray:
         if all_present(images):
             return self.formation.render(images)
         self.degraded_renders += 1
-        return self.degraded.render(images, self.gains())
+        exposure = self.formation.exposure
+        return self.degraded.render(images, exposure.gains, exposure.source_levels)
 
     def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
         """The method's jobs, tagged with its generation; none from a group with an absent camera."""

@@ -142,8 +142,9 @@ def _sky_rows(height: int) -> np.ndarray:
     return np.arange(int(0.05 * height), int(0.2 * height))  # sky in the near scene (above buildings and poles)
 
 
-def _stitched(rig, groups, method: str, vignetting: str):
-    """The last ERP of the offline schedule and the seams it was fused along."""
+def _stitched(rig, groups, method: str, vignetting: str, absent: int | None = None):
+    """The last ERP of the offline schedule and the seams it was fused along; with `absent`, the
+    ERP of the last group again without that camera (the degraded render)."""
     pipeline = assemble(dict(method=method, erp_width=640, erp_height=320, job_runner='thread', layer_builds='render',
                              deadline_ms=0.0, radius_every=1, exposure_every=1, depth_every=1, job_cpu_cores=0.0,
                              seam_every=1, vignetting=vignetting), rig=rig)
@@ -152,6 +153,10 @@ def _stitched(rig, groups, method: str, vignetting: str):
             erp = pipeline.scheduler.process(Group(group.stamp_ns, list(group.images))).erp
             pipeline.scheduler.wait_for_jobs()
         record = pipeline.scheduler.formation.formation.last_render
+        if absent is not None:
+            images = [None if i == absent else image for i, image in enumerate(groups[-1].images)]
+            erp = pipeline.scheduler.process(Group(groups[-1].stamp_ns, images)).erp
+            assert pipeline.scheduler.formation.degraded_renders == 1
         return erp, (record.seams if record is not None else {}), pipeline.bank
     finally:
         pipeline.close()
@@ -172,11 +177,12 @@ def _seam_steps(erp, truth, seams, bank) -> np.ndarray:
 
 
 def _banding(erp, truth) -> float:
-    """Spread (max - min over columns) of the sky rows' mean grey difference to the true ERP."""
+    """Spread (max - min over columns) of the sky rows' mean grey difference to the true ERP (over the
+    columns the ERP shows in every sky row: a degraded render is black where only the absent camera sees)."""
     rows = _sky_rows(erp.shape[0])
-    difference = cv2.cvtColor(erp, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64) \
-        - cv2.cvtColor(truth, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64)
-    profile = difference.mean(axis=0)
+    grey = cv2.cvtColor(erp, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64)
+    difference = grey - cv2.cvtColor(truth, cv2.COLOR_RGB2GRAY)[rows].astype(np.float64)
+    profile = difference.mean(axis=0)[(grey > 0).all(axis=0)]
     return float(profile.max() - profile.min())
 
 
@@ -191,6 +197,21 @@ def test_correcting_the_falloff_flattens_the_sky_across_the_seams(method):
     erp_off, seams_off, bank = _stitched(rig, groups, method, 'off')
     erp_on, seams_on, _ = _stitched(rig, groups, method, 'correct')
     assert np.abs(_seam_steps(erp_on, truth, seams_on, bank)).max() <= 2.0
+    banding_off, banding_on = _banding(erp_off, truth), _banding(erp_on, truth)
+    assert banding_on <= 2.0 and banding_on <= 0.5 * banding_off, (banding_off, banding_on)
+
+
+@pytest.mark.parametrize('method', ['depth', 'fixed_feather'])
+def test_correcting_the_falloff_flattens_the_sky_of_a_render_without_a_camera(method):
+    """A group with camera 1 absent is feathered from the other three with the gains and the fall-off
+    correction. Measured (near scene, default rig at half scale, 640x320, 4 groups), sky banding in grey
+    levels: 14.52 off, 0.79 correct, for depth and fixed_feather alike (the present cameras' 30 m layers
+    reach further into each lens's darkened edge; the old degraded render, gains only: 14.67)."""
+    rig, grid = _bank('calib/openpano_rig.yaml').rig, ErpGrid(640, 320)
+    groups = syn.load_or_render_sequence(rig, scenes.scene_config('near'), 4, syn.FIELD_PHOTOMETRIC, grid=grid)
+    truth = groups[-1].erp
+    erp_off, _, _ = _stitched(rig, groups, method, 'off', absent=1)
+    erp_on, _, _ = _stitched(rig, groups, method, 'correct', absent=1)
     banding_off, banding_on = _banding(erp_off, truth), _banding(erp_on, truth)
     assert banding_on <= 2.0 and banding_on <= 0.5 * banding_off, (banding_off, banding_on)
 
