@@ -158,7 +158,7 @@ def test_silenced_camera_degrades_reports_and_recovers(small, small_bank):
         assert graph.wait_for(lambda: len(got['erp']) >= recovered + 5, 30)
         cams.stop()
         time.sleep(0.2)
-        gains = stitcher.routing.formation.exposure.gains
+        gains = stitcher.routing.exposure.gains
     finally:
         if cams is not None:
             cams.stop()

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from openpano_ros.core.formation.estimate.state import warp_levels
+from openpano_ros.core.formation.estimate.state import ExposureState, warp_levels
 from openpano_ros.core.formation.estimate.temporal_policy import AcceptEvent
 from openpano_ros.core.formation.protocol import Formation, Job, RenderRecord
 from openpano_ros.core.formation.render.feather import FixedFeather
@@ -109,8 +109,7 @@ class RoutingFormation:
         if all_present(images):
             return self.formation.render(images)
         self.degraded_renders += 1
-        exposure = self.formation.exposure
-        return self.degraded.render(images, exposure.gains, exposure.source_levels)
+        return self.degraded.render(images, self.exposure.gains, self.exposure.source_levels)
 
     def jobs(self, group: Group, kinds: Collection[str]) -> dict[str, Job]:
         """The method's jobs, tagged with its generation; none from a group with an absent camera."""
@@ -141,6 +140,10 @@ class RoutingFormation:
     @property
     def events(self) -> Sequence[AcceptEvent]:
         return self.formation.events
+
+    @property
+    def exposure(self) -> ExposureState:
+        return self.formation.exposure
 
     @property
     def last_render(self) -> RenderRecord | None:
