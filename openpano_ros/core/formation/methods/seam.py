@@ -229,23 +229,27 @@ class SeamFormation:
                 self._strip_warped[key] = self._renders
 
     def _seam(self, tracker: SeamTracker, overlap, warped, layers, gains, adaptive: bool | None = None,
-              reuse: bool = False):
-        """The overlap's next seam path (`reuse`: its last path when still within the cost bound)."""
+              reuse: bool = False, falloff: FalloffLevels | None = None):
+        """The overlap's next seam path (`reuse`: its last path when still within the cost bound), on
+        the layers times their gains and the fall-off correction `falloff`."""
         left, right = overlap.left, overlap.right
-        gain_left, gain_right = (None if unit_gain(g) else g for g in (gains[left], gains[right]))
+        gain_left, gain_right = (None if unit_gain(g) and falloff is None else g for g in (gains[left], gains[right]))
+        corrections = (None, None) if falloff is None else tuple((falloff.levels[c], falloff.factors)
+                                                                 for c in (left, right))
         if reuse:
             path = tracker.reuse(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                                 self.params.budget.seam_reuse_difference, gain_left, gain_right)
+                                 self.params.budget.seam_reuse_difference, gain_left, gain_right, *corrections)
             if path is not None:
                 return path
         return tracker.update(warped[left], warped[right], layers[left].valid, layers[right].valid,
-                              self.composition.seams.adaptive if adaptive is None else adaptive, gain_left, gain_right)
+                              self.composition.seams.adaptive if adaptive is None else adaptive, gain_left, gain_right,
+                              *corrections)
 
     def _timed_seam(self, overlap, warped, gains, adaptive: bool, reuse: bool):
         """_seam on a render thread, its pieces added to the render's stage details."""
         tracker = self.trackers[overlap.index]
         tracker.timings = {}
-        path = self._seam(tracker, overlap, warped, self.layers, gains, adaptive, reuse)
+        path = self._seam(tracker, overlap, warped, self.layers, gains, adaptive, reuse, self._built.falloff)
         for name, seconds in tracker.timings.items():
             self.stage_times.add(f'seams.{name}', seconds)
         return path

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from openpano_ros.core.formation.render.seams import apply_gain
+from openpano_ros.core.formation.render.seams import apply_gain, leveled_tables
 
 GAIN_TOLERANCE = 0.005  # gains closer to 1 than this are not applied
 FALLOFF_LEVELS = 256  # quantised fall-off corrections 1 .. MAX_CORRECTION, geometric steps (0.54 %)
@@ -56,8 +56,6 @@ def apply_gains(layers: Sequence[np.ndarray], gains: np.ndarray, falloff: Fallof
             if not unit_gain(gain):
                 apply_gain(layer, float(np.mean(gain)) if layer.ndim == 2 else gain, dst=layer)
             continue
-        gain = np.atleast_1d(np.mean(gain) if layer.ndim == 2 else np.asarray(gain, np.float64))
-        values = np.arange(256, dtype=np.float32)
-        per_level = (falloff.factors[:, None] * gain[None, :]).astype(np.float32)  # (levels, C)
-        tables = np.minimum(values[None, None, :] * per_level[..., None] + np.float32(0.5), 255).astype(np.uint8)
+        channels = 1 if layer.ndim == 2 else layer.shape[2]
+        tables = leveled_tables(np.mean(gain) if layer.ndim == 2 else gain, falloff.factors, channels)
         _leveled_lookup(layer.reshape(*layer.shape[:2], -1), tables, falloff.levels[i])

@@ -135,16 +135,16 @@ def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np
 
 
 @njit(cache=True, error_model='numpy', nogil=True)
-def _band_terms(layer_a, layer_b, valid_a, valid_b, start, table_a, table_b, dc, grey_a, grey_b, both):
+def _band_terms(layer_a, layer_b, valid_a, valid_b, start, tables_a, tables_b, levels_a, levels_b, use_levels,
+                dc, grey_a, grey_b, both):
     """One pass over the band columns start .. start + Wb - 1 (wrapping) of two (H, W, 3) uint8
-    layers, each byte mapped through its gain table (C, 256): D_c (channel mean of |a - b| / 255)
-    into dc (H, Wb) float32, the grey images (cv2's RGB2GRAY: 15-bit weights, rounded) and the
-    validity of both layers."""
+    layers, each byte mapped through its gain table (C, 256) (of its layer's fall-off level at the
+    pixel with `use_levels`, `levels_*` (H, W) uint8 into `tables_*` (L, C, 256); else the first):
+    D_c (channel mean of |a - b| / 255) into dc (H, Wb) float32, the grey images (cv2's RGB2GRAY:
+    15-bit weights, rounded) and the validity of both layers."""
     height, band = dc.shape
     width = layer_a.shape[1]
     scale = np.float32(1.0 / (255.0 * 3))
-    ta0, ta1, ta2 = table_a[0], table_a[1], table_a[2]
-    tb0, tb1, tb2 = table_b[0], table_b[1], table_b[2]
     first = min(band, width - start)
     for y in range(height):
         ra, rb = layer_a[y].ravel(), layer_b[y].ravel()  # views: the layers are C-contiguous
@@ -152,9 +152,11 @@ def _band_terms(layer_a, layer_b, valid_a, valid_b, start, table_a, table_b, dc,
         d, qa, qb, bo = dc[y], grey_a[y], grey_b[y], both[y]
         for k in range(band):
             x = np.uint64(start + k if k < first else k - first)  # unsigned: no negative-index wrap tests
+            ta = tables_a[levels_a[y, x]] if use_levels else tables_a[0]
+            tb = tables_b[levels_b[y, x]] if use_levels else tables_b[0]
             i, j, m = np.uint64(3) * x, np.uint64(3) * x + np.uint64(1), np.uint64(3) * x + np.uint64(2)
-            a0, a1, a2 = np.int32(ta0[ra[i]]), np.int32(ta1[ra[j]]), np.int32(ta2[ra[m]])
-            b0, b1, b2 = np.int32(tb0[rb[i]]), np.int32(tb1[rb[j]]), np.int32(tb2[rb[m]])
+            a0, a1, a2 = np.int32(ta[0, ra[i]]), np.int32(ta[1, ra[j]]), np.int32(ta[2, ra[m]])
+            b0, b1, b2 = np.int32(tb[0, rb[i]]), np.int32(tb[1, rb[j]]), np.int32(tb[2, rb[m]])
             d[k] = np.float32(abs(a0 - b0) + abs(a1 - b1) + abs(a2 - b2)) * scale
             qa[k] = np.uint8((a0 * 9798 + a1 * 19235 + a2 * 3735 + 16384) >> 15)
             qb[k] = np.uint8((b0 * 9798 + b1 * 19235 + b2 * 3735 + 16384) >> 15)
@@ -182,9 +184,11 @@ def _combine_cost(dc, ds, df, gxa, gya, gxb, gyb, valid, w_s, w_f, w_g, w_e, inv
 
 
 @njit(cache=True, error_model='numpy', nogil=True)
-def _path_values(layer_a, layer_b, valid_a, valid_b, columns, gain_a, gain_b, invalid_cost, out):
+def _path_values(layer_a, layer_b, valid_a, valid_b, columns, gains_a, gains_b, levels_a, levels_b, use_levels,
+                 invalid_cost, out):
     """Per row y, at column columns[y]: mean over channels of |min(g_a a, 255) - min(g_b b, 255)| / 255
-    in float32 (channels summed in order), invalid_cost where not both layers are valid."""
+    in float32 (channels summed in order; g the gains (L, C) of the pixel's fall-off level with
+    `use_levels`, else the first), invalid_cost where not both layers are valid."""
     channels = layer_a.shape[2]
     top = np.float32(255.0)
     for y in range(columns.shape[0]):
@@ -192,6 +196,8 @@ def _path_values(layer_a, layer_b, valid_a, valid_b, columns, gain_a, gain_b, in
         if not (valid_a[y, x] and valid_b[y, x]):
             out[y] = invalid_cost
             continue
+        gain_a = gains_a[levels_a[y, x]] if use_levels else gains_a[0]
+        gain_b = gains_b[levels_b[y, x]] if use_levels else gains_b[0]
         total = np.float32(0.0)
         for c in range(channels):
             a = min(np.float32(layer_a[y, x, c]) * gain_a[c], top)
@@ -200,11 +206,17 @@ def _path_values(layer_a, layer_b, valid_a, valid_b, columns, gain_a, gain_b, in
         out[y] = total / np.float32(channels) / top
 
 
-def _channel_gains(gain, layer: np.ndarray) -> np.ndarray:
-    """A scalar or per-channel gain (None: 1) as one float32 per channel of `layer`."""
+NO_LEVELS = np.zeros((1, 1), np.uint8)  # the level map of a layer without fall-off correction
+Falloff = tuple[np.ndarray, np.ndarray]  # a layer's fall-off levels (H, W) uint8 and their factors (L,)
+
+
+def _leveled_gains(gain, layer: np.ndarray, falloff: Falloff | None) -> np.ndarray:
+    """A scalar or per-channel gain (None: 1) as float32 (L, C): one row, or one per fall-off level
+    (the gain times the level's factor)."""
     channels = layer.shape[2] if layer.ndim == 3 else 1
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(1.0 if gain is None else gain, np.float32).reshape(-1),
-                                                (channels,)))
+    gain = np.broadcast_to(np.asarray(1.0 if gain is None else gain, np.float64).reshape(-1), (channels,))
+    factors = np.ones(1) if falloff is None else falloff[1]
+    return np.ascontiguousarray((factors[:, None] * gain[None, :]).astype(np.float32))
 
 
 def _gaussian_ksize(sigma: float) -> int:
@@ -215,12 +227,15 @@ IDENTITY_TABLE = np.repeat(np.arange(256, dtype=np.uint8)[None, :], 3, axis=0)  
 
 
 def band_terms(layer_a: np.ndarray, layer_b: np.ndarray, valid_a: np.ndarray, valid_b: np.ndarray, start: int,
-               band: int, table_a: np.ndarray = IDENTITY_TABLE,
-               table_b: np.ndarray = IDENTITY_TABLE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               band: int, table_a: np.ndarray = IDENTITY_TABLE, table_b: np.ndarray = IDENTITY_TABLE,
+               levels_a: np.ndarray | None = None,
+               levels_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(D_c, grey a, grey b, valid both), each (H, band), of the columns start .. start + band - 1
     (wrapping) of two uint8 RGB layers (H, W, 3) with gain tables (3, 256) (`channel_tables`):
     the same values as cutting the bands, multiplying them by the gains (cv2.multiply), taking
-    their cv2.absdiff channel mean and cv2.cvtColor RGB2GRAY, in one pass without copies."""
+    their cv2.absdiff channel mean and cv2.cvtColor RGB2GRAY, in one pass without copies. With the
+    layers' fall-off level maps `levels_*` (H, W) the tables are (L, 3, 256) (`leveled_tables`), one
+    per level: the same values as `gains.apply_gains` with that fall-off, then the cut."""
     if layer_a.ndim != 3 or layer_a.shape[2] != 3 or layer_a.shape != layer_b.shape:
         raise ValueError(f'seam layers must be RGB (H, W, 3) of one shape, got {layer_a.shape}, {layer_b.shape}')
     if band > layer_a.shape[1]:
@@ -231,7 +246,11 @@ def band_terms(layer_a: np.ndarray, layer_b: np.ndarray, valid_a: np.ndarray, va
     both = np.empty((height, band), np.bool_)
     layers = (np.ascontiguousarray(layer_a), np.ascontiguousarray(layer_b))
     valids = (np.ascontiguousarray(valid_a, dtype=np.bool_), np.ascontiguousarray(valid_b, dtype=np.bool_))
-    _band_terms(*layers, *valids, int(start) % layer_a.shape[1], table_a, table_b, dc, grey_a, grey_b, both)
+    use_levels = levels_a is not None and levels_b is not None
+    tables = [np.ascontiguousarray(t.reshape(-1, *t.shape[-2:])) for t in (table_a, table_b)]
+    levels = (levels_a, levels_b) if use_levels else (NO_LEVELS, NO_LEVELS)
+    _band_terms(*layers, *valids, int(start) % layer_a.shape[1], *tables, *levels, use_levels, dc, grey_a, grey_b,
+                both)
     return dc, grey_a, grey_b, both
 
 
@@ -416,36 +435,48 @@ class SeamTracker:
         return max(self._half_widths(adaptive))
 
     def update(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
-               valid_right: np.ndarray, adaptive: bool = True, gain_left=None, gain_right=None) -> SeamPath:
+               valid_right: np.ndarray, adaptive: bool = True, gain_left=None, gain_right=None,
+               falloff_left: Falloff | None = None, falloff_right: Falloff | None = None) -> SeamPath:
         """Next seam from full ERP layers (H, W, 3) uint8 and validity masks (H, W) bool.
 
-        Optional exposure gains (scalar or RGB) multiply the band pixels (saturated) before the cost.
+        Optional exposure gains (scalar or RGB) multiply the band pixels (saturated) before the cost,
+        with both layers' fall-off (`Falloff`) times the factor of each pixel's level.
         """
         half = self.band_half_width(adaptive)
         start = time.perf_counter()
+        if falloff_left is not None and falloff_right is not None:
+            tables = (leveled_tables(gain_left, falloff_left[1]), leveled_tables(gain_right, falloff_right[1]),
+                      falloff_left[0], falloff_right[0])
+        else:
+            tables = (channel_tables(gain_left), channel_tables(gain_right))
         terms = band_terms(layer_left, layer_right, valid_left, valid_right, rounded_column(self.centre_column) - half,
-                           2 * half + 1, channel_tables(gain_left), channel_tables(gain_right))
+                           2 * half + 1, *tables)
         self.timings['terms'] = (termed := time.perf_counter()) - start
         cost = cost_from_terms(*terms, self.params)
         self.timings['cost'] = time.perf_counter() - termed
         path = self.update_from_cost(cost, adaptive)
         self._found_difference = self.path_difference(layer_left, layer_right, valid_left, valid_right, path.columns,
-                                                      gain_left, gain_right)
+                                                      gain_left, gain_right, falloff_left, falloff_right)
         return path
 
     def path_difference(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
-                        valid_right: np.ndarray, columns: np.ndarray, gain_left=None, gain_right=None) -> float:
-        """Mean colour difference D_c of the two layers at a path's pixels (one per row, gains applied,
-        rows not valid in both at INVALID_COST), winsorized like the path cost: what `reuse` compares."""
+                        valid_right: np.ndarray, columns: np.ndarray, gain_left=None, gain_right=None,
+                        falloff_left: Falloff | None = None, falloff_right: Falloff | None = None) -> float:
+        """Mean colour difference D_c of the two layers at a path's pixels (one per row, gains and
+        fall-off applied, rows not valid in both at INVALID_COST), winsorized like the path cost: what
+        `reuse` compares."""
         values = np.empty(columns.shape[0], np.float32)
         left_3d, right_3d = (layer.reshape(layer.shape[:2] + (-1,)) for layer in (layer_left, layer_right))
+        pair = (falloff_left, falloff_right) if falloff_left is not None and falloff_right is not None else (None, None)
+        levels = [NO_LEVELS if falloff is None else falloff[0] for falloff in pair]
         _path_values(left_3d, right_3d, valid_left, valid_right, np.asarray(columns, np.int64),
-                     _channel_gains(gain_left, layer_left), _channel_gains(gain_right, layer_right),
-                     np.float32(self.params.invalid_cost), values)
+                     _leveled_gains(gain_left, layer_left, pair[0]), _leveled_gains(gain_right, layer_right, pair[1]),
+                     *levels, pair[0] is not None, np.float32(self.params.invalid_cost), values)
         return robust_path_cost(values[:, None], np.zeros(values.size, np.int64), self.params.robust_percentile)
 
     def reuse(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
-              valid_right: np.ndarray, bound: float, gain_left=None, gain_right=None) -> SeamPath | None:
+              valid_right: np.ndarray, bound: float, gain_left=None, gain_right=None,
+              falloff_left: Falloff | None = None, falloff_right: Falloff | None = None) -> SeamPath | None:
         """The previous path again, without a search, if the colour difference along it on these
         layers (`path_difference`) is at most `bound` above its value when the path was found; else
         None. The check reads one pixel per row of each layer."""
@@ -454,7 +485,7 @@ class SeamTracker:
             return None
         start = time.perf_counter()
         value = self.path_difference(layer_left, layer_right, valid_left, valid_right, previous, gain_left,
-                                     gain_right)
+                                     gain_right, falloff_left, falloff_right)
         self.timings['reuse_check'] = time.perf_counter() - start
         if value > self._found_difference + bound:
             return None
@@ -516,6 +547,15 @@ def channel_tables(gain, channels: int = 3) -> np.ndarray:
     if gain is None:
         return IDENTITY_TABLE if channels == 3 else np.repeat(IDENTITY_TABLE[:1], channels, axis=0)
     return np.ascontiguousarray(gain_table(gain, channels)[0].T)
+
+
+def leveled_tables(gain, factors: np.ndarray, channels: int = 3) -> np.ndarray:
+    """(L, C, 256) uint8: per fall-off level l and channel c, each byte v times gain[c] * factors[l]
+    in float32, rounded half up and saturated (the fall-off correction's pixel rule)."""
+    gain = np.broadcast_to(np.asarray(1.0 if gain is None else gain, np.float64).reshape(-1), (channels,))
+    per_level = (np.asarray(factors, np.float64)[:, None] * gain[None, :]).astype(np.float32)  # (L, C)
+    values = np.arange(256, dtype=np.float32)
+    return np.minimum(values[None, None, :] * per_level[..., None] + np.float32(0.5), 255).astype(np.uint8)
 
 
 def apply_gain(image: np.ndarray, gain, dst: np.ndarray | None = None) -> np.ndarray:

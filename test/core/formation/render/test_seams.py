@@ -10,6 +10,7 @@ from openpano_ros.core.formation.render.seams import (
     band_terms,
     channel_tables,
     extract_band,
+    leveled_tables,
     robust_path_cost,
     seam_cost,
     solve_seam,
@@ -266,6 +267,36 @@ def test_band_terms_equal_the_cv2_steps_bit_for_bit(start, gains):
     assert np.array_equal(grey_a, cv2.cvtColor(cut[0], cv2.COLOR_RGB2GRAY))
     assert np.array_equal(grey_b, cv2.cvtColor(cut[1], cv2.COLOR_RGB2GRAY))
     assert np.array_equal(both, va[:, cols] & vb[:, cols])
+
+
+def test_band_terms_and_path_difference_with_falloff_levels_equal_the_corrected_layers():
+    """With per-pixel fall-off levels the one pass equals `apply_gains` with that fall-off, then the
+    cut, bit for bit; the reuse check's path difference agrees with the corrected layers' to rounding."""
+    from openpano_ros.core.formation.render.gains import LEVEL_FACTORS, FalloffLevels, apply_gains
+    height, width, start, band = 60, 640, 600, 145
+    rng = np.random.default_rng(7)
+    a, b = (rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(2))
+    va, vb = (rng.random((height, width)) > 0.2 for _ in range(2))
+    levels = [rng.integers(0, 256, (height, width), dtype=np.uint8) for _ in range(2)]
+    gains = np.array([[0.8, 1.25, 1.0], [1.1, 1.1, 1.1]])
+    corrected = [a.copy(), b.copy()]
+    apply_gains(corrected, gains, FalloffLevels(tuple(levels), LEVEL_FACTORS))
+    tables = [leveled_tables(g, LEVEL_FACTORS) for g in gains]
+    leveled = band_terms(a, b, va, vb, start, band, *tables, *levels)
+    for got, expected in zip(leveled, band_terms(*corrected, va, vb, start, band)):
+        assert np.array_equal(got, expected)
+    # the same content, the left camera's pixels 60 levels (x1.39) darkened by its fall-off
+    same = rng.integers(40, 120, (height, width, 3), dtype=np.uint8)
+    flat = [np.full((height, width), 60, np.uint8), np.zeros((height, width), np.uint8)]
+    corrected = [same.copy(), same.copy()]
+    apply_gains(corrected, np.ones((2, 3)), FalloffLevels(tuple(flat), LEVEL_FACTORS))
+    tracker, valid = SeamTracker(0.0, width), np.ones((height, width), bool)
+    columns = rng.integers(0, width, height)
+    with_falloff = tracker.path_difference(same, same, valid, valid, columns, None, None,
+                                           *((level, LEVEL_FACTORS) for level in flat))
+    on_corrected = tracker.path_difference(*corrected, valid, valid, columns)
+    assert with_falloff == pytest.approx(on_corrected, abs=0.5 / 255) and on_corrected > 0.1
+    assert tracker.path_difference(same, same, valid, valid, columns) == 0.0
 
 
 def test_band_terms_grey_is_cv2s_for_every_colour():
