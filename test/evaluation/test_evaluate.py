@@ -111,11 +111,13 @@ def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_wors
     assert flow[TRUE_DEPTH] > 1.0 and flow['depth'] <= flow['ours'], flow
 
 
-@pytest.mark.parametrize('kind', ['specular', 'walkers'])
-def test_depth_tears_no_more_than_the_true_depth_on_the_real_effects_scenes(kind):
+@pytest.mark.parametrize('kind', ['specular', 'walkers', 'near', 'low_flight'])
+def test_depth_tears_no_more_than_the_true_depth(kind):
     """Tears (band pixels whose remap steps without an image edge) within 1.5x the true depth's:
-    measured over 4 groups specular 0.074 against 0.078 %, walkers 0.174 against 0.188 % with the
-    tear guard (DepthParams.tear_guard), 0.523 and 0.309 % without it."""
+    measured over 4 groups (depth against the true depth, %): specular 0.075 / 0.078, walkers 0.136 /
+    0.188, near 0.187 / 0.164, low_flight 0.125 / 0.119; with the tear guard's cost bound held also
+    where no depth explains the images (DepthParams.tear_mismatch_cost off) near 0.334 and low_flight
+    0.224; without the guard specular 0.523, walkers 0.309."""
     results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
     tears = {k: nan_median(r.tears) for k, r in results.items()}
     assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears

@@ -316,8 +316,8 @@ class DepthEstimator:
             if not torn.any():
                 break
             smooth = cv2.GaussianBlur(inverse_depth, (0, 0), radius)
-            harmless = self._map_cost(logs, cost, ob.projection, smooth) <= (
-                p.tear_cost_ratio * original + p.refine_min_contrast)
+            harmless = (self._map_cost(logs, cost, ob.projection, smooth) <= (
+                p.tear_cost_ratio * original + p.refine_min_contrast)) | (original > p.tear_mismatch_cost)
             inverse_depth = np.where((cv2.dilate(torn.astype(np.uint8), around) > 0) & flat & harmless, smooth,
                                      inverse_depth)
         return inverse_depth

@@ -90,6 +90,7 @@ class DepthParams:
     tear_filter_px: float = 2.0  # ... the map is blurred over this radius around the step (Gaussian sigma) at
     # the pixels where an image is flat and...
     tear_cost_ratio: float = 3.0  # ... the photometric cost stays within this ratio of the map's
+    tear_mismatch_cost: float = 1e-4  # ... or the map's own cost is above this (no depth explains both images there)
     calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
     # farther than this from their epipolar lines (median): the calibration is off
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
