@@ -45,6 +45,15 @@ from openpano_ros.core.formation.runtime.stage_times import StageTimes
 from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 
+SEAM_SEARCH_WIDTH = 1280  # seams of ERPs at least twice as wide are searched on a grid this wide or wider
+
+
+def seam_search_step(width: int, height: int) -> int:
+    """Every how many rows and columns of a width x height ERP its seams are searched: width //
+    SEAM_SEARCH_WIDTH where that divides both (the seam's cost and path scale with the pixels), else 1."""
+    step = width // SEAM_SEARCH_WIDTH
+    return step if step > 1 and width % step == 0 and height % step == 0 else 1
+
 
 @dataclass(frozen=True)
 class LayerSet:
@@ -71,14 +80,17 @@ class SeamFormation:
         self.exposure = ExposureState(self.estimator)
         width = bank.grid.width
         self.fusion = TwoBandFusion(bank.grid, self.n, params.fusion.scaled_to(width), threads=params.render_threads)
-        seams = params.seams.scaled_to(width)
-        self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams) for o in bank.overlaps}
+        self.seam_step = seam_search_step(bank.grid.width, bank.grid.height)
+        seams = params.seams.scaled_to(width // self.seam_step)
+        self.trackers = {o.index: SeamTracker.for_overlap(o, width, seams, self.seam_step) for o in bank.overlaps}
         self.states = RadiusStates(params.temporal_policy, composition.radius.keys(bank.overlaps))
         self.selector = self.estimator.selector
         self.flows: dict[int, np.ndarray] = {}  # accepted mesh flows per overlap
         self._mesh_trials: dict[int, np.ndarray] = {}
         self.layers: list[Layer] = [bank.base(i) for i in range(self.n)]
-        self._band = max(t.band_half_width(composition.seams.adaptive) for t in self.trackers.values())
+        band = max(t.band_half_width(composition.seams.adaptive) for t in self.trackers.values())
+        # a path of the search grid reaches one search column further from the rounded centre
+        self._band = band if self.seam_step == 1 else self.seam_step * (band + 1)
         self._dirty: set[int] = set()  # cameras whose accepted state changed since their layer was built
         self.builds: LayerBuilds[LayerSet] | None = LayerBuilds() if params.background_builds else None
         self._install(self._build(set(), {}, self.layers, self.exposure.source_levels))

@@ -135,23 +135,25 @@ def extract_band(image: np.ndarray, centre_column: float, half_width: int) -> np
 
 
 @njit(cache=True, error_model='numpy', nogil=True)
-def _band_terms(layer_a, layer_b, valid_a, valid_b, start, tables_a, tables_b, levels_a, levels_b, use_levels,
+def _band_terms(layer_a, layer_b, valid_a, valid_b, start, step, tables_a, tables_b, levels_a, levels_b, use_levels,
                 dc, grey_a, grey_b, both):
-    """One pass over the band columns start .. start + Wb - 1 (wrapping) of two (H, W, 3) uint8
-    layers, each byte mapped through its gain table (C, 256) (of its layer's fall-off level at the
-    pixel with `use_levels`, `levels_*` (H, W) uint8 into `tables_*` (L, C, 256); else the first):
-    D_c (channel mean of |a - b| / 255) into dc (H, Wb) float32, the grey images (cv2's RGB2GRAY:
-    15-bit weights, rounded) and the validity of both layers."""
+    """One pass over the band columns start, start + step, ... (Wb of them, wrapping) of every
+    step-th row of two (H, W, 3) uint8 layers, each byte mapped through its gain table (C, 256) (of
+    its layer's fall-off level at the pixel with `use_levels`, `levels_*` (H, W) uint8 into
+    `tables_*` (L, C, 256); else the first): D_c (channel mean of |a - b| / 255) into dc (H / step,
+    Wb) float32, the grey images (cv2's RGB2GRAY: 15-bit weights, rounded) and the validity of both
+    layers."""
     height, band = dc.shape
     width = layer_a.shape[1]
     scale = np.float32(1.0 / (255.0 * 3))
-    first = min(band, width - start)
-    for y in range(height):
+    for row in range(height):
+        y = row * step
         ra, rb = layer_a[y].ravel(), layer_b[y].ravel()  # views: the layers are C-contiguous
         va, vb = valid_a[y], valid_b[y]
-        d, qa, qb, bo = dc[y], grey_a[y], grey_b[y], both[y]
+        d, qa, qb, bo = dc[row], grey_a[row], grey_b[row], both[row]
         for k in range(band):
-            x = np.uint64(start + k if k < first else k - first)  # unsigned: no negative-index wrap tests
+            column = start + k * step
+            x = np.uint64(column if column < width else column - width)  # unsigned: no negative-index wrap tests
             ta = tables_a[levels_a[y, x]] if use_levels else tables_a[0]
             tb = tables_b[levels_b[y, x]] if use_levels else tables_b[0]
             i, j, m = np.uint64(3) * x, np.uint64(3) * x + np.uint64(1), np.uint64(3) * x + np.uint64(2)
@@ -228,29 +230,31 @@ IDENTITY_TABLE = np.repeat(np.arange(256, dtype=np.uint8)[None, :], 3, axis=0)  
 
 def band_terms(layer_a: np.ndarray, layer_b: np.ndarray, valid_a: np.ndarray, valid_b: np.ndarray, start: int,
                band: int, table_a: np.ndarray = IDENTITY_TABLE, table_b: np.ndarray = IDENTITY_TABLE,
-               levels_a: np.ndarray | None = None,
-               levels_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               levels_a: np.ndarray | None = None, levels_b: np.ndarray | None = None,
+               step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(D_c, grey a, grey b, valid both), each (H, band), of the columns start .. start + band - 1
     (wrapping) of two uint8 RGB layers (H, W, 3) with gain tables (3, 256) (`channel_tables`):
     the same values as cutting the bands, multiplying them by the gains (cv2.multiply), taking
     their cv2.absdiff channel mean and cv2.cvtColor RGB2GRAY, in one pass without copies. With the
     layers' fall-off level maps `levels_*` (H, W) the tables are (L, 3, 256) (`leveled_tables`), one
-    per level: the same values as `gains.apply_gains` with that fall-off, then the cut."""
+    per level: the same values as `gains.apply_gains` with that fall-off, then the cut. With `step`
+    k, of every k-th row and of the columns start, start + k, ... (band of them): the same as the
+    terms of the layers decimated by k, each (ceil(H / k), band)."""
     if layer_a.ndim != 3 or layer_a.shape[2] != 3 or layer_a.shape != layer_b.shape:
         raise ValueError(f'seam layers must be RGB (H, W, 3) of one shape, got {layer_a.shape}, {layer_b.shape}')
-    if band > layer_a.shape[1]:
-        raise ValueError(f'band of {band} columns does not fit layers {layer_a.shape[1]} wide')
-    height = layer_a.shape[0]
+    if band * step > layer_a.shape[1]:
+        raise ValueError(f'band of {band} columns every {step} does not fit layers {layer_a.shape[1]} wide')
+    height = -(-layer_a.shape[0] // step)
     dc = np.empty((height, band), np.float32)
     grey_a, grey_b = np.empty((height, band), np.uint8), np.empty((height, band), np.uint8)
     both = np.empty((height, band), np.bool_)
-    layers = (np.ascontiguousarray(layer_a), np.ascontiguousarray(layer_b))
-    valids = (np.ascontiguousarray(valid_a, dtype=np.bool_), np.ascontiguousarray(valid_b, dtype=np.bool_))
-    use_levels = levels_a is not None and levels_b is not None
-    tables = [np.ascontiguousarray(t.reshape(-1, *t.shape[-2:])) for t in (table_a, table_b)]
-    levels = (levels_a, levels_b) if use_levels else (NO_LEVELS, NO_LEVELS)
-    _band_terms(*layers, *valids, int(start) % layer_a.shape[1], *tables, *levels, use_levels, dc, grey_a, grey_b,
-                both)
+    tables_a, tables_b = (np.ascontiguousarray(t.reshape(-1, *t.shape[-2:])) for t in (table_a, table_b))
+    if levels_a is None or levels_b is None:
+        levels_a = levels_b = None
+    _band_terms(np.ascontiguousarray(layer_a), np.ascontiguousarray(layer_b), np.ascontiguousarray(valid_a, np.bool_),
+                np.ascontiguousarray(valid_b, np.bool_), int(start) % layer_a.shape[1], int(step), tables_a, tables_b,
+                NO_LEVELS if levels_a is None else levels_a, NO_LEVELS if levels_b is None else levels_b,
+                levels_a is not None, dc, grey_a, grey_b, both)
     return dc, grey_a, grey_b, both
 
 
@@ -400,12 +404,16 @@ class SeamTracker:
     """Temporal seam of one overlap (cameras `left`, `right`, bisector column `centre_column`).
 
     Holds the previous path; `update` finds the next one under the frame-to-frame constraint.
-    Band half-widths larger than (W - 1) / 2 are clipped to fit the ERP.
+    Band half-widths larger than (W - 1) / 2 are clipped to fit the ERP. With `step` k the search
+    runs on every k-th row and column of layers k times the size of its grid (`width` columns,
+    `centre_column` on it), and `update` and `reuse` take and return the layers' full resolution
+    (each path column times k, each row k times).
     """
 
-    def __init__(self, centre_column: float, width: int, params: SeamParams = SeamParams()) -> None:
+    def __init__(self, centre_column: float, width: int, params: SeamParams = SeamParams(), step: int = 1) -> None:
         self.centre_column = float(np.mod(centre_column, width))
         self.width = int(width)
+        self.step = int(step)
         self.params = params
         limit = (self.width - 1) // 2
         self._narrow = min(params.half_width, limit)
@@ -417,8 +425,17 @@ class SeamTracker:
         self.timings: dict[str, float] = {}
 
     @classmethod
-    def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams()) -> SeamTracker:
-        return cls(overlap.centre_column, width, params)
+    def for_overlap(cls, overlap, width: int, params: SeamParams = SeamParams(), step: int = 1) -> SeamTracker:
+        """The tracker of an overlap of an ERP `width` columns wide, searched on every `step`-th pixel
+        (`params` at the search grid's width)."""
+        return cls(overlap.centre_column / step, width // step, params, step)
+
+    def _full(self, path: SeamPath, height: int) -> SeamPath:
+        """A path of the search grid on the layers' `height` rows (the same path at step 1)."""
+        if self.step == 1:
+            return path
+        columns = np.repeat(path.columns * self.step, self.step)[:height].astype(np.int32)
+        return replace(path, columns=columns, half_width=path.half_width * self.step)
 
     @property
     def previous(self) -> np.ndarray | None:
@@ -442,19 +459,19 @@ class SeamTracker:
         Optional exposure gains (scalar or RGB) multiply the band pixels (saturated) before the cost,
         with both layers' fall-off (`Falloff`) times the factor of each pixel's level.
         """
-        half = self.band_half_width(adaptive)
+        half, step = self.band_half_width(adaptive), self.step
         start = time.perf_counter()
         if falloff_left is not None and falloff_right is not None:
             tables = (leveled_tables(gain_left, falloff_left[1]), leveled_tables(gain_right, falloff_right[1]),
                       falloff_left[0], falloff_right[0])
         else:
             tables = (channel_tables(gain_left), channel_tables(gain_right))
-        terms = band_terms(layer_left, layer_right, valid_left, valid_right, rounded_column(self.centre_column) - half,
-                           2 * half + 1, *tables)
+        terms = band_terms(layer_left, layer_right, valid_left, valid_right,
+                           step * (rounded_column(self.centre_column) - half), 2 * half + 1, *tables, step=step)
         self.timings['terms'] = (termed := time.perf_counter()) - start
         cost = cost_from_terms(*terms, self.params)
         self.timings['cost'] = time.perf_counter() - termed
-        path = self.update_from_cost(cost, adaptive)
+        path = self._full(self.update_from_cost(cost, adaptive), layer_left.shape[0])
         self._found_difference = self.path_difference(layer_left, layer_right, valid_left, valid_right, path.columns,
                                                       gain_left, gain_right, falloff_left, falloff_right)
         return path
@@ -467,11 +484,14 @@ class SeamTracker:
         `reuse` compares."""
         values = np.empty(columns.shape[0], np.float32)
         left_3d, right_3d = (layer.reshape(layer.shape[:2] + (-1,)) for layer in (layer_left, layer_right))
-        pair = (falloff_left, falloff_right) if falloff_left is not None and falloff_right is not None else (None, None)
-        levels = [NO_LEVELS if falloff is None else falloff[0] for falloff in pair]
+        if falloff_left is None or falloff_right is None:
+            falloff_left = falloff_right = None
         _path_values(left_3d, right_3d, valid_left, valid_right, np.asarray(columns, np.int64),
-                     _leveled_gains(gain_left, layer_left, pair[0]), _leveled_gains(gain_right, layer_right, pair[1]),
-                     *levels, pair[0] is not None, np.float32(self.params.invalid_cost), values)
+                     _leveled_gains(gain_left, layer_left, falloff_left),
+                     _leveled_gains(gain_right, layer_right, falloff_right),
+                     NO_LEVELS if falloff_left is None else falloff_left[0],
+                     NO_LEVELS if falloff_right is None else falloff_right[0], falloff_left is not None,
+                     np.float32(self.params.invalid_cost), values)
         return robust_path_cost(values[:, None], np.zeros(values.size, np.int64), self.params.robust_percentile)
 
     def reuse(self, layer_left: np.ndarray, layer_right: np.ndarray, valid_left: np.ndarray,
@@ -481,15 +501,17 @@ class SeamTracker:
         layers (`path_difference`) is at most `bound` above its value when the path was found; else
         None. The check reads one pixel per row of each layer."""
         found, previous = self._found, self._previous
-        if found is None or previous is None or previous.shape[0] != layer_left.shape[0]:
+        height = layer_left.shape[0]
+        if found is None or previous is None or previous.shape[0] != -(-height // self.step):
             return None
         start = time.perf_counter()
-        value = self.path_difference(layer_left, layer_right, valid_left, valid_right, previous, gain_left,
+        path = self._full(SeamPath(previous, found.half_width, found.cost), height)
+        value = self.path_difference(layer_left, layer_right, valid_left, valid_right, path.columns, gain_left,
                                      gain_right, falloff_left, falloff_right)
         self.timings['reuse_check'] = time.perf_counter() - start
         if value > self._found_difference + bound:
             return None
-        return SeamPath(previous, found.half_width, found.cost)
+        return path
 
     def update_from_cost(self, cost: np.ndarray, adaptive: bool = True) -> SeamPath:
         """Next seam from the image cost of the band of half-width `band_half_width(adaptive)`."""

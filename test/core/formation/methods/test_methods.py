@@ -7,14 +7,16 @@ from support.waiting import wait_until
 
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams
 from openpano_ros.core.formation.estimate.radius import RadiusParams
-from openpano_ros.core.formation.methods import METHODS, make_formation
+from openpano_ros.core.formation.methods import METHODS, make_formation, seam
 from openpano_ros.core.formation.params import FormationParams
+from openpano_ros.core.formation.render.seams import SeamTracker
 from openpano_ros.core.geometry.erp import ErpGrid
-from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M
+from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, ProjectionBank
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.evaluation.experiments import evaluate_synthetic
 from openpano_ros.sim import (
+    FIELD_PHOTOMETRIC,
     NEAR_DISTANCES,
     OVERLAP_AZIMUTHS_DEG,
     Photometric,
@@ -147,6 +149,43 @@ def test_formations_scale_seam_and_fusion_lengths_to_their_erp(half_bank):
     assert half_bank.grid.width == 640
     assert {t.band_half_width(True) for t in formation.trackers.values()} == {60}
     assert formation.fusion.params.sigma == 4.0 and formation.params.fusion.sigma == 8.0
+
+
+def test_seams_of_a_2560_wide_erp_are_searched_on_every_second_pixel(half_rig, monkeypatch):
+    """At 2560x1280 the seams are searched on a 1280-wide grid: full-resolution paths within the
+    warped bands (no black pixel where the search on every pixel has none, with the paths held at the
+    band edges), the ERP the same outside the seam bands, and the paths' colour difference on the full
+    layers within 15 % of that search's."""
+    bank = ProjectionBank(half_rig, ErpGrid(2560, 1280), (4.0, 30.0))
+    groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
+    first = Group(groups[0].stamp_ns, groups[0].images, index=0)
+    rendered = {}
+    for search_width in (seam.SEAM_SEARCH_WIDTH, 4096):
+        monkeypatch.setattr(seam, 'SEAM_SEARCH_WIDTH', search_width)
+        formation = make_formation('ours', bank)
+        for job in formation.jobs(first, ('exposure', 'radius')).values():
+            formation.accept(job(), 0)
+        for p, tracker in formation.trackers.items():  # previous paths at the band edges, where they stay
+            edge = tracker.band_half_width(True) * (1 if p % 2 else -1)
+            rows = 1280 // formation.seam_step
+            tracker._previous = np.full(rows, round(tracker.centre_column) + edge) % tracker.width
+        erp = [formation.render(g.images) for g in groups][-1]
+        record = formation.last_render
+        difference = [SeamTracker(0.0, 2560).path_difference(
+            record.warped[o.left], record.warped[o.right], record.layers[o.left].valid, record.layers[o.right].valid,
+            record.seams[o.index].columns) for o in bank.overlaps]
+        rendered[search_width] = erp, formation, np.array(difference)
+    (coarse, formation, coarse_difference), (fine, full, fine_difference) = rendered[1280], rendered[4096]
+    assert formation.seam_step == 2 and full.seam_step == 1
+    assert all(p.columns.shape == (1280,) for p in formation.last_render.seams.values())
+    dark = lambda erp: erp.astype(np.int32).sum(axis=2) < 15  # noqa: E731
+    assert not (dark(coarse) & ~dark(fine)).any()
+    reach = full._band + full.fusion.read_margin
+    bands = np.zeros(2560, bool)
+    for overlap in bank.overlaps:
+        bands[np.arange(round(overlap.centre_column) - reach, round(overlap.centre_column) + reach + 1) % 2560] = True
+    assert np.array_equal(coarse[:, ~bands], fine[:, ~bands])
+    assert np.all(coarse_difference <= 1.15 * fine_difference), (coarse_difference, fine_difference)
 
 
 @pytest.mark.parametrize('method', ['ours', 'depth'])

@@ -299,6 +299,30 @@ def test_band_terms_and_path_difference_with_falloff_levels_equal_the_corrected_
     assert tracker.path_difference(same, same, valid, valid, columns) == 0.0
 
 
+def test_a_tracker_on_every_second_pixel_finds_the_path_of_the_decimated_layers():
+    """step 2: the band terms read every 2nd row and column, bit for bit the decimated layers'; the
+    path, the reused one and the colour difference it is reused by are those of a tracker on the
+    decimated layers, at the full resolution."""
+    import cv2
+    height, width = 240, 800
+    rng = np.random.default_rng(11)
+    a, b = (cv2.GaussianBlur(rng.integers(0, 256, (height, width, 3), dtype=np.uint8), (0, 0), 3) for _ in range(2))
+    valid = np.ones((height, width), bool)
+    valid[:, 395:405] = False
+    for start in (150, 760):
+        full = band_terms(a, b, valid, valid, start, 37, step=2)
+        decimated = band_terms(a[::2, ::2], b[::2, ::2], valid[::2, ::2], valid[::2, ::2], start // 2, 37)
+        assert all(np.array_equal(x, y) for x, y in zip(full, decimated))
+    coarse, fine = SeamTracker(201.0, width // 2, step=2), SeamTracker(201.0, width // 2)
+    small = [np.ascontiguousarray(x[::2, ::2]) for x in (a, b, valid)]
+    for _ in range(2):  # the second search under the temporal constraint
+        path, reference = coarse.update(a, b, valid, valid), fine.update(small[0], small[1], small[2], small[2])
+        assert np.array_equal(path.columns, np.repeat(2 * reference.columns, 2)) and path.columns.shape == (height,)
+        assert path.half_width == 2 * reference.half_width and path.cost == reference.cost
+    reused = coarse.reuse(a, b, valid, valid, 0.0)
+    assert reused is not None and np.array_equal(reused.columns, path.columns)
+
+
 def test_band_terms_grey_is_cv2s_for_every_colour():
     """The 15-bit grey weights reproduce cv2.cvtColor RGB2GRAY for all 2^24 colours."""
     import cv2
