@@ -302,19 +302,21 @@ class DepthEstimator:
         """A settled or carried map smoothed where a camera's layer would tear (`_torn`), in up to
         `tear_guard` passes: blurred over `tear_filter_px` around each tear, at the pixels where a
         camera's image is flat and the photometric cost stays within `tear_cost_ratio` of the map's
-        (textured pixels keep the depth they align by; a step at an occlusion the images show is no
-        tear). The steps come from the temporal blend, the carried maps and what the untear filter
-        leaves."""
+        or the map's own is above `tear_mismatch_cost` (textured pixels keep the depth they align by;
+        a step at an occlusion the images show is no tear). The steps come from the temporal blend,
+        the carried maps and what the untear filter leaves."""
         p, ob = self.params, self.output_band(overlap)
         radius = max(1, round(self._flow_px(p.tear_filter_px)))
         around = np.ones((2 * radius + 1,) * 2, np.uint8)
         inverse_depth = inverse_depth.astype(np.float32)
         _, _, logs, cost = self._photometry(views, overlap)
-        original = self._map_cost(logs, cost, ob.projection, inverse_depth)  # the bound: a ratio of the map's cost
+        original = None  # the map's own cost, the bound's reference: once something tears
         for _ in range(p.tear_guard):
             torn, flat = self._torn(views, overlap, inverse_depth)
             if not torn.any():
                 break
+            if original is None:
+                original = self._map_cost(logs, cost, ob.projection, inverse_depth)
             smooth = cv2.GaussianBlur(inverse_depth, (0, 0), radius)
             harmless = (self._map_cost(logs, cost, ob.projection, smooth) <= (
                 p.tear_cost_ratio * original + p.refine_min_contrast)) | (original > p.tear_mismatch_cost)
