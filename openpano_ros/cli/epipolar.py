@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     # an absent camera's None is never read: the overlaps it belongs to skip that group
     views = [GreyViews(cast(Sequence[np.ndarray], images)) for images in kept.values()]
     tolerance = depth.params.calibration_tolerance_deg
-    px_per_deg = depth.flow_grid.width / 360.0
+    px_per_deg = depth.flow_grid.px_per_degree
     print(f'matches of the depth estimate against the epipolar lines of {args.camchain} '
           f'({len(kept)} groups of {args.epipolar_from}; tolerance {tolerance} deg):')
     off = 0

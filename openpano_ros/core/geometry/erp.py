@@ -31,6 +31,11 @@ class ErpGrid:
     def shape(self) -> tuple[int, int]:
         return self.height, self.width
 
+    @property
+    def px_per_degree(self) -> float:
+        """Columns per degree of longitude."""
+        return self.width / 360.0
+
     def angles(self, u: np.ndarray | float, v: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Longitude theta and elevation phi (radians) of pixel coordinates."""
         theta = 2 * np.pi * np.asarray(u, dtype=np.float64) / self.width - np.pi

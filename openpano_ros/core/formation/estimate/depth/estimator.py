@@ -221,7 +221,7 @@ class DepthEstimator:
         s_fallback = 1.0 / float(np.clip(fallback_radius, *self.depth_range))
         fields, across = self._fields(greys, fb, overlap)
         p = self.params
-        if across > p.calibration_tolerance_deg * self.flow_grid.width / 360.0:
+        if across > p.calibration_tolerance_deg * self.flow_grid.px_per_degree:
             # the matches leave the epipolar lines: the calibration is off, triangulated depth would be worse
             shape = self.output_band(overlap).coarse_rays.shape[:2]
             return OverlapDepth(np.full(shape, s_fallback, np.float32), np.zeros(shape, np.float32),

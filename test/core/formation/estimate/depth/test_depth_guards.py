@@ -124,7 +124,7 @@ def test_an_overlap_keeps_its_radius_where_the_matches_leave_the_epipolar_lines(
     overlap = estimator.overlaps[0]
     depth = estimator.measure(group.images, overlap, 3.0)
     assert depth.calibrated is calibrated
-    assert (depth.across_px > estimator.params.calibration_tolerance_deg * estimator.flow_grid.width / 360) is (
+    assert (depth.across_px > estimator.params.calibration_tolerance_deg * estimator.flow_grid.px_per_degree) is (
         not calibrated)
     if not calibrated:
         assert np.all(depth.inverse_depth == np.float32(1 / 3.0)) and not depth.confidence.any()
