@@ -4,6 +4,7 @@ side), then the report written from them and the bag input."""
 import math
 import shutil
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -15,16 +16,19 @@ from openpano_ros.cli.evaluate import options
 from openpano_ros.cli.main import build_parser, main
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.methods.depth import depth_range
+from openpano_ros.core.geometry.body_masks import field_of_view, find_body
 from openpano_ros.core.geometry.erp import ErpGrid
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
 from openpano_ros.core.navigation.rig_poses import Mounting
 from openpano_ros.evaluation.evaluate import EvaluateOptions, evaluate, write_report
-from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, read_bag_groups
+from openpano_ros.evaluation.experiments import TRUE_DEPTH, TRUE_DEPTH_CADENCE, evaluate_synthetic, read_bag_groups
 from openpano_ros.evaluation.metrics import nan_median
 from openpano_ros.evaluation.references import true_measurements
 from openpano_ros.paths import default_calib
 from openpano_ros.ros.cdr import serialize_pose_stamped
+from openpano_ros.sim import SyntheticScene, load_or_render_sequence, rig_body_sequence
+from openpano_ros.sim.scenes import scene_config
 
 
 def _args(*argv):
@@ -121,6 +125,29 @@ def test_depth_tears_no_more_than_the_true_depth(kind):
     results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
     tears = {k: nan_median(r.tears) for k, r in results.items()}
     assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
+
+
+def test_with_the_mask_makers_body_masks_depth_tears_no_more_than_the_true_depth_on_the_rig_body(half_rig):
+    """rig_body with each camera's body masked as `calib-check --masks-from` finds it (body_masks.find_body
+    on 8 pairs of low_flight frames 1 s apart): depth's tears within 1.5x the true depth's, its Flow P90
+    within 2x the true depth's and under ours'. Measured (640x320, 4 groups, depth / true depth / ours):
+    tears 0.253 / 0.214 / 0.033 %, Flow P90 0.45 / 0.38 / 2.69 px; without the masks tears 0.254 /
+    0.125 / 0.000 % (2.0x: fails). The masks change depth's own tears little here (over 6 groups 0.301
+    -> 0.194 %); the true depth's rise on the masked layers."""
+    sequence = rig_body_sequence(half_rig, 'low_flight', pairs=8)
+    cameras = []
+    for i, cam in enumerate(half_rig.cameras):
+        pairs = [(sequence.groups[2 * j].images[i], sequence.groups[2 * j + 1].images[i]) for j in range(8)]
+        cameras.append(replace(cam, mask=~find_body(pairs, field_of_view(cam)).body))
+    masked = replace(half_rig, cameras=tuple(cameras), fingerprint=f'{half_rig.fingerprint} masked')
+    grid, config = ErpGrid(640, 320), scene_config('rig_body')
+    groups = load_or_render_sequence(half_rig, config, 4, grid=grid)
+    results = evaluate_synthetic(ProjectionBank(masked, grid), SyntheticScene(config), groups,
+                                 ['ours', 'depth', TRUE_DEPTH])
+    tears = {k: nan_median(r.tears) for k, r in results.items()}
+    flow = {k: r.flow_summary[1] for k, r in results.items()}
+    assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
+    assert flow['depth'] <= min(2 * flow[TRUE_DEPTH], flow['ours']), flow
 
 
 def test_ours_is_best_on_geometry_with_its_gain_over_fixed_radius(evaluated):
