@@ -37,7 +37,11 @@ constraint (e.g. the previous path lies outside the narrow band) is infeasible a
 no candidate is feasible (only after a change of band geometry) the tracker restarts without the
 temporal term.
 
-Longer than most modules (~460 lines): the cost terms, the numba DP and the tracker that carries
+On ERPs at least twice 1280 columns wide the search runs on every k-th row and column
+(`SeamTracker` step; methods.seam.seam_search_step), the paths returned at full resolution (at
+2560x1280 a search costs 0.6x, the colour difference along the paths 0-14 % more).
+
+Longer than most modules (~590 lines): the cost terms, the numba DP and the tracker that carries
 a path from frame to frame are one algorithm of the paper and are tested as one.
 """
 from __future__ import annotations
