@@ -39,7 +39,7 @@ temporal term.
 
 On ERPs at least twice 1280 columns wide the search runs on every k-th row and column
 (`SeamTracker` step; methods.seam.seam_search_step), the paths returned at full resolution (at
-2560x1280 a search costs 0.6x, the colour difference along the paths 0-14 % more).
+2560x1280 a render with a search takes 0.6x the time, the paths differ in colour 0-14 % more).
 
 Longer than most modules (~590 lines): the cost terms, the numba DP and the tracker that carries
 a path from frame to frame are one algorithm of the paper and are tested as one.
