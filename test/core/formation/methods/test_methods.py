@@ -160,7 +160,7 @@ def test_seams_of_a_2560_wide_erp_are_searched_on_every_second_pixel(half_rig, m
     groups = load_or_render_sequence(half_rig, SceneConfig(kind='near'), 2, FIELD_PHOTOMETRIC)
     first = Group(groups[0].stamp_ns, groups[0].images, index=0)
     rendered = {}
-    for search_width in (seam.SEAM_SEARCH_WIDTH, 4096):
+    for search_width in (1280, 4096):  # the shipped grid, and one wider than the ERP (a full search)
         monkeypatch.setattr(seam, 'SEAM_SEARCH_WIDTH', search_width)
         formation = make_formation('ours', bank)
         for job in formation.jobs(first, ('exposure', 'radius')).values():
@@ -178,7 +178,8 @@ def test_seams_of_a_2560_wide_erp_are_searched_on_every_second_pixel(half_rig, m
     (coarse, formation, coarse_difference), (fine, full, fine_difference) = rendered[1280], rendered[4096]
     assert formation.seam_step == 2 and full.seam_step == 1
     assert all(p.columns.shape == (1280,) for p in formation.last_render.seams.values())
-    dark = lambda erp: erp.astype(np.int32).sum(axis=2) < 15  # noqa: E731
+    def dark(erp: np.ndarray) -> np.ndarray:
+        return erp.astype(np.int32).sum(axis=2) < 15
     assert not (dark(coarse) & ~dark(fine)).any()
     reach = full._band + full.fusion.read_margin
     bands = np.zeros(2560, bool)
