@@ -63,8 +63,10 @@ def test_starved_state_jobs_warn_with_the_age_of_each_kind(small, monkeypatch):
         assert d['state_age_radius_s'] == d['state_age_exposure_s'] == 'never'
         erps = len(got['erp'])
         assert graph.wait_for(lambda: len(got['erp']) >= erps + 5, 30)  # rendering goes on ...
-        d = diag_values(got['diag'][-1])
-        assert int(d['jobs_accepted_radius']) == 0 and 'state jobs starved' in d['_message']  # ... starved
+        # ... still starved (waited for: a busy machine can delay the images past camera_timeout_s, and a
+        # message of that moment reads "no input images")
+        assert wait_diag(graph, got, lambda d: 'state jobs starved' in d['_message'], 30)
+        assert int(diag_values(got['diag'][-1])['jobs_accepted_radius']) == 0
         monkeypatch.undo()  # the next render's resume lets the jobs run
         assert wait_diag(graph, got, lambda d: d['_level'] == 0 and d['state_age_radius_s'] != 'never', 60)
         d = diag_values(got['diag'][-1])
