@@ -115,8 +115,7 @@ class DepthFormation(SeamFormation):
                 else:
                     self.depth_poses[p] = result.pose
             self._patches.update(result.patches)
-            self._recompose({o.left for o in self.bank.overlaps if o.index in result.depths}
-                            | {o.right for o in self.bank.overlaps if o.index in result.depths})
+            self._recompose({c for o in self.bank.overlaps if o.index in result.depths for c in (o.left, o.right)})
         self.stage_times.job('depth', result.cpu_s)
 
     def _forget(self, overlap: int) -> None:

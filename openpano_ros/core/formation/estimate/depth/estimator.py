@@ -225,7 +225,7 @@ class DepthEstimator:
             # the matches leave the epipolar lines: the calibration is off, triangulated depth would be worse
             shape = self.output_band(overlap).coarse_rays.shape[:2]
             return OverlapDepth(np.full(shape, s_fallback, np.float32), np.zeros(shape, np.float32),
-                                np.full(shape, FALLBACK, np.float32), across_px=across, calibrated=False)
+                                np.full(shape, FALLBACK, np.uint8), across_px=across, calibrated=False)
         # one row profile of both cameras' fields (their rows nearly coincide: the baseline runs along them)
         profile, has_row = row_profile(np.hstack([f[0] for f in fields]), np.hstack([f[1] for f in fields]),
                                        self.s_min, self.s_max, self._match_px(p.row_sigma_px), p.row_support)
