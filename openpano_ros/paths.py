@@ -7,8 +7,10 @@ package directory.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import sys
+import time
 from pathlib import Path
 
 PACKAGE = 'openpano_ros'
@@ -16,6 +18,8 @@ SOURCE_ROOT = Path(__file__).resolve().parents[1]
 FASTDDS_PROFILE = 'fastdds_large_shm.xml'
 DEFAULT_CALIB = 'openpano_rig.yaml'
 PROFILE_ENV_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+SHM_DIR = Path('/dev/shm')  # where Fast DDS keeps its shared-memory segments on Linux
+SEGMENT_MIN_AGE_S = 30.0  # a younger segment's owner may not hold its lock yet
 
 
 def _share_candidates() -> list[Path]:
@@ -67,3 +71,47 @@ def use_large_shm_profile() -> str | None:
         os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
         return path
     return None
+
+
+
+def dead_shm_segments(directory: Path = SHM_DIR, min_age_s: float = SEGMENT_MIN_AGE_S) -> list[Path]:
+    """The Fast DDS shared-memory segments (``fastrtps_<id>``) whose owner has ended without closing
+    them: killed, or gone through ``os._exit`` with its participant alive. The owner holds an
+    exclusive lock on the segment's ``_el`` file while it lives, so a segment whose lock can be
+    taken is dead; one younger than `min_age_s` is skipped (its owner may not have locked it yet).
+    Ports (``fastrtps_port<N>``) are left out: Fast DDS reclaims them itself."""
+    dead = []
+    for lock in sorted(directory.glob('fastrtps_*_el')):
+        if lock.name.startswith('fastrtps_port'):
+            continue
+        try:
+            if time.time() - lock.stat().st_mtime < min_age_s:
+                continue
+            fd = os.open(lock, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            dead.append(lock.with_name(lock.name.removesuffix('_el')))
+        except OSError:  # held: its owner lives
+            pass
+        finally:
+            os.close(fd)
+    return dead
+
+
+def remove_dead_shm_segments(directory: Path = SHM_DIR, min_age_s: float = SEGMENT_MIN_AGE_S) -> tuple[int, int]:
+    """Delete the `dead_shm_segments` and their lock files: nothing else frees them before a reboot,
+    and the large-SHM profile's are 134 MB each. Returns (segments, bytes) removed; another user's
+    files are left (the sticky /dev/shm refuses)."""
+    removed = freed = 0
+    for segment in dead_shm_segments(directory, min_age_s):
+        try:
+            size = segment.stat().st_size if segment.exists() else 0
+            segment.unlink(missing_ok=True)
+            segment.with_name(segment.name + '_el').unlink()
+        except OSError:
+            continue
+        removed += 1
+        freed += size
+    return removed, freed

@@ -13,7 +13,7 @@ import sys
 
 import cv2
 
-from openpano_ros.paths import use_large_shm_profile
+from openpano_ros.paths import remove_dead_shm_segments, use_large_shm_profile
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameters
 M_MMAP_THRESHOLD = -3
@@ -58,11 +58,14 @@ def tune_process() -> None:
     cv2.setNumThreads(1)
 
 
-def tune_for_large_frames() -> None:
+def tune_for_large_frames() -> tuple[int, int]:
     """Before ``rclpy.init``: the shipped large-SHM Fast DDS profile unless the user set one
-    (`paths.use_large_shm_profile`) and `tune_process`."""
+    (`paths.use_large_shm_profile`), the segments of ended processes removed and `tune_process`.
+    Returns what `paths.remove_dead_shm_segments` removed: (segments, bytes)."""
     use_large_shm_profile()
+    removed = remove_dead_shm_segments()
     tune_process()
+    return removed
 
 
 def freeze_startup_objects() -> None:

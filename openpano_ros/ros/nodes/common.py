@@ -5,6 +5,7 @@ import copy
 import os
 import re
 import sys
+import traceback
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -118,27 +119,49 @@ def startup_error(exc: Exception) -> str:
     return text if isinstance(exc, known) else f'{type(exc).__name__}: {text}'
 
 
+def destroy_half_built(exc: BaseException) -> None:
+    """Destroy the node whose constructor raised `exc` (the innermost ``self`` of its traceback that
+    is one): with its own destroy_node, or rclpy's where the subclass's parts do not exist yet."""
+    nodes = [frame.f_locals.get('self') for frame, _ in traceback.walk_tb(exc.__traceback__)]
+    node = next((n for n in reversed(nodes) if isinstance(n, Node)), None)
+    if node is None:
+        return
+    for destroy in (type(node).destroy_node, Node.destroy_node):
+        try:
+            destroy(node)
+            return
+        except AttributeError:  # a part not built; with rclpy's own: no handle, so no participant
+            continue
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None:
     """main(): large-SHM Fast DDS profile, frame-friendly process settings, init, the node, its
     start-up objects frozen out of the garbage collector, spin until Ctrl-C, clean shutdown. A node
     that cannot start (bad argument, parameter, calibration or topic name) prints one line and exits
     with status 2 (OPENPANO_DEBUG=1 shows the traceback); Ctrl-C before it started exits with 130.
     Both leave through os._exit: what the half-built node started (job processes, the threads
-    waiting on them) must not hold the exit."""
-    tune_for_large_frames()
+    waiting on them) must not hold the exit; the half-built node itself is destroyed first, or its
+    DDS participant's shared-memory segment would outlive the process."""
+    dead_segments, dead_bytes = tune_for_large_frames()
     node = None
     executor = None
     exit_status = None
+    stopped: BaseException | None = None
     try:
         rclpy.init(args=args if args is not None else sys.argv)
         executor = SingleThreadedExecutor()
         node = factory()
+        if dead_segments:
+            node.get_logger().info(f'removed {dead_segments} shared-memory segments of ended Fast DDS processes '
+                                   f'({dead_bytes / 2**20:.0f} MiB)')
         freeze_startup_objects()
         executor.add_node(node)
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except (KeyboardInterrupt, ExternalShutdownException) as exc:
         exit_status = 130 if node is None else None
+        stopped = exc
     except Exception as exc:
+        stopped = exc
         if node is None and not os.environ.get('OPENPANO_DEBUG'):
             print(f'{getattr(factory, "__name__", "node")}: error: {startup_error(exc)}', file=sys.stderr, flush=True)
             exit_status = 2
@@ -149,6 +172,8 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
             if executor is not None:  # made before the node
                 executor.remove_node(node)
             node.destroy_node()
+        elif stopped is not None:
+            destroy_half_built(stopped)
         if executor is not None:
             executor.shutdown()
         try_shutdown()

@@ -97,5 +97,9 @@ class ManagedNode(LifecycleNodeMixin, Node):
         return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:
+        """Clean up, then destroy the lifecycle state machine (rclpy's mixin has no call for it; it
+        holds the node's handle, and with it the DDS participant, until the object is collected)
+        and the node."""
         self._cleanup()
+        self._state_machine.destroy_when_not_in_use()
         super().destroy_node()

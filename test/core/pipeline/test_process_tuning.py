@@ -1,9 +1,13 @@
 """Process settings for large frames (core.pipeline.process_tuning): GIL switch interval, allocator."""
+import os
 import platform
 import subprocess
 import sys
+import time
 
 import pytest
+
+from openpano_ros.paths import SHM_DIR
 
 
 def test_tuning_shortens_the_gil_switch_interval_and_keeps_opencv_on_one_thread():
@@ -57,3 +61,22 @@ def test_freed_frames_kept_by_the_tuned_heap_are_released_after_a_backlog():
     base, kept, released = map(int, out.stdout.split())
     assert kept - base > 120  # 160 MB of frames kept after free
     assert released - base < 40
+
+
+@pytest.mark.skipif(not SHM_DIR.is_dir(), reason=f'no {SHM_DIR}')
+def test_tuning_removes_a_dead_processs_segment_from_the_shared_memory_directory():
+    name = f'fastrtps_{os.getpid():016x}'  # no live participant's: theirs are random 64-bit ids
+    segment = SHM_DIR / name
+    segment.write_bytes(bytes(1 << 20))
+    lock = SHM_DIR / f'{name}_el'
+    lock.touch()
+    os.utime(lock, (time.time() - 3600,) * 2)
+    try:
+        code = ('from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames\n'
+                'print(*tune_for_large_frames())\n')
+        out = subprocess.run([sys.executable, '-c', code], check=True, capture_output=True, text=True)
+        removed, freed = map(int, out.stdout.split())
+        assert removed >= 1 and freed >= 1 << 20 and not segment.exists() and not lock.exists()
+    finally:
+        segment.unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)

@@ -23,6 +23,7 @@ from openpano_ros.core.geometry.projection_bank import RADIUS_BANK_M, Projection
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file
+from openpano_ros.paths import dead_shm_segments
 from openpano_ros.ros import conversions
 from openpano_ros.ros.nodes import stitcher as stitcher_module
 from openpano_ros.ros.nodes.camera_group import CameraGroup
@@ -395,8 +396,10 @@ def test_a_node_with_a_bad_calibration_prints_one_line_and_exits_2(tmp_path):
     calib = tmp_path / 'bad.yaml'
     calib.write_text('cam0:\n  camera_model: pinhole\n  intrinsics: [-3, 400, 320, 240]\n')
     env = {**os.environ, 'ROS_DOMAIN_ID': str(1 + (os.getpid() + 7) % 100)}
+    dead_before = set(dead_shm_segments(min_age_s=0))
     proc = subprocess.run([sys.executable, '-m', 'openpano_ros.ros.nodes.stitcher', '--ros-args', '-p',
                            f'calib:={calib}'], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 2
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith('Stitcher: error: ') and 'bad.yaml' in lines[0], proc.stderr
+    assert set(dead_shm_segments(min_age_s=0)) <= dead_before  # its DDS participant was destroyed
