@@ -41,7 +41,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
-from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames
+from openpano_ros.core.pipeline.process_tuning import END_WITH_PARENT_ENV, tune_for_large_frames
 from openpano_ros.core.pipeline.settings import SETTINGS
 from openpano_ros.core.pipeline.statistics import OutputStatistics
 from openpano_ros.evaluation.soak import (
@@ -113,7 +113,13 @@ def _spawn(module: str, params: dict, extra: Sequence[str] = ()) -> subprocess.P
     cmd = [sys.executable, '-m', module, *_ros_args(params)]
     for item in extra:
         cmd += ['-p', item]
-    return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+    return subprocess.Popen(cmd, env=_child_env(), start_new_session=True)
+
+
+def _child_env() -> dict[str, str]:
+    """A graph process's environment: unbuffered, and ended (SIGINT) with this process, even when this
+    one is killed (`process_tuning.end_with_parent`)."""
+    return dict(os.environ, PYTHONUNBUFFERED='1', **{END_WITH_PARENT_ENV: str(os.getpid())})
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -233,7 +239,7 @@ def spawn_bag_publisher(bag: str, calib: str, rate: float, groups: int) -> subpr
     """The bag publisher process of `--bag` (cli.bench_nodes publish-bag: `publish_bag`), in a session of its own."""
     cmd = [sys.executable, '-m', 'openpano_ros.cli.bench_nodes', 'publish-bag', bag, '--calib', calib,
            '--rate', str(rate), '--groups', str(groups)]
-    return subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+    return subprocess.Popen(cmd, env=_child_env(), start_new_session=True)
 
 
 def restamped(raw: bytes, stamp: int) -> bytes:

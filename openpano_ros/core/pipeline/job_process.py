@@ -23,7 +23,6 @@ restart after a crash is counted (`restarts`) and reported to `on_restart`.
 """
 from __future__ import annotations
 
-import ctypes
 import mmap
 import os
 import pickle
@@ -37,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from openpano_ros.core.pipeline.process_tuning import signal_when_parent_ends
 
 THREAD_LIMITS = dict.fromkeys(('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS', 'NUMBA_NUM_THREADS',
                                'OPENCV_FOR_THREADS_NUM'), '1')
@@ -54,7 +55,6 @@ class PortableJob:
         return True
 
 
-PR_SET_PDEATHSIG = 1
 SHARED_MIN_BYTES = 1 << 16  # buffers at least this large go through the arena
 # `python -c` puts '' (the working directory) first on sys.path: the child takes it off before any import
 CHILD_MAIN = ("import sys; sys.path[:] = [p for p in sys.path if p]; "
@@ -243,20 +243,12 @@ class JobProcess:
             self._discard()
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this process when its parent ends (also while it is paused)."""
-    try:
-        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):
-        pass
-
-
 def serve(job_fd: int, result_fd: int, arena_fd: int, nice: int, idle: int = 1) -> None:
     """Child side: run jobs until the parent closes the pipe. The child runs in a session of its own,
     so a terminal's Ctrl-C (sent to the foreground process group) never reaches it, not even while
     its interpreter starts; the parent handles it and stops the child."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
+    signal_when_parent_ends(signal.SIGKILL)  # also while it is paused
     if nice > 0:
         os.nice(nice)
     if idle and hasattr(os, 'SCHED_IDLE'):  # Linux: run only when a CPU would otherwise idle

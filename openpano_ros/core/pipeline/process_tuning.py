@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import os
+import signal
 import sys
 
 import cv2
@@ -20,6 +22,8 @@ M_MMAP_THRESHOLD = -3
 HEAP_ALLOCATION_LIMIT = 64 << 20  # bytes served from the heap (reused) instead of fresh mappings
 HEAP_TRIM_THRESHOLD = 512 << 20  # free memory kept by the heap before it is returned to the system
 GIL_SWITCH_INTERVAL_S = 0.0005  # Python's default is 0.005
+PR_SET_PDEATHSIG = 1  # prctl option (Linux)
+END_WITH_PARENT_ENV = 'OPENPANO_END_WITH_PARENT'  # the pid of the parent whose end stops this process
 
 
 def reuse_freed_frames() -> bool:
@@ -58,10 +62,30 @@ def tune_process() -> None:
     cv2.setNumThreads(1)
 
 
+def signal_when_parent_ends(signum: int) -> bool:
+    """Linux: the kernel sends `signum` to this process when its parent ends, even by SIGKILL.
+    False where that is not available."""
+    try:
+        return ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signum) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def end_with_parent() -> None:
+    """A process started with OPENPANO_END_WITH_PARENT set to its parent's pid (the nodes that
+    `bench-nodes` and `demo` start) gets SIGINT, a clean shutdown, when that parent ends, so no
+    orphan keeps the CPU or its DDS segment. It exits now if the parent has already gone. The
+    variable is removed, so this process's own children do not inherit it."""
+    parent = os.environ.pop(END_WITH_PARENT_ENV, '')
+    if parent and signal_when_parent_ends(signal.SIGINT) and os.getppid() != int(parent):
+        raise SystemExit(130)
+
+
 def tune_for_large_frames() -> tuple[int, int]:
-    """Before ``rclpy.init``: the shipped large-SHM Fast DDS profile unless the user set one
-    (`paths.use_large_shm_profile`), the segments of ended processes removed and `tune_process`.
-    Returns what `paths.remove_dead_shm_segments` removed: (segments, bytes)."""
+    """Before ``rclpy.init``: `end_with_parent`, the shipped large-SHM Fast DDS profile unless the
+    user set one (`paths.use_large_shm_profile`), the segments of ended processes removed and
+    `tune_process`. Returns what `paths.remove_dead_shm_segments` removed: (segments, bytes)."""
+    end_with_parent()
     use_large_shm_profile()
     removed = remove_dead_shm_segments()
     tune_process()

@@ -4,6 +4,7 @@ import platform
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -80,3 +81,44 @@ def test_tuning_removes_a_dead_processs_segment_from_the_shared_memory_directory
     finally:
         segment.unlink(missing_ok=True)
         lock.unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan's reaper may be slow)."""
+    try:
+        return Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return False
+
+
+CHILD = ('import os, sys, time\n'
+         'from openpano_ros.core.pipeline.process_tuning import END_WITH_PARENT_ENV, end_with_parent\n'
+         'end_with_parent()\n'
+         'print(os.getpid(), END_WITH_PARENT_ENV in os.environ, flush=True)\n'
+         'time.sleep(600)\n')
+
+
+@pytest.mark.skipif(platform.system() != 'Linux', reason='PR_SET_PDEATHSIG is Linux')
+def test_a_child_given_its_parents_pid_ends_when_the_parent_is_killed():
+    parent = ('import os, subprocess, sys, time\n'
+              'from openpano_ros.core.pipeline.process_tuning import END_WITH_PARENT_ENV\n'
+              'subprocess.Popen([sys.executable, "-c", sys.argv[1]], '
+              'env=dict(os.environ, **{END_WITH_PARENT_ENV: str(os.getpid())}))\n'
+              'time.sleep(600)\n')
+    proc = subprocess.Popen([sys.executable, '-c', parent, CHILD], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    pid, inherited = proc.stdout.readline().split()
+    assert inherited == 'False' and _running(int(pid))  # its own children would not inherit it
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 60
+    while _running(int(pid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(int(pid))
+
+
+@pytest.mark.skipif(platform.system() != 'Linux', reason='PR_SET_PDEATHSIG is Linux')
+def test_a_child_whose_named_parent_has_gone_exits_at_once():
+    env = dict(os.environ, OPENPANO_END_WITH_PARENT='1')  # its parent is this process, not pid 1
+    out = subprocess.run([sys.executable, '-c', CHILD], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 130 and out.stdout == ''
