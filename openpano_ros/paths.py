@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ DEFAULT_CALIB = 'openpano_rig.yaml'
 PROFILE_ENV_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 SHM_DIR = Path('/dev/shm')  # where Fast DDS keeps its shared-memory segments on Linux
 SEGMENT_MIN_AGE_S = 30.0  # a younger segment's owner may not hold its lock yet
+SEGMENT_SIZE = re.compile(r'<segment_size>\s*(\d+)\s*</segment_size>')  # a profile's SHM transport
 
 
 def _share_candidates() -> list[Path]:
@@ -115,3 +117,23 @@ def remove_dead_shm_segments(directory: Path = SHM_DIR, min_age_s: float = SEGME
         removed += 1
         freed += size
     return removed, freed
+
+
+def shm_shortfall(directory: Path = SHM_DIR) -> str:
+    """A warning when `directory` has less room than the shared-memory segment of the Fast DDS
+    profile in effect (a container's default /dev/shm is 64 MB; the shipped profile's segment is
+    128 MB): Fast DDS then falls back to UDP for every frame. '' when it fits, or when no profile
+    with a segment size is set."""
+    profile = next((os.environ[var] for var in PROFILE_ENV_VARS if os.environ.get(var)), '')
+    try:
+        sizes = [int(size) for size in SEGMENT_SIZE.findall(Path(profile).read_text())]
+        stat = os.statvfs(directory)
+    except (OSError, ValueError):
+        return ''
+    free = stat.f_bavail * stat.f_frsize
+    if not sizes or free >= max(sizes):
+        return ''
+    return (f'{directory} has {free / 2**20:.0f} MiB free, less than the {max(sizes) / 2**20:.0f} MiB shared-memory '
+            f'segment of the Fast DDS profile {profile}: Fast DDS falls back to UDP for the images (copies, losses). '
+            'Give a container more (docker --shm-size=1g, or --ipc=host) or set FASTRTPS_DEFAULT_PROFILES_FILE to '
+            'a profile with a smaller segment_size')

@@ -51,7 +51,8 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     every = max(1, args.every)
-    tune_for_large_frames()
+    for warning in tune_for_large_frames():
+        print(f'openpano demo: warning: {warning}', file=sys.stderr, flush=True)
     print(f'openpano demo: synthetic rig of {calib}', flush=True)
     prepare_synthetic(calib, args.groups, args.cache_dir, log=lambda text: print(f'  {text}', flush=True))
     written: list[Path] = []

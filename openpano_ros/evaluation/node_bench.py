@@ -265,7 +265,7 @@ def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> in
     from openpano_ros.ros.cdr import serialize_rig_pose
     from openpano_ros.ros.nodes.common import qos
     from openpano_ros.ros.topics import camera_topics
-    tune_for_large_frames()
+    tune_for_large_frames()  # bench-nodes, its parent, has printed the warnings
     rig = load_camchain(calib)
     bag_input, encoding, compressed = bag_groups(bag, rig, groups)
     messages = serialized(bag_input, encoding, compressed)
@@ -427,7 +427,8 @@ def bench_nodes(options: NodeBenchOptions) -> dict:
     methods = [m for m in options.methods if m in METHODS]
     if not methods:
         raise ValueError(f'no known method in {list(options.methods)}')
-    tune_for_large_frames()
+    for warning in tune_for_large_frames():
+        print(f'bench-nodes: warning: {warning}', file=sys.stderr, flush=True)
     calib = options.calib or default_calib()
     if options.bag:
         from openpano_ros.core.geometry.rig import load_camchain

@@ -15,7 +15,7 @@ import sys
 
 import cv2
 
-from openpano_ros.paths import remove_dead_shm_segments, use_large_shm_profile
+from openpano_ros.paths import SHM_DIR, remove_dead_shm_segments, shm_shortfall, use_large_shm_profile
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameters
 M_MMAP_THRESHOLD = -3
@@ -81,15 +81,18 @@ def end_with_parent() -> None:
         raise SystemExit(130)
 
 
-def tune_for_large_frames() -> tuple[int, int]:
+def tune_for_large_frames() -> list[str]:
     """Before ``rclpy.init``: `end_with_parent`, the shipped large-SHM Fast DDS profile unless the
     user set one (`paths.use_large_shm_profile`), the segments of ended processes removed and
-    `tune_process`. Returns what `paths.remove_dead_shm_segments` removed: (segments, bytes)."""
+    `tune_process`. Returns warnings for the caller's log: how many segments were removed, and
+    `paths.shm_shortfall`."""
     end_with_parent()
     use_large_shm_profile()
-    removed = remove_dead_shm_segments()
+    removed, freed = remove_dead_shm_segments()
     tune_process()
-    return removed
+    notes = [f'removed {removed} shared-memory segments ({freed / 2**20:.0f} MiB) that ended Fast DDS processes '
+             f'had left in {SHM_DIR}'] if removed else []
+    return notes + [shortfall for shortfall in (shm_shortfall(),) if shortfall]
 
 
 def freeze_startup_objects() -> None:

@@ -142,7 +142,7 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
     Both leave through os._exit: what the half-built node started (job processes, the threads
     waiting on them) must not hold the exit; the half-built node itself is destroyed first, or its
     DDS participant's shared-memory segment would outlive the process."""
-    dead_segments, dead_bytes = tune_for_large_frames()
+    startup_warnings = tune_for_large_frames()
     node = None
     executor = None
     exit_status = None
@@ -151,9 +151,8 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> None
         rclpy.init(args=args if args is not None else sys.argv)
         executor = SingleThreadedExecutor()
         node = factory()
-        if dead_segments:
-            node.get_logger().info(f'removed {dead_segments} shared-memory segments of ended Fast DDS processes '
-                                   f'({dead_bytes / 2**20:.0f} MiB)')
+        for warning in startup_warnings:
+            node.get_logger().warning(warning)
         freeze_startup_objects()
         executor.add_node(node)
         executor.spin()

@@ -74,10 +74,10 @@ def test_tuning_removes_a_dead_processs_segment_from_the_shared_memory_directory
     os.utime(lock, (time.time() - 3600,) * 2)
     try:
         code = ('from openpano_ros.core.pipeline.process_tuning import tune_for_large_frames\n'
-                'print(*tune_for_large_frames())\n')
+                'print(*tune_for_large_frames(), sep="\\n")\n')
         out = subprocess.run([sys.executable, '-c', code], check=True, capture_output=True, text=True)
-        removed, freed = map(int, out.stdout.split())
-        assert removed >= 1 and freed >= 1 << 20 and not segment.exists() and not lock.exists()
+        assert not segment.exists() and not lock.exists()
+        assert out.stdout.startswith('removed ') and ' segments (' in out.stdout.splitlines()[0]
     finally:
         segment.unlink(missing_ok=True)
         lock.unlink(missing_ok=True)
