@@ -75,7 +75,6 @@ def use_large_shm_profile() -> str | None:
     return None
 
 
-
 def dead_shm_segments(directory: Path = SHM_DIR, min_age_s: float = SEGMENT_MIN_AGE_S) -> list[Path]:
     """The Fast DDS shared-memory segments (``fastrtps_<id>``) whose owner has ended without closing
     them: killed, or gone through ``os._exit`` with its participant alive. The owner holds an
