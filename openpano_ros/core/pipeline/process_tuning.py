@@ -74,10 +74,15 @@ def signal_when_parent_ends(signum: int) -> bool:
 def end_with_parent() -> None:
     """A process started with OPENPANO_END_WITH_PARENT set to its parent's pid (the nodes that
     `bench-nodes` and `demo` start) gets SIGINT, a clean shutdown, when that parent ends, so no
-    orphan keeps the CPU or its DDS segment. It exits now if the parent has already gone. The
-    variable is removed, so this process's own children do not inherit it."""
+    orphan keeps the CPU or its DDS segment; a SIGINT ignored since the start (a parent run in the
+    background of a script) is made to interrupt again. It exits now if the parent has already
+    gone. The variable is removed, so this process's own children do not inherit it."""
     parent = os.environ.pop(END_WITH_PARENT_ENV, '')
-    if parent and signal_when_parent_ends(signal.SIGINT) and os.getppid() != int(parent):
+    if not parent or not signal_when_parent_ends(signal.SIGINT):
+        return
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if os.getppid() != int(parent):
         raise SystemExit(130)
 
 

@@ -1,6 +1,7 @@
 """Process settings for large frames (core.pipeline.process_tuning): GIL switch interval, allocator."""
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
@@ -105,7 +106,9 @@ def test_a_child_given_its_parents_pid_ends_when_the_parent_is_killed():
               'subprocess.Popen([sys.executable, "-c", sys.argv[1]], '
               'env=dict(os.environ, **{END_WITH_PARENT_ENV: str(os.getpid())}))\n'
               'time.sleep(600)\n')
-    proc = subprocess.Popen([sys.executable, '-c', parent, CHILD], stdout=subprocess.PIPE, text=True)
+    # SIGINT ignored, as in the background of a script: the child must interrupt all the same
+    proc = subprocess.Popen([sys.executable, '-c', parent, CHILD], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     assert proc.stdout is not None
     pid, inherited = proc.stdout.readline().split()
     assert inherited == 'False' and _running(int(pid))  # its own children would not inherit it
