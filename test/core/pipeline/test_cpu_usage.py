@@ -20,6 +20,9 @@ def test_children_by_command_line_from_the_threads_lists_and_by_ppid(tmp_path):
     thread.join()
     other = spinner('unrelated')
     try:
+        deadline = time.monotonic() + 30  # the ended thread's child moves to another thread's list
+        while child_pids(os.getpid(), MARKER) != [started[0].pid] and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert child_pids(os.getpid(), MARKER) == [started[0].pid]  # forked by another thread
         assert child_pids(os.getpid(), 'no such command') == []
         assert child_pids(started[0].pid, MARKER) == []  # no children of its own
