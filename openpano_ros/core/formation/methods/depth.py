@@ -45,6 +45,7 @@ class DepthFormation(SeamFormation):
         self.depth_updates = {o.index: 0 for o in bank.overlaps}  # accepted depth updates per overlap
         self.fast_updates = {o.index: 0 for o in bank.overlaps}  # of which taken at once (scene change)
         self._estimated_at: dict[int, int] = {}  # overlap -> source group of its last depth job
+        self._refinements: dict[int, int] = {}  # overlap -> its depth jobs since the last that measured
         self.depth_poses: dict[int, Pose] = {}  # overlap -> the rig's pose where its accepted map was estimated
         self._accepted_from: dict[int, int] = {}  # overlap -> source group of its accepted map
         self.transports = {o.index: 0 for o in bank.overlaps}  # accepted maps carried to a later pose
@@ -75,8 +76,22 @@ class DepthFormation(SeamFormation):
         if not overlaps:
             return None
         self._estimated_at.update(dict.fromkeys(overlaps, group.index))
+        refined = frozenset(p for p in overlaps if self._refinable(p, group.pose))
+        self._refinements.update({p: self._refinements.get(p, 0) + 1 if p in refined else 0 for p in overlaps})
         return DepthJob(self.depth, group.index, group.complete_images(), overlaps, self.radii,
-                        {p: d.inverse_depth for p, d in self.depths.items()}, group.pose, dict(self.depth_poses))
+                        {p: d.inverse_depth for p, d in self.depths.items()}, group.pose, dict(self.depth_poses),
+                        refined)
+
+    def _refinable(self, overlap: int, pose: Pose | None) -> bool:
+        """Whether the overlap's next estimate may refine its accepted map instead of measuring: fewer
+        than `measure_every` - 1 refinements since it last measured, and the rig moved at most
+        `refine_motion_m` since that map's pose (measured: at 3 m/s, 0.75 m between estimates, the
+        refined maps lose accuracy; where the pose is unknown, so is the motion)."""
+        p = self.depth_params
+        if overlap not in self.depths or pose is None or overlap not in self.depth_poses:
+            return False
+        return (self._refinements.get(overlap, 0) + 1 < p.measure_every
+                and pose.motion_from(self.depth_poses[overlap])[1] <= p.refine_motion_m)
 
     def transport_job(self, group: Group) -> TransportJob | None:
         """Where the rig moved since an accepted map's estimate: the maps carried to the pose

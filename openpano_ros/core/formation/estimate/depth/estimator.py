@@ -68,6 +68,7 @@ from openpano_ros.core.formation.estimate.depth.geometry import (
 )
 from openpano_ros.core.formation.estimate.depth.kernels import step_pixels, transported_map, triangulated_inverse_depth
 from openpano_ros.core.formation.estimate.depth.numerics import (
+    ACCEPTED,
     FALLBACK,
     MEASURED,
     ROW,
@@ -568,15 +569,26 @@ class DepthEstimator:
         return BandPatch(ob.columns, map1, map2, valid)
 
     def estimate(self, images: Sequence[np.ndarray] | GreyViews, radii: dict[int, float],
-                 accepted: dict[int, np.ndarray], overlaps: Iterable[int] | None = None
-                 ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
+                 accepted: dict[int, np.ndarray], overlaps: Iterable[int] | None = None,
+                 refined: Iterable[int] = ()) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:
         """Smoothed depth of the `overlaps` (indices; default all) and the composed band of both
-        cameras of each; `images` are the group's images or its `GreyViews`."""
-        views, wanted = grey_views(images), None if overlaps is None else set(overlaps)
-        measured = {o.index: self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
+        cameras of each; `images` are the group's images or its `GreyViews`. The `refined` overlaps
+        that have an accepted map start from it (`refined_from`) instead of a measurement."""
+        views, wanted, warm = grey_views(images), None if overlaps is None else set(overlaps), set(refined)
+        measured = {o.index: self.refined_from(views, o, accepted[o.index]) if o.index in warm and o.index in accepted
+                    else self.measure(views, o, radii.get(o.index, BASE_RADIUS_M)) for o in self.overlaps
                     if (wanted is None or o.index in wanted) and views.images[o.left] is not None
                     and views.images[o.right] is not None}
         return self.settled(measured, accepted, views)
+
+    def refined_from(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> OverlapDepth:
+        """The photometric refinement (`_refined`: search, propagation, sweep) started from a map
+        instead of a measurement: about half an estimate's CPU (no DIS flow, no triangulated fields).
+        On the synthetic scenes it keeps the accuracy of estimates that measure each time."""
+        shape = inverse_depth.shape
+        start = OverlapDepth(inverse_depth.astype(np.float32), np.ones(shape, np.float32),
+                             np.full(shape, ACCEPTED, np.uint8))
+        return self._refined(views, overlap, start) if self.params.refine_steps else start
 
     def settled(self, measured: dict[int, OverlapDepth], accepted: dict[int, np.ndarray], views: GreyViews | None = None
                 ) -> tuple[dict[int, OverlapDepth], dict[tuple[int, int], BandPatch]]:

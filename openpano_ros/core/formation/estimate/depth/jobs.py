@@ -25,12 +25,14 @@ class DepthJob(PortableJob):
     accepted: dict[int, np.ndarray] = field(default_factory=dict)  # accepted inverse depth per overlap
     pose: Pose | None = None  # the rig's pose at the source group
     accepted_poses: dict[int, Pose] = field(default_factory=dict)  # where each accepted map was estimated
+    refined: frozenset[int] = frozenset()  # overlaps refined from their accepted map instead of measured
 
     def __call__(self) -> DepthResult:
         self.depth.prepare()  # the geometry, built once (~2 s at 1280x640), is not the estimate's cost
         start = time.thread_time()
         views = GreyViews(self.images)
-        depths, patches = self.depth.estimate(views, self.current, self.accepted_here(views), self.overlaps)
+        depths, patches = self.depth.estimate(views, self.current, self.accepted_here(views), self.overlaps,
+                                              self.refined)
         return DepthResult(self.source_index, depths, patches, time.thread_time() - start, self.pose)
 
     def accepted_here(self, views: GreyViews) -> dict[int, np.ndarray]:

@@ -12,8 +12,8 @@ import numpy as np
 
 from openpano_ros.core.geometry.rig import Camera
 
-SOURCES = ('measured', 'row', 'fallback')  # where a band pixel's depth came from
-MEASURED, ROW, FALLBACK = range(len(SOURCES))
+SOURCES = ('measured', 'row', 'fallback', 'accepted')  # where a band pixel's depth came from
+MEASURED, ROW, FALLBACK, ACCEPTED = range(len(SOURCES))
 # DIS optical flow presets: OpenCV's, and 'fine' (medium refined down to full resolution, finest
 # scale 0; OpenCV's stop at half). Measured with `openpano evaluate`-style runs at 640x320:
 # true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor), 1.55 -> 1.07 (low_flight),
@@ -38,6 +38,9 @@ class DepthParams:
     """Settings of the depth-aligned bands; pixel lengths at 1280 ERP columns (scaled to the flow grid)."""
 
     depth_every: int = 5  # groups between estimates (at least; they ride on the radius job)
+    measure_every: int = 4  # an overlap's estimate measures afresh (DIS flow, triangulation, calibration check)
+    # at least every k-th time; in between it refines the accepted map carried to the group's pose (1: always)...
+    refine_motion_m: float = 0.1  # ... where the rig's pose is known and moved at most this far since that map's
     half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
     transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
     flow_width: int = 640  # ERP width of the grid the depth map is computed (and refined) on...
@@ -116,14 +119,18 @@ class DepthParams:
         if any(r <= 0 for r in self.propagate_px + self.propagate_vertical_px) or not 0.0 < self.propagate_gain <= 1.0:
             raise ValueError(f'propagate_px and propagate_vertical_px must be > 0 and propagate_gain in (0, 1], got '
                              f'{self.propagate_px}, {self.propagate_vertical_px}, {self.propagate_gain}')
+        if self.measure_every < 1 or self.refine_motion_m < 0:
+            raise ValueError(f'measure_every must be >= 1 and refine_motion_m >= 0, got {self.measure_every}, '
+                             f'{self.refine_motion_m}')
         if self.flow_preset not in FLOW_PRESETS:
             raise ValueError(f'flow_preset must be one of {", ".join(FLOW_PRESETS)}, got {self.flow_preset!r}')
 
 
 def depth_params(settings: Mapping[str, Any], base: DepthParams = DepthParams()) -> DepthParams:
     """`base` with the stitcher settings' depth entries (core.pipeline.settings: depth_every,
-    depth_flow_width, depth_flow_preset, depth_refine_steps, depth_smoothing)."""
-    return replace(base, depth_every=int(settings['depth_every']), flow_width=int(settings['depth_flow_width']),
+    depth_measure_every, depth_flow_width, depth_flow_preset, depth_refine_steps, depth_smoothing)."""
+    return replace(base, depth_every=int(settings['depth_every']), measure_every=int(settings['depth_measure_every']),
+                   flow_width=int(settings['depth_flow_width']),
                    flow_preset=str(settings['depth_flow_preset']), refine_steps=int(settings['depth_refine_steps']),
                    smoothing=float(settings['depth_smoothing']))
 

@@ -12,9 +12,11 @@ from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
 from openpano_ros.core.formation.estimate.depth.jobs import DepthJob
 from openpano_ros.core.formation.estimate.depth.numerics import (
+    ACCEPTED,
     FALLBACK,
     MEASURED,
     DepthParams,
+    OverlapDepth,
     PhotometricCost,
     depth_search,
     epipolar_texture,
@@ -28,6 +30,7 @@ from openpano_ros.core.formation.params import FormationParams
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.core.geometry.rig import load_camchain
+from openpano_ros.core.navigation.rig_poses import Pose
 from openpano_ros.core.pipeline.assembly import assemble
 from openpano_ros.core.pipeline.scheduler import Group, ScheduledStitcher
 from openpano_ros.evaluation.metrics import band_rows
@@ -112,6 +115,38 @@ def test_photometric_refinement_brings_the_band_depth_closer_to_the_truth(half_r
     after = relative_errors(half_rig, half_bank, estimator, group, scene)
     assert np.percentile(after, 90) <= 0.85 * np.percentile(before, 90)
     assert np.median(after) <= np.median(before)
+
+
+def near_errors(rig, bank, estimator, group, scene, depths):
+    """Relative inverse-depth errors of per-overlap flow-grid maps `depths` on the near band pixels
+    both cameras see."""
+    rows, pooled = band_rows(bank.grid, 60.0), []
+    for overlap in bank.overlaps:
+        depth = estimator.upsampled(overlap, depths[overlap.index])
+        band = estimator.output_band(overlap)
+        true_depth = group.depth[:, band.columns]
+        truth = 1.0 / np.clip(true_depth, 1.0, 30.0)
+        kept = (true_depth <= NEAR_M) & seen_by_both(scene, group.pose, rig, overlap, band.rays, true_depth)
+        pooled.append((np.abs(depth.inverse_depth - truth) / truth)[rows][kept[rows]])
+    return np.concatenate(pooled)
+
+
+@pytest.mark.parametrize('kind', ['near', 'indoor'])
+def test_refining_the_previous_map_is_as_accurate_as_measuring_afresh(half_rig, half_bank, estimator, kind):
+    """`refined_from` the map of the group before (no DIS flow, no triangulated fields) against
+    `measure` on the same group, both refined: measured P90 near 10.2 against 10.1 %, indoor 3.4
+    against 3.7 %."""
+    before, group = syn.load_or_render_sequence(half_rig, scenes.scene_config(kind), 2, syn.FIELD_PHOTOMETRIC,
+                                                grid=GRID)
+    scene, views = syn.SyntheticScene(scenes.scene_config(kind)), GreyViews(group.images)
+    measured = {o.index: estimator.measure(views, o, 4.0) for o in half_bank.overlaps}
+    refined = {o.index: estimator.refined_from(views, o, estimator.measure(before.images, o, 4.0).inverse_depth)
+               for o in half_bank.overlaps}
+    fresh, warm = (near_errors(half_rig, half_bank, estimator, group, scene, d) for d in (measured, refined))
+    assert np.percentile(warm, 90) <= 1.15 * np.percentile(fresh, 90), (np.percentile(warm, 90),
+                                                                        np.percentile(fresh, 90))
+    assert np.median(warm) <= 1.15 * np.median(fresh)
+    assert {d.source.max() for d in refined.values()} == {ACCEPTED}
 
 
 def test_a_coarser_match_grid_still_measures_the_band_depth(half_rig, half_bank, estimator):
@@ -390,6 +425,26 @@ def test_depth_jobs_take_the_overlaps_whose_estimate_is_depth_every_groups_old(h
     jobs = {k: job.overlaps for k in range(1, 7) if (job := formation.depth_job(Group(0, images, index=k)))}
     assert jobs == {1: (2,), 3: (0, 1, 3), 4: (2,), 6: (0, 1, 3)}
     assert formation.radius_job(group) is not None  # no depth accepted yet: radius candidates are the fallback
+
+
+@pytest.mark.parametrize('measure_every, moved_m, refined', [(3, 0.05, [True, True, False, True, True, False, True]),
+                                                             (1, 0.0, [False] * 7), (3, 0.5, [False] * 7),
+                                                             (3, None, [False] * 7)])
+def test_depth_jobs_refine_between_measurements_while_the_rig_moves_little(half_bank, measure_every, moved_m, refined):
+    """At most `measure_every` - 1 refinements in a row, each within `refine_motion_m` (0.1 m) of the
+    accepted map's pose; no pose (`moved_m` None), no refinement."""
+    formation = DepthFormation(half_bank, FormationParams(depth=DepthParams(depth_every=1,
+                                                                            measure_every=measure_every)))
+    images = [np.zeros((c.height, c.width, 3), np.uint8) for c in half_bank.rig.cameras]
+    pose = None if moved_m is None else Pose(p_world_body=np.array([moved_m, 0.0, 0.0]))
+    overlaps = {o.index for o in half_bank.overlaps}
+    assert formation.depth_job(Group(0, images, index=0, pose=pose)).refined == frozenset()  # nothing to refine
+    flat = np.full((4, 4), 0.25, np.float32)
+    formation.depths = {p: OverlapDepth(flat, flat, flat.astype(np.uint8)) for p in overlaps}  # as if accepted
+    formation.depth_poses = {p: Pose() for p in overlaps}
+    jobs = [formation.depth_job(Group(0, images, index=k, pose=pose)) for k in range(1, 8)]
+    assert [job.refined == overlaps for job in jobs] == refined
+    assert all(not job.refined or job.refined == overlaps for job in jobs)
 
 
 def test_depth_job_cost_leaves_out_the_geometry_its_first_run_builds(half_rig, half_bank, monkeypatch):
