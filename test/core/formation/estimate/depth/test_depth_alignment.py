@@ -134,8 +134,8 @@ def near_errors(rig, bank, estimator, group, scene, depths):
 @pytest.mark.parametrize('kind', ['near', 'indoor'])
 def test_refining_the_previous_map_is_as_accurate_as_measuring_afresh(half_rig, half_bank, estimator, kind):
     """`refined_from` the map of the group before (no DIS flow, no triangulated fields) against
-    `measure` on the same group, both refined: measured P90 near 10.2 against 10.1 %, indoor 3.4
-    against 3.7 %."""
+    `measure` on the same group, both refined (relative error P90 measured: near 4.4 % refined
+    against 4.6 % measured, indoor 1.6 against 1.7 %)."""
     before, group = syn.load_or_render_sequence(half_rig, scenes.scene_config(kind), 2, syn.FIELD_PHOTOMETRIC,
                                                 grid=GRID)
     scene, views = syn.SyntheticScene(scenes.scene_config(kind)), GreyViews(group.images)
