@@ -40,7 +40,7 @@
     radius_every: 5                           # radius/seam state job every N processed groups
     exposure_every: 10                        # exposure job every N processed groups
     depth_every: 5                            # method 'depth': band depth estimated at least N groups apart, on the radius job turns (so at most as often as radius_every)
-    depth_measure_every: 4                    # method 'depth': measure afresh (DIS flow, triangulation, calibration check) at least every N-th estimate; in between refine the accepted map (1 = always measure)
+    depth_measure_every: 4                    # method 'depth': measure afresh (DIS flow, triangulation, calibration check) at least every N-th estimate; in between, with the rig within 0.1 m of the accepted map's pose, refine that map (1 = always measure)
     depth_flow_width: 640                     # method 'depth': ERP width of the grid the band correspondence and depth maps are computed on (cost grows with its square)
     depth_flow_preset: "fine"                 # method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined to full resolution)
     depth_refine_steps: 4                     # method 'depth': photometric refinement of each estimate, hypotheses on each side within +-10 % inverse depth (0 = none)

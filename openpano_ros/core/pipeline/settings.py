@@ -144,8 +144,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
     S('depth_every', 5, "method 'depth': each overlap's band depth estimated at least N groups apart (a depth job "
       'takes the overlaps that are due)', low=1, high=100000),
     S('depth_measure_every', 4, "method 'depth': an overlap's estimate measures afresh (DIS flow, triangulation, "
-      'the calibration check) at least every N-th time; in between it refines the accepted map carried to the '
-      "group's pose, at about half the CPU (1 = always measure)", low=1, high=1000),
+      'the calibration check) at least every N-th time; in between, where the pose is known and the rig moved at '
+      "most 0.1 m since the accepted map's estimate, it refines that map carried to the group's pose, at about half "
+      'the CPU (1 = always measure)', low=1, high=1000),
     S('depth_flow_width', 640, "method 'depth': ERP width of the grid the band correspondence and depth maps are "
       'computed on (cost grows with its square)', low=64, high=16384),
     S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined "

@@ -34,7 +34,8 @@ class DepthFormation(SeamFormation):
     """`ours` with per-pixel depth in every overlap band (the gated mesh is replaced by it).
 
     A depth job estimates the overlaps whose last estimate is at least `depth_every` groups old
-    (all of them at first)."""
+    (all of them at first); between measurements it refines the accepted maps of a rig that moved
+    little (`_refinable`)."""
 
     def __init__(self, bank: ProjectionBank, params: FormationParams = FormationParams()) -> None:
         super().__init__(bank, params, Composition(PerOverlapRadius(), AdaptiveSeams()))

@@ -584,7 +584,8 @@ class DepthEstimator:
     def refined_from(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> OverlapDepth:
         """The photometric refinement (`_refined`: search, propagation, sweep) started from a map
         instead of a measurement: about half an estimate's CPU (no DIS flow, no triangulated fields).
-        On the synthetic scenes it keeps the accuracy of estimates that measure each time."""
+        Started from the accepted map of a rig that moved little since (`DepthFormation`), it is as
+        accurate as a measurement on the synthetic scenes."""
         shape = inverse_depth.shape
         start = OverlapDepth(inverse_depth.astype(np.float32), np.ones(shape, np.float32),
                              np.full(shape, ACCEPTED, np.uint8))

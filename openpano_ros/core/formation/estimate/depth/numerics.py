@@ -40,7 +40,8 @@ class DepthParams:
     depth_every: int = 5  # groups between estimates (at least; they ride on the radius job)
     measure_every: int = 4  # an overlap's estimate measures afresh (DIS flow, triangulation, calibration check)
     # at least every k-th time; in between it refines the accepted map carried to the group's pose (1: always)...
-    refine_motion_m: float = 0.1  # ... where the rig's pose is known and moved at most this far since that map's
+    refine_motion_m: float = 0.1  # ... where the rig's pose is known and it moved at most this far since that
+    # map's estimate (benchmarks.md, session 23: refined maps lose accuracy on a rig at 3 m/s)
     half_width_px: float = 84.0  # depth band: the depth warp holds over the paper's 72 px half-band...
     transition_px: float = 12.0  # ... and joins the 30 m base over the 12 px beyond it
     flow_width: int = 640  # ERP width of the grid the depth map is computed (and refined) on...
