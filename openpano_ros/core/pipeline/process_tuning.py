@@ -97,7 +97,8 @@ def tune_for_large_frames() -> list[str]:
     tune_process()
     notes = [f'removed {removed} shared-memory segments ({freed / 2**20:.0f} MiB) that ended Fast DDS processes '
              f'had left in {SHM_DIR}'] if removed else []
-    return notes + [shortfall for shortfall in (shm_shortfall(),) if shortfall]
+    shortfall = shm_shortfall()
+    return notes + [shortfall] if shortfall else notes
 
 
 def freeze_startup_objects() -> None:
