@@ -66,7 +66,7 @@ from openpano_ros.core.formation.estimate.depth.geometry import (
     median_magnification,
     sampled,
 )
-from openpano_ros.core.formation.estimate.depth.kernels import step_pixels, transported_map, triangulated_inverse_depth
+from openpano_ros.core.formation.estimate.depth.kernels import transported_map, triangulated_inverse_depth
 from openpano_ros.core.formation.estimate.depth.numerics import (
     ACCEPTED,
     FALLBACK,
@@ -90,6 +90,7 @@ from openpano_ros.core.formation.estimate.depth.numerics import (
 )
 from openpano_ros.core.formation.estimate.process_cache import kept
 from openpano_ros.core.formation.render.overlap_bands import BandParams, band_profile
+from openpano_ros.core.formation.tear_rule import step_pixels
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Overlap
 from openpano_ros.core.geometry.rig import Rig
@@ -340,7 +341,7 @@ class DepthEstimator:
                              borderMode=cv2.BORDER_REPLICATE) >= 0.999
             bx, by, _ = ob.base[camera]
             tears = step_pixels(ob.beta * (tx - bx), ob.beta * (ty - by),  # offsets as the patch blends them
-                                seen & self._flat(views, camera, tx, ty), p.tear_jump_px)
+                                seen & self._flat(views, camera, tx, ty), p.tear_jump_px, True)
             columns, rows = (np.clip(np.rint(m[tears]).astype(int), 0, n - 1)
                              for m, n in zip(ob.upsample, inverse_depth.shape[::-1]))
             torn[rows, columns] = True

@@ -12,6 +12,7 @@ import numpy as np
 from openpano_ros.core.formation.estimate.depth.kernels import table_lookup, tabled_difference, tabled_maps
 from openpano_ros.core.formation.estimate.depth.numerics import log_grey, project_body_points, unit
 from openpano_ros.core.formation.estimate.radius import gray, sphere_intersection
+from openpano_ros.core.formation.tear_rule import image_gradient
 from openpano_ros.core.geometry.erp import ErpGrid, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M
 from openpano_ros.core.geometry.rig import Camera
@@ -77,9 +78,7 @@ class GreyViews:
     def gradient(self, camera: int) -> np.ndarray:
         """float32 grey-level gradient magnitude per source pixel (3x3 Sobel)."""
         if camera not in self._gradients:
-            grey = self.grey(camera).astype(np.float32)
-            gx, gy = (cv2.Sobel(grey, cv2.CV_32F, dx, dy, ksize=3, scale=1 / 8) for dx, dy in ((1, 0), (0, 1)))
-            self._gradients[camera] = cv2.magnitude(gx, gy)
+            self._gradients[camera] = image_gradient(self.grey(camera))
         return self._gradients[camera]
 
     def blurred_log(self, camera: int, sigma: float) -> np.ndarray:

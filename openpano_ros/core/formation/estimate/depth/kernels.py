@@ -1,8 +1,8 @@
 """numba kernels of the depth estimate: lookups in tables over inverse depth (where a camera sees
 the point at inverse depth s on each ray), linear between the table's depths, the photometric
-difference of two cameras' images read through them, the transport of a band map to another
-pose, and the steps of a band's source points that tear it. Compiled nogil and cached; each has a
-numpy reference in test/core/formation/estimate/depth/test_depth_kernels.py."""
+difference of two cameras' images read through them and the transport of a band map to another
+pose. Compiled nogil and cached; each has a numpy reference in
+test/core/formation/estimate/depth/test_depth_kernels.py."""
 from __future__ import annotations
 
 import math
@@ -167,38 +167,4 @@ def triangulated_inverse_depth(centre_a: np.ndarray, rays_a: np.ndarray, centre_
                     mz = 0.5 * (centre_a[2] + t_a * az + centre_b[2] + t_b * bz)
                     s = min(max(1.0 / math.sqrt(mx * mx + my * my + mz * mz), s_min), s_max)
             out[r, c] = s
-    return out
-
-
-@njit(cache=True, nogil=True)
-def step_pixels(ox: np.ndarray, oy: np.ndarray, usable: np.ndarray, jump: float) -> np.ndarray:
-    """(H, W) bool: the pixels on either side of a step of the offsets (ox, oy) (H, W) between row
-    or column neighbours longer than `jump` and as much longer than the mean of the steps beside it
-    along the same axis (the first and last steps count as their own neighbours: a step, not a
-    ramp), where both pixels are `usable`."""
-    height, width = ox.shape
-    out = np.zeros((height, width), np.bool_)
-    limit = jump * jump
-    for axis in range(2):
-        n = height if axis == 0 else width
-        for i in range(height - 1 if axis == 0 else height):
-            for j in range(width if axis == 0 else width - 1):
-                k = i if axis == 0 else j  # the step from k to k + 1 along the axis
-                i1, j1 = (i + 1, j) if axis == 0 else (i, j + 1)
-                if not (usable[i, j] and usable[i1, j1]):
-                    continue
-                sx, sy = ox[i1, j1] - ox[i, j], oy[i1, j1] - oy[i, j]
-                if sx * sx + sy * sy <= limit:
-                    continue
-                kb, ka = max(k - 1, 0), min(k + 1, n - 2)  # the steps before and after
-                if axis == 0:
-                    bx, by = ox[kb + 1, j] - ox[kb, j], oy[kb + 1, j] - oy[kb, j]
-                    ax, ay = ox[ka + 1, j] - ox[ka, j], oy[ka + 1, j] - oy[ka, j]
-                else:
-                    bx, by = ox[i, kb + 1] - ox[i, kb], oy[i, kb + 1] - oy[i, kb]
-                    ax, ay = ox[i, ka + 1] - ox[i, ka], oy[i, ka + 1] - oy[i, ka]
-                dx, dy = sx - 0.5 * (bx + ax), sy - 0.5 * (by + ay)
-                if dx * dx + dy * dy > limit:
-                    out[i, j] = True
-                    out[i1, j1] = True
     return out

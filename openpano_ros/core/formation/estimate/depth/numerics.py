@@ -10,6 +10,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from openpano_ros.core.formation.tear_rule import TEAR_EDGE_GREY, TEAR_JUMP_PX
 from openpano_ros.core.geometry.rig import Camera
 
 SOURCES = ('measured', 'row', 'fallback', 'accepted')  # where a band pixel's depth came from
@@ -89,8 +90,9 @@ class DepthParams:
     tear_guard: int = 4  # passes over the settled and the carried maps smoothing them where a band patch would
     # tear (0: none): where its source point steps between neighbouring output pixels, beyond the base layer's
     # step, by more than...
-    tear_jump_px: float = 1.0  # ... this many source pixels while...
-    tear_edge_grey: float = 8.0  # ... its image's gradient is below this (grey levels per source pixel) at both,
+    tear_jump_px: float = TEAR_JUMP_PX  # ... this many source pixels while...
+    tear_edge_grey: float = TEAR_EDGE_GREY  # ... its image's gradient is below this (grey levels per source pixel)
+    # at both (core.formation.tear_rule, the rule evaluate's tear measure applies),
     tear_filter_px: float = 2.0  # ... the map is blurred over this radius around the step (Gaussian sigma) at
     # the pixels where an image is flat and...
     tear_cost_ratio: float = 3.0  # ... the photometric cost stays within this ratio of the map's

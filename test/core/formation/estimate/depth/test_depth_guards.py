@@ -12,7 +12,6 @@ import pytest
 from openpano_ros import sim as syn
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
-from openpano_ros.core.formation.estimate.depth.kernels import step_pixels
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth
 from openpano_ros.core.formation.estimate.depth.results import DepthResult
 from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
@@ -96,18 +95,6 @@ def test_where_no_depth_explains_both_images_the_cost_bound_does_not_hold_a_step
             assert np.array_equal(guarded, original)
     assert torn['before'] > 1000  # both edges of the plate, nearly every row
     assert torn[1e-4] < 0.05 * torn['before']
-
-
-def test_step_pixels_flag_a_step_not_a_ramp():
-    usable = np.ones((3, 12), bool)
-    zero, ramp = np.zeros((3, 12), np.float32), np.tile(2.0 * np.arange(12, dtype=np.float32), (3, 1))
-    assert not step_pixels(ramp, zero, usable, 1.0).any()  # 2 px per pixel everywhere
-    step = zero.copy()
-    step[:, 6:] = 3.0  # one 3 px step between columns 5 and 6
-    flagged = step_pixels(zero, step, usable, 1.0)
-    assert np.array_equal(np.nonzero(flagged[0])[0], [5, 6]) and flagged.sum() == 6
-    usable[:, 6] = False  # a pixel of the step not usable (an image edge there): no tear
-    assert not step_pixels(zero, step, usable, 1.0).any()
 
 
 @pytest.mark.parametrize('degrees, calibrated', [(0.0, True), (2.0, False)])

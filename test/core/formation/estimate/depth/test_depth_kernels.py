@@ -7,7 +7,6 @@ import pytest
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.kernels import (
     INVALID,
-    step_pixels,
     table_lookup,
     tabled_difference,
     tabled_maps,
@@ -42,33 +41,6 @@ def bilinear_reference(image, x, y):
     top = (1 - fx) * image[y0, x0] + fx * image[y0, x0 + 1]
     bottom = (1 - fx) * image[y0 + 1, x0] + fx * image[y0 + 1, x0 + 1]
     return (1 - fy) * top + fy * bottom
-
-
-def step_pixels_reference(ox, oy, usable, jump):
-    """numpy: both pixels of each neighbour step of (ox, oy) longer than `jump` and as much longer
-    than the mean of the steps beside it (edge steps padded with themselves), where both are usable."""
-    offset, out = np.stack([ox, oy], axis=-1), np.zeros(usable.shape, bool)
-    for axis in (0, 1):
-        steps = np.diff(offset, axis=axis)
-        n = steps.shape[axis]
-        padded = np.pad(steps, [(1, 1) if a == axis else (0, 0) for a in range(3)], mode='edge')
-        beside = 0.5 * (padded.take(range(n), axis=axis) + padded.take(range(2, n + 2), axis=axis))
-        head = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
-        tail = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
-        step = (np.linalg.norm(steps, axis=-1) > jump) & (np.linalg.norm(steps - beside, axis=-1) > jump)
-        step &= usable[head] & usable[tail]
-        out[head] |= step
-        out[tail] |= step
-    return out
-
-
-def test_step_pixels_match_the_numpy_reference():
-    rng = np.random.default_rng(11)
-    ox, oy = (np.cumsum(rng.normal(0.0, 0.8, (40, 30)), axis=1).astype(np.float32) for _ in range(2))
-    usable = rng.uniform(size=(40, 30)) > 0.2
-    expected = step_pixels_reference(ox, oy, usable, 1.0)
-    assert 50 < expected.sum() < 0.9 * expected.size
-    assert np.array_equal(step_pixels(ox, oy, usable, 1.0), expected)
 
 
 @pytest.fixture
