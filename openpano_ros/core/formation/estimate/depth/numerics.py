@@ -15,6 +15,7 @@ from openpano_ros.core.geometry.rig import Camera
 
 SOURCES = ('measured', 'row', 'fallback', 'accepted')  # where a band pixel's depth came from
 MEASURED, ROW, FALLBACK, ACCEPTED = range(len(SOURCES))
+MEMBRANE_ITERATIONS = 30  # 3x3 means of a membrane fill: enough for regions a few pixels wide
 # DIS optical flow presets: OpenCV's, and 'fine' (medium refined down to full resolution, finest
 # scale 0; OpenCV's stop at half). Measured with `openpano evaluate`-style runs at 640x320:
 # true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor), 1.55 -> 1.07 (low_flight),
@@ -93,9 +94,10 @@ class DepthParams:
     tear_jump_px: float = TEAR_JUMP_PX  # ... this many source pixels while...
     tear_edge_grey: float = TEAR_EDGE_GREY  # ... its image's gradient is below this (grey levels per source pixel)
     # at both (core.formation.tear_rule, the rule evaluate's tear measure applies),
-    tear_filter_px: float = 2.0  # ... the map is blurred over this radius around the step (Gaussian sigma) at
-    # the pixels where an image is flat and...
-    tear_cost_ratio: float = 3.0  # ... the photometric cost stays within this ratio of the map's
+    tear_fill_px: float = 2.0  # ... the map is filled as a membrane over the pixels within this many output
+    # pixels of the step (the step spread over them, none made at their border) where an image is flat and...
+    tear_filter_px: float = 2.0  # ... the map blurred over this radius (Gaussian sigma) keeps...
+    tear_cost_ratio: float = 3.0  # ... the photometric cost within this ratio of the map's
     tear_mismatch_cost: float = 1e-4  # ... or the map's own cost is above this (no depth explains both images there)
     calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
     # farther than this from their epipolar lines (median): the calibration is off
@@ -308,6 +310,23 @@ def occlusion_fill(values: np.ndarray, reach: int) -> np.ndarray:
     from_right = np.where(near_right, values[rows, np.clip(right, 0, width - 1)], np.inf)
     fill = np.minimum(from_left, from_right)
     return np.where(known, values, np.where(np.isinf(fill), np.nan, fill)).astype(np.float32)
+
+
+def membrane_fill(values: np.ndarray, region: np.ndarray, iterations: int = MEMBRANE_ITERATIONS) -> np.ndarray:
+    """float32 `values` (H, W) with the pixels of `region` replaced by repeated 3x3 means (the
+    others fixed): towards the smoothest surface between the values around the region, so a step
+    inside it is spread over its width and its border gets no new one (a blur pasted into a
+    region steps where the region ends)."""
+    out = values.astype(np.float32)
+    rows, columns = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    if not len(rows):
+        return out
+    box = (slice(max(rows[0] - 1, 0), rows[-1] + 2), slice(max(columns[0] - 1, 0), columns[-1] + 2))
+    inner, part = region[box], out[box].copy()
+    for _ in range(iterations):
+        part = np.where(inner, cv2.blur(part, (3, 3), borderType=cv2.BORDER_REPLICATE), part)
+    out[box] = part
+    return out
 
 
 def weighted_guided_filter(guide: np.ndarray, values: np.ndarray, weights: np.ndarray, radius: int,

@@ -1,6 +1,6 @@
 """The guards of the depth estimate (core.formation.estimate.depth.estimator): the tear guard of the
 settled maps (DepthParams.tear_guard: a step of the inverse depth that would tear a layer where its
-image is flat is smoothed out; where the image has edges it stays) and the calibration check
+image is flat is filled out as a membrane; where the image has edges it stays) and the calibration check
 (DepthParams.calibration_tolerance_deg: an overlap whose matches leave the epipolar lines keeps its
 radius)."""
 from dataclasses import replace
@@ -12,7 +12,7 @@ import pytest
 from openpano_ros import sim as syn
 from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
-from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth
+from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth, membrane_fill
 from openpano_ros.core.formation.estimate.depth.results import DepthResult
 from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
 from openpano_ros.core.geometry.projection_bank import ProjectionBank
@@ -51,8 +51,22 @@ def test_a_step_on_flat_images_is_smoothed_until_the_layers_hardly_tear(half_rig
     guarded = settled_map(estimator, overlap, flat)
     torn_after, _ = estimator._torn(views, overlap, guarded)
     assert torn_before.sum() > 500  # both edges of the plate, every row
-    assert torn_after.sum() < 0.05 * torn_before.sum()
-    assert largest_step(guarded) < 0.25 * (NEAR - FAR)
+    assert torn_after.sum() == 0  # the Gaussian blur pasted into the same pixels left 16 of 1280, a step of 0.23
+    assert largest_step(guarded) < 0.1 * (NEAR - FAR)
+
+
+def test_a_membrane_fill_spreads_a_step_over_its_region_and_leaves_the_rest():
+    values = np.zeros((20, 40), np.float32)
+    values[:, 20:] = 9.0  # one step of 9 between columns 19 and 20
+    region = np.zeros(values.shape, bool)
+    region[:, 14:26] = True  # six columns on each side of the step
+    filled = membrane_fill(values, region)
+    assert np.array_equal(filled[~region], values[~region])
+    steps = np.abs(np.diff(filled, axis=1))
+    assert steps.max() < 9.0 / 12 * 1.3  # about even over the 13 steps from column 13 to 26
+    assert steps[:, 12:14].max() > 0.3 and steps[:, 25:27].max() > 0.3  # spread out to the region's border
+    assert np.allclose(filled[:, 19:21].mean(), 4.5, atol=0.1)
+    assert np.array_equal(membrane_fill(values, np.zeros(values.shape, bool)), values)
 
 
 def test_a_step_where_the_images_have_edges_stays(half_rig, estimator):
