@@ -115,13 +115,14 @@ def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_wors
     assert flow[TRUE_DEPTH] > 1.0 and flow['depth'] <= flow['ours'], flow
 
 
-@pytest.mark.parametrize('kind', ['specular', 'walkers', 'near', 'low_flight'])
+@pytest.mark.parametrize('kind', ['specular', 'walkers', 'near', 'low_flight', 'rig_body'])
 def test_depth_tears_no_more_than_the_true_depth(kind):
     """Tears (band pixels whose remap steps without an image edge) within 1.5x the true depth's:
-    measured over 4 groups (depth against the true depth, %): specular 0.075 / 0.078, walkers 0.136 /
-    0.188, near 0.187 / 0.164, low_flight 0.125 / 0.119; with the tear guard's cost bound held also
-    where no depth explains the images (DepthParams.tear_mismatch_cost off) near 0.334 and low_flight
-    0.224; without the guard specular 0.523, walkers 0.309."""
+    measured over 4 groups (depth against the true depth, %): specular 0.072 / 0.078, walkers 0.113 /
+    0.188, near 0.059 / 0.164, low_flight 0.049 / 0.119, rig_body (no masks) 0.116 / 0.125; with the
+    tear guard's earlier blur under a cost bound (session 23) near 0.187 and low_flight 0.125, with
+    that bound held also where no depth explains the images near 0.334 and low_flight 0.224; without
+    the guard specular 0.523, walkers 0.309."""
     results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
     tears = {k: nan_median(r.tears) for k, r in results.items()}
     assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
@@ -131,9 +132,9 @@ def test_with_the_mask_makers_body_masks_depth_tears_no_more_than_the_true_depth
     """rig_body with each camera's body masked as `calib-check --masks-from` finds it (body_masks.find_body
     on 8 pairs of low_flight frames 1 s apart): depth's tears within 1.5x the true depth's, its Flow P90
     within 2x the true depth's and under ours'. Measured (640x320, 4 groups, depth / true depth / ours):
-    tears 0.253 / 0.214 / 0.033 %, Flow P90 0.45 / 0.38 / 2.69 px; without the masks tears 0.254 /
-    0.125 / 0.000 % (2.0x: fails). The masks change depth's own tears little here (over 6 groups 0.301
-    -> 0.194 %); the true depth's rise on the masked layers."""
+    tears 0.253 / 0.214 / 0.033 %, Flow P90 0.45 / 0.38 / 2.69 px (with the tear guard's earlier blur,
+    session 23); without the masks that guard left 0.254 / 0.125 / 0.000 % (2.0x: failed), the
+    membrane fill leaves 0.116 / 0.125 (test_depth_tears_no_more_than_the_true_depth)."""
     sequence = rig_body_sequence(half_rig, 'low_flight', pairs=8)
     cameras = []
     for i, cam in enumerate(half_rig.cameras):

@@ -304,29 +304,17 @@ class DepthEstimator:
     def without_tears(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> np.ndarray:
         """A settled or carried map smoothed where a camera's layer would tear (`_torn`), in up to
         `tear_guard` passes: filled as a membrane (`membrane_fill`) over the pixels within
-        `tear_fill_px` output pixels of each tear where a camera's image is flat and the map blurred
-        over `tear_filter_px` keeps the photometric cost within `tear_cost_ratio` of the map's, or the
-        map's own is above `tear_mismatch_cost` (textured pixels keep the depth they align by; a step
-        at an occlusion the images show is no tear). The steps come from the temporal blend, the
-        carried maps and what the untear filter leaves."""
-        p, ob = self.params, self.output_band(overlap)
-        radius = max(1, round(self._flow_px(p.tear_filter_px)))
-        reach = max(1, round(p.tear_fill_px * self.flow_scale))
+        `tear_fill_px` output pixels of each tear where a camera's image is flat (textured pixels keep
+        the depth they align by; a step at an occlusion the images show is no tear). The steps come
+        from the temporal blend, the carried maps and what the untear filter leaves."""
+        reach = max(1, round(self.params.tear_fill_px * self.flow_scale))
         around = np.ones((2 * reach + 1,) * 2, np.uint8)
         inverse_depth = inverse_depth.astype(np.float32)
-        _, _, logs, cost = self._photometry(views, overlap)
-        original = None  # the map's own cost, the bound's reference: once something tears
-        for _ in range(p.tear_guard):
+        for _ in range(self.params.tear_guard):
             torn, flat = self._torn(views, overlap, inverse_depth)
             if not torn.any():
                 break
-            if original is None:
-                original = self._map_cost(logs, cost, ob.projection, inverse_depth)
-            blurred = cv2.GaussianBlur(inverse_depth, (0, 0), radius)
-            harmless = (self._map_cost(logs, cost, ob.projection, blurred) <= (
-                p.tear_cost_ratio * original + p.refine_min_contrast)) | (original > p.tear_mismatch_cost)
-            near_tear = cv2.dilate(torn.astype(np.uint8), around) > 0
-            inverse_depth = membrane_fill(inverse_depth, near_tear & flat & harmless)
+            inverse_depth = membrane_fill(inverse_depth, (cv2.dilate(torn.astype(np.uint8), around) > 0) & flat)
         return inverse_depth
 
     def _torn(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

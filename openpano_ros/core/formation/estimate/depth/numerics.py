@@ -95,10 +95,7 @@ class DepthParams:
     tear_edge_grey: float = TEAR_EDGE_GREY  # ... its image's gradient is below this (grey levels per source pixel)
     # at both (core.formation.tear_rule, the rule evaluate's tear measure applies),
     tear_fill_px: float = 2.0  # ... the map is filled as a membrane over the pixels within this many output
-    # pixels of the step (the step spread over them, none made at their border) where an image is flat and...
-    tear_filter_px: float = 2.0  # ... the map blurred over this radius (Gaussian sigma) keeps...
-    tear_cost_ratio: float = 3.0  # ... the photometric cost within this ratio of the map's
-    tear_mismatch_cost: float = 1e-4  # ... or the map's own cost is above this (no depth explains both images there)
+    # pixels of the step (the step spread over them, none made at their border) where an image is flat
     calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
     # farther than this from their epipolar lines (median): the calibration is off
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend

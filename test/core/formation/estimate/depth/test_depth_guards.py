@@ -87,28 +87,19 @@ def test_without_the_guard_the_step_stays_on_flat_images(half_rig, half_bank):
     assert np.array_equal(settled_map(unguarded, overlap, flat), stepped(unguarded, overlap).inverse_depth)
 
 
-def test_where_no_depth_explains_both_images_the_cost_bound_does_not_hold_a_step(half_rig, half_bank):
-    """Each camera shows its own smooth (flat by the tear rule) pattern: the map's cost is high at
-    every depth. With no room for a cost rise (ratio 0) the guard keeps the step unless the map's own
-    cost is above `tear_mismatch_cost`."""
+def test_where_no_depth_explains_both_images_a_step_is_filled_too(half_rig, estimator):
+    """Each camera shows its own smooth (flat by the tear rule) pattern, so the map's photometric
+    cost is high at every depth: nothing the images confirm is lost, and the step goes."""
     rng = np.random.default_rng(5)
     images = []
     for cam in half_rig.cameras:  # +-15 grey levels over ~4 px: under the tear rule's 8 levels per px
         noise = cv2.GaussianBlur(rng.normal(0, 1, (cam.height, cam.width)).astype(np.float32), (0, 0), 4)
         images.append(np.repeat((128 + 15 * noise / noise.std()).clip(0, 255).astype(np.uint8)[..., None], 3, 2))
-    views, torn = GreyViews(images), {}
-    for mismatch in (1e9, 1e-4):
-        params = replace(DepthParams(), tear_cost_ratio=0.0, tear_mismatch_cost=mismatch)
-        estimator = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank), params)
-        overlap = estimator.overlaps[0]
-        original = stepped(estimator, overlap).inverse_depth
-        guarded = settled_map(estimator, overlap, images)
-        torn[mismatch] = estimator._torn(views, overlap, guarded)[0].sum()
-        torn['before'] = estimator._torn(views, overlap, original)[0].sum()
-        if mismatch > 1:
-            assert np.array_equal(guarded, original)
-    assert torn['before'] > 1000  # both edges of the plate, nearly every row
-    assert torn[1e-4] < 0.05 * torn['before']
+    views, overlap = GreyViews(images), estimator.overlaps[0]
+    before = estimator._torn(views, overlap, stepped(estimator, overlap).inverse_depth)[0].sum()
+    after = estimator._torn(views, overlap, settled_map(estimator, overlap, images))[0].sum()
+    assert before > 1000  # both edges of the plate, nearly every row
+    assert after < 0.05 * before
 
 
 @pytest.mark.parametrize('degrees, calibrated', [(0.0, True), (2.0, False)])
