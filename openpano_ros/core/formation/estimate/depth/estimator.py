@@ -91,7 +91,7 @@ from openpano_ros.core.formation.estimate.depth.numerics import (
 )
 from openpano_ros.core.formation.estimate.process_cache import kept
 from openpano_ros.core.formation.render.overlap_bands import BandParams, band_profile
-from openpano_ros.core.formation.tear_rule import step_pixels
+from openpano_ros.core.formation.tear_rule import image_gradient, step_pixels
 from openpano_ros.core.geometry.erp import ErpGrid, band_columns, scaled_px, wrapped_column_delta
 from openpano_ros.core.geometry.projection_bank import BASE_RADIUS_M, Overlap
 from openpano_ros.core.geometry.rig import Rig
@@ -290,9 +290,7 @@ class DepthEstimator:
         for axis in (0, 1):
             jump = np.abs(np.diff(inverse_depth, axis=axis, append=np.take(inverse_depth, [-1], axis=axis)))
             step = np.maximum(step, jump)
-        gx, gy = (cv2.Sobel(guide.astype(np.float32), cv2.CV_32F, dx, dy, ksize=3, scale=1 / 8)
-                  for dx, dy in ((1, 0), (0, 1)))
-        flat = cv2.magnitude(gx, gy) < p.flat_gradient / 255.0
+        flat = image_gradient(guide) < p.flat_gradient / 255.0
         torn = (step * offset > 0.5 * np.pi / self.flow_grid.width) & flat & valid
         if not torn.any():
             return inverse_depth
