@@ -317,9 +317,11 @@ class DepthEstimator:
 
     def _torn(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow-grid band pixels next to which a camera's band patch (`patch`) would tear
-        (evaluation.metrics.tears: on the output band its source point steps, beyond the base
-        layer's step, by more than `tear_jump_px` source pixels while its image is flat at both),
-        and those where either camera's image is flat."""
+        (evaluation.metrics.tears: on the output band its source point at the map's depth steps,
+        beyond the base layer's step, by more than `tear_jump_px` source pixels while its image is
+        flat at both), and those where either camera's image is flat. The steps are taken before
+        the band's raised cosine joins the depth to the base: its ramp is no tear, however far
+        the depth is from the base."""
         p, ob = self.params, self.output_band(overlap)
         torn, flat = np.zeros(inverse_depth.shape, bool), np.zeros(inverse_depth.shape, bool)
         for table, camera in zip(ob.projection, (overlap.left, overlap.right)):
@@ -329,8 +331,8 @@ class DepthEstimator:
             seen = cv2.remap(valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_REPLICATE) >= 0.999
             bx, by, _ = ob.base[camera]
-            tears = step_pixels(ob.beta * (tx - bx), ob.beta * (ty - by),  # offsets as the patch blends them
-                                seen & self._flat(views, camera, tx, ty), p.tear_jump_px, True)
+            tears = step_pixels(tx - bx, ty - by, seen & (ob.beta > 0) & self._flat(views, camera, tx, ty),
+                                p.tear_jump_px, True)
             columns, rows = (np.clip(np.rint(m[tears]).astype(int), 0, n - 1)
                              for m, n in zip(ob.upsample, inverse_depth.shape[::-1]))
             torn[rows, columns] = True

@@ -55,6 +55,16 @@ def test_a_step_on_flat_images_is_smoothed_until_the_layers_hardly_tear(half_rig
     assert largest_step(guarded) < 0.1 * (NEAR - FAR)
 
 
+def test_a_smooth_map_joined_to_the_base_by_the_raised_cosine_is_no_tear(half_rig, estimator):
+    """A near plate over the whole band: the band's ends ramp its layer to the 30 m base by tens of
+    source pixels near the poles. A ramp, not a step: the guard finds nothing to fill (it used to
+    mark, and refill in every pass, hundreds of pixels there that the layer does not tear)."""
+    flat = GreyViews([np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras])
+    for overlap in estimator.overlaps:
+        plate = np.full(estimator.output_band(overlap).coarse_rays.shape[:2], NEAR, np.float32)
+        assert estimator._torn(flat, overlap, plate)[0].sum() == 0
+
+
 def test_a_membrane_fill_spreads_a_step_over_its_region_and_leaves_the_rest():
     values = np.zeros((20, 40), np.float32)
     values[:, 20:] = 9.0  # one step of 9 between columns 19 and 20
