@@ -24,10 +24,14 @@ from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_process import PortableJob
 
 CARRY_MIN_DEG, CARRY_MIN_M = 0.05, 0.002  # smaller rig motions since an estimate leave its map where it is
+FAR_DEPTH_M = 1000.0  # the depth estimate's far limit: a rig 1 m wide shows 0.2 px of parallax there at W = 1280
 
 
 def depth_range(bank: ProjectionBank) -> tuple[float, float]:
-    return min(bank.radii), max(bank.radii)
+    """Nearest and farthest depth (m) of the depth estimate: the bank's nearest radius and
+    FAR_DEPTH_M. The bank's farthest radius (30 m by default) would clamp a farther background and
+    misplace it by its parallax at 30 m (benchmarks.md, session 25)."""
+    return min(bank.radii), max(max(bank.radii), FAR_DEPTH_M)
 
 
 class DepthFormation(SeamFormation):

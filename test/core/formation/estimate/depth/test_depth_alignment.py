@@ -530,3 +530,23 @@ def test_resampling_table_gives_where_each_camera_sees_the_point_within_a_hundre
 def test_depth_params_refuse_nonsense_naming_the_setting(settings, named):
     with pytest.raises(ValueError, match=named):
         DepthParams(**settings)
+
+
+@pytest.mark.parametrize('kind', ['far', 'low_flight'])
+def test_a_background_beyond_the_banks_farthest_radius_is_placed_at_its_depth(half_rig, half_bank, estimator, kind):
+    """The estimate reaches 1 km (methods.depth.FAR_DEPTH_M), not the bank's farthest radius (30 m),
+    which would misplace every farther textured point by its parallax at 30 m."""
+    group = first_group(half_rig, kind)
+    scene = syn.SyntheticScene(scenes.scene_config(kind))
+    rows, pooled = band_rows(half_bank.grid, 60.0), []
+    for overlap in half_bank.overlaps:
+        depth = estimator.upsampled(overlap, estimator.measure(group.images, overlap, 4.0))
+        band = estimator.output_band(overlap)
+        true_depth = group.depth[:, band.columns]
+        beyond = (true_depth > 60.0) & np.isfinite(true_depth) & (depth.confidence >= 0.5)
+        beyond &= seen_by_both(scene, group.pose, half_rig, overlap, band.rays, true_depth)
+        pooled.append(np.abs(depth.inverse_depth - 1.0 / true_depth)[rows][beyond[rows]])
+    error = np.concatenate(pooled)
+    assert error.size > 500, error.size
+    # clamped at 30 m it is at least 1/30 - 1/60 (0.022 on both scenes); 0.0025 and 0.0055 reaching 1 km
+    assert np.median(error) < 0.5 * (1 / 30 - 1 / 60), np.median(error)
