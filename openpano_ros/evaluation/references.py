@@ -26,7 +26,8 @@ from openpano_ros.core.pipeline.group import Group
 
 
 def true_inverse_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
-    """float32 inverse of a true ERP depth (inf: sky), clamped to the bank's range."""
+    """float32 inverse of a true ERP depth (inf: sky), clamped to `depth_range` (the estimate's:
+    methods.depth.depth_range)."""
     low, high = depth_range
     return (1.0 / np.clip(np.nan_to_num(depth, nan=high, posinf=high), low, high)).astype(np.float32)
 
@@ -52,7 +53,7 @@ class TrueDepthFormation(DepthFormation):
         super().__init__(bank, replace(params, background_builds=False))  # each group's own true depth
 
     def set_true_depth(self, depth: np.ndarray) -> None:
-        """The true ERP depth (H, W) of the next group (inf: sky, clamped to the bank's range)."""
+        """The true ERP depth (H, W) of the next group (inf: sky, clamped to the depth estimate's range)."""
         inverse = true_inverse_depth(depth, self.depth.depth_range)
         for overlap in self.bank.overlaps:
             band = inverse[:, self.depth.output_band(overlap).columns]

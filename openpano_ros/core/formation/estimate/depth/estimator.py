@@ -10,7 +10,8 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    not), and none where the patch or the true match of a near point leaves the flow band;
 3. triangulates every correspondence of each camera with the rig geometry (the two camera rays
    from their own optical centres, midpoint of closest approach): inverse depth 1/|P| from the
-   body origin, clamped to the bank's range, one field per camera over its 30 m layer;
+   body origin, clamped to the depth range (the bank's nearest radius to 1 km), one field per
+   camera over its 30 m layer;
 4. filters each field edge-aware (confidence-weighted guided filter); an unconfident pixel takes
    the farther of the nearest confident pixels in its row (beside an occluder a camera sees the
    background its partner cannot), else the row profile: the weighted median over neighbouring
@@ -20,7 +21,7 @@ For every overlap p (cameras `left`, `right`) a state job, off the render path:
    (fixed point, `resample_iterations`, through a table of where each camera sees a ray's point
    at a range of inverse depths), and combines the two: their mean where they agree, the farther
    where they disagree and it is confident (per-camera visibility at occlusions); then refines the
-   result photometrically on both cameras' source images: a search over the bank's range replaces
+   result photometrically on both cameras' source images: a search over the depth range replaces
    it where another depth fits clearly better, and a +-10 % sweep along each ray finds the cost
    minimum to a fraction of a step (core.formation.estimate.depth.numerics.depth_search, sweep_refine; the
    cost windows are shiftable, so an occluder's depth does not spread beside it), and a 5x5 median
@@ -243,7 +244,7 @@ class DepthEstimator:
 
     def _refined(self, views: GreyViews, overlap: Overlap, depth: OverlapDepth) -> OverlapDepth:
         """The combined estimate refined photometrically along each body ray: where one of the
-        `search_depths` inverse depths over the bank's range fits both cameras clearly better
+        `search_depths` inverse depths over the depth range fits both cameras clearly better
         (`depth_search`) it is taken as the start, each pixel tries its neighbours' depths
         (`propagate`: an occluder's or its background's depth reaches the pixels beside the edge that
         got the other one), then `sweep_refine` moves it to its cost minimum within +-`refine_span`

@@ -75,7 +75,7 @@ class DepthParams:
     refine_min_contrast: float = 1e-4  # cost rise over the sweep (squared log intensity) below which a pixel stays
     # (also the least cost gain of the search and the propagation)
     refine_median: int = 5  # the refined map's median filter on the flow grid (3 or 5; 0: none): lone outliers go
-    search_depths: int = 17  # before the refinement, inverse depths over the bank's range searched (0: none)...
+    search_depths: int = 17  # before the refinement, inverse depths over the depth range searched (0: none)...
     search_gain: float = 0.5  # ... whose least cost replaces the estimate where below this fraction of its cost
     search_distinct: float = 0.5  # ... and below this fraction of the median cost over the search
     search_step: int = 2  # ... its costs on every this many rows and columns (coarse to fine; 1: all)
