@@ -118,11 +118,11 @@ def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_wors
 @pytest.mark.parametrize('kind', ['specular', 'walkers', 'near', 'low_flight', 'rig_body'])
 def test_depth_tears_no_more_than_the_true_depth(kind):
     """Tears (band pixels whose remap steps without an image edge) within 1.5x the true depth's:
-    measured over 4 groups (depth against the true depth, %): specular 0.072 / 0.078, walkers 0.113 /
-    0.188, near 0.059 / 0.164, low_flight 0.049 / 0.119, rig_body (no masks) 0.116 / 0.125; with the
-    tear guard's earlier blur under a cost bound (session 23) near 0.187 and low_flight 0.125, with
-    that bound held also where no depth explains the images near 0.334 and low_flight 0.224; without
-    the guard specular 0.523, walkers 0.309."""
+    measured over 4 groups (depth against the true depth, %, with the 1 km far limit): specular 0.063 /
+    0.078, walkers 0.091 / 0.188, near 0.053 / 0.167, low_flight 0.028 / 0.116, rig_body (no masks)
+    0.128 / 0.122; with the tear guard's earlier blur under a cost bound (session 23) near 0.187 and
+    low_flight 0.125, with that bound held also where no depth explains the images near 0.334 and
+    low_flight 0.224; without the guard specular 0.523, walkers 0.309."""
     results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
     tears = {k: nan_median(r.tears) for k, r in results.items()}
     assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
