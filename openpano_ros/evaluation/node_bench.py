@@ -16,7 +16,9 @@ and /pano/erp. After a warm-up, for `--seconds` it measures at the subscriber:
     <= 50 ms median latency);
   * CPU cores of each process over the window (evaluation.soak.CpuSampler: user + system time of all
     its threads from /proc over the window's wall time): camera_group or bag publisher, stitcher, its
-    job processes, this probe and the `--load` processes.
+    job processes, this probe and the `--load` processes; and the stitcher's by thread
+    (ThreadCpuSampler): its render thread and render helpers, the main thread (executor: image
+    intake, timers, diagnostics), Fast DDS's threads, the layer builds and the job lanes.
 `--load N` starts N busy processes (a Python spin loop each) at normal priority with the graph and
 stops them with it, to compete for the CPU as the drone's other software would.
 With `--bag`, a publisher process (`python -m openpano_ros.cli.bench_nodes publish-bag`)
@@ -48,10 +50,12 @@ from openpano_ros.evaluation.soak import (
     CPU_COLUMNS,
     CpuSampler,
     RssSampler,
+    ThreadCpuSampler,
     cpu_cores,
     drift_lines,
     format_cores,
     format_cpu,
+    format_threads,
     graph_processes,
     sampling_period_s,
     window_drift,
@@ -361,14 +365,16 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
     time.sleep(warmup)
     t0 = time.monotonic()
     period = sampling_period_s(seconds)
-    sampler, cpu = RssSampler(processes or {}, period), CpuSampler(processes or {}, period)
-    sampler.start()
-    cpu.start()
+    processes = processes or {}
+    sampler, cpu = RssSampler(processes, period), CpuSampler(processes, period)
+    threads = ThreadCpuSampler(processes.get('stitcher', lambda: None), period)
+    for each in (sampler, cpu, threads):
+        each.start()
     before = dict(probe.diagnostics)
     time.sleep(seconds)
     t1 = time.monotonic()
-    cpu.stop()
-    sampler.stop()
+    for each in (threads, cpu, sampler):
+        each.stop()
     time.sleep(1.0)  # ERPs of the window's last groups still in flight
     after = dict(probe.diagnostics)
     groups = [s for t, s in list(probe.groups) if t0 <= t < t1]
@@ -394,6 +400,7 @@ def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
         'drift': window_drift(sampler.samples, list(probe.groups), erps, t0, t1, slice_s, list(probe.depth_updates)),
         'cpu': {name: asdict(share) if share is not None else None for name, share in cpu.shares().items()},
         'cpu_period_s': period,
+        'stitcher_threads': threads.cores(),
     }
 
 
@@ -459,6 +466,7 @@ def bench_nodes(options: NodeBenchOptions) -> dict:
             print('   stitcher over the window: ' + ', '.join(f'{k} {v}' for k, v in r['stitcher_window'].items()),
                   flush=True)
         print(f'   {format_cpu(r["cpu"], r["cpu_period_s"])}', flush=True)
+        print(f'   {format_threads(r["stitcher_threads"])}', flush=True)
         print(f'   {levels_line(r["levels"])}', flush=True)
         for line in drift_lines(r['drift']):
             print(f'   {line}', flush=True)

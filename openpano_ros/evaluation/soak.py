@@ -10,6 +10,7 @@ time (user + system, all threads, not its children) over the window's wall time.
 from __future__ import annotations
 
 import os
+import re
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from openpano_ros.core.pipeline.cpu_usage import PROC, child_pids
-from openpano_ros.core.pipeline.job_budget import process_cpu_s
+from openpano_ros.core.pipeline.job_budget import _TICKS_PER_S, process_cpu_s, stat_fields
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.statistics import OutputStatistics
 
@@ -153,6 +154,68 @@ class CpuSampler(ProcessSampler):
             out[name] = CpuShare(cpu / wall if wall > 0 else float('nan'), cpu, wall, tuple(readings),
                                  set(readings) <= self._seen[name])
         return out
+
+
+def thread_role(name: str, tid: int, pid: int) -> str:
+    """What bench-nodes reports a thread as: `main` for the process's first thread, else its kernel
+    name less a trailing number (a pool's `openpano-depth_0`, Fast DDS's `dds.shm.7413`)."""
+    return 'main' if tid == pid else re.sub(r'[._-]*\d*$', '', name) or name
+
+
+def thread_cpu_s(pid: int, proc: Path = PROC) -> dict[int, tuple[str, float]]:
+    """Per thread of process `pid` its kernel name and user + system CPU seconds ({} when gone)."""
+    out = {}
+    try:
+        tids = [int(t) for t in os.listdir(proc / str(pid) / 'task')]
+    except OSError:
+        return out
+    for tid in tids:
+        task = proc / str(pid) / 'task' / str(tid)
+        try:
+            name, fields = (task / 'comm').read_text().strip(), stat_fields((task / 'stat').read_text())
+        except (OSError, ValueError):
+            continue  # ended between the listing and the read
+        out[tid] = (name, (int(fields[11]) + int(fields[12])) / _TICKS_PER_S)
+    return out
+
+
+class ThreadCpuSampler(ProcessSampler):
+    """CPU time of one process's threads over the window (ProcessSampler, one name), by role
+    (`thread_role`): a thread first seen after the first sample started in the window and counts
+    from its start; one that ended counts up to its last sample."""
+
+    def __init__(self, pid_of: Callable[[], int | None], period_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__({'threads': pid_of}, period_s, clock)
+        self._readings: dict[int, list] = {}  # tid: [role, CPU s at its first sample, at its last]
+        self._span: tuple[float, float] | None = None
+
+    def record(self, name: str, pid: int) -> None:
+        now, first = self.clock(), self._span is None
+        self._span = (now if self._span is None else self._span[0], now)
+        for tid, (thread, cpu) in thread_cpu_s(pid).items():
+            self._readings.setdefault(tid, [thread_role(thread, tid, pid), cpu if first else 0.0, cpu])[2] = cpu
+
+    @property
+    def wall_s(self) -> float:
+        """Seconds from the first sample to the last."""
+        return self._span[1] - self._span[0] if self._span is not None else 0.0
+
+    def cores(self) -> dict[str, float]:
+        """Per role its CPU cores over the window, busiest first ({} before two samples)."""
+        wall = self.wall_s
+        if wall <= 0:
+            return {}
+        totals: dict[str, float] = {}
+        for role, first, last in self._readings.values():
+            totals[role] = totals.get(role, 0.0) + (last - first) / wall
+        return dict(sorted(totals.items(), key=lambda item: -item[1]))
+
+
+def format_threads(cores: Mapping[str, float], least: float = 0.005) -> str:
+    """One line: the stitcher's threads by role and their cores (those under `least` left out)."""
+    shown = [f'{role} {value:.2f}' for role, value in cores.items() if value >= least]
+    return 'stitcher threads, cores over the window: ' + (', '.join(shown) if shown else 'n/a')
 
 
 def format_cpu(shares: Mapping[str, Mapping | None], period_s: float) -> str:

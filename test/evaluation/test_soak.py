@@ -1,10 +1,11 @@
-"""Soak arithmetic (evaluation.soak) on fabricated samples, RSS and CPU time read by pid from /proc, and
-the render threads' leak guard: no heap growth per render from threads started per call (OpenCV
-per-thread data)."""
+"""Soak arithmetic (evaluation.soak) on fabricated samples, RSS and CPU time read by pid from /proc (per
+process and per thread), and the render threads' leak guard: no heap growth per render from threads
+started per call (OpenCV per-thread data)."""
 import ctypes
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -12,20 +13,24 @@ import pytest
 from support.cpu_spinner import spin, spinner
 from support.waiting import wait_until
 
+from openpano_ros.core.formation.runtime.render_threads import name_native_thread
 from openpano_ros.core.pipeline.cpu_usage import parent_pid
 from openpano_ros.evaluation.soak import (
     CPU_COLUMNS,
     CpuSampler,
     RssSampler,
+    ThreadCpuSampler,
     child_pid,
     cpu_cores,
     drift_lines,
     format_cpu,
     format_slice,
+    format_threads,
     rss_mb,
     rss_trend,
     slice_summaries,
     soak_problems,
+    thread_role,
     window_drift,
 )
 
@@ -181,6 +186,65 @@ def test_cpu_time_of_a_process_over_the_window_and_of_one_restarted_in_it():
     gone.start()
     gone.stop()
     assert gone.shares() == {'gone': None}
+
+
+@pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='per-thread CPU is read from /proc (Linux)')
+def test_cpu_time_of_named_threads_by_role_over_the_window():
+    """Threads of this process that name themselves: two burn 0.4 and 0.2 s of their own CPU time
+    in the window, one sleeps; a pool's numbered thread falls under its role."""
+    go, release = threading.Event(), threading.Event()
+    burnt = [threading.Event(), threading.Event()]
+
+    def burn(seconds: float, done: threading.Event) -> None:
+        name_native_thread()
+        go.wait()
+        end = time.thread_time() + seconds
+        while time.thread_time() < end:
+            pass
+        done.set()
+        release.wait()
+
+    def sleep() -> None:
+        name_native_thread()
+        release.wait()
+
+    threads = [threading.Thread(target=burn, args=(0.4, burnt[0]), name='op-test-burn'),
+               threading.Thread(target=burn, args=(0.2, burnt[1]), name='op-test-pool_0'),
+               threading.Thread(target=sleep, name='op-test-sleep')]
+    for thread in threads:
+        thread.start()
+    wait_until(lambda: {'op-test-burn', 'op-test-pool_0', 'op-test-sleep'} <= _kernel_names(threads))
+    sampler = ThreadCpuSampler(os.getpid, period_s=60.0)
+    try:
+        sampler.start()
+        go.set()
+        wait_until(lambda: all(done.is_set() for done in burnt))
+        sampler.stop()
+    finally:
+        go.set()
+        release.set()
+        for thread in threads:
+            thread.join()
+    cores = sampler.cores()
+    wall = sampler.wall_s
+    assert cores['op-test-burn'] * wall == pytest.approx(0.4, abs=0.03)
+    assert cores['op-test-pool'] * wall == pytest.approx(0.2, abs=0.03)  # 'op-test-pool_0' as its role
+    assert cores['op-test-sleep'] * wall < 0.02
+    assert 'main' in cores and list(cores) == sorted(cores, key=lambda role: -cores[role])
+    assert format_threads({'render': 0.361, 'main': 0.17, 'idle': 0.001}) == \
+        'stitcher threads, cores over the window: render 0.36, main 0.17'
+    assert format_threads({}) == 'stitcher threads, cores over the window: n/a'
+
+
+def _kernel_names(threads: list[threading.Thread]) -> set[str]:
+    """The threads' kernel names (/proc/self/task/<tid>/comm)."""
+    return {open(f'/proc/self/task/{t.native_id}/comm').read().strip() for t in threads if t.native_id}
+
+
+def test_thread_roles_name_the_main_thread_and_drop_pool_numbers():
+    assert thread_role('python', 100, 100) == 'main'
+    assert [thread_role(name, 101, 100) for name in ('openpano-depth_', 'dds.shm.7413', 'stitcher-render', '42')] \
+        == ['openpano-depth', 'dds.shm', 'stitcher-render', '42']
 
 
 def test_render_threads_do_not_grow_the_heap_per_call():

@@ -36,7 +36,7 @@ import numpy as np
 
 from openpano_ros.core.formation.protocol import JOB_KINDS, Job, RoutedFormation
 from openpano_ros.core.formation.runtime.layer_builds import wait_for_builds
-from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
+from openpano_ros.core.formation.runtime.render_threads import start_worker_thread
 from openpano_ros.core.navigation.rig_poses import PoseTrack
 from openpano_ros.core.pipeline.group import Group
 from openpano_ros.core.pipeline.job_budget import JobBudget, process_cpu_s
@@ -141,7 +141,7 @@ class Lane:
         nice, idle = job_niceness(priority)
         # jobs take idle CPU time from rendering instead of stalling it
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f'openpano-{name}',
-                                          initializer=lower_thread_priority, initargs=(nice,))
+                                          initializer=start_worker_thread, initargs=(nice,))
         self.process = JobProcess(nice, on_restart, name, idle) if in_process else None
         self.idle = idle
         self.budget = budget or JobBudget(0.0)

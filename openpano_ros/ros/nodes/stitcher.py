@@ -59,6 +59,7 @@ from rclpy.timer import Timer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.formation.protocol import Formation
+from openpano_ros.core.formation.runtime.render_threads import name_native_thread
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import Pipeline, assemble, load_rig
@@ -376,6 +377,7 @@ class Stitcher(ManagedNode):
 
     # ------------------------------------------------------------ render thread
     def _render_loop(self) -> None:
+        name_native_thread()
         pipeline = self._configured()  # the render thread runs while active
         while not self._stop.is_set():
             pending, self._pending_formation = self._pending_formation, None

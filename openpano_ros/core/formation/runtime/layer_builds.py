@@ -20,7 +20,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Generic, TypeVar
 
-from openpano_ros.core.formation.runtime.render_threads import lower_thread_priority
+from openpano_ros.core.formation.runtime.render_threads import start_worker_thread
 
 Built = TypeVar('Built')
 BUILD_NICE = 19
@@ -34,7 +34,7 @@ def _build_thread() -> ThreadPoolExecutor:
     with _lock:
         if _worker is None:
             _worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='openpano-build',
-                                         initializer=lower_thread_priority, initargs=(BUILD_NICE,))
+                                         initializer=start_worker_thread, initargs=(BUILD_NICE,))
         return _worker
 
 

@@ -1,4 +1,6 @@
-"""parallel_map: order, threads used, errors, helper threads reused (none started per call); row_chunks coverage."""
+"""parallel_map: order, threads used, errors, helper threads reused (none started per call) and named
+for the kernel; row_chunks coverage."""
+import os
 import threading
 import time
 
@@ -23,6 +25,17 @@ def test_results_keep_item_order_and_use_the_threads():
     assert (threading.active_count(), helper_threads_started()) == before
     names.clear()
     assert parallel_map(work, [1, 2], 1) == [1, 4] and names == {threading.get_ident()}
+
+
+@pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='kernel thread names are read from /proc (Linux)')
+def test_helpers_carry_their_name_to_the_kernel():
+    """What `top -H` and bench-nodes' thread breakdown show for a render helper."""
+    def kernel_name(_):
+        return open(f'/proc/self/task/{threading.get_native_id()}/comm').read().strip()
+
+    barrier = threading.Barrier(2, timeout=30)  # both items at once: one runs on a helper
+    names = parallel_map(lambda k: (barrier.wait(), kernel_name(k))[1], [0, 1], 2)
+    assert 'openpano-render' in names
 
 
 def test_first_error_is_raised_after_all_threads_stopped():
