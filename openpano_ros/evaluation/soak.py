@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from openpano_ros.core.pipeline.cpu_usage import PROC, child_pids
-from openpano_ros.core.pipeline.job_budget import _TICKS_PER_S, process_cpu_s, stat_fields
+from openpano_ros.core.pipeline.job_budget import process_cpu_s, stat_cpu_s
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.statistics import OutputStatistics
 
@@ -172,10 +172,9 @@ def thread_cpu_s(pid: int, proc: Path = PROC) -> dict[int, tuple[str, float]]:
     for tid in tids:
         task = proc / str(pid) / 'task' / str(tid)
         try:
-            name, fields = (task / 'comm').read_text().strip(), stat_fields((task / 'stat').read_text())
+            out[tid] = ((task / 'comm').read_text().strip(), stat_cpu_s((task / 'stat').read_text()))
         except (OSError, ValueError):
             continue  # ended between the listing and the read
-        out[tid] = (name, (int(fields[11]) + int(fields[12])) / _TICKS_PER_S)
     return out
 
 

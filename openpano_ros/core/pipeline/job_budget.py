@@ -33,15 +33,19 @@ def stat_fields(stat_line: str) -> list[str]:
     return stat_line[stat_line.rindex(')') + 2:].split()
 
 
+def stat_cpu_s(stat_line: str) -> float:
+    """User + system CPU seconds of a /proc/<pid>/stat (or /proc/<pid>/task/<tid>/stat) line."""
+    fields = stat_fields(stat_line)
+    return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
+
+
 def process_cpu_s(pid: int, proc: Path = Path('/proc')) -> float | None:
     """User + system CPU seconds of process `pid` (all its threads) from /proc/<pid>/stat; None when
     it is gone or there is no /proc."""
     try:
-        stat = (proc / str(pid) / 'stat').read_text()
+        return stat_cpu_s((proc / str(pid) / 'stat').read_text())
     except OSError:
         return None
-    fields = stat_fields(stat)
-    return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
 
 
 class JobBudget:
