@@ -13,8 +13,8 @@ import pytest
 from support.cpu_spinner import spin, spinner
 from support.waiting import wait_until
 
-from openpano_ros.core.formation.runtime.render_threads import name_native_thread
 from openpano_ros.core.pipeline.cpu_usage import parent_pid
+from openpano_ros.core.pipeline.process_tuning import name_native_thread
 from openpano_ros.evaluation.soak import (
     CPU_COLUMNS,
     CpuSampler,

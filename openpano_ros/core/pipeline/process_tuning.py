@@ -12,6 +12,7 @@ import gc
 import os
 import signal
 import sys
+import threading
 
 import cv2
 
@@ -22,7 +23,8 @@ M_MMAP_THRESHOLD = -3
 HEAP_ALLOCATION_LIMIT = 64 << 20  # bytes served from the heap (reused) instead of fresh mappings
 HEAP_TRIM_THRESHOLD = 512 << 20  # free memory kept by the heap before it is returned to the system
 GIL_SWITCH_INTERVAL_S = 0.0005  # Python's default is 0.005
-PR_SET_PDEATHSIG = 1  # prctl option (Linux)
+PR_SET_PDEATHSIG = 1  # prctl options (Linux): a signal when the parent ends...
+PR_SET_NAME = 15  # ... the calling thread's kernel name (at most 15 bytes)
 END_WITH_PARENT_ENV = 'OPENPANO_END_WITH_PARENT'  # the pid of the parent whose end stops this process
 
 
@@ -62,13 +64,25 @@ def tune_process() -> None:
     cv2.setNumThreads(1)
 
 
+def _prctl(option: int, argument) -> bool:
+    """Linux prctl(option, argument); False where that is not available or it failed."""
+    try:
+        return ctypes.CDLL(None).prctl(option, argument, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def signal_when_parent_ends(signum: int) -> bool:
     """Linux: the kernel sends `signum` to this process when its parent ends, even by SIGKILL.
     False where that is not available."""
-    try:
-        return ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signum) == 0
-    except (OSError, AttributeError):
-        return False
+    return _prctl(PR_SET_PDEATHSIG, signum)
+
+
+def name_native_thread() -> bool:
+    """Linux: the calling thread's Python name, cut to 15 bytes, as its kernel name too (Python 3.11
+    keeps it to itself), so that /proc/<pid>/task/<tid>/comm, `top -H` and bench-nodes' thread
+    breakdown tell the stitcher's threads apart. False where that is not available."""
+    return _prctl(PR_SET_NAME, ctypes.c_char_p(threading.current_thread().name.encode()[:15]))
 
 
 def end_with_parent() -> None:

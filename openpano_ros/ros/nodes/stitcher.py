@@ -59,7 +59,6 @@ from rclpy.timer import Timer
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from openpano_ros.core.formation.protocol import Formation
-from openpano_ros.core.formation.runtime.render_threads import name_native_thread
 from openpano_ros.core.geometry.frames import CAMERA_FRAME_PREFIX, StaticFrame, rig_frames
 from openpano_ros.core.navigation.rig_poses import mounting_from_setting, usable_nav_pose
 from openpano_ros.core.pipeline.assembly import Pipeline, assemble, load_rig
@@ -69,7 +68,7 @@ from openpano_ros.core.pipeline.group_sync import GroupSynchronizer, SyncedGroup
 from openpano_ros.core.pipeline.health import ERROR, HealthThresholds, HealthWindow, JobAges, Since, judge
 from openpano_ros.core.pipeline.job_process import LANE_ARGUMENT
 from openpano_ros.core.pipeline.memory_model import check_memory
-from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, release_freed_memory
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects, name_native_thread, release_freed_memory
 from openpano_ros.core.pipeline.settings import FOURUP_LAYOUTS, RUNTIME_SETTINGS, SETTINGS, STITCHER_SETTINGS
 from openpano_ros.core.pipeline.statistics import percentile, rate_hz
 from openpano_ros.ros import cdr, conversions

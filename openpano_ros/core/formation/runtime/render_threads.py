@@ -11,14 +11,14 @@ about 1 MB per minute at 20 Hz.
 """
 from __future__ import annotations
 
-import ctypes
 import os
 import queue
 import threading
 from collections.abc import Callable, Sequence
 from typing import TypeVar
 
-PR_SET_NAME = 15  # prctl: set the calling thread's kernel name (at most 15 bytes)
+from openpano_ros.core.pipeline.process_tuning import name_native_thread
+
 Item = TypeVar('Item')
 Result = TypeVar('Result')
 
@@ -133,17 +133,6 @@ def lower_thread_priority(nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
     except OSError:
         pass
-
-
-def name_native_thread() -> bool:
-    """Linux: the calling thread's Python name, cut to 15 bytes, as its kernel name too (Python 3.11
-    keeps it to itself), so that /proc/<pid>/task/<tid>/comm, `top -H` and bench-nodes' thread
-    breakdown tell the stitcher's threads apart. False where that is not available."""
-    try:
-        prctl = ctypes.CDLL(None).prctl
-    except (OSError, AttributeError):
-        return False
-    return prctl(PR_SET_NAME, ctypes.c_char_p(threading.current_thread().name.encode()[:15]), 0, 0, 0) == 0
 
 
 def start_worker_thread(nice: int) -> None:
