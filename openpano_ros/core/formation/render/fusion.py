@@ -21,7 +21,9 @@ uncorrected layer times the pixel's gain (V varies over hundreds of pixels, sigm
 
 The per-group path is one numba kernel over the ERP plus small per-camera low-band images; with
 `threads` > 1 the low bands and row chunks of the kernel run in parallel (core.formation.runtime.render_threads,
-same result). One instance keeps its buffers, so it serves one caller at a time.
+same result). One instance keeps its buffers, so it serves one caller at a time. Inside the
+per-pixel loops the gains and tables are indexed, never sliced: numba counts references to a slice,
+and a gain slice per feather-zone pixel made the fusion kernel 2.2x slower (docs/benchmarks.md).
 
 Longer than most modules (~580 lines) because the fused numba kernels and the small inlined
 helpers they share (`_pair_pixel`, `_emit`, `_normalise_pair`) must be read together.
@@ -183,17 +185,17 @@ def _low_value(low, r0, r1, wy, c0, c1, wx, c, den, fallback):
 
 
 @njit(cache=True, inline='always', nogil=True)
-def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b, dw_a, dw_b, r0, r1, wy,
-                c0, c1, wx, out):
-    """Two-camera seam pixel: sum over a, b of g (wn I + dw L)."""
+def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gains, a, level_a, b, level_b, wn_a, wn_b, dw_a, dw_b, r0, r1,
+                wy, c0, c1, wx, out):
+    """Two-camera seam pixel: sum over a, b of g (wn I + dw L), g = gains[camera, level]."""
     channels = out.shape[2]
     den_a = sample_low(low_a, r0, r1, wy, c0, c1, wx, channels)
     den_b = sample_low(low_b, r0, r1, wy, c0, c1, wx, channels)
     for c in range(channels):
         ia = np.float64(layer_a[y, x, c])
         ib = np.float64(layer_b[y, x, c])
-        value = gain_a[c] * (wn_a * ia + dw_a * _low_value(low_a, r0, r1, wy, c0, c1, wx, c, den_a, ia)) \
-            + gain_b[c] * (wn_b * ib + dw_b * _low_value(low_b, r0, r1, wy, c0, c1, wx, c, den_b, ib))
+        value = gains[a, level_a, c] * (wn_a * ia + dw_a * _low_value(low_a, r0, r1, wy, c0, c1, wx, c, den_a, ia)) \
+            + gains[b, level_b, c] * (wn_b * ib + dw_b * _low_value(low_b, r0, r1, wy, c0, c1, wx, c, den_b, ib))
         out[y, x, c] = _store(value)
 
 
@@ -201,7 +203,7 @@ def _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gain_a, gain_b, wn_a, wn_b
 def _add_camera(y, x, i, wn, dw, layers, lows, gains, levels, use_levels, r0, r1, wy, c0, c1, wx, acc):
     """acc += g_i (wn I_i + dw L_i) at (y, x), g_i at camera i's fall-off level there."""
     channels = acc.shape[0]
-    gain = gains[i, _level(levels, use_levels, i, y, x)]
+    level = _level(levels, use_levels, i, y, x)
     if dw != 0.0:
         layer = layers[i]
         low = lows[i]
@@ -211,11 +213,11 @@ def _add_camera(y, x, i, wn, dw, layers, lows, gains, levels, use_levels, r0, r1
             band = value
             if den > 1e-9:
                 band = sample_low(low, r0, r1, wy, c0, c1, wx, c) / den
-            acc[c] += gain[c] * (wn * value + dw * band)
+            acc[c] += gains[i, level, c] * (wn * value + dw * band)
     elif wn != 0.0:
         layer = layers[i]
         for c in range(channels):
-            acc[c] += gain[c] * wn * layer[y, x, c]
+            acc[c] += gains[i, level, c] * wn * layer[y, x, c]
 
 
 @njit(cache=True, inline='always', nogil=True)
@@ -275,9 +277,8 @@ def _interior_kernel(layers, tables, levels, use_levels, starts, lengths, radius
                 # unsigned byte indices: no negative-index tests
                 if use_levels:
                     for x in range(np.uint64(lo), np.uint64(hi)):
-                        leveled = tables[b, level[x]]
                         for c in range(np.uint64(channels)):
-                            dst[x * np.uint64(channels) + c] = leveled[c, src[x * np.uint64(channels) + c]]
+                            dst[x * np.uint64(channels) + c] = tables[b, level[x], c, src[x * np.uint64(channels) + c]]
                     continue
                 if channels == 3:
                     t0, t1, t2 = table[0], table[1], table[2]
@@ -320,6 +321,8 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                 layer_b = layers[b]
                 low_a = lows[a]
                 low_b = lows[b]
+                levels_a = levels[a]
+                levels_b = levels[b]
                 # feather zone around the seam s (columns s - R .. s + R - 1): cameras a | b
                 for m in range(-radius, radius):
                     x = s + m
@@ -332,9 +335,9 @@ def _fuse_kernel(layers, valids, seen, fallbacks, has_fallback, use_spans, start
                     if va and vb:
                         nb = _ramp(m, narrow_feather)
                         wb = _ramp(m, wide_feather)
-                        _pair_pixel(y, x, layer_a, layer_b, low_a, low_b,
-                                    gains[a, _level(levels, use_levels, a, y, x)],
-                                    gains[b, _level(levels, use_levels, b, y, x)], 1.0 - nb, nb,
+                        _pair_pixel(y, x, layer_a, layer_b, low_a, low_b, gains,
+                                    a, levels_a[y, x] if use_levels else 0,
+                                    b, levels_b[y, x] if use_levels else 0, 1.0 - nb, nb,
                                     (1.0 - wb) - (1.0 - nb), wb - nb, rows0[y], rows1[y], fy[y], cols0[x],
                                     cols1[x], fx[x], out)
                         if write_weights:
