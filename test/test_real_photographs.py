@@ -30,8 +30,8 @@ def ricoh(tmp_path_factory):
 
 
 def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
-    """At 1280x640 (measured with 8 groups: AKAZE median 1.84 / 5.52 px, P90 6.61 / 18.34, seam RGB
-    10.5 / 12.9, CIEDE2000 5.3 / 6.0, depth / ours)."""
+    """At 1280x640 (measured with 4 groups: AKAZE median 1.98 / 5.52 px, P90 5.79 / 18.34, seam RGB
+    11.3 / 12.9, CIEDE2000 5.3 / 6.0, depth / ours)."""
     depth, ours = ricoh['depth'], ricoh['ours']
     assert depth.akaze_summary[0] < 0.6 * ours.akaze_summary[0]
     assert depth.akaze_summary[1] < 0.6 * ours.akaze_summary[1]
@@ -41,7 +41,8 @@ def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
 
 def test_depth_tears_little_on_the_office_photographs(ricoh):
     """Tears (band pixels of a layer whose remap steps without an image edge): 2.70 % before the
-    untear filter, 0.65 % with it, 0.14 % with the tear guard as well; `ours`, whose radius bands
-    only ramp, 0."""
+    untear filter, 0.65 % with it, 0.11 % with the tear guard filling flat pixels, 0.011 % when the
+    guard's later passes fill the textured pixels around the tears left too; `ours`, whose radius
+    bands only ramp, 0."""
     assert nan_median(ricoh['ours'].tears) == 0.0
-    assert nan_median(ricoh['depth'].tears) < 0.003
+    assert nan_median(ricoh['depth'].tears) < 0.0003

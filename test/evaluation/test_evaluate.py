@@ -117,15 +117,16 @@ def test_with_cameras_triggered_20_ms_apart_on_the_moving_scene_depth_is_no_wors
 
 @pytest.mark.parametrize('kind', ['specular', 'walkers', 'near', 'low_flight', 'rig_body'])
 def test_depth_tears_no_more_than_the_true_depth(kind):
-    """Tears (band pixels whose remap steps without an image edge) within 1.5x the true depth's:
-    measured over 4 groups (depth against the true depth, %, with the 1 km far limit): specular 0.063 /
-    0.078, walkers 0.091 / 0.188, near 0.053 / 0.167, low_flight 0.028 / 0.116, rig_body (no masks)
-    0.128 / 0.122; with the tear guard's earlier blur under a cost bound (session 23) near 0.187 and
-    low_flight 0.125, with that bound held also where no depth explains the images near 0.334 and
-    low_flight 0.224; without the guard specular 0.523, walkers 0.309."""
+    """Tears (band pixels whose remap steps without an image edge) within 0.75x the true depth's (the
+    issue's bound is 1.5x): measured over 4 groups (depth against the true depth, %): specular 0.044 /
+    0.078, walkers 0.074 / 0.188, near 0.033 / 0.167, low_flight 0.017 / 0.116, rig_body (no masks)
+    0.075 / 0.122; with the tear guard's fill on flat pixels only (`tear_fill_textured_after` >=
+    `tear_guard`) specular 0.063, walkers 0.091, near 0.053, low_flight 0.028, rig_body 0.128 (1.05x);
+    with the guard's earlier blur under a cost bound (session 23) near 0.187 and low_flight 0.125;
+    without the guard specular 0.523, walkers 0.309."""
     results = evaluate(_args('--synthetic', kind, '--groups', '4', '--methods', 'depth', '--no-ablation')).results
     tears = {k: nan_median(r.tears) for k, r in results.items()}
-    assert tears['depth'] <= 1.5 * tears[TRUE_DEPTH], tears
+    assert tears['depth'] <= 0.75 * tears[TRUE_DEPTH], tears
 
 
 def test_with_the_mask_makers_body_masks_depth_tears_no_more_than_the_true_depth_on_the_rig_body(half_rig):

@@ -304,16 +304,21 @@ class DepthEstimator:
         """A settled or carried map smoothed where a camera's layer would tear (`_torn`), in up to
         `tear_guard` passes: filled as a membrane (`membrane_fill`) over the pixels within
         `tear_fill_px` output pixels of each tear where a camera's image is flat (textured pixels keep
-        the depth they align by; a step at an occlusion the images show is no tear). The steps come
-        from the temporal blend, the carried maps and what the untear filter leaves."""
-        reach = max(1, round(self.params.tear_fill_px * self.flow_scale))
+        the depth they align by; a step at an occlusion the images show is no tear), and from pass
+        `tear_fill_textured_after` on over the textured pixels there too (a flat strip too narrow to
+        spread the step between them never stops tearing). The steps come from the temporal blend,
+        the carried maps and what the untear filter leaves."""
+        p = self.params
+        reach = max(1, round(p.tear_fill_px * self.flow_scale))
         around = np.ones((2 * reach + 1,) * 2, np.uint8)
         inverse_depth = inverse_depth.astype(np.float32)
-        for _ in range(self.params.tear_guard):
+        for k in range(p.tear_guard):
             torn, flat = self._torn(views, overlap, inverse_depth)
             if not torn.any():
                 break
-            inverse_depth = membrane_fill(inverse_depth, (cv2.dilate(torn.astype(np.uint8), around) > 0) & flat)
+            near_tear = cv2.dilate(torn.astype(np.uint8), around) > 0
+            inverse_depth = membrane_fill(inverse_depth, near_tear if k >= p.tear_fill_textured_after
+                                          else near_tear & flat)
         return inverse_depth
 
     def _torn(self, views: GreyViews, overlap: Overlap, inverse_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

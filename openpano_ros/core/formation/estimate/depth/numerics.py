@@ -95,7 +95,10 @@ class DepthParams:
     tear_edge_grey: float = TEAR_EDGE_GREY  # ... its image's gradient is below this (grey levels per source pixel)
     # at both (core.formation.tear_rule, the rule evaluate's tear measure applies),
     tear_fill_px: float = 2.0  # ... the map is filled as a membrane over the pixels within this many output
-    # pixels of the step (the step spread over them, none made at their border) where an image is flat
+    # pixels of the step (the step spread over them, none made at their border) where an image is flat...
+    tear_fill_textured_after: int = 2  # ... and, from this pass on, over the textured ones there too: a step
+    # between textured pixels across a flat strip too narrow to spread it tears however often the strip is
+    # filled (>= tear_guard: never)
     calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
     # farther than this from their epipolar lines (median): the calibration is off
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend
