@@ -26,7 +26,8 @@
     synthetic_cache_dir: ""                   # cache of rendered synthetic sequences; empty = $OPENPANO_CACHE/synthetic or ~/.cache/openpano_ros/synthetic
     loop: true                                # replay folder/bag/synthetic sequences in a loop
     max_groups: 0                             # stop publishing after this many groups (0 = unlimited)
-    wait_for_subscribers: 0                   # before the first group, wait up to 10 s for this many subscribers on the first image topic
+    wait_for_subscribers: 0                   # before the first group, wait up to wait_for_subscribers_s for this many subscribers on the first image topic
+    wait_for_subscribers_s: 10.0              # the longest wait for wait_for_subscribers (s), then publish anyway
     topic_prefix: "pano"                      # camera topics are <topic_prefix>/cam{i}/image_raw and .../camera_info (relative: in the namespace)
     frame_id_prefix: "pano_cam"               # camera frame ids are <frame_id_prefix>{i}
     group_topic: "pano/group"                 # per-group std_msgs/Header topic (empty = off)

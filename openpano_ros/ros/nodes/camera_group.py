@@ -82,8 +82,10 @@ PARAMETERS: tuple[Setting, ...] = (
       'or ~/.cache/openpano_ros/synthetic'),
     S('loop', True, 'replay folder/bag/synthetic sequences in a loop'),
     S('max_groups', 0, 'stop publishing after this many groups (0 = unlimited)', low=0, high=2**31 - 1),
-    S('wait_for_subscribers', 0, 'before the first group, wait up to 10 s for this many subscribers on the first '
-      'image topic', low=0, high=1000),
+    S('wait_for_subscribers', 0, 'before the first group, wait up to wait_for_subscribers_s for this many '
+      'subscribers on the first image topic', low=0, high=1000),
+    S('wait_for_subscribers_s', 10.0, 'the longest wait for wait_for_subscribers (s), then publish anyway',
+      low=0.0, high=3600.0),
     S('image_topics', [], 'image topics to publish in camera order; unset = the camchain rostopic entries '
       '(else <topic_prefix>/cam{i}/image_raw); camera_info beside each', element=str),
     S('topic_prefix', DEFAULT_PREFIX, 'image topics are <topic_prefix>/cam{i}/image_raw for cameras without '
@@ -214,13 +216,14 @@ class CameraGroup(ManagedNode):
                           for i, pub in enumerate(self.image_pubs)]
             fourup = self.fourup_pub.get_subscription_count() if self.fourup_pub is not None else 0
             return max(min(per_camera, default=0), fourup)
-        deadline = time.monotonic() + 10.0
+        waited = float(self.p['wait_for_subscribers_s'])
+        deadline = time.monotonic() + waited
         while not self._stop.is_set() and time.monotonic() < deadline:
             if subscribers() >= wanted:
                 time.sleep(0.2)  # let discovery of the remaining endpoints settle
                 return
             time.sleep(0.02)
-        self.get_logger().warning(f'fewer than {wanted} subscribers after 10 s; publishing anyway')
+        self.get_logger().warning(f'fewer than {wanted} subscribers after {waited:g} s; publishing anyway')
 
     def _publish_loop(self) -> None:
         try:

@@ -2,6 +2,7 @@
 topic rule it shares with the stitcher (camchain rostopic entries), the stitcher's report of missing
 input and its /tf_static."""
 import importlib.util
+import time
 from pathlib import Path
 
 import cv2
@@ -120,6 +121,23 @@ def test_published_encodings_decode_back(small, encoding):
             np.testing.assert_array_equal(image, truth)
         else:  # demosaicked: close to the truth away from edges
             assert np.abs(image.astype(int) - truth).mean() < 12
+    finally:
+        graph.close()
+
+
+@pytest.mark.parametrize('wait_s', [0.5, 3.0])
+def test_publishing_starts_after_the_subscriber_wait_when_too_few_subscribe(small, wait_s):
+    """Two subscribers wanted, only the probe subscribes: the groups come after `wait_for_subscribers_s`."""
+    graph = Graph()
+    try:
+        got = _probe(graph, 4)
+        started = time.monotonic()
+        graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
+            calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'], rate_hz=0.0,
+            max_groups=1, wait_for_subscribers=2, wait_for_subscribers_s=wait_s, depth=20))))
+        graph.start()
+        assert graph.wait_for(lambda: len(got['group']) >= 1, wait_s + 30)
+        assert wait_s <= time.monotonic() - started < wait_s + 6  # not the default 10 s
     finally:
         graph.close()
 

@@ -47,6 +47,9 @@ def test_config_file_matches_declared_parameters():
     assert (params['erp_width'], params['erp_height']) == (1280, 640)
 
 
+# how long the camera_group waits for the stitcher's subscriptions: a stitcher's start compiles the
+# numba kernels in a fresh clone (19 s seen), longer than camera_group's default 10 s
+STITCHER_READY_S = 90.0
 UNPACED = dict(queue_size=100, input_reliability='reliable', input_depth=100, sync_buffer=100, erp_depth=100)
 
 
@@ -57,11 +60,12 @@ def _run_pipeline(small, camera_params, stitcher_params, n_groups=12):
         # camera_group first: it renders/loads before any thread of this test runs
         camera = graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
-            rate_hz=0.0, max_groups=n_groups, wait_for_subscribers=1, depth=100) | camera_params)))
+            rate_hz=0.0, max_groups=n_groups, wait_for_subscribers=1, wait_for_subscribers_s=STITCHER_READY_S,
+            depth=100) | camera_params)))
         stitcher = graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(
             dict(calib=small['calib'], method=DEFAULT_METHOD) | SMALL_ERP | UNPACED | stitcher_params)))
         graph.start()
-        graph.wait_for(lambda: len(got['erp']) >= n_groups and len(got['group']) >= n_groups, 25)
+        graph.wait_for(lambda: len(got['erp']) >= n_groups and len(got['group']) >= n_groups, STITCHER_READY_S + 25)
         time.sleep(0.3)  # nothing more may arrive
         got['dropped'] = stitcher.scheduler.counters.dropped
         return got, camera, stitcher
@@ -334,7 +338,7 @@ def test_sectors_compressed_output_and_latched_coverage(small, small_bank):
         infos = []
         graph.add(CameraGroup(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], synthetic_cache_dir=small['cache'], synthetic_groups=small['n_groups'],
-            rate_hz=20.0, max_groups=6, wait_for_subscribers=1))))
+            rate_hz=20.0, max_groups=6, wait_for_subscribers=1, wait_for_subscribers_s=STITCHER_READY_S))))
         graph.add(Stitcher(context=graph.ctx, parameter_overrides=overrides(dict(
             calib=small['calib'], method=DEFAULT_METHOD, sectors=4, sector_size=[64, 48], sector_fov_deg=100.0,
             publish_compressed=True) | SMALL_ERP)))
@@ -343,7 +347,8 @@ def test_sectors_compressed_output_and_latched_coverage(small, small_bank):
             probe.create_subscription(Image, f'/pano/sector{k}/image_raw', sectors[k].append, qos('reliable', 50))
         probe.create_subscription(CameraInfo, '/pano/sector1/camera_info', infos.append, qos('reliable', 50))
         graph.start()
-        assert graph.wait_for(lambda: len(got['jpeg']) >= 6 and all(len(v) >= 6 for v in sectors.values()), 30)
+        assert graph.wait_for(lambda: len(got['jpeg']) >= 6 and all(len(v) >= 6 for v in sectors.values()),
+                              STITCHER_READY_S + 30)
         # a late subscriber still gets the coverage mask (transient-local)
         late = graph.add(Node('late', context=graph.ctx))
         coverage = []
