@@ -23,6 +23,9 @@ SMALL_ERP = dict(erp_width=GRID.width, erp_height=GRID.height)
 # The node tests that wait for job results run the jobs at nice 10, not at the default 'idle': beside busy
 # processes (a loaded CI machine) SCHED_IDLE job processes get almost no CPU. 'idle' has tests of its own.
 WAITED_JOBS = dict(job_priority='10')
+# how long a camera_group waits for a stitcher's subscriptions (wait_for_subscribers_s): a stitcher's
+# start compiles the numba kernels in a fresh clone (19 s seen), longer than camera_group's default 10 s
+STITCHER_READY_S = 90.0
 
 
 def probe_outputs(graph):

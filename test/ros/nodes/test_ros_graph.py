@@ -10,6 +10,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 from support.graph import Graph, overrides, stamp_of
+from support.stitcher_feed import STITCHER_READY_S
 
 from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos
@@ -51,12 +52,11 @@ def test_two_drones_in_one_domain_each_stitcher_gets_only_its_own_images(small):
         stitchers = {d: _stitcher(graph, small, d) for d in ('/drone1', '/drone2')}
         groups = {'/drone1': 3, '/drone2': 6}
         cameras = {d: _camera(graph, small, d, rate_hz=10.0, max_groups=n, wait_for_subscribers=1,
-                              wait_for_subscribers_s=90.0)  # a cold start compiles the kernels
-                   for d, n in groups.items()}
+                              wait_for_subscribers_s=STITCHER_READY_S) for d, n in groups.items()}
         assert cameras['/drone1'].image_topics == [f'/drone1/pano/cam{i}/image_raw' for i in range(4)]
         assert stitchers['/drone2'].input_topics == [f'/drone2/pano/cam{i}/image_raw' for i in range(4)]
         graph.start()
-        assert graph.wait_for(lambda: all(len(got[f'{d}/erp']) >= n for d, n in groups.items()), 150)
+        assert graph.wait_for(lambda: all(len(got[f'{d}/erp']) >= n for d, n in groups.items()), STITCHER_READY_S + 60)
         assert not graph.wait_for(lambda: any(len(got[f'{d}/erp']) > n for d, n in groups.items()), 1.0)
         for drone, n in groups.items():
             assert stitchers[drone].arrived == [n] * 4  # only its own drone's images

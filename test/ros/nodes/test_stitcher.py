@@ -15,7 +15,16 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 from support.graph import Graph, black, diag_values, overrides, stamp_of
 from support.paths import CONFIG
-from support.stitcher_feed import GRID, SMALL_ERP, WAITED_JOBS, FakeCameras, fed_stitcher, probe_outputs, wait_diag
+from support.stitcher_feed import (
+    GRID,
+    SMALL_ERP,
+    STITCHER_READY_S,
+    WAITED_JOBS,
+    FakeCameras,
+    fed_stitcher,
+    probe_outputs,
+    wait_diag,
+)
 
 from openpano_ros.core.formation.methods import METHODS, make_formation
 from openpano_ros.core.formation.methods.routing import DegradedRenderer, RoutingFormation
@@ -47,9 +56,6 @@ def test_config_file_matches_declared_parameters():
     assert (params['erp_width'], params['erp_height']) == (1280, 640)
 
 
-# how long the camera_group waits for the stitcher's subscriptions: a stitcher's start compiles the
-# numba kernels in a fresh clone (19 s seen), longer than camera_group's default 10 s
-STITCHER_READY_S = 90.0
 UNPACED = dict(queue_size=100, input_reliability='reliable', input_depth=100, sync_buffer=100, erp_depth=100)
 
 
