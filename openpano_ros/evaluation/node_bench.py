@@ -71,6 +71,8 @@ LOAD_CODE = ('import ctypes, os, signal, sys\n'
              '    sys.exit()\n'  # the parent ended before the prctl
              'while True:\n'
              '    pass\n')
+STARTUP_S = 120.0  # the longest wait for the stitcher's subscriptions and its first ERP (a cold start
+# compiles the numba kernels: 19 s measured in a fresh clone)
 LEVEL_NAMES = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}  # diagnostic_msgs/DiagnosticStatus levels
 WINDOW_COUNTS = ('input_groups', 'published', 'dropped', 'late', 'incomplete_groups', 'skipped_groups',
                  'poses_received', 'jobs_accepted_depth', 'jobs_accepted_transport')
@@ -283,7 +285,7 @@ def publish_bag(bag: str, calib: str, rate: float = 20.0, groups: int = 8) -> in
         pubs = [node.create_publisher(CompressedImage if compressed else Image, t, qos('reliable', 2)) for t in topics]
         group_pub = node.create_publisher(Header, '/pano/group', qos('reliable', 10))
         pose_pub = node.create_publisher(PoseStamped, SETTINGS['pose_topic'].default, qos('reliable', 10))
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + STARTUP_S
         while ok() and min(p.get_subscription_count() for p in pubs) < 1 and time.monotonic() < deadline:
             time.sleep(0.02)
         time.sleep(0.2)  # the remaining endpoints' discovery
@@ -335,6 +337,7 @@ def run_graph(probe: Probe, options: GraphOptions, calib: str, method: str,
             camera = _spawn('openpano_ros.ros.nodes.camera_group', {
                 'calib': calib, 'rate_hz': float(options.rate), 'synthetic_groups': options.groups,
                 'synthetic_cache_dir': options.cache_dir, 'wait_for_subscribers': 1,
+                'wait_for_subscribers_s': STARTUP_S,
                 'pose_topic': '' if options.no_poses else SETTINGS['pose_topic'].default})
         processes = graph_processes(stitcher.pid, camera.pid, 'bag publisher' if bag else 'camera_group')
         processes.update({f'load {k + 1}': lambda pid=proc.pid: pid for k, proc in enumerate(load)})
@@ -352,7 +355,7 @@ def run_graph(probe: Probe, options: GraphOptions, calib: str, method: str,
                 proc.wait()
 
 
-def measure(probe: Probe, seconds: float, warmup: float, timeout: float = 120.0,
+def measure(probe: Probe, seconds: float, warmup: float, timeout: float = STARTUP_S,
             alive=lambda: True, processes=None, slice_s: float = 300.0) -> dict:
     """Wait for the first ERP, warm up, measure a window of `seconds`; with `processes` (name -> pid
     callable, soak.graph_processes) their RSS and CPU over the window too, and drops and latency per
