@@ -373,12 +373,16 @@ def test_sectors_compressed_output_and_latched_coverage(small, small_bank):
     assert mask.max() >= 2 and coverage[0].encoding == 'mono8'
 
 
-def test_startup_objects_are_frozen_once_when_warm(small, monkeypatch):
-    calls = []
+def test_startup_objects_are_frozen_when_configured_and_once_more_when_warm(small, monkeypatch):
+    events = []  # 'freeze', and the published count after each output
     monkeypatch.setattr(stitcher_module, 'FREEZE_AFTER', 3)
-    monkeypatch.setattr(stitcher_module, 'freeze_startup_objects', lambda: calls.append(len(calls)))
+    monkeypatch.setattr(stitcher_module, 'freeze_startup_objects', lambda: events.append('freeze'))
+    publish = stitcher_module.Stitcher._publish
+    monkeypatch.setattr(stitcher_module.Stitcher, '_publish', lambda self, out: (publish(self, out),
+                                                                                  events.append(self.published)))
     _, _, stitcher = _run_pipeline(small, {}, {})
-    assert stitcher.published == 12 and calls == [0]
+    assert stitcher.published == 12 and events.count('freeze') == 2
+    assert events[:5] == ['freeze', 1, 2, 3, 'freeze']  # at configure, then right after the third output
 
 
 def test_diagnostics_levels_follow_the_output(small):
