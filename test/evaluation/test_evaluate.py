@@ -120,8 +120,8 @@ def test_on_the_scenes_with_real_effects_depth_is_within_twice_the_true_depth_an
     """Issue 29's bound at `evaluate`'s defaults (12 groups, 640x320). Flow P90 depth / true depth /
     ours measured (px): specular 0.383 / 0.719 / 2.93, blank_walls 0.161 / 0.098 / 4.94, walkers
     0.207 / 0.245 / 4.66, exposure 0.112 / 0.090 / 3.08, rig_body 0.368 / 0.340 / 3.10. Over 6 groups
-    walkers is 3.1x (0.859 / 0.279): 4 of its 5 scored groups show the first estimate while the people
-    walk on, and the true depth at depth's cadence is 7.2x there."""
+    walkers is 3.1x (0.859 / 0.279): its 5 scored groups all show the estimate of group 0 while the
+    people walk on, and the true depth at depth's cadence is 7.2x there."""
     results = evaluate(_args('--synthetic', kind, '--methods', 'ours', 'depth', '--no-ablation')).results
     flow = {k: r.flow_summary[1] for k, r in results.items()}
     assert flow['depth'] <= min(2 * flow[TRUE_DEPTH], flow['ours']), flow
