@@ -7,6 +7,10 @@ its publishers), `start` (activate: subscriptions, timers, threads), `stop` (dea
 `start`, keep what `setup` built) and `release` (cleanup: free it). A `setup` that fails with a
 ValueError or OSError fails the configure transition with its one-line reason logged (and kept in
 `transition_error`); unmanaged, the error propagates to run_node's one line and exit status 2.
+What a successful `setup` built is frozen out of the garbage collector at once: a managed node
+configures after its process froze its start-up objects (`run_node`), and the stitcher's freeze once
+warm would otherwise run the first full collection of the rig's tables and kernels on its render
+thread (120-180 ms measured: 1-2 groups lost).
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ from collections.abc import Iterable
 from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from rclpy.node import Node
 
+from openpano_ros.core.pipeline.process_tuning import freeze_startup_objects
 from openpano_ros.core.pipeline.settings import Setting
 from openpano_ros.ros.nodes.common import declare_parameters
 
@@ -49,6 +54,7 @@ class ManagedNode(LifecycleNodeMixin, Node):
         except BaseException:
             self.release()  # what a failed setup built so far
             raise
+        freeze_startup_objects()
         self.configured = True
 
     def _activate(self) -> None:

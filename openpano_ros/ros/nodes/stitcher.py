@@ -130,10 +130,6 @@ class Stitcher(ManagedNode):
         # a live node renders the groups that arrive during the first estimate (default state)
         self.pipeline = assemble(p, rig=rig, inline_first_estimate=False, on_job_restart=self._log_job_restart)
         self.pipeline.warm_render()  # the first group renders as fast as the next ones, losing none behind it
-        # the start-up objects out of the garbage collector's view before the clock (a managed node configures
-        # after its process froze them): the freeze once warm (FREEZE_AFTER) then scans only what came later
-        # instead of stalling the render thread for a full collection (120-180 ms measured: 1-2 groups lost)
-        freeze_startup_objects()
         self.calib, self.rig, self.grid = self.pipeline.calib, self.pipeline.rig, self.pipeline.grid
         self.bank, self.routing, self.scheduler = self.pipeline.bank, self.pipeline.routing, self.pipeline.scheduler
         self.sectors = self.pipeline.sectors

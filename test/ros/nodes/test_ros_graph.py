@@ -12,6 +12,7 @@ from std_msgs.msg import Header
 from support.graph import Graph, overrides, stamp_of
 from support.stitcher_feed import STITCHER_READY_S
 
+from openpano_ros.ros.nodes import managed as managed_module
 from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos
 from openpano_ros.ros.nodes.stitcher import Stitcher
@@ -114,10 +115,13 @@ class Lifecycle:
         return self._call(self.change, ChangeState.Request(transition=Transition(id=transition_id))).success
 
 
-def test_managed_bring_up_drives_every_transition(small):
+def test_managed_bring_up_drives_every_transition(small, monkeypatch):
     """Managed stitcher and camera_group brought up in order through their services: nothing is
-    built before configure, nothing flows before activate; deactivate stops the flow and keeps the
-    bank (the same object on re-activation); cleanup frees it; shutdown finalizes."""
+    built before configure, which freezes what it built out of the garbage collector; nothing flows
+    before activate; deactivate stops the flow and keeps the bank (the same object on
+    re-activation); cleanup frees it; shutdown finalizes."""
+    freezes = []
+    monkeypatch.setattr(managed_module, 'freeze_startup_objects', lambda: freezes.append(1))
     graph = Graph()
     try:
         probe = graph.add(Node('manager', context=graph.ctx))
@@ -125,12 +129,13 @@ def test_managed_bring_up_drives_every_transition(small):
         probe.create_subscription(Image, '/pano/erp', erps.append, qos('reliable', 50))
         stitcher = _stitcher(graph, small, managed=True)
         camera = _camera(graph, small, managed=True, rate_hz=10.0)
-        assert stitcher.pipeline is None and camera.source is None  # nothing built before configure
+        assert stitcher.pipeline is None and camera.source is None and not freezes  # nothing before configure
         graph.start()
         lc_stitcher, lc_camera = Lifecycle(graph, probe, 'stitcher'), Lifecycle(graph, probe, 'camera_group')
         assert lc_stitcher.state() == lc_camera.state() == 'unconfigured'
 
         assert lc_stitcher.transition(Transition.TRANSITION_CONFIGURE) and lc_stitcher.state() == 'inactive'
+        assert len(freezes) == 1
         bank = stitcher.bank
         assert bank is not None and probe.count_subscribers('/pano/cam0/image_raw') == 0
         assert lc_stitcher.transition(Transition.TRANSITION_ACTIVATE) and lc_stitcher.state() == 'active'

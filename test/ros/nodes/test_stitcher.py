@@ -34,6 +34,7 @@ from openpano_ros.core.pipeline.scheduler import ScheduledStitcher
 from openpano_ros.core.pipeline.settings import DEFAULT_METHOD, defaults, read_params_file
 from openpano_ros.paths import dead_shm_segments
 from openpano_ros.ros import conversions
+from openpano_ros.ros.nodes import managed as managed_module
 from openpano_ros.ros.nodes import stitcher as stitcher_module
 from openpano_ros.ros.nodes.camera_group import CameraGroup
 from openpano_ros.ros.nodes.common import qos
@@ -376,13 +377,15 @@ def test_sectors_compressed_output_and_latched_coverage(small, small_bank):
 def test_startup_objects_are_frozen_when_configured_and_once_more_when_warm(small, monkeypatch):
     events = []  # 'freeze', and the published count after each output
     monkeypatch.setattr(stitcher_module, 'FREEZE_AFTER', 3)
-    monkeypatch.setattr(stitcher_module, 'freeze_startup_objects', lambda: events.append('freeze'))
+    for module in (stitcher_module, managed_module):
+        monkeypatch.setattr(module, 'freeze_startup_objects', lambda: events.append('freeze'))
     publish = stitcher_module.Stitcher._publish
     monkeypatch.setattr(stitcher_module.Stitcher, '_publish', lambda self, out: (publish(self, out),
                                                                                   events.append(self.published)))
     _, _, stitcher = _run_pipeline(small, {}, {})
-    assert stitcher.published == 12 and events.count('freeze') == 2
-    assert events[:5] == ['freeze', 1, 2, 3, 'freeze']  # at configure, then right after the third output
+    assert stitcher.published == 12 and events.count('freeze') == 3
+    # camera_group's and the stitcher's configure, then right after the third output
+    assert events[:6] == ['freeze', 'freeze', 1, 2, 3, 'freeze']
 
 
 def test_diagnostics_levels_follow_the_output(small):
