@@ -42,7 +42,7 @@
     depth_every: 5                            # method 'depth': band depth estimated at least N groups apart, on the radius job turns (so at most as often as radius_every)
     depth_measure_every: 4                    # method 'depth': measure afresh (DIS flow, triangulation, calibration check) at least every N-th estimate; in between, with the rig within 0.1 m of the accepted map's pose, refine that map (1 = always measure)
     depth_flow_width: 640                     # method 'depth': ERP width of the grid the band correspondence and depth maps are computed on (cost grows with its square)
-    depth_flow_preset: "fine"                 # method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined to full resolution)
+    depth_flow_preset: "fine"                 # method 'depth': DIS optical flow preset (OpenCV's; 'fine': medium refined to full resolution; 'fine_fast': fine without variational refinement, patches every 4 px)
     depth_refine_steps: 4                     # method 'depth': photometric refinement of each estimate, hypotheses on each side within +-10 % inverse depth (0 = none)
     depth_smoothing: 0.5                      # method 'depth': weight of a new depth estimate in the temporal blend (1 = no smoothing; a scene change is taken at once)
     job_runner: "process"                     # where state jobs compute: 'process' (a SCHED_IDLE helper process the worker thread waits on; keeps rendering on time on small CPUs) or 'thread' (the worker thread itself)

@@ -149,8 +149,9 @@ STITCHER_SETTINGS: tuple[Setting, ...] = (
       'the CPU (1 = always measure)', low=1, high=1000),
     S('depth_flow_width', 640, "method 'depth': ERP width of the grid the band correspondence and depth maps are "
       'computed on (cost grows with its square)', low=64, high=16384),
-    S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's, or 'fine': medium refined "
-      'to full resolution)', choices=tuple(FLOW_PRESETS)),
+    S('depth_flow_preset', 'fine', "method 'depth': DIS optical flow preset (OpenCV's; 'fine': medium refined "
+      "to full resolution; 'fine_fast': fine without variational refinement, patches every 4 px)",
+      choices=tuple(FLOW_PRESETS)),
     S('depth_refine_steps', 4, "method 'depth': photometric refinement of each estimate, hypotheses on each side "
       'within +-10 % inverse depth (0 = none)', low=0, high=64),
     S('depth_smoothing', 0.5, "method 'depth': weight of a new depth estimate in the temporal blend (1 = no "

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -16,22 +16,41 @@ from openpano_ros.core.geometry.rig import Camera
 SOURCES = ('measured', 'row', 'fallback', 'accepted')  # where a band pixel's depth came from
 MEASURED, ROW, FALLBACK, ACCEPTED = range(len(SOURCES))
 MEMBRANE_ITERATIONS = 30  # 3x3 means of a membrane fill: enough for regions a few pixels wide
-# DIS optical flow presets: OpenCV's, and 'fine' (medium refined down to full resolution, finest
-# scale 0; OpenCV's stop at half). Measured with `openpano evaluate`-style runs at 640x320:
-# true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor), 1.55 -> 1.07 (low_flight),
-# for 10-60 % more CPU per estimate.
-FLOW_PRESETS = {'ultrafast': (cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, None),
-                'fast': (cv2.DISOPTICAL_FLOW_PRESET_FAST, None),
-                'medium': (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, None),
-                'fine': (cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, 0)}
+
+
+class FlowPreset(NamedTuple):
+    """A DIS optical flow: OpenCV's preset and what is changed from it (None: the preset's own)."""
+
+    base: int
+    finest_scale: int | None = None
+    variational_iterations: int | None = None
+    patch_stride: int | None = None
+
+
+# DIS optical flow presets: OpenCV's; 'fine', medium refined down to full resolution (finest scale 0;
+# OpenCV's stop at half), measured before the photometric refinement existed with `openpano
+# evaluate`-style runs at 640x320: true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor),
+# 1.55 -> 1.07 (low_flight), for 10-60 % more CPU per estimate; and 'fine_fast', 'fine' without the
+# variational refinement and with patches every 4 instead of 3 px: DIS at 40 % of 'fine''s CPU, and
+# with the photometric refinement after it Flow P90 within 1-6 % of 'fine''s (benchmarks.md, session 29).
+FLOW_PRESETS = {'ultrafast': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST),
+                'fast': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_FAST),
+                'medium': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM),
+                'fine': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, finest_scale=0),
+                'fine_fast': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, finest_scale=0, variational_iterations=0,
+                                        patch_stride=4)}
 
 
 def dis_flow(preset: str) -> cv2.DISOpticalFlow:
     """An OpenCV DIS optical flow of one of FLOW_PRESETS."""
-    base, finest_scale = FLOW_PRESETS[preset]
+    base, finest_scale, variational_iterations, patch_stride = FLOW_PRESETS[preset]
     flow = cv2.DISOpticalFlow.create(base)
     if finest_scale is not None:
         flow.setFinestScale(finest_scale)
+    if variational_iterations is not None:
+        flow.setVariationalRefinementIterations(variational_iterations)
+    if patch_stride is not None:
+        flow.setPatchStride(patch_stride)
     return flow
 
 
@@ -50,7 +69,7 @@ class DepthParams:
     match_width: int = 0  # ... and of the grid its correspondence (DIS flow, triangulation, filtering) is
     # computed on, at most flow_width (0: flow_width; a 640-wide flow under a 960-wide depth grid costs ~30 % less
     # CPU but near's Flow P90 0.42 -> 0.46 px at 1280x640)
-    flow_preset: str = 'fine'  # DIS optical flow preset: ultrafast | fast | medium | fine (FLOW_PRESETS)
+    flow_preset: str = 'fine'  # DIS optical flow preset: ultrafast | fast | medium | fine | fine_fast (FLOW_PRESETS)
     search_margin_px: float = 48.0  # columns beyond the half-band the flow may reach
     border_px: float = 12.0  # flow within this many columns of the flow band's edges is not trusted (on the side
     # near points' flow points to: search_margin_px)

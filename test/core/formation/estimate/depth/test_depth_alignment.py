@@ -19,6 +19,7 @@ from openpano_ros.core.formation.estimate.depth.numerics import (
     OverlapDepth,
     PhotometricCost,
     depth_search,
+    dis_flow,
     epipolar_texture,
     propagate,
     sweep_refine,
@@ -163,6 +164,22 @@ def test_a_coarser_match_grid_still_measures_the_band_depth(half_rig, half_bank,
     errors = relative_errors(half_rig, half_bank, coarse, group, scene, confident_only=False)
     assert np.median(errors) <= min(0.012, 1.6 * np.median(fine))
     assert np.percentile(errors, 90) <= min(0.12, 2.5 * np.percentile(fine, 90))
+
+
+@pytest.mark.parametrize('kind', ['near', 'indoor'])
+def test_the_fast_flow_preset_measures_the_band_depth_about_as_well(half_rig, half_bank, estimator, kind):
+    """`flow_preset` 'fine_fast' (no variational refinement, patches every 4 px; the photometric
+    refinement after DIS does the fine work) against the default 'fine' on the same group
+    (measured: relative error median and P90 12-14 % above 'fine''s on near and indoor)."""
+    flow = dis_flow('fine_fast')
+    assert (flow.getFinestScale(), flow.getVariationalRefinementIterations(), flow.getPatchStride()) == (0, 0, 4)
+    group, scene = first_group(half_rig, kind), syn.SyntheticScene(scenes.scene_config(kind))
+    fast = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
+                          DepthParams(flow_preset='fine_fast'))
+    fine, errors = (relative_errors(half_rig, half_bank, e, group, scene, confident_only=False)
+                    for e in (estimator, fast))
+    assert np.median(errors) <= 1.25 * np.median(fine)
+    assert np.percentile(errors, 90) <= 1.25 * np.percentile(fine, 90)
 
 
 def test_epipolar_texture_trusts_edges_across_the_epipolar_line_only():
