@@ -42,7 +42,7 @@ def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
 def test_depth_tears_little_on_the_office_photographs(ricoh):
     """Tears (band pixels of a layer whose remap steps without an image edge): 2.70 % before the
     untear filter, 0.65 % with it, 0.11 % with the tear guard filling flat pixels, 0.011 % when the
-    guard's later passes fill the textured pixels around the tears left too; `ours`, whose radius
-    bands only ramp, 0."""
+    guard's later passes fill the textured pixels around the tears left too, 0.0065 % when its last
+    passes reach twice as far; `ours`, whose radius bands only ramp, 0."""
     assert nan_median(ricoh['ours'].tears) == 0.0
-    assert nan_median(ricoh['depth'].tears) < 0.0003
+    assert nan_median(ricoh['depth'].tears) < 0.0001

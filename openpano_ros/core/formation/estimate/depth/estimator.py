@@ -304,19 +304,22 @@ class DepthEstimator:
         """A settled or carried map smoothed where a camera's layer would tear (`_torn`), in up to
         `tear_guard` passes: filled as a membrane (`membrane_fill`) over the pixels within
         `tear_fill_px` output pixels of each tear where a camera's image is flat (textured pixels keep
-        the depth they align by; a step at an occlusion the images show is no tear), and from pass
+        the depth they align by; a step at an occlusion the images show is no tear), from pass
         `tear_fill_textured_after` on over the textured pixels there too (a flat strip too narrow to
-        spread the step between them never stops tearing). The steps come from the temporal blend,
-        the carried maps and what the untear filter leaves."""
+        spread the step between them never stops tearing), and from pass `tear_fill_wide_after` on
+        within `tear_fill_wide_px` where that is wider (the bend of a steep map's crease spread over
+        more pixels). The steps come from the temporal blend, the carried maps and what the untear
+        filter leaves."""
         p = self.params
         reach = max(1, round(p.tear_fill_px * self.flow_scale))
-        around = np.ones((2 * reach + 1,) * 2, np.uint8)
+        wide = max(reach, round(self._flow_px(p.tear_fill_wide_px)))
         inverse_depth = inverse_depth.astype(np.float32)
         for k in range(p.tear_guard):
             torn, flat = self._torn(views, overlap, inverse_depth)
             if not torn.any():
                 break
-            near_tear = cv2.dilate(torn.astype(np.uint8), around) > 0
+            side = 2 * (wide if k >= p.tear_fill_wide_after else reach) + 1
+            near_tear = cv2.dilate(torn.astype(np.uint8), np.ones((side, side), np.uint8)) > 0
             inverse_depth = membrane_fill(inverse_depth, near_tear if k >= p.tear_fill_textured_after
                                           else near_tear & flat)
         return inverse_depth

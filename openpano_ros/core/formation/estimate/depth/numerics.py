@@ -107,7 +107,7 @@ class DepthParams:
     # this radius, guided by the image the map shows (0: none)...
     flat_filter_eps: float = 0.002  # ... its regularization (grey / 255 squared): image steps below ~0.045 are flat
     flat_gradient: float = 3.0  # ... where the image's gradient is below this (grey levels per flow-grid px)
-    tear_guard: int = 4  # passes over the settled and the carried maps smoothing them where a band patch would
+    tear_guard: int = 8  # passes over the settled and the carried maps smoothing them where a band patch would
     # tear (0: none): where its source point steps between neighbouring output pixels, beyond the base layer's
     # step, by more than...
     tear_jump_px: float = TEAR_JUMP_PX  # ... this many source pixels while...
@@ -117,7 +117,10 @@ class DepthParams:
     # pixels of the step (the step spread over them, none made at their border) where an image is flat...
     tear_fill_textured_after: int = 2  # ... and, from this pass on, over the textured ones there too: a step
     # between textured pixels across a flat strip too narrow to spread it tears however often the strip is
-    # filled (>= tear_guard: never)
+    # filled (>= tear_guard: never)...
+    tear_fill_wide_px: float = 4.0  # ... and from pass `tear_fill_wide_after` on within this many pixels (at 1280
+    tear_fill_wide_after: int = 3  # columns) where wider: a crease of a steep map (a ramp that stops) needs room
+    # to bend (>= tear_guard: never)
     calibration_tolerance_deg: float = 0.75  # the overlap keeps its radius where the confident matches lie
     # farther than this from their epipolar lines (median): the calibration is off
     smoothing: float = 0.5  # weight of a new estimate in the temporal blend

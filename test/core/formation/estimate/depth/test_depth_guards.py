@@ -55,6 +55,27 @@ def test_a_step_on_flat_images_is_smoothed_until_the_layers_hardly_tear(half_rig
     assert largest_step(guarded) < 0.1 * (NEAR - FAR)
 
 
+def test_the_guards_later_passes_fill_a_wider_region(half_rig, half_bank):
+    """From pass `tear_fill_wide_after` on the fill reaches `tear_fill_wide_px` (24 px at 1280 columns:
+    12 on this 640-wide grid) instead of `tear_fill_px` (2 output px) from a tear: next to a step on
+    flat images the guard changes columns up to that far from the plate's edges (measured: 12.5
+    columns; 5.5 without the wide passes, whose fills spread from pass to pass)."""
+    flat = [np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras]
+
+    def farthest_change(wide_after: int) -> float:
+        params = DepthParams(tear_fill_wide_px=24.0, tear_fill_wide_after=wide_after)
+        guard = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank), params)
+        overlap = guard.overlaps[0]
+        original = stepped(guard, overlap).inverse_depth
+        changed = np.flatnonzero((settled_map(guard, overlap, flat) != original).any(axis=0))
+        middle = np.flatnonzero(np.diff(original[0])) + 0.5  # between the columns of the plate's two steps
+        return float(np.abs(changed[:, None] - middle[None, :]).min(axis=1).max())
+
+    narrow, wide = farthest_change(99), farthest_change(0)
+    assert wide == pytest.approx(12.0, abs=1.0)
+    assert narrow < wide - 3
+
+
 def test_a_smooth_map_joined_to_the_base_by_the_raised_cosine_is_no_tear(half_rig, estimator):
     """A near plate over the whole band: the band's ends ramp its layer to the 30 m base by tens of
     source pixels near the poles. A ramp, not a step: the guard finds nothing to fill (it used to
