@@ -30,7 +30,7 @@ def ricoh(tmp_path_factory):
 
 
 def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
-    """At 1280x640 (measured with 8 groups: AKAZE median 1.84 / 5.52 px, P90 5.68 /
+    """At 1280x640 (measured with 4 groups: AKAZE median 1.84 / 5.52 px, P90 5.68 /
     18.34, seam RGB 11.3 / 12.9, CIEDE2000 5.3 / 6.0, depth / ours)."""
     depth, ours = ricoh['depth'], ricoh['ours']
     assert depth.akaze_summary[0] < 0.6 * ours.akaze_summary[0]
