@@ -32,7 +32,7 @@ class FlowPreset(NamedTuple):
 # evaluate`-style runs at 640x320: true-geometry P90 1.14 -> 0.60 px (near), 1.00 -> 0.41 (indoor),
 # 1.55 -> 1.07 (low_flight), for 10-60 % more CPU per estimate; and 'fine_fast', 'fine' without the
 # variational refinement and with patches every 4 instead of 3 px: DIS at 40 % of 'fine''s CPU, an
-# estimate at 72-89 %, and with the photometric refinement after it Flow P90 0-19 % above 'fine''s
+# estimate at 72-89 %, and with the photometric refinement after it Flow P90 -5 to +19 % of 'fine''s
 # (benchmarks.md, session 29).
 FLOW_PRESETS = {'ultrafast': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST),
                 'fast': FlowPreset(cv2.DISOPTICAL_FLOW_PRESET_FAST),
