@@ -38,13 +38,18 @@ def largest_step(inverse_depth: np.ndarray) -> float:
     return float(np.abs(np.diff(inverse_depth, axis=1)).max())
 
 
+def flat_images(rig) -> list[np.ndarray]:
+    """A uniform grey image per camera: no edge anywhere, so every step of a map tears."""
+    return [np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in rig.cameras]
+
+
 def settled_map(estimator, overlap, images) -> np.ndarray:
     depths, _ = estimator.settled({overlap.index: stepped(estimator, overlap)}, {}, GreyViews(images))
     return depths[overlap.index].inverse_depth
 
 
 def test_a_step_on_flat_images_is_smoothed_until_the_layers_hardly_tear(half_rig, estimator):
-    flat = [np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras]
+    flat = flat_images(half_rig)
     overlap = estimator.overlaps[0]
     views = GreyViews(flat)
     torn_before, _ = estimator._torn(views, overlap, stepped(estimator, overlap).inverse_depth)
@@ -60,7 +65,7 @@ def test_the_guards_later_passes_fill_a_wider_region(half_rig, half_bank):
     12 on this 640-wide grid) instead of `tear_fill_px` (2 output px) from a tear: next to a step on
     flat images the guard changes columns up to that far from the plate's edges (measured: 12.5
     columns; 5.5 without the wide passes, whose fills spread from pass to pass)."""
-    flat = [np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras]
+    flat = flat_images(half_rig)
 
     def farthest_change(wide_after: int) -> float:
         params = DepthParams(tear_fill_wide_px=24.0, tear_fill_wide_after=wide_after)
@@ -80,7 +85,7 @@ def test_a_smooth_map_joined_to_the_base_by_the_raised_cosine_is_no_tear(half_ri
     """A near plate over the whole band: the band's ends ramp its layer to the 30 m base by tens of
     source pixels near the poles. A ramp, not a step: the guard finds nothing to fill (it used to
     mark, and refill in every pass, hundreds of pixels there that the layer does not tear)."""
-    flat = GreyViews([np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras])
+    flat = GreyViews(flat_images(half_rig))
     for overlap in estimator.overlaps:
         plate = np.full(estimator.output_band(overlap).coarse_rays.shape[:2], NEAR, np.float32)
         assert estimator._torn(flat, overlap, plate)[0].sum() == 0
@@ -113,7 +118,7 @@ def test_a_step_where_the_images_have_edges_stays(half_rig, estimator):
 def test_without_the_guard_the_step_stays_on_flat_images(half_rig, half_bank):
     unguarded = DepthEstimator(half_bank.rig, half_bank.grid, half_bank.overlaps, depth_range(half_bank),
                                replace(DepthParams(), tear_guard=0))
-    flat = [np.full((cam.height, cam.width, 3), 128, np.uint8) for cam in half_rig.cameras]
+    flat = flat_images(half_rig)
     overlap = unguarded.overlaps[0]
     assert np.array_equal(settled_map(unguarded, overlap, flat), stepped(unguarded, overlap).inverse_depth)
 
