@@ -30,7 +30,7 @@ def ricoh(tmp_path_factory):
 
 
 def test_depth_is_the_best_method_on_the_office_photographs(ricoh):
-    """At 1280x640 (measured with 4 groups: AKAZE median 1.84 / 5.52 px, P90 5.68 /
+    """At 1280x640 (measured with 4 groups: AKAZE median 1.84 / 5.52 px, P90 5.58 /
     18.34, seam RGB 11.3 / 12.9, CIEDE2000 5.3 / 6.0, depth / ours)."""
     depth, ours = ricoh['depth'], ricoh['ours']
     assert depth.akaze_summary[0] < 0.6 * ours.akaze_summary[0]
@@ -43,6 +43,7 @@ def test_depth_tears_little_on_the_office_photographs(ricoh):
     """Tears (band pixels of a layer whose remap steps without an image edge): 2.70 % before the
     untear filter, 0.65 % with it, 0.11 % with the tear guard filling flat pixels, 0.011 % when the
     guard's later passes fill the textured pixels around the tears left too, 0.0065 % when its last
-    passes reach twice as far; `ours`, whose radius bands only ramp, 0."""
+    passes reach twice as far, 0 when it tests the points the layer's fixed-point table holds (the
+    bound allows about 5 band pixels a group); `ours`, whose radius bands only ramp, 0."""
     assert nan_median(ricoh['ours'].tears) == 0.0
-    assert nan_median(ricoh['depth'].tears) < 0.0001
+    assert nan_median(ricoh['depth'].tears) < 0.00001

@@ -102,6 +102,12 @@ MIN_EPIPOLAR_MATCHES = 50  # confident matches the calibration check needs
 REFINE_DELTA = 0.01  # relative inverse-depth step of the refinement's linear maps
 REFINE_BLUR = 0.9  # Gaussian sigma (source pixels per flow-grid pixel) the refinement's images are blurred by
 BETTER_FIT = 0.8  # a new map's pixels whose cost is below this share of the accepted map's are taken at once
+TABLE_STEPS = 32  # a fixed-point remap table (cv2.convertMaps to CV_16SC2) holds source points to 1/32 px
+
+
+def table_points(coordinates: np.ndarray) -> np.ndarray:
+    """Source coordinates as a layer's fixed-point remap table holds them."""
+    return np.rint(coordinates * TABLE_STEPS) / TABLE_STEPS
 
 
 class DepthEstimator:
@@ -328,24 +334,34 @@ class DepthEstimator:
         """Flow-grid band pixels next to which a camera's band patch (`patch`) would tear
         (evaluation.metrics.tears: on the output band its source point at the map's depth steps,
         beyond the base layer's step, by more than `tear_jump_px` source pixels while its image is
-        flat at both), and those where either camera's image is flat. The steps are taken before
-        the band's raised cosine joins the depth to the base: its ramp is no tear, however far
-        the depth is from the base."""
+        flat at both), and those where either camera's image is flat. The points are the patch's
+        (projected exactly, not by the projection table) as its fixed-point table holds them: the
+        table's 0.02-0.04 px and the rounding turned steps the guard had passed at 0.96-0.99 px into
+        tears of the layer. The steps are taken before the band's raised cosine joins the depth to
+        the base: its ramp is no tear, however far the depth is from the base."""
         p, ob = self.params, self.output_band(overlap)
         torn, flat = np.zeros(inverse_depth.shape, bool), np.zeros(inverse_depth.shape, bool)
-        for table, camera in zip(ob.projection, (overlap.left, overlap.right)):
-            x, y, valid = table.at(inverse_depth)
+        for camera in (overlap.left, overlap.right):
+            x, y, valid = project_body_points(self.rig.cameras[camera], ob.coarse_rays / inverse_depth[..., None])
             flat |= self._flat(views, camera, x, y)
-            tx, ty = (cv2.remap(m, *ob.upsample, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for m in (x, y))
-            seen = cv2.remap(valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE) >= 0.999
+            tx, ty, seen = self._upsampled(ob, x, y, valid)
             bx, by, _ = ob.base[camera]
-            tears = step_pixels(tx - bx, ty - by, seen & (ob.beta > 0) & self._flat(views, camera, tx, ty),
-                                p.tear_jump_px, True)
+            tears = step_pixels(table_points(tx) - table_points(bx), table_points(ty) - table_points(by),
+                                seen & (ob.beta > 0) & self._flat(views, camera, tx, ty), p.tear_jump_px, True)
             columns, rows = (np.clip(np.rint(m[tears]).astype(int), 0, n - 1)
                              for m, n in zip(ob.upsample, inverse_depth.shape[::-1]))
             torn[rows, columns] = True
         return torn, flat
+
+    @staticmethod
+    def _upsampled(ob: OutputBand, x: np.ndarray, y: np.ndarray, valid: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Flow-grid band maps (x, y, valid) interpolated to the output band (interpolated next to an
+        invalid sample is invalid)."""
+        tx, ty = (cv2.remap(m, *ob.upsample, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for m in (x, y))
+        seen = cv2.remap(valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE) >= 0.999
+        return tx, ty, seen
 
     def _flat(self, views: GreyViews, camera: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Where the camera's image gradient at source points (x, y) is below `tear_edge_grey`."""
@@ -555,11 +571,8 @@ class DepthEstimator:
         if inverse_depth.shape == ob.rays.shape[:2]:
             tx, ty, target_valid = project_body_points(camera, ob.rays / inverse_depth[..., None])
         else:
-            cx, cy, coarse_valid = project_body_points(camera, ob.coarse_rays / inverse_depth[..., None])
-            tx, ty = (cv2.remap(m, *ob.upsample, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for m in (cx, cy))
-            # interpolated next to an invalid sample is invalid
-            target_valid = cv2.remap(coarse_valid.astype(np.float32), *ob.upsample, cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_REPLICATE) >= 0.999
+            coarse = project_body_points(camera, ob.coarse_rays / inverse_depth[..., None])
+            tx, ty, target_valid = self._upsampled(ob, *coarse)
         bx, by, base_valid = ob.base[camera_index]
         beta = ob.beta
         mx, my = beta * tx + (1 - beta) * bx, beta * ty + (1 - beta) * by

@@ -14,8 +14,11 @@ from openpano_ros.core.formation.estimate.depth.estimator import DepthEstimator
 from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth, membrane_fill
 from openpano_ros.core.formation.estimate.depth.results import DepthResult
-from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range
-from openpano_ros.core.geometry.projection_bank import ProjectionBank
+from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range, paste_patches
+from openpano_ros.core.geometry.erp import band_columns, scaled_px
+from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
+from openpano_ros.evaluation.metrics.alignment import band_rows
+from openpano_ros.evaluation.metrics.tears import layer_tears
 from openpano_ros.sim import scenes
 
 NEAR, FAR = 1 / 1.5, 1 / 30.0  # inverse depths (1/m): a near plate on the base layer's sphere
@@ -89,6 +92,31 @@ def test_a_smooth_map_joined_to_the_base_by_the_raised_cosine_is_no_tear(half_ri
     for overlap in estimator.overlaps:
         plate = np.full(estimator.output_band(overlap).coarse_rays.shape[:2], NEAR, np.float32)
         assert estimator._torn(flat, overlap, plate)[0].sum() == 0
+
+
+def test_the_guard_finds_the_rows_the_tear_measure_counts_in_the_layer(half_rig, half_bank, estimator):
+    """A step whose height grows over the rows (0.7-1.3 x 0.035 1/m): about half of its source steps
+    exceed the tear rule's pixel, some by less than the projection table's 0.02-0.04 px. The guard
+    tests the points the patch projects, as the layer's fixed-point table holds them, so it finds
+    tears in exactly the rows the tear measure counts in the pasted layer (with the table's
+    points it missed 8 rows and found 4 the layer does not tear). The overlaps are cam0's: the
+    body origin, its layer does not move with the depth, so every tear is the other camera's."""
+    flat = flat_images(half_rig)
+    rows = band_rows(half_bank.grid, 60.0)
+    for overlap in (o for o in estimator.overlaps if 0 in (o.left, o.right)):
+        band, camera = estimator.output_band(overlap), overlap.left or overlap.right
+        inverse = np.full(band.coarse_rays.shape[:2], FAR, np.float32)
+        inverse[:, inverse.shape[1] // 2:] += 0.035 * np.linspace(0.7, 1.3, inverse.shape[0], dtype=np.float32)[:, None]
+        base = half_bank.base(camera)
+        layer = paste_patches(Layer(base.map1.copy(), base.map2.copy(), base.valid.copy(), base.weight.copy()),
+                              [estimator.patch(overlap, camera, inverse)])
+        columns = band_columns(overlap.centre_column, scaled_px(72.0, half_bank.grid.width), half_bank.grid.width)
+        measured = rows[layer_tears(layer, base, flat[camera], rows, columns)[0].any(axis=1)]
+        torn, _ = estimator._torn(GreyViews(flat), overlap, inverse)
+        guard_rows = np.clip(np.rint(band.upsample[1][rows, 0]).astype(int), 0, torn.shape[0] - 1)
+        guarded = rows[torn[guard_rows].any(axis=1)]
+        assert 0.2 * len(rows) < len(measured) < 0.8 * len(rows)
+        assert np.array_equal(guarded, measured)
 
 
 def test_a_membrane_fill_spreads_a_step_over_its_region_and_leaves_the_rest():
