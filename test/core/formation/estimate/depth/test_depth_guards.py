@@ -119,6 +119,30 @@ def test_the_guard_finds_the_rows_the_tear_measure_counts_in_the_layer(half_rig,
         assert np.array_equal(guarded, measured)
 
 
+def test_the_guards_later_passes_test_only_the_rows_its_fills_reach(half_rig, estimator, monkeypatch):
+    """A plate over 40 of the band's rows on flat images: after the first pass the guard tests only
+    the rows around what it filled, and ends with the map it makes testing every row every pass."""
+    flat = GreyViews(flat_images(half_rig))
+    overlap = estimator.overlaps[1]
+    plate = np.full(estimator.output_band(overlap).coarse_rays.shape[:2], FAR, np.float32)
+    plate[100:140, plate.shape[1] // 3: 2 * plate.shape[1] // 3] = NEAR
+    tested = []
+    torn = DepthEstimator._torn
+
+    def recorded(self, views, band_overlap, inverse_depth, rows=None):
+        tested.append(rows)
+        return torn(self, views, band_overlap, inverse_depth, rows)
+
+    monkeypatch.setattr(DepthEstimator, '_torn', recorded)
+    windowed = estimator.without_tears(flat, overlap, plate)
+    monkeypatch.setattr(DepthEstimator, '_torn', lambda self, views, o, inverse_depth, rows=None:
+                        torn(self, views, o, inverse_depth))
+    everywhere = estimator.without_tears(flat, overlap, plate)
+    assert tested[0] == (0, len(plate)) and len(tested) > 2
+    assert all(first > 60 and stop < 180 for first, stop in tested[1:])
+    assert np.array_equal(windowed, everywhere) and not np.array_equal(windowed, plate)
+
+
 def test_a_membrane_fill_spreads_a_step_over_its_region_and_leaves_the_rest():
     values = np.zeros((20, 40), np.float32)
     values[:, 20:] = 9.0  # one step of 9 between columns 19 and 20
