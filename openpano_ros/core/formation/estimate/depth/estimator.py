@@ -339,7 +339,8 @@ class DepthEstimator:
         return inverse_depth
 
     def _stencil_rows(self, overlap: Overlap) -> int:
-        """Flow-grid rows the tear rule's four output rows and their interpolation reach, plus one."""
+        """Flow-grid rows the tear rule's four output rows span, one more for their interpolation
+        and one to spare."""
         up_y = self.output_band(overlap).upsample[1][:, 0]
         return int(np.ceil(3 * (up_y[-1] - up_y[0]) / max(1, len(up_y) - 1))) + 2
 
