@@ -15,8 +15,9 @@ from openpano_ros.core.formation.estimate.depth.geometry import GreyViews
 from openpano_ros.core.formation.estimate.depth.numerics import DepthParams, OverlapDepth, membrane_fill
 from openpano_ros.core.formation.estimate.depth.results import DepthResult
 from openpano_ros.core.formation.methods.depth import DepthFormation, depth_range, paste_patches
+from openpano_ros.core.formation.render.overlap_bands import compose_layer
 from openpano_ros.core.geometry.erp import band_columns, scaled_px
-from openpano_ros.core.geometry.projection_bank import Layer, ProjectionBank
+from openpano_ros.core.geometry.projection_bank import ProjectionBank
 from openpano_ros.evaluation.metrics.alignment import band_rows
 from openpano_ros.evaluation.metrics.tears import layer_tears
 from openpano_ros.sim import scenes
@@ -107,11 +108,9 @@ def test_the_guard_finds_the_rows_the_tear_measure_counts_in_the_layer(half_rig,
         band, camera = estimator.output_band(overlap), overlap.left or overlap.right
         inverse = np.full(band.coarse_rays.shape[:2], FAR, np.float32)
         inverse[:, inverse.shape[1] // 2:] += 0.035 * np.linspace(0.7, 1.3, inverse.shape[0], dtype=np.float32)[:, None]
-        base = half_bank.base(camera)
-        layer = paste_patches(Layer(base.map1.copy(), base.map2.copy(), base.valid.copy(), base.weight.copy()),
-                              [estimator.patch(overlap, camera, inverse)])
+        layer = paste_patches(compose_layer(half_bank, camera, {}), [estimator.patch(overlap, camera, inverse)])
         columns = band_columns(overlap.centre_column, scaled_px(72.0, half_bank.grid.width), half_bank.grid.width)
-        measured = rows[layer_tears(layer, base, flat[camera], rows, columns)[0].any(axis=1)]
+        measured = rows[layer_tears(layer, half_bank.base(camera), flat[camera], rows, columns)[0].any(axis=1)]
         torn, _ = estimator._torn(GreyViews(flat), overlap, inverse)
         guard_rows = np.clip(np.rint(band.upsample[1][rows, 0]).astype(int), 0, torn.shape[0] - 1)
         guarded = rows[torn[guard_rows].any(axis=1)]
